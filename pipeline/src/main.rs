@@ -1,0 +1,428 @@
+//! `pipeline`: the orchestrator of the human–humanoid data pipeline.
+//!
+//! It reads a TOML manifest, asks each stage binary to describe itself, validates the
+//! whole DAG, and runs what is stale through a content-addressed cache. It never reads
+//! episode contents: to it, artifacts are directories known by their digests.
+
+mod exec;
+mod manifest;
+mod plan;
+mod store;
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+
+use crate::exec::{Mode, Options};
+use crate::manifest::Manifest;
+use crate::plan::{Plan, PlanError, Registry, Src};
+use crate::store::{LockOutcome, RunLock, Store};
+
+/// Exit codes: 0 ok, 1 bad input (manifest, or quarantine the manifest makes fatal),
+/// 2 internal error (a stage failed), 3 the build root is busy (`--no-wait`).
+const EXIT_BAD_INPUT: u8 = 1;
+const EXIT_INTERNAL: u8 = 2;
+const EXIT_BUSY: u8 = 3;
+
+#[derive(Parser)]
+#[command(
+    name = "pipeline",
+    version,
+    about = "Run the human–humanoid data pipeline DAG"
+)]
+struct Cli {
+    /// The manifest (TOML).
+    #[arg(short, long, global = true, default_value = "manifests/demo.toml")]
+    manifest: PathBuf,
+    /// Extra folders to look for stage binaries in (before the folder of `pipeline`).
+    #[arg(long = "stage-dir", global = true)]
+    stage_dirs: Vec<PathBuf>,
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run the named stages and whatever upstream is stale (no names: everything).
+    Run {
+        stages: Vec<String>,
+        /// Parallel stage processes.
+        #[arg(short, long, default_value_t = default_jobs())]
+        jobs: usize,
+        /// Rerun the selected stages even when the cache has their outputs.
+        #[arg(long)]
+        force: bool,
+        /// Print the job files that would run; run nothing.
+        #[arg(long)]
+        dry_run: bool,
+        /// Exit at once (code 3) if another run holds the build root, instead of waiting.
+        #[arg(long)]
+        no_wait: bool,
+        /// Rehash every raw input instead of trusting the size/inode/mtime hints.
+        #[arg(long)]
+        rehash: bool,
+        /// Also write the run report here (it always goes to <build>/reports/last-run.json).
+        #[arg(long)]
+        report: Option<PathBuf>,
+    },
+    /// Show each stage as fresh or stale, with the first reason.
+    Status {
+        stages: Vec<String>,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Print the stage graph (text, or Graphviz dot with --dot).
+    Dag {
+        #[arg(long)]
+        dot: bool,
+    },
+    /// Remove cache entries the lock file no longer references.
+    Gc,
+    /// Validate the manifest against the stages, run nothing.
+    Check,
+}
+
+fn default_jobs() -> usize {
+    std::thread::available_parallelism().map_or(2, |n| n.get())
+}
+
+fn main() -> ExitCode {
+    hp_core::stage::init_logging();
+    let cli = Cli::parse();
+    match real_main(cli) {
+        Ok(code) => ExitCode::from(code),
+        Err(e) => {
+            eprintln!("pipeline: internal error: {e:#}");
+            ExitCode::from(EXIT_INTERNAL)
+        }
+    }
+}
+
+fn load_plan(cli: &Cli) -> Result<std::result::Result<Plan, PlanError>> {
+    let manifest = match Manifest::load(&cli.manifest) {
+        Ok(m) => m,
+        Err(e) => return Ok(Err(PlanError::Manifest(e))),
+    };
+    let mut dirs: Vec<PathBuf> = cli
+        .stage_dirs
+        .iter()
+        .map(|d| std::path::absolute(d).unwrap_or(d.clone()))
+        .collect();
+    dirs.extend(manifest.stage_path.iter().cloned());
+    if let Ok(extra) = std::env::var("PIPELINE_STAGE_PATH") {
+        dirs.extend(std::env::split_paths(&extra));
+    }
+    let exe = std::env::current_exe().context("locating the pipeline binary")?;
+    if let Some(d) = exe.parent() {
+        dirs.push(d.to_path_buf());
+    }
+    let mut registry = Registry::new(dirs);
+    Ok(Plan::build(manifest, &mut registry))
+}
+
+fn real_main(cli: Cli) -> Result<u8> {
+    let plan = match load_plan(&cli)? {
+        Ok(p) => p,
+        Err(e) => {
+            eprintln!("{e}");
+            return Ok(EXIT_BAD_INPUT);
+        }
+    };
+    let store = Store::new(&plan.manifest.build);
+    let mut out = std::io::stdout().lock();
+    match cli.command {
+        Cmd::Check => {
+            writeln!(
+                out,
+                "{}: ok ({} stages, {} inputs, {} raw episodes)",
+                plan.manifest.source.file.display(),
+                plan.stages.len(),
+                plan.inputs.len(),
+                plan.inputs.iter().map(|i| i.episodes.len()).sum::<usize>()
+            )?;
+            Ok(0)
+        }
+        Cmd::Dag { dot } => {
+            write_dag(&plan, dot, &mut out)?;
+            Ok(0)
+        }
+        Cmd::Status { stages, json } => {
+            if let Err(e) = plan.selection(&stages) {
+                eprintln!("pipeline: error: {e}");
+                return Ok(EXIT_BAD_INPUT);
+            }
+            let opts = Options {
+                mode: Mode::Status,
+                jobs: 1,
+                force: false,
+                targets: stages,
+                rehash: false,
+            };
+            let outcome = exec::execute(&plan, &store, &opts)?;
+            if json {
+                writeln!(
+                    out,
+                    "{}",
+                    serde_json::to_string_pretty(&outcome.stage_status)?
+                )?;
+            } else {
+                let width = outcome
+                    .stage_status
+                    .iter()
+                    .map(|s| s.stage.len())
+                    .max()
+                    .unwrap_or(5);
+                for s in &outcome.stage_status {
+                    let q = if s.quarantined > 0 {
+                        format!(" ({} quarantined)", s.quarantined)
+                    } else {
+                        String::new()
+                    };
+                    if s.fresh {
+                        writeln!(out, "{:width$}  fresh{q}", s.stage)?;
+                    } else {
+                        writeln!(
+                            out,
+                            "{:width$}  stale  {} of {} tasks: {}{q}",
+                            s.stage,
+                            s.stale_tasks,
+                            s.tasks,
+                            s.reason.as_deref().unwrap_or("?")
+                        )?;
+                    }
+                }
+            }
+            Ok(0)
+        }
+        Cmd::Gc => {
+            let _lock = match RunLock::acquire(&store.root, true)? {
+                LockOutcome::Acquired(l) => l,
+                LockOutcome::Busy(m) => {
+                    eprintln!("pipeline: {m}");
+                    return Ok(EXIT_BUSY);
+                }
+            };
+            let lock = store.read_lock()?;
+            let r = store.gc(&lock)?;
+            writeln!(
+                out,
+                "removed {} objects and {} run records ({} bytes)",
+                r.objects, r.runs, r.bytes
+            )?;
+            Ok(0)
+        }
+        Cmd::Run {
+            stages,
+            jobs,
+            force,
+            dry_run,
+            no_wait,
+            rehash,
+            report,
+        } => {
+            if let Err(e) = plan.selection(&stages) {
+                eprintln!("pipeline: error: {e}");
+                return Ok(EXIT_BAD_INPUT);
+            }
+            let opts = Options {
+                mode: if dry_run { Mode::DryRun } else { Mode::Run },
+                jobs,
+                force,
+                targets: stages,
+                rehash,
+            };
+            if dry_run {
+                let outcome = exec::execute(&plan, &store, &opts)?;
+                if outcome.dry_jobs.is_empty() {
+                    writeln!(out, "# nothing to run: every selected task is fresh")?;
+                }
+                for j in &outcome.dry_jobs {
+                    writeln!(out, "{j}")?;
+                }
+                return Ok(0);
+            }
+            let _lock = match RunLock::acquire(&store.root, !no_wait)? {
+                LockOutcome::Acquired(l) => l,
+                LockOutcome::Busy(m) => {
+                    eprintln!("pipeline: {m}; exiting (--no-wait)");
+                    return Ok(EXIT_BUSY);
+                }
+            };
+            store.prepare()?;
+            let outcome = exec::execute(&plan, &store, &opts)?;
+            store.write_lock(&outcome.lock)?;
+            store.sync_view(&outcome.lock)?;
+            let report_path = store.root.join("reports").join("last-run.json");
+            std::fs::create_dir_all(report_path.parent().expect("has parent"))?;
+            let bytes = serde_json::to_vec_pretty(&outcome.report)?;
+            store::write_atomic(&report_path, &bytes)?;
+            if let Some(p) = &report {
+                store::write_atomic(p, &bytes)?;
+            }
+            summary(&outcome.report, &report_path);
+            Ok(outcome.report.exit_code)
+        }
+    }
+}
+
+fn summary(r: &exec::RunReport, path: &Path) {
+    let mut e = std::io::stderr().lock();
+    if r.totals.ran == 0 && r.totals.failed == 0 {
+        let _ = writeln!(
+            e,
+            "pipeline: nothing to do: all {} tasks are fresh ({} cached)",
+            r.totals.tasks, r.totals.cached
+        );
+    }
+    let _ = writeln!(
+        e,
+        "{:<20} {:>7} {:>6} {:>7} {:>11} {:>8} {:>7} {:>9}",
+        "stage", "tasks", "ran", "cached", "quarantined", "skipped", "failed", "time(s)"
+    );
+    for s in &r.stages {
+        let _ = writeln!(
+            e,
+            "{:<20} {:>7} {:>6} {:>7} {:>11} {:>8} {:>7} {:>9.2}",
+            s.stage,
+            s.counts.tasks,
+            s.counts.ran,
+            s.counts.cached,
+            s.counts.quarantined,
+            s.counts.skipped,
+            s.counts.failed,
+            s.duration_s
+        );
+    }
+    for q in r.quarantined.iter().take(10) {
+        let _ = writeln!(
+            e,
+            "quarantined: {} {}: {}{}{}",
+            q.stage,
+            q.episode.as_deref().unwrap_or("-"),
+            q.item
+                .file
+                .as_deref()
+                .map(|f| format!("{f}: "))
+                .unwrap_or_default(),
+            q.item
+                .frame
+                .map(|f| format!("frame {f}: "))
+                .unwrap_or_default(),
+            q.item.reason
+        );
+    }
+    if r.quarantined.len() > 10 {
+        let _ = writeln!(
+            e,
+            "… and {} more quarantined items (see the run report)",
+            r.quarantined.len() - 10
+        );
+    }
+    for f in &r.failures {
+        let _ = writeln!(
+            e,
+            "FAILED: {} {}: {}",
+            f.stage,
+            f.episode.as_deref().unwrap_or("-"),
+            f.message
+        );
+    }
+    let _ = writeln!(
+        e,
+        "pipeline: {} in {:.2}s; run report: {}",
+        r.status,
+        r.duration_s,
+        path.display()
+    );
+}
+
+fn write_dag(plan: &Plan, dot: bool, out: &mut impl Write) -> Result<()> {
+    let src_name = |s: &Src| match s {
+        Src::Input(k) => format!("inputs.{}", plan.inputs[*k].name),
+        Src::Stage { stage, port } => format!("{}.{}", plan.stages[*stage].name, port),
+    };
+    if dot {
+        writeln!(out, "digraph pipeline {{")?;
+        writeln!(out, "  rankdir=LR;")?;
+        for i in &plan.inputs {
+            writeln!(
+                out,
+                "  \"inputs.{}\" [shape=folder, label=\"{}\\n{} episodes\"];",
+                i.name,
+                i.name,
+                i.episodes.len()
+            )?;
+        }
+        for s in &plan.stages {
+            let shape = if s.kind() == hp_core::StageKind::Map {
+                "box"
+            } else {
+                "box3d"
+            };
+            writeln!(
+                out,
+                "  \"{}\" [shape={shape}, label=\"{}\\n({} v{}, {:?})\"];",
+                s.name,
+                s.name,
+                s.desc.name,
+                s.desc.version,
+                s.kind()
+            )?;
+        }
+        for s in &plan.stages {
+            for p in &s.inputs {
+                for src in &p.sources {
+                    let from = match src {
+                        Src::Input(k) => format!("inputs.{}", plan.inputs[*k].name),
+                        Src::Stage { stage, .. } => plan.stages[*stage].name.clone(),
+                    };
+                    let label = match src {
+                        Src::Input(_) => p.name.clone(),
+                        Src::Stage { port, .. } => format!("{port} -> {}", p.name),
+                    };
+                    writeln!(out, "  \"{from}\" -> \"{}\" [label=\"{label}\"];", s.name)?;
+                }
+            }
+        }
+        writeln!(out, "}}")?;
+        return Ok(());
+    }
+    for i in &plan.inputs {
+        writeln!(
+            out,
+            "inputs.{} ({} episodes, {})",
+            i.name,
+            i.episodes.len(),
+            i.schema
+        )?;
+    }
+    for s in &plan.stages {
+        writeln!(
+            out,
+            "{} = {} v{} ({:?})",
+            s.name,
+            s.desc.name,
+            s.desc.version,
+            s.kind()
+        )?;
+        for p in &s.inputs {
+            let srcs: Vec<String> = p.sources.iter().map(src_name).collect();
+            writeln!(
+                out,
+                "  <- {} [{:?} {}] from {}",
+                p.name,
+                p.kind,
+                p.schema,
+                srcs.join(" + ")
+            )?;
+        }
+        for o in &s.desc.outputs {
+            writeln!(out, "  -> {} [{:?} {}]", o.name, o.kind, o.schema)?;
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,503 @@
+//! Loading a TOML manifest with source positions, so every error can point at its line.
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::ops::Range;
+use std::path::{Component, Path, PathBuf};
+
+use serde::Deserialize;
+use serde_spanned::Spanned;
+
+use hp_core::Labels;
+
+/// An error located in a manifest file.
+#[derive(Debug)]
+pub struct ManifestError {
+    pub file: PathBuf,
+    pub line: usize,
+    pub col: usize,
+    pub msg: String,
+}
+
+impl fmt::Display for ManifestError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{}:{}:{}: error: {}",
+            self.file.display(),
+            self.line,
+            self.col,
+            self.msg
+        )
+    }
+}
+
+impl std::error::Error for ManifestError {}
+
+/// The manifest's text and name, to turn byte spans into lines.
+#[derive(Clone, Debug)]
+pub struct Source {
+    pub file: PathBuf,
+    text: String,
+}
+
+impl Source {
+    pub fn error(&self, span: Range<usize>, msg: impl Into<String>) -> ManifestError {
+        let start = span.start.min(self.text.len());
+        let before = &self.text[..start];
+        let line = before.matches('\n').count() + 1;
+        let col = before.rfind('\n').map_or(start, |i| start - i - 1) + 1;
+        ManifestError {
+            file: self.file.clone(),
+            line,
+            col,
+            msg: msg.into(),
+        }
+    }
+}
+
+type Key = Spanned<String>;
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawManifest {
+    schema: Option<Spanned<String>>,
+    #[serde(default)]
+    pipeline: RawPipeline,
+    #[serde(default)]
+    inputs: BTreeMap<Key, Spanned<RawInput>>,
+    #[serde(default)]
+    stages: BTreeMap<Key, Spanned<RawStage>>,
+    #[serde(default)]
+    labels: Vec<Spanned<BTreeMap<Key, Spanned<toml::Value>>>>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawPipeline {
+    root: Option<Spanned<String>>,
+    build: Option<Spanned<String>>,
+    #[serde(default)]
+    quarantine_fatal: bool,
+    #[serde(default)]
+    stage_path: Vec<Spanned<String>>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawInput {
+    glob: Option<Spanned<String>>,
+    paths: Option<Vec<Spanned<String>>>,
+    schema: Spanned<String>,
+    #[serde(default)]
+    with: BTreeMap<Key, Spanned<String>>,
+    #[serde(default)]
+    labels: BTreeMap<Key, Spanned<toml::Value>>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawStage {
+    uses: Spanned<String>,
+    #[serde(default)]
+    inputs: BTreeMap<Key, Spanned<toml::Value>>,
+    #[serde(default)]
+    params: BTreeMap<Key, Spanned<toml::Value>>,
+}
+
+/// A located value.
+#[derive(Clone, Debug)]
+pub struct At<T> {
+    pub value: T,
+    pub span: Range<usize>,
+}
+
+fn at<T: Clone>(s: &Spanned<T>) -> At<T> {
+    At {
+        value: s.get_ref().clone(),
+        span: s.span(),
+    }
+}
+
+/// Where a manifest input's episodes come from.
+#[derive(Clone, Debug)]
+pub enum InputSpec {
+    Glob(At<String>),
+    Paths(Vec<At<String>>),
+}
+
+#[derive(Clone, Debug)]
+pub struct Input {
+    pub name: At<String>,
+    pub spec: InputSpec,
+    pub schema: At<String>,
+    /// Companion files by role: a pattern relative to the matched file's folder, with
+    /// `{stem}` standing for the file name without its extension.
+    pub with: BTreeMap<String, At<String>>,
+    pub labels: Labels,
+}
+
+/// One source of a stage's input port: `inputs.<name>` or `<stage>.<port>`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum SourceRef {
+    Input(String),
+    Stage { stage: String, port: String },
+}
+
+impl fmt::Display for SourceRef {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            SourceRef::Input(n) => write!(f, "inputs.{n}"),
+            SourceRef::Stage { stage, port } => write!(f, "{stage}.{port}"),
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct StageDecl {
+    pub name: At<String>,
+    pub uses: At<String>,
+    pub inputs: BTreeMap<String, (Range<usize>, Vec<At<SourceRef>>)>,
+    pub params: BTreeMap<String, (Range<usize>, At<toml::Value>)>,
+}
+
+#[derive(Clone, Debug)]
+pub struct LabelRule {
+    pub pattern: glob::Pattern,
+    pub input: Option<String>,
+    pub labels: Labels,
+}
+
+#[derive(Clone, Debug)]
+pub struct Manifest {
+    pub source: Source,
+    /// The project root: relative paths resolve against it and may not leave it.
+    pub root: PathBuf,
+    pub build: PathBuf,
+    pub quarantine_fatal: bool,
+    pub stage_path: Vec<PathBuf>,
+    pub inputs: Vec<Input>,
+    pub stages: Vec<StageDecl>,
+    pub label_rules: Vec<LabelRule>,
+}
+
+impl Manifest {
+    pub fn load(path: &Path) -> Result<Manifest, ManifestError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ManifestError {
+            file: path.to_path_buf(),
+            line: 0,
+            col: 0,
+            msg: format!("cannot read manifest: {e}"),
+        })?;
+        let source = Source {
+            file: std::path::absolute(path)
+                .map(|p| normalize(&p))
+                .unwrap_or_else(|_| path.to_path_buf()),
+            text,
+        };
+        let raw: RawManifest = toml::from_str(&source.text).map_err(|e| {
+            let span = e.span().unwrap_or(0..0);
+            source.error(span, e.message().to_string())
+        })?;
+        if let Some(s) = &raw.schema {
+            hp_core::schema::check_compatible(hp_core::schema::MANIFEST, s.get_ref())
+                .map_err(|m| source.error(s.span(), m))?;
+        }
+
+        let manifest_dir = match path.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        let manifest_dir = std::path::absolute(&manifest_dir)
+            .map(|p| normalize(&p))
+            .map_err(|e| ManifestError {
+                file: path.to_path_buf(),
+                line: 0,
+                col: 0,
+                msg: format!("cannot resolve manifest folder: {e}"),
+            })?;
+        let root = match &raw.pipeline.root {
+            Some(r) => normalize(&manifest_dir.join(r.get_ref())),
+            None => manifest_dir.clone(),
+        };
+        let build = match &raw.pipeline.build {
+            Some(b) => resolve_inside(&root, b.get_ref())
+                .map_err(|m| source.error(b.span(), format!("`build`: {m}")))?,
+            None => root.join("build"),
+        };
+        let stage_path = raw
+            .pipeline
+            .stage_path
+            .iter()
+            .map(|p| normalize(&root.join(p.get_ref())))
+            .collect();
+
+        let mut inputs = Vec::new();
+        for (name, inp) in &raw.inputs {
+            check_name(&source, name)?;
+            let i = inp.get_ref();
+            let spec = match (&i.glob, &i.paths) {
+                (Some(g), None) => InputSpec::Glob(at(g)),
+                (None, Some(p)) => InputSpec::Paths(p.iter().map(at).collect()),
+                _ => {
+                    return Err(source.error(
+                        inp.span(),
+                        format!(
+                            "input `{}` needs exactly one of `glob` or `paths`",
+                            name.get_ref()
+                        ),
+                    ));
+                }
+            };
+            hp_core::schema::parse_id(i.schema.get_ref()).ok_or_else(|| {
+                source.error(
+                    i.schema.span(),
+                    format!("bad schema id `{}` (want name/major)", i.schema.get_ref()),
+                )
+            })?;
+            let labels = parse_labels(&source, &i.labels, &[])?;
+            inputs.push(Input {
+                name: at(name),
+                spec,
+                schema: at(&i.schema),
+                with: i
+                    .with
+                    .iter()
+                    .map(|(k, v)| (k.get_ref().clone(), at(v)))
+                    .collect(),
+                labels,
+            });
+        }
+
+        let mut stages = Vec::new();
+        for (name, st) in &raw.stages {
+            check_name(&source, name)?;
+            let s = st.get_ref();
+            let mut ins = BTreeMap::new();
+            for (port, srcs) in &s.inputs {
+                let bad = || {
+                    source.error(
+                        srcs.span(),
+                        "a port's source is a string `inputs.<name>` or `<stage>.<port>`, or an array of them",
+                    )
+                };
+                let list: Vec<&str> = match srcs.get_ref() {
+                    toml::Value::String(x) => vec![x.as_str()],
+                    toml::Value::Array(v) => v
+                        .iter()
+                        .map(|x| x.as_str().ok_or_else(bad))
+                        .collect::<Result<_, _>>()?,
+                    _ => return Err(bad()),
+                };
+                let mut refs = Vec::new();
+                for x in list {
+                    refs.push(At {
+                        value: parse_source(x).map_err(|m| source.error(srcs.span(), m))?,
+                        span: srcs.span(),
+                    });
+                }
+                ins.insert(port.get_ref().clone(), (port.span(), refs));
+            }
+            stages.push(StageDecl {
+                name: at(name),
+                uses: at(&s.uses),
+                inputs: ins,
+                params: s
+                    .params
+                    .iter()
+                    .map(|(k, v)| (k.get_ref().clone(), (k.span(), at(v))))
+                    .collect(),
+            });
+        }
+
+        let mut label_rules = Vec::new();
+        for rule in &raw.labels {
+            let table = rule.get_ref();
+            let find = |k: &str| table.iter().find(|(key, _)| key.get_ref() == k);
+            let (_, m) = find("match").ok_or_else(|| {
+                source.error(
+                    rule.span(),
+                    "a [[labels]] rule needs `match = \"<glob on episode id>\"`",
+                )
+            })?;
+            let m_str = m
+                .get_ref()
+                .as_str()
+                .ok_or_else(|| source.error(m.span(), "`match` must be a string"))?;
+            let pattern = glob::Pattern::new(m_str)
+                .map_err(|e| source.error(m.span(), format!("bad pattern: {e}")))?;
+            let input = match find("input") {
+                Some((_, v)) => Some(
+                    v.get_ref()
+                        .as_str()
+                        .ok_or_else(|| source.error(v.span(), "`input` must be a string"))?
+                        .to_string(),
+                ),
+                None => None,
+            };
+            if let Some(inp) = &input
+                && !inputs.iter().any(|i| &i.name.value == inp)
+            {
+                let (_, v) = find("input").expect("checked above");
+                return Err(source.error(v.span(), format!("no input named `{inp}`")));
+            }
+            let labels = parse_labels(&source, table, &["match", "input"])?;
+            label_rules.push(LabelRule {
+                pattern,
+                input,
+                labels,
+            });
+        }
+
+        Ok(Manifest {
+            source,
+            root,
+            build,
+            quarantine_fatal: raw.pipeline.quarantine_fatal,
+            stage_path,
+            inputs,
+            stages,
+            label_rules,
+        })
+    }
+
+    pub fn error(&self, span: Range<usize>, msg: impl Into<String>) -> ManifestError {
+        self.source.error(span, msg)
+    }
+
+    /// Resolve a manifest path against the root. Relative paths may not leave the root;
+    /// absolute paths (data outside the project, such as a PH2D download) are allowed
+    /// only where `allow_absolute` says so.
+    pub fn resolve(&self, p: &At<String>, allow_absolute: bool) -> Result<PathBuf, ManifestError> {
+        if Path::new(&p.value).is_absolute() {
+            if allow_absolute {
+                return Ok(normalize(Path::new(&p.value)));
+            }
+            return Err(self.error(
+                p.span.clone(),
+                format!("`{}` must be relative to the project root", p.value),
+            ));
+        }
+        resolve_inside(&self.root, &p.value).map_err(|m| self.error(p.span.clone(), m))
+    }
+}
+
+fn check_name(source: &Source, name: &Spanned<String>) -> Result<(), ManifestError> {
+    let n = name.get_ref();
+    if n.is_empty()
+        || !n
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+    {
+        return Err(source.error(
+            name.span(),
+            format!("name `{n}` may use only ASCII letters, digits, `-` and `_`"),
+        ));
+    }
+    Ok(())
+}
+
+fn parse_source(s: &str) -> Result<SourceRef, String> {
+    match s.split_once('.') {
+        Some(("inputs", name)) if !name.is_empty() => Ok(SourceRef::Input(name.to_string())),
+        Some((stage, port)) if !stage.is_empty() && !port.is_empty() && !port.contains('.') => {
+            Ok(SourceRef::Stage {
+                stage: stage.to_string(),
+                port: port.to_string(),
+            })
+        }
+        _ => Err(format!(
+            "bad source `{s}`: write `inputs.<name>` or `<stage>.<port>`"
+        )),
+    }
+}
+
+fn parse_labels(
+    source: &Source,
+    table: &BTreeMap<Key, Spanned<toml::Value>>,
+    skip: &[&str],
+) -> Result<Labels, ManifestError> {
+    let mut labels = Labels::default();
+    for (k, v) in table {
+        let key = k.get_ref().as_str();
+        if skip.contains(&key) {
+            continue;
+        }
+        let string = || {
+            v.get_ref()
+                .as_str()
+                .map(str::to_string)
+                .ok_or_else(|| source.error(v.span(), format!("label `{key}` must be a string")))
+        };
+        match key {
+            "task" => labels.task = Some(string()?),
+            "embodiment" => labels.embodiment = Some(string()?),
+            "background" => labels.background = Some(string()?),
+            "object" => labels.object = Some(string()?),
+            "split" => labels.split = Some(string()?),
+            "description" => labels.description = Some(string()?),
+            "placement" => {
+                let cell = v.get_ref().as_integer().filter(|c| (0..=8).contains(c));
+                labels.placement = Some(cell.ok_or_else(|| {
+                    source.error(
+                        v.span(),
+                        "label `placement` is a cell of the 3×3 grid: an integer 0..=8 (row-major)",
+                    )
+                })? as u8);
+            }
+            _ => {
+                return Err(source.error(
+                    k.span(),
+                    format!("unknown label `{key}` (known: {})", Labels::KEYS.join(", ")),
+                ));
+            }
+        }
+    }
+    Ok(labels)
+}
+
+/// Lexically normalise a path (`.` and `..` removed) without touching the file system.
+pub fn normalize(p: &Path) -> PathBuf {
+    let mut out = PathBuf::new();
+    for c in p.components() {
+        match c {
+            Component::ParentDir => {
+                out.pop();
+            }
+            Component::CurDir => {}
+            other => out.push(other),
+        }
+    }
+    out
+}
+
+fn resolve_inside(root: &Path, rel: &str) -> Result<PathBuf, String> {
+    let joined = normalize(&root.join(rel));
+    if !joined.starts_with(root) {
+        return Err(format!(
+            "path `{rel}` escapes the project root {}",
+            root.display()
+        ));
+    }
+    Ok(joined)
+}
+
+/// TOML to JSON, rejecting what JSON cannot carry (NaN, dates).
+pub fn toml_to_json(v: &toml::Value) -> Result<serde_json::Value, String> {
+    use serde_json::Value as J;
+    Ok(match v {
+        toml::Value::String(s) => J::String(s.clone()),
+        toml::Value::Integer(i) => J::from(*i),
+        toml::Value::Float(f) => J::from(
+            serde_json::Number::from_f64(*f).ok_or("NaN and infinite numbers are not allowed")?,
+        ),
+        toml::Value::Boolean(b) => J::Bool(*b),
+        toml::Value::Datetime(_) => return Err("dates are not allowed as parameters".into()),
+        toml::Value::Array(a) => J::Array(a.iter().map(toml_to_json).collect::<Result<_, _>>()?),
+        toml::Value::Table(t) => J::Object(
+            t.iter()
+                .map(|(k, v)| Ok((k.clone(), toml_to_json(v)?)))
+                .collect::<Result<_, String>>()?,
+        ),
+    })
+}

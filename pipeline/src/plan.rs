@@ -1,0 +1,743 @@
+//! From a manifest and the stages' own descriptions to a validated, topologically sorted
+//! plan. Nothing runs until the whole DAG has passed these checks.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use serde_json::Value;
+
+use hp_core::digest::{self, Digest};
+use hp_core::stage::check_param_type;
+use hp_core::{Labels, ParamType, PortKind, StageDescription, StageKind};
+
+use crate::manifest::{At, InputSpec, Manifest, ManifestError, SourceRef, toml_to_json};
+
+/// One raw episode of a manifest input.
+#[derive(Clone, Debug)]
+pub struct RawEpisode {
+    pub id: String,
+    pub path: PathBuf,
+    pub companions: BTreeMap<String, PathBuf>,
+    pub labels: Labels,
+    /// Set when a companion file is missing: the episode is quarantined at planning.
+    pub problem: Option<String>,
+}
+
+#[derive(Clone, Debug)]
+pub struct InputSet {
+    pub name: String,
+    pub schema: String,
+    pub episodes: Vec<RawEpisode>,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Src {
+    Input(usize),
+    Stage { stage: usize, port: String },
+}
+
+#[derive(Clone, Debug)]
+pub struct PortPlan {
+    pub name: String,
+    pub kind: PortKind,
+    pub schema: String,
+    pub sources: Vec<Src>,
+}
+
+/// Where a map stage's episode comes from.
+#[derive(Clone, Copy, Debug)]
+pub enum EpSrc {
+    Raw { input: usize, index: usize },
+    Stage { stage: usize, index: usize },
+}
+
+#[derive(Clone, Debug)]
+pub struct StagePlan {
+    pub name: String,
+    pub binary: PathBuf,
+    pub desc: StageDescription,
+    /// Parameters as the job sees them (defaults filled in, paths absolute).
+    pub params: BTreeMap<String, Value>,
+    /// Parameters as the cache key sees them (paths replaced by their content digest).
+    pub key_params: BTreeMap<String, Value>,
+    pub inputs: Vec<PortPlan>,
+    /// Map stages: the episode ids, sorted, and where each comes from (through the one
+    /// episode port).
+    pub episodes: Vec<String>,
+    pub ep_src: Vec<EpSrc>,
+    /// Indices of the stages this one reads from.
+    pub upstream: BTreeSet<usize>,
+}
+
+impl StagePlan {
+    pub fn kind(&self) -> StageKind {
+        self.desc.kind
+    }
+
+    pub fn output_schema(&self, port: &str) -> Option<&str> {
+        self.desc
+            .outputs
+            .iter()
+            .find(|p| p.name == port)
+            .map(|p| p.schema.as_str())
+    }
+}
+
+#[derive(Debug)]
+pub struct Plan {
+    pub manifest: Manifest,
+    pub inputs: Vec<InputSet>,
+    pub stages: Vec<StagePlan>,
+}
+
+/// Validation failures: a located manifest error, or a problem with a stage binary.
+#[derive(Debug)]
+pub enum PlanError {
+    Manifest(ManifestError),
+}
+
+impl std::fmt::Display for PlanError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            PlanError::Manifest(e) => e.fmt(f),
+        }
+    }
+}
+
+impl From<ManifestError> for PlanError {
+    fn from(e: ManifestError) -> Self {
+        PlanError::Manifest(e)
+    }
+}
+
+/// Finds stage binaries and asks them to describe themselves.
+pub struct Registry {
+    dirs: Vec<PathBuf>,
+    cache: BTreeMap<String, Result<(PathBuf, StageDescription), String>>,
+}
+
+impl Registry {
+    pub fn new(dirs: Vec<PathBuf>) -> Self {
+        Registry {
+            dirs,
+            cache: BTreeMap::new(),
+        }
+    }
+
+    pub fn describe(&mut self, name: &str) -> Result<(PathBuf, StageDescription), String> {
+        if let Some(r) = self.cache.get(name) {
+            return r.clone();
+        }
+        let r = self.describe_uncached(name);
+        self.cache.insert(name.to_string(), r.clone());
+        r
+    }
+
+    fn describe_uncached(&self, name: &str) -> Result<(PathBuf, StageDescription), String> {
+        if name.is_empty() || name.contains('/') || name.starts_with('.') {
+            return Err(format!("`{name}` is not a stage name"));
+        }
+        let bin = self
+            .dirs
+            .iter()
+            .map(|d| d.join(name))
+            .find(|p| p.is_file())
+            .ok_or_else(|| {
+                let dirs: Vec<String> = self.dirs.iter().map(|d| d.display().to_string()).collect();
+                format!(
+                    "unknown stage `{name}`: no such binary in {}",
+                    dirs.join(", ")
+                )
+            })?;
+        let out = Command::new(&bin)
+            .arg("describe")
+            .output()
+            .map_err(|e| format!("stage `{name}` ({}): cannot run: {e}", bin.display()))?;
+        if !out.status.success() {
+            return Err(format!(
+                "stage `{name}` ({}): `describe` failed ({}): {}",
+                bin.display(),
+                out.status,
+                String::from_utf8_lossy(&out.stderr).trim()
+            ));
+        }
+        let desc: StageDescription = serde_json::from_slice(&out.stdout).map_err(|e| {
+            format!(
+                "stage `{name}`: its description is not valid {}: {e}",
+                hp_core::schema::STAGE_DESCRIPTION
+            )
+        })?;
+        desc.check()
+            .map_err(|e| format!("stage `{name}`: invalid description: {e}"))?;
+        if desc.name != name {
+            return Err(format!(
+                "binary `{name}` describes itself as `{}`",
+                desc.name
+            ));
+        }
+        Ok((bin, desc))
+    }
+}
+
+impl Plan {
+    pub fn build(manifest: Manifest, registry: &mut Registry) -> Result<Plan, PlanError> {
+        let inputs = expand_inputs(&manifest)?;
+        let input_index: BTreeMap<&str, usize> = inputs
+            .iter()
+            .enumerate()
+            .map(|(i, s)| (s.name.as_str(), i))
+            .collect();
+        let decl_index: BTreeMap<&str, usize> = manifest
+            .stages
+            .iter()
+            .enumerate()
+            .map(|(i, s)| (s.name.value.as_str(), i))
+            .collect();
+
+        // Describe every stage first; an unknown stage is an error at its `uses`.
+        let mut described = Vec::new();
+        for decl in &manifest.stages {
+            let (bin, desc) = registry
+                .describe(&decl.uses.value)
+                .map_err(|m| manifest.error(decl.uses.span.clone(), m))?;
+            described.push((bin, desc));
+        }
+
+        // Edges, for the cycle check and the order.
+        let mut deps: Vec<BTreeSet<usize>> = vec![BTreeSet::new(); manifest.stages.len()];
+        for (i, decl) in manifest.stages.iter().enumerate() {
+            for (_, srcs) in decl.inputs.values() {
+                for s in srcs {
+                    match &s.value {
+                        SourceRef::Input(n) => {
+                            if !input_index.contains_key(n.as_str()) {
+                                return Err(manifest
+                                    .error(s.span.clone(), format!("no input named `{n}`"))
+                                    .into());
+                            }
+                        }
+                        SourceRef::Stage { stage, .. } => {
+                            let j = *decl_index.get(stage.as_str()).ok_or_else(|| {
+                                manifest.error(s.span.clone(), format!("no stage named `{stage}`"))
+                            })?;
+                            deps[i].insert(j);
+                        }
+                    }
+                }
+            }
+        }
+        let order = topo_order(&manifest, &deps)?;
+        let mut position = vec![0usize; order.len()];
+        for (pos, &i) in order.iter().enumerate() {
+            position[i] = pos;
+        }
+
+        let mut stages: Vec<StagePlan> = Vec::new();
+        for &i in &order {
+            let decl = &manifest.stages[i];
+            let (bin, desc) = described[i].clone();
+            let (params, key_params) = resolve_params(&manifest, decl, &desc)?;
+            let mut ports = Vec::new();
+            for (port, (port_span, _)) in &decl.inputs {
+                if !desc.inputs.iter().any(|p| &p.name == port) {
+                    let known: Vec<&str> = desc.inputs.iter().map(|p| p.name.as_str()).collect();
+                    return Err(manifest
+                        .error(
+                            port_span.clone(),
+                            format!(
+                                "stage `{}` ({}) has no input port `{port}` (it has: {})",
+                                decl.name.value,
+                                desc.name,
+                                known.join(", ")
+                            ),
+                        )
+                        .into());
+                }
+            }
+            for spec in &desc.inputs {
+                let Some((_, srcs)) = decl.inputs.get(&spec.name) else {
+                    return Err(manifest
+                        .error(
+                            decl.name.span.clone(),
+                            format!(
+                                "stage `{}`: input port `{}` ({:?}, schema `{}`) is not connected",
+                                decl.name.value, spec.name, spec.kind, spec.schema
+                            ),
+                        )
+                        .into());
+                };
+                let mut sources = Vec::new();
+                for s in srcs {
+                    let (src, kind, schema) = match &s.value {
+                        SourceRef::Input(n) => {
+                            let k = input_index[n.as_str()];
+                            (Src::Input(k), StageKind::Map, inputs[k].schema.clone())
+                        }
+                        SourceRef::Stage { stage, port } => {
+                            let j = decl_index[stage.as_str()];
+                            let up = &stages[position[j]];
+                            let schema = up.output_schema(port).ok_or_else(|| {
+                                manifest.error(
+                                    s.span.clone(),
+                                    format!("stage `{stage}` has no output port `{port}`"),
+                                )
+                            })?;
+                            (
+                                Src::Stage {
+                                    stage: position[j],
+                                    port: port.clone(),
+                                },
+                                up.kind(),
+                                schema.to_string(),
+                            )
+                        }
+                    };
+                    // Kinds: episodes flow from inputs and map stages; artifacts from reduce.
+                    let fits = match spec.kind {
+                        PortKind::Episode | PortKind::Collection => kind == StageKind::Map,
+                        PortKind::Artifact => kind == StageKind::Reduce,
+                    };
+                    if !fits {
+                        let what = if kind == StageKind::Map {
+                            "episodes"
+                        } else {
+                            "an artifact"
+                        };
+                        return Err(manifest
+                            .error(
+                                s.span.clone(),
+                                format!(
+                                    "port `{}` takes {}, but `{}` gives {what}",
+                                    spec.name,
+                                    match spec.kind {
+                                        PortKind::Artifact => "an artifact of a reduce stage",
+                                        _ => "episodes (from an input or a map stage)",
+                                    },
+                                    s.value
+                                ),
+                            )
+                            .into());
+                    }
+                    if schema != spec.schema {
+                        return Err(manifest
+                            .error(
+                                s.span.clone(),
+                                format!(
+                                    "schema mismatch: port `{}` of `{}` expects `{}`, but `{}` produces `{schema}`",
+                                    spec.name, decl.name.value, spec.schema, s.value
+                                ),
+                            )
+                            .into());
+                    }
+                    sources.push(src);
+                }
+                if spec.kind == PortKind::Artifact && sources.len() != 1 {
+                    return Err(manifest
+                        .error(
+                            decl.name.span.clone(),
+                            format!("artifact port `{}` takes exactly one source", spec.name),
+                        )
+                        .into());
+                }
+                ports.push(PortPlan {
+                    name: spec.name.clone(),
+                    kind: spec.kind,
+                    schema: spec.schema.clone(),
+                    sources,
+                });
+            }
+            ports.sort_by(|a, b| a.name.cmp(&b.name));
+
+            // Episode sets: a union of the sources, ids unique.
+            let mut episodes = Vec::new();
+            let mut ep_src = Vec::new();
+            for port in &ports {
+                if !matches!(port.kind, PortKind::Episode | PortKind::Collection) {
+                    continue;
+                }
+                let mut seen: BTreeMap<&str, &Src> = BTreeMap::new();
+                let mut members: Vec<(String, EpSrc)> = Vec::new();
+                for src in &port.sources {
+                    let ids: Vec<(String, EpSrc)> = match src {
+                        Src::Input(k) => inputs[*k]
+                            .episodes
+                            .iter()
+                            .enumerate()
+                            .map(|(index, e)| (e.id.clone(), EpSrc::Raw { input: *k, index }))
+                            .collect(),
+                        Src::Stage { stage, .. } => stages[*stage]
+                            .episodes
+                            .iter()
+                            .enumerate()
+                            .map(|(index, e)| {
+                                (
+                                    e.clone(),
+                                    EpSrc::Stage {
+                                        stage: *stage,
+                                        index,
+                                    },
+                                )
+                            })
+                            .collect(),
+                    };
+                    members.extend(ids);
+                    let _ = &mut seen;
+                }
+                members.sort_by(|a, b| a.0.cmp(&b.0));
+                for w in members.windows(2) {
+                    if w[0].0 == w[1].0 {
+                        let span = decl.inputs[&port.name].0.clone();
+                        return Err(manifest
+                            .error(
+                                span,
+                                format!(
+                                    "episode id `{}` arrives twice at port `{}` of `{}` (ids must be unique across the sources of a port)",
+                                    w[0].0, port.name, decl.name.value
+                                ),
+                            )
+                            .into());
+                    }
+                }
+                if port.kind == PortKind::Episode {
+                    for (id, s) in members {
+                        episodes.push(id);
+                        ep_src.push(s);
+                    }
+                }
+            }
+            let upstream = ports
+                .iter()
+                .flat_map(|p| p.sources.iter())
+                .filter_map(|s| match s {
+                    Src::Stage { stage, .. } => Some(*stage),
+                    Src::Input(_) => None,
+                })
+                .collect();
+            stages.push(StagePlan {
+                name: decl.name.value.clone(),
+                binary: bin,
+                desc,
+                params,
+                key_params,
+                inputs: ports,
+                episodes,
+                ep_src,
+                upstream,
+            });
+        }
+        Ok(Plan {
+            manifest,
+            inputs,
+            stages,
+        })
+    }
+
+    pub fn stage_index(&self, name: &str) -> Option<usize> {
+        self.stages.iter().position(|s| s.name == name)
+    }
+
+    /// The named stages and everything upstream of them (all stages if none named).
+    pub fn selection(&self, targets: &[String]) -> Result<Vec<bool>, String> {
+        if targets.is_empty() {
+            return Ok(vec![true; self.stages.len()]);
+        }
+        let mut sel = vec![false; self.stages.len()];
+        for t in targets {
+            let i = self.stage_index(t).ok_or_else(|| {
+                let names: Vec<&str> = self.stages.iter().map(|s| s.name.as_str()).collect();
+                format!(
+                    "no stage `{t}` in {} (stages: {})",
+                    self.manifest.source.file.display(),
+                    names.join(", ")
+                )
+            })?;
+            sel[i] = true;
+        }
+        for i in (0..self.stages.len()).rev() {
+            if sel[i] {
+                for &u in &self.stages[i].upstream {
+                    sel[u] = true;
+                }
+            }
+        }
+        Ok(sel)
+    }
+}
+
+fn topo_order(manifest: &Manifest, deps: &[BTreeSet<usize>]) -> Result<Vec<usize>, ManifestError> {
+    // Kahn's algorithm, smallest manifest index first, for a deterministic order.
+    let n = deps.len();
+    let mut indeg: Vec<usize> = deps.iter().map(BTreeSet::len).collect();
+    let mut ready: BTreeSet<usize> = (0..n).filter(|&i| indeg[i] == 0).collect();
+    let mut order = Vec::with_capacity(n);
+    while let Some(i) = ready.pop_first() {
+        order.push(i);
+        for (j, d) in deps.iter().enumerate() {
+            if d.contains(&i) {
+                indeg[j] -= 1;
+                if indeg[j] == 0 {
+                    ready.insert(j);
+                }
+            }
+        }
+    }
+    if order.len() == n {
+        return Ok(order);
+    }
+    // Report one cycle: walk dependencies among the stages left over.
+    let left: BTreeSet<usize> = (0..n).filter(|i| !order.contains(i)).collect();
+    let start = *left.first().expect("some stage is left");
+    let mut path = vec![start];
+    let mut cur = start;
+    loop {
+        let next = *deps[cur]
+            .iter()
+            .find(|d| left.contains(d))
+            .expect("a stage on a cycle has a dependency on it");
+        if let Some(pos) = path.iter().position(|&p| p == next) {
+            let cycle: Vec<&str> = path[pos..]
+                .iter()
+                .chain(std::iter::once(&next))
+                .map(|&i| manifest.stages[i].name.value.as_str())
+                .collect();
+            let first = path[pos];
+            return Err(manifest.error(
+                manifest.stages[first].name.span.clone(),
+                format!("the stages form a cycle: {}", cycle.join(" -> ")),
+            ));
+        }
+        path.push(next);
+        cur = next;
+    }
+}
+
+type Params = BTreeMap<String, Value>;
+
+/// The parameters as the job sees them, and as the cache key sees them.
+fn resolve_params(
+    manifest: &Manifest,
+    decl: &crate::manifest::StageDecl,
+    desc: &StageDescription,
+) -> Result<(Params, Params), ManifestError> {
+    let mut params = BTreeMap::new();
+    let mut key_params = BTreeMap::new();
+    for (name, (kspan, v)) in &decl.params {
+        let Some(spec) = desc.params.iter().find(|p| &p.name == name) else {
+            let known: Vec<String> = desc
+                .params
+                .iter()
+                .map(|p| format!("{} ({})", p.name, p.ty.name()))
+                .collect();
+            return Err(manifest.error(
+                kspan.clone(),
+                format!(
+                    "unknown parameter `{name}` for stage `{}` (it takes: {})",
+                    desc.name,
+                    if known.is_empty() {
+                        "none".to_string()
+                    } else {
+                        known.join(", ")
+                    }
+                ),
+            ));
+        };
+        let json = toml_to_json(&v.value).map_err(|m| manifest.error(v.span.clone(), m))?;
+        check_param_type(spec.ty, &json)
+            .map_err(|m| manifest.error(v.span.clone(), format!("parameter `{name}`: {m}")))?;
+        let _ = kspan;
+        params.insert(name.clone(), (json, Some(v)));
+    }
+    let mut out = BTreeMap::new();
+    for spec in &desc.params {
+        let (value, at) = match params.remove(&spec.name) {
+            Some((v, at)) => (v, at),
+            None => match &spec.default {
+                Some(d) => (d.clone(), None),
+                None => {
+                    return Err(manifest.error(
+                        decl.name.span.clone(),
+                        format!(
+                            "stage `{}`: parameter `{}` ({}) has no default and must be set",
+                            decl.name.value,
+                            spec.name,
+                            spec.ty.name()
+                        ),
+                    ));
+                }
+            },
+        };
+        let value = canonical(spec.ty, value);
+        if spec.ty == ParamType::Path {
+            let s = value.as_str().unwrap_or_default().to_string();
+            let span = at.map(|a| a.span.clone()).unwrap_or(decl.name.span.clone());
+            let path = manifest.resolve(
+                &At {
+                    value: s.clone(),
+                    span: span.clone(),
+                },
+                true,
+            )?;
+            let d = hash_path(&path).map_err(|e| {
+                manifest.error(
+                    span,
+                    format!(
+                        "parameter `{}`: missing input path `{s}` ({}): {e}",
+                        spec.name,
+                        path.display()
+                    ),
+                )
+            })?;
+            out.insert(spec.name.clone(), Value::String(path.display().to_string()));
+            key_params.insert(
+                spec.name.clone(),
+                serde_json::json!({ "content": d.to_hex() }),
+            );
+        } else {
+            out.insert(spec.name.clone(), value.clone());
+            key_params.insert(spec.name.clone(), value);
+        }
+    }
+    Ok((out, key_params))
+}
+
+/// Floats written as integers (`alpha = 4`) become floats, so `4` and `4.0` key alike.
+fn canonical(ty: ParamType, v: Value) -> Value {
+    let as_float = |v: &Value| {
+        v.as_f64()
+            .and_then(serde_json::Number::from_f64)
+            .map(Value::Number)
+            .unwrap_or(Value::Null)
+    };
+    match ty {
+        ParamType::Float => as_float(&v),
+        ParamType::FloatList => Value::Array(
+            v.as_array()
+                .map(|a| a.iter().map(as_float).collect())
+                .unwrap_or_default(),
+        ),
+        _ => v,
+    }
+}
+
+pub fn hash_path(path: &Path) -> std::io::Result<Digest> {
+    let meta = std::fs::metadata(path)?;
+    if meta.is_dir() {
+        digest::hash_tree(path)
+    } else {
+        let (size, d) = digest::hash_file_bytes(path)?;
+        Ok(digest::file_digest(size, &d))
+    }
+}
+
+fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
+    let mut sets = Vec::new();
+    for input in &manifest.inputs {
+        let mut found: Vec<(PathBuf, PathBuf)> = Vec::new(); // (path, base)
+        match &input.spec {
+            InputSpec::Glob(g) => {
+                let pattern = manifest.resolve(g, true)?;
+                let pattern_str = pattern
+                    .to_str()
+                    .ok_or_else(|| manifest.error(g.span.clone(), "the glob is not valid UTF-8"))?;
+                let base: PathBuf = pattern
+                    .components()
+                    .take_while(|c| {
+                        !c.as_os_str()
+                            .to_string_lossy()
+                            .contains(['*', '?', '[', '{'])
+                    })
+                    .collect();
+                let paths = glob::glob(pattern_str)
+                    .map_err(|e| manifest.error(g.span.clone(), format!("bad glob: {e}")))?;
+                for p in paths {
+                    let p =
+                        p.map_err(|e| manifest.error(g.span.clone(), format!("reading {e}")))?;
+                    found.push((p, base.clone()));
+                }
+                if found.is_empty() {
+                    return Err(manifest.error(
+                        g.span.clone(),
+                        format!(
+                            "missing input: glob `{}` of input `{}` matches nothing",
+                            g.value, input.name.value
+                        ),
+                    ));
+                }
+            }
+            InputSpec::Paths(ps) => {
+                for p in ps {
+                    let path = manifest.resolve(p, true)?;
+                    if !path.exists() {
+                        return Err(manifest.error(
+                            p.span.clone(),
+                            format!("missing input path `{}` ({})", p.value, path.display()),
+                        ));
+                    }
+                    let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
+                    found.push((path, base));
+                }
+            }
+        }
+        let mut episodes = Vec::new();
+        for (path, base) in found {
+            let rel = path.strip_prefix(&base).unwrap_or(&path);
+            let mut id = rel.to_string_lossy().replace('\\', "/");
+            if path.is_file()
+                && let Some(ext) = rel.extension()
+            {
+                id.truncate(id.len() - ext.len() - 1);
+            }
+            let stem = path
+                .file_stem()
+                .map(|s| s.to_string_lossy().to_string())
+                .unwrap_or_default();
+            let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+            let mut companions = BTreeMap::new();
+            let mut problem = None;
+            for (role, pat) in &input.with {
+                let c = dir.join(pat.value.replace("{stem}", &stem));
+                if !c.exists() && problem.is_none() {
+                    problem = Some(format!("companion `{role}` is missing: {}", c.display()));
+                }
+                companions.insert(role.clone(), c);
+            }
+            let mut labels = input.labels.clone();
+            for rule in &manifest.label_rules {
+                if rule.input.as_ref().is_none_or(|i| i == &input.name.value)
+                    && rule.pattern.matches(&id)
+                {
+                    labels.overlay(&rule.labels);
+                }
+            }
+            episodes.push(RawEpisode {
+                id,
+                path,
+                companions,
+                labels,
+                problem,
+            });
+        }
+        episodes.sort_by(|a, b| a.id.cmp(&b.id));
+        for w in episodes.windows(2) {
+            if w[0].id == w[1].id {
+                return Err(manifest.error(
+                    input.name.span.clone(),
+                    format!(
+                        "input `{}`: two files give the episode id `{}` ({} and {})",
+                        input.name.value,
+                        w[0].id,
+                        w[0].path.display(),
+                        w[1].path.display()
+                    ),
+                ));
+            }
+        }
+        sets.push(InputSet {
+            name: input.name.value.clone(),
+            schema: input.schema.value.clone(),
+            episodes,
+        });
+    }
+    Ok(sets)
+}

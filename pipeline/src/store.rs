@@ -1,0 +1,534 @@
+//! The build root: the content-addressed store, run records, the lock file, the
+//! exclusive-run lock, the stat cache, and the output view.
+//!
+//! ```text
+//! build/
+//!   pipeline.lock                  what was built from what (deterministic JSON)
+//!   out/<stage>/<port>/<episode>   symbolic links into the store (map stages)
+//!   out/<stage>/<port>             … (reduce stages)
+//!   reports/last-run.json          the last run report
+//!   logs/<stage>/<episode>.log     stderr of failed or quarantined executions
+//!   .hp/objects/<ab>/<digest>/     committed artifact trees, immutable
+//!   .hp/runs/<ab>/<key>.json       one record per executed cache key (the run cache)
+//!   .hp/tmp/                       work folders of running stages (never read back)
+//!   .hp/stat-cache.json            size/inode/mtime/ctime → digest hints for raw inputs
+//!   .hp/RUN-LOCK                   held (flock) by the one `pipeline run` at work
+//! ```
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::fs;
+use std::io::{self, Write};
+use std::os::unix::fs::MetadataExt;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use hp_core::QuarantineItem;
+use hp_core::digest::{self, Digest};
+use hp_core::schema;
+
+pub struct Store {
+    pub root: PathBuf,
+}
+
+static TMP_COUNTER: AtomicU64 = AtomicU64::new(0);
+
+impl Store {
+    pub fn new(root: &Path) -> Store {
+        Store {
+            root: root.to_path_buf(),
+        }
+    }
+
+    pub fn hp(&self) -> PathBuf {
+        self.root.join(".hp")
+    }
+
+    pub fn lock_path(&self) -> PathBuf {
+        self.root.join("pipeline.lock")
+    }
+
+    pub fn object_path(&self, d: &Digest) -> PathBuf {
+        let h = d.to_hex();
+        self.hp().join("objects").join(&h[..2]).join(h)
+    }
+
+    pub fn run_record_path(&self, key: &Digest) -> PathBuf {
+        let h = key.to_hex();
+        self.hp()
+            .join("runs")
+            .join(&h[..2])
+            .join(format!("{h}.json"))
+    }
+
+    pub fn tmp_dir(&self, key: &Digest) -> PathBuf {
+        let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
+        self.hp().join("tmp").join(format!(
+            "{}-{}-{n}",
+            &key.to_hex()[..16],
+            std::process::id()
+        ))
+    }
+
+    /// Create the layout and clear work folders left by a killed run. Call with the run
+    /// lock held.
+    pub fn prepare(&self) -> Result<()> {
+        for d in ["objects", "runs"] {
+            fs::create_dir_all(self.hp().join(d))
+                .with_context(|| format!("creating {}", self.hp().join(d).display()))?;
+        }
+        // Work folders of a killed run: move them aside first (a stage process orphaned
+        // by the kill may still be writing there), then delete what can be deleted.
+        let tmp = self.hp().join("tmp");
+        if tmp.exists() {
+            let aside = self.hp().join(format!("tmp-stale-{}", std::process::id()));
+            fs::rename(&tmp, &aside).with_context(|| format!("clearing {}", tmp.display()))?;
+        }
+        if let Ok(entries) = fs::read_dir(self.hp()) {
+            for e in entries.flatten() {
+                if e.file_name().to_string_lossy().starts_with("tmp-stale-") {
+                    let _ = fs::remove_dir_all(e.path());
+                }
+            }
+        }
+        fs::create_dir_all(&tmp)?;
+        Ok(())
+    }
+
+    /// Move a finished output folder into the store under its digest.
+    pub fn commit_dir(&self, dir: &Path) -> Result<Digest> {
+        let d = digest::hash_tree(dir).with_context(|| format!("hashing {}", dir.display()))?;
+        let target = self.object_path(&d);
+        if target.exists() {
+            fs::remove_dir_all(dir)?;
+            return Ok(d);
+        }
+        fs::create_dir_all(target.parent().expect("objects have a parent"))?;
+        if let Err(e) = fs::rename(dir, &target) {
+            // Another worker committed the same content first.
+            if target.exists() {
+                fs::remove_dir_all(dir)?;
+            } else {
+                return Err(e).with_context(|| format!("committing {}", target.display()));
+            }
+        }
+        Ok(d)
+    }
+
+    pub fn has_object(&self, d: &Digest) -> bool {
+        self.object_path(d).is_dir()
+    }
+
+    pub fn read_run_record(&self, key: &Digest) -> Option<RunRecord> {
+        let text = fs::read_to_string(self.run_record_path(key)).ok()?;
+        let r: RunRecord = serde_json::from_str(&text).ok()?;
+        (r.schema == schema::RUN_RECORD && r.key == key.to_hex()).then_some(r)
+    }
+
+    pub fn write_run_record(&self, r: &RunRecord) -> Result<()> {
+        let key = Digest::from_hex(&r.key).context("run record with a bad key")?;
+        let path = self.run_record_path(&key);
+        fs::create_dir_all(path.parent().expect("records have a parent"))?;
+        write_atomic(&path, &serde_json::to_vec_pretty(r)?)
+    }
+
+    pub fn read_lock(&self) -> Result<LockFile> {
+        let path = self.lock_path();
+        match fs::read(&path) {
+            Ok(bytes) => {
+                let lock: LockFile = serde_json::from_slice(&bytes)
+                    .with_context(|| format!("reading {}", path.display()))?;
+                schema::check_compatible(schema::LOCK, &lock.schema)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+                Ok(lock)
+            }
+            Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(LockFile::default()),
+            Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
+        }
+    }
+
+    /// Write the lock file if it changed; returns whether it did.
+    pub fn write_lock(&self, lock: &LockFile) -> Result<bool> {
+        let mut bytes = serde_json::to_vec_pretty(lock)?;
+        bytes.push(b'\n');
+        let path = self.lock_path();
+        if fs::read(&path).ok().as_deref() == Some(bytes.as_slice()) {
+            return Ok(false);
+        }
+        write_atomic(&path, &bytes)?;
+        Ok(true)
+    }
+
+    /// Point `out/` at the committed outputs of the stages in `lock`.
+    pub fn sync_view(&self, lock: &LockFile) -> Result<()> {
+        let lock_digest = {
+            let mut k = digest::KeyBuilder::new("hp-view/1");
+            k.bytes(&serde_json::to_vec(lock)?);
+            k.finish().to_hex()
+        };
+        let marker = self.hp().join("view.digest");
+        let out = self.root.join("out");
+        if out.is_dir() && fs::read_to_string(&marker).ok().as_deref() == Some(lock_digest.as_str())
+        {
+            return Ok(());
+        }
+        fs::create_dir_all(&out)?;
+        let mut want: BTreeMap<PathBuf, PathBuf> = BTreeMap::new();
+        for (stage, st) in &lock.stages {
+            for (task, t) in &st.tasks {
+                if t.status != TaskStatus::Ok {
+                    continue;
+                }
+                for (port, d) in &t.outputs {
+                    let Some(d) = Digest::from_hex(d) else {
+                        continue;
+                    };
+                    let mut rel = PathBuf::from(stage).join(port);
+                    if task != REDUCE_TASK {
+                        rel.push(task);
+                    }
+                    want.insert(rel, self.object_path(&d));
+                }
+            }
+        }
+        let mut have = Vec::new();
+        collect_links(&out, Path::new(""), &mut have)?;
+        let have_set: BTreeSet<PathBuf> = have.iter().cloned().collect();
+        for rel in &have {
+            let full = out.join(rel);
+            let keep = want.get(rel).is_some_and(|target| {
+                fs::read_link(&full).ok().as_deref()
+                    == Some(relative_target(&full, target, &self.root).as_path())
+            });
+            if !keep {
+                fs::remove_file(&full)?;
+            }
+        }
+        for (rel, target) in &want {
+            let full = out.join(rel);
+            if have_set.contains(rel) && full.symlink_metadata().is_ok() {
+                continue;
+            }
+            if let Some(parent) = full.parent() {
+                fs::create_dir_all(parent)?;
+            }
+            let link_target = relative_target(&full, target, &self.root);
+            let tmp = full.with_extension(format!("tmp-link-{}", std::process::id()));
+            let _ = fs::remove_file(&tmp);
+            std::os::unix::fs::symlink(&link_target, &tmp)?;
+            fs::rename(&tmp, &full)?;
+        }
+        remove_empty_dirs(&out)?;
+        write_atomic(&marker, lock_digest.as_bytes())?;
+        Ok(())
+    }
+
+    /// Remove store entries the lock file does not reference.
+    pub fn gc(&self, lock: &LockFile) -> Result<GcReport> {
+        let mut keep_objects = BTreeSet::new();
+        let mut keep_runs = BTreeSet::new();
+        for st in lock.stages.values() {
+            for t in st.tasks.values() {
+                keep_runs.insert(t.key.clone());
+                keep_objects.extend(t.outputs.values().cloned());
+            }
+        }
+        let mut report = GcReport::default();
+        for (dir, keep, is_run) in [
+            (self.hp().join("objects"), &keep_objects, false),
+            (self.hp().join("runs"), &keep_runs, true),
+        ] {
+            let Ok(shards) = fs::read_dir(&dir) else {
+                continue;
+            };
+            let mut shards: Vec<_> = shards.filter_map(|e| e.ok()).map(|e| e.path()).collect();
+            shards.sort();
+            for shard in shards {
+                let mut entries: Vec<_> = fs::read_dir(&shard)?
+                    .filter_map(|e| e.ok())
+                    .map(|e| e.path())
+                    .collect();
+                entries.sort();
+                for e in entries {
+                    let name = e
+                        .file_name()
+                        .map(|n| n.to_string_lossy().to_string())
+                        .unwrap_or_default();
+                    let id = name.split('.').next().unwrap_or_default().to_string();
+                    if keep.contains(&id) {
+                        continue;
+                    }
+                    let bytes = digest::tree_size(&e).unwrap_or(0);
+                    if e.is_dir() {
+                        fs::remove_dir_all(&e)?;
+                    } else {
+                        fs::remove_file(&e)?;
+                    }
+                    report.bytes += bytes;
+                    if is_run {
+                        if name.ends_with(".json") {
+                            report.runs += 1;
+                        }
+                    } else {
+                        report.objects += 1;
+                    }
+                }
+                let _ = fs::remove_dir(&shard);
+            }
+        }
+        Ok(report)
+    }
+}
+
+#[derive(Debug, Default)]
+pub struct GcReport {
+    pub objects: u64,
+    pub runs: u64,
+    pub bytes: u64,
+}
+
+fn relative_target(link: &Path, target: &Path, root: &Path) -> PathBuf {
+    let rel_link = link.strip_prefix(root).unwrap_or(link);
+    let depth = rel_link.components().count().saturating_sub(1);
+    let mut p = PathBuf::new();
+    for _ in 0..depth {
+        p.push("..");
+    }
+    p.push(target.strip_prefix(root).unwrap_or(target));
+    p
+}
+
+fn collect_links(base: &Path, rel: &Path, out: &mut Vec<PathBuf>) -> io::Result<()> {
+    let dir = base.join(rel);
+    let mut entries: Vec<_> = fs::read_dir(&dir)?.filter_map(|e| e.ok()).collect();
+    entries.sort_by_key(|e| e.file_name());
+    for e in entries {
+        let ft = e.file_type()?;
+        let r = rel.join(e.file_name());
+        if ft.is_symlink() {
+            out.push(r);
+        } else if ft.is_dir() {
+            collect_links(base, &r, out)?;
+        }
+    }
+    Ok(())
+}
+
+fn remove_empty_dirs(dir: &Path) -> io::Result<bool> {
+    let mut empty = true;
+    for e in fs::read_dir(dir)? {
+        let e = e?;
+        if e.file_type()?.is_dir() && !e.file_type()?.is_symlink() {
+            if !remove_empty_dirs(&e.path())? {
+                empty = false;
+            } else {
+                fs::remove_dir(e.path())?;
+            }
+        } else {
+            empty = false;
+        }
+    }
+    Ok(empty)
+}
+
+/// Write through a temporary file and a rename, so readers see the old or the new bytes.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
+    let tmp = path.with_file_name(format!(
+        ".{}.tmp-{}-{n}",
+        path.file_name()
+            .map(|f| f.to_string_lossy())
+            .unwrap_or_default(),
+        std::process::id()
+    ));
+    {
+        let mut f = fs::File::create(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
+        f.write_all(bytes)?;
+    }
+    fs::rename(&tmp, path).with_context(|| format!("renaming onto {}", path.display()))?;
+    Ok(())
+}
+
+/// The key under which a reduce stage's one task appears in the lock file.
+pub const REDUCE_TASK: &str = "*";
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TaskStatus {
+    Ok,
+    Quarantined,
+}
+
+/// `build/pipeline.lock`: what was built from what. Deterministic: sorted maps, no times.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LockFile {
+    pub schema: String,
+    pub stages: BTreeMap<String, LockStage>,
+}
+
+impl Default for LockFile {
+    fn default() -> Self {
+        LockFile {
+            schema: schema::LOCK.to_string(),
+            stages: BTreeMap::new(),
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LockStage {
+    pub uses: String,
+    pub version: u32,
+    pub params: BTreeMap<String, Value>,
+    /// BLAKE3 of the stage binary: provenance only, never part of a key.
+    pub binary: String,
+    pub tasks: BTreeMap<String, LockTask>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LockTask {
+    pub key: String,
+    pub status: TaskStatus,
+    /// Per input port: the digest of what arrived (episode + labels, artifact, or set).
+    pub inputs: BTreeMap<String, String>,
+    /// Reduce stages: per collection port, each member episode's input digest.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub members: BTreeMap<String, BTreeMap<String, String>>,
+    pub outputs: BTreeMap<String, String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+}
+
+/// One executed cache key: enough to reuse its outcome without running it again.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RunRecord {
+    pub schema: String,
+    pub key: String,
+    pub stage: String,
+    pub version: u32,
+    pub status: TaskStatus,
+    pub outputs: BTreeMap<String, String>,
+    #[serde(default)]
+    pub quarantined: Vec<QuarantineItem>,
+    #[serde(default)]
+    pub counters: BTreeMap<String, u64>,
+    #[serde(default)]
+    pub warnings: Vec<String>,
+}
+
+/// Held for the whole of a `pipeline run` or `gc`: a second one waits or gives up.
+pub struct RunLock {
+    _file: fs::File,
+}
+
+pub enum LockOutcome {
+    Acquired(RunLock),
+    Busy(String),
+}
+
+impl RunLock {
+    pub fn acquire(build: &Path, wait: bool) -> Result<LockOutcome> {
+        let hp = build.join(".hp");
+        fs::create_dir_all(&hp).with_context(|| format!("creating {}", hp.display()))?;
+        let path = hp.join("RUN-LOCK");
+        let mut file = fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .with_context(|| format!("opening {}", path.display()))?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(fs::TryLockError::WouldBlock) => {
+                let holder = fs::read_to_string(&path).unwrap_or_default();
+                let msg = format!(
+                    "build root {} is in use by another pipeline run ({})",
+                    build.display(),
+                    holder.trim()
+                );
+                if !wait {
+                    return Ok(LockOutcome::Busy(msg));
+                }
+                eprintln!(
+                    "pipeline: {msg}; waiting for it to finish (use --no-wait to exit instead)"
+                );
+                file.lock()
+                    .with_context(|| format!("locking {}", path.display()))?;
+            }
+            Err(fs::TryLockError::Error(e)) => {
+                return Err(e).with_context(|| format!("locking {}", path.display()));
+            }
+        }
+        file.set_len(0)?;
+        write!(file, "pid {}", std::process::id())?;
+        Ok(LockOutcome::Acquired(RunLock { _file: file }))
+    }
+}
+
+/// Hints that let unchanged raw files skip rehashing. The digest is trusted only while
+/// size, inode, mtime and ctime all match; `--rehash` ignores it.
+#[derive(Default, Serialize, Deserialize)]
+pub struct StatCache {
+    entries: BTreeMap<String, (u64, u64, i64, i64, String)>,
+    #[serde(skip)]
+    dirty: bool,
+}
+
+impl StatCache {
+    pub fn load(store: &Store) -> StatCache {
+        fs::read(store.hp().join("stat-cache.json"))
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok())
+            .unwrap_or_default()
+    }
+
+    pub fn save(&self, store: &Store) -> Result<()> {
+        if self.dirty {
+            fs::create_dir_all(store.hp())?;
+            write_atomic(
+                &store.hp().join("stat-cache.json"),
+                &serde_json::to_vec(self)?,
+            )?;
+        }
+        Ok(())
+    }
+
+    /// The content digest of a raw file or folder.
+    pub fn digest(&mut self, path: &Path, use_hints: bool) -> io::Result<Digest> {
+        let meta = fs::metadata(path)?;
+        if meta.is_dir() {
+            return digest::hash_tree(path);
+        }
+        let key = path.to_string_lossy().to_string();
+        let stamp = (
+            meta.len(),
+            meta.ino(),
+            meta.mtime() * 1_000_000_000 + meta.mtime_nsec(),
+            meta.ctime() * 1_000_000_000 + meta.ctime_nsec(),
+        );
+        if use_hints
+            && let Some((s, i, m, c, d)) = self.entries.get(&key)
+            && (*s, *i, *m, *c) == stamp
+            && let Some(d) = Digest::from_hex(d)
+        {
+            return Ok(d);
+        }
+        let (size, content) = digest::hash_file_bytes(path)?;
+        let d = digest::file_digest(size, &content);
+        self.entries
+            .insert(key, (stamp.0, stamp.1, stamp.2, stamp.3, d.to_hex()));
+        self.dirty = true;
+        Ok(d)
+    }
+}
+
+/// BLAKE3 of a stage binary, for provenance in the lock file.
+pub fn binary_digest(path: &Path) -> Result<String> {
+    let (_, d) =
+        digest::hash_file_bytes(path).with_context(|| format!("hashing {}", path.display()))?;
+    Ok(d.to_hex())
+}

@@ -1,0 +1,239 @@
+//! Content digests: BLAKE3 over explicit, versioned byte encodings.
+//!
+//! Cache keys and artifact identities are built only from these functions — never from
+//! mtimes, absolute paths or `std::hash` (whose output may change between Rust releases
+//! and processes).
+
+use std::fmt;
+use std::fs;
+use std::io::{self, Read};
+use std::path::Path;
+
+/// A 256-bit BLAKE3 digest, shown as 64 lowercase hex characters.
+#[derive(Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct Digest(pub [u8; 32]);
+
+impl Digest {
+    pub fn to_hex(&self) -> String {
+        self.to_string()
+    }
+
+    pub fn from_hex(s: &str) -> Option<Digest> {
+        if s.len() != 64 {
+            return None;
+        }
+        let mut out = [0u8; 32];
+        for (i, byte) in out.iter_mut().enumerate() {
+            *byte = u8::from_str_radix(s.get(2 * i..2 * i + 2)?, 16).ok()?;
+        }
+        Some(Digest(out))
+    }
+}
+
+impl fmt::Display for Digest {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        for b in self.0 {
+            write!(f, "{b:02x}")?;
+        }
+        Ok(())
+    }
+}
+
+impl fmt::Debug for Digest {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "Digest({})", &self.to_hex()[..12])
+    }
+}
+
+/// Builds a digest from typed, length-prefixed fields, so that no two different field
+/// sequences encode to the same bytes.
+pub struct KeyBuilder {
+    hasher: blake3::Hasher,
+}
+
+impl KeyBuilder {
+    /// Start a key in a named domain (e.g. `"hp-task-key/1"`).
+    pub fn new(domain: &str) -> Self {
+        let mut k = KeyBuilder {
+            hasher: blake3::Hasher::new(),
+        };
+        k.bytes(domain.as_bytes());
+        k
+    }
+
+    pub fn bytes(&mut self, b: &[u8]) -> &mut Self {
+        self.hasher.update(&(b.len() as u64).to_le_bytes());
+        self.hasher.update(b);
+        self
+    }
+
+    pub fn str(&mut self, s: &str) -> &mut Self {
+        self.bytes(s.as_bytes())
+    }
+
+    pub fn u64(&mut self, v: u64) -> &mut Self {
+        self.hasher.update(&v.to_le_bytes());
+        self
+    }
+
+    pub fn digest(&mut self, d: &Digest) -> &mut Self {
+        self.hasher.update(&d.0);
+        self
+    }
+
+    pub fn finish(&self) -> Digest {
+        Digest(*self.hasher.finalize().as_bytes())
+    }
+}
+
+/// BLAKE3 of a file's bytes, streamed, with its size.
+pub fn hash_file_bytes(path: &Path) -> io::Result<(u64, Digest)> {
+    let mut file = fs::File::open(path)?;
+    let mut hasher = blake3::Hasher::new();
+    let mut buf = vec![0u8; 1 << 16];
+    let mut size = 0u64;
+    loop {
+        let n = file.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        size += n as u64;
+        hasher.update(&buf[..n]);
+    }
+    Ok((size, Digest(*hasher.finalize().as_bytes())))
+}
+
+/// The identity of one file's content (its name is not part of it).
+pub fn file_digest(size: u64, content: &Digest) -> Digest {
+    let mut k = KeyBuilder::new("hp-file/1");
+    k.u64(size).digest(content);
+    k.finish()
+}
+
+/// The identity of a directory tree: every entry's relative path (sorted, `/`-separated),
+/// kind, size and content hash. Symbolic links and non-UTF-8 names are rejected, since
+/// they cannot be hashed portably.
+pub fn hash_tree(root: &Path) -> io::Result<Digest> {
+    let mut entries = Vec::new();
+    walk(root, "", &mut entries)?;
+    entries.sort();
+    let mut k = KeyBuilder::new("hp-tree/1");
+    k.u64(entries.len() as u64);
+    for (rel, kind, size, content) in &entries {
+        k.str(rel).u64(u64::from(*kind)).u64(*size);
+        if let Some(c) = content {
+            k.digest(c);
+        }
+    }
+    Ok(k.finish())
+}
+
+type Entry = (String, u8, u64, Option<Digest>);
+
+fn walk(dir: &Path, prefix: &str, out: &mut Vec<Entry>) -> io::Result<()> {
+    for entry in fs::read_dir(dir)? {
+        let entry = entry?;
+        let name = entry.file_name();
+        let name = name.to_str().ok_or_else(|| {
+            io::Error::new(
+                io::ErrorKind::InvalidData,
+                format!("non-UTF-8 file name under {}", dir.display()),
+            )
+        })?;
+        let rel = if prefix.is_empty() {
+            name.to_string()
+        } else {
+            format!("{prefix}/{name}")
+        };
+        let ft = entry.file_type()?;
+        if ft.is_symlink() {
+            return Err(io::Error::new(
+                io::ErrorKind::InvalidData,
+                format!("symbolic link {} in an artifact", entry.path().display()),
+            ));
+        } else if ft.is_dir() {
+            out.push((rel.clone(), 1, 0, None));
+            walk(&entry.path(), &rel, out)?;
+        } else {
+            let (size, d) = hash_file_bytes(&entry.path())?;
+            out.push((rel, 0, size, Some(d)));
+        }
+    }
+    Ok(())
+}
+
+/// The total size in bytes of the regular files under `root`.
+pub fn tree_size(root: &Path) -> io::Result<u64> {
+    let mut total = 0;
+    if root.is_file() {
+        return Ok(root.metadata()?.len());
+    }
+    for entry in fs::read_dir(root)? {
+        let entry = entry?;
+        let ft = entry.file_type()?;
+        if ft.is_dir() {
+            total += tree_size(&entry.path())?;
+        } else if ft.is_file() {
+            total += entry.metadata()?.len();
+        }
+    }
+    Ok(total)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hex_round_trip() {
+        let d = KeyBuilder::new("x").finish();
+        assert_eq!(Digest::from_hex(&d.to_hex()), Some(d));
+        assert_eq!(Digest::from_hex("zz"), None);
+    }
+
+    #[test]
+    fn length_prefix_separates_fields() {
+        let a = KeyBuilder::new("t").str("ab").str("c").finish();
+        let b = KeyBuilder::new("t").str("a").str("bc").finish();
+        assert_ne!(a, b);
+    }
+
+    #[test]
+    fn blake3_known_answer() {
+        // BLAKE3("") from the specification's test vectors.
+        let (size, d) = {
+            let dir = std::env::temp_dir().join(format!("hp-digest-{}", std::process::id()));
+            fs::create_dir_all(&dir).unwrap();
+            let p = dir.join("empty");
+            fs::write(&p, b"").unwrap();
+            let r = hash_file_bytes(&p).unwrap();
+            fs::remove_dir_all(&dir).unwrap();
+            r
+        };
+        assert_eq!(size, 0);
+        assert_eq!(
+            d.to_hex(),
+            "af1349b9f5f9a1a6a0404dea36dcc9499bcb25c9adc112b7cc9a93cae41f3262"
+        );
+    }
+
+    #[test]
+    fn tree_hash_depends_on_names_and_content_not_order() {
+        let base = std::env::temp_dir().join(format!("hp-tree-{}", std::process::id()));
+        let (a, b) = (base.join("a"), base.join("b"));
+        for d in [&a, &b] {
+            fs::create_dir_all(d.join("sub")).unwrap();
+        }
+        fs::write(a.join("x"), b"1").unwrap();
+        fs::write(a.join("sub/y"), b"2").unwrap();
+        fs::write(b.join("sub/y"), b"2").unwrap();
+        fs::write(b.join("x"), b"1").unwrap();
+        assert_eq!(hash_tree(&a).unwrap(), hash_tree(&b).unwrap());
+        fs::write(b.join("x"), b"3").unwrap();
+        assert_ne!(hash_tree(&a).unwrap(), hash_tree(&b).unwrap());
+        fs::write(b.join("x"), b"1").unwrap();
+        fs::rename(b.join("x"), b.join("z")).unwrap();
+        assert_ne!(hash_tree(&a).unwrap(), hash_tree(&b).unwrap());
+        fs::remove_dir_all(&base).unwrap();
+    }
+}

@@ -1,0 +1,679 @@
+//! The stage protocol: the one boundary between `pipeline` and the stage binaries.
+//!
+//! A stage binary answers two commands:
+//!
+//! * `<stage> describe` prints its [`StageDescription`] as JSON on stdout (name, version,
+//!   kind, ports with schema ids, parameters with types and defaults). `pipeline` validates
+//!   manifests against this, so the stages themselves are the source of truth.
+//! * `<stage> run --job <job.json>` executes one [`Job`]: it reads only the job's inputs,
+//!   writes only under the job's output directories and its report path, logs to stderr,
+//!   and exits with an [`ExitStatus`]: 0 done, 1 bad input, 2 internal error.
+//!
+//! A *map* stage gets one episode per job (port kind [`PortKind::Episode`]) and produces
+//! one episode per output port; a *reduce* stage gets whole collections
+//! ([`PortKind::Collection`]) or artifacts and produces artifacts.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use crate::labels::Labels;
+use crate::schema;
+
+/// Map (one episode in, one out) or reduce (many in, one out).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StageKind {
+    Map,
+    Reduce,
+}
+
+/// What flows through a port.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PortKind {
+    /// One episode (map stages' per-episode inputs and outputs).
+    Episode,
+    /// Every episode of one or more upstream episode ports (reduce inputs).
+    Collection,
+    /// One directory produced by a reduce stage.
+    Artifact,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PortSpec {
+    pub name: String,
+    pub kind: PortKind,
+    /// Schema id `name/major` of what flows through the port.
+    pub schema: String,
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub doc: String,
+}
+
+/// Parameter types. `path` parameters name a local file whose *content* is part of the
+/// cache key (model weights, calibration files).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ParamType {
+    Bool,
+    Int,
+    Float,
+    String,
+    Path,
+    IntList,
+    FloatList,
+    StringList,
+}
+
+impl ParamType {
+    pub fn name(self) -> &'static str {
+        match self {
+            ParamType::Bool => "bool",
+            ParamType::Int => "int",
+            ParamType::Float => "float",
+            ParamType::String => "string",
+            ParamType::Path => "path",
+            ParamType::IntList => "int-list",
+            ParamType::FloatList => "float-list",
+            ParamType::StringList => "string-list",
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ParamSpec {
+    pub name: String,
+    #[serde(rename = "type")]
+    pub ty: ParamType,
+    /// `None`: the manifest must set it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub default: Option<Value>,
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub doc: String,
+}
+
+/// What `<stage> describe` prints.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageDescription {
+    pub schema: String,
+    pub name: String,
+    /// Bumped whenever the stage's output for the same inputs changes; part of every
+    /// cache key.
+    pub version: u32,
+    pub kind: StageKind,
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub summary: String,
+    pub inputs: Vec<PortSpec>,
+    pub outputs: Vec<PortSpec>,
+    pub params: Vec<ParamSpec>,
+}
+
+impl StageDescription {
+    pub fn new(name: &str, version: u32, kind: StageKind, summary: &str) -> Self {
+        StageDescription {
+            schema: schema::STAGE_DESCRIPTION.to_string(),
+            name: name.to_string(),
+            version,
+            kind,
+            summary: summary.to_string(),
+            inputs: Vec::new(),
+            outputs: Vec::new(),
+            params: Vec::new(),
+        }
+    }
+
+    pub fn input(mut self, name: &str, kind: PortKind, schema: &str, doc: &str) -> Self {
+        self.inputs.push(port(name, kind, schema, doc));
+        self
+    }
+
+    pub fn output(mut self, name: &str, kind: PortKind, schema: &str, doc: &str) -> Self {
+        self.outputs.push(port(name, kind, schema, doc));
+        self
+    }
+
+    pub fn param(mut self, name: &str, ty: ParamType, default: Option<Value>, doc: &str) -> Self {
+        self.params.push(ParamSpec {
+            name: name.to_string(),
+            ty,
+            default,
+            doc: doc.to_string(),
+        });
+        self
+    }
+
+    /// The protocol's own rules on a description: port kinds fit the stage kind, names are
+    /// unique, defaults have their declared type.
+    pub fn check(&self) -> Result<(), String> {
+        schema::check_compatible(schema::STAGE_DESCRIPTION, &self.schema)?;
+        let mut seen = std::collections::BTreeSet::new();
+        let ports = self
+            .inputs
+            .iter()
+            .map(|p| ("input", p))
+            .chain(self.outputs.iter().map(|p| ("output", p)));
+        for (side, p) in ports {
+            if !seen.insert((side, p.name.as_str())) {
+                return Err(format!("{side} port `{}` is declared twice", p.name));
+            }
+            schema::parse_id(&p.schema)
+                .ok_or_else(|| format!("port `{}`: bad schema id `{}`", p.name, p.schema))?;
+        }
+        for p in &self.params {
+            if !seen.insert(("param", p.name.as_str())) {
+                return Err(format!("parameter `{}` is declared twice", p.name));
+            }
+            if let Some(d) = &p.default {
+                check_param_type(p.ty, d).map_err(|e| format!("default of `{}`: {e}", p.name))?;
+            }
+        }
+        match self.kind {
+            StageKind::Map => {
+                let n = self
+                    .inputs
+                    .iter()
+                    .filter(|p| p.kind == PortKind::Episode)
+                    .count();
+                if n != 1 {
+                    return Err(format!(
+                        "a map stage has exactly one episode input port, found {n}"
+                    ));
+                }
+                if self.inputs.iter().any(|p| p.kind == PortKind::Collection) {
+                    return Err("a map stage cannot take a collection port".into());
+                }
+                if let Some(p) = self.outputs.iter().find(|p| p.kind != PortKind::Episode) {
+                    return Err(format!(
+                        "map stage output `{}` must be an episode port",
+                        p.name
+                    ));
+                }
+            }
+            StageKind::Reduce => {
+                if self.inputs.iter().any(|p| p.kind == PortKind::Episode) {
+                    return Err("a reduce stage takes collections, not single episodes".into());
+                }
+                if let Some(p) = self.outputs.iter().find(|p| p.kind != PortKind::Artifact) {
+                    return Err(format!(
+                        "reduce stage output `{}` must be an artifact port",
+                        p.name
+                    ));
+                }
+            }
+        }
+        if self.outputs.is_empty() {
+            return Err("a stage has at least one output port".into());
+        }
+        Ok(())
+    }
+}
+
+fn port(name: &str, kind: PortKind, schema: &str, doc: &str) -> PortSpec {
+    PortSpec {
+        name: name.to_string(),
+        kind,
+        schema: schema.to_string(),
+        doc: doc.to_string(),
+    }
+}
+
+/// Check a JSON value against a parameter type. Integers are accepted where floats are
+/// expected (TOML users write `alpha = 4`).
+pub fn check_param_type(ty: ParamType, v: &Value) -> Result<(), String> {
+    let ok = match ty {
+        ParamType::Bool => v.is_boolean(),
+        ParamType::Int => v.is_i64(),
+        ParamType::Float => v.is_number(),
+        ParamType::String | ParamType::Path => v.is_string(),
+        ParamType::IntList => v.as_array().is_some_and(|a| a.iter().all(Value::is_i64)),
+        ParamType::FloatList => v.as_array().is_some_and(|a| a.iter().all(Value::is_number)),
+        ParamType::StringList => v.as_array().is_some_and(|a| a.iter().all(Value::is_string)),
+    };
+    if ok {
+        Ok(())
+    } else {
+        Err(format!("expected {}, found {}", ty.name(), value_kind(v)))
+    }
+}
+
+pub fn value_kind(v: &Value) -> &'static str {
+    match v {
+        Value::Null => "null",
+        Value::Bool(_) => "bool",
+        Value::Number(n) if n.is_i64() || n.is_u64() => "int",
+        Value::Number(_) => "float",
+        Value::String(_) => "string",
+        Value::Array(_) => "array",
+        Value::Object(_) => "table",
+    }
+}
+
+/// One episode as handed to a stage.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeInput {
+    /// Stable id, unique in the manifest (derived from the raw capture's relative path).
+    pub id: String,
+    /// The episode's artifact: a raw capture file or directory, or a committed stage
+    /// output directory (read-only).
+    pub path: PathBuf,
+    /// Companion files of a raw capture, by role (e.g. `meta`, `video`).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub companions: BTreeMap<String, PathBuf>,
+    #[serde(default)]
+    pub labels: Labels,
+    /// Content digest of the artifact (hex BLAKE3).
+    pub digest: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum JobInput {
+    Episode { episode: EpisodeInput },
+    Collection { episodes: Vec<EpisodeInput> },
+    Artifact { path: PathBuf, digest: String },
+}
+
+/// The job file: everything one execution of a stage may use.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Job {
+    pub schema: String,
+    /// The stage binary's name and version this job was planned for.
+    pub stage: String,
+    pub version: u32,
+    /// The stage instance's name in the manifest.
+    pub instance: String,
+    pub kind: StageKind,
+    /// The cache key of this execution (hex), for logs and provenance.
+    pub key: String,
+    /// The episode a map job works on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episode: Option<String>,
+    /// Fully resolved parameters (defaults filled in; `path` parameters absolute).
+    pub params: BTreeMap<String, Value>,
+    pub inputs: BTreeMap<String, JobInput>,
+    /// One empty directory per output port; the stage writes only below these.
+    pub outputs: BTreeMap<String, PathBuf>,
+    /// Where the stage writes its [`StageReport`].
+    pub report: PathBuf,
+}
+
+impl Job {
+    pub fn read(path: &Path) -> Result<Job, StageError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| StageError::internal(format!("reading job {}: {e}", path.display())))?;
+        let v: Value = serde_json::from_str(&text)
+            .map_err(|e| StageError::internal(format!("job {}: {e}", path.display())))?;
+        let found = v.get("schema").and_then(Value::as_str).unwrap_or("");
+        schema::check_compatible(schema::JOB, found)
+            .map_err(|e| StageError::internal(format!("job {}: {e}", path.display())))?;
+        serde_json::from_value(v)
+            .map_err(|e| StageError::internal(format!("job {}: {e}", path.display())))
+    }
+
+    pub fn param(&self, name: &str) -> Result<&Value, StageError> {
+        self.params
+            .get(name)
+            .ok_or_else(|| StageError::internal(format!("job lacks parameter `{name}`")))
+    }
+
+    pub fn param_i64(&self, name: &str) -> Result<i64, StageError> {
+        self.param(name)?
+            .as_i64()
+            .ok_or_else(|| StageError::internal(format!("parameter `{name}` is not an int")))
+    }
+
+    pub fn param_f64(&self, name: &str) -> Result<f64, StageError> {
+        self.param(name)?
+            .as_f64()
+            .ok_or_else(|| StageError::internal(format!("parameter `{name}` is not a number")))
+    }
+
+    pub fn param_bool(&self, name: &str) -> Result<bool, StageError> {
+        self.param(name)?
+            .as_bool()
+            .ok_or_else(|| StageError::internal(format!("parameter `{name}` is not a bool")))
+    }
+
+    pub fn param_str(&self, name: &str) -> Result<&str, StageError> {
+        self.param(name)?
+            .as_str()
+            .ok_or_else(|| StageError::internal(format!("parameter `{name}` is not a string")))
+    }
+
+    /// The single episode of a map job's episode port.
+    pub fn episode_input(&self, port: &str) -> Result<&EpisodeInput, StageError> {
+        match self.inputs.get(port) {
+            Some(JobInput::Episode { episode }) => Ok(episode),
+            _ => Err(StageError::internal(format!(
+                "job has no episode input `{port}`"
+            ))),
+        }
+    }
+
+    /// The episodes of a reduce job's collection port, in id order.
+    pub fn collection(&self, port: &str) -> Result<&[EpisodeInput], StageError> {
+        match self.inputs.get(port) {
+            Some(JobInput::Collection { episodes }) => Ok(episodes),
+            _ => Err(StageError::internal(format!(
+                "job has no collection input `{port}`"
+            ))),
+        }
+    }
+
+    pub fn output_dir(&self, port: &str) -> Result<&Path, StageError> {
+        self.outputs
+            .get(port)
+            .map(PathBuf::as_path)
+            .ok_or_else(|| StageError::internal(format!("job has no output `{port}`")))
+    }
+}
+
+/// One item a stage set aside, with where and why.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct QuarantineItem {
+    /// The episode id (or another item name a reduce stage uses).
+    pub item: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub file: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame: Option<u64>,
+    pub reason: String,
+}
+
+/// What a stage reports besides its outputs: quarantined items, repair counters, warnings.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageReport {
+    pub schema: String,
+    #[serde(default)]
+    pub quarantined: Vec<QuarantineItem>,
+    /// Named counts (`frames_written`, `poses_held`, …), summed by `pipeline`.
+    #[serde(default)]
+    pub counters: BTreeMap<String, u64>,
+    #[serde(default)]
+    pub warnings: Vec<String>,
+}
+
+impl Default for StageReport {
+    fn default() -> Self {
+        StageReport {
+            schema: schema::STAGE_REPORT.to_string(),
+            quarantined: Vec::new(),
+            counters: BTreeMap::new(),
+            warnings: Vec::new(),
+        }
+    }
+}
+
+impl StageReport {
+    pub fn count(&mut self, name: &str, n: u64) {
+        *self.counters.entry(name.to_string()).or_insert(0) += n;
+    }
+
+    pub fn quarantine(&mut self, item: QuarantineItem) {
+        self.quarantined.push(item);
+    }
+
+    pub fn read(path: &Path) -> Result<StageReport, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let r: StageReport =
+            serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+        schema::check_compatible(schema::STAGE_REPORT, &r.schema)?;
+        Ok(r)
+    }
+}
+
+/// Exit statuses of a stage binary (and of `pipeline`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ExitStatus {
+    Done = 0,
+    BadInput = 1,
+    Internal = 2,
+}
+
+impl From<ExitStatus> for ExitCode {
+    fn from(s: ExitStatus) -> ExitCode {
+        ExitCode::from(s as u8)
+    }
+}
+
+/// How a stage run fails.
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    /// The input is wrong (deterministically): the episode is quarantined, not retried.
+    #[error("{file}{}: {reason}", frame.map(|f| format!(": frame {f}")).unwrap_or_default())]
+    BadInput {
+        file: String,
+        frame: Option<u64>,
+        reason: String,
+    },
+    /// A bug or an environment problem (disk full, …): the run fails.
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl StageError {
+    pub fn bad_input(
+        file: impl AsRef<Path>,
+        frame: Option<u64>,
+        reason: impl Into<String>,
+    ) -> Self {
+        StageError::BadInput {
+            file: file.as_ref().display().to_string(),
+            frame,
+            reason: reason.into(),
+        }
+    }
+
+    pub fn internal(msg: impl Into<String>) -> Self {
+        StageError::Internal(msg.into())
+    }
+
+    /// Wrap an I/O error on `path` as internal (use `bad_input` when the file is input).
+    pub fn io(path: &Path, e: std::io::Error) -> Self {
+        StageError::Internal(format!("{}: {e}", path.display()))
+    }
+}
+
+/// The `main` of every stage binary: parses `describe` / `run --job FILE`, sets up
+/// logging to stderr, runs `run`, writes the report and maps the outcome to an exit code.
+/// Panics inside `run` become exit code 2 with the panic message logged.
+pub fn stage_main<F>(description: StageDescription, run: F) -> ExitCode
+where
+    F: FnOnce(&Job, &mut StageReport) -> Result<(), StageError> + std::panic::UnwindSafe,
+{
+    init_logging();
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let name = description.name.clone();
+    match args
+        .iter()
+        .map(String::as_str)
+        .collect::<Vec<_>>()
+        .as_slice()
+    {
+        ["describe"] => {
+            let text = match serde_json::to_string_pretty(&description) {
+                Ok(t) => t,
+                Err(e) => {
+                    tracing::error!("{name}: {e}");
+                    return ExitStatus::Internal.into();
+                }
+            };
+            let mut out = std::io::stdout().lock();
+            if writeln!(out, "{text}").is_err() {
+                return ExitStatus::Internal.into();
+            }
+            ExitStatus::Done.into()
+        }
+        ["run", "--job", path] => run_job(&description, Path::new(path), run).into(),
+        _ => {
+            let _ = writeln!(
+                std::io::stderr(),
+                "{name} {}: {}\n\nusage:\n  {name} describe       print the stage description (JSON)\n  {name} run --job FILE  run one job file written by `pipeline`",
+                description.version,
+                description.summary
+            );
+            ExitStatus::Internal.into()
+        }
+    }
+}
+
+fn run_job<F>(desc: &StageDescription, path: &Path, run: F) -> ExitStatus
+where
+    F: FnOnce(&Job, &mut StageReport) -> Result<(), StageError> + std::panic::UnwindSafe,
+{
+    let job = match Job::read(path) {
+        Ok(j) => j,
+        Err(e) => {
+            tracing::error!("{e}");
+            return ExitStatus::Internal;
+        }
+    };
+    if job.stage != desc.name || job.version != desc.version {
+        tracing::error!(
+            "job {} was planned for {} v{}, this is {} v{}",
+            path.display(),
+            job.stage,
+            job.version,
+            desc.name,
+            desc.version
+        );
+        return ExitStatus::Internal;
+    }
+    let span = tracing::info_span!("stage", name = %job.instance, episode = job.episode.as_deref().unwrap_or("-"));
+    let _enter = span.enter();
+    let result = std::panic::catch_unwind(|| {
+        let mut report = StageReport::default();
+        let r = run(&job, &mut report);
+        (r, report)
+    });
+    let (status, report) = match result {
+        Ok((Ok(()), report)) => (ExitStatus::Done, report),
+        Ok((
+            Err(StageError::BadInput {
+                file,
+                frame,
+                reason,
+            }),
+            mut report,
+        )) => {
+            tracing::error!(
+                "bad input: {file}{}: {reason}",
+                frame.map(|f| format!(": frame {f}")).unwrap_or_default()
+            );
+            report.quarantine(QuarantineItem {
+                item: job.episode.clone().unwrap_or_else(|| job.instance.clone()),
+                file: Some(file),
+                frame,
+                reason,
+            });
+            (ExitStatus::BadInput, report)
+        }
+        Ok((Err(e @ StageError::Internal(_)), report)) => {
+            tracing::error!("{e}");
+            (ExitStatus::Internal, report)
+        }
+        Err(panic) => {
+            let msg = panic
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "unknown panic".into());
+            tracing::error!("internal error: panic: {msg}");
+            return ExitStatus::Internal;
+        }
+    };
+    match serde_json::to_vec_pretty(&report) {
+        Ok(bytes) => {
+            if let Err(e) = std::fs::write(&job.report, bytes) {
+                tracing::error!("writing report {}: {e}", job.report.display());
+                return ExitStatus::Internal;
+            }
+        }
+        Err(e) => {
+            tracing::error!("serialising report: {e}");
+            return ExitStatus::Internal;
+        }
+    }
+    status
+}
+
+/// Logging to stderr via `tracing`, filtered by `RUST_LOG` (default `info`).
+pub fn init_logging() {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .without_time()
+        .try_init();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn map_desc() -> StageDescription {
+        StageDescription::new("m", 1, StageKind::Map, "test")
+            .input("episodes", PortKind::Episode, "x/1", "")
+            .output("episodes", PortKind::Episode, "y/1", "")
+            .param("alpha", ParamType::Float, Some(json!(4)), "")
+    }
+
+    #[test]
+    fn description_rules() {
+        assert!(map_desc().check().is_ok());
+        let bad = map_desc().param("alpha", ParamType::Int, None, "");
+        assert!(bad.check().unwrap_err().contains("twice"));
+        let bad = StageDescription::new("r", 1, StageKind::Reduce, "")
+            .input("e", PortKind::Collection, "x/1", "")
+            .output("o", PortKind::Episode, "y/1", "");
+        assert!(bad.check().unwrap_err().contains("artifact"));
+        let bad = StageDescription::new("m", 1, StageKind::Map, "").output(
+            "o",
+            PortKind::Episode,
+            "y/1",
+            "",
+        );
+        assert!(bad.check().unwrap_err().contains("exactly one"));
+        let bad = map_desc().param("b", ParamType::Bool, Some(json!("yes")), "");
+        assert!(bad.check().unwrap_err().contains("expected bool"));
+    }
+
+    #[test]
+    fn param_types() {
+        assert!(check_param_type(ParamType::Float, &json!(4)).is_ok());
+        assert!(check_param_type(ParamType::Int, &json!(4.5)).is_err());
+        assert!(check_param_type(ParamType::IntList, &json!([1, 2])).is_ok());
+        assert!(check_param_type(ParamType::StringList, &json!(["a", 1])).is_err());
+    }
+
+    #[test]
+    fn description_json_round_trip() {
+        let d = map_desc();
+        let text = serde_json::to_string(&d).unwrap();
+        let back: StageDescription = serde_json::from_str(&text).unwrap();
+        assert_eq!(d, back);
+    }
+
+    #[test]
+    fn bad_input_message_names_file_and_frame() {
+        let e = StageError::bad_input("a/b.hdf5", Some(12), "zero-determinant wrist pose");
+        assert_eq!(
+            e.to_string(),
+            "a/b.hdf5: frame 12: zero-determinant wrist pose"
+        );
+    }
+}

@@ -1,0 +1,10 @@
+//! The one integration-test binary. It drives the real binaries (`pipeline` and the
+//! tiny test stages) on small cases written into temporary folders.
+//!
+//! `pipeline` must be built first: `cargo build --workspace --bins` (the README's test
+//! command does this).
+
+mod orchestrator;
+mod protocol;
+mod support;
+mod tidy;

@@ -1,0 +1,667 @@
+//! `pipeline` end to end: caching, reruns, kills, bad manifests, quarantine, locking.
+
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+use crate::support::{CHAIN, Case};
+
+#[test]
+fn a_second_identical_run_does_no_stage_work() {
+    let case = Case::new("second-run");
+    case.episodes(5);
+    case.manifest(CHAIN);
+    case.pipeline(&["run"]).ok();
+    let first = case.report();
+    assert_eq!(first.total("ran"), 11);
+    assert_eq!(
+        case.read("build/out/sum/summary/summary.json"),
+        r#"{"count":5,"episodes":{"ep_0":9.0,"ep_1":15.0,"ep_2":21.0,"ep_3":27.0,"ep_4":33.0},"per_task":{"pour":5},"total":105.0}"#
+    );
+    let second = case.pipeline(&["run"]).ok();
+    let r = case.report();
+    assert_eq!(r.total("ran"), 0);
+    assert_eq!(r.total("cached"), 11);
+    assert_eq!(r.0["did_work"], false);
+    assert!(second.stderr.contains("nothing to do"), "{}", second.stderr);
+    let status = case.pipeline(&["status"]).ok();
+    assert_eq!(
+        status.stdout.matches("fresh").count(),
+        3,
+        "{}",
+        status.stdout
+    );
+}
+
+#[test]
+fn changing_one_episode_reruns_only_its_map_work_and_the_reductions() {
+    let case = Case::new("one-episode");
+    case.episodes(6);
+    case.manifest(CHAIN);
+    case.pipeline(&["run"]).ok();
+
+    case.write("raw/ep_3.txt", "100\n");
+    let status = case.pipeline(&["status"]).ok();
+    assert!(
+        status
+            .stdout
+            .contains("double  stale  1 of 6 tasks: episode `ep_3`: input `episodes` changed"),
+        "{}",
+        status.stdout
+    );
+    case.pipeline(&["run"]).ok();
+    let r = case.report();
+    assert_eq!(r.ran_cached("double"), (1, 5));
+    assert_eq!(r.ran_cached("plus"), (1, 5));
+    assert_eq!(r.ran_cached("sum"), (1, 0));
+
+    // A new capture: only its own map work, then the reduction.
+    case.write("raw/ep_9.txt", "1\n");
+    let status = case.pipeline(&["status", "sum"]).ok();
+    assert!(
+        status.stdout.contains("episode `ep_9`: new episode"),
+        "{}",
+        status.stdout
+    );
+    case.pipeline(&["run"]).ok();
+    let r = case.report();
+    assert_eq!(r.ran_cached("double"), (1, 6));
+    assert_eq!(r.ran_cached("plus"), (1, 6));
+    assert_eq!(r.ran_cached("sum"), (1, 0));
+    assert!(
+        case.read("build/out/sum/summary/summary.json")
+            .contains(r#""count":7"#)
+    );
+
+    // Touching a file without changing it is no change (content hashes, not mtimes).
+    let p = case.dir.join("raw/ep_0.txt");
+    let bytes = std::fs::read(&p).unwrap();
+    std::fs::write(&p, bytes).unwrap();
+    case.pipeline(&["run"]).ok();
+    assert_eq!(case.report().total("ran"), 0);
+}
+
+#[test]
+fn changing_one_parameter_reruns_exactly_the_affected_stages() {
+    let case = Case::new("one-param");
+    case.episodes(4);
+    let two_branches = format!(
+        "{CHAIN}\n[stages.triple]\nuses = \"hp-test-map\"\ninputs = {{ episodes = \"inputs.raw\" }}\nparams = {{ factor = 3 }}\n\n[stages.sum3]\nuses = \"hp-test-reduce\"\ninputs = {{ episodes = \"triple.episodes\" }}\n"
+    );
+    case.manifest(&two_branches);
+    case.pipeline(&["run"]).ok();
+
+    case.manifest(&two_branches.replace("factor = 1, offset = 1", "factor = 1, offset = 5"));
+    let status = case.pipeline(&["status"]).ok();
+    let lines: Vec<&str> = status.stdout.lines().collect();
+    assert!(
+        lines
+            .iter()
+            .any(|l| l.starts_with("double ") && l.ends_with("fresh")),
+        "{}",
+        status.stdout
+    );
+    assert!(
+        lines.iter().any(|l| l.starts_with("plus ")
+            && l.contains("stale  4 of 4 tasks: parameter `offset` changed: 1.0 -> 5.0")),
+        "{}",
+        status.stdout
+    );
+    assert!(
+        lines
+            .iter()
+            .any(|l| l.starts_with("sum ") && l.contains("upstream `plus` is stale")),
+        "{}",
+        status.stdout
+    );
+    assert!(
+        lines
+            .iter()
+            .any(|l| l.starts_with("triple ") && l.ends_with("fresh"))
+    );
+    assert!(
+        lines
+            .iter()
+            .any(|l| l.starts_with("sum3 ") && l.ends_with("fresh"))
+    );
+
+    case.pipeline(&["run"]).ok();
+    let r = case.report();
+    assert_eq!(r.ran_cached("double"), (0, 4));
+    assert_eq!(r.ran_cached("plus"), (4, 0));
+    assert_eq!(r.ran_cached("sum"), (1, 0));
+    assert_eq!(r.ran_cached("triple"), (0, 4));
+    assert_eq!(r.ran_cached("sum3"), (0, 1));
+
+    // A parameter that does not change the bytes: its stage reruns, and everything
+    // downstream is a cache hit on the unchanged content (early cut-off).
+    case.manifest(
+        &two_branches
+            .replace("factor = 1, offset = 1", "factor = 1, offset = 5")
+            .replace(
+                "params = { factor = 2 }",
+                "params = { factor = 2, sleep_ms = 1 }",
+            ),
+    );
+    case.pipeline(&["run"]).ok();
+    let r = case.report();
+    assert_eq!(r.ran_cached("double"), (4, 0));
+    assert_eq!(r.ran_cached("plus"), (0, 4));
+    assert_eq!(r.ran_cached("sum"), (0, 1));
+
+    // `run <stage>` runs that stage and what is upstream of it, nothing else.
+    case.manifest(
+        &two_branches
+            .replace("factor = 3", "factor = 4")
+            .replace("factor = 2 }", "factor = 7 }"),
+    );
+    case.pipeline(&["run", "sum3"]).ok();
+    let r = case.report();
+    assert_eq!(r.ran_cached("triple"), (4, 0));
+    assert_eq!(r.ran_cached("sum3"), (1, 0));
+    assert!(
+        r.0["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|s| s["stage"] != "double")
+    );
+    let status = case.pipeline(&["status"]).ok();
+    assert!(
+        status
+            .stdout
+            .contains("parameter `factor` changed: 2.0 -> 7.0"),
+        "{}",
+        status.stdout
+    );
+
+    // --force reruns even fresh work.
+    case.pipeline(&["run", "--force", "sum3"]).ok();
+    assert_eq!(case.report().ran_cached("triple"), (4, 0));
+}
+
+fn slow_chain() -> String {
+    CHAIN.replace(
+        "params = { factor = 2 }",
+        "params = { factor = 2, sleep_ms = 150 }",
+    )
+}
+
+#[test]
+fn a_run_killed_mid_stage_resumes_to_byte_identical_outputs() {
+    let clean_a = Case::new("kill-clean-a");
+    let clean_b = Case::new("kill-clean-b");
+    let killed = Case::new("kill-killed");
+    for c in [&clean_a, &clean_b, &killed] {
+        c.episodes(8);
+        c.manifest(&slow_chain());
+    }
+    clean_a.pipeline(&["run", "--jobs", "2"]).ok();
+    clean_b.pipeline(&["run", "--jobs", "1"]).ok();
+    assert_eq!(
+        clean_a.outputs(),
+        clean_b.outputs(),
+        "two clean runs differ"
+    );
+
+    let mut child = killed.command(&["run", "--jobs", "2"]).spawn().unwrap();
+    // Wait until some, not all, of the first stage has been committed.
+    let runs = killed.dir.join("build/.hp/runs");
+    let start = Instant::now();
+    loop {
+        let n = count_files(&runs);
+        if n >= 2 || start.elapsed() > Duration::from_secs(20) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    assert!(
+        count_files(&runs) < 17,
+        "the run finished before it was killed"
+    );
+    // Nothing half-written is visible: no lock file or view yet, or complete ones.
+    assert!(!killed.dir.join("build/out/sum").exists());
+
+    killed.pipeline(&["run", "--jobs", "2"]).ok();
+    let r = killed.report();
+    assert!(
+        r.ran_cached("double").1 >= 1,
+        "the rerun reused finished work"
+    );
+    assert_eq!(
+        killed.outputs(),
+        clean_a.outputs(),
+        "resumed run differs from a clean one"
+    );
+    assert!(
+        std::fs::read_dir(killed.dir.join("build/.hp/tmp"))
+            .unwrap()
+            .next()
+            .is_none(),
+        "work folders are cleared"
+    );
+}
+
+fn count_files(dir: &std::path::Path) -> usize {
+    let Ok(shards) = std::fs::read_dir(dir) else {
+        return 0;
+    };
+    shards
+        .flatten()
+        .map(|s| {
+            std::fs::read_dir(s.path())
+                .map(|e| {
+                    e.flatten()
+                        .filter(|f| f.path().extension().is_some_and(|x| x == "json"))
+                        .count()
+                })
+                .unwrap_or(0)
+        })
+        .sum()
+}
+
+#[test]
+fn bad_manifests_exit_1_naming_the_file_and_line() {
+    let case = Case::new("bad-manifests");
+    case.episodes(2);
+    let base = CHAIN;
+    let cases: Vec<(&str, String, usize, &str)> = vec![
+        (
+            "unknown stage",
+            base.replace("uses = \"hp-test-reduce\"", "uses = \"hp-nope\""),
+            20,
+            "unknown stage `hp-nope`",
+        ),
+        (
+            "unknown parameter",
+            base.replace("factor = 2", "factr = 2"),
+            12,
+            "unknown parameter `factr`",
+        ),
+        (
+            "mistyped parameter",
+            base.replace("factor = 2", "factor = \"two\""),
+            12,
+            "parameter `factor`: expected float, found string",
+        ),
+        (
+            "mistyped int",
+            base.replace("factor = 2", "factor = 2, sleep_ms = 1.5"),
+            12,
+            "parameter `sleep_ms`: expected int, found float",
+        ),
+        (
+            "missing input path",
+            base.replace(
+                "glob = \"raw/*.txt\"",
+                "paths = [\"raw/ep_0.txt\", \"raw/nope.txt\"]",
+            ),
+            5,
+            "missing input path `raw/nope.txt`",
+        ),
+        (
+            "glob matches nothing",
+            base.replace("raw/*.txt", "raw/*.hdf5"),
+            5,
+            "matches nothing",
+        ),
+        (
+            "cycle",
+            base.replace("episodes = \"inputs.raw\"", "episodes = \"plus.episodes\""),
+            9,
+            "cycle: double -> plus -> double",
+        ),
+        (
+            "schema mismatch",
+            base.replace("schema = \"test.numbers/1\"", "schema = \"test.images/1\""),
+            11,
+            "schema mismatch: port `episodes` of `double` expects `test.numbers/1`, but `inputs.raw` produces `test.images/1`",
+        ),
+        (
+            "path escapes the root",
+            base.replace("raw/*.txt", "../../*.txt"),
+            5,
+            "escapes the project root",
+        ),
+        (
+            "build escapes the root",
+            format!("{base}\n[pipeline]\nbuild = \"../elsewhere\"\n"),
+            24,
+            "`build`: path `../elsewhere` escapes the project root",
+        ),
+        (
+            "unknown port",
+            base.replace(
+                "inputs = { episodes = \"plus.episodes\" }",
+                "inputs = { episodes = \"plus.episodes\", extra = \"inputs.raw\" }",
+            ),
+            21,
+            "has no input port `extra`",
+        ),
+        (
+            "unknown source stage",
+            base.replace("double.episodes", "dubble.episodes"),
+            16,
+            "no stage named `dubble`",
+        ),
+        (
+            "unknown label",
+            base.replace("task = \"pour\"", "tsk = \"pour\""),
+            7,
+            "unknown label `tsk`",
+        ),
+        (
+            "bad placement",
+            base.replace("task = \"pour\"", "placement = 9"),
+            7,
+            "integer 0..=8",
+        ),
+        (
+            "an artifact into an episode port",
+            format!(
+                "{base}\n[stages.after]\nuses = \"hp-test-map\"\ninputs = {{ episodes = \"sum.summary\" }}\n"
+            ),
+            25,
+            "port `episodes` takes episodes (from an input or a map stage), but `sum.summary` gives an artifact",
+        ),
+        (
+            "unknown top-level key",
+            format!("{base}\n[extra]\nx = 1\n"),
+            23,
+            "unknown field `extra`",
+        ),
+        (
+            "TOML syntax",
+            format!("{base}\n[stages.broken\n"),
+            23,
+            "unclosed table",
+        ),
+    ];
+    for (what, text, line, needle) in cases {
+        case.manifest(&text);
+        let r = case.pipeline(&["run"]);
+        assert_eq!(r.code, 1, "{what}: exit code; stderr: {}", r.stderr);
+        let want = format!("m.toml:{line}:");
+        assert!(
+            r.stderr.contains(&want),
+            "{what}: expected `{want}` in: {}",
+            r.stderr
+        );
+        assert!(
+            r.stderr.contains(needle),
+            "{what}: expected `{needle}` in: {}",
+            r.stderr
+        );
+        assert!(
+            !case.dir.join("build/out").exists(),
+            "{what}: nothing may run"
+        );
+    }
+    // An unknown stage named on the command line is bad input too.
+    case.manifest(CHAIN);
+    let r = case.pipeline(&["run", "nosuch"]);
+    assert_eq!(r.code, 1);
+    assert!(r.stderr.contains("no stage `nosuch`"), "{}", r.stderr);
+}
+
+#[test]
+fn a_bad_episode_is_quarantined_and_the_rest_complete() {
+    let case = Case::new("quarantine");
+    case.episodes(5);
+    case.write("raw/ep_2.txt", "1\n2\nBAD\n");
+    case.manifest(CHAIN);
+    let run = case.pipeline(&["run"]).ok();
+    assert!(
+        run.stderr.contains("quarantined: double ep_2"),
+        "{}",
+        run.stderr
+    );
+    let r = case.report();
+    assert_eq!(r.count("double", "quarantined"), 1);
+    assert_eq!(r.count("plus", "skipped"), 1);
+    assert_eq!(r.ran_cached("plus"), (4, 0));
+    let q = &r.0["quarantined"][0];
+    assert_eq!(q["stage"], "double");
+    assert_eq!(q["episode"], "ep_2");
+    assert_eq!(q["frame"], 2);
+    assert!(q["file"].as_str().unwrap().ends_with("raw/ep_2.txt"));
+    assert_eq!(q["reason"], "`BAD` is not a number");
+    assert!(
+        case.read("build/out/sum/summary/summary.json")
+            .contains(r#""count":4"#)
+    );
+    assert!(case.read("build/logs/double/ep_2.log").contains("BAD"));
+
+    // The verdict is cached like any output: a rerun does no work and still reports it.
+    case.pipeline(&["run"]).ok();
+    let r = case.report();
+    assert_eq!(r.total("ran"), 0);
+    assert_eq!(r.0["quarantined"][0]["cached"], true);
+
+    // A missing companion file quarantines the episode before any stage runs.
+    case.manifest(&CHAIN.replace(
+        "schema = \"test.numbers/1\"\n",
+        "schema = \"test.numbers/1\"\nwith = { meta = \"{stem}.json\" }\n",
+    ));
+    case.write("raw/ep_0.json", "{}");
+    case.write("raw/ep_1.json", "{}");
+    case.pipeline(&["run"]).ok();
+    let r = case.report();
+    let from_inputs: Vec<&Value> = r.0["quarantined"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|q| q["stage"] == "inputs.raw")
+        .collect();
+    assert_eq!(from_inputs.len(), 3, "{:?}", r.0["quarantined"]);
+    assert!(
+        from_inputs[0]["reason"]
+            .as_str()
+            .unwrap()
+            .contains("companion `meta` is missing")
+    );
+
+    // The manifest may make quarantine fatal.
+    case.manifest(&format!("{CHAIN}\n[pipeline]\nquarantine_fatal = true\n"));
+    let run = case.pipeline(&["run"]);
+    assert_eq!(run.code, 1, "{}", run.stderr);
+    assert!(
+        case.read("build/out/sum/summary/summary.json")
+            .contains(r#""count":4"#)
+    );
+}
+
+#[test]
+fn an_internal_stage_error_fails_the_run_but_not_the_other_episodes() {
+    let case = Case::new("internal-error");
+    case.episodes(4);
+    case.write("raw/ep_1.txt", "CRASH\n");
+    case.manifest(CHAIN);
+    let run = case.pipeline(&["run"]);
+    assert_eq!(run.code, 2, "{}", run.stderr);
+    let r = case.report();
+    assert_eq!(r.count("double", "failed"), 1);
+    assert_eq!(r.ran_cached("plus"), (3, 0));
+    assert_eq!(
+        r.count("sum", "skipped"),
+        1,
+        "a reduction never runs on partial data"
+    );
+    assert!(
+        r.0["failures"][0]["message"]
+            .as_str()
+            .unwrap()
+            .contains("asked to crash")
+    );
+    // Failures are not cached: fixing the input reruns just that episode.
+    case.write("raw/ep_1.txt", "1\n");
+    case.pipeline(&["run"]).ok();
+    let r = case.report();
+    assert_eq!(r.ran_cached("double"), (1, 3));
+    assert_eq!(r.ran_cached("sum"), (1, 0));
+}
+
+#[test]
+fn two_runs_at_once_on_one_build_root() {
+    let case = Case::new("concurrent");
+    let clean = Case::new("concurrent-clean");
+    for c in [&case, &clean] {
+        c.episodes(4);
+        c.manifest(&slow_chain());
+    }
+    clean.pipeline(&["run"]).ok();
+
+    let first = case.command(&["run", "--jobs", "1"]).spawn().unwrap();
+    let lock = case.dir.join("build/.hp/RUN-LOCK");
+    let start = Instant::now();
+    while !lock.exists() && start.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    std::thread::sleep(Duration::from_millis(50));
+    let busy = case.pipeline(&["run", "--no-wait"]);
+    assert_eq!(busy.code, 3, "{}", busy.stderr);
+    assert!(
+        busy.stderr.contains("is in use by another pipeline run"),
+        "{}",
+        busy.stderr
+    );
+    // A second run that waits: it starts after the first and finds everything built.
+    let waiting = case.command(&["run"]).output().unwrap();
+    let first = first.wait_with_output().unwrap();
+    assert!(first.status.success());
+    assert!(
+        waiting.status.success(),
+        "{}",
+        String::from_utf8_lossy(&waiting.stderr)
+    );
+    assert!(String::from_utf8_lossy(&waiting.stderr).contains("waiting for it to finish"));
+    assert_eq!(case.report().total("ran"), 0);
+    assert_eq!(case.outputs(), clean.outputs());
+}
+
+#[test]
+fn dag_text_and_dot() {
+    let case = Case::new("dag");
+    case.episodes(2);
+    case.manifest(CHAIN);
+    let text = case.pipeline(&["dag"]).ok().stdout;
+    assert!(
+        text.contains("inputs.raw (2 episodes, test.numbers/1)"),
+        "{text}"
+    );
+    assert!(text.contains("sum = hp-test-reduce v1 (Reduce)"));
+    assert!(text.contains("<- episodes [Collection test.numbers/1] from plus.episodes"));
+    let dot = case.pipeline(&["dag", "--dot"]).ok().stdout;
+    assert!(dot.starts_with("digraph pipeline {"));
+    assert!(
+        dot.contains("\"double\" -> \"plus\" [label=\"episodes -> episodes\"];"),
+        "{dot}"
+    );
+    assert!(dot.contains("\"inputs.raw\" -> \"double\""));
+}
+
+#[test]
+fn dry_run_prints_the_jobs_and_runs_nothing() {
+    let case = Case::new("dry-run");
+    case.episodes(2);
+    case.manifest(CHAIN);
+    let out = case.pipeline(&["run", "--dry-run"]).ok().stdout;
+    assert_eq!(out.matches("# job ").count(), 5, "{out}");
+    assert!(out.contains("# job double/ep_0 — would run: never built"));
+    assert!(out.contains("\"schema\": \"hp.job/1\""));
+    assert!(out.contains("<pending: output of `double`>"));
+    assert!(!case.dir.join("build/pipeline.lock").exists());
+    case.pipeline(&["run"]).ok();
+    let out = case.pipeline(&["run", "--dry-run"]).ok().stdout;
+    assert!(out.contains("nothing to run"));
+}
+
+#[test]
+fn gc_removes_unreferenced_cache_entries_only() {
+    let case = Case::new("gc");
+    case.episodes(3);
+    case.manifest(CHAIN);
+    case.pipeline(&["run"]).ok();
+    case.manifest(&CHAIN.replace("factor = 2", "factor = 5"));
+    case.pipeline(&["run"]).ok();
+    let gc = case.pipeline(&["gc"]).ok().stdout;
+    // The old double and plus outputs (3 each) and the old summary; 7 run records.
+    assert!(
+        gc.starts_with("removed 7 objects and 7 run records"),
+        "{gc}"
+    );
+    case.pipeline(&["run"]).ok();
+    assert_eq!(
+        case.report().total("ran"),
+        0,
+        "gc kept everything the lock uses"
+    );
+    let gc = case.pipeline(&["gc"]).ok().stdout;
+    assert!(
+        gc.starts_with("removed 0 objects and 0 run records"),
+        "{gc}"
+    );
+    // Going back to the old parameter after gc recomputes.
+    case.manifest(CHAIN);
+    case.pipeline(&["run"]).ok();
+    assert_eq!(case.report().ran_cached("double"), (3, 0));
+}
+
+#[test]
+fn the_run_cache_restores_outputs_when_a_change_is_reverted() {
+    let case = Case::new("run-cache");
+    case.episodes(3);
+    case.manifest(CHAIN);
+    case.pipeline(&["run"]).ok();
+    let before = case.outputs();
+    case.manifest(&CHAIN.replace("factor = 2", "factor = 5"));
+    case.pipeline(&["run"]).ok();
+    case.manifest(CHAIN);
+    case.pipeline(&["run"]).ok();
+    assert_eq!(
+        case.report().total("ran"),
+        0,
+        "a branch flip-back is a cache hit"
+    );
+    assert_eq!(case.outputs(), before);
+}
+
+#[test]
+fn labels_reach_the_stages_and_unions_need_unique_ids() {
+    let case = Case::new("labels");
+    case.episodes(3);
+    case.write("robot/r_0.txt", "7\n");
+    case.manifest(&format!(
+        "{}\n[inputs.robot]\nglob = \"robot/*.txt\"\nschema = \"test.numbers/1\"\nlabels = {{ embodiment = \"h1_2\", task = \"pour\" }}\n\n[[labels]]\nmatch = \"ep_1\"\nbackground = \"red\"\nplacement = 4\nsplit = \"val\"\n",
+        CHAIN.replace("episodes = \"plus.episodes\"", "episodes = [\"plus.episodes\", \"inputs.robot\"]")
+    ));
+    case.pipeline(&["run"]).ok();
+    let meta = case.read("build/out/plus/episodes/ep_1/meta.json");
+    assert_eq!(
+        meta,
+        r#"{"id":"ep_1","labels":{"background":"red","embodiment":"human","placement":4,"split":"val","task":"pour"}}"#
+    );
+    assert!(
+        case.read("build/out/sum/summary/summary.json")
+            .contains(r#""count":4"#)
+    );
+    // Changing a label is an input change for that episode only.
+    case.manifest(
+        &case
+            .read("m.toml")
+            .replace("background = \"red\"", "background = \"green\""),
+    );
+    case.pipeline(&["run"]).ok();
+    assert_eq!(case.report().ran_cached("double"), (1, 2));
+    // Two sources giving the same id at one port is a manifest error.
+    case.write("robot/ep_0.txt", "1\n");
+    let r = case.pipeline(&["run"]);
+    assert_eq!(r.code, 1);
+    assert!(
+        r.stderr.contains("episode id `ep_0` arrives twice"),
+        "{}",
+        r.stderr
+    );
+}

@@ -1,0 +1,169 @@
+//! The stage protocol seen from outside: `describe`, running a job file by hand, exit
+//! codes, and the schema files that document it.
+
+use std::process::Command;
+
+use hp_core::{StageDescription, StageKind};
+use serde_json::{Value, json};
+
+use crate::support::{Case, bin_dir, repo_root};
+
+#[test]
+fn stages_describe_themselves() {
+    let out = Command::new(bin_dir().join("hp-test-map"))
+        .arg("describe")
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let d: StageDescription = serde_json::from_slice(&out.stdout).unwrap();
+    d.check().unwrap();
+    assert_eq!(d.name, "hp-test-map");
+    assert_eq!(d.kind, StageKind::Map);
+    assert_eq!(
+        d.params
+            .iter()
+            .find(|p| p.name == "factor")
+            .unwrap()
+            .default,
+        Some(json!(2.0))
+    );
+    let r = Command::new(bin_dir().join("hp-test-map"))
+        .output()
+        .unwrap();
+    assert_eq!(r.status.code(), Some(2), "usage errors are not bad input");
+}
+
+fn job(case: &Case, file: &str) -> Value {
+    json!({
+        "schema": "hp.job/1", "stage": "hp-test-map", "version": 1, "instance": "by-hand",
+        "kind": "map", "key": "0", "episode": "e",
+        "params": { "factor": 10.0, "offset": 0.0, "sleep_ms": 0 },
+        "inputs": { "episodes": { "kind": "episode", "episode": {
+            "id": "e", "path": case.dir.join(file), "labels": { "task": "pour" }, "digest": "x" } } },
+        "outputs": { "episodes": case.dir.join("out/episodes") },
+        "report": case.dir.join("report.json"),
+    })
+}
+
+#[test]
+fn a_job_file_runs_by_hand_with_meaningful_exit_codes() {
+    let case = Case::new("by-hand");
+    case.write("raw/e.txt", "1.5\n2\n");
+    case.write("raw/bad.txt", "1\nnope\n");
+    std::fs::create_dir_all(case.dir.join("out/episodes")).unwrap();
+    let run = |job: &Value| {
+        std::fs::write(case.dir.join("job.json"), job.to_string()).unwrap();
+        Command::new(bin_dir().join("hp-test-map"))
+            .args(["run", "--job"])
+            .arg(case.dir.join("job.json"))
+            .output()
+            .unwrap()
+    };
+    let ok = run(&job(&case, "raw/e.txt"));
+    assert_eq!(
+        ok.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    assert_eq!(case.read("out/episodes/values.txt"), "15\n20\n");
+    let report: Value = serde_json::from_str(&case.read("report.json")).unwrap();
+    assert_eq!(report["counters"]["values"], 2);
+
+    let bad = run(&job(&case, "raw/bad.txt"));
+    assert_eq!(bad.status.code(), Some(1));
+    let report: Value = serde_json::from_str(&case.read("report.json")).unwrap();
+    assert_eq!(report["quarantined"][0]["frame"], 1);
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("frame 1: `nope` is not a number"));
+
+    let mut newer = job(&case, "raw/e.txt");
+    newer["schema"] = json!("hp.job/2");
+    let r = run(&newer);
+    assert_eq!(r.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&r.stderr).contains("newer than this reader understands"));
+}
+
+/// Every protocol schema id has its file in `schemas/`, and what the binaries write
+/// has the fields the schema requires and no others.
+#[test]
+fn schema_files_match_what_is_written() {
+    let dir = repo_root().join("schemas");
+    let load = |id: &str| -> Value {
+        let (name, major) = hp_core::schema::parse_id(id).unwrap();
+        let path = dir.join(format!("{name}.v{major}.schema.json"));
+        let text =
+            std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let v: Value =
+            serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert_eq!(v["$id"], id, "{}", path.display());
+        v
+    };
+    for id in hp_core::schema::ALL {
+        if *id != hp_core::schema::MANIFEST {
+            load(id);
+        }
+    }
+    assert!(dir.join("hp.manifest.v1.md").is_file());
+
+    let case = Case::new("schemas");
+    case.episodes(2);
+    case.manifest(crate::support::CHAIN);
+    let dry = case.pipeline(&["run", "--dry-run"]).ok().stdout;
+    let first_job = dry.split("# job ").nth(1).unwrap();
+    let json_text = &first_job[first_job.find('{').unwrap()..];
+    let job: Value = serde_json::from_str(json_text).unwrap();
+    conforms(&load(hp_core::schema::JOB), &job, "job");
+    case.pipeline(&["run"]).ok();
+    let lock: Value = serde_json::from_str(&case.read("build/pipeline.lock")).unwrap();
+    conforms(&load(hp_core::schema::LOCK), &lock, "lock");
+    conforms(
+        &load(hp_core::schema::RUN_REPORT),
+        &case.report().0,
+        "run report",
+    );
+    let d: Value = serde_json::from_slice(
+        &Command::new(bin_dir().join("hp-test-reduce"))
+            .arg("describe")
+            .output()
+            .unwrap()
+            .stdout,
+    )
+    .unwrap();
+    conforms(&load(hp_core::schema::STAGE_DESCRIPTION), &d, "description");
+}
+
+/// The subset of JSON Schema the schema files use: type, required, properties,
+/// additionalProperties: false.
+fn conforms(schema: &Value, v: &Value, what: &str) {
+    if let Some(t) = schema["type"].as_str() {
+        let ok = match t {
+            "object" => v.is_object(),
+            "array" => v.is_array(),
+            "string" => v.is_string(),
+            "integer" => v.is_i64() || v.is_u64(),
+            "number" => v.is_number(),
+            "boolean" => v.is_boolean(),
+            _ => true,
+        };
+        assert!(ok, "{what}: expected {t}, found {v}");
+    }
+    if let Some(obj) = v.as_object() {
+        for r in schema["required"].as_array().into_iter().flatten() {
+            assert!(
+                obj.contains_key(r.as_str().unwrap()),
+                "{what}: missing required `{r}`"
+            );
+        }
+        if let Some(props) = schema["properties"].as_object() {
+            for (k, val) in obj {
+                match props.get(k) {
+                    Some(s) => conforms(s, val, &format!("{what}.{k}")),
+                    None => assert!(
+                        schema["additionalProperties"] != false,
+                        "{what}: `{k}` is not in the schema"
+                    ),
+                }
+            }
+        }
+    }
+}

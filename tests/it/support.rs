@@ -1,0 +1,197 @@
+//! Helpers: locate the binaries, write cases, run `pipeline`, read its report.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+/// The folder holding `pipeline` and the stage binaries (`target/<profile>/`).
+pub fn bin_dir() -> PathBuf {
+    let map = PathBuf::from(env!("CARGO_BIN_EXE_hp-test-map"));
+    map.parent()
+        .expect("binaries live in a folder")
+        .to_path_buf()
+}
+
+pub fn pipeline_bin() -> PathBuf {
+    let p = bin_dir().join("pipeline");
+    assert!(
+        p.is_file(),
+        "{} is missing: build the workspace's binaries first (`cargo build --workspace --bins`)",
+        p.display()
+    );
+    p
+}
+
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("tests/ sits in the repository")
+        .to_path_buf()
+}
+
+/// A fresh project folder for one test.
+pub struct Case {
+    pub dir: PathBuf,
+}
+
+impl Case {
+    pub fn new(name: &str) -> Case {
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
+            .join("it")
+            .join(format!("{name}-{}", std::process::id()));
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir).unwrap();
+        }
+        std::fs::create_dir_all(dir.join("raw")).unwrap();
+        Case { dir }
+    }
+
+    pub fn write(&self, rel: &str, text: &str) {
+        let p = self.dir.join(rel);
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        std::fs::write(p, text).unwrap();
+    }
+
+    /// `n` raw episodes `raw/ep_<i>.txt` holding `i`, `i+1`, `i+2`.
+    pub fn episodes(&self, n: usize) {
+        for i in 0..n {
+            self.write(
+                &format!("raw/ep_{i}.txt"),
+                &format!("{}\n{}\n{}\n", i, i + 1, i + 2),
+            );
+        }
+    }
+
+    pub fn manifest(&self, text: &str) {
+        self.write("m.toml", text);
+    }
+
+    pub fn command(&self, args: &[&str]) -> Command {
+        let mut c = Command::new(pipeline_bin());
+        c.current_dir(&self.dir).arg("-m").arg("m.toml").args(args);
+        c.env_remove("PIPELINE_STAGE_PATH");
+        c
+    }
+
+    pub fn pipeline(&self, args: &[&str]) -> Run {
+        let out = self.command(args).output().expect("pipeline runs");
+        Run::from(out)
+    }
+
+    pub fn report(&self) -> Report {
+        let text = std::fs::read_to_string(self.dir.join("build/reports/last-run.json"))
+            .expect("a run report");
+        Report(serde_json::from_str(&text).unwrap())
+    }
+
+    pub fn read(&self, rel: &str) -> String {
+        std::fs::read_to_string(self.dir.join(rel)).unwrap_or_else(|e| panic!("{rel}: {e}"))
+    }
+
+    /// Every file reachable under `build/out` (through the links) and the lock file,
+    /// as relative path -> bytes: what "byte-identical outputs" compares.
+    pub fn outputs(&self) -> BTreeMap<String, Vec<u8>> {
+        let mut m = BTreeMap::new();
+        walk(&self.dir.join("build/out"), "", &mut m);
+        m.insert(
+            "pipeline.lock".into(),
+            std::fs::read(self.dir.join("build/pipeline.lock")).unwrap(),
+        );
+        m
+    }
+}
+
+fn walk(dir: &Path, rel: &str, m: &mut BTreeMap<String, Vec<u8>>) {
+    let mut entries: Vec<_> = std::fs::read_dir(dir).unwrap().flatten().collect();
+    entries.sort_by_key(|e| e.file_name());
+    for e in entries {
+        let name = format!("{rel}/{}", e.file_name().to_string_lossy());
+        let p = e.path();
+        if p.is_dir() {
+            walk(&p, &name, m);
+        } else {
+            m.insert(name, std::fs::read(&p).unwrap());
+        }
+    }
+}
+
+pub struct Run {
+    pub code: i32,
+    pub stdout: String,
+    pub stderr: String,
+}
+
+impl From<Output> for Run {
+    fn from(o: Output) -> Run {
+        Run {
+            code: o.status.code().unwrap_or(-1),
+            stdout: String::from_utf8_lossy(&o.stdout).to_string(),
+            stderr: String::from_utf8_lossy(&o.stderr).to_string(),
+        }
+    }
+}
+
+impl Run {
+    #[track_caller]
+    pub fn ok(self) -> Run {
+        assert_eq!(
+            self.code, 0,
+            "stdout:\n{}\nstderr:\n{}",
+            self.stdout, self.stderr
+        );
+        self
+    }
+}
+
+pub struct Report(pub Value);
+
+impl Report {
+    fn stage(&self, name: &str) -> &Value {
+        self.0["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["stage"] == name)
+            .unwrap_or_else(|| panic!("no stage {name} in report"))
+    }
+
+    /// (ran, cached) of a stage.
+    pub fn ran_cached(&self, name: &str) -> (u64, u64) {
+        let s = self.stage(name);
+        (s["ran"].as_u64().unwrap(), s["cached"].as_u64().unwrap())
+    }
+
+    pub fn count(&self, stage: &str, what: &str) -> u64 {
+        self.stage(stage)[what].as_u64().unwrap()
+    }
+
+    pub fn total(&self, what: &str) -> u64 {
+        self.0[what].as_u64().unwrap()
+    }
+}
+
+/// A three-stage chain (map -> map -> reduce) over `raw/*.txt`.
+pub const CHAIN: &str = r#"
+schema = "hp.manifest/1"
+
+[inputs.raw]
+glob = "raw/*.txt"
+schema = "test.numbers/1"
+labels = { task = "pour", embodiment = "human" }
+
+[stages.double]
+uses = "hp-test-map"
+inputs = { episodes = "inputs.raw" }
+params = { factor = 2 }
+
+[stages.plus]
+uses = "hp-test-map"
+inputs = { episodes = "double.episodes" }
+params = { factor = 1, offset = 1 }
+
+[stages.sum]
+uses = "hp-test-reduce"
+inputs = { episodes = "plus.episodes" }
+"#;
