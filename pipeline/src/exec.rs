@@ -302,10 +302,15 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
     sched.run()?;
 
     // The new lock file: this run's stages replaced, the others kept, removed stages gone.
-    let mut lock = old_lock.clone();
-    lock.stages
-        .retain(|name, _| plan.stage_index(name).is_some());
+    let mut lock = LockFile::default();
     if opts.mode == Mode::Run {
+        for (name, entry) in &old_lock.stages {
+            if let Some(s) = plan.stage_index(name)
+                && !selection[s]
+            {
+                lock.stages.insert(name.clone(), entry.clone());
+            }
+        }
         for (s, st) in plan.stages.iter().enumerate() {
             if !selection[s] {
                 continue;

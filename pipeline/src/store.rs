@@ -150,29 +150,27 @@ impl Store {
         }
     }
 
-    /// Write the lock file if it changed; returns whether it did.
-    pub fn write_lock(&self, lock: &LockFile) -> Result<bool> {
+    /// Write the lock file if it changed; returns the digest of its bytes.
+    pub fn write_lock(&self, lock: &LockFile) -> Result<String> {
         let mut bytes = serde_json::to_vec_pretty(lock)?;
         bytes.push(b'\n');
+        let d = digest::KeyBuilder::new("hp-lock-bytes/1")
+            .bytes(&bytes)
+            .finish()
+            .to_hex();
         let path = self.lock_path();
-        if fs::read(&path).ok().as_deref() == Some(bytes.as_slice()) {
-            return Ok(false);
+        if fs::read(&path).ok().as_deref() != Some(bytes.as_slice()) {
+            write_atomic(&path, &bytes)?;
         }
-        write_atomic(&path, &bytes)?;
-        Ok(true)
+        Ok(d)
     }
 
-    /// Point `out/` at the committed outputs of the stages in `lock`.
-    pub fn sync_view(&self, lock: &LockFile) -> Result<()> {
-        let lock_digest = {
-            let mut k = digest::KeyBuilder::new("hp-view/1");
-            k.bytes(&serde_json::to_vec(lock)?);
-            k.finish().to_hex()
-        };
+    /// Point `out/` at the committed outputs of the stages in `lock` (whose bytes have
+    /// the digest `lock_digest`; an unchanged lock with an intact view is a no-op).
+    pub fn sync_view(&self, lock: &LockFile, lock_digest: &str) -> Result<()> {
         let marker = self.hp().join("view.digest");
         let out = self.root.join("out");
-        if out.is_dir() && fs::read_to_string(&marker).ok().as_deref() == Some(lock_digest.as_str())
-        {
+        if out.is_dir() && fs::read_to_string(&marker).ok().as_deref() == Some(lock_digest) {
             return Ok(());
         }
         fs::create_dir_all(&out)?;

@@ -1,0 +1,59 @@
+#!/usr/bin/env bash
+# Benchmark (not a test): orchestrator overhead on a manifest of N episodes
+# (default 10,000) through map -> map -> reduce, i.e. 2N+1 tasks, release build.
+# Side by side in one run, on the same data:
+#   full      : the first build (what a script that reprocesses everything pays each time)
+#   noop      : a second, identical run (stat-cache hints)  <- the "< 1 s" target
+#   noop-rehash: the same with --rehash (every raw file rehashed, no hints)
+#   one-change: one episode edited (its 2 map tasks + the reduction rerun)
+# Prints wall time and peak RSS of `pipeline` for each.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+N=${1:-10000}
+cargo build --release --locked -p pipeline -p tests --bins >&2
+P=$PWD/target/release/pipeline
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+mkdir -p "$work/raw"
+python3 - "$work/raw" "$N" <<'PY'
+import sys, os
+d, n = sys.argv[1], int(sys.argv[2])
+for i in range(n):
+    with open(os.path.join(d, f"ep_{i:05d}.txt"), "w") as f:
+        f.write(f"{i}\n{i+1}\n{i+2}\n")
+PY
+cat > "$work/m.toml" <<'TOML'
+[inputs.raw]
+glob = "raw/*.txt"
+schema = "test.numbers/1"
+labels = { task = "pour", embodiment = "human" }
+
+[stages.double]
+uses = "hp-test-map"
+inputs = { episodes = "inputs.raw" }
+params = { factor = 2 }
+
+[stages.plus]
+uses = "hp-test-map"
+inputs = { episodes = "double.episodes" }
+params = { factor = 1, offset = 1 }
+
+[stages.sum]
+uses = "hp-test-reduce"
+inputs = { episodes = "plus.episodes" }
+TOML
+measure() { # label, args...
+  local label=$1; shift
+  /usr/bin/time -f "%e %M" -o "$work/time" "$P" -m "$work/m.toml" "$@" >/dev/null 2>"$work/err" || { cat "$work/err"; exit 1; }
+  read -r wall rss < "$work/time"
+  ran=$(python3 -c "import json;print(json.load(open('$work/build/reports/last-run.json'))['ran'])")
+  printf "%-12s %8s s  %8.1f MiB peak RSS  %6s tasks ran\n" "$label" "$wall" "$(echo "$rss/1024" | bc -l)" "$ran"
+}
+echo "episodes: $N, tasks: $((2*N+1)), jobs: $(nproc)"
+measure full run
+for i in 1 2 3; do measure noop run; done
+measure noop-rehash run --rehash
+echo 100 > "$work/raw/ep_00007.txt"
+measure one-change run
+measure status status
+du -sh "$work/build/pipeline.lock" "$work/build/.hp" | sed 's/^/size: /'
