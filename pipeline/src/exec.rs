@@ -130,6 +130,9 @@ pub struct StageStatus {
     pub tasks: usize,
     pub quarantined: usize,
     pub reason: Option<String>,
+    /// The stage binary differs from the one recorded in the lock file while its version
+    /// did not change: outputs may be stale if its behaviour changed (`--force` reruns).
+    pub binary_changed: bool,
 }
 
 #[derive(Debug, Default, Serialize)]
@@ -1168,7 +1171,12 @@ impl Scheduler<'_> {
                 St::Stale(r) => Some(r.clone()),
                 _ => None,
             });
+            let binary_changed = self.old_lock.stages.get(&st.name).is_some_and(|p| {
+                p.version == st.desc.version
+                    && crate::store::binary_digest(&st.binary).is_ok_and(|d| d != p.binary)
+            });
             out.push(StageStatus {
+                binary_changed,
                 stage: st.name.clone(),
                 fresh: c.stale == 0,
                 stale_tasks: c.stale as usize,

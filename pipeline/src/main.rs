@@ -177,11 +177,14 @@ fn real_main(cli: Cli) -> Result<u8> {
                     .max()
                     .unwrap_or(5);
                 for s in &outcome.stage_status {
-                    let q = if s.quarantined > 0 {
+                    let mut q = if s.quarantined > 0 {
                         format!(" ({} quarantined)", s.quarantined)
                     } else {
                         String::new()
                     };
+                    if s.binary_changed {
+                        q.push_str(" [note: the stage binary changed since it was built but its version did not; `run --force` if its outputs should change]");
+                    }
                     if s.fresh {
                         writeln!(out, "{:width$}  fresh{q}", s.stage)?;
                     } else {

@@ -31,6 +31,24 @@ fn a_second_identical_run_does_no_stage_work() {
         "{}",
         status.stdout
     );
+    assert!(!status.stdout.contains("binary changed"));
+
+    // A rebuilt stage binary with an unchanged version is provenance, not a key change:
+    // still fresh, with a note.
+    let lock_path = case.dir.join("build/pipeline.lock");
+    let mut lock: Value = serde_json::from_str(&case.read("build/pipeline.lock")).unwrap();
+    lock["stages"]["plus"]["binary"] = Value::String("0".repeat(64));
+    std::fs::write(&lock_path, serde_json::to_string_pretty(&lock).unwrap()).unwrap();
+    let status = case.pipeline(&["status"]).ok();
+    let plus = status
+        .stdout
+        .lines()
+        .find(|l| l.starts_with("plus"))
+        .unwrap();
+    assert!(
+        plus.contains("fresh") && plus.contains("binary changed"),
+        "{plus}"
+    );
 }
 
 #[test]
