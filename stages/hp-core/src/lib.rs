@@ -10,9 +10,14 @@
 //! stage binary builds fast.
 
 pub mod digest;
+pub mod geometry;
+pub mod ik;
+pub mod kinematics;
 pub mod labels;
+pub mod layout;
 pub mod schema;
 pub mod stage;
+pub mod urdf;
 
 pub use labels::Labels;
 pub use stage::{

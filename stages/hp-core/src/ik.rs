@@ -1,0 +1,499 @@
+//! Inverse kinematics for one arm to a hand-base pose target.
+//!
+//! Damped, weighted least squares (Levenberg–Marquardt) on the arm's joints with the
+//! rest of the robot locked: position and orientation errors weighted 10 : 1 as the
+//! authors' IK (pink `FrameTask` costs), a small posture term toward a neutral pose and
+//! adaptive damping; every step is projected into the joint limits, so no solution ever
+//! leaves them. Warm-start from the previous solution along a trajectory. On the 5-DoF H1
+//! arm the orientation is only partly reachable: the solver converges to the weighted
+//! optimum and reports the residual.
+
+use nalgebra::{Rotation3, Unit, Vector3};
+
+use crate::geometry::{GeomError, Pose, rotation_from_rot6d};
+use crate::kinematics::{H1_HEAD_POS_M, KinError, LinkPose, LocalPose, Robot, Side, joint_motion};
+use crate::layout;
+
+const MAX_DOF: usize = 7;
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum IkError {
+    #[error(transparent)]
+    Kinematics(#[from] KinError),
+    #[error(transparent)]
+    Geometry(#[from] GeomError),
+    #[error("the target is not finite")]
+    NonFiniteTarget,
+    #[error("initial guess: expected {expected} arm joint values, found {found}")]
+    WrongLength { expected: usize, found: usize },
+    #[error("initial guess for `{joint}` is not finite")]
+    NonFinite { joint: String },
+}
+
+/// Solver settings (defaults follow the authors' task costs).
+#[derive(Clone, Debug)]
+pub struct IkOptions {
+    pub position_weight: f64,
+    pub orientation_weight: f64,
+    pub posture_weight: f64,
+    pub max_iterations: usize,
+    pub position_tolerance_m: f64,
+    pub orientation_tolerance_rad: f64,
+    /// Restart from a spread of seeds when a start stalls away from the target.
+    pub restarts: bool,
+}
+
+impl IkOptions {
+    /// Defaults for an arm with `dof` joints: 100 iterations for 6+ DoF; under-actuated
+    /// arms (the 5-DoF H1) get 1,000, since their weighted cost has more local minima
+    /// (a shoulder-yaw/wrist-roll flip by π) and need more restarts.
+    pub fn for_dof(dof: usize) -> IkOptions {
+        IkOptions {
+            max_iterations: if dof >= 6 { 100 } else { 1000 },
+            ..IkOptions::default()
+        }
+    }
+}
+
+impl Default for IkOptions {
+    fn default() -> Self {
+        IkOptions {
+            position_weight: 10.0,
+            orientation_weight: 1.0,
+            posture_weight: 1e-6,
+            max_iterations: 100,
+            position_tolerance_m: 1e-5,
+            orientation_tolerance_rad: 1e-4,
+            restarts: true,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct IkSolution {
+    /// Arm joint values, shoulder first (the arm's joint order).
+    pub q: Vec<f64>,
+    pub position_residual_m: f64,
+    pub orientation_residual_rad: f64,
+    pub iterations: usize,
+    /// Both residuals within tolerance.
+    pub converged: bool,
+    /// Arm joints that sit at a limit.
+    pub at_limit: Vec<String>,
+}
+
+struct Segment {
+    pre: LocalPose,
+    axis: Unit<Vector3<f64>>,
+}
+
+/// One arm, from the pelvis to the hand base, with everything else locked.
+pub struct ArmChain {
+    pub side: Side,
+    pub names: Vec<String>,
+    pub limits: Vec<(f64, f64)>,
+    segments: Vec<Segment>,
+    tip: LocalPose,
+    neutral: Vec<f64>,
+}
+
+impl ArmChain {
+    /// The arm of `robot` on `side`; joints outside the arm are locked at the values of
+    /// `locked` (full configuration, pinocchio order) or at 0.
+    pub fn new(robot: &Robot, side: Side, locked: Option<&[f64]>) -> Result<ArmChain, KinError> {
+        let model = &robot.model;
+        let arm = robot.arm_joints(side)?;
+        let root = model
+            .links
+            .first()
+            .cloned()
+            .ok_or_else(|| KinError::Model("empty model".into()))?;
+        let root = model
+            .links
+            .iter()
+            .find(|l| {
+                !model
+                    .joints
+                    .iter()
+                    .any(|j| &model.links[j.child_link] == *l)
+            })
+            .cloned()
+            .unwrap_or(root);
+        let chain = model.chain_joints(&root, &robot.hand_base(side))?;
+        let mut segments = Vec::new();
+        let mut acc = LocalPose::identity();
+        for j in chain {
+            let mj = &model.joints[j];
+            match mj.q_index {
+                Some(qi) if arm.contains(&qi) => {
+                    segments.push(Segment {
+                        pre: acc * mj.origin,
+                        axis: mj.axis,
+                    });
+                    acc = LocalPose::identity();
+                }
+                qi => {
+                    let v = qi
+                        .and_then(|i| locked.and_then(|l| l.get(i).copied()))
+                        .unwrap_or(0.0);
+                    acc = acc * mj.origin * joint_motion(mj, v);
+                }
+            }
+        }
+        let names: Vec<String> = arm.iter().map(|&i| model.q_names[i].clone()).collect();
+        let limits: Vec<(f64, f64)> = arm.iter().map(|&i| model.limits[i]).collect();
+        let neutral = limits
+            .iter()
+            .map(|&(lo, hi)| 0.0f64.clamp(lo, hi))
+            .collect();
+        Ok(ArmChain {
+            side,
+            names,
+            limits,
+            segments,
+            tip: acc,
+            neutral,
+        })
+    }
+
+    pub fn dof(&self) -> usize {
+        self.segments.len()
+    }
+
+    /// Forward kinematics of the hand base (pelvis frame) for arm values `q`.
+    pub fn fk(&self, q: &[f64]) -> LinkPose {
+        let mut t = LinkPose::identity();
+        for (k, s) in self.segments.iter().enumerate() {
+            t = t * s.pre * Pose::new(Rotation3::from_axis_angle(&s.axis, q[k]), Vector3::zeros());
+        }
+        t * self.tip
+    }
+
+    /// FK plus the geometric Jacobian columns (linear; angular) in the pelvis frame.
+    fn fk_jacobian(&self, q: &[f64], jac: &mut [[f64; 6]; MAX_DOF]) -> LinkPose {
+        let mut t = LinkPose::identity();
+        let mut axes = [Vector3::zeros(); MAX_DOF];
+        let mut origins = [Vector3::zeros(); MAX_DOF];
+        for (k, s) in self.segments.iter().enumerate() {
+            t = t * s.pre;
+            axes[k] = t.rotation * s.axis.into_inner();
+            origins[k] = t.translation_m;
+            t = t * Pose::new(Rotation3::from_axis_angle(&s.axis, q[k]), Vector3::zeros());
+        }
+        let end = t * self.tip;
+        for k in 0..self.dof() {
+            let v = axes[k].cross(&(end.translation_m - origins[k]));
+            jac[k] = [v[0], v[1], v[2], axes[k][0], axes[k][1], axes[k][2]];
+        }
+        end
+    }
+
+    /// A hand-base target from a unified state (the authors add the head offset back).
+    pub fn target_from_unified(&self, u: &[f64]) -> Result<LinkPose, IkError> {
+        if u.len() != layout::DIM {
+            return Err(IkError::WrongLength {
+                expected: layout::DIM,
+                found: u.len(),
+            });
+        }
+        let side = self.side.name();
+        let rot = layout::field(&format!("{side}_wrist_rot6d")).expect("field");
+        let pos = layout::field(&format!("{side}_wrist_pos_m")).expect("field");
+        let r = rotation_from_rot6d(&u[rot.offset..rot.offset + 6])?;
+        let p = Vector3::new(u[pos.offset], u[pos.offset + 1], u[pos.offset + 2])
+            + Vector3::from(H1_HEAD_POS_M);
+        if !p.iter().all(|v| v.is_finite()) {
+            return Err(IkError::NonFiniteTarget);
+        }
+        Ok(Pose::new(r, p))
+    }
+
+    /// Solve for `target`, starting from `q0` (warm start) or the neutral pose.
+    pub fn solve(
+        &self,
+        target: &LinkPose,
+        q0: Option<&[f64]>,
+        opts: &IkOptions,
+    ) -> Result<IkSolution, IkError> {
+        let n = self.dof();
+        if !target
+            .translation_m
+            .iter()
+            .chain(target.rotation.matrix().iter())
+            .all(|v| v.is_finite())
+        {
+            return Err(IkError::NonFiniteTarget);
+        }
+        let start: Vec<f64> = match q0 {
+            Some(q) => {
+                if q.len() != n {
+                    return Err(IkError::WrongLength {
+                        expected: n,
+                        found: q.len(),
+                    });
+                }
+                if let Some(i) = q.iter().position(|v| !v.is_finite()) {
+                    return Err(IkError::NonFinite {
+                        joint: self.names[i].clone(),
+                    });
+                }
+                q.iter()
+                    .zip(&self.limits)
+                    .map(|(v, &(lo, hi))| v.clamp(lo, hi))
+                    .collect()
+            }
+            None => self.neutral.clone(),
+        };
+        let mut best = (f64::INFINITY, start.clone(), 0.0, 0.0);
+        let mut used = 0;
+        let mut seed = 0usize;
+        let mut q = start;
+        while used < opts.max_iterations {
+            let budget = if opts.restarts {
+                (opts.max_iterations - used).min(10)
+            } else {
+                opts.max_iterations - used
+            };
+            let (qs, it, pe, re, cost, stalled) = self.lm(target, q, budget, opts);
+            used += it.max(1);
+            if cost < best.0 {
+                best = (cost, qs.clone(), pe, re);
+            }
+            if (pe <= opts.position_tolerance_m && re <= opts.orientation_tolerance_rad)
+                || !opts.restarts
+            {
+                break;
+            }
+            // Restart from the next seed (a deterministic spread over the limits): short
+            // runs from many seeds beat long runs that crawl in a narrow valley.
+            let _ = stalled;
+            seed += 1;
+            q = self.seed_config(seed);
+        }
+        let (_, q, pe, re) = best;
+        let at_limit = q
+            .iter()
+            .zip(&self.limits)
+            .zip(&self.names)
+            .filter(|((v, (lo, hi)), _)| (**v - lo).abs() < 1e-9 || (**v - hi).abs() < 1e-9)
+            .map(|(_, n)| n.clone())
+            .collect();
+        Ok(IkSolution {
+            converged: pe <= opts.position_tolerance_m && re <= opts.orientation_tolerance_rad,
+            q,
+            position_residual_m: pe,
+            orientation_residual_rad: re,
+            iterations: used,
+            at_limit,
+        })
+    }
+
+    /// Solve the damped normal equations with an active set: a joint at a limit whose
+    /// step points outward is held fixed and the others are re-solved (projected Newton),
+    /// so one pinned wrist joint does not stall the whole arm.
+    fn bounded_step(
+        &self,
+        h: &[[f64; MAX_DOF]; MAX_DOF],
+        g: &[f64; MAX_DOF],
+        q: &[f64],
+        n: usize,
+    ) -> Option<[f64; MAX_DOF]> {
+        let mut free = [true; MAX_DOF];
+        for _ in 0..=n {
+            let idx: Vec<usize> = (0..n).filter(|&a| free[a]).collect();
+            let m = idx.len();
+            let mut hr = [[0.0; MAX_DOF]; MAX_DOF];
+            let mut gr = [0.0; MAX_DOF];
+            for (i, &a) in idx.iter().enumerate() {
+                gr[i] = g[a];
+                for (j, &b) in idx.iter().enumerate() {
+                    hr[i][j] = h[a][b];
+                }
+            }
+            let xr = if m == 0 {
+                [0.0; MAX_DOF]
+            } else {
+                cholesky_solve(&hr, &gr, m)?
+            };
+            let mut step = [0.0; MAX_DOF];
+            for (i, &a) in idx.iter().enumerate() {
+                step[a] = xr[i];
+            }
+            let mut changed = false;
+            for &a in &idx {
+                let (lo, hi) = self.limits[a];
+                let eps = 1e-12 * (hi - lo).max(1.0);
+                if (q[a] <= lo + eps && step[a] < 0.0) || (q[a] >= hi - eps && step[a] > 0.0) {
+                    free[a] = false;
+                    changed = true;
+                }
+            }
+            if !changed {
+                return Some(step);
+            }
+        }
+        None
+    }
+
+    fn seed_config(&self, k: usize) -> Vec<f64> {
+        // Halton-like low-discrepancy points, deterministic.
+        const PRIMES: [usize; MAX_DOF] = [2, 3, 5, 7, 11, 13, 17];
+        self.limits
+            .iter()
+            .enumerate()
+            .map(|(i, &(lo, hi))| {
+                let (mut f, mut r, mut x) = (1.0, 0.0, k);
+                while x > 0 {
+                    f /= PRIMES[i] as f64;
+                    r += f * (x % PRIMES[i]) as f64;
+                    x /= PRIMES[i];
+                }
+                lo + (hi - lo) * (0.1 + 0.8 * r)
+            })
+            .collect()
+    }
+
+    fn errors(&self, target: &LinkPose, pose: &LinkPose) -> ([f64; 6], f64, f64) {
+        let ep = target.translation_m - pose.translation_m;
+        let er = (target.rotation * pose.rotation.inverse()).scaled_axis();
+        (
+            [ep[0], ep[1], ep[2], er[0], er[1], er[2]],
+            ep.norm(),
+            er.norm(),
+        )
+    }
+
+    /// One Levenberg–Marquardt run: (q, iterations, position error, rotation error, cost,
+    /// stalled at a local optimum).
+    fn lm(
+        &self,
+        target: &LinkPose,
+        mut q: Vec<f64>,
+        budget: usize,
+        o: &IkOptions,
+    ) -> (Vec<f64>, usize, f64, f64, f64, bool) {
+        let n = self.dof();
+        let w = [
+            o.position_weight,
+            o.position_weight,
+            o.position_weight,
+            o.orientation_weight,
+            o.orientation_weight,
+            o.orientation_weight,
+        ];
+        let w2: Vec<f64> = w.iter().map(|x| x * x).collect();
+        let mut jac = [[0.0; 6]; MAX_DOF];
+        let mut pose = self.fk_jacobian(&q, &mut jac);
+        let (mut e, mut pe, mut re) = self.errors(target, &pose);
+        let cost_of = |e: &[f64; 6], q: &[f64]| -> f64 {
+            let task: f64 = (0..6).map(|i| w2[i] * e[i] * e[i]).sum();
+            let post: f64 = q
+                .iter()
+                .zip(&self.neutral)
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum();
+            task + o.posture_weight * post
+        };
+        let mut cost = cost_of(&e, &q);
+        let mut lambda = 1e-3;
+        let mut it = 0;
+        let mut stalled = false;
+        while it < budget {
+            if pe <= o.position_tolerance_m && re <= o.orientation_tolerance_rad {
+                break;
+            }
+            it += 1;
+            // H = Jᵀ W² J + (λ + μ) I ; g = Jᵀ W² e − μ (q − q_neutral)
+            let mut h = [[0.0; MAX_DOF]; MAX_DOF];
+            let mut g = [0.0; MAX_DOF];
+            for a in 0..n {
+                for b in a..n {
+                    let s: f64 = (0..6).map(|i| jac[a][i] * w2[i] * jac[b][i]).sum();
+                    h[a][b] = s;
+                    h[b][a] = s;
+                }
+                g[a] = (0..6).map(|i| jac[a][i] * w2[i] * e[i]).sum::<f64>()
+                    - o.posture_weight * (q[a] - self.neutral[a]);
+            }
+            let mut accepted = false;
+            for _ in 0..8 {
+                let mut hd = h;
+                for (a, row) in hd.iter_mut().enumerate().take(n) {
+                    row[a] += lambda * (1.0 + h[a][a]) + o.posture_weight;
+                }
+                let Some(step) = self.bounded_step(&hd, &g, &q, n) else {
+                    lambda *= 10.0;
+                    continue;
+                };
+                let q_new: Vec<f64> = (0..n)
+                    .map(|a| (q[a] + step[a]).clamp(self.limits[a].0, self.limits[a].1))
+                    .collect();
+                let mut jac_new = [[0.0; 6]; MAX_DOF];
+                let pose_new = self.fk_jacobian(&q_new, &mut jac_new);
+                let (e_new, pe_new, re_new) = self.errors(target, &pose_new);
+                let cost_new = cost_of(&e_new, &q_new);
+                if cost_new < cost {
+                    let gain = cost - cost_new;
+                    q = q_new;
+                    jac = jac_new;
+                    pose = pose_new;
+                    (e, pe, re) = (e_new, pe_new, re_new);
+                    cost = cost_new;
+                    lambda = (lambda * 0.2).max(1e-12);
+                    accepted = gain > 1e-15 * cost.max(1e-30);
+                    break;
+                }
+                lambda *= 5.0;
+            }
+            if !accepted {
+                stalled = true;
+                break; // at the (weighted, projected) optimum
+            }
+        }
+        let _ = pose;
+        (q, it, pe, re, cost, stalled)
+    }
+}
+
+/// Solve `H x = g` for symmetric positive definite `H` (n ≤ 7) by Cholesky.
+#[allow(clippy::needless_range_loop)] // index loops read like the textbook algorithm
+fn cholesky_solve(
+    h: &[[f64; MAX_DOF]; MAX_DOF],
+    g: &[f64; MAX_DOF],
+    n: usize,
+) -> Option<[f64; MAX_DOF]> {
+    let mut l = [[0.0; MAX_DOF]; MAX_DOF];
+    for i in 0..n {
+        for j in 0..=i {
+            let mut s = h[i][j];
+            for k in 0..j {
+                s -= l[i][k] * l[j][k];
+            }
+            if i == j {
+                if s <= 0.0 || !s.is_finite() {
+                    return None;
+                }
+                l[i][i] = s.sqrt();
+            } else {
+                l[i][j] = s / l[j][j];
+            }
+        }
+    }
+    let mut y = [0.0; MAX_DOF];
+    for i in 0..n {
+        let mut s = g[i];
+        for k in 0..i {
+            s -= l[i][k] * y[k];
+        }
+        y[i] = s / l[i][i];
+    }
+    let mut x = [0.0; MAX_DOF];
+    for i in (0..n).rev() {
+        let mut s = y[i];
+        for k in i + 1..n {
+            s -= l[k][i] * x[k];
+        }
+        x[i] = s / l[i][i];
+    }
+    Some(x)
+}

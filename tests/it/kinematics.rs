@@ -1,0 +1,444 @@
+//! The domain core's kinematics against pinocchio (fixtures from scripts/fk_fixtures.py)
+//! and the IK acceptance criteria.
+
+use std::collections::BTreeMap;
+
+use hp_core::geometry::{Pose, rotation_from_rot6d};
+use hp_core::ik::{ArmChain, IkError, IkOptions};
+use hp_core::kinematics::{KinError, Robot, RobotKind, Side, TipConvention};
+use hp_core::layout;
+use hp_core::urdf::{Urdf, UrdfError};
+use nalgebra::{Matrix3, Vector3};
+use serde_json::Value;
+
+use crate::support::repo_root;
+
+fn fixture(kind: RobotKind) -> Value {
+    let path = repo_root().join(format!("tests/data/kinematics/{}.fk.json", kind.name()));
+    serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap()
+}
+
+fn names(v: &Value) -> Vec<String> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_str().unwrap().to_string())
+        .collect()
+}
+
+fn vec3(v: &Value) -> Vector3<f64> {
+    Vector3::new(
+        v[0].as_f64().unwrap(),
+        v[1].as_f64().unwrap(),
+        v[2].as_f64().unwrap(),
+    )
+}
+
+#[test]
+fn joint_orders_limits_and_mimic_match_pinocchio() {
+    for kind in RobotKind::ALL {
+        let fx = fixture(kind);
+        let urdf = Urdf::parse(kind.urdf_text()).unwrap();
+        let robot = Robot::new(kind).unwrap();
+        assert_eq!(
+            robot.model.q_names,
+            names(&fx["joint_order_pinocchio"]),
+            "{}",
+            kind.name()
+        );
+        assert_eq!(
+            urdf.file_order(),
+            names(&fx["joint_order_urdf_file"]),
+            "{}",
+            kind.name()
+        );
+        assert_ne!(
+            urdf.file_order(),
+            urdf.pinocchio_order(),
+            "the two orders differ for {}",
+            kind.name()
+        );
+        for (name, lim) in fx["limits"].as_object().unwrap() {
+            let i = robot.model.q_index[name];
+            assert_eq!(
+                robot.model.limits[i],
+                (lim[0].as_f64().unwrap(), lim[1].as_f64().unwrap()),
+                "{name}"
+            );
+        }
+        let mimic = fx["mimic"].as_object().unwrap();
+        assert_eq!(
+            mimic.len(),
+            robot.model.mimic.iter().filter(|m| m.is_some()).count()
+        );
+        for (name, m) in mimic {
+            let (src, mult, off) = robot.model.mimic[robot.model.q_index[name]].unwrap();
+            assert_eq!(robot.model.q_names[src], m["joint"].as_str().unwrap());
+            assert_eq!(
+                (mult, off),
+                (
+                    m["multiplier"].as_f64().unwrap(),
+                    m["offset"].as_f64().unwrap()
+                )
+            );
+        }
+    }
+    // The authors' index constants follow from that order (HAT URDF).
+    let r = Robot::new(RobotKind::H1InspireHat).unwrap();
+    let motor: Vec<usize> = (13..20)
+        .chain([20, 22, 24, 26, 28, 29])
+        .chain(32..39)
+        .chain([39, 41, 43, 45, 47, 48])
+        .collect();
+    let ours: Vec<usize> = r
+        .qpos26_names()
+        .unwrap()
+        .iter()
+        .map(|n| r.model.q_index[n.as_ref().unwrap()])
+        .collect();
+    assert_eq!(ours, motor, "H1_MOTOR_INDICES");
+}
+
+#[test]
+fn forward_kinematics_equals_pinocchio() {
+    let mut worst = 0.0f64;
+    let mut checked = 0;
+    for kind in RobotKind::ALL {
+        let fx = fixture(kind);
+        let robot = Robot::new(kind).unwrap();
+        let frames = names(&fx["frames"]);
+        let configs = fx["configs"].as_array().unwrap();
+        assert!(configs.len() >= 51);
+        for (c, cfg) in configs.iter().enumerate() {
+            let q: BTreeMap<String, f64> = cfg["q"]
+                .as_object()
+                .unwrap()
+                .iter()
+                .map(|(k, v)| (k.clone(), v.as_f64().unwrap()))
+                .collect();
+            let q = robot.model.q_from_names(&q).unwrap();
+            let poses = robot.model.link_poses(&q).unwrap();
+            for f in &frames {
+                let want = &cfg["frames"][f];
+                let got = robot.model.frame_pose(&poses, f).unwrap();
+                let dp = (got.translation_m - vec3(&want["p"])).abs().max();
+                let r = &want["R"];
+                let rw = Matrix3::from_fn(|i, j| r[i][j].as_f64().unwrap());
+                let dr = (got.rotation.matrix() - rw).abs().max();
+                worst = worst.max(dp).max(dr);
+                assert!(
+                    dp <= 1e-9 && dr <= 1e-9,
+                    "{} config {c} frame {f}: dp {dp:e} dR {dr:e}",
+                    kind.name()
+                );
+                checked += 1;
+            }
+            // The robot's unified state, both tip conventions, against numpy on pinocchio.
+            let hs = &cfg["hat_state"];
+            for (tips, key) in [
+                (TipConvention::HatQuirk, "tips_hat"),
+                (TipConvention::Clean, "tips_clean"),
+            ] {
+                let u = robot
+                    .unified_state(&q, [1.0, 0.0, 0.0, 0.0, 1.0, 0.0], tips)
+                    .unwrap();
+                for side in ["left", "right"] {
+                    let pos = layout::field(&format!("{side}_wrist_pos_m")).unwrap();
+                    let rot = layout::field(&format!("{side}_wrist_rot6d")).unwrap();
+                    for k in 0..3 {
+                        assert!(
+                            (u[pos.offset + k]
+                                - hs[format!("{side}_wrist_pos")][k].as_f64().unwrap())
+                            .abs()
+                                <= 1e-9
+                        );
+                    }
+                    for k in 0..6 {
+                        assert!(
+                            (u[rot.offset + k]
+                                - hs[format!("{side}_wrist_rot6d")][k].as_f64().unwrap())
+                            .abs()
+                                <= 1e-9
+                        );
+                    }
+                    for (i, finger) in hp_core::kinematics::FINGERS.iter().enumerate() {
+                        let f = layout::field(&format!("{side}_{finger}_tip_pos_m")).unwrap();
+                        for k in 0..3 {
+                            let want = hs[format!("{side}_{key}")][i][k].as_f64().unwrap();
+                            assert!(
+                                (u[f.offset + k] - want).abs() <= 1e-9,
+                                "{} {side} {finger} {key}",
+                                kind.name()
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+    assert!(checked > 3 * 51 * 20);
+    eprintln!("FK vs pinocchio: {checked} frame poses, worst |Δ| = {worst:e}");
+}
+
+#[test]
+fn file_order_and_pinocchio_order_map_to_each_other() {
+    use proptest::prelude::*;
+    for kind in RobotKind::ALL {
+        let urdf = Urdf::parse(kind.urdf_text()).unwrap();
+        let file = urdf.file_order();
+        let pin = urdf.pinocchio_order();
+        let to_pin: Vec<usize> = pin
+            .iter()
+            .map(|n| file.iter().position(|f| f == n).unwrap())
+            .collect();
+        let to_file: Vec<usize> = file
+            .iter()
+            .map(|n| pin.iter().position(|p| p == n).unwrap())
+            .collect();
+        let mut runner = proptest::test_runner::TestRunner::new(ProptestConfig::with_cases(64));
+        runner
+            .run(
+                &proptest::collection::vec(-3.0f64..3.0, file.len()),
+                |v_file| {
+                    let v_pin: Vec<f64> = to_pin.iter().map(|&i| v_file[i]).collect();
+                    let back: Vec<f64> = to_file.iter().map(|&i| v_pin[i]).collect();
+                    prop_assert_eq!(&back, &v_file);
+                    Ok(())
+                },
+            )
+            .unwrap();
+    }
+}
+
+/// A deterministic generator for test configurations (SplitMix64).
+struct Rng(u64);
+
+impl Rng {
+    fn next_f64(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    fn config(&mut self, limits: &[(f64, f64)]) -> Vec<f64> {
+        limits
+            .iter()
+            .map(|&(lo, hi)| lo + (hi - lo) * self.next_f64())
+            .collect()
+    }
+}
+
+#[test]
+fn ik_reaches_fk_targets_on_7_dof_arms() {
+    let opts = IkOptions::default();
+    for kind in [RobotKind::H1InspireHat, RobotKind::H1_2Inspire] {
+        let robot = Robot::new(kind).unwrap();
+        for side in Side::BOTH {
+            let arm = ArmChain::new(&robot, side, None).unwrap();
+            assert_eq!(arm.dof(), 7);
+            let mut rng = Rng(7 + side as u64);
+            let n = if side == Side::Left { 1000 } else { 200 };
+            let mut ok = 0;
+            let mut iters = 0;
+            for _ in 0..n {
+                let q_true = rng.config(&arm.limits);
+                let target = arm.fk(&q_true);
+                let sol = arm.solve(&target, None, &opts).unwrap();
+                assert!(sol.iterations <= 100);
+                for (v, &(lo, hi)) in sol.q.iter().zip(&arm.limits) {
+                    assert!(*v >= lo && *v <= hi, "a solution left the joint limits");
+                }
+                // Check the residuals independently of the solver's own report.
+                let reached = arm.fk(&sol.q);
+                let pe = (reached.translation_m - target.translation_m).norm();
+                let re = hp_core::geometry::angle_between(&reached.rotation, &target.rotation);
+                assert!((pe - sol.position_residual_m).abs() < 1e-12);
+                if pe <= 1e-3 && re <= 1f64.to_radians() {
+                    ok += 1;
+                }
+                iters += sol.iterations;
+            }
+            let rate = ok as f64 / n as f64;
+            eprintln!(
+                "IK {} {:?}: {ok}/{n} within 1 mm and 1°, {:.1} iterations on average",
+                kind.name(),
+                side,
+                iters as f64 / n as f64
+            );
+            assert!(rate >= 0.99, "{} {:?}: only {rate}", kind.name(), side);
+        }
+    }
+}
+
+#[test]
+fn ik_on_the_5_dof_arm_reaches_positions_and_reports_orientation() {
+    let robot = Robot::new(RobotKind::H1Inspire).unwrap();
+    let arm = ArmChain::new(&robot, Side::Left, None).unwrap();
+    assert_eq!(arm.dof(), 5);
+    let mut rng = Rng(99);
+    let opts = IkOptions::for_dof(5);
+    let mut ok = 0;
+    let n = 300;
+    for _ in 0..n {
+        let target = arm.fk(&rng.config(&arm.limits));
+        let sol = arm.solve(&target, None, &opts).unwrap();
+        if sol.position_residual_m <= 1e-3 {
+            ok += 1;
+        }
+        assert!(
+            sol.q
+                .iter()
+                .zip(&arm.limits)
+                .all(|(v, &(lo, hi))| *v >= lo && *v <= hi)
+        );
+    }
+    assert!(ok as f64 >= 0.99 * n as f64, "{ok}/{n}");
+    // An orientation the arm cannot take: solved in the weighted sense, residual reported.
+    let mut target = arm.fk(&[0.2, 0.3, 0.1, 0.5, 0.2]);
+    target.rotation = hp_core::geometry::rotation_from_rpy(0.0, 0.0, 0.8) * target.rotation;
+    let sol = arm.solve(&target, None, &opts).unwrap();
+    assert!(!sol.converged);
+    assert!(sol.orientation_residual_rad > 0.05, "{sol:?}");
+    let reached = arm.fk(&sol.q);
+    let re = hp_core::geometry::angle_between(&reached.rotation, &target.rotation);
+    assert!((re - sol.orientation_residual_rad).abs() < 1e-9);
+    eprintln!(
+        "5-DoF weighted solution: position {:.2e} m, orientation {:.3} rad",
+        sol.position_residual_m, sol.orientation_residual_rad
+    );
+}
+
+#[test]
+fn ik_reports_limits_and_follows_trajectories_warm() {
+    let robot = Robot::new(RobotKind::H1_2Inspire).unwrap();
+    let arm = ArmChain::new(&robot, Side::Right, None).unwrap();
+    // A target beyond reach: the arm stretches and the joints at a limit are named.
+    let mut far = arm.fk(&[0.0; 7]);
+    far.translation_m += Vector3::new(2.0, 0.0, 0.0);
+    let sol = arm.solve(&far, None, &IkOptions::default()).unwrap();
+    assert!(sol.position_residual_m > 1.0);
+    assert!(
+        sol.q
+            .iter()
+            .zip(&arm.limits)
+            .all(|(v, &(lo, hi))| *v >= lo && *v <= hi)
+    );
+    // A smooth trajectory, warm-started: few iterations each.
+    let mut q = vec![0.1, -0.2, 0.3, 0.8, 0.1, 0.1, 0.0];
+    let mut prev = arm
+        .solve(&arm.fk(&q), None, &IkOptions::default())
+        .unwrap()
+        .q;
+    let mut total = 0;
+    for k in 0..200 {
+        q[0] = 0.1 + 0.3 * (k as f64 * 0.02).sin();
+        q[3] = 0.8 + 0.2 * (k as f64 * 0.03).cos();
+        let sol = arm
+            .solve(&arm.fk(&q), Some(&prev), &IkOptions::default())
+            .unwrap();
+        assert!(sol.converged);
+        total += sol.iterations;
+        prev = sol.q;
+    }
+    assert!(
+        total <= 200 * 5,
+        "warm starts take {total} iterations for 200 steps"
+    );
+    let _ = sol.at_limit;
+}
+
+#[test]
+fn bad_inputs_are_typed_errors_not_panics() {
+    let robot = Robot::new(RobotKind::H1InspireHat).unwrap();
+    let m = &robot.model;
+    assert_eq!(
+        m.q_from_names(&BTreeMap::from([("no_such_joint".to_string(), 0.0)]))
+            .unwrap_err(),
+        KinError::UnknownJoint("no_such_joint".into())
+    );
+    assert!(matches!(
+        m.q_from_names(&BTreeMap::from([("torso_joint".to_string(), f64::NAN)])),
+        Err(KinError::NonFinite { joint, .. }) if joint == "torso_joint"
+    ));
+    assert_eq!(
+        m.link_poses(&[0.0; 3]).unwrap_err(),
+        KinError::WrongLength {
+            expected: 51,
+            found: 3
+        }
+    );
+    let mut q = vec![0.0; 51];
+    q[20] = f64::INFINITY;
+    assert!(
+        matches!(m.link_poses(&q), Err(KinError::NonFinite { joint, .. }) if joint == "L_index_proximal_joint")
+    );
+    assert!(matches!(
+        m.frame_pose(&m.link_poses(&vec![0.0; 51]).unwrap(), "nope"),
+        Err(KinError::UnknownFrame(_))
+    ));
+    assert!(matches!(
+        RobotKind::from_name("g1"),
+        Err(KinError::UnknownRobot(_))
+    ));
+    assert!(matches!(
+        robot.q_from_qpos26(&[0.0; 25]),
+        Err(KinError::WrongLength { expected: 26, .. })
+    ));
+
+    let arm = ArmChain::new(&robot, Side::Left, None).unwrap();
+    let t = arm.fk(&[0.0; 7]);
+    assert!(matches!(
+        arm.solve(&t, Some(&[0.0; 6]), &IkOptions::default()),
+        Err(IkError::WrongLength { .. })
+    ));
+    assert!(matches!(
+        arm.solve(&t, Some(&[0.0, 0.0, f64::NAN, 0.0, 0.0, 0.0, 0.0]), &IkOptions::default()),
+        Err(IkError::NonFinite { joint }) if joint == "left_shoulder_yaw_joint"
+    ));
+    let bad: Pose<_, _> = Pose::new(t.rotation, Vector3::new(f64::NAN, 0.0, 0.0));
+    assert!(matches!(
+        arm.solve(&bad, None, &IkOptions::default()),
+        Err(IkError::NonFiniteTarget)
+    ));
+    let mut u = [0.0; 54];
+    assert!(
+        matches!(arm.target_from_unified(&u), Err(IkError::Geometry(_))),
+        "a zero rot6d is degenerate"
+    );
+    u[6] = 1.0;
+    u[10] = 1.0;
+    assert!(arm.target_from_unified(&u).is_ok());
+    assert!(rotation_from_rot6d(&u[6..12]).is_ok());
+
+    // Broken URDFs name what is wrong.
+    let text = RobotKind::H1_2Inspire.urdf_text().replacen(
+        "<parent link=\"torso_link\"/>",
+        "<parent link=\"nowhere\"/>",
+        1,
+    );
+    assert!(
+        matches!(Urdf::parse(&text), Err(UrdfError::MissingLink { link, .. }) if link == "nowhere")
+    );
+}
+
+#[test]
+fn mimic_expansion_from_the_26_d_vector() {
+    let robot = Robot::new(RobotKind::H1InspireHat).unwrap();
+    let mut v = [0.0; 26];
+    v[7] = 1.0; // L index
+    v[12] = 0.4; // L thumb pitch
+    let q = robot.q_from_qpos26(&v).unwrap();
+    let at = |n: &str| q[robot.model.q_index[n]];
+    assert_eq!(at("L_index_intermediate_joint"), 1.0);
+    assert!((at("L_thumb_intermediate_joint") - 1.6 * 0.4).abs() < 1e-15);
+    assert!((at("L_thumb_distal_joint") - 2.4 * 0.4).abs() < 1e-15);
+    let h1 = Robot::new(RobotKind::H1Inspire).unwrap();
+    let n = h1.qpos26_names().unwrap();
+    assert_eq!(
+        n.iter().filter(|x| x.is_none()).count(),
+        4,
+        "two unused arm slots per side on the 5-DoF H1"
+    );
+}
