@@ -442,3 +442,126 @@ fn mimic_expansion_from_the_26_d_vector() {
         "two unused arm slots per side on the 5-DoF H1"
     );
 }
+
+/// The 54-D table is written once in `schemas/` and mirrored in Rust: they must agree.
+#[test]
+fn the_unified_layout_matches_its_schema_file() {
+    let path = repo_root().join("schemas/hp.unified-space.v1.json");
+    let doc: Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    assert_eq!(doc["$id"], hp_core::schema::UNIFIED_SPACE);
+    assert_eq!(doc["dim"], layout::DIM);
+    let fields = doc["fields"].as_array().unwrap();
+    assert_eq!(fields.len(), layout::FIELDS.len());
+    for (f, j) in layout::FIELDS.iter().zip(fields) {
+        assert_eq!(j["name"], f.name);
+        assert_eq!(j["offset"], f.offset, "{}", f.name);
+        assert_eq!(j["length"], f.len, "{}", f.name);
+        assert_eq!(j["unit"], f.unit, "{}", f.name);
+        assert_eq!(j["frame"], f.frame, "{}", f.name);
+        assert_eq!(j["hat128_offset"], f.hat128_offset, "{}", f.name);
+        assert!(
+            doc["frames"].get(f.frame).is_some(),
+            "frame {} is documented",
+            f.frame
+        );
+    }
+    let h = &doc["hat128"];
+    let range = |v: &Value| v[0].as_u64().unwrap() as usize..v[1].as_u64().unwrap() as usize;
+    assert_eq!(range(&h["head_pos"]), layout::HAT_HEAD_POS);
+    assert_eq!(range(&h["left_keypoint0"]), layout::HAT_LEFT_KEYPOINT0);
+    assert_eq!(range(&h["right_keypoint0"]), layout::HAT_RIGHT_KEYPOINT0);
+    assert_eq!(range(&h["qpos26"]), layout::HAT_QPOS);
+    let padding: Vec<usize> = h["padding"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(range)
+        .collect();
+    let ours: Vec<usize> = (0..128).filter(|&i| layout::is_hat_padding(i)).collect();
+    assert_eq!(padding, ours);
+    let order: Vec<String> = names(&doc["robot_joints_26"]["hand_order"]);
+    assert_eq!(order, layout::HAND_ORDER);
+    assert_eq!(
+        names(&doc["robot_joints_26"]["inspire_hardware_order"]),
+        layout::INSPIRE_HW_ORDER
+    );
+}
+
+fn kin(args: &[&str], stdin: &str) -> (i32, Value, String) {
+    use std::io::Write;
+    let mut child = std::process::Command::new(crate::support::bin_dir().join("kin"))
+        .args(args)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("kin is built (cargo build --workspace --bins)");
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(stdin.as_bytes())
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    let v = serde_json::from_slice(&out.stdout).unwrap_or(Value::Null);
+    (
+        out.status.code().unwrap_or(-1),
+        v,
+        String::from_utf8_lossy(&out.stderr).to_string(),
+    )
+}
+
+#[test]
+fn the_kin_tool_round_trips_fk_and_ik() {
+    let (code, fk, err) = kin(
+        &["fk"],
+        r#"{"robot":"h1_2_inspire","q":{"left_elbow_joint":0.5,"left_shoulder_pitch_joint":-0.3},"frames":["L_hand_base_link"]}"#,
+    );
+    assert_eq!(code, 0, "{err}");
+    let target = &fk["frames"]["L_hand_base_link"];
+    assert_eq!(fk["unified_state"].as_array().unwrap().len(), 54);
+    let (code, ik, err) = kin(
+        &["ik"],
+        &format!(r#"{{"robot":"h1_2_inspire","side":"left","target":{target}}}"#),
+    );
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(ik["converged"], true);
+    assert!(ik["position_residual_m"].as_f64().unwrap() < 1e-5);
+    // Feeding the IK solution back through FK lands on the target.
+    let (_, back, _) = kin(
+        &["fk"],
+        &format!(
+            r#"{{"robot":"h1_2_inspire","q":{},"frames":["L_hand_base_link"]}}"#,
+            ik["q"]
+        ),
+    );
+    let p0 = vec3(&target["p"]);
+    let p1 = vec3(&back["frames"]["L_hand_base_link"]["p"]);
+    assert!((p0 - p1).norm() < 1e-5);
+
+    for (input, needle) in [
+        (r#"{"robot":"g1"}"#, "unknown robot `g1`"),
+        (
+            r#"{"robot":"h1_2_inspire","q":{"nope":1}}"#,
+            "unknown joint `nope`",
+        ),
+        (
+            r#"{"robot":"h1_2_inspire","qpos26":[1,2]}"#,
+            "`qpos26` has 2 values, expected 26",
+        ),
+        (
+            r#"{"robot":"h1_2_inspire","side":"left","target":{"p":[0,0,0],"R":[[0,0,0],[0,0,0],[0,0,0]]}}"#,
+            "determinant",
+        ),
+        (
+            r#"{"robot":"h1_2_inspire","side":"up"}"#,
+            "`side` is `left` or `right`",
+        ),
+        ("not json", "stdin is not JSON"),
+    ] {
+        let sub = if input.contains("side") { "ik" } else { "fk" };
+        let (code, _, err) = kin(&[sub], input);
+        assert_eq!(code, 1, "{input}: {err}");
+        assert!(err.contains(needle), "{input}: {err}");
+    }
+}

@@ -201,6 +201,8 @@ pub mod frame {
         LeftHandBase,
         /// The Inspire hand-base frame of the right hand.
         RightHandBase,
+        /// An Inspire hand-base frame (either hand).
+        HandBase,
         /// Any other link (kinematics).
         Link,
     );

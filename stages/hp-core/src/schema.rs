@@ -19,6 +19,9 @@ pub const RUN_RECORD: &str = "hp.run-record/1";
 /// The TOML manifest format.
 pub const MANIFEST: &str = "hp.manifest/1";
 
+/// The 54-D unified space (`schemas/hp.unified-space.v1.json`).
+pub const UNIFIED_SPACE: &str = "hp.unified-space/1";
+
 /// Every protocol schema id, for the tests that keep `schemas/` in step with the code.
 pub const ALL: &[&str] = &[
     JOB,
