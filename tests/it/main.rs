@@ -4,6 +4,7 @@
 //! `pipeline` must be built first: `cargo build --workspace --bins` (the README's test
 //! command does this).
 
+mod dinov2;
 mod kinematics;
 mod orchestrator;
 mod protocol;

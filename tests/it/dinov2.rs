@@ -1,0 +1,193 @@
+//! DINOv2 in candle against PyTorch + transformers (fixtures from scripts/dinov2_fixtures.py).
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use encode::dinov2::{Dinov2, Dinov2Config, WeightsError, max_abs_diff, normalize_u8_hwc};
+
+use crate::support::repo_root;
+
+fn load_io(path: &Path) -> std::collections::HashMap<String, Tensor> {
+    candle_core::safetensors::load(path, &Device::Cpu).unwrap()
+}
+
+/// Compare every output the pipeline can ask for, at both resolutions; returns the worst
+/// absolute difference.
+fn parity(dir: &Path, case: &str, config: &Dinov2Config) -> f32 {
+    let dev = Device::Cpu;
+    let model = Dinov2::load(&dir.join(format!("{case}.model.safetensors")), config, &dev).unwrap();
+    let io = load_io(&dir.join(format!("{case}.io.safetensors")));
+    let mut worst = 0.0f32;
+    for res in ["224x308", "224x224"] {
+        let img = &io[&format!("image_{res}")];
+        let (b, h, w, _) = img.dims4().unwrap();
+        let bytes: Vec<u8> = img.flatten_all().unwrap().to_vec1::<u8>().unwrap();
+        let pixels = normalize_u8_hwc(&bytes, b, h, w, &dev).unwrap();
+        if let Some(want) = io.get(&format!("pixels_{res}")) {
+            // The committed tiny case keeps the first image's pixels only.
+            let n = want.dims()[0];
+            let ours = pixels.narrow(0, 0, n).unwrap();
+            assert_eq!(
+                max_abs_diff(&ours, want).unwrap(),
+                0.0,
+                "normalisation is bit-exact"
+            );
+        }
+        let (gh, gw) = (h / 14, w / 14);
+        if let Some(want) = io.get(&format!("pos_interp_{res}")) {
+            let pos = model.position_embedding(gh, gw).unwrap();
+            let patch_rows = pos.narrow(1, 1, gh * gw).unwrap();
+            let d = max_abs_diff(&patch_rows, want).unwrap();
+            assert!(
+                d <= 1e-5,
+                "{case} {res}: interpolated position embedding differs by {d}"
+            );
+        }
+        let f = model.forward(&pixels, &[2, 5, 8, 11]).unwrap();
+        let mut check = |name: String, got: &Tensor| {
+            let d = max_abs_diff(got, &io[&name]).unwrap();
+            assert!(d <= 1e-4, "{case} {name}: max |Δ| = {d}");
+            worst = worst.max(d);
+        };
+        check(format!("patch_{res}"), &f.patch);
+        check(format!("cls_{res}"), &f.cls);
+        for (k, p, c) in &f.intermediate {
+            check(format!("inter{k}_patch_{res}"), p);
+            check(format!("inter{k}_cls_{res}"), c);
+        }
+    }
+    worst
+}
+
+#[test]
+fn tiny_dinov2_equals_pytorch() {
+    let dir = repo_root().join("tests/data/dinov2");
+    let cfg = Dinov2Config {
+        hidden_size: 32,
+        num_layers: 12,
+        num_heads: 2,
+        patch_size: 14,
+        mlp_hidden: 128,
+        pos_grid: 4,
+        layer_norm_eps: 1e-6,
+    };
+    let worst = parity(&dir, "tiny", &cfg);
+    eprintln!("tiny DINOv2 vs PyTorch: worst |Δ| = {worst:e}");
+}
+
+/// The ViT-S/14 case runs when its generated files are present:
+/// `scripts/dinov2_fixtures.py --case vits` writes them to `target/dinov2-vits/`
+/// (or set HP_DINOV2_VITS_DIR).
+#[test]
+fn vits_dinov2_equals_pytorch_when_generated() {
+    let dir = std::env::var_os("HP_DINOV2_VITS_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| repo_root().join("target/dinov2-vits"));
+    if !dir.join("vits.model.safetensors").is_file() {
+        eprintln!(
+            "skipping the ViT-S parity check: {} has no vits.model.safetensors",
+            dir.display()
+        );
+        return;
+    }
+    let worst = parity(&dir, "vits", &Dinov2Config::vit_small());
+    eprintln!("ViT-S/14 DINOv2 vs PyTorch: worst |Δ| = {worst:e}");
+}
+
+#[test]
+fn bad_weights_are_precise_errors() {
+    let dev = Device::Cpu;
+    let case = crate::support::Case::new("dinov2-bad-weights");
+    let src = repo_root().join("tests/data/dinov2/tiny.model.safetensors");
+    let tensors = candle_core::safetensors::load(&src, &dev).unwrap();
+    let cfg = Dinov2Config {
+        num_heads: 2,
+        ..Dinov2Config::vit_small()
+    };
+    let write = |name: &str, map: &std::collections::HashMap<String, Tensor>| {
+        let p = case.dir.join(name);
+        candle_core::safetensors::save(map, &p).unwrap();
+        p
+    };
+    // A missing tensor.
+    let mut m = tensors.clone();
+    m.remove("encoder.layer.3.mlp.fc2.bias");
+    let e = Dinov2::load(&write("missing.safetensors", &m), &cfg, &dev)
+        .err()
+        .unwrap();
+    assert!(
+        matches!(&e, WeightsError::Missing { name, .. } if name == "encoder.layer.3.mlp.fc2.bias"),
+        "{e}"
+    );
+    // A wrong shape.
+    let mut m = tensors.clone();
+    m.insert(
+        "encoder.layer.0.mlp.fc1.bias".into(),
+        Tensor::zeros(7, candle_core::DType::F32, &dev).unwrap(),
+    );
+    let e = Dinov2::load(&write("shape.safetensors", &m), &cfg, &dev)
+        .err()
+        .unwrap();
+    assert!(
+        e.to_string()
+            .contains("`encoder.layer.0.mlp.fc1.bias` has shape [7], expected [128]"),
+        "{e}"
+    );
+    // A wrong dtype.
+    let mut m = tensors.clone();
+    let ln = m["layernorm.weight"]
+        .to_dtype(candle_core::DType::F16)
+        .unwrap();
+    m.insert("layernorm.weight".into(), ln);
+    let e = Dinov2::load(&write("dtype.safetensors", &m), &cfg, &dev)
+        .err()
+        .unwrap();
+    assert!(
+        matches!(&e, WeightsError::DType { name, .. } if name == "layernorm.weight"),
+        "{e}"
+    );
+    // An unexpected key (a different model).
+    let mut m = tensors.clone();
+    m.insert(
+        "pooler.dense.weight".into(),
+        Tensor::zeros(3, candle_core::DType::F32, &dev).unwrap(),
+    );
+    let e = Dinov2::load(&write("extra.safetensors", &m), &cfg, &dev)
+        .err()
+        .unwrap();
+    assert!(
+        e.to_string()
+            .contains("unexpected tensor `pooler.dense.weight`"),
+        "{e}"
+    );
+    // Not a safetensors file, and no file at all.
+    case.write("garbage.safetensors", "not a safetensors file");
+    let e = Dinov2::load(&case.dir.join("garbage.safetensors"), &cfg, &dev)
+        .err()
+        .unwrap();
+    assert!(matches!(e, WeightsError::Unreadable { .. }), "{e}");
+    let e = Dinov2::load(&case.dir.join("nope.safetensors"), &cfg, &dev)
+        .err()
+        .unwrap();
+    assert!(e.to_string().contains("nope.safetensors"), "{e}");
+    // A head count that does not divide the width.
+    let e = Dinov2::load(
+        &src,
+        &Dinov2Config {
+            num_heads: 5,
+            ..cfg.clone()
+        },
+        &dev,
+    )
+    .err()
+    .unwrap();
+    assert!(matches!(e, WeightsError::Config { .. }), "{e}");
+    // Inputs the model cannot take are errors, not panics.
+    let model = Dinov2::load(&src, &cfg, &dev).unwrap();
+    let odd = Tensor::zeros((1, 3, 30, 28), candle_core::DType::F32, &dev).unwrap();
+    assert!(model.forward(&odd, &[]).is_err());
+    let gray = Tensor::zeros((1, 1, 28, 28), candle_core::DType::F32, &dev).unwrap();
+    assert!(model.forward(&gray, &[]).is_err());
+    let ok = Tensor::zeros((1, 3, 28, 28), candle_core::DType::F32, &dev).unwrap();
+    assert!(model.forward(&ok, &[12]).is_err(), "there is no block 12");
+}
