@@ -884,14 +884,7 @@ impl Scheduler<'_> {
         {
             match prev.status {
                 TaskStatus::Ok => {
-                    let outputs: Option<BTreeMap<String, Digest>> = prev
-                        .outputs
-                        .iter()
-                        .map(|(p, d)| Some((p.clone(), Digest::from_hex(d)?)))
-                        .collect();
-                    if let Some(outputs) = outputs
-                        && outputs.values().all(|d| self.store.has_object(d))
-                    {
+                    if let Some(outputs) = self.committed(&prev.outputs) {
                         return Some(St::Done {
                             outputs,
                             how: How::Cached,
@@ -910,26 +903,24 @@ impl Scheduler<'_> {
         }
         let r = self.store.read_run_record(key)?;
         match r.status {
-            TaskStatus::Ok => {
-                let outputs: Option<BTreeMap<String, Digest>> = r
-                    .outputs
-                    .iter()
-                    .map(|(p, d)| Some((p.clone(), Digest::from_hex(d)?)))
-                    .collect();
-                let outputs = outputs?;
-                outputs
-                    .values()
-                    .all(|d| self.store.has_object(d))
-                    .then_some(St::Done {
-                        outputs,
-                        how: How::Cached,
-                    })
-            }
+            TaskStatus::Ok => self.committed(&r.outputs).map(|outputs| St::Done {
+                outputs,
+                how: How::Cached,
+            }),
             TaskStatus::Quarantined => Some(St::Quarantined {
                 items: r.quarantined,
                 how: How::Cached,
             }),
         }
+    }
+
+    /// Recorded outputs (hex digests), if every one of them is in the store.
+    fn committed(&self, outputs: &BTreeMap<String, String>) -> Option<BTreeMap<String, Digest>> {
+        let parsed: Option<BTreeMap<String, Digest>> = outputs
+            .iter()
+            .map(|(p, d)| Some((p.clone(), Digest::from_hex(d)?)))
+            .collect();
+        parsed.filter(|o| o.values().all(|d| self.store.has_object(d)))
     }
 
     /// Why a task is stale, in DVC's order: definition, parameters, inputs, outputs.

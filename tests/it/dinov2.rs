@@ -191,3 +191,33 @@ fn bad_weights_are_precise_errors() {
     let ok = Tensor::zeros((1, 3, 28, 28), candle_core::DType::F32, &dev).unwrap();
     assert!(model.forward(&ok, &[12]).is_err(), "there is no block 12");
 }
+
+/// The authors' 240×320 → 224×308 resize (torchvision `Resize`, antialiased bilinear).
+#[test]
+fn the_policy_resize_equals_pytorch() {
+    let io = load_io(&repo_root().join("tests/data/dinov2/resize.safetensors"));
+    let img: Vec<u8> = io["image_240x320"]
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<u8>()
+        .unwrap();
+    let want: Vec<f32> = io["resized_224x308"]
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let chw = encode::preprocess::u8_hwc_to_chw(&img, 240, 320, false);
+    let got = encode::preprocess::resize_bilinear_aa(&chw, 3, 240, 320, 224, 308);
+    let worst = got
+        .iter()
+        .zip(&want)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst <= 1e-5, "resize differs from PyTorch by {worst}");
+    eprintln!("240x320 -> 224x308 resize vs PyTorch: worst |Δ| = {worst:e}");
+    // The whole frame path (RGB order, /255, resize, ImageNet normalisation) in one call.
+    let pixels =
+        encode::preprocess::frame_to_pixels(&img, 240, 320, false, &candle_core::Device::Cpu)
+            .unwrap();
+    assert_eq!(pixels.dims(), &[1, 3, 224, 308]);
+}

@@ -9,5 +9,6 @@
 
 pub mod dinov2;
 pub mod interp;
+pub mod preprocess;
 
 pub use dinov2::{Dinov2, Dinov2Config, Features, WeightsError};
