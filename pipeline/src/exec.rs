@@ -87,6 +87,8 @@ struct Task {
 
 struct WorkItem {
     task: usize,
+    /// CPU threads a stage may use (its share of the cores at `--jobs`).
+    threads: usize,
     key: Digest,
     binary: PathBuf,
     job: Job,
@@ -809,7 +811,9 @@ impl Scheduler<'_> {
             Some(i) => PathBuf::from(&st.name).join(format!("{}.log", st.episodes[i])),
             None => PathBuf::from(format!("{}.log", st.name)),
         };
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         Ok(Some(WorkItem {
+            threads: (cores / self.opts.jobs.max(1)).max(1),
             task: t,
             key,
             binary: st.binary.clone(),
@@ -1225,13 +1229,18 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
     .map_err(io)?;
     let log_path = tmp.join("stderr.log");
     let log = fs::File::create(&log_path).map_err(io)?;
-    let status = Command::new(&item.binary)
-        .arg("run")
+    let mut cmd = Command::new(&item.binary);
+    cmd.arg("run")
         .arg("--job")
         .arg(&job_path)
         .stdin(Stdio::null())
         .stdout(Stdio::null())
-        .stderr(log)
+        .stderr(log);
+    // Thread pools (rayon, candle) take their size from here unless the user set it.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        cmd.env("RAYON_NUM_THREADS", item.threads.to_string());
+    }
+    let status = cmd
         .status()
         .map_err(|e| format!("cannot start {}: {e}", item.binary.display()))?;
     let stderr = fs::read_to_string(&log_path).unwrap_or_default();

@@ -11,9 +11,12 @@ fn a_second_identical_run_does_no_stage_work() {
     let case = Case::new("second-run");
     case.episodes(5);
     case.manifest(CHAIN);
-    case.pipeline(&["run"]).ok();
+    case.pipeline(&["run", "--jobs", "1"]).ok();
     let first = case.report();
     assert_eq!(first.total("ran"), 11);
+    // With one job at a time, each stage process gets every core for its thread pools.
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as u64;
+    assert_eq!(first.0["stages"][0]["counters"]["rayon_threads"], 5 * cores);
     assert_eq!(
         case.read("build/out/sum/summary/summary.json"),
         r#"{"count":5,"episodes":{"ep_0":9.0,"ep_1":15.0,"ep_2":21.0,"ep_3":27.0,"ep_4":33.0},"per_task":{"pour":5},"total":105.0}"#

@@ -72,6 +72,7 @@ impl Case {
         let mut c = Command::new(pipeline_bin());
         c.current_dir(&self.dir).arg("-m").arg("m.toml").args(args);
         c.env_remove("PIPELINE_STAGE_PATH");
+        c.env_remove("RAYON_NUM_THREADS");
         c
     }
 

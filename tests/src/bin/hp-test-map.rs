@@ -74,6 +74,13 @@ fn main() -> ExitCode {
             let _ = writeln!(out, "{}", v * factor + offset);
             report.count("values", 1);
         }
+        // The thread budget `pipeline` hands each stage (reported, never written out).
+        if let Some(t) = std::env::var("RAYON_NUM_THREADS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+        {
+            report.count("rayon_threads", t);
+        }
         let dir = job.output_dir("episodes")?;
         std::fs::write(dir.join("values.txt"), out).map_err(|e| StageError::io(dir, e))?;
         let meta = json!({ "id": ep.id, "labels": ep.labels });
