@@ -221,3 +221,66 @@ fn the_policy_resize_equals_pytorch() {
             .unwrap();
     assert_eq!(pixels.dims(), &[1, 3, 224, 308]);
 }
+
+/// Features are stored as f16 with their schema id; a round trip is exact to f16 and the
+/// bytes depend only on the contents.
+#[test]
+fn feature_files_are_f16_and_deterministic() {
+    use encode::features::{Selection, read, tensors_for, write};
+    let dev = Device::Cpu;
+    let dir = repo_root().join("tests/data/dinov2");
+    let cfg = Dinov2Config {
+        num_heads: 2,
+        ..Dinov2Config::vit_small()
+    };
+    let model = Dinov2::load(&dir.join("tiny.model.safetensors"), &cfg, &dev).unwrap();
+    let io = load_io(&dir.join("tiny.io.safetensors"));
+    let img: Vec<u8> = io["image_224x308"]
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<u8>()
+        .unwrap();
+    let pixels = normalize_u8_hwc(&img, 2, 224, 308, &dev).unwrap();
+    let f = model.forward(&pixels, &[2, 5, 8, 11]).unwrap();
+    let sel = Selection::parse(&["patch".into(), "cls".into(), "inter8".into()]).unwrap();
+    assert_eq!(sel.describe(), "patch,cls,inter8");
+    assert!(Selection::parse(&["pooled".into()]).is_err());
+    let t = tensors_for("left", &f, &sel).unwrap();
+    assert_eq!(
+        t.keys().cloned().collect::<Vec<_>>(),
+        [
+            "left.cls",
+            "left.inter8.cls",
+            "left.inter8.patch",
+            "left.patch"
+        ]
+    );
+    let case = crate::support::Case::new("features");
+    let meta = std::collections::BTreeMap::from([("grid".to_string(), "16,22".to_string())]);
+    let (a, b) = (
+        case.dir.join("a.safetensors"),
+        case.dir.join("b.safetensors"),
+    );
+    write(&a, &t, &meta).unwrap();
+    write(&b, &t, &meta).unwrap();
+    assert_eq!(
+        std::fs::read(&a).unwrap(),
+        std::fs::read(&b).unwrap(),
+        "byte-identical"
+    );
+    let (back, m) = read(&a).unwrap();
+    assert_eq!(m["schema"], "hp.features/1");
+    assert_eq!(back["left.patch"].dtype(), candle_core::DType::F16);
+    let d = max_abs_diff(
+        &back["left.patch"]
+            .to_dtype(candle_core::DType::F32)
+            .unwrap(),
+        &f.patch,
+    )
+    .unwrap();
+    assert!(d < 1e-2, "f16 rounding only: {d}");
+    assert!(
+        std::fs::metadata(&a).unwrap().len() < 2 * 2 * 352 * 32 * 2 + 4096,
+        "f16, not f32"
+    );
+}

@@ -8,6 +8,7 @@
 //! file in the `facebook/dinov2-small` key layout; nothing is ever downloaded.
 
 pub mod dinov2;
+pub mod features;
 pub mod interp;
 pub mod preprocess;
 
