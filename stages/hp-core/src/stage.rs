@@ -608,12 +608,21 @@ where
     status
 }
 
-/// Logging to stderr via `tracing`, filtered by `RUST_LOG` (default `info`).
+/// Logging to stderr via `tracing`, at the level `RUST_LOG` names (`error`, `warn`,
+/// `info` — the default —, `debug`, `trace`). Per-module filters are not supported: they
+/// would pull a regex engine into every stage binary.
 pub fn init_logging() {
-    use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    use tracing_subscriber::filter::LevelFilter;
+    let level = match std::env::var("RUST_LOG").ok().as_deref().map(str::trim) {
+        Some("error") => LevelFilter::ERROR,
+        Some("warn") => LevelFilter::WARN,
+        Some("debug") => LevelFilter::DEBUG,
+        Some("trace") => LevelFilter::TRACE,
+        Some("off") => LevelFilter::OFF,
+        _ => LevelFilter::INFO,
+    };
     let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
+        .with_max_level(level)
         .with_writer(std::io::stderr)
         .with_target(false)
         .without_time()
