@@ -8,7 +8,7 @@ Robot: stages/hp-core/robots/h1_2_inspire/h1_2.urdf, fixed base at `pelvis`,
 reduced to the 7 left-arm joints (all others locked at 0), end effector
 `L_hand_base_link`.
 
-Tasks (as the pink authors configure them):
+Tasks (as the HAT authors configure them, opentv PinkMotionControl):
   FrameTask("L_hand_base_link", position_cost=10, orientation_cost=1,
             lm_damping=1e-2, gain=0.5), PostureTask(cost=1e-3, target=neutral),
   DampingTask(cost=0.1) when available; dt = 1/60; pink's default limits
