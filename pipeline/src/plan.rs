@@ -356,7 +356,6 @@ impl Plan {
                 if !matches!(port.kind, PortKind::Episode | PortKind::Collection) {
                     continue;
                 }
-                let mut seen: BTreeMap<&str, &Src> = BTreeMap::new();
                 let mut members: Vec<(String, EpSrc)> = Vec::new();
                 for src in &port.sources {
                     let ids: Vec<(String, EpSrc)> = match src {
@@ -382,7 +381,6 @@ impl Plan {
                             .collect(),
                     };
                     members.extend(ids);
-                    let _ = &mut seen;
                 }
                 members.sort_by(|a, b| a.0.cmp(&b.0));
                 for w in members.windows(2) {
@@ -545,7 +543,6 @@ fn resolve_params(
         let json = toml_to_json(&v.value).map_err(|m| manifest.error(v.span.clone(), m))?;
         check_param_type(spec.ty, &json)
             .map_err(|m| manifest.error(v.span.clone(), format!("parameter `{name}`: {m}")))?;
-        let _ = kspan;
         params.insert(name.clone(), (json, Some(v)));
     }
     let mut out = BTreeMap::new();

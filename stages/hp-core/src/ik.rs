@@ -103,23 +103,7 @@ impl ArmChain {
     pub fn new(robot: &Robot, side: Side, locked: Option<&[f64]>) -> Result<ArmChain, KinError> {
         let model = &robot.model;
         let arm = robot.arm_joints(side)?;
-        let root = model
-            .links
-            .first()
-            .cloned()
-            .ok_or_else(|| KinError::Model("empty model".into()))?;
-        let root = model
-            .links
-            .iter()
-            .find(|l| {
-                !model
-                    .joints
-                    .iter()
-                    .any(|j| &model.links[j.child_link] == *l)
-            })
-            .cloned()
-            .unwrap_or(root);
-        let chain = model.chain_joints(&root, &robot.hand_base(side))?;
+        let chain = model.chain_joints(model.root_link(), &robot.hand_base(side))?;
         let mut segments = Vec::new();
         let mut acc = LocalPose::identity();
         for j in chain {
@@ -254,7 +238,7 @@ impl ArmChain {
             } else {
                 opts.max_iterations - used
             };
-            let (qs, it, pe, re, cost, stalled) = self.lm(target, q, budget, opts);
+            let (qs, it, pe, re, cost) = self.lm(target, q, budget, opts);
             used += it.max(1);
             if cost < best.0 {
                 best = (cost, qs.clone(), pe, re);
@@ -266,7 +250,6 @@ impl ArmChain {
             }
             // Restart from the next seed (a deterministic spread over the limits): short
             // runs from many seeds beat long runs that crawl in a narrow valley.
-            let _ = stalled;
             seed += 1;
             q = self.seed_config(seed);
         }
@@ -363,15 +346,15 @@ impl ArmChain {
         )
     }
 
-    /// One Levenberg–Marquardt run: (q, iterations, position error, rotation error, cost,
-    /// stalled at a local optimum).
+    /// One Levenberg–Marquardt run, until converged, out of budget or at a (weighted,
+    /// projected) optimum: (q, iterations, position error, rotation error, cost).
     fn lm(
         &self,
         target: &LinkPose,
         mut q: Vec<f64>,
         budget: usize,
         o: &IkOptions,
-    ) -> (Vec<f64>, usize, f64, f64, f64, bool) {
+    ) -> (Vec<f64>, usize, f64, f64, f64) {
         let n = self.dof();
         let w = [
             o.position_weight,
@@ -383,7 +366,7 @@ impl ArmChain {
         ];
         let w2: Vec<f64> = w.iter().map(|x| x * x).collect();
         let mut jac = [[0.0; 6]; MAX_DOF];
-        let mut pose = self.fk_jacobian(&q, &mut jac);
+        let pose = self.fk_jacobian(&q, &mut jac);
         let (mut e, mut pe, mut re) = self.errors(target, &pose);
         let cost_of = |e: &[f64; 6], q: &[f64]| -> f64 {
             let task: f64 = (0..6).map(|i| w2[i] * e[i] * e[i]).sum();
@@ -397,7 +380,6 @@ impl ArmChain {
         let mut cost = cost_of(&e, &q);
         let mut lambda = 1e-3;
         let mut it = 0;
-        let mut stalled = false;
         while it < budget {
             if pe <= o.position_tolerance_m && re <= o.orientation_tolerance_rad {
                 break;
@@ -436,7 +418,6 @@ impl ArmChain {
                     let gain = cost - cost_new;
                     q = q_new;
                     jac = jac_new;
-                    pose = pose_new;
                     (e, pe, re) = (e_new, pe_new, re_new);
                     cost = cost_new;
                     lambda = (lambda * 0.2).max(1e-12);
@@ -446,12 +427,10 @@ impl ArmChain {
                 lambda *= 5.0;
             }
             if !accepted {
-                stalled = true;
                 break; // at the (weighted, projected) optimum
             }
         }
-        let _ = pose;
-        (q, it, pe, re, cost, stalled)
+        (q, it, pe, re, cost)
     }
 }
 

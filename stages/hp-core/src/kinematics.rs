@@ -251,6 +251,11 @@ impl Model {
         self.q_names.len()
     }
 
+    /// The root link (the robots' pelvis).
+    pub fn root_link(&self) -> &str {
+        &self.links[self.root]
+    }
+
     /// Add a fixed frame rigidly attached to `parent_link` at `offset_m`.
     pub fn add_frame(
         &mut self,
@@ -321,7 +326,6 @@ impl Model {
             let motion = joint_motion(j, j.q_index.map_or(0.0, |i| q[i]));
             poses[j.child_link] = poses[j.parent_link] * j.origin * motion;
         }
-        debug_assert!(self.root < poses.len());
         Ok(poses)
     }
 
