@@ -622,11 +622,6 @@ impl Scheduler<'_> {
             .str(&serde_json::to_string(&st.key_params)?)
             .str(&name);
         let mut stale_upstream: Option<String> = None;
-        let pending_note = |stale_upstream: &mut Option<String>, who: String| {
-            if stale_upstream.is_none() {
-                *stale_upstream = Some(who);
-            }
-        };
         for port in &st.inputs {
             key.str(&port.name).str(&port.schema);
             match port.kind {
@@ -661,7 +656,7 @@ impl Scheduler<'_> {
                             return Ok(None);
                         }
                         EpArt::Stale(up) => {
-                            pending_note(&mut stale_upstream, up.clone());
+                            stale_upstream.get_or_insert(up.clone());
                             inputs.insert(
                                 port.name.clone(),
                                 JobInput::Episode {
@@ -692,7 +687,7 @@ impl Scheduler<'_> {
                                             blocked.get_or_insert(why);
                                         }
                                         EpArt::Stale(up) => {
-                                            pending_note(&mut stale_upstream, up);
+                                            stale_upstream.get_or_insert(up);
                                         }
                                     }
                                 }
@@ -741,7 +736,7 @@ impl Scheduler<'_> {
                         }
                         St::Stale(_) => {
                             let upname = self.plan.stages[*stage].name.clone();
-                            pending_note(&mut stale_upstream, upname.clone());
+                            stale_upstream.get_or_insert(upname.clone());
                             inputs.insert(
                                 port.name.clone(),
                                 JobInput::Artifact {
