@@ -6,6 +6,7 @@
 
 mod dinov2;
 mod kinematics;
+mod logs;
 mod orchestrator;
 mod protocol;
 mod support;

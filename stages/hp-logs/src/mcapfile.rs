@@ -1,0 +1,283 @@
+//! MCAP files, streamed record by record (one chunk in memory at a time) with the official
+//! `mcap` crate's sans-io reader, plus the checks of `mcap doctor` that matter for
+//! ingest: the summary's statistics against what was read, channels without schemas,
+//! messages on undeclared channels, redefined ids, truncation and CRC failures.
+
+use std::collections::{BTreeMap, HashMap};
+use std::io::{Read, Seek};
+use std::path::Path;
+
+use mcap::McapError;
+use mcap::records::Record;
+use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
+
+use crate::msgdef::ros2_type_name;
+use crate::{Connection, Flow, LogError, MsgEncoding, RawMessage, ReadReport};
+
+/// The summary's view of the file: counts per topic, and the file header.
+#[derive(Clone, Debug, Default)]
+pub struct SummaryCounts {
+    pub message_count: u64,
+    pub per_topic: BTreeMap<String, u64>,
+    pub chunk_count: u32,
+}
+
+/// Read the summary section (via the footer) if the file has one.
+pub fn read_summary(path: &Path) -> Result<Option<mcap::Summary>, LogError> {
+    let mut f = std::fs::File::open(path).map_err(|e| LogError::io(path, e))?;
+    let len = f.metadata().map_err(|e| LogError::io(path, e))?.len();
+    let mut r =
+        SummaryReader::new_with_options(SummaryReaderOptions::default().with_file_size(len));
+    while let Some(ev) = r.next_event() {
+        match ev.map_err(|e| LogError::container(path, format!("summary: {e}")))? {
+            SummaryReadEvent::ReadRequest(n) => {
+                let got = f.read(r.insert(n)).map_err(|e| LogError::io(path, e))?;
+                r.notify_read(got);
+            }
+            SummaryReadEvent::SeekRequest(to) => {
+                let pos = f.seek(to).map_err(|e| LogError::io(path, e))?;
+                r.notify_seeked(pos);
+            }
+        }
+    }
+    Ok(r.finish())
+}
+
+pub fn summary_counts(s: &mcap::Summary) -> Option<SummaryCounts> {
+    let stats = s.stats.as_ref()?;
+    let mut per_topic = BTreeMap::new();
+    for (ch, n) in &stats.channel_message_counts {
+        let topic = s
+            .channels
+            .get(ch)
+            .map(|c| c.topic.clone())
+            .unwrap_or_else(|| format!("<channel {ch}>"));
+        *per_topic.entry(topic).or_insert(0) += n;
+    }
+    Some(SummaryCounts {
+        message_count: stats.message_count,
+        per_topic,
+        chunk_count: stats.chunk_count,
+    })
+}
+
+/// Read one MCAP file on its own: expectations come from its summary.
+pub fn read(
+    path: &Path,
+    on_connection: &mut dyn FnMut(&Connection),
+    on_message: &mut dyn FnMut(&Connection, RawMessage<'_>) -> Flow,
+) -> Result<ReadReport, LogError> {
+    let mut report = ReadReport {
+        format: "mcap".into(),
+        files: vec![path.display().to_string()],
+        ..Default::default()
+    };
+    let mut stats_span = None;
+    match read_summary(path) {
+        Ok(Some(s)) => {
+            stats_span = s
+                .stats
+                .as_ref()
+                .map(|st| (st.message_start_time, st.message_end_time, st.message_count));
+            if let Some(c) = summary_counts(&s) {
+                for (topic, n) in c.per_topic {
+                    let ts = report.topics.entry(topic).or_default();
+                    ts.expected = Some(n);
+                }
+            } else {
+                report.problems.push(format!(
+                    "{}: the summary has no statistics record",
+                    path.display()
+                ));
+            }
+        }
+        Ok(None) => report.problems.push(format!(
+            "{}: no summary section (counts cannot be checked)",
+            path.display()
+        )),
+        Err(e) => report
+            .problems
+            .push(format!("{e} (the file is truncated or was not closed)")),
+    }
+    stream(path, 0, &mut report, on_connection, on_message)?;
+    if let (Some((start, end, n)), Some(first), Some(last)) =
+        (stats_span, report.start_ns, report.end_ns)
+        && n > 0
+        && (start, end) != (first, last)
+    {
+        report.problems.push(format!(
+            "{}: the statistics record says messages span {start}..{end} ns, the messages span {first}..{last} ns",
+            path.display()
+        ));
+    }
+    report.settle_expectations();
+    Ok(report)
+}
+
+/// Stream the records of one MCAP file into `report`. Connection ids are
+/// `id_base + channel id`, so several files of one bag do not collide.
+pub(crate) fn stream(
+    path: &Path,
+    id_base: u32,
+    report: &mut ReadReport,
+    on_connection: &mut dyn FnMut(&Connection),
+    on_message: &mut dyn FnMut(&Connection, RawMessage<'_>) -> Flow,
+) -> Result<(), LogError> {
+    let mut f = std::fs::File::open(path).map_err(|e| LogError::io(path, e))?;
+    let len = f.metadata().map_err(|e| LogError::io(path, e))?.len();
+    let limit = usize::try_from(len)
+        .unwrap_or(usize::MAX)
+        .saturating_mul(64)
+        .clamp(1 << 20, 1 << 32);
+    let mut r = LinearReader::new_with_options(
+        LinearReaderOptions::default()
+            .with_prevalidate_chunk_crcs(true)
+            .with_record_length_limit(limit),
+    );
+    let mut schemas: HashMap<u16, (String, String, Vec<u8>)> = HashMap::new();
+    let mut channels: HashMap<u16, Connection> = HashMap::new();
+    let mut fed: u64 = 0;
+    let mut unknown_channel_msgs: BTreeMap<u16, u64> = BTreeMap::new();
+    loop {
+        let ev = match r.next_event() {
+            None => break,
+            Some(ev) => ev,
+        };
+        let ev = match ev {
+            Ok(ev) => ev,
+            Err(e) => {
+                report.truncated = true;
+                report.problems.push(describe_stop(path, fed, len, &e));
+                break;
+            }
+        };
+        match ev {
+            LinearReadEvent::ReadRequest(n) => {
+                let got = f.read(r.insert(n)).map_err(|e| LogError::io(path, e))?;
+                r.notify_read(got);
+                fed += got as u64;
+            }
+            LinearReadEvent::Record { data, opcode } => {
+                let rec = match mcap::parse_record(opcode, data) {
+                    Ok(rec) => rec,
+                    Err(e) => {
+                        report.truncated = true;
+                        report.problems.push(format!(
+                            "{}: record (opcode {opcode:#04x}) before byte {fed} does not parse: {e}; reading stopped",
+                            path.display()
+                        ));
+                        break;
+                    }
+                };
+                match rec {
+                    Record::Header(h) if !h.profile.is_empty() => {
+                        report.format = format!("mcap/{}", h.profile);
+                    }
+                    Record::Schema { header, data } => {
+                        let new = (header.name.clone(), header.encoding.clone(), data.to_vec());
+                        if let Some(old) = schemas.get(&header.id) {
+                            if *old != new {
+                                report.problems.push(format!(
+                                    "{}: schema {} is defined twice with different content",
+                                    path.display(),
+                                    header.id
+                                ));
+                            }
+                            continue;
+                        }
+                        schemas.insert(header.id, new);
+                    }
+                    Record::Channel(ch) => {
+                        if channels.contains_key(&ch.id) {
+                            continue;
+                        }
+                        let (msgtype, definition) = if ch.schema_id == 0 {
+                            (String::new(), None)
+                        } else if let Some((name, enc, data)) = schemas.get(&ch.schema_id) {
+                            let def = match enc.as_str() {
+                                "ros2msg" | "ros1msg" => {
+                                    Some(String::from_utf8_lossy(data).into_owned())
+                                }
+                                other => {
+                                    report.problems.push(format!(
+                                        "{}: topic {}: schema encoding `{other}` is not decoded here",
+                                        path.display(),
+                                        ch.topic
+                                    ));
+                                    None
+                                }
+                            };
+                            (ros2_type_name(name), def)
+                        } else {
+                            report.problems.push(format!(
+                                "{}: channel {} ({}) refers to schema {}, which is not defined before it",
+                                path.display(),
+                                ch.id,
+                                ch.topic,
+                                ch.schema_id
+                            ));
+                            (String::new(), None)
+                        };
+                        let encoding = match ch.message_encoding.as_str() {
+                            "cdr" => MsgEncoding::Cdr,
+                            "ros1" => MsgEncoding::Ros1,
+                            _ => MsgEncoding::Other,
+                        };
+                        let conn = Connection {
+                            id: id_base + ch.id as u32,
+                            topic: ch.topic.clone(),
+                            msgtype,
+                            encoding,
+                            definition,
+                        };
+                        report.declare(&conn);
+                        on_connection(&conn);
+                        channels.insert(ch.id, conn);
+                    }
+                    Record::Message { header, data } => {
+                        let Some(conn) = channels.get(&header.channel_id) else {
+                            *unknown_channel_msgs.entry(header.channel_id).or_insert(0) += 1;
+                            continue;
+                        };
+                        report.record(conn, header.log_time);
+                        let flow = on_message(
+                            conn,
+                            RawMessage {
+                                conn: conn.id,
+                                log_time_ns: header.log_time,
+                                data: &data,
+                            },
+                        );
+                        if flow == Flow::Stop {
+                            return Ok(());
+                        }
+                    }
+                    _ => {}
+                }
+            }
+        }
+    }
+    for (ch, n) in unknown_channel_msgs {
+        report.problems.push(format!(
+            "{}: {n} messages on channel {ch}, which is never declared (skipped)",
+            path.display()
+        ));
+    }
+    Ok(())
+}
+
+fn describe_stop(path: &Path, fed: u64, len: u64, e: &McapError) -> String {
+    let what = match e {
+        McapError::UnexpectedEof => {
+            "the file ends in the middle of a record (truncated)".to_string()
+        }
+        McapError::BadMagic => "bad magic bytes (not MCAP, or damaged)".to_string(),
+        McapError::BadChunkCrc { .. } => format!("a chunk is damaged: {e}"),
+        other => other.to_string(),
+    };
+    format!(
+        "{}: reading stopped after {fed} of {len} bytes: {what}",
+        path.display()
+    )
+}
