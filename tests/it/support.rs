@@ -168,6 +168,14 @@ impl Report {
         self.stage(stage)[what].as_u64().unwrap()
     }
 
+    /// The run's quarantine entries (stage, episode, file, frame, reason).
+    pub fn quarantined(&self) -> Vec<Value> {
+        self.0["quarantined"]
+            .as_array()
+            .cloned()
+            .unwrap_or_default()
+    }
+
     pub fn total(&self, what: &str) -> u64 {
         self.0[what].as_u64().unwrap()
     }

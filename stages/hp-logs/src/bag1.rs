@@ -226,6 +226,7 @@ pub fn read(
         && get(&h, "op").and_then(|v| v.first().copied()) == Some(OP_BAG_HEADER)
     {
         index_pos = get_u64(&h, "index_pos");
+        report.chunks_expected = get_u32(&h, "chunk_count").map(u64::from);
         data_start += 8 + rec.header.len() as u64 + rec.data.len() as u64;
     }
     let mut saw_chunk_info = false;
@@ -334,6 +335,9 @@ pub fn read(
                         continue;
                     }
                 };
+                if rec.complete {
+                    report.chunks_read += 1;
+                }
                 let mut at = 0;
                 loop {
                     match record_in(&inner[at..]) {

@@ -126,6 +126,9 @@ pub struct ReadReport {
     pub lost_messages: Option<u64>,
     /// True when reading stopped before the end of a file.
     pub truncated: bool,
+    /// Chunks the file's header promises (ROS 1 bags) and chunks read whole.
+    pub chunks_expected: Option<u64>,
+    pub chunks_read: u64,
     pub start_ns: Option<u64>,
     pub end_ns: Option<u64>,
 }

@@ -1,0 +1,277 @@
+//! `ingest-robot` end to end through `pipeline`, on H1_2 teleop logs that rosbags wrote
+//! (`scripts/robot_bag_fixtures.py`) in all five containers: the canonical episodes hold
+//! exactly the joints, images and commands of `tests/data/robot/truth.json`, states are
+//! the domain core's FK of those joints, and every container gives the same bytes.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use hp_core::geometry::{quaternion_from_wxyz, rot6d_from_rotation, rotation_from_quaternion};
+use hp_core::kinematics::{H1_HEAD_POS_M, Robot, RobotKind, TipConvention};
+use hp_core::layout;
+use serde_json::Value as J;
+use sha2::{Digest, Sha256};
+
+use crate::support::{Case, repo_root};
+
+const CONTAINERS: &[&str] = &[
+    "h1_2_mcap",
+    "h1_2_sqlite3",
+    "h1_2_none.bag",
+    "h1_2_bz2.bag",
+    "h1_2_lz4.bag",
+];
+
+fn robot_data() -> PathBuf {
+    repo_root().join("tests/data/robot")
+}
+
+fn truth() -> J {
+    serde_json::from_str(&std::fs::read_to_string(robot_data().join("truth.json")).unwrap())
+        .unwrap()
+}
+
+fn manifest(paths: &[PathBuf], extra: &str) -> String {
+    let list: Vec<String> = paths
+        .iter()
+        .map(|p| format!("{:?}", p.display().to_string()))
+        .collect();
+    format!(
+        r#"schema = "hp.manifest/1"
+
+[inputs.logs]
+paths = [{}]
+schema = "raw.robot-log/1"
+labels = {{ embodiment = "h1_2_inspire", task = "pour", description = "pour water into the cup" }}
+
+[stages.ingest]
+uses = "ingest-robot"
+inputs = {{ logs = "inputs.logs" }}
+{extra}
+"#,
+        list.join(", ")
+    )
+}
+
+fn episode_dir(case: &Case, id: &str) -> PathBuf {
+    case.dir.join("build/out/ingest/episodes").join(id)
+}
+
+fn nearest(ts: &[i64], t: i64) -> usize {
+    (0..ts.len())
+        .min_by_key(|&i| ((ts[i] - t).abs(), i))
+        .unwrap()
+}
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+fn pose_samples(t: &J, topic: &str) -> Vec<(i64, [f64; 3], [f64; 6])> {
+    t["poses"][topic]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| {
+            let pos: Vec<f64> = p["position_m"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            let o: Vec<f64> = p["orientation_xyzw"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            let q = quaternion_from_wxyz(&[o[3], o[0], o[1], o[2]]).unwrap();
+            (
+                p["t_ns"].as_i64().unwrap(),
+                [pos[0], pos[1], pos[2]],
+                rot6d_from_rotation(&rotation_from_quaternion(&q)),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn every_container_ingests_to_the_written_truth() {
+    let t = truth();
+    let case = Case::new("ingest-robot");
+    let paths: Vec<PathBuf> = CONTAINERS.iter().map(|c| robot_data().join(c)).collect();
+    case.manifest(&manifest(&paths, ""));
+    case.pipeline(&["run"]).ok();
+
+    let robot = Robot::new(RobotKind::H1_2Inspire).unwrap();
+    let names: Vec<String> = t["joint_state_names"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_string())
+        .collect();
+    let qpos26: Vec<String> = t["qpos26_names"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_string())
+        .collect();
+    let js = t["joint_states"].as_array().unwrap();
+    let js_t: Vec<i64> = js.iter().map(|j| j["t_ns"].as_i64().unwrap()).collect();
+    let images = t["images"].as_array().unwrap();
+    let left = pose_samples(&t, "/teleop/left_wrist");
+    let right = pose_samples(&t, "/teleop/right_wrist");
+    let head = pose_samples(&t, "/teleop/head");
+    let head_t: Vec<i64> = head.iter().map(|p| p.0).collect();
+
+    let mut reference: Option<(Vec<u8>, Vec<u8>)> = None;
+    for c in CONTAINERS {
+        let id = c.trim_end_matches(".bag");
+        let dir = episode_dir(&case, id);
+        let meta = hp_episode::read_meta(&dir).unwrap();
+        assert_eq!(meta.embodiment, "h1_2_inspire");
+        assert_eq!(meta.description.as_deref(), Some("pour water into the cup"));
+        assert_eq!(meta.frames, images.len() as u64, "{c}");
+        assert_eq!(meta.image_size, Some([64, 48]));
+        assert_eq!(meta.joint_names, qpos26);
+        let first_stamp = images[0]["stamp_ns"].as_i64().unwrap();
+        assert_eq!(meta.t0_ns, first_stamp, "{c}");
+        let frames = hp_episode::read_frames(&dir.join(hp_episode::FRAMES_FILE)).unwrap();
+        let mut ir = hp_episode::ImageReader::open(&dir.join(hp_episode::IMAGES_FILE)).unwrap();
+        let mut states = Vec::new();
+        for (i, f) in frames.iter().enumerate() {
+            let stamp = images[i]["stamp_ns"].as_i64().unwrap();
+            assert_eq!(f.t_ns, stamp - first_stamp);
+            // The image: the written JPEG, byte for byte.
+            let row = ir.next_row().unwrap().unwrap();
+            assert_eq!(f.image, Some(i as u32));
+            assert_eq!(
+                hex(&Sha256::digest(&row.left)),
+                images[i]["sha256"].as_str().unwrap()
+            );
+            // The joints: the JointState nearest the image stamp, mapped by name.
+            let j = &js[nearest(&js_t, stamp)];
+            let pos: Vec<f64> = j["position"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            let by_name: BTreeMap<String, f64> = names.iter().cloned().zip(pos).collect();
+            let want26: Vec<f64> = qpos26.iter().map(|n| by_name[n]).collect();
+            assert_eq!(f.joint_pos.as_deref(), Some(&want26[..]), "{c} frame {i}");
+            // The state: FK of those joints, head from the nearest head command.
+            let mut q = robot.model.q_from_names(&by_name).unwrap();
+            robot.model.apply_mimic(&mut q);
+            let h = head[nearest(&head_t, stamp)].2;
+            let s = robot.unified_state(&q, h, TipConvention::HatQuirk).unwrap();
+            assert_eq!(f.state, s, "{c} frame {i}");
+            states.push(s);
+            // The action: the wrists are the teleoperator's commands.
+            for (side, cmds) in [("left", &left), ("right", &right)] {
+                let ct: Vec<i64> = cmds.iter().map(|p| p.0).collect();
+                let cmd = cmds[nearest(&ct, stamp)];
+                let rot = layout::field(&format!("{side}_wrist_rot6d")).unwrap();
+                let p = layout::field(&format!("{side}_wrist_pos_m")).unwrap();
+                assert_eq!(f.action[rot.offset..rot.offset + 6], cmd.2);
+                for (a, head_m) in H1_HEAD_POS_M.iter().enumerate() {
+                    assert_eq!(f.action[p.offset + a], cmd.1[a] - head_m);
+                }
+            }
+        }
+        // Fingertips of the action are the next frame's measured ones.
+        let tip = layout::field("left_thumb_tip_pos_m").unwrap();
+        for i in 0..frames.len() - 1 {
+            assert_eq!(
+                frames[i].action[tip.offset..tip.offset + 3],
+                states[i + 1][tip.offset..tip.offset + 3]
+            );
+        }
+        assert!(ir.next_row().unwrap().is_none());
+        // Every container gives the same frames and images, byte for byte.
+        let bytes = (
+            std::fs::read(dir.join(hp_episode::FRAMES_FILE)).unwrap(),
+            std::fs::read(dir.join(hp_episode::IMAGES_FILE)).unwrap(),
+        );
+        match &reference {
+            None => reference = Some(bytes),
+            Some(r) => assert!(r == &bytes, "{c} differs from {}", CONTAINERS[0]),
+        }
+    }
+}
+
+fn write(dir: &Path, name: &str, bytes: &[u8]) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, bytes).unwrap();
+    p
+}
+
+#[test]
+fn bad_logs_are_quarantined_with_reasons_and_the_rest_completes() {
+    let case = Case::new("ingest-robot-bad");
+    let raw = case.dir.join("raw");
+    let good = robot_data().join("h1_2_none.bag");
+    let bytes = std::fs::read(&good).unwrap();
+    let cut = write(&raw, "cut.bag", &bytes[..bytes.len() / 2]);
+    let garbage = write(&raw, "garbage.bag", b"definitely not a bag");
+    case.manifest(&manifest(&[good.clone(), cut, garbage], ""));
+    let r = case.pipeline(&["run"]);
+    assert_eq!(
+        r.code, 0,
+        "quarantine is not fatal by default: {}",
+        r.stderr
+    );
+    let report = case.report();
+    let q = report.quarantined();
+    let reason = |id: &str| {
+        q.iter()
+            .find(|x| x["episode"] == id)
+            .map(|x| x["reason"].as_str().unwrap().to_string())
+            .unwrap_or_else(|| panic!("{id} not quarantined: {q:?}"))
+    };
+    assert!(
+        reason("garbage").contains("unknown magic bytes"),
+        "{}",
+        reason("garbage")
+    );
+    let cut_reason = reason("cut");
+    assert!(
+        cut_reason.contains("readable") && cut_reason.contains("%"),
+        "{cut_reason}"
+    );
+    assert!(hp_episode::read_meta(&episode_dir(&case, "h1_2_none")).is_ok());
+    // A missing joint: the JointState lacks a qpos26 joint unless it is mapped.
+    let case = Case::new("ingest-robot-map");
+    case.manifest(&manifest(
+        &[good],
+        "params = { joint_map = [\"left_elbow_joint=nonexistent_joint\"], robot = \"h1_2_inspire\" }",
+    ));
+    case.pipeline(&["run"]);
+    let q = case.report().quarantined();
+    let reason = q[0]["reason"].as_str().unwrap();
+    assert!(
+        reason.contains("joint `left_elbow_joint` is missing"),
+        "{reason}"
+    );
+}
+
+#[test]
+fn info_prints_counts_rates_and_problems() {
+    let bin = crate::support::bin_dir().join("ingest-robot");
+    let out = std::process::Command::new(&bin)
+        .arg("info")
+        .arg(robot_data().join("h1_2_mcap"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j: J = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(j["topics"]["/joint_states"]["count"], 100);
+    assert_eq!(j["topics"]["/joint_states"]["expected"], 100);
+    let hz = j["topics"]["/joint_states"]["rate_hz"].as_f64().unwrap();
+    assert!((hz - 50.0).abs() < 1e-6, "{hz}");
+    assert_eq!(j["lost_messages"], 0);
+}
