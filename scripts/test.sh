@@ -5,10 +5,12 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# System packages: none needed yet beyond a C compiler for blake3's assembly. Later
-# stages add theirs here (ffmpeg, libhdf5-dev, ...), installed only when missing.
+# System packages, installed only when missing: a C compiler (blake3, sqlite, zstd),
+# and the HDF5 library with pkg-config (ingest-human reads PH2D files through it).
 need=()
 command -v cc >/dev/null 2>&1 || need+=(gcc)
+command -v pkg-config >/dev/null 2>&1 || need+=(pkg-config)
+pkg-config --exists hdf5 2>/dev/null || need+=(libhdf5-dev)
 if [ ${#need[@]} -gt 0 ]; then
   apt-get update -q && apt-get install -y -q "${need[@]}"
 fi

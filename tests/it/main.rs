@@ -5,6 +5,7 @@
 //! command does this).
 
 mod dinov2;
+mod ingest_human;
 mod ingest_robot;
 mod kinematics;
 mod logs;

@@ -113,9 +113,10 @@ pub struct EpisodeMeta {
     pub image_channel_order: ChannelOrder,
     /// Width, height of the stored images, when known.
     pub image_size: Option<[u32; 2]>,
-    /// PH2D stores JPEGs zero-padded to one row length; kept for a bit-exact export.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub jpeg_row_len: Option<u64>,
+    /// PH2D stores JPEGs zero-padded to one row length per camera; kept for a bit-exact
+    /// export (left, right).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub jpeg_row_len: Vec<u64>,
     /// Names of the `joint_pos` entries (robots).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub joint_names: Vec<String>,
@@ -145,7 +146,7 @@ impl EpisodeMeta {
             cameras: Vec::new(),
             image_channel_order: ChannelOrder::Rgb,
             image_size: None,
-            jpeg_row_len: None,
+            jpeg_row_len: Vec::new(),
             joint_names: Vec::new(),
             executions: 1,
             repairs: BTreeMap::new(),
@@ -623,6 +624,21 @@ impl ImageReader {
         }
         Ok(self.buf.pop_front())
     }
+}
+
+/// The authors' 128-D vector from a 54-D one and its 35 extras (`None` = all zero).
+pub fn hat128(
+    u: &[f64; DIM],
+    extras: Option<&[f64; HAT_EXTRAS_DIM]>,
+) -> [f64; hp_core::layout::HAT_DIM] {
+    let mut e = hp_core::layout::HatExtras::<f64>::default();
+    if let Some(x) = extras {
+        e.head_pos.copy_from_slice(&x[0..3]);
+        e.left_keypoint0.copy_from_slice(&x[3..6]);
+        e.right_keypoint0.copy_from_slice(&x[6..9]);
+        e.qpos.copy_from_slice(&x[9..35]);
+    }
+    hp_core::layout::to_hat128(u, &e).expect("54 values")
 }
 
 /// Width and height from a JPEG's frame header, after checking the start marker. `None`

@@ -269,6 +269,10 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let mut cmds: [Vec<PoseSample>; 3] = [Vec::new(), Vec::new(), Vec::new()];
     let mut first_error: Option<StageError> = None;
     let mut bad_msgs: BTreeMap<String, u64> = BTreeMap::new();
+    // Per kind: joint states, images, commands rejected; stamps that went backwards.
+    let mut rejected = [0u64; 3];
+    let mut out_of_order = 0u64;
+    let mut last_joint_t: Option<i64> = None;
     let file_label = input
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
@@ -282,10 +286,18 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             return Flow::Continue;
         }
         let dec = decoders.entry(c.id).or_insert_with(|| Decoder::new(c));
+        let kind = if c.topic == joint_topic {
+            0
+        } else if image_topics.contains(&c.topic) {
+            1
+        } else {
+            2
+        };
         let value = match dec.decode(&c.topic, m.data) {
             Ok(v) => v,
             Err(e) => {
                 *bad_msgs.entry(format!("{}: {e}", c.topic)).or_insert(0) += 1;
+                rejected[kind] += 1;
                 return Flow::Continue;
             }
         };
@@ -294,10 +306,15 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 Ok(js) => js,
                 Err(e) => {
                     *bad_msgs.entry(format!("{}: {e}", c.topic)).or_insert(0) += 1;
+                    rejected[0] += 1;
                     return Flow::Continue;
                 }
             };
             let t = msg_time(js.stamp_ns, m.log_time_ns);
+            if last_joint_t.is_some_and(|l| t < l) {
+                out_of_order += 1;
+            }
+            last_joint_t = Some(t);
             let mut by_name: BTreeMap<String, f64> = BTreeMap::new();
             for (n, v) in js.name.iter().zip(&js.position) {
                 let n = rename.get(n).cloned().unwrap_or_else(|| n.clone());
@@ -323,12 +340,14 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 *bad_msgs
                     .entry(format!("{}: joint `{n}` is {v}", c.topic))
                     .or_insert(0) += 1;
+                rejected[0] += 1;
                 return Flow::Continue;
             }
             let mut q = match robot.model.q_from_names(&by_name) {
                 Ok(q) => q,
                 Err(e) => {
                     *bad_msgs.entry(format!("{}: {e}", c.topic)).or_insert(0) += 1;
+                    rejected[0] += 1;
                     return Flow::Continue;
                 }
             };
@@ -344,13 +363,17 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                     t_ns: msg_time(img.stamp_ns, m.log_time_ns),
                     data: img.data,
                 }),
-                Err(e) => *bad_msgs.entry(format!("{}: {e}", c.topic)).or_insert(0) += 1,
+                Err(e) => {
+                    *bad_msgs.entry(format!("{}: {e}", c.topic)).or_insert(0) += 1;
+                    rejected[1] += 1;
+                }
             }
         } else if let Some(k) = cmd_topics.iter().position(|t| *t == c.topic) {
             let p = match hp_logs::typed::pose_stamped(&value) {
                 Ok(p) => p,
                 Err(e) => {
                     *bad_msgs.entry(format!("{}: {e}", c.topic)).or_insert(0) += 1;
+                    rejected[2] += 1;
                     return Flow::Continue;
                 }
             };
@@ -359,12 +382,14 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 *bad_msgs
                     .entry(format!("{}: zero or non-finite quaternion", c.topic))
                     .or_insert(0) += 1;
+                rejected[2] += 1;
                 return Flow::Continue;
             };
             if !p.position_m.iter().all(|v| v.is_finite()) {
                 *bad_msgs
                     .entry(format!("{}: non-finite position", c.topic))
                     .or_insert(0) += 1;
+                rejected[2] += 1;
                 return Flow::Continue;
             }
             cmds[k].push(PoseSample {
@@ -397,11 +422,17 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     }
     if joints.is_empty() {
         let have: Vec<&String> = log.topics.keys().collect();
-        return Err(StageError::bad_input(
-            &file_label,
-            None,
-            format!("no readable messages on {joint_topic} (topics: {have:?})"),
-        ));
+        let why = match bad_msgs
+            .keys()
+            .find(|k| k.starts_with(&format!("{joint_topic}:")))
+        {
+            Some(first) => format!(
+                "no usable joint states: all {} on {joint_topic} rejected ({})",
+                rejected[0], first
+            ),
+            None => format!("no messages on {joint_topic} (topics: {have:?})"),
+        };
+        return Err(StageError::bad_input(&file_label, None, why));
     }
     for (k, t) in image_topics.iter().enumerate() {
         if cams[k].is_empty() {
@@ -625,6 +656,12 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         .map(|(k, n)| n.clone().unwrap_or_else(|| format!("unused_{k}")))
         .collect();
     meta.repairs.insert("frames_unsynced".into(), unsynced);
+    meta.repairs
+        .insert("joint_states_rejected".into(), rejected[0]);
+    meta.repairs.insert("images_rejected".into(), rejected[1]);
+    meta.repairs.insert("commands_rejected".into(), rejected[2]);
+    meta.repairs
+        .insert("joint_stamps_out_of_order".into(), out_of_order);
     meta.repairs.insert("images_undecodable".into(), bad_jpeg);
     meta.repairs
         .insert("messages_lost".into(), log.lost_messages.unwrap_or(0));

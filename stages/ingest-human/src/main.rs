@@ -1,0 +1,378 @@
+//! `ingest-human`: human demonstrations → canonical episodes (`hp.episode/1`).
+//!
+//! Reads now: **PH2D processed HDF5** (`processed_episode_<k>.hdf5`, the authors' layout:
+//! 128-D `action` / `observation.state`, zero-padded JPEG rows stored with R and B
+//! swapped, `description` / `embodiment` / `sim` attributes), losslessly: the 54-D
+//! fields plus the 35 other slots of the 128-D vector, JPEG bytes as stored (padding
+//! removed, row length kept), the channel order recorded. Robot PH2D files (ids not
+//! starting with 1) read the same way; their embodiment comes from the attribute.
+//!
+//! Recognised but not yet read (a clear error, not a guess): the authors' raw recording
+//! layout (`episode_<k>.hdf5` with `/obs/timestamp` and `/action/cmd/*`, with the
+//! stereo mp4) and the native MCAP capture.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::ExitCode;
+
+use hdf5_metno as hdf5;
+use hp_core::layout::{self, DIM, HAT_DIM};
+use hp_core::stage::stage_main;
+use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
+use hp_episode::{ChannelOrder, EpisodeMeta, Frame, HAT_EXTRAS_DIM, ImageRow, ImageWriter, Source};
+use serde_json::json;
+
+fn description() -> StageDescription {
+    StageDescription::new(
+        "ingest-human",
+        1,
+        StageKind::Map,
+        "human demonstrations (PH2D processed HDF5) -> canonical episodes",
+    )
+    .input(
+        "captures",
+        PortKind::Episode,
+        "raw.human-capture/1",
+        "one capture per episode: a PH2D processed_episode_<k>.hdf5",
+    )
+    .output(
+        "episodes",
+        PortKind::Episode,
+        hp_episode::SCHEMA,
+        "canonical episode (frames.parquet, images.parquet, episode.json)",
+    )
+    .param(
+        "fps",
+        ParamType::Float,
+        Some(json!(30.0)),
+        "frame rate of files without timestamps (PH2D): t_ns = i / fps",
+    )
+    .param(
+        "execution_jump_m",
+        ParamType::Float,
+        Some(json!(0.1)),
+        "a wrist moving farther than this between two frames starts a new execution",
+    )
+    .param(
+        "skip_description",
+        ParamType::String,
+        Some(json!("drop")),
+        "episodes whose description is exactly this are skipped (quarantined as such)",
+    )
+}
+
+fn main() -> ExitCode {
+    hdf5::silence_errors(true);
+    stage_main(description(), run)
+}
+
+fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
+    let ep = job.episode_input("captures")?;
+    let path = ep.path.clone();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let bad = |frame: Option<u64>, why: String| StageError::bad_input(&name, frame, why);
+    let head = read_head(&path).map_err(|e| bad(None, e))?;
+    if head.starts_with(b"\x89MCAP") {
+        return Err(bad(
+            None,
+            "native MCAP captures are recognised but not read yet (ingest-human reads PH2D HDF5)"
+                .into(),
+        ));
+    }
+    if !head.starts_with(b"\x89HDF\r\n\x1a\n") {
+        return Err(bad(None, "not an HDF5 file (bad signature)".into()));
+    }
+    let file =
+        hdf5::File::open(&path).map_err(|e| bad(None, format!("HDF5 cannot be opened: {e}")))?;
+    if file.link_exists("obs") || file.link_exists("action/cmd") {
+        return Err(bad(
+            None,
+            "the authors' raw recording layout (/obs/timestamp, /action/cmd/*, stereo mp4) is recognised but not read yet".into(),
+        ));
+    }
+    let fps = job.param_f64("fps")?;
+    if !fps.is_finite() || fps <= 0.0 {
+        return Err(StageError::internal("parameter `fps` must be > 0"));
+    }
+    let jump_m = job.param_f64("execution_jump_m")?;
+    let skip = job.param_str("skip_description")?;
+
+    // Attributes.
+    let mut attrs: BTreeMap<String, serde_json::Value> = BTreeMap::new();
+    for a in file.attr_names().map_err(|e| bad(None, e.to_string()))? {
+        let at = file
+            .attr(&a)
+            .map_err(|e| bad(None, format!("attribute `{a}`: {e}")))?;
+        let v = if let Ok(s) = at.read_scalar::<hdf5::types::VarLenUnicode>() {
+            json!(s.as_str())
+        } else if let Ok(s) = at.read_scalar::<hdf5::types::VarLenAscii>() {
+            json!(s.as_str())
+        } else if let Ok(b) = at.read_scalar::<bool>() {
+            json!(b)
+        } else if let Ok(x) = at.read_scalar::<i64>() {
+            json!(x)
+        } else if let Ok(x) = at.read_scalar::<f64>() {
+            json!(x)
+        } else {
+            report
+                .warnings
+                .push(format!("attribute `{a}` has a type that is not kept"));
+            continue;
+        };
+        attrs.insert(a, v);
+    }
+    let description = attrs
+        .get("description")
+        .and_then(|v| v.as_str())
+        .map(str::to_string);
+    if description.as_deref() == Some(skip) {
+        return Err(bad(
+            None,
+            format!("described as \"{skip}\": skipped, as the authors do"),
+        ));
+    }
+    let raw_embodiment = attrs
+        .get("embodiment")
+        .and_then(|v| v.as_str())
+        .map(str::to_string)
+        .or_else(|| ep.labels.embodiment.clone())
+        .ok_or_else(|| {
+            bad(
+                None,
+                "no `embodiment` attribute and no embodiment label".into(),
+            )
+        })?;
+    let embodiment = canonical_embodiment(&raw_embodiment);
+
+    // The two 128-D tables.
+    let read_table = |key: &str| -> Result<(usize, Vec<f32>), StageError> {
+        let d = file.dataset(key).map_err(|_| {
+            bad(
+                None,
+                format!("no `{key}` dataset: not a PH2D processed file"),
+            )
+        })?;
+        let shape = d.shape();
+        if shape.len() != 2 || shape[1] != HAT_DIM {
+            return Err(bad(
+                None,
+                format!("`{key}` has shape {shape:?}, expected (N, {HAT_DIM})"),
+            ));
+        }
+        let dt = d.dtype().map_err(|e| bad(None, e.to_string()))?;
+        if dt.size() != 4 {
+            return Err(bad(
+                None,
+                format!("`{key}` is not float32 ({} bytes per value)", dt.size()),
+            ));
+        }
+        let v = d
+            .read_raw::<f32>()
+            .map_err(|e| bad(None, format!("`{key}`: {e}")))?;
+        Ok((shape[0], v))
+    };
+    let (n, action) = read_table("action")?;
+    let (ns, state) = read_table("observation.state")?;
+    if n != ns {
+        return Err(bad(
+            None,
+            format!("`action` has {n} frames but `observation.state` has {ns}"),
+        ));
+    }
+    if n == 0 {
+        return Err(bad(None, "no frames".into()));
+    }
+    let split = |v: &[f32],
+                 key: &str,
+                 i: usize|
+     -> Result<([f64; DIM], Option<[f64; HAT_EXTRAS_DIM]>), StageError> {
+        let row = &v[i * HAT_DIM..(i + 1) * HAT_DIM];
+        if let Some(k) = row.iter().position(|x| !x.is_finite()) {
+            return Err(bad(Some(i as u64), format!("`{key}`[{k}] is {}", row[k])));
+        }
+        let (u, e) =
+            layout::from_hat128(row).map_err(|e| bad(Some(i as u64), format!("`{key}`: {e}")))?;
+        let mut extras = [0.0f64; HAT_EXTRAS_DIM];
+        let parts = e
+            .head_pos
+            .iter()
+            .chain(&e.left_keypoint0)
+            .chain(&e.right_keypoint0)
+            .chain(&e.qpos);
+        for (dst, src) in extras.iter_mut().zip(parts) {
+            *dst = *src as f64;
+        }
+        let any = extras.iter().any(|x| x.to_bits() != 0);
+        Ok((u.map(|x| x as f64), any.then_some(extras)))
+    };
+
+    // Images: one JPEG per row, zero-padded; mono files repeat left as right.
+    let cams = ["observation.image.left", "observation.image.right"];
+    let mut rows: Vec<Option<(usize, Vec<u8>)>> = Vec::new();
+    for key in cams {
+        if !file.link_exists(key) {
+            rows.push(None);
+            continue;
+        }
+        let d = file
+            .dataset(key)
+            .map_err(|e| bad(None, format!("`{key}`: {e}")))?;
+        let shape = d.shape();
+        if shape.len() != 2 || shape[0] != n {
+            return Err(bad(
+                None,
+                format!("`{key}` has shape {shape:?}, expected ({n}, row length)"),
+            ));
+        }
+        if shape[1] > 16 << 20 {
+            return Err(bad(
+                None,
+                format!(
+                    "`{key}`: rows of {} bytes are not plausible JPEGs",
+                    shape[1]
+                ),
+            ));
+        }
+        let v = d
+            .read_raw::<u8>()
+            .map_err(|e| bad(None, format!("`{key}`: {e}")))?;
+        rows.push(Some((shape[1], v)));
+    }
+    let jpeg = |cam: usize, i: usize| -> Result<Option<Vec<u8>>, StageError> {
+        let Some((len, v)) = &rows[cam] else {
+            return Ok(None);
+        };
+        let row = &v[i * len..(i + 1) * len];
+        let end = row.iter().rposition(|&b| b != 0).map_or(0, |p| p + 1);
+        let bytes = &row[..end];
+        if !bytes.ends_with(&[0xff, 0xd9]) || hp_episode::jpeg_size(bytes).is_none() {
+            return Err(bad(
+                Some(i as u64),
+                format!(
+                    "`{}` row {i} is not a JPEG ({} bytes before the padding)",
+                    cams[cam],
+                    bytes.len()
+                ),
+            ));
+        }
+        Ok(Some(bytes.to_vec()))
+    };
+    let out_dir = job.output_dir("episodes")?.to_path_buf();
+    let mut images = ImageWriter::create(&out_dir.join(hp_episode::IMAGES_FILE))
+        .map_err(|e| StageError::internal(e.to_string()))?;
+    let mono = match (&rows[0], &rows[1]) {
+        (Some((la, a)), Some((lb, b))) => la == lb && a == b,
+        (Some(_), None) => true,
+        _ => false,
+    };
+    let mut size: Option<(u32, u32)> = None;
+    let mut frames = Vec::with_capacity(n);
+    let dt_ns = 1e9 / fps;
+    for i in 0..n {
+        let (a, ax) = split(&action, "action", i)?;
+        let (s, sx) = split(&state, "observation.state", i)?;
+        let image = match jpeg(0, i)? {
+            Some(left) => {
+                let sz = hp_episode::jpeg_size(&left).expect("checked");
+                if size.is_some_and(|s| s != sz) {
+                    return Err(bad(
+                        Some(i as u64),
+                        format!("image size changes to {}x{}", sz.0, sz.1),
+                    ));
+                }
+                size = Some(sz);
+                let right = if mono { None } else { jpeg(1, i)? };
+                let t_ns = (i as f64 * dt_ns).round() as i64;
+                Some(
+                    images
+                        .push(ImageRow { t_ns, left, right })
+                        .map_err(|e| StageError::internal(e.to_string()))?,
+                )
+            }
+            None => None,
+        };
+        frames.push(Frame {
+            t_ns: (i as f64 * dt_ns).round() as i64,
+            state: s,
+            action: a,
+            joint_pos: None,
+            image,
+            state_hat_extras: sx,
+            action_hat_extras: ax,
+        });
+    }
+    let n_images = images
+        .finish()
+        .map_err(|e| StageError::internal(e.to_string()))?;
+
+    // Several executions in one file: a jump of either wrist between two frames.
+    let mut executions = 1u32;
+    for w in frames.windows(2) {
+        let jumped = ["left", "right"].iter().any(|side| {
+            let f = layout::field(&format!("{side}_wrist_pos_m")).expect("field");
+            let d2: f64 = (0..3)
+                .map(|k| (w[1].action[f.offset + k] - w[0].action[f.offset + k]).powi(2))
+                .sum();
+            d2.sqrt() > jump_m
+        });
+        executions += jumped as u32;
+    }
+    if executions > 1 {
+        report.count("episodes_with_several_executions", 1);
+    }
+
+    let mut source = Source {
+        format: "ph2d-hdf5".into(),
+        attrs,
+        ..Default::default()
+    };
+    let (_, d) = hp_core::digest::hash_file_bytes(&path).map_err(|e| StageError::io(&path, e))?;
+    source.files.insert(name.clone(), d.to_string());
+    let mut meta = EpisodeMeta::new(&ep.id, &embodiment, source);
+    meta.task = ep.labels.task.clone();
+    meta.description = ep.labels.description.clone().or(description);
+    meta.labels = ep.labels.clone();
+    meta.images = n_images;
+    meta.cameras = match (&rows[0], mono) {
+        (None, _) => vec![],
+        (Some(_), true) => vec!["left".into()],
+        (Some(_), false) => vec!["left".into(), "right".into()],
+    };
+    meta.image_channel_order = ChannelOrder::Bgr;
+    meta.image_size = size.map(|(w, h)| [w, h]);
+    meta.jpeg_row_len = rows.iter().flatten().map(|(l, _)| *l as u64).collect();
+    meta.executions = executions;
+    report.count("frames_written", frames.len() as u64);
+    hp_episode::finish_episode(&out_dir, meta, &frames)
+        .map_err(|e| StageError::internal(e.to_string()))?;
+    Ok(())
+}
+
+fn read_head(path: &Path) -> Result<Vec<u8>, String> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path).map_err(|e| format!("unreadable: {e}"))?;
+    let mut b = vec![0u8; 8];
+    let n = f.read(&mut b).map_err(|e| format!("unreadable: {e}"))?;
+    if n == 0 {
+        return Err("empty file".into());
+    }
+    b.truncate(n);
+    Ok(b)
+}
+
+/// The authors' embodiment strings → ours: anything with "human" is `human` (their rule);
+/// robots by model.
+fn canonical_embodiment(raw: &str) -> String {
+    if raw.contains("human") {
+        "human".into()
+    } else if raw.starts_with("h1_2") {
+        "h1_2_inspire".into()
+    } else if raw.starts_with("h1") {
+        "h1_inspire".into()
+    } else {
+        raw.to_string()
+    }
+}

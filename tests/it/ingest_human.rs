@@ -1,0 +1,226 @@
+//! `ingest-human` end to end through `pipeline` on PH2D files that h5py wrote in the
+//! authors' exact layout (`scripts/ph2d_fixtures.py`, `tests/data/ph2d/expected.json`):
+//! the canonical episode restores every stored float32 of `action` and
+//! `observation.state` bit for bit, keeps each JPEG as stored (padding removed, row
+//! length and the R/B channel order recorded), and broken files are quarantined.
+
+use std::path::PathBuf;
+
+use serde_json::Value as J;
+use sha2::{Digest, Sha256};
+
+use crate::support::{Case, repo_root};
+
+fn ph2d() -> PathBuf {
+    repo_root().join("tests/data/ph2d")
+}
+
+fn expected() -> J {
+    serde_json::from_str(&std::fs::read_to_string(ph2d().join("expected.json")).unwrap()).unwrap()
+}
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+fn manifest(input: &str) -> String {
+    format!(
+        r#"schema = "hp.manifest/1"
+
+[inputs.ph2d]
+{input}
+schema = "raw.human-capture/1"
+
+[[labels]]
+match = "302-*"
+task = "grasp"
+
+[stages.ingest]
+uses = "ingest-human"
+inputs = {{ captures = "inputs.ph2d" }}
+"#
+    )
+}
+
+#[test]
+fn ph2d_files_ingest_to_exactly_the_stored_values() {
+    let e = expected();
+    let case = Case::new("ingest-ph2d");
+    let glob = format!(
+        "glob = {:?}",
+        format!("{}/*/processed_episode_*.hdf5", ph2d().display())
+    );
+    case.manifest(&manifest(&glob));
+    case.pipeline(&["run"]).ok();
+    let files = e["files"].as_array().unwrap();
+    assert_eq!(files.len(), 5);
+    for f in files {
+        let rel = f["path"].as_str().unwrap();
+        let id = rel.trim_end_matches(".hdf5");
+        let dir = case.dir.join("build/out/ingest/episodes").join(id);
+        let meta = hp_episode::read_meta(&dir).unwrap_or_else(|e| panic!("{rel}: {e}"));
+        let attrs = &f["attributes"];
+        let raw_emb = attrs["embodiment"]["value"].as_str().unwrap();
+        assert_eq!(meta.source.attrs["embodiment"], raw_emb);
+        assert_eq!(meta.source.attrs["sim"], attrs["sim"]["value"]);
+        assert_eq!(meta.is_human(), f["kind"] == "human", "{rel}");
+        assert_eq!(
+            meta.description.as_deref(),
+            attrs["description"]["value"].as_str()
+        );
+        assert_eq!(meta.image_channel_order, hp_episode::ChannelOrder::Bgr);
+        assert_eq!(meta.image_size, Some([320, 240]));
+        assert_eq!(
+            meta.executions as usize,
+            f["executions"].as_array().unwrap().len(),
+            "{rel}"
+        );
+        if id.starts_with("302-") {
+            assert_eq!(meta.task.as_deref(), Some("grasp"));
+        }
+        let n = f["frames"].as_u64().unwrap();
+        assert_eq!(meta.frames, n);
+        // Every stored float32, back from the 54-D fields and the extras.
+        let frames = hp_episode::read_frames(&dir.join(hp_episode::FRAMES_FILE)).unwrap();
+        for (key, get) in [("action", 0), ("observation.state", 1)] {
+            let want = f[key].as_array().unwrap();
+            for (i, fr) in frames.iter().enumerate() {
+                let (u, x) = if get == 0 {
+                    (&fr.action, fr.action_hat_extras.as_ref())
+                } else {
+                    (&fr.state, fr.state_hat_extras.as_ref())
+                };
+                let v = hp_episode::hat128(u, x);
+                for (k, w) in want[i].as_array().unwrap().iter().enumerate() {
+                    let w = w.as_f64().unwrap() as f32;
+                    assert_eq!(
+                        (v[k] as f32).to_bits(),
+                        w.to_bits(),
+                        "{rel} {key}[{i}][{k}]"
+                    );
+                }
+            }
+        }
+        // JPEGs as stored; mono files hold one camera.
+        let imgs = &f["images"];
+        let left = imgs["observation.image.left"]["frames"].as_array().unwrap();
+        let mono = f["camera"].as_str().unwrap().contains("mono");
+        assert_eq!(meta.cameras.len(), if mono { 1 } else { 2 }, "{rel}");
+        assert_eq!(
+            meta.jpeg_row_len,
+            vec![
+                imgs["observation.image.left"]["row_length"]
+                    .as_u64()
+                    .unwrap(),
+                imgs["observation.image.right"]["row_length"]
+                    .as_u64()
+                    .unwrap()
+            ]
+        );
+        let mut ir = hp_episode::ImageReader::open(&dir.join(hp_episode::IMAGES_FILE)).unwrap();
+        for (i, fr) in frames.iter().enumerate() {
+            let row = ir.next_row().unwrap().unwrap();
+            assert_eq!(fr.image, Some(i as u32));
+            assert_eq!(
+                row.left.len() as u64,
+                left[i]["jpeg_length"].as_u64().unwrap()
+            );
+            assert_eq!(
+                hex(&Sha256::digest(&row.left)),
+                left[i]["sha256"].as_str().unwrap()
+            );
+            if !mono {
+                let r = &imgs["observation.image.right"]["frames"][i];
+                let rb = row.right.as_ref().unwrap();
+                assert_eq!(hex(&Sha256::digest(rb)), r["sha256"].as_str().unwrap());
+            } else {
+                assert!(row.right.is_none());
+            }
+        }
+    }
+}
+
+#[test]
+fn broken_ph2d_files_are_quarantined_with_precise_reasons() {
+    let case = Case::new("ingest-ph2d-broken");
+    let glob = format!("glob = {:?}", format!("{}/broken/*.hdf5", ph2d().display()));
+    case.manifest(&manifest(&glob));
+    let r = case.pipeline(&["run"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let q = case.report().quarantined();
+    let reason = |id: &str| -> (String, Option<u64>) {
+        let x = q
+            .iter()
+            .find(|x| x["episode"] == id)
+            .unwrap_or_else(|| panic!("{id} not quarantined: {q:?}"));
+        (
+            x["reason"].as_str().unwrap().to_string(),
+            x["frame"].as_u64(),
+        )
+    };
+    let (r1, _) = reason("action_127_columns");
+    assert!(
+        r1.contains("`action` has shape [6, 127], expected (N, 128)"),
+        "{r1}"
+    );
+    let (r2, frame) = reason("garbage_jpeg_row");
+    assert!(
+        r2.contains("`observation.image.left` row 2 is not a JPEG"),
+        "{r2}"
+    );
+    assert_eq!(frame, Some(2));
+    let (r3, _) = reason("frame_count_mismatch");
+    assert!(
+        r3.contains("`action` has 6 frames but `observation.state` has 5"),
+        "{r3}"
+    );
+    // And a file that is not HDF5 at all, through a second input.
+    let case2 = Case::new("ingest-ph2d-garbage");
+    case2.write("raw/x.hdf5", "plain text, not HDF5");
+    case2.manifest(&manifest("glob = \"raw/*.hdf5\""));
+    case2.pipeline(&["run"]);
+    let q = case2.report().quarantined();
+    assert!(
+        q[0]["reason"]
+            .as_str()
+            .unwrap()
+            .contains("not an HDF5 file"),
+        "{q:?}"
+    );
+}
+
+#[test]
+fn the_ph2d_manifest_runs_on_the_authors_folder_layout() {
+    // manifests/ph2d.toml as shipped, on a project whose data/ links to the fixtures.
+    let case = Case::new("ph2d-manifest");
+    std::fs::create_dir_all(case.dir.join("manifests")).unwrap();
+    std::fs::copy(
+        repo_root().join("manifests/ph2d.toml"),
+        case.dir.join("manifests/ph2d.toml"),
+    )
+    .unwrap();
+    std::fs::create_dir_all(case.dir.join("data/recordings")).unwrap();
+    std::os::unix::fs::symlink(ph2d(), case.dir.join("data/recordings/processed")).unwrap();
+    let out = std::process::Command::new(crate::support::pipeline_bin())
+        .current_dir(&case.dir)
+        .args(["-m", "manifests/ph2d.toml", "run"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let ep = |id: &str| {
+        hp_episode::read_meta(&case.dir.join("build/out/ingest/episodes").join(id)).unwrap()
+    };
+    let h = ep("1501-pouring_fixture_human/processed_episode_0");
+    assert_eq!(h.labels.embodiment.as_deref(), Some("human"));
+    assert_eq!(h.task.as_deref(), Some("pour"));
+    let r = ep("302-grasp_fixture_robot/processed_episode_1");
+    assert_eq!(r.embodiment, "h1_inspire");
+    assert_eq!(r.task.as_deref(), Some("grasp"));
+    assert_eq!(r.executions, 2);
+    let p = ep("402-pick_fixture_robot/processed_episode_0");
+    assert_eq!(p.task.as_deref(), Some("pick"));
+}
