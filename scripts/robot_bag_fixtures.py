@@ -17,12 +17,14 @@ ground truth it was built from, into tests/data/robot/:
                      from the ROS1_NOETIC typestore (headers carry ``seq``).
 * ``truth.json``     the values written (see "truth.json" below).
 * ``SOURCE.md``      a short index of the above.
+* ``corrupt/``       small defective ROS 1 bags + ``cases.json`` (see "Corrupt bags" below).
 
 How to rerun (Python 3.11; PyPI only)::
 
     python3 -m venv /tmp/venv-rosbags && /tmp/venv-rosbags/bin/pip install rosbags==0.11.9 numpy pillow
     cd <repo root>
-    /tmp/venv-rosbags/bin/python scripts/robot_bag_fixtures.py
+    /tmp/venv-rosbags/bin/python scripts/robot_bag_fixtures.py            # everything
+    /tmp/venv-rosbags/bin/python scripts/robot_bag_fixtures.py --corrupt  # only corrupt/
 
 (generated with rosbags 0.11.9, numpy 2.4.6, Pillow 13.0.0). The script deletes and rewrites
 only the outputs listed above. It is deterministic: a fixed seed, no wall clock, messages
@@ -74,10 +76,48 @@ poses{topic: [{t_ns, position_m, orientation_xyzw}]}, raw_images[{t_ns, stamp_ns
 constants (frame ids, image sizes/format, ROS 1 seq rule), files{name: {container, topics
 {topic: count}, types {topic: type as stored}, chunk_count (ROS 1)}}.
 Floats are written by json.dump (Python repr, shortest round-trip).
+
+Corrupt bags (tests/data/robot/corrupt/)
+----------------------------------------
+Written after the outputs above (or alone with ``--corrupt``); they never change them. Each is
+a ROS 1 bag (format 2.0, uncompressed chunks, 64 KiB chunk threshold, ROS1_NOETIC typestore,
+callerid /h1_2_teleop) holding a 1.0 s episode that is exactly the start of the main fixture:
+the first 50 /joint_states, 30 /cam/left/compressed and 30 of each /teleop/* message, same
+log times, stamps, seq, joint names (same shuffled order) and bytes as in truth.json (pose
+k = 30 at t0 + 999_999_990 ns is left out: 30 per pose topic). No /cam/raw. Connections are
+added in topic order. Each bag differs from ``clean.bag`` only in its defect (k = 0-based
+index on the topic, in clean.bag):
+
+* ``clean.bag``               no defect.
+* ``no_joint_states.bag``     no /joint_states connection and no joint-state messages.
+* ``nan_joints.bag``          joint states k = 10..19: position of left_elbow_joint = NaN.
+* ``all_nan_joints.bag``      every joint state: position of left_elbow_joint = NaN.
+* ``zero_quaternion_cmd.bag`` /teleop/left_wrist k = 5..9: orientation (0, 0, 0, 0).
+* ``stamp_reversal.bag``      joint states k = 20..24: header.stamp of k is clean stamp of
+                              44 - k (so 20..24 carry the stamps of 24..20; k = 22 keeps its
+                              own, so 4 messages differ); log times as clean.
+* ``stamp_jump.bag``          joint states with log time in [t0 + 0.3 s, t0 + 0.7 s) (k = 15..34)
+                              dropped; the rest are the clean messages unchanged (seq too, so
+                              seq goes 14 -> 35). Other topics untouched.
+* ``broken_jpeg.bag``         images k = 3, 4, 5: data = 500 bytes from
+                              numpy default_rng(SEED + 8), containing no FF D8 pair at all.
+* ``absurd_image_size.bag``   image k = 7: the clean JPEG with the SOF0 height and width fields
+                              set to 60000 (same length, otherwise the same bytes).
+* ``joint_renamed.bag``       every joint state: name left_elbow_joint -> l_elbow (values as clean).
+* ``empty_topics.bag``        the five connections of clean.bag, zero messages.
+
+NaN is Python's float('nan') (0x7ff8000000000000). ``cases.json`` maps each file to
+{defect, details (indices, log times / stamps in ns, counts), counts {topic: n}, connections,
+types, chunk_count}; it holds no NaN (strict JSON). Each bag is read back with AnyReader:
+counts and connections must match cases.json, clean.bag must match truth.json, and every
+other bag must equal clean.bag message for message (raw bytes, keyed by topic and log time)
+except exactly the affected messages, whose defect is then checked by decoding.
 """
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import hashlib
 import io
 import json
@@ -477,7 +517,407 @@ def write_source_md(files: dict) -> None:
     (OUT / 'SOURCE.md').write_text('\n'.join(lines))
 
 
+# ---------------------------------------------------------------------------------------------
+# Corrupt bags
+# ---------------------------------------------------------------------------------------------
+CORRUPT = OUT / 'corrupt'
+C_N_JS, C_N_CAM, C_N_POSE = 50, 30, 30
+C_TOPICS = [T_JS, T_CAM, T_LW, T_RW, T_HEAD]
+NAN_JOINT = 'left_elbow_joint'
+RENAMED_JOINT = 'l_elbow'
+NAN_IDX = list(range(10, 20))
+ZERO_Q_IDX = list(range(5, 10))
+REV_IDX = list(range(20, 25))
+JUMP_WINDOW_NS = (300_000_000, 700_000_000)  # relative to t0, [start, end)
+BROKEN_IDX = [3, 4, 5]
+BROKEN_LEN = 500
+ABSURD_IDX = 7
+ABSURD_DIM = 60000
+CORRUPT_NAMES = ['clean.bag', 'no_joint_states.bag', 'nan_joints.bag', 'all_nan_joints.bag',
+                 'zero_quaternion_cmd.bag', 'stamp_reversal.bag', 'stamp_jump.bag',
+                 'broken_jpeg.bag', 'absurd_image_size.bag', 'joint_renamed.bag',
+                 'empty_topics.bag']
+
+
+def clip_truth(truth: dict) -> dict:
+    """The first 1.0 s of the main fixture (first 50 / 30 / 30 messages), no /cam/raw."""
+    return {
+        'qpos26_names': truth['qpos26_names'],
+        'joint_state_names': truth['joint_state_names'],
+        'joint_states': truth['joint_states'][:C_N_JS],
+        'images': truth['images'][:C_N_CAM],
+        'poses': {t: seq[:C_N_POSE] for t, seq in truth['poses'].items()},
+        'raw_images': [],
+        '_payload': {'jpegs': truth['_payload']['jpegs'][:C_N_CAM], 'raws': []},
+    }
+
+
+def jpeg_sof0(data: bytes) -> tuple[int, int, int] | None:
+    """(offset of the FF C0 marker, height, width) of a baseline JPEG, walking the segments."""
+    if data[:2] != b'\xff\xd8':
+        return None
+    i = 2
+    while i + 4 <= len(data) and data[i] == 0xFF:
+        marker = data[i + 1]
+        seglen = int.from_bytes(data[i + 2:i + 4], 'big')
+        if marker == 0xC0:
+            return i, int.from_bytes(data[i + 5:i + 7], 'big'), int.from_bytes(data[i + 7:i + 9], 'big')
+        if marker == 0xDA:  # start of scan before any SOF0
+            return None
+        i += 2 + seglen
+    return None
+
+
+def random_not_jpeg(rng, n: int) -> bytes:
+    while True:
+        data = rng.integers(0, 256, size=n, dtype=np.uint8).tobytes()
+        if b'\xff\xd8' not in data:
+            return data
+
+
+def corrupt_cases(clip: dict, ts) -> dict[str, tuple[list, list[str], dict]]:
+    """name -> (messages [(t_ns, topic, k, msg)] in write order, connections, details)."""
+    types = ts.types
+    Quaternion, Time = types['geometry_msgs/msg/Quaternion'], types['builtin_interfaces/msg/Time']
+    names = clip['joint_state_names']
+    jidx = names.index(NAN_JOINT)
+
+    def fresh() -> list:
+        msgs, seen = [], {}
+        for t_ns, topic, msg in make_messages(clip, ts, ros1=True, with_raw=False):
+            k = seen.get(topic, 0)
+            seen[topic] = k + 1
+            msgs.append((t_ns, topic, k, msg))
+        return msgs
+
+    def tns(topic: str, ks: list[int]) -> list[int]:
+        return [t for t, tp, k, _ in fresh_ref if tp == topic and k in ks]
+
+    fresh_ref = fresh()
+    js_t = [t for t, tp, _, _ in fresh_ref if tp == T_JS]
+    cases: dict[str, tuple[list, list[str], dict]] = {}
+
+    cases['clean.bag'] = (fresh(), C_TOPICS, {
+        'description': 'the first 1.0 s of the main fixture: first 50 joint states, 30 images, '
+                       '30 poses per /teleop topic of truth.json (same log times, stamps, values, '
+                       'bytes); header.seq = index on the topic; no /cam/raw',
+        't0_ns': T0_NS,
+        'periods_ns': {T_JS: JS_PERIOD, T_CAM: CAM_PERIOD, T_LW: POSE_PERIOD, T_RW: POSE_PERIOD,
+                       T_HEAD: POSE_PERIOD},
+        'offsets_ns': {T_JS: 0, T_CAM: CAM_OFFSET, T_LW: 0, T_RW: 0, T_HEAD: 0},
+        'image_stamp_latency_ns': CAM_LATENCY,
+        'first_t_ns': {tp: min(t for t, p, _, _ in fresh_ref if p == tp) for tp in C_TOPICS},
+        'last_t_ns': {tp: max(t for t, p, _, _ in fresh_ref if p == tp) for tp in C_TOPICS},
+        'truth_json_slices': {'joint_states': [0, C_N_JS], 'images': [0, C_N_CAM],
+                              'poses': [0, C_N_POSE]},
+        'joint_state_names': names,
+    })
+
+    cases['no_joint_states.bag'] = (
+        [m for m in fresh() if m[1] != T_JS], [t for t in C_TOPICS if t != T_JS],
+        {'missing_topic': T_JS, 'removed_count': C_N_JS})
+
+    def nan_case(ks: list[int]) -> list:
+        out = []
+        for t, tp, k, m in fresh():
+            if tp == T_JS and k in ks:
+                pos = np.array(m.position, dtype=np.float64)
+                pos[jidx] = float('nan')
+                m = dataclasses.replace(m, position=pos)
+            out.append((t, tp, k, m))
+        return out
+
+    for name, ks in (('nan_joints.bag', NAN_IDX), ('all_nan_joints.bag', list(range(C_N_JS)))):
+        cases[name] = (nan_case(ks), C_TOPICS, {
+            'topic': T_JS, 'joint': NAN_JOINT, 'name_index': jidx, 'indices': ks,
+            't_ns': tns(T_JS, ks), 'nan_count': len(ks), 'finite_count': C_N_JS - len(ks),
+            'note': 'only that one position is NaN; every other position of every message is '
+                    'the clean finite value'})
+
+    out = []
+    for t, tp, k, m in fresh():
+        if tp == T_LW and k in ZERO_Q_IDX:
+            m = dataclasses.replace(m, pose=dataclasses.replace(
+                m.pose, orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=0.0)))
+        out.append((t, tp, k, m))
+    cases['zero_quaternion_cmd.bag'] = (out, C_TOPICS, {
+        'topic': T_LW, 'indices': ZERO_Q_IDX, 't_ns': tns(T_LW, ZERO_Q_IDX),
+        'count': len(ZERO_Q_IDX), 'orientation_xyzw': [0.0, 0.0, 0.0, 0.0],
+        'note': 'positions, stamps and the other pose topics as clean'})
+
+    out, rev_stamps = [], []
+    lo, hi = REV_IDX[0], REV_IDX[-1]
+    for t, tp, k, m in fresh():
+        if tp == T_JS and k in REV_IDX:
+            s = js_t[lo + hi - k]
+            rev_stamps.append(s)
+            m = dataclasses.replace(m, header=dataclasses.replace(
+                m.header, stamp=Time(sec=s // 10**9, nanosec=s % 10**9)))
+        out.append((t, tp, k, m))
+    stamps = [js_t[lo + hi - k] if k in REV_IDX else js_t[k] for k in range(C_N_JS)]
+    dec = [k for k in range(1, C_N_JS) if stamps[k] < stamps[k - 1]]
+    cases['stamp_reversal.bag'] = (out, C_TOPICS, {
+        'topic': T_JS, 'indices': REV_IDX, 't_ns': tns(T_JS, REV_IDX), 'stamp_ns': rev_stamps,
+        'rule': 'header.stamp of message k (20..24) = clean stamp (= log time) of message 44 - k',
+        'decreasing_at': dec, 'decrease_count': len(dec),
+        'changed_indices': [k for k in REV_IDX if k != lo + hi - k],
+        'changed_t_ns': tns(T_JS, [k for k in REV_IDX if k != lo + hi - k]),
+        'stamp_minus_log_ns': [s - t for s, t in zip(rev_stamps, tns(T_JS, REV_IDX))],
+        'note': 'log times stay strictly increasing; seq as clean; message 22 maps onto itself, '
+                'so its bytes equal clean (changed_indices lists the 4 that differ)'})
+
+    w0, w1 = T0_NS + JUMP_WINDOW_NS[0], T0_NS + JUMP_WINDOW_NS[1]
+    dropped = [k for k in range(C_N_JS) if w0 <= js_t[k] < w1]
+    kept = [k for k in range(C_N_JS) if k not in dropped]
+    before = max(k for k in kept if js_t[k] < w0)
+    after = min(k for k in kept if js_t[k] >= w1)
+    cases['stamp_jump.bag'] = (
+        [m for m in fresh() if not (m[1] == T_JS and m[2] in dropped)], C_TOPICS, {
+            'topic': T_JS, 'window_t_ns': [w0, w1], 'dropped_indices': dropped,
+            'dropped_t_ns': tns(T_JS, dropped), 'dropped_count': len(dropped),
+            'kept_count': len(kept), 'kept_indices': kept,
+            'gap': {'before_clean_index': before, 'after_clean_index': after,
+                    'before_bag_index': kept.index(before), 'after_bag_index': kept.index(after),
+                    'before_t_ns': js_t[before], 'after_t_ns': js_t[after],
+                    'gap_ns': js_t[after] - js_t[before]},
+            'note': 'kept messages are byte-identical to clean (header.seq keeps the clean index, '
+                    'so seq jumps from 14 to 35); images and poses continue through the gap'})
+
+    rng = np.random.default_rng(SEED + 8)
+    junk = {k: random_not_jpeg(rng, BROKEN_LEN) for k in BROKEN_IDX}
+    out = []
+    for t, tp, k, m in fresh():
+        if tp == T_CAM and k in junk:
+            m = dataclasses.replace(m, data=np.frombuffer(junk[k], dtype=np.uint8))
+        out.append((t, tp, k, m))
+    cases['broken_jpeg.bag'] = (out, C_TOPICS, {
+        'topic': T_CAM, 'indices': BROKEN_IDX, 't_ns': tns(T_CAM, BROKEN_IDX),
+        'stamp_ns': [t - CAM_LATENCY for t in tns(T_CAM, BROKEN_IDX)],
+        'len': BROKEN_LEN, 'sha256': [hashlib.sha256(junk[k]).hexdigest() for k in BROKEN_IDX],
+        'first_bytes_hex': [junk[k][:4].hex() for k in BROKEN_IDX],
+        'rule': f'numpy default_rng(SEED + 8 = {SEED + 8}).integers(0, 256, 500, uint8) per '
+                'image in index order, redrawn if it contains FF D8 anywhere',
+        'note': 'format field stays "jpeg"; header as clean'})
+
+    orig = clip['_payload']['jpegs'][ABSURD_IDX]
+    sof = jpeg_sof0(orig)
+    if sof is None:
+        fail('frame 7 JPEG has no SOF0 segment')
+    off, h0, w0_ = sof
+    patched = bytearray(orig)
+    patched[off + 5:off + 7] = ABSURD_DIM.to_bytes(2, 'big')
+    patched[off + 7:off + 9] = ABSURD_DIM.to_bytes(2, 'big')
+    patched = bytes(patched)
+    out = []
+    for t, tp, k, m in fresh():
+        if tp == T_CAM and k == ABSURD_IDX:
+            m = dataclasses.replace(m, data=np.frombuffer(patched, dtype=np.uint8))
+        out.append((t, tp, k, m))
+    cases['absurd_image_size.bag'] = (out, C_TOPICS, {
+        'topic': T_CAM, 'index': ABSURD_IDX, 't_ns': tns(T_CAM, [ABSURD_IDX])[0],
+        'claimed_width': ABSURD_DIM, 'claimed_height': ABSURD_DIM,
+        'true_width': w0_, 'true_height': h0, 'sof0_marker_offset': off,
+        'patched_byte_ranges': [[off + 5, off + 7], [off + 7, off + 9]],
+        'len': len(patched), 'sha256': hashlib.sha256(patched).hexdigest(),
+        'clean_sha256': hashlib.sha256(orig).hexdigest(),
+        'note': 'starts with FF D8, SOF0 (FF C0) height/width fields = 60000 big-endian; '
+                'all other bytes as the clean frame 7'})
+
+    out = []
+    for t, tp, k, m in fresh():
+        if tp == T_JS:
+            m = dataclasses.replace(m, name=[RENAMED_JOINT if n == NAN_JOINT else n
+                                             for n in m.name])
+        out.append((t, tp, k, m))
+    cases['joint_renamed.bag'] = (out, C_TOPICS, {
+        'topic': T_JS, 'old_name': NAN_JOINT, 'new_name': RENAMED_JOINT, 'name_index': jidx,
+        'affected_count': C_N_JS,
+        'note': 'every joint state; positions as clean'})
+
+    cases['empty_topics.bag'] = ([], C_TOPICS, {
+        'connections': C_TOPICS, 'message_count': 0,
+        'note': 'same five connections (types, message definitions, callerid) as clean.bag'})
+
+    assert list(cases) == CORRUPT_NAMES
+    return cases
+
+
+def write_ros1_msgs(path: Path, ts, msgs: list, connections: list[str]) -> None:
+    w = Writer1(path)
+    w.chunk_threshold = ROS1_CHUNK_THRESHOLD
+    with w:
+        conns = {t: w.add_connection(t, MSGTYPES[t], typestore=ts, callerid='/h1_2_teleop')
+                 for t in connections}
+        for t_ns, topic, _, msg in msgs:
+            w.write(conns[topic], t_ns, ts.serialize_ros1(msg, MSGTYPES[topic]))
+
+
+def read_all(path: Path) -> tuple[list, dict]:
+    """[(topic, t_ns, raw bytes, decoded)] in file order, {topic: msgtype} of the connections."""
+    with AnyReader([path]) as r:
+        msgs = [(c.topic, t, bytes(raw), r.deserialize(raw, c.msgtype))
+                for c, t, raw in r.messages(connections=r.connections)]
+        types = {c.topic: c.msgtype for c in r.connections}
+    return msgs, types
+
+
+def verify_corrupt(cases_json: dict, clip_json: dict) -> None:
+    clean_msgs, _ = read_all(CORRUPT / 'clean.bag')
+    clean = {(tp, t): raw for tp, t, raw, _ in clean_msgs}
+    for name, case in cases_json.items():
+        path = CORRUPT / name
+        msgs, types = read_all(path)
+        d = case['details']
+        counts = {t: 0 for t in types}
+        for tp, *_ in msgs:
+            counts[tp] += 1
+        if list(types) != case['connections'] or counts != case['counts']:
+            fail(f'{name}: connections {list(types)} counts {counts} != cases.json')
+        if types != case['types'] or ros1_chunk_count(path) != case['chunk_count']:
+            fail(f'{name}: types / chunk_count differ from cases.json')
+        by_topic: dict[str, list] = {}
+        for tp, t, raw, m in msgs:
+            by_topic.setdefault(tp, []).append((t, raw, m))
+        for tp, seq in by_topic.items():
+            ts_ = [t for t, _, _ in seq]
+            if ts_ != sorted(set(ts_)):
+                fail(f'{name}: {tp} log times not strictly increasing')
+
+        # Which (topic, log time) must differ from clean.bag.
+        affected: set[tuple[str, int]] = set()
+        if name in ('nan_joints.bag', 'all_nan_joints.bag'):
+            affected = {(T_JS, t) for t in d['t_ns']}
+        elif name == 'stamp_reversal.bag':
+            affected = {(T_JS, t) for t in d['changed_t_ns']}
+        elif name == 'zero_quaternion_cmd.bag':
+            affected = {(T_LW, t) for t in d['t_ns']}
+        elif name == 'broken_jpeg.bag':
+            affected = {(T_CAM, t) for t in d['t_ns']}
+        elif name == 'absurd_image_size.bag':
+            affected = {(T_CAM, d['t_ns'])}
+        elif name == 'joint_renamed.bag':
+            affected = {(T_JS, t) for t, _, _ in by_topic[T_JS]}
+        present = set()
+        for tp, t, raw, _ in msgs:
+            present.add((tp, t))
+            if (tp, t) not in clean:
+                fail(f'{name}: {tp} @ {t} not in clean.bag')
+            if ((tp, t) in affected) == (raw == clean[(tp, t)]):
+                fail(f'{name}: {tp} @ {t} differs from clean.bag where it should not (or v.v.)')
+        missing = set(clean) - present
+        want_missing = set()
+        if name == 'no_joint_states.bag':
+            want_missing = {k for k in clean if k[0] == T_JS}
+        elif name == 'stamp_jump.bag':
+            want_missing = {(T_JS, t) for t in d['dropped_t_ns']}
+        elif name == 'empty_topics.bag':
+            want_missing = set(clean)
+        if missing != want_missing:
+            fail(f'{name}: missing messages {sorted(missing)[:5]}...')
+
+        # The defect itself, from the decoded messages.
+        js = by_topic.get(T_JS, [])
+        if name == 'clean.bag':
+            verify(path, {'topics': case['counts']}, clip_json, ros1=True)
+        elif name in ('nan_joints.bag', 'all_nan_joints.bag'):
+            nan_k = [k for k, (_, _, m) in enumerate(js)
+                     if math.isnan(float(m.position[list(m.name).index(NAN_JOINT)]))]
+            all_nan = sum(int(np.isnan(np.asarray(m.position)).sum()) for _, _, m in js)
+            if nan_k != d['indices'] or all_nan != d['nan_count']:
+                fail(f'{name}: NaN at {nan_k} (total {all_nan})')
+        elif name == 'zero_quaternion_cmd.bag':
+            zero = {tp: [k for k, (_, _, m) in enumerate(seq)
+                         if [m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
+                             m.pose.orientation.w] == [0.0] * 4]
+                    for tp, seq in by_topic.items() if tp.startswith('/teleop/')}
+            if zero != {T_LW: d['indices'], T_RW: [], T_HEAD: []}:
+                fail(f'{name}: zero quaternions at {zero}')
+        elif name == 'stamp_reversal.bag':
+            st = [stamp_ns(m.header) for _, _, m in js]
+            dec = [k for k in range(1, len(st)) if st[k] < st[k - 1]]
+            if dec != d['decreasing_at'] or [st[k] for k in d['indices']] != d['stamp_ns']:
+                fail(f'{name}: stamps decrease at {dec}')
+        elif name == 'stamp_jump.bag':
+            lt = [t for t, _, _ in js]
+            gaps = [lt[k] - lt[k - 1] for k in range(1, len(lt))]
+            g = d['gap']
+            big = [k for k, x in enumerate(gaps, 1) if x != JS_PERIOD]
+            if (big != [g['after_bag_index']] or gaps[big[0] - 1] != g['gap_ns']
+                    or [m.header.seq for _, _, m in js] != d['kept_indices']):
+                fail(f'{name}: gaps {big}')
+        elif name == 'broken_jpeg.bag':
+            bad = [k for k, (_, _, m) in enumerate(by_topic[T_CAM])
+                   if bytes(m.data)[:2] != b'\xff\xd8']
+            lens = [len(by_topic[T_CAM][k][2].data) for k in bad]
+            if bad != d['indices'] or lens != [BROKEN_LEN] * len(bad):
+                fail(f'{name}: non-JPEG images {bad}')
+        elif name == 'absurd_image_size.bag':
+            dims = [jpeg_sof0(bytes(m.data)) for _, _, m in by_topic[T_CAM]]
+            odd = [k for k, s in enumerate(dims) if s is None or s[1:] != (JPEG_H, JPEG_W)]
+            if odd != [d['index']] or dims[d['index']][1:] != (ABSURD_DIM, ABSURD_DIM):
+                fail(f'{name}: odd SOF0 at {odd}')
+        elif name == 'joint_renamed.bag':
+            want = [RENAMED_JOINT if n == NAN_JOINT else n for n in clip_json['joint_state_names']]
+            if any(list(m.name) != want for _, _, m in js):
+                fail(f'{name}: names')
+        print(f'corrupt/{name:24s} {path.stat().st_size:7d} B chunks={case["chunk_count"]}  '
+              + ' '.join(f'{t}={n}' for t, n in counts.items()) + '  OK')
+
+
+def write_corrupt(truth: dict) -> None:
+    """The corrupt/ bags and cases.json (truth = build() output, with _payload)."""
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    clip = clip_truth(truth)
+    cases = corrupt_cases(clip, ts)
+    CORRUPT.mkdir(parents=True, exist_ok=True)
+    for name in CORRUPT_NAMES + ['cases.json']:
+        (CORRUPT / name).unlink(missing_ok=True)
+    defects = {
+        'clean.bag': 'none (baseline 1.0 s episode)',
+        'no_joint_states.bag': '/joint_states absent (no connection, no messages)',
+        'nan_joints.bag': 'joint states 10..19 (10 msgs): left_elbow_joint position = NaN',
+        'all_nan_joints.bag': 'every joint state (50 msgs): left_elbow_joint position = NaN',
+        'zero_quaternion_cmd.bag': '/teleop/left_wrist 5..9 (5 msgs): orientation (0, 0, 0, 0)',
+        'stamp_reversal.bag': 'joint states 20..24: header stamps reversed (20+j carries the '
+                              'stamp of 24-j), log times increasing',
+        'stamp_jump.bag': 'joint states with log time in [t0+0.3 s, t0+0.7 s) dropped '
+                          '(15..34, 20 msgs): 420 ms gap; other topics continue',
+        'broken_jpeg.bag': '/cam/left/compressed 3, 4, 5: data = 500 random bytes (no FF D8)',
+        'absurd_image_size.bag': '/cam/left/compressed 7: JPEG whose SOF0 claims 60000x60000',
+        'joint_renamed.bag': 'every joint state: left_elbow_joint named l_elbow',
+        'empty_topics.bag': 'all five connections, zero messages',
+    }
+    out = {}
+    for name, (msgs, conns, details) in cases.items():
+        write_ros1_msgs(CORRUPT / name, ts, msgs, conns)
+        out[name] = {
+            'defect': defects[name],
+            'details': details,
+            'counts': {t: sum(1 for m in msgs if m[1] == t) for t in conns},
+            'connections': conns,
+            'types': {t: MSGTYPES[t] for t in conns},
+            'chunk_count': ros1_chunk_count(CORRUPT / name),
+        }
+    text = json.dumps(out, indent=1, allow_nan=False) + '\n'
+    (CORRUPT / 'cases.json').write_text(text)
+    reread = json.loads(text)
+    if reread != out:
+        fail('cases.json does not round-trip')
+    clip_json = json.loads(json.dumps({k: v for k, v in clip.items() if k != '_payload'}))
+    verify_corrupt(reread, clip_json)
+    total = sum(f.stat().st_size for f in CORRUPT.iterdir() if f.is_file())
+    print(f'corrupt/cases.json {(CORRUPT / "cases.json").stat().st_size} B; '
+          f'corrupt/ total {total} B')
+
+
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap.add_argument('--corrupt', action='store_true',
+                    help='write only tests/data/robot/corrupt/ (the default writes everything)')
+    args = ap.parse_args()
+    if args.corrupt:
+        write_corrupt(build())
+        return
     truth = build()
     OUT.mkdir(parents=True, exist_ok=True)
     targets = {
@@ -523,6 +963,8 @@ def main() -> None:
         print(f'{name:14s} {size:8d} B{chunks}  msgs-digest {dig}  {tops}  OK')
     total += (OUT / 'truth.json').stat().st_size + (OUT / 'SOURCE.md').stat().st_size
     print(f'truth.json {(OUT / "truth.json").stat().st_size} B; total {total} B')
+
+    write_corrupt(build())
 
 
 if __name__ == '__main__':

@@ -275,3 +275,101 @@ fn info_prints_counts_rates_and_problems() {
     assert!((hz - 50.0).abs() < 1e-6, "{hz}");
     assert_eq!(j["lost_messages"], 0);
 }
+
+/// The corrupt-input suite for robot logs (`tests/data/robot/corrupt/`, written by
+/// rosbags with one defect each, `cases.json`): all in one run, so every bad episode
+/// is quarantined or repaired with its reason while the others complete.
+#[test]
+fn corrupt_robot_logs_are_repaired_or_quarantined_precisely() {
+    let dir = robot_data().join("corrupt");
+    let cases: J =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("cases.json")).unwrap()).unwrap();
+    let mut names: Vec<&String> = cases.as_object().unwrap().keys().collect();
+    names.sort();
+    let paths: Vec<PathBuf> = names.iter().map(|n| dir.join(n.as_str())).collect();
+    let case = Case::new("ingest-robot-corrupt");
+    case.manifest(&manifest(&paths, ""));
+    let r = case.pipeline(&["run"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let q = case.report().quarantined();
+    let reason = |id: &str| -> String {
+        q.iter()
+            .find(|x| x["episode"] == id)
+            .map(|x| x["reason"].as_str().unwrap().to_string())
+            .unwrap_or_else(|| panic!("{id} was not quarantined: {q:?}"))
+    };
+    assert_eq!(q.len(), 4, "{q:?}");
+    assert!(reason("no_joint_states").contains("no messages on /joint_states"));
+    assert!(reason("empty_topics").contains("no messages on /joint_states"));
+    let r = reason("all_nan_joints");
+    assert!(
+        r.contains("all 50 on /joint_states rejected") && r.contains("`left_elbow_joint` is NaN"),
+        "{r}"
+    );
+    assert!(reason("joint_renamed").contains("joint `left_elbow_joint` is missing"));
+
+    let meta = |id: &str| hp_episode::read_meta(&episode_dir(&case, id)).unwrap();
+    let repairs = |id: &str| meta(id).repairs;
+    assert_eq!(meta("clean").frames, 30);
+    assert!(
+        repairs("clean").values().all(|&v| v == 0),
+        "{:?}",
+        repairs("clean")
+    );
+
+    // NaN joints: 10 states rejected; images near them lose their partner, counted.
+    let m = meta("nan_joints");
+    assert_eq!(m.repairs["joint_states_rejected"], 10);
+    assert_eq!(m.frames + m.repairs["frames_unsynced"], 30);
+
+    assert_eq!(repairs("zero_quaternion_cmd")["commands_rejected"], 5);
+    let decreases = cases["stamp_reversal.bag"]["details"]["decrease_count"]
+        .as_u64()
+        .unwrap();
+    assert_eq!(
+        repairs("stamp_reversal")["joint_stamps_out_of_order"],
+        decreases
+    );
+
+    // The 420 ms hole in the joint states: exactly the images farther than 50 ms from
+    // every remaining joint state are dropped.
+    let t = truth();
+    let kept: Vec<i64> = cases["stamp_jump.bag"]["details"]["kept_indices"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|i| {
+            t["joint_states"][i.as_u64().unwrap() as usize]["t_ns"]
+                .as_i64()
+                .unwrap()
+        })
+        .collect();
+    let far = (0..30)
+        .filter(|&k| {
+            let s = t["images"][k]["stamp_ns"].as_i64().unwrap();
+            kept.iter().map(|j| (j - s).abs()).min().unwrap() > 50_000_000
+        })
+        .count() as u64;
+    assert!(far > 5, "{far}");
+    let m = meta("stamp_jump");
+    assert_eq!(m.repairs["frames_unsynced"], far);
+    assert_eq!(m.frames, 30 - far);
+
+    assert_eq!(repairs("broken_jpeg")["images_undecodable"], 3);
+    assert_eq!(meta("broken_jpeg").frames, 27);
+    assert_eq!(repairs("absurd_image_size")["images_undecodable"], 1);
+    assert_eq!(meta("absurd_image_size").image_size, Some([64, 48]));
+
+    // The renamed joint ingests once the manifest maps its name.
+    let case = Case::new("ingest-robot-renamed");
+    case.manifest(&manifest(
+        &[dir.join("joint_renamed.bag")],
+        "params = { joint_map = [\"l_elbow=left_elbow_joint\"] }",
+    ));
+    case.pipeline(&["run"]).ok();
+    assert_eq!(meta_of(&case, "joint_renamed").frames, 30);
+}
+
+fn meta_of(case: &Case, id: &str) -> hp_episode::EpisodeMeta {
+    hp_episode::read_meta(&episode_dir(case, id)).unwrap()
+}

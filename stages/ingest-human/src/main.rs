@@ -7,9 +7,14 @@
 //! removed, row length kept), the channel order recorded. Robot PH2D files (ids not
 //! starting with 1) read the same way; their embodiment comes from the attribute.
 //!
-//! Recognised but not yet read (a clear error, not a guess): the authors' raw recording
-//! layout (`episode_<k>.hdf5` with `/obs/timestamp` and `/action/cmd/*`, with the
-//! stereo mp4) and the native MCAP capture.
+//! And the authors' **raw recording layout** (`episode_<k>.hdf5` with `/obs/timestamp`
+//! and `/action/cmd/*`, `_meta.json`, the side-by-side `_stereo.mp4` decoded by ffmpeg,
+//! `_vid_timestamps.json`): see `recording.rs`.
+//!
+//! Recognised but not yet read (a clear error, not a guess): the native MCAP capture.
+
+mod recording;
+mod video;
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -27,7 +32,7 @@ fn description() -> StageDescription {
         "ingest-human",
         1,
         StageKind::Map,
-        "human demonstrations (PH2D processed HDF5) -> canonical episodes",
+        "human demonstrations (PH2D processed HDF5, the authors' raw recordings) -> canonical episodes",
     )
     .input(
         "captures",
@@ -52,6 +57,36 @@ fn description() -> StageDescription {
         ParamType::Float,
         Some(json!(0.1)),
         "a wrist moving farther than this between two frames starts a new execution",
+    )
+    .param(
+        "drop_tail_s",
+        ParamType::Float,
+        Some(json!(3.0)),
+        "recordings: seconds of video dropped at the end (the stop gesture)",
+    )
+    .param(
+        "match_tolerance_ms",
+        ParamType::Float,
+        Some(json!(200.0)),
+        "recordings: a video frame farther than this from every pose fails the episode",
+    )
+    .param(
+        "max_gap_frames",
+        ParamType::Int,
+        Some(json!(10)),
+        "recordings: longest run of lost-tracking pose frames that is interpolated",
+    )
+    .param(
+        "max_wrist_speed_m_s",
+        ParamType::Float,
+        Some(json!(10.0)),
+        "recordings: a wrist faster than this between pose frames is a tracking error",
+    )
+    .param(
+        "jpeg_quality",
+        ParamType::Int,
+        Some(json!(50)),
+        "recordings: JPEG quality of the 320x240 frames (the authors: 50)",
     )
     .param(
         "skip_description",
@@ -87,11 +122,17 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     }
     let file =
         hdf5::File::open(&path).map_err(|e| bad(None, format!("HDF5 cannot be opened: {e}")))?;
-    if file.link_exists("obs") || file.link_exists("action/cmd") {
-        return Err(bad(
-            None,
-            "the authors' raw recording layout (/obs/timestamp, /action/cmd/*, stereo mp4) is recognised but not read yet".into(),
-        ));
+    if file.link_exists("obs") || file.link_exists("action") && file.link_exists("action/cmd") {
+        let prm = recording::Params {
+            drop_tail_s: job.param_f64("drop_tail_s")?,
+            match_tolerance_ms: job.param_f64("match_tolerance_ms")?,
+            max_gap_frames: job.param_i64("max_gap_frames")?.max(0) as usize,
+            max_wrist_speed_m_s: job.param_f64("max_wrist_speed_m_s")?,
+            jpeg_quality: job.param_i64("jpeg_quality")?.clamp(1, 100) as u8,
+            skip_description: job.param_str("skip_description")?.to_string(),
+        };
+        let out_dir = job.output_dir("episodes")?.to_path_buf();
+        return recording::ingest(ep, &file, &out_dir, &prm, report);
     }
     let fps = job.param_f64("fps")?;
     if !fps.is_finite() || fps <= 0.0 {

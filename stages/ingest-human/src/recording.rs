@@ -1,0 +1,504 @@
+//! The authors' raw human recording (`hat-reference.md` §1.1, §2.2): `episode_<k>.hdf5`
+//! (`/obs/timestamp`, `/action/cmd/*` already in the processed frame conventions of §1.3),
+//! `episode_<k>_meta.json`, `episode_<k>_stereo.mp4`, `episode_<k>_vid_timestamps.json`.
+//!
+//! Steps, as the authors' post-processing does them, with the repairs it does silently
+//! made explicit and counted:
+//! 1. tracking loss: pose frames with a zero-determinant or non-finite matrix, non-finite
+//!    keypoints, or a wrist moving faster than `max_wrist_speed_m_s` are bad; runs of at
+//!    most `max_gap_frames` are interpolated (slerp for rotations, lerp otherwise), runs at
+//!    either end held, longer runs quarantine the episode;
+//! 2. the video frames, minus the last `drop_tail_s` (the thumbs-up gesture);
+//! 3. each video frame matched to the nearest pose timestamp; farther than
+//!    `match_tolerance_ms` fails the episode, as theirs does;
+//! 4. action = the matched command in the unified space; state[t] = action[t-1]
+//!    (state[0] = action[0]) with the head slot zeroed;
+//! 5. images: split side by side (mono: left = right), crop 4:3, INTER_AREA 320×240, JPEG.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use hdf5_metno as hdf5;
+use hp_core::geometry::{
+    quaternion_from_rotation, rot6d_from_rotation, rotation_from_quaternion, slerp,
+};
+use hp_core::layout::{self, DIM};
+use hp_core::{EpisodeInput, StageError, StageReport};
+use hp_episode::{ChannelOrder, EpisodeMeta, Frame, ImageRow, ImageWriter, Source};
+use nalgebra::{Matrix3, Rotation3, Vector3};
+
+use crate::video;
+
+pub struct Params {
+    pub drop_tail_s: f64,
+    pub match_tolerance_ms: f64,
+    pub max_gap_frames: usize,
+    pub max_wrist_speed_m_s: f64,
+    pub jpeg_quality: u8,
+    pub skip_description: String,
+}
+
+const KEYS: [&str; 5] = [
+    "action/cmd/head_mat",
+    "action/cmd/rel_left_wrist_mat",
+    "action/cmd/rel_right_wrist_mat",
+    "action/cmd/rel_left_hand_keypoints",
+    "action/cmd/rel_right_hand_keypoints",
+];
+
+/// One pose frame: head, left wrist, right wrist as (R, t); 25 keypoints per hand.
+#[derive(Clone)]
+struct Pose {
+    mats: [(Matrix3<f64>, Vector3<f64>); 3],
+    kps: [[Vector3<f64>; 25]; 2],
+}
+
+fn companion(ep: &EpisodeInput, role: &str, suffix: &str) -> PathBuf {
+    if let Some(p) = ep.companions.get(role) {
+        return p.clone();
+    }
+    let stem = ep
+        .path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    ep.path.with_file_name(format!("{stem}{suffix}"))
+}
+
+fn name_of(p: &Path) -> String {
+    p.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
+}
+
+pub fn ingest(
+    ep: &EpisodeInput,
+    file: &hdf5::File,
+    out_dir: &Path,
+    prm: &Params,
+    report: &mut StageReport,
+) -> Result<(), StageError> {
+    let h5name = name_of(&ep.path);
+    let bad = |f: &str, frame: Option<u64>, why: String| StageError::bad_input(f, frame, why);
+
+    // Meta and language.
+    let meta_path = companion(ep, "meta", "_meta.json");
+    let meta_text = std::fs::read_to_string(&meta_path)
+        .map_err(|e| bad(&name_of(&meta_path), None, format!("unreadable: {e}")))?;
+    let meta_json: serde_json::Value = serde_json::from_str(&meta_text)
+        .map_err(|e| bad(&name_of(&meta_path), None, format!("not JSON: {e}")))?;
+    let description = meta_json["description"].as_str().map(str::to_string);
+    if description.as_deref() == Some(prm.skip_description.as_str()) {
+        return Err(bad(
+            &name_of(&meta_path),
+            None,
+            format!(
+                "described as \"{}\": skipped, as the authors do",
+                prm.skip_description
+            ),
+        ));
+    }
+
+    // Poses.
+    let ts = file
+        .dataset("obs/timestamp")
+        .and_then(|d| d.read_raw::<f64>())
+        .map_err(|e| bad(&h5name, None, format!("/obs/timestamp: {e}")))?;
+    let n = ts.len();
+    if n < 2 {
+        return Err(bad(&h5name, None, format!("only {n} pose frames")));
+    }
+    let mut raw: Vec<Vec<f64>> = Vec::new();
+    for (k, key) in KEYS.iter().enumerate() {
+        let d = file
+            .dataset(key)
+            .map_err(|_| bad(&h5name, None, format!("no `/{key}` dataset")))?;
+        let want: Vec<usize> = if k < 3 { vec![n, 4, 4] } else { vec![n, 25, 3] };
+        if d.shape() != want {
+            return Err(bad(
+                &h5name,
+                None,
+                format!("`/{key}` has shape {:?}, expected {want:?}", d.shape()),
+            ));
+        }
+        raw.push(
+            d.read_raw::<f64>()
+                .map_err(|e| bad(&h5name, None, format!("/{key}: {e}")))?,
+        );
+    }
+    if let Some(i) = ts.iter().position(|t| !t.is_finite()) {
+        return Err(bad(
+            &h5name,
+            Some(i as u64),
+            "/obs/timestamp is not finite".into(),
+        ));
+    }
+    if let Some(i) = (1..n).find(|&i| ts[i] <= ts[i - 1]) {
+        return Err(bad(
+            &h5name,
+            Some(i as u64),
+            format!(
+                "/obs/timestamp goes backwards or repeats ({} after {})",
+                ts[i],
+                ts[i - 1]
+            ),
+        ));
+    }
+    let mut poses: Vec<Option<Pose>> = (0..n)
+        .map(|i| {
+            let mut mats = [(Matrix3::zeros(), Vector3::zeros()); 3];
+            for (k, m) in mats.iter_mut().enumerate() {
+                let a = &raw[k][i * 16..(i + 1) * 16];
+                if !a.iter().all(|v| v.is_finite()) {
+                    return None;
+                }
+                let r = Matrix3::from_fn(|r, c| a[r * 4 + c]);
+                if r.determinant().abs() < 1e-6 {
+                    return None;
+                }
+                *m = (r, Vector3::new(a[3], a[7], a[11]));
+            }
+            let mut kps = [[Vector3::zeros(); 25]; 2];
+            for (h, hand) in kps.iter_mut().enumerate() {
+                let a = &raw[3 + h][i * 75..(i + 1) * 75];
+                if !a.iter().all(|v| v.is_finite()) {
+                    return None;
+                }
+                for (j, p) in hand.iter_mut().enumerate() {
+                    *p = Vector3::new(a[j * 3], a[j * 3 + 1], a[j * 3 + 2]);
+                }
+            }
+            Some(Pose { mats, kps })
+        })
+        .collect();
+    let lost = poses.iter().filter(|p| p.is_none()).count() as u64;
+    // Impossible jumps: a wrist faster than the limit relative to the last good frame.
+    let mut jumps = 0u64;
+    let mut last: Option<usize> = None;
+    for i in 0..n {
+        let Some(p) = &poses[i] else { continue };
+        if let Some(j) = last {
+            let q = poses[j].as_ref().expect("last good");
+            let dt = ts[i] - ts[j];
+            let fast =
+                (1..3).any(|k| (p.mats[k].1 - q.mats[k].1).norm() > prm.max_wrist_speed_m_s * dt);
+            if fast {
+                poses[i] = None;
+                jumps += 1;
+                continue;
+            }
+        }
+        last = Some(i);
+    }
+    let (interpolated, held) = repair(&mut poses, &ts, prm.max_gap_frames).map_err(|(a, b)| {
+        bad(
+            &h5name,
+            Some(a as u64),
+            format!(
+                "tracking lost for {} pose frames ({a}..={b}), more than max_gap_frames = {}",
+                b - a + 1,
+                prm.max_gap_frames
+            ),
+        )
+    })?;
+    let poses: Vec<Pose> = poses.into_iter().map(|p| p.expect("repaired")).collect();
+
+    // Video frames and their timestamps.
+    let vts_path = companion(ep, "video_timestamps", "_vid_timestamps.json");
+    let vts_json: serde_json::Value = std::fs::read_to_string(&vts_path)
+        .map_err(|e| bad(&name_of(&vts_path), None, format!("unreadable: {e}")))
+        .and_then(|t| {
+            serde_json::from_str(&t)
+                .map_err(|e| bad(&name_of(&vts_path), None, format!("not JSON: {e}")))
+        })?;
+    let vts: Vec<f64> = vts_json["video_frame_timestamps"]
+        .as_array()
+        .and_then(|a| a.iter().map(|v| v.as_f64()).collect())
+        .ok_or_else(|| {
+            bad(
+                &name_of(&vts_path),
+                None,
+                "no `video_frame_timestamps` number list".into(),
+            )
+        })?;
+    let video_path = companion(ep, "video", "_stereo.mp4");
+    let vname = name_of(&video_path);
+    let mut frames_in = video::Frames::open(&video_path).map_err(|e| bad(&vname, None, e))?;
+    let (w, h) = (frames_in.width, frames_in.height);
+    let stereo = video::is_side_by_side(w, h);
+    if h * 4 / 3 > if stereo { w / 2 } else { w } {
+        return Err(bad(
+            &vname,
+            None,
+            format!("{w}x{h} is narrower than 4:3 per eye"),
+        ));
+    }
+    let fps = if vts.len() > 1 {
+        (vts.len() - 1) as f64 / (vts[vts.len() - 1] - vts[0])
+    } else {
+        30.0
+    };
+    let drop = (prm.drop_tail_s * fps).round() as usize;
+    let keep = vts.len().saturating_sub(drop);
+    if keep < 2 {
+        return Err(bad(
+            &vname,
+            None,
+            format!(
+                "{} video frames: nothing left after dropping the last {} s",
+                vts.len(),
+                prm.drop_tail_s
+            ),
+        ));
+    }
+    // Match every kept frame first (a failure must not leave half an episode).
+    let tol = prm.match_tolerance_ms / 1e3;
+    let mut matched = Vec::with_capacity(keep);
+    for (i, &t) in vts.iter().take(keep).enumerate() {
+        let j = ts.partition_point(|&x| x < t);
+        let best = [j.saturating_sub(1), j.min(n - 1)]
+            .into_iter()
+            .min_by(|&a, &b| (ts[a] - t).abs().total_cmp(&(ts[b] - t).abs()))
+            .expect("two candidates");
+        let dt = (ts[best] - t).abs();
+        if dt > tol {
+            return Err(bad(
+                &name_of(&vts_path),
+                Some(i as u64),
+                format!(
+                    "video frame {i} is {:.0} ms from the nearest pose (limit {} ms)",
+                    dt * 1e3,
+                    prm.match_tolerance_ms
+                ),
+            ));
+        }
+        matched.push(best);
+    }
+
+    let actions: Vec<[f64; DIM]> = matched.iter().map(|&j| unified(&poses[j])).collect();
+    let mut images = ImageWriter::create(&out_dir.join(hp_episode::IMAGES_FILE))
+        .map_err(|e| StageError::internal(e.to_string()))?;
+    let t0 = vts[0];
+    let mut frames = Vec::with_capacity(keep);
+    let mut decoded = 0usize;
+    for i in 0..keep {
+        let rgb = match frames_in
+            .next_frame()
+            .map_err(|e| bad(&vname, Some(i as u64), e))?
+        {
+            Some(f) => f,
+            None => break,
+        };
+        decoded += 1;
+        let left = video::eye_320x240(rgb, w, h, false);
+        let lj = video::encode_jpeg(&left, video::OUT_W, video::OUT_H, prm.jpeg_quality)
+            .map_err(StageError::internal)?;
+        let rj = if stereo {
+            let right = video::eye_320x240(rgb, w, h, true);
+            Some(
+                video::encode_jpeg(&right, video::OUT_W, video::OUT_H, prm.jpeg_quality)
+                    .map_err(StageError::internal)?,
+            )
+        } else {
+            None
+        };
+        let t_ns = ((vts[i] - t0) * 1e9).round() as i64;
+        let row = images
+            .push(ImageRow {
+                t_ns,
+                left: lj,
+                right: rj,
+            })
+            .map_err(|e| StageError::internal(e.to_string()))?;
+        let mut state = if i == 0 { actions[0] } else { actions[i - 1] };
+        let head = layout::field("head_rot6d").expect("field");
+        state[head.offset..head.offset + head.len].fill(0.0);
+        frames.push(Frame {
+            t_ns,
+            state,
+            action: actions[i],
+            joint_pos: None,
+            image: Some(row),
+            state_hat_extras: None,
+            action_hat_extras: None,
+        });
+    }
+    let n_images = images
+        .finish()
+        .map_err(|e| StageError::internal(e.to_string()))?;
+    if decoded < keep {
+        report.warnings.push(format!(
+            "{vname}: {decoded} video frames decoded, {} timestamps (after the tail drop): the video is shorter; the episode ends with it",
+            keep
+        ));
+    }
+    if decoded < 2 {
+        return Err(bad(
+            &vname,
+            None,
+            format!("only {decoded} video frames decode"),
+        ));
+    }
+    let last_t = vts[decoded - 1];
+    let poses_unused = ts.iter().filter(|&&t| t > last_t + tol).count() as u64;
+    for (k, v) in [
+        ("poses_tracking_lost", lost),
+        ("poses_impossible_jump", jumps),
+        ("poses_interpolated", interpolated),
+        ("poses_held", held),
+        ("video_frames_dropped_tail", drop.min(vts.len()) as u64),
+        ("video_frames_missing", (keep - decoded) as u64),
+        ("poses_after_video", poses_unused),
+    ] {
+        report.count(k, v);
+    }
+
+    let mut source = Source {
+        format: "hat-recording".into(),
+        ..Default::default()
+    };
+    for p in [&ep.path, &meta_path, &video_path, &vts_path] {
+        let (_, d) = hp_core::digest::hash_file_bytes(p).map_err(|e| StageError::io(p, e))?;
+        source.files.insert(name_of(p), d.to_string());
+    }
+    let mut attrs = BTreeMap::new();
+    if let Some(obj) = meta_json.as_object() {
+        for (k, v) in obj {
+            attrs.insert(k.clone(), v.clone());
+        }
+    }
+    source.attrs = attrs;
+    let mut meta = EpisodeMeta::new(&ep.id, "human", source);
+    meta.task = ep.labels.task.clone();
+    meta.description = ep.labels.description.clone().or(description);
+    meta.labels = ep.labels.clone();
+    meta.t0_ns = (t0 * 1e9).round() as i64;
+    meta.images = n_images;
+    meta.cameras = if stereo {
+        vec!["left".into(), "right".into()]
+    } else {
+        vec!["left".into()]
+    };
+    meta.image_channel_order = ChannelOrder::Rgb;
+    meta.image_size = Some([video::OUT_W as u32, video::OUT_H as u32]);
+    for (k, v) in [
+        ("poses_tracking_lost", lost),
+        ("poses_impossible_jump", jumps),
+        ("poses_interpolated", interpolated),
+        ("poses_held", held),
+        ("video_frames_dropped_tail", drop.min(vts.len()) as u64),
+        ("video_frames_missing", (keep - decoded) as u64),
+    ] {
+        meta.repairs.insert(k.into(), v);
+    }
+    report.count("frames_written", frames.len() as u64);
+    hp_episode::finish_episode(out_dir, meta, &frames)
+        .map_err(|e| StageError::internal(e.to_string()))?;
+    Ok(())
+}
+
+/// Fill bad pose frames: interior runs up to `max_gap` by interpolation, runs touching
+/// either end by holding the nearest good frame. Err((first, last)) of a run too long.
+fn repair(
+    poses: &mut [Option<Pose>],
+    ts: &[f64],
+    max_gap: usize,
+) -> Result<(u64, u64), (usize, usize)> {
+    let n = poses.len();
+    let good: Vec<usize> = (0..n).filter(|&i| poses[i].is_some()).collect();
+    if good.is_empty() {
+        return Err((0, n - 1));
+    }
+    let (mut interp, mut held) = (0u64, 0u64);
+    let mut i = 0;
+    while i < n {
+        if poses[i].is_some() {
+            i += 1;
+            continue;
+        }
+        let a = i;
+        while i < n && poses[i].is_none() {
+            i += 1;
+        }
+        let b = i - 1;
+        if b - a + 1 > max_gap {
+            return Err((a, b));
+        }
+        match (a.checked_sub(1), (i < n).then_some(i)) {
+            (Some(p), Some(q)) => {
+                let (pa, pb) = (
+                    poses[p].clone().expect("good"),
+                    poses[q].clone().expect("good"),
+                );
+                for k in a..=b {
+                    let s = (ts[k] - ts[p]) / (ts[q] - ts[p]);
+                    poses[k] = Some(lerp_pose(&pa, &pb, s));
+                    interp += 1;
+                }
+            }
+            (Some(p), None) => {
+                let v = poses[p].clone();
+                for slot in poses.iter_mut().take(b + 1).skip(a) {
+                    *slot = v.clone();
+                    held += 1;
+                }
+            }
+            (None, Some(q)) => {
+                let v = poses[q].clone();
+                for slot in poses.iter_mut().take(b + 1).skip(a) {
+                    *slot = v.clone();
+                    held += 1;
+                }
+            }
+            (None, None) => unreachable!("there is a good frame"),
+        }
+    }
+    Ok((interp, held))
+}
+
+fn lerp_pose(a: &Pose, b: &Pose, s: f64) -> Pose {
+    let mut out = a.clone();
+    for k in 0..3 {
+        let ra = quaternion_from_rotation(&Rotation3::from_matrix_unchecked(a.mats[k].0));
+        let rb = quaternion_from_rotation(&Rotation3::from_matrix_unchecked(b.mats[k].0));
+        let r = rotation_from_quaternion(&slerp(&ra, &rb, s));
+        out.mats[k] = (*r.matrix(), a.mats[k].1 * (1.0 - s) + b.mats[k].1 * s);
+    }
+    for h in 0..2 {
+        for j in 0..25 {
+            out.kps[h][j] = a.kps[h][j] * (1.0 - s) + b.kps[h][j] * s;
+        }
+    }
+    out
+}
+
+/// The stored command (already in the unified frames) as a 54-D vector.
+fn unified(p: &Pose) -> [f64; DIM] {
+    let mut u = [0.0; DIM];
+    let put = |u: &mut [f64; DIM], name: &str, v: &[f64]| {
+        let f = layout::field(name).expect("field");
+        u[f.offset..f.offset + f.len].copy_from_slice(v);
+    };
+    let r6 = |m: &Matrix3<f64>| rot6d_from_rotation(&Rotation3::from_matrix_unchecked(*m));
+    put(&mut u, "head_rot6d", &r6(&p.mats[0].0));
+    for (k, side) in [(1, "left"), (2, "right")] {
+        put(&mut u, &format!("{side}_wrist_rot6d"), &r6(&p.mats[k].0));
+        put(
+            &mut u,
+            &format!("{side}_wrist_pos_m"),
+            p.mats[k].1.as_slice(),
+        );
+        for (fi, finger) in ["thumb", "index", "middle", "ring", "pinky"]
+            .iter()
+            .enumerate()
+        {
+            let tip = p.kps[k - 1][hp_core::human::WEBXR_TIPS[fi]];
+            put(
+                &mut u,
+                &format!("{side}_{finger}_tip_pos_m"),
+                tip.as_slice(),
+            );
+        }
+    }
+    u
+}
