@@ -1,20 +1,24 @@
 #!/usr/bin/env bash
-# The main job. Until the synthetic world (`synth`) and the real stages land, the only
-# stages are the orchestrator's test stages, so this runs the orchestrator demo manifest
-# (tests/data/demo) end to end: DAG, status, run, rerun (no work), an edit, status again.
+# The main job: make the synthetic world (human recordings + robot bags, the paper's
+# narrow-robot / broad-human protocol) and run manifests/demo.toml on it: DAG, status,
+# run, a rerun that does nothing, one new capture, and the rerun that ingests only it.
+#
+#   bash scripts/demo.sh [HUMAN_EPISODES] [ROBOT_EPISODES]     (default 24 and 8)
 set -euo pipefail
 cd "$(dirname "$0")/.."
+command -v ffmpeg >/dev/null 2>&1 || { apt-get update -q && apt-get install -y -q ffmpeg; }
+command -v pkg-config >/dev/null 2>&1 && pkg-config --exists hdf5 || { apt-get update -q && apt-get install -y -q pkg-config libhdf5-dev; }
 cargo build --workspace --bins --locked
-P=target/debug/pipeline
-work=$(mktemp -d)
-cp -r tests/data/demo/. "$work/"
-M="$work/manifest.toml"
-$P -m "$M" dag
-$P -m "$M" status
-$P -m "$M" run
-$P -m "$M" run                       # nothing to do
-echo "9" >> "$work/raw/pour/ep_2.txt"  # a changed capture
-$P -m "$M" status
-$P -m "$M" run
-cat "$work/build/out/summary/summary/summary.json"; echo
-echo "demo build root: $work/build"
+H=${1:-24}; R=${2:-8}
+B=target/debug
+$B/synth generate --out data/synth --human "$H" --robot "$R" --skip-existing
+P="$B/pipeline -m manifests/demo.toml"
+$P dag
+$P status | tail -3
+$P run
+$P run                                   # nothing to do
+# One more robot capture arrives: only it is ingested.
+$B/synth generate --out data/synth --human "$H" --robot "$((R + 1))" --skip-existing
+$P status | tail -3
+$P run
+echo "episodes: build/out/human/episodes/ and build/out/robot/episodes/ (hp.episode/1)"

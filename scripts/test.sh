@@ -11,6 +11,8 @@ need=()
 command -v cc >/dev/null 2>&1 || need+=(gcc)
 command -v pkg-config >/dev/null 2>&1 || need+=(pkg-config)
 pkg-config --exists hdf5 2>/dev/null || need+=(libhdf5-dev)
+# ffmpeg: ingest-human decodes the authors' mp4s with it; synth encodes its own.
+command -v ffmpeg >/dev/null 2>&1 || need+=(ffmpeg)
 if [ ${#need[@]} -gt 0 ]; then
   apt-get update -q && apt-get install -y -q "${need[@]}"
 fi

@@ -224,3 +224,171 @@ fn the_ph2d_manifest_runs_on_the_authors_folder_layout() {
     let p = ep("402-pick_fixture_robot/processed_episode_0");
     assert_eq!(p.task.as_deref(), Some("pick"));
 }
+
+fn recordings() -> PathBuf {
+    repo_root().join("tests/data/hat-recording")
+}
+
+fn mean_rgb(jpeg: &[u8]) -> [f64; 3] {
+    let mut d = jpeg_decoder::Decoder::new(jpeg);
+    let px = d.decode().unwrap();
+    let info = d.info().unwrap();
+    assert_eq!((info.width, info.height), (320, 240));
+    let mut s = [0.0; 3];
+    for p in px.chunks(3) {
+        for k in 0..3 {
+            s[k] += p[k] as f64;
+        }
+    }
+    s.map(|v| v / (320.0 * 240.0))
+}
+
+/// The authors' raw recordings (h5py + OpenCV wrote them, `scripts/hat_recording_fixtures.py`):
+/// frames, matching, the 3 s tail drop, the 54-D actions and states and the image path
+/// (split, 4:3 crop, INTER_AREA 320x240) as `expected.json` computed them with numpy and
+/// OpenCV; tracking loss repaired where theirs passes zeros through; bad episodes
+/// quarantined as theirs fail.
+#[test]
+fn raw_recordings_ingest_as_the_authors_process_them() {
+    let e: J =
+        serde_json::from_str(&std::fs::read_to_string(recordings().join("expected.json")).unwrap())
+            .unwrap();
+    let case = Case::new("ingest-hatrec");
+    case.manifest(&format!(
+        r#"schema = "hp.manifest/1"
+[inputs.rec]
+glob = {:?}
+schema = "raw.human-capture/1"
+with = {{ meta = "{{stem}}_meta.json", video = "{{stem}}_stereo.mp4", video_timestamps = "{{stem}}_vid_timestamps.json" }}
+[stages.ingest]
+uses = "ingest-human"
+inputs = {{ captures = "inputs.rec" }}
+# Near-lossless JPEG here, so the image check measures the geometry (split, crop,
+# INTER_AREA) and not quality-50 compression error.
+params = {{ jpeg_quality = 98 }}
+"#,
+        format!("{}/*/episode_*.hdf5", recordings().display())
+    ));
+    let r = case.pipeline(&["run"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let q = case.report().quarantined();
+    let reason = |folder: &str| -> Option<(String, Option<u64>)> {
+        q.iter()
+            .find(|x| x["episode"].as_str().unwrap().starts_with(folder))
+            .map(|x| {
+                (
+                    x["reason"].as_str().unwrap().to_string(),
+                    x["frame"].as_u64(),
+                )
+            })
+    };
+    for (name, ex) in e["episodes"].as_object().unwrap() {
+        let folder = ex["folder"].as_str().unwrap();
+        let outcome = ex["authors_outcome"]["result"].as_str().unwrap();
+        if outcome != "processed" {
+            let (why, frame) =
+                reason(folder).unwrap_or_else(|| panic!("{name} should be quarantined: {q:?}"));
+            match name.as_str() {
+                "drop" => assert!(why.contains("described as \"drop\""), "{why}"),
+                "timestamp_gap" => {
+                    let first = ex["failing_video_frames"][0]["video_frame"]
+                        .as_u64()
+                        .or(ex["failing_video_frames"][0].as_u64());
+                    assert!(
+                        why.contains("from the nearest pose (limit 200 ms)"),
+                        "{why}"
+                    );
+                    assert_eq!(frame, first, "{why}");
+                }
+                other => panic!("unexpected failing case {other}"),
+            }
+            continue;
+        }
+        assert!(reason(folder).is_none(), "{name}: {:?}", reason(folder));
+        let dir = case
+            .dir
+            .join("build/out/ingest/episodes")
+            .join(format!("{folder}/episode_0"));
+        let meta = hp_episode::read_meta(&dir).unwrap();
+        let outs = ex["outputs"].as_array().unwrap();
+        assert_eq!(meta.frames as usize, outs.len(), "{name}");
+        assert_eq!(meta.embodiment, "human");
+        assert_eq!(
+            meta.description.as_deref(),
+            ex["meta"]["description"].as_str()
+        );
+        let stereo = ex["video"]["side_by_side"].as_bool().unwrap();
+        assert_eq!(meta.cameras.len(), if stereo { 2 } else { 1 }, "{name}");
+        let affected: Vec<u64> = ex["tracking_loss"]["output_frames_with_affected_action"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .chain(
+                ex["tracking_loss"]["output_frames_with_affected_state"]
+                    .as_array()
+                    .unwrap(),
+            )
+            .map(|v| v.as_u64().unwrap())
+            .collect();
+        let frames = hp_episode::read_frames(&dir.join(hp_episode::FRAMES_FILE)).unwrap();
+        let mut ir = hp_episode::ImageReader::open(&dir.join(hp_episode::IMAGES_FILE)).unwrap();
+        let mut worst = (0.0f64, 0.0f64);
+        for (i, (f, o)) in frames.iter().zip(outs).enumerate() {
+            let row = ir.next_row().unwrap().unwrap();
+            let want_l: Vec<f64> = o["rgb_mean_left"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            let got_l = mean_rgb(&row.left);
+            for k in 0..3 {
+                worst.1 = worst.1.max((got_l[k] - want_l[k]).abs());
+            }
+            if stereo {
+                let want_r: Vec<f64> = o["rgb_mean_right"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|v| v.as_f64().unwrap())
+                    .collect();
+                let got_r = mean_rgb(row.right.as_ref().unwrap());
+                for k in 0..3 {
+                    worst.1 = worst.1.max((got_r[k] - want_r[k]).abs());
+                }
+            }
+            if affected.contains(&(i as u64)) {
+                // Theirs passes zeros and NaN through; ours holds valid, finite poses.
+                assert!(
+                    f.action.iter().chain(&f.state).all(|v| v.is_finite()),
+                    "{name} frame {i}"
+                );
+                continue;
+            }
+            for (key, got) in [("action54", &f.action), ("state54", &f.state)] {
+                for (k, w) in o[key].as_array().unwrap().iter().enumerate() {
+                    worst.0 = worst.0.max((got[k] - w.as_f64().unwrap()).abs());
+                }
+            }
+        }
+        assert!(worst.0 <= 1e-7, "{name}: 54-D differs by {}", worst.0);
+        eprintln!("{name}: 54-D {:.2e}, image means {:.3}", worst.0, worst.1);
+        assert!(
+            worst.1 <= 1.5,
+            "{name}: image means differ by {} levels",
+            worst.1
+        );
+        if name == "tracking_loss" {
+            let lost = ex["tracking_loss"]["det_zero_pose_indices"]["rel_right_wrist_mat"]
+                .as_array()
+                .unwrap()
+                .len()
+                + ex["tracking_loss"]["nonfinite_pose_indices"]["rel_left_hand_keypoints"]
+                    .as_array()
+                    .unwrap()
+                    .len();
+            assert_eq!(meta.repairs["poses_tracking_lost"] as usize, lost);
+            assert_eq!(meta.repairs["poses_interpolated"] as usize, lost);
+        }
+    }
+}

@@ -12,4 +12,5 @@ mod logs;
 mod orchestrator;
 mod protocol;
 mod support;
+mod synth;
 mod tidy;

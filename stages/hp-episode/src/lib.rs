@@ -683,6 +683,19 @@ pub fn jpeg_size(b: &[u8]) -> Option<(u32, u32)> {
     None
 }
 
+/// An episode's labels: a `labels` companion file (JSON, the label keys of the manifest)
+/// as the base, the manifest's own labels on top.
+pub fn merged_labels(ep: &hp_core::EpisodeInput) -> Result<Labels, String> {
+    let Some(p) = ep.companions.get("labels") else {
+        return Ok(ep.labels.clone());
+    };
+    let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+    let mut base: Labels =
+        serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?;
+    base.overlay(&ep.labels);
+    Ok(base)
+}
+
 pub fn read_meta(dir: &Path) -> Result<EpisodeMeta, EpisodeError> {
     let path = dir.join(META_FILE);
     let text = std::fs::read_to_string(&path).map_err(io_err(&path))?;

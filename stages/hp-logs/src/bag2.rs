@@ -110,7 +110,9 @@ pub fn read_folder(
         }
         let id_base = (i as u32) << 16;
         match meta.storage_identifier.as_str() {
-            "mcap" => mcapfile::stream(&file, id_base, &mut report, on_connection, on_message)?,
+            "mcap" => {
+                mcapfile::stream(&file, id_base, &mut report, on_connection, on_message)?;
+            }
             "sqlite3" => stream_db3(
                 &file,
                 id_base,

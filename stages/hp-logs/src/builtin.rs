@@ -79,6 +79,21 @@ pub fn registry(name: &str, dialect: Dialect) -> Option<Registry> {
     Registry::from_lookup(name, dialect, &f).ok()
 }
 
+/// The full `ros2msg` text of a bundled type, as rosbag2 stores it: the type's own
+/// definition, then each dependency after a line of 80 `=` and `MSG: pkg/Type`.
+pub fn definition_text(name: &str) -> Option<String> {
+    let root = normalise_type_name(name);
+    let body = |n: &str| DEFS.iter().find(|(d, _)| *d == n).map(|(_, b)| *b);
+    let mut out = body(&root)?.to_string();
+    let reg = registry(&root, Dialect::Ros2)?;
+    for (dep, _) in reg.defs.iter().filter(|(d, _)| **d != root) {
+        out.push_str(&"=".repeat(80));
+        out.push_str(&format!("\nMSG: {dep}\n"));
+        out.push_str(body(dep)?);
+    }
+    Some(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -18,6 +18,7 @@ pub mod mcapfile;
 pub mod msgdef;
 pub mod typed;
 pub mod value;
+pub mod write;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

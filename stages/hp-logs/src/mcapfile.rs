@@ -15,14 +15,6 @@ use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
 use crate::msgdef::ros2_type_name;
 use crate::{Connection, Flow, LogError, MsgEncoding, RawMessage, ReadReport};
 
-/// The summary's view of the file: counts per topic, and the file header.
-#[derive(Clone, Debug, Default)]
-pub struct SummaryCounts {
-    pub message_count: u64,
-    pub per_topic: BTreeMap<String, u64>,
-    pub chunk_count: u32,
-}
-
 /// Read the summary section (via the footer) if the file has one.
 pub fn read_summary(path: &Path) -> Result<Option<mcap::Summary>, LogError> {
     let mut f = std::fs::File::open(path).map_err(|e| LogError::io(path, e))?;
@@ -44,24 +36,6 @@ pub fn read_summary(path: &Path) -> Result<Option<mcap::Summary>, LogError> {
     Ok(r.finish())
 }
 
-pub fn summary_counts(s: &mcap::Summary) -> Option<SummaryCounts> {
-    let stats = s.stats.as_ref()?;
-    let mut per_topic = BTreeMap::new();
-    for (ch, n) in &stats.channel_message_counts {
-        let topic = s
-            .channels
-            .get(ch)
-            .map(|c| c.topic.clone())
-            .unwrap_or_else(|| format!("<channel {ch}>"));
-        *per_topic.entry(topic).or_insert(0) += n;
-    }
-    Some(SummaryCounts {
-        message_count: stats.message_count,
-        per_topic,
-        chunk_count: stats.chunk_count,
-    })
-}
-
 /// Read one MCAP file on its own: expectations come from its summary.
 pub fn read(
     path: &Path,
@@ -74,17 +48,15 @@ pub fn read(
         ..Default::default()
     };
     let mut stats_span = None;
+    let mut by_channel: BTreeMap<u16, u64> = BTreeMap::new();
     match read_summary(path) {
         Ok(Some(s)) => {
             stats_span = s
                 .stats
                 .as_ref()
                 .map(|st| (st.message_start_time, st.message_end_time, st.message_count));
-            if let Some(c) = summary_counts(&s) {
-                for (topic, n) in c.per_topic {
-                    let ts = report.topics.entry(topic).or_default();
-                    ts.expected = Some(n);
-                }
+            if let Some(st) = &s.stats {
+                by_channel = st.channel_message_counts.clone();
             } else {
                 report.problems.push(format!(
                     "{}: the summary has no statistics record",
@@ -100,7 +72,17 @@ pub fn read(
             .problems
             .push(format!("{e} (the file is truncated or was not closed)")),
     }
-    stream(path, 0, &mut report, on_connection, on_message)?;
+    let topics = stream(path, 0, &mut report, on_connection, on_message)?;
+    // The statistics count by channel; the summary need not repeat the channels, so
+    // topics come from the channel records read in the data section.
+    for (ch, n) in by_channel {
+        let topic = topics
+            .get(&ch)
+            .cloned()
+            .unwrap_or_else(|| format!("<undeclared channel {ch}>"));
+        let ts = report.topics.entry(topic).or_default();
+        *ts.expected.get_or_insert(0) += n;
+    }
     if let (Some((start, end, n)), Some(first), Some(last)) =
         (stats_span, report.start_ns, report.end_ns)
         && n > 0
@@ -123,7 +105,7 @@ pub(crate) fn stream(
     report: &mut ReadReport,
     on_connection: &mut dyn FnMut(&Connection),
     on_message: &mut dyn FnMut(&Connection, RawMessage<'_>) -> Flow,
-) -> Result<(), LogError> {
+) -> Result<BTreeMap<u16, String>, LogError> {
     let mut f = std::fs::File::open(path).map_err(|e| LogError::io(path, e))?;
     let len = f.metadata().map_err(|e| LogError::io(path, e))?.len();
     let limit = usize::try_from(len)
@@ -250,7 +232,7 @@ pub(crate) fn stream(
                             },
                         );
                         if flow == Flow::Stop {
-                            return Ok(());
+                            return Ok(topics_of(&channels));
                         }
                     }
                     _ => {}
@@ -264,7 +246,14 @@ pub(crate) fn stream(
             path.display()
         ));
     }
-    Ok(())
+    Ok(topics_of(&channels))
+}
+
+fn topics_of(channels: &HashMap<u16, Connection>) -> BTreeMap<u16, String> {
+    channels
+        .iter()
+        .map(|(&id, c)| (id, c.topic.clone()))
+        .collect()
 }
 
 fn describe_stop(path: &Path, fed: u64, len: u64, e: &McapError) -> String {

@@ -373,9 +373,11 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let (_, d) = hp_core::digest::hash_file_bytes(&path).map_err(|e| StageError::io(&path, e))?;
     source.files.insert(name.clone(), d.to_string());
     let mut meta = EpisodeMeta::new(&ep.id, &embodiment, source);
-    meta.task = ep.labels.task.clone();
-    meta.description = ep.labels.description.clone().or(description);
-    meta.labels = ep.labels.clone();
+    let labels =
+        hp_episode::merged_labels(ep).map_err(|e| StageError::bad_input(&ep.path, None, e))?;
+    meta.task = labels.task.clone();
+    meta.description = labels.description.clone().or(description);
+    meta.labels = labels;
     meta.images = n_images;
     meta.cameras = match (&rows[0], mono) {
         (None, _) => vec![],

@@ -369,9 +369,11 @@ pub fn ingest(
     }
     source.attrs = attrs;
     let mut meta = EpisodeMeta::new(&ep.id, "human", source);
-    meta.task = ep.labels.task.clone();
-    meta.description = ep.labels.description.clone().or(description);
-    meta.labels = ep.labels.clone();
+    let labels =
+        hp_episode::merged_labels(ep).map_err(|e| StageError::bad_input(&ep.path, None, e))?;
+    meta.task = labels.task.clone();
+    meta.description = labels.description.clone().or(description);
+    meta.labels = labels;
     meta.t0_ns = (t0 * 1e9).round() as i64;
     meta.images = n_images;
     meta.cameras = if stereo {

@@ -638,9 +638,11 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         source.files.insert(name, d.to_string());
     }
     let mut meta = EpisodeMeta::new(&ep.id, kind.name(), source);
-    meta.task = ep.labels.task.clone();
-    meta.description = ep.labels.description.clone();
-    meta.labels = ep.labels.clone();
+    let labels =
+        hp_episode::merged_labels(ep).map_err(|e| StageError::bad_input(&ep.path, None, e))?;
+    meta.task = labels.task.clone();
+    meta.description = labels.description.clone();
+    meta.labels = labels;
     meta.t0_ns = t0;
     meta.images = n_images;
     meta.cameras = match image_topics.len() {

@@ -1,0 +1,881 @@
+//! `synth`: the synthetic world that makes the demo's and the tests' raw captures, in the
+//! formats real labs have (`schemas/synth.md`).
+//!
+//! ```text
+//! synth generate --out DIR [--config synth.toml] [--human N] [--robot M] [--seed S] [--skip-existing]
+//! ```
+//!
+//! - human episodes: the authors' recording layout (`episode_0.hdf5`, `_meta.json`,
+//!   side-by-side 2560×720 `_stereo.mp4` through ffmpeg, `_vid_timestamps.json`), at
+//!   human speed (about 4× faster than the robot, varying per episode), with a 3 s
+//!   stop gesture at the end, optional tracking dropouts;
+//! - robot episodes: H1_2 + Inspire joint trajectories from the domain core's IK on the
+//!   same task waypoints at robot speed, as ROS 2 bags (MCAP): `/joint_states` 50 Hz,
+//!   `/cam/left/compressed` 30 Hz (640×480 JPEG), teleop commands 30 Hz;
+//! - beside each episode, `<stem>.labels.json` (task, embodiment, background, object,
+//!   placement, description) and `<stem>.truth.json` (what it was made from); a robot
+//!   bag folder holds them as `labels.json` and `truth.json`.
+//!
+//! Every draw is seeded by (seed, episode); two runs write identical files.
+
+mod render;
+mod world;
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::{Command, ExitCode, Stdio};
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use hp_core::geometry::{rot6d_from_rotation, rotation_from_rpy};
+use hp_core::ik::{ArmChain, IkOptions};
+use hp_core::kinematics::{FINGERS, H1_HEAD_POS_M, Robot, RobotKind, Side};
+use hp_core::layout;
+use nalgebra::{Rotation3, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use render::{Camera, Cloth};
+use world::{HandPose, Rng, Table, Trajectory};
+
+#[derive(Parser)]
+#[command(
+    name = "synth",
+    about = "the synthetic world: raw human captures and robot logs in real formats"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Write episodes into OUT/human/… and OUT/robot/….
+    Generate {
+        #[arg(long)]
+        out: PathBuf,
+        /// TOML with the distributions (defaults: the paper's protocol, see `Config`).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        human: Option<usize>,
+        #[arg(long)]
+        robot: Option<usize>,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Worker threads (default: the cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Keep episodes whose files exist already (they are deterministic): only new
+        /// indices are written, as new captures arrive in a lab.
+        #[arg(long)]
+        skip_existing: bool,
+    },
+}
+
+/// The distributions, set per embodiment.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct Dist {
+    episodes: usize,
+    tasks: Vec<String>,
+    backgrounds: Vec<String>,
+    objects: Vec<String>,
+    cells: Vec<u8>,
+    /// Relative weights of `cells` (default: uniform).
+    cell_weights: Vec<f64>,
+}
+
+impl Default for Dist {
+    fn default() -> Self {
+        Dist {
+            episodes: 0,
+            tasks: world::TASKS.iter().map(|s| s.to_string()).collect(),
+            backgrounds: world::BACKGROUNDS.iter().map(|s| s.to_string()).collect(),
+            objects: world::OBJECTS.iter().map(|s| s.to_string()).collect(),
+            cells: (0..9).collect(),
+            cell_weights: vec![],
+        }
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct Config {
+    seed: u64,
+    /// Human speed over robot speed, drawn per episode in this range (the paper: ≈ 4).
+    human_speedup: (f64, f64),
+    /// Probability per pose frame that tracking drops out (1–4 frames of zero matrices).
+    dropout_rate: f64,
+    human: Dist,
+    robot: Dist,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        // The paper's protocol: robot data narrow (one background, few objects, two
+        // cells with a 50/10 imbalance), human data broad.
+        Config {
+            seed: 1,
+            human_speedup: (3.0, 5.0),
+            dropout_rate: 0.0,
+            human: Dist {
+                episodes: 200,
+                ..Dist::default()
+            },
+            robot: Dist {
+                episodes: 40,
+                backgrounds: vec!["wooden".into()],
+                objects: vec!["can".into(), "cup".into()],
+                cells: vec![3, 5],
+                cell_weights: vec![50.0, 10.0],
+                ..Dist::default()
+            },
+        }
+    }
+}
+
+/// One episode's scene.
+#[derive(Clone, Debug, Serialize)]
+struct Scene {
+    task: String,
+    background: String,
+    object: String,
+    placement: u8,
+    description: String,
+}
+
+fn draw_scene(d: &Dist, rng: &mut Rng) -> Scene {
+    let task = rng.pick(&d.tasks).clone();
+    let background = rng.pick(&d.backgrounds).clone();
+    let object = if task == "pour" && d.objects.iter().any(|o| o == "bottle") {
+        "bottle".to_string()
+    } else {
+        rng.pick(&d.objects).clone()
+    };
+    let w = if d.cell_weights.len() == d.cells.len() {
+        d.cell_weights.clone()
+    } else {
+        vec![1.0; d.cells.len()]
+    };
+    let placement = d.cells[rng.weighted(&w)];
+    let description = world::description(&task, &object);
+    Scene {
+        task,
+        background,
+        object,
+        placement,
+        description,
+    }
+}
+
+/// The robot and the rest poses both embodiments start from.
+struct Kit {
+    robot: Robot,
+    arms: [ArmChain; 2],
+    rest_q: [Vec<f64>; 2],
+    rest: [HandPose; 2],
+    table: Table,
+}
+
+fn kit() -> Result<Kit> {
+    let robot = Robot::new(RobotKind::H1_2Inspire)?;
+    let arms = [
+        ArmChain::new(&robot, Side::Left, None)?,
+        ArmChain::new(&robot, Side::Right, None)?,
+    ];
+    // A ready pose: elbows bent, hands in front of the body.
+    let ready = |side: Side| -> Vec<f64> {
+        let s = if side == Side::Left { 1.0 } else { -1.0 };
+        vec![-0.35, 0.25 * s, 0.0, 1.0, 0.0, 0.0, 0.0]
+    };
+    let rest_q = [ready(Side::Left), ready(Side::Right)];
+    let mut rest = [HandPose {
+        pos_m: Vector3::zeros(),
+        rot: Rotation3::identity(),
+        closure: 0.0,
+    }; 2];
+    for k in 0..2 {
+        let p = arms[k].fk(&rest_q[k]);
+        rest[k] = HandPose {
+            pos_m: p.translation_m,
+            rot: p.rotation,
+            closure: 0.0,
+        };
+    }
+    let r = rest[1].pos_m;
+    let table = Table {
+        z_m: r.z - 0.16,
+        grid_center: Vector3::new(r.x + 0.08, 0.0, r.z - 0.16),
+        cell_m: 0.10,
+    };
+    Ok(Kit {
+        robot,
+        arms,
+        rest_q,
+        rest,
+        table,
+    })
+}
+
+/// Robot hand joints (HAND_ORDER) for a closure in [0, 1].
+fn hand_q(closure: f64) -> [f64; 6] {
+    let f = 0.1 + 1.35 * closure;
+    [f, f, f, f, 1.0, 0.05 + 0.4 * closure]
+}
+
+/// The full configuration for arm and hand values of both sides.
+fn full_q(k: &Kit, arm: &[Vec<f64>; 2], closure: [f64; 2]) -> Result<Vec<f64>> {
+    let mut by_name = BTreeMap::new();
+    for (s, side) in [Side::Left, Side::Right].into_iter().enumerate() {
+        for (name, v) in k.arms[s].names.iter().zip(&arm[s]) {
+            by_name.insert(name.clone(), *v);
+        }
+        for (j, n) in layout::HAND_ORDER.iter().enumerate() {
+            by_name.insert(
+                format!("{}_{n}_joint", side.prefix()),
+                hand_q(closure[s])[j],
+            );
+        }
+    }
+    let mut q = k.robot.model.q_from_names(&by_name)?;
+    k.robot.model.apply_mimic(&mut q);
+    Ok(q)
+}
+
+/// Fingertips in the hand-base frame for a closure (from the robot hand's FK, so human
+/// and robot hands share one geometry).
+fn tips_in_base(k: &Kit, side: Side, closure: f64) -> Result<[Vector3<f64>; 5]> {
+    let q = full_q(k, &k.rest_q.clone(), [closure, closure])?;
+    let poses = k.robot.model.link_poses(&q)?;
+    let base = k.robot.model.frame_pose(&poses, &k.robot.hand_base(side))?;
+    let mut out = [Vector3::zeros(); 5];
+    for (i, o) in out.iter_mut().enumerate() {
+        let t = k
+            .robot
+            .model
+            .frame_pose(&poses, &k.robot.tip_frame(side, i))?
+            .translation_m;
+        *o = base.rotation.inverse() * (t - base.translation_m);
+    }
+    Ok(out)
+}
+
+/// The 25 WebXR joints in the hand-base frame from the five tips: 0 wrist at the origin,
+/// each finger's joints along a slightly bent line to its tip.
+fn webxr_joints(tips: &[Vector3<f64>; 5]) -> [Vector3<f64>; 25] {
+    let mut j = [Vector3::zeros(); 25];
+    let normal = tips[1]
+        .cross(&tips[4])
+        .try_normalize(1e-9)
+        .unwrap_or(Vector3::z());
+    // WebXR order: thumb 1–4, index 5–9, middle 10–14, ring 15–19, pinky 20–24;
+    // `tips` is thumb, index, middle, ring, pinky.
+    let mut at = 1;
+    for (f, tip) in tips.iter().enumerate() {
+        let fracs: &[f64] = if f == 0 {
+            &[0.3, 0.55, 0.8, 1.0]
+        } else {
+            &[0.2, 0.45, 0.65, 0.83, 1.0]
+        };
+        for &s in fracs {
+            j[at] = tip * s + normal * (0.012 * (std::f64::consts::PI * s).sin());
+            at += 1;
+        }
+    }
+    j
+}
+
+const FPS: f64 = 30.0;
+const TAIL_S: f64 = 3.0;
+const T0_S: f64 = 1_739_000_000.0;
+
+fn rot6(r: &Rotation3<f64>) -> [f64; 6] {
+    rot6d_from_rotation(r)
+}
+
+/// The unified 54-D vector of a human pose (what ingest must reproduce).
+fn human_unified(
+    head: &Rotation3<f64>,
+    wrists: &[(Rotation3<f64>, Vector3<f64>); 2],
+    tips: &[[Vector3<f64>; 5]; 2],
+) -> [f64; 54] {
+    let mut u = [0.0; 54];
+    let put = |u: &mut [f64; 54], n: &str, v: &[f64]| {
+        let f = layout::field(n).expect("field");
+        u[f.offset..f.offset + f.len].copy_from_slice(v);
+    };
+    put(&mut u, "head_rot6d", &rot6(head));
+    for (s, side) in ["left", "right"].iter().enumerate() {
+        put(&mut u, &format!("{side}_wrist_rot6d"), &rot6(&wrists[s].0));
+        put(
+            &mut u,
+            &format!("{side}_wrist_pos_m"),
+            wrists[s].1.as_slice(),
+        );
+        for (i, finger) in FINGERS.iter().enumerate() {
+            put(
+                &mut u,
+                &format!("{side}_{finger}_tip_pos_m"),
+                tips[s][i].as_slice(),
+            );
+        }
+    }
+    u
+}
+
+fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
+    let text = serde_json::to_string(v)?;
+    std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))
+}
+
+fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
+    let mut rng = Rng::derive(cfg.seed, 1, idx as u64);
+    let sc = draw_scene(&cfg.human, &mut rng);
+    let look = world::look(&sc.object);
+    let obj0 = k.table.cell_center(sc.placement)
+        + Vector3::new(rng.range(-0.02, 0.02), rng.range(-0.02, 0.02), 0.0);
+    let speedup = rng.range(cfg.human_speedup.0, cfg.human_speedup.1);
+    let traj = Trajectory::plan(
+        &sc.task,
+        obj0,
+        look.height_m,
+        k.rest,
+        1.0 / speedup,
+        &mut rng,
+    );
+    let n_frames = ((traj.duration_s + TAIL_S) * FPS).ceil() as usize;
+    let sway = rng.range(0.0, 0.03);
+    let sway_f = rng.range(0.2, 0.5);
+    let head_pos0 = Vector3::from(H1_HEAD_POS_M);
+
+    let dir = out.join("human").join(format!("h{idx:04}_{}", sc.task));
+    std::fs::create_dir_all(&dir)?;
+    let stem = "episode_0";
+    let mut ts = Vec::with_capacity(n_frames);
+    let mut head_mat = Vec::with_capacity(n_frames * 16);
+    let mut wrist_mat = [
+        Vec::with_capacity(n_frames * 16),
+        Vec::with_capacity(n_frames * 16),
+    ];
+    let mut keypoints = [
+        Vec::with_capacity(n_frames * 75),
+        Vec::with_capacity(n_frames * 75),
+    ];
+    let mut truth_u = Vec::with_capacity(n_frames);
+    let mut dropped = Vec::new();
+    let mut drop_left = 0usize;
+    let mut vid_ts = Vec::with_capacity(n_frames);
+    let tip_cache: Vec<[[Vector3<f64>; 5]; 2]> = (0..=20)
+        .map(|c| -> Result<_> {
+            let c = c as f64 / 20.0;
+            Ok([
+                tips_in_base(k, Side::Left, c)?,
+                tips_in_base(k, Side::Right, c)?,
+            ])
+        })
+        .collect::<Result<_>>()?;
+    let mut frames_rgb: Vec<Vec<u8>> = Vec::new();
+    let cloth = Cloth::new(&sc.background);
+    let (w, h) = (1280usize, 720usize);
+    let mut ffmpeg = Command::new("ffmpeg")
+        .args([
+            "-y",
+            "-v",
+            "error",
+            "-f",
+            "rawvideo",
+            "-pix_fmt",
+            "rgb24",
+            "-s",
+            &format!("{}x{h}", 2 * w),
+            "-r",
+            "30",
+            "-i",
+            "-",
+        ])
+        .args([
+            "-c:v",
+            "mpeg4",
+            "-q:v",
+            "6",
+            "-pix_fmt",
+            "yuv420p",
+            "-fflags",
+            "+bitexact",
+            "-flags:v",
+            "+bitexact",
+            "-map_metadata",
+            "-1",
+        ])
+        .arg(dir.join(format!("{stem}_stereo.mp4")))
+        .stdin(Stdio::piped())
+        .spawn()
+        .context("running ffmpeg (install it: apt-get install ffmpeg)")?;
+    let mut stdin = ffmpeg.stdin.take().context("ffmpeg stdin")?;
+    let mut img = vec![0u8; 2 * w * h * 3];
+    for i in 0..n_frames {
+        let t = i as f64 / FPS;
+        let ta = t.min(traj.duration_s);
+        let hands = traj.hands(ta);
+        let head_rot = rotation_from_rpy(
+            0.0,
+            sway * 0.5 * (t * sway_f * 6.3).sin(),
+            sway * (t * sway_f * 4.1).cos(),
+        );
+        let head_pos = head_pos0 + Vector3::new(0.0, sway * (t * sway_f * 3.0).sin(), 0.0);
+        let c = |x: f64| (x.clamp(0.0, 1.0) * 20.0).round() as usize;
+        let tips = [
+            tip_cache[c(hands[0].closure)][0],
+            tip_cache[c(hands[1].closure)][1],
+        ];
+        let wrists = [
+            (hands[0].rot, hands[0].pos_m - head_pos),
+            (hands[1].rot, hands[1].pos_m - head_pos),
+        ];
+        truth_u.push(human_unified(&head_rot, &wrists, &tips));
+        ts.push(T0_S + t);
+        vid_ts.push(T0_S + t + 0.004 + 0.002 * ((i * 7919 % 13) as f64 / 13.0));
+        // Tracking dropout: the authors' capture writes zero matrices when tracking is lost.
+        if drop_left == 0 && cfg.dropout_rate > 0.0 && i > 2 && rng.f64() < cfg.dropout_rate {
+            drop_left = 1 + (rng.next_u64() % 4) as usize;
+        }
+        let lost = drop_left > 0;
+        drop_left = drop_left.saturating_sub(1);
+        if lost {
+            dropped.push(i);
+        }
+        let mat = |r: &Rotation3<f64>, p: &Vector3<f64>| -> [f64; 16] {
+            let m = r.matrix();
+            [
+                m[(0, 0)],
+                m[(0, 1)],
+                m[(0, 2)],
+                p.x,
+                m[(1, 0)],
+                m[(1, 1)],
+                m[(1, 2)],
+                p.y,
+                m[(2, 0)],
+                m[(2, 1)],
+                m[(2, 2)],
+                p.z,
+                0.0,
+                0.0,
+                0.0,
+                1.0,
+            ]
+        };
+        head_mat.extend(mat(&head_rot, &head_pos));
+        for s in 0..2 {
+            if lost && s == 1 {
+                wrist_mat[s].extend([0.0; 16]);
+            } else {
+                wrist_mat[s].extend(mat(&wrists[s].0, &wrists[s].1));
+            }
+            for p in webxr_joints(&tips[s]) {
+                keypoints[s].extend([p.x, p.y, p.z]);
+            }
+        }
+        // The stereo frame: both eyes, the object and both hands.
+        let cam = Camera::looking(w, h, 640.0, head_pos, &head_rot, 0.9);
+        for (eye, x0) in [(-0.06, 0usize), (0.06, w)] {
+            let ec = cam.offset(eye);
+            render::scene(
+                &mut img,
+                2 * w,
+                x0,
+                &ec,
+                &k.table,
+                &cloth,
+                &look,
+                &traj.object(ta),
+            );
+            for s in 0..2 {
+                let joints = webxr_joints(&tips[s]);
+                let pts: Vec<Vector3<f64>> = joints
+                    .iter()
+                    .map(|p| hands[s].pos_m + hands[s].rot * p)
+                    .collect();
+                render::skeleton(
+                    &mut img,
+                    2 * w,
+                    x0,
+                    &ec,
+                    &pts,
+                    &HAND_BONES,
+                    0.009,
+                    [225, 180, 150],
+                );
+            }
+        }
+        stdin.write_all(&img).context("writing frames to ffmpeg")?;
+        if i == 0 {
+            frames_rgb.clear();
+        }
+    }
+    drop(stdin);
+    let st = ffmpeg.wait()?;
+    if !st.success() {
+        bail!("ffmpeg failed writing {}", dir.display());
+    }
+    // HDF5 in the authors' layout.
+    let f = hdf5_metno::File::create(dir.join(format!("{stem}.hdf5")))?;
+    f.new_dataset::<f64>()
+        .shape([n_frames])
+        .create("obs/timestamp")?
+        .write_raw(&ts)?;
+    let cmd = f.create_group("action/cmd")?;
+    cmd.new_dataset::<f64>()
+        .shape([n_frames, 4, 4])
+        .create("head_mat")?
+        .write_raw(&head_mat)?;
+    cmd.new_dataset::<f64>()
+        .shape([n_frames, 4, 4])
+        .create("rel_left_wrist_mat")?
+        .write_raw(&wrist_mat[0])?;
+    cmd.new_dataset::<f64>()
+        .shape([n_frames, 4, 4])
+        .create("rel_right_wrist_mat")?
+        .write_raw(&wrist_mat[1])?;
+    cmd.new_dataset::<f64>()
+        .shape([n_frames, 25, 3])
+        .create("rel_left_hand_keypoints")?
+        .write_raw(&keypoints[0])?;
+    cmd.new_dataset::<f64>()
+        .shape([n_frames, 25, 3])
+        .create("rel_right_hand_keypoints")?
+        .write_raw(&keypoints[1])?;
+    drop(f);
+    write_json(
+        &dir.join(format!("{stem}_meta.json")),
+        &json!({"description": sc.description, "embodiment": "human_zed", "num_prop_frames": n_frames,
+                "time_start": ts[0], "time_end": ts[n_frames - 1], "total_time": ts[n_frames - 1] - ts[0]}),
+    )?;
+    write_json(
+        &dir.join(format!("{stem}_vid_timestamps.json")),
+        &json!({"video_frame_timestamps": vid_ts}),
+    )?;
+    write_json(
+        &dir.join(format!("{stem}.labels.json")),
+        &json!({"task": sc.task, "embodiment": "human", "background": sc.background, "object": sc.object,
+                "placement": sc.placement, "description": sc.description}),
+    )?;
+    write_json(
+        &dir.join(format!("{stem}.truth.json")),
+        &json!({"kind": "human", "scene": sc, "speedup": speedup, "duration_s": traj.duration_s,
+                "pose_t_s": ts, "unified": truth_u.iter().map(|u| u.to_vec()).collect::<Vec<_>>(), "dropout_frames": dropped}),
+    )?;
+    Ok(())
+}
+
+/// Bones of the 25-joint WebXR hand: each finger a chain from the wrist.
+const HAND_BONES: [(usize, usize); 24] = [
+    (0, 1),
+    (1, 2),
+    (2, 3),
+    (3, 4),
+    (0, 5),
+    (5, 6),
+    (6, 7),
+    (7, 8),
+    (8, 9),
+    (0, 10),
+    (10, 11),
+    (11, 12),
+    (12, 13),
+    (13, 14),
+    (0, 15),
+    (15, 16),
+    (16, 17),
+    (17, 18),
+    (18, 19),
+    (0, 20),
+    (20, 21),
+    (21, 22),
+    (22, 23),
+    (23, 24),
+];
+
+fn robot_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
+    let mut rng = Rng::derive(cfg.seed, 2, idx as u64);
+    let sc = draw_scene(&cfg.robot, &mut rng);
+    let look = world::look(&sc.object);
+    let obj0 = k.table.cell_center(sc.placement)
+        + Vector3::new(rng.range(-0.02, 0.02), rng.range(-0.02, 0.02), 0.0);
+    let traj = Trajectory::plan(&sc.task, obj0, look.height_m, k.rest, 1.0, &mut rng);
+    let t0_ns: i64 = 1_700_000_000_000_000_000 + idx as i64 * 1_000_000_000_000;
+    let dir = out.join("robot");
+    std::fs::create_dir_all(&dir)?;
+    let name = format!("r{idx:04}_{}", sc.task);
+    let bag = dir.join(&name);
+    if bag.exists() {
+        std::fs::remove_dir_all(&bag)?;
+    }
+    let mut w = hp_logs::write::Ros2BagWriter::create(&bag)?;
+    w.topic("/joint_states", "sensor_msgs/JointState")?;
+    w.topic("/cam/left/compressed", "sensor_msgs/CompressedImage")?;
+    for t in ["/teleop/left_wrist", "/teleop/right_wrist", "/teleop/head"] {
+        w.topic(t, "geometry_msgs/PoseStamped")?;
+    }
+    let names = k.robot.model.q_names.clone();
+    let opts = IkOptions::for_dof(k.arms[0].dof());
+    let mut q_arm = k.rest_q.clone();
+    let head_rot = Rotation3::identity();
+    let cloth = Cloth::new(&sc.background);
+    let (cw, ch) = (640usize, 480usize);
+    let cam = Camera::looking(cw, ch, 400.0, Vector3::from(H1_HEAD_POS_M), &head_rot, 0.9);
+    let mut img = vec![0u8; cw * ch * 3];
+    let mut js_truth = Vec::new();
+    let mut ik_worst = 0.0f64;
+    let n_js = (traj.duration_s * 50.0).ceil() as usize + 1;
+    let n_cam = (traj.duration_s * FPS).ceil() as usize + 1;
+    // Interleave by time: joint states every 20 ms, camera and commands every 33.3 ms.
+    let mut events: Vec<(i64, u8, usize)> =
+        (0..n_js).map(|i| (i as i64 * 20_000_000, 0u8, i)).collect();
+    events.extend((0..n_cam).map(|i| ((i as f64 * 1e9 / FPS).round() as i64, 1u8, i)));
+    events.sort();
+    let mut last_q: Option<Vec<f64>> = None;
+    for (t_rel, kind, _) in events {
+        let t = t_rel as f64 * 1e-9;
+        let hands = traj.hands(t);
+        let t_ns = t0_ns + t_rel;
+        if kind == 0 {
+            for s in 0..2 {
+                let target = hp_core::kinematics::LinkPose::new(hands[s].rot, hands[s].pos_m);
+                let sol = k.arms[s].solve(&target, Some(&q_arm[s]), &opts)?;
+                ik_worst = ik_worst.max(sol.position_residual_m);
+                q_arm[s] = sol.q;
+            }
+            let q = full_q(k, &q_arm, [hands[0].closure, hands[1].closure])?;
+            w.write(
+                "/joint_states",
+                t_ns as u64,
+                &hp_logs::write::joint_state(t_ns, &names, &q),
+            )?;
+            js_truth.push(json!({"t_ns": t_ns, "position": q}));
+            last_q = Some(q);
+        } else {
+            for (s, topic) in [(0, "/teleop/left_wrist"), (1, "/teleop/right_wrist")] {
+                let qx = UnitQuaternion::from_rotation_matrix(&hands[s].rot);
+                let p = hands[s].pos_m;
+                w.write(
+                    topic,
+                    t_ns as u64,
+                    &hp_logs::write::pose_stamped(
+                        t_ns,
+                        "pelvis",
+                        [p.x, p.y, p.z],
+                        [qx.i, qx.j, qx.k, qx.w],
+                    ),
+                )?;
+            }
+            w.write(
+                "/teleop/head",
+                t_ns as u64,
+                &hp_logs::write::pose_stamped(t_ns, "pelvis", H1_HEAD_POS_M, [0.0, 0.0, 0.0, 1.0]),
+            )?;
+            // The head camera sees the robot's arms and hands where FK puts them.
+            render::scene(
+                &mut img,
+                cw,
+                0,
+                &cam,
+                &k.table,
+                &cloth,
+                &look,
+                &traj.object(t),
+            );
+            if let Some(q) = &last_q {
+                let poses = k.robot.model.link_poses(q)?;
+                for side in [Side::Left, Side::Right] {
+                    let p = side.prefix();
+                    let arm: Vec<String> = ["shoulder_pitch_link", "elbow_link", "wrist_yaw_link"]
+                        .iter()
+                        .map(|l| format!("{}_{l}", side.name()))
+                        .chain([k.robot.hand_base(side)])
+                        .chain((0..5).map(|f| k.robot.tip_frame(side, f)))
+                        .collect();
+                    let _ = p;
+                    let pts: Vec<Vector3<f64>> = arm
+                        .iter()
+                        .filter_map(|l| {
+                            k.robot
+                                .model
+                                .frame_pose(&poses, l)
+                                .ok()
+                                .map(|x| x.translation_m)
+                        })
+                        .collect();
+                    if pts.len() == 9 {
+                        let bones = [
+                            (0, 1),
+                            (1, 2),
+                            (2, 3),
+                            (3, 4),
+                            (3, 5),
+                            (3, 6),
+                            (3, 7),
+                            (3, 8),
+                        ];
+                        render::skeleton(
+                            &mut img,
+                            cw,
+                            0,
+                            &cam,
+                            &pts,
+                            &bones,
+                            0.014,
+                            [120, 125, 135],
+                        );
+                    }
+                }
+            }
+            let jpeg = jpeg(&img, cw, ch, 90)?;
+            let stamp = t_ns - 5_000_000;
+            w.write(
+                "/cam/left/compressed",
+                t_ns as u64,
+                &hp_logs::write::compressed_image(stamp, "cam_left", "jpeg", &jpeg),
+            )?;
+        }
+    }
+    w.finish()?;
+    write_json(
+        &bag.join("labels.json"),
+        &json!({"task": sc.task, "embodiment": "h1_2_inspire", "background": sc.background, "object": sc.object,
+                "placement": sc.placement, "description": sc.description}),
+    )?;
+    write_json(
+        &bag.join("truth.json"),
+        &json!({"kind": "robot", "scene": sc, "duration_s": traj.duration_s, "joint_names": names,
+                "joint_states": js_truth, "ik_worst_position_residual_m": ik_worst}),
+    )?;
+    Ok(())
+}
+
+fn jpeg(rgb: &[u8], w: usize, h: usize, q: u8) -> Result<Vec<u8>> {
+    let mut buf = Vec::new();
+    jpeg_encoder::Encoder::new(&mut buf, q).encode(
+        rgb,
+        w as u16,
+        h as u16,
+        jpeg_encoder::ColorType::Rgb,
+    )?;
+    Ok(buf)
+}
+
+fn generate(out: &Path, cfg: &Config, jobs: usize, skip_existing: bool) -> Result<()> {
+    let k = kit()?;
+    let total = cfg.human.episodes + cfg.robot.episodes;
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let errors = std::sync::Mutex::new(Vec::new());
+    std::thread::scope(|s| {
+        for _ in 0..jobs.max(1) {
+            s.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    if i >= total {
+                        break;
+                    }
+                    let r = if i < cfg.robot.episodes {
+                        if skip_existing
+                            && exists(&out.join("robot"), &format!("r{i:04}_"), "truth.json")
+                        {
+                            continue;
+                        }
+                        robot_episode(&k, cfg, i, out)
+                    } else {
+                        let h = i - cfg.robot.episodes;
+                        if skip_existing
+                            && exists(
+                                &out.join("human"),
+                                &format!("h{h:04}_"),
+                                "episode_0.truth.json",
+                            )
+                        {
+                            continue;
+                        }
+                        human_episode(&k, cfg, h, out)
+                    };
+                    if let Err(e) = r {
+                        errors
+                            .lock()
+                            .expect("lock")
+                            .push(format!("episode {i}: {e:#}"));
+                    }
+                }
+            });
+        }
+    });
+    let errors = errors.into_inner().expect("lock");
+    if let Some(e) = errors.first() {
+        bail!("{} episodes failed; first: {e}", errors.len());
+    }
+    write_json(&out.join("synth.json"), &serde_json::to_value(cfg)?)?;
+    Ok(())
+}
+
+/// Whether a folder `dir/<prefix>*/<file>` exists (an episode written before).
+fn exists(dir: &Path, prefix: &str, file: &str) -> bool {
+    std::fs::read_dir(dir).is_ok_and(|rd| {
+        rd.flatten().any(|e| {
+            e.file_name().to_string_lossy().starts_with(prefix) && e.path().join(file).is_file()
+        })
+    })
+}
+
+fn main() -> ExitCode {
+    hp_core::stage::init_logging();
+    hdf5_metno::silence_errors(true);
+    let cli = Cli::parse();
+    let r = match cli.cmd {
+        Cmd::Generate {
+            out,
+            config,
+            human,
+            robot,
+            seed,
+            jobs,
+            skip_existing,
+        } => (|| -> Result<()> {
+            let mut cfg: Config = match &config {
+                Some(p) => toml::from_str(
+                    &std::fs::read_to_string(p)
+                        .with_context(|| format!("reading {}", p.display()))?,
+                )
+                .with_context(|| format!("{}", p.display()))?,
+                None => Config::default(),
+            };
+            if let Some(n) = human {
+                cfg.human.episodes = n;
+            }
+            if let Some(n) = robot {
+                cfg.robot.episodes = n;
+            }
+            if let Some(s) = seed {
+                cfg.seed = s;
+            }
+            let jobs =
+                jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let start = std::time::Instant::now();
+            generate(&out, &cfg, jobs, skip_existing)?;
+            tracing::info!(
+                "synth: {} human and {} robot episodes in {:.1} s -> {}",
+                cfg.human.episodes,
+                cfg.robot.episodes,
+                start.elapsed().as_secs_f64(),
+                out.display()
+            );
+            Ok(())
+        })(),
+    };
+    match r {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e:#}");
+            ExitCode::from(1)
+        }
+    }
+}

@@ -1,0 +1,274 @@
+//! The synthetic world end to end: `synth` writes human recordings and robot bags,
+//! `manifests/demo.toml` ingests them, and the canonical episodes reproduce synth's own
+//! ground truth (human ≤ 1e-6; robot exactly the written joints and their FK).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use hp_core::kinematics::{Robot, RobotKind, TipConvention};
+use serde_json::Value as J;
+
+use crate::support::{Case, bin_dir, pipeline_bin, repo_root};
+
+fn synth(out: &Path, args: &[&str]) {
+    let o = Command::new(bin_dir().join("synth"))
+        .args(["generate", "--out"])
+        .arg(out)
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "synth: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+fn read_json(p: &Path) -> J {
+    serde_json::from_str(
+        &std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display())),
+    )
+    .unwrap()
+}
+
+fn demo_case(name: &str, synth_args: &[&str]) -> Case {
+    let case = Case::new(name);
+    synth(&case.dir.join("data/synth"), synth_args);
+    std::fs::create_dir_all(case.dir.join("manifests")).unwrap();
+    std::fs::copy(
+        repo_root().join("manifests/demo.toml"),
+        case.dir.join("manifests/demo.toml"),
+    )
+    .unwrap();
+    let o = Command::new(pipeline_bin())
+        .current_dir(&case.dir)
+        .args(["-m", "manifests/demo.toml", "run"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    case
+}
+
+fn files(dir: &Path, rel: &str, out: &mut BTreeMap<String, Vec<u8>>) {
+    let mut es: Vec<_> = std::fs::read_dir(dir).unwrap().flatten().collect();
+    es.sort_by_key(|e| e.file_name());
+    for e in es {
+        let r = format!("{rel}/{}", e.file_name().to_string_lossy());
+        if e.path().is_dir() {
+            files(&e.path(), &r, out);
+        } else {
+            out.insert(r, std::fs::read(e.path()).unwrap());
+        }
+    }
+}
+
+#[test]
+fn synth_to_ingest_reproduces_the_ground_truth() {
+    let case = demo_case(
+        "synth-demo",
+        &["--human", "3", "--robot", "2", "--seed", "5"],
+    );
+    let data = case.dir.join("data/synth");
+    let out = case.dir.join("build/out");
+
+    // Human: every output frame is the pose nearest its video frame, as written.
+    let mut humans: Vec<PathBuf> = std::fs::read_dir(data.join("human"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .collect();
+    humans.sort();
+    assert_eq!(humans.len(), 3);
+    for dir in &humans {
+        let id = format!("{}/episode_0", dir.file_name().unwrap().to_string_lossy());
+        let truth = read_json(&dir.join("episode_0.truth.json"));
+        let labels = read_json(&dir.join("episode_0.labels.json"));
+        let vts: Vec<f64> =
+            read_json(&dir.join("episode_0_vid_timestamps.json"))["video_frame_timestamps"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+        let pts: Vec<f64> = truth["pose_t_s"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        let ep = out.join("human/episodes").join(&id);
+        let meta = hp_episode::read_meta(&ep).unwrap();
+        assert_eq!(meta.embodiment, "human");
+        assert_eq!(
+            meta.labels.background.as_deref(),
+            labels["background"].as_str()
+        );
+        assert_eq!(
+            meta.labels.placement,
+            labels["placement"].as_u64().map(|p| p as u8)
+        );
+        assert_eq!(meta.description.as_deref(), labels["description"].as_str());
+        assert_eq!(meta.cameras, vec!["left", "right"]);
+        let frames = hp_episode::read_frames(&ep.join(hp_episode::FRAMES_FILE)).unwrap();
+        assert_eq!(
+            frames.len(),
+            vts.len() - 90,
+            "{id}: the 3 s stop gesture is dropped"
+        );
+        let nearest = |t: f64| {
+            (0..pts.len())
+                .min_by(|&a, &b| (pts[a] - t).abs().total_cmp(&(pts[b] - t).abs()))
+                .unwrap()
+        };
+        let mut worst = 0.0f64;
+        for (i, f) in frames.iter().enumerate() {
+            let j = nearest(vts[i]);
+            let want: Vec<f64> = truth["unified"][j]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            for (a, w) in f.action.iter().zip(&want) {
+                worst = worst.max((a - w).abs());
+            }
+            let jp = nearest(vts[i.saturating_sub(1)]);
+            let prev: Vec<f64> = truth["unified"][jp]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            assert_eq!(
+                &f.state[0..6],
+                &[0.0; 6],
+                "the head slot of human states is zero"
+            );
+            for (s, p) in f.state.iter().zip(&prev).skip(6) {
+                worst = worst.max((s - p).abs());
+            }
+        }
+        assert!(worst <= 1e-6, "{id}: {worst}");
+    }
+
+    // Robot: joints as written, states their FK.
+    let robot = Robot::new(RobotKind::H1_2Inspire).unwrap();
+    let names26: Vec<String> = robot
+        .qpos26_names()
+        .unwrap()
+        .into_iter()
+        .flatten()
+        .collect();
+    let mut bags: Vec<PathBuf> = std::fs::read_dir(data.join("robot"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .collect();
+    bags.sort();
+    assert_eq!(bags.len(), 2);
+    for bag in &bags {
+        let id = bag.file_name().unwrap().to_string_lossy().to_string();
+        let truth = read_json(&bag.join("truth.json"));
+        let names: Vec<String> = truth["joint_names"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_str().unwrap().to_string())
+            .collect();
+        let js = truth["joint_states"].as_array().unwrap();
+        let ep = out.join("robot/episodes").join(&id);
+        let meta = hp_episode::read_meta(&ep).unwrap();
+        assert_eq!(meta.labels.embodiment.as_deref(), Some("h1_2_inspire"));
+        assert_eq!(
+            meta.labels.background.as_deref(),
+            Some("wooden"),
+            "the robot data is narrow"
+        );
+        assert!(matches!(meta.labels.placement, Some(3) | Some(5)));
+        let frames = hp_episode::read_frames(&ep.join(hp_episode::FRAMES_FILE)).unwrap();
+        assert!(frames.len() > 150, "{id}: {}", frames.len());
+        for f in &frames {
+            // Images are stamped 5 ms before their log time; joint states every 20 ms.
+            let stamp = meta.t0_ns + f.t_ns;
+            let j = js
+                .iter()
+                .min_by_key(|j| (j["t_ns"].as_i64().unwrap() - stamp).abs())
+                .unwrap();
+            let q: Vec<f64> = j["position"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            let by_name: BTreeMap<String, f64> =
+                names.iter().cloned().zip(q.iter().copied()).collect();
+            let want26: Vec<f64> = names26.iter().map(|n| by_name[n]).collect();
+            assert_eq!(f.joint_pos.as_deref(), Some(&want26[..]), "{id}");
+            let mut full = robot.model.q_from_names(&by_name).unwrap();
+            robot.model.apply_mimic(&mut full);
+            let s = robot
+                .unified_state(
+                    &full,
+                    [1.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+                    TipConvention::HatQuirk,
+                )
+                .unwrap();
+            assert_eq!(f.state, s, "{id}");
+        }
+    }
+}
+
+#[test]
+fn synth_is_deterministic_and_dropouts_are_repaired_and_counted() {
+    let case = Case::new("synth-det");
+    let cfg = case.dir.join("synth.toml");
+    std::fs::write(
+        &cfg,
+        "seed = 9\ndropout_rate = 0.04\n[human]\nepisodes = 2\n[robot]\nepisodes = 1\n",
+    )
+    .unwrap();
+    let cfg_s = cfg.display().to_string();
+    let (a, b) = (case.dir.join("a"), case.dir.join("b"));
+    synth(&a, &["--config", &cfg_s, "--jobs", "2"]);
+    synth(&b, &["--config", &cfg_s, "--jobs", "1"]);
+    let (mut fa, mut fb) = (BTreeMap::new(), BTreeMap::new());
+    files(&a, "", &mut fa);
+    files(&b, "", &mut fb);
+    assert_eq!(fa.keys().collect::<Vec<_>>(), fb.keys().collect::<Vec<_>>());
+    for (k, v) in &fa {
+        assert!(v == &fb[k], "{k} differs between two runs");
+    }
+    // Ingest counts every dropped pose frame and interpolates it.
+    let case2 = Case::new("synth-dropout");
+    std::fs::create_dir_all(case2.dir.join("data")).unwrap();
+    std::os::unix::fs::symlink(&a, case2.dir.join("data/synth")).unwrap();
+    std::fs::create_dir_all(case2.dir.join("manifests")).unwrap();
+    std::fs::copy(
+        repo_root().join("manifests/demo.toml"),
+        case2.dir.join("manifests/demo.toml"),
+    )
+    .unwrap();
+    let o = Command::new(pipeline_bin())
+        .current_dir(&case2.dir)
+        .args(["-m", "manifests/demo.toml", "run"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut total = 0;
+    for e in std::fs::read_dir(a.join("human")).unwrap().flatten() {
+        let truth = read_json(&e.path().join("episode_0.truth.json"));
+        let dropped = truth["dropout_frames"].as_array().unwrap().len() as u64;
+        total += dropped;
+        let id = format!("{}/episode_0", e.file_name().to_string_lossy());
+        let meta =
+            hp_episode::read_meta(&case2.dir.join("build/out/human/episodes").join(&id)).unwrap();
+        assert_eq!(meta.repairs["poses_tracking_lost"], dropped, "{id}");
+        assert_eq!(
+            meta.repairs["poses_interpolated"] + meta.repairs["poses_held"],
+            dropped,
+            "{id}"
+        );
+    }
+    assert!(total > 0, "the configured dropout rate produced dropouts");
+}
