@@ -97,59 +97,61 @@ fn synth_to_ingest_reproduces_the_ground_truth() {
             .iter()
             .map(|v| v.as_f64().unwrap())
             .collect();
-        let ep = out.join("human/episodes").join(&id);
-        let meta = hp_episode::read_meta(&ep).unwrap();
-        assert_eq!(meta.embodiment, "human");
-        assert_eq!(
-            meta.labels.background.as_deref(),
-            labels["background"].as_str()
-        );
-        assert_eq!(
-            meta.labels.placement,
-            labels["placement"].as_u64().map(|p| p as u8)
-        );
-        assert_eq!(meta.description.as_deref(), labels["description"].as_str());
-        assert_eq!(meta.cameras, vec!["left", "right"]);
-        let frames = hp_episode::read_frames(&ep.join(hp_episode::FRAMES_FILE)).unwrap();
-        assert_eq!(
-            frames.len(),
-            vts.len() - 90,
-            "{id}: the 3 s stop gesture is dropped"
-        );
-        let nearest = |t: f64| {
-            (0..pts.len())
-                .min_by(|&a, &b| (pts[a] - t).abs().total_cmp(&(pts[b] - t).abs()))
-                .unwrap()
-        };
-        let mut worst = 0.0f64;
-        for (i, f) in frames.iter().enumerate() {
-            let j = nearest(vts[i]);
-            let want: Vec<f64> = truth["unified"][j]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|v| v.as_f64().unwrap())
-                .collect();
-            for (a, w) in f.action.iter().zip(&want) {
-                worst = worst.max((a - w).abs());
-            }
-            let jp = nearest(vts[i.saturating_sub(1)]);
-            let prev: Vec<f64> = truth["unified"][jp]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|v| v.as_f64().unwrap())
-                .collect();
+        for stage in ["human", "human_mcap"] {
+            let ep = out.join(stage).join("episodes").join(&id);
+            let meta = hp_episode::read_meta(&ep).unwrap();
+            assert_eq!(meta.embodiment, "human");
             assert_eq!(
-                &f.state[0..6],
-                &[0.0; 6],
-                "the head slot of human states is zero"
+                meta.labels.background.as_deref(),
+                labels["background"].as_str()
             );
-            for (s, p) in f.state.iter().zip(&prev).skip(6) {
-                worst = worst.max((s - p).abs());
+            assert_eq!(
+                meta.labels.placement,
+                labels["placement"].as_u64().map(|p| p as u8)
+            );
+            assert_eq!(meta.description.as_deref(), labels["description"].as_str());
+            assert_eq!(meta.cameras, vec!["left", "right"]);
+            let frames = hp_episode::read_frames(&ep.join(hp_episode::FRAMES_FILE)).unwrap();
+            assert_eq!(
+                frames.len(),
+                vts.len() - 90,
+                "{id}: the 3 s stop gesture is dropped"
+            );
+            let nearest = |t: f64| {
+                (0..pts.len())
+                    .min_by(|&a, &b| (pts[a] - t).abs().total_cmp(&(pts[b] - t).abs()))
+                    .unwrap()
+            };
+            let mut worst = 0.0f64;
+            for (i, f) in frames.iter().enumerate() {
+                let j = nearest(vts[i]);
+                let want: Vec<f64> = truth["unified"][j]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|v| v.as_f64().unwrap())
+                    .collect();
+                for (a, w) in f.action.iter().zip(&want) {
+                    worst = worst.max((a - w).abs());
+                }
+                let jp = nearest(vts[i.saturating_sub(1)]);
+                let prev: Vec<f64> = truth["unified"][jp]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|v| v.as_f64().unwrap())
+                    .collect();
+                assert_eq!(
+                    &f.state[0..6],
+                    &[0.0; 6],
+                    "the head slot of human states is zero"
+                );
+                for (s, p) in f.state.iter().zip(&prev).skip(6) {
+                    worst = worst.max((s - p).abs());
+                }
             }
+            assert!(worst <= 1e-6, "{stage} {id}: {worst}");
         }
-        assert!(worst <= 1e-6, "{id}: {worst}");
     }
 
     // Robot: joints as written, states their FK.

@@ -28,6 +28,14 @@ const DEFS: &[(&str, &str)] = &[
         "std_msgs/Header header\nPose pose\n",
     ),
     (
+        "geometry_msgs/PoseArray",
+        "std_msgs/Header header\nPose[] poses\n",
+    ),
+    (
+        "foxglove_msgs/CompressedImage",
+        "builtin_interfaces/Time timestamp\nstring frame_id\nuint8[] data\nstring format\n",
+    ),
+    (
         "geometry_msgs/Transform",
         "Vector3 translation\nQuaternion rotation\n",
     ),

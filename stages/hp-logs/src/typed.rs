@@ -163,3 +163,60 @@ pub fn pose_stamped(v: &Value) -> Result<PoseStamped, String> {
         ],
     })
 }
+
+/// A pose as (position m, quaternion x y z w).
+pub type PoseXyzw = ([f64; 3], [f64; 4]);
+
+/// `geometry_msgs/PoseArray`: its stamp and poses.
+pub fn pose_array(v: &Value) -> Result<(Option<i64>, Vec<PoseXyzw>), String> {
+    let Some(Value::Array(ps)) = v.field("poses") else {
+        return Err("geometry_msgs/PoseArray without `poses`".into());
+    };
+    let mut out = Vec::with_capacity(ps.len());
+    for p in ps {
+        let n = |path: &str| -> Result<f64, String> {
+            p.path(path)
+                .and_then(Value::as_f64)
+                .ok_or_else(|| format!("pose without `{path}`"))
+        };
+        out.push((
+            [n("position.x")?, n("position.y")?, n("position.z")?],
+            [
+                n("orientation.x")?,
+                n("orientation.y")?,
+                n("orientation.z")?,
+                n("orientation.w")?,
+            ],
+        ));
+    }
+    Ok((stamp_ns(v), out))
+}
+
+/// `foxglove_msgs/CompressedImage` (or `sensor_msgs/CompressedImage`): stamp and bytes.
+pub fn any_compressed_image(v: Value) -> Result<CompressedImage, String> {
+    if v.field("header").is_some() {
+        return compressed_image(v);
+    }
+    let stamp_ns = v.field("timestamp").and_then(Value::as_time_ns);
+    let format = v
+        .field("format")
+        .and_then(Value::as_str)
+        .unwrap_or_default()
+        .to_string();
+    let Value::Struct(fields) = v else {
+        return Err("not a struct".into());
+    };
+    let data = fields
+        .into_iter()
+        .find(|(n, _)| &**n == "data")
+        .and_then(|(_, d)| match d {
+            Value::Bytes(b) => Some(b),
+            _ => None,
+        })
+        .ok_or("`data` is not a byte array")?;
+    Ok(CompressedImage {
+        stamp_ns,
+        format,
+        data,
+    })
+}

@@ -117,6 +117,33 @@ pub fn pose_stamped(stamp_ns: i64, frame_id: &str, p: [f64; 3], q_xyzw: [f64; 4]
     c.finish()
 }
 
+/// `geometry_msgs/PoseArray`: poses as (position, quaternion x y z w).
+pub fn pose_array(stamp_ns: i64, frame_id: &str, poses: &[([f64; 3], [f64; 4])]) -> Vec<u8> {
+    let mut c = Cdr::new();
+    c.header(stamp_ns, frame_id);
+    c.u32(poses.len() as u32);
+    for (p, q) in poses {
+        for v in p.iter().chain(q) {
+            c.f64(*v);
+        }
+    }
+    c.finish()
+}
+
+/// `foxglove_msgs/CompressedImage` (timestamp, frame_id, data, format).
+pub fn foxglove_compressed_image(
+    stamp_ns: i64,
+    frame_id: &str,
+    format: &str,
+    data: &[u8],
+) -> Vec<u8> {
+    let mut c = Cdr::new();
+    c.i32(stamp_ns.div_euclid(1_000_000_000) as i32);
+    c.u32(stamp_ns.rem_euclid(1_000_000_000) as u32);
+    c.string(frame_id).bytes(data).string(format);
+    c.finish()
+}
+
 struct Topic {
     channel: u16,
     msgtype: String,
@@ -137,12 +164,17 @@ pub struct Ros2BagWriter {
 
 impl Ros2BagWriter {
     pub fn create(dir: &Path) -> Result<Ros2BagWriter, LogError> {
-        std::fs::create_dir_all(dir).map_err(|e| LogError::io(dir, e))?;
         let name = dir
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_else(|| "bag".into());
-        let file_name = format!("{name}_0.mcap");
+        Self::create_file(dir, &format!("{name}_0.mcap"))
+    }
+
+    /// An MCAP file `dir/file_name` (call [`Self::finish_mcap_only`] for a plain capture).
+    pub fn create_file(dir: &Path, file_name: &str) -> Result<Ros2BagWriter, LogError> {
+        std::fs::create_dir_all(dir).map_err(|e| LogError::io(dir, e))?;
+        let file_name = file_name.to_string();
         let path = dir.join(&file_name);
         let f = File::create(&path).map_err(|e| LogError::io(&path, e))?;
         let w = mcap::WriteOptions::new()
@@ -224,6 +256,15 @@ impl Ros2BagWriter {
         self.start = Some(self.start.map_or(log_time_ns, |s| s.min(log_time_ns)));
         self.end = self.end.max(log_time_ns);
         Ok(())
+    }
+
+    /// Close the MCAP file only (a plain MCAP capture, not a bag folder): returns its path.
+    pub fn finish_mcap_only(mut self) -> Result<PathBuf, LogError> {
+        let path = self.dir.join(&self.file_name);
+        self.w
+            .finish()
+            .map_err(|e| LogError::container(&path, e.to_string()))?;
+        Ok(path)
     }
 
     /// Close the MCAP file and write `metadata.yaml` (rosbag2 format version 5).

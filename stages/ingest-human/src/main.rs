@@ -11,8 +11,10 @@
 //! and `/action/cmd/*`, `_meta.json`, the side-by-side `_stereo.mp4` decoded by ffmpeg,
 //! `_vid_timestamps.json`): see `recording.rs`.
 //!
-//! Recognised but not yet read (a clear error, not a guess): the native MCAP capture.
+//! And a **native MCAP capture** (raw y-up XR poses + stored 320×240 JPEG stereo;
+//! `schemas/synth.md`): see `native.rs`.
 
+mod native;
 mod recording;
 mod video;
 
@@ -111,11 +113,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let bad = |frame: Option<u64>, why: String| StageError::bad_input(&name, frame, why);
     let head = read_head(&path).map_err(|e| bad(None, e))?;
     if head.starts_with(b"\x89MCAP") {
-        return Err(bad(
-            None,
-            "native MCAP captures are recognised but not read yet (ingest-human reads PH2D HDF5)"
-                .into(),
-        ));
+        return native::ingest(ep, job.output_dir("episodes")?, &human_params(job)?, report);
     }
     if !head.starts_with(b"\x89HDF\r\n\x1a\n") {
         return Err(bad(None, "not an HDF5 file (bad signature)".into()));
@@ -123,16 +121,8 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let file =
         hdf5::File::open(&path).map_err(|e| bad(None, format!("HDF5 cannot be opened: {e}")))?;
     if file.link_exists("obs") || file.link_exists("action") && file.link_exists("action/cmd") {
-        let prm = recording::Params {
-            drop_tail_s: job.param_f64("drop_tail_s")?,
-            match_tolerance_ms: job.param_f64("match_tolerance_ms")?,
-            max_gap_frames: job.param_i64("max_gap_frames")?.max(0) as usize,
-            max_wrist_speed_m_s: job.param_f64("max_wrist_speed_m_s")?,
-            jpeg_quality: job.param_i64("jpeg_quality")?.clamp(1, 100) as u8,
-            skip_description: job.param_str("skip_description")?.to_string(),
-        };
         let out_dir = job.output_dir("episodes")?.to_path_buf();
-        return recording::ingest(ep, &file, &out_dir, &prm, report);
+        return recording::ingest(ep, &file, &out_dir, &human_params(job)?, report);
     }
     let fps = job.param_f64("fps")?;
     if !fps.is_finite() || fps <= 0.0 {
@@ -392,6 +382,17 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     hp_episode::finish_episode(&out_dir, meta, &frames)
         .map_err(|e| StageError::internal(e.to_string()))?;
     Ok(())
+}
+
+fn human_params(job: &Job) -> Result<recording::Params, StageError> {
+    Ok(recording::Params {
+        drop_tail_s: job.param_f64("drop_tail_s")?,
+        match_tolerance_ms: job.param_f64("match_tolerance_ms")?,
+        max_gap_frames: job.param_i64("max_gap_frames")?.max(0) as usize,
+        max_wrist_speed_m_s: job.param_f64("max_wrist_speed_m_s")?,
+        jpeg_quality: job.param_i64("jpeg_quality")?.clamp(1, 100) as u8,
+        skip_description: job.param_str("skip_description")?.to_string(),
+    })
 }
 
 fn read_head(path: &Path) -> Result<Vec<u8>, String> {

@@ -48,12 +48,12 @@ const KEYS: [&str; 5] = [
 
 /// One pose frame: head, left wrist, right wrist as (R, t); 25 keypoints per hand.
 #[derive(Clone)]
-struct Pose {
-    mats: [(Matrix3<f64>, Vector3<f64>); 3],
-    kps: [[Vector3<f64>; 25]; 2],
+pub(crate) struct Pose {
+    pub mats: [(Matrix3<f64>, Vector3<f64>); 3],
+    pub kps: [[Vector3<f64>; 25]; 2],
 }
 
-fn companion(ep: &EpisodeInput, role: &str, suffix: &str) -> PathBuf {
+pub(crate) fn companion(ep: &EpisodeInput, role: &str, suffix: &str) -> PathBuf {
     if let Some(p) = ep.companions.get(role) {
         return p.clone();
     }
@@ -65,7 +65,7 @@ fn companion(ep: &EpisodeInput, role: &str, suffix: &str) -> PathBuf {
     ep.path.with_file_name(format!("{stem}{suffix}"))
 }
 
-fn name_of(p: &Path) -> String {
+pub(crate) fn name_of(p: &Path) -> String {
     p.file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default()
@@ -144,7 +144,7 @@ pub fn ingest(
             ),
         ));
     }
-    let mut poses: Vec<Option<Pose>> = (0..n)
+    let poses: Vec<Option<Pose>> = (0..n)
         .map(|i| {
             let mut mats = [(Matrix3::zeros(), Vector3::zeros()); 3];
             for (k, m) in mats.iter_mut().enumerate() {
@@ -171,6 +171,145 @@ pub fn ingest(
             Some(Pose { mats, kps })
         })
         .collect();
+    // Video frames and their timestamps.
+    let vts_path = companion(ep, "video_timestamps", "_vid_timestamps.json");
+    let vname_ts = name_of(&vts_path);
+    let vts_json: serde_json::Value = std::fs::read_to_string(&vts_path)
+        .map_err(|e| bad(&vname_ts, None, format!("unreadable: {e}")))
+        .and_then(|t| {
+            serde_json::from_str(&t).map_err(|e| bad(&vname_ts, None, format!("not JSON: {e}")))
+        })?;
+    let vts: Vec<f64> = vts_json["video_frame_timestamps"]
+        .as_array()
+        .and_then(|a| a.iter().map(|v| v.as_f64()).collect())
+        .ok_or_else(|| {
+            bad(
+                &vname_ts,
+                None,
+                "no `video_frame_timestamps` number list".into(),
+            )
+        })?;
+    let video_path = companion(ep, "video", "_stereo.mp4");
+    let vname = name_of(&video_path);
+    let frames_in = video::Frames::open(&video_path).map_err(|e| bad(&vname, None, e))?;
+    let (w, h) = (frames_in.width, frames_in.height);
+    let stereo = video::is_side_by_side(w, h);
+    if h * 4 / 3 > if stereo { w / 2 } else { w } {
+        return Err(bad(
+            &vname,
+            None,
+            format!("{w}x{h} is narrower than 4:3 per eye"),
+        ));
+    }
+    let mut src = Mp4 {
+        frames: frames_in,
+        w,
+        h,
+        stereo,
+        quality: prm.jpeg_quality,
+        name: vname.clone(),
+    };
+    let mut source = Source {
+        format: "hat-recording".into(),
+        ..Default::default()
+    };
+    for p in [&ep.path, &meta_path, &video_path, &vts_path] {
+        let (_, d) = hp_core::digest::hash_file_bytes(p).map_err(|e| StageError::io(p, e))?;
+        source.files.insert(name_of(p), d.to_string());
+    }
+    if let Some(obj) = meta_json.as_object() {
+        source.attrs = obj
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect::<BTreeMap<_, _>>();
+    }
+    let names = Names {
+        poses: h5name.clone(),
+        frames: vname_ts,
+        video: vname,
+    };
+    assemble(
+        ep,
+        out_dir,
+        prm,
+        report,
+        &ts,
+        poses,
+        &vts,
+        &mut src,
+        stereo,
+        source,
+        description,
+        &names,
+    )
+}
+
+/// One frame's left JPEG and, for stereo, the right.
+pub(crate) type StereoJpeg = (Vec<u8>, Option<Vec<u8>>);
+
+/// Where the frames' images come from.
+pub(crate) trait FrameSource {
+    /// The next frame's left and right JPEG, or `None` when the images end.
+    fn next(&mut self, i: usize) -> Result<Option<StereoJpeg>, StageError>;
+}
+
+/// The authors' side-by-side mp4: decoded, split, cropped, resized, JPEG-encoded.
+struct Mp4 {
+    frames: video::Frames,
+    w: usize,
+    h: usize,
+    stereo: bool,
+    quality: u8,
+    name: String,
+}
+
+impl FrameSource for Mp4 {
+    fn next(&mut self, i: usize) -> Result<Option<StereoJpeg>, StageError> {
+        let Some(rgb) = self
+            .frames
+            .next_frame()
+            .map_err(|e| StageError::bad_input(&self.name, Some(i as u64), e))?
+        else {
+            return Ok(None);
+        };
+        let enc = |right: bool| {
+            let eye = video::eye_320x240(rgb, self.w, self.h, right);
+            video::encode_jpeg(&eye, video::OUT_W, video::OUT_H, self.quality)
+                .map_err(StageError::internal)
+        };
+        let left = enc(false)?;
+        let right = if self.stereo { Some(enc(true)?) } else { None };
+        Ok(Some((left, right)))
+    }
+}
+
+/// File names for error messages: of the poses, of the frame timestamps, of the images.
+pub(crate) struct Names {
+    pub poses: String,
+    pub frames: String,
+    pub video: String,
+}
+
+/// The steps every human capture shares once its poses (in the processed cmd frames, or
+/// `None` where tracking was lost) and frame times are known: jump detection, repair,
+/// tail drop, matching, 54-D action/state, images, the sidecar.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn assemble(
+    ep: &EpisodeInput,
+    out_dir: &Path,
+    prm: &Params,
+    report: &mut StageReport,
+    ts: &[f64],
+    mut poses: Vec<Option<Pose>>,
+    vts: &[f64],
+    src: &mut dyn FrameSource,
+    stereo: bool,
+    mut source: Source,
+    description: Option<String>,
+    names: &Names,
+) -> Result<(), StageError> {
+    let bad = |f: &str, frame: Option<u64>, why: String| StageError::bad_input(f, frame, why);
+    let n = ts.len();
     let lost = poses.iter().filter(|p| p.is_none()).count() as u64;
     // Impossible jumps: a wrist faster than the limit relative to the last good frame.
     let mut jumps = 0u64;
@@ -190,9 +329,9 @@ pub fn ingest(
         }
         last = Some(i);
     }
-    let (interpolated, held) = repair(&mut poses, &ts, prm.max_gap_frames).map_err(|(a, b)| {
+    let (interpolated, held) = repair(&mut poses, ts, prm.max_gap_frames).map_err(|(a, b)| {
         bad(
-            &h5name,
+            &names.poses,
             Some(a as u64),
             format!(
                 "tracking lost for {} pose frames ({a}..={b}), more than max_gap_frames = {}",
@@ -202,37 +341,6 @@ pub fn ingest(
         )
     })?;
     let poses: Vec<Pose> = poses.into_iter().map(|p| p.expect("repaired")).collect();
-
-    // Video frames and their timestamps.
-    let vts_path = companion(ep, "video_timestamps", "_vid_timestamps.json");
-    let vts_json: serde_json::Value = std::fs::read_to_string(&vts_path)
-        .map_err(|e| bad(&name_of(&vts_path), None, format!("unreadable: {e}")))
-        .and_then(|t| {
-            serde_json::from_str(&t)
-                .map_err(|e| bad(&name_of(&vts_path), None, format!("not JSON: {e}")))
-        })?;
-    let vts: Vec<f64> = vts_json["video_frame_timestamps"]
-        .as_array()
-        .and_then(|a| a.iter().map(|v| v.as_f64()).collect())
-        .ok_or_else(|| {
-            bad(
-                &name_of(&vts_path),
-                None,
-                "no `video_frame_timestamps` number list".into(),
-            )
-        })?;
-    let video_path = companion(ep, "video", "_stereo.mp4");
-    let vname = name_of(&video_path);
-    let mut frames_in = video::Frames::open(&video_path).map_err(|e| bad(&vname, None, e))?;
-    let (w, h) = (frames_in.width, frames_in.height);
-    let stereo = video::is_side_by_side(w, h);
-    if h * 4 / 3 > if stereo { w / 2 } else { w } {
-        return Err(bad(
-            &vname,
-            None,
-            format!("{w}x{h} is narrower than 4:3 per eye"),
-        ));
-    }
     let fps = if vts.len() > 1 {
         (vts.len() - 1) as f64 / (vts[vts.len() - 1] - vts[0])
     } else {
@@ -242,10 +350,10 @@ pub fn ingest(
     let keep = vts.len().saturating_sub(drop);
     if keep < 2 {
         return Err(bad(
-            &vname,
+            &names.frames,
             None,
             format!(
-                "{} video frames: nothing left after dropping the last {} s",
+                "{} frames: nothing left after dropping the last {} s",
                 vts.len(),
                 prm.drop_tail_s
             ),
@@ -263,7 +371,7 @@ pub fn ingest(
         let dt = (ts[best] - t).abs();
         if dt > tol {
             return Err(bad(
-                &name_of(&vts_path),
+                &names.frames,
                 Some(i as u64),
                 format!(
                     "video frame {i} is {:.0} ms from the nearest pose (limit {} ms)",
@@ -274,7 +382,6 @@ pub fn ingest(
         }
         matched.push(best);
     }
-
     let actions: Vec<[f64; DIM]> = matched.iter().map(|&j| unified(&poses[j])).collect();
     let mut images = ImageWriter::create(&out_dir.join(hp_episode::IMAGES_FILE))
         .map_err(|e| StageError::internal(e.to_string()))?;
@@ -282,33 +389,13 @@ pub fn ingest(
     let mut frames = Vec::with_capacity(keep);
     let mut decoded = 0usize;
     for i in 0..keep {
-        let rgb = match frames_in
-            .next_frame()
-            .map_err(|e| bad(&vname, Some(i as u64), e))?
-        {
-            Some(f) => f,
-            None => break,
+        let Some((left, right)) = src.next(i)? else {
+            break;
         };
         decoded += 1;
-        let left = video::eye_320x240(rgb, w, h, false);
-        let lj = video::encode_jpeg(&left, video::OUT_W, video::OUT_H, prm.jpeg_quality)
-            .map_err(StageError::internal)?;
-        let rj = if stereo {
-            let right = video::eye_320x240(rgb, w, h, true);
-            Some(
-                video::encode_jpeg(&right, video::OUT_W, video::OUT_H, prm.jpeg_quality)
-                    .map_err(StageError::internal)?,
-            )
-        } else {
-            None
-        };
         let t_ns = ((vts[i] - t0) * 1e9).round() as i64;
         let row = images
-            .push(ImageRow {
-                t_ns,
-                left: lj,
-                right: rj,
-            })
+            .push(ImageRow { t_ns, left, right })
             .map_err(|e| StageError::internal(e.to_string()))?;
         let mut state = if i == 0 { actions[0] } else { actions[i - 1] };
         let head = layout::field("head_rot6d").expect("field");
@@ -328,49 +415,38 @@ pub fn ingest(
         .map_err(|e| StageError::internal(e.to_string()))?;
     if decoded < keep {
         report.warnings.push(format!(
-            "{vname}: {decoded} video frames decoded, {} timestamps (after the tail drop): the video is shorter; the episode ends with it",
-            keep
+            "{}: {decoded} frames of images, {keep} timestamps (after the tail drop): the images end first; so does the episode",
+            names.video
         ));
     }
     if decoded < 2 {
         return Err(bad(
-            &vname,
+            &names.video,
             None,
-            format!("only {decoded} video frames decode"),
+            format!("only {decoded} frames of images decode"),
         ));
     }
     let last_t = vts[decoded - 1];
     let poses_unused = ts.iter().filter(|&&t| t > last_t + tol).count() as u64;
-    for (k, v) in [
+    let counts = [
         ("poses_tracking_lost", lost),
         ("poses_impossible_jump", jumps),
         ("poses_interpolated", interpolated),
         ("poses_held", held),
         ("video_frames_dropped_tail", drop.min(vts.len()) as u64),
         ("video_frames_missing", (keep - decoded) as u64),
-        ("poses_after_video", poses_unused),
-    ] {
+    ];
+    for (k, v) in counts {
         report.count(k, v);
     }
-
-    let mut source = Source {
-        format: "hat-recording".into(),
-        ..Default::default()
-    };
-    for p in [&ep.path, &meta_path, &video_path, &vts_path] {
-        let (_, d) = hp_core::digest::hash_file_bytes(p).map_err(|e| StageError::io(p, e))?;
-        source.files.insert(name_of(p), d.to_string());
-    }
-    let mut attrs = BTreeMap::new();
-    if let Some(obj) = meta_json.as_object() {
-        for (k, v) in obj {
-            attrs.insert(k.clone(), v.clone());
-        }
-    }
-    source.attrs = attrs;
+    report.count("poses_after_video", poses_unused);
+    source
+        .attrs
+        .entry("hp.fps".into())
+        .or_insert(serde_json::json!(fps));
     let mut meta = EpisodeMeta::new(&ep.id, "human", source);
     let labels =
-        hp_episode::merged_labels(ep).map_err(|e| StageError::bad_input(&ep.path, None, e))?;
+        hp_episode::merged_labels(ep).map_err(|e| StageError::bad_input(&names.poses, None, e))?;
     meta.task = labels.task.clone();
     meta.description = labels.description.clone().or(description);
     meta.labels = labels;
@@ -383,14 +459,7 @@ pub fn ingest(
     };
     meta.image_channel_order = ChannelOrder::Rgb;
     meta.image_size = Some([video::OUT_W as u32, video::OUT_H as u32]);
-    for (k, v) in [
-        ("poses_tracking_lost", lost),
-        ("poses_impossible_jump", jumps),
-        ("poses_interpolated", interpolated),
-        ("poses_held", held),
-        ("video_frames_dropped_tail", drop.min(vts.len()) as u64),
-        ("video_frames_missing", (keep - decoded) as u64),
-    ] {
+    for (k, v) in counts {
         meta.repairs.insert(k.into(), v);
     }
     report.count("frames_written", frames.len() as u64);

@@ -1,5 +1,5 @@
 //! `synth`: the synthetic world that makes the demo's and the tests' raw captures, in the
-//! formats real labs have (`schemas/synth.md`).
+//! formats real labs have (layout: `schemas/synth.md`).
 //!
 //! ```text
 //! synth generate --out DIR [--config synth.toml] [--human N] [--robot M] [--seed S] [--skip-existing]
@@ -108,6 +108,9 @@ struct Config {
     human_speedup: (f64, f64),
     /// Probability per pose frame that tracking drops out (1–4 frames of zero matrices).
     dropout_rate: f64,
+    /// Human capture formats: `hat` (the authors' recording layout), `mcap` (a native
+    /// capture: raw y-up XR poses + 320x240 JPEG stereo), or `both`.
+    human_format: String,
     human: Dist,
     robot: Dist,
 }
@@ -120,6 +123,7 @@ impl Default for Config {
             seed: 1,
             human_speedup: (3.0, 5.0),
             dropout_rate: 0.0,
+            human_format: "both".into(),
             human: Dist {
                 episodes: 200,
                 ..Dist::default()
@@ -376,45 +380,66 @@ fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
             ])
         })
         .collect::<Result<_>>()?;
-    let mut frames_rgb: Vec<Vec<u8>> = Vec::new();
     let cloth = Cloth::new(&sc.background);
     let (w, h) = (1280usize, 720usize);
-    let mut ffmpeg = Command::new("ffmpeg")
-        .args([
-            "-y",
-            "-v",
-            "error",
-            "-f",
-            "rawvideo",
-            "-pix_fmt",
-            "rgb24",
-            "-s",
-            &format!("{}x{h}", 2 * w),
-            "-r",
-            "30",
-            "-i",
-            "-",
-        ])
-        .args([
-            "-c:v",
-            "mpeg4",
-            "-q:v",
-            "6",
-            "-pix_fmt",
-            "yuv420p",
-            "-fflags",
-            "+bitexact",
-            "-flags:v",
-            "+bitexact",
-            "-map_metadata",
-            "-1",
-        ])
-        .arg(dir.join(format!("{stem}_stereo.mp4")))
-        .stdin(Stdio::piped())
-        .spawn()
-        .context("running ffmpeg (install it: apt-get install ffmpeg)")?;
-    let mut stdin = ffmpeg.stdin.take().context("ffmpeg stdin")?;
+    let want_hat = cfg.human_format != "mcap";
+    let mut ffmpeg = if want_hat {
+        Some(
+            Command::new("ffmpeg")
+                .args([
+                    "-y",
+                    "-v",
+                    "error",
+                    "-f",
+                    "rawvideo",
+                    "-pix_fmt",
+                    "rgb24",
+                    "-s",
+                    &format!("{}x{h}", 2 * w),
+                    "-r",
+                    "30",
+                    "-i",
+                    "-",
+                ])
+                .args([
+                    "-c:v",
+                    "mpeg4",
+                    "-q:v",
+                    "6",
+                    "-pix_fmt",
+                    "yuv420p",
+                    "-fflags",
+                    "+bitexact",
+                    "-flags:v",
+                    "+bitexact",
+                    "-map_metadata",
+                    "-1",
+                ])
+                .arg(dir.join(format!("{stem}_stereo.mp4")))
+                .stdin(Stdio::piped())
+                .spawn()
+                .context("running ffmpeg (install it: apt-get install ffmpeg)")?,
+        )
+    } else {
+        None
+    };
+    let mut stdin = match ffmpeg.as_mut() {
+        Some(f) => Some(f.stdin.take().context("ffmpeg stdin")?),
+        None => None,
+    };
     let mut img = vec![0u8; 2 * w * h * 3];
+    let mut native = if cfg.human_format == "mcap" || cfg.human_format == "both" {
+        let mut nw = hp_logs::write::Ros2BagWriter::create_file(&dir, &format!("{stem}.mcap"))?;
+        nw.topic("/xr/head", "geometry_msgs/PoseStamped")?;
+        nw.topic("/xr/left_hand", "geometry_msgs/PoseArray")?;
+        nw.topic("/xr/right_hand", "geometry_msgs/PoseArray")?;
+        nw.topic("/camera/left/compressed", "foxglove_msgs/CompressedImage")?;
+        nw.topic("/camera/right/compressed", "foxglove_msgs/CompressedImage")?;
+        Some(nw)
+    } else {
+        None
+    };
+    let mut small = vec![0u8; 320 * 240 * 3];
     for i in 0..n_frames {
         let t = i as f64 / FPS;
         let ta = t.min(traj.duration_s);
@@ -478,6 +503,87 @@ fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
                 keypoints[s].extend([p.x, p.y, p.z]);
             }
         }
+        if let Some(nw) = native.as_mut() {
+            // Raw XR (y-up) poses, as a headset app records them: the inverse of the
+            // authors' conventions (hat-reference §1.3).
+            let g = hp_core::geometry::xr_yup_to_zup();
+            let h2i = hp_core::geometry::hand_to_inspire();
+            let to_xr = |r: &Rotation3<f64>, p: &Vector3<f64>| -> ([f64; 3], [f64; 4]) {
+                let rx = g.inverse() * r * g;
+                let px = g.inverse() * p;
+                let q = UnitQuaternion::from_rotation_matrix(&rx);
+                ([px.x, px.y, px.z], [q.i, q.j, q.k, q.w])
+            };
+            let t_ns = ((T0_S + t) * 1e9).round() as i64;
+            let (hp, hq) = to_xr(&head_rot, &head_pos);
+            nw.write(
+                "/xr/head",
+                t_ns as u64,
+                &hp_logs::write::pose_stamped(t_ns, "xr_world", hp, hq),
+            )?;
+            for (s, topic) in [(0usize, "/xr/left_hand"), (1, "/xr/right_hand")] {
+                let mut poses = Vec::with_capacity(25);
+                if !(lost && s == 1) {
+                    // The tracked wrist frame: world_from_base · hand2inspire⁻¹.
+                    let wrist_rot = hands[s].rot * h2i.inverse();
+                    for (jn, p) in webxr_joints(&tips[s]).iter().enumerate() {
+                        let world = hands[s].pos_m + hands[s].rot * p;
+                        let (pp, pq) = to_xr(&wrist_rot, &world);
+                        let _ = jn;
+                        poses.push((pp, pq));
+                    }
+                }
+                nw.write(
+                    topic,
+                    t_ns as u64,
+                    &hp_logs::write::pose_array(t_ns, "xr_world", &poses),
+                )?;
+            }
+            let scam = Camera::looking(320, 240, 640.0 / 3.0, head_pos, &head_rot, 0.9);
+            for (eye, topic) in [
+                (-0.06, "/camera/left/compressed"),
+                (0.06, "/camera/right/compressed"),
+            ] {
+                let ec = scam.offset(eye);
+                render::scene(
+                    &mut small,
+                    320,
+                    0,
+                    &ec,
+                    &k.table,
+                    &cloth,
+                    &look,
+                    &traj.object(ta),
+                );
+                for s in 0..2 {
+                    let joints = webxr_joints(&tips[s]);
+                    let pts: Vec<Vector3<f64>> = joints
+                        .iter()
+                        .map(|p| hands[s].pos_m + hands[s].rot * p)
+                        .collect();
+                    render::skeleton(
+                        &mut small,
+                        320,
+                        0,
+                        &ec,
+                        &pts,
+                        &HAND_BONES,
+                        0.009,
+                        [225, 180, 150],
+                    );
+                }
+                let vt = ((vid_ts[i]) * 1e9).round() as i64;
+                let jp = jpeg(&small, 320, 240, 90)?;
+                nw.write(
+                    topic,
+                    vt as u64,
+                    &hp_logs::write::foxglove_compressed_image(vt, topic, "jpeg", &jp),
+                )?;
+            }
+        }
+        if !want_hat {
+            continue;
+        }
         // The stereo frame: both eyes, the object and both hands.
         let cam = Camera::looking(w, h, 640.0, head_pos, &head_rot, 0.9);
         for (eye, x0) in [(-0.06, 0usize), (0.06, w)] {
@@ -510,27 +616,69 @@ fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
                 );
             }
         }
-        stdin.write_all(&img).context("writing frames to ffmpeg")?;
-        if i == 0 {
-            frames_rgb.clear();
+        if let Some(si) = stdin.as_mut() {
+            si.write_all(&img).context("writing frames to ffmpeg")?;
         }
     }
     drop(stdin);
-    let st = ffmpeg.wait()?;
-    if !st.success() {
+    if let Some(mut f) = ffmpeg
+        && !f.wait()?.success()
+    {
         bail!("ffmpeg failed writing {}", dir.display());
     }
-    // HDF5 in the authors' layout.
+    if let Some(nw) = native {
+        nw.finish_mcap_only()?;
+    }
+    if want_hat {
+        write_hat(
+            &dir,
+            stem,
+            &ts,
+            &head_mat,
+            &wrist_mat,
+            &keypoints,
+            &sc.description,
+            &vid_ts,
+        )?;
+    }
+    write_json(
+        &dir.join(format!("{stem}.labels.json")),
+        &json!({"task": sc.task, "embodiment": "human", "background": sc.background, "object": sc.object,
+                "placement": sc.placement, "description": sc.description}),
+    )?;
+    write_json(
+        &dir.join(format!("{stem}.truth.json")),
+        &json!({"kind": "human", "scene": sc, "speedup": speedup, "duration_s": traj.duration_s,
+                "pose_t_s": ts, "video_t_s": vid_ts,
+                "unified": truth_u.iter().map(|u| u.to_vec()).collect::<Vec<_>>(), "dropout_frames": dropped}),
+    )?;
+    Ok(())
+}
+
+/// The authors' recording files: HDF5, meta, video timestamps (the mp4 is written
+/// while rendering).
+#[allow(clippy::too_many_arguments)]
+fn write_hat(
+    dir: &Path,
+    stem: &str,
+    ts: &[f64],
+    head_mat: &[f64],
+    wrist_mat: &[Vec<f64>; 2],
+    keypoints: &[Vec<f64>; 2],
+    description: &str,
+    vid_ts: &[f64],
+) -> Result<()> {
+    let n_frames = ts.len();
     let f = hdf5_metno::File::create(dir.join(format!("{stem}.hdf5")))?;
     f.new_dataset::<f64>()
         .shape([n_frames])
         .create("obs/timestamp")?
-        .write_raw(&ts)?;
+        .write_raw(ts)?;
     let cmd = f.create_group("action/cmd")?;
     cmd.new_dataset::<f64>()
         .shape([n_frames, 4, 4])
         .create("head_mat")?
-        .write_raw(&head_mat)?;
+        .write_raw(head_mat)?;
     cmd.new_dataset::<f64>()
         .shape([n_frames, 4, 4])
         .create("rel_left_wrist_mat")?
@@ -550,22 +698,12 @@ fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
     drop(f);
     write_json(
         &dir.join(format!("{stem}_meta.json")),
-        &json!({"description": sc.description, "embodiment": "human_zed", "num_prop_frames": n_frames,
+        &json!({"description": description, "embodiment": "human_zed", "num_prop_frames": n_frames,
                 "time_start": ts[0], "time_end": ts[n_frames - 1], "total_time": ts[n_frames - 1] - ts[0]}),
     )?;
     write_json(
         &dir.join(format!("{stem}_vid_timestamps.json")),
         &json!({"video_frame_timestamps": vid_ts}),
-    )?;
-    write_json(
-        &dir.join(format!("{stem}.labels.json")),
-        &json!({"task": sc.task, "embodiment": "human", "background": sc.background, "object": sc.object,
-                "placement": sc.placement, "description": sc.description}),
-    )?;
-    write_json(
-        &dir.join(format!("{stem}.truth.json")),
-        &json!({"kind": "human", "scene": sc, "speedup": speedup, "duration_s": traj.duration_s,
-                "pose_t_s": ts, "unified": truth_u.iter().map(|u| u.to_vec()).collect::<Vec<_>>(), "dropout_frames": dropped}),
     )?;
     Ok(())
 }
