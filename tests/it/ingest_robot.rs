@@ -373,3 +373,107 @@ fn corrupt_robot_logs_are_repaired_or_quarantined_precisely() {
 fn meta_of(case: &Case, id: &str) -> hp_episode::EpisodeMeta {
     hp_episode::read_meta(&episode_dir(case, id)).unwrap()
 }
+
+/// The OpenTeleVision teleop HDF5 (`scripts/opentv_fixtures.py`, h5py + OpenCV): joints
+/// from `/obs/qpos` through `teleop_qpos_layout` (hands mapped back from [0, 1]), on the
+/// authors' clock (integer ms − 10), actions from the VR command, states their FK.
+#[test]
+fn opentv_teleop_hdf5_ingests_to_the_written_joints_and_commands() {
+    let dir = repo_root().join("tests/data/opentv");
+    let e: J =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("expected.json")).unwrap()).unwrap();
+    let case = Case::new("ingest-opentv");
+    case.manifest(&format!(
+        r#"schema = "hp.manifest/1"
+[inputs.teleop]
+glob = {:?}
+schema = "raw.robot-log/1"
+with = {{ meta = "{{stem}}_meta.json", video = "{{stem}}_stereo.mp4", video_timestamps = "{{stem}}_vid_timestamps.json" }}
+[stages.ingest]
+uses = "ingest-robot"
+inputs = {{ logs = "inputs.teleop" }}
+"#,
+        format!("{}/*/episode_*.hdf5", dir.display())
+    ));
+    case.pipeline(&["run"]).ok();
+    let robot = Robot::new(RobotKind::H1_2Inspire).unwrap();
+    let session = e["session"].as_str().unwrap();
+    for (name, ex) in e["episodes"].as_object().unwrap() {
+        let ep = case
+            .dir
+            .join("build/out/ingest/episodes")
+            .join(format!("{session}/{name}"));
+        let meta = hp_episode::read_meta(&ep).unwrap_or_else(|err| panic!("{name}: {err}"));
+        assert_eq!(meta.embodiment, "h1_2_inspire");
+        assert_eq!(meta.cameras, vec!["left", "right"]);
+        let nan: Vec<u64> = ex["qpos_nan_frame_indices"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap())
+            .collect();
+        assert_eq!(
+            meta.repairs["joint_states_rejected"],
+            nan.len() as u64,
+            "{name}"
+        );
+        let t_ms: Vec<i64> = ex["timestamps_ms_int64_minus_offset"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_i64().unwrap())
+            .collect();
+        let vts: Vec<f64> = ex["video_timestamps_s"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        let recs = ex["frames"].as_array().unwrap();
+        let frames = hp_episode::read_frames(&ep.join(hp_episode::FRAMES_FILE)).unwrap();
+        assert_eq!(
+            frames.len(),
+            vts.len(),
+            "{name}: every video frame has poses within 50 ms"
+        );
+        let mut worst = (0.0f64, 0.0f64);
+        for (i, f) in frames.iter().enumerate() {
+            let tv = (vts[i] * 1e9).round() as i64;
+            let pick = |valid: &dyn Fn(usize) -> bool| {
+                (0..t_ms.len())
+                    .filter(|&k| valid(k))
+                    .min_by_key(|&k| ((t_ms[k] * 1_000_000 - tv).abs(), k))
+                    .unwrap()
+            };
+            let qi = pick(&|k| !nan.contains(&(k as u64)));
+            let ci = pick(&|_| true);
+            let want_q: Vec<f64> = recs[qi]["qpos26"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            let got_q = f.joint_pos.as_ref().unwrap();
+            for (a, b) in got_q.iter().zip(&want_q) {
+                worst.0 = worst.0.max((a - b).abs());
+            }
+            for (a, b) in f
+                .action
+                .iter()
+                .zip(recs[ci]["action54"].as_array().unwrap())
+            {
+                worst.1 = worst.1.max((a - b.as_f64().unwrap()).abs());
+            }
+            let q = robot.q_from_qpos26(got_q).unwrap();
+            let mut head = [0.0; 6];
+            head.copy_from_slice(&f.action[0..6]);
+            assert_eq!(
+                f.state,
+                robot
+                    .unified_state(&q, head, TipConvention::HatQuirk)
+                    .unwrap()
+            );
+        }
+        assert!(worst.0 <= 1e-8 && worst.1 <= 1e-8, "{name}: {worst:?}");
+    }
+}

@@ -16,7 +16,6 @@
 
 mod native;
 mod recording;
-mod video;
 
 use std::collections::BTreeMap;
 use std::path::Path;

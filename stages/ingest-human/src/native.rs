@@ -22,7 +22,8 @@ use hp_episode::Source;
 use hp_logs::{Connection, Decoder, Flow, RawMessage};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
-use crate::recording::{self, FrameSource, Names, Params, Pose, StereoJpeg, name_of};
+use crate::recording::{self, FrameSource, Names, Params, StereoJpeg, name_of};
+use hp_capture::cmd::Pose;
 
 const HEAD: &str = "/xr/head";
 const HANDS: [&str; 2] = ["/xr/left_hand", "/xr/right_hand"];

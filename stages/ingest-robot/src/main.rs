@@ -8,8 +8,12 @@
 //! teleoperator's commands where the log has them (`action = "command"`), or the next
 //! state alone (`action = "next_state"`). Every decode uses the definitions in the file.
 //!
+//! And the OpenTeleVision teleop HDF5 layout with its stereo mp4 (`opentv.rs`).
+//!
 //! `ingest-robot info LOG` prints what `mcap info` / `mcap doctor` would say, for any
 //! supported container, as JSON.
+
+mod opentv;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -29,7 +33,7 @@ fn description() -> StageDescription {
         "ingest-robot",
         1,
         StageKind::Map,
-        "teleop logs (ROS 2 bag MCAP/sqlite3, ROS 1 bag, MCAP) -> canonical episodes",
+        "teleop logs (ROS 2 bag MCAP/sqlite3, ROS 1 bag, MCAP, OpenTeleVision HDF5) -> canonical episodes",
     )
     .input(
         "logs",
@@ -104,6 +108,30 @@ fn description() -> StageDescription {
         "quarantine the episode when fewer of the messages the log promises are readable",
     )
     .param(
+        "teleop_qpos_layout",
+        ParamType::StringList,
+        Some(json!(["left_shoulder_pitch_joint", "left_shoulder_roll_joint", "left_shoulder_yaw_joint", "left_elbow_joint", "left_wrist_roll_joint", "left_wrist_pitch_joint", "left_wrist_yaw_joint", "right_shoulder_pitch_joint", "right_shoulder_roll_joint", "right_shoulder_yaw_joint", "right_elbow_joint", "right_wrist_roll_joint", "right_wrist_pitch_joint", "right_wrist_yaw_joint", "L_index_proximal_joint", "L_middle_proximal_joint", "L_pinky_proximal_joint", "L_ring_proximal_joint", "L_thumb_proximal_yaw_joint", "L_thumb_proximal_pitch_joint", "R_index_proximal_joint", "R_middle_proximal_joint", "R_pinky_proximal_joint", "R_ring_proximal_joint", "R_thumb_proximal_yaw_joint", "R_thumb_proximal_pitch_joint", "waist_0", "waist_1"])),
+        "OpenTeleVision HDF5: the joint in each of the 28 `/obs/qpos` slots (the authors' order is not settled)",
+    )
+    .param(
+        "teleop_hands_normalized",
+        ParamType::Bool,
+        Some(json!(true)),
+        "OpenTeleVision HDF5: hand slots hold Inspire commands in [0, 1], 1 = open (mapped back to radians)",
+    )
+    .param(
+        "teleop_time_offset_ms",
+        ParamType::Int,
+        Some(json!(-10)),
+        "OpenTeleVision HDF5: added to trunc(/obs/timestamp in ms), as the authors' utils_fk does",
+    )
+    .param(
+        "jpeg_quality",
+        ParamType::Int,
+        Some(json!(50)),
+        "OpenTeleVision HDF5: JPEG quality of the 320x240 frames cut from the stereo mp4",
+    )
+    .param(
         "tips",
         ParamType::String,
         Some(json!("hat")),
@@ -112,6 +140,7 @@ fn description() -> StageDescription {
 }
 
 fn main() -> ExitCode {
+    hdf5_metno::silence_errors(true);
     let args: Vec<String> = std::env::args().collect();
     if args.get(1).map(String::as_str) == Some("info") {
         return info(&args[2..]);
@@ -250,6 +279,25 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     };
     let tol_ns = (job.param_f64("sync_tolerance_ms")? * 1e6) as i64;
     let min_fraction = job.param_f64("min_readable_fraction")?;
+    if is_hdf5(&input) {
+        let file_label = input
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let file = hdf5_metno::File::open(&input).map_err(|e| {
+            StageError::bad_input(&file_label, None, format!("HDF5 cannot be opened: {e}"))
+        })?;
+        let prm = opentv::Params {
+            layout: str_list(job, "teleop_qpos_layout")?,
+            hands_normalized: job.param_bool("teleop_hands_normalized")?,
+            time_offset_ms: job.param_i64("teleop_time_offset_ms")?,
+            tol_ns,
+            tips,
+            jpeg_quality: job.param_i64("jpeg_quality")?.clamp(1, 100) as u8,
+            max_gap_frames: 10,
+        };
+        return opentv::ingest(ep, &file, &robot, job.output_dir("episodes")?, &prm, report);
+    }
     let mut rename: BTreeMap<String, String> = BTreeMap::new();
     for m in str_list(job, "joint_map")? {
         let (a, b) = m.split_once('=').ok_or_else(|| {
@@ -670,6 +718,16 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     hp_episode::finish_episode(&out_dir, meta, &frames)
         .map_err(|e| StageError::internal(e.to_string()))?;
     Ok(())
+}
+
+fn is_hdf5(p: &Path) -> bool {
+    use std::io::Read;
+    let mut b = [0u8; 8];
+    p.is_file()
+        && std::fs::File::open(p)
+            .and_then(|mut f| f.read_exact(&mut b))
+            .is_ok()
+        && &b == b"\x89HDF\r\n\x1a\n"
 }
 
 fn check_readable(log: &ReadReport, min_fraction: f64, file: &str) -> Result<(), StageError> {
