@@ -477,3 +477,49 @@ inputs = {{ logs = "inputs.teleop" }}
         assert!(worst.0 <= 1e-8 && worst.1 <= 1e-8, "{name}: {worst:?}");
     }
 }
+
+/// A raw `sensor_msgs/Image` camera (rgb8, from rosbags): its pixels, as written, are the
+/// ones encoded to JPEG once.
+#[test]
+fn raw_image_topics_are_encoded_once() {
+    let t = truth();
+    let bag = robot_data().join("h1_2_mcap");
+    let case = Case::new("ingest-robot-raw");
+    case.manifest(&manifest(
+        &[bag.clone()],
+        "params = { image_topics = [\"/cam/raw\"], jpeg_quality = 95 }",
+    ));
+    case.pipeline(&["run"]).ok();
+    let dir = episode_dir(&case, "h1_2_mcap");
+    let meta = hp_episode::read_meta(&dir).unwrap();
+    let raws = t["raw_images"].as_array().unwrap();
+    assert_eq!(meta.frames as usize, raws.len());
+    assert_eq!(meta.image_size, Some([8, 6]));
+    // The raw pixels through our decoder are the bytes rosbags wrote (sha256 in truth).
+    let mut pixels: Vec<Vec<u8>> = Vec::new();
+    hp_logs::read(&bag, &mut |_| {}, &mut |c, m| {
+        if c.topic == "/cam/raw" {
+            let v = hp_logs::Decoder::new(c).decode(&c.topic, m.data).unwrap();
+            pixels.push(hp_logs::typed::raw_image(v).unwrap().data);
+        }
+        hp_logs::Flow::Continue
+    })
+    .unwrap();
+    let mut ir = hp_episode::ImageReader::open(&dir.join(hp_episode::IMAGES_FILE)).unwrap();
+    for (i, raw) in raws.iter().enumerate() {
+        assert_eq!(
+            hex(&Sha256::digest(&pixels[i])),
+            raw["sha256"].as_str().unwrap()
+        );
+        let row = ir.next_row().unwrap().unwrap();
+        let mut d = jpeg_decoder::Decoder::new(&row.left[..]);
+        let px = d.decode().unwrap();
+        let mad: f64 = px
+            .iter()
+            .zip(&pixels[i])
+            .map(|(a, b)| (*a as f64 - *b as f64).abs())
+            .sum::<f64>()
+            / px.len() as f64;
+        assert!(mad < 12.0, "frame {i}: mean abs difference {mad}");
+    }
+}

@@ -69,7 +69,7 @@ fn description() -> StageDescription {
         "image_topics",
         ParamType::StringList,
         Some(json!(["/cam/left/compressed"])),
-        "sensor_msgs/CompressedImage topics: [left] or [left, right]; [] for none",
+        "camera topics (sensor_msgs/CompressedImage, or raw sensor_msgs/Image): [left] or [left, right]; [] for none",
     )
     .param(
         "left_wrist_cmd_topic",
@@ -129,7 +129,7 @@ fn description() -> StageDescription {
         "jpeg_quality",
         ParamType::Int,
         Some(json!(50)),
-        "OpenTeleVision HDF5: JPEG quality of the 320x240 frames cut from the stereo mp4",
+        "JPEG quality where images are encoded here (OpenTeleVision mp4 frames, raw sensor_msgs/Image)",
     )
     .param(
         "tips",
@@ -279,6 +279,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     };
     let tol_ns = (job.param_f64("sync_tolerance_ms")? * 1e6) as i64;
     let min_fraction = job.param_f64("min_readable_fraction")?;
+    let raw_quality = job.param_i64("jpeg_quality")?.clamp(1, 100) as u8;
     if is_hdf5(&input) {
         let file_label = input
             .file_name()
@@ -406,7 +407,26 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 .collect();
             joints.push(JointSample { t_ns: t, q, qpos26 });
         } else if let Some(k) = image_topics.iter().position(|t| *t == c.topic) {
-            match hp_logs::typed::compressed_image(value) {
+            let img = if c.msgtype.ends_with("/Image") {
+                // Raw sensor_msgs/Image: encoded once to JPEG (the only re-encode).
+                hp_logs::typed::raw_image(value).and_then(|r| {
+                    let rgb = raw_to_rgb(&r)?;
+                    let jpeg = hp_capture::video::encode_jpeg(
+                        &rgb,
+                        r.width as usize,
+                        r.height as usize,
+                        raw_quality,
+                    )?;
+                    Ok(hp_logs::typed::CompressedImage {
+                        stamp_ns: r.stamp_ns,
+                        format: "jpeg".into(),
+                        data: jpeg,
+                    })
+                })
+            } else {
+                hp_logs::typed::compressed_image(value)
+            };
+            match img {
                 Ok(img) => cams[k].push(ImageSample {
                     t_ns: msg_time(img.stamp_ns, m.log_time_ns),
                     data: img.data,
@@ -718,6 +738,39 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     hp_episode::finish_episode(&out_dir, meta, &frames)
         .map_err(|e| StageError::internal(e.to_string()))?;
     Ok(())
+}
+
+/// A raw `sensor_msgs/Image` as packed RGB (rgb8, bgr8, rgba8, bgra8, mono8).
+fn raw_to_rgb(r: &hp_logs::typed::RawImage) -> Result<Vec<u8>, String> {
+    let (w, h, step) = (r.width as usize, r.height as usize, r.step as usize);
+    if w == 0 || h == 0 || w > 8192 || h > 8192 {
+        return Err(format!("{w}x{h} is not a plausible image"));
+    }
+    let (bpp, order): (usize, [usize; 3]) = match r.encoding.as_str() {
+        "rgb8" => (3, [0, 1, 2]),
+        "bgr8" => (3, [2, 1, 0]),
+        "rgba8" => (4, [0, 1, 2]),
+        "bgra8" => (4, [2, 1, 0]),
+        "mono8" => (1, [0, 0, 0]),
+        other => {
+            return Err(format!(
+                "image encoding `{other}` is not supported (rgb8, bgr8, rgba8, bgra8, mono8)"
+            ));
+        }
+    };
+    if step < w * bpp {
+        return Err(format!(
+            "step {step} is shorter than {w} pixels of {bpp} bytes"
+        ));
+    }
+    let mut out = Vec::with_capacity(w * h * 3);
+    for y in 0..h {
+        let row = &r.data[y * step..y * step + w * bpp];
+        for px in row.chunks(bpp) {
+            out.extend(order.map(|c| px[c]));
+        }
+    }
+    Ok(out)
 }
 
 fn is_hdf5(p: &Path) -> bool {
