@@ -486,7 +486,7 @@ fn raw_image_topics_are_encoded_once() {
     let bag = robot_data().join("h1_2_mcap");
     let case = Case::new("ingest-robot-raw");
     case.manifest(&manifest(
-        &[bag.clone()],
+        std::slice::from_ref(&bag),
         "params = { image_topics = [\"/cam/raw\"], jpeg_quality = 95 }",
     ));
     case.pipeline(&["run"]).ok();
