@@ -392,3 +392,85 @@ params = {{ jpeg_quality = 98 }}
         }
     }
 }
+
+/// PH2D → ingest-human → export-ph2d → ingest-human: the exported files hold exactly the
+/// source's datasets (float32 bits, JPEG rows with their padding) and attributes, and
+/// re-ingesting them gives byte-identical canonical frames and images.
+#[test]
+fn ph2d_export_round_trips_bit_for_bit() {
+    let case = Case::new("ph2d-roundtrip");
+    case.manifest(&format!(
+        r#"schema = "hp.manifest/1"
+[inputs.ph2d]
+glob = {:?}
+schema = "raw.human-capture/1"
+[stages.ingest]
+uses = "ingest-human"
+inputs = {{ captures = "inputs.ph2d" }}
+[stages.export]
+uses = "export-ph2d"
+inputs = {{ episodes = "ingest.episodes" }}
+[stages.again]
+uses = "ingest-human"
+inputs = {{ captures = "export.ph2d" }}
+"#,
+        format!("{}/*/processed_episode_*.hdf5", ph2d().display())
+    ));
+    case.pipeline(&["run"]).ok();
+    let e = expected();
+    for f in e["files"].as_array().unwrap() {
+        let rel = f["path"].as_str().unwrap();
+        let id = rel.trim_end_matches(".hdf5");
+        let name = std::path::Path::new(rel).file_name().unwrap();
+        let src = hdf5_metno::File::open(ph2d().join(rel)).unwrap();
+        let out =
+            hdf5_metno::File::open(case.dir.join("build/out/export/ph2d").join(id).join(name))
+                .unwrap();
+        for key in ["action", "observation.state"] {
+            let (a, b) = (src.dataset(key).unwrap(), out.dataset(key).unwrap());
+            assert_eq!(a.shape(), b.shape(), "{rel} {key}");
+            let (va, vb) = (a.read_raw::<f32>().unwrap(), b.read_raw::<f32>().unwrap());
+            assert!(
+                va.iter().zip(&vb).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "{rel} {key}"
+            );
+        }
+        for key in ["observation.image.left", "observation.image.right"] {
+            let (a, b) = (src.dataset(key).unwrap(), out.dataset(key).unwrap());
+            assert_eq!(a.shape(), b.shape(), "{rel} {key}");
+            assert!(
+                a.read_raw::<u8>().unwrap() == b.read_raw::<u8>().unwrap(),
+                "{rel} {key}"
+            );
+        }
+        for attr in ["description", "embodiment"] {
+            let get = |f: &hdf5_metno::File| {
+                f.attr(attr)
+                    .unwrap()
+                    .read_scalar::<hdf5_metno::types::VarLenUnicode>()
+                    .unwrap()
+                    .to_string()
+            };
+            assert_eq!(get(&src), get(&out), "{rel} {attr}");
+        }
+        let sim = |f: &hdf5_metno::File| f.attr("sim").unwrap().read_scalar::<bool>().unwrap();
+        assert_eq!(sim(&src), sim(&out));
+        for file in [hp_episode::FRAMES_FILE, hp_episode::IMAGES_FILE] {
+            let a = std::fs::read(
+                case.dir
+                    .join("build/out/ingest/episodes")
+                    .join(id)
+                    .join(file),
+            )
+            .unwrap();
+            let b = std::fs::read(
+                case.dir
+                    .join("build/out/again/episodes")
+                    .join(id)
+                    .join(file),
+            )
+            .unwrap();
+            assert!(a == b, "{rel}: re-ingested {file} differs");
+        }
+    }
+}

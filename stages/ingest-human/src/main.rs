@@ -104,7 +104,34 @@ fn main() -> ExitCode {
 
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let ep = job.episode_input("captures")?;
-    let path = ep.path.clone();
+    // A folder (an upstream stage's output, e.g. export-ph2d) holding one capture file.
+    let path = if ep.path.is_dir() {
+        let mut files: Vec<_> = std::fs::read_dir(&ep.path)
+            .map_err(|e| StageError::io(&ep.path, e))?
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.extension().is_some_and(|x| x == "hdf5" || x == "mcap"))
+            .collect();
+        files.sort();
+        match files.as_slice() {
+            [one] => one.clone(),
+            _ => {
+                return Err(StageError::bad_input(
+                    &ep.path,
+                    None,
+                    format!(
+                        "a capture folder must hold exactly one .hdf5 or .mcap file, it holds {}",
+                        files.len()
+                    ),
+                ));
+            }
+        }
+    } else {
+        ep.path.clone()
+    };
+    let mut resolved = ep.clone();
+    resolved.path = path.clone();
+    let ep = &resolved;
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
