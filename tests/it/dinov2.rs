@@ -284,3 +284,92 @@ fn feature_files_are_f16_and_deterministic() {
         "f16, not f32"
     );
 }
+
+/// The `encode` stage on canonical episodes (PH2D fixtures through ingest-human, so the
+/// JPEGs are stored R/B-swapped): every frame of every camera, in batches, f16, with the
+/// recorded channel order honoured.
+#[test]
+fn the_encode_stage_writes_features_for_every_frame() {
+    let case = crate::support::Case::new("encode-stage");
+    let data = repo_root().join("tests/data/dinov2");
+    std::fs::create_dir_all(case.dir.join("weights")).unwrap();
+    std::fs::copy(
+        data.join("tiny.model.safetensors"),
+        case.dir.join("weights/model.safetensors"),
+    )
+    .unwrap();
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("tiny.json")).unwrap()).unwrap();
+    std::fs::write(
+        case.dir.join("weights/config.json"),
+        cfg["config"].to_string(),
+    )
+    .unwrap();
+    let ph2d = repo_root().join("tests/data/ph2d");
+    case.manifest(&format!(
+        r#"schema = "hp.manifest/1"
+[inputs.ph2d]
+glob = {:?}
+schema = "raw.human-capture/1"
+[stages.ingest]
+uses = "ingest-human"
+inputs = {{ captures = "inputs.ph2d" }}
+[stages.encode]
+uses = "encode"
+inputs = {{ episodes = "ingest.episodes" }}
+params = {{ weights = "weights/model.safetensors", outputs = ["patch", "cls", "inter2"], batch = 5 }}
+"#,
+        format!("{}/*/processed_episode_0.hdf5", ph2d.display()),
+    ));
+    case.pipeline(&["run"]).ok();
+    let model = Dinov2::load(
+        &case.dir.join("weights/model.safetensors"),
+        &Dinov2Config::vit_small(),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let out = case.dir.join("build/out/encode/features");
+    let ids = [
+        "1400_grasping_fixture_zed/processed_episode_0",
+        "1501-pouring_fixture_human/processed_episode_0",
+        "302-grasp_fixture_robot/processed_episode_0",
+        "402-pick_fixture_robot/processed_episode_0",
+    ];
+    for id in ids {
+        let episode = case.dir.join("build/out/ingest/episodes").join(id);
+        let meta = hp_episode::read_meta(&episode).unwrap();
+        let (t, md) = encode::features::read(&out.join(id).join("features.safetensors")).unwrap();
+        assert_eq!(md["frames"], meta.frames.to_string());
+        assert_eq!(md["channel_order"], "bgr");
+        let n = meta.frames as usize;
+        for cam in &meta.cameras {
+            assert_eq!(t[&format!("{cam}.patch")].dims(), &[n, 16 * 22, 32]);
+            assert_eq!(t[&format!("{cam}.cls")].dims(), &[n, 32]);
+            assert_eq!(t[&format!("{cam}.inter2.patch")].dims(), &[n, 16 * 22, 32]);
+        }
+        // Frame 3 recomputed by hand: decode, swap R/B as recorded, forward.
+        let mut ir = hp_episode::ImageReader::open(&episode.join(hp_episode::IMAGES_FILE)).unwrap();
+        let row = (0..4)
+            .map(|_| ir.next_row().unwrap().unwrap())
+            .last()
+            .unwrap();
+        let mut d = jpeg_decoder::Decoder::new(&row.left[..]);
+        let px = d.decode().unwrap();
+        let err = |bgr: bool| {
+            let x = encode::preprocess::frame_to_pixels(&px, 240, 320, bgr, &Device::Cpu).unwrap();
+            let f = model.forward(&x, &[]).unwrap();
+            let got = t["left.cls"]
+                .narrow(0, 3, 1)
+                .unwrap()
+                .to_dtype(candle_core::DType::F32)
+                .unwrap();
+            max_abs_diff(&got, &f.cls).unwrap()
+        };
+        let (right_order, wrong_order) = (err(true), err(false));
+        assert!(right_order < 5e-3, "{id}: {right_order}");
+        assert!(
+            wrong_order > 20.0 * right_order,
+            "{id}: the channel order matters ({wrong_order} vs {right_order})"
+        );
+    }
+}

@@ -1,8 +1,9 @@
 //! `encode`: frozen DINOv2 features.
 //!
-//! Today this binary checks weights files and benchmarks the model; the pipeline stage
-//! (`describe` / `run --job`, reading canonical episodes and writing f16 feature files)
-//! lands with the canonical-episode format (see the crate docs and ARCHITECTURE.md).
+//! As a pipeline stage (`describe` / `run --job`) it reads a canonical episode, decodes
+//! each camera's JPEGs (honouring the channel order ingest recorded), runs the frozen
+//! model in batches and writes one `hp.features/1` file (`features.safetensors`).
+//! By hand:
 //!
 //! ```text
 //! encode check-weights model.safetensors          # config derived from the file, or a precise error
@@ -16,6 +17,8 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor};
 use encode::dinov2::{Dinov2, Dinov2Config};
 
+mod stage;
+
 fn usage() -> ExitCode {
     eprintln!(
         "usage: encode check-weights FILE | encode bench --weights FILE [--batch N] [--runs N] [--height H] [--width W]"
@@ -28,6 +31,9 @@ fn main() -> ExitCode {
     let Some(cmd) = args.first() else {
         return usage();
     };
+    if cmd == "describe" || cmd == "run" {
+        return hp_core::stage::stage_main(stage::description(), stage::run);
+    }
     let flag = |name: &str| {
         args.iter()
             .position(|a| a == name)
