@@ -155,13 +155,6 @@ fn synth_to_ingest_reproduces_the_ground_truth() {
     }
 
     // Robot: joints as written, states their FK.
-    let robot = Robot::new(RobotKind::H1_2Inspire).unwrap();
-    let names26: Vec<String> = robot
-        .qpos26_names()
-        .unwrap()
-        .into_iter()
-        .flatten()
-        .collect();
     let mut bags: Vec<PathBuf> = std::fs::read_dir(data.join("robot"))
         .unwrap()
         .flatten()
@@ -171,54 +164,144 @@ fn synth_to_ingest_reproduces_the_ground_truth() {
     assert_eq!(bags.len(), 2);
     for bag in &bags {
         let id = bag.file_name().unwrap().to_string_lossy().to_string();
-        let truth = read_json(&bag.join("truth.json"));
-        let names: Vec<String> = truth["joint_names"]
+        check_robot(
+            &out.join("robot/episodes").join(&id),
+            &read_json(&bag.join("truth.json")),
+        );
+    }
+}
+
+/// A robot episode holds the joints synth wrote (nearest each image stamp) and their FK.
+fn check_robot(ep: &Path, truth: &J) {
+    let robot = Robot::new(RobotKind::H1_2Inspire).unwrap();
+    let names26: Vec<String> = robot
+        .qpos26_names()
+        .unwrap()
+        .into_iter()
+        .flatten()
+        .collect();
+    let names: Vec<String> = truth["joint_names"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_string())
+        .collect();
+    let js = truth["joint_states"].as_array().unwrap();
+    let meta = hp_episode::read_meta(ep).unwrap();
+    assert_eq!(meta.labels.embodiment.as_deref(), Some("h1_2_inspire"));
+    assert_eq!(
+        meta.labels.background.as_deref(),
+        Some("wooden"),
+        "the robot data is narrow"
+    );
+    assert!(matches!(meta.labels.placement, Some(3) | Some(5)));
+    let frames = hp_episode::read_frames(&ep.join(hp_episode::FRAMES_FILE)).unwrap();
+    assert!(frames.len() > 150, "{}: {}", ep.display(), frames.len());
+    for f in &frames {
+        // Images are stamped 5 ms before their log time; joint states every 20 ms.
+        let stamp = meta.t0_ns + f.t_ns;
+        let j = js
+            .iter()
+            .min_by_key(|j| (j["t_ns"].as_i64().unwrap() - stamp).abs())
+            .unwrap();
+        let q: Vec<f64> = j["position"]
             .as_array()
             .unwrap()
             .iter()
-            .map(|v| v.as_str().unwrap().to_string())
+            .map(|v| v.as_f64().unwrap())
             .collect();
-        let js = truth["joint_states"].as_array().unwrap();
-        let ep = out.join("robot/episodes").join(&id);
-        let meta = hp_episode::read_meta(&ep).unwrap();
-        assert_eq!(meta.labels.embodiment.as_deref(), Some("h1_2_inspire"));
+        let by_name: BTreeMap<String, f64> = names.iter().cloned().zip(q.iter().copied()).collect();
+        let want26: Vec<f64> = names26.iter().map(|n| by_name[n]).collect();
         assert_eq!(
-            meta.labels.background.as_deref(),
-            Some("wooden"),
-            "the robot data is narrow"
+            f.joint_pos.as_deref(),
+            Some(&want26[..]),
+            "{}",
+            ep.display()
         );
-        assert!(matches!(meta.labels.placement, Some(3) | Some(5)));
-        let frames = hp_episode::read_frames(&ep.join(hp_episode::FRAMES_FILE)).unwrap();
-        assert!(frames.len() > 150, "{id}: {}", frames.len());
-        for f in &frames {
-            // Images are stamped 5 ms before their log time; joint states every 20 ms.
-            let stamp = meta.t0_ns + f.t_ns;
-            let j = js
-                .iter()
-                .min_by_key(|j| (j["t_ns"].as_i64().unwrap() - stamp).abs())
-                .unwrap();
-            let q: Vec<f64> = j["position"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|v| v.as_f64().unwrap())
-                .collect();
-            let by_name: BTreeMap<String, f64> =
-                names.iter().cloned().zip(q.iter().copied()).collect();
-            let want26: Vec<f64> = names26.iter().map(|n| by_name[n]).collect();
-            assert_eq!(f.joint_pos.as_deref(), Some(&want26[..]), "{id}");
-            let mut full = robot.model.q_from_names(&by_name).unwrap();
-            robot.model.apply_mimic(&mut full);
-            let s = robot
-                .unified_state(
-                    &full,
-                    [1.0, 0.0, 0.0, 0.0, 1.0, 0.0],
-                    TipConvention::HatQuirk,
-                )
-                .unwrap();
-            assert_eq!(f.state, s, "{id}");
-        }
+        let mut full = robot.model.q_from_names(&by_name).unwrap();
+        robot.model.apply_mimic(&mut full);
+        let s = robot
+            .unified_state(
+                &full,
+                [1.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+                TipConvention::HatQuirk,
+            )
+            .unwrap();
+        assert_eq!(f.state, s, "{}", ep.display());
     }
+}
+
+/// synth's ROS 2 bag, converted by rosbags to a ROS 1 bag (lz4) and a sqlite3 bag
+/// (`scripts/synth_convert_ros.py`, committed in tests/data/synth-ros): all three ingest
+/// to the truth and to the same bytes.
+#[test]
+fn synth_bags_in_every_ros_container_ingest_to_the_truth() {
+    let data = repo_root().join("tests/data/synth-ros");
+    let name = std::fs::read_dir(data.join("robot"))
+        .unwrap()
+        .flatten()
+        .next()
+        .unwrap()
+        .file_name()
+        .to_string_lossy()
+        .to_string();
+    let name = name.as_str();
+    let case = Case::new("synth-ros");
+    let paths = [
+        data.join("robot").join(name),
+        data.join("robot_ros1").join(format!("{name}.bag")),
+        data.join("robot_sqlite3").join(name),
+    ];
+    let list: Vec<String> = paths
+        .iter()
+        .map(|p| format!("{:?}", p.display().to_string()))
+        .collect();
+    case.manifest(&format!(
+        r#"schema = "hp.manifest/1"
+[inputs.a]
+paths = [{}]
+schema = "raw.robot-log/1"
+with = {{ labels = "{{stem}}/labels.json" }}
+[inputs.b]
+paths = [{}]
+schema = "raw.robot-log/1"
+with = {{ labels = "{{stem}}.labels.json" }}
+[inputs.c]
+paths = [{}]
+schema = "raw.robot-log/1"
+with = {{ labels = "{{stem}}/labels.json" }}
+[stages.a]
+uses = "ingest-robot"
+inputs = {{ logs = "inputs.a" }}
+[stages.b]
+uses = "ingest-robot"
+inputs = {{ logs = "inputs.b" }}
+[stages.c]
+uses = "ingest-robot"
+inputs = {{ logs = "inputs.c" }}
+"#,
+        list[0], list[1], list[2]
+    ));
+    case.pipeline(&["run"]).ok();
+    let truth = read_json(&data.join("robot").join(name).join("truth.json"));
+    let mut bytes = Vec::new();
+    for stage in ["a", "b", "c"] {
+        let ep = case
+            .dir
+            .join("build/out")
+            .join(stage)
+            .join("episodes")
+            .join(name);
+        check_robot(&ep, &truth);
+        bytes.push((
+            std::fs::read(ep.join(hp_episode::FRAMES_FILE)).unwrap(),
+            std::fs::read(ep.join(hp_episode::IMAGES_FILE)).unwrap(),
+        ));
+    }
+    assert!(
+        bytes[0] == bytes[1] && bytes[1] == bytes[2],
+        "the three containers give different episodes"
+    );
 }
 
 #[test]

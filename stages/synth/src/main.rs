@@ -3,6 +3,7 @@
 //!
 //! ```text
 //! synth generate --out DIR [--config synth.toml] [--human N] [--robot M] [--seed S] [--skip-existing]
+//! synth generate --out DIR --ph2d-numeric --human 27000 --robot 500   # benchmark data, no images
 //! ```
 //!
 //! - human episodes: the authors' recording layout (`episode_0.hdf5`, `_meta.json`,
@@ -71,6 +72,11 @@ enum Cmd {
         /// indices are written, as new captures arrive in a lab.
         #[arg(long)]
         skip_existing: bool,
+        /// Benchmark mode: PH2D-sized numeric data, no rendering — every episode as a
+        /// PH2D processed HDF5 (128-D action/state from the same trajectories, robot
+        /// states from the targets without IK, no images) under OUT/ph2d/<task>/.
+        #[arg(long)]
+        ph2d_numeric: bool,
     },
 }
 
@@ -108,6 +114,8 @@ struct Config {
     human_speedup: (f64, f64),
     /// Probability per pose frame that tracking drops out (1–4 frames of zero matrices).
     dropout_rate: f64,
+    /// Robot head camera (width, height); the focal length scales with the width.
+    robot_camera: (usize, usize),
     /// Human capture formats: `hat` (the authors' recording layout), `mcap` (a native
     /// capture: raw y-up XR poses + 320x240 JPEG stereo), or `both`.
     human_format: String,
@@ -124,6 +132,7 @@ impl Default for Config {
             human_speedup: (3.0, 5.0),
             dropout_rate: 0.0,
             human_format: "both".into(),
+            robot_camera: (640, 480),
             human: Dist {
                 episodes: 200,
                 ..Dist::default()
@@ -762,8 +771,15 @@ fn robot_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
     let mut q_arm = k.rest_q.clone();
     let head_rot = Rotation3::identity();
     let cloth = Cloth::new(&sc.background);
-    let (cw, ch) = (640usize, 480usize);
-    let cam = Camera::looking(cw, ch, 400.0, Vector3::from(H1_HEAD_POS_M), &head_rot, 0.9);
+    let (cw, ch) = cfg.robot_camera;
+    let cam = Camera::looking(
+        cw,
+        ch,
+        400.0 * cw as f64 / 640.0,
+        Vector3::from(H1_HEAD_POS_M),
+        &head_rot,
+        0.9,
+    );
     let mut img = vec![0u8; cw * ch * 3];
     let mut js_truth = Vec::new();
     let mut ik_worst = 0.0f64;
@@ -904,7 +920,13 @@ fn jpeg(rgb: &[u8], w: usize, h: usize, q: u8) -> Result<Vec<u8>> {
     Ok(buf)
 }
 
-fn generate(out: &Path, cfg: &Config, jobs: usize, skip_existing: bool) -> Result<()> {
+fn generate(
+    out: &Path,
+    cfg: &Config,
+    jobs: usize,
+    skip_existing: bool,
+    numeric: bool,
+) -> Result<()> {
     let k = kit()?;
     let total = cfg.human.episodes + cfg.robot.episodes;
     let next = std::sync::atomic::AtomicUsize::new(0);
@@ -917,7 +939,9 @@ fn generate(out: &Path, cfg: &Config, jobs: usize, skip_existing: bool) -> Resul
                     if i >= total {
                         break;
                     }
-                    let r = if i < cfg.robot.episodes {
+                    let r = if numeric {
+                        numeric_episode(&k, cfg, i, out)
+                    } else if i < cfg.robot.episodes {
                         if skip_existing
                             && exists(&out.join("robot"), &format!("r{i:04}_"), "truth.json")
                         {
@@ -955,6 +979,122 @@ fn generate(out: &Path, cfg: &Config, jobs: usize, skip_existing: bool) -> Resul
     Ok(())
 }
 
+/// One benchmark episode: PH2D processed HDF5, numbers only (human: the unified vector of
+/// the trajectory at 30 Hz, state = previous action with the head zeroed; robot: the
+/// targets as both, as FK of an exact IK would give them).
+fn numeric_episode(k: &Kit, cfg: &Config, i: usize, out: &Path) -> Result<()> {
+    let human = i >= cfg.robot.episodes;
+    let idx = if human { i - cfg.robot.episodes } else { i };
+    let mut rng = Rng::derive(cfg.seed, if human { 1 } else { 2 }, idx as u64);
+    let dist = if human { &cfg.human } else { &cfg.robot };
+    let sc = draw_scene(dist, &mut rng);
+    let look = world::look(&sc.object);
+    let obj0 = k.table.cell_center(sc.placement);
+    let speed = if human {
+        1.0 / rng.range(cfg.human_speedup.0, cfg.human_speedup.1)
+    } else {
+        1.0
+    };
+    let traj = Trajectory::plan(&sc.task, obj0, look.height_m, k.rest, speed, &mut rng);
+    let n = (traj.duration_s * FPS).ceil() as usize + 1;
+    let tips_open = [
+        tips_in_base(k, Side::Left, 0.0)?,
+        tips_in_base(k, Side::Right, 0.0)?,
+    ];
+    let tips_closed = [
+        tips_in_base(k, Side::Left, 1.0)?,
+        tips_in_base(k, Side::Right, 1.0)?,
+    ];
+    let head = Vector3::from(H1_HEAD_POS_M);
+    let mut action = Vec::with_capacity(n * 128);
+    let mut units = Vec::with_capacity(n);
+    for f in 0..n {
+        let hands = traj.hands(f as f64 / FPS);
+        let tips: [[Vector3<f64>; 5]; 2] = std::array::from_fn(|s| {
+            std::array::from_fn(|t| {
+                tips_open[s][t] * (1.0 - hands[s].closure) + tips_closed[s][t] * hands[s].closure
+            })
+        });
+        let wrists = [
+            (hands[0].rot, hands[0].pos_m - head),
+            (hands[1].rot, hands[1].pos_m - head),
+        ];
+        units.push(human_unified(&Rotation3::identity(), &wrists, &tips));
+    }
+    let hat = |u: &[f64; 54]| -> Result<[f32; 128]> {
+        let v = layout::to_hat128(u, &layout::HatExtras::default())?;
+        Ok(v.map(|x| x as f32))
+    };
+    let mut state = Vec::with_capacity(n * 128);
+    for f in 0..n {
+        action.extend(hat(&units[f])?);
+        let mut s = if human {
+            units[f.saturating_sub(1)]
+        } else {
+            units[f]
+        };
+        if human {
+            s[0..6].fill(0.0);
+        }
+        state.extend(hat(&s)?);
+    }
+    let folder = if human {
+        format!("1{:03}-{}_synth_human", sc.placement, sc.task)
+    } else {
+        format!("3{:03}-{}_synth_robot", sc.placement, sc.task)
+    };
+    let dir = out.join("ph2d").join(folder);
+    std::fs::create_dir_all(&dir)?;
+    let f = hdf5_metno::File::create(dir.join(format!("processed_episode_{i}.hdf5")))?;
+    f.new_dataset::<f32>()
+        .shape([n, 128])
+        .create("action")?
+        .write_raw(&action)?;
+    f.new_dataset::<f32>()
+        .shape([n, 128])
+        .create("observation.state")?
+        .write_raw(&state)?;
+    let vs = |v: &str| -> Result<hdf5_metno::types::VarLenUnicode> { Ok(v.parse()?) };
+    f.new_attr::<hdf5_metno::types::VarLenUnicode>()
+        .create("description")?
+        .write_scalar(&vs(&sc.description)?)?;
+    let emb = if human {
+        "human_synth"
+    } else {
+        "h1_2_inspire_synth"
+    };
+    f.new_attr::<hdf5_metno::types::VarLenUnicode>()
+        .create("embodiment")?
+        .write_scalar(&vs(emb)?)?;
+    f.new_attr::<bool>().create("sim")?.write_scalar(&true)?;
+    Ok(())
+}
+
+/// A config file over the defaults: tables merge key by key, so `[robot] episodes = 1`
+/// keeps the robot's narrow distribution.
+fn load_config(p: &Path) -> Result<Config> {
+    fn merge(base: &mut toml::Value, over: toml::Value) {
+        match (base, over) {
+            (toml::Value::Table(b), toml::Value::Table(o)) => {
+                for (k, v) in o {
+                    match b.get_mut(&k) {
+                        Some(slot) => merge(slot, v),
+                        None => {
+                            b.insert(k, v);
+                        }
+                    }
+                }
+            }
+            (slot, v) => *slot = v,
+        }
+    }
+    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    let over: toml::Value = toml::from_str(&text).with_context(|| format!("{}", p.display()))?;
+    let mut base = toml::Value::try_from(Config::default())?;
+    merge(&mut base, over);
+    base.try_into().with_context(|| format!("{}", p.display()))
+}
+
 /// Whether a folder `dir/<prefix>*/<file>` exists (an episode written before).
 fn exists(dir: &Path, prefix: &str, file: &str) -> bool {
     std::fs::read_dir(dir).is_ok_and(|rd| {
@@ -970,6 +1110,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let r = match cli.cmd {
         Cmd::Generate {
+            ph2d_numeric,
             out,
             config,
             human,
@@ -979,11 +1120,7 @@ fn main() -> ExitCode {
             skip_existing,
         } => (|| -> Result<()> {
             let mut cfg: Config = match &config {
-                Some(p) => toml::from_str(
-                    &std::fs::read_to_string(p)
-                        .with_context(|| format!("reading {}", p.display()))?,
-                )
-                .with_context(|| format!("{}", p.display()))?,
+                Some(p) => load_config(p)?,
                 None => Config::default(),
             };
             if let Some(n) = human {
@@ -998,7 +1135,7 @@ fn main() -> ExitCode {
             let jobs =
                 jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
             let start = std::time::Instant::now();
-            generate(&out, &cfg, jobs, skip_existing)?;
+            generate(&out, &cfg, jobs, skip_existing, ph2d_numeric)?;
             tracing::info!(
                 "synth: {} human and {} robot episodes in {:.1} s -> {}",
                 cfg.human.episodes,
