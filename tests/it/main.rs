@@ -11,6 +11,7 @@ mod kinematics;
 mod logs;
 mod orchestrator;
 mod protocol;
+mod slow;
 mod support;
 mod synth;
 mod tidy;

@@ -127,6 +127,9 @@ pub struct EpisodeMeta {
     pub repairs: BTreeMap<String, u64>,
     /// BLAKE3 of `frames.parquet` and `images.parquet`.
     pub digests: BTreeMap<String, String>,
+    /// What stages after ingest did, in order (`{"stage": "slow", "alpha": 4, …}`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub transforms: Vec<serde_json::Value>,
 }
 
 impl EpisodeMeta {
@@ -151,6 +154,7 @@ impl EpisodeMeta {
             executions: 1,
             repairs: BTreeMap::new(),
             digests: BTreeMap::new(),
+            transforms: Vec::new(),
         }
     }
 
