@@ -23,3 +23,14 @@ cargo clippy --workspace --all-targets --locked -- -D warnings
 # The integration tests drive the real binaries, so build them first.
 cargo build --workspace --bins --locked
 cargo test --workspace --locked
+
+# Independent tools open what synth writes (rosbags, the official mcap reader, h5py,
+# ffprobe). The Python packages live in target/py-check; the Rust tests stay Python-free.
+if [ ! -x target/py-check/bin/python ]; then
+  python3 -m venv target/py-check
+  target/py-check/bin/pip install -q rosbags==0.11.9 mcap==1.6.0 mcap-ros2-support==0.6.0 h5py numpy
+fi
+rm -rf target/synth-check
+target/debug/synth generate --out target/synth-check --human 2 --robot 1 --seed 11
+target/py-check/bin/python scripts/synth_convert_ros.py target/synth-check
+target/py-check/bin/python scripts/check_synth.py target/synth-check

@@ -324,6 +324,25 @@ fn synth_is_deterministic_and_dropouts_are_repaired_and_counted() {
     for (k, v) in &fa {
         assert!(v == &fb[k], "{k} differs between two runs");
     }
+    // Another seed: other episodes.
+    let c = case.dir.join("c");
+    synth(&c, &["--config", &cfg_s, "--seed", "10"]);
+    let mut fc = BTreeMap::new();
+    files(&c, "", &mut fc);
+    let hdf5 = |m: &BTreeMap<String, Vec<u8>>| -> Vec<Vec<u8>> {
+        m.iter()
+            .filter(|(k, _)| k.ends_with(".hdf5"))
+            .map(|(_, v)| v.clone())
+            .collect()
+    };
+    let (ha, hc) = (hdf5(&fa), hdf5(&fc));
+    assert_eq!(ha.len(), hc.len());
+    assert!(
+        hc.iter().all(|v| !ha.contains(v)),
+        "a different seed must give different episodes"
+    );
+    let summary = read_json(&a.join("summary.json"));
+    assert_eq!(summary["episodes"], 3);
     // Ingest counts every dropped pose frame and interpolates it.
     let case2 = Case::new("synth-dropout");
     std::fs::create_dir_all(case2.dir.join("data")).unwrap();

@@ -181,10 +181,9 @@ impl Ros2BagWriter {
             .profile("ros2")
             .library("hp-logs")
             .compression(Some(mcap::Compression::Zstd))
-            // mcap 0.25 repeats schemas and channels in the summary in HashMap order,
-            // which would make two identical bags differ; the data section has them.
-            .repeat_schemas(false)
-            .repeat_channels(false)
+            // mcap 0.25 repeats schemas and channels in the summary in HashMap order;
+            // `finish` sorts them afterwards (readers such as the official Python one
+            // need them there, and two identical bags must be identical bytes).
             .create(BufWriter::new(f))
             .map_err(|e| LogError::container(&path, e.to_string()))?;
         Ok(Ros2BagWriter {
@@ -264,6 +263,8 @@ impl Ros2BagWriter {
         self.w
             .finish()
             .map_err(|e| LogError::container(&path, e.to_string()))?;
+        drop(self.w);
+        canonical_summary(&path)?;
         Ok(path)
     }
 
@@ -274,27 +275,96 @@ impl Ros2BagWriter {
             .finish()
             .map_err(|e| LogError::container(&path, e.to_string()))?;
         let start = self.start.unwrap_or(0);
-        let total: u64 = self.topics.values().map(|t| t.count).sum();
-        let mut y = String::new();
-        y.push_str("rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n");
-        y.push_str(&format!(
-            "  duration:\n    nanoseconds: {}\n  starting_time:\n    nanoseconds_since_epoch: {start}\n  message_count: {total}\n",
-            self.end.saturating_sub(start)
-        ));
-        y.push_str("  topics_with_message_count:\n");
-        for (name, t) in &self.topics {
-            y.push_str(&format!(
-                "    - topic_metadata:\n        name: {name}\n        type: {}\n        serialization_format: cdr\n        offered_qos_profiles: \"\"\n      message_count: {}\n",
-                t.msgtype, t.count
-            ));
-        }
-        y.push_str(&format!(
-            "  compression_format: \"\"\n  compression_mode: \"\"\n  relative_file_paths:\n    - {}\n",
-            self.file_name
-        ));
-        let mp = self.dir.join("metadata.yaml");
-        std::fs::write(&mp, y).map_err(|e| LogError::io(&mp, e))
+        let topics = std::mem::take(&mut self.topics);
+        let (dir, file_name, end) = (self.dir.clone(), self.file_name.clone(), self.end);
+        drop(self);
+        canonical_summary(&path)?;
+        write_metadata(&dir, &file_name, start, end, &topics)
     }
+}
+
+/// Sort the summary's Schema and Channel records by id (each group keeps its place and
+/// length, so the summary offsets stay valid) and recompute the summary CRC.
+fn canonical_summary(path: &Path) -> Result<(), LogError> {
+    let err = |why: &str| LogError::container(path, format!("canonical summary: {why}"));
+    let mut b = std::fs::read(path).map_err(|e| LogError::io(path, e))?;
+    let n = b.len();
+    // Footer: opcode, length, summary_start, summary_offset_start, summary_crc; then magic.
+    if n < 8 + 29 {
+        return Err(err("file too short"));
+    }
+    let f = n - 8 - 29;
+    if b[f] != 0x02 {
+        return Err(err("no footer"));
+    }
+    let u64_at = |b: &[u8], i: usize| u64::from_le_bytes(b[i..i + 8].try_into().expect("8 bytes"));
+    let summary_start = u64_at(&b, f + 9) as usize;
+    if summary_start == 0 || summary_start > f {
+        return Ok(());
+    }
+    // Walk the summary records; collect consecutive runs of schema (0x03) and channel
+    // (0x04) records.
+    let mut i = summary_start;
+    let mut runs: Vec<(u8, usize, Vec<(u64, Vec<u8>)>)> = Vec::new();
+    let mut prev: Option<u8> = None;
+    while i < f {
+        let op = b[i];
+        let len = u64_at(&b, i + 1) as usize;
+        let end = i + 9 + len;
+        if end > f || len < 2 {
+            return Err(err("a record runs past the footer"));
+        }
+        if op == 0x03 || op == 0x04 {
+            // Both records start with their u16 id.
+            let id = u16::from_le_bytes([b[i + 9], b[i + 10]]) as u64;
+            let rec = (id, b[i..end].to_vec());
+            match runs.last_mut() {
+                Some((o, _, recs)) if *o == op && prev == Some(op) => recs.push(rec),
+                _ => runs.push((op, i, vec![rec])),
+            }
+        }
+        prev = Some(op);
+        i = end;
+    }
+    for (_, at, mut recs) in runs {
+        recs.sort_by_key(|(id, _)| *id);
+        let mut pos = at;
+        for (_, r) in recs {
+            b[pos..pos + r.len()].copy_from_slice(&r);
+            pos += r.len();
+        }
+    }
+    let crc = crc32fast::hash(&b[summary_start..f + 1 + 8 + 8 + 8]);
+    b[f + 25..f + 29].copy_from_slice(&crc.to_le_bytes());
+    std::fs::write(path, b).map_err(|e| LogError::io(path, e))
+}
+
+fn write_metadata(
+    dir: &Path,
+    file_name: &str,
+    start: u64,
+    end: u64,
+    topics: &BTreeMap<String, Topic>,
+) -> Result<(), LogError> {
+    let total: u64 = topics.values().map(|t| t.count).sum();
+    let mut y = String::new();
+    y.push_str("rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n");
+    y.push_str(&format!(
+        "  duration:\n    nanoseconds: {}\n  starting_time:\n    nanoseconds_since_epoch: {start}\n  message_count: {total}\n",
+        end.saturating_sub(start)
+    ));
+    y.push_str("  topics_with_message_count:\n");
+    for (name, t) in topics {
+        y.push_str(&format!(
+            "    - topic_metadata:\n        name: {name}\n        type: {}\n        serialization_format: cdr\n        offered_qos_profiles: \"\"\n      message_count: {}\n",
+            t.msgtype, t.count
+        ));
+    }
+    y.push_str(&format!(
+        "  compression_format: \"\"\n  compression_mode: \"\"\n  relative_file_paths:\n    - {file_name}\n"
+    ));
+    let mp = dir.join("metadata.yaml");
+    std::fs::write(&mp, y).map_err(|e| LogError::io(&mp, e))
 }
 
 #[cfg(test)]
