@@ -305,7 +305,9 @@ fn canonical_summary(path: &Path) -> Result<(), LogError> {
     // Walk the summary records; collect consecutive runs of schema (0x03) and channel
     // (0x04) records.
     let mut i = summary_start;
-    let mut runs: Vec<(u8, usize, Vec<(u64, Vec<u8>)>)> = Vec::new();
+    // (opcode, offset of the run, its records as (id, bytes))
+    type Run = (u8, usize, Vec<(u64, Vec<u8>)>);
+    let mut runs: Vec<Run> = Vec::new();
     let mut prev: Option<u8> = None;
     while i < f {
         let op = b[i];
