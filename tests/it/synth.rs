@@ -173,13 +173,11 @@ fn synth_to_ingest_reproduces_the_ground_truth() {
 
 /// A robot episode holds the joints synth wrote (nearest each image stamp) and their FK.
 fn check_robot(ep: &Path, truth: &J) {
-    let robot = Robot::new(RobotKind::H1_2Inspire).unwrap();
-    let names26: Vec<String> = robot
-        .qpos26_names()
-        .unwrap()
-        .into_iter()
-        .flatten()
-        .collect();
+    check_robot_kind(ep, truth, RobotKind::H1_2Inspire);
+}
+
+fn check_robot_kind(ep: &Path, truth: &J, kind: RobotKind) {
+    let robot = Robot::new(kind).unwrap();
     let names: Vec<String> = truth["joint_names"]
         .as_array()
         .unwrap()
@@ -188,7 +186,8 @@ fn check_robot(ep: &Path, truth: &J) {
         .collect();
     let js = truth["joint_states"].as_array().unwrap();
     let meta = hp_episode::read_meta(ep).unwrap();
-    assert_eq!(meta.labels.embodiment.as_deref(), Some("h1_2_inspire"));
+    assert_eq!(meta.labels.embodiment.as_deref(), Some(kind.name()));
+    assert_eq!(meta.embodiment, kind.name());
     assert_eq!(
         meta.labels.background.as_deref(),
         Some("wooden"),
@@ -211,7 +210,11 @@ fn check_robot(ep: &Path, truth: &J) {
             .map(|v| v.as_f64().unwrap())
             .collect();
         let by_name: BTreeMap<String, f64> = names.iter().cloned().zip(q.iter().copied()).collect();
-        let want26: Vec<f64> = names26.iter().map(|n| by_name[n]).collect();
+        let names26: Vec<Option<String>> = robot.qpos26_names().unwrap();
+        let want26: Vec<f64> = names26
+            .iter()
+            .map(|n| n.as_ref().map_or(0.0, |n| by_name[n]))
+            .collect();
         assert_eq!(
             f.joint_pos.as_deref(),
             Some(&want26[..]),
@@ -375,4 +378,104 @@ fn synth_is_deterministic_and_dropouts_are_repaired_and_counted() {
         );
     }
     assert!(total > 0, "the configured dropout rate produced dropouts");
+}
+
+/// synth's robot episodes in the OpenTeleVision teleop layout (HDF5 + stereo mp4) ingest
+/// to the joints and commands they were made from.
+#[test]
+fn synth_opentv_episodes_ingest_to_the_truth() {
+    let case = Case::new("synth-opentv");
+    let cfg = case.dir.join("synth.toml");
+    std::fs::write(&cfg, "seed = 4\nrobot_opentv = true\nrobot_camera = [64, 48]\n[human]\nepisodes = 0\n[robot]\nepisodes = 1\n").unwrap();
+    synth(
+        &case.dir.join("data"),
+        &["--config", &cfg.display().to_string()],
+    );
+    case.manifest(
+        r#"schema = "hp.manifest/1"
+[inputs.teleop]
+glob = "data/robot_opentv/*/episode_*.hdf5"
+schema = "raw.robot-log/1"
+with = { meta = "{stem}_meta.json", video = "{stem}_stereo.mp4", video_timestamps = "{stem}_vid_timestamps.json", labels = "{stem}.labels.json" }
+[stages.ingest]
+uses = "ingest-robot"
+inputs = { logs = "inputs.teleop" }
+"#,
+    );
+    case.pipeline(&["run"]).ok();
+    let dirs: Vec<PathBuf> = std::fs::read_dir(case.dir.join("data/robot_opentv"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .collect();
+    assert_eq!(dirs.len(), 1);
+    let name = dirs[0].file_name().unwrap().to_string_lossy().to_string();
+    let truth = read_json(&dirs[0].join("episode_0.truth.json"));
+    let ep = case
+        .dir
+        .join("build/out/ingest/episodes")
+        .join(&name)
+        .join("episode_0");
+    let meta = hp_episode::read_meta(&ep).unwrap();
+    assert_eq!(meta.labels.background.as_deref(), Some("wooden"));
+    let frames = hp_episode::read_frames(&ep.join(hp_episode::FRAMES_FILE)).unwrap();
+    let q26 = truth["qpos26"].as_array().unwrap();
+    assert_eq!(frames.len(), q26.len());
+    let mut worst = 0.0f64;
+    for (i, f) in frames.iter().enumerate() {
+        for (a, b) in f
+            .joint_pos
+            .as_ref()
+            .unwrap()
+            .iter()
+            .zip(q26[i].as_array().unwrap())
+        {
+            worst = worst.max((a - b.as_f64().unwrap()).abs());
+        }
+        for (a, b) in f
+            .action
+            .iter()
+            .zip(truth["cmd_unified"][i].as_array().unwrap())
+        {
+            worst = worst.max((a - b.as_f64().unwrap()).abs());
+        }
+    }
+    assert!(worst <= 1e-9, "{worst}");
+}
+
+/// The 5-DoF H1 (+ Inspire) through the same IK, bag writer and ingest.
+#[test]
+fn synth_h1_episodes_ingest_to_their_fk() {
+    let case = Case::new("synth-h1");
+    let cfg = case.dir.join("synth.toml");
+    std::fs::write(&cfg, "seed = 6\nrobot_kind = \"h1_inspire\"\nrobot_camera = [64, 48]\n[human]\nepisodes = 0\n[robot]\nepisodes = 1\n").unwrap();
+    synth(
+        &case.dir.join("data"),
+        &["--config", &cfg.display().to_string()],
+    );
+    case.manifest(
+        r#"schema = "hp.manifest/1"
+[inputs.bags]
+glob = "data/robot/*"
+schema = "raw.robot-log/1"
+with = { labels = "{stem}/labels.json" }
+[stages.ingest]
+uses = "ingest-robot"
+inputs = { logs = "inputs.bags" }
+params = { robot = "h1_inspire" }
+"#,
+    );
+    case.pipeline(&["run"]).ok();
+    for e in std::fs::read_dir(case.dir.join("data/robot"))
+        .unwrap()
+        .flatten()
+    {
+        let name = e.file_name().to_string_lossy().to_string();
+        let truth = read_json(&e.path().join("truth.json"));
+        check_robot_kind(
+            &case.dir.join("build/out/ingest/episodes").join(&name),
+            &truth,
+            RobotKind::H1Inspire,
+        );
+    }
 }

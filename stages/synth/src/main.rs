@@ -116,6 +116,10 @@ struct Config {
     dropout_rate: f64,
     /// Robot head camera (width, height); the focal length scales with the width.
     robot_camera: (usize, usize),
+    /// Also write each robot episode in the OpenTeleVision teleop HDF5 layout (+ mp4).
+    robot_opentv: bool,
+    /// The robot: `h1_2_inspire` (7-DoF arms) or `h1_inspire` (5-DoF arms).
+    robot_kind: String,
     /// Human capture formats: `hat` (the authors' recording layout), `mcap` (a native
     /// capture: raw y-up XR poses + 320x240 JPEG stereo), or `both`.
     human_format: String,
@@ -133,6 +137,8 @@ impl Default for Config {
             dropout_rate: 0.0,
             human_format: "both".into(),
             robot_camera: (640, 480),
+            robot_opentv: false,
+            robot_kind: "h1_2_inspire".into(),
             human: Dist {
                 episodes: 200,
                 ..Dist::default()
@@ -192,16 +198,19 @@ struct Kit {
     table: Table,
 }
 
-fn kit() -> Result<Kit> {
-    let robot = Robot::new(RobotKind::H1_2Inspire)?;
+fn kit(kind: &str) -> Result<Kit> {
+    let robot = Robot::new(RobotKind::from_name(kind)?)?;
     let arms = [
         ArmChain::new(&robot, Side::Left, None)?,
         ArmChain::new(&robot, Side::Right, None)?,
     ];
     // A ready pose: elbows bent, hands in front of the body.
+    let dof = robot.kind.arm_dof();
     let ready = |side: Side| -> Vec<f64> {
         let s = if side == Side::Left { 1.0 } else { -1.0 };
-        vec![-0.35, 0.25 * s, 0.0, 1.0, 0.0, 0.0, 0.0]
+        let mut q = vec![-0.35, 0.25 * s, 0.0, 1.0, 0.0, 0.0, 0.0];
+        q.truncate(dof);
+        q
     };
     let rest_q = [ready(Side::Left), ready(Side::Right)];
     let mut rest = [HandPose {
@@ -791,6 +800,8 @@ fn robot_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
     events.extend((0..n_cam).map(|i| ((i as f64 * 1e9 / FPS).round() as i64, 1u8, i)));
     events.sort();
     let mut last_q: Option<Vec<f64>> = None;
+    // Per camera frame, for the OpenTeleVision copy: time, arm joints, closures, commands.
+    let mut ot: Vec<OtFrame> = Vec::new();
     for (t_rel, kind, _) in events {
         let t = t_rel as f64 * 1e-9;
         let hands = traj.hands(t);
@@ -842,50 +853,14 @@ fn robot_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
                 &traj.object(t),
             );
             if let Some(q) = &last_q {
-                let poses = k.robot.model.link_poses(q)?;
-                for side in [Side::Left, Side::Right] {
-                    let p = side.prefix();
-                    let arm: Vec<String> = ["shoulder_pitch_link", "elbow_link", "wrist_yaw_link"]
-                        .iter()
-                        .map(|l| format!("{}_{l}", side.name()))
-                        .chain([k.robot.hand_base(side)])
-                        .chain((0..5).map(|f| k.robot.tip_frame(side, f)))
-                        .collect();
-                    let _ = p;
-                    let pts: Vec<Vector3<f64>> = arm
-                        .iter()
-                        .filter_map(|l| {
-                            k.robot
-                                .model
-                                .frame_pose(&poses, l)
-                                .ok()
-                                .map(|x| x.translation_m)
-                        })
-                        .collect();
-                    if pts.len() == 9 {
-                        let bones = [
-                            (0, 1),
-                            (1, 2),
-                            (2, 3),
-                            (3, 4),
-                            (3, 5),
-                            (3, 6),
-                            (3, 7),
-                            (3, 8),
-                        ];
-                        render::skeleton(
-                            &mut img,
-                            cw,
-                            0,
-                            &cam,
-                            &pts,
-                            &bones,
-                            0.014,
-                            [120, 125, 135],
-                        );
-                    }
-                }
+                draw_robot(&mut img, cw, 0, &cam, k, q)?;
             }
+            ot.push((
+                t_rel,
+                q_arm.clone(),
+                [hands[0].closure, hands[1].closure],
+                hands,
+            ));
             let jpeg = jpeg(&img, cw, ch, 90)?;
             let stamp = t_ns - 5_000_000;
             w.write(
@@ -896,15 +871,290 @@ fn robot_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
         }
     }
     w.finish()?;
+    if cfg.robot_opentv {
+        if k.robot.kind.arm_dof() != 7 {
+            bail!(
+                "robot_opentv: the OpenTeleVision 28-value layout needs 7-DoF arms ({})",
+                k.robot.kind.name()
+            );
+        }
+        write_opentv(k, out, &name, t0_ns, &ot, (&k.table, &cloth, &look, &traj))?;
+        write_json(
+            &out.join("robot_opentv")
+                .join(&name)
+                .join("episode_0.labels.json"),
+            &json!({"task": sc.task, "embodiment": k.robot.kind.name(), "background": sc.background, "object": sc.object,
+                    "placement": sc.placement, "description": sc.description}),
+        )?;
+    }
     write_json(
         &bag.join("labels.json"),
-        &json!({"task": sc.task, "embodiment": "h1_2_inspire", "background": sc.background, "object": sc.object,
+        &json!({"task": sc.task, "embodiment": k.robot.kind.name(), "background": sc.background, "object": sc.object,
                 "placement": sc.placement, "description": sc.description}),
     )?;
     write_json(
         &bag.join("truth.json"),
         &json!({"kind": "robot", "scene": sc, "duration_s": traj.duration_s, "joint_names": names,
                 "joint_states": js_truth, "ik_worst_position_residual_m": ik_worst}),
+    )?;
+    Ok(())
+}
+
+type OtFrame = (i64, [Vec<f64>; 2], [f64; 2], [HandPose; 2]);
+
+/// The robot's arms and hands as FK puts them, drawn into a camera view.
+fn draw_robot(
+    img: &mut [u8],
+    stride: usize,
+    x0: usize,
+    cam: &Camera,
+    k: &Kit,
+    q: &[f64],
+) -> Result<()> {
+    let poses = k.robot.model.link_poses(q)?;
+    for side in [Side::Left, Side::Right] {
+        let links: Vec<String> = ["shoulder_pitch_link", "elbow_link", "wrist_yaw_link"]
+            .iter()
+            .map(|l| format!("{}_{l}", side.name()))
+            .chain([k.robot.hand_base(side)])
+            .chain((0..5).map(|f| k.robot.tip_frame(side, f)))
+            .collect();
+        let pts: Vec<Vector3<f64>> = links
+            .iter()
+            .filter_map(|l| {
+                k.robot
+                    .model
+                    .frame_pose(&poses, l)
+                    .ok()
+                    .map(|x| x.translation_m)
+            })
+            .collect();
+        if pts.len() == 9 {
+            let bones = [
+                (0, 1),
+                (1, 2),
+                (2, 3),
+                (3, 4),
+                (3, 5),
+                (3, 6),
+                (3, 7),
+                (3, 8),
+            ];
+            render::skeleton(img, stride, x0, cam, &pts, &bones, 0.014, [120, 125, 135]);
+        }
+    }
+    Ok(())
+}
+
+/// The same robot episode in the OpenTeleVision teleop layout (hat-reference §1.4):
+/// `/obs/timestamp` 10 ms late (ingest subtracts it, as utils_fk does), `/obs/qpos` 28
+/// values (L arm, R arm, L hand, R hand in [0, 1] with 1 = open, 2 waist slots at 0),
+/// `/obs/qvel`, `/action/joint_pos` (the next qpos), `/action/cmd/*` (the teleoperator's
+/// command in the unified frames), and a side-by-side 2560x720 mp4 of the head camera.
+fn write_opentv(
+    k: &Kit,
+    out: &Path,
+    name: &str,
+    t0_ns: i64,
+    frames: &[OtFrame],
+    scene: (&Table, &Cloth, &world::Look, &Trajectory),
+) -> Result<()> {
+    let dir = out.join("robot_opentv").join(name);
+    std::fs::create_dir_all(&dir)?;
+    let n = frames.len();
+    let head = Vector3::from(H1_HEAD_POS_M);
+    let norm = |q: &[f64; 6]| -> [f64; 6] {
+        std::array::from_fn(|j| {
+            1.0 - (q[j] - layout::INSPIRE_LOWER[j])
+                / (layout::INSPIRE_UPPER[j] - layout::INSPIRE_LOWER[j])
+        })
+    };
+    let mut ts = Vec::with_capacity(n);
+    let mut qpos: Vec<f64> = Vec::with_capacity(n * 28);
+    let mut qvel: Vec<f64> = Vec::with_capacity(n * 14);
+    let mut head_mat = Vec::with_capacity(n * 16);
+    let mut wrist = [Vec::with_capacity(n * 16), Vec::with_capacity(n * 16)];
+    let mut kps = [Vec::with_capacity(n * 75), Vec::with_capacity(n * 75)];
+    let mut truth_q26 = Vec::with_capacity(n);
+    let mut truth_u = Vec::with_capacity(n);
+    let mat = |r: &Rotation3<f64>, p: &Vector3<f64>| -> [f64; 16] {
+        let m = r.matrix();
+        [
+            m[(0, 0)],
+            m[(0, 1)],
+            m[(0, 2)],
+            p.x,
+            m[(1, 0)],
+            m[(1, 1)],
+            m[(1, 2)],
+            p.y,
+            m[(2, 0)],
+            m[(2, 1)],
+            m[(2, 2)],
+            p.z,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+        ]
+    };
+    for (i, (t_rel, arm, closure, hands)) in frames.iter().enumerate() {
+        ts.push((t0_ns + t_rel) as f64 * 1e-9 + 0.010);
+        let hq = [hand_q(closure[0]), hand_q(closure[1])];
+        let mut row: Vec<f64> = Vec::with_capacity(28);
+        row.extend(&arm[0]);
+        row.extend(&arm[1]);
+        row.extend(norm(&hq[0]));
+        row.extend(norm(&hq[1]));
+        row.extend([0.0, 0.0]);
+        qpos.extend(&row);
+        let prev = &frames[i.saturating_sub(1)];
+        let dt = ((t_rel - prev.0) as f64 * 1e-9).max(1e-9);
+        for (now, before) in arm.iter().zip(&prev.1) {
+            for (a, b) in now.iter().zip(before) {
+                qvel.push(if i == 0 { 0.0 } else { (a - b) / dt });
+            }
+        }
+        let mut q26: Vec<f64> = Vec::with_capacity(26);
+        q26.extend(&arm[0]);
+        q26.extend(hq[0]);
+        q26.extend(&arm[1]);
+        q26.extend(hq[1]);
+        truth_q26.push(q26);
+        head_mat.extend(mat(&Rotation3::identity(), &head));
+        let c = |x: f64| x.clamp(0.0, 1.0);
+        let tips = [
+            tips_in_base(k, Side::Left, c(closure[0]))?,
+            tips_in_base(k, Side::Right, c(closure[1]))?,
+        ];
+        let wr = [
+            (hands[0].rot, hands[0].pos_m - head),
+            (hands[1].rot, hands[1].pos_m - head),
+        ];
+        for s in 0..2 {
+            wrist[s].extend(mat(&wr[s].0, &wr[s].1));
+            for p in webxr_joints(&tips[s]) {
+                kps[s].extend([p.x, p.y, p.z]);
+            }
+        }
+        truth_u.push(human_unified(&Rotation3::identity(), &wr, &tips).to_vec());
+    }
+    let mut joint_pos = qpos[28..].to_vec();
+    joint_pos.extend_from_slice(&qpos[qpos.len() - 28..]);
+    let f = hdf5_metno::File::create(dir.join("episode_0.hdf5"))?;
+    f.new_dataset::<f64>()
+        .shape([n])
+        .create("obs/timestamp")?
+        .write_raw(&ts)?;
+    f.new_dataset::<f64>()
+        .shape([n, 28])
+        .create("obs/qpos")?
+        .write_raw(&qpos)?;
+    f.new_dataset::<f64>()
+        .shape([n, 14])
+        .create("obs/qvel")?
+        .write_raw(&qvel)?;
+    f.new_dataset::<f64>()
+        .shape([n, 28])
+        .create("action/joint_pos")?
+        .write_raw(&joint_pos)?;
+    let cmd = f.group("action")?.create_group("cmd")?;
+    cmd.new_dataset::<f64>()
+        .shape([n, 4, 4])
+        .create("head_mat")?
+        .write_raw(&head_mat)?;
+    cmd.new_dataset::<f64>()
+        .shape([n, 4, 4])
+        .create("rel_left_wrist_mat")?
+        .write_raw(&wrist[0])?;
+    cmd.new_dataset::<f64>()
+        .shape([n, 4, 4])
+        .create("rel_right_wrist_mat")?
+        .write_raw(&wrist[1])?;
+    cmd.new_dataset::<f64>()
+        .shape([n, 25, 3])
+        .create("rel_left_hand_keypoints")?
+        .write_raw(&kps[0])?;
+    cmd.new_dataset::<f64>()
+        .shape([n, 25, 3])
+        .create("rel_right_hand_keypoints")?
+        .write_raw(&kps[1])?;
+    drop(f);
+    // The side-by-side video of the head camera.
+    let (w, h) = (1280usize, 720usize);
+    let (table, cloth, look, traj) = scene;
+    let mut ff = Command::new("ffmpeg")
+        .args([
+            "-y",
+            "-v",
+            "error",
+            "-f",
+            "rawvideo",
+            "-pix_fmt",
+            "rgb24",
+            "-s",
+            &format!("{}x{h}", 2 * w),
+            "-r",
+            "30",
+            "-i",
+            "-",
+        ])
+        .args([
+            "-c:v",
+            "mpeg4",
+            "-q:v",
+            "6",
+            "-pix_fmt",
+            "yuv420p",
+            "-fflags",
+            "+bitexact",
+            "-flags:v",
+            "+bitexact",
+            "-map_metadata",
+            "-1",
+        ])
+        .arg(dir.join("episode_0_stereo.mp4"))
+        .stdin(Stdio::piped())
+        .spawn()
+        .context("running ffmpeg")?;
+    let mut stdin = ff.stdin.take().context("ffmpeg stdin")?;
+    let mut img = vec![0u8; 2 * w * h * 3];
+    let cam = Camera::looking(w, h, 640.0, head, &Rotation3::identity(), 0.9);
+    let mut vts = Vec::with_capacity(n);
+    for (t_rel, arm, closure, _) in frames {
+        let q = full_q(k, arm, *closure)?;
+        for (eye, x0) in [(-0.06, 0usize), (0.06, w)] {
+            let ec = cam.offset(eye);
+            render::scene(
+                &mut img,
+                2 * w,
+                x0,
+                &ec,
+                table,
+                cloth,
+                look,
+                &traj.object(*t_rel as f64 * 1e-9),
+            );
+            draw_robot(&mut img, 2 * w, x0, &ec, k, &q)?;
+        }
+        stdin.write_all(&img)?;
+        vts.push((t0_ns + t_rel) as f64 * 1e-9);
+    }
+    drop(stdin);
+    if !ff.wait()?.success() {
+        bail!("ffmpeg failed writing {}", dir.display());
+    }
+    write_json(
+        &dir.join("episode_0_vid_timestamps.json"),
+        &json!({"video_frame_timestamps": vts}),
+    )?;
+    write_json(
+        &dir.join("episode_0_meta.json"),
+        &json!({"embodiment": k.robot.kind.name(), "num_prop_frames": n}),
+    )?;
+    write_json(
+        &dir.join("episode_0.truth.json"),
+        &json!({"kind": "robot-opentv", "qpos26": truth_q26, "cmd_unified": truth_u, "video_t_s": vts}),
     )?;
     Ok(())
 }
@@ -927,7 +1177,7 @@ fn generate(
     skip_existing: bool,
     numeric: bool,
 ) -> Result<()> {
-    let k = kit()?;
+    let k = kit(&cfg.robot_kind)?;
     let total = cfg.human.episodes + cfg.robot.episodes;
     let next = std::sync::atomic::AtomicUsize::new(0);
     let errors = std::sync::Mutex::new(Vec::new());
