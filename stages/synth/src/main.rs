@@ -387,7 +387,9 @@ fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
     ];
     let mut truth_u = Vec::with_capacity(n_frames);
     let mut dropped = Vec::new();
+    let mut gaps = Vec::new();
     let mut drop_left = 0usize;
+    let mut drop_gap = false;
     let mut vid_ts = Vec::with_capacity(n_frames);
     let tip_cache: Vec<[[Vector3<f64>; 5]; 2]> = (0..=20)
         .map(|c| -> Result<_> {
@@ -477,17 +479,30 @@ fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
             (hands[0].rot, hands[0].pos_m - head_pos),
             (hands[1].rot, hands[1].pos_m - head_pos),
         ];
-        truth_u.push(human_unified(&head_rot, &wrists, &tips));
-        ts.push(T0_S + t);
         vid_ts.push(T0_S + t + 0.004 + 0.002 * ((i * 7919 % 13) as f64 / 13.0));
-        // Tracking dropout: the authors' capture writes zero matrices when tracking is lost.
-        if drop_left == 0 && cfg.dropout_rate > 0.0 && i > 2 && rng.f64() < cfg.dropout_rate {
+        // Tracking dropouts, half of each kind: zero matrices (what the authors' capture
+        // writes when tracking is lost) or a short gap (no pose frames recorded).
+        if drop_left == 0
+            && cfg.dropout_rate > 0.0
+            && i > 2
+            && i + 8 < n_frames
+            && rng.f64() < cfg.dropout_rate
+        {
             drop_left = 1 + (rng.next_u64() % 4) as usize;
+            drop_gap = rng.f64() < 0.5;
         }
-        let lost = drop_left > 0;
+        let dropping = drop_left > 0;
         drop_left = drop_left.saturating_sub(1);
+        let gap = dropping && drop_gap;
+        let lost = dropping && !drop_gap;
         if lost {
-            dropped.push(i);
+            dropped.push(ts.len());
+        }
+        if gap {
+            gaps.push(i);
+        } else {
+            truth_u.push(human_unified(&head_rot, &wrists, &tips));
+            ts.push(T0_S + t);
         }
         let mat = |r: &Rotation3<f64>, p: &Vector3<f64>| -> [f64; 16] {
             let m = r.matrix();
@@ -510,8 +525,13 @@ fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
                 1.0,
             ]
         };
-        head_mat.extend(mat(&head_rot, &head_pos));
+        if !gap {
+            head_mat.extend(mat(&head_rot, &head_pos));
+        }
         for s in 0..2 {
+            if gap {
+                continue;
+            }
             if lost && s == 1 {
                 wrist_mat[s].extend([0.0; 16]);
             } else {
@@ -534,28 +554,29 @@ fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
             };
             let t_ns = ((T0_S + t) * 1e9).round() as i64;
             let (hp, hq) = to_xr(&head_rot, &head_pos);
-            nw.write(
-                "/xr/head",
-                t_ns as u64,
-                &hp_logs::write::pose_stamped(t_ns, "xr_world", hp, hq),
-            )?;
-            for (s, topic) in [(0usize, "/xr/left_hand"), (1, "/xr/right_hand")] {
-                let mut poses = Vec::with_capacity(25);
-                if !(lost && s == 1) {
-                    // The tracked wrist frame: world_from_base · hand2inspire⁻¹.
-                    let wrist_rot = hands[s].rot * h2i.inverse();
-                    for (jn, p) in webxr_joints(&tips[s]).iter().enumerate() {
-                        let world = hands[s].pos_m + hands[s].rot * p;
-                        let (pp, pq) = to_xr(&wrist_rot, &world);
-                        let _ = jn;
-                        poses.push((pp, pq));
-                    }
-                }
+            if !gap {
                 nw.write(
-                    topic,
+                    "/xr/head",
                     t_ns as u64,
-                    &hp_logs::write::pose_array(t_ns, "xr_world", &poses),
+                    &hp_logs::write::pose_stamped(t_ns, "xr_world", hp, hq),
                 )?;
+                for (s, topic) in [(0usize, "/xr/left_hand"), (1, "/xr/right_hand")] {
+                    let mut poses = Vec::with_capacity(25);
+                    if !(lost && s == 1) {
+                        // The tracked wrist frame: world_from_base · hand2inspire⁻¹.
+                        let wrist_rot = hands[s].rot * h2i.inverse();
+                        for p in webxr_joints(&tips[s]).iter() {
+                            let world = hands[s].pos_m + hands[s].rot * p;
+                            let (pp, pq) = to_xr(&wrist_rot, &world);
+                            poses.push((pp, pq));
+                        }
+                    }
+                    nw.write(
+                        topic,
+                        t_ns as u64,
+                        &hp_logs::write::pose_array(t_ns, "xr_world", &poses),
+                    )?;
+                }
             }
             let scam = Camera::looking(320, 240, 640.0 / 3.0, head_pos, &head_rot, 0.9);
             for (eye, topic) in [
@@ -668,7 +689,7 @@ fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
         &dir.join(format!("{stem}.truth.json")),
         &json!({"kind": "human", "scene": sc, "speedup": speedup, "duration_s": traj.duration_s,
                 "pose_t_s": ts, "video_t_s": vid_ts,
-                "unified": truth_u.iter().map(|u| u.to_vec()).collect::<Vec<_>>(), "dropout_frames": dropped}),
+                "unified": truth_u.iter().map(|u| u.to_vec()).collect::<Vec<_>>(), "dropout_frames": dropped, "gap_video_frames": gaps}),
     )?;
     Ok(())
 }
