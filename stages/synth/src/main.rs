@@ -114,6 +114,8 @@ struct Config {
     human_speedup: (f64, f64),
     /// Probability per pose frame that tracking drops out (1–4 frames of zero matrices).
     dropout_rate: f64,
+    /// Largest upper-body (head) sway of a human episode, m; 0 turns it off.
+    sway_m: f64,
     /// Robot head camera (width, height); the focal length scales with the width.
     robot_camera: (usize, usize),
     /// Also write each robot episode in the OpenTeleVision teleop HDF5 layout (+ mp4).
@@ -136,6 +138,7 @@ impl Default for Config {
             human_speedup: (3.0, 5.0),
             dropout_rate: 0.0,
             human_format: "both".into(),
+            sway_m: 0.03,
             robot_camera: (640, 480),
             robot_opentv: false,
             robot_kind: "h1_2_inspire".into(),
@@ -368,7 +371,7 @@ fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
         &mut rng,
     );
     let n_frames = ((traj.duration_s + TAIL_S) * FPS).ceil() as usize;
-    let sway = rng.range(0.0, 0.03);
+    let sway = rng.range(0.0, cfg.sway_m);
     let sway_f = rng.range(0.2, 0.5);
     let head_pos0 = Vector3::from(H1_HEAD_POS_M);
 
