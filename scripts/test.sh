@@ -28,9 +28,14 @@ cargo test --workspace --locked
 # ffprobe). The Python packages live in target/py-check; the Rust tests stay Python-free.
 if [ ! -x target/py-check/bin/python ]; then
   python3 -m venv target/py-check
-  target/py-check/bin/pip install -q rosbags==0.11.9 mcap==1.6.0 mcap-ros2-support==0.6.0 h5py numpy
+  target/py-check/bin/pip install -q rosbags==0.11.9 mcap==1.6.0 mcap-ros2-support==0.6.0 h5py numpy pyarrow polars
 fi
 rm -rf target/synth-check
 target/debug/synth generate --out target/synth-check --human 2 --robot 1 --seed 11
 target/py-check/bin/python scripts/synth_convert_ros.py target/synth-check
 target/py-check/bin/python scripts/check_synth.py target/synth-check
+# ... and pyarrow and polars read the canonical episodes ingest makes of it.
+mkdir -p target/synth-check/manifests
+sed 's|data/synth/|./|' manifests/demo.toml > target/synth-check/manifests/demo.toml
+target/debug/pipeline -m target/synth-check/manifests/demo.toml run --stage-dir target/debug
+target/py-check/bin/python scripts/check_episodes.py target/synth-check/build/out

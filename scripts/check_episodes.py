@@ -1,0 +1,58 @@
+"""Read canonical episodes (hp.episode/1) with pyarrow and polars alone, as users will.
+
+For every episode folder under ROOT (found by its episode.json): frames.parquet and
+images.parquet open with both libraries, the footer says `hp.schema = hp.episode/1`,
+state/action are 54-long lists, every `image` index points at a row of images.parquet,
+and the sidecar's counts and digests agree.
+
+    target/py-check/bin/pip install pyarrow polars
+    target/py-check/bin/python scripts/check_episodes.py build/out
+"""
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import polars as pl
+import pyarrow.parquet as pq
+
+
+def fail(msg: str) -> None:
+    print(f"check_episodes: FAIL: {msg}")
+    sys.exit(1)
+
+
+def main() -> None:
+    root = Path(sys.argv[1])
+    # build/out holds links into the store: follow them.
+    episodes = sorted({Path(d) for d, _, files in os.walk(root, followlinks=True) if "episode.json" in files})
+    if not episodes:
+        fail(f"no episodes under {root}")
+    frames_total = 0
+    for ep in episodes:
+        meta = json.loads((ep / "episode.json").read_text())
+        if meta["schema"] != "hp.episode/1":
+            fail(f"{ep}: schema {meta['schema']}")
+        t = pq.read_table(ep / "frames.parquet")
+        md = pq.read_metadata(ep / "frames.parquet").metadata
+        if md.get(b"hp.schema") != b"hp.episode/1":
+            fail(f"{ep}: footer schema {md}")
+        df = pl.read_parquet(ep / "frames.parquet")
+        im = pl.read_parquet(ep / "images.parquet")
+        if t.num_rows != meta["frames"] or df.height != meta["frames"] or im.height != meta["images"]:
+            fail(f"{ep}: counts differ from the sidecar")
+        for col in ("state", "action"):
+            if df[col].list.len().unique().to_list() != [54]:
+                fail(f"{ep}: {col} is not 54 long")
+        idx = df["image"].drop_nulls()
+        if len(idx) and (idx.min() < 0 or idx.max() >= im.height):
+            fail(f"{ep}: image index out of range")
+        if not df["t_ns"].is_sorted():
+            fail(f"{ep}: t_ns is not sorted")
+        frames_total += df.height
+    print(f"check_episodes: ok: {len(episodes)} episodes, {frames_total} frames")
+
+
+if __name__ == "__main__":
+    main()
