@@ -381,7 +381,12 @@ fn synth_is_deterministic_and_dropouts_are_repaired_and_counted() {
     let gaps: usize = std::fs::read_dir(a.join("human"))
         .unwrap()
         .flatten()
-        .map(|e| read_json(&e.path().join("episode_0.truth.json"))["gap_video_frames"].as_array().unwrap().len())
+        .map(|e| {
+            read_json(&e.path().join("episode_0.truth.json"))["gap_video_frames"]
+                .as_array()
+                .unwrap()
+                .len()
+        })
         .sum();
     assert!(gaps > 0, "short gaps (unrecorded pose frames) occur too");
 }
