@@ -16,7 +16,7 @@
 //! 5. images: split side by side (mono: left = right), crop 4:3, INTER_AREA 320×240, JPEG.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use hdf5_metno as hdf5;
 use hp_core::layout::{self, DIM};
@@ -25,6 +25,7 @@ use hp_episode::{ChannelOrder, EpisodeMeta, Frame, ImageRow, ImageWriter, Source
 
 use hp_capture::cmd::{Pose, repair, unified};
 use hp_capture::video;
+pub(crate) use hp_capture::{companion, name_of};
 
 pub struct Params {
     pub drop_tail_s: f64,
@@ -33,24 +34,6 @@ pub struct Params {
     pub max_wrist_speed_m_s: f64,
     pub jpeg_quality: u8,
     pub skip_description: String,
-}
-
-pub(crate) fn companion(ep: &EpisodeInput, role: &str, suffix: &str) -> PathBuf {
-    if let Some(p) = ep.companions.get(role) {
-        return p.clone();
-    }
-    let stem = ep
-        .path
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    ep.path.with_file_name(format!("{stem}{suffix}"))
-}
-
-pub(crate) fn name_of(p: &Path) -> String {
-    p.file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default()
 }
 
 pub fn ingest(

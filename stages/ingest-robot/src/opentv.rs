@@ -9,10 +9,10 @@
 //! action (the authors' robot actions are the VR command, not FK). The order of the 28
 //! values is not settled by the authors' code; `teleop_qpos_layout` names each slot.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use hdf5_metno as hdf5;
-use hp_capture::{cmd, video};
+use hp_capture::{cmd, companion, name_of, video};
 use hp_core::kinematics::{Robot, TipConvention};
 use hp_core::layout::{self, DIM, INSPIRE_LOWER, INSPIRE_UPPER};
 use hp_core::{EpisodeInput, StageError, StageReport};
@@ -26,24 +26,6 @@ pub struct Params {
     pub tips: TipConvention,
     pub jpeg_quality: u8,
     pub max_gap_frames: usize,
-}
-
-fn companion(ep: &EpisodeInput, role: &str, suffix: &str) -> PathBuf {
-    if let Some(p) = ep.companions.get(role) {
-        return p.clone();
-    }
-    let stem = ep
-        .path
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    ep.path.with_file_name(format!("{stem}{suffix}"))
-}
-
-fn name_of(p: &Path) -> String {
-    p.file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default()
 }
 
 fn nearest(ts: &[i64], t: i64, ok: impl Fn(usize) -> bool) -> Option<(usize, i64)> {

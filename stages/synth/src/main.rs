@@ -407,42 +407,11 @@ fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
     let (w, h) = (1280usize, 720usize);
     let want_hat = cfg.human_format != "mcap";
     let mut ffmpeg = if want_hat {
-        Some(
-            Command::new("ffmpeg")
-                .args([
-                    "-y",
-                    "-v",
-                    "error",
-                    "-f",
-                    "rawvideo",
-                    "-pix_fmt",
-                    "rgb24",
-                    "-s",
-                    &format!("{}x{h}", 2 * w),
-                    "-r",
-                    "30",
-                    "-i",
-                    "-",
-                ])
-                .args([
-                    "-c:v",
-                    "mpeg4",
-                    "-q:v",
-                    "6",
-                    "-pix_fmt",
-                    "yuv420p",
-                    "-fflags",
-                    "+bitexact",
-                    "-flags:v",
-                    "+bitexact",
-                    "-map_metadata",
-                    "-1",
-                ])
-                .arg(dir.join(format!("{stem}_stereo.mp4")))
-                .stdin(Stdio::piped())
-                .spawn()
-                .context("running ffmpeg (install it: apt-get install ffmpeg)")?,
-        )
+        Some(mp4_writer(
+            &dir.join(format!("{stem}_stereo.mp4")),
+            2 * w,
+            h,
+        )?)
     } else {
         None
     };
@@ -926,6 +895,45 @@ fn robot_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
 
 type OtFrame = (i64, [Vec<f64>; 2], [f64; 2], [HandPose; 2]);
 
+/// An ffmpeg process that turns raw RGB frames (`w × h`, 30 fps) on its stdin into an
+/// mpeg4 mp4 like the authors' `mp4v`, with bit-exact flags so reruns give equal bytes.
+fn mp4_writer(path: &Path, w: usize, h: usize) -> Result<std::process::Child> {
+    Command::new("ffmpeg")
+        .args([
+            "-y",
+            "-v",
+            "error",
+            "-f",
+            "rawvideo",
+            "-pix_fmt",
+            "rgb24",
+            "-s",
+            &format!("{w}x{h}"),
+            "-r",
+            "30",
+            "-i",
+            "-",
+        ])
+        .args([
+            "-c:v",
+            "mpeg4",
+            "-q:v",
+            "6",
+            "-pix_fmt",
+            "yuv420p",
+            "-fflags",
+            "+bitexact",
+            "-flags:v",
+            "+bitexact",
+            "-map_metadata",
+            "-1",
+        ])
+        .arg(path)
+        .stdin(Stdio::piped())
+        .spawn()
+        .context("running ffmpeg (install it: apt-get install ffmpeg)")
+}
+
 /// The robot's arms and hands as FK puts them, drawn into a camera view.
 fn draw_robot(
     img: &mut [u8],
@@ -1107,40 +1115,7 @@ fn write_opentv(
     // The side-by-side video of the head camera.
     let (w, h) = (1280usize, 720usize);
     let (table, cloth, look, traj) = scene;
-    let mut ff = Command::new("ffmpeg")
-        .args([
-            "-y",
-            "-v",
-            "error",
-            "-f",
-            "rawvideo",
-            "-pix_fmt",
-            "rgb24",
-            "-s",
-            &format!("{}x{h}", 2 * w),
-            "-r",
-            "30",
-            "-i",
-            "-",
-        ])
-        .args([
-            "-c:v",
-            "mpeg4",
-            "-q:v",
-            "6",
-            "-pix_fmt",
-            "yuv420p",
-            "-fflags",
-            "+bitexact",
-            "-flags:v",
-            "+bitexact",
-            "-map_metadata",
-            "-1",
-        ])
-        .arg(dir.join("episode_0_stereo.mp4"))
-        .stdin(Stdio::piped())
-        .spawn()
-        .context("running ffmpeg")?;
+    let mut ff = mp4_writer(&dir.join("episode_0_stereo.mp4"), 2 * w, h)?;
     let mut stdin = ff.stdin.take().context("ffmpeg stdin")?;
     let mut img = vec![0u8; 2 * w * h * 3];
     let cam = Camera::looking(w, h, 640.0, head, &Rotation3::identity(), 0.9);
