@@ -12,6 +12,7 @@ mod logs;
 mod orchestrator;
 mod protocol;
 mod slow;
+mod stats;
 mod support;
 mod synth;
 mod tidy;
