@@ -3,7 +3,8 @@
 For every episode folder under ROOT (found by its episode.json): frames.parquet and
 images.parquet open with both libraries, the footer says `hp.schema = hp.episode/1`,
 state/action are 54-long lists, every `image` index points at a row of images.parquet,
-and the sidecar's counts and digests agree.
+and the sidecar's counts agree. PH2D exports (export-ph2d) open with h5py with the
+authors' keys, dtypes, shapes and attributes.
 
     target/py-check/bin/pip install pyarrow polars
     target/py-check/bin/python scripts/check_episodes.py build/out
@@ -14,6 +15,7 @@ import os
 import sys
 from pathlib import Path
 
+import h5py
 import polars as pl
 import pyarrow.parquet as pq
 
@@ -51,7 +53,25 @@ def main() -> None:
         if not df["t_ns"].is_sorted():
             fail(f"{ep}: t_ns is not sorted")
         frames_total += df.height
-    print(f"check_episodes: ok: {len(episodes)} episodes, {frames_total} frames")
+    # PH2D exports: h5py reads the authors' keys, dtypes, shapes and attributes.
+    exports = sorted(Path(d) / f for d, _, fs in os.walk(root, followlinks=True) for f in fs if f.startswith("processed_episode_"))
+    for x in exports:
+        with h5py.File(x, "r") as h:
+            n = h["action"].shape[0]
+            for key in ("action", "observation.state"):
+                if h[key].shape != (n, 128) or str(h[key].dtype) != "float32":
+                    fail(f"{x}: {key} is {h[key].shape} {h[key].dtype}")
+            for key in ("observation.image.left", "observation.image.right"):
+                d = h[key]
+                if d.ndim != 2 or d.shape[0] != n or str(d.dtype) != "uint8":
+                    fail(f"{x}: {key} is {d.shape} {d.dtype}")
+                row = bytes(d[0])
+                if not row.startswith(b"\xff\xd8") or b"\xff\xd9" not in row:
+                    fail(f"{x}: {key} row 0 is not a JPEG")
+            for a in ("description", "embodiment", "sim"):
+                if a not in h.attrs:
+                    fail(f"{x}: attribute {a} missing")
+    print(f"check_episodes: ok: {len(episodes)} episodes, {frames_total} frames, {len(exports)} PH2D exports")
 
 
 if __name__ == "__main__":
