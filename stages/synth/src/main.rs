@@ -476,29 +476,8 @@ fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
             truth_u.push(human_unified(&head_rot, &wrists, &tips));
             ts.push(T0_S + t);
         }
-        let mat = |r: &Rotation3<f64>, p: &Vector3<f64>| -> [f64; 16] {
-            let m = r.matrix();
-            [
-                m[(0, 0)],
-                m[(0, 1)],
-                m[(0, 2)],
-                p.x,
-                m[(1, 0)],
-                m[(1, 1)],
-                m[(1, 2)],
-                p.y,
-                m[(2, 0)],
-                m[(2, 1)],
-                m[(2, 2)],
-                p.z,
-                0.0,
-                0.0,
-                0.0,
-                1.0,
-            ]
-        };
         if !gap {
-            head_mat.extend(mat(&head_rot, &head_pos));
+            head_mat.extend(mat4(&head_rot, &head_pos));
         }
         for s in 0..2 {
             if gap {
@@ -507,7 +486,7 @@ fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
             if lost && s == 1 {
                 wrist_mat[s].extend([0.0; 16]);
             } else {
-                wrist_mat[s].extend(mat(&wrists[s].0, &wrists[s].1));
+                wrist_mat[s].extend(mat4(&wrists[s].0, &wrists[s].1));
             }
             for p in webxr_joints(&tips[s]) {
                 keypoints[s].extend([p.x, p.y, p.z]);
@@ -895,6 +874,29 @@ fn robot_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
 
 type OtFrame = (i64, [Vec<f64>; 2], [f64; 2], [HandPose; 2]);
 
+/// A pose as the authors' recordings store it: a row-major 4×4 matrix.
+fn mat4(r: &Rotation3<f64>, p: &Vector3<f64>) -> [f64; 16] {
+    let m = r.matrix();
+    [
+        m[(0, 0)],
+        m[(0, 1)],
+        m[(0, 2)],
+        p.x,
+        m[(1, 0)],
+        m[(1, 1)],
+        m[(1, 2)],
+        p.y,
+        m[(2, 0)],
+        m[(2, 1)],
+        m[(2, 2)],
+        p.z,
+        0.0,
+        0.0,
+        0.0,
+        1.0,
+    ]
+}
+
 /// An ffmpeg process that turns raw RGB frames (`w × h`, 30 fps) on its stdin into an
 /// mpeg4 mp4 like the authors' `mp4v`, with bit-exact flags so reruns give equal bytes.
 fn mp4_writer(path: &Path, w: usize, h: usize) -> Result<std::process::Child> {
@@ -1009,27 +1011,6 @@ fn write_opentv(
     let mut kps = [Vec::with_capacity(n * 75), Vec::with_capacity(n * 75)];
     let mut truth_q26 = Vec::with_capacity(n);
     let mut truth_u = Vec::with_capacity(n);
-    let mat = |r: &Rotation3<f64>, p: &Vector3<f64>| -> [f64; 16] {
-        let m = r.matrix();
-        [
-            m[(0, 0)],
-            m[(0, 1)],
-            m[(0, 2)],
-            p.x,
-            m[(1, 0)],
-            m[(1, 1)],
-            m[(1, 2)],
-            p.y,
-            m[(2, 0)],
-            m[(2, 1)],
-            m[(2, 2)],
-            p.z,
-            0.0,
-            0.0,
-            0.0,
-            1.0,
-        ]
-    };
     for (i, (t_rel, arm, closure, hands)) in frames.iter().enumerate() {
         ts.push((t0_ns + t_rel) as f64 * 1e-9 + 0.010);
         let hq = [hand_q(closure[0]), hand_q(closure[1])];
@@ -1053,7 +1034,7 @@ fn write_opentv(
         q26.extend(&arm[1]);
         q26.extend(hq[1]);
         truth_q26.push(q26);
-        head_mat.extend(mat(&Rotation3::identity(), &head));
+        head_mat.extend(mat4(&Rotation3::identity(), &head));
         let c = |x: f64| x.clamp(0.0, 1.0);
         let tips = [
             tips_in_base(k, Side::Left, c(closure[0]))?,
@@ -1064,7 +1045,7 @@ fn write_opentv(
             (hands[1].rot, hands[1].pos_m - head),
         ];
         for s in 0..2 {
-            wrist[s].extend(mat(&wr[s].0, &wr[s].1));
+            wrist[s].extend(mat4(&wr[s].0, &wr[s].1));
             for p in webxr_joints(&tips[s]) {
                 kps[s].extend([p.x, p.y, p.z]);
             }
