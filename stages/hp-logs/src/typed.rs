@@ -7,6 +7,23 @@ fn stamp_ns(v: &Value) -> Option<i64> {
     v.path("header.stamp").and_then(Value::as_time_ns)
 }
 
+/// Move the `data` byte array out of a decoded message.
+fn take_data(v: Value) -> Result<Vec<u8>, String> {
+    match v {
+        Value::Struct(fields) => {
+            fields
+                .into_iter()
+                .find(|(n, _)| &**n == "data")
+                .and_then(|(_, d)| match d {
+                    Value::Bytes(b) => Some(b),
+                    _ => None,
+                })
+        }
+        _ => None,
+    }
+    .ok_or_else(|| "`data` is not a byte array".to_string())
+}
+
 fn need<'a>(v: &'a Value, path: &str, ty: &str) -> Result<&'a Value, String> {
     v.path(path)
         .ok_or_else(|| format!("{ty} without field `{path}`"))
@@ -55,17 +72,7 @@ pub fn compressed_image(v: Value) -> Result<CompressedImage, String> {
         .as_str()
         .ok_or("`format` is not a string")?
         .to_string();
-    let Value::Struct(fields) = v else {
-        return Err("not a struct".into());
-    };
-    let data = fields
-        .into_iter()
-        .find(|(n, _)| &**n == "data")
-        .and_then(|(_, d)| match d {
-            Value::Bytes(b) => Some(b),
-            _ => None,
-        })
-        .ok_or("`data` is not a byte array")?;
+    let data = take_data(v)?;
     Ok(CompressedImage {
         stamp_ns,
         format,
@@ -97,19 +104,7 @@ pub fn raw_image(v: Value) -> Result<RawImage, String> {
         .ok_or("`encoding` is not a string")?
         .to_string();
     let stamp_ns = stamp_ns(&v);
-    let data = match v {
-        Value::Struct(fields) => {
-            fields
-                .into_iter()
-                .find(|(n, _)| &**n == "data")
-                .and_then(|(_, d)| match d {
-                    Value::Bytes(b) => Some(b),
-                    _ => None,
-                })
-        }
-        _ => None,
-    }
-    .ok_or("`data` is not a byte array")?;
+    let data = take_data(v)?;
     if (step as u64) * (height as u64) > data.len() as u64 {
         return Err(format!(
             "{width}x{height} image with step {step} needs {} bytes, has {}",
@@ -203,17 +198,7 @@ pub fn any_compressed_image(v: Value) -> Result<CompressedImage, String> {
         .and_then(Value::as_str)
         .unwrap_or_default()
         .to_string();
-    let Value::Struct(fields) = v else {
-        return Err("not a struct".into());
-    };
-    let data = fields
-        .into_iter()
-        .find(|(n, _)| &**n == "data")
-        .and_then(|(_, d)| match d {
-            Value::Bytes(b) => Some(b),
-            _ => None,
-        })
-        .ok_or("`data` is not a byte array")?;
+    let data = take_data(v)?;
     Ok(CompressedImage {
         stamp_ns,
         format,
