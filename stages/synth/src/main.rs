@@ -535,33 +535,18 @@ fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
                 (0.06, "/camera/right/compressed"),
             ] {
                 let ec = scam.offset(eye);
-                render::scene(
+                draw_human_view(
                     &mut small,
                     320,
                     0,
                     &ec,
-                    &k.table,
+                    k,
                     &cloth,
                     &look,
                     &traj.object(ta),
+                    &hands,
+                    &tips,
                 );
-                for s in 0..2 {
-                    let joints = webxr_joints(&tips[s]);
-                    let pts: Vec<Vector3<f64>> = joints
-                        .iter()
-                        .map(|p| hands[s].pos_m + hands[s].rot * p)
-                        .collect();
-                    render::skeleton(
-                        &mut small,
-                        320,
-                        0,
-                        &ec,
-                        &pts,
-                        &HAND_BONES,
-                        0.009,
-                        [225, 180, 150],
-                    );
-                }
                 let vt = ((vid_ts[i]) * 1e9).round() as i64;
                 let jp = jpeg(&small, 320, 240, 90)?;
                 nw.write(
@@ -578,33 +563,18 @@ fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
         let cam = Camera::looking(w, h, 640.0, head_pos, &head_rot, 0.9);
         for (eye, x0) in [(-0.06, 0usize), (0.06, w)] {
             let ec = cam.offset(eye);
-            render::scene(
+            draw_human_view(
                 &mut img,
                 2 * w,
                 x0,
                 &ec,
-                &k.table,
+                k,
                 &cloth,
                 &look,
                 &traj.object(ta),
+                &hands,
+                &tips,
             );
-            for s in 0..2 {
-                let joints = webxr_joints(&tips[s]);
-                let pts: Vec<Vector3<f64>> = joints
-                    .iter()
-                    .map(|p| hands[s].pos_m + hands[s].rot * p)
-                    .collect();
-                render::skeleton(
-                    &mut img,
-                    2 * w,
-                    x0,
-                    &ec,
-                    &pts,
-                    &HAND_BONES,
-                    0.009,
-                    [225, 180, 150],
-                );
-            }
         }
         if let Some(si) = stdin.as_mut() {
             si.write_all(&img).context("writing frames to ffmpeg")?;
@@ -696,6 +666,39 @@ fn write_hat(
         &json!({"video_frame_timestamps": vid_ts}),
     )?;
     Ok(())
+}
+
+/// One eye of the human view: the scene and both hands (their 25 joints and bones).
+#[allow(clippy::too_many_arguments)]
+fn draw_human_view(
+    img: &mut [u8],
+    stride: usize,
+    x0: usize,
+    cam: &Camera,
+    k: &Kit,
+    cloth: &Cloth,
+    look: &world::Look,
+    object_m: &Vector3<f64>,
+    hands: &[HandPose; 2],
+    tips: &[[Vector3<f64>; 5]; 2],
+) {
+    render::scene(img, stride, x0, cam, &k.table, cloth, look, object_m);
+    for s in 0..2 {
+        let pts: Vec<Vector3<f64>> = webxr_joints(&tips[s])
+            .iter()
+            .map(|p| hands[s].pos_m + hands[s].rot * p)
+            .collect();
+        render::skeleton(
+            img,
+            stride,
+            x0,
+            cam,
+            &pts,
+            &HAND_BONES,
+            0.009,
+            [225, 180, 150],
+        );
+    }
 }
 
 /// Bones of the 25-joint WebXR hand: each finger a chain from the wrist.
