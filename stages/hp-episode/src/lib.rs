@@ -523,7 +523,13 @@ pub fn read_frames(path: &Path) -> Result<Vec<Frame>, EpisodeError> {
         for i in 0..rows {
             let image = if img_def[i] == 1 {
                 ii += 1;
-                Some(img[ii - 1] as u32)
+                let v = *img
+                    .get(ii - 1)
+                    .ok_or_else(|| fmt_err(path, "image column has fewer values than levels"))?;
+                Some(
+                    u32::try_from(v)
+                        .map_err(|_| fmt_err(path, format!("frame {i}: negative image row {v}")))?,
+                )
             } else {
                 None
             };
