@@ -257,6 +257,9 @@ impl Plan {
             }
             for spec in &desc.inputs {
                 let Some((_, srcs)) = decl.inputs.get(&spec.name) else {
+                    if spec.optional {
+                        continue;
+                    }
                     return Err(manifest
                         .error(
                             decl.name.span.clone(),

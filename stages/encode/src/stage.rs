@@ -81,26 +81,10 @@ pub fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             _ => vec![&row.left],
         };
         for (c, jpeg) in imgs.into_iter().enumerate() {
-            let mut d = jpeg_decoder::Decoder::new(jpeg);
-            let px = d.decode().map_err(|e| {
-                StageError::bad_input(
-                    dir,
-                    Some(frame),
-                    format!("{} image: not a decodable JPEG: {e}", cameras[c]),
-                )
+            let img = hp_episode::jpeg::decode_rgb(jpeg).map_err(|e| {
+                StageError::bad_input(dir, Some(frame), format!("{} image: {e}", cameras[c]))
             })?;
-            let info = d
-                .info()
-                .ok_or_else(|| StageError::bad_input(dir, Some(frame), "JPEG without a header"))?;
-            if info.pixel_format != jpeg_decoder::PixelFormat::RGB24 {
-                return Err(StageError::bad_input(
-                    dir,
-                    Some(frame),
-                    format!("{:?} JPEGs are not supported", info.pixel_format),
-                ));
-            }
-            let x = frame_to_pixels(&px, info.height as usize, info.width as usize, bgr, &device)
-                .map_err(int)?;
+            let x = frame_to_pixels(&img.px, img.h, img.w, bgr, &device).map_err(int)?;
             pending[c].push(x);
         }
         frame += 1;

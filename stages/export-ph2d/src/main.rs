@@ -55,19 +55,9 @@ fn int(e: impl std::fmt::Display) -> StageError {
 
 /// Decode, swap R and B, encode: the authors' stored order from a standard-order JPEG.
 fn swapped(jpeg: &[u8], quality: u8) -> Result<Vec<u8>, String> {
-    let mut d = jpeg_decoder::Decoder::new(jpeg);
-    let px = d.decode().map_err(|e| format!("JPEG: {e}"))?;
-    let info = d.info().ok_or("JPEG without a header")?;
-    let rgb: Vec<u8> = match info.pixel_format {
-        jpeg_decoder::PixelFormat::RGB24 => px.chunks(3).flat_map(|p| [p[2], p[1], p[0]]).collect(),
-        jpeg_decoder::PixelFormat::L8 => px.iter().flat_map(|&v| [v, v, v]).collect(),
-        other => return Err(format!("JPEG pixel format {other:?} is not supported")),
-    };
-    let mut out = Vec::new();
-    jpeg_encoder::Encoder::new(&mut out, quality)
-        .encode(&rgb, info.width, info.height, jpeg_encoder::ColorType::Rgb)
-        .map_err(|e| format!("JPEG encoding: {e}"))?;
-    Ok(out)
+    let mut img = hp_episode::jpeg::decode_rgb(jpeg)?;
+    hp_episode::jpeg::swap_rb(&mut img.px);
+    hp_episode::jpeg::encode_rgb(&img.px, img.w, img.h, quality)
 }
 
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {

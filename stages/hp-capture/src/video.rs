@@ -191,15 +191,6 @@ pub fn resize_area(
     out
 }
 
-/// Baseline JPEG of an RGB image (quality 50, as the authors' post-processing).
-pub fn encode_jpeg(rgb: &[u8], w: usize, h: usize, quality: u8) -> Result<Vec<u8>, String> {
-    let mut buf = Vec::new();
-    let enc = jpeg_encoder::Encoder::new(&mut buf, quality);
-    enc.encode(rgb, w as u16, h as u16, jpeg_encoder::ColorType::Rgb)
-        .map_err(|e| format!("JPEG encoding: {e}"))?;
-    Ok(buf)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -16,6 +16,7 @@ pub mod ik;
 pub mod kinematics;
 pub mod labels;
 pub mod layout;
+pub mod rng;
 pub mod schema;
 pub mod stage;
 pub mod urdf;

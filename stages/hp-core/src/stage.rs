@@ -53,6 +53,9 @@ pub struct PortSpec {
     pub schema: String,
     #[serde(default, skip_serializing_if = "String::is_empty")]
     pub doc: String,
+    /// An input the manifest may leave unconnected (the job then lacks it).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub optional: bool,
 }
 
 /// Parameter types. `path` parameters name a local file whose *content* is part of the
@@ -131,6 +134,14 @@ impl StageDescription {
 
     pub fn input(mut self, name: &str, kind: PortKind, schema: &str, doc: &str) -> Self {
         self.inputs.push(port(name, kind, schema, doc));
+        self
+    }
+
+    /// An input that may be left unconnected; see [`Job::has_input`].
+    pub fn optional_input(mut self, name: &str, kind: PortKind, schema: &str, doc: &str) -> Self {
+        let mut p = port(name, kind, schema, doc);
+        p.optional = true;
+        self.inputs.push(p);
         self
     }
 
@@ -221,6 +232,7 @@ fn port(name: &str, kind: PortKind, schema: &str, doc: &str) -> PortSpec {
         kind,
         schema: schema.to_string(),
         doc: doc.to_string(),
+        optional: false,
     }
 }
 
@@ -360,6 +372,21 @@ impl Job {
     }
 
     /// The episodes of a reduce job's collection port, in id order.
+    /// The directory of an artifact input (a reduce stage's output).
+    pub fn artifact_input(&self, port: &str) -> Result<&Path, StageError> {
+        match self.inputs.get(port) {
+            Some(JobInput::Artifact { path, .. }) => Ok(path),
+            _ => Err(StageError::internal(format!(
+                "job has no artifact input `{port}`"
+            ))),
+        }
+    }
+
+    /// Whether the manifest connected this (optional) input.
+    pub fn has_input(&self, port: &str) -> bool {
+        self.inputs.contains_key(port)
+    }
+
     pub fn collection(&self, port: &str) -> Result<&[EpisodeInput], StageError> {
         match self.inputs.get(port) {
             Some(JobInput::Collection { episodes }) => Ok(episodes),

@@ -30,6 +30,8 @@ use parquet::file::writer::SerializedFileWriter;
 use parquet::schema::parser::parse_message_type;
 use serde::{Deserialize, Serialize};
 
+pub mod jpeg;
+
 pub const SCHEMA: &str = "hp.episode/1";
 pub const META_FILE: &str = "episode.json";
 pub const FRAMES_FILE: &str = "frames.parquet";
@@ -173,7 +175,14 @@ pub struct Frame {
     pub image: Option<u32>,
     pub state_hat_extras: Option<[f64; HAT_EXTRAS_DIM]>,
     pub action_hat_extras: Option<[f64; HAT_EXTRAS_DIM]>,
+    /// Human captures: the 25 WebXR landmarks of each hand (left then right, 25 × xyz
+    /// each, [`HAND_KEYPOINTS_DIM`] values) in that hand's base frame, metres; the
+    /// action's frame. `None` where the source has no landmarks (PH2D, robots).
+    pub hand_keypoints: Option<Vec<f64>>,
 }
+
+/// Values of `hand_keypoints`: 2 hands × 25 landmarks × 3.
+pub const HAND_KEYPOINTS_DIM: usize = 150;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct ImageRow {
@@ -191,6 +200,7 @@ message hp_episode_frames {
   OPTIONAL INT32 image;
   OPTIONAL group state_hat_extras (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
   OPTIONAL group action_hat_extras (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
+  OPTIONAL group hand_keypoints (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
 }";
 
 const IMAGES_SCHEMA: &str = "
@@ -223,15 +233,22 @@ fn props(images: bool) -> Arc<WriterProperties> {
     Arc::new(b.build())
 }
 
-/// Levels of a list column: values, definition and repetition levels.
-struct ListCol {
+/// Levels of a `LIST<DOUBLE>` column being written: values, definition and repetition
+/// levels (3-level LIST, as pyarrow writes it). Shared with other Parquet writers.
+pub struct ListCol {
     values: Vec<f64>,
     def: Vec<i16>,
     rep: Vec<i16>,
 }
 
+impl Default for ListCol {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 impl ListCol {
-    fn new() -> Self {
+    pub fn new() -> Self {
         ListCol {
             values: Vec::new(),
             def: Vec::new(),
@@ -240,7 +257,7 @@ impl ListCol {
     }
 
     /// `optional`: the list itself may be null (max definition level 2, else 1).
-    fn push(&mut self, v: Option<&[f64]>, optional: bool) {
+    pub fn push(&mut self, v: Option<&[f64]>, optional: bool) {
         let present = if optional { 2 } else { 1 };
         match v {
             None => {
@@ -261,7 +278,7 @@ impl ListCol {
         }
     }
 
-    fn write(&self, w: &mut ColumnWriter<'_>) -> parquet::errors::Result<()> {
+    pub fn write(&self, w: &mut ColumnWriter<'_>) -> parquet::errors::Result<()> {
         match w {
             ColumnWriter::DoubleColumnWriter(w) => {
                 w.write_batch(&self.values, Some(&self.def), Some(&self.rep))?;
@@ -287,6 +304,7 @@ pub fn write_frames(path: &Path, frames: &[Frame]) -> Result<(), EpisodeError> {
     let mut joints = ListCol::new();
     let mut sx = ListCol::new();
     let mut ax = ListCol::new();
+    let mut kp = ListCol::new();
     let mut img = Vec::new();
     let mut img_def = Vec::new();
     for f in frames {
@@ -295,6 +313,7 @@ pub fn write_frames(path: &Path, frames: &[Frame]) -> Result<(), EpisodeError> {
         joints.push(f.joint_pos.as_deref(), true);
         sx.push(f.state_hat_extras.as_ref().map(|a| &a[..]), true);
         ax.push(f.action_hat_extras.as_ref().map(|a| &a[..]), true);
+        kp.push(f.hand_keypoints.as_deref(), true);
         match f.image {
             Some(i) => {
                 img.push(i as i32);
@@ -315,6 +334,7 @@ pub fn write_frames(path: &Path, frames: &[Frame]) -> Result<(), EpisodeError> {
             }
             (5, w) => sx.write(w),
             (6, w) => ax.write(w),
+            (7, w) => kp.write(w),
             _ => Err(parquet::errors::ParquetError::General(format!(
                 "unexpected column {col}"
             ))),
@@ -515,6 +535,12 @@ pub fn read_frames(path: &Path) -> Result<Vec<Frame>, EpisodeError> {
             .map_err(e)?;
         let sx = read_list(path, rg.get_column_reader(5).map_err(e)?, rows, true)?;
         let ax = read_list(path, rg.get_column_reader(6).map_err(e)?, rows, true)?;
+        // Files written before `hand_keypoints` existed have seven columns.
+        let kp = if rg.num_columns() > 7 {
+            read_list(path, rg.get_column_reader(7).map_err(e)?, rows, true)?
+        } else {
+            vec![None; rows]
+        };
         if t.len() != rows || img_def.len() != rows {
             return Err(fmt_err(path, "columns of different lengths"));
         }
@@ -548,6 +574,18 @@ pub fn read_frames(path: &Path) -> Result<Vec<Frame>, EpisodeError> {
                     .clone()
                     .map(|v| fixed(path, "action_hat_extras", row, v))
                     .transpose()?,
+                hand_keypoints: match kp[i].clone() {
+                    Some(v) if v.len() != HAND_KEYPOINTS_DIM => {
+                        return Err(fmt_err(
+                            path,
+                            format!(
+                                "frame {row}: `hand_keypoints` has {} values, expected {HAND_KEYPOINTS_DIM}",
+                                v.len()
+                            ),
+                        ));
+                    }
+                    v => v,
+                },
             });
         }
     }
@@ -769,6 +807,7 @@ mod tests {
                     image: (i % 2 == 0).then_some((i / 2) as u32),
                     state_hat_extras: (i % 4 == 1).then_some(extras),
                     action_hat_extras: None,
+                    hand_keypoints: None,
                 }
             })
             .collect()

@@ -31,7 +31,7 @@ use serde_json::json;
 fn description() -> StageDescription {
     StageDescription::new(
         "ingest-human",
-        1,
+        2,
         StageKind::Map,
         "human demonstrations (PH2D processed HDF5, the authors' raw recordings) -> canonical episodes",
     )
@@ -359,6 +359,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             image,
             state_hat_extras: sx,
             action_hat_extras: ax,
+            hand_keypoints: None,
         });
     }
     let n_images = images

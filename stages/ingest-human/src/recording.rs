@@ -170,7 +170,7 @@ impl FrameSource for Mp4 {
         };
         let enc = |right: bool| {
             let eye = video::eye_320x240(rgb, self.w, self.h, right);
-            video::encode_jpeg(&eye, video::OUT_W, video::OUT_H, self.quality)
+            hp_episode::jpeg::encode_rgb(&eye, video::OUT_W, video::OUT_H, self.quality)
                 .map_err(StageError::internal)
         };
         let left = enc(false)?;
@@ -304,6 +304,14 @@ pub(crate) fn assemble(
             image: Some(row),
             state_hat_extras: None,
             action_hat_extras: None,
+            hand_keypoints: Some(
+                poses[matched[i]]
+                    .kps
+                    .iter()
+                    .flatten()
+                    .flat_map(|p| [p.x, p.y, p.z])
+                    .collect(),
+            ),
         });
     }
     let n_images = images

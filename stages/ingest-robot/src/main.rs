@@ -411,7 +411,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 // Raw sensor_msgs/Image: encoded once to JPEG (the only re-encode).
                 hp_logs::typed::raw_image(value).and_then(|r| {
                     let rgb = raw_to_rgb(&r)?;
-                    let jpeg = hp_capture::video::encode_jpeg(
+                    let jpeg = hp_episode::jpeg::encode_rgb(
                         &rgb,
                         r.width as usize,
                         r.height as usize,
@@ -684,6 +684,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             image,
             state_hat_extras: None,
             action_hat_extras: None,
+            hand_keypoints: None,
         });
     }
     let n_images = images

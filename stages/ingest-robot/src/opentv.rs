@@ -200,7 +200,7 @@ pub fn ingest(
             .map_err(|e| bad(&h5, Some(qi as u64), e.to_string()))?;
         let enc = |right: bool| {
             let eye = video::eye_320x240(rgb, vw, vh, right);
-            video::encode_jpeg(&eye, video::OUT_W, video::OUT_H, prm.jpeg_quality)
+            hp_episode::jpeg::encode_rgb(&eye, video::OUT_W, video::OUT_H, prm.jpeg_quality)
                 .map_err(StageError::internal)
         };
         let left = enc(false)?;
@@ -222,6 +222,7 @@ pub fn ingest(
             image: Some(row),
             state_hat_extras: None,
             action_hat_extras: None,
+            hand_keypoints: None,
         });
     }
     let n_images = images

@@ -245,6 +245,12 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             image: nearest.image,
             state_hat_extras: extras(&a.state_hat_extras, &b.state_hat_extras),
             action_hat_extras: extras(&a.action_hat_extras, &b.action_hat_extras),
+            hand_keypoints: match (&a.hand_keypoints, &b.hand_keypoints) {
+                (Some(p), Some(q)) if p.len() == q.len() => {
+                    Some(p.iter().zip(q).map(|(p, q)| lerp(*p, *q, w)).collect())
+                }
+                _ => None,
+            },
         });
     }
     if degenerate > 0 {
