@@ -12,9 +12,9 @@ use std::process::ExitCode;
 
 use hp_core::layout::{DIM, FIELDS};
 use hp_core::stage::stage_main;
-use hp_core::{Job, PortKind, StageDescription, StageError, StageKind, StageReport};
+use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
 use serde_json::{Value, json};
-use stats::{BIN, EPISODE_SCHEMA, EpisodeStats, QUANTILES, SCHEMA, Summary};
+use stats::{BIN, EPISODE_SCHEMA, EpisodeStats, QUANTILES, SCHEMA, Summary, plot};
 
 fn description() -> StageDescription {
     StageDescription::new(
@@ -33,8 +33,22 @@ fn description() -> StageDescription {
         "report",
         PortKind::Artifact,
         SCHEMA,
-        "stats.json and report.md",
+        "stats.json, report.md and plots/*.png",
     )
+    .param(
+        "alpha",
+        ParamType::Float,
+        Some(serde_json::json!(4.0)),
+        "the slow-down factor in use, drawn beside the empirical alpha",
+    )
+}
+
+/// What stays of an episode once its summary is merged.
+struct Brief {
+    embodiment: String,
+    labels: hp_core::Labels,
+    frames: u64,
+    duration_s: f64,
 }
 
 fn main() -> ExitCode {
@@ -73,8 +87,14 @@ fn table(s: &Summary) -> Value {
 }
 
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
-    let inputs = job.collection("stats")?;
-    let mut eps: Vec<EpisodeStats> = Vec::with_capacity(inputs.len());
+    // Streamed: each episode's summary is merged and dropped; only a few numbers per
+    // episode stay (for counts and the duration plots), so memory does not grow with
+    // the histograms of the episodes. Merged in id order: the output does not depend on
+    // the order the orchestrator lists them in.
+    let mut inputs: Vec<&hp_core::EpisodeInput> = job.collection("stats")?.iter().collect();
+    inputs.sort_by(|a, b| a.id.cmp(&b.id));
+    let mut eps: Vec<Brief> = Vec::with_capacity(inputs.len());
+    let mut groups: BTreeMap<String, (u64, u64, Summary, Summary)> = BTreeMap::new();
     for ep in inputs {
         let p = ep.path.join("episode-stats.json");
         let text = std::fs::read_to_string(&p)
@@ -83,28 +103,29 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             .map_err(|e| StageError::bad_input(&p, None, e.to_string()))?;
         hp_core::schema::check_compatible(EPISODE_SCHEMA, &s.schema)
             .map_err(|e| StageError::bad_input(&p, None, e))?;
-        eps.push(s);
-    }
-    eps.sort_by(|a, b| a.episode.cmp(&b.episode));
-    // Groups: each embodiment, every robot together (or every human), everything.
-    let mut groups: BTreeMap<String, (u64, u64, Summary, Summary)> = BTreeMap::new();
-    for e in &eps {
-        let kind = if e.embodiment.contains("human") {
+        // Groups: each embodiment, every robot together (or every human), everything.
+        let kind = if s.embodiment.contains("human") {
             "human"
         } else {
             "robot"
         };
-        let mut names = vec![e.embodiment.clone(), kind.to_string(), "all".to_string()];
+        let mut names = vec![s.embodiment.clone(), kind.to_string(), "all".to_string()];
         names.dedup();
         for g in names {
             let entry = groups
                 .entry(g)
                 .or_insert_with(|| (0, 0, Summary::default(), Summary::default()));
             entry.0 += 1;
-            entry.1 += e.frames;
-            entry.2.merge(&e.state);
-            entry.3.merge(&e.action);
+            entry.1 += s.frames;
+            entry.2.merge(&s.state);
+            entry.3.merge(&s.action);
         }
+        eps.push(Brief {
+            embodiment: s.embodiment,
+            labels: s.labels,
+            frames: s.frames,
+            duration_s: s.duration_s,
+        });
     }
     let mut gjson = serde_json::Map::new();
     for (g, (n, f, st, ac)) in &groups {
@@ -242,8 +263,181 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         "\n## Statistics\n\nIn `stats.json`: per group ({}), state and action, per dimension.",
         groups.keys().cloned().collect::<Vec<_>>().join(", ")
     );
+    // Coarse histograms (40 bins over [min, max] per dimension) from the merged sketches,
+    // for the dataset recording and anyone plotting distributions.
+    let mut hjson = serde_json::Map::new();
+    for (g, (_, _, st, ac)) in &groups {
+        hjson.insert(
+            g.clone(),
+            json!({"state": histograms(st), "action": histograms(ac)}),
+        );
+    }
+    let hp = dir.join("histograms.json");
+    std::fs::write(
+        &hp,
+        serde_json::to_string(
+            &json!({"schema": SCHEMA, "bins": HIST_BINS, "fields": dim_names(), "groups": hjson}),
+        )
+        .map_err(|e| StageError::internal(e.to_string()))?
+            + "\n",
+    )
+    .map_err(|e| StageError::io(&hp, e))?;
+    let plots = write_plots(
+        dir,
+        &eps,
+        &durations,
+        &alpha,
+        &coverage,
+        &groups,
+        job.param_f64("alpha")?,
+    )?;
+    let _ = writeln!(md, "\n## Plots\n");
+    for f in &plots {
+        let _ = writeln!(md, "![{f}](plots/{f})");
+    }
     let p = dir.join("report.md");
     std::fs::write(&p, md).map_err(|e| StageError::io(&p, e))?;
     report.count("episodes", eps.len() as u64);
+    report.count("plots", plots.len() as u64);
     Ok(())
+}
+
+const HIST_BINS: usize = 40;
+
+/// Per dimension: `lo`, `hi` and `counts` of [`HIST_BINS`] equal bins, from the sketch.
+fn histograms(s: &Summary) -> Value {
+    (0..DIM)
+        .map(|k| {
+            let (lo, hi) = (s.min[k], s.max[k]);
+            let mut counts = vec![0u64; HIST_BINS];
+            if lo.is_finite() && hi.is_finite() {
+                let w = (hi - lo).max(f64::MIN_POSITIVE);
+                for &(b, n) in &s.sketch[k] {
+                    let v = ((b as f64 + 0.5) * BIN).clamp(lo, hi);
+                    let i = (((v - lo) / w) * HIST_BINS as f64) as usize;
+                    counts[i.min(HIST_BINS - 1)] += n;
+                }
+            }
+            json!({"lo": lo, "hi": hi, "counts": counts})
+        })
+        .collect()
+}
+
+/// The report's PNG plots under `plots/`; returns their file names.
+fn write_plots(
+    dir: &std::path::Path,
+    eps: &[Brief],
+    durations: &BTreeMap<String, [Vec<f64>; 2]>,
+    alpha: &BTreeMap<String, Value>,
+    coverage: &BTreeMap<String, [u64; 9]>,
+    groups: &BTreeMap<String, (u64, u64, Summary, Summary)>,
+    alpha_used: f64,
+) -> Result<Vec<String>, StageError> {
+    let pdir = dir.join("plots");
+    std::fs::create_dir_all(&pdir).map_err(|e| StageError::io(&pdir, e))?;
+    let mut out = Vec::new();
+    let mut save = |name: &str, c: plot::Canvas| -> Result<(), StageError> {
+        c.save_png(&pdir.join(name)).map_err(StageError::internal)?;
+        out.push(name.to_string());
+        Ok(())
+    };
+    let tasks: Vec<String> = durations.keys().cloned().collect();
+    let sides = ["human".to_string(), "robot".to_string()];
+    let per_side = |f: &dyn Fn(&[f64]) -> f64| -> Vec<(String, Vec<f64>)> {
+        (0..2)
+            .map(|k| {
+                (
+                    sides[k].clone(),
+                    tasks.iter().map(|t| f(&durations[t][k])).collect(),
+                )
+            })
+            .collect()
+    };
+    save(
+        "episodes_per_task.png",
+        plot::bar_chart(
+            "Episodes per task",
+            &tasks,
+            &per_side(&|v| v.len() as f64),
+            None,
+        ),
+    )?;
+    save(
+        "completion_time_per_task.png",
+        plot::bar_chart(
+            "Mean completion time per task (s)",
+            &tasks,
+            &per_side(&|v| {
+                if v.is_empty() {
+                    0.0
+                } else {
+                    v.iter().sum::<f64>() / v.len() as f64
+                }
+            }),
+            None,
+        ),
+    )?;
+    let a: Vec<f64> = tasks
+        .iter()
+        .map(|t| alpha[t]["alpha"].as_f64().unwrap_or(0.0))
+        .collect();
+    let used = format!("alpha used = {alpha_used}");
+    save(
+        "empirical_alpha.png",
+        plot::bar_chart(
+            "Empirical alpha per task (robot / human time)",
+            &tasks,
+            &[("empirical alpha".into(), a)],
+            Some((alpha_used, &used)),
+        ),
+    )?;
+    // Episode length histogram, human vs robot, 20 bins over [0, longest].
+    let longest = eps.iter().map(|e| e.duration_s).fold(0.0f64, f64::max);
+    if longest > 0.0 {
+        let bins = 20;
+        let mut h = [vec![0.0; bins], vec![0.0; bins]];
+        for e in eps {
+            let k = (!e.embodiment.contains("human")) as usize;
+            let b = ((e.duration_s / longest * bins as f64) as usize).min(bins - 1);
+            h[k][b] += 1.0;
+        }
+        let cats: Vec<String> = (0..bins)
+            .map(|b| format!("{:.1}", longest * b as f64 / bins as f64))
+            .collect();
+        let [hh, hr] = h;
+        save(
+            "episode_length_s.png",
+            plot::bar_chart(
+                "Episode length (s, bin start), episodes per bin",
+                &cats,
+                &[(sides[0].clone(), hh), (sides[1].clone(), hr)],
+                None,
+            ),
+        )?;
+    }
+    for (e, cells) in coverage {
+        let safe: String = e
+            .chars()
+            .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
+            .collect();
+        save(
+            &format!("placement_{safe}.png"),
+            plot::grid3(&format!("Placement: {e}"), cells),
+        )?;
+    }
+    // Action std per dimension (N - 1), human vs robot: what normalisation divides by.
+    let std_of = |g: &str| groups.get(g).map(|x| x.3.std_n1());
+    if let (Some(h), Some(r)) = (std_of("human"), std_of("robot")) {
+        let cats: Vec<String> = (0..DIM).map(|k| k.to_string()).collect();
+        save(
+            "action_std.png",
+            plot::bar_chart(
+                "Action std per dimension (N-1)",
+                &cats,
+                &[(sides[0].clone(), h), (sides[1].clone(), r)],
+                None,
+            ),
+        )?;
+    }
+    Ok(out)
 }

@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# Statistics benchmark and flat-memory check.
+#
+# 1. `episode-stats` + `stats` (per-episode summaries, merged) against the authors'
+#    approach (h5py + numpy mean/std over all frames concatenated, scripts/bench_stats.py)
+#    on the same PH2D-sized synth data (`synth --ph2d-numeric`), one core each.
+# 2. Peak memory of the statistics stages at N1 and N2 episodes (default 1000 and
+#    10000): it must stay flat (within 10 %), the reference's grows with the data.
+#
+#   bash scripts/bench-stats.sh [N1 N2]
+#
+# Peaks are the largest process of the run (`/usr/bin/time -v` over the pipeline and its
+# stage processes). Ingest (PH2D → canonical episodes) runs first and is reported apart.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-/tmp/venv-h5/bin/python}
+B=target/bench-stats
+N1=${1:-1000}; N2=${2:-10000}
+cargo build -q --locked -p pipeline -p ingest-human -p episode-stats -p stats -p synth
+peak() { awk '/Maximum resident set size/ {print int($6/1024)}' "$1"; }
+wall() { awk '/Elapsed \(wall clock\)/ {n=split($8,a,":"); s=0; for(i=1;i<=n;i++) s=s*60+a[i]; print s}' "$1"; }
+echo "| episodes | frames | ingest s | stats stages s | stats frames/s | stats peak MiB | ref s | ref frames/s | ref peak MiB |"
+echo "|---|---|---|---|---|---|---|---|---|"
+for N in $N1 $N2; do
+  D=$B/n$N
+  [ -d $D/data/ph2d ] || target/debug/synth generate --out $D/data --ph2d-numeric --human "$N" --robot $((N / 20)) >/dev/null 2>&1
+  cat > $D/m.toml <<TOML
+schema = "hp.manifest/1"
+[pipeline]
+root = "../../.."
+build = "$D/build"
+[inputs.ph2d]
+glob = "$D/data/ph2d/*/processed_episode_*.hdf5"
+schema = "raw.human-capture/1"
+[stages.ingest]
+uses = "ingest-human"
+inputs = { captures = "inputs.ph2d" }
+[stages.episode-stats]
+uses = "episode-stats"
+inputs = { episodes = "ingest.episodes" }
+[stages.stats]
+uses = "stats"
+inputs = { stats = "episode-stats.stats" }
+TOML
+  /usr/bin/time -v target/debug/pipeline -m $D/m.toml run ingest --stage-dir target/debug 2> $D/ingest.time >/dev/null \
+    || { tail -20 $D/ingest.time; exit 1; }
+  /usr/bin/time -v target/debug/pipeline -m $D/m.toml run stats --jobs 1 --stage-dir target/debug 2> $D/stats.time >/dev/null \
+    || { tail -20 $D/stats.time; exit 1; }
+  /usr/bin/time -v $PY scripts/bench_stats.py $D/data > $D/ref.json 2> $D/ref.time || { cat $D/ref.time; exit 1; }
+  python3 - "$N" "$(wall $D/ingest.time)" "$(wall $D/stats.time)" "$(peak $D/stats.time)" $D/ref.json "$(peak $D/ref.time)" <<'PY'
+import json, sys
+n, ing, st, sp, ref, rp = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), sys.argv[4], json.load(open(sys.argv[5])), sys.argv[6]
+f = ref["frames"]
+print(f"| {n} | {f} | {ing:.1f} | {st:.1f} | {f/st:.0f} | {sp} | {ref['seconds']:.1f} | {f/ref['seconds']:.0f} | {rp} |")
+PY
+done
+echo "(stats stages: episode-stats per episode + the stats reduce, whole pipeline runs, --jobs 1; ref: loop time of h5py + numpy, peak of its process)"
