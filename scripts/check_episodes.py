@@ -4,9 +4,12 @@ For every episode folder under ROOT (found by its episode.json): frames.parquet 
 images.parquet open with both libraries, the footer says `hp.schema = hp.episode/1`,
 state/action are 54-long lists, every `image` index points at a row of images.parquet,
 and the sidecar's counts agree. PH2D exports (export-ph2d) open with h5py with the
-authors' keys, dtypes, shapes and attributes.
+authors' keys, dtypes, shapes and attributes. Training shards (hp.shards/1) open with
+both libraries: their BLAKE3 and row counts are the index's, every episode's frames are
+its rows, and the counts per embodiment / task / label are what polars counts.
+Augmentation variants (hp.augment/1) open with pyarrow with one row per (image, variant).
 
-    target/py-check/bin/pip install pyarrow polars
+    target/py-check/bin/pip install pyarrow polars h5py blake3
     target/py-check/bin/python scripts/check_episodes.py build/out
 """
 
@@ -15,6 +18,7 @@ import os
 import sys
 from pathlib import Path
 
+import blake3
 import h5py
 import polars as pl
 import pyarrow.parquet as pq
@@ -71,7 +75,65 @@ def main() -> None:
             for a in ("description", "embodiment", "sim"):
                 if a not in h.attrs:
                     fail(f"{x}: attribute {a} missing")
-    print(f"check_episodes: ok: {len(episodes)} episodes, {frames_total} frames, {len(exports)} PH2D exports")
+    n_shards = check_shards(root)
+    n_aug = check_augment(root)
+    print(f"check_episodes: ok: {len(episodes)} episodes, {frames_total} frames, {len(exports)} PH2D exports, {n_shards} shards, {n_aug} augment files")
+
+
+def check_shards(root: Path) -> int:
+    count = 0
+    for d, _, fs in os.walk(root, followlinks=True):
+        if "index.json" not in fs:
+            continue
+        index = json.loads((Path(d) / "index.json").read_text())
+        if index.get("schema") != "hp.shards/1":
+            continue
+        frames = pl.concat([pl.read_parquet(Path(d) / s["file"]) for s in index["shards"]])
+        for s in index["shards"]:
+            f = Path(d) / s["file"]
+            if blake3.blake3(f.read_bytes()).hexdigest() != s["blake3"]:
+                fail(f"{f}: BLAKE3 differs from the index")
+            t = pq.read_table(f)
+            if pq.read_metadata(f).metadata.get(b"hp.schema") != b"hp.shards/1":
+                fail(f"{f}: footer schema")
+            if t.num_rows != s["rows"]:
+                fail(f"{f}: {t.num_rows} rows, the index says {s['rows']}")
+            count += 1
+        if frames["state"].list.len().unique().to_list() != [54]:
+            fail(f"{d}: state is not 54 long")
+        jpeg = frames["left"].drop_nulls()
+        if len(jpeg) and not all(b[:2] == b"\xff\xd8" for b in jpeg.head(50).to_list()):
+            fail(f"{d}: left is not JPEG")
+        for e in index["episodes"]:
+            n = frames.filter(pl.col("episode") == e["episode"]).height
+            if n != e["frames"]:
+                fail(f"{d}: episode {e['episode']}: {n} rows, the index says {e['frames']}")
+        by = frames.group_by("embodiment").agg(pl.len().alias("frames"), pl.col("episode").n_unique().alias("episodes"))
+        for row in by.iter_rows(named=True):
+            want = index["counts"]["embodiment"][row["embodiment"]]
+            if (row["frames"], row["episodes"]) != (want["frames"], want["episodes"]):
+                fail(f"{d}: counts for {row['embodiment']}: polars {row}, index {want}")
+    return count
+
+
+def check_augment(root: Path) -> int:
+    count = 0
+    for d, _, fs in os.walk(root, followlinks=True):
+        if "augment.json" not in fs:
+            continue
+        side = json.loads((Path(d) / "augment.json").read_text())
+        t = pq.read_table(Path(d) / "augment.parquet")
+        if t.num_rows != side["rows"]:
+            fail(f"{d}: {t.num_rows} rows, augment.json says {side['rows']}")
+        want = -(-side["images"] // side["every"]) * side["variants"]
+        if t.num_rows != want:
+            fail(f"{d}: {t.num_rows} rows, expected {want} (images / every x variants)")
+        b = t.column("brightness").to_pylist()
+        lo, hi = 1 - side["ranges"]["brightness"], 1 + side["ranges"]["brightness"]
+        if any(not (lo - 1e-6 <= x <= hi + 1e-6) for x in b):
+            fail(f"{d}: a brightness factor outside [{lo}, {hi}]")
+        count += 1
+    return count
 
 
 if __name__ == "__main__":

@@ -20,16 +20,23 @@ rustup component list --installed 2>/dev/null | grep -q '^rustfmt' || rustup com
 
 cargo fmt --all -- --check
 cargo clippy --workspace --all-targets --locked -- -D warnings
+# Independent tools open what we write (rosbags, the official mcap reader, h5py, pyarrow,
+# polars, the Rerun SDK of the version we link). They live in target/py-check; the Rust
+# tests stay Python-free, except that the visualize test also runs scripts/check_rrd.py
+# with this venv when it exists.
+PY_REQS="rosbags==0.11.9 mcap==1.6.0 mcap-ros2-support==0.6.0 h5py numpy pyarrow polars blake3 rerun-sdk==0.36.3"
+if [ "$(cat target/py-check/.reqs 2>/dev/null)" != "$PY_REQS" ]; then
+  rm -rf target/py-check
+  python3 -m venv target/py-check
+  # shellcheck disable=SC2086
+  target/py-check/bin/pip install -q $PY_REQS
+  echo "$PY_REQS" > target/py-check/.reqs
+fi
+
 # The integration tests drive the real binaries, so build them first.
 cargo build --workspace --bins --locked
 cargo test --workspace --locked
 
-# Independent tools open what synth writes (rosbags, the official mcap reader, h5py,
-# ffprobe). The Python packages live in target/py-check; the Rust tests stay Python-free.
-if [ ! -x target/py-check/bin/python ]; then
-  python3 -m venv target/py-check
-  target/py-check/bin/pip install -q rosbags==0.11.9 mcap==1.6.0 mcap-ros2-support==0.6.0 h5py numpy pyarrow polars
-fi
 rm -rf target/synth-check
 target/debug/synth generate --out target/synth-check --human 2 --robot 1 --seed 11
 target/py-check/bin/python scripts/synth_convert_ros.py target/synth-check
@@ -39,3 +46,4 @@ mkdir -p target/synth-check/manifests
 sed 's|data/synth/|./|' manifests/demo.toml > target/synth-check/manifests/demo.toml
 target/debug/pipeline -m target/synth-check/manifests/demo.toml run --stage-dir target/debug
 target/py-check/bin/python scripts/check_episodes.py target/synth-check/build/out
+target/py-check/bin/python scripts/check_rrd.py target/synth-check/build/out/visualize/recordings

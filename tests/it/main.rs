@@ -4,6 +4,7 @@
 //! `pipeline` must be built first: `cargo build --workspace --bins` (the README's test
 //! command does this).
 
+mod augment;
 mod dinov2;
 mod ingest_human;
 mod ingest_robot;
@@ -11,8 +12,10 @@ mod kinematics;
 mod logs;
 mod orchestrator;
 mod protocol;
+mod shard;
 mod slow;
 mod stats;
 mod support;
 mod synth;
 mod tidy;
+mod visualize;

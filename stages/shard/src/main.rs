@@ -1,0 +1,502 @@
+//! `shard`: canonical episodes → training shards (`hp.shards/1`).
+//!
+//! - `shard-NNNNN.parquet`: one row per frame of many episodes (an episode never spans
+//!   two shards; a shard closes before it would pass `target_mb`, so shards are about
+//!   that size unless one episode is larger). Columns: the episode id, embodiment,
+//!   task, language description and labels (dictionary-encoded strings), the frame
+//!   index, `t_ns`, the 54-D `state` and `action`, and the JPEG bytes of the frame's
+//!   image (`left`, `right`) with their `channel_order`. Plain Parquet: pyarrow, polars
+//!   and pandas read it without this code.
+//! - `index.json`: per shard its file, rows, episodes, bytes and BLAKE3; per episode its
+//!   shard, first row, frames, labels and the digests of its source files; counts of
+//!   episodes and frames per embodiment, per task and per label value.
+//!
+//! Streams: one episode's frames and one row group of its images at a time.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use hp_core::stage::stage_main;
+use hp_core::{
+    EpisodeInput, Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport,
+};
+use hp_episode::{EpisodeMeta, ImageReader, ImageRow, ListCol};
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::column::writer::ColumnWriter;
+use parquet::data_type::ByteArray;
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
+use parquet::file::writer::SerializedFileWriter;
+use parquet::schema::parser::parse_message_type;
+use parquet::schema::types::ColumnPath;
+use serde_json::{Value, json};
+
+const SCHEMA: &str = "hp.shards/1";
+/// Rows per row group: ~8 MB of 320×240 stereo JPEG.
+const ROWS_PER_GROUP: usize = 256;
+
+const PARQUET_SCHEMA: &str = "
+message hp_shard {
+  REQUIRED BYTE_ARRAY episode (UTF8);
+  REQUIRED BYTE_ARRAY embodiment (UTF8);
+  OPTIONAL BYTE_ARRAY task (UTF8);
+  OPTIONAL BYTE_ARRAY description (UTF8);
+  OPTIONAL BYTE_ARRAY background (UTF8);
+  OPTIONAL BYTE_ARRAY object (UTF8);
+  OPTIONAL INT32 placement;
+  OPTIONAL BYTE_ARRAY split (UTF8);
+  REQUIRED INT32 frame;
+  REQUIRED INT64 t_ns;
+  REQUIRED group state (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
+  REQUIRED group action (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
+  OPTIONAL BYTE_ARRAY left;
+  OPTIONAL BYTE_ARRAY right;
+  REQUIRED BYTE_ARRAY channel_order (UTF8);
+}";
+
+fn description() -> StageDescription {
+    StageDescription::new(
+        "shard",
+        1,
+        StageKind::Reduce,
+        "training shards: many episodes per Parquet file, an index with counts and hashes",
+    )
+    .input(
+        "episodes",
+        PortKind::Collection,
+        hp_episode::SCHEMA,
+        "canonical episodes",
+    )
+    .output(
+        "shards",
+        PortKind::Artifact,
+        SCHEMA,
+        "shard-NNNNN.parquet and index.json",
+    )
+    .param(
+        "target_mb",
+        ParamType::Float,
+        Some(json!(256.0)),
+        "shard size to close at (MB, 10^6 bytes)",
+    )
+}
+
+fn main() -> ExitCode {
+    stage_main(description(), run)
+}
+
+fn int(e: impl std::fmt::Display) -> StageError {
+    StageError::internal(e.to_string())
+}
+
+/// One frame row, pending in the current row group.
+struct Row {
+    frame: i32,
+    t_ns: i64,
+    state: Vec<f64>,
+    action: Vec<f64>,
+    left: Option<Vec<u8>>,
+    right: Option<Vec<u8>>,
+}
+
+/// The per-episode strings every row of the episode repeats.
+#[derive(Clone)]
+struct EpisodeCols {
+    episode: String,
+    embodiment: String,
+    task: Option<String>,
+    description: Option<String>,
+    background: Option<String>,
+    object: Option<String>,
+    placement: Option<i32>,
+    split: Option<String>,
+    channel_order: String,
+}
+
+struct ShardWriter {
+    path: PathBuf,
+    w: SerializedFileWriter<File>,
+    pending: Vec<(Row, Arc<EpisodeCols>)>,
+    rows: u64,
+    bytes_est: u64,
+    episodes: u64,
+}
+
+fn props() -> WriterProperties {
+    let mut b = WriterProperties::builder()
+        .set_created_by("hp shard (parquet-rs)".into())
+        .set_key_value_metadata(Some(vec![KeyValue::new(
+            "hp.schema".to_string(),
+            SCHEMA.to_string(),
+        )]))
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("level")));
+    // JPEG does not compress: store those two columns as they are.
+    for c in ["left", "right"] {
+        let p = ColumnPath::from(c);
+        b = b
+            .set_column_compression(p.clone(), Compression::UNCOMPRESSED)
+            .set_column_dictionary_enabled(p, false);
+    }
+    b.build()
+}
+
+impl ShardWriter {
+    fn create(path: &Path) -> Result<ShardWriter, StageError> {
+        let schema = Arc::new(parse_message_type(PARQUET_SCHEMA).map_err(int)?);
+        let f = File::create(path).map_err(|e| StageError::io(path, e))?;
+        Ok(ShardWriter {
+            path: path.to_path_buf(),
+            w: SerializedFileWriter::new(f, schema, Arc::new(props())).map_err(int)?,
+            pending: Vec::new(),
+            rows: 0,
+            bytes_est: 0,
+            episodes: 0,
+        })
+    }
+
+    fn push(&mut self, r: Row, cols: &Arc<EpisodeCols>) -> Result<(), StageError> {
+        self.rows += 1;
+        self.bytes_est += (r.left.as_ref().map_or(0, Vec::len)
+            + r.right.as_ref().map_or(0, Vec::len)
+            + 8 * (r.state.len() + r.action.len())) as u64;
+        self.pending.push((r, cols.clone()));
+        if self.pending.len() >= ROWS_PER_GROUP {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<(), StageError> {
+        if self.pending.is_empty() {
+            return Ok(());
+        }
+        let rows = std::mem::take(&mut self.pending);
+        let strs = |f: &dyn Fn(&EpisodeCols) -> Option<&String>| -> (Vec<ByteArray>, Vec<i16>) {
+            let mut v = Vec::new();
+            let mut d = Vec::new();
+            for (_, c) in &rows {
+                match f(c) {
+                    Some(s) => {
+                        v.push(ByteArray::from(s.as_bytes().to_vec()));
+                        d.push(1);
+                    }
+                    None => d.push(0),
+                }
+            }
+            (v, d)
+        };
+        let bytes = |f: &dyn Fn(&Row) -> Option<&Vec<u8>>| -> (Vec<ByteArray>, Vec<i16>) {
+            let mut v = Vec::new();
+            let mut d = Vec::new();
+            for (r, _) in &rows {
+                match f(r) {
+                    Some(b) => {
+                        v.push(ByteArray::from(b.clone()));
+                        d.push(1);
+                    }
+                    None => d.push(0),
+                }
+            }
+            (v, d)
+        };
+        let cols: Vec<(Vec<ByteArray>, Vec<i16>)> = vec![
+            strs(&|c| Some(&c.episode)),
+            strs(&|c| Some(&c.embodiment)),
+            strs(&|c| c.task.as_ref()),
+            strs(&|c| c.description.as_ref()),
+            strs(&|c| c.background.as_ref()),
+            strs(&|c| c.object.as_ref()),
+        ];
+        let placement: Vec<i32> = rows.iter().filter_map(|(_, c)| c.placement).collect();
+        let placement_def: Vec<i16> = rows
+            .iter()
+            .map(|(_, c)| c.placement.is_some() as i16)
+            .collect();
+        let split = strs(&|c| c.split.as_ref());
+        let frame: Vec<i32> = rows.iter().map(|(r, _)| r.frame).collect();
+        let t: Vec<i64> = rows.iter().map(|(r, _)| r.t_ns).collect();
+        let mut state = ListCol::new();
+        let mut action = ListCol::new();
+        for (r, _) in &rows {
+            state.push(Some(&r.state), false);
+            action.push(Some(&r.action), false);
+        }
+        let left = bytes(&|r| r.left.as_ref());
+        let right = bytes(&|r| r.right.as_ref());
+        let order = strs(&|c| Some(&c.channel_order));
+        let e = |x: parquet::errors::ParquetError| {
+            StageError::internal(format!("{}: {x}", self.path.display()))
+        };
+        let mut g = self.w.next_row_group().map_err(e)?;
+        let mut col = 0usize;
+        while let Some(mut cw) = g.next_column().map_err(e)? {
+            let opt = |d: &Vec<i16>, required: bool| if required { None } else { Some(d.clone()) };
+            let res = match (col, cw.untyped()) {
+                (0..=5, ColumnWriter::ByteArrayColumnWriter(w)) => {
+                    let (v, d) = &cols[col];
+                    w.write_batch(v, opt(d, col < 2).as_deref(), None)
+                        .map(|_| ())
+                }
+                (6, ColumnWriter::Int32ColumnWriter(w)) => w
+                    .write_batch(&placement, Some(&placement_def), None)
+                    .map(|_| ()),
+                (7, ColumnWriter::ByteArrayColumnWriter(w)) => {
+                    w.write_batch(&split.0, Some(&split.1), None).map(|_| ())
+                }
+                (8, ColumnWriter::Int32ColumnWriter(w)) => {
+                    w.write_batch(&frame, None, None).map(|_| ())
+                }
+                (9, ColumnWriter::Int64ColumnWriter(w)) => {
+                    w.write_batch(&t, None, None).map(|_| ())
+                }
+                (10, w) => state.write(w),
+                (11, w) => action.write(w),
+                (12, ColumnWriter::ByteArrayColumnWriter(w)) => {
+                    w.write_batch(&left.0, Some(&left.1), None).map(|_| ())
+                }
+                (13, ColumnWriter::ByteArrayColumnWriter(w)) => {
+                    w.write_batch(&right.0, Some(&right.1), None).map(|_| ())
+                }
+                (14, ColumnWriter::ByteArrayColumnWriter(w)) => {
+                    w.write_batch(&order.0, None, None).map(|_| ())
+                }
+                _ => Err(parquet::errors::ParquetError::General(format!(
+                    "unexpected column {col}"
+                ))),
+            };
+            res.map_err(e)?;
+            cw.close().map_err(e)?;
+            col += 1;
+        }
+        g.close().map_err(e)?;
+        Ok(())
+    }
+
+    fn finish(mut self) -> Result<(PathBuf, u64, u64), StageError> {
+        self.flush()?;
+        self.w.close().map_err(int)?;
+        Ok((self.path, self.rows, self.episodes))
+    }
+}
+
+/// Images of one episode by row, read forward; a backward reference reopens the file.
+struct Images {
+    path: PathBuf,
+    r: ImageReader,
+    next: u32,
+    last: Option<(u32, ImageRow)>,
+}
+
+impl Images {
+    fn open(path: &Path) -> Result<Images, String> {
+        Ok(Images {
+            path: path.to_path_buf(),
+            r: ImageReader::open(path).map_err(|e| e.to_string())?,
+            next: 0,
+            last: None,
+        })
+    }
+
+    fn get(&mut self, row: u32) -> Result<&ImageRow, String> {
+        if self.last.as_ref().is_none_or(|(i, _)| *i != row) {
+            if row < self.next {
+                self.r = ImageReader::open(&self.path).map_err(|e| e.to_string())?;
+                self.next = 0;
+            }
+            loop {
+                let img = self
+                    .r
+                    .next_row()
+                    .map_err(|e| e.to_string())?
+                    .ok_or_else(|| format!("image row {row} is past the end of the file"))?;
+                self.next += 1;
+                if self.next - 1 == row {
+                    self.last = Some((row, img));
+                    break;
+                }
+            }
+        }
+        Ok(&self.last.as_ref().expect("just set").1)
+    }
+}
+
+#[derive(Default)]
+struct Count {
+    episodes: u64,
+    frames: u64,
+}
+
+fn add(m: &mut BTreeMap<String, Count>, k: &str, frames: u64) {
+    let c = m.entry(k.to_string()).or_default();
+    c.episodes += 1;
+    c.frames += frames;
+}
+
+fn counts_json(m: &BTreeMap<String, Count>) -> Value {
+    m.iter()
+        .map(|(k, c)| {
+            (
+                k.clone(),
+                json!({"episodes": c.episodes, "frames": c.frames}),
+            )
+        })
+        .collect::<serde_json::Map<_, _>>()
+        .into()
+}
+
+fn digest(path: &Path) -> Result<String, StageError> {
+    let mut h = blake3::Hasher::new();
+    let mut f = File::open(path).map_err(|e| StageError::io(path, e))?;
+    std::io::copy(&mut f, &mut h).map_err(|e| StageError::io(path, e))?;
+    Ok(h.finalize().to_hex().to_string())
+}
+
+fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
+    let target_mb = job.param_f64("target_mb")?;
+    if !(target_mb.is_finite() && target_mb > 0.0) {
+        return Err(StageError::internal(format!(
+            "parameter `target_mb` must be > 0, got {target_mb}"
+        )));
+    }
+    let target = (target_mb * 1e6) as u64;
+    let dir = job.output_dir("shards")?;
+    let mut inputs: Vec<&EpisodeInput> = job.collection("episodes")?.iter().collect();
+    inputs.sort_by(|a, b| a.id.cmp(&b.id));
+    let mut shards: Vec<Value> = Vec::new();
+    let mut episodes: Vec<Value> = Vec::new();
+    let (mut by_emb, mut by_task) = (BTreeMap::new(), BTreeMap::new());
+    let mut by_label: BTreeMap<String, BTreeMap<String, Count>> = BTreeMap::new();
+    let mut cur: Option<ShardWriter> = None;
+    let close = |w: ShardWriter, shards: &mut Vec<Value>| -> Result<(), StageError> {
+        let (path, rows, eps) = w.finish()?;
+        let bytes = std::fs::metadata(&path)
+            .map_err(|e| StageError::io(&path, e))?
+            .len();
+        shards.push(json!({
+            "file": path.file_name().and_then(|n| n.to_str()),
+            "rows": rows, "episodes": eps, "bytes": bytes, "blake3": digest(&path)?,
+        }));
+        Ok(())
+    };
+    for ep in inputs {
+        let d = &ep.path;
+        let meta: EpisodeMeta =
+            hp_episode::read_meta(d).map_err(|e| StageError::bad_input(d, None, e.to_string()))?;
+        let frames_path = d.join(hp_episode::FRAMES_FILE);
+        let frames = hp_episode::read_frames(&frames_path)
+            .map_err(|e| StageError::bad_input(&frames_path, None, e.to_string()))?;
+        let images_path = d.join(hp_episode::IMAGES_FILE);
+        let est = [&frames_path, &images_path]
+            .iter()
+            .filter_map(|p| std::fs::metadata(p).ok())
+            .map(|m| m.len())
+            .sum::<u64>();
+        if cur
+            .as_ref()
+            .is_some_and(|w| w.rows > 0 && w.bytes_est + est > target)
+        {
+            close(cur.take().expect("open"), &mut shards)?;
+        }
+        let w = match &mut cur {
+            Some(w) => w,
+            None => {
+                let p = dir.join(format!("shard-{:05}.parquet", shards.len()));
+                cur.insert(ShardWriter::create(&p)?)
+            }
+        };
+        let l = &meta.labels;
+        let cols = Arc::new(EpisodeCols {
+            episode: meta.id.clone(),
+            embodiment: meta.embodiment.clone(),
+            task: meta.task.clone().or_else(|| l.task.clone()),
+            description: meta.description.clone().or_else(|| l.description.clone()),
+            background: l.background.clone(),
+            object: l.object.clone(),
+            placement: l.placement.map(i32::from),
+            split: l.split.clone(),
+            channel_order: serde_json::to_value(meta.image_channel_order)
+                .ok()
+                .and_then(|v| v.as_str().map(str::to_string))
+                .unwrap_or_default(),
+        });
+        let mut images = if frames.iter().any(|f| f.image.is_some()) {
+            Some(
+                Images::open(&images_path)
+                    .map_err(|e| StageError::bad_input(&images_path, None, e))?,
+            )
+        } else {
+            None
+        };
+        let first_row = w.rows;
+        for (i, f) in frames.iter().enumerate() {
+            let (left, right) = match (f.image, images.as_mut()) {
+                (Some(r), Some(im)) => {
+                    let img = im
+                        .get(r)
+                        .map_err(|e| StageError::bad_input(&images_path, Some(i as u64), e))?;
+                    (Some(img.left.clone()), img.right.clone())
+                }
+                _ => (None, None),
+            };
+            w.push(
+                Row {
+                    frame: i as i32,
+                    t_ns: f.t_ns,
+                    state: f.state.to_vec(),
+                    action: f.action.to_vec(),
+                    left,
+                    right,
+                },
+                &cols,
+            )?;
+        }
+        w.episodes += 1;
+        let n = frames.len() as u64;
+        add(&mut by_emb, &meta.embodiment, n);
+        add(&mut by_task, cols.task.as_deref().unwrap_or("-"), n);
+        for (k, v) in [
+            ("background", l.background.clone()),
+            ("object", l.object.clone()),
+            ("placement", l.placement.map(|p| p.to_string())),
+            ("split", l.split.clone()),
+        ] {
+            if let Some(v) = v {
+                add(by_label.entry(k.into()).or_default(), &v, n);
+            }
+        }
+        episodes.push(json!({
+            "episode": meta.id, "shard": shards.len(), "first_row": first_row, "frames": n,
+            "embodiment": meta.embodiment, "task": cols.task, "description": cols.description,
+            "labels": meta.labels, "channel_order": cols.channel_order,
+            "source_digests": meta.digests, "transforms": meta.transforms,
+        }));
+        report.count("frames", n);
+    }
+    if let Some(w) = cur.take() {
+        close(w, &mut shards)?;
+    }
+    let index = json!({
+        "schema": SCHEMA,
+        "target_mb": target_mb,
+        "shards": shards,
+        "episodes": episodes,
+        "counts": {
+            "embodiment": counts_json(&by_emb),
+            "task": counts_json(&by_task),
+            "label": by_label.iter().map(|(k, m)| (k.clone(), counts_json(m))).collect::<serde_json::Map<_, _>>(),
+        },
+        "columns": ["episode", "embodiment", "task", "description", "background", "object", "placement", "split", "frame", "t_ns", "state", "action", "left", "right", "channel_order"],
+    });
+    let p = dir.join("index.json");
+    std::fs::write(
+        &p,
+        serde_json::to_string_pretty(&index).map_err(int)? + "\n",
+    )
+    .map_err(|e| StageError::io(&p, e))?;
+    report.count("shards", shards.len() as u64);
+    report.count("episodes", episodes.len() as u64);
+    Ok(())
+}

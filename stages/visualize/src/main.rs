@@ -1,0 +1,797 @@
+//! `visualize`: Rerun recordings (`.rrd`, Rerun 0.36.3) for reviewers (`hp.visualize/1`).
+//!
+//! A reduce stage: it sees the whole collection, so the manifest can select which
+//! episodes get a recording (`select_ids`, `select_labels`, then a seeded `sample` of
+//! what matches, 8 by default) and a 27k-episode rebuild does not write 27k recordings.
+//!
+//! Per selected episode, `<id>.rrd` (application `hp-visualize`, recording id = the
+//! episode id). Timelines: `frame` (sequence, the episode's frame index) and `time`
+//! (duration since the first frame); slowed data uses `slow_frame` and `time` (the
+//! slowed clock, α times longer). Entities:
+//!
+//! | entity | archetype | when |
+//! |---|---|---|
+//! | `/world` | ViewCoordinates (static, right-handed z-up) | always |
+//! | `/world/head`, `/world/left_wrist`, `/world/right_wrist` | Transform3D + TransformAxes3D per frame | always |
+//! | `/world/{left,right}_wrist/fingertips` | Points3D, the 5 fingertips of the state | always |
+//! | `/world/{left,right}_wrist/hand/joints`, `…/hand/bones` | Points3D (25) + LineStrips3D (5 fingers) | human captures with landmarks |
+//! | `/world/robot/skeleton` | LineStrips3D, one segment per URDF joint from FK | robot episodes with joints |
+//! | `/cameras/left`, `/cameras/right` | EncodedImage (JPEG) per image | episodes with images |
+//! | `/state/<field>` | Scalars, one series per dimension | always |
+//! | `/slowed/state/<field>` | Scalars on `slow_frame` | human episodes, with `slowed` connected |
+//! | `/augment/v<k>/{left,right}` | EncodedImage at a few frames | with `variants` connected |
+//!
+//! The 3D world is the unified frame: the head at the origin, wrists head-relative, each
+//! hand's landmarks and fingertips in its hand-base frame (children of the wrist).
+//! PH2D's R/B-swapped JPEGs are swapped back (decoded, swapped, re-encoded at q75) so
+//! reviewers see true colours; other JPEGs are logged as stored.
+//!
+//! `dataset.rrd` (with `stats` connected): `/stats/<group>/<state|action>/{mean,std}`
+//! BarChart (54 values), `/stats/<group>/<state|action>/hist/<field>/<i>` BarChart (the
+//! merged histogram), `/coverage/<embodiment>` Tensor 3×3, `/labels/<embodiment>/<kind>`
+//! BarChart, `/report` TextDocument (the Markdown report).
+//!
+//! Every recording carries a blueprint (3D view, cameras, time series side by side).
+//! `index.json` lists the recordings; `scripts/check_rrd.py` checks them with the Python
+//! SDK of the same version.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use hp_core::geometry::rotation_from_rot6d;
+use hp_core::kinematics::{H1_HEAD_POS_M, Robot, RobotKind};
+use hp_core::layout::FIELDS;
+use hp_core::rng::Rng;
+use hp_core::stage::stage_main;
+use hp_core::{
+    EpisodeInput, Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport,
+};
+use hp_episode::{ChannelOrder, EpisodeMeta, Frame, HAND_KEYPOINTS_DIM, ImageReader, jpeg};
+use rerun::blueprint::{
+    Blueprint, BlueprintActivation, ContainerLike, Horizontal, Spatial2DView, Spatial3DView, Tabs,
+    TextDocumentView, TimeSeriesView, Vertical,
+};
+use rerun::{RecordingStream, RecordingStreamBuilder};
+use serde_json::{Value, json};
+
+const SCHEMA: &str = "hp.visualize/1";
+const APP: &str = "hp-visualize";
+const RERUN_VERSION: &str = "0.36.3";
+
+/// WebXR hand joints per finger, from the wrist (0) out.
+const FINGER_CHAINS: [&[usize]; 5] = [
+    &[0, 1, 2, 3, 4],
+    &[0, 5, 6, 7, 8, 9],
+    &[0, 10, 11, 12, 13, 14],
+    &[0, 15, 16, 17, 18, 19],
+    &[0, 20, 21, 22, 23, 24],
+];
+
+fn description() -> StageDescription {
+    StageDescription::new(
+        "visualize",
+        1,
+        StageKind::Reduce,
+        "Rerun recordings of selected episodes and of the dataset statistics",
+    )
+    .input(
+        "episodes",
+        PortKind::Collection,
+        hp_episode::SCHEMA,
+        "canonical episodes",
+    )
+    .optional_input(
+        "slowed",
+        PortKind::Collection,
+        hp_episode::SCHEMA,
+        "the slow stage's output, shown beside the raw timeline",
+    )
+    .optional_input(
+        "variants",
+        PortKind::Collection,
+        "hp.augment/1",
+        "the augment stage's output (a few frames' variants are shown)",
+    )
+    .optional_input(
+        "stats",
+        PortKind::Artifact,
+        "hp.stats/1",
+        "the stats stage's report (dataset.rrd)",
+    )
+    .output(
+        "recordings",
+        PortKind::Artifact,
+        SCHEMA,
+        "<episode>.rrd, dataset.rrd and index.json",
+    )
+    .param(
+        "select_ids",
+        ParamType::StringList,
+        Some(json!([])),
+        "episodes that always get a recording",
+    )
+    .param(
+        "select_labels",
+        ParamType::StringList,
+        Some(json!([])),
+        "`key=value` filters, all must hold (keys: embodiment, task, background, object, placement, split)",
+    )
+    .param(
+        "sample",
+        ParamType::Int,
+        Some(json!(8)),
+        "how many of the matching episodes to record, drawn with `seed` (0 = all)",
+    )
+    .param("seed", ParamType::Int, Some(json!(0)), "seed of the sample")
+    .param(
+        "augment_frames",
+        ParamType::Int,
+        Some(json!(3)),
+        "frames whose augmentation variants are shown",
+    )
+}
+
+fn main() -> ExitCode {
+    stage_main(description(), run)
+}
+
+fn int(e: impl std::fmt::Display) -> StageError {
+    StageError::internal(e.to_string())
+}
+
+fn rr_err(path: &Path) -> impl Fn(rerun::RecordingStreamError) -> StageError + '_ {
+    move |e| StageError::internal(format!("{}: {e}", path.display()))
+}
+
+fn strings(job: &Job, name: &str) -> Result<Vec<String>, StageError> {
+    job.param(name)?
+        .as_array()
+        .and_then(|a| a.iter().map(|v| v.as_str().map(str::to_string)).collect())
+        .ok_or_else(|| StageError::internal(format!("parameter `{name}` is not a string list")))
+}
+
+/// The value of a label key for an episode (`None`: the episode lacks it).
+fn label_of(meta: &EpisodeMeta, key: &str) -> Result<Option<String>, StageError> {
+    let l = &meta.labels;
+    Ok(match key {
+        "embodiment" => Some(meta.embodiment.clone()),
+        "task" => meta.task.clone().or_else(|| l.task.clone()),
+        "background" => l.background.clone(),
+        "object" => l.object.clone(),
+        "placement" => l.placement.map(|p| p.to_string()),
+        "split" => l.split.clone(),
+        other => {
+            return Err(StageError::internal(format!(
+                "parameter `select_labels`: unknown key `{other}` (embodiment, task, background, object, placement, split)"
+            )));
+        }
+    })
+}
+
+/// Which episodes get a recording: explicit ids, then a seeded sample of the matches.
+fn select<'a>(
+    job: &Job,
+    eps: &'a [EpisodeInput],
+) -> Result<Vec<(&'a EpisodeInput, EpisodeMeta)>, StageError> {
+    let ids = strings(job, "select_ids")?;
+    let filters: Vec<(String, String)> = strings(job, "select_labels")?
+        .iter()
+        .map(|f| {
+            f.split_once('=')
+                .map(|(k, v)| (k.trim().to_string(), v.trim().to_string()))
+                .ok_or_else(|| {
+                    StageError::internal(format!(
+                        "parameter `select_labels`: `{f}` is not `key=value`"
+                    ))
+                })
+        })
+        .collect::<Result<_, _>>()?;
+    let sample = job.param_i64("sample")?;
+    let seed = job.param_i64("seed")? as u64;
+    for id in &ids {
+        if !eps.iter().any(|e| &e.id == id) {
+            return Err(StageError::internal(format!(
+                "parameter `select_ids`: no episode `{id}` reaches this stage"
+            )));
+        }
+    }
+    let mut picked = Vec::new();
+    let mut matching = Vec::new();
+    for ep in eps {
+        let meta = hp_episode::read_meta(&ep.path)
+            .map_err(|e| StageError::bad_input(&ep.path, None, e.to_string()))?;
+        if ids.contains(&ep.id) {
+            picked.push((ep, meta));
+            continue;
+        }
+        let mut ok = true;
+        for (k, v) in &filters {
+            ok &= label_of(&meta, k)?.as_deref() == Some(v.as_str());
+        }
+        if ok {
+            // The sample key: a hash of (seed, id), independent of the listing order.
+            let key = Rng::keyed(seed, ep.id.as_bytes(), 0, 0).next_u64();
+            matching.push((key, ep, meta));
+        }
+    }
+    matching.sort_by(|a, b| (a.0, &a.1.id).cmp(&(b.0, &b.1.id)));
+    if sample > 0 {
+        matching.truncate(sample as usize);
+    }
+    picked.extend(matching.into_iter().map(|(_, e, m)| (e, m)));
+    picked.sort_by(|a, b| a.0.id.cmp(&b.0.id));
+    Ok(picked)
+}
+
+fn f32x3(v: &[f64]) -> [f32; 3] {
+    [v[0] as f32, v[1] as f32, v[2] as f32]
+}
+
+/// A transform from a 6D rotation and a translation; identity where the 6D is zero
+/// (the zeroed head slot of human states) or does not decode.
+fn transform(rot6d: &[f64], t: [f32; 3]) -> rerun::Transform3D {
+    let cols = match rotation_from_rot6d(rot6d) {
+        Ok(r) => {
+            let m = r.matrix();
+            std::array::from_fn(|c| std::array::from_fn(|r| m[(r, c)] as f32))
+        }
+        Err(_) => [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+    };
+    rerun::Transform3D::from_translation_mat3x3(t, cols)
+}
+
+fn field(name: &str) -> std::ops::Range<usize> {
+    let f = hp_core::layout::field(name).expect("layout field");
+    f.offset..f.offset + f.len
+}
+
+/// The JPEG bytes to log: as stored, or R/B swapped back for PH2D's order.
+fn display_jpeg(bytes: &[u8], order: ChannelOrder) -> Result<Vec<u8>, String> {
+    match order {
+        ChannelOrder::Rgb => Ok(bytes.to_vec()),
+        ChannelOrder::Bgr => {
+            let mut img = jpeg::decode_rgb(bytes)?;
+            jpeg::swap_rb(&mut img.px);
+            jpeg::encode_rgb(&img.px, img.w, img.h, 75)
+        }
+    }
+}
+
+fn encoded(bytes: Vec<u8>) -> rerun::EncodedImage {
+    rerun::EncodedImage::from_file_contents(bytes).with_media_type(rerun::MediaType::JPEG)
+}
+
+/// The per-field time series of a 54-D series.
+fn log_series(
+    rec: &RecordingStream,
+    prefix: &str,
+    v: &[f64; hp_core::layout::DIM],
+) -> rerun::RecordingStreamResult<()> {
+    for f in &FIELDS {
+        rec.log(
+            format!("{prefix}/{}", f.name),
+            &rerun::Scalars::new(v[f.offset..f.offset + f.len].iter().copied()),
+        )?;
+    }
+    Ok(())
+}
+
+/// One segment per URDF joint (parent link origin → child link origin), in the
+/// unified frame (pelvis minus the authors' head position).
+fn skeleton(robot: &Robot, q: &[f64]) -> Option<Vec<Vec<[f32; 3]>>> {
+    let poses = robot.model.link_poses(q).ok()?;
+    let head = H1_HEAD_POS_M;
+    let p = |i: usize| {
+        let t = poses[i].translation_m;
+        [
+            (t.x - head[0]) as f32,
+            (t.y - head[1]) as f32,
+            (t.z - head[2]) as f32,
+        ]
+    };
+    Some(
+        robot
+            .model
+            .joints
+            .iter()
+            .map(|j| vec![p(j.parent_link), p(j.child_link)])
+            .filter(|s| s[0] != s[1])
+            .collect(),
+    )
+}
+
+struct Extra<'a> {
+    slowed: Option<&'a Path>,
+    variants: Option<&'a Path>,
+    augment_frames: usize,
+}
+
+fn episode_blueprint(stereo: bool, slowed: bool, variants: usize) -> Blueprint {
+    let mut cams: Vec<ContainerLike> = vec![
+        Spatial2DView::new("left camera")
+            .with_origin("/cameras/left")
+            .into(),
+    ];
+    if stereo {
+        cams.push(
+            Spatial2DView::new("right camera")
+                .with_origin("/cameras/right")
+                .into(),
+        );
+    }
+    let mut right: Vec<ContainerLike> = vec![Horizontal::new(cams).into()];
+    let mut series: Vec<ContainerLike> =
+        vec![TimeSeriesView::new("state").with_origin("/state").into()];
+    if slowed {
+        series.push(
+            TimeSeriesView::new("slowed state")
+                .with_origin("/slowed/state")
+                .into(),
+        );
+    }
+    right.push(Horizontal::new(series).into());
+    if variants > 0 {
+        let views: Vec<ContainerLike> = (0..variants)
+            .map(|k| {
+                Spatial2DView::new(format!("augment v{k}"))
+                    .with_origin(format!("/augment/v{k}"))
+                    .into()
+            })
+            .collect();
+        right.push(Horizontal::new(views).into());
+    }
+    Blueprint::new(Horizontal::new([
+        Spatial3DView::new("3D (unified frame)")
+            .with_origin("/world")
+            .into(),
+        Vertical::new(right).into(),
+    ]))
+}
+
+/// One episode's recording; returns its `index.json` entry.
+fn record_episode(
+    ep: &EpisodeInput,
+    meta: &EpisodeMeta,
+    out: &Path,
+    extra: &Extra,
+) -> Result<Value, StageError> {
+    let dir = &ep.path;
+    let frames_path = dir.join(hp_episode::FRAMES_FILE);
+    let frames = hp_episode::read_frames(&frames_path)
+        .map_err(|e| StageError::bad_input(&frames_path, None, e.to_string()))?;
+    let file = format!("{}.rrd", ep.id);
+    let path = out.join(&file);
+    // Ids may hold folders (`h0000_pour/episode_0`): keep them as folders.
+    if let Some(parent) = path.parent() {
+        std::fs::create_dir_all(parent).map_err(|e| StageError::io(parent, e))?;
+    }
+    let rerr = rr_err(&path);
+    let rec = RecordingStreamBuilder::new(APP)
+        .recording_id(ep.id.clone())
+        .save(&path)
+        .map_err(&rerr)?;
+    // No wall-clock timeline: the recording depends on the data only.
+    rec.set_log_time_enabled(false);
+    let stereo = meta.cameras.len() > 1;
+    // Augment variants first (to size the blueprint).
+    let mut variants: BTreeMap<i32, Vec<augment::table::Row>> = BTreeMap::new();
+    let mut k_variants = 0usize;
+    if let Some(vp) = extra.variants {
+        let p = vp.join("augment.parquet");
+        let mut r =
+            augment::table::Reader::open(&p).map_err(|e| StageError::bad_input(&p, None, e))?;
+        let mut images: Vec<i32> = Vec::new();
+        let mut all = Vec::new();
+        while let Some(g) = r
+            .next_group()
+            .map_err(|e| StageError::bad_input(&p, None, e))?
+        {
+            for row in g {
+                if images.last() != Some(&row.image) {
+                    images.push(row.image);
+                }
+                all.push((row.image, row.variant));
+            }
+        }
+        // A few evenly spaced images; reread to keep only their rows.
+        let n = extra.augment_frames.min(images.len());
+        let want: Vec<i32> = (0..n)
+            .map(|i| images[i * images.len() / n.max(1)])
+            .collect();
+        let mut r =
+            augment::table::Reader::open(&p).map_err(|e| StageError::bad_input(&p, None, e))?;
+        while let Some(g) = r
+            .next_group()
+            .map_err(|e| StageError::bad_input(&p, None, e))?
+        {
+            for row in g {
+                if want.contains(&row.image) {
+                    k_variants = k_variants.max(row.variant as usize + 1);
+                    variants.entry(row.image).or_default().push(row);
+                }
+            }
+        }
+    }
+    let slowed = match extra.slowed {
+        Some(sp) => {
+            let p = sp.join(hp_episode::FRAMES_FILE);
+            Some(
+                hp_episode::read_frames(&p)
+                    .map_err(|e| StageError::bad_input(&p, None, e.to_string()))?,
+            )
+        }
+        None => None,
+    };
+    Blueprint::send(
+        &episode_blueprint(stereo, slowed.is_some(), k_variants),
+        &rec,
+        BlueprintActivation {
+            make_active: true,
+            make_default: true,
+        },
+    )
+    .map_err(&rerr)?;
+    rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())
+        .map_err(&rerr)?;
+    let robot = if meta.is_human() {
+        None
+    } else {
+        RobotKind::from_name(&meta.embodiment)
+            .ok()
+            .and_then(|k| Robot::new(k).ok())
+    };
+    let q_of = |f: &Frame| -> Option<Vec<f64>> {
+        let robot = robot.as_ref()?;
+        let jp = f.joint_pos.as_ref()?;
+        let mut q = vec![0.0; robot.model.nq()];
+        for (name, v) in meta.joint_names.iter().zip(jp) {
+            if let Some(&i) = robot.model.q_index.get(name) {
+                q[i] = *v;
+            }
+        }
+        Some(q)
+    };
+    let images_path = dir.join(hp_episode::IMAGES_FILE);
+    let mut reader = if meta.images > 0 {
+        Some(
+            ImageReader::open(&images_path)
+                .map_err(|e| StageError::bad_input(&images_path, None, e.to_string()))?,
+        )
+    } else {
+        None
+    };
+    let mut next_image = 0u32;
+    let (mut hands, mut skel, mut images_logged, mut aug_frames) = (false, false, 0u64, Vec::new());
+    for (i, f) in frames.iter().enumerate() {
+        rec.set_time_sequence("frame", i as i64);
+        rec.set_duration_secs("time", f.t_ns as f64 * 1e-9);
+        let s = &f.state;
+        rec.log("world/head", &transform(&s[field("head_rot6d")], [0.0; 3]))
+            .map_err(&rerr)?;
+        for side in ["left", "right"] {
+            let wrist = format!("world/{side}_wrist");
+            let pos = f32x3(&s[field(&format!("{side}_wrist_pos_m"))]);
+            rec.log(
+                wrist.as_str(),
+                &transform(&s[field(&format!("{side}_wrist_rot6d"))], pos),
+            )
+            .map_err(&rerr)?;
+            rec.log(wrist.as_str(), &rerun::TransformAxes3D::new(0.08))
+                .map_err(&rerr)?;
+            let tips: Vec<[f32; 3]> = ["thumb", "index", "middle", "ring", "pinky"]
+                .iter()
+                .map(|t| f32x3(&s[field(&format!("{side}_{t}_tip_pos_m"))]))
+                .collect();
+            rec.log(
+                format!("{wrist}/fingertips"),
+                &rerun::Points3D::new(tips).with_radii([0.008]),
+            )
+            .map_err(&rerr)?;
+        }
+        if let Some(kp) = f
+            .hand_keypoints
+            .as_ref()
+            .filter(|k| k.len() == HAND_KEYPOINTS_DIM)
+        {
+            hands = true;
+            for (h, side) in ["left", "right"].iter().enumerate() {
+                let pts: Vec<[f32; 3]> = (0..25)
+                    .map(|j| f32x3(&kp[(h * 25 + j) * 3..(h * 25 + j) * 3 + 3]))
+                    .collect();
+                let bones: Vec<Vec<[f32; 3]>> = FINGER_CHAINS
+                    .iter()
+                    .map(|c| c.iter().map(|&j| pts[j]).collect())
+                    .collect();
+                rec.log(
+                    format!("world/{side}_wrist/hand/joints"),
+                    &rerun::Points3D::new(pts).with_radii([0.005]),
+                )
+                .map_err(&rerr)?;
+                rec.log(
+                    format!("world/{side}_wrist/hand/bones"),
+                    &rerun::LineStrips3D::new(bones).with_radii([0.002]),
+                )
+                .map_err(&rerr)?;
+            }
+        }
+        if let Some(strips) = q_of(f).and_then(|q| skeleton(robot.as_ref()?, &q)) {
+            skel = true;
+            rec.log(
+                "world/robot/skeleton",
+                &rerun::LineStrips3D::new(strips).with_radii([0.006]),
+            )
+            .map_err(&rerr)?;
+        }
+        // The frame's image, the first time a frame shows it.
+        if let (Some(row), Some(r)) = (f.image, reader.as_mut())
+            && row >= next_image
+        {
+            let mut img = None;
+            while next_image <= row {
+                img = r.next_row().map_err(|e| {
+                    StageError::bad_input(&images_path, Some(i as u64), e.to_string())
+                })?;
+                next_image += 1;
+            }
+            let img = img.ok_or_else(|| {
+                StageError::bad_input(&images_path, Some(i as u64), "image row past the end")
+            })?;
+            let bad = |e: String| StageError::bad_input(&images_path, Some(i as u64), e);
+            rec.log(
+                "cameras/left",
+                &encoded(display_jpeg(&img.left, meta.image_channel_order).map_err(bad)?),
+            )
+            .map_err(&rerr)?;
+            if let Some(right) = &img.right {
+                rec.log(
+                    "cameras/right",
+                    &encoded(display_jpeg(right, meta.image_channel_order).map_err(bad)?),
+                )
+                .map_err(&rerr)?;
+            }
+            images_logged += 1;
+            if let Some(rows) = variants.remove(&(row as i32)) {
+                aug_frames.push(i as u64);
+                for v in rows {
+                    let bad = |e: String| StageError::bad_input(&images_path, Some(i as u64), e);
+                    let k = v.variant;
+                    rec.log(
+                        format!("augment/v{k}/left"),
+                        &encoded(display_jpeg(&v.left, meta.image_channel_order).map_err(bad)?),
+                    )
+                    .map_err(&rerr)?;
+                    if let Some(right) = &v.right {
+                        rec.log(
+                            format!("augment/v{k}/right"),
+                            &encoded(display_jpeg(right, meta.image_channel_order).map_err(bad)?),
+                        )
+                        .map_err(&rerr)?;
+                    }
+                }
+            }
+        }
+        log_series(&rec, "state", s).map_err(&rerr)?;
+    }
+    if let Some(sl) = &slowed {
+        for (j, f) in sl.iter().enumerate() {
+            rec.set_time_sequence("slow_frame", j as i64);
+            rec.set_duration_secs("time", f.t_ns as f64 * 1e-9);
+            log_series(&rec, "slowed/state", &f.state).map_err(&rerr)?;
+        }
+    }
+    rec.flush_blocking()
+        .map_err(|e| StageError::internal(format!("{}: {e}", path.display())))?;
+    drop(rec);
+    let bytes = std::fs::metadata(&path)
+        .map_err(|e| StageError::io(&path, e))?
+        .len();
+    let jpeg_bytes = std::fs::metadata(&images_path).map_or(0, |m| m.len());
+    Ok(json!({
+        "file": file,
+        "episode": ep.id,
+        "episode_dir": absolute(dir),
+        "embodiment": meta.embodiment,
+        "frames": frames.len(),
+        "images": images_logged,
+        "hand_keypoints": hands,
+        "robot_skeleton": skel,
+        "slowed_frames": slowed.as_ref().map(Vec::len),
+        "augment_frames": aug_frames,
+        "variants": k_variants,
+        "bytes": bytes,
+        "images_parquet_bytes": jpeg_bytes,
+        "recoded_jpeg": meta.image_channel_order == ChannelOrder::Bgr,
+    }))
+}
+
+fn absolute(p: &Path) -> String {
+    std::fs::canonicalize(p)
+        .unwrap_or_else(|_| p.to_path_buf())
+        .display()
+        .to_string()
+}
+
+/// `dataset.rrd` from the stats report.
+fn record_dataset(stats_dir: &Path, out: &Path) -> Result<(), StageError> {
+    let sp = stats_dir.join("stats.json");
+    let stats: Value = serde_json::from_str(
+        &std::fs::read_to_string(&sp)
+            .map_err(|e| StageError::bad_input(&sp, None, e.to_string()))?,
+    )
+    .map_err(|e| StageError::bad_input(&sp, None, e.to_string()))?;
+    let hp = stats_dir.join("histograms.json");
+    let hist: Value = match std::fs::read_to_string(&hp) {
+        Ok(t) => {
+            serde_json::from_str(&t).map_err(|e| StageError::bad_input(&hp, None, e.to_string()))?
+        }
+        Err(_) => Value::Null,
+    };
+    let path = out.join("dataset.rrd");
+    let rerr = rr_err(&path);
+    let rec = RecordingStreamBuilder::new(APP)
+        .recording_id("dataset")
+        .save(&path)
+        .map_err(&rerr)?;
+    rec.set_log_time_enabled(false);
+    let groups = stats["groups"].as_object().cloned().unwrap_or_default();
+    let mut tabs: Vec<ContainerLike> = Vec::new();
+    for g in groups.keys() {
+        tabs.push(
+            Vertical::new([
+                rerun::blueprint::BarChartView::new(format!("{g} state mean"))
+                    .with_origin(format!("/stats/{g}/state/mean"))
+                    .into(),
+                rerun::blueprint::BarChartView::new(format!("{g} state std"))
+                    .with_origin(format!("/stats/{g}/state/std"))
+                    .into(),
+                rerun::blueprint::BarChartView::new(format!("{g} action mean"))
+                    .with_origin(format!("/stats/{g}/action/mean"))
+                    .into(),
+                rerun::blueprint::BarChartView::new(format!("{g} action std"))
+                    .with_origin(format!("/stats/{g}/action/std"))
+                    .into(),
+            ])
+            .into(),
+        );
+    }
+    let bp = Blueprint::new(Horizontal::new([
+        TextDocumentView::new("report")
+            .with_origin("/report")
+            .into(),
+        Tabs::new(tabs).into(),
+    ]));
+    bp.send(
+        &rec,
+        BlueprintActivation {
+            make_active: true,
+            make_default: true,
+        },
+    )
+    .map_err(&rerr)?;
+    let nums = |v: &Value| -> Vec<f64> {
+        v.as_array()
+            .map(|a| a.iter().map(|x| x.as_f64().unwrap_or(f64::NAN)).collect())
+            .unwrap_or_default()
+    };
+    for (g, gv) in &groups {
+        for kind in ["state", "action"] {
+            let t = &gv[kind];
+            rec.log_static(
+                format!("stats/{g}/{kind}/mean"),
+                &rerun::BarChart::new(nums(&t["mean"])),
+            )
+            .map_err(&rerr)?;
+            rec.log_static(
+                format!("stats/{g}/{kind}/std"),
+                &rerun::BarChart::new(nums(&t["std_n1"])),
+            )
+            .map_err(&rerr)?;
+            if let Some(dims) = hist["groups"][g][kind].as_array() {
+                for f in &FIELDS {
+                    for i in 0..f.len {
+                        let h = &dims[f.offset + i];
+                        let counts = nums(&h["counts"]);
+                        if counts.is_empty() {
+                            continue;
+                        }
+                        rec.log_static(
+                            format!("stats/{g}/{kind}/hist/{}/{i}", f.name),
+                            &rerun::BarChart::new(counts),
+                        )
+                        .map_err(&rerr)?;
+                    }
+                }
+            }
+        }
+    }
+    if let Some(cov) = stats["placement_coverage"].as_object() {
+        for (e, cells) in cov {
+            let c: Vec<u64> = cells
+                .as_array()
+                .map(|a| a.iter().map(|x| x.as_u64().unwrap_or(0)).collect())
+                .unwrap_or_default();
+            if c.len() == 9 {
+                let data = rerun::datatypes::TensorData::new(
+                    vec![3u64, 3],
+                    rerun::datatypes::TensorBuffer::U64(c.into()),
+                );
+                rec.log_static(format!("coverage/{e}"), &rerun::Tensor::new(data))
+                    .map_err(&rerr)?;
+            }
+        }
+    }
+    if let Some(labels) = stats["labels"].as_object() {
+        for (e, kinds) in labels {
+            for (k, vals) in kinds.as_object().into_iter().flatten() {
+                let counts: Vec<f64> = vals
+                    .as_object()
+                    .map(|m| m.values().map(|v| v.as_f64().unwrap_or(0.0)).collect())
+                    .unwrap_or_default();
+                rec.log_static(format!("labels/{e}/{k}"), &rerun::BarChart::new(counts))
+                    .map_err(&rerr)?;
+            }
+        }
+    }
+    let md = std::fs::read_to_string(stats_dir.join("report.md")).unwrap_or_default();
+    rec.log_static("report", &rerun::TextDocument::from_markdown(md))
+        .map_err(&rerr)?;
+    rec.flush_blocking()
+        .map_err(|e| StageError::internal(format!("{}: {e}", path.display())))?;
+    Ok(())
+}
+
+fn by_id(job: &Job, port: &str) -> Result<BTreeMap<String, PathBuf>, StageError> {
+    if !job.has_input(port) {
+        return Ok(BTreeMap::new());
+    }
+    Ok(job
+        .collection(port)?
+        .iter()
+        .map(|e| (e.id.clone(), e.path.clone()))
+        .collect())
+}
+
+fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
+    let out = job.output_dir("recordings")?;
+    let eps = job.collection("episodes")?;
+    let chosen = select(job, eps)?;
+    let slowed = by_id(job, "slowed")?;
+    let variants = by_id(job, "variants")?;
+    let augment_frames = job.param_i64("augment_frames")?.max(0) as usize;
+    let mut entries = Vec::new();
+    for (ep, meta) in &chosen {
+        let extra = Extra {
+            slowed: slowed
+                .get(&ep.id)
+                .map(PathBuf::as_path)
+                .filter(|_| meta.is_human()),
+            variants: variants.get(&ep.id).map(PathBuf::as_path),
+            augment_frames,
+        };
+        let e = record_episode(ep, meta, out, &extra)?;
+        report.count("frames", e["frames"].as_u64().unwrap_or(0));
+        entries.push(e);
+    }
+    let dataset = if job.has_input("stats") {
+        let a = job.artifact_input("stats")?;
+        record_dataset(a, out)?;
+        Some("dataset.rrd")
+    } else {
+        None
+    };
+    report.count("recordings", entries.len() as u64);
+    let index = json!({
+        "schema": SCHEMA,
+        "rerun": RERUN_VERSION,
+        "dataset": dataset,
+        "selected_of": eps.len(),
+        "recordings": entries,
+    });
+    let p = out.join("index.json");
+    std::fs::write(
+        &p,
+        serde_json::to_string_pretty(&index).map_err(int)? + "\n",
+    )
+    .map_err(|e| StageError::io(&p, e))
+}
