@@ -12,7 +12,7 @@ cd "$(dirname "$0")/.."
 PY=${PY:-/tmp/venv-torch/bin/python}
 B=target/bench-augment
 N=${1:-6}
-cargo build -q --locked -p pipeline -p ingest-human -p augment -p synth
+cargo build --release -q --locked -p pipeline -p ingest-human -p augment -p synth
 [ -d $B/data/human ] || target/debug/synth generate --out $B/data --human "$N" --robot 0 2>/dev/null
 mkdir -p $B/rust
 cat > $B/rust/m.toml <<TOML
@@ -30,13 +30,13 @@ inputs = { captures = "inputs.human" }
 [stages.augment]
 uses = "augment"
 inputs = { episodes = "human.episodes" }
-params = { variants = 2, quality = 90, seed = $RANDOM }
+params = { variants = 2, quality = 90, seed = $RANDOM$RANDOM }
 TOML
 peak() { awk '/Maximum resident set size/ {print int($6/1024)}' "$1"; }
 wall() { awk '/Elapsed \(wall clock\)/ {n=split($8,a,":"); s=0; for(i=1;i<=n;i++) s=s*60+a[i]; print s}' "$1"; }
-target/debug/pipeline -m $B/rust/m.toml run human --stage-dir target/debug >/dev/null 2>&1
+target/release/pipeline -m $B/rust/m.toml run human --stage-dir target/release >/dev/null 2>&1
 # The seed changes every run, so augment always runs (the ingest above is cached).
-/usr/bin/time -v target/debug/pipeline -m $B/rust/m.toml run augment --jobs 1 --stage-dir target/debug \
+/usr/bin/time -v target/release/pipeline -m $B/rust/m.toml run augment --jobs 1 --stage-dir target/release \
   2> $B/rust/augment.time >/dev/null || { cat $B/rust/augment.time; exit 1; }
 mapfile -t files < <(find -L $B/rust/build/out/human/episodes -name images.parquet | sort)
 /usr/bin/time -v $PY scripts/bench_augment.py --images "${files[@]}" --variants 2 --quality 90 --threads 1 \

@@ -16,7 +16,7 @@ cd "$(dirname "$0")/.."
 PY=${PY:-/tmp/venv-h5/bin/python}
 B=target/bench-stats
 N1=${1:-1000}; N2=${2:-10000}
-cargo build -q --locked -p pipeline -p ingest-human -p episode-stats -p stats -p synth
+cargo build --release -q --locked -p pipeline -p ingest-human -p episode-stats -p stats -p synth
 peak() { awk '/Maximum resident set size/ {print int($6/1024)}' "$1"; }
 wall() { awk '/Elapsed \(wall clock\)/ {n=split($8,a,":"); s=0; for(i=1;i<=n;i++) s=s*60+a[i]; print s}' "$1"; }
 echo "| episodes | frames | ingest s | stats stages s | stats frames/s | stats peak MiB | ref s | ref frames/s | ref peak MiB |"
@@ -42,9 +42,9 @@ inputs = { episodes = "ingest.episodes" }
 uses = "stats"
 inputs = { stats = "episode-stats.stats" }
 TOML
-  /usr/bin/time -v target/debug/pipeline -m $D/m.toml run ingest --stage-dir target/debug 2> $D/ingest.time >/dev/null \
+  /usr/bin/time -v target/release/pipeline -m $D/m.toml run ingest --stage-dir target/release 2> $D/ingest.time >/dev/null \
     || { tail -20 $D/ingest.time; exit 1; }
-  /usr/bin/time -v target/debug/pipeline -m $D/m.toml run stats --jobs 1 --stage-dir target/debug 2> $D/stats.time >/dev/null \
+  /usr/bin/time -v target/release/pipeline -m $D/m.toml run stats --jobs 1 --stage-dir target/release 2> $D/stats.time >/dev/null \
     || { tail -20 $D/stats.time; exit 1; }
   /usr/bin/time -v $PY scripts/bench_stats.py $D/data > $D/ref.json 2> $D/ref.time || { cat $D/ref.time; exit 1; }
   python3 - "$N" "$(wall $D/ingest.time)" "$(wall $D/stats.time)" "$(peak $D/stats.time)" $D/ref.json "$(peak $D/ref.time)" <<'PY'

@@ -109,11 +109,17 @@ impl Image {
         }
     }
 
-    /// Back to 8 bits: round half to even (torch's `round`), clamped.
+    /// Back to 8 bits: `round(255·x)` half to even (torch's `round`), clamped. The
+    /// rounding adds and subtracts 1.5·2²³, which rounds to even in float32 exactly, the
+    /// same on every machine, without a libm call per value.
     pub fn to_u8(&self) -> Vec<u8> {
+        const MAGIC: f32 = 12_582_912.0;
         self.px
             .iter()
-            .map(|&v| (v * 255.0).round_ties_even().clamp(0.0, 255.0) as u8)
+            .map(|&v| {
+                let x = (v * 255.0).clamp(0.0, 255.0);
+                ((x + MAGIC) - MAGIC) as u8
+            })
             .collect()
     }
 }
@@ -122,10 +128,8 @@ fn gray(p: &[f32]) -> f32 {
     GRAY[0] * p[0] + GRAY[1] * p[1] + GRAY[2] * p[2]
 }
 
-fn blend(img: &mut Image, f: f32, other: impl Fn(usize) -> f32) {
-    for (i, v) in img.px.iter_mut().enumerate() {
-        *v = (f * *v + (1.0 - f) * other(i / 3)).clamp(0.0, 1.0);
-    }
+fn blend1(x: f32, f: f32, other: f32) -> f32 {
+    (f * x + (1.0 - f) * other).clamp(0.0, 1.0)
 }
 
 pub fn adjust_brightness(img: &mut Image, f: f32) {
@@ -139,12 +143,18 @@ pub fn adjust_contrast(img: &mut Image, f: f32) {
     let n = img.w * img.h;
     let sum: f64 = img.px.chunks_exact(3).map(|p| gray(p) as f64).sum();
     let mean = (sum / n.max(1) as f64) as f32;
-    blend(img, f, |_| mean);
+    for v in &mut img.px {
+        *v = blend1(*v, f, mean);
+    }
 }
 
 pub fn adjust_saturation(img: &mut Image, f: f32) {
-    let g: Vec<f32> = img.px.chunks_exact(3).map(gray).collect();
-    blend(img, f, |i| g[i]);
+    for p in img.px.chunks_exact_mut(3) {
+        let g = gray(p);
+        for v in p {
+            *v = blend1(*v, f, g);
+        }
+    }
 }
 
 /// torchvision's `_rgb_to_hsv`.
