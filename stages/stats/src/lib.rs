@@ -76,13 +76,25 @@ impl Summary {
         s
     }
 
-    /// Merge `o` into `self` (Chan et al.: exact for the moments up to rounding).
+    /// Merge `o` into `self` (Chan et al.: exact for the moments up to rounding). Costs
+    /// the size of both sketches; to merge many summaries use [`Merger`].
     pub fn merge(&mut self, o: &Summary) {
+        let mut m = Merger::from(std::mem::take(self));
+        m.add(o);
+        *self = m.finish();
+    }
+
+    /// The moments, min and max of `o` merged into `self`; the sketch is left alone.
+    fn merge_moments(&mut self, o: &Summary) {
         if o.count == 0 {
             return;
         }
         if self.count == 0 {
-            *self = o.clone();
+            self.count = o.count;
+            self.mean.clone_from(&o.mean);
+            self.m2.clone_from(&o.m2);
+            self.min.clone_from(&o.min);
+            self.max.clone_from(&o.max);
             return;
         }
         let (na, nb) = (self.count as f64, o.count as f64);
@@ -93,11 +105,6 @@ impl Summary {
             self.m2[k] += o.m2[k] + d * d * na * nb / n;
             self.min[k] = self.min[k].min(o.min[k]);
             self.max[k] = self.max[k].max(o.max[k]);
-            let mut m: BTreeMap<i64, u64> = self.sketch[k].iter().copied().collect();
-            for &(b, c) in &o.sketch[k] {
-                *m.entry(b).or_insert(0) += c;
-            }
-            self.sketch[k] = m.into_iter().collect();
         }
         self.count += o.count;
     }
@@ -122,6 +129,63 @@ impl Summary {
             }
         }
         None
+    }
+}
+
+/// Merges many summaries: the sketches accumulate in ordered maps, so each merge costs
+/// the size of the incoming sketch, not of the merged one (merging 10k episodes one
+/// `Summary::merge` at a time was quadratic).
+pub struct Merger {
+    s: Summary,
+    bins: Vec<BTreeMap<i64, u64>>,
+}
+
+impl Default for Merger {
+    fn default() -> Self {
+        Merger::from(Summary::default())
+    }
+}
+
+impl From<Summary> for Merger {
+    fn from(mut s: Summary) -> Merger {
+        let bins = std::mem::take(&mut s.sketch)
+            .into_iter()
+            .map(|v| v.into_iter().collect())
+            .collect::<Vec<_>>();
+        let bins = if bins.len() == DIM {
+            bins
+        } else {
+            vec![BTreeMap::new(); DIM]
+        };
+        Merger { s, bins }
+    }
+}
+
+impl Merger {
+    pub fn add(&mut self, o: &Summary) {
+        if o.count == 0 {
+            return;
+        }
+        self.s.merge_moments(o);
+        for (m, sk) in self.bins.iter_mut().zip(&o.sketch) {
+            for &(b, c) in sk {
+                *m.entry(b).or_insert(0) += c;
+            }
+        }
+    }
+
+    pub fn count(&self) -> u64 {
+        self.s.count
+    }
+
+    pub fn finish(self) -> Summary {
+        let mut s = self.s;
+        s.sketch = self
+            .bins
+            .into_iter()
+            .map(|m| m.into_iter().collect())
+            .collect();
+        s
     }
 }
 

@@ -14,7 +14,7 @@ use hp_core::layout::{DIM, FIELDS};
 use hp_core::stage::stage_main;
 use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
 use serde_json::{Value, json};
-use stats::{BIN, EPISODE_SCHEMA, EpisodeStats, QUANTILES, SCHEMA, Summary, plot};
+use stats::{BIN, EPISODE_SCHEMA, EpisodeStats, Merger, QUANTILES, SCHEMA, Summary, plot};
 
 fn description() -> StageDescription {
     StageDescription::new(
@@ -94,7 +94,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let mut inputs: Vec<&hp_core::EpisodeInput> = job.collection("stats")?.iter().collect();
     inputs.sort_by(|a, b| a.id.cmp(&b.id));
     let mut eps: Vec<Brief> = Vec::with_capacity(inputs.len());
-    let mut groups: BTreeMap<String, (u64, u64, Summary, Summary)> = BTreeMap::new();
+    let mut merging: BTreeMap<String, (u64, u64, Merger, Merger)> = BTreeMap::new();
     for ep in inputs {
         let p = ep.path.join("episode-stats.json");
         let text = std::fs::read_to_string(&p)
@@ -112,13 +112,13 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         let mut names = vec![s.embodiment.clone(), kind.to_string(), "all".to_string()];
         names.dedup();
         for g in names {
-            let entry = groups
+            let entry = merging
                 .entry(g)
-                .or_insert_with(|| (0, 0, Summary::default(), Summary::default()));
+                .or_insert_with(|| (0, 0, Merger::default(), Merger::default()));
             entry.0 += 1;
             entry.1 += s.frames;
-            entry.2.merge(&s.state);
-            entry.3.merge(&s.action);
+            entry.2.add(&s.state);
+            entry.3.add(&s.action);
         }
         eps.push(Brief {
             embodiment: s.embodiment,
@@ -127,6 +127,10 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             duration_s: s.duration_s,
         });
     }
+    let groups: BTreeMap<String, (u64, u64, Summary, Summary)> = merging
+        .into_iter()
+        .map(|(g, (n, f, st, ac))| (g, (n, f, st.finish(), ac.finish())))
+        .collect();
     let mut gjson = serde_json::Map::new();
     for (g, (n, f, st, ac)) in &groups {
         gjson.insert(
