@@ -10,9 +10,11 @@ use serde_json::Value as J;
 
 use crate::support::{Case, repo_root};
 
-fn run_case() -> Case {
+/// `name`: each test its own folder (tests run in parallel threads of one process, and a
+/// shared folder was removed under the other test's feet).
+fn run_case(name: &str) -> Case {
     let ph2d = repo_root().join("tests/data/ph2d");
-    let case = Case::new("slow");
+    let case = Case::new(name);
     case.manifest(&format!(
         r#"schema = "hp.manifest/1"
 [inputs.ph2d]
@@ -54,7 +56,7 @@ fn ep(case: &Case, stage: &str, id: &str) -> PathBuf {
 
 #[test]
 fn slerp_keeps_rotations_orthonormal_at_constant_angular_speed() {
-    let case = run_case();
+    let case = run_case("slow-slerp");
     let src = hp_episode::read_frames(
         &ep(&case, "ingest", "processed_episode_0").join(hp_episode::FRAMES_FILE),
     )
@@ -118,7 +120,7 @@ fn slerp_keeps_rotations_orthonormal_at_constant_angular_speed() {
 fn lerp6d_equals_the_authors_formula_bit_for_bit() {
     let path = repo_root().join("tests/data/slow/lerp6d.json");
     let e: J = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    let case = run_case();
+    let case = run_case("slow-lerp6d");
     for c in e["cases"].as_array().unwrap() {
         let stage = if c["alpha"].as_f64().unwrap() == 4.0 {
             "lerp"
