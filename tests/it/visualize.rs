@@ -112,6 +112,10 @@ fn recordings_hold_the_documented_entities_and_the_python_sdk_agrees() {
         .find(|r| r["recoded_jpeg"] == true)
         .expect("PH2D's R/B-swapped JPEGs are shown in true colour");
     assert_eq!(ph2d["hand_keypoints"], false);
+    assert_eq!(
+        ph2d["robot_skeleton"], true,
+        "PH2D robots: FK of the 26 qpos slots"
+    );
     let out = case.dir.join("build/out/visualize/recordings");
     for r in recs {
         let f = out.join(r["file"].as_str().unwrap());

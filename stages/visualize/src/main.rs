@@ -441,16 +441,28 @@ fn record_episode(
             .ok()
             .and_then(|k| Robot::new(k).ok())
     };
+    // The configuration: named raw joints (ROS logs, OpenTeleVision), else the 26 qpos
+    // slots PH2D keeps in the 128-D vector (the state's extras 9..35; no extras = all
+    // 35 were zero, i.e. the zero configuration).
+    let ph2d = meta.source.format == "ph2d-hdf5";
     let q_of = |f: &Frame| -> Option<Vec<f64>> {
         let robot = robot.as_ref()?;
-        let jp = f.joint_pos.as_ref()?;
-        let mut q = vec![0.0; robot.model.nq()];
-        for (name, v) in meta.joint_names.iter().zip(jp) {
-            if let Some(&i) = robot.model.q_index.get(name) {
-                q[i] = *v;
+        if let Some(jp) = f.joint_pos.as_ref() {
+            let mut q = vec![0.0; robot.model.nq()];
+            for (name, v) in meta.joint_names.iter().zip(jp) {
+                if let Some(&i) = robot.model.q_index.get(name) {
+                    q[i] = *v;
+                }
             }
+            return Some(q);
         }
-        Some(q)
+        if !ph2d {
+            return None;
+        }
+        let x = f
+            .state_hat_extras
+            .unwrap_or([0.0; hp_episode::HAT_EXTRAS_DIM]);
+        robot.q_from_qpos26(&x[9..35]).ok()
     };
     let images_path = dir.join(hp_episode::IMAGES_FILE);
     let mut reader = if meta.images > 0 {
