@@ -234,37 +234,35 @@ fn reflect(i: isize, n: usize) -> usize {
     (if m < n { m } else { period - m }) as usize
 }
 
-/// `v2.functional.gaussian_blur(img, [k, k], [σ, σ])`.
+/// One 1-D pass of `kern` over an interleaved RGB image, along columns (`vertical`) or
+/// rows, with reflect padding.
+fn blur_pass(src: &[f32], dst: &mut [f32], w: usize, h: usize, kern: &[f32], vertical: bool) {
+    let r = (kern.len() / 2) as isize;
+    for y in 0..h {
+        for x in 0..w {
+            for c in 0..3 {
+                let mut acc = 0.0f32;
+                for (j, kv) in kern.iter().enumerate() {
+                    let d = j as isize - r;
+                    let (xx, yy) = if vertical {
+                        (x, reflect(y as isize + d, h))
+                    } else {
+                        (reflect(x as isize + d, w), y)
+                    };
+                    acc += kv * src[(yy * w + xx) * 3 + c];
+                }
+                dst[(y * w + x) * 3 + c] = acc;
+            }
+        }
+    }
+}
+
+/// `v2.functional.gaussian_blur(img, [k, k], [σ, σ])`: vertical, then horizontal.
 pub fn gaussian_blur(img: &mut Image, k: usize, sigma: f32) {
     let kern = gaussian_kernel(k, sigma);
-    let r = (k / 2) as isize;
-    let (w, h) = (img.w, img.h);
     let mut tmp = vec![0.0f32; img.px.len()];
-    // Vertical pass (along rows), then horizontal.
-    for y in 0..h {
-        for x in 0..w {
-            for c in 0..3 {
-                let mut acc = 0.0f32;
-                for (j, kv) in kern.iter().enumerate() {
-                    let yy = reflect(y as isize + j as isize - r, h);
-                    acc += kv * img.px[(yy * w + x) * 3 + c];
-                }
-                tmp[(y * w + x) * 3 + c] = acc;
-            }
-        }
-    }
-    for y in 0..h {
-        for x in 0..w {
-            for c in 0..3 {
-                let mut acc = 0.0f32;
-                for (j, kv) in kern.iter().enumerate() {
-                    let xx = reflect(x as isize + j as isize - r, w);
-                    acc += kv * tmp[(y * w + xx) * 3 + c];
-                }
-                img.px[(y * w + x) * 3 + c] = acc;
-            }
-        }
-    }
+    blur_pass(&img.px, &mut tmp, img.w, img.h, &kern, true);
+    blur_pass(&tmp, &mut img.px, img.w, img.h, &kern, false);
 }
 
 /// Apply one draw to one image: the jitter in `order`, then the optional blur.

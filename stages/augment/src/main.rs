@@ -97,14 +97,6 @@ fn main() -> ExitCode {
     stage_main(description(), run)
 }
 
-fn int(e: impl std::fmt::Display) -> StageError {
-    StageError::internal(e.to_string())
-}
-
-fn param_error(msg: String) -> StageError {
-    StageError::internal(msg)
-}
-
 fn ranges(job: &Job) -> Result<Ranges, StageError> {
     let mut r = Ranges {
         brightness: job.param_f64("brightness")?,
@@ -119,13 +111,13 @@ fn ranges(job: &Job) -> Result<Ranges, StageError> {
         ("saturation", r.saturation),
     ] {
         if !(v.is_finite() && v >= 0.0) {
-            return Err(param_error(format!(
+            return Err(StageError::internal(format!(
                 "parameter `{name}` must be >= 0, got {v}"
             )));
         }
     }
     if !(0.0..=0.5).contains(&r.hue) {
-        return Err(param_error(format!(
+        return Err(StageError::internal(format!(
             "parameter `hue` must be in [0, 0.5], got {}",
             r.hue
         )));
@@ -139,7 +131,7 @@ fn ranges(job: &Job) -> Result<Ranges, StageError> {
         match s[..] {
             [a, b] if a > 0.0 && a <= b => r.blur_sigma = Some((a, b)),
             _ => {
-                return Err(param_error(format!(
+                return Err(StageError::internal(format!(
                     "parameter `blur_sigma` must be [min, max] with 0 < min <= max, got {s:?}"
                 )));
             }
@@ -179,7 +171,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let every = job.param_i64("every")?;
     let quality = job.param_i64("quality")?;
     if !(1..=64).contains(&k) || every < 1 || !(1..=100).contains(&quality) {
-        return Err(param_error(format!(
+        return Err(StageError::internal(format!(
             "parameters: variants must be in 1..=64 (got {k}), every >= 1 (got {every}), quality in 1..=100 (got {quality})"
         )));
     }
@@ -189,7 +181,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let mut reader = ImageReader::open(&images)
         .map_err(|e| StageError::bad_input(&images, None, e.to_string()))?;
     let out_path = out_dir.join("augment.parquet");
-    let mut w = Writer::create(&out_path).map_err(int)?;
+    let mut w = Writer::create(&out_path).map_err(StageError::internal)?;
     let mut row = 0u64;
     while let Some(img) = reader
         .next_row()
@@ -212,12 +204,12 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             .map_err(|e| bad("right", e))?;
         for v in 0..k as u64 {
             let j = augment::draw(&r, seed, &ep.id, i, v);
-            let l = variant(&left, &j, bgr, quality as u8).map_err(int)?;
+            let l = variant(&left, &j, bgr, quality as u8).map_err(StageError::internal)?;
             let rt = right
                 .as_ref()
                 .map(|x| variant(x, &j, bgr, quality as u8))
                 .transpose()
-                .map_err(int)?;
+                .map_err(StageError::internal)?;
             w.push(Row {
                 image: i as i32,
                 variant: v as i32,
@@ -226,10 +218,10 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 right: rt,
                 jitter: j,
             })
-            .map_err(int)?;
+            .map_err(StageError::internal)?;
         }
     }
-    let (rows, bytes) = w.finish().map_err(int)?;
+    let (rows, bytes) = w.finish().map_err(StageError::internal)?;
     report.count("images_in", row);
     report.count("variants_out", rows);
     let side = json!({
@@ -249,6 +241,9 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         "semantics": "torchvision.transforms.v2.ColorJitter on float [0,1], one draw per (image, variant) shared by both cameras; Gaussian blur after the jitter",
     });
     let p = out_dir.join("augment.json");
-    std::fs::write(&p, serde_json::to_string_pretty(&side).map_err(int)? + "\n")
-        .map_err(|e| StageError::io(&p, e))
+    std::fs::write(
+        &p,
+        serde_json::to_string_pretty(&side).map_err(StageError::internal)? + "\n",
+    )
+    .map_err(|e| StageError::io(&p, e))
 }

@@ -29,10 +29,6 @@ pub fn description() -> StageDescription {
         .param("batch", ParamType::Int, Some(json!(8)), "frames per forward pass (bounds memory)")
 }
 
-fn int(e: impl std::fmt::Display) -> StageError {
-    StageError::internal(e.to_string())
-}
-
 pub fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let ep = job.episode_input("episodes")?;
     let dir = &ep.path;
@@ -47,11 +43,13 @@ pub fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let batch = job.param_i64("batch")?.clamp(1, 256) as usize;
     let device = Device::Cpu;
     // A wrong weights file is the manifest's fault, not the episode's: internal (exit 2).
-    let model = Dinov2::load(&weights, &Dinov2Config::vit_small(), &device).map_err(int)?;
+    let model = Dinov2::load(&weights, &Dinov2Config::vit_small(), &device)
+        .map_err(StageError::internal)?;
     let meta =
         hp_episode::read_meta(dir).map_err(|e| StageError::bad_input(dir, None, e.to_string()))?;
     let bgr = meta.image_channel_order == ChannelOrder::Bgr;
-    let mut ir = hp_episode::ImageReader::open(&dir.join(hp_episode::IMAGES_FILE)).map_err(int)?;
+    let mut ir = hp_episode::ImageReader::open(&dir.join(hp_episode::IMAGES_FILE))
+        .map_err(StageError::internal)?;
     let total = ir.len();
     let cameras: Vec<String> = meta.cameras.clone();
     let mut pending: Vec<Vec<Tensor>> = vec![Vec::new(); cameras.len()];
@@ -64,17 +62,19 @@ pub fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             if pending[c].is_empty() {
                 continue;
             }
-            let x = Tensor::cat(&pending[c], 0).map_err(int)?;
+            let x = Tensor::cat(&pending[c], 0).map_err(StageError::internal)?;
             pending[c].clear();
-            let f = model.forward(&x, &sel.intermediate).map_err(int)?;
-            for (name, t) in features::tensors_for(cam, &f, &sel).map_err(int)? {
+            let f = model
+                .forward(&x, &sel.intermediate)
+                .map_err(StageError::internal)?;
+            for (name, t) in features::tensors_for(cam, &f, &sel).map_err(StageError::internal)? {
                 chunks.entry(name).or_default().push(t);
             }
         }
         Ok(())
     };
     let mut frame = 0u64;
-    while let Some(row) = ir.next_row().map_err(int)? {
+    while let Some(row) = ir.next_row().map_err(StageError::internal)? {
         let imgs: Vec<&[u8]> = match (&row.right, cameras.len()) {
             (Some(r), 2) => vec![&row.left, r],
             (None, 2) => vec![&row.left, &row.left],
@@ -84,7 +84,8 @@ pub fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             let img = hp_episode::jpeg::decode_rgb(jpeg).map_err(|e| {
                 StageError::bad_input(dir, Some(frame), format!("{} image: {e}", cameras[c]))
             })?;
-            let x = frame_to_pixels(&img.px, img.h, img.w, bgr, &device).map_err(int)?;
+            let x = frame_to_pixels(&img.px, img.h, img.w, bgr, &device)
+                .map_err(StageError::internal)?;
             pending[c].push(x);
         }
         frame += 1;
@@ -97,7 +98,7 @@ pub fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     flush(&mut pending, &mut chunks)?;
     let mut tensors = BTreeMap::new();
     for (name, parts) in chunks {
-        tensors.insert(name, Tensor::cat(&parts, 0).map_err(int)?);
+        tensors.insert(name, Tensor::cat(&parts, 0).map_err(StageError::internal)?);
     }
     let (_, digest) =
         hp_core::digest::hash_file_bytes(&weights).map_err(|e| StageError::io(&weights, e))?;

@@ -49,10 +49,6 @@ fn main() -> ExitCode {
     stage_main(description(), run)
 }
 
-fn int(e: impl std::fmt::Display) -> StageError {
-    StageError::internal(e.to_string())
-}
-
 /// Decode, swap R and B, encode: the authors' stored order from a standard-order JPEG.
 fn swapped(jpeg: &[u8], quality: u8) -> Result<Vec<u8>, String> {
     let mut img = hp_episode::jpeg::decode_rgb(jpeg)?;
@@ -77,9 +73,10 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         state.extend(hp_episode::hat128(&f.state, f.state_hat_extras.as_ref()).map(|v| v as f32));
     }
     // Images, one per frame (PH2D has no frames without one).
-    let mut ir = hp_episode::ImageReader::open(&dir.join(hp_episode::IMAGES_FILE)).map_err(int)?;
+    let mut ir = hp_episode::ImageReader::open(&dir.join(hp_episode::IMAGES_FILE))
+        .map_err(StageError::internal)?;
     let mut rows: Vec<hp_episode::ImageRow> = Vec::new();
-    while let Some(r) = ir.next_row().map_err(int)? {
+    while let Some(r) = ir.next_row().map_err(StageError::internal)? {
         rows.push(r);
     }
     let mut left: Vec<Vec<u8>> = Vec::with_capacity(n);
@@ -138,38 +135,38 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         .cloned()
         .unwrap_or_else(|| "processed_episode_0.hdf5".into());
     let out = job.output_dir("ph2d")?.join(file_name);
-    let f = hdf5::File::create(&out).map_err(int)?;
+    let f = hdf5::File::create(&out).map_err(StageError::internal)?;
     f.new_dataset::<f32>()
         .shape([n, HAT_DIM])
         .create("action")
-        .map_err(int)?
+        .map_err(StageError::internal)?
         .write_raw(&action)
-        .map_err(int)?;
+        .map_err(StageError::internal)?;
     f.new_dataset::<f32>()
         .shape([n, HAT_DIM])
         .create("observation.state")
-        .map_err(int)?
+        .map_err(StageError::internal)?
         .write_raw(&state)
-        .map_err(int)?;
+        .map_err(StageError::internal)?;
     f.new_dataset::<u8>()
         .shape([n, ll])
         .create("observation.image.left")
-        .map_err(int)?
+        .map_err(StageError::internal)?
         .write_raw(&lbuf)
-        .map_err(int)?;
+        .map_err(StageError::internal)?;
     f.new_dataset::<u8>()
         .shape([n, rl])
         .create("observation.image.right")
-        .map_err(int)?
+        .map_err(StageError::internal)?
         .write_raw(&rbuf)
-        .map_err(int)?;
+        .map_err(StageError::internal)?;
     let attr_str = |name: &str, v: &str| -> Result<(), StageError> {
-        let s: hdf5::types::VarLenUnicode = v.parse().map_err(int)?;
+        let s: hdf5::types::VarLenUnicode = v.parse().map_err(StageError::internal)?;
         f.new_attr::<hdf5::types::VarLenUnicode>()
             .create(name)
-            .map_err(int)?
+            .map_err(StageError::internal)?
             .write_scalar(&s)
-            .map_err(int)
+            .map_err(StageError::internal)
     };
     attr_str("description", meta.description.as_deref().unwrap_or(""))?;
     let emb = meta
@@ -194,8 +191,8 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         .unwrap_or(false);
     f.new_attr::<bool>()
         .create("sim")
-        .map_err(int)?
+        .map_err(StageError::internal)?
         .write_scalar(&sim)
-        .map_err(int)?;
+        .map_err(StageError::internal)?;
     Ok(())
 }

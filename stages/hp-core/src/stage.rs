@@ -502,8 +502,10 @@ impl StageError {
         }
     }
 
-    pub fn internal(msg: impl Into<String>) -> Self {
-        StageError::Internal(msg.into())
+    /// Any message or error value: `.map_err(StageError::internal)` works for every
+    /// `Display` error, so stages need no conversion helper of their own.
+    pub fn internal(msg: impl std::fmt::Display) -> Self {
+        StageError::Internal(msg.to_string())
     }
 
     /// Wrap an I/O error on `path` as internal (use `bad_input` when the file is input).

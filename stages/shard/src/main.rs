@@ -88,10 +88,6 @@ fn main() -> ExitCode {
     stage_main(description(), run)
 }
 
-fn int(e: impl std::fmt::Display) -> StageError {
-    StageError::internal(e.to_string())
-}
-
 /// One frame row, pending in the current row group.
 struct Row {
     frame: i32,
@@ -145,11 +141,12 @@ fn props() -> WriterProperties {
 
 impl ShardWriter {
     fn create(path: &Path) -> Result<ShardWriter, StageError> {
-        let schema = Arc::new(parse_message_type(PARQUET_SCHEMA).map_err(int)?);
+        let schema = Arc::new(parse_message_type(PARQUET_SCHEMA).map_err(StageError::internal)?);
         let f = File::create(path).map_err(|e| StageError::io(path, e))?;
         Ok(ShardWriter {
             path: path.to_path_buf(),
-            w: SerializedFileWriter::new(f, schema, Arc::new(props())).map_err(int)?,
+            w: SerializedFileWriter::new(f, schema, Arc::new(props()))
+                .map_err(StageError::internal)?,
             pending: Vec::new(),
             rows: 0,
             bytes_est: 0,
@@ -277,7 +274,7 @@ impl ShardWriter {
 
     fn finish(mut self) -> Result<(PathBuf, u64, u64), StageError> {
         self.flush()?;
-        self.w.close().map_err(int)?;
+        self.w.close().map_err(StageError::internal)?;
         Ok((self.path, self.rows, self.episodes))
     }
 }
@@ -493,7 +490,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let p = dir.join("index.json");
     std::fs::write(
         &p,
-        serde_json::to_string_pretty(&index).map_err(int)? + "\n",
+        serde_json::to_string_pretty(&index).map_err(StageError::internal)? + "\n",
     )
     .map_err(|e| StageError::io(&p, e))?;
     report.count("shards", shards.len() as u64);

@@ -136,10 +136,6 @@ fn main() -> ExitCode {
     stage_main(description(), run)
 }
 
-fn int(e: impl std::fmt::Display) -> StageError {
-    StageError::internal(e.to_string())
-}
-
 fn rr_err(path: &Path) -> impl Fn(rerun::RecordingStreamError) -> StageError + '_ {
     move |e| StageError::internal(format!("{}: {e}", path.display()))
 }
@@ -378,27 +374,32 @@ fn record_episode(
     let mut variants: BTreeMap<i32, Vec<augment::table::Row>> = BTreeMap::new();
     let mut k_variants = 0usize;
     if let Some(vp) = extra.variants {
-        let p = vp.join("augment.parquet");
-        let mut r =
-            augment::table::Reader::open(&p).map_err(|e| StageError::bad_input(&p, None, e))?;
-        let mut images: Vec<i32> = Vec::new();
-        let mut all = Vec::new();
-        while let Some(g) = r
-            .next_group()
-            .map_err(|e| StageError::bad_input(&p, None, e))?
-        {
-            for row in g {
-                if images.last() != Some(&row.image) {
-                    images.push(row.image);
-                }
-                all.push((row.image, row.variant));
+        // The augmented image rows follow from the sidecar (every `every`-th of
+        // `images`); pick a few evenly spaced ones and read only their rows.
+        let sp = vp.join("augment.json");
+        let side: Value = std::fs::read_to_string(&sp)
+            .map_err(|e| e.to_string())
+            .and_then(|t| serde_json::from_str(&t).map_err(|e| e.to_string()))
+            .map_err(|e| StageError::bad_input(&sp, None, e))?;
+        let (n_images, every) = match (side["images"].as_u64(), side["every"].as_u64()) {
+            (Some(n), Some(e)) if e > 0 => (n, e),
+            _ => {
+                return Err(StageError::bad_input(
+                    &sp,
+                    None,
+                    "no `images` / `every` counts",
+                ));
             }
-        }
-        // A few evenly spaced images; reread to keep only their rows.
+        };
+        let images: Vec<i32> = (0..n_images)
+            .step_by(every as usize)
+            .map(|i| i as i32)
+            .collect();
         let n = extra.augment_frames.min(images.len());
         let want: Vec<i32> = (0..n)
             .map(|i| images[i * images.len() / n.max(1)])
             .collect();
+        let p = vp.join("augment.parquet");
         let mut r =
             augment::table::Reader::open(&p).map_err(|e| StageError::bad_input(&p, None, e))?;
         while let Some(g) = r
@@ -803,7 +804,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let p = out.join("index.json");
     std::fs::write(
         &p,
-        serde_json::to_string_pretty(&index).map_err(int)? + "\n",
+        serde_json::to_string_pretty(&index).map_err(StageError::internal)? + "\n",
     )
     .map_err(|e| StageError::io(&p, e))
 }
