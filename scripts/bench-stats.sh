@@ -4,8 +4,11 @@
 # 1. `episode-stats` + `stats` (per-episode summaries, merged) against the authors'
 #    approach (h5py + numpy mean/std over all frames concatenated, scripts/bench_stats.py)
 #    on the same PH2D-sized synth data (`synth --ph2d-numeric`), one core each.
-# 2. Peak memory of the statistics stages at N1 and N2 episodes (default 1000 and
-#    10000): it must stay flat (within 10 %), the reference's grows with the data.
+# 2. Peak memory of every stage process at N1 and N2 episodes (default 1000 and 10000):
+#    ingest-human and episode-stats (one process per episode), the `stats` reduce and
+#    the `shard` reduce (one process over all episodes). Each must stay flat (within
+#    10 %); the reference's grows with the data. The orchestrator's own peak is reported
+#    beside them: it holds the DAG's index (ids, digests, the lock), not episode data.
 #
 #   bash scripts/bench-stats.sh [N1 N2]
 #
@@ -16,19 +19,20 @@ cd "$(dirname "$0")/.."
 PY=${PY:-/tmp/venv-h5/bin/python}
 B=target/bench-stats
 N1=${1:-1000}; N2=${2:-10000}
-cargo build --release -q --locked -p pipeline -p ingest-human -p episode-stats -p stats -p synth
+cargo build --release -q --locked -p pipeline -p ingest-human -p episode-stats -p stats -p shard -p synth
 # Stage processes run through a wrapper that records each one's peak RSS (KiB), so the
 # stages' memory is told apart from the orchestrator's.
 W=$B/wrap; mkdir -p $W
-for s in ingest-human episode-stats stats; do
+for s in ingest-human episode-stats stats shard; do
   printf '#!/bin/sh\nexec /usr/bin/time -a -o "%s/%s.rss" -f %%M "%s/target/release/%s" "$@"\n' "$PWD/$W" "$s" "$PWD" "$s" > $W/$s
   chmod +x $W/$s
 done
-maxrss() { sort -n "$W/$1.rss" | tail -1 | awk '{print int($1/1024)}'; }
-peak() { awk '/Maximum resident set size/ {print int($6/1024)}' "$1"; }
+maxrss() { sort -n "$W/$1.rss" | tail -1; }  # KiB
+peak() { awk '/Maximum resident set size/ {print $6}' "$1"; }  # KiB
 wall() { awk '/Elapsed \(wall clock\)/ {n=split($8,a,":"); s=0; for(i=1;i<=n;i++) s=s*60+a[i]; print s}' "$1"; }
-echo "| episodes | frames | ingest s | episode-stats s | stats (reduce) s | ours frames/s | episode-stats process peak MiB | stats process peak MiB | pipeline run peak MiB | ref s | ref frames/s | ref peak MiB |"
-echo "|---|---|---|---|---|---|---|---|---|---|---|---|"
+echo "| episodes | frames | ingest s | episode-stats s | stats (reduce) s | shard s | ours frames/s | ingest process peak MiB | episode-stats process peak MiB | stats process peak MiB | shard process peak MiB | orchestrator peak MiB (stats run) | ref s | ref frames/s | ref peak MiB |"
+echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+: > $B/peaks.tsv
 for N in $N1 $N2; do
   D=$B/n$N
   [ -d $D/data/ph2d ] || target/debug/synth generate --out $D/data --ph2d-numeric --human "$N" --robot $((N / 20)) >/dev/null 2>&1
@@ -49,20 +53,44 @@ inputs = { episodes = "ingest.episodes" }
 [stages.stats]
 uses = "stats"
 inputs = { stats = "episode-stats.stats" }
+[stages.shard]
+uses = "shard"
+inputs = { episodes = "ingest.episodes" }
 TOML
   rm -rf $D/build $W/*.rss
-  /usr/bin/time -v target/release/pipeline -m $D/m.toml run ingest --stage-dir target/release 2> $D/ingest.time >/dev/null \
+  /usr/bin/time -v target/release/pipeline -m $D/m.toml run ingest --jobs 2 --stage-dir $W 2> $D/ingest.time >/dev/null \
     || { tail -20 $D/ingest.time; exit 1; }
   /usr/bin/time -v target/release/pipeline -m $D/m.toml run episode-stats --jobs 1 --stage-dir $W 2> $D/map.time >/dev/null \
     || { tail -20 $D/map.time; exit 1; }
   /usr/bin/time -v target/release/pipeline -m $D/m.toml run stats --jobs 1 --stage-dir $W 2> $D/stats.time >/dev/null \
     || { tail -20 $D/stats.time; exit 1; }
+  /usr/bin/time -v target/release/pipeline -m $D/m.toml run shard --jobs 1 --stage-dir $W 2> $D/shard.time >/dev/null \
+    || { tail -20 $D/shard.time; exit 1; }
   /usr/bin/time -v $PY scripts/bench_stats.py $D/data > $D/ref.json 2> $D/ref.time || { cat $D/ref.time; exit 1; }
-  python3 - "$N" "$(wall $D/ingest.time)" "$(wall $D/map.time)" "$(wall $D/stats.time)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(peak $D/stats.time)" $D/ref.json "$(peak $D/ref.time)" <<'PY'
+  printf '%s\t%s\t%s\t%s\t%s\t%s\n' "$N" "$(maxrss ingest-human)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(maxrss shard)" "$(peak $D/stats.time)" >> $B/peaks.tsv
+  python3 - "$N" "$(wall $D/ingest.time)" "$(wall $D/map.time)" "$(wall $D/stats.time)" "$(wall $D/shard.time)" "$(maxrss ingest-human)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(maxrss shard)" "$(peak $D/stats.time)" $D/ref.json "$(peak $D/ref.time)" <<'PY'
 import json, sys
-n, ing, mt, st, mp, sp, pp, ref, rp = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4]), sys.argv[5], sys.argv[6], sys.argv[7], json.load(open(sys.argv[8])), sys.argv[9]
+n = sys.argv[1]
+ing, mt, st, sh = (float(x) for x in sys.argv[2:6])
+ip, mp, sp, shp, pp = (f"{int(x) / 1024:.1f}" for x in sys.argv[6:11])
+ref, rp = json.load(open(sys.argv[11])), f"{int(sys.argv[12]) / 1024:.0f}"
 f = ref["frames"]
-print(f"| {n} | {f} | {ing:.1f} | {mt:.1f} | {st:.1f} | {f/(mt+st):.0f} | {mp} | {sp} | {pp} | {ref['seconds']:.1f} | {f/ref['seconds']:.0f} | {rp} |")
+print(f"| {n} | {f} | {ing:.1f} | {mt:.1f} | {st:.1f} | {sh:.1f} | {f/(mt+st):.0f} | {ip} | {mp} | {sp} | {shp} | {pp} | {ref['seconds']:.1f} | {f/ref['seconds']:.0f} | {rp} |")
 PY
 done
-echo "(episode-stats per episode + the stats reduce, whole pipeline runs, --jobs 1; process peaks from the wrapper, pipeline run peak = the largest process incl. the orchestrator; ref: loop time of h5py + numpy, peak of its process)"
+echo "(episode-stats per episode + the stats reduce, whole pipeline runs, --jobs 1; process peaks (RSS) from the wrapper; orchestrator = the pipeline process of the stats run; ref: loop time of h5py + numpy, peak of its process)"
+# The flat-memory check: every stage process within 10 % from N1 to N2.
+python3 - $B/peaks.tsv <<'PY'
+import sys
+rows = [l.split("\t") for l in open(sys.argv[1]).read().split("\n") if l]
+(n1, *a), (n2, *b) = rows[0], rows[-1]
+names = ["ingest-human", "episode-stats", "stats", "shard"]
+ok = True
+for name, x, y in zip(names, a, b):
+    x, y = int(x), int(y)
+    flat = abs(y - x) <= 0.10 * x
+    ok &= flat
+    print(f"{name}: {x / 1024:.1f} MiB at {n1} episodes, {y / 1024:.1f} MiB at {n2}: {'flat' if flat else 'NOT FLAT'} ({(y - x) / x:+.1%})")
+print(f"orchestrator (the DAG's index, not episode data): {int(a[4]) / 1024:.1f} MiB at {n1}, {int(b[4]) / 1024:.1f} MiB at {n2}")
+sys.exit(0 if ok else 1)
+PY

@@ -19,6 +19,8 @@ use anyhow::{Context, Result};
 use serde::Serialize;
 
 use hp_core::digest::{Digest, KeyBuilder};
+
+use crate::ports::Ports;
 use hp_core::{
     EpisodeInput, Job, JobInput, Labels, PortKind, QuarantineItem, StageKind, StageReport,
 };
@@ -54,7 +56,7 @@ enum How {
 enum St {
     Pending,
     Done {
-        outputs: BTreeMap<String, Digest>,
+        outputs: Ports<Digest>,
         how: How,
     },
     Quarantined {
@@ -78,7 +80,7 @@ struct Task {
     dependents: Vec<usize>,
     st: St,
     key: Option<Digest>,
-    inputs: BTreeMap<String, String>,
+    inputs: Ports<String>,
     members: BTreeMap<String, BTreeMap<String, String>>,
     counters: BTreeMap<String, u64>,
     warnings: Vec<String>,
@@ -92,13 +94,15 @@ struct WorkItem {
     key: Digest,
     binary: PathBuf,
     job: Job,
+    /// The members of each collection input, written beside the job file.
+    members: Vec<(PathBuf, Vec<EpisodeInput>)>,
     tmp: PathBuf,
     log_name: PathBuf,
 }
 
 struct Executed {
     status: TaskStatus,
-    outputs: BTreeMap<String, Digest>,
+    outputs: Ports<Digest>,
     report: StageReport,
 }
 
@@ -229,7 +233,14 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
 
     // Tasks and their dependencies.
     let mut base = vec![usize::MAX; plan.stages.len()];
-    let mut tasks: Vec<Task> = Vec::new();
+    let total: usize = (0..plan.stages.len())
+        .filter(|&s| selection[s])
+        .map(|s| match plan.stages[s].kind() {
+            StageKind::Map => plan.stages[s].episodes.len(),
+            _ => 1,
+        })
+        .sum();
+    let mut tasks: Vec<Task> = Vec::with_capacity(total);
     for (s, st) in plan.stages.iter().enumerate() {
         if !selection[s] {
             continue;
@@ -248,7 +259,7 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
                 dependents: Vec::new(),
                 st: St::Pending,
                 key: None,
-                inputs: BTreeMap::new(),
+                inputs: Ports::new(),
                 members: BTreeMap::new(),
                 counters: BTreeMap::new(),
                 warnings: Vec::new(),
@@ -305,23 +316,31 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
         dry_jobs: Vec::new(),
     };
     sched.run()?;
+    let report = sched.report(started.elapsed(), &selection);
+    let stage_status = sched.stage_status(&selection);
+    let dry_jobs = std::mem::take(&mut sched.dry_jobs);
+    let mut tasks = std::mem::take(&mut sched.tasks);
+    drop(sched);
 
-    // The new lock file: this run's stages replaced, the others kept, removed stages gone.
+    // The new lock file: this run's stages replaced, the others kept, removed stages
+    // gone. Built by moving out of the tasks and the old lock (at 10k episodes copies of
+    // these maps were most of the orchestrator's memory).
     let mut lock = LockFile::default();
     if opts.mode == Mode::Run {
-        for (name, entry) in &old_lock.stages {
-            if let Some(s) = plan.stage_index(name)
-                && !selection[s]
+        let mut old_stages = old_lock.stages;
+        for (s, st) in plan.stages.iter().enumerate() {
+            if !selection[s]
+                && let Some(entry) = old_stages.remove(&st.name)
             {
-                lock.stages.insert(name.clone(), entry.clone());
+                lock.stages.insert(st.name.clone(), entry);
             }
         }
         for (s, st) in plan.stages.iter().enumerate() {
             if !selection[s] {
                 continue;
             }
-            let prev = old_lock.stages.get(&st.name);
-            let same_def = prev.is_some_and(|p| {
+            let mut prev = old_stages.remove(&st.name);
+            let same_def = prev.as_ref().is_some_and(|p| {
                 p.uses == st.desc.name && p.version == st.desc.version && p.params == st.key_params
             });
             let mut entry = LockStage {
@@ -331,28 +350,25 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
                 binary: crate::store::binary_digest(&st.binary)?,
                 tasks: BTreeMap::new(),
             };
-            for t in base[s]..base[s] + stage_len(s) {
-                let task = &sched.tasks[t];
+            for task in &mut tasks[base[s]..base[s] + stage_len(s)] {
                 let name = task_name(plan, task);
-                let fresh = match &task.st {
+                let key = task.key.map(|k| k.to_hex()).unwrap_or_default();
+                let fresh = match std::mem::replace(&mut task.st, St::Pending) {
                     St::Done { outputs, .. } => Some(LockTask {
-                        key: task.key.map(|k| k.to_hex()).unwrap_or_default(),
+                        key,
                         status: TaskStatus::Ok,
-                        inputs: task.inputs.clone(),
-                        members: task.members.clone(),
-                        outputs: outputs
-                            .iter()
-                            .map(|(p, d)| (p.clone(), d.to_hex()))
-                            .collect(),
+                        inputs: std::mem::take(&mut task.inputs),
+                        members: std::mem::take(&mut task.members),
+                        outputs: outputs.into_iter().map(|(p, d)| (p, d.to_hex())).collect(),
                         reason: None,
                     }),
                     St::Quarantined { items, .. } => Some(LockTask {
-                        key: task.key.map(|k| k.to_hex()).unwrap_or_default(),
+                        key,
                         status: TaskStatus::Quarantined,
-                        inputs: task.inputs.clone(),
-                        members: task.members.clone(),
-                        outputs: BTreeMap::new(),
-                        reason: items.first().map(|i| i.reason.clone()),
+                        inputs: std::mem::take(&mut task.inputs),
+                        members: std::mem::take(&mut task.members),
+                        outputs: Ports::new(),
+                        reason: items.into_iter().next().map(|i| i.reason),
                     }),
                     St::Skipped {
                         upstream_failed: false,
@@ -360,8 +376,9 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
                     } => None,
                     // Failed or blocked: keep what was built before, if the definition held.
                     _ => prev
+                        .as_mut()
                         .filter(|_| same_def)
-                        .and_then(|p| p.tasks.get(&name).cloned()),
+                        .and_then(|p| p.tasks.remove(&name)),
                 };
                 if let Some(f) = fresh {
                     entry.tasks.insert(name, f);
@@ -371,12 +388,10 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
         }
     }
 
-    let report = sched.report(started.elapsed(), &selection);
-    let stage_status = sched.stage_status(&selection);
     Ok(Outcome {
         report,
         stage_status,
-        dry_jobs: std::mem::take(&mut sched.dry_jobs),
+        dry_jobs,
         lock,
     })
 }
@@ -387,6 +402,9 @@ fn task_name(plan: &Plan, task: &Task) -> String {
         None => REDUCE_TASK.to_string(),
     }
 }
+
+/// A collection's members file beside the job: `<port>.members.jsonl`.
+const MEMBERS_SUFFIX: &str = ".members.jsonl";
 
 struct Scheduler<'a> {
     plan: &'a Plan,
@@ -609,8 +627,9 @@ impl Scheduler<'_> {
 
         // Gather inputs.
         let mut inputs: BTreeMap<String, JobInput> = BTreeMap::new();
-        let mut digests: BTreeMap<String, String> = BTreeMap::new();
+        let mut digests: Ports<String> = Ports::new();
         let mut members: BTreeMap<String, BTreeMap<String, String>> = BTreeMap::new();
+        let mut lists: Vec<(PathBuf, Vec<EpisodeInput>)> = Vec::new();
         let mut key = KeyBuilder::new("hp-task-key/1");
         key.str(&st.desc.name)
             .u64(u64::from(st.desc.version))
@@ -714,7 +733,16 @@ impl Scheduler<'_> {
                     key.digest(&sd);
                     digests.insert(port.name.clone(), sd.to_hex());
                     members.insert(port.name.clone(), m);
-                    inputs.insert(port.name.clone(), JobInput::Collection { episodes: list });
+                    // Relative here; `job` places it in the task's work folder.
+                    let file = PathBuf::from(format!("{}{MEMBERS_SUFFIX}", port.name));
+                    inputs.insert(
+                        port.name.clone(),
+                        JobInput::Collection {
+                            count: list.len() as u64,
+                            members: file.clone(),
+                        },
+                    );
+                    lists.push((file, list));
                 }
                 PortKind::Artifact => {
                     let Src::Stage { stage, port: p } = &port.sources[0] else {
@@ -813,6 +841,7 @@ impl Scheduler<'_> {
             key,
             binary: st.binary.clone(),
             job,
+            members: lists.into_iter().map(|(f, l)| (tmp.join(f), l)).collect(),
             tmp,
             log_name,
         }))
@@ -830,7 +859,19 @@ impl Scheduler<'_> {
             key: key.to_hex(),
             episode: task.ep.map(|i| st.episodes[i].clone()),
             params: st.params.clone(),
-            inputs,
+            inputs: inputs
+                .into_iter()
+                .map(|(port, input)| match input {
+                    JobInput::Collection { count, members } => (
+                        port,
+                        JobInput::Collection {
+                            count,
+                            members: tmp.join(members),
+                        },
+                    ),
+                    other => (port, other),
+                })
+                .collect(),
             outputs: st
                 .desc
                 .outputs
@@ -914,8 +955,8 @@ impl Scheduler<'_> {
     }
 
     /// Recorded outputs (hex digests), if every one of them is in the store.
-    fn committed(&self, outputs: &BTreeMap<String, String>) -> Option<BTreeMap<String, Digest>> {
-        let parsed: Option<BTreeMap<String, Digest>> = outputs
+    fn committed(&self, outputs: &Ports<String>) -> Option<Ports<Digest>> {
+        let parsed: Option<Ports<Digest>> = outputs
             .iter()
             .map(|(p, d)| Some((p.clone(), Digest::from_hex(d)?)))
             .collect();
@@ -1199,7 +1240,7 @@ fn episode_input_digest(e: &EpisodeInput) -> Digest {
 }
 
 /// Per input port, a digest (hex).
-type Digests = BTreeMap<String, String>;
+type Digests = Ports<String>;
 /// Per collection port, each member episode's input digest (hex).
 type Members = BTreeMap<String, BTreeMap<String, String>>;
 
@@ -1215,6 +1256,9 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
     let io = |e: std::io::Error| format!("{}: {e}", tmp.display());
     for dir in item.job.outputs.values() {
         fs::create_dir_all(dir).map_err(io)?;
+    }
+    for (path, list) in &item.members {
+        hp_core::stage::write_members(path, list).map_err(io)?;
     }
     let job_path = tmp.join("job.json");
     fs::write(
@@ -1254,7 +1298,11 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
     if let Ok(entries) = fs::read_dir(tmp) {
         for e in entries.flatten() {
             let n = e.file_name().to_string_lossy().to_string();
-            if !allowed.contains(&n.as_str()) {
+            let members = item
+                .members
+                .iter()
+                .any(|(p, _)| p.file_name() == Some(e.file_name().as_os_str()));
+            if !allowed.contains(&n.as_str()) && !members {
                 return Err(format!(
                     "stage wrote `{n}` outside its output folders (in {})",
                     tmp.display()
@@ -1278,7 +1326,7 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
             let episode = item.job.episode.as_deref();
             let quarantined =
                 episode.is_some_and(|id| report.quarantined.iter().any(|q| q.item == id));
-            let mut outputs = BTreeMap::new();
+            let mut outputs = Ports::new();
             for (port, dir) in &item.job.outputs {
                 let d = store.commit_dir(dir).map_err(|e| format!("{e:#}"))?;
                 outputs.insert(port.clone(), d);
@@ -1338,7 +1386,7 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
                 stage: item.job.stage.clone(),
                 version: item.job.version,
                 status: TaskStatus::Quarantined,
-                outputs: BTreeMap::new(),
+                outputs: Ports::new(),
                 quarantined: report.quarantined.clone(),
                 counters: report.counters.clone(),
                 warnings: report.warnings.clone(),
@@ -1346,7 +1394,7 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
             store.write_run_record(&rec).map_err(|e| format!("{e:#}"))?;
             Ok(Executed {
                 status: TaskStatus::Quarantined,
-                outputs: BTreeMap::new(),
+                outputs: Ports::new(),
                 report,
             })
         }

@@ -7,6 +7,7 @@
 mod exec;
 mod manifest;
 mod plan;
+mod ports;
 mod store;
 
 use std::io::Write;

@@ -26,6 +26,7 @@ use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+use crate::ports::Ports;
 use hp_core::QuarantineItem;
 use hp_core::digest::{self, Digest};
 use hp_core::schema;
@@ -137,9 +138,11 @@ impl Store {
 
     pub fn read_lock(&self) -> Result<LockFile> {
         let path = self.lock_path();
-        match fs::read(&path) {
-            Ok(bytes) => {
-                let lock: LockFile = serde_json::from_slice(&bytes)
+        match fs::File::open(&path) {
+            Ok(f) => {
+                // Parsed from a buffered reader: the lock of a large build is megabytes,
+                // and holding its text beside the parsed form doubled the peak.
+                let lock: LockFile = serde_json::from_reader(io::BufReader::new(f))
                     .with_context(|| format!("reading {}", path.display()))?;
                 schema::check_compatible(schema::LOCK, &lock.schema)
                     .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
@@ -159,7 +162,7 @@ impl Store {
             .finish()
             .to_hex();
         let path = self.lock_path();
-        if fs::read(&path).ok().as_deref() != Some(bytes.as_slice()) {
+        if !same_bytes(&path, &bytes) {
             write_atomic(&path, &bytes)?;
         }
         Ok(d)
@@ -333,6 +336,33 @@ fn remove_empty_dirs(dir: &Path) -> io::Result<bool> {
 }
 
 /// Write through a temporary file and a rename, so readers see the old or the new bytes.
+/// Whether the file at `path` holds exactly `bytes` (compared in chunks, not read whole).
+fn same_bytes(path: &Path, bytes: &[u8]) -> bool {
+    use std::io::Read;
+    let Ok(f) = fs::File::open(path) else {
+        return false;
+    };
+    if f.metadata().map(|m| m.len()).ok() != Some(bytes.len() as u64) {
+        return false;
+    }
+    let mut r = io::BufReader::new(f);
+    let mut buf = [0u8; 64 * 1024];
+    let mut at = 0;
+    loop {
+        match r.read(&mut buf) {
+            Ok(0) => return at == bytes.len(),
+            Ok(n) => {
+                if bytes.get(at..at + n) != Some(&buf[..n]) {
+                    return false;
+                }
+                at += n;
+            }
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+            Err(_) => return false,
+        }
+    }
+}
+
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
     let tmp = path.with_file_name(format!(
@@ -391,11 +421,11 @@ pub struct LockTask {
     pub key: String,
     pub status: TaskStatus,
     /// Per input port: the digest of what arrived (episode + labels, artifact, or set).
-    pub inputs: BTreeMap<String, String>,
+    pub inputs: Ports<String>,
     /// Reduce stages: per collection port, each member episode's input digest.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub members: BTreeMap<String, BTreeMap<String, String>>,
-    pub outputs: BTreeMap<String, String>,
+    pub outputs: Ports<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
 }
@@ -408,7 +438,7 @@ pub struct RunRecord {
     pub stage: String,
     pub version: u32,
     pub status: TaskStatus,
-    pub outputs: BTreeMap<String, String>,
+    pub outputs: Ports<String>,
     #[serde(default)]
     pub quarantined: Vec<QuarantineItem>,
     #[serde(default)]

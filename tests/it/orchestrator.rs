@@ -591,7 +591,7 @@ fn dry_run_prints_the_jobs_and_runs_nothing() {
     let out = case.pipeline(&["run", "--dry-run"]).ok().stdout;
     assert_eq!(out.matches("# job ").count(), 5, "{out}");
     assert!(out.contains("# job double/ep_0 — would run: never built"));
-    assert!(out.contains("\"schema\": \"hp.job/1\""));
+    assert!(out.contains("\"schema\": \"hp.job/2\""));
     assert!(out.contains("<pending: output of `double`>"));
     assert!(!case.dir.join("build/pipeline.lock").exists());
     case.pipeline(&["run"]).ok();

@@ -35,7 +35,7 @@ fn stages_describe_themselves() {
 
 fn job(case: &Case, file: &str) -> Value {
     json!({
-        "schema": "hp.job/1", "stage": "hp-test-map", "version": 1, "instance": "by-hand",
+        "schema": "hp.job/2", "stage": "hp-test-map", "version": 1, "instance": "by-hand",
         "kind": "map", "key": "0", "episode": "e",
         "params": { "factor": 10.0, "offset": 0.0, "sleep_ms": 0 },
         "inputs": { "episodes": { "kind": "episode", "episode": {
@@ -77,10 +77,76 @@ fn a_job_file_runs_by_hand_with_meaningful_exit_codes() {
     assert!(String::from_utf8_lossy(&bad.stderr).contains("frame 1: `nope` is not a number"));
 
     let mut newer = job(&case, "raw/e.txt");
-    newer["schema"] = json!("hp.job/2");
+    newer["schema"] = json!("hp.job/3");
     let r = run(&newer);
     assert_eq!(r.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&r.stderr).contains("newer than this reader understands"));
+}
+
+/// A reduce job's collection is a members file streamed line by line: the stage reads
+/// every member, and a file that is short, unsorted or unreadable is an internal error
+/// (exit 2) that names the file and line, never a silently smaller dataset.
+#[test]
+fn collection_members_stream_and_are_checked() {
+    let case = Case::new("members");
+    for (id, v) in [("a", "1\n2\n"), ("b", "3\n"), ("c", "4\n")] {
+        case.write(&format!("raw/{id}.txt"), v);
+    }
+    std::fs::create_dir_all(case.dir.join("out/summary")).unwrap();
+    let member = |id: &str| {
+        json!({"id": id, "path": case.dir.join(format!("raw/{id}.txt")), "labels": {"task": "pour"}, "digest": "x"})
+            .to_string()
+    };
+    let run = |ids: &[&str], count: u64| {
+        let lines: Vec<String> = ids.iter().map(|i| member(i)).collect();
+        case.write("episodes.members.jsonl", &(lines.join("\n") + "\n"));
+        let job = json!({
+            "schema": "hp.job/2", "stage": "hp-test-reduce", "version": 1, "instance": "by-hand",
+            "kind": "reduce", "key": "0", "params": { "sleep_ms": 0 },
+            "inputs": { "episodes": { "kind": "collection", "count": count,
+                "members": case.dir.join("episodes.members.jsonl") } },
+            "outputs": { "summary": case.dir.join("out/summary") },
+            "report": case.dir.join("report.json"),
+        });
+        case.write("job.json", &job.to_string());
+        Command::new(bin_dir().join("hp-test-reduce"))
+            .args(["run", "--job"])
+            .arg(case.dir.join("job.json"))
+            .output()
+            .unwrap()
+    };
+    let ok = run(&["a", "b", "c"], 3);
+    assert_eq!(
+        ok.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    let s: Value = serde_json::from_str(&case.read("out/summary/summary.json")).unwrap();
+    assert_eq!(s["count"], 3);
+    assert_eq!(s["total"], 10.0);
+    for (ids, count, why) in [
+        (&["a", "b"][..], 3, "line 3: ends after 2 of 3 episodes"),
+        (
+            &["a", "c", "b"][..],
+            3,
+            "line 3: episode `b` is out of id order",
+        ),
+        (&["a", "a"][..], 2, "line 2: episode `a` is out of id order"),
+        (
+            &["a", "b", "c"][..],
+            2,
+            "line 3: more than the 2 episodes announced",
+        ),
+    ] {
+        let r = run(ids, count);
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert_eq!(r.status.code(), Some(2), "{ids:?}: {err}");
+        assert!(
+            err.contains("episodes.members.jsonl") && err.contains(why),
+            "{ids:?}: {err}"
+        );
+    }
 }
 
 /// Every protocol schema id has its file in `schemas/`, and what the binaries write
@@ -113,6 +179,18 @@ fn schema_files_match_what_is_written() {
     let json_text = &first_job[first_job.find('{').unwrap()..];
     let job: Value = serde_json::from_str(json_text).unwrap();
     conforms(&load(hp_core::schema::JOB), &job, "job");
+    // A reduce job: its collection is a members file, each line a `$defs/member`.
+    let reduce_job = dry
+        .split("# job ")
+        .find(|j| j.contains("\"kind\": \"reduce\""))
+        .unwrap();
+    let reduce_job: Value =
+        serde_json::from_str(&reduce_job[reduce_job.find('{').unwrap()..]).unwrap();
+    conforms(&load(hp_core::schema::JOB), &reduce_job, "reduce job");
+    assert!(
+        reduce_job["inputs"]["episodes"]["count"].is_u64(),
+        "{reduce_job}"
+    );
     case.pipeline(&["run"]).ok();
     let lock: Value = serde_json::from_str(&case.read("build/pipeline.lock")).unwrap();
     conforms(&load(hp_core::schema::LOCK), &lock, "lock");

@@ -5,7 +5,7 @@
 //! repository root (`schemas/<name>.v<major>.schema.json`).
 
 /// The job file `pipeline` writes for one stage execution.
-pub const JOB: &str = "hp.job/1";
+pub const JOB: &str = "hp.job/2";
 /// What `<stage> describe` prints.
 pub const STAGE_DESCRIPTION: &str = "hp.stage-description/1";
 /// The structured report a stage writes next to its outputs.

@@ -288,9 +288,20 @@ pub struct EpisodeInput {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
 pub enum JobInput {
-    Episode { episode: EpisodeInput },
-    Collection { episodes: Vec<EpisodeInput> },
-    Artifact { path: PathBuf, digest: String },
+    Episode {
+        episode: EpisodeInput,
+    },
+    /// `count` episodes, one JSON [`EpisodeInput`] per line of the file `members`,
+    /// sorted by id: a stage streams them ([`Job::collection`]) instead of holding a
+    /// 27k-episode list in memory.
+    Collection {
+        count: u64,
+        members: PathBuf,
+    },
+    Artifact {
+        path: PathBuf,
+        digest: String,
+    },
 }
 
 /// The job file: everything one execution of a stage may use.
@@ -387,9 +398,22 @@ impl Job {
         self.inputs.contains_key(port)
     }
 
-    pub fn collection(&self, port: &str) -> Result<&[EpisodeInput], StageError> {
+    /// The episodes of a reduce job's collection port, streamed from its members file
+    /// in id order (strictly increasing ids; a short, unsorted or unreadable file is an
+    /// internal error, since `pipeline` wrote it).
+    pub fn collection(&self, port: &str) -> Result<Members, StageError> {
         match self.inputs.get(port) {
-            Some(JobInput::Collection { episodes }) => Ok(episodes),
+            Some(JobInput::Collection { count, members }) => Members::open(members, *count),
+            _ => Err(StageError::internal(format!(
+                "job has no collection input `{port}`"
+            ))),
+        }
+    }
+
+    /// How many episodes a collection port holds (without reading them).
+    pub fn collection_len(&self, port: &str) -> Result<u64, StageError> {
+        match self.inputs.get(port) {
+            Some(JobInput::Collection { count, .. }) => Ok(*count),
             _ => Err(StageError::internal(format!(
                 "job has no collection input `{port}`"
             ))),
@@ -401,6 +425,98 @@ impl Job {
             .get(port)
             .map(PathBuf::as_path)
             .ok_or_else(|| StageError::internal(format!("job has no output `{port}`")))
+    }
+}
+
+/// Write a collection's members file: one JSON object per line, in the order given
+/// (which must be by id).
+pub fn write_members<'a>(
+    path: &Path,
+    episodes: impl IntoIterator<Item = &'a EpisodeInput>,
+) -> std::io::Result<u64> {
+    let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
+    let mut n = 0;
+    for e in episodes {
+        serde_json::to_writer(&mut w, e)?;
+        w.write_all(b"\n")?;
+        n += 1;
+    }
+    w.flush()?;
+    Ok(n)
+}
+
+/// The episodes of a collection, read one line at a time.
+pub struct Members {
+    path: PathBuf,
+    lines: std::io::Lines<std::io::BufReader<std::fs::File>>,
+    expected: u64,
+    read: u64,
+    last: Option<String>,
+    done: bool,
+}
+
+impl Members {
+    fn open(path: &Path, expected: u64) -> Result<Members, StageError> {
+        use std::io::BufRead;
+        let f = std::fs::File::open(path).map_err(|e| {
+            StageError::internal(format!("collection members {}: {e}", path.display()))
+        })?;
+        Ok(Members {
+            path: path.to_path_buf(),
+            lines: std::io::BufReader::new(f).lines(),
+            expected,
+            read: 0,
+            last: None,
+            done: false,
+        })
+    }
+
+    fn fail(&mut self, what: String) -> Option<Result<EpisodeInput, StageError>> {
+        self.done = true;
+        Some(Err(StageError::internal(format!(
+            "collection members {} line {}: {what}",
+            self.path.display(),
+            self.read + 1
+        ))))
+    }
+}
+
+impl Iterator for Members {
+    type Item = Result<EpisodeInput, StageError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.done {
+            return None;
+        }
+        match self.lines.next() {
+            None if self.read == self.expected => {
+                self.done = true;
+                None
+            }
+            None => {
+                let e = format!("ends after {} of {} episodes", self.read, self.expected);
+                self.fail(e)
+            }
+            Some(Err(e)) => self.fail(e.to_string()),
+            Some(Ok(line)) => {
+                let e: EpisodeInput = match serde_json::from_str(&line) {
+                    Ok(e) => e,
+                    Err(e) => return self.fail(e.to_string()),
+                };
+                if self.read == self.expected {
+                    return self.fail(format!(
+                        "more than the {} episodes announced",
+                        self.expected
+                    ));
+                }
+                if self.last.as_deref().is_some_and(|l| l >= e.id.as_str()) {
+                    return self.fail(format!("episode `{}` is out of id order", e.id));
+                }
+                self.last = Some(e.id.clone());
+                self.read += 1;
+                Some(Ok(e))
+            }
+        }
     }
 }
 

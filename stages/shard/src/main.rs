@@ -28,7 +28,7 @@ use parquet::basic::{Compression, ZstdLevel};
 use parquet::column::writer::ColumnWriter;
 use parquet::data_type::ByteArray;
 use parquet::file::metadata::KeyValue;
-use parquet::file::properties::WriterProperties;
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::file::writer::SerializedFileWriter;
 use parquet::schema::parser::parse_message_type;
 use parquet::schema::types::ColumnPath;
@@ -36,7 +36,11 @@ use serde_json::{Value, json};
 
 const SCHEMA: &str = "hp.shards/1";
 /// Rows per row group: ~8 MB of 320×240 stereo JPEG.
-const ROWS_PER_GROUP: usize = 256;
+/// A row group closes at this many rows or [`GROUP_BYTES`], whichever comes first:
+/// about 8 MB either way (4096 numeric rows; about 200 stereo JPEG rows), so a 256 MB
+/// shard has some 30 row groups and its footer, held until the shard closes, stays small.
+const ROWS_PER_GROUP: usize = 4096;
+const GROUP_BYTES: u64 = 8 << 20;
 
 const PARQUET_SCHEMA: &str = "
 message hp_shard {
@@ -116,6 +120,7 @@ struct ShardWriter {
     path: PathBuf,
     w: SerializedFileWriter<File>,
     pending: Vec<(Row, Arc<EpisodeCols>)>,
+    pending_bytes: u64,
     rows: u64,
     bytes_est: u64,
     episodes: u64,
@@ -128,13 +133,18 @@ fn props() -> WriterProperties {
             "hp.schema".to_string(),
             SCHEMA.to_string(),
         )]))
-        .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("level")));
-    // JPEG does not compress: store those two columns as they are.
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("level")))
+        // Statistics per column chunk, not per page: the page-level column index is held
+        // until the shard closes and grows with its row groups.
+        .set_statistics_enabled(EnabledStatistics::Chunk);
+    // JPEG does not compress: store those two columns as they are, without statistics
+    // (a JPEG's min and max are whole images, kept in the footer for nothing).
     for c in ["left", "right"] {
         let p = ColumnPath::from(c);
         b = b
             .set_column_compression(p.clone(), Compression::UNCOMPRESSED)
-            .set_column_dictionary_enabled(p, false);
+            .set_column_dictionary_enabled(p.clone(), false)
+            .set_column_statistics_enabled(p, EnabledStatistics::None);
     }
     b.build()
 }
@@ -148,6 +158,7 @@ impl ShardWriter {
             w: SerializedFileWriter::new(f, schema, Arc::new(props()))
                 .map_err(StageError::internal)?,
             pending: Vec::new(),
+            pending_bytes: 0,
             rows: 0,
             bytes_est: 0,
             episodes: 0,
@@ -156,11 +167,13 @@ impl ShardWriter {
 
     fn push(&mut self, r: Row, cols: &Arc<EpisodeCols>) -> Result<(), StageError> {
         self.rows += 1;
-        self.bytes_est += (r.left.as_ref().map_or(0, Vec::len)
+        let bytes = (r.left.as_ref().map_or(0, Vec::len)
             + r.right.as_ref().map_or(0, Vec::len)
             + 8 * (r.state.len() + r.action.len())) as u64;
+        self.bytes_est += bytes;
+        self.pending_bytes += bytes;
         self.pending.push((r, cols.clone()));
-        if self.pending.len() >= ROWS_PER_GROUP {
+        if self.pending.len() >= ROWS_PER_GROUP || self.pending_bytes >= GROUP_BYTES {
             self.flush()?;
         }
         Ok(())
@@ -171,6 +184,7 @@ impl ShardWriter {
             return Ok(());
         }
         let rows = std::mem::take(&mut self.pending);
+        self.pending_bytes = 0;
         let strs = |f: &dyn Fn(&EpisodeCols) -> Option<&String>| -> (Vec<ByteArray>, Vec<i16>) {
             let mut v = Vec::new();
             let mut d = Vec::new();
@@ -351,6 +365,77 @@ fn digest(path: &Path) -> Result<String, StageError> {
     Ok(h.finalize().to_hex().to_string())
 }
 
+/// `index.json`, written as it goes: the fixed fields, then `episodes` one compact entry
+/// per line, then the fields known only at the end (`shards`, `counts`).
+struct IndexWriter {
+    path: std::path::PathBuf,
+    w: std::io::BufWriter<std::fs::File>,
+    episodes: u64,
+}
+
+impl IndexWriter {
+    fn create(path: &std::path::Path, target_mb: f64) -> Result<IndexWriter, StageError> {
+        let f = std::fs::File::create(path).map_err(|e| StageError::io(path, e))?;
+        let mut w = IndexWriter {
+            path: path.to_path_buf(),
+            w: std::io::BufWriter::new(f),
+            episodes: 0,
+        };
+        let head = json!({"schema": SCHEMA, "target_mb": target_mb, "columns": COLUMNS});
+        let head = head.to_string();
+        // `{...}` without its closing brace, then the episodes array.
+        w.put(&head[..head.len() - 1])?;
+        w.put(",\n\"episodes\": [")?;
+        Ok(w)
+    }
+
+    fn put(&mut self, s: &str) -> Result<(), StageError> {
+        use std::io::Write;
+        self.w
+            .write_all(s.as_bytes())
+            .map_err(|e| StageError::io(&self.path, e))
+    }
+
+    fn episode(&mut self, e: &Value) -> Result<(), StageError> {
+        let sep = if self.episodes == 0 { "\n" } else { ",\n" };
+        self.put(sep)?;
+        self.put(&e.to_string())?;
+        self.episodes += 1;
+        Ok(())
+    }
+
+    /// Close the array, append the fields of `tail` (an object) and the final brace.
+    fn finish(mut self, tail: &Value) -> Result<u64, StageError> {
+        use std::io::Write;
+        self.put("\n]")?;
+        for (k, v) in tail.as_object().into_iter().flatten() {
+            let text = serde_json::to_string_pretty(v).map_err(StageError::internal)?;
+            self.put(&format!(",\n{}: {text}", Value::from(k.as_str())))?;
+        }
+        self.put("\n}\n")?;
+        self.w.flush().map_err(|e| StageError::io(&self.path, e))?;
+        Ok(self.episodes)
+    }
+}
+
+const COLUMNS: [&str; 15] = [
+    "episode",
+    "embodiment",
+    "task",
+    "description",
+    "background",
+    "object",
+    "placement",
+    "split",
+    "frame",
+    "t_ns",
+    "state",
+    "action",
+    "left",
+    "right",
+    "channel_order",
+];
+
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let target_mb = job.param_f64("target_mb")?;
     if !(target_mb.is_finite() && target_mb > 0.0) {
@@ -360,10 +445,13 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     }
     let target = (target_mb * 1e6) as u64;
     let dir = job.output_dir("shards")?;
-    let mut inputs: Vec<&EpisodeInput> = job.collection("episodes")?.iter().collect();
-    inputs.sort_by(|a, b| a.id.cmp(&b.id));
+    // Streamed: members arrive in id order; each episode's index entry is written to
+    // `index.json` as soon as it is known, so memory holds one episode, one row group
+    // and the per-shard lines, whatever the number of episodes.
+    let inputs = job.collection("episodes")?;
     let mut shards: Vec<Value> = Vec::new();
-    let mut episodes: Vec<Value> = Vec::new();
+    let p = dir.join("index.json");
+    let mut index = IndexWriter::create(&p, target_mb)?;
     let (mut by_emb, mut by_task) = (BTreeMap::new(), BTreeMap::new());
     let mut by_label: BTreeMap<String, BTreeMap<String, Count>> = BTreeMap::new();
     let mut cur: Option<ShardWriter> = None;
@@ -379,6 +467,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         Ok(())
     };
     for ep in inputs {
+        let ep: EpisodeInput = ep?;
         let d = &ep.path;
         let meta: EpisodeMeta =
             hp_episode::read_meta(d).map_err(|e| StageError::bad_input(d, None, e.to_string()))?;
@@ -464,36 +553,26 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 add(by_label.entry(k.into()).or_default(), &v, n);
             }
         }
-        episodes.push(json!({
+        index.episode(&json!({
             "episode": meta.id, "shard": shards.len(), "first_row": first_row, "frames": n,
             "embodiment": meta.embodiment, "task": cols.task, "description": cols.description,
             "labels": meta.labels, "channel_order": cols.channel_order,
             "source_digests": meta.digests, "transforms": meta.transforms,
-        }));
+        }))?;
         report.count("frames", n);
     }
     if let Some(w) = cur.take() {
         close(w, &mut shards)?;
     }
-    let index = json!({
-        "schema": SCHEMA,
-        "target_mb": target_mb,
+    let episodes = index.finish(&json!({
         "shards": shards,
-        "episodes": episodes,
         "counts": {
             "embodiment": counts_json(&by_emb),
             "task": counts_json(&by_task),
             "label": by_label.iter().map(|(k, m)| (k.clone(), counts_json(m))).collect::<serde_json::Map<_, _>>(),
         },
-        "columns": ["episode", "embodiment", "task", "description", "background", "object", "placement", "split", "frame", "t_ns", "state", "action", "left", "right", "channel_order"],
-    });
-    let p = dir.join("index.json");
-    std::fs::write(
-        &p,
-        serde_json::to_string_pretty(&index).map_err(StageError::internal)? + "\n",
-    )
-    .map_err(|e| StageError::io(&p, e))?;
+    }))?;
     report.count("shards", shards.len() as u64);
-    report.count("episodes", episodes.len() as u64);
+    report.count("episodes", episodes);
     Ok(())
 }

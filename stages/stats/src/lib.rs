@@ -85,7 +85,7 @@ impl Summary {
     }
 
     /// The moments, min and max of `o` merged into `self`; the sketch is left alone.
-    fn merge_moments(&mut self, o: &Summary) {
+    pub fn merge_moments(&mut self, o: &Summary) {
         if o.count == 0 {
             return;
         }
@@ -189,6 +189,199 @@ impl Merger {
     }
 }
 
+/// Exact `inverted_cdf` quantiles of the merged histograms of many summaries, in memory
+/// that does not grow with their number (the reduce at 10k episodes must not hold a
+/// merged sketch whose size grows with the data).
+///
+/// Radix selection over repeated passes: the first window of each dimension is the bin
+/// range [bin(min), bin(max)]; each pass counts the incoming sketches into [`SLOTS`]
+/// slots of every open window and narrows each target (one per quantile) to the slot
+/// holding its rank, until a window is one bin. The answer is the bin that
+/// [`Summary::quantile`] finds in the merged sketch, bin for bin; memory is
+/// `DIM × 5 × SLOTS` counters at most; passes ⌈log_SLOTS(range / BIN)⌉ (2 for ranges
+/// up to 6.5 units, 3 up to 1.6 km).
+pub struct QuantileSelect {
+    min: Vec<f64>,
+    max: Vec<f64>,
+    dims: Vec<DimSelect>,
+}
+
+pub const SLOTS: i64 = 256;
+
+struct DimSelect {
+    /// One per entry of [`QUANTILES`].
+    targets: Vec<Target>,
+    /// Open windows, shared by targets that share one: (start, end, width, counts).
+    windows: Vec<Window>,
+}
+
+#[derive(Clone, Copy)]
+struct Target {
+    rank: u64,
+    /// Count of values below the current window.
+    below: u64,
+    window: Option<usize>,
+    found: Option<i64>,
+}
+
+struct Window {
+    start: i64,
+    end: i64,
+    width: i64,
+    counts: Vec<u64>,
+}
+
+impl Window {
+    fn new(start: i64, end: i64) -> Window {
+        let len = end - start;
+        let width = (len + SLOTS - 1) / SLOTS;
+        let n = ((len + width - 1) / width) as usize;
+        Window {
+            start,
+            end,
+            width,
+            counts: vec![0; n],
+        }
+    }
+}
+
+impl QuantileSelect {
+    /// For a merged summary's count, min and max (moments merged in a first pass).
+    pub fn new(count: u64, min: &[f64], max: &[f64]) -> QuantileSelect {
+        let dims = (0..DIM)
+            .map(|k| {
+                let usable = count > 0 && min[k].is_finite() && max[k].is_finite();
+                let mut windows = Vec::new();
+                if usable {
+                    let lo = (min[k] / BIN).floor() as i64;
+                    let hi = (max[k] / BIN).floor() as i64;
+                    windows.push(Window::new(lo, hi + 1));
+                }
+                let targets = QUANTILES
+                    .iter()
+                    .map(|&(_, q)| Target {
+                        rank: ((q * count as f64).ceil() as u64).clamp(1, count.max(1)),
+                        below: 0,
+                        window: usable.then_some(0),
+                        found: None,
+                    })
+                    .collect();
+                DimSelect { targets, windows }
+            })
+            .collect();
+        QuantileSelect {
+            min: min.to_vec(),
+            max: max.to_vec(),
+            dims,
+        }
+    }
+
+    /// Whether another pass over the sketches is needed.
+    pub fn pending(&self) -> bool {
+        self.dims.iter().any(|d| !d.windows.is_empty())
+    }
+
+    /// Count one summary's sketch into the open windows.
+    pub fn add(&mut self, sketch: &[Vec<(i64, u64)>]) {
+        for (d, sk) in self.dims.iter_mut().zip(sketch) {
+            for w in &mut d.windows {
+                // Sketches are sorted by bin: skip to the window.
+                let from = sk.partition_point(|&(b, _)| b < w.start);
+                for &(b, c) in &sk[from..] {
+                    if b >= w.end {
+                        break;
+                    }
+                    w.counts[((b - w.start) / w.width) as usize] += c;
+                }
+            }
+        }
+    }
+
+    /// Narrow every target to the slot holding its rank; open the next windows.
+    pub fn end_pass(&mut self) {
+        for d in &mut self.dims {
+            let mut next: Vec<Window> = Vec::new();
+            for t in &mut d.targets {
+                let Some(wi) = t.window.take() else { continue };
+                let w = &d.windows[wi];
+                let mut cum = t.below;
+                let mut hit = None;
+                for (i, &c) in w.counts.iter().enumerate() {
+                    if cum + c >= t.rank {
+                        hit = Some(i as i64);
+                        break;
+                    }
+                    cum += c;
+                }
+                // Counts that do not reach the rank (sketches that disagree with the
+                // count) leave the target unanswered rather than wrong.
+                let Some(i) = hit else { continue };
+                let start = w.start + i * w.width;
+                let end = (start + w.width).min(w.end);
+                t.below = cum;
+                if end - start == 1 {
+                    t.found = Some(start);
+                    continue;
+                }
+                let at = match next.iter().position(|n| n.start == start && n.end == end) {
+                    Some(j) => j,
+                    None => {
+                        next.push(Window::new(start, end));
+                        next.len() - 1
+                    }
+                };
+                t.window = Some(at);
+            }
+            d.windows = next;
+        }
+    }
+
+    /// Quantile `j` (index into [`QUANTILES`]) of dimension `k`, once no pass is pending:
+    /// the bin centre clamped into [min, max], as [`Summary::quantile`].
+    pub fn quantile(&self, k: usize, j: usize) -> Option<f64> {
+        let b = self.dims[k].targets[j].found?;
+        Some(((b as f64 + 0.5) * BIN).clamp(self.min[k], self.max[k]))
+    }
+}
+
+/// Equal-width histograms over [min, max] per dimension, counted from the sketches' bin
+/// centres (clamped into the range): fixed memory, added summary by summary.
+pub struct CoarseHistograms {
+    min: Vec<f64>,
+    max: Vec<f64>,
+    pub counts: Vec<Vec<u64>>,
+}
+
+impl CoarseHistograms {
+    pub fn new(bins: usize, min: &[f64], max: &[f64]) -> CoarseHistograms {
+        CoarseHistograms {
+            min: min.to_vec(),
+            max: max.to_vec(),
+            counts: vec![vec![0; bins]; DIM],
+        }
+    }
+
+    pub fn add(&mut self, sketch: &[Vec<(i64, u64)>]) {
+        for (k, sk) in sketch.iter().enumerate().take(DIM) {
+            let (lo, hi) = (self.min[k], self.max[k]);
+            if !(lo.is_finite() && hi.is_finite()) {
+                continue;
+            }
+            let bins = self.counts[k].len();
+            let w = (hi - lo).max(f64::MIN_POSITIVE);
+            for &(b, n) in sk {
+                let v = ((b as f64 + 0.5) * BIN).clamp(lo, hi);
+                let i = (((v - lo) / w) * bins as f64) as usize;
+                self.counts[k][i.min(bins - 1)] += n;
+            }
+        }
+    }
+
+    pub fn range(&self, k: usize) -> (f64, f64) {
+        (self.min[k], self.max[k])
+    }
+}
+
 /// One episode's statistics file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeStats {
@@ -234,6 +427,53 @@ mod tests {
             assert!((m.mean[k] - r.mean[k]).abs() <= 1e-12 * r.mean[k].abs().max(1.0));
             assert!((m.std_n1()[k] - r.std_n1()[k]).abs() <= 1e-12 * r.std_n1()[k]);
             assert_eq!((m.min[k], m.max[k]), (r.min[k], r.max[k]));
+        }
+    }
+
+    /// The streaming selection answers exactly what the merged sketch answers, over many
+    /// summaries, with an outlier that stretches the range (three passes), and for a
+    /// constant dimension.
+    #[test]
+    fn selection_equals_the_merged_sketch() {
+        let mut parts: Vec<Summary> = (0..40)
+            .map(|i| Summary::of(&rows(30 + i, i as u64)))
+            .collect();
+        let mut far = rows(3, 99);
+        far[1][5] = 1_000.0;
+        far[2][9] = -70.0;
+        for r in &mut far {
+            r[20] = 0.25;
+        }
+        parts.push(Summary::of(&far));
+        let mut m = Merger::default();
+        for p in &parts {
+            m.add(p);
+        }
+        let merged = m.finish();
+        let mut sel = QuantileSelect::new(merged.count, &merged.min, &merged.max);
+        let mut passes = 0;
+        while sel.pending() {
+            for p in &parts {
+                sel.add(&p.sketch);
+            }
+            sel.end_pass();
+            passes += 1;
+        }
+        assert_eq!(
+            passes, 3,
+            "ranges past 6.5 units need a third pass, up to 1.6 km"
+        );
+        for k in 0..DIM {
+            for (j, &(_, q)) in QUANTILES.iter().enumerate() {
+                assert_eq!(sel.quantile(k, j), merged.quantile(k, q), "dim {k} q {q}");
+            }
+        }
+        let mut h = CoarseHistograms::new(40, &merged.min, &merged.max);
+        for p in &parts {
+            h.add(&p.sketch);
+        }
+        for k in 0..DIM {
+            assert_eq!(h.counts[k].iter().sum::<u64>(), merged.count);
         }
     }
 

@@ -14,7 +14,7 @@ use hp_core::layout::{DIM, FIELDS};
 use hp_core::stage::stage_main;
 use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
 use serde_json::{Value, json};
-use stats::{BIN, EPISODE_SCHEMA, EpisodeStats, Merger, QUANTILES, SCHEMA, Summary, plot};
+use stats::{BIN, EPISODE_SCHEMA, EpisodeStats, QUANTILES, SCHEMA, Summary, plot};
 
 fn description() -> StageDescription {
     StageDescription::new(
@@ -43,12 +43,47 @@ fn description() -> StageDescription {
     )
 }
 
-/// What stays of an episode once its summary is merged.
-struct Brief {
-    embodiment: String,
-    labels: hp_core::Labels,
+/// A group's first-pass totals: episodes, frames, and the moments (min, max) of state
+/// and action; the sketches are read again by the quantile passes, never held.
+#[derive(Default)]
+struct Group {
+    episodes: u64,
     frames: u64,
+    state: Summary,
+    action: Summary,
+}
+
+/// What the later passes read of an episode's statistics.
+#[derive(serde::Deserialize)]
+struct Sketches {
+    embodiment: String,
     duration_s: f64,
+    state: SketchOnly,
+    action: SketchOnly,
+}
+
+#[derive(serde::Deserialize)]
+struct SketchOnly {
+    sketch: Vec<Vec<(i64, u64)>>,
+}
+
+/// The groups an episode counts in: its embodiment, every robot together (or every
+/// human), everything.
+fn group_names(embodiment: &str) -> Vec<String> {
+    let kind = if embodiment.contains("human") {
+        "human"
+    } else {
+        "robot"
+    };
+    let mut names = vec![embodiment.to_string(), kind.to_string(), "all".to_string()];
+    names.dedup();
+    names
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(p: &std::path::Path) -> Result<T, StageError> {
+    let text =
+        std::fs::read_to_string(p).map_err(|e| StageError::bad_input(p, None, e.to_string()))?;
+    serde_json::from_str(&text).map_err(|e| StageError::bad_input(p, None, e.to_string()))
 }
 
 fn main() -> ExitCode {
@@ -65,13 +100,13 @@ fn dim_names() -> Vec<String> {
     v
 }
 
-fn table(s: &Summary) -> Value {
+fn table(s: &Summary, sel: &stats::QuantileSelect) -> Value {
     let std = s.std_n1();
     let mut q = serde_json::Map::new();
-    for (name, p) in QUANTILES {
+    for (j, (name, _)) in QUANTILES.iter().enumerate() {
         q.insert(
-            name.into(),
-            json!((0..DIM).map(|k| s.quantile(k, p)).collect::<Vec<_>>()),
+            (*name).into(),
+            json!((0..DIM).map(|k| sel.quantile(k, j)).collect::<Vec<_>>()),
         );
     }
     let mut t = json!({
@@ -87,78 +122,48 @@ fn table(s: &Summary) -> Value {
 }
 
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
-    // Streamed: each episode's summary is merged and dropped; only a few numbers per
-    // episode stay (for counts and the duration plots), so memory does not grow with
-    // the histograms of the episodes. Merged in id order: the output does not depend on
-    // the order the orchestrator lists them in.
-    let mut inputs: Vec<&hp_core::EpisodeInput> = job.collection("stats")?.iter().collect();
-    inputs.sort_by(|a, b| a.id.cmp(&b.id));
-    let mut eps: Vec<Brief> = Vec::with_capacity(inputs.len());
-    let mut merging: BTreeMap<String, (u64, u64, Merger, Merger)> = BTreeMap::new();
-    for ep in inputs {
-        let p = ep.path.join("episode-stats.json");
-        let text = std::fs::read_to_string(&p)
-            .map_err(|e| StageError::bad_input(&p, None, e.to_string()))?;
-        let s: EpisodeStats = serde_json::from_str(&text)
-            .map_err(|e| StageError::bad_input(&p, None, e.to_string()))?;
-        hp_core::schema::check_compatible(EPISODE_SCHEMA, &s.schema)
-            .map_err(|e| StageError::bad_input(&p, None, e))?;
-        // Groups: each embodiment, every robot together (or every human), everything.
-        let kind = if s.embodiment.contains("human") {
-            "human"
-        } else {
-            "robot"
-        };
-        let mut names = vec![s.embodiment.clone(), kind.to_string(), "all".to_string()];
-        names.dedup();
-        for g in names {
-            let entry = merging
-                .entry(g)
-                .or_insert_with(|| (0, 0, Merger::default(), Merger::default()));
-            entry.0 += 1;
-            entry.1 += s.frames;
-            entry.2.add(&s.state);
-            entry.3.add(&s.action);
-        }
-        eps.push(Brief {
-            embodiment: s.embodiment,
-            labels: s.labels,
-            frames: s.frames,
-            duration_s: s.duration_s,
-        });
-    }
-    let groups: BTreeMap<String, (u64, u64, Summary, Summary)> = merging
-        .into_iter()
-        .map(|(g, (n, f, st, ac))| (g, (n, f, st.finish(), ac.finish())))
-        .collect();
-    let mut gjson = serde_json::Map::new();
-    for (g, (n, f, st, ac)) in &groups {
-        gjson.insert(
-            g.clone(),
-            json!({"episodes": n, "frames": f, "state": table(st), "action": table(ac)}),
-        );
-    }
-    // Counts per task x embodiment x label, lengths, coverage, empirical alpha.
+    // Streamed in id order (the members file's order), in passes over the episodes'
+    // statistics files: the first merges moments and counts; the next ones count the
+    // histograms and select the quantiles (`QuantileSelect`). Nothing is kept per
+    // episode, so memory does not grow with the number of episodes.
+    let mut groups: BTreeMap<String, Group> = BTreeMap::new();
+    let mut n_eps = 0u64;
     let mut counts: BTreeMap<(String, String), (u64, u64)> = BTreeMap::new();
     let mut labels: BTreeMap<String, BTreeMap<String, BTreeMap<String, u64>>> = BTreeMap::new();
     let mut coverage: BTreeMap<String, [u64; 9]> = BTreeMap::new();
-    let mut durations: BTreeMap<String, [Vec<f64>; 2]> = BTreeMap::new();
-    let mut lengths: BTreeMap<String, Vec<f64>> = BTreeMap::new();
-    for e in &eps {
-        let task = e.labels.task.clone().unwrap_or_else(|| "-".into());
-        let human = e.embodiment.contains("human");
+    // Per task, human and robot: episodes and the sum of their durations.
+    let mut durations: BTreeMap<String, [(u64, f64); 2]> = BTreeMap::new();
+    // Per embodiment: episodes, sum, min and max of the durations.
+    let mut lengths: BTreeMap<String, (u64, f64, f64, f64)> = BTreeMap::new();
+    let mut longest = 0.0f64;
+    for ep in job.collection("stats")? {
+        let ep = ep?;
+        let p = ep.path.join("episode-stats.json");
+        let s: EpisodeStats = read_json(&p)?;
+        hp_core::schema::check_compatible(EPISODE_SCHEMA, &s.schema)
+            .map_err(|e| StageError::bad_input(&p, None, e))?;
+        n_eps += 1;
+        for g in group_names(&s.embodiment) {
+            let entry = groups.entry(g).or_default();
+            entry.episodes += 1;
+            entry.frames += s.frames;
+            entry.state.merge_moments(&s.state);
+            entry.action.merge_moments(&s.action);
+        }
+        let task = s.labels.task.clone().unwrap_or_else(|| "-".into());
+        let human = s.embodiment.contains("human");
         let c = counts
-            .entry((task.clone(), e.embodiment.clone()))
+            .entry((task.clone(), s.embodiment.clone()))
             .or_insert((0, 0));
         c.0 += 1;
-        c.1 += e.frames;
+        c.1 += s.frames;
         for (k, v) in [
-            ("background", &e.labels.background),
-            ("object", &e.labels.object),
+            ("background", &s.labels.background),
+            ("object", &s.labels.object),
         ] {
             if let Some(v) = v {
                 *labels
-                    .entry(e.embodiment.clone())
+                    .entry(s.embodiment.clone())
                     .or_default()
                     .entry(k.into())
                     .or_default()
@@ -166,16 +171,77 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                     .or_insert(0) += 1;
             }
         }
-        if let Some(p) = e.labels.placement.filter(|&p| p < 9) {
-            coverage.entry(e.embodiment.clone()).or_insert([0; 9])[p as usize] += 1;
+        if let Some(p) = s.labels.placement.filter(|&p| p < 9) {
+            coverage.entry(s.embodiment.clone()).or_insert([0; 9])[p as usize] += 1;
         }
-        durations.entry(task).or_default()[(!human) as usize].push(e.duration_s);
-        lengths
-            .entry(e.embodiment.clone())
-            .or_default()
-            .push(e.duration_s);
+        let d = &mut durations.entry(task).or_default()[(!human) as usize];
+        d.0 += 1;
+        d.1 += s.duration_s;
+        let l = lengths.entry(s.embodiment.clone()).or_insert((
+            0,
+            0.0,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        ));
+        l.0 += 1;
+        l.1 += s.duration_s;
+        l.2 = l.2.min(s.duration_s);
+        l.3 = l.3.max(s.duration_s);
+        longest = longest.max(s.duration_s);
     }
-    let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+    // Quantile passes (at least one: it also counts the histograms).
+    let new_sel = |s: &Summary| stats::QuantileSelect::new(s.count, &s.min, &s.max);
+    let new_hist = |s: &Summary| stats::CoarseHistograms::new(HIST_BINS, &s.min, &s.max);
+    let mut sel: BTreeMap<&str, [stats::QuantileSelect; 2]> = groups
+        .iter()
+        .map(|(g, v)| (g.as_str(), [new_sel(&v.state), new_sel(&v.action)]))
+        .collect();
+    let mut hist: BTreeMap<&str, [stats::CoarseHistograms; 2]> = groups
+        .iter()
+        .map(|(g, v)| (g.as_str(), [new_hist(&v.state), new_hist(&v.action)]))
+        .collect();
+    let mut length_hist = [vec![0.0; LENGTH_BINS], vec![0.0; LENGTH_BINS]];
+    let mut first = true;
+    while first || sel.values().flatten().any(|s| s.pending()) {
+        for ep in job.collection("stats")? {
+            let ep = ep?;
+            let s: Sketches = read_json(&ep.path.join("episode-stats.json"))?;
+            for g in group_names(&s.embodiment) {
+                let (Some(sl), Some(h)) = (sel.get_mut(g.as_str()), hist.get_mut(g.as_str()))
+                else {
+                    return Err(StageError::internal(format!(
+                        "{}: its statistics changed between passes",
+                        ep.path.display()
+                    )));
+                };
+                sl[0].add(&s.state.sketch);
+                sl[1].add(&s.action.sketch);
+                if first {
+                    h[0].add(&s.state.sketch);
+                    h[1].add(&s.action.sketch);
+                }
+            }
+            if first && longest > 0.0 {
+                let k = (!s.embodiment.contains("human")) as usize;
+                let b =
+                    ((s.duration_s / longest * LENGTH_BINS as f64) as usize).min(LENGTH_BINS - 1);
+                length_hist[k][b] += 1.0;
+            }
+        }
+        for s in sel.values_mut().flatten() {
+            s.end_pass();
+        }
+        first = false;
+    }
+    let mut gjson = serde_json::Map::new();
+    for (g, v) in &groups {
+        let [ss, sa] = &sel[g.as_str()];
+        gjson.insert(
+            g.clone(),
+            json!({"episodes": v.episodes, "frames": v.frames, "state": table(&v.state, ss), "action": table(&v.action, sa)}),
+        );
+    }
+    let mean = |&(n, sum): &(u64, f64)| (n > 0).then(|| sum / n as f64);
     let alpha: BTreeMap<String, Value> = durations
         .iter()
         .map(|(t, [h, r])| {
@@ -191,7 +257,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         .collect();
     let out = json!({
         "schema": SCHEMA,
-        "episodes": eps.len(),
+        "episodes": n_eps,
         "fields": dim_names(),
         "quantile_method": "inverted_cdf",
         "quantile_abs_error": BIN / 2.0,
@@ -201,7 +267,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         "labels": labels,
         "placement_coverage": coverage,
         "empirical_alpha": alpha,
-        "duration_s": lengths.iter().map(|(e, v)| (e.clone(), json!({"mean": mean(v), "min": v.iter().copied().fold(f64::INFINITY, f64::min), "max": v.iter().copied().fold(f64::NEG_INFINITY, f64::max)}))).collect::<BTreeMap<_, _>>(),
+        "duration_s": lengths.iter().map(|(e, &(n, sum, lo, hi))| (e.clone(), json!({"mean": mean(&(n, sum)), "min": lo, "max": hi}))).collect::<BTreeMap<_, _>>(),
     });
     let dir = job.output_dir("report")?;
     let p = dir.join("stats.json");
@@ -215,7 +281,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let _ = writeln!(
         md,
         "# Dataset report\n\n{} episodes.\n\n## Episodes and frames per task × embodiment\n",
-        eps.len()
+        n_eps
     );
     let _ = writeln!(
         md,
@@ -270,10 +336,10 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     // Coarse histograms (40 bins over [min, max] per dimension) from the merged sketches,
     // for the dataset recording and anyone plotting distributions.
     let mut hjson = serde_json::Map::new();
-    for (g, (_, _, st, ac)) in &groups {
+    for (g, [hs, ha]) in &hist {
         hjson.insert(
-            g.clone(),
-            json!({"state": histograms(st), "action": histograms(ac)}),
+            g.to_string(),
+            json!({"state": histograms(hs), "action": histograms(ha)}),
         );
     }
     let hp = dir.join("histograms.json");
@@ -288,7 +354,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     .map_err(|e| StageError::io(&hp, e))?;
     let plots = write_plots(
         dir,
-        &eps,
+        (longest, length_hist),
         &durations,
         &alpha,
         &coverage,
@@ -301,28 +367,21 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     }
     let p = dir.join("report.md");
     std::fs::write(&p, md).map_err(|e| StageError::io(&p, e))?;
-    report.count("episodes", eps.len() as u64);
+    report.count("episodes", n_eps);
     report.count("plots", plots.len() as u64);
     Ok(())
 }
 
 const HIST_BINS: usize = 40;
 
-/// Per dimension: `lo`, `hi` and `counts` of [`HIST_BINS`] equal bins, from the sketch.
-fn histograms(s: &Summary) -> Value {
+const LENGTH_BINS: usize = 20;
+
+/// Per dimension: `lo`, `hi` and `counts` of [`HIST_BINS`] equal bins, from the sketches.
+fn histograms(h: &stats::CoarseHistograms) -> Value {
     (0..DIM)
         .map(|k| {
-            let (lo, hi) = (s.min[k], s.max[k]);
-            let mut counts = vec![0u64; HIST_BINS];
-            if lo.is_finite() && hi.is_finite() {
-                let w = (hi - lo).max(f64::MIN_POSITIVE);
-                for &(b, n) in &s.sketch[k] {
-                    let v = ((b as f64 + 0.5) * BIN).clamp(lo, hi);
-                    let i = (((v - lo) / w) * HIST_BINS as f64) as usize;
-                    counts[i.min(HIST_BINS - 1)] += n;
-                }
-            }
-            json!({"lo": lo, "hi": hi, "counts": counts})
+            let (lo, hi) = h.range(k);
+            json!({"lo": lo, "hi": hi, "counts": h.counts[k]})
         })
         .collect()
 }
@@ -330,11 +389,11 @@ fn histograms(s: &Summary) -> Value {
 /// The report's PNG plots under `plots/`; returns their file names.
 fn write_plots(
     dir: &std::path::Path,
-    eps: &[Brief],
-    durations: &BTreeMap<String, [Vec<f64>; 2]>,
+    (longest, length_hist): (f64, [Vec<f64>; 2]),
+    durations: &BTreeMap<String, [(u64, f64); 2]>,
     alpha: &BTreeMap<String, Value>,
     coverage: &BTreeMap<String, [u64; 9]>,
-    groups: &BTreeMap<String, (u64, u64, Summary, Summary)>,
+    groups: &BTreeMap<String, Group>,
     alpha_used: f64,
 ) -> Result<Vec<String>, StageError> {
     let pdir = dir.join("plots");
@@ -347,7 +406,7 @@ fn write_plots(
     };
     let tasks: Vec<String> = durations.keys().cloned().collect();
     let sides = ["human".to_string(), "robot".to_string()];
-    let per_side = |f: &dyn Fn(&[f64]) -> f64| -> Vec<(String, Vec<f64>)> {
+    let per_side = |f: &dyn Fn(&(u64, f64)) -> f64| -> Vec<(String, Vec<f64>)> {
         (0..2)
             .map(|k| {
                 (
@@ -362,7 +421,7 @@ fn write_plots(
         plot::bar_chart(
             "Episodes per task",
             &tasks,
-            &per_side(&|v| v.len() as f64),
+            &per_side(&|v| v.0 as f64),
             None,
         ),
     )?;
@@ -371,13 +430,7 @@ fn write_plots(
         plot::bar_chart(
             "Mean completion time per task (s)",
             &tasks,
-            &per_side(&|v| {
-                if v.is_empty() {
-                    0.0
-                } else {
-                    v.iter().sum::<f64>() / v.len() as f64
-                }
-            }),
+            &per_side(&|&(n, sum)| if n == 0 { 0.0 } else { sum / n as f64 }),
             None,
         ),
     )?;
@@ -396,15 +449,9 @@ fn write_plots(
         ),
     )?;
     // Episode length histogram, human vs robot, 20 bins over [0, longest].
-    let longest = eps.iter().map(|e| e.duration_s).fold(0.0f64, f64::max);
     if longest > 0.0 {
-        let bins = 20;
-        let mut h = [vec![0.0; bins], vec![0.0; bins]];
-        for e in eps {
-            let k = (!e.embodiment.contains("human")) as usize;
-            let b = ((e.duration_s / longest * bins as f64) as usize).min(bins - 1);
-            h[k][b] += 1.0;
-        }
+        let bins = LENGTH_BINS;
+        let h = length_hist;
         let cats: Vec<String> = (0..bins)
             .map(|b| format!("{:.1}", longest * b as f64 / bins as f64))
             .collect();
@@ -430,7 +477,7 @@ fn write_plots(
         )?;
     }
     // Action std per dimension (N - 1), human vs robot: what normalisation divides by.
-    let std_of = |g: &str| groups.get(g).map(|x| x.3.std_n1());
+    let std_of = |g: &str| groups.get(g).map(|x| x.action.std_n1());
     if let (Some(h), Some(r)) = (std_of("human"), std_of("robot")) {
         let cats: Vec<String> = (0..DIM).map(|k| k.to_string()).collect();
         save(

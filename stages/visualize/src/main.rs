@@ -166,10 +166,9 @@ fn label_of(meta: &EpisodeMeta, key: &str) -> Result<Option<String>, StageError>
 }
 
 /// Which episodes get a recording: explicit ids, then a seeded sample of the matches.
-fn select<'a>(
-    job: &Job,
-    eps: &'a [EpisodeInput],
-) -> Result<Vec<(&'a EpisodeInput, EpisodeMeta)>, StageError> {
+/// The episodes to record and how many reached the stage. Streams the collection:
+/// beside the explicit ids, only the `sample` best sample keys are kept.
+fn select(job: &Job) -> Result<(Vec<(EpisodeInput, EpisodeMeta)>, u64), StageError> {
     let ids = strings(job, "select_ids")?;
     let filters: Vec<(String, String)> = strings(job, "select_labels")?
         .iter()
@@ -185,16 +184,12 @@ fn select<'a>(
         .collect::<Result<_, _>>()?;
     let sample = job.param_i64("sample")?;
     let seed = job.param_i64("seed")? as u64;
-    for id in &ids {
-        if !eps.iter().any(|e| &e.id == id) {
-            return Err(StageError::internal(format!(
-                "parameter `select_ids`: no episode `{id}` reaches this stage"
-            )));
-        }
-    }
     let mut picked = Vec::new();
-    let mut matching = Vec::new();
-    for ep in eps {
+    let mut matching: BTreeMap<(u64, String), (EpisodeInput, EpisodeMeta)> = BTreeMap::new();
+    let mut total = 0;
+    for ep in job.collection("episodes")? {
+        let ep = ep?;
+        total += 1;
         let meta = hp_episode::read_meta(&ep.path)
             .map_err(|e| StageError::bad_input(&ep.path, None, e.to_string()))?;
         if ids.contains(&ep.id) {
@@ -208,16 +203,22 @@ fn select<'a>(
         if ok {
             // The sample key: a hash of (seed, id), independent of the listing order.
             let key = Rng::keyed(seed, ep.id.as_bytes(), 0, 0).next_u64();
-            matching.push((key, ep, meta));
+            matching.insert((key, ep.id.clone()), (ep, meta));
+            if sample > 0 && matching.len() > sample as usize {
+                matching.pop_last();
+            }
         }
     }
-    matching.sort_by(|a, b| (a.0, &a.1.id).cmp(&(b.0, &b.1.id)));
-    if sample > 0 {
-        matching.truncate(sample as usize);
+    for id in &ids {
+        if !picked.iter().any(|(e, _)| &e.id == id) {
+            return Err(StageError::internal(format!(
+                "parameter `select_ids`: no episode `{id}` reaches this stage"
+            )));
+        }
     }
-    picked.extend(matching.into_iter().map(|(_, e, m)| (e, m)));
+    picked.extend(matching.into_values());
     picked.sort_by(|a, b| a.0.id.cmp(&b.0.id));
-    Ok(picked)
+    Ok((picked, total))
 }
 
 fn f32x3(v: &[f64]) -> [f32; 3] {
@@ -754,23 +755,30 @@ fn record_dataset(stats_dir: &Path, out: &Path) -> Result<(), StageError> {
     Ok(())
 }
 
-fn by_id(job: &Job, port: &str) -> Result<BTreeMap<String, PathBuf>, StageError> {
+/// The paths of the chosen episodes in another collection port (streamed).
+fn by_id(
+    job: &Job,
+    port: &str,
+    chosen: &[(EpisodeInput, EpisodeMeta)],
+) -> Result<BTreeMap<String, PathBuf>, StageError> {
+    let mut out = BTreeMap::new();
     if !job.has_input(port) {
-        return Ok(BTreeMap::new());
+        return Ok(out);
     }
-    Ok(job
-        .collection(port)?
-        .iter()
-        .map(|e| (e.id.clone(), e.path.clone()))
-        .collect())
+    for e in job.collection(port)? {
+        let e = e?;
+        if chosen.iter().any(|(c, _)| c.id == e.id) {
+            out.insert(e.id, e.path);
+        }
+    }
+    Ok(out)
 }
 
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let out = job.output_dir("recordings")?;
-    let eps = job.collection("episodes")?;
-    let chosen = select(job, eps)?;
-    let slowed = by_id(job, "slowed")?;
-    let variants = by_id(job, "variants")?;
+    let (chosen, total) = select(job)?;
+    let slowed = by_id(job, "slowed", &chosen)?;
+    let variants = by_id(job, "variants", &chosen)?;
     let augment_frames = job.param_i64("augment_frames")?.max(0) as usize;
     let mut entries = Vec::new();
     for (ep, meta) in &chosen {
@@ -798,7 +806,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         "schema": SCHEMA,
         "rerun": RERUN_VERSION,
         "dataset": dataset,
-        "selected_of": eps.len(),
+        "selected_of": total,
         "recordings": entries,
     });
     let p = out.join("index.json");

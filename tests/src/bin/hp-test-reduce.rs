@@ -36,6 +36,7 @@ fn main() -> ExitCode {
         let mut per_task: BTreeMap<String, u64> = BTreeMap::new();
         let mut total = 0.0;
         for ep in job.collection("episodes")? {
+            let ep = ep?;
             let file = if ep.path.is_dir() {
                 ep.path.join("values.txt")
             } else {
