@@ -5,7 +5,7 @@
 #    approach (h5py + numpy mean/std over all frames concatenated, scripts/bench_stats.py)
 #    on the same PH2D-sized synth data (`synth --ph2d-numeric`), one core each.
 # 2. Peak memory of every stage process at N1 and N2 episodes (default 1000 and 10000):
-#    ingest-human and episode-stats (one process per episode), the `stats` reduce and
+#    ingest-human, slow and episode-stats (one process per episode), the `stats` reduce and
 #    the `shard` reduce (one process over all episodes). Each must stay flat (within
 #    10 %); the reference's grows with the data. The orchestrator's own peak is reported
 #    beside them: it holds the DAG's index (ids, digests, the lock), not episode data.
@@ -19,19 +19,19 @@ cd "$(dirname "$0")/.."
 PY=${PY:-/tmp/venv-h5/bin/python}
 B=target/bench-stats
 N1=${1:-1000}; N2=${2:-10000}
-cargo build --release -q --locked -p pipeline -p ingest-human -p episode-stats -p stats -p shard -p synth
+cargo build --release -q --locked -p pipeline -p ingest-human -p episode-stats -p stats -p shard -p slow -p synth
 # Stage processes run through a wrapper that records each one's peak RSS (KiB), so the
 # stages' memory is told apart from the orchestrator's.
 W=$B/wrap; mkdir -p $W
-for s in ingest-human episode-stats stats shard; do
+for s in ingest-human slow episode-stats stats shard; do
   printf '#!/bin/sh\nexec /usr/bin/time -a -o "%s/%s.rss" -f %%M "%s/target/release/%s" "$@"\n' "$PWD/$W" "$s" "$PWD" "$s" > $W/$s
   chmod +x $W/$s
 done
 maxrss() { sort -n "$W/$1.rss" | tail -1; }  # KiB
 peak() { awk '/Maximum resident set size/ {print $6}' "$1"; }  # KiB
 wall() { awk '/Elapsed \(wall clock\)/ {n=split($8,a,":"); s=0; for(i=1;i<=n;i++) s=s*60+a[i]; print s}' "$1"; }
-echo "| episodes | frames | ingest s | episode-stats s | stats (reduce) s | shard s | ours frames/s | ingest process peak MiB | episode-stats process peak MiB | stats process peak MiB | shard process peak MiB | orchestrator peak MiB (stats run) | ref s | ref frames/s | ref peak MiB |"
-echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+echo "| episodes | frames | ingest s | episode-stats s | stats (reduce) s | shard s | slow s | ours frames/s | ingest process peak MiB | slow process peak MiB | episode-stats process peak MiB | stats process peak MiB | shard process peak MiB | orchestrator peak MiB (stats run) | ref s | ref frames/s | ref peak MiB |"
+echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 : > $B/peaks.tsv
 for N in $N1 $N2; do
   D=$B/n$N
@@ -56,6 +56,9 @@ inputs = { stats = "episode-stats.stats" }
 [stages.shard]
 uses = "shard"
 inputs = { episodes = "ingest.episodes" }
+[stages.slow]
+uses = "slow"
+inputs = { episodes = "ingest.episodes" }
 TOML
   rm -rf $D/build $W/*.rss
   /usr/bin/time -v target/release/pipeline -m $D/m.toml run ingest --jobs 2 --stage-dir $W 2> $D/ingest.time >/dev/null \
@@ -66,16 +69,18 @@ TOML
     || { tail -20 $D/stats.time; exit 1; }
   /usr/bin/time -v target/release/pipeline -m $D/m.toml run shard --jobs 1 --stage-dir $W 2> $D/shard.time >/dev/null \
     || { tail -20 $D/shard.time; exit 1; }
+  /usr/bin/time -v target/release/pipeline -m $D/m.toml run slow --jobs 2 --stage-dir $W 2> $D/slow.time >/dev/null \
+    || { tail -20 $D/slow.time; exit 1; }
   /usr/bin/time -v $PY scripts/bench_stats.py $D/data > $D/ref.json 2> $D/ref.time || { cat $D/ref.time; exit 1; }
-  printf '%s\t%s\t%s\t%s\t%s\t%s\n' "$N" "$(maxrss ingest-human)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(maxrss shard)" "$(peak $D/stats.time)" >> $B/peaks.tsv
-  python3 - "$N" "$(wall $D/ingest.time)" "$(wall $D/map.time)" "$(wall $D/stats.time)" "$(wall $D/shard.time)" "$(maxrss ingest-human)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(maxrss shard)" "$(peak $D/stats.time)" $D/ref.json "$(peak $D/ref.time)" <<'PY'
+  printf '%s\t%s\t%s\t%s\t%s\t%s\t%s\n' "$N" "$(maxrss ingest-human)" "$(maxrss slow)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(maxrss shard)" "$(peak $D/stats.time)" >> $B/peaks.tsv
+  python3 - "$N" "$(wall $D/ingest.time)" "$(wall $D/map.time)" "$(wall $D/stats.time)" "$(wall $D/shard.time)" "$(wall $D/slow.time)" "$(maxrss ingest-human)" "$(maxrss slow)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(maxrss shard)" "$(peak $D/stats.time)" $D/ref.json "$(peak $D/ref.time)" <<'PY'
 import json, sys
 n = sys.argv[1]
-ing, mt, st, sh = (float(x) for x in sys.argv[2:6])
-ip, mp, sp, shp, pp = (f"{int(x) / 1024:.1f}" for x in sys.argv[6:11])
-ref, rp = json.load(open(sys.argv[11])), f"{int(sys.argv[12]) / 1024:.0f}"
+ing, mt, st, sh, sl = (float(x) for x in sys.argv[2:7])
+ip, slp, mp, sp, shp, pp = (f"{int(x) / 1024:.1f}" for x in sys.argv[7:13])
+ref, rp = json.load(open(sys.argv[13])), f"{int(sys.argv[14]) / 1024:.0f}"
 f = ref["frames"]
-print(f"| {n} | {f} | {ing:.1f} | {mt:.1f} | {st:.1f} | {sh:.1f} | {f/(mt+st):.0f} | {ip} | {mp} | {sp} | {shp} | {pp} | {ref['seconds']:.1f} | {f/ref['seconds']:.0f} | {rp} |")
+print(f"| {n} | {f} | {ing:.1f} | {mt:.1f} | {st:.1f} | {sh:.1f} | {sl:.1f} | {f/(mt+st):.0f} | {ip} | {slp} | {mp} | {sp} | {shp} | {pp} | {ref['seconds']:.1f} | {f/ref['seconds']:.0f} | {rp} |")
 PY
 done
 echo "(episode-stats per episode + the stats reduce, whole pipeline runs, --jobs 1; process peaks (RSS) from the wrapper; orchestrator = the pipeline process of the stats run; ref: loop time of h5py + numpy, peak of its process)"
@@ -84,13 +89,13 @@ python3 - $B/peaks.tsv <<'PY'
 import sys
 rows = [l.split("\t") for l in open(sys.argv[1]).read().split("\n") if l]
 (n1, *a), (n2, *b) = rows[0], rows[-1]
-names = ["ingest-human", "episode-stats", "stats", "shard"]
+names = ["ingest-human", "slow", "episode-stats", "stats", "shard"]
 ok = True
 for name, x, y in zip(names, a, b):
     x, y = int(x), int(y)
     flat = abs(y - x) <= 0.10 * x
     ok &= flat
     print(f"{name}: {x / 1024:.1f} MiB at {n1} episodes, {y / 1024:.1f} MiB at {n2}: {'flat' if flat else 'NOT FLAT'} ({(y - x) / x:+.1%})")
-print(f"orchestrator (the DAG's index, not episode data): {int(a[4]) / 1024:.1f} MiB at {n1}, {int(b[4]) / 1024:.1f} MiB at {n2}")
+print(f"orchestrator (the DAG's index, not episode data): {int(a[5]) / 1024:.1f} MiB at {n1}, {int(b[5]) / 1024:.1f} MiB at {n2}")
 sys.exit(0 if ok else 1)
 PY
