@@ -207,6 +207,7 @@ pub struct QuantileSelect {
 }
 
 pub const SLOTS: i64 = 256;
+const BIN_LIMIT: i64 = 1 << 60;
 
 struct DimSelect {
     /// One per entry of [`QUANTILES`].
@@ -253,9 +254,10 @@ impl QuantileSelect {
                 let usable = count > 0 && min[k].is_finite() && max[k].is_finite();
                 let mut windows = Vec::new();
                 if usable {
-                    let lo = (min[k] / BIN).floor() as i64;
-                    let hi = (max[k] / BIN).floor() as i64;
-                    windows.push(Window::new(lo, hi + 1));
+                    // Bins are clamped to ±2^60 (1e14 units) so that the window arithmetic
+                    // cannot overflow on absurd values; a quantile beyond them stays None.
+                    let bin = |x: f64| ((x / BIN).floor() as i64).clamp(-BIN_LIMIT, BIN_LIMIT);
+                    windows.push(Window::new(bin(min[k]), bin(max[k]) + 1));
                 }
                 let targets = QUANTILES
                     .iter()
@@ -474,6 +476,23 @@ mod tests {
         }
         for k in 0..DIM {
             assert_eq!(h.counts[k].iter().sum::<u64>(), merged.count);
+        }
+    }
+
+    /// A damaged summary with absurd values must not make the selection overflow.
+    #[test]
+    fn selection_survives_absurd_ranges() {
+        let mut r = rows(20, 5);
+        r[0][0] = -1e300;
+        r[1][0] = 1e300;
+        let s = Summary::of(&r);
+        let mut sel = QuantileSelect::new(s.count, &s.min, &s.max);
+        while sel.pending() {
+            sel.add(&s.sketch);
+            sel.end_pass();
+        }
+        for k in 1..DIM {
+            assert_eq!(sel.quantile(k, 2), s.quantile(k, 0.5), "dim {k}");
         }
     }
 
