@@ -4,7 +4,7 @@
 Compares against our Rust solver (`kin ik` / `kin bench-ik`) on the same robot
 and the same kind of targets. Prints one JSON object on stdout.
 
-Robot: stages/hp-core/robots/h1_2_inspire/h1_2.urdf, fixed base at `pelvis`,
+Robot: libs/hp-core/robots/h1_2_inspire/h1_2.urdf, fixed base at `pelvis`,
 reduced to the 7 left-arm joints (all others locked at 0), end effector
 `L_hand_base_link`.
 
@@ -103,7 +103,7 @@ def main():
     here = os.path.dirname(os.path.abspath(__file__))
     ap = argparse.ArgumentParser()
     ap.add_argument("--urdf", default=os.path.join(
-        here, "..", "stages/hp-core/robots/h1_2_inspire/h1_2.urdf"))
+        here, "..", "libs/hp-core/robots/h1_2_inspire/h1_2.urdf"))
     ap.add_argument("--solver", default=None)
     ap.add_argument("--cold", type=int, default=200)
     ap.add_argument("--warm", type=int, default=2000)

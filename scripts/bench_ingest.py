@@ -62,7 +62,7 @@ Subcommands
 ``ref-mcap IN OUT [--tips hat|clean]``
     The authors'-style robot path on every ``IN/ep_*/`` bag: rosbags AnyReader deserialises every
     message; for each image the nearest joint state by header stamp (numpy searchsorted);
-    pinocchio ``buildModelFromUrdf(stages/hp-core/robots/h1_2_inspire/h1_2.urdf)`` (legs and
+    pinocchio ``buildModelFromUrdf(libs/hp-core/robots/h1_2_inspire/h1_2.urdf)`` (legs and
     torso at 0, mimic joints set from their <mimic> source, as hp-core's apply_mimic does);
     forward kinematics (``framesForwardKinematics``) of ``L_hand_base_link``,
     ``R_hand_base_link`` and ten fingertip frames. The URDF has no tip links, so the tips are
@@ -98,7 +98,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
-URDF = REPO / "stages/hp-core/robots/h1_2_inspire/h1_2.urdf"
+URDF = REPO / "libs/hp-core/robots/h1_2_inspire/h1_2.urdf"
 
 # ============================================================================ PH2D layout
 # Copied from scripts/ph2d_fixtures.py (same SLOTS table, trajectories and state rules).
@@ -116,7 +116,7 @@ SLOTS = {
 }
 UNUSED = [(9, 10), (28, 30), (39, 40), (58, 80), (89, 100), (126, 128)]
 
-# The 54 used dims, in the order of hp-core's unified layout (stages/hp-core/src/layout.rs):
+# The 54 used dims, in the order of hp-core's unified layout (libs/hp-core/src/layout.rs):
 # head rot6d, left wrist rot6d, left wrist pos, right wrist rot6d, right wrist pos, left tips,
 # right tips.
 UNIFIED54_RANGES = [(3, 9), (83, 89), (80, 83), (33, 39), (30, 33), (13, 28), (43, 58)]

@@ -66,7 +66,7 @@ timestamp_gap  1280    106    120    poses at ticks 0..7 and 22..119: a 0.5 s ga
                                      error "Dropped 3 frames" (first failing frame 13)
 =============  ======  =====  =====  ===========================================================
 
-The 54-D order is that of stages/hp-core/src/layout.rs FIELDS: head_rot6d, left_wrist_rot6d,
+The 54-D order is that of libs/hp-core/src/layout.rs FIELDS: head_rot6d, left_wrist_rot6d,
 left_wrist_pos_m, right_wrist_rot6d, right_wrist_pos_m, left tips (thumb, index, middle, ring,
 pinky) x 3, right tips x 3. (The brief that asked for this script listed head, L rot, R rot,
 L pos, R pos, ...; the code's order is used and written into expected.json "layout54".)
@@ -104,7 +104,7 @@ Processing rules applied to compute expected.json (authors_process below)
    head_mat[:3,:3] (translation x 0); wrists: position = rel_*_wrist_mat[:3,3], rot6d of
    rel_*_wrist_mat[:3,:3]; hands = rel_*_hand_keypoints[:, [0, 4, 9, 14, 19, 24]] (keypoint 0
    into slots 10:13 / 40:43, tips into 13:28 / 43:58). rot6d = ``[R00,R01,R02,R10,R11,R12]``.
-   expected.json gives the 54-D vector in the order of ``stages/hp-core/src/layout.rs`` FIELDS
+   expected.json gives the 54-D vector in the order of ``libs/hp-core/src/layout.rs`` FIELDS
    (written out under "layout54", with each field's 128-D slot); keypoint 0 (slots 10:13, 40:43)
    is only summarised per episode (keypoint0_max_abs_m, ~1e-16: it is 0 up to rounding).
    Values are computed in float64 and rounded to 1e-8 (the authors compute rot6d in float32 via
@@ -200,7 +200,7 @@ OUTPUT_RIGHT_EEF = slice(30, 39)
 OUTPUT_RIGHT_KEYPOINTS = slice(40, 58)
 OUTPUT_LEFT_EEF = slice(80, 89)
 
-# stages/hp-core/src/layout.rs FIELDS (read-only): (name, offset, len, hat128_offset).
+# libs/hp-core/src/layout.rs FIELDS (read-only): (name, offset, len, hat128_offset).
 # NOTE: this order (left wrist rot6d then left wrist pos, then right) differs from the order in
 # the brief (head, L rot, R rot, L pos, R pos, ...); the code's order is used.
 LAYOUT54 = [

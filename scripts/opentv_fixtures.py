@@ -68,7 +68,7 @@ the documented CHOICE of the brief that asked for this script:
 * /obs/qpos (28):      [left arm 7, right arm 7, left hand 6, right hand 6, waist 2]
 * /action/joint_pos (28): [left arm 7, right arm 7, left hand 6, right hand 6, head 2]
 * /obs/qvel (14):      [left arm 7, right arm 7] (the "14" of the docstring; CHOICE: the arms)
-* arm order (H1_2 URDF names, ``stages/hp-core/robots/h1_2_inspire/h1_2.urdf``):
+* arm order (H1_2 URDF names, ``libs/hp-core/robots/h1_2_inspire/h1_2.urdf``):
   {side}_shoulder_pitch, _shoulder_roll, _shoulder_yaw, _elbow, _wrist_roll, _wrist_pitch,
   _wrist_yaw (all ``_joint``).
 * hand order inside each 6 (§2.5 H1_QPOS_* / HAND_LOWER order): index, middle, pinky, ring,
@@ -102,7 +102,7 @@ teleoperator's VR command (/action/cmd), run through the same cmd_dict2policy as
 per pose frame, head rot6d of head_mat[:3,:3] (translation dropped), left wrist rot6d and
 position rel_left_wrist_mat[:3,:3] / [:3,3], right likewise, fingertips
 rel_*_hand_keypoints[[4, 9, 14, 19, 24]] (thumb, index, middle, ring, pinky). rot6d = the first
-two ROWS ``[R00, R01, R02, R10, R11, R12]``. Field order = ``stages/hp-core/src/layout.rs``
+two ROWS ``[R00, R01, R02, R10, R11, R12]``. Field order = ``libs/hp-core/src/layout.rs``
 FIELDS (read-only; the verifier re-parses it and asserts the order), written out as "layout54".
 The action does not use /obs/qpos, so the NaN rows of episode_1 do not reach it.
 
@@ -198,7 +198,7 @@ QPOS26 = L_ARM + L_HAND + R_ARM + R_HAND
 QPOS26_FROM_28 = [OBS_QPOS28.index(n) for n in QPOS26]
 HAND_SLOTS_26 = list(range(7, 13)) + list(range(20, 26))
 
-# stages/hp-core/src/layout.rs FIELDS (name, offset, len); the verifier re-parses the file.
+# libs/hp-core/src/layout.rs FIELDS (name, offset, len); the verifier re-parses the file.
 LAYOUT54 = [
     ("head_rot6d", 0, 6), ("left_wrist_rot6d", 6, 6), ("left_wrist_pos_m", 12, 3),
     ("right_wrist_rot6d", 15, 6), ("right_wrist_pos_m", 21, 3),

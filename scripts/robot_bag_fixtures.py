@@ -2,7 +2,7 @@
 """Independent-oracle ROS bag fixtures: a short Unitree H1_2 (+ Inspire hands) teleop log.
 
 Writes, with the third-party ``rosbags`` writer (never this repository's own code), one 2.0 s
-humanoid teleop episode in every container the Rust ingest (stages/hp-logs) reads, plus the
+humanoid teleop episode in every container the Rust ingest (libs/hp-logs) reads, plus the
 ground truth it was built from, into tests/data/robot/:
 
 * ``h1_2_mcap/``     ROS 2 bag, format version 9, MCAP storage (one uncompressed chunk).
@@ -35,7 +35,7 @@ Pillow only changes truth.json consistently with the bags.
 
 Robot
 -----
-Joint names and limits are parsed (xml.etree) from stages/hp-core/robots/h1_2_inspire/h1_2.urdf;
+Joint names and limits are parsed (xml.etree) from libs/hp-core/robots/h1_2_inspire/h1_2.urdf;
 every name used must exist there as a revolute joint with a <limit>, or the script fails.
 ``qpos26`` = left arm (7), left hand (6), right arm (7), right hand (6), in QPOS26 order below.
 
@@ -137,7 +137,7 @@ from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 
 ROOT = Path(__file__).resolve().parent.parent
-URDF = ROOT / 'stages/hp-core/robots/h1_2_inspire/h1_2.urdf'
+URDF = ROOT / 'libs/hp-core/robots/h1_2_inspire/h1_2.urdf'
 OUT = ROOT / 'tests/data/robot'
 
 SEED = 20240612

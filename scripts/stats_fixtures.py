@@ -30,7 +30,7 @@ Sources
   authors' normalisation (mean, torch's default ``Tensor.std`` = Bessel-corrected N-1,
   ``std = clip(std, 1e-2, inf)``), computed over all frames of all episodes, concatenated.
 * The 54-D layout and the 128-D slot of each of the 54 dims are parsed from
-  ``stages/hp-core/src/layout.rs`` (``FIELDS``: ``offset``, ``len``, ``hat128_offset``). They are
+  ``libs/hp-core/src/layout.rs`` (``FIELDS``: ``offset``, ``len``, ``hat128_offset``). They are
   cross-checked (the script fails on any difference) against the layout given in the brief
   (EXPECTED_LAYOUT below), against ``schemas/hp.unified-space.v1.json`` and against the 128-D
   ranges of reference §2.3 (REFERENCE_128 below). 54-D dim ``offset + i`` of a field is 128-D
@@ -105,7 +105,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 INPUT_GLOB = "tests/data/ph2d/*/processed_episode_*.hdf5"
-LAYOUT_RS = "stages/hp-core/src/layout.rs"
+LAYOUT_RS = "libs/hp-core/src/layout.rs"
 SCHEMA_JSON = "schemas/hp.unified-space.v1.json"
 OUT_REL = "tests/data/stats/numpy.json"
 REFERENCE = "/work/shared/reference/hat-reference.md"

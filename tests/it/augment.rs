@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use augment::{Image, Jitter, Ranges};
+use hp_augment::{Image, Jitter, Ranges};
 use serde_json::Value as J;
 
 use crate::support::{Case, repo_root};
@@ -58,7 +58,7 @@ fn jitter_and_blur_match_torchvision_on_the_fixtures() {
         let (mut sum, mut worst) = (0.0f64, 0.0f32);
         for cam in 0..2 {
             let mut img = Image::from_u8(w, h, &input[cam * per..(cam + 1) * per]);
-            augment::apply(&mut img, &j);
+            hp_augment::apply(&mut img, &j);
             for (a, b) in img.px.iter().zip(&expected[cam * per..(cam + 1) * per]) {
                 let d = (a - b).abs();
                 sum += d as f64;
@@ -86,7 +86,7 @@ fn the_blur_kernel_is_torchvisions() {
         let Some(k) = c["blur_kernel1d"].as_array() else {
             continue;
         };
-        let ours = augment::gaussian_kernel(9, c["blur_sigma"].as_f64().unwrap() as f32);
+        let ours = hp_augment::gaussian_kernel(9, c["blur_sigma"].as_f64().unwrap() as f32);
         for (a, b) in ours.iter().zip(k) {
             assert!((a - b.as_f64().unwrap() as f32).abs() < 1e-6);
         }
@@ -102,19 +102,19 @@ fn draws_are_a_function_of_their_key_and_stay_in_range() {
         blur_sigma: Some((0.1, 2.0)),
         ..Ranges::default()
     };
-    let a = augment::draw(&r, 7, "ep_a", 3, 1);
-    assert_eq!(a, augment::draw(&r, 7, "ep_a", 3, 1));
+    let a = hp_augment::draw(&r, 7, "ep_a", 3, 1);
+    assert_eq!(a, hp_augment::draw(&r, 7, "ep_a", 3, 1));
     for other in [
-        augment::draw(&r, 8, "ep_a", 3, 1),
-        augment::draw(&r, 7, "ep_b", 3, 1),
-        augment::draw(&r, 7, "ep_a", 4, 1),
-        augment::draw(&r, 7, "ep_a", 3, 0),
+        hp_augment::draw(&r, 8, "ep_a", 3, 1),
+        hp_augment::draw(&r, 7, "ep_b", 3, 1),
+        hp_augment::draw(&r, 7, "ep_a", 4, 1),
+        hp_augment::draw(&r, 7, "ep_a", 3, 0),
     ] {
         assert_ne!(a, other);
     }
     let mut orders = std::collections::BTreeSet::new();
     for f in 0..500 {
-        let j = augment::draw(&r, 0, "ep", f, 0);
+        let j = hp_augment::draw(&r, 0, "ep", f, 0);
         for v in [j.brightness, j.contrast, j.saturation] {
             assert!((0.6..=1.4).contains(&v), "{v}");
         }
@@ -127,7 +127,7 @@ fn draws_are_a_function_of_their_key_and_stay_in_range() {
     }
     assert_eq!(orders.len(), 24, "every permutation of fn_idx is drawn");
     // The authors' setting: hue and blur off.
-    let j = augment::draw(&Ranges::default(), 0, "ep", 0, 0);
+    let j = hp_augment::draw(&Ranges::default(), 0, "ep", 0, 0);
     assert!(j.hue.is_none() && j.blur_sigma.is_none());
 }
 
@@ -175,7 +175,7 @@ fn the_stage_writes_k_variants_per_image_sharing_one_draw_and_reruns_identically
     assert_eq!(side["images"], n);
     assert_eq!(side["rows"], 3 * n);
     assert_eq!(side["image_channel_order"], "bgr");
-    let rows = augment::table::read_rows(&pa).unwrap();
+    let rows = hp_augment::table::read_rows(&pa).unwrap();
     assert_eq!(rows.len() as u64, 3 * n);
     // Recompute a few variants from the source bytes and the recorded draw: the stored
     // bytes are the jitter of the true-RGB image, written back in the stored R/B order.
@@ -183,7 +183,7 @@ fn the_stage_writes_k_variants_per_image_sharing_one_draw_and_reruns_identically
     let first = src.next_row().unwrap().unwrap();
     let r = Ranges::default();
     for row in rows.iter().filter(|x| x.image == 0) {
-        let j = augment::draw(&r, 11, "processed_episode_0", 0, row.variant as u64);
+        let j = hp_augment::draw(&r, 11, "processed_episode_0", 0, row.variant as u64);
         assert_eq!(j, row.jitter, "the recorded draw is the keyed draw");
         for (stored, got) in [
             (&first.left, &row.left),
@@ -192,7 +192,7 @@ fn the_stage_writes_k_variants_per_image_sharing_one_draw_and_reruns_identically
             let mut d = hp_episode::jpeg::decode_rgb(stored).unwrap();
             hp_episode::jpeg::swap_rb(&mut d.px);
             let mut img = Image::from_u8(d.w, d.h, &d.px);
-            augment::apply(&mut img, &j);
+            hp_augment::apply(&mut img, &j);
             let mut want = img.to_u8();
             hp_episode::jpeg::swap_rb(&mut want);
             let got = hp_episode::jpeg::decode_rgb(got).unwrap();

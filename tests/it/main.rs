@@ -5,7 +5,7 @@
 //! command does this).
 
 mod augment;
-mod dinov2;
+mod encode;
 mod ingest_human;
 mod ingest_robot;
 mod kinematics;

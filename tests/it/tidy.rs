@@ -1,88 +1,261 @@
-//! Repository rules checked as tests.
+//! Repository rules checked as tests: the crate layering, the workspace conventions,
+//! and that the docs name what exists.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
 
 use crate::support::repo_root;
 
-/// Every crate of the workspace, by folder name (= package name).
-fn crates() -> Vec<String> {
+/// What a crate is, by the folder it lives in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Role {
+    /// `libs/*`: a library (`src/lib.rs`), used by stages and other libraries.
+    Library,
+    /// `stages/*`: one stage binary (or tool, `synth`, `kin`); never imported.
+    Stage,
+    /// `pipeline/`: the orchestrator binary.
+    Orchestrator,
+    /// `tests/`: the integration-test binary and its two tiny test stages.
+    Tests,
+}
+
+#[derive(Clone, Debug)]
+struct Crate {
+    name: String,
+    dir: PathBuf,
+    role: Role,
+    /// Every dependency (normal, dev, build) by package name.
+    deps: Vec<String>,
+    toml: String,
+}
+
+fn dep_names(table: Option<&toml::Value>) -> Vec<String> {
+    let Some(t) = table.and_then(toml::Value::as_table) else {
+        return Vec::new();
+    };
+    t.iter()
+        .map(|(k, v)| {
+            v.get("package")
+                .and_then(toml::Value::as_str)
+                .unwrap_or(k)
+                .to_string()
+        })
+        .collect()
+}
+
+/// Every crate of the workspace: `pipeline`, `tests`, `libs/*`, `stages/*`.
+fn crates() -> Vec<Crate> {
     let root = repo_root();
-    let mut out = vec!["pipeline".to_string(), "tests".to_string()];
-    let mut stages: Vec<String> = std::fs::read_dir(root.join("stages"))
-        .unwrap()
-        .flatten()
-        .filter(|e| e.path().join("Cargo.toml").is_file())
-        .map(|e| e.file_name().to_string_lossy().to_string())
-        .collect();
-    stages.sort();
-    out.extend(stages);
+    let mut dirs = vec![
+        (root.join("pipeline"), Role::Orchestrator),
+        (root.join("tests"), Role::Tests),
+    ];
+    for (folder, role) in [("libs", Role::Library), ("stages", Role::Stage)] {
+        let mut sub: Vec<PathBuf> = std::fs::read_dir(root.join(folder))
+            .unwrap()
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.join("Cargo.toml").is_file())
+            .collect();
+        sub.sort();
+        dirs.extend(sub.into_iter().map(|d| (d, role)));
+    }
+    dirs.into_iter()
+        .map(|(dir, role)| {
+            let text = std::fs::read_to_string(dir.join("Cargo.toml")).unwrap();
+            let v: toml::Value = toml::from_str(&text).unwrap();
+            let mut deps = Vec::new();
+            for key in ["dependencies", "dev-dependencies", "build-dependencies"] {
+                deps.extend(dep_names(v.get(key)));
+            }
+            Crate {
+                name: v["package"]["name"].as_str().unwrap().to_string(),
+                dir,
+                role,
+                deps,
+                toml: text,
+            }
+        })
+        .collect()
+}
+
+/// Every dependency that breaks the layering, named: a stage (or the orchestrator, or
+/// the tests) depends only on libraries; a library never on a stage or the orchestrator.
+fn layering_violations(crates: &[Crate]) -> Vec<String> {
+    let role: BTreeMap<&str, Role> = crates.iter().map(|c| (c.name.as_str(), c.role)).collect();
+    let mut out = Vec::new();
+    for c in crates {
+        for d in &c.deps {
+            let Some(&target) = role.get(d.as_str()) else {
+                continue; // not a workspace crate
+            };
+            if target != Role::Library {
+                out.push(format!(
+                    "{:?} `{}` depends on {:?} `{d}`: only libraries (libs/) may be depended on",
+                    c.role, c.name, target
+                ));
+            }
+        }
+    }
     out
 }
 
-/// Crates the code map of ARCHITECTURE.md does not name (as `` `name/` ``).
-fn missing_from_code_map(architecture: &str, crates: &[String]) -> Vec<String> {
+#[test]
+fn stages_depend_only_on_libraries() {
+    let all = crates();
+    let bad = layering_violations(&all);
+    assert!(bad.is_empty(), "layering:\n{}", bad.join("\n"));
+
+    // The rule bites: a stage importing another stage (the old `visualize` -> `augment`)
+    // is named, and so are a library importing a stage and the tests importing one.
+    let mut broken = all.clone();
+    let find = |cs: &mut Vec<Crate>, n: &str| cs.iter().position(|c| c.name == n).unwrap();
+    let v = find(&mut broken, "visualize");
+    broken[v].deps.push("augment".into());
+    let l = find(&mut broken, "hp-episode");
+    broken[l].deps.push("shard".into());
+    let t = find(&mut broken, "tests");
+    broken[t].deps.push("encode".into());
+    assert_eq!(
+        layering_violations(&broken),
+        vec![
+            "Tests `tests` depends on Stage `encode`: only libraries (libs/) may be depended on"
+                .to_string(),
+            "Library `hp-episode` depends on Stage `shard`: only libraries (libs/) may be depended on"
+                .to_string(),
+            "Stage `visualize` depends on Stage `augment`: only libraries (libs/) may be depended on"
+                .to_string(),
+        ]
+    );
+}
+
+#[test]
+fn libraries_and_stages_are_what_their_folder_says() {
+    for c in crates() {
+        let (lib, main) = (
+            c.dir.join("src/lib.rs").is_file(),
+            c.dir.join("src/main.rs").is_file(),
+        );
+        match c.role {
+            Role::Library => assert!(lib && !main, "{}: a library has src/lib.rs only", c.name),
+            Role::Stage | Role::Orchestrator => {
+                assert!(
+                    main && !lib,
+                    "{}: a binary crate has src/main.rs only",
+                    c.name
+                )
+            }
+            Role::Tests => {}
+        }
+        assert_eq!(
+            c.dir.file_name().unwrap().to_string_lossy(),
+            c.name,
+            "folder = package"
+        );
+    }
+}
+
+/// Crates the code map of ARCHITECTURE.md does not name (as `` `libs/name/` `` etc.).
+fn missing_from_code_map(architecture: &str, crates: &[Crate]) -> Vec<String> {
     let map = architecture
         .split("## Code map")
         .nth(1)
         .map(|s| s.split("\n## ").next().unwrap_or(""))
         .unwrap_or("");
+    let root = repo_root();
     crates
         .iter()
-        .filter(|c| !map.contains(&format!("`{c}/`")) && !map.contains(&format!("`stages/{c}/`")))
-        .cloned()
+        .filter(|c| {
+            let rel = c.dir.strip_prefix(&root).unwrap().display().to_string();
+            !map.contains(&format!("`{rel}/`"))
+        })
+        .map(|c| c.name.clone())
         .collect()
 }
 
 #[test]
 fn architecture_md_names_every_crate() {
     let text = std::fs::read_to_string(repo_root().join("ARCHITECTURE.md")).unwrap();
-    let missing = missing_from_code_map(&text, &crates());
+    let all = crates();
+    let missing = missing_from_code_map(&text, &all);
     assert!(
         missing.is_empty(),
         "ARCHITECTURE.md's code map lacks: {missing:?}"
     );
     // The check itself fails on a crate it does not know about.
-    let mut more = crates();
-    more.push("no-such-crate".into());
+    let mut more = all.clone();
+    more.push(Crate {
+        name: "no-such-crate".into(),
+        dir: repo_root().join("stages/no-such-crate"),
+        role: Role::Stage,
+        deps: vec![],
+        toml: String::new(),
+    });
     assert_eq!(
         missing_from_code_map(&text, &more),
         vec!["no-such-crate".to_string()]
     );
-    for section in ["## Bird's-eye view", "## Code map", "## Invariants"] {
+    for section in [
+        "## Bird's-eye view",
+        "## Code map",
+        "## Invariants",
+        "## Layering",
+        "## Adding a stage",
+    ] {
         assert!(text.contains(section), "ARCHITECTURE.md lacks {section}");
     }
 }
 
 #[test]
 fn every_crate_uses_the_workspace_lints_and_edition() {
-    let root = repo_root();
     for c in crates() {
-        let dir = if c == "pipeline" || c == "tests" {
-            root.join(&c)
-        } else {
-            root.join("stages").join(&c)
-        };
-        let toml = std::fs::read_to_string(dir.join("Cargo.toml")).unwrap();
         assert!(
-            toml.contains("[lints]\nworkspace = true"),
-            "{c}: no workspace lints"
+            c.toml.contains("[lints]\nworkspace = true"),
+            "{}: no workspace lints",
+            c.name
         );
         assert!(
-            toml.contains("edition.workspace = true"),
-            "{c}: not on the workspace edition"
-        );
-        assert!(
-            toml.contains(&format!("name = \"{c}\"")),
-            "{c}: folder and package differ"
+            c.toml.contains("edition.workspace = true"),
+            "{}: not on the workspace edition",
+            c.name
         );
     }
-    let ws = std::fs::read_to_string(root.join("Cargo.toml")).unwrap();
+    let ws = std::fs::read_to_string(repo_root().join("Cargo.toml")).unwrap();
     assert!(ws.contains("edition = \"2024\""));
 }
 
+/// Heavy dependencies stay in the crates that need them.
 #[test]
-fn the_shared_library_stays_light() {
-    let toml = std::fs::read_to_string(repo_root().join("stages/hp-core/Cargo.toml")).unwrap();
-    for heavy in ["polars", "rerun", "candle", "hdf5", "re_sdk", "tokio"] {
-        assert!(!toml.contains(heavy), "hp-core must not depend on {heavy}");
+fn heavy_dependencies_stay_where_they_are_needed() {
+    let allowed: &[(&str, &[&str])] = &[
+        ("candle-core", &["hp-dinov2", "encode"]),
+        ("candle-nn", &["hp-dinov2"]),
+        ("rerun", &["visualize"]),
+        ("re_sdk", &["visualize"]),
+        (
+            "hdf5-metno",
+            &[
+                "hp-capture",
+                "ingest-human",
+                "ingest-robot",
+                "export-ph2d",
+                "synth",
+                "tests",
+            ],
+        ),
+        ("polars", &[]),
+        ("tokio", &[]),
+    ];
+    for c in crates() {
+        for (dep, who) in allowed {
+            if c.deps.iter().any(|d| d == dep) {
+                assert!(
+                    who.contains(&c.name.as_str()),
+                    "{} must not depend on {dep}",
+                    c.name
+                );
+            }
+        }
     }
 }
 

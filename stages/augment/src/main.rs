@@ -1,6 +1,6 @@
 //! `augment`: K colour-jittered variants of every image of an episode (`hp.augment/1`).
 //!
-//! Per image row and variant one [`augment::Jitter`] is drawn from
+//! Per image row and variant one [`hp_augment::Jitter`] is drawn from
 //! (seed, episode id, image row, variant) and applied to both cameras, as the authors'
 //! stacked tensor shares one draw. The JPEGs are decoded, put in true RGB order (PH2D
 //! stores R and B swapped), jittered in float, optionally blurred, put back in the
@@ -10,8 +10,8 @@
 
 use std::process::ExitCode;
 
-use augment::table::{Row, SCHEMA, Writer};
-use augment::{Image, Jitter, Ranges};
+use hp_augment::table::{Row, SCHEMA, Writer};
+use hp_augment::{Image, Jitter, Ranges};
 use hp_core::stage::stage_main;
 use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
 use hp_episode::{ChannelOrder, ImageReader, jpeg};
@@ -141,7 +141,7 @@ fn ranges(job: &Job) -> Result<Ranges, StageError> {
 }
 
 /// Decode one camera to true-RGB floats.
-fn load(bytes: &[u8], bgr: bool) -> Result<Image, String> {
+fn load(bytes: &[u8], bgr: bool) -> Result<Image, jpeg::JpegError> {
     let mut img = jpeg::decode_rgb(bytes)?;
     if bgr {
         jpeg::swap_rb(&mut img.px);
@@ -150,9 +150,9 @@ fn load(bytes: &[u8], bgr: bool) -> Result<Image, String> {
 }
 
 /// Jitter a decoded image and encode it back in the episode's channel order.
-fn variant(src: &Image, j: &Jitter, bgr: bool, quality: u8) -> Result<Vec<u8>, String> {
+fn variant(src: &Image, j: &Jitter, bgr: bool, quality: u8) -> Result<Vec<u8>, jpeg::JpegError> {
     let mut img = src.clone();
-    augment::apply(&mut img, j);
+    hp_augment::apply(&mut img, j);
     let mut px = img.to_u8();
     if bgr {
         jpeg::swap_rb(&mut px);
@@ -192,7 +192,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         if !i.is_multiple_of(every as u64) {
             continue;
         }
-        let bad = |cam: &str, e: String| {
+        let bad = |cam: &str, e: jpeg::JpegError| {
             StageError::bad_input(&images, Some(i), format!("{cam} image: {e}"))
         };
         let left = load(&img.left, bgr).map_err(|e| bad("left", e))?;
@@ -203,13 +203,13 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             .transpose()
             .map_err(|e| bad("right", e))?;
         for v in 0..k as u64 {
-            let j = augment::draw(&r, seed, &ep.id, i, v);
-            let l = variant(&left, &j, bgr, quality as u8).map_err(StageError::internal)?;
+            let j = hp_augment::draw(&r, seed, &ep.id, i, v);
+            let l = variant(&left, &j, bgr, quality as u8).map_err(StageError::from_error)?;
             let rt = right
                 .as_ref()
                 .map(|x| variant(x, &j, bgr, quality as u8))
                 .transpose()
-                .map_err(StageError::internal)?;
+                .map_err(StageError::from_error)?;
             w.push(Row {
                 image: i as i32,
                 variant: v as i32,
@@ -237,7 +237,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         "seed": seed,
         "quality": quality,
         "ranges": {"brightness": r.brightness, "contrast": r.contrast, "saturation": r.saturation,
-                   "hue": r.hue, "blur_kernel": augment::BLUR_KERNEL, "blur_sigma": r.blur_sigma},
+                   "hue": r.hue, "blur_kernel": hp_augment::BLUR_KERNEL, "blur_sigma": r.blur_sigma},
         "semantics": "torchvision.transforms.v2.ColorJitter on float [0,1], one draw per (image, variant) shared by both cameras; Gaussian blur after the jitter",
     });
     let p = out_dir.join("augment.json");

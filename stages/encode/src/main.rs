@@ -15,7 +15,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
-use encode::dinov2::{Dinov2, Dinov2Config};
+use hp_dinov2::dinov2::{Dinov2, Dinov2Config};
 
 mod stage;
 

@@ -3,10 +3,10 @@
 use std::collections::BTreeMap;
 
 use candle_core::{Device, Tensor};
-use encode::dinov2::{Dinov2, Dinov2Config};
-use encode::features::{self, Selection};
-use encode::preprocess::frame_to_pixels;
 use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
+use hp_dinov2::dinov2::{Dinov2, Dinov2Config};
+use hp_dinov2::features::{self, Selection};
+use hp_dinov2::preprocess::frame_to_pixels;
 use hp_episode::ChannelOrder;
 use serde_json::json;
 
@@ -33,11 +33,7 @@ pub fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let ep = job.episode_input("episodes")?;
     let dir = &ep.path;
     let weights = std::path::PathBuf::from(job.param_str("weights")?);
-    let outputs: Vec<String> = job
-        .param("outputs")?
-        .as_array()
-        .and_then(|a| a.iter().map(|v| v.as_str().map(str::to_string)).collect())
-        .ok_or_else(|| StageError::internal("parameter `outputs` is not a string list"))?;
+    let outputs = job.param_str_list("outputs")?;
     let sel = Selection::parse(&outputs)
         .map_err(|e| StageError::internal(format!("parameter `outputs`: {e}")))?;
     let batch = job.param_i64("batch")?.clamp(1, 256) as usize;
@@ -118,4 +114,165 @@ pub fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     report.count("frames_encoded", frame);
     report.count("images_encoded", frame * cameras.len() as u64);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    //! The stage on a canonical episode written here: every frame of both cameras, in
+    //! batches that do not divide the frame count, and the recorded channel order
+    //! honoured (the features of a frame equal the model's on the R/B-swapped pixels, and
+    //! differ from those of the unswapped ones).
+
+    use std::collections::BTreeMap;
+    use std::path::{Path, PathBuf};
+
+    use candle_core::{DType, Device};
+    use hp_core::layout::DIM;
+    use hp_core::{EpisodeInput, Job, JobInput, StageKind, StageReport};
+    use hp_dinov2::dinov2::{Dinov2, Dinov2Config, max_abs_diff};
+    use hp_dinov2::preprocess::frame_to_pixels;
+    use hp_episode::{ChannelOrder, EpisodeMeta, Frame, ImageRow, ImageWriter, Source};
+    use serde_json::json;
+
+    fn scratch() -> PathBuf {
+        let d = std::env::temp_dir().join(format!("hp-encode-stage-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    /// A 240×320 frame with a strong red/blue asymmetry, different per frame.
+    fn frame_px(f: usize, cam: usize) -> Vec<u8> {
+        let mut px = Vec::with_capacity(240 * 320 * 3);
+        for y in 0..240 {
+            for x in 0..320 {
+                let r = ((x * 255) / 320) as u8;
+                let b = (((y + 17 * f + 40 * cam) * 255) / 400 % 256) as u8;
+                px.extend_from_slice(&[r, (x ^ y) as u8 / 4, b / 3]);
+            }
+        }
+        px
+    }
+
+    fn write_episode(dir: &Path, frames: usize) {
+        std::fs::create_dir_all(dir).unwrap();
+        let mut iw = ImageWriter::create(&dir.join(hp_episode::IMAGES_FILE)).unwrap();
+        let mut rows = Vec::new();
+        for f in 0..frames {
+            let jpeg = |cam| hp_episode::jpeg::encode_rgb(&frame_px(f, cam), 320, 240, 90).unwrap();
+            let row = iw
+                .push(ImageRow {
+                    t_ns: f as i64 * 33_000_000,
+                    left: jpeg(0),
+                    right: Some(jpeg(1)),
+                })
+                .unwrap();
+            rows.push(Frame {
+                t_ns: f as i64 * 33_000_000,
+                state: [0.0; DIM],
+                action: [0.0; DIM],
+                joint_pos: None,
+                image: Some(row),
+                state_hat_extras: None,
+                action_hat_extras: None,
+                hand_keypoints: None,
+            });
+        }
+        let images = iw.finish().unwrap();
+        let mut meta = EpisodeMeta::new("ep", "human", Source::default());
+        meta.images = images;
+        meta.cameras = vec!["left".into(), "right".into()];
+        meta.image_channel_order = ChannelOrder::Bgr;
+        meta.image_size = Some([320, 240]);
+        hp_episode::finish_episode(dir, meta, &rows).unwrap();
+    }
+
+    #[test]
+    fn every_frame_is_encoded_in_the_recorded_channel_order() {
+        let root = scratch();
+        let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/data/dinov2");
+        let weights = root.join("weights");
+        std::fs::create_dir_all(&weights).unwrap();
+        std::fs::copy(
+            data.join("tiny.model.safetensors"),
+            weights.join("model.safetensors"),
+        )
+        .unwrap();
+        let cfg: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(data.join("tiny.json")).unwrap())
+                .unwrap();
+        std::fs::write(weights.join("config.json"), cfg["config"].to_string()).unwrap();
+        let episode = root.join("episode");
+        write_episode(&episode, 7);
+        let out = root.join("out");
+        std::fs::create_dir_all(&out).unwrap();
+        let job = Job {
+            schema: hp_core::schema::JOB.into(),
+            stage: "encode".into(),
+            version: 1,
+            instance: "encode".into(),
+            kind: StageKind::Map,
+            key: "test".into(),
+            episode: Some("ep".into()),
+            params: BTreeMap::from([
+                (
+                    "weights".to_string(),
+                    json!(weights.join("model.safetensors")),
+                ),
+                ("outputs".to_string(), json!(["patch", "cls"])),
+                ("batch".to_string(), json!(3)),
+            ]),
+            inputs: BTreeMap::from([(
+                "episodes".to_string(),
+                JobInput::Episode {
+                    episode: EpisodeInput {
+                        id: "ep".into(),
+                        path: episode.clone(),
+                        companions: BTreeMap::new(),
+                        labels: Default::default(),
+                        digest: "test".into(),
+                    },
+                },
+            )]),
+            outputs: BTreeMap::from([("features".to_string(), out.clone())]),
+            report: root.join("report.json"),
+        };
+        let mut report = StageReport::default();
+        super::run(&job, &mut report).unwrap();
+        assert_eq!(report.counters["frames_encoded"], 7);
+        assert_eq!(report.counters["images_encoded"], 14);
+        let (t, md) = hp_dinov2::features::read(&out.join("features.safetensors")).unwrap();
+        assert_eq!(md["channel_order"], "bgr");
+        assert_eq!(md["frames"], "7");
+        let model = Dinov2::load(
+            &weights.join("model.safetensors"),
+            &Dinov2Config::vit_small(),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let mut ir = hp_episode::ImageReader::open(&episode.join(hp_episode::IMAGES_FILE)).unwrap();
+        for f in 0..7 {
+            let row = ir.next_row().unwrap().unwrap();
+            for (cam, jpeg) in [("left", &row.left), ("right", row.right.as_ref().unwrap())] {
+                let img = hp_episode::jpeg::decode_rgb(jpeg).unwrap();
+                let err = |bgr: bool| {
+                    let x = frame_to_pixels(&img.px, img.h, img.w, bgr, &Device::Cpu).unwrap();
+                    let want = model.forward(&x, &[]).unwrap();
+                    let got = t[&format!("{cam}.cls")]
+                        .narrow(0, f, 1)
+                        .unwrap()
+                        .to_dtype(DType::F32)
+                        .unwrap();
+                    max_abs_diff(&got, &want.cls).unwrap()
+                };
+                let (right_order, wrong_order) = (err(true), err(false));
+                assert!(right_order < 5e-3, "frame {f} {cam}: {right_order}");
+                assert!(
+                    wrong_order > 20.0 * right_order,
+                    "frame {f} {cam}: the channel order matters ({wrong_order} vs {right_order})"
+                );
+            }
+        }
+        let _ = std::fs::remove_dir_all(&root);
+    }
 }

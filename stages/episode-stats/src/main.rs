@@ -6,7 +6,7 @@ use std::process::ExitCode;
 
 use hp_core::stage::stage_main;
 use hp_core::{Job, PortKind, StageDescription, StageError, StageKind, StageReport};
-use stats::{EPISODE_SCHEMA, EpisodeStats, Summary};
+use hp_stats::{EPISODE_SCHEMA, EpisodeStats, Summary};
 
 fn description() -> StageDescription {
     StageDescription::new(
@@ -69,6 +69,6 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     };
     report.count("frames", frames.len() as u64);
     let out = job.output_dir("stats")?.join("episode-stats.json");
-    let text = serde_json::to_string(&s).map_err(|e| StageError::internal(e.to_string()))?;
+    let text = serde_json::to_string(&s).map_err(StageError::from_error)?;
     std::fs::write(&out, text + "\n").map_err(|e| StageError::io(&out, e))
 }

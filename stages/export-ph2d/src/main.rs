@@ -50,7 +50,7 @@ fn main() -> ExitCode {
 }
 
 /// Decode, swap R and B, encode: the authors' stored order from a standard-order JPEG.
-fn swapped(jpeg: &[u8], quality: u8) -> Result<Vec<u8>, String> {
+fn swapped(jpeg: &[u8], quality: u8) -> Result<Vec<u8>, hp_episode::jpeg::JpegError> {
     let mut img = hp_episode::jpeg::decode_rgb(jpeg)?;
     hp_episode::jpeg::swap_rb(&mut img.px);
     hp_episode::jpeg::encode_rgb(&img.px, img.w, img.h, quality)
@@ -96,9 +96,8 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         let conv = |b: &[u8]| -> Result<Vec<u8>, StageError> {
             match meta.image_channel_order {
                 ChannelOrder::Bgr => Ok(b.to_vec()),
-                ChannelOrder::Rgb => {
-                    swapped(b, quality).map_err(|e| StageError::bad_input(dir, Some(i as u64), e))
-                }
+                ChannelOrder::Rgb => swapped(b, quality)
+                    .map_err(|e| StageError::bad_input(dir, Some(i as u64), e.to_string())),
             }
         };
         let l = conv(&row.left)?;

@@ -319,7 +319,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     };
     let out_dir = job.output_dir("episodes")?.to_path_buf();
     let mut images = ImageWriter::create(&out_dir.join(hp_episode::IMAGES_FILE))
-        .map_err(|e| StageError::internal(e.to_string()))?;
+        .map_err(StageError::from_error)?;
     let mono = match (&rows[0], &rows[1]) {
         (Some((la, a)), Some((lb, b))) => la == lb && a == b,
         (Some(_), None) => true,
@@ -346,7 +346,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 Some(
                     images
                         .push(ImageRow { t_ns, left, right })
-                        .map_err(|e| StageError::internal(e.to_string()))?,
+                        .map_err(StageError::from_error)?,
                 )
             }
             None => None,
@@ -362,15 +362,13 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             hand_keypoints: None,
         });
     }
-    let n_images = images
-        .finish()
-        .map_err(|e| StageError::internal(e.to_string()))?;
+    let n_images = images.finish().map_err(StageError::from_error)?;
 
     // Several executions in one file: a jump of either wrist between two frames.
     let mut executions = 1u32;
     for w in frames.windows(2) {
-        let jumped = ["left", "right"].iter().any(|side| {
-            let f = layout::field(&format!("{side}_wrist_pos_m")).expect("field");
+        let jumped = layout::Side::BOTH.iter().any(|&side| {
+            let f = layout::wrist_pos(side);
             let d2: f64 = (0..3)
                 .map(|k| (w[1].action[f.offset + k] - w[0].action[f.offset + k]).powi(2))
                 .sum();
@@ -390,8 +388,8 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let (_, d) = hp_core::digest::hash_file_bytes(&path).map_err(|e| StageError::io(&path, e))?;
     source.files.insert(name.clone(), d.to_string());
     let mut meta = EpisodeMeta::new(&ep.id, &embodiment, source);
-    let labels =
-        hp_episode::merged_labels(ep).map_err(|e| StageError::bad_input(&ep.path, None, e))?;
+    let labels = hp_episode::merged_labels(ep)
+        .map_err(|e| StageError::bad_input(&ep.path, None, e.to_string()))?;
     meta.task = labels.task.clone();
     meta.description = labels.description.clone().or(description);
     meta.labels = labels;
@@ -406,8 +404,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     meta.jpeg_row_len = rows.iter().flatten().map(|(l, _)| *l as u64).collect();
     meta.executions = executions;
     report.count("frames_written", frames.len() as u64);
-    hp_episode::finish_episode(&out_dir, meta, &frames)
-        .map_err(|e| StageError::internal(e.to_string()))?;
+    hp_episode::finish_episode(&out_dir, meta, &frames).map_err(StageError::from_error)?;
     Ok(())
 }
 

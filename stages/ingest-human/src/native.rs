@@ -17,6 +17,7 @@ use std::path::Path;
 
 use hp_core::geometry::{Pose as GPose, frame};
 use hp_core::human;
+use hp_core::timeline::nearest;
 use hp_core::{EpisodeInput, StageError, StageReport};
 use hp_episode::Source;
 use hp_logs::{Connection, Decoder, Flow, RawMessage};
@@ -153,13 +154,9 @@ pub fn ingest(
     }
     // Each head sample is a pose frame; hands are matched by stamp (20 ms).
     let near = |xs: &[(i64, Vec<Xr>)], t: i64| -> Option<Vec<Xr>> {
-        let j = xs.partition_point(|x| x.0 < t);
-        [j.saturating_sub(1), j.min(xs.len().saturating_sub(1))]
-            .into_iter()
-            .filter_map(|i| xs.get(i))
-            .min_by_key(|x| (x.0 - t).abs())
-            .filter(|x| (x.0 - t).abs() <= 20_000_000)
-            .map(|x| x.1.clone())
+        nearest(xs, t, |x| x.0)
+            .filter(|&(_, d)| d <= 20_000_000)
+            .map(|(i, _)| xs[i].1.clone())
     };
     let mut ts = Vec::with_capacity(head.len());
     let mut poses: Vec<Option<Pose>> = Vec::with_capacity(head.len());

@@ -20,6 +20,7 @@ use std::path::Path;
 
 use hdf5_metno as hdf5;
 use hp_core::layout::{self, DIM};
+use hp_core::timeline::nearest;
 use hp_core::{EpisodeInput, StageError, StageReport};
 use hp_episode::{ChannelOrder, EpisodeMeta, Frame, ImageRow, ImageWriter, Source};
 
@@ -66,7 +67,7 @@ pub fn ingest(
 
     // Poses (the processed cmd frames), None where tracking was lost.
     let (ts, poses) =
-        hp_capture::cmd::load(file, "").map_err(|(frame, why)| bad(&h5name, frame, why))?;
+        hp_capture::cmd::load(file, "").map_err(|e| bad(&h5name, e.frame, e.reason))?;
     // Video frames and their timestamps.
     let vts_path = companion(ep, "video_timestamps", "_vid_timestamps.json");
     let vname_ts = name_of(&vts_path);
@@ -171,7 +172,7 @@ impl FrameSource for Mp4 {
         let enc = |right: bool| {
             let eye = video::eye_320x240(rgb, self.w, self.h, right);
             hp_episode::jpeg::encode_rgb(&eye, video::OUT_W, video::OUT_H, self.quality)
-                .map_err(StageError::internal)
+                .map_err(StageError::from_error)
         };
         let left = enc(false)?;
         let right = if self.stereo { Some(enc(true)?) } else { None };
@@ -259,12 +260,7 @@ pub(crate) fn assemble(
     let tol = prm.match_tolerance_ms / 1e3;
     let mut matched = Vec::with_capacity(keep);
     for (i, &t) in vts.iter().take(keep).enumerate() {
-        let j = ts.partition_point(|&x| x < t);
-        let best = [j.saturating_sub(1), j.min(n - 1)]
-            .into_iter()
-            .min_by(|&a, &b| (ts[a] - t).abs().total_cmp(&(ts[b] - t).abs()))
-            .expect("two candidates");
-        let dt = (ts[best] - t).abs();
+        let (best, dt) = nearest(ts, t, |&x| x).expect("poses are not empty");
         if dt > tol {
             return Err(bad(
                 &names.frames,
@@ -280,7 +276,7 @@ pub(crate) fn assemble(
     }
     let actions: Vec<[f64; DIM]> = matched.iter().map(|&j| unified(&poses[j])).collect();
     let mut images = ImageWriter::create(&out_dir.join(hp_episode::IMAGES_FILE))
-        .map_err(|e| StageError::internal(e.to_string()))?;
+        .map_err(StageError::from_error)?;
     let t0 = vts[0];
     let mut frames = Vec::with_capacity(keep);
     let mut decoded = 0usize;
@@ -292,7 +288,7 @@ pub(crate) fn assemble(
         let t_ns = ((vts[i] - t0) * 1e9).round() as i64;
         let row = images
             .push(ImageRow { t_ns, left, right })
-            .map_err(|e| StageError::internal(e.to_string()))?;
+            .map_err(StageError::from_error)?;
         let mut state = if i == 0 { actions[0] } else { actions[i - 1] };
         let head = layout::field("head_rot6d").expect("field");
         state[head.offset..head.offset + head.len].fill(0.0);
@@ -314,9 +310,7 @@ pub(crate) fn assemble(
             ),
         });
     }
-    let n_images = images
-        .finish()
-        .map_err(|e| StageError::internal(e.to_string()))?;
+    let n_images = images.finish().map_err(StageError::from_error)?;
     if decoded < keep {
         report.warnings.push(format!(
             "{}: {decoded} frames of images, {keep} timestamps (after the tail drop): the images end first; so does the episode",
@@ -349,8 +343,8 @@ pub(crate) fn assemble(
         .entry("hp.fps".into())
         .or_insert(serde_json::json!(fps));
     let mut meta = EpisodeMeta::new(&ep.id, "human", source);
-    let labels =
-        hp_episode::merged_labels(ep).map_err(|e| StageError::bad_input(&names.poses, None, e))?;
+    let labels = hp_episode::merged_labels(ep)
+        .map_err(|e| StageError::bad_input(&names.poses, None, e.to_string()))?;
     meta.task = labels.task.clone();
     meta.description = labels.description.clone().or(description);
     meta.labels = labels;
@@ -367,7 +361,6 @@ pub(crate) fn assemble(
         meta.repairs.insert(k.into(), v);
     }
     report.count("frames_written", frames.len() as u64);
-    hp_episode::finish_episode(out_dir, meta, &frames)
-        .map_err(|e| StageError::internal(e.to_string()))?;
+    hp_episode::finish_episode(out_dir, meta, &frames).map_err(StageError::from_error)?;
     Ok(())
 }

@@ -15,6 +15,7 @@ use hdf5_metno as hdf5;
 use hp_capture::{cmd, companion, name_of, video};
 use hp_core::kinematics::{Robot, TipConvention};
 use hp_core::layout::{self, DIM, INSPIRE_LOWER, INSPIRE_UPPER};
+use hp_core::timeline::nearest_where;
 use hp_core::{EpisodeInput, StageError, StageReport};
 use hp_episode::{ChannelOrder, EpisodeMeta, Frame, ImageRow, ImageWriter, Source};
 
@@ -28,34 +29,6 @@ pub struct Params {
     pub max_gap_frames: usize,
 }
 
-fn nearest(ts: &[i64], t: i64, ok: impl Fn(usize) -> bool) -> Option<(usize, i64)> {
-    // The valid sample nearest to t: walk outwards from t's position until farther than
-    // the best found.
-    let j = ts.partition_point(|&x| x < t);
-    let mut best: Option<(usize, i64)> = None;
-    let (mut lo, mut hi) = (j, j);
-    loop {
-        let bd = best.map_or(i64::MAX, |(_, d)| d);
-        let left = lo.checked_sub(1).filter(|&i| t - ts[i] <= bd);
-        let right = (hi < ts.len()).then_some(hi).filter(|&i| ts[i] - t <= bd);
-        if left.is_none() && right.is_none() {
-            return best;
-        }
-        for i in [left, right].into_iter().flatten() {
-            let d = (ts[i] - t).abs();
-            if ok(i) && best.is_none_or(|(_, bd)| d < bd) {
-                best = Some((i, d));
-            }
-        }
-        if left.is_some() {
-            lo -= 1;
-        }
-        if right.is_some() {
-            hi += 1;
-        }
-    }
-}
-
 pub fn ingest(
     ep: &EpisodeInput,
     file: &hdf5::File,
@@ -66,7 +39,7 @@ pub fn ingest(
 ) -> Result<(), StageError> {
     let h5 = name_of(&ep.path);
     let bad = |f: &str, frame: Option<u64>, why: String| StageError::bad_input(f, frame, why);
-    let (ts_s, poses) = cmd::load(file, "").map_err(|(fr, why)| bad(&h5, fr, why))?;
+    let (ts_s, poses) = cmd::load(file, "").map_err(|e| bad(&h5, e.frame, e.reason))?;
     let n = ts_s.len();
     let qd = file
         .dataset("obs/qpos")
@@ -85,9 +58,7 @@ pub fn ingest(
     let qraw = qd
         .read_raw::<f64>()
         .map_err(|e| bad(&h5, None, format!("/obs/qpos: {e}")))?;
-    let names26 = robot
-        .qpos26_names()
-        .map_err(|e| StageError::internal(e.to_string()))?;
+    let names26 = robot.qpos26_names().map_err(StageError::from_error)?;
     let slot: Vec<Option<usize>> = names26
         .iter()
         .map(|n| {
@@ -164,7 +135,7 @@ pub fn ingest(
     let (vw, vh) = (frames_in.width, frames_in.height);
     let stereo = video::is_side_by_side(vw, vh);
     let mut images = ImageWriter::create(&out_dir.join(hp_episode::IMAGES_FILE))
-        .map_err(|e| StageError::internal(e.to_string()))?;
+        .map_err(StageError::from_error)?;
     let mut states: Vec<[f64; DIM]> = Vec::new();
     let mut frames: Vec<Frame> = Vec::new();
     let mut unsynced = 0u64;
@@ -178,8 +149,8 @@ pub fn ingest(
         };
         let tv = (vt * 1e9).round() as i64;
         let (Some((qi, dq)), Some((ci, dc))) = (
-            nearest(&t_ns, tv, |k| qpos26[k].is_some()),
-            nearest(&t_ns, tv, |_| true),
+            nearest_where(&t_ns, tv, |k| qpos26[k].is_some()),
+            nearest_where(&t_ns, tv, |_| true),
         ) else {
             unsynced += 1;
             continue;
@@ -201,7 +172,7 @@ pub fn ingest(
         let enc = |right: bool| {
             let eye = video::eye_320x240(rgb, vw, vh, right);
             hp_episode::jpeg::encode_rgb(&eye, video::OUT_W, video::OUT_H, prm.jpeg_quality)
-                .map_err(StageError::internal)
+                .map_err(StageError::from_error)
         };
         let left = enc(false)?;
         let right = if stereo { Some(enc(true)?) } else { None };
@@ -212,7 +183,7 @@ pub fn ingest(
                 left,
                 right,
             })
-            .map_err(|e| StageError::internal(e.to_string()))?;
+            .map_err(StageError::from_error)?;
         states.push(state);
         frames.push(Frame {
             t_ns: tv - base,
@@ -225,9 +196,7 @@ pub fn ingest(
             hand_keypoints: None,
         });
     }
-    let n_images = images
-        .finish()
-        .map_err(|e| StageError::internal(e.to_string()))?;
+    let n_images = images.finish().map_err(StageError::from_error)?;
     if frames.len() < 2 {
         return Err(bad(
             &vname,
@@ -253,7 +222,8 @@ pub fn ingest(
         source.attrs = obj.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
     }
     let mut meta = EpisodeMeta::new(&ep.id, robot.kind.name(), source);
-    let labels = hp_episode::merged_labels(ep).map_err(|e| StageError::bad_input(&h5, None, e))?;
+    let labels = hp_episode::merged_labels(ep)
+        .map_err(|e| StageError::bad_input(&h5, None, e.to_string()))?;
     meta.task = labels.task.clone();
     meta.description = labels.description.clone().or_else(|| {
         meta_json
@@ -287,7 +257,6 @@ pub fn ingest(
     }
     report.count("frames_written", frames.len() as u64);
     let _ = layout::DIM;
-    hp_episode::finish_episode(out_dir, meta, &frames)
-        .map_err(|e| StageError::internal(e.to_string()))?;
+    hp_episode::finish_episode(out_dir, meta, &frames).map_err(StageError::from_error)?;
     Ok(())
 }

@@ -128,7 +128,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         hp_episode::read_meta(dir).map_err(|e| StageError::bad_input(dir, None, e.to_string()))?;
     let frames = hp_episode::read_frames(&dir.join(hp_episode::FRAMES_FILE))
         .map_err(|e| StageError::bad_input(dir, None, e.to_string()))?;
-    let int = |e: std::io::Error| StageError::internal(e.to_string());
+    let int = StageError::from_error;
     // The images, byte for byte: slowed frames only point at them.
     std::fs::copy(
         dir.join(hp_episode::IMAGES_FILE),
@@ -137,16 +137,11 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     .map_err(int)?;
     if !meta.is_human() {
         report.count("episodes_passed_through", 1);
-        hp_episode::finish_episode(out_dir, meta, &frames)
-            .map_err(|e| StageError::internal(e.to_string()))?;
+        hp_episode::finish_episode(out_dir, meta, &frames).map_err(StageError::from_error)?;
         return Ok(());
     }
     let mut alpha = job.param_f64("alpha")?;
-    let overrides: Vec<String> = job
-        .param("alpha_by_task")?
-        .as_array()
-        .and_then(|a| a.iter().map(|v| v.as_str().map(str::to_string)).collect())
-        .ok_or_else(|| StageError::internal("parameter `alpha_by_task` is not a string list"))?;
+    let overrides = job.param_str_list("alpha_by_task")?;
     let mut by_task = BTreeMap::new();
     for o in &overrides {
         let (t, a) = o
@@ -262,7 +257,6 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     report.count("frames_out", m as u64);
     meta.transforms.push(json!({"stage": "slow", "alpha": alpha, "mode": if slerp_mode { "slerp" } else { "lerp6d" }, "source_frames": n}));
     meta.digests.clear();
-    hp_episode::finish_episode(out_dir, meta, &out)
-        .map_err(|e| StageError::internal(e.to_string()))?;
+    hp_episode::finish_episode(out_dir, meta, &out).map_err(StageError::from_error)?;
     Ok(())
 }

@@ -13,8 +13,10 @@ use std::process::ExitCode;
 use hp_core::layout::{DIM, FIELDS};
 use hp_core::stage::stage_main;
 use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
+use hp_stats::{BIN, EPISODE_SCHEMA, EpisodeStats, QUANTILES, SCHEMA, Summary};
 use serde_json::{Value, json};
-use stats::{BIN, EPISODE_SCHEMA, EpisodeStats, QUANTILES, SCHEMA, Summary, plot};
+
+mod plot;
 
 fn description() -> StageDescription {
     StageDescription::new(
@@ -100,7 +102,7 @@ fn dim_names() -> Vec<String> {
     v
 }
 
-fn table(s: &Summary, sel: &stats::QuantileSelect) -> Value {
+fn table(s: &Summary, sel: &hp_stats::QuantileSelect) -> Value {
     let std = s.std_n1();
     let mut q = serde_json::Map::new();
     for (j, (name, _)) in QUANTILES.iter().enumerate() {
@@ -190,13 +192,13 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         longest = longest.max(s.duration_s);
     }
     // Quantile passes (at least one: it also counts the histograms).
-    let new_sel = |s: &Summary| stats::QuantileSelect::new(s.count, &s.min, &s.max);
-    let new_hist = |s: &Summary| stats::CoarseHistograms::new(HIST_BINS, &s.min, &s.max);
-    let mut sel: BTreeMap<&str, [stats::QuantileSelect; 2]> = groups
+    let new_sel = |s: &Summary| hp_stats::QuantileSelect::new(s.count, &s.min, &s.max);
+    let new_hist = |s: &Summary| hp_stats::CoarseHistograms::new(HIST_BINS, &s.min, &s.max);
+    let mut sel: BTreeMap<&str, [hp_stats::QuantileSelect; 2]> = groups
         .iter()
         .map(|(g, v)| (g.as_str(), [new_sel(&v.state), new_sel(&v.action)]))
         .collect();
-    let mut hist: BTreeMap<&str, [stats::CoarseHistograms; 2]> = groups
+    let mut hist: BTreeMap<&str, [hp_stats::CoarseHistograms; 2]> = groups
         .iter()
         .map(|(g, v)| (g.as_str(), [new_hist(&v.state), new_hist(&v.action)]))
         .collect();
@@ -273,7 +275,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let p = dir.join("stats.json");
     std::fs::write(
         &p,
-        serde_json::to_string_pretty(&out).map_err(|e| StageError::internal(e.to_string()))? + "\n",
+        serde_json::to_string_pretty(&out).map_err(StageError::from_error)? + "\n",
     )
     .map_err(|e| StageError::io(&p, e))?;
     // The Markdown report.
@@ -348,7 +350,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         serde_json::to_string(
             &json!({"schema": SCHEMA, "bins": HIST_BINS, "fields": dim_names(), "groups": hjson}),
         )
-        .map_err(|e| StageError::internal(e.to_string()))?
+        .map_err(StageError::from_error)?
             + "\n",
     )
     .map_err(|e| StageError::io(&hp, e))?;
@@ -377,7 +379,7 @@ const HIST_BINS: usize = 40;
 const LENGTH_BINS: usize = 20;
 
 /// Per dimension: `lo`, `hi` and `counts` of [`HIST_BINS`] equal bins, from the sketches.
-fn histograms(h: &stats::CoarseHistograms) -> Value {
+fn histograms(h: &hp_stats::CoarseHistograms) -> Value {
     (0..DIM)
         .map(|k| {
             let (lo, hi) = h.range(k);

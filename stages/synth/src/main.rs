@@ -694,40 +694,12 @@ fn draw_human_view(
             x0,
             cam,
             &pts,
-            &HAND_BONES,
+            &hp_core::human::HAND_BONES,
             0.009,
             [225, 180, 150],
         );
     }
 }
-
-/// Bones of the 25-joint WebXR hand: each finger a chain from the wrist.
-const HAND_BONES: [(usize, usize); 24] = [
-    (0, 1),
-    (1, 2),
-    (2, 3),
-    (3, 4),
-    (0, 5),
-    (5, 6),
-    (6, 7),
-    (7, 8),
-    (8, 9),
-    (0, 10),
-    (10, 11),
-    (11, 12),
-    (12, 13),
-    (13, 14),
-    (0, 15),
-    (15, 16),
-    (16, 17),
-    (17, 18),
-    (18, 19),
-    (0, 20),
-    (20, 21),
-    (21, 22),
-    (22, 23),
-    (23, 24),
-];
 
 fn robot_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
     let mut rng = Rng::derive(cfg.seed, 2, idx as u64);

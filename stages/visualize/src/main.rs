@@ -59,15 +59,6 @@ const SCHEMA: &str = "hp.visualize/1";
 const APP: &str = "hp-visualize";
 const RERUN_VERSION: &str = "0.36.3";
 
-/// WebXR hand joints per finger, from the wrist (0) out.
-const FINGER_CHAINS: [&[usize]; 5] = [
-    &[0, 1, 2, 3, 4],
-    &[0, 5, 6, 7, 8, 9],
-    &[0, 10, 11, 12, 13, 14],
-    &[0, 15, 16, 17, 18, 19],
-    &[0, 20, 21, 22, 23, 24],
-];
-
 fn description() -> StageDescription {
     StageDescription::new(
         "visualize",
@@ -140,13 +131,6 @@ fn rr_err(path: &Path) -> impl Fn(rerun::RecordingStreamError) -> StageError + '
     move |e| StageError::internal(format!("{}: {e}", path.display()))
 }
 
-fn strings(job: &Job, name: &str) -> Result<Vec<String>, StageError> {
-    job.param(name)?
-        .as_array()
-        .and_then(|a| a.iter().map(|v| v.as_str().map(str::to_string)).collect())
-        .ok_or_else(|| StageError::internal(format!("parameter `{name}` is not a string list")))
-}
-
 /// The value of a label key for an episode (`None`: the episode lacks it).
 fn label_of(meta: &EpisodeMeta, key: &str) -> Result<Option<String>, StageError> {
     let l = &meta.labels;
@@ -169,8 +153,9 @@ fn label_of(meta: &EpisodeMeta, key: &str) -> Result<Option<String>, StageError>
 /// The episodes to record and how many reached the stage. Streams the collection:
 /// beside the explicit ids, only the `sample` best sample keys are kept.
 fn select(job: &Job) -> Result<(Vec<(EpisodeInput, EpisodeMeta)>, u64), StageError> {
-    let ids = strings(job, "select_ids")?;
-    let filters: Vec<(String, String)> = strings(job, "select_labels")?
+    let ids = job.param_str_list("select_ids")?;
+    let filters: Vec<(String, String)> = job
+        .param_str_list("select_labels")?
         .iter()
         .map(|f| {
             f.split_once('=')
@@ -244,7 +229,7 @@ fn field(name: &str) -> std::ops::Range<usize> {
 }
 
 /// The JPEG bytes to log: as stored, or R/B swapped back for PH2D's order.
-fn display_jpeg(bytes: &[u8], order: ChannelOrder) -> Result<Vec<u8>, String> {
+fn display_jpeg(bytes: &[u8], order: ChannelOrder) -> Result<Vec<u8>, jpeg::JpegError> {
     match order {
         ChannelOrder::Rgb => Ok(bytes.to_vec()),
         ChannelOrder::Bgr => {
@@ -372,7 +357,7 @@ fn record_episode(
     rec.set_log_time_enabled(false);
     let stereo = meta.cameras.len() > 1;
     // Augment variants first (to size the blueprint).
-    let mut variants: BTreeMap<i32, Vec<augment::table::Row>> = BTreeMap::new();
+    let mut variants: BTreeMap<i32, Vec<hp_augment::table::Row>> = BTreeMap::new();
     let mut k_variants = 0usize;
     if let Some(vp) = extra.variants {
         // The augmented image rows follow from the sidecar (every `every`-th of
@@ -402,7 +387,7 @@ fn record_episode(
             .collect();
         let p = vp.join("augment.parquet");
         let mut r =
-            augment::table::Reader::open(&p).map_err(|e| StageError::bad_input(&p, None, e))?;
+            hp_augment::table::Reader::open(&p).map_err(|e| StageError::bad_input(&p, None, e))?;
         while let Some(g) = r
             .next_group()
             .map_err(|e| StageError::bad_input(&p, None, e))?
@@ -513,7 +498,7 @@ fn record_episode(
                 let pts: Vec<[f32; 3]> = (0..25)
                     .map(|j| f32x3(&kp[(h * 25 + j) * 3..(h * 25 + j) * 3 + 3]))
                     .collect();
-                let bones: Vec<Vec<[f32; 3]>> = FINGER_CHAINS
+                let bones: Vec<Vec<[f32; 3]>> = hp_core::human::FINGER_CHAINS
                     .iter()
                     .map(|c| c.iter().map(|&j| pts[j]).collect())
                     .collect();
@@ -551,7 +536,9 @@ fn record_episode(
             let img = img.ok_or_else(|| {
                 StageError::bad_input(&images_path, Some(i as u64), "image row past the end")
             })?;
-            let bad = |e: String| StageError::bad_input(&images_path, Some(i as u64), e);
+            let bad = |e: jpeg::JpegError| {
+                StageError::bad_input(&images_path, Some(i as u64), e.to_string())
+            };
             rec.log(
                 "cameras/left",
                 &encoded(display_jpeg(&img.left, meta.image_channel_order).map_err(bad)?),
@@ -568,7 +555,9 @@ fn record_episode(
             if let Some(rows) = variants.remove(&(row as i32)) {
                 aug_frames.push(i as u64);
                 for v in rows {
-                    let bad = |e: String| StageError::bad_input(&images_path, Some(i as u64), e);
+                    let bad = |e: jpeg::JpegError| {
+                        StageError::bad_input(&images_path, Some(i as u64), e.to_string())
+                    };
                     let k = v.variant;
                     rec.log(
                         format!("augment/v{k}/left"),

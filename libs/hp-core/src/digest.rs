@@ -6,7 +6,7 @@
 
 use std::fmt;
 use std::fs;
-use std::io::{self, Read};
+use std::io;
 use std::path::Path;
 
 /// A 256-bit BLAKE3 digest, shown as 64 lowercase hex characters.
@@ -99,19 +99,9 @@ impl KeyBuilder {
 
 /// BLAKE3 of a file's bytes, streamed, with its size.
 pub fn hash_file_bytes(path: &Path) -> io::Result<(u64, Digest)> {
-    let mut file = fs::File::open(path)?;
     let mut hasher = blake3::Hasher::new();
-    let mut buf = vec![0u8; 1 << 16];
-    let mut size = 0u64;
-    loop {
-        let n = file.read(&mut buf)?;
-        if n == 0 {
-            break;
-        }
-        size += n as u64;
-        hasher.update(&buf[..n]);
-    }
-    Ok((size, Digest(*hasher.finalize().as_bytes())))
+    hasher.update_reader(fs::File::open(path)?)?;
+    Ok((hasher.count(), Digest(*hasher.finalize().as_bytes())))
 }
 
 /// The identity of one file's content (its name is not part of it).

@@ -689,57 +689,23 @@ pub fn hat128(
     hp_core::layout::to_hat128(u, &e).expect("54 values")
 }
 
-/// Width and height from a JPEG's frame header, after checking the start marker. `None`
-/// for anything that is not a baseline/progressive JPEG with a readable SOF segment.
+/// Width and height from a JPEG's headers (`jpeg-decoder`'s `read_info`: markers up to
+/// the first scan, no pixel decoding). `None` for anything it cannot read.
 pub fn jpeg_size(b: &[u8]) -> Option<(u32, u32)> {
-    if b.len() < 4 || b[0] != 0xff || b[1] != 0xd8 {
-        return None;
-    }
-    let mut i = 2;
-    while i + 4 <= b.len() {
-        if b[i] != 0xff {
-            return None;
-        }
-        let marker = b[i + 1];
-        if marker == 0xff {
-            i += 1;
-            continue;
-        }
-        if marker == 0xd8 || (0xd0..=0xd7).contains(&marker) || marker == 0x01 {
-            i += 2;
-            continue;
-        }
-        let len = u16::from_be_bytes([b[i + 2], b[i + 3]]) as usize;
-        if len < 2 {
-            return None;
-        }
-        // SOF0..SOF15 except DHT (C4), JPG (C8), DAC (CC).
-        if (0xc0..=0xcf).contains(&marker) && ![0xc4, 0xc8, 0xcc].contains(&marker) {
-            let seg = b.get(i + 4..i + 2 + len)?;
-            if seg.len() < 5 {
-                return None;
-            }
-            let h = u16::from_be_bytes([seg[1], seg[2]]) as u32;
-            let w = u16::from_be_bytes([seg[3], seg[4]]) as u32;
-            return (w > 0 && h > 0).then_some((w, h));
-        }
-        if marker == 0xda || marker == 0xd9 {
-            return None;
-        }
-        i += 2 + len;
-    }
-    None
+    let mut d = jpeg_decoder::Decoder::new(b);
+    d.read_info().ok()?;
+    let info = d.info()?;
+    (info.width > 0 && info.height > 0).then_some((u32::from(info.width), u32::from(info.height)))
 }
 
 /// An episode's labels: a `labels` companion file (JSON, the label keys of the manifest)
 /// as the base, the manifest's own labels on top.
-pub fn merged_labels(ep: &hp_core::EpisodeInput) -> Result<Labels, String> {
+pub fn merged_labels(ep: &hp_core::EpisodeInput) -> Result<Labels, EpisodeError> {
     let Some(p) = ep.companions.get("labels") else {
         return Ok(ep.labels.clone());
     };
-    let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
-    let mut base: Labels =
-        serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?;
+    let text = std::fs::read_to_string(p).map_err(io_err(p))?;
+    let mut base: Labels = serde_json::from_str(&text).map_err(|e| fmt_err(p, e))?;
     base.overlay(&ep.labels);
     Ok(base)
 }

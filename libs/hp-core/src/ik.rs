@@ -180,9 +180,8 @@ impl ArmChain {
                 found: u.len(),
             });
         }
-        let side = self.side.name();
-        let rot = layout::field(&format!("{side}_wrist_rot6d")).expect("field");
-        let pos = layout::field(&format!("{side}_wrist_pos_m")).expect("field");
+        let rot = layout::wrist_rot6d(self.side);
+        let pos = layout::wrist_pos(self.side);
         let r = rotation_from_rot6d(&u[rot.offset..rot.offset + 6])?;
         let p = Vector3::new(u[pos.offset], u[pos.offset + 1], u[pos.offset + 2])
             + Vector3::from(H1_HEAD_POS_M);

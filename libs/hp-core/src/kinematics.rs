@@ -48,32 +48,7 @@ pub enum RobotKind {
     H1Inspire,
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Side {
-    Left,
-    Right,
-}
-
-impl Side {
-    pub const BOTH: [Side; 2] = [Side::Left, Side::Right];
-
-    pub fn prefix(self) -> &'static str {
-        match self {
-            Side::Left => "L",
-            Side::Right => "R",
-        }
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Side::Left => "left",
-            Side::Right => "right",
-        }
-    }
-}
-
-/// Fingers in the unified order (WebXR tips 4, 9, 14, 19, 24).
-pub const FINGERS: [&str; 5] = ["thumb", "index", "middle", "ring", "pinky"];
+pub use crate::layout::{FINGERS, Side};
 
 /// The authors' fingertip scales (thumb … pinky), `cet/utils_fk.py`.
 pub const HAT_TIP_SCALES: [f64; 5] = [1.1, 1.1, 1.1, 1.1, 1.2];
@@ -114,7 +89,7 @@ impl RobotKind {
     }
 
     /// The URDF text, embedded in the binary (kinematics only; licences beside the files
-    /// in `stages/hp-core/robots/`).
+    /// in `libs/hp-core/robots/`).
     pub fn urdf_text(self) -> &'static str {
         match self {
             RobotKind::H1InspireHat => include_str!("../robots/h1_inspire_hat/h1_inspire.urdf"),
@@ -516,23 +491,22 @@ impl Robot {
         let head = Vector3::from(H1_HEAD_POS_M);
         for side in Side::BOTH {
             let base = self.model.frame_pose(&poses, &self.hand_base(side))?;
-            let rot = layout::field(&format!("{}_wrist_rot6d", side.name())).expect("field");
-            let pos = layout::field(&format!("{}_wrist_pos_m", side.name())).expect("field");
+            let rot = layout::wrist_rot6d(side);
+            let pos = layout::wrist_pos(side);
             u[rot.offset..rot.offset + 6].copy_from_slice(&rot6d_from_rotation(&base.rotation));
             let p = base.translation_m - head;
             u[pos.offset..pos.offset + 3].copy_from_slice(p.as_slice());
             let rt: Matrix3<f64> = base.rotation.matrix().transpose();
-            for (i, finger) in FINGERS.iter().enumerate() {
+            for (i, scale) in HAT_TIP_SCALES.iter().enumerate() {
                 let tip = self
                     .model
                     .frame_pose(&poses, &self.tip_frame(side, i))?
                     .translation_m;
                 let local = match tips {
-                    TipConvention::HatQuirk => rt * (tip / HAT_TIP_SCALES[i] - base.translation_m),
+                    TipConvention::HatQuirk => rt * (tip / *scale - base.translation_m),
                     TipConvention::Clean => rt * (tip - base.translation_m),
                 };
-                let f =
-                    layout::field(&format!("{}_{finger}_tip_pos_m", side.name())).expect("field");
+                let f = layout::fingertip(side, i);
                 u[f.offset..f.offset + 3].copy_from_slice(local.as_slice());
             }
         }

@@ -1,4 +1,4 @@
-//! `encode`: frozen DINOv2 features in Rust.
+//! `hp-dinov2`: frozen DINOv2 features in Rust (the `encode` stage and, later, `train`).
 //!
 //! The model follows the Hugging Face `transformers` DINOv2 (the parity reference):
 //! LayerNorm eps 1e-6, exact (erf) GELU, eager attention, layer scale on both residual
@@ -13,3 +13,6 @@ pub mod interp;
 pub mod preprocess;
 
 pub use dinov2::{Dinov2, Dinov2Config, Features, WeightsError};
+
+#[cfg(test)]
+mod tests;

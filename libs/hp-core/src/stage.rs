@@ -372,6 +372,14 @@ impl Job {
             .ok_or_else(|| StageError::internal(format!("parameter `{name}` is not a string")))
     }
 
+    /// A `string-list` parameter.
+    pub fn param_str_list(&self, name: &str) -> Result<Vec<String>, StageError> {
+        self.param(name)?
+            .as_array()
+            .and_then(|a| a.iter().map(|v| v.as_str().map(str::to_string)).collect())
+            .ok_or_else(|| StageError::internal(format!("parameter `{name}` is not a string list")))
+    }
+
     /// The single episode of a map job's episode port.
     pub fn episode_input(&self, port: &str) -> Result<&EpisodeInput, StageError> {
         match self.inputs.get(port) {
@@ -600,9 +608,14 @@ pub enum StageError {
         frame: Option<u64>,
         reason: String,
     },
-    /// A bug or an environment problem (disk full, …): the run fails.
-    #[error("internal error: {0}")]
-    Internal(String),
+    /// A bug or an environment problem (disk full, …): the run fails. `source` keeps
+    /// the library error it came from (typed, for `downcast_ref`); the message already
+    /// includes its text.
+    #[error("internal error: {message}")]
+    Internal {
+        message: String,
+        source: Option<Box<dyn std::error::Error + Send + Sync + 'static>>,
+    },
 }
 
 impl StageError {
@@ -618,15 +631,37 @@ impl StageError {
         }
     }
 
-    /// Any message or error value: `.map_err(StageError::internal)` works for every
-    /// `Display` error, so stages need no conversion helper of their own.
+    /// An internal error from a message (a broken invariant, a bad parameter).
     pub fn internal(msg: impl std::fmt::Display) -> Self {
-        StageError::Internal(msg.to_string())
+        StageError::Internal {
+            message: msg.to_string(),
+            source: None,
+        }
+    }
+
+    /// An internal error from a library error, kept as the source:
+    /// `.map_err(StageError::from_error)` works for every error type.
+    pub fn from_error(e: impl std::error::Error + Send + Sync + 'static) -> Self {
+        StageError::Internal {
+            message: e.to_string(),
+            source: Some(Box::new(e)),
+        }
+    }
+
+    /// A library error with what was being done: `context: error`.
+    pub fn context(
+        context: impl std::fmt::Display,
+        e: impl std::error::Error + Send + Sync + 'static,
+    ) -> Self {
+        StageError::Internal {
+            message: format!("{context}: {e}"),
+            source: Some(Box::new(e)),
+        }
     }
 
     /// Wrap an I/O error on `path` as internal (use `bad_input` when the file is input).
     pub fn io(path: &Path, e: std::io::Error) -> Self {
-        StageError::Internal(format!("{}: {e}", path.display()))
+        StageError::context(path.display(), e)
     }
 }
 
@@ -724,7 +759,7 @@ where
             });
             (ExitStatus::BadInput, report)
         }
-        Ok((Err(e @ StageError::Internal(_)), report)) => {
+        Ok((Err(e @ StageError::Internal { .. }), report)) => {
             tracing::error!("{e}");
             (ExitStatus::Internal, report)
         }

@@ -19,6 +19,7 @@ pub mod layout;
 pub mod rng;
 pub mod schema;
 pub mod stage;
+pub mod timeline;
 pub mod urdf;
 
 pub use labels::Labels;

@@ -13,10 +13,36 @@ use nalgebra::Vector3;
 use crate::geometry::{
     Pose, frame, hand_to_inspire, rot6d_from_rotation, xr_point_to_world, xr_pose_to_world,
 };
-use crate::layout;
+use crate::layout::{self, Side};
 
 /// WebXR joint indices of the fingertips (thumb, index, middle, ring, pinky).
 pub const WEBXR_TIPS: [usize; 5] = [4, 9, 14, 19, 24];
+
+/// The 25 WebXR hand joints as one chain per finger, from the wrist (0) out.
+pub const FINGER_CHAINS: [&[usize]; 5] = [
+    &[0, 1, 2, 3, 4],
+    &[0, 5, 6, 7, 8, 9],
+    &[0, 10, 11, 12, 13, 14],
+    &[0, 15, 16, 17, 18, 19],
+    &[0, 20, 21, 22, 23, 24],
+];
+
+/// The 24 bones (parent, child) of the WebXR hand: [`FINGER_CHAINS`] link by link.
+pub const HAND_BONES: [(usize, usize); 24] = {
+    let mut out = [(0, 0); 24];
+    let (mut f, mut k) = (0, 0);
+    while f < FINGER_CHAINS.len() {
+        let chain = FINGER_CHAINS[f];
+        let mut i = 1;
+        while i < chain.len() {
+            out[k] = (chain[i - 1], chain[i]);
+            k += 1;
+            i += 1;
+        }
+        f += 1;
+    }
+    out
+};
 /// Number of WebXR hand joints.
 pub const WEBXR_JOINTS: usize = 25;
 
@@ -73,19 +99,16 @@ pub fn unified_from_human(
 ) -> [f64; 54] {
     let mut u = [0.0; 54];
     u[0..6].copy_from_slice(&rot6d_from_rotation(&world_from_head.rotation));
-    for (side, hand) in [("left", left), ("right", right)] {
-        let rot = layout::field(&format!("{side}_wrist_rot6d")).expect("field");
-        let pos = layout::field(&format!("{side}_wrist_pos_m")).expect("field");
+    for (side, hand) in [(Side::Left, left), (Side::Right, right)] {
+        let rot = layout::wrist_rot6d(side);
+        let pos = layout::wrist_pos(side);
         u[rot.offset..rot.offset + 6]
             .copy_from_slice(&rot6d_from_rotation(&hand.world_from_base.rotation));
         u[pos.offset..pos.offset + 3]
             .copy_from_slice(hand.world_from_base.translation_m.as_slice());
-        for (i, finger) in ["thumb", "index", "middle", "ring", "pinky"]
-            .iter()
-            .enumerate()
-        {
-            let f = layout::field(&format!("{side}_{finger}_tip_pos_m")).expect("field");
-            if let Some(p) = hand.landmarks.get(WEBXR_TIPS[i]) {
+        for (i, &tip) in WEBXR_TIPS.iter().enumerate() {
+            let f = layout::fingertip(side, i);
+            if let Some(p) = hand.landmarks.get(tip) {
                 u[f.offset..f.offset + 3].copy_from_slice(p.as_slice());
             }
         }

@@ -12,8 +12,6 @@
 
 use std::collections::BTreeMap;
 
-pub mod plot;
-
 use hp_core::layout::DIM;
 use serde::{Deserialize, Serialize};
 

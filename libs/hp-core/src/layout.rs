@@ -164,6 +164,59 @@ pub fn field(name: &str) -> Option<&'static Field> {
     FIELDS.iter().find(|f| f.name == name)
 }
 
+/// A side of the body.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Side {
+    Left,
+    Right,
+}
+
+impl Side {
+    pub const BOTH: [Side; 2] = [Side::Left, Side::Right];
+
+    /// The URDF link prefix (`L`, `R`).
+    pub fn prefix(self) -> &'static str {
+        match self {
+            Side::Left => "L",
+            Side::Right => "R",
+        }
+    }
+
+    /// The field-name prefix (`left`, `right`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Side::Left => "left",
+            Side::Right => "right",
+        }
+    }
+
+    fn index(self) -> usize {
+        match self {
+            Side::Left => 0,
+            Side::Right => 1,
+        }
+    }
+}
+
+/// Fingers in the unified order (WebXR tips 4, 9, 14, 19, 24).
+pub const FINGERS: [&str; 5] = ["thumb", "index", "middle", "ring", "pinky"];
+
+/// `<side>_wrist_rot6d`.
+pub fn wrist_rot6d(side: Side) -> &'static Field {
+    &FIELDS[1 + 2 * side.index()]
+}
+
+/// `<side>_wrist_pos_m`.
+pub fn wrist_pos(side: Side) -> &'static Field {
+    &FIELDS[2 + 2 * side.index()]
+}
+
+/// `<side>_<finger>_tip_pos_m`, `finger` indexing [`FINGERS`] (< 5).
+pub fn fingertip(side: Side, finger: usize) -> &'static Field {
+    assert!(finger < FINGERS.len(), "finger {finger} of 5");
+    &FIELDS[5 + 5 * side.index() + finger]
+}
+
 /// What a 128-D vector holds besides the 54 unified dimensions, so that
 /// 128 → 54 → 128 is exact.
 #[derive(Clone, Debug, PartialEq)]
@@ -344,6 +397,18 @@ pub fn inspire_q_to_open(q: &[f64; 6]) -> [f64; 6] {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn side_accessors_name_their_fields() {
+        for side in Side::BOTH {
+            let s = side.name();
+            assert_eq!(wrist_rot6d(side).name, format!("{s}_wrist_rot6d"));
+            assert_eq!(wrist_pos(side).name, format!("{s}_wrist_pos_m"));
+            for (i, f) in FINGERS.iter().enumerate() {
+                assert_eq!(fingertip(side, i).name, format!("{s}_{f}_tip_pos_m"));
+            }
+        }
+    }
     use super::*;
     use proptest::prelude::*;
 

@@ -1,11 +1,39 @@
-//! DINOv2 in candle against PyTorch + transformers (fixtures from scripts/dinov2_fixtures.py).
+//! DINOv2 in candle against PyTorch + transformers (fixtures from scripts/dinov2_fixtures.py,
+//! committed under tests/data/dinov2): unit tests of the library, so candle stays out of the
+//! workspace's integration-test binary.
 
 use std::path::{Path, PathBuf};
 
+use crate::dinov2::{Dinov2, Dinov2Config, WeightsError, max_abs_diff, normalize_u8_hwc};
 use candle_core::{Device, Tensor};
-use encode::dinov2::{Dinov2, Dinov2Config, WeightsError, max_abs_diff, normalize_u8_hwc};
 
-use crate::support::repo_root;
+fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// A fresh scratch folder for one test.
+struct Scratch {
+    dir: PathBuf,
+}
+
+impl Scratch {
+    fn new(name: &str) -> Scratch {
+        let dir = std::env::temp_dir().join(format!("hp-dinov2-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        Scratch { dir }
+    }
+
+    fn write(&self, rel: &str, text: &str) {
+        std::fs::write(self.dir.join(rel), text).unwrap();
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
 
 fn load_io(path: &Path) -> std::collections::HashMap<String, Tensor> {
     candle_core::safetensors::load(path, &Device::Cpu).unwrap()
@@ -75,21 +103,20 @@ fn tiny_dinov2_equals_pytorch() {
     eprintln!("tiny DINOv2 vs PyTorch: worst |Δ| = {worst:e}");
 }
 
-/// The ViT-S/14 case runs when its generated files are present:
-/// `scripts/dinov2_fixtures.py --case vits` writes them to `target/dinov2-vits/`
-/// (or set HP_DINOV2_VITS_DIR).
+/// The ViT-S/14 case needs weights too large to commit: `scripts/dinov2_fixtures.py --case
+/// vits` writes them to `target/dinov2-vits/` (or set HP_DINOV2_VITS_DIR), then run
+/// `cargo test -p hp-dinov2 -- --ignored`. Without the files the test fails.
 #[test]
-fn vits_dinov2_equals_pytorch_when_generated() {
+#[ignore = "needs the generated ViT-S/14 fixtures (scripts/dinov2_fixtures.py --case vits)"]
+fn vits_dinov2_equals_pytorch() {
     let dir = std::env::var_os("HP_DINOV2_VITS_DIR")
         .map(PathBuf::from)
         .unwrap_or_else(|| repo_root().join("target/dinov2-vits"));
-    if !dir.join("vits.model.safetensors").is_file() {
-        eprintln!(
-            "skipping the ViT-S parity check: {} has no vits.model.safetensors",
-            dir.display()
-        );
-        return;
-    }
+    assert!(
+        dir.join("vits.model.safetensors").is_file(),
+        "{} has no vits.model.safetensors: run scripts/dinov2_fixtures.py --case vits",
+        dir.display()
+    );
     let worst = parity(&dir, "vits", &Dinov2Config::vit_small());
     eprintln!("ViT-S/14 DINOv2 vs PyTorch: worst |Δ| = {worst:e}");
 }
@@ -97,7 +124,7 @@ fn vits_dinov2_equals_pytorch_when_generated() {
 #[test]
 fn bad_weights_are_precise_errors() {
     let dev = Device::Cpu;
-    let case = crate::support::Case::new("dinov2-bad-weights");
+    let case = Scratch::new("dinov2-bad-weights");
     let src = repo_root().join("tests/data/dinov2/tiny.model.safetensors");
     let tensors = candle_core::safetensors::load(&src, &dev).unwrap();
     let cfg = Dinov2Config {
@@ -206,8 +233,8 @@ fn the_policy_resize_equals_pytorch() {
         .unwrap()
         .to_vec1::<f32>()
         .unwrap();
-    let chw = encode::preprocess::u8_hwc_to_chw(&img, 240, 320, false);
-    let got = encode::preprocess::resize_bilinear_aa(&chw, 3, 240, 320, 224, 308);
+    let chw = crate::preprocess::u8_hwc_to_chw(&img, 240, 320, false);
+    let got = crate::preprocess::resize_bilinear_aa(&chw, 3, 240, 320, 224, 308);
     let worst = got
         .iter()
         .zip(&want)
@@ -217,7 +244,7 @@ fn the_policy_resize_equals_pytorch() {
     eprintln!("240x320 -> 224x308 resize vs PyTorch: worst |Δ| = {worst:e}");
     // The whole frame path (RGB order, /255, resize, ImageNet normalisation) in one call.
     let pixels =
-        encode::preprocess::frame_to_pixels(&img, 240, 320, false, &candle_core::Device::Cpu)
+        crate::preprocess::frame_to_pixels(&img, 240, 320, false, &candle_core::Device::Cpu)
             .unwrap();
     assert_eq!(pixels.dims(), &[1, 3, 224, 308]);
 }
@@ -226,7 +253,7 @@ fn the_policy_resize_equals_pytorch() {
 /// bytes depend only on the contents.
 #[test]
 fn feature_files_are_f16_and_deterministic() {
-    use encode::features::{Selection, read, tensors_for, write};
+    use crate::features::{Selection, read, tensors_for, write};
     let dev = Device::Cpu;
     let dir = repo_root().join("tests/data/dinov2");
     let cfg = Dinov2Config {
@@ -255,7 +282,7 @@ fn feature_files_are_f16_and_deterministic() {
             "left.patch"
         ]
     );
-    let case = crate::support::Case::new("features");
+    let case = Scratch::new("features");
     let meta = std::collections::BTreeMap::from([("grid".to_string(), "16,22".to_string())]);
     let (a, b) = (
         case.dir.join("a.safetensors"),
@@ -283,93 +310,4 @@ fn feature_files_are_f16_and_deterministic() {
         std::fs::metadata(&a).unwrap().len() < 2 * 2 * 352 * 32 * 2 + 4096,
         "f16, not f32"
     );
-}
-
-/// The `encode` stage on canonical episodes (PH2D fixtures through ingest-human, so the
-/// JPEGs are stored R/B-swapped): every frame of every camera, in batches, f16, with the
-/// recorded channel order honoured.
-#[test]
-fn the_encode_stage_writes_features_for_every_frame() {
-    let case = crate::support::Case::new("encode-stage");
-    let data = repo_root().join("tests/data/dinov2");
-    std::fs::create_dir_all(case.dir.join("weights")).unwrap();
-    std::fs::copy(
-        data.join("tiny.model.safetensors"),
-        case.dir.join("weights/model.safetensors"),
-    )
-    .unwrap();
-    let cfg: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(data.join("tiny.json")).unwrap()).unwrap();
-    std::fs::write(
-        case.dir.join("weights/config.json"),
-        cfg["config"].to_string(),
-    )
-    .unwrap();
-    let ph2d = repo_root().join("tests/data/ph2d");
-    case.manifest(&format!(
-        r#"schema = "hp.manifest/1"
-[inputs.ph2d]
-glob = {:?}
-schema = "raw.human-capture/1"
-[stages.ingest]
-uses = "ingest-human"
-inputs = {{ captures = "inputs.ph2d" }}
-[stages.encode]
-uses = "encode"
-inputs = {{ episodes = "ingest.episodes" }}
-params = {{ weights = "weights/model.safetensors", outputs = ["patch", "cls", "inter2"], batch = 5 }}
-"#,
-        format!("{}/*/processed_episode_0.hdf5", ph2d.display()),
-    ));
-    case.pipeline(&["run"]).ok();
-    let model = Dinov2::load(
-        &case.dir.join("weights/model.safetensors"),
-        &Dinov2Config::vit_small(),
-        &Device::Cpu,
-    )
-    .unwrap();
-    let out = case.dir.join("build/out/encode/features");
-    let ids = [
-        "1400_grasping_fixture_zed/processed_episode_0",
-        "1501-pouring_fixture_human/processed_episode_0",
-        "302-grasp_fixture_robot/processed_episode_0",
-        "402-pick_fixture_robot/processed_episode_0",
-    ];
-    for id in ids {
-        let episode = case.dir.join("build/out/ingest/episodes").join(id);
-        let meta = hp_episode::read_meta(&episode).unwrap();
-        let (t, md) = encode::features::read(&out.join(id).join("features.safetensors")).unwrap();
-        assert_eq!(md["frames"], meta.frames.to_string());
-        assert_eq!(md["channel_order"], "bgr");
-        let n = meta.frames as usize;
-        for cam in &meta.cameras {
-            assert_eq!(t[&format!("{cam}.patch")].dims(), &[n, 16 * 22, 32]);
-            assert_eq!(t[&format!("{cam}.cls")].dims(), &[n, 32]);
-            assert_eq!(t[&format!("{cam}.inter2.patch")].dims(), &[n, 16 * 22, 32]);
-        }
-        // Frame 3 recomputed by hand: decode, swap R/B as recorded, forward.
-        let mut ir = hp_episode::ImageReader::open(&episode.join(hp_episode::IMAGES_FILE)).unwrap();
-        let row = (0..4)
-            .map(|_| ir.next_row().unwrap().unwrap())
-            .last()
-            .unwrap();
-        let mut d = jpeg_decoder::Decoder::new(&row.left[..]);
-        let px = d.decode().unwrap();
-        let err = |bgr: bool| {
-            let x = encode::preprocess::frame_to_pixels(&px, 240, 320, bgr, &Device::Cpu).unwrap();
-            let f = model.forward(&x, &[]).unwrap();
-            let got = t["left.cls"]
-                .narrow(0, 3, 1)
-                .unwrap()
-                .to_dtype(candle_core::DType::F32)
-                .unwrap();
-            max_abs_diff(&got, &f.cls).unwrap()
-        };
-        let (right_order, wrong_order) = (err(true), err(false));
-        assert!(right_order < 5e-3, "{id}: {right_order}");
-        assert!(
-            wrong_order > 20.0 * right_order,
-            "{id}: the channel order matters ({wrong_order} vs {right_order})"
-        );
-    }
 }

@@ -26,7 +26,19 @@ pub struct Pose {
 }
 
 /// Why loading failed: the frame (if one is to blame) and the reason.
-pub type LoadError = (Option<u64>, String);
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{}{reason}", frame.map(|f| format!("frame {f}: ")).unwrap_or_default())]
+pub struct LoadError {
+    pub frame: Option<u64>,
+    pub reason: String,
+}
+
+fn load_err(frame: Option<u64>, reason: impl Into<String>) -> LoadError {
+    LoadError {
+        frame,
+        reason: reason.into(),
+    }
+}
 
 /// `/obs/timestamp` (s) and one [`Pose`] per frame (`None`: a zero-determinant or
 /// non-finite matrix or non-finite keypoints, i.e. lost tracking). `prefix` is the group
@@ -35,19 +47,19 @@ pub fn load(file: &hdf5::File, prefix: &str) -> Result<(Vec<f64>, Vec<Option<Pos
     let ts = file
         .dataset(&format!("{prefix}obs/timestamp"))
         .and_then(|d| d.read_raw::<f64>())
-        .map_err(|e| (None, format!("{prefix}/obs/timestamp: {e}")))?;
+        .map_err(|e| load_err(None, format!("{prefix}/obs/timestamp: {e}")))?;
     let n = ts.len();
     if n < 2 {
-        return Err((None, format!("only {n} pose frames")));
+        return Err(load_err(None, format!("only {n} pose frames")));
     }
     let mut raw: Vec<Vec<f64>> = Vec::new();
     for (k, key) in KEYS.iter().enumerate() {
         let d = file
             .dataset(key)
-            .map_err(|_| (None, format!("no `/{prefix}{key}` dataset")))?;
+            .map_err(|_| load_err(None, format!("no `/{prefix}{key}` dataset")))?;
         let want: Vec<usize> = if k < 3 { vec![n, 4, 4] } else { vec![n, 25, 3] };
         if d.shape() != want {
-            return Err((
+            return Err(load_err(
                 None,
                 format!(
                     "`/{prefix}{key}` has shape {:?}, expected {want:?}",
@@ -57,14 +69,14 @@ pub fn load(file: &hdf5::File, prefix: &str) -> Result<(Vec<f64>, Vec<Option<Pos
         }
         raw.push(
             d.read_raw::<f64>()
-                .map_err(|e| (None, format!("/{prefix}{key}: {e}")))?,
+                .map_err(|e| load_err(None, format!("/{prefix}{key}: {e}")))?,
         );
     }
     if let Some(i) = ts.iter().position(|t| !t.is_finite()) {
-        return Err((Some(i as u64), "/obs/timestamp is not finite".into()));
+        return Err(load_err(Some(i as u64), "/obs/timestamp is not finite"));
     }
     if let Some(i) = (1..n).find(|&i| ts[i] <= ts[i - 1]) {
-        return Err((
+        return Err(load_err(
             Some(i as u64),
             format!(
                 "/obs/timestamp goes backwards or repeats ({} after {})",

@@ -1,0 +1,132 @@
+//! The scheduler and the local executor.
+//!
+//! Every (map stage, episode) pair and every reduce stage is a *task*. A task becomes
+//! ready when the tasks it reads from are resolved; its cache key is then computed from
+//! explicit digests, looked up (lock file first, then the run cache), and only on a miss
+//! is the stage binary run, by one of `--jobs` worker threads, each driving one child
+//! process. Episodes flow through chains of map stages independently, so a new capture
+//! touches only its own tasks and the reductions after them.
+//!
+//! - `task.rs`: tasks, their states and the dependency graph;
+//! - `scheduler.rs`: the ready queue and the worker pool;
+//! - `prepare.rs`: a ready task's inputs, cache key and cache lookup, or its job;
+//! - `stale.rs`: why a task would run (`status`, `--dry-run`);
+//! - `child.rs`: one stage process and the commit of its outputs;
+//! - `report.rs`: the run report and per-stage status;
+//! - `lock.rs`: the new lock file;
+//! - `progress.rs`: the progress bar or plain progress lines.
+
+use std::time::Instant;
+
+use anyhow::Result;
+
+use hp_core::digest::{Digest, KeyBuilder};
+
+use crate::plan::Plan;
+use crate::store::{LockFile, StatCache, Store};
+
+mod child;
+mod lock;
+mod prepare;
+mod progress;
+mod report;
+mod scheduler;
+mod stale;
+mod task;
+
+pub use report::{RunReport, StageStatus};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    Run,
+    Status,
+    DryRun,
+}
+
+pub struct Options {
+    pub mode: Mode,
+    pub jobs: usize,
+    pub force: bool,
+    pub targets: Vec<String>,
+    pub rehash: bool,
+}
+
+/// What `run`, `status` and `--dry-run` return.
+pub struct Outcome {
+    pub report: RunReport,
+    pub stage_status: Vec<StageStatus>,
+    pub dry_jobs: Vec<String>,
+    pub lock: LockFile,
+}
+
+/// Per raw input set, per episode: its digest, or why it cannot be read.
+pub(crate) type RawDigests = Vec<Vec<Result<Digest, String>>>;
+
+pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
+    let started = Instant::now();
+    let selection = plan.selection(&opts.targets).map_err(anyhow::Error::msg)?;
+    let old_lock = store.read_lock()?;
+    let raw = hash_raw_inputs(plan, store, opts)?;
+    let graph = task::Graph::build(plan, &selection);
+
+    let mut sched = scheduler::Scheduler {
+        plan,
+        store,
+        opts,
+        old_lock: &old_lock,
+        raw: &raw,
+        base: &graph.base,
+        tasks: graph.tasks,
+        dry_jobs: Vec::new(),
+    };
+    sched.run()?;
+    let report = sched.report(started.elapsed(), &selection);
+    let stage_status = sched.stage_status(&selection);
+    let dry_jobs = std::mem::take(&mut sched.dry_jobs);
+    let mut tasks = std::mem::take(&mut sched.tasks);
+    drop(sched);
+
+    let lock = if opts.mode == Mode::Run {
+        lock::new_lock(plan, &selection, &graph.base, &mut tasks, old_lock)?
+    } else {
+        LockFile::default()
+    };
+    Ok(Outcome {
+        report,
+        stage_status,
+        dry_jobs,
+        lock,
+    })
+}
+
+/// Hash every raw episode (with the stat-cache fast path).
+fn hash_raw_inputs(plan: &Plan, store: &Store, opts: &Options) -> Result<RawDigests> {
+    let mut stat_cache = StatCache::load(store);
+    let mut raw: RawDigests = Vec::new();
+    for set in &plan.inputs {
+        let mut v = Vec::with_capacity(set.episodes.len());
+        for e in &set.episodes {
+            if let Some(p) = &e.problem {
+                v.push(Err(p.clone()));
+                continue;
+            }
+            let d = stat_cache
+                .digest(&e.path, !opts.rehash)
+                .and_then(|main| {
+                    let mut k = KeyBuilder::new("hp-raw-episode/1");
+                    k.digest(&main);
+                    for (role, c) in &e.companions {
+                        k.str(role).digest(&stat_cache.digest(c, !opts.rehash)?);
+                    }
+                    Ok(k.finish())
+                })
+                .map_err(|err| format!("cannot read {}: {err}", e.path.display()));
+            v.push(d);
+        }
+        raw.push(v);
+    }
+    if opts.mode == Mode::Run {
+        stat_cache.save(store)?;
+    }
+    Ok(raw)
+}

@@ -1,0 +1,435 @@
+//! A ready task: gather its inputs, compute its cache key, look it up, and either
+//! resolve it (hit, skip, status) or hand back the job to execute.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::Result;
+
+use hp_core::digest::{Digest, KeyBuilder};
+use hp_core::{EpisodeInput, Job, JobInput, Labels, PortKind, StageKind};
+
+use crate::plan::{EpSrc, PortPlan, Src};
+use crate::ports::Ports;
+use crate::store::TaskStatus;
+
+use super::Mode;
+use super::child::WorkItem;
+use super::scheduler::Scheduler;
+use super::task::{Digests, EpArt, How, Members, St, task_name};
+
+/// A collection's members file beside the job: `<port>.members.jsonl`.
+const MEMBERS_SUFFIX: &str = ".members.jsonl";
+
+/// What the input ports of a task resolved to so far.
+struct Gathered {
+    key: KeyBuilder,
+    inputs: BTreeMap<String, JobInput>,
+    digests: Digests,
+    members: Members,
+    /// Per collection port: its members file (relative) and the episodes in id order.
+    lists: Vec<(PathBuf, Vec<EpisodeInput>)>,
+    /// The first upstream stage that is stale (status and dry-run).
+    stale_upstream: Option<String>,
+}
+
+/// Why a task cannot run: an input was quarantined (`upstream_failed = false`) or an
+/// upstream task failed or produced nothing.
+struct Skip {
+    reason: String,
+    upstream_failed: bool,
+}
+
+impl Scheduler<'_> {
+    /// Decide what to do with a ready task: resolve it now (cache hit, skip, status) or
+    /// hand back a work item to execute.
+    pub(super) fn prepare(&mut self, t: usize) -> Result<Option<WorkItem>> {
+        let s = self.tasks[t].stage;
+        let ep = self.tasks[t].ep;
+        let st = &self.plan.stages[s];
+        let name = task_name(self.plan, &self.tasks[t]);
+
+        let mut key = KeyBuilder::new("hp-task-key/1");
+        key.str(&st.desc.name)
+            .u64(u64::from(st.desc.version))
+            .str(if st.kind() == StageKind::Map {
+                "map"
+            } else {
+                "reduce"
+            })
+            .str(&serde_json::to_string(&st.key_params)?)
+            .str(&name);
+        let mut g = Gathered {
+            key,
+            inputs: BTreeMap::new(),
+            digests: Ports::new(),
+            members: BTreeMap::new(),
+            lists: Vec::new(),
+            stale_upstream: None,
+        };
+        for port in &st.inputs {
+            g.key.str(&port.name).str(&port.schema);
+            let gathered = match port.kind {
+                PortKind::Episode => {
+                    let i = ep.expect("map tasks have an episode");
+                    self.gather_episode(s, i, port, &mut g)
+                }
+                PortKind::Collection => self.gather_collection(port, &mut g),
+                PortKind::Artifact => self.gather_artifact(port, &mut g),
+            };
+            if let Err(skip) = gathered {
+                self.tasks[t].st = St::Skipped {
+                    reason: skip.reason,
+                    upstream_failed: skip.upstream_failed,
+                };
+                return Ok(None);
+            }
+        }
+        let mut outs: Vec<_> = st.desc.outputs.iter().collect();
+        outs.sort_by(|a, b| a.name.cmp(&b.name));
+        for o in &outs {
+            g.key.str(&o.name).str(&o.schema);
+        }
+        let key = g.key.finish();
+
+        if let Some(up) = g.stale_upstream {
+            let reason = self.stale_reason(s, &name, None, None, Some(&up));
+            self.dry_job(t, &key, g.inputs, Some(&reason), false)?;
+            self.tasks[t].st = St::Stale(reason);
+            return Ok(None);
+        }
+        self.tasks[t].key = Some(key);
+        self.tasks[t].inputs = g.digests;
+        self.tasks[t].members = g.members;
+
+        if !self.opts.force
+            && let Some(st_hit) = self.lookup(s, &name, &key)
+        {
+            self.tasks[t].st = st_hit;
+            return Ok(None);
+        }
+        if self.opts.mode != Mode::Run {
+            let reason = if self.opts.force {
+                "forced (--force)".to_string()
+            } else {
+                let task = &self.tasks[t];
+                self.stale_reason(
+                    s,
+                    &name,
+                    Some((&task.inputs, &task.members)),
+                    Some(&key),
+                    None,
+                )
+            };
+            self.dry_job(t, &key, g.inputs, Some(&reason), true)?;
+            self.tasks[t].st = St::Stale(reason);
+            return Ok(None);
+        }
+        let tmp = self.store.tmp_dir(&key);
+        let job = self.job(t, &key, g.inputs, &tmp);
+        let st = &self.plan.stages[s];
+        let log_name = match ep {
+            Some(i) => PathBuf::from(&st.name).join(format!("{}.log", st.episodes[i])),
+            None => PathBuf::from(format!("{}.log", st.name)),
+        };
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        Ok(Some(WorkItem {
+            threads: (cores / self.opts.jobs.max(1)).max(1),
+            task: t,
+            key,
+            binary: st.binary.clone(),
+            job,
+            members: g.lists.into_iter().map(|(f, l)| (tmp.join(f), l)).collect(),
+            tmp,
+            log_name,
+        }))
+    }
+
+    /// The episode of map task (`s`, `i`) on its episode port.
+    fn gather_episode(
+        &self,
+        s: usize,
+        i: usize,
+        port: &PortPlan,
+        g: &mut Gathered,
+    ) -> Result<(), Skip> {
+        let st = &self.plan.stages[s];
+        let art = match st.ep_src[i] {
+            EpSrc::Raw { input, index } => self.raw_art(input, index),
+            EpSrc::Stage { stage, index } => {
+                let p = self.episode_port_source(s, stage);
+                self.stage_art(stage, index, &p)
+            }
+        };
+        match art {
+            EpArt::Ready(e) => {
+                let d = episode_input_digest(&e);
+                g.key.digest(&d);
+                g.digests.insert(port.name.clone(), d.to_hex());
+                g.inputs
+                    .insert(port.name.clone(), JobInput::Episode { episode: *e });
+            }
+            EpArt::Quarantined => {
+                return Err(Skip {
+                    reason: "its input episode was quarantined upstream".into(),
+                    upstream_failed: false,
+                });
+            }
+            EpArt::Failed(why) => {
+                return Err(Skip {
+                    reason: why,
+                    upstream_failed: true,
+                });
+            }
+            EpArt::Stale(up) => {
+                g.stale_upstream.get_or_insert(up.clone());
+                g.inputs.insert(
+                    port.name.clone(),
+                    JobInput::Episode {
+                        episode: pending_episode(&st.episodes[i], &up),
+                    },
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// Every ready episode of a collection port's sources, in id order; quarantined
+    /// ones are left out, a failed one blocks the task.
+    fn gather_collection(&self, port: &PortPlan, g: &mut Gathered) -> Result<(), Skip> {
+        let mut list: Vec<EpisodeInput> = Vec::new();
+        let mut blocked: Option<String> = None;
+        for src in &port.sources {
+            match src {
+                Src::Input(k) => {
+                    for j in 0..self.plan.inputs[*k].episodes.len() {
+                        if let EpArt::Ready(e) = self.raw_art(*k, j) {
+                            list.push(*e);
+                        }
+                    }
+                }
+                Src::Stage { stage, port: p } => {
+                    for j in 0..self.plan.stages[*stage].episodes.len() {
+                        match self.stage_art(*stage, j, p) {
+                            EpArt::Ready(e) => list.push(*e),
+                            EpArt::Quarantined => {}
+                            EpArt::Failed(why) => {
+                                blocked.get_or_insert(why);
+                            }
+                            EpArt::Stale(up) => {
+                                g.stale_upstream.get_or_insert(up);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        if let Some(why) = blocked {
+            return Err(Skip {
+                reason: format!("blocked: {why}"),
+                upstream_failed: true,
+            });
+        }
+        list.sort_by(|a, b| a.id.cmp(&b.id));
+        let mut set = KeyBuilder::new("hp-collection/1");
+        set.u64(list.len() as u64);
+        let mut m = BTreeMap::new();
+        for e in &list {
+            let d = episode_input_digest(e);
+            set.digest(&d);
+            m.insert(e.id.clone(), d.to_hex());
+        }
+        let sd = set.finish();
+        g.key.digest(&sd);
+        g.digests.insert(port.name.clone(), sd.to_hex());
+        g.members.insert(port.name.clone(), m);
+        // Relative here; `job` places it in the task's work folder.
+        let file = PathBuf::from(format!("{}{MEMBERS_SUFFIX}", port.name));
+        g.inputs.insert(
+            port.name.clone(),
+            JobInput::Collection {
+                count: list.len() as u64,
+                members: file.clone(),
+            },
+        );
+        g.lists.push((file, list));
+        Ok(())
+    }
+
+    /// The artifact a reduce stage produced on the port's one source.
+    fn gather_artifact(&self, port: &PortPlan, g: &mut Gathered) -> Result<(), Skip> {
+        let Src::Stage { stage, port: p } = &port.sources[0] else {
+            unreachable!("validated: artifacts come from reduce stages")
+        };
+        let up = &self.tasks[self.base[*stage]];
+        match &up.st {
+            St::Done { outputs, .. } if outputs.contains_key(p) => {
+                let d = outputs[p];
+                g.key.digest(&d);
+                g.digests.insert(port.name.clone(), d.to_hex());
+                g.inputs.insert(
+                    port.name.clone(),
+                    JobInput::Artifact {
+                        path: self.store.object_path(&d),
+                        digest: d.to_hex(),
+                    },
+                );
+                Ok(())
+            }
+            St::Stale(_) => {
+                let upname = self.plan.stages[*stage].name.clone();
+                g.stale_upstream.get_or_insert(upname.clone());
+                g.inputs.insert(
+                    port.name.clone(),
+                    JobInput::Artifact {
+                        path: PathBuf::from(format!("<pending: {upname}.{p}>")),
+                        digest: "pending".into(),
+                    },
+                );
+                Ok(())
+            }
+            _ => Err(Skip {
+                reason: format!(
+                    "blocked: `{}` produced no `{p}`",
+                    self.plan.stages[*stage].name
+                ),
+                upstream_failed: true,
+            }),
+        }
+    }
+
+    fn job(&self, t: usize, key: &Digest, inputs: BTreeMap<String, JobInput>, tmp: &Path) -> Job {
+        let task = &self.tasks[t];
+        let st = &self.plan.stages[task.stage];
+        Job {
+            schema: hp_core::schema::JOB.to_string(),
+            stage: st.desc.name.clone(),
+            version: st.desc.version,
+            instance: st.name.clone(),
+            kind: st.kind(),
+            key: key.to_hex(),
+            episode: task.ep.map(|i| st.episodes[i].clone()),
+            params: st.params.clone(),
+            inputs: inputs
+                .into_iter()
+                .map(|(port, input)| match input {
+                    JobInput::Collection { count, members } => (
+                        port,
+                        JobInput::Collection {
+                            count,
+                            members: tmp.join(members),
+                        },
+                    ),
+                    other => (port, other),
+                })
+                .collect(),
+            outputs: st
+                .desc
+                .outputs
+                .iter()
+                .map(|o| (o.name.clone(), tmp.join("out").join(&o.name)))
+                .collect(),
+            report: tmp.join("report.json"),
+        }
+    }
+
+    fn dry_job(
+        &mut self,
+        t: usize,
+        key: &Digest,
+        inputs: BTreeMap<String, JobInput>,
+        reason: Option<&str>,
+        key_known: bool,
+    ) -> Result<()> {
+        if self.opts.mode != Mode::DryRun {
+            return Ok(());
+        }
+        let tmp = self
+            .store
+            .hp()
+            .join("tmp")
+            .join(format!("{}-dry", &key.to_hex()[..16]));
+        let mut job = self.job(t, key, inputs, &tmp);
+        if !key_known {
+            job.key = "pending (depends on upstream outputs)".into();
+        }
+        self.dry_jobs.push(format!(
+            "# job {} — would run: {}\n{}",
+            self.describe_task(t),
+            reason.unwrap_or("stale"),
+            serde_json::to_string_pretty(&job)?
+        ));
+        Ok(())
+    }
+
+    /// A cache hit: the lock file's entry for this task, then the run cache.
+    fn lookup(&self, s: usize, name: &str, key: &Digest) -> Option<St> {
+        let st = &self.plan.stages[s];
+        let hex = key.to_hex();
+        if let Some(prev) = self
+            .old_lock
+            .stages
+            .get(&st.name)
+            .and_then(|p| p.tasks.get(name))
+            .filter(|p| p.key == hex)
+        {
+            match prev.status {
+                TaskStatus::Ok => {
+                    if let Some(outputs) = self.committed(&prev.outputs) {
+                        return Some(St::Done {
+                            outputs,
+                            how: How::Cached,
+                        });
+                    }
+                }
+                TaskStatus::Quarantined => {
+                    if let Some(r) = self.store.read_run_record(key) {
+                        return Some(St::Quarantined {
+                            items: r.quarantined,
+                            how: How::Cached,
+                        });
+                    }
+                }
+            }
+        }
+        let r = self.store.read_run_record(key)?;
+        match r.status {
+            TaskStatus::Ok => self.committed(&r.outputs).map(|outputs| St::Done {
+                outputs,
+                how: How::Cached,
+            }),
+            TaskStatus::Quarantined => Some(St::Quarantined {
+                items: r.quarantined,
+                how: How::Cached,
+            }),
+        }
+    }
+
+    /// Recorded outputs (hex digests), if every one of them is in the store.
+    fn committed(&self, outputs: &Ports<String>) -> Option<Ports<Digest>> {
+        let parsed: Option<Ports<Digest>> = outputs
+            .iter()
+            .map(|(p, d)| Some((p.clone(), Digest::from_hex(d)?)))
+            .collect();
+        parsed.filter(|o| o.values().all(|d| self.store.has_object(d)))
+    }
+}
+
+fn pending_episode(id: &str, upstream: &str) -> EpisodeInput {
+    EpisodeInput {
+        id: id.to_string(),
+        path: PathBuf::from(format!("<pending: output of `{upstream}`>")),
+        companions: BTreeMap::new(),
+        labels: Labels::default(),
+        digest: "pending".into(),
+    }
+}
+
+/// The digest of an episode as a consumer sees it: id, labels and content.
+fn episode_input_digest(e: &EpisodeInput) -> Digest {
+    let mut k = KeyBuilder::new("hp-episode-input/1");
+    k.str(&e.id)
+        .str(&serde_json::to_string(&e.labels).unwrap_or_default())
+        .str(&e.digest);
+    k.finish()
+}

@@ -1,0 +1,226 @@
+//! The ready queue and the worker pool: tasks whose inputs are resolved are prepared
+//! in the main thread (cache lookups are cheap) and, on a miss, handed to one of
+//! `--jobs` worker threads, each driving one child process.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::sync::{Arc, Mutex, mpsc};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+
+use hp_core::{EpisodeInput, Labels, PortKind};
+
+use crate::plan::{EpSrc, Plan, Src};
+use crate::store::{LockFile, Store, TaskStatus};
+
+use super::child::{WorkItem, WorkResult, run_one};
+use super::progress::Progress;
+use super::task::{EpArt, How, St, Task, stage_len};
+use super::{Mode, Options, RawDigests};
+
+pub(super) struct Scheduler<'a> {
+    pub plan: &'a Plan,
+    pub store: &'a Store,
+    pub opts: &'a Options,
+    pub old_lock: &'a LockFile,
+    pub raw: &'a RawDigests,
+    pub base: &'a [usize],
+    pub tasks: Vec<Task>,
+    pub dry_jobs: Vec<String>,
+}
+
+impl Scheduler<'_> {
+    pub(super) fn run(&mut self) -> Result<()> {
+        let total = self.tasks.len();
+        let mut ready: VecDeque<usize> = (0..total).filter(|&t| self.tasks[t].deps == 0).collect();
+        let jobs = self.opts.jobs.max(1);
+        let (work_tx, work_rx) = mpsc::channel::<WorkItem>();
+        let work_rx = Arc::new(Mutex::new(work_rx));
+        let (done_tx, done_rx) = mpsc::channel::<WorkResult>();
+        let progress = Progress::new(total, self.opts.mode == Mode::Run);
+        let mut resolved = 0usize;
+        let mut stage_done = vec![0usize; self.plan.stages.len()];
+        std::thread::scope(|scope| -> Result<()> {
+            if self.opts.mode == Mode::Run {
+                for _ in 0..jobs {
+                    let rx = Arc::clone(&work_rx);
+                    let tx = done_tx.clone();
+                    let store = self.store;
+                    scope.spawn(move || {
+                        loop {
+                            let item = {
+                                let Ok(guard) = rx.lock() else { return };
+                                match guard.recv() {
+                                    Ok(item) => item,
+                                    Err(_) => return,
+                                }
+                            };
+                            let start = Instant::now();
+                            let task = item.task;
+                            let result = run_one(store, item);
+                            if tx
+                                .send(WorkResult {
+                                    task,
+                                    result,
+                                    duration: start.elapsed(),
+                                })
+                                .is_err()
+                            {
+                                return;
+                            }
+                        }
+                    });
+                }
+            }
+            drop(done_tx);
+            let mut in_flight = 0usize;
+            loop {
+                while let Some(t) = ready.pop_front() {
+                    if let Some(item) = self.prepare(t)? {
+                        in_flight += 1;
+                        progress.started(&self.describe_task(t));
+                        work_tx.send(item).context("worker pool stopped")?;
+                    } else {
+                        self.resolved(t, &mut ready, &mut resolved, &mut stage_done, &progress);
+                    }
+                }
+                if in_flight == 0 {
+                    break;
+                }
+                let r = done_rx.recv().context("worker pool stopped")?;
+                in_flight -= 1;
+                let t = r.task;
+                self.tasks[t].duration = r.duration;
+                match r.result {
+                    Ok(ex) => {
+                        self.tasks[t].counters = ex.report.counters.clone();
+                        self.tasks[t].warnings = ex.report.warnings.clone();
+                        self.tasks[t].st = match ex.status {
+                            TaskStatus::Ok => St::Done {
+                                outputs: ex.outputs,
+                                how: How::Ran,
+                            },
+                            TaskStatus::Quarantined => St::Quarantined {
+                                items: ex.report.quarantined,
+                                how: How::Ran,
+                            },
+                        };
+                    }
+                    Err(msg) => self.tasks[t].st = St::Failed(msg),
+                }
+                self.resolved(t, &mut ready, &mut resolved, &mut stage_done, &progress);
+            }
+            drop(work_tx);
+            Ok(())
+        })?;
+        progress.finish();
+        Ok(())
+    }
+
+    pub(super) fn describe_task(&self, t: usize) -> String {
+        let task = &self.tasks[t];
+        let st = &self.plan.stages[task.stage];
+        match task.ep {
+            Some(i) => format!("{}/{}", st.name, st.episodes[i]),
+            None => st.name.clone(),
+        }
+    }
+
+    pub(super) fn resolved(
+        &mut self,
+        t: usize,
+        ready: &mut VecDeque<usize>,
+        resolved: &mut usize,
+        stage_done: &mut [usize],
+        progress: &Progress,
+    ) {
+        *resolved += 1;
+        let s = self.tasks[t].stage;
+        stage_done[s] += 1;
+        let n = stage_len(self.plan, s);
+        progress.tick(*resolved);
+        if stage_done[s] == n && self.opts.mode == Mode::Run {
+            let c = self.counts(s);
+            progress.line(&format!(
+                "stage {}: {} tasks: {} ran, {} cached, {} quarantined, {} skipped, {} failed",
+                self.plan.stages[s].name,
+                c.tasks,
+                c.ran,
+                c.cached,
+                c.quarantined,
+                c.skipped,
+                c.failed
+            ));
+        }
+        if let St::Failed(msg) = &self.tasks[t].st {
+            progress.line(&format!("FAILED {}: {msg}", self.describe_task(t)));
+        }
+        for d in std::mem::take(&mut self.tasks[t].dependents) {
+            self.tasks[d].deps -= 1;
+            if self.tasks[d].deps == 0 {
+                ready.push_back(d);
+            }
+        }
+    }
+
+    pub(super) fn labels_of(&self, s: usize, i: usize) -> &Labels {
+        match self.plan.stages[s].ep_src[i] {
+            EpSrc::Raw { input, index } => &self.plan.inputs[input].episodes[index].labels,
+            EpSrc::Stage { stage, index } => self.labels_of(stage, index),
+        }
+    }
+
+    pub(super) fn raw_art(&self, input: usize, index: usize) -> EpArt {
+        let e = &self.plan.inputs[input].episodes[index];
+        match &self.raw[input][index] {
+            Ok(d) => EpArt::Ready(Box::new(EpisodeInput {
+                id: e.id.clone(),
+                path: e.path.clone(),
+                companions: e.companions.clone(),
+                labels: e.labels.clone(),
+                digest: d.to_hex(),
+            })),
+            Err(_) => EpArt::Quarantined,
+        }
+    }
+
+    /// The episode `index` of map stage `stage`, through output port `port`.
+    pub(super) fn stage_art(&self, stage: usize, index: usize, port: &str) -> EpArt {
+        let t = self.base[stage] + index;
+        let st = &self.plan.stages[stage];
+        match &self.tasks[t].st {
+            St::Done { outputs, .. } => match outputs.get(port) {
+                Some(d) => EpArt::Ready(Box::new(EpisodeInput {
+                    id: st.episodes[index].clone(),
+                    path: self.store.object_path(d),
+                    companions: BTreeMap::new(),
+                    labels: self.labels_of(stage, index).clone(),
+                    digest: d.to_hex(),
+                })),
+                None => EpArt::Failed(format!("`{}` did not produce port `{port}`", st.name)),
+            },
+            St::Quarantined { .. } => EpArt::Quarantined,
+            St::Skipped {
+                upstream_failed: false,
+                ..
+            } => EpArt::Quarantined,
+            St::Skipped { reason, .. } => EpArt::Failed(reason.clone()),
+            St::Failed(_) => EpArt::Failed(format!("upstream `{}` failed", st.name)),
+            St::Stale(_) => EpArt::Stale(st.name.clone()),
+            St::Pending => EpArt::Failed(format!("internal: `{}` not resolved", st.name)),
+        }
+    }
+
+    pub(super) fn episode_port_source(&self, s: usize, upstream: usize) -> String {
+        let st = &self.plan.stages[s];
+        st.inputs
+            .iter()
+            .filter(|p| p.kind == PortKind::Episode)
+            .flat_map(|p| p.sources.iter())
+            .find_map(|src| match src {
+                Src::Stage { stage, port } if *stage == upstream => Some(port.clone()),
+                _ => None,
+            })
+            .unwrap_or_default()
+    }
+}
