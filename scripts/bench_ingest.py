@@ -70,8 +70,10 @@ Subcommands
     hp-core and scripts/fk_fixtures.py use (TIP_OFFSETS_LEFT, y negated on the right). State =
     the 54-D unified vector as hp-core's unified_state computes it: head rot6d from the nearest
     ``/teleop/head`` command (identity when none within 50 ms), wrist = hand-base pose minus
-    H1_HEAD_POS = [0.2, 0, 0.5], rot6d = first two rows; tips in the hand-base frame with the
-    HAT scale quirk (default, as ingest-robot's default ``tips = "hat"``) or ``clean``. Also,
+    H1_HEAD_POS = [0.2, 0, 0.5], rot6d = first two rows; tips as the authors' HandInterface
+    computes them (default, as ingest-robot's ``tips = "hat"``: a second FK with only that
+    side's 12 hand joints set, the base at that pose, scale before subtracting) or ``clean``
+    (the actual hand-base frame). Also,
     like ingest-robot's default ``action = "command"``, the action = next frame's state with
     the wrists/head replaced by the nearest teleop commands. Each JPEG is cv2.imdecode'd to
     validate it. Written per episode: t (ns from the first frame), state (float64 list),
@@ -652,6 +654,10 @@ class H1_2:
                 self.mimic.append((self.q_idx[j.get("name")], self.q_idx[mm.get("joint")],
                                    float(mm.get("multiplier", "1")), float(mm.get("offset", "0"))))
         self.q26_idx = np.array([self.q_idx[n] for n in QPOS26])
+        # The Inspire joints of each side (L_*/R_*: the 12 below X_hand_base_link).
+        self.hand_q = [np.array([self.q_idx[n] for n in m.names[1:] if n.startswith(p + "_")])
+                       for p in ("L", "R")]
+        assert all(len(h) == 12 for h in self.hand_q), [len(h) for h in self.hand_q]
 
     def q_of(self, qpos26: np.ndarray) -> np.ndarray:
         q = np.zeros(self.model.nq)
@@ -662,7 +668,8 @@ class H1_2:
 
     def unified_state(self, qpos26: np.ndarray, head6: np.ndarray, tips: str) -> np.ndarray:
         pin, m, d = self.pin, self.model, self.data
-        pin.framesForwardKinematics(m, d, self.q_of(qpos26))
+        q = self.q_of(qpos26)
+        pin.framesForwardKinematics(m, d, q)
         u = np.empty(54)
         u[0:6] = head6
         for s in (0, 1):
@@ -671,10 +678,22 @@ class H1_2:
             o = 6 + 9 * s                       # rot6d, then pos (UNIFIED54 order)
             u[o:o + 6] = rot6d(r)
             u[o + 6:o + 9] = t - H1_HEAD_POS
-            for i, fid in enumerate(self.tip_ids[s]):
-                p = d.oMf[fid].translation
-                local = r.T @ ((p / HAT_TIP_SCALES[i] if tips == "hat" else p) - t)
-                u[24 + 15 * s + 3 * i:27 + 15 * s + 3 * i] = local
+            if tips == "clean":
+                for i, fid in enumerate(self.tip_ids[s]):
+                    local = r.T @ (d.oMf[fid].translation - t)
+                    u[24 + 15 * s + 3 * i:27 + 15 * s + 3 * i] = local
+        if tips == "hat":
+            # The authors' HandInterface: the hand joints of one side, everything else
+            # (the arm included) at 0, the hand base at that neutral pose, scale first.
+            for s in (0, 1):
+                qh = np.zeros(m.nq)
+                qh[self.hand_q[s]] = q[self.hand_q[s]]
+                pin.framesForwardKinematics(m, d, qh)
+                b = d.oMf[self.base_ids[s]]
+                r, t = b.rotation, b.translation
+                for i, fid in enumerate(self.tip_ids[s]):
+                    local = r.T @ (d.oMf[fid].translation / HAT_TIP_SCALES[i] - t)
+                    u[24 + 15 * s + 3 * i:27 + 15 * s + 3 * i] = local
         return u
 
 

@@ -102,6 +102,8 @@ fn joint_orders_limits_and_mimic_match_pinocchio() {
 #[test]
 fn forward_kinematics_equals_pinocchio() {
     let mut worst = 0.0f64;
+    let mut worst_tips = 0.0f64;
+    let mut old_miss = 0.0f64;
     let mut checked = 0;
     for kind in RobotKind::ALL {
         let fx = fixture(kind);
@@ -133,7 +135,7 @@ fn forward_kinematics_equals_pinocchio() {
                 );
                 checked += 1;
             }
-            // The robot's unified state, both tip conventions, against numpy on pinocchio.
+            // The robot's unified state, both tip conventions, against pinocchio.
             let hs = &cfg["hat_state"];
             for (tips, key) in [
                 (TipConvention::HatQuirk, "tips_hat"),
@@ -142,42 +144,150 @@ fn forward_kinematics_equals_pinocchio() {
                 let u = robot
                     .unified_state(&q, [1.0, 0.0, 0.0, 0.0, 1.0, 0.0], tips)
                     .unwrap();
-                for side in ["left", "right"] {
-                    let pos = layout::field(&format!("{side}_wrist_pos_m")).unwrap();
-                    let rot = layout::field(&format!("{side}_wrist_rot6d")).unwrap();
+                for side in Side::BOTH {
+                    let s = side.name();
+                    let pos = layout::wrist_pos(side);
+                    let rot = layout::wrist_rot6d(side);
                     for k in 0..3 {
-                        assert!(
-                            (u[pos.offset + k]
-                                - hs[format!("{side}_wrist_pos")][k].as_f64().unwrap())
-                            .abs()
-                                <= 1e-9
-                        );
+                        let want = hs[format!("{s}_wrist_pos")][k].as_f64().unwrap();
+                        assert!((u[pos.offset + k] - want).abs() <= 1e-9);
                     }
                     for k in 0..6 {
-                        assert!(
-                            (u[rot.offset + k]
-                                - hs[format!("{side}_wrist_rot6d")][k].as_f64().unwrap())
-                            .abs()
-                                <= 1e-9
-                        );
+                        let want = hs[format!("{s}_wrist_rot6d")][k].as_f64().unwrap();
+                        assert!((u[rot.offset + k] - want).abs() <= 1e-9);
                     }
-                    for (i, finger) in hp_core::kinematics::FINGERS.iter().enumerate() {
-                        let f = layout::field(&format!("{side}_{finger}_tip_pos_m")).unwrap();
+                    for i in 0..layout::FINGERS.len() {
+                        let f = layout::fingertip(side, i);
                         for k in 0..3 {
-                            let want = hs[format!("{side}_{key}")][i][k].as_f64().unwrap();
+                            let want = hs[format!("{s}_{key}")][i][k].as_f64().unwrap();
+                            let d = (u[f.offset + k] - want).abs();
+                            worst_tips = worst_tips.max(d);
                             assert!(
-                                (u[f.offset + k] - want).abs() <= 1e-9,
-                                "{} {side} {finger} {key}",
+                                d <= 1e-12,
+                                "{} config {c} {s} {key}[{i}]: {d:e}",
                                 kind.name()
                             );
                         }
                     }
                 }
             }
+            // The superseded formula (tips and base of the full model at the actual arm
+            // pose): the fixture records it, and it misses the authors' values once the
+            // arm moves.
+            for side in Side::BOTH {
+                let s = side.name();
+                let base = robot
+                    .model
+                    .frame_pose(&poses, &robot.hand_base(side))
+                    .unwrap();
+                let rt = base.rotation.matrix().transpose();
+                for (i, scale) in hp_core::kinematics::HAT_TIP_SCALES.iter().enumerate() {
+                    let tip = robot
+                        .model
+                        .frame_pose(&poses, &robot.tip_frame(side, i))
+                        .unwrap()
+                        .translation_m;
+                    let old = rt * (tip / *scale - base.translation_m);
+                    let recorded = vec3(&hs[format!("{s}_tips_hat_full_arm")][i]);
+                    assert!((old - recorded).abs().max() <= 1e-12);
+                    old_miss =
+                        old_miss.max((old - vec3(&hs[format!("{s}_tips_hat")][i])).abs().max());
+                }
+            }
         }
     }
     assert!(checked > 3 * 51 * 20);
-    eprintln!("FK vs pinocchio: {checked} frame poses, worst |Δ| = {worst:e}");
+    assert!(
+        old_miss > 0.05,
+        "the old fingertip formula must miss the authors' values (by {old_miss} m)"
+    );
+    eprintln!(
+        "FK vs pinocchio: {checked} frame poses, worst |Δ| = {worst:e}; fingertips worst |Δ| = \
+         {worst_tips:e}; the old formula misses by up to {old_miss:.3} m"
+    );
+}
+
+/// The authors' fingertip slots depend on the hand joints only: configurations that
+/// differ in every other joint (pinocchio's `arm_only_pairs`) give the same 30 values,
+/// and, for any hand pose, so does any arm, torso or leg configuration (a property).
+#[test]
+fn robot_fingertips_do_not_move_with_the_arm() {
+    use proptest::prelude::*;
+    let head = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0];
+    let tips_of = |u: &[f64; 54]| -> Vec<f64> {
+        Side::BOTH
+            .iter()
+            .flat_map(|&s| (0..5).map(move |i| layout::fingertip(s, i)))
+            .flat_map(|f| u[f.offset..f.offset + 3].to_vec())
+            .collect()
+    };
+    for kind in RobotKind::ALL {
+        let fx = fixture(kind);
+        let robot = Robot::new(kind).unwrap();
+        let configs = fx["configs"].as_array().unwrap();
+        let q_of = |c: usize| {
+            let q: BTreeMap<String, f64> = configs[c]["q"]
+                .as_object()
+                .unwrap()
+                .iter()
+                .map(|(k, v)| (k.clone(), v.as_f64().unwrap()))
+                .collect();
+            robot.model.q_from_names(&q).unwrap()
+        };
+        let pairs = fx["arm_only_pairs"].as_array().unwrap();
+        assert!(pairs.len() >= 3, "{}", kind.name());
+        for pair in pairs {
+            let (a, b) = (
+                pair[0].as_u64().unwrap() as usize,
+                pair[1].as_u64().unwrap() as usize,
+            );
+            let (qa, qb) = (q_of(a), q_of(b));
+            assert_ne!(qa, qb);
+            for tips in [TipConvention::HatQuirk, TipConvention::Clean] {
+                let ua = robot.unified_state(&qa, head, tips).unwrap();
+                let ub = robot.unified_state(&qb, head, tips).unwrap();
+                if tips == TipConvention::HatQuirk {
+                    assert_eq!(
+                        tips_of(&ua),
+                        tips_of(&ub),
+                        "{} configs {a}, {b}",
+                        kind.name()
+                    );
+                }
+                // The wrists do move: the pair really differs in the arm.
+                let w = layout::wrist_pos(Side::Left);
+                assert_ne!(ua[w.offset..w.offset + 3], ub[w.offset..w.offset + 3]);
+            }
+        }
+        // Property: random hand joints, then random values for every other joint.
+        let hand: Vec<usize> = Side::BOTH
+            .iter()
+            .flat_map(|&s| robot.model.subtree_q_indices(&robot.hand_base(s)).unwrap())
+            .collect();
+        assert_eq!(hand.len(), 24, "{}: 12 hand joints per side", kind.name());
+        let limits = robot.model.limits.clone();
+        let nq = robot.model.nq();
+        let unit = proptest::collection::vec(0.0f64..1.0, nq);
+        let mut runner = proptest::test_runner::TestRunner::new(ProptestConfig::with_cases(64));
+        runner
+            .run(&(unit.clone(), unit), |(a, b)| {
+                let at = |x: &[f64], i: usize| limits[i].0 + x[i] * (limits[i].1 - limits[i].0);
+                let q1: Vec<f64> = (0..nq).map(|i| at(&a, i)).collect();
+                // Same hand joints, every other joint redrawn.
+                let q2: Vec<f64> = (0..nq)
+                    .map(|i| if hand.contains(&i) { q1[i] } else { at(&b, i) })
+                    .collect();
+                let u1 = robot
+                    .unified_state(&q1, head, TipConvention::HatQuirk)
+                    .unwrap();
+                let u2 = robot
+                    .unified_state(&q2, head, TipConvention::HatQuirk)
+                    .unwrap();
+                prop_assert_eq!(tips_of(&u1), tips_of(&u2));
+                Ok(())
+            })
+            .unwrap();
+    }
 }
 
 #[test]

@@ -317,6 +317,25 @@ impl Model {
         Ok(Pose::new(base.rotation, base.transform_point(off)))
     }
 
+    /// The configuration indices of every actuated joint below `link` (its subtree).
+    pub fn subtree_q_indices(&self, link: &str) -> Result<Vec<usize>, KinError> {
+        let root = *self
+            .link_index
+            .get(link)
+            .ok_or_else(|| KinError::UnknownFrame(link.to_string()))?;
+        let mut below = vec![false; self.links.len()];
+        below[root] = true;
+        let mut out = Vec::new();
+        // Joints are in tree order: a parent link is reached before its children.
+        for j in &self.joints {
+            if below[j.parent_link] {
+                below[j.child_link] = true;
+                out.extend(j.q_index);
+            }
+        }
+        Ok(out)
+    }
+
     /// The actuated joints on the path from `from_link` down to `to_link`, top-down.
     pub fn chain_joints(&self, from_link: &str, to_link: &str) -> Result<Vec<usize>, KinError> {
         let from = *self
@@ -357,10 +376,15 @@ pub(crate) fn joint_motion(j: &ModelJoint, q: f64) -> LocalPose {
 /// How robot fingertips enter the unified state.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum TipConvention {
-    /// The authors' code: `((p / scale) − t_base) · R_base` — the scale divides the
-    /// absolute pelvis-frame position before the base translation is subtracted.
+    /// The authors' `HandInterface` (`cet/utils_fk.py`): a hand-only model in which the
+    /// 12 joints below the hand base are free and every other joint (the arm included)
+    /// is locked at 0; the hand-base pose `(t₀, R₀)` is taken at that model's neutral
+    /// configuration; per frame `tip = R₀ᵀ (p / scale − t₀)` with `p` the tip's
+    /// pelvis-frame position in that model (row vector times R₀ in their code; the scale
+    /// divides `p` before `t₀` is subtracted). The values depend on the hand joints only.
     HatQuirk,
-    /// The geometrically clean variant: `R_baseᵀ (p − t_base)`, no scale.
+    /// The geometrically clean variant: the tip in the actual hand-base frame of the
+    /// full model, `R_baseᵀ (p − t_base)`, no scale.
     Clean,
 }
 
@@ -496,20 +520,52 @@ impl Robot {
             u[rot.offset..rot.offset + 6].copy_from_slice(&rot6d_from_rotation(&base.rotation));
             let p = base.translation_m - head;
             u[pos.offset..pos.offset + 3].copy_from_slice(p.as_slice());
-            let rt: Matrix3<f64> = base.rotation.matrix().transpose();
-            for (i, scale) in HAT_TIP_SCALES.iter().enumerate() {
-                let tip = self
-                    .model
-                    .frame_pose(&poses, &self.tip_frame(side, i))?
-                    .translation_m;
-                let local = match tips {
-                    TipConvention::HatQuirk => rt * (tip / *scale - base.translation_m),
-                    TipConvention::Clean => rt * (tip - base.translation_m),
-                };
+            let tips_local = match tips {
+                TipConvention::HatQuirk => self.hand_only_tips(side, q)?,
+                TipConvention::Clean => {
+                    let rt: Matrix3<f64> = base.rotation.matrix().transpose();
+                    let mut out = [Vector3::zeros(); 5];
+                    for (i, o) in out.iter_mut().enumerate() {
+                        let tip = self.model.frame_pose(&poses, &self.tip_frame(side, i))?;
+                        *o = rt * (tip.translation_m - base.translation_m);
+                    }
+                    out
+                }
+            };
+            for (i, local) in tips_local.iter().enumerate() {
                 let f = layout::fingertip(side, i);
                 u[f.offset..f.offset + 3].copy_from_slice(local.as_slice());
             }
         }
         Ok(u)
+    }
+
+    /// The authors' fingertips ([`TipConvention::HatQuirk`]): the hand joints of `side`
+    /// from `q`, every other joint at 0 (their reduced model), the hand base at that
+    /// neutral pose, `R₀ᵀ (p / scale − t₀)`.
+    pub fn hand_only_tips(&self, side: Side, q: &[f64]) -> Result<[Vector3<f64>; 5], KinError> {
+        if q.len() != self.model.nq() {
+            return Err(KinError::WrongLength {
+                expected: self.model.nq(),
+                found: q.len(),
+            });
+        }
+        let mut qh = vec![0.0; q.len()];
+        for i in self.model.subtree_q_indices(&self.hand_base(side))? {
+            qh[i] = q[i];
+        }
+        let poses = self.model.link_poses(&qh)?;
+        // The hand joints lie below the base: its pose here is the neutral one.
+        let base = self.model.frame_pose(&poses, &self.hand_base(side))?;
+        let rt: Matrix3<f64> = base.rotation.matrix().transpose();
+        let mut out = [Vector3::zeros(); 5];
+        for (i, (o, scale)) in out.iter_mut().zip(HAT_TIP_SCALES).enumerate() {
+            let p = self
+                .model
+                .frame_pose(&poses, &self.tip_frame(side, i))?
+                .translation_m;
+            *o = rt * (p / scale - base.translation_m);
+        }
+        Ok(out)
     }
 }

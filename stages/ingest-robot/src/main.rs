@@ -37,7 +37,8 @@ use crate::read::{check_readable, relative};
 fn description() -> StageDescription {
     StageDescription::new(
         "ingest-robot",
-        1,
+        // 2: fingertips by the authors' hand-only model (the arm no longer moves them).
+        2,
         StageKind::Map,
         "teleop logs (ROS 2 bag MCAP/sqlite3, ROS 1 bag, MCAP, OpenTeleVision HDF5) -> canonical episodes",
     )
@@ -141,7 +142,7 @@ fn description() -> StageDescription {
         "tips",
         ParamType::String,
         Some(json!("hat")),
-        "fingertip convention: `hat` (the authors' scale quirk) or `clean`",
+        "fingertip convention: `hat` (the authors' hand-only model, arm locked at 0, scale quirk) or `clean` (the actual hand-base frame); see schemas/hp.unified-space.v1.json",
     )
 }
 
