@@ -1,0 +1,178 @@
+//! Parquet plumbing shared by the episode files: writer properties (deterministic,
+//! zstd or uncompressed), 3-level `LIST<DOUBLE>` columns, a checked reader.
+
+use std::fs::File;
+use std::path::Path;
+use std::sync::Arc;
+
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::column::reader::ColumnReader;
+use parquet::column::writer::ColumnWriter;
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use parquet::file::reader::{FileReader, SerializedFileReader};
+
+use crate::{EpisodeError, SCHEMA, fmt_err, io_err};
+
+pub(crate) fn props(images: bool) -> Arc<WriterProperties> {
+    let b = WriterProperties::builder()
+        .set_created_by("hp-episode (parquet-rs)".into())
+        .set_key_value_metadata(Some(vec![KeyValue::new(
+            "hp.schema".to_string(),
+            SCHEMA.to_string(),
+        )]))
+        .set_statistics_enabled(EnabledStatistics::Chunk);
+    let b = if images {
+        // JPEG does not compress further; keep the bytes as they are.
+        b.set_compression(Compression::UNCOMPRESSED)
+            .set_dictionary_enabled(false)
+    } else {
+        b.set_compression(Compression::ZSTD(
+            ZstdLevel::try_new(3).expect("valid level"),
+        ))
+    };
+    Arc::new(b.build())
+}
+
+/// Levels of a `LIST<DOUBLE>` column being written: values, definition and repetition
+/// levels (3-level LIST, as pyarrow writes it). Shared with other Parquet writers.
+pub struct ListCol {
+    values: Vec<f64>,
+    def: Vec<i16>,
+    rep: Vec<i16>,
+}
+
+impl Default for ListCol {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl ListCol {
+    pub fn new() -> Self {
+        ListCol {
+            values: Vec::new(),
+            def: Vec::new(),
+            rep: Vec::new(),
+        }
+    }
+
+    /// `optional`: the list itself may be null (max definition level 2, else 1).
+    pub fn push(&mut self, v: Option<&[f64]>, optional: bool) {
+        let present = if optional { 2 } else { 1 };
+        match v {
+            None => {
+                self.def.push(0);
+                self.rep.push(0);
+            }
+            Some([]) => {
+                self.def.push(present - 1);
+                self.rep.push(0);
+            }
+            Some(xs) => {
+                for (i, x) in xs.iter().enumerate() {
+                    self.values.push(*x);
+                    self.def.push(present);
+                    self.rep.push(if i == 0 { 0 } else { 1 });
+                }
+            }
+        }
+    }
+
+    pub fn write(&self, w: &mut ColumnWriter<'_>) -> parquet::errors::Result<()> {
+        match w {
+            ColumnWriter::DoubleColumnWriter(w) => {
+                w.write_batch(&self.values, Some(&self.def), Some(&self.rep))?;
+                Ok(())
+            }
+            _ => Err(parquet::errors::ParquetError::General(
+                "list column is not DOUBLE".into(),
+            )),
+        }
+    }
+}
+
+pub(crate) fn open_reader(path: &Path) -> Result<SerializedFileReader<File>, EpisodeError> {
+    let file = File::open(path).map_err(io_err(path))?;
+    let r = SerializedFileReader::new(file).map_err(|e| fmt_err(path, e))?;
+    let kv = r.metadata().file_metadata().key_value_metadata();
+    let schema = kv
+        .and_then(|kv| kv.iter().find(|k| k.key == "hp.schema"))
+        .and_then(|k| k.value.clone());
+    match schema {
+        Some(s) => {
+            hp_core::schema::check_compatible(SCHEMA, &s).map_err(|e| fmt_err(path, e))?;
+        }
+        None => {
+            return Err(fmt_err(
+                path,
+                "no `hp.schema` key: not a canonical episode file",
+            ));
+        }
+    }
+    Ok(r)
+}
+
+/// Read a whole list<double> column of one row group into per-row vectors.
+pub(crate) fn read_list(
+    path: &Path,
+    col: ColumnReader,
+    rows: usize,
+    optional: bool,
+) -> Result<Vec<Option<Vec<f64>>>, EpisodeError> {
+    let ColumnReader::DoubleColumnReader(mut r) = col else {
+        return Err(fmt_err(path, "a list column is not DOUBLE"));
+    };
+    let mut values = Vec::new();
+    let mut def = Vec::new();
+    let mut rep = Vec::new();
+    let (recs, _, _) = r
+        .read_records(rows, Some(&mut def), Some(&mut rep), &mut values)
+        .map_err(|e| fmt_err(path, e))?;
+    if recs != rows {
+        return Err(fmt_err(
+            path,
+            format!("list column has {recs} rows, expected {rows}"),
+        ));
+    }
+    let present = if optional { 2 } else { 1 };
+    let mut out: Vec<Option<Vec<f64>>> = Vec::with_capacity(rows);
+    let mut vi = 0;
+    for (d, r) in def.iter().zip(&rep) {
+        if *r == 0 {
+            out.push(if *d == 0 && optional {
+                None
+            } else {
+                Some(Vec::new())
+            });
+        }
+        if *d == present {
+            let last = out
+                .last_mut()
+                .and_then(|o| o.as_mut())
+                .ok_or_else(|| fmt_err(path, "bad levels"))?;
+            last.push(
+                *values
+                    .get(vi)
+                    .ok_or_else(|| fmt_err(path, "levels past values"))?,
+            );
+            vi += 1;
+        }
+    }
+    Ok(out)
+}
+
+pub(crate) fn fixed<const N: usize>(
+    path: &Path,
+    what: &str,
+    row: usize,
+    v: Vec<f64>,
+) -> Result<[f64; N], EpisodeError> {
+    let n = v.len();
+    v.try_into().map_err(|_| {
+        fmt_err(
+            path,
+            format!("frame {row}: `{what}` has {n} values, expected {N}"),
+        )
+    })
+}
