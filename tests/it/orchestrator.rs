@@ -568,19 +568,30 @@ fn dag_text_and_dot() {
     case.episodes(2);
     case.manifest(CHAIN);
     let text = case.pipeline(&["dag"]).ok().stdout;
-    assert!(
-        text.contains("inputs.raw (2 episodes, test.numbers/1)"),
-        "{text}"
-    );
-    assert!(text.contains("sum = hp-test-reduce v1 (Reduce)"));
-    assert!(text.contains("<- episodes [Collection test.numbers/1] from plus.episodes"));
+    crate::support::assert_snapshot(&case, "orchestrator_dag", &text);
     let dot = case.pipeline(&["dag", "--dot"]).ok().stdout;
-    assert!(dot.starts_with("digraph pipeline {"));
-    assert!(
-        dot.contains("\"double\" -> \"plus\" [label=\"episodes -> episodes\"];"),
-        "{dot}"
-    );
-    assert!(dot.contains("\"inputs.raw\" -> \"double\""));
+    crate::support::assert_snapshot(&case, "orchestrator_dag_dot", &dot);
+}
+
+/// What `status` says before a build, after one, and after one episode and one
+/// parameter changed.
+#[test]
+fn status_says_what_is_stale_and_why() {
+    let case = Case::new("status");
+    case.episodes(3);
+    case.manifest(CHAIN);
+    let mut out = String::new();
+    let mut status = |title: &str| {
+        out += &format!("## {title}\n{}", case.pipeline(&["status"]).ok().stdout);
+    };
+    status("never built");
+    case.pipeline(&["run"]).ok();
+    status("after a run");
+    case.write("raw/ep_1.txt", "100\n");
+    status("one episode changed");
+    case.manifest(&CHAIN.replace("offset = 1", "offset = 2"));
+    status("and a parameter");
+    crate::support::assert_snapshot(&case, "orchestrator_status", &out);
 }
 
 #[test]
@@ -590,9 +601,7 @@ fn dry_run_prints_the_jobs_and_runs_nothing() {
     case.manifest(CHAIN);
     let out = case.pipeline(&["run", "--dry-run"]).ok().stdout;
     assert_eq!(out.matches("# job ").count(), 5, "{out}");
-    assert!(out.contains("# job double/ep_0 — would run: never built"));
-    assert!(out.contains("\"schema\": \"hp.job/2\""));
-    assert!(out.contains("<pending: output of `double`>"));
+    crate::support::assert_snapshot(&case, "orchestrator_dry_run", &out);
     assert!(!case.dir.join("build/pipeline.lock").exists());
     case.pipeline(&["run"]).ok();
     let out = case.pipeline(&["run", "--dry-run"]).ok().stdout;

@@ -1,6 +1,7 @@
 //! The stage protocol seen from outside: `describe`, running a job file by hand, exit
 //! codes, and the schema files that document it.
 
+use std::collections::BTreeMap;
 use std::process::Command;
 
 use hp_core::{StageDescription, StageKind};
@@ -149,27 +150,66 @@ fn collection_members_stream_and_are_checked() {
     }
 }
 
-/// Every protocol schema id has its file in `schemas/`, and what the binaries write
-/// has the fields the schema requires and no others.
-#[test]
-fn schema_files_match_what_is_written() {
-    let dir = repo_root().join("schemas");
-    let load = |id: &str| -> Value {
+/// The protocol schemas compiled by an independent JSON Schema validator (`boon`, draft
+/// 2020-12: `items`, `$ref`, `additionalProperties`, `const`, `enum`, … all apply).
+struct Validator {
+    schemas: boon::Schemas,
+    compiler: boon::Compiler,
+}
+
+impl Validator {
+    fn new() -> Validator {
+        Validator {
+            schemas: boon::Schemas::new(),
+            compiler: boon::Compiler::new(),
+        }
+    }
+
+    /// Load `schemas/<name>.v<major>.schema.json` for a schema id and check its `$id`.
+    fn load(&mut self, id: &str) -> String {
         let (name, major) = hp_core::schema::parse_id(id).unwrap();
-        let path = dir.join(format!("{name}.v{major}.schema.json"));
+        let file = format!("{name}.v{major}.schema.json");
+        let path = repo_root().join("schemas").join(&file);
         let text =
             std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         let v: Value =
             serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         assert_eq!(v["$id"], id, "{}", path.display());
-        v
-    };
-    for id in hp_core::schema::ALL {
-        if *id != hp_core::schema::MANIFEST {
-            load(id);
+        let url = format!("file:///schemas/{file}");
+        self.compiler.add_resource(&url, v).unwrap();
+        url
+    }
+
+    /// Whether `v` conforms to the schema at `loc` (a URL, optionally `#/$defs/…`), with
+    /// the validator's own message otherwise.
+    fn check(&mut self, loc: &str, v: &Value) -> Result<(), String> {
+        let idx = self
+            .compiler
+            .compile(loc, &mut self.schemas)
+            .unwrap_or_else(|e| panic!("{loc} does not compile: {e:#}"));
+        self.schemas.validate(v, idx).map_err(|e| format!("{e:#}"))
+    }
+
+    fn conforms(&mut self, loc: &str, v: &Value, what: &str) {
+        if let Err(e) = self.check(loc, v) {
+            panic!("{what} does not conform to {loc}: {e}\n{v:#}");
         }
     }
-    assert!(dir.join("hp.manifest.v1.md").is_file());
+}
+
+/// Every protocol schema id has its file in `schemas/`, and what the binaries write
+/// conforms to it, checked by an independent validator.
+#[test]
+fn schema_files_match_what_is_written() {
+    let mut val = Validator::new();
+    let mut url = BTreeMap::new();
+    for id in hp_core::schema::ALL {
+        if *id != hp_core::schema::MANIFEST {
+            url.insert(*id, val.load(id));
+        }
+    }
+    assert!(repo_root().join("schemas/hp.manifest.v1.md").is_file());
+    let job_url = url[hp_core::schema::JOB].clone();
 
     let case = Case::new("schemas");
     case.episodes(2);
@@ -178,7 +218,17 @@ fn schema_files_match_what_is_written() {
     let first_job = dry.split("# job ").nth(1).unwrap();
     let json_text = &first_job[first_job.find('{').unwrap()..];
     let job: Value = serde_json::from_str(json_text).unwrap();
-    conforms(&load(hp_core::schema::JOB), &job, "job");
+    val.conforms(&job_url, &job, "job");
+    // The validator bites: an unknown field, a wrong kind, a missing field.
+    let mut bad = job.clone();
+    bad["surprise"] = json!(1);
+    assert!(val.check(&job_url, &bad).is_err(), "additionalProperties");
+    let mut bad = job.clone();
+    bad["kind"] = json!("sideways");
+    assert!(val.check(&job_url, &bad).is_err(), "enum");
+    let mut bad = job.clone();
+    bad.as_object_mut().unwrap().remove("outputs");
+    assert!(val.check(&job_url, &bad).is_err(), "required");
     // A reduce job: its collection is a members file, each line a `$defs/member`.
     let reduce_job = dry
         .split("# job ")
@@ -186,16 +236,37 @@ fn schema_files_match_what_is_written() {
         .unwrap();
     let reduce_job: Value =
         serde_json::from_str(&reduce_job[reduce_job.find('{').unwrap()..]).unwrap();
-    conforms(&load(hp_core::schema::JOB), &reduce_job, "reduce job");
+    val.conforms(&job_url, &reduce_job, "reduce job");
     assert!(
         reduce_job["inputs"]["episodes"]["count"].is_u64(),
         "{reduce_job}"
     );
     case.pipeline(&["run"]).ok();
     let lock: Value = serde_json::from_str(&case.read("build/pipeline.lock")).unwrap();
-    conforms(&load(hp_core::schema::LOCK), &lock, "lock");
-    conforms(
-        &load(hp_core::schema::RUN_REPORT),
+    val.conforms(&url[hp_core::schema::LOCK], &lock, "lock");
+    // Members lines as the planner writes them (`write_members`), each a `$defs/member`.
+    let member_loc = format!("{job_url}#/$defs/member");
+    let members = case.dir.join("m.members.jsonl");
+    let episode = |id: &str| hp_core::EpisodeInput {
+        id: id.into(),
+        path: case.dir.join("raw").join(id),
+        companions: BTreeMap::from([("labels".to_string(), case.dir.join("l.json"))]),
+        labels: serde_json::from_value(json!({"task": "pour", "split": "train"})).unwrap(),
+        digest: "ab".repeat(32),
+    };
+    hp_core::stage::write_members(&members, &[episode("a"), episode("b")]).unwrap();
+    let text = std::fs::read_to_string(&members).unwrap();
+    assert_eq!(text.lines().count(), 2);
+    for line in text.lines() {
+        val.conforms(
+            &member_loc,
+            &serde_json::from_str(line).unwrap(),
+            "members line",
+        );
+    }
+    assert!(val.check(&member_loc, &json!({"id": 3})).is_err());
+    val.conforms(
+        &url[hp_core::schema::RUN_REPORT],
         &case.report().0,
         "run report",
     );
@@ -207,41 +278,5 @@ fn schema_files_match_what_is_written() {
             .stdout,
     )
     .unwrap();
-    conforms(&load(hp_core::schema::STAGE_DESCRIPTION), &d, "description");
-}
-
-/// The subset of JSON Schema the schema files use: type, required, properties,
-/// additionalProperties: false.
-fn conforms(schema: &Value, v: &Value, what: &str) {
-    if let Some(t) = schema["type"].as_str() {
-        let ok = match t {
-            "object" => v.is_object(),
-            "array" => v.is_array(),
-            "string" => v.is_string(),
-            "integer" => v.is_i64() || v.is_u64(),
-            "number" => v.is_number(),
-            "boolean" => v.is_boolean(),
-            _ => true,
-        };
-        assert!(ok, "{what}: expected {t}, found {v}");
-    }
-    if let Some(obj) = v.as_object() {
-        for r in schema["required"].as_array().into_iter().flatten() {
-            assert!(
-                obj.contains_key(r.as_str().unwrap()),
-                "{what}: missing required `{r}`"
-            );
-        }
-        if let Some(props) = schema["properties"].as_object() {
-            for (k, val) in obj {
-                match props.get(k) {
-                    Some(s) => conforms(s, val, &format!("{what}.{k}")),
-                    None => assert!(
-                        schema["additionalProperties"] != false,
-                        "{what}: `{k}` is not in the schema"
-                    ),
-                }
-            }
-        }
-    }
+    val.conforms(&url[hp_core::schema::STAGE_DESCRIPTION], &d, "description");
 }

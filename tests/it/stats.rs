@@ -73,8 +73,7 @@ fn stats_equal_numpy_and_merge_like_a_recompute() {
         }
     }
     let report = case.read("build/out/stats/report/report.md");
-    assert!(report.contains("| - | h1_inspire | 2 | 48 |"), "{report}");
-    assert!(report.contains("| - | human | 2 | 46 |"), "{report}");
+    crate::support::assert_snapshot(&case, "stats_report_md", &report);
 
     // Incremental: one episode first missing, then added: only it is summarised again,
     // and the merge equals the fresh build byte for byte.

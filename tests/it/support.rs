@@ -204,3 +204,24 @@ params = { factor = 1, offset = 1 }
 uses = "hp-test-reduce"
 inputs = { episodes = "plus.episodes" }
 "#;
+
+/// `text` against the committed snapshot `tests/it/snapshots/<name>.snap`,
+/// with the case folder, 64-hex digests and 16-hex key prefixes redacted. A mismatch
+/// fails the test; `INSTA_UPDATE=always cargo test` (or `cargo insta review`) updates it.
+pub fn assert_snapshot(case: &Case, name: &str, text: &str) {
+    let mut settings = insta::Settings::clone_current();
+    let dir = case.dir.display().to_string();
+    let escaped: String = dir
+        .chars()
+        .flat_map(|c| {
+            let special = "\\.+*?()|[]{}^$#&-~".contains(c);
+            special.then_some('\\').into_iter().chain([c])
+        })
+        .collect();
+    settings.add_filter(&escaped, "[CASE]");
+    settings.add_filter(r"\b[0-9a-f]{64}\b", "[DIGEST]");
+    settings.add_filter(r"\b[0-9a-f]{16}-dry\b", "[KEY]-dry");
+    settings.set_omit_expression(true);
+    settings.set_prepend_module_to_snapshot(false);
+    settings.bind(|| insta::assert_snapshot!(name, text));
+}
