@@ -1,0 +1,156 @@
+//! The distributions a world is drawn from (`Config`, one `Dist` per embodiment, with
+//! the paper's protocol as defaults), the TOML file over them, and one episode's scene
+//! drawn from a `Dist` (with its labels).
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use crate::world::{self, Rng};
+
+/// The distributions, set per embodiment.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub(crate) struct Dist {
+    pub(crate) episodes: usize,
+    tasks: Vec<String>,
+    backgrounds: Vec<String>,
+    objects: Vec<String>,
+    cells: Vec<u8>,
+    /// Relative weights of `cells` (default: uniform).
+    cell_weights: Vec<f64>,
+}
+
+impl Default for Dist {
+    fn default() -> Self {
+        Dist {
+            episodes: 0,
+            tasks: world::TASKS.iter().map(|s| s.to_string()).collect(),
+            backgrounds: world::BACKGROUNDS.iter().map(|s| s.to_string()).collect(),
+            objects: world::OBJECTS.iter().map(|s| s.to_string()).collect(),
+            cells: (0..9).collect(),
+            cell_weights: vec![],
+        }
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub(crate) struct Config {
+    pub(crate) seed: u64,
+    /// Human speed over robot speed, drawn per episode in this range (the paper: ≈ 4).
+    pub(crate) human_speedup: (f64, f64),
+    /// Probability per pose frame that tracking drops out (1–4 frames of zero matrices).
+    pub(crate) dropout_rate: f64,
+    /// Largest upper-body (head) sway of a human episode, m; 0 turns it off.
+    pub(crate) sway_m: f64,
+    /// Robot head camera (width, height); the focal length scales with the width.
+    pub(crate) robot_camera: (usize, usize),
+    /// Also write each robot episode in the OpenTeleVision teleop HDF5 layout (+ mp4).
+    pub(crate) robot_opentv: bool,
+    /// The robot: `h1_2_inspire` (7-DoF arms) or `h1_inspire` (5-DoF arms).
+    pub(crate) robot_kind: String,
+    /// Human capture formats: `hat` (the authors' recording layout), `mcap` (a native
+    /// capture: raw y-up XR poses + 320x240 JPEG stereo), or `both`.
+    pub(crate) human_format: String,
+    pub(crate) human: Dist,
+    pub(crate) robot: Dist,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        // The paper's protocol: robot data narrow (one background, few objects, two
+        // cells with a 50/10 imbalance), human data broad.
+        Config {
+            seed: 1,
+            human_speedup: (3.0, 5.0),
+            dropout_rate: 0.0,
+            human_format: "both".into(),
+            sway_m: 0.03,
+            robot_camera: (640, 480),
+            robot_opentv: false,
+            robot_kind: "h1_2_inspire".into(),
+            human: Dist {
+                episodes: 200,
+                ..Dist::default()
+            },
+            robot: Dist {
+                episodes: 40,
+                backgrounds: vec!["wooden".into()],
+                objects: vec!["can".into(), "cup".into()],
+                cells: vec![3, 5],
+                cell_weights: vec![50.0, 10.0],
+                ..Dist::default()
+            },
+        }
+    }
+}
+
+/// One episode's scene.
+#[derive(Clone, Debug, Serialize)]
+pub(crate) struct Scene {
+    pub(crate) task: String,
+    pub(crate) background: String,
+    pub(crate) object: String,
+    pub(crate) placement: u8,
+    pub(crate) description: String,
+}
+
+impl Scene {
+    /// The labels file beside an episode (`<stem>.labels.json`, a bag's `labels.json`).
+    pub(crate) fn labels(&self, embodiment: &str) -> serde_json::Value {
+        json!({"task": self.task, "embodiment": embodiment, "background": self.background, "object": self.object,
+                "placement": self.placement, "description": self.description})
+    }
+}
+
+pub(crate) fn draw_scene(d: &Dist, rng: &mut Rng) -> Scene {
+    let task = rng.pick(&d.tasks).clone();
+    let background = rng.pick(&d.backgrounds).clone();
+    let object = if task == "pour" && d.objects.iter().any(|o| o == "bottle") {
+        "bottle".to_string()
+    } else {
+        rng.pick(&d.objects).clone()
+    };
+    let w = if d.cell_weights.len() == d.cells.len() {
+        d.cell_weights.clone()
+    } else {
+        vec![1.0; d.cells.len()]
+    };
+    let placement = d.cells[rng.weighted(&w)];
+    let description = world::description(&task, &object);
+    Scene {
+        task,
+        background,
+        object,
+        placement,
+        description,
+    }
+}
+
+/// A config file over the defaults: tables merge key by key, so `[robot] episodes = 1`
+/// keeps the robot's narrow distribution.
+pub(crate) fn load_config(p: &Path) -> Result<Config> {
+    fn merge(base: &mut toml::Value, over: toml::Value) {
+        match (base, over) {
+            (toml::Value::Table(b), toml::Value::Table(o)) => {
+                for (k, v) in o {
+                    match b.get_mut(&k) {
+                        Some(slot) => merge(slot, v),
+                        None => {
+                            b.insert(k, v);
+                        }
+                    }
+                }
+            }
+            (slot, v) => *slot = v,
+        }
+    }
+    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    let over: toml::Value = toml::from_str(&text).with_context(|| format!("{}", p.display()))?;
+    let mut base = toml::Value::try_from(Config::default())?;
+    merge(&mut base, over);
+    base.try_into().with_context(|| format!("{}", p.display()))
+}

@@ -1,0 +1,194 @@
+//! The robot kit both embodiments share (the robot, its arm chains, the rest poses, the
+//! table in front of it), the hand geometry from its FK (fingertips, the 25 WebXR
+//! joints), and the pose encodings the writers store: the unified 54-D vector and the
+//! authors' row-major 4×4 matrix.
+
+use std::collections::BTreeMap;
+
+use anyhow::Result;
+use hp_core::geometry::rot6d_from_rotation;
+use hp_core::ik::ArmChain;
+use hp_core::kinematics::{FINGERS, Robot, RobotKind, Side};
+use hp_core::layout;
+use nalgebra::{Rotation3, Vector3};
+
+use crate::world::{HandPose, Table};
+
+/// The robot and the rest poses both embodiments start from.
+pub(crate) struct Kit {
+    pub(crate) robot: Robot,
+    pub(crate) arms: [ArmChain; 2],
+    pub(crate) rest_q: [Vec<f64>; 2],
+    pub(crate) rest: [HandPose; 2],
+    pub(crate) table: Table,
+}
+
+pub(crate) fn kit(kind: &str) -> Result<Kit> {
+    let robot = Robot::new(RobotKind::from_name(kind)?)?;
+    let arms = [
+        ArmChain::new(&robot, Side::Left, None)?,
+        ArmChain::new(&robot, Side::Right, None)?,
+    ];
+    // A ready pose: elbows bent, hands in front of the body.
+    let dof = robot.kind.arm_dof();
+    let ready = |side: Side| -> Vec<f64> {
+        let s = if side == Side::Left { 1.0 } else { -1.0 };
+        let mut q = vec![-0.35, 0.25 * s, 0.0, 1.0, 0.0, 0.0, 0.0];
+        q.truncate(dof);
+        q
+    };
+    let rest_q = [ready(Side::Left), ready(Side::Right)];
+    let mut rest = [HandPose {
+        pos_m: Vector3::zeros(),
+        rot: Rotation3::identity(),
+        closure: 0.0,
+    }; 2];
+    for k in 0..2 {
+        let p = arms[k].fk(&rest_q[k]);
+        rest[k] = HandPose {
+            pos_m: p.translation_m,
+            rot: p.rotation,
+            closure: 0.0,
+        };
+    }
+    let r = rest[1].pos_m;
+    let table = Table {
+        z_m: r.z - 0.16,
+        grid_center: Vector3::new(r.x + 0.08, 0.0, r.z - 0.16),
+        cell_m: 0.10,
+    };
+    Ok(Kit {
+        robot,
+        arms,
+        rest_q,
+        rest,
+        table,
+    })
+}
+
+/// Robot hand joints (HAND_ORDER) for a closure in [0, 1].
+pub(crate) fn hand_q(closure: f64) -> [f64; 6] {
+    let f = 0.1 + 1.35 * closure;
+    [f, f, f, f, 1.0, 0.05 + 0.4 * closure]
+}
+
+/// The full configuration for arm and hand values of both sides.
+pub(crate) fn full_q(k: &Kit, arm: &[Vec<f64>; 2], closure: [f64; 2]) -> Result<Vec<f64>> {
+    let mut by_name = BTreeMap::new();
+    for (s, side) in [Side::Left, Side::Right].into_iter().enumerate() {
+        for (name, v) in k.arms[s].names.iter().zip(&arm[s]) {
+            by_name.insert(name.clone(), *v);
+        }
+        for (j, n) in layout::HAND_ORDER.iter().enumerate() {
+            by_name.insert(
+                format!("{}_{n}_joint", side.prefix()),
+                hand_q(closure[s])[j],
+            );
+        }
+    }
+    let mut q = k.robot.model.q_from_names(&by_name)?;
+    k.robot.model.apply_mimic(&mut q);
+    Ok(q)
+}
+
+/// Fingertips in the hand-base frame for a closure (from the robot hand's FK, so human
+/// and robot hands share one geometry).
+pub(crate) fn tips_in_base(k: &Kit, side: Side, closure: f64) -> Result<[Vector3<f64>; 5]> {
+    let q = full_q(k, &k.rest_q.clone(), [closure, closure])?;
+    let poses = k.robot.model.link_poses(&q)?;
+    let base = k.robot.model.frame_pose(&poses, &k.robot.hand_base(side))?;
+    let mut out = [Vector3::zeros(); 5];
+    for (i, o) in out.iter_mut().enumerate() {
+        let t = k
+            .robot
+            .model
+            .frame_pose(&poses, &k.robot.tip_frame(side, i))?
+            .translation_m;
+        *o = base.rotation.inverse() * (t - base.translation_m);
+    }
+    Ok(out)
+}
+
+/// The 25 WebXR joints in the hand-base frame from the five tips: 0 wrist at the origin,
+/// each finger's joints along a slightly bent line to its tip.
+pub(crate) fn webxr_joints(tips: &[Vector3<f64>; 5]) -> [Vector3<f64>; 25] {
+    let mut j = [Vector3::zeros(); 25];
+    let normal = tips[1]
+        .cross(&tips[4])
+        .try_normalize(1e-9)
+        .unwrap_or(Vector3::z());
+    // WebXR order: thumb 1–4, index 5–9, middle 10–14, ring 15–19, pinky 20–24;
+    // `tips` is thumb, index, middle, ring, pinky.
+    let mut at = 1;
+    for (f, tip) in tips.iter().enumerate() {
+        let fracs: &[f64] = if f == 0 {
+            &[0.3, 0.55, 0.8, 1.0]
+        } else {
+            &[0.2, 0.45, 0.65, 0.83, 1.0]
+        };
+        for &s in fracs {
+            j[at] = tip * s + normal * (0.012 * (std::f64::consts::PI * s).sin());
+            at += 1;
+        }
+    }
+    j
+}
+
+pub(crate) const FPS: f64 = 30.0;
+
+fn rot6(r: &Rotation3<f64>) -> [f64; 6] {
+    rot6d_from_rotation(r)
+}
+
+/// The unified 54-D vector of a human pose (what ingest must reproduce).
+pub(crate) fn human_unified(
+    head: &Rotation3<f64>,
+    wrists: &[(Rotation3<f64>, Vector3<f64>); 2],
+    tips: &[[Vector3<f64>; 5]; 2],
+) -> [f64; 54] {
+    let mut u = [0.0; 54];
+    let put = |u: &mut [f64; 54], n: &str, v: &[f64]| {
+        let f = layout::field(n).expect("field");
+        u[f.offset..f.offset + f.len].copy_from_slice(v);
+    };
+    put(&mut u, "head_rot6d", &rot6(head));
+    for (s, side) in ["left", "right"].iter().enumerate() {
+        put(&mut u, &format!("{side}_wrist_rot6d"), &rot6(&wrists[s].0));
+        put(
+            &mut u,
+            &format!("{side}_wrist_pos_m"),
+            wrists[s].1.as_slice(),
+        );
+        for (i, finger) in FINGERS.iter().enumerate() {
+            put(
+                &mut u,
+                &format!("{side}_{finger}_tip_pos_m"),
+                tips[s][i].as_slice(),
+            );
+        }
+    }
+    u
+}
+
+/// A pose as the authors' recordings store it: a row-major 4×4 matrix.
+pub(crate) fn mat4(r: &Rotation3<f64>, p: &Vector3<f64>) -> [f64; 16] {
+    let m = r.matrix();
+    [
+        m[(0, 0)],
+        m[(0, 1)],
+        m[(0, 2)],
+        p.x,
+        m[(1, 0)],
+        m[(1, 1)],
+        m[(1, 2)],
+        p.y,
+        m[(2, 0)],
+        m[(2, 1)],
+        m[(2, 2)],
+        p.z,
+        0.0,
+        0.0,
+        0.0,
+        1.0,
+    ]
+}

@@ -1,0 +1,203 @@
+//! Robot episodes: joint trajectories from the domain core's IK on the task waypoints,
+//! written as ROS 2 bags (joint states, head-camera JPEGs, teleop commands) with the
+//! labels and the ground truth, and optionally again in the OpenTeleVision layout.
+
+use std::path::Path;
+
+use anyhow::{Result, bail};
+use hp_core::ik::IkOptions;
+use hp_core::kinematics::{H1_HEAD_POS_M, Side};
+use nalgebra::{Rotation3, UnitQuaternion, Vector3};
+use serde_json::json;
+
+use crate::config::{Config, draw_scene};
+use crate::kit::{FPS, Kit, full_q};
+use crate::media::{jpeg, write_json};
+use crate::opentv::{OtFrame, write_opentv};
+use crate::render::{self, Camera, Cloth};
+use crate::world::{self, Rng, Trajectory};
+
+pub(crate) fn robot_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
+    let mut rng = Rng::derive(cfg.seed, 2, idx as u64);
+    let sc = draw_scene(&cfg.robot, &mut rng);
+    let look = world::look(&sc.object);
+    let obj0 = k.table.cell_center(sc.placement)
+        + Vector3::new(rng.range(-0.02, 0.02), rng.range(-0.02, 0.02), 0.0);
+    let traj = Trajectory::plan(&sc.task, obj0, look.height_m, k.rest, 1.0, &mut rng);
+    let t0_ns: i64 = 1_700_000_000_000_000_000 + idx as i64 * 1_000_000_000_000;
+    let dir = out.join("robot");
+    std::fs::create_dir_all(&dir)?;
+    let name = format!("r{idx:04}_{}", sc.task);
+    let bag = dir.join(&name);
+    if bag.exists() {
+        std::fs::remove_dir_all(&bag)?;
+    }
+    let mut w = hp_logs::write::Ros2BagWriter::create(&bag)?;
+    w.topic("/joint_states", "sensor_msgs/JointState")?;
+    w.topic("/cam/left/compressed", "sensor_msgs/CompressedImage")?;
+    for t in ["/teleop/left_wrist", "/teleop/right_wrist", "/teleop/head"] {
+        w.topic(t, "geometry_msgs/PoseStamped")?;
+    }
+    let names = k.robot.model.q_names.clone();
+    let opts = IkOptions::for_dof(k.arms[0].dof());
+    let mut q_arm = k.rest_q.clone();
+    let head_rot = Rotation3::identity();
+    let cloth = Cloth::new(&sc.background);
+    let (cw, ch) = cfg.robot_camera;
+    let cam = Camera::looking(
+        cw,
+        ch,
+        400.0 * cw as f64 / 640.0,
+        Vector3::from(H1_HEAD_POS_M),
+        &head_rot,
+        0.9,
+    );
+    let mut img = vec![0u8; cw * ch * 3];
+    let mut js_truth = Vec::new();
+    let mut ik_worst = 0.0f64;
+    let n_js = (traj.duration_s * 50.0).ceil() as usize + 1;
+    let n_cam = (traj.duration_s * FPS).ceil() as usize + 1;
+    // Interleave by time: joint states every 20 ms, camera and commands every 33.3 ms.
+    let mut events: Vec<(i64, u8, usize)> =
+        (0..n_js).map(|i| (i as i64 * 20_000_000, 0u8, i)).collect();
+    events.extend((0..n_cam).map(|i| ((i as f64 * 1e9 / FPS).round() as i64, 1u8, i)));
+    events.sort();
+    let mut last_q: Option<Vec<f64>> = None;
+    // Per camera frame, for the OpenTeleVision copy: time, arm joints, closures, commands.
+    let mut ot: Vec<OtFrame> = Vec::new();
+    for (t_rel, kind, _) in events {
+        let t = t_rel as f64 * 1e-9;
+        let hands = traj.hands(t);
+        let t_ns = t0_ns + t_rel;
+        if kind == 0 {
+            for s in 0..2 {
+                let target = hp_core::kinematics::LinkPose::new(hands[s].rot, hands[s].pos_m);
+                let sol = k.arms[s].solve(&target, Some(&q_arm[s]), &opts)?;
+                ik_worst = ik_worst.max(sol.position_residual_m);
+                q_arm[s] = sol.q;
+            }
+            let q = full_q(k, &q_arm, [hands[0].closure, hands[1].closure])?;
+            w.write(
+                "/joint_states",
+                t_ns as u64,
+                &hp_logs::write::joint_state(t_ns, &names, &q),
+            )?;
+            js_truth.push(json!({"t_ns": t_ns, "position": q}));
+            last_q = Some(q);
+        } else {
+            for (s, topic) in [(0, "/teleop/left_wrist"), (1, "/teleop/right_wrist")] {
+                let qx = UnitQuaternion::from_rotation_matrix(&hands[s].rot);
+                let p = hands[s].pos_m;
+                w.write(
+                    topic,
+                    t_ns as u64,
+                    &hp_logs::write::pose_stamped(
+                        t_ns,
+                        "pelvis",
+                        [p.x, p.y, p.z],
+                        [qx.i, qx.j, qx.k, qx.w],
+                    ),
+                )?;
+            }
+            w.write(
+                "/teleop/head",
+                t_ns as u64,
+                &hp_logs::write::pose_stamped(t_ns, "pelvis", H1_HEAD_POS_M, [0.0, 0.0, 0.0, 1.0]),
+            )?;
+            // The head camera sees the robot's arms and hands where FK puts them.
+            render::scene(
+                &mut img,
+                cw,
+                0,
+                &cam,
+                &k.table,
+                &cloth,
+                &look,
+                &traj.object(t),
+            );
+            if let Some(q) = &last_q {
+                draw_robot(&mut img, cw, 0, &cam, k, q)?;
+            }
+            ot.push((
+                t_rel,
+                q_arm.clone(),
+                [hands[0].closure, hands[1].closure],
+                hands,
+            ));
+            let jpeg = jpeg(&img, cw, ch, 90)?;
+            let stamp = t_ns - 5_000_000;
+            w.write(
+                "/cam/left/compressed",
+                t_ns as u64,
+                &hp_logs::write::compressed_image(stamp, "cam_left", "jpeg", &jpeg),
+            )?;
+        }
+    }
+    w.finish()?;
+    if cfg.robot_opentv {
+        if k.robot.kind.arm_dof() != 7 {
+            bail!(
+                "robot_opentv: the OpenTeleVision 28-value layout needs 7-DoF arms ({})",
+                k.robot.kind.name()
+            );
+        }
+        write_opentv(k, out, &name, t0_ns, &ot, (&k.table, &cloth, &look, &traj))?;
+        write_json(
+            &out.join("robot_opentv")
+                .join(&name)
+                .join("episode_0.labels.json"),
+            &sc.labels(k.robot.kind.name()),
+        )?;
+    }
+    write_json(&bag.join("labels.json"), &sc.labels(k.robot.kind.name()))?;
+    write_json(
+        &bag.join("truth.json"),
+        &json!({"kind": "robot", "scene": sc, "duration_s": traj.duration_s, "joint_names": names,
+                "joint_states": js_truth, "ik_worst_position_residual_m": ik_worst}),
+    )?;
+    Ok(())
+}
+
+/// The robot's arms and hands as FK puts them, drawn into a camera view.
+pub(crate) fn draw_robot(
+    img: &mut [u8],
+    stride: usize,
+    x0: usize,
+    cam: &Camera,
+    k: &Kit,
+    q: &[f64],
+) -> Result<()> {
+    let poses = k.robot.model.link_poses(q)?;
+    for side in [Side::Left, Side::Right] {
+        let links: Vec<String> = ["shoulder_pitch_link", "elbow_link", "wrist_yaw_link"]
+            .iter()
+            .map(|l| format!("{}_{l}", side.name()))
+            .chain([k.robot.hand_base(side)])
+            .chain((0..5).map(|f| k.robot.tip_frame(side, f)))
+            .collect();
+        let pts: Vec<Vector3<f64>> = links
+            .iter()
+            .filter_map(|l| {
+                k.robot
+                    .model
+                    .frame_pose(&poses, l)
+                    .ok()
+                    .map(|x| x.translation_m)
+            })
+            .collect();
+        if pts.len() == 9 {
+            let bones = [
+                (0, 1),
+                (1, 2),
+                (2, 3),
+                (3, 4),
+                (3, 5),
+                (3, 6),
+                (3, 7),
+                (3, 8),
+            ];
+            render::skeleton(img, stride, x0, cam, &pts, &bones, 0.014, [120, 125, 135]);
+        }
+    }
+    Ok(())
+}
