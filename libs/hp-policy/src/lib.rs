@@ -9,11 +9,13 @@
 //! a pure function of its inputs.
 
 pub mod config;
+pub mod features;
 pub mod loss;
 pub mod model;
 pub mod nn;
 pub mod optim;
 pub mod params;
+pub mod sampler;
 
 pub use config::{CameraPos, DecoderOutput, FeatureStrategy, PolicyConfig};
 pub use loss::Loss;
