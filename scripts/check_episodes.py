@@ -4,9 +4,13 @@ For every episode folder under ROOT (found by its episode.json): frames.parquet 
 images.parquet open with both libraries, the footer says `hp.schema = hp.episode/1`,
 state/action are 54-long lists, every `image` index points at a row of images.parquet,
 and the sidecar's counts agree. PH2D exports (export-ph2d) open with h5py with the
-authors' keys, dtypes, shapes and attributes. Training shards (hp.shards/1) open with
+authors' keys, dtypes, shapes and attributes. Training shards (hp.shards/2) open with
 both libraries: their BLAKE3 and row counts are the index's, every episode's frames are
-its rows, and the counts per embodiment / task / label are what polars counts.
+its rows, every `image` reference is a variant-0 row of the shard's image table followed
+by `variants` rows of the same source image, the counts per embodiment / task / label are
+what polars counts, and `state_norm` / `action_norm` equal numpy's float32
+`(x - mean) / (std_clipped + eps)` with the stats.json beside them (found by the index's
+`stats_digest` among the stats artifacts under ROOT, or the only one).
 Augmentation variants (hp.augment/1) open with pyarrow with one row per (image, variant).
 
     target/py-check/bin/pip install pyarrow polars h5py blake3
@@ -80,30 +84,53 @@ def main() -> None:
     print(f"check_episodes: ok: {len(episodes)} episodes, {frames_total} frames, {len(exports)} PH2D exports, {n_shards} shards, {n_aug} augment files")
 
 
+def stats_files(root: Path) -> list[Path]:
+    return sorted({Path(d) / "stats.json" for d, _, fs in os.walk(root, followlinks=True)
+                   if "stats.json" in fs and "report.md" in fs})
+
+
 def check_shards(root: Path) -> int:
+    import numpy as np
     count = 0
+    stats = stats_files(root)
     for d, _, fs in os.walk(root, followlinks=True):
         if "index.json" not in fs:
             continue
         index = json.loads((Path(d) / "index.json").read_text())
-        if index.get("schema") != "hp.shards/1":
+        if not str(index.get("schema", "")).startswith("hp.shards/"):
             continue
-        frames = pl.concat([pl.read_parquet(Path(d) / s["file"]) for s in index["shards"]])
+        if index["schema"] != "hp.shards/2":
+            fail(f"{d}: {index['schema']}, this checker reads hp.shards/2")
+        frames_parts, tables = [], []
         for s in index["shards"]:
-            f = Path(d) / s["file"]
-            if blake3.blake3(f.read_bytes()).hexdigest() != s["blake3"]:
-                fail(f"{f}: BLAKE3 differs from the index")
-            t = pq.read_table(f)
-            if pq.read_metadata(f).metadata.get(b"hp.schema") != b"hp.shards/1":
-                fail(f"{f}: footer schema")
-            if t.num_rows != s["rows"]:
-                fail(f"{f}: {t.num_rows} rows, the index says {s['rows']}")
+            for kind in ("frames", "images"):
+                f = Path(d) / s[kind]["file"]
+                if blake3.blake3(f.read_bytes()).hexdigest() != s[kind]["blake3"]:
+                    fail(f"{f}: BLAKE3 differs from the index")
+                if f.stat().st_size != s[kind]["bytes"]:
+                    fail(f"{f}: size differs from the index")
+                if pq.read_metadata(f).metadata.get(b"hp.schema") != b"hp.shards/2":
+                    fail(f"{f}: footer schema")
+            fr = pl.read_parquet(Path(d) / s["frames"]["file"])
+            im = pl.read_parquet(Path(d) / s["images"]["file"])
+            if fr.height != s["rows"] or im.height != s["image_rows"]:
+                fail(f"{d}: shard {s['shard']}: {fr.height}/{im.height} rows, the index says {s['rows']}/{s['image_rows']}")
+            # Every reference is a variant-0 row of this shard, followed by its variants.
+            refs = fr.filter(pl.col("image").is_not_null()).select("episode", "image", "variants").unique()
+            for e, at, nv in refs.iter_rows():
+                r0 = im.row(at, named=True)
+                if r0["episode"] != e or r0["variant"] != 0 or not r0["left"][:2] == b"\xff\xd8":
+                    fail(f"{d}: {e}: image {at} is not its variant-0 JPEG")
+                for v in range(1, nv + 1):
+                    rv = im.row(at + v, named=True)
+                    if (rv["episode"], rv["source_image"], rv["variant"]) != (e, r0["source_image"], v):
+                        fail(f"{d}: {e}: row {at + v} is not variant {v} of source image {r0['source_image']}")
+            frames_parts.append(fr)
+            tables.append(im)
             count += 1
+        frames = pl.concat(frames_parts)
         if frames["state"].list.len().unique().to_list() != [54]:
             fail(f"{d}: state is not 54 long")
-        jpeg = frames["left"].drop_nulls()
-        if len(jpeg) and not all(b[:2] == b"\xff\xd8" for b in jpeg.head(50).to_list()):
-            fail(f"{d}: left is not JPEG")
         for e in index["episodes"]:
             n = frames.filter(pl.col("episode") == e["episode"]).height
             if n != e["frames"]:
@@ -113,6 +140,23 @@ def check_shards(root: Path) -> int:
             want = index["counts"]["embodiment"][row["embodiment"]]
             if (row["frames"], row["episodes"]) != (want["frames"], want["episodes"]):
                 fail(f"{d}: counts for {row['embodiment']}: polars {row}, index {want}")
+        norm = index.get("normalization")
+        if norm:
+            if len(stats) != 1:
+                fail(f"{d}: {len(stats)} stats artifacts under the root; cannot tell which normalized these shards")
+            groups = json.loads(stats[0].read_text())["groups"]
+            eps = np.float32(norm["eps"])
+            group_of = {e["episode"]: e["norm_group"] for e in index["episodes"]}
+            for e, part in frames.group_by("episode"):
+                g = groups[group_of[e[0]]]
+                for col in ("state", "action"):
+                    x = np.array(part[col].to_list(), dtype=np.float64).astype(np.float32)
+                    mean = np.array(g[col]["mean"], dtype=np.float64).astype(np.float32)
+                    std = np.array(g[col]["std_clipped"], dtype=np.float64).astype(np.float32)
+                    want = (x - mean) / (std + eps)
+                    got = np.array(part[f"{col}_norm"].to_list(), dtype=np.float32)
+                    if not np.array_equal(got, want):
+                        fail(f"{d}: {e[0]}: {col}_norm differs from numpy's float32 formula (max |d| {np.abs(got - want).max()})")
     return count
 
 

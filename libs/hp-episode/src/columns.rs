@@ -34,21 +34,65 @@ pub(crate) fn props(images: bool) -> Arc<WriterProperties> {
     Arc::new(b.build())
 }
 
-/// Levels of a `LIST<DOUBLE>` column being written: values, definition and repetition
-/// levels (3-level LIST, as pyarrow writes it). Shared with other Parquet writers.
-pub struct ListCol {
-    values: Vec<f64>,
+/// A value type of a written `LIST<…>` column: `f64` (DOUBLE) or `f32` (FLOAT).
+pub trait ListValue: Copy {
+    const PHYSICAL: &'static str;
+    fn write_batch(
+        w: &mut ColumnWriter<'_>,
+        values: &[Self],
+        def: &[i16],
+        rep: &[i16],
+    ) -> Option<parquet::errors::Result<usize>>;
+}
+
+impl ListValue for f64 {
+    const PHYSICAL: &'static str = "DOUBLE";
+    fn write_batch(
+        w: &mut ColumnWriter<'_>,
+        values: &[f64],
+        def: &[i16],
+        rep: &[i16],
+    ) -> Option<parquet::errors::Result<usize>> {
+        match w {
+            ColumnWriter::DoubleColumnWriter(w) => {
+                Some(w.write_batch(values, Some(def), Some(rep)))
+            }
+            _ => None,
+        }
+    }
+}
+
+impl ListValue for f32 {
+    const PHYSICAL: &'static str = "FLOAT";
+    fn write_batch(
+        w: &mut ColumnWriter<'_>,
+        values: &[f32],
+        def: &[i16],
+        rep: &[i16],
+    ) -> Option<parquet::errors::Result<usize>> {
+        match w {
+            ColumnWriter::FloatColumnWriter(w) => Some(w.write_batch(values, Some(def), Some(rep))),
+            _ => None,
+        }
+    }
+}
+
+/// Levels of a `LIST<DOUBLE>` (or `LIST<FLOAT>`) column being written: values, definition
+/// and repetition levels (3-level LIST, as pyarrow writes it). Shared with other Parquet
+/// writers.
+pub struct ListCol<T: ListValue = f64> {
+    values: Vec<T>,
     def: Vec<i16>,
     rep: Vec<i16>,
 }
 
-impl Default for ListCol {
+impl<T: ListValue> Default for ListCol<T> {
     fn default() -> Self {
         Self::new()
     }
 }
 
-impl ListCol {
+impl<T: ListValue> ListCol<T> {
     pub fn new() -> Self {
         ListCol {
             values: Vec::new(),
@@ -58,7 +102,7 @@ impl ListCol {
     }
 
     /// `optional`: the list itself may be null (max definition level 2, else 1).
-    pub fn push(&mut self, v: Option<&[f64]>, optional: bool) {
+    pub fn push(&mut self, v: Option<&[T]>, optional: bool) {
         let present = if optional { 2 } else { 1 };
         match v {
             None => {
@@ -80,14 +124,12 @@ impl ListCol {
     }
 
     pub fn write(&self, w: &mut ColumnWriter<'_>) -> parquet::errors::Result<()> {
-        match w {
-            ColumnWriter::DoubleColumnWriter(w) => {
-                w.write_batch(&self.values, Some(&self.def), Some(&self.rep))?;
-                Ok(())
-            }
-            _ => Err(parquet::errors::ParquetError::General(
-                "list column is not DOUBLE".into(),
-            )),
+        match T::write_batch(w, &self.values, &self.def, &self.rep) {
+            Some(r) => r.map(|_| ()),
+            None => Err(parquet::errors::ParquetError::General(format!(
+                "list column is not {}",
+                T::PHYSICAL
+            ))),
         }
     }
 }

@@ -20,7 +20,7 @@ mod images;
 pub mod jpeg;
 mod meta;
 
-pub use columns::ListCol;
+pub use columns::{ListCol, ListValue};
 pub use frames::{Frame, HAND_KEYPOINTS_DIM, hat128, read_frames, write_frames};
 pub use images::{ImageReader, ImageRow, ImageWriter};
 pub use meta::{ChannelOrder, EpisodeMeta, Source, merged_labels, read_meta};

@@ -512,3 +512,71 @@ mod tests {
         }
     }
 }
+
+/// What a trainer needs of `stats.json`: per group (each embodiment, `human`, `robot`,
+/// `all`) the mean and clipped std of state and action.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+pub struct NormTable {
+    pub count: u64,
+    pub mean: Vec<f64>,
+    pub std_clipped: Vec<f64>,
+}
+
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+pub struct GroupNorm {
+    pub state: NormTable,
+    pub action: NormTable,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum StatsFileError {
+    #[error("{path}: {source}")]
+    Io {
+        path: std::path::PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {reason}")]
+    Format {
+        path: std::path::PathBuf,
+        reason: String,
+    },
+}
+
+/// Read the groups' normalization tables from a `stats.json` (`hp.stats/1`).
+pub fn read_normalization(
+    path: &std::path::Path,
+) -> Result<BTreeMap<String, GroupNorm>, StatsFileError> {
+    let fmt = |reason: String| StatsFileError::Format {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let text = std::fs::read_to_string(path).map_err(|source| StatsFileError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    #[derive(Deserialize)]
+    struct File {
+        schema: String,
+        groups: BTreeMap<String, GroupNorm>,
+    }
+    let f: File = serde_json::from_str(&text).map_err(|e| fmt(e.to_string()))?;
+    hp_core::schema::check_compatible(SCHEMA, &f.schema).map_err(fmt)?;
+    for (g, n) in &f.groups {
+        for (what, t) in [("state", &n.state), ("action", &n.action)] {
+            if t.mean.len() != DIM || t.std_clipped.len() != DIM {
+                return Err(fmt(format!("group `{g}` {what}: not {DIM} dimensions")));
+            }
+            if let Some(k) = t
+                .std_clipped
+                .iter()
+                .position(|s| !(s.is_finite() && *s > 0.0))
+            {
+                return Err(fmt(format!(
+                    "group `{g}` {what}: std_clipped[{k}] = {} is not a positive number",
+                    t.std_clipped[k]
+                )));
+            }
+        }
+    }
+    Ok(f.groups)
+}
