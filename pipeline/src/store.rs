@@ -65,6 +65,12 @@ impl Store {
             .join(format!("{h}.json"))
     }
 
+    /// A resumable task's scratch folder: keyed by its cache key (not by the run), so a
+    /// rerun after a kill finds what the killed one saved.
+    pub fn scratch_dir(&self, key: &Digest) -> PathBuf {
+        self.hp().join("scratch").join(key.to_hex())
+    }
+
     pub fn tmp_dir(&self, key: &Digest) -> PathBuf {
         let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
         self.hp().join("tmp").join(format!(

@@ -18,4 +18,5 @@ mod stats;
 mod support;
 mod synth;
 mod tidy;
+mod train;
 mod visualize;

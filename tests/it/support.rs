@@ -153,7 +153,7 @@ impl Run {
 pub struct Report(pub Value);
 
 impl Report {
-    fn stage(&self, name: &str) -> &Value {
+    pub fn stage(&self, name: &str) -> &Value {
         self.0["stages"]
             .as_array()
             .unwrap()

@@ -228,7 +228,10 @@ fn every_crate_uses_the_workspace_lints_and_edition() {
 #[test]
 fn heavy_dependencies_stay_where_they_are_needed() {
     let allowed: &[(&str, &[&str])] = &[
-        ("candle-core", &["hp-dinov2", "hp-policy", "encode"]),
+        (
+            "candle-core",
+            &["hp-dinov2", "hp-policy", "encode", "train"],
+        ),
         ("candle-nn", &["hp-dinov2"]),
         ("rerun", &["visualize"]),
         ("re_sdk", &["visualize"]),

@@ -116,6 +116,10 @@ pub struct StageDescription {
     pub inputs: Vec<PortSpec>,
     pub outputs: Vec<PortSpec>,
     pub params: Vec<ParamSpec>,
+    /// Long-running stages (training) that save progress: their jobs get a `scratch`
+    /// folder that survives a killed run and is removed once the outputs are committed.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub resumable: bool,
 }
 
 impl StageDescription {
@@ -129,7 +133,14 @@ impl StageDescription {
             inputs: Vec::new(),
             outputs: Vec::new(),
             params: Vec::new(),
+            resumable: false,
         }
+    }
+
+    /// Ask for a `scratch` folder that persists across killed runs of the same task.
+    pub fn resumable(mut self) -> Self {
+        self.resumable = true;
+        self
     }
 
     pub fn input(mut self, name: &str, kind: PortKind, schema: &str, doc: &str) -> Self {
@@ -327,6 +338,10 @@ pub struct Job {
     pub outputs: BTreeMap<String, PathBuf>,
     /// Where the stage writes its [`StageReport`].
     pub report: PathBuf,
+    /// Resumable stages: a folder keyed by the task's cache key that a killed run leaves
+    /// behind for the next one (checkpoints); `pipeline` removes it after the commit.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scratch: Option<PathBuf>,
 }
 
 impl Job {

@@ -102,8 +102,19 @@ pub fn frame_to_pixels(
     bgr: bool,
     device: &candle_core::Device,
 ) -> Result<candle_core::Tensor, candle_core::Error> {
-    const OUT_H: usize = 16 * 14;
-    const OUT_W: usize = 22 * 14;
+    frame_to_pixels_at(img, h, w, bgr, (16 * 14, 22 * 14), device)
+}
+
+/// [`frame_to_pixels`] to another input size (`out_h × out_w`, multiples of the patch
+/// size): a smaller patch grid for CPU-sized training.
+pub fn frame_to_pixels_at(
+    img: &[u8],
+    h: usize,
+    w: usize,
+    bgr: bool,
+    (out_h, out_w): (usize, usize),
+    device: &candle_core::Device,
+) -> Result<candle_core::Tensor, candle_core::Error> {
     if img.len() != h * w * 3 {
         return Err(candle_core::Error::Msg(format!(
             "frame has {} bytes, expected {h}×{w}×3",
@@ -111,9 +122,9 @@ pub fn frame_to_pixels(
         )));
     }
     let chw = u8_hwc_to_chw(img, h, w, bgr);
-    let mut out = resize_bilinear_aa(&chw, 3, h, w, OUT_H, OUT_W);
-    normalize_chw(&mut out, OUT_H, OUT_W);
-    candle_core::Tensor::from_vec(out, (1, 3, OUT_H, OUT_W), device)
+    let mut out = resize_bilinear_aa(&chw, 3, h, w, out_h, out_w);
+    normalize_chw(&mut out, out_h, out_w);
+    candle_core::Tensor::from_vec(out, (1, 3, out_h, out_w), device)
 }
 
 #[cfg(test)]

@@ -129,6 +129,8 @@ impl PolicyConfig {
             dim_feedforward: 256,
             chunk: 20,
             feature_strategy: FeatureStrategy::ActLinear,
+            // A 112×154 input (half the authors' 224×308): 176 image tokens, not 704.
+            grid: [8, 11],
             ..PolicyConfig::hat()
         }
     }

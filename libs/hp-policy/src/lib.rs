@@ -8,6 +8,7 @@
 //! the CVAE noise) comes from `hp_core::rng` keyed by the seed, so training on the CPU is
 //! a pure function of its inputs.
 
+pub mod checkpoint;
 pub mod config;
 pub mod features;
 pub mod loss;

@@ -281,7 +281,7 @@ impl Params {
         for (k, spec) in specs.into_iter().enumerate() {
             let n: usize = spec.shape.iter().product();
             let t = if is_layer_norm(&spec.name) {
-                let v = if spec.name.ends_with(".weight") {
+                let v: f32 = if spec.name.ends_with(".weight") {
                     1.0
                 } else {
                     0.0

@@ -278,3 +278,461 @@ fn a_wrong_checkpoint_is_a_precise_error() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+// ---------------------------------------------------------------- PyTorch parity
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/data/policy")
+}
+
+fn json(name: &str) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(fixtures().join(name)).unwrap()).unwrap()
+}
+
+fn load(name: &str) -> HashMap<String, Tensor> {
+    candle_core::safetensors::load(fixtures().join(name), &Device::Cpu).unwrap()
+}
+
+fn vals(t: &Tensor) -> Vec<f32> {
+    t.to_dtype(candle_core::DType::F32)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
+}
+
+fn scalar(t: &Tensor) -> f64 {
+    f64::from(vals(t)[0])
+}
+
+/// Elements of a parameter whose gradient is zero in exact arithmetic (the reference's
+/// `noise_driven`: "[a:b] …" over a 1-D tensor, "rows [a:b] …" over a 2-D one).
+fn noise_mask(spec: Option<&serde_json::Value>, shape: &[usize]) -> Vec<bool> {
+    let n: usize = shape.iter().product();
+    let mut mask = vec![false; n];
+    let Some(s) = spec.and_then(|v| v.as_str()) else {
+        return mask;
+    };
+    let inner = &s[s.find('[').unwrap() + 1..s.find(']').unwrap()];
+    let (a, b) = inner.split_once(':').unwrap();
+    let (a, b): (usize, usize) = (a.parse().unwrap(), b.parse().unwrap());
+    let row: usize = if s.starts_with("rows") {
+        shape[1..].iter().product()
+    } else {
+        1
+    };
+    for m in &mut mask[a * row..b * row] {
+        *m = true;
+    }
+    mask
+}
+
+fn config_from(v: &serde_json::Value) -> PolicyConfig {
+    let mut v = v.clone();
+    v.as_object_mut()
+        .unwrap()
+        .entry("preset")
+        .or_insert(serde_json::json!("parity"));
+    serde_json::from_value(v).unwrap()
+}
+
+/// The small case against `scripts/policy_reference.py`: the forward pass, the loss terms,
+/// every gradient, and the weights after 20 AdamW steps.
+#[test]
+fn small_policy_equals_pytorch() {
+    let meta = json("small.expected.json");
+    let c = config_from(&json("small.config.json"));
+    let params =
+        Params::load(&c, &fixtures().join("small.init.safetensors"), &Device::Cpu).unwrap();
+    let policy = Policy::new(c.clone(), params).unwrap();
+    let batch = load("small.batch.safetensors");
+    let want = load("small.expected.safetensors");
+    let eps_all = &batch["eps"];
+    let (features, qpos, actions, is_pad) = (
+        &batch["features"],
+        &batch["qpos"],
+        &batch["actions"],
+        &batch["is_pad"],
+    );
+    let forward = |eps: &Tensor| {
+        let out = policy
+            .forward(
+                &Inputs {
+                    features,
+                    qpos,
+                    target: Some(Target {
+                        actions,
+                        is_pad,
+                        eps,
+                    }),
+                },
+                &mut Dropout::off(),
+            )
+            .unwrap();
+        let loss = Loss::compute(&c, &out, actions, is_pad).unwrap();
+        (out, loss)
+    };
+    let (out, loss) = forward(&eps_all.get(0).unwrap());
+    let close = |got: &Tensor, name: &str, atol: f32| {
+        let (g, w) = (vals(got), vals(&want[name]));
+        assert_eq!(g.len(), w.len(), "{name}");
+        let d = g
+            .iter()
+            .zip(&w)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(d <= atol, "{name}: max |Δ| = {d:e}");
+        d
+    };
+    let mut worst_fwd = 0.0f32;
+    worst_fwd = worst_fwd.max(close(&out.a_hat, "a_hat", 1e-5));
+    worst_fwd = worst_fwd.max(close(&out.is_pad_hat, "is_pad_hat", 1e-5));
+    worst_fwd = worst_fwd.max(close(out.mu.as_ref().unwrap(), "mu", 1e-5));
+    worst_fwd = worst_fwd.max(close(out.logvar.as_ref().unwrap(), "logvar", 1e-5));
+    let infer = policy
+        .forward(
+            &Inputs {
+                features,
+                qpos,
+                target: None,
+            },
+            &mut Dropout::off(),
+        )
+        .unwrap();
+    worst_fwd = worst_fwd.max(close(&infer.a_hat, "a_hat_infer", 1e-5));
+    for (name, t) in [
+        ("l1", &loss.l1),
+        ("kl", &loss.kl),
+        ("eef", &loss.eef),
+        ("loss", &loss.total),
+    ] {
+        let (g, w) = (scalar(t), scalar(&want[name]));
+        assert!(
+            (g - w).abs() <= 1e-5 * w.abs().max(1e-3),
+            "{name}: {g} vs {w}"
+        );
+    }
+    // Every gradient: within 1e-4 of the tensor's largest (elements with an exactly zero
+    // gradient in exact arithmetic compared absolutely).
+    let grads = loss.total.backward().unwrap();
+    let no_grad: Vec<&str> = meta["no_grad"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap())
+        .collect();
+    let mut worst_grad = 0.0f32;
+    for (name, var) in &policy.params.vars {
+        let g = grads.get(var.as_tensor());
+        let key = format!("grad.{name}");
+        if no_grad.contains(&name.as_str()) {
+            assert!(
+                g.is_none() && !want.contains_key(&key),
+                "{name} has no gradient in PyTorch"
+            );
+            continue;
+        }
+        let (g, w) = (
+            vals(g.unwrap_or_else(|| panic!("{name}: no gradient"))),
+            vals(&want[&key]),
+        );
+        let noise = noise_mask(meta["noise_driven"].get(name), var.dims());
+        let scale = w.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        for (i, (a, b)) in g.iter().zip(&w).enumerate() {
+            let d = (a - b).abs();
+            if noise[i] {
+                assert!(d <= 1e-5, "{name}[{i}] (noise-driven): {a} vs {b}");
+            } else {
+                let rel = d / scale.max(1e-12);
+                worst_grad = worst_grad.max(rel);
+                assert!(
+                    d <= 1e-4 * scale + 1e-7,
+                    "{name}[{i}]: {a} vs {b} (scale {scale})"
+                );
+            }
+        }
+    }
+    // 20 AdamW steps on the same batch, each with its own noise.
+    let o = &meta["optimizer"];
+    let mut opt = AdamW::new(AdamWConfig {
+        lr: o["lr"].as_f64().unwrap(),
+        beta1: o["betas"][0].as_f64().unwrap(),
+        beta2: o["betas"][1].as_f64().unwrap(),
+        eps: o["eps"].as_f64().unwrap(),
+        weight_decay: o["weight_decay"].as_f64().unwrap(),
+    });
+    let losses = vals(&want["losses"]);
+    let steps = losses.len();
+    let mut worst_loss = 0.0f64;
+    for (t, want_loss) in losses.iter().enumerate() {
+        let (_, l) = forward(&eps_all.get(t).unwrap());
+        let got = scalar(&l.total);
+        let rel = (got - f64::from(*want_loss)).abs() / f64::from(want_loss.abs());
+        worst_loss = worst_loss.max(rel);
+        assert!(rel <= 1e-5, "step {t}: loss {got} vs {want_loss}");
+        let grads = l.total.backward().unwrap();
+        opt.step(&policy.params.vars, &grads).unwrap();
+    }
+    let lr = o["lr"].as_f64().unwrap() as f32;
+    let mut worst_w = 0.0f32;
+    for (name, var) in &policy.params.vars {
+        let (g, w) = (vals(var.as_tensor()), vals(&want[&format!("final.{name}")]));
+        let noise = noise_mask(meta["noise_driven"].get(name), var.dims());
+        for (i, (a, b)) in g.iter().zip(&w).enumerate() {
+            let d = (a - b).abs();
+            if noise[i] {
+                assert!(
+                    d <= 2.0 * lr * steps as f32,
+                    "{name}[{i}] (noise-driven): {a} vs {b}"
+                );
+            } else {
+                worst_w = worst_w.max(d);
+                assert!(d <= 1e-5, "{name}[{i}] after {steps} steps: {a} vs {b}");
+            }
+        }
+    }
+    eprintln!(
+        "small policy vs PyTorch: forward {worst_fwd:e}, gradients {worst_grad:e} of the \
+         largest, losses {worst_loss:e} relative, weights after {steps} steps {worst_w:e}"
+    );
+}
+
+/// One full-size `hat` step (73 M parameters, the `pattern` weights and batch, so nothing
+/// large is committed) against PyTorch: loss terms, outputs, every gradient (sum, L2 and
+/// samples) and the weights after one AdamW step.
+#[test]
+fn full_hat_step_equals_pytorch() {
+    let meta = json("hat1.expected.json");
+    let c = config_from(&meta["config"]);
+    let dev = Device::Cpu;
+    let params = Params::pattern(&c, &dev).unwrap();
+    assert_eq!(params.numel(), 73_120_833);
+    let policy = Policy::new(c.clone(), params).unwrap();
+    let sh = &meta["batch"]["shapes"];
+    let shape = |k: &str| -> Vec<usize> {
+        sh[k]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap() as usize)
+            .collect()
+    };
+    let keys = &meta["batch"]["pattern_keys"];
+    let pat = |k: &str| pattern_tensor(&shape(k), keys[k].as_u64().unwrap(), 1.0, &dev).unwrap();
+    let (features, qpos, actions, eps) = (pat("features"), pat("qpos"), pat("actions"), pat("eps"));
+    let mut pad = vec![0u8; 200];
+    for q in 70..100 {
+        pad[100 + q] = 1;
+    }
+    let is_pad = Tensor::from_vec(pad, (2, 100), &dev).unwrap();
+    let out = policy
+        .forward(
+            &Inputs {
+                features: &features,
+                qpos: &qpos,
+                target: Some(Target {
+                    actions: &actions,
+                    is_pad: &is_pad,
+                    eps: &eps,
+                }),
+            },
+            &mut Dropout::off(),
+        )
+        .unwrap();
+    let loss = Loss::compute(&c, &out, &actions, &is_pad).unwrap();
+    for (name, t) in [
+        ("l1", &loss.l1),
+        ("kl", &loss.kl),
+        ("eef", &loss.eef),
+        ("loss", &loss.total),
+    ] {
+        let (g, w) = (scalar(t), meta["loss"][name].as_f64().unwrap());
+        assert!((g - w).abs() <= 1e-5 * w.abs(), "{name}: {g} vs {w}");
+    }
+    let samples = |t: &Tensor, want: &serde_json::Value, what: &str, atol: f64| {
+        let v = vals(t);
+        let sum: f64 = v.iter().map(|&x| f64::from(x)).sum();
+        let ws = want["sum"].as_f64().unwrap();
+        assert!(
+            (sum - ws).abs() <= 1e-4 * ws.abs().max(1.0),
+            "{what} sum {sum} vs {ws}"
+        );
+        for (j, w) in want["samples"].as_array().unwrap().iter().enumerate() {
+            let i = (j as u64 * 2654435761 + 12345) % v.len() as u64;
+            let d = (f64::from(v[i as usize]) - w.as_f64().unwrap()).abs();
+            assert!(d <= atol, "{what}[{i}]: {} vs {w}", v[i as usize]);
+        }
+    };
+    samples(&out.a_hat, &meta["a_hat"], "a_hat", 1e-5);
+    samples(&out.is_pad_hat, &meta["is_pad_hat"], "is_pad_hat", 1e-5);
+    samples(out.mu.as_ref().unwrap(), &meta["mu"], "mu", 1e-5);
+    samples(
+        out.logvar.as_ref().unwrap(),
+        &meta["logvar"],
+        "logvar",
+        1e-5,
+    );
+    let grads = loss.total.backward().unwrap();
+    let mut opt = AdamW::new(AdamWConfig::default());
+    let mut worst = 0.0f64;
+    let mut checked = 0;
+    let mut grad_of = HashMap::new();
+    for (name, var) in &policy.params.vars {
+        let p = &meta["parameters"][name];
+        match grads.get(var.as_tensor()) {
+            None => assert!(p["grad_sum"].is_null(), "{name}: PyTorch has a gradient"),
+            Some(g) => {
+                let v = vals(g);
+                let scale = p["grad_max_abs"].as_f64().unwrap().max(1e-30);
+                let sum: f64 = v.iter().map(|&x| f64::from(x)).sum();
+                let l2: f64 = v
+                    .iter()
+                    .map(|&x| f64::from(x) * f64::from(x))
+                    .sum::<f64>()
+                    .sqrt();
+                let noise = noise_mask(meta["noise_driven"].get(name), var.dims());
+                let n_noise = noise.iter().filter(|m| **m).count();
+                let ws = p["grad_sum"].as_f64().unwrap();
+                let wl = p["grad_l2"].as_f64().unwrap();
+                if n_noise == 0 {
+                    // A sum of N elements: rounding grows with √N.
+                    let tol = 1e-4 * scale * (v.len() as f64).sqrt();
+                    assert!((sum - ws).abs() <= tol, "{name}: grad sum {sum} vs {ws}");
+                    assert!(
+                        (l2 - wl).abs() <= 1e-4 * wl.max(scale),
+                        "{name}: grad L2 {l2} vs {wl}"
+                    );
+                }
+                for (j, w) in p["grad_samples"].as_array().unwrap().iter().enumerate() {
+                    let i = ((j as u64 * 2654435761 + 12345) % v.len() as u64) as usize;
+                    let d = (f64::from(v[i]) - w.as_f64().unwrap()).abs();
+                    if noise[i] {
+                        assert!(d <= 1e-5 * scale.max(1.0), "{name}[{i}] (noise-driven)");
+                    } else {
+                        worst = worst.max(d / scale);
+                        assert!(
+                            d <= 1e-4 * scale,
+                            "{name}[{i}]: grad {} vs {w} (scale {scale})",
+                            v[i]
+                        );
+                    }
+                    checked += 1;
+                }
+                grad_of.insert(name.clone(), ());
+            }
+        }
+    }
+    opt.step(&policy.params.vars, &grads).unwrap();
+    for (name, var) in &policy.params.vars {
+        let p = &meta["parameters"][name];
+        let v = vals(var.as_tensor());
+        let stable = p["param_samples_stable"].as_array().unwrap();
+        for (j, w) in p["param_samples"].as_array().unwrap().iter().enumerate() {
+            let i = ((j as u64 * 2654435761 + 12345) % v.len() as u64) as usize;
+            let d = (f64::from(v[i]) - w.as_f64().unwrap()).abs();
+            let tol = if stable[j].as_bool().unwrap() {
+                1e-6
+            } else {
+                2e-4
+            };
+            assert!(d <= tol, "{name}[{i}] after one step: {} vs {w}", v[i]);
+        }
+    }
+    assert!(checked > 1500);
+    eprintln!(
+        "full hat step vs PyTorch: {checked} gradient samples, worst {worst:e} of the tensor's largest"
+    );
+}
+
+/// A checkpoint folder round-trips (the loaded model predicts what the saved one did, and
+/// the denormalized chunk is the inverse of the shards' normalization), and is left in
+/// `target/policy-checkpoint/` with a prediction for `scripts/policy_reference.py
+/// check-checkpoint` (PyTorch loading it strictly, without our code).
+#[test]
+fn checkpoints_round_trip_and_load_into_pytorch() {
+    use crate::checkpoint::{
+        self, CheckpointConfig, GroupTables, Loaded, Normalization, Space, Table,
+    };
+    let mut c = tiny(DecoderOutput::First);
+    c.state_dim = 128;
+    c.action_dim = 128;
+    let dev = Device::Cpu;
+    let params = Params::init(&c, 21, &dev).unwrap();
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/policy-checkpoint");
+    let _ = std::fs::remove_dir_all(&dir);
+    let table = |k: f64| Table {
+        mean: (0..54).map(|i| k * i as f64 / 54.0).collect(),
+        std_clipped: (0..54).map(|i| 0.5 + i as f64 / 100.0).collect(),
+    };
+    let norm = Normalization {
+        schema: checkpoint::NORMALIZATION_SCHEMA.into(),
+        mode: "per_embodiment".into(),
+        eps: 1e-6,
+        formula: "(x - mean) / (std_clipped + eps), f32".into(),
+        stats_digest: "0".repeat(64),
+        groups: [(
+            "human".to_string(),
+            GroupTables {
+                state: table(0.1),
+                action: table(-0.2),
+            },
+        )]
+        .into_iter()
+        .collect(),
+    };
+    let cfg = CheckpointConfig {
+        schema: checkpoint::SCHEMA.into(),
+        model: c.clone(),
+        space: Space::Hat128,
+        step: 7,
+        provenance: serde_json::json!({}),
+    };
+    checkpoint::save(&dir, &params, &cfg, &norm).unwrap();
+    let loaded = Loaded::load(&dir, &dev).unwrap();
+    let bt = batch(&c, 1);
+    let features = bt.features.get(0).unwrap();
+    let state: Vec<f64> = (0..54).map(|i| (i as f64 * 0.37).sin()).collect();
+    let p = loaded.predict(&features, &state, "human").unwrap();
+    assert_eq!(p.unified.len(), c.chunk);
+    // The same forward by hand: normalized state in the 128-D slots, then denormalized.
+    let g = &norm.groups["human"];
+    let s128 = Space::Hat128
+        .embed(&norm.normalize(&g.state, &state))
+        .unwrap();
+    let qpos = Tensor::from_vec(s128, (1, 128), &dev).unwrap();
+    let policy = Policy::new(c.clone(), params).unwrap();
+    let out = policy
+        .forward(
+            &Inputs {
+                features: &features.unsqueeze(0).unwrap(),
+                qpos: &qpos,
+                target: None,
+            },
+            &mut Dropout::off(),
+        )
+        .unwrap();
+    let rows: Vec<Vec<f32>> = out.a_hat.squeeze(0).unwrap().to_vec2().unwrap();
+    for (r, u) in rows.iter().zip(&p.unified) {
+        let back = norm.denormalize(&g.action, &Space::Hat128.unified(r).unwrap());
+        assert_eq!(&back, u);
+    }
+    // What PyTorch must predict from the same files.
+    let inputs: HashMap<String, Tensor> = [
+        ("features".to_string(), features.unsqueeze(0).unwrap()),
+        ("qpos".to_string(), qpos.clone()),
+    ]
+    .into_iter()
+    .collect();
+    candle_core::safetensors::save(&inputs, dir.join("predict_inputs.safetensors")).unwrap();
+    let outputs: HashMap<String, Tensor> = [("a_hat".to_string(), out.a_hat)].into_iter().collect();
+    candle_core::safetensors::save(&outputs, dir.join("predict_outputs.safetensors")).unwrap();
+    // A wrong checkpoint folder is a precise error.
+    std::fs::remove_file(dir.join("normalization.json")).unwrap();
+    let e = Loaded::load(&dir, &dev).err().unwrap().to_string();
+    assert!(e.contains("normalization.json"), "{e}");
+    checkpoint::save(&dir, &policy.params, &cfg, &norm).unwrap();
+}

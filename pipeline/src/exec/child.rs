@@ -130,6 +130,9 @@ fn write_work_files(item: &WorkItem) -> Result<PathBuf, String> {
     for (path, list) in &item.members {
         hp_core::stage::write_members(path, list).map_err(io)?;
     }
+    if let Some(s) = &item.job.scratch {
+        fs::create_dir_all(s).map_err(|e| format!("{}: {e}", s.display()))?;
+    }
     let job_path = tmp.join("job.json");
     fs::write(
         &job_path,
@@ -214,6 +217,10 @@ fn record(
         warnings: report.warnings.clone(),
     };
     store.write_run_record(&rec).map_err(|e| format!("{e:#}"))?;
+    // Committed: what a resumable stage saved on the way is no longer needed.
+    if let Some(s) = &item.job.scratch {
+        let _ = fs::remove_dir_all(s);
+    }
     Ok(Executed {
         status,
         outputs,

@@ -330,6 +330,7 @@ impl Scheduler<'_> {
                 .map(|o| (o.name.clone(), tmp.join("out").join(&o.name)))
                 .collect(),
             report: tmp.join("report.json"),
+            scratch: st.desc.resumable.then(|| self.store.scratch_dir(key)),
         }
     }
 

@@ -236,6 +236,7 @@ mod tests {
             )]),
             outputs: BTreeMap::from([("features".to_string(), out.clone())]),
             report: root.join("report.json"),
+            scratch: None,
         };
         let mut report = StageReport::default();
         super::run(&job, &mut report).unwrap();

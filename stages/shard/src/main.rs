@@ -44,7 +44,9 @@ const GROUP_BYTES: u64 = 8 << 20;
 fn description() -> StageDescription {
     StageDescription::new(
         "shard",
-        2,
+        // 2: hp.shards/2 (images by reference, variants, normalized columns);
+        // 3: normalization.json beside them.
+        3,
         StageKind::Reduce,
         "training shards: frames with raw and normalized vectors, images by reference with their augmented variants, an index",
     )
@@ -185,6 +187,11 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         })),
         "variants": variants.is_some(),
     });
+    if let Some(n) = &normalizer {
+        let p = dir.join("normalization.json");
+        let text = serde_json::to_string_pretty(&n.file()).map_err(StageError::from_error)? + "\n";
+        std::fs::write(&p, text).map_err(|e| StageError::io(&p, e))?;
+    }
     let mut index = IndexWriter::create(&dir.join("index.json"), &head)?;
     let mut shards: Vec<Value> = Vec::new();
     let (mut by_emb, mut by_task) = (Default::default(), Default::default());

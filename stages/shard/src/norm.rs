@@ -10,6 +10,9 @@ use hp_core::StageError;
 use hp_core::layout::DIM;
 use hp_stats::GroupNorm;
 
+/// `normalization.json` in the shards artifact and in checkpoints.
+pub const NORM_SCHEMA: &str = "hp.normalization/1";
+
 /// Which statistics normalize an episode.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Mode {
@@ -78,6 +81,27 @@ impl Normalizer {
             eps,
             groups,
             digest: digest.to_string(),
+        })
+    }
+
+    /// `normalization.json` beside the shards: what the trainer copies into its checkpoint
+    /// to map predictions back (every group's mean and clipped std, the mode and eps).
+    pub fn file(&self) -> serde_json::Value {
+        let t = |n: &hp_stats::NormTable| serde_json::json!({"mean": n.mean, "std_clipped": n.std_clipped});
+        let groups: serde_json::Map<String, serde_json::Value> = self
+            .groups
+            .iter()
+            .map(|(g, n)| {
+                (
+                    g.clone(),
+                    serde_json::json!({"state": t(&n.state), "action": t(&n.action)}),
+                )
+            })
+            .collect();
+        serde_json::json!({
+            "schema": NORM_SCHEMA, "mode": self.mode.name(), "eps": self.eps,
+            "formula": "(x - mean) / (std_clipped + eps), f32", "stats_digest": self.digest,
+            "groups": groups,
         })
     }
 

@@ -1,0 +1,715 @@
+//! `train`: HAT / ACT on training shards (`hp.shards/2`) → a checkpoint (`hp.policy/1`).
+//!
+//! Each step draws a batch by the authors' sampler (human/robot by `human_ratio`, equal per
+//! task, equal per episode, start uniform; keyed by seed and step), builds it from the
+//! shards' normalized columns (the state, the chunk of `chunk` actions padded past the
+//! episode's end, the state zeroed with probability `cond_mask_prob` as the authors'
+//! condition dropout) and the frame's image (an augmented variant when the shards carry
+//! them), encodes the images with the frozen DINOv2 (cached), and takes one AdamW step on
+//! L1 + 10·KL + 2·EEF. Validation (every `val_every` steps and before the first) is the
+//! masked L1 of the z = 0 prediction on a fixed set of windows of the validation
+//! episodes (`split = val`, or a keyed `val_fraction` of each side when none is labelled).
+//!
+//! Resumable: every `ckpt_every` steps the model, the optimizer state and the log go to the
+//! job's scratch folder; a rerun after a kill continues from there and reaches the same
+//! weights as an uninterrupted run (every draw is keyed by the step).
+//!
+//! `train predict --checkpoint DIR --shards DIR --episode ID --weights FILE` prints the
+//! denormalized chunks at the authors' replanning points (every `chunk − 10` frames).
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use candle_core::{DType, Device, Tensor};
+use hp_core::rng::Rng;
+use hp_core::stage::stage_main;
+use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
+use hp_policy::checkpoint::{self, CheckpointConfig, Loaded, Normalization, Space};
+use hp_policy::nn::Dropout;
+use hp_policy::params::normal;
+use hp_policy::sampler::{Draw, Episode, Sampler};
+use hp_policy::{AdamW, AdamWConfig, Inputs, Loss, Params, Policy, PolicyConfig, Target};
+use serde_json::{Value, json};
+
+mod data;
+mod encoder;
+
+use data::{EpisodeInfo, Store};
+use encoder::Encoder;
+
+fn description() -> StageDescription {
+    StageDescription::new(
+        "train",
+        1,
+        StageKind::Reduce,
+        "train HAT / ACT (CVAE transformer) on normalized training shards",
+    )
+    .input(
+        "shards",
+        PortKind::Artifact,
+        data::SHARDS_SCHEMA,
+        "training shards with state_norm / action_norm",
+    )
+    .output(
+        "checkpoint",
+        PortKind::Artifact,
+        checkpoint::SCHEMA,
+        "model.safetensors, config.json, normalization.json, train_log.json",
+    )
+    .param(
+        "preset",
+        ParamType::String,
+        Some(json!("small")),
+        "hat (the paper's), act (same trunk; train it with human_ratio = 0), small (2-core CPU)",
+    )
+    .param(
+        "space",
+        ParamType::String,
+        Some(json!("hat128")),
+        "hat128 (the authors' 128-D vector; the padding counts in the L1) or unified54",
+    )
+    .param(
+        "weights",
+        ParamType::Path,
+        None,
+        "frozen DINOv2 safetensors (facebook/dinov2-small layout; config.json beside it)",
+    )
+    .param("steps", ParamType::Int, Some(json!(200)), "optimizer steps")
+    .param(
+        "batch",
+        ParamType::Int,
+        Some(json!(64)),
+        "samples per step (the authors: 64)",
+    )
+    .param(
+        "lr",
+        ParamType::Float,
+        Some(json!(1e-4)),
+        "AdamW learning rate (constant)",
+    )
+    .param(
+        "weight_decay",
+        ParamType::Float,
+        Some(json!(1e-4)),
+        "AdamW weight decay",
+    )
+    .param(
+        "seed",
+        ParamType::Int,
+        Some(json!(0)),
+        "every draw: init, sampler, dropout, noise, masks",
+    )
+    .param(
+        "human_ratio",
+        ParamType::Float,
+        Some(json!(0.5)),
+        "share of human samples (0: robot only, the ACT baseline; 1: human only)",
+    )
+    .param(
+        "cond_mask_prob",
+        ParamType::Float,
+        Some(json!(0.1)),
+        "probability the state is zeroed (the authors' condition dropout)",
+    )
+    .param(
+        "augment",
+        ParamType::Bool,
+        Some(json!(true)),
+        "use the shards' augmented variants (one drawn per sample) where an image has them",
+    )
+    .param(
+        "chunk",
+        ParamType::Int,
+        Some(json!(0)),
+        "action chunk; 0 = the preset's",
+    )
+    .param(
+        "dropout",
+        ParamType::Float,
+        Some(json!(-1.0)),
+        "dropout; < 0 = the preset's (0.1)",
+    )
+    .param(
+        "val_every",
+        ParamType::Int,
+        Some(json!(50)),
+        "validate every N steps (and before the first)",
+    )
+    .param(
+        "val_samples",
+        ParamType::Int,
+        Some(json!(32)),
+        "fixed validation windows",
+    )
+    .param(
+        "val_fraction",
+        ParamType::Float,
+        Some(json!(0.1)),
+        "held out per side when no episode is labelled split = val",
+    )
+    .param(
+        "ckpt_every",
+        ParamType::Int,
+        Some(json!(50)),
+        "save a resumable checkpoint every N steps",
+    )
+    .param(
+        "log_every",
+        ParamType::Int,
+        Some(json!(10)),
+        "log the loss every N steps",
+    )
+    .param(
+        "feature_cache_mb",
+        ParamType::Float,
+        Some(json!(512.0)),
+        "encoded images kept in memory",
+    )
+    .param(
+        "episode_cache_mb",
+        ParamType::Float,
+        Some(json!(256.0)),
+        "episode columns kept in memory",
+    )
+    .resumable()
+}
+
+fn main() -> ExitCode {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.first().map(String::as_str) == Some("predict") {
+        return predict_cli(&args[1..]);
+    }
+    stage_main(description(), run)
+}
+
+struct Settings {
+    model: PolicyConfig,
+    space: Space,
+    steps: u64,
+    batch: u64,
+    seed: u64,
+    cond_mask_prob: f64,
+    augment: bool,
+    val_every: u64,
+    ckpt_every: u64,
+    log_every: u64,
+    adam: AdamWConfig,
+}
+
+fn positive(job: &Job, name: &str) -> Result<u64, StageError> {
+    let v = job.param_i64(name)?;
+    u64::try_from(v)
+        .ok()
+        .filter(|&v| v > 0)
+        .ok_or_else(|| StageError::internal(format!("parameter `{name}` must be > 0, got {v}")))
+}
+
+/// Split the episodes: `split = val` is validation; anything else but `train` or none is
+/// held out of both; without any `val` label, a keyed `fraction` of each side (at least
+/// one where a side has two or more episodes) is validation.
+fn split(episodes: &[EpisodeInfo], fraction: f64, seed: u64) -> (Vec<usize>, Vec<usize>) {
+    let labelled = episodes.iter().any(|e| e.split.as_deref() == Some("val"));
+    let usable = |e: &EpisodeInfo| matches!(e.split.as_deref(), None | Some("train") | Some("val"));
+    if labelled {
+        let (val, train) = (0..episodes.len())
+            .filter(|&i| usable(&episodes[i]))
+            .partition(|&i| episodes[i].split.as_deref() == Some("val"));
+        return (train, val);
+    }
+    let (mut train, mut val) = (Vec::new(), Vec::new());
+    for human in [true, false] {
+        let mut side: Vec<(u64, usize)> = (0..episodes.len())
+            .filter(|&i| usable(&episodes[i]) && episodes[i].is_human() == human)
+            .map(|i| {
+                (
+                    Rng::keyed(seed, episodes[i].id.as_bytes(), 0, 0).next_u64(),
+                    i,
+                )
+            })
+            .collect();
+        side.sort();
+        let n_val = if side.len() >= 2 {
+            ((side.len() as f64 * fraction).round() as usize).clamp(1, side.len() - 1)
+        } else {
+            0
+        };
+        for (k, (_, i)) in side.into_iter().enumerate() {
+            if k < n_val {
+                val.push(i)
+            } else {
+                train.push(i)
+            }
+        }
+    }
+    train.sort();
+    val.sort();
+    (train, val)
+}
+
+/// One batch as tensors.
+struct Batch {
+    features: Tensor,
+    qpos: Tensor,
+    actions: Tensor,
+    is_pad: Tensor,
+    eps: Tensor,
+}
+
+/// Build the samples `draws` (episode indices into the store's index) of step `step`.
+#[allow(clippy::too_many_arguments)]
+fn build(
+    store: &mut Store,
+    enc: &mut Encoder,
+    s: &Settings,
+    draws: &[Draw],
+    step: u64,
+    training: bool,
+    device: &Device,
+) -> Result<Batch, StageError> {
+    let c = &s.model;
+    let (q, dim) = (c.chunk, s.space.dim());
+    let b = draws.len();
+    let mut maps = Vec::with_capacity(b);
+    let mut qpos = Vec::with_capacity(b * dim);
+    let mut actions = Vec::with_capacity(b * q * dim);
+    let mut is_pad = Vec::with_capacity(b * q);
+    let mut eps = Vec::with_capacity(b * c.latent_dim);
+    for (k, d) in draws.iter().enumerate() {
+        let info = store.index.episodes[d.episode].clone();
+        let ep = store.episode(d.episode)?;
+        let t = d.start as usize;
+        let mut rng = Rng::keyed(s.seed, b"sample", step, k as u64);
+        let masked = training && rng.f64() < s.cond_mask_prob;
+        let state = if masked { [0.0; 54] } else { ep.state_norm[t] };
+        qpos.extend(s.space.embed(&state).map_err(StageError::from_error)?);
+        for j in 0..q {
+            match ep.action_norm.get(t + j) {
+                Some(a) => {
+                    actions.extend(s.space.embed(a).map_err(StageError::from_error)?);
+                    is_pad.push(0u8);
+                }
+                None => {
+                    actions.extend(std::iter::repeat_n(0.0f32, dim));
+                    is_pad.push(1u8);
+                }
+            }
+        }
+        let row = ep.image[t].ok_or_else(|| {
+            StageError::bad_input(
+                &store.index.files[info.shard].0,
+                Some(t as u64),
+                format!("episode `{}` frame {t} has no image", info.id),
+            )
+        })?;
+        let n_var = ep.variants[t];
+        let variant = if training && s.augment && n_var > 0 {
+            1 + (rng.next_u64() % n_var as u64) as i32
+        } else {
+            0
+        };
+        maps.push(enc.maps(store, c, info.shard, row + variant, info.bgr)?);
+        for _ in 0..c.latent_dim {
+            eps.push(normal(&mut rng) as f32);
+        }
+    }
+    let maps: Vec<&Tensor> = maps.iter().map(|m| m.as_ref()).collect();
+    let e = StageError::from_error;
+    Ok(Batch {
+        features: Tensor::stack(&maps, 0).map_err(e)?,
+        qpos: Tensor::from_vec(qpos, (b, dim), device).map_err(e)?,
+        actions: Tensor::from_vec(actions, (b, q, dim), device).map_err(e)?,
+        is_pad: Tensor::from_vec(is_pad, (b, q), device).map_err(e)?,
+        eps: Tensor::from_vec(eps, (b, c.latent_dim), device).map_err(e)?,
+    })
+}
+
+fn scalar(t: &Tensor) -> Result<f64, StageError> {
+    t.to_dtype(DType::F64)
+        .and_then(|t| t.to_scalar::<f64>())
+        .map_err(StageError::from_error)
+}
+
+/// Validation: masked L1 of the z = 0 prediction on fixed windows.
+fn validate(
+    store: &mut Store,
+    enc: &mut Encoder,
+    s: &Settings,
+    policy: &Policy,
+    windows: &[Draw],
+    device: &Device,
+) -> Result<f64, StageError> {
+    let mut total = 0.0;
+    let mut n = 0usize;
+    for chunk in windows.chunks(s.batch as usize) {
+        let bt = build(store, enc, s, chunk, 0, false, device)?;
+        let out = policy
+            .forward(
+                &Inputs {
+                    features: &bt.features,
+                    qpos: &bt.qpos,
+                    target: None,
+                },
+                &mut Dropout::off(),
+            )
+            .map_err(StageError::from_error)?;
+        let l = Loss::compute(&s.model, &out, &bt.actions, &bt.is_pad)
+            .map_err(StageError::from_error)?;
+        total += scalar(&l.l1)? * chunk.len() as f64;
+        n += chunk.len();
+    }
+    Ok(total / n.max(1) as f64)
+}
+
+/// What a checkpoint in the scratch folder records besides the tensors.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct Progress {
+    step: u64,
+    log: Vec<Value>,
+}
+
+fn save_progress(dir: &Path, params: &Params, opt: &AdamW, p: &Progress) -> Result<(), StageError> {
+    let next = dir.join("next");
+    let _ = std::fs::remove_dir_all(&next);
+    std::fs::create_dir_all(&next).map_err(|e| StageError::io(&next, e))?;
+    params
+        .save(&next.join("model.safetensors"))
+        .map_err(StageError::from_error)?;
+    opt.save(&next.join("optimizer.safetensors"))
+        .map_err(StageError::from_error)?;
+    let text = serde_json::to_string(p).map_err(StageError::from_error)?;
+    std::fs::write(next.join("progress.json"), text).map_err(|e| StageError::io(&next, e))?;
+    let name = format!("step-{:08}", p.step);
+    let fin = dir.join(&name);
+    let _ = std::fs::remove_dir_all(&fin);
+    std::fs::rename(&next, &fin).map_err(|e| StageError::io(&fin, e))?;
+    let tmp = dir.join("LATEST.tmp");
+    std::fs::write(&tmp, &name).map_err(|e| StageError::io(&tmp, e))?;
+    std::fs::rename(&tmp, dir.join("LATEST")).map_err(|e| StageError::io(&tmp, e))?;
+    // Older checkpoints are no longer needed.
+    if let Ok(entries) = std::fs::read_dir(dir) {
+        for e in entries.flatten() {
+            let n = e.file_name().to_string_lossy().to_string();
+            if n.starts_with("step-") && n != name {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+    }
+    Ok(())
+}
+
+fn load_progress(
+    dir: &Path,
+    c: &PolicyConfig,
+    adam: AdamWConfig,
+    device: &Device,
+) -> Result<Option<(Params, AdamW, Progress)>, StageError> {
+    let Ok(name) = std::fs::read_to_string(dir.join("LATEST")) else {
+        return Ok(None);
+    };
+    let d = dir.join(name.trim());
+    let params =
+        Params::load(c, &d.join("model.safetensors"), device).map_err(StageError::from_error)?;
+    let opt = AdamW::load(adam, &d.join("optimizer.safetensors"), device)
+        .map_err(StageError::from_error)?;
+    let p = d.join("progress.json");
+    let text = std::fs::read_to_string(&p).map_err(|e| StageError::io(&p, e))?;
+    let progress: Progress = serde_json::from_str(&text).map_err(StageError::from_error)?;
+    Ok(Some((params, opt, progress)))
+}
+
+fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
+    let device = Device::Cpu;
+    let shards = job.artifact_input("shards")?.to_path_buf();
+    let weights = PathBuf::from(job.param_str("weights")?);
+    let preset = job.param_str("preset")?;
+    let mut model = PolicyConfig::preset(preset).map_err(StageError::from_error)?;
+    let space_name = job.param_str("space")?;
+    let space = Space::from_name(space_name).ok_or_else(|| {
+        StageError::internal(format!(
+            "parameter `space`: `{space_name}` is not hat128 or unified54"
+        ))
+    })?;
+    model.state_dim = space.dim();
+    model.action_dim = space.dim();
+    let chunk = job.param_i64("chunk")?;
+    if chunk > 0 {
+        model.chunk = chunk as usize;
+    }
+    let dropout = job.param_f64("dropout")?;
+    if dropout >= 0.0 {
+        model.dropout = dropout;
+    }
+    let mut enc = Encoder::load(
+        &weights,
+        model.feature_strategy,
+        job.param_f64("feature_cache_mb")?,
+        &device,
+    )?;
+    model.feature_dim = enc.model.config.hidden_size;
+    model.validate().map_err(StageError::from_error)?;
+    let s = Settings {
+        model: model.clone(),
+        space,
+        steps: positive(job, "steps")?,
+        batch: positive(job, "batch")?,
+        seed: job.param_i64("seed")? as u64,
+        cond_mask_prob: job.param_f64("cond_mask_prob")?,
+        augment: job.param_bool("augment")?,
+        val_every: positive(job, "val_every")?,
+        ckpt_every: positive(job, "ckpt_every")?,
+        log_every: positive(job, "log_every")?,
+        adam: AdamWConfig {
+            lr: job.param_f64("lr")?,
+            weight_decay: job.param_f64("weight_decay")?,
+            ..AdamWConfig::default()
+        },
+    };
+    let index = data::read_index(&shards)?;
+    let norm =
+        Normalization::read(&shards.join("normalization.json")).map_err(StageError::from_error)?;
+    let (train_eps, val_eps) = split(&index.episodes, job.param_f64("val_fraction")?, s.seed);
+    let as_sampler = |ids: &[usize]| -> Vec<Episode> {
+        ids.iter()
+            .map(|&i| {
+                let e = &index.episodes[i];
+                Episode {
+                    id: e.id.clone(),
+                    human: e.is_human(),
+                    task: e.task.clone(),
+                    frames: e.frames,
+                }
+            })
+            .collect()
+    };
+    let (sampler, warning) = Sampler::new(
+        &as_sampler(&train_eps),
+        job.param_f64("human_ratio")?,
+        s.seed,
+    )
+    .map_err(|e| StageError::bad_input(&shards, None, e.to_string()))?;
+    if let Some(w) = warning {
+        tracing::warn!("{w}");
+        report.warnings.push(w);
+    }
+    // Fixed validation windows (indices into the index's episodes).
+    let val_windows: Vec<Draw> = if val_eps.is_empty() {
+        Vec::new()
+    } else {
+        let (vs, _) = Sampler::new(&as_sampler(&val_eps), 0.5, s.seed ^ 0x5eed)
+            .map_err(|e| StageError::bad_input(&shards, None, e.to_string()))?;
+        (0..positive(job, "val_samples")?)
+            .map(|b| {
+                let d = vs.draw(0, b);
+                Draw {
+                    episode: val_eps[d.episode],
+                    start: d.start,
+                }
+            })
+            .collect()
+    };
+    let to_index = |d: Draw| Draw {
+        episode: train_eps[d.episode],
+        start: d.start,
+    };
+    let mut store = Store::new(
+        index,
+        (job.param_f64("episode_cache_mb")?.max(0.0) * 1e6) as usize,
+    );
+
+    let scratch = job.scratch.clone();
+    let _lock = match &scratch {
+        Some(dir) => {
+            let f = std::fs::File::create(dir.join("LOCK")).map_err(|e| StageError::io(dir, e))?;
+            // A killed pipeline's orphaned run may still hold it: wait for it.
+            f.lock().map_err(|e| StageError::io(dir, e))?;
+            Some(f)
+        }
+        None => None,
+    };
+    let resumed = match &scratch {
+        Some(dir) => load_progress(dir, &model, s.adam, &device)?,
+        None => None,
+    };
+    let (params, mut opt, mut progress) = match resumed {
+        Some((p, o, g)) => {
+            tracing::info!("resuming at step {}", g.step);
+            report.count("resumed_at_step", g.step);
+            (p, o, g)
+        }
+        None => (
+            Params::init(&model, s.seed, &device).map_err(StageError::from_error)?,
+            AdamW::new(s.adam),
+            Progress {
+                step: 0,
+                log: Vec::new(),
+            },
+        ),
+    };
+    let policy = Policy::new(model.clone(), params).map_err(StageError::from_error)?;
+    if progress.step == 0 && !val_windows.is_empty() {
+        let v = validate(&mut store, &mut enc, &s, &policy, &val_windows, &device)?;
+        progress.log.push(json!({"step": 0, "val_l1": v}));
+    }
+    while progress.step < s.steps {
+        let step = progress.step;
+        let draws: Vec<Draw> = (0..s.batch)
+            .map(|b| to_index(sampler.draw(step, b)))
+            .collect();
+        let bt = build(&mut store, &mut enc, &s, &draws, step, true, &device)?;
+        let inputs = Inputs {
+            features: &bt.features,
+            qpos: &bt.qpos,
+            target: Some(Target {
+                actions: &bt.actions,
+                is_pad: &bt.is_pad,
+                eps: &bt.eps,
+            }),
+        };
+        let mut drop = Dropout::train(model.dropout, s.seed, step);
+        let out = policy
+            .forward(&inputs, &mut drop)
+            .map_err(StageError::from_error)?;
+        let loss =
+            Loss::compute(&model, &out, &bt.actions, &bt.is_pad).map_err(StageError::from_error)?;
+        let grads = loss.total.backward().map_err(StageError::from_error)?;
+        opt.step(&policy.params.vars, &grads)
+            .map_err(StageError::from_error)?;
+        progress.step += 1;
+        let done = progress.step;
+        if done % s.log_every == 0 || done == s.steps {
+            let entry = json!({"step": done, "loss": scalar(&loss.total)?, "l1": scalar(&loss.l1)?,
+                "kl": scalar(&loss.kl)?, "eef": scalar(&loss.eef)?});
+            tracing::info!("{entry}");
+            progress.log.push(entry);
+        }
+        if (done % s.val_every == 0 || done == s.steps) && !val_windows.is_empty() {
+            let v = validate(&mut store, &mut enc, &s, &policy, &val_windows, &device)?;
+            tracing::info!("step {done}: validation L1 {v:.5}");
+            progress.log.push(json!({"step": done, "val_l1": v}));
+        }
+        if let Some(dir) = &scratch
+            && done % s.ckpt_every == 0
+            && done < s.steps
+        {
+            save_progress(dir, &policy.params, &opt, &progress)?;
+        }
+    }
+    let out = job.output_dir("checkpoint")?;
+    let weights_digest = hp_core::digest::hash_file_bytes(&weights)
+        .map_err(|e| StageError::io(&weights, e))?
+        .1
+        .to_string();
+    let shards_digest = job
+        .inputs
+        .get("shards")
+        .and_then(|i| match i {
+            hp_core::JobInput::Artifact { digest, .. } => Some(digest.clone()),
+            _ => None,
+        })
+        .unwrap_or_default();
+    // The parameters as given, but no path of this machine: the weights by content.
+    let mut params_rec = job.params.clone();
+    params_rec.remove("weights");
+    let cfg = CheckpointConfig {
+        schema: checkpoint::SCHEMA.into(),
+        model: model.clone(),
+        space,
+        step: progress.step,
+        provenance: json!({
+            "shards_digest": shards_digest, "stats_digest": store.index.stats_digest,
+            "dinov2_digest": weights_digest, "params": params_rec,
+            "train_episodes": train_eps.len(), "val_episodes": val_eps.len(),
+        }),
+    };
+    checkpoint::save(out, &policy.params, &cfg, &norm).map_err(StageError::from_error)?;
+    let log_path = out.join("train_log.json");
+    let text =
+        serde_json::to_string_pretty(&json!({"schema": "hp.train-log/1", "log": progress.log}))
+            .map_err(StageError::from_error)?;
+    std::fs::write(&log_path, text + "\n").map_err(|e| StageError::io(&log_path, e))?;
+    let (hits, misses) = enc.stats();
+    report.count("steps", s.steps);
+    report.count("parameters", policy.params.numel() as u64);
+    report.count("feature_cache_hits", hits);
+    report.count("feature_cache_misses", misses);
+    Ok(())
+}
+
+/// `train predict --checkpoint DIR --shards DIR --episode ID --weights FILE`.
+fn predict_cli(args: &[String]) -> ExitCode {
+    hp_core::stage::init_logging();
+    let get = |flag: &str| -> Option<String> {
+        args.iter()
+            .position(|a| a == flag)
+            .and_then(|i| args.get(i + 1).cloned())
+    };
+    let (Some(ckpt), Some(shards), Some(id), Some(weights)) = (
+        get("--checkpoint"),
+        get("--shards"),
+        get("--episode"),
+        get("--weights"),
+    ) else {
+        eprintln!("usage: train predict --checkpoint DIR --shards DIR --episode ID --weights FILE");
+        return ExitCode::from(2);
+    };
+    match predict(
+        Path::new(&ckpt),
+        Path::new(&shards),
+        &id,
+        Path::new(&weights),
+    ) {
+        Ok(v) => {
+            println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(match e {
+                StageError::BadInput { .. } => 1,
+                _ => 2,
+            })
+        }
+    }
+}
+
+fn predict(ckpt: &Path, shards: &Path, id: &str, weights: &Path) -> Result<Value, StageError> {
+    let device = Device::Cpu;
+    let loaded = Loaded::load(ckpt, &device).map_err(StageError::from_error)?;
+    let c = loaded.config.model.clone();
+    let mut enc = Encoder::load(weights, c.feature_strategy, 64.0, &device)?;
+    let index = data::read_index(shards)?;
+    let i = index
+        .episodes
+        .iter()
+        .position(|e| e.id == id)
+        .ok_or_else(|| {
+            StageError::bad_input(shards, None, format!("no episode `{id}` in the shards"))
+        })?;
+    let info = index.episodes[i].clone();
+    let mut store = Store::new(index, 64 << 20);
+    let ep = store.episode(i)?;
+    let g = loaded
+        .norm
+        .group(&info.embodiment)
+        .map_err(StageError::from_error)?
+        .clone();
+    let every = c.chunk.saturating_sub(10).max(1);
+    let mut points = Vec::new();
+    for t in (0..info.frames as usize).step_by(every) {
+        let row =
+            ep.image[t].ok_or_else(|| StageError::bad_input(shards, Some(t as u64), "no image"))?;
+        let maps = enc.maps(&store, &c, info.shard, row, info.bgr)?;
+        // The stored state is normalized; predict() normalizes raw states.
+        let raw: Vec<f64> = loaded
+            .norm
+            .denormalize(&g.state, &ep.state_norm[t])
+            .iter()
+            .map(|&v| f64::from(v))
+            .collect();
+        let p = loaded
+            .predict(&maps, &raw, &info.embodiment)
+            .map_err(StageError::from_error)?;
+        points.push(json!({"frame": t, "unified": p.unified}));
+    }
+    Ok(json!({"episode": id, "replan_every": every, "chunk": c.chunk, "points": points}))
+}

@@ -1,0 +1,230 @@
+//! `train` through the pipeline: on the synthetic world the `small` preset halves the
+//! validation L1; a fixed seed gives byte-identical checkpoints; a run killed with SIGKILL
+//! (the stage process and `pipeline`) and rerun reaches the same checkpoint as an
+//! uninterrupted one; the checkpoint folder is complete.
+
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use serde_json::Value as J;
+
+use crate::support::{Case, bin_dir, repo_root};
+
+/// The tiny random DINOv2 of the parity fixtures as a weights folder.
+fn weights(case: &Case) {
+    let data = repo_root().join("tests/data/dinov2");
+    let dir = case.dir.join("weights");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::copy(
+        data.join("tiny.model.safetensors"),
+        dir.join("model.safetensors"),
+    )
+    .unwrap();
+    let cfg: J =
+        serde_json::from_str(&std::fs::read_to_string(data.join("tiny.json")).unwrap()).unwrap();
+    std::fs::write(dir.join("config.json"), cfg["config"].to_string()).unwrap();
+}
+
+/// ingest → slow → stats → augment → shard → train, over `glob` (`raw.human-capture/1`
+/// PH2D files) or the demo's synthetic world (`demo`).
+fn manifest(case: &Case, inputs: &str, train: &str) {
+    weights(case);
+    case.manifest(&format!(
+        r#"schema = "hp.manifest/1"
+{inputs}
+[stages.slow]
+uses = "slow"
+inputs = {{ episodes = "human.episodes" }}
+[stages.episode-stats]
+uses = "episode-stats"
+inputs = {{ episodes = ["human.episodes", "robot.episodes"] }}
+[stages.stats]
+uses = "stats"
+inputs = {{ stats = "episode-stats.stats" }}
+[stages.augment]
+uses = "augment"
+inputs = {{ episodes = ["human.episodes", "robot.episodes"] }}
+params = {{ variants = 2, every = 4 }}
+[stages.shard]
+uses = "shard"
+inputs = {{ episodes = ["slow.episodes", "robot.episodes"], stats = "stats.report", variants = "augment.variants" }}
+[stages.train]
+uses = "train"
+inputs = {{ shards = "shard.shards" }}
+params = {{ weights = "weights/model.safetensors", preset = "small", {train} }}
+"#
+    ));
+}
+
+fn ph2d_inputs() -> String {
+    let g = |pat: &str| {
+        repo_root()
+            .join("tests/data/ph2d")
+            .join(pat)
+            .display()
+            .to_string()
+    };
+    format!(
+        r#"[inputs.hph2d]
+glob = {:?}
+schema = "raw.human-capture/1"
+[inputs.rph2d]
+glob = {:?}
+schema = "raw.human-capture/1"
+[stages.human]
+uses = "ingest-human"
+inputs = {{ captures = "inputs.hph2d" }}
+[stages.robot]
+uses = "ingest-human"
+inputs = {{ captures = "inputs.rph2d" }}"#,
+        g("1*/processed_episode_*.hdf5"),
+        g("[34]*/processed_episode_*.hdf5")
+    )
+}
+
+fn log(case: &Case) -> Vec<J> {
+    let v: J =
+        serde_json::from_str(&case.read("build/out/train/checkpoint/train_log.json")).unwrap();
+    v["log"].as_array().unwrap().clone()
+}
+
+const SHORT: &str =
+    "steps = 30, batch = 4, val_every = 10, ckpt_every = 10, log_every = 10, val_samples = 4";
+
+#[test]
+fn training_is_deterministic_and_resumes_after_kill_9() {
+    let a = Case::new("train-a");
+    manifest(&a, &ph2d_inputs(), SHORT);
+    a.pipeline(&["run"]).ok();
+    let ckpt = "build/out/train/checkpoint";
+    for f in [
+        "model.safetensors",
+        "config.json",
+        "normalization.json",
+        "train_log.json",
+    ] {
+        assert!(a.dir.join(ckpt).join(f).is_file(), "{f}");
+    }
+    let cfg: J = serde_json::from_str(&a.read(&format!("{ckpt}/config.json"))).unwrap();
+    assert_eq!(cfg["schema"], "hp.policy/1");
+    assert_eq!(cfg["step"], 30);
+    assert_eq!(cfg["model"]["preset"], "small");
+    assert_eq!(
+        cfg["provenance"]["stats_digest"].as_str().unwrap().len(),
+        64
+    );
+    // A fresh build with the same seed: the same bytes.
+    let b = Case::new("train-b");
+    manifest(&b, &ph2d_inputs(), SHORT);
+    b.pipeline(&["run"]).ok();
+    assert!(
+        !a.read(&format!("{ckpt}/config.json"))
+            .contains(&a.dir.display().to_string()),
+        "no path of the machine in the checkpoint"
+    );
+    for f in ["model.safetensors", "config.json", "train_log.json"] {
+        assert!(
+            a.read_bytes(&format!("{ckpt}/{f}")) == b.read_bytes(&format!("{ckpt}/{f}")),
+            "{f}: a fixed seed gives identical checkpoints"
+        );
+    }
+    // Killed (the train process and pipeline, SIGKILL) after its first checkpoint, rerun.
+    let k = Case::new("train-kill");
+    manifest(&k, &ph2d_inputs(), SHORT);
+    k.pipeline(&["run", "shard"]).ok();
+    let mut child = k.command(&["run"]).spawn().unwrap();
+    let scratch = k.dir.join("build/.hp/scratch");
+    let start = Instant::now();
+    let latest = loop {
+        let found = std::fs::read_dir(&scratch)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .map(|e| e.path().join("LATEST"))
+            .find(|p| p.is_file());
+        if let Some(p) = found {
+            break p;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "no checkpoint in 120 s"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before its first checkpoint"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let pgrep = Command::new("pgrep")
+        .args(["-P", &child.id().to_string()])
+        .output()
+        .unwrap();
+    for pid in String::from_utf8_lossy(&pgrep.stdout).split_whitespace() {
+        Command::new("kill").args(["-9", pid]).status().unwrap();
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(!k.dir.join(ckpt).exists(), "killed before the commit");
+    let saved = std::fs::read_to_string(&latest).unwrap();
+    k.pipeline(&["run"]).ok();
+    let r = k.report();
+    assert_eq!(
+        r.stage("train")["counters"]["resumed_at_step"]
+            .as_u64()
+            .map(|s| s > 0),
+        Some(true),
+        "{saved}"
+    );
+    for f in ["model.safetensors", "config.json", "train_log.json"] {
+        assert!(
+            a.read_bytes(&format!("{ckpt}/{f}")) == k.read_bytes(&format!("{ckpt}/{f}")),
+            "{f}: resumed from {saved} equals the uninterrupted run"
+        );
+    }
+    assert!(
+        !latest.parent().unwrap().exists(),
+        "the scratch folder is removed after the commit"
+    );
+}
+
+/// The synthetic world (human episodes at 3–5× robot speed, slowed by α = 4; the
+/// paper's narrow robot and broad human distributions): the `small` preset halves the
+/// validation L1 of the z = 0 prediction.
+#[test]
+fn the_small_preset_learns_on_the_synthetic_world() {
+    let case = Case::new("train-synth");
+    let world = case.dir.join("world");
+    let o = Command::new(bin_dir().join("synth"))
+        .args(["generate", "--out"])
+        .arg(&world)
+        .args(["--human", "6", "--robot", "4", "--seed", "5"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let demo = std::fs::read_to_string(repo_root().join("manifests/demo.toml")).unwrap();
+    // The demo's inputs and ingest stages, on this world.
+    let head: String = demo
+        .split("[stages.slow]")
+        .next()
+        .unwrap()
+        .replace("data/synth/", "world/")
+        .replace("[pipeline]\nroot = \"..\"\n", "")
+        .replace("schema = \"hp.manifest/1\"\n", "");
+    manifest(
+        &case,
+        &head,
+        "steps = 300, batch = 8, val_every = 100, ckpt_every = 100, log_every = 50, val_samples = 16",
+    );
+    case.pipeline(&["run"]).ok();
+    let vals: Vec<f64> = log(&case)
+        .iter()
+        .filter_map(|e| e["val_l1"].as_f64())
+        .collect();
+    let (first, last) = (vals[0], *vals.last().unwrap());
+    eprintln!("synthetic world: validation L1 {vals:?}");
+    assert!(vals.len() >= 3);
+    assert!(
+        last < first / 2.0,
+        "validation L1 {first} -> {last}: not halved"
+    );
+}
