@@ -12,6 +12,7 @@ cargo build --workspace --bins --locked
 H=${1:-24}; R=${2:-8}
 B=target/debug
 $B/synth generate --out data/synth --human "$H" --robot "$R" --skip-existing
+bash scripts/tiny-dinov2.sh data/dinov2-tiny
 P="$B/pipeline -m manifests/demo.toml"
 $P dag
 $P status | tail -3

@@ -208,7 +208,7 @@ PRESETS = {
     "act": dict(_HAT, feature_strategy="ACT_linear"),
     "small": dict(
         _HAT, hidden_dim=64, nheads=4, enc_layers=2, cvae_enc_layers=2, dec_layers=2,
-        dim_feedforward=256, chunk=20, feature_strategy="ACT_linear",
+        dim_feedforward=256, chunk=20, feature_strategy="ACT_linear", grid=[8, 11],
     ),
     "parity-small": dict(
         _HAT, hidden_dim=32, nheads=2, enc_layers=2, cvae_enc_layers=2, dec_layers=3,

@@ -44,6 +44,14 @@ target/py-check/bin/python scripts/check_synth.py target/synth-check
 # ... and pyarrow and polars read the canonical episodes ingest makes of it.
 mkdir -p target/synth-check/manifests
 sed 's|data/synth/|./|' manifests/demo.toml > target/synth-check/manifests/demo.toml
+bash scripts/tiny-dinov2.sh target/synth-check/data/dinov2-tiny
 target/debug/pipeline -m target/synth-check/manifests/demo.toml run --stage-dir target/debug
+target/py-check/bin/python scripts/check_run.py target/synth-check/build \
+  human human_mcap robot slow episode-stats stats export-ph2d augment shard visualize train
 target/py-check/bin/python scripts/check_episodes.py target/synth-check/build/out
 target/py-check/bin/python scripts/check_rrd.py target/synth-check/build/out/visualize/recordings
+# PyTorch loads a checkpoint we wrote (the hp-policy test leaves it in target/) and predicts
+# the same chunk; only where a torch venv was made (scripts/policy_reference.py, ~5.6 GB).
+if [ -x target/venv-torch/bin/python ]; then
+  target/venv-torch/bin/python scripts/policy_reference.py check-checkpoint target/policy-checkpoint
+fi

@@ -176,8 +176,10 @@ fn description() -> StageDescription {
 
 fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    if args.first().map(String::as_str) == Some("predict") {
-        return predict_cli(&args[1..]);
+    match args.first().map(String::as_str) {
+        Some("predict") => return predict_cli(&args[1..]),
+        Some("bench") => return bench_cli(&args[1..]),
+        _ => {}
     }
     stage_main(description(), run)
 }
@@ -712,4 +714,85 @@ fn predict(ckpt: &Path, shards: &Path, id: &str, weights: &Path) -> Result<Value
         points.push(json!({"frame": t, "unified": p.unified}));
     }
     Ok(json!({"episode": id, "replan_every": every, "chunk": c.chunk, "points": points}))
+}
+
+/// `train bench --preset small|hat|act --batch N --steps N`: forward + backward + AdamW
+/// step time on a fixed random batch of the preset's shapes (dropout on), and the peak
+/// RSS, as one JSON line: the same measurement as `scripts/policy_reference.py bench`.
+fn bench_cli(args: &[String]) -> ExitCode {
+    let get = |flag: &str, d: &str| -> String {
+        args.iter()
+            .position(|a| a == flag)
+            .and_then(|i| args.get(i + 1).cloned())
+            .unwrap_or_else(|| d.to_string())
+    };
+    let run = || -> Result<Value, hp_policy::PolicyError> {
+        let c = PolicyConfig::preset(&get("--preset", "small"))?;
+        let batch: usize = get("--batch", "64").parse().unwrap_or(64);
+        let steps: usize = get("--steps", "5").parse().unwrap_or(5);
+        let dev = Device::Cpu;
+        let [h, w] = c.grid;
+        let pat = |shape: &[usize], k: u64| hp_policy::params::pattern_tensor(shape, k, 1.0, &dev);
+        let features = pat(&[batch, c.cameras, c.feature_channels(), h, w], 1000)?;
+        let qpos = pat(&[batch, c.state_dim], 1001)?;
+        let actions = pat(&[batch, c.chunk, c.action_dim], 1002)?;
+        let mut pad = vec![0u8; batch * c.chunk];
+        for b in batch / 2..batch {
+            for q in c.chunk - c.chunk / 4..c.chunk {
+                pad[b * c.chunk + q] = 1;
+            }
+        }
+        let is_pad = Tensor::from_vec(pad, (batch, c.chunk), &dev)?;
+        let policy = Policy::new(c.clone(), Params::init(&c, 0, &dev)?)?;
+        let mut opt = AdamW::new(AdamWConfig::default());
+        let mut times = Vec::new();
+        for step in 0..=steps {
+            let eps = pat(&[batch, c.latent_dim], 1003 + step as u64)?;
+            let t0 = std::time::Instant::now();
+            let inputs = Inputs {
+                features: &features,
+                qpos: &qpos,
+                target: Some(Target {
+                    actions: &actions,
+                    is_pad: &is_pad,
+                    eps: &eps,
+                }),
+            };
+            let out = policy.forward(&inputs, &mut Dropout::train(c.dropout, 0, step as u64))?;
+            let loss = Loss::compute(&c, &out, &actions, &is_pad)?;
+            let grads = loss.total.backward()?;
+            opt.step(&policy.params.vars, &grads)?;
+            times.push(t0.elapsed().as_secs_f64());
+        }
+        let mut measured = times[1..].to_vec();
+        measured.sort_by(f64::total_cmp);
+        let peak_kib = std::fs::read_to_string("/proc/self/status")
+            .ok()
+            .and_then(|s| {
+                s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| {
+                    l.split_whitespace()
+                        .nth(1)
+                        .and_then(|v| v.parse::<f64>().ok())
+                })
+            })
+            .unwrap_or(0.0);
+        Ok(json!({
+            "bench": "train", "impl": "rust-candle", "device": "cpu", "preset": c.preset,
+            "batch": batch, "steps": steps,
+            "threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into()),
+            "step_s_median": measured[measured.len() / 2],
+            "step_s": &times[1..], "warmup_s": times[0],
+            "peak_rss_mib": peak_kib / 1024.0, "params": policy.params.numel(), "dropout": c.dropout,
+        }))
+    };
+    match run() {
+        Ok(v) => {
+            println!("{v}");
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(2)
+        }
+    }
 }
