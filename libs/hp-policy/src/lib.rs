@@ -38,5 +38,24 @@ pub enum PolicyError {
 
 pub type Result<T, E = PolicyError> = std::result::Result<T, E>;
 
+/// One training step: the forward pass with `dropout`, the loss, its gradients and one
+/// AdamW update. `inputs` must carry the target (actions, padding, noise).
+pub fn train_step(
+    policy: &Policy,
+    opt: &mut AdamW,
+    inputs: &Inputs<'_>,
+    dropout: &mut nn::Dropout,
+) -> Result<Loss> {
+    let target = inputs
+        .target
+        .as_ref()
+        .ok_or_else(|| PolicyError::Input("a training step needs the target".into()))?;
+    let out = policy.forward(inputs, dropout)?;
+    let loss = Loss::compute(&policy.config, &out, target.actions, target.is_pad)?;
+    let grads = loss.total.backward()?;
+    opt.step(&policy.params.vars, &grads)?;
+    Ok(loss)
+}
+
 #[cfg(test)]
 mod tests;

@@ -72,10 +72,7 @@ fn train_step(policy: &Policy, opt: &mut AdamW, bt: &Batch, step: u64) -> f32 {
         }),
     };
     let mut drop = Dropout::train(policy.config.dropout, 7, step);
-    let out = policy.forward(&inputs, &mut drop).unwrap();
-    let loss = Loss::compute(&policy.config, &out, &bt.actions, &bt.is_pad).unwrap();
-    let grads = loss.total.backward().unwrap();
-    opt.step(&policy.params.vars, &grads).unwrap();
+    let loss = crate::train_step(policy, opt, &inputs, &mut drop).unwrap();
     loss.total.to_scalar::<f32>().unwrap()
 }
 
@@ -182,10 +179,7 @@ fn training_is_deterministic() {
                 }),
             };
             let mut drop = Dropout::train(c.dropout, seed, step);
-            let out = policy.forward(&inputs, &mut drop).unwrap();
-            let loss = Loss::compute(&c, &out, &bt.actions, &bt.is_pad).unwrap();
-            let grads = loss.total.backward().unwrap();
-            opt.step(&policy.params.vars, &grads).unwrap();
+            let loss = crate::train_step(&policy, &mut opt, &inputs, &mut drop).unwrap();
             losses.push(loss.total.to_scalar::<f32>().unwrap());
         }
         let w: Vec<f32> = policy.params.vars["model.action_head.weight"]

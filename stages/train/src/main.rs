@@ -568,13 +568,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             }),
         };
         let mut drop = Dropout::train(model.dropout, s.seed, step);
-        let out = policy
-            .forward(&inputs, &mut drop)
-            .map_err(StageError::from_error)?;
-        let loss =
-            Loss::compute(&model, &out, &bt.actions, &bt.is_pad).map_err(StageError::from_error)?;
-        let grads = loss.total.backward().map_err(StageError::from_error)?;
-        opt.step(&policy.params.vars, &grads)
+        let loss = hp_policy::train_step(&policy, &mut opt, &inputs, &mut drop)
             .map_err(StageError::from_error)?;
         progress.step += 1;
         let done = progress.step;
@@ -758,10 +752,8 @@ fn bench_cli(args: &[String]) -> ExitCode {
                     eps: &eps,
                 }),
             };
-            let out = policy.forward(&inputs, &mut Dropout::train(c.dropout, 0, step as u64))?;
-            let loss = Loss::compute(&c, &out, &actions, &is_pad)?;
-            let grads = loss.total.backward()?;
-            opt.step(&policy.params.vars, &grads)?;
+            let mut drop = Dropout::train(c.dropout, 0, step as u64);
+            hp_policy::train_step(&policy, &mut opt, &inputs, &mut drop)?;
             times.push(t0.elapsed().as_secs_f64());
         }
         let mut measured = times[1..].to_vec();
