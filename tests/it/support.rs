@@ -229,3 +229,29 @@ pub fn assert_snapshot(case: &Case, name: &str, text: &str) {
     settings.set_prepend_module_to_snapshot(false);
     settings.bind(|| insta::assert_snapshot!(name, text));
 }
+
+/// The stages of `manifests/demo.toml` but `skip`, for `pipeline run <stages…>`: tests
+/// about ingest leave the (separately tested) training out.
+pub fn demo_stages_but(skip: &[&str]) -> Vec<String> {
+    let text = std::fs::read_to_string(repo_root().join("manifests/demo.toml")).unwrap();
+    text.lines()
+        .filter_map(|l| l.strip_prefix("[stages.")?.strip_suffix(']'))
+        .filter(|s| !skip.contains(s))
+        .map(str::to_string)
+        .collect()
+}
+
+/// A DINOv2 weights folder (`model.safetensors`, `config.json`) from the parity fixtures'
+/// tiny random model, as `scripts/tiny-dinov2.sh` makes it for the demo.
+pub fn tiny_dinov2(dir: &Path) {
+    let data = repo_root().join("tests/data/dinov2");
+    std::fs::create_dir_all(dir).unwrap();
+    std::fs::copy(
+        data.join("tiny.model.safetensors"),
+        dir.join("model.safetensors"),
+    )
+    .unwrap();
+    let cfg: Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("tiny.json")).unwrap()).unwrap();
+    std::fs::write(dir.join("config.json"), cfg["config"].to_string()).unwrap();
+}

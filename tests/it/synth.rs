@@ -36,6 +36,7 @@ fn demo_case(name: &str, synth_args: &[&str]) -> Case {
     let case = Case::new(name);
     synth(&case.dir.join("data/synth"), synth_args);
     std::fs::create_dir_all(case.dir.join("manifests")).unwrap();
+    crate::support::tiny_dinov2(&case.dir.join("data/dinov2-tiny"));
     std::fs::copy(
         repo_root().join("manifests/demo.toml"),
         case.dir.join("manifests/demo.toml"),
@@ -44,6 +45,7 @@ fn demo_case(name: &str, synth_args: &[&str]) -> Case {
     let o = Command::new(pipeline_bin())
         .current_dir(&case.dir)
         .args(["-m", "manifests/demo.toml", "run"])
+        .args(crate::support::demo_stages_but(&["train"]))
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -351,6 +353,7 @@ fn synth_is_deterministic_and_dropouts_are_repaired_and_counted() {
     std::fs::create_dir_all(case2.dir.join("data")).unwrap();
     std::os::unix::fs::symlink(&a, case2.dir.join("data/synth")).unwrap();
     std::fs::create_dir_all(case2.dir.join("manifests")).unwrap();
+    crate::support::tiny_dinov2(&case2.dir.join("data/dinov2-tiny"));
     std::fs::copy(
         repo_root().join("manifests/demo.toml"),
         case2.dir.join("manifests/demo.toml"),
@@ -359,6 +362,7 @@ fn synth_is_deterministic_and_dropouts_are_repaired_and_counted() {
     let o = Command::new(pipeline_bin())
         .current_dir(&case2.dir)
         .args(["-m", "manifests/demo.toml", "run"])
+        .args(crate::support::demo_stages_but(&["train"]))
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

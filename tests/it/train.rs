@@ -10,25 +10,10 @@ use serde_json::Value as J;
 
 use crate::support::{Case, bin_dir, repo_root};
 
-/// The tiny random DINOv2 of the parity fixtures as a weights folder.
-fn weights(case: &Case) {
-    let data = repo_root().join("tests/data/dinov2");
-    let dir = case.dir.join("weights");
-    std::fs::create_dir_all(&dir).unwrap();
-    std::fs::copy(
-        data.join("tiny.model.safetensors"),
-        dir.join("model.safetensors"),
-    )
-    .unwrap();
-    let cfg: J =
-        serde_json::from_str(&std::fs::read_to_string(data.join("tiny.json")).unwrap()).unwrap();
-    std::fs::write(dir.join("config.json"), cfg["config"].to_string()).unwrap();
-}
-
 /// ingest → slow → stats → augment → shard → train, over `glob` (`raw.human-capture/1`
 /// PH2D files) or the demo's synthetic world (`demo`).
 fn manifest(case: &Case, inputs: &str, train: &str) {
-    weights(case);
+    crate::support::tiny_dinov2(&case.dir.join("weights"));
     case.manifest(&format!(
         r#"schema = "hp.manifest/1"
 {inputs}
