@@ -272,10 +272,19 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 let img = src
                     .get(r)
                     .map_err(|e| StageError::bad_input(&images_path, None, e))?;
+                // `src.get` read row r, so it is a real row; the tables count in i32.
+                let (ri, ti) = (i32::try_from(r), i32::try_from(w.images.rows));
+                let (Ok(ri), Ok(ti)) = (ri, ti) else {
+                    return Err(StageError::bad_input(
+                        &images_path,
+                        None,
+                        format!("image row {r}: more rows than a shard's INT32 columns hold"),
+                    ));
+                };
                 let row = w.images.push(
                     &epi,
                     ImageRowOut {
-                        source_image: r as i32,
+                        source_image: ri,
                         variant: 0,
                         left: img.left,
                         right: img.right,
@@ -283,14 +292,11 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 )?;
                 let mut n_var = 0i32;
                 if let (Some(v), Some(p)) = (var.as_mut(), aug.as_ref()) {
-                    for a in v
-                        .of(r as i32)
-                        .map_err(|e| StageError::bad_input(p, None, e))?
-                    {
+                    for a in v.of(ri).map_err(|e| StageError::bad_input(p, None, e))? {
                         w.images.push(
                             &epi,
                             ImageRowOut {
-                                source_image: r as i32,
+                                source_image: ri,
                                 variant: a.variant + 1,
                                 left: a.left,
                                 right: a.right,
@@ -299,7 +305,8 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                         n_var += 1;
                     }
                 }
-                table_row.insert(r, (row as i32, n_var));
+                debug_assert_eq!(row, ti as u64);
+                table_row.insert(r, (ti, n_var));
             }
         }
         let first_row = w.frames.rows;

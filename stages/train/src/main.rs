@@ -309,7 +309,14 @@ fn build(
         } else {
             0
         };
-        maps.push(enc.maps(store, c, info.shard, row + variant, info.bgr)?);
+        let at = row.checked_add(variant).filter(|&r| r >= 0).ok_or_else(|| {
+            StageError::bad_input(
+                &store.index.files[info.shard].0,
+                Some(t as u64),
+                format!("episode `{}` frame {t}: image row {row} + variant {variant} is out of range", info.id),
+            )
+        })?;
+        maps.push(enc.maps(store, c, info.shard, at, info.bgr)?);
         for _ in 0..c.latent_dim {
             eps.push(normal(&mut rng) as f32);
         }
