@@ -98,6 +98,38 @@ fn training_is_deterministic_and_resumes_after_kill_9() {
         cfg["provenance"]["stats_digest"].as_str().unwrap().len(),
         64
     );
+    // `train predict` on one episode: a denormalized 54-D chunk at every `chunk − 10`
+    // frames.
+    let shards = std::fs::canonicalize(a.dir.join("build/out/shard/shards")).unwrap();
+    let index: J =
+        serde_json::from_str(&std::fs::read_to_string(shards.join("index.json")).unwrap()).unwrap();
+    let ep = &index["episodes"][0];
+    let o = Command::new(bin_dir().join("train"))
+        .args(["predict", "--checkpoint"])
+        .arg(std::fs::canonicalize(a.dir.join(ckpt)).unwrap())
+        .arg("--shards")
+        .arg(&shards)
+        .args(["--episode", ep["episode"].as_str().unwrap(), "--weights"])
+        .arg(a.dir.join("weights/model.safetensors"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let pred: J = serde_json::from_slice(&o.stdout).unwrap();
+    let frames = ep["frames"].as_u64().unwrap() as usize;
+    let points = pred["points"].as_array().unwrap();
+    assert_eq!(pred["replan_every"], 10, "chunk 20 - 10");
+    assert_eq!(points.len(), frames.div_ceil(10));
+    for p in points {
+        let chunk = p["unified"].as_array().unwrap();
+        assert_eq!(chunk.len(), 20);
+        assert!(chunk.iter().all(|r| {
+            r.as_array().unwrap().len() == 54
+                && r.as_array()
+                    .unwrap()
+                    .iter()
+                    .all(|v| v.as_f64().is_some_and(f64::is_finite))
+        }));
+    }
     // A fresh build with the same seed: the same bytes.
     let b = Case::new("train-b");
     manifest(&b, &ph2d_inputs(), SHORT);
