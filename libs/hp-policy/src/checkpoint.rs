@@ -3,7 +3,6 @@
 //! `normalization.json` (`hp.normalization/1`, from the shards) to map predictions back.
 //! [`Loaded::predict`] is the inference every later stage uses.
 
-use std::collections::BTreeMap;
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
@@ -15,7 +14,10 @@ use crate::nn::Dropout;
 use crate::{Inputs, Params, Policy, PolicyConfig, PolicyError, Result};
 
 pub const SCHEMA: &str = "hp.policy/1";
-pub const NORMALIZATION_SCHEMA: &str = "hp.normalization/1";
+/// `normalization.json` is the shards' (`hp_stats::normalization`), copied as it is.
+pub use hp_stats::normalization::{
+    GroupTables, Mode as NormMode, Normalization, SCHEMA as NORMALIZATION_SCHEMA, Table,
+};
 
 /// Which vector the model reads and predicts.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -72,68 +74,6 @@ impl Space {
                 Ok(u)
             }
         }
-    }
-}
-
-/// One group's statistics (f64, as the stats artifact).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Table {
-    pub mean: Vec<f64>,
-    pub std_clipped: Vec<f64>,
-}
-
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct GroupTables {
-    pub state: Table,
-    pub action: Table,
-}
-
-/// `normalization.json`.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Normalization {
-    pub schema: String,
-    pub mode: String,
-    pub eps: f32,
-    pub formula: String,
-    pub stats_digest: String,
-    pub groups: BTreeMap<String, GroupTables>,
-}
-
-impl Normalization {
-    pub fn read(path: &Path) -> Result<Normalization> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| PolicyError::Checkpoint(format!("{}: {e}", path.display())))?;
-        let n: Normalization = serde_json::from_str(&text)
-            .map_err(|e| PolicyError::Checkpoint(format!("{}: {e}", path.display())))?;
-        hp_core::schema::check_compatible(NORMALIZATION_SCHEMA, &n.schema)
-            .map_err(|e| PolicyError::Checkpoint(format!("{}: {e}", path.display())))?;
-        Ok(n)
-    }
-
-    /// The group an embodiment's vectors are normalized by.
-    pub fn group(&self, embodiment: &str) -> Result<&GroupTables> {
-        let g = if self.mode == "shared" {
-            "all"
-        } else {
-            embodiment
-        };
-        self.groups.get(g).ok_or_else(|| {
-            PolicyError::Input(format!("no normalization group `{g}` for `{embodiment}`"))
-        })
-    }
-
-    /// The shards' formula: every operand in f32, `(x − mean) / (std + eps)`.
-    pub fn normalize(&self, t: &Table, x: &[f64]) -> Vec<f32> {
-        (0..DIM)
-            .map(|k| (x[k] as f32 - t.mean[k] as f32) / (t.std_clipped[k] as f32 + self.eps))
-            .collect()
-    }
-
-    /// Its inverse, `x·(std + eps) + mean` in f32.
-    pub fn denormalize(&self, t: &Table, x: &[f32]) -> Vec<f32> {
-        (0..DIM)
-            .map(|k| x[k] * (t.std_clipped[k] as f32 + self.eps) + t.mean[k] as f32)
-            .collect()
     }
 }
 
@@ -194,7 +134,8 @@ impl Loaded {
         hp_core::schema::check_compatible(SCHEMA, &config.schema)
             .map_err(|e| PolicyError::Checkpoint(format!("{}: {e}", p.display())))?;
         let params = Params::load(&config.model, &dir.join("model.safetensors"), device)?;
-        let norm = Normalization::read(&dir.join("normalization.json"))?;
+        let norm = Normalization::read(&dir.join("normalization.json"))
+            .map_err(|e| PolicyError::Checkpoint(e.to_string()))?;
         Ok(Loaded {
             policy: Policy::new(config.model.clone(), params)?,
             config,
@@ -210,11 +151,20 @@ impl Loaded {
         state: &[f64],
         embodiment: &str,
     ) -> Result<Prediction> {
-        let g = self.norm.group(embodiment)?;
-        let s = self
-            .config
-            .space
-            .embed(&self.norm.normalize(&g.state, state))?;
+        let g = self.norm.group(embodiment).map_err(PolicyError::Input)?;
+        self.predict_normalized(features, &self.norm.normalize(&g.state, state), embodiment)
+    }
+
+    /// [`Loaded::predict`] from a state already normalized as the shards store it
+    /// (`state_norm`), so it is not mapped back and forth.
+    pub fn predict_normalized(
+        &self,
+        features: &Tensor,
+        state_norm: &[f32],
+        embodiment: &str,
+    ) -> Result<Prediction> {
+        let g = self.norm.group(embodiment).map_err(PolicyError::Input)?;
+        let s = self.config.space.embed(state_norm)?;
         let dev = features.device();
         let qpos = Tensor::from_vec(s, (1, self.config.model.state_dim), dev)?;
         let out = self.policy.forward(

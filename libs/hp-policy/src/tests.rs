@@ -44,6 +44,21 @@ struct Batch {
     eps: Tensor,
 }
 
+impl Batch {
+    /// The training inputs (with the target).
+    fn inputs(&self) -> Inputs<'_> {
+        Inputs {
+            features: &self.features,
+            qpos: &self.qpos,
+            target: Some(Target {
+                actions: &self.actions,
+                is_pad: &self.is_pad,
+                eps: &self.eps,
+            }),
+        }
+    }
+}
+
 fn batch(c: &PolicyConfig, b: usize) -> Batch {
     let dev = Device::Cpu;
     let [h, w] = c.grid;
@@ -62,15 +77,7 @@ fn batch(c: &PolicyConfig, b: usize) -> Batch {
 }
 
 fn train_step(policy: &Policy, opt: &mut AdamW, bt: &Batch, step: u64) -> f32 {
-    let inputs = Inputs {
-        features: &bt.features,
-        qpos: &bt.qpos,
-        target: Some(Target {
-            actions: &bt.actions,
-            is_pad: &bt.is_pad,
-            eps: &bt.eps,
-        }),
-    };
+    let inputs = bt.inputs();
     let mut drop = Dropout::train(policy.config.dropout, 7, step);
     let loss = crate::train_step(policy, opt, &inputs, &mut drop).unwrap();
     loss.total.to_scalar::<f32>().unwrap()
@@ -95,15 +102,7 @@ fn every_parameter_gets_a_gradient() {
             ..AdamWConfig::default()
         });
         train_step(&policy, &mut opt, &bt, 0);
-        let inputs = Inputs {
-            features: &bt.features,
-            qpos: &bt.qpos,
-            target: Some(Target {
-                actions: &bt.actions,
-                is_pad: &bt.is_pad,
-                eps: &bt.eps,
-            }),
-        };
+        let inputs = bt.inputs();
         let out = policy.forward(&inputs, &mut Dropout::off()).unwrap();
         let loss = Loss::compute(&c, &out, &bt.actions, &bt.is_pad).unwrap();
         let grads = loss.total.backward().unwrap();
@@ -169,15 +168,7 @@ fn training_is_deterministic() {
         let bt = batch(&c, 2);
         let mut losses = Vec::new();
         for step in 0..4 {
-            let inputs = Inputs {
-                features: &bt.features,
-                qpos: &bt.qpos,
-                target: Some(Target {
-                    actions: &bt.actions,
-                    is_pad: &bt.is_pad,
-                    eps: &bt.eps,
-                }),
-            };
+            let inputs = bt.inputs();
             let mut drop = Dropout::train(c.dropout, seed, step);
             let loss = crate::train_step(&policy, &mut opt, &inputs, &mut drop).unwrap();
             losses.push(loss.total.to_scalar::<f32>().unwrap());
@@ -664,7 +655,7 @@ fn checkpoints_round_trip_and_load_into_pytorch() {
     };
     let norm = Normalization {
         schema: checkpoint::NORMALIZATION_SCHEMA.into(),
-        mode: "per_embodiment".into(),
+        mode: checkpoint::NormMode::PerEmbodiment,
         eps: 1e-6,
         formula: "(x - mean) / (std_clipped + eps), f32".into(),
         stats_digest: "0".repeat(64),

@@ -12,6 +12,8 @@
 
 use std::collections::BTreeMap;
 
+pub mod normalization;
+
 use hp_core::layout::DIM;
 use serde::{Deserialize, Serialize};
 

@@ -31,9 +31,9 @@ use serde_json::{Value, json};
 mod frames;
 mod images;
 mod index;
-mod norm;
 
 use frames::{EpisodeCols, Row, ShardWriter};
+use hp_stats::normalization::{Mode, Normalization};
 use images::{ImageRowOut, ImageTable};
 use index::{IndexWriter, add, counts_json};
 
@@ -156,7 +156,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         )));
     }
     let mode_name = job.param_str("normalization")?;
-    let mode = norm::Mode::from_name(mode_name).ok_or_else(|| {
+    let mode = Mode::from_name(mode_name).ok_or_else(|| {
         StageError::internal(format!(
             "parameter `normalization`: `{mode_name}` is not per_embodiment or shared"
         ))
@@ -164,7 +164,9 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let eps = job.param_f64("norm_eps")? as f32;
     let normalizer = match job.inputs.get("stats") {
         Some(JobInput::Artifact { path, digest }) => {
-            Some(norm::Normalizer::open(path, digest, mode, eps)?)
+            let groups = hp_stats::read_normalization(&path.join("stats.json"))
+                .map_err(StageError::from_error)?;
+            Some(Normalization::from_stats(&groups, mode, eps, digest))
         }
         _ => None,
     };
@@ -182,14 +184,13 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         "schema": SCHEMA, "target_mb": target_mb, "columns": frames::COLUMNS,
         "image_columns": images::COLUMNS,
         "normalization": normalizer.as_ref().map(|n| json!({
-            "mode": n.mode.name(), "eps": n.eps, "formula": "(x - mean) / (std_clipped + eps), f32",
-            "stats_digest": n.digest,
+            "mode": n.mode, "eps": n.eps, "formula": n.formula, "stats_digest": n.stats_digest,
         })),
         "variants": variants.is_some(),
     });
     if let Some(n) = &normalizer {
         let p = dir.join("normalization.json");
-        let text = serde_json::to_string_pretty(&n.file()).map_err(StageError::from_error)? + "\n";
+        let text = serde_json::to_string_pretty(n).map_err(StageError::from_error)? + "\n";
         std::fs::write(&p, text).map_err(|e| StageError::io(&p, e))?;
     }
     let mut index = IndexWriter::create(&dir.join("index.json"), &head)?;
@@ -246,13 +247,15 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 .and_then(|v| v.as_str().map(str::to_string))
                 .unwrap_or_default(),
         });
-        let affine =
-            match &normalizer {
-                Some(n) => Some(n.for_embodiment(&meta.embodiment).map_err(|why| {
+        let tables = match &normalizer {
+            Some(n) => Some((
+                n,
+                n.group(&meta.embodiment).map_err(|why| {
                     StageError::bad_input(d.join(hp_episode::META_FILE), None, why)
-                })?),
-                None => None,
-            };
+                })?,
+            )),
+            None => None,
+        };
         // The source images the frames reference, ascending, each once with its variants.
         let mut refs: Vec<u32> = frames.iter().filter_map(|f| f.image).collect();
         refs.sort_unstable();
@@ -324,8 +327,8 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                     t_ns: f.t_ns,
                     state: f.state.to_vec(),
                     action: f.action.to_vec(),
-                    state_norm: affine.as_ref().map(|(s, _)| s.apply(&f.state)),
-                    action_norm: affine.as_ref().map(|(_, a)| a.apply(&f.action)),
+                    state_norm: tables.map(|(n, g)| n.normalize(&g.state, &f.state)),
+                    action_norm: tables.map(|(n, g)| n.normalize(&g.action, &f.action)),
                     image,
                     variants,
                 },
@@ -352,7 +355,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             "images": table_row.len(), "variant_images": variants_of,
             "embodiment": meta.embodiment, "task": cols.task, "description": cols.description,
             "labels": meta.labels, "channel_order": cols.channel_order,
-            "norm_group": normalizer.as_ref().map(|z| z.group_of(&meta.embodiment)),
+            "norm_group": normalizer.as_ref().map(|z| z.group_name(&meta.embodiment)),
             "source_digests": meta.digests, "transforms": meta.transforms,
         }))?;
         report.count("frames", n);
