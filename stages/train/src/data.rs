@@ -186,6 +186,37 @@ fn rows_range(path: &Path, first: u64, n: u64) -> Result<Vec<Row>, String> {
     Ok(out)
 }
 
+/// The row group of a Parquet file holding row `row`: its first row and all its rows.
+fn row_group_of(path: &Path, row: u64) -> Result<(u64, Vec<Row>), String> {
+    let f = File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let r = SerializedFileReader::new(f).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut at = 0u64;
+    for g in 0..r.num_row_groups() {
+        let len = r.metadata().row_group(g).num_rows() as u64;
+        if row < at + len {
+            let group = r.get_row_group(g).map_err(|e| e.to_string())?;
+            let rows = group
+                .get_row_iter(None)
+                .map_err(|e| e.to_string())?
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(|e| e.to_string())?;
+            if rows.len() as u64 != len {
+                return Err(format!(
+                    "{}: row group {g} holds {} rows, not {len}",
+                    path.display(),
+                    rows.len()
+                ));
+            }
+            return Ok((at, rows));
+        }
+        at += len;
+    }
+    Err(format!(
+        "{}: row {row} asked for, the file has {at}",
+        path.display()
+    ))
+}
+
 /// A cache with a byte budget, evicting the oldest insertions first.
 pub struct Cache<K: Ord + Clone, V> {
     map: BTreeMap<K, (Arc<V>, usize)>,
@@ -238,6 +269,8 @@ impl<K: Ord + Clone, V> Cache<K, V> {
 pub struct Store {
     pub index: Index,
     episodes: Cache<usize, EpisodeData>,
+    /// The last image-table row group read: (shard, its first row, its rows).
+    image_group: Option<(usize, u64, Vec<Row>)>,
 }
 
 impl Store {
@@ -245,6 +278,7 @@ impl Store {
         Store {
             index,
             episodes: Cache::new(budget),
+            image_group: None,
         }
     }
 
@@ -285,17 +319,32 @@ impl Store {
         Ok(d)
     }
 
-    /// The (left, right) JPEG bytes of row `row` of shard `shard`'s image table.
-    pub fn image(&self, shard: usize, row: i32) -> Result<(Vec<u8>, Option<Vec<u8>>), StageError> {
+    /// The (left, right) JPEG bytes of row `row` of shard `shard`'s image table. The row
+    /// group holding it stays decoded until another is needed: neighbouring rows (one
+    /// image's variants, an episode's frames) cost no further reads.
+    pub fn image(
+        &mut self,
+        shard: usize,
+        row: i32,
+    ) -> Result<(Vec<u8>, Option<Vec<u8>>), StageError> {
         let path = &self.index.files[shard].1;
         let bad = |why: String| StageError::bad_input(path, None, why);
-        let r = rows_range(path, row as u64, 1).map_err(bad)?;
-        let left = r[0]
+        let row = u64::try_from(row).map_err(|_| bad(format!("image row {row}")))?;
+        let hit = self.image_group.as_ref().is_some_and(|(s, first, rows)| {
+            *s == shard && (*first..*first + rows.len() as u64).contains(&row)
+        });
+        if !hit {
+            let (first, rows) = row_group_of(path, row).map_err(bad)?;
+            self.image_group = Some((shard, first, rows));
+        }
+        let (_, first, rows) = self.image_group.as_ref().expect("just set");
+        let r = &rows[(row - first) as usize];
+        let left = r
             .get_bytes(3)
             .map_err(|e| bad(e.to_string()))?
             .data()
             .to_vec();
-        let right = r[0].get_bytes(4).ok().map(|b| b.data().to_vec());
+        let right = r.get_bytes(4).ok().map(|b| b.data().to_vec());
         Ok((left, right))
     }
 }

@@ -56,7 +56,7 @@ impl Encoder {
     /// The maps of image row `row` of an episode's shard.
     pub fn maps(
         &mut self,
-        store: &Store,
+        store: &mut Store,
         c: &PolicyConfig,
         shard: usize,
         row: i32,
@@ -66,7 +66,7 @@ impl Encoder {
             return Ok(t);
         }
         let (left, right) = store.image(shard, row)?;
-        let path = &store.index.files[shard].1;
+        let path = &store.index.files[shard].1.clone();
         let mut tensors: HashMap<String, Tensor> = HashMap::new();
         let mut cameras = vec!["left".to_string()];
         for (cam, jpeg) in [("left", Some(&left)), ("right", right.as_ref())] {

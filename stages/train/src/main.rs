@@ -691,26 +691,15 @@ fn predict(ckpt: &Path, shards: &Path, id: &str, weights: &Path) -> Result<Value
     let info = index.episodes[i].clone();
     let mut store = Store::new(index, 64 << 20);
     let ep = store.episode(i)?;
-    let g = loaded
-        .norm
-        .group(&info.embodiment)
-        .map_err(StageError::from_error)?
-        .clone();
     let every = c.chunk.saturating_sub(10).max(1);
     let mut points = Vec::new();
     for t in (0..info.frames as usize).step_by(every) {
         let row =
             ep.image[t].ok_or_else(|| StageError::bad_input(shards, Some(t as u64), "no image"))?;
-        let maps = enc.maps(&store, &c, info.shard, row, info.bgr)?;
-        // The stored state is normalized; predict() normalizes raw states.
-        let raw: Vec<f64> = loaded
-            .norm
-            .denormalize(&g.state, &ep.state_norm[t])
-            .iter()
-            .map(|&v| f64::from(v))
-            .collect();
+        let maps = enc.maps(&mut store, &c, info.shard, row, info.bgr)?;
+        // The shards store the normalized state: predict from it as it is.
         let p = loaded
-            .predict(&maps, &raw, &info.embodiment)
+            .predict_normalized(&maps, &ep.state_norm[t], &info.embodiment)
             .map_err(StageError::from_error)?;
         points.push(json!({"frame": t, "unified": p.unified}));
     }
