@@ -19,6 +19,9 @@ pub struct AdamWConfig {
     pub beta2: f64,
     pub eps: f64,
     pub weight_decay: f64,
+    /// The learning rate of the trainable backbone's parameters (`model.backbones.*`, a
+    /// second PyTorch parameter group with the same betas, eps and decay).
+    pub lr_backbone: f64,
 }
 
 impl Default for AdamWConfig {
@@ -30,6 +33,8 @@ impl Default for AdamWConfig {
             beta2: 0.999,
             eps: 1e-8,
             weight_decay: 1e-4,
+            // ACT's ResNet-18 (DINOv2 is frozen outside the model: lr_backbone = 0 there).
+            lr_backbone: 1e-5,
         }
     }
 }
@@ -60,6 +65,10 @@ impl AdamW {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
+            // A leaf's gradient can still record the ops that made it (a convolution's
+            // kernel gradient is a convolution of the forward activations): detached, the
+            // moments do not keep every step's graph alive (426 MB a step on ResNet-18).
+            let g = &g.detach();
             let slot = match self.slots.get_mut(name) {
                 Some(s) => s,
                 None => self.slots.entry(name.clone()).or_insert(Slot {
@@ -70,14 +79,19 @@ impl AdamW {
             };
             slot.step += 1;
             let t = slot.step as i32;
-            let theta = (var.as_tensor() * (1.0 - c.lr * c.weight_decay))?;
+            let lr = if name.starts_with(crate::backbone::PREFIX) {
+                c.lr_backbone
+            } else {
+                c.lr
+            };
+            let theta = (var.as_tensor() * (1.0 - lr * c.weight_decay))?;
             // torch: exp_avg.lerp_(grad, 1 − β₁) = m + (1 − β₁)(g − m).
             slot.m = (&slot.m + ((g - &slot.m)? * (1.0 - c.beta1))?)?;
             slot.v = ((&slot.v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
             let bc1 = 1.0 - c.beta1.powi(t);
             let bc2_sqrt = (1.0 - c.beta2.powi(t)).sqrt();
             let denom = ((slot.v.sqrt()? / bc2_sqrt)? + c.eps)?;
-            let update = ((&slot.m / denom)? * (c.lr / bc1))?;
+            let update = ((&slot.m / denom)? * (lr / bc1))?;
             var.set(&(theta - update)?)?;
         }
         Ok(())
