@@ -13,6 +13,9 @@ How to rerun (Python 3.11; PyPI only)::
 
     python3 -m venv /tmp/venv-torch
     /tmp/venv-torch/bin/pip install torch==2.15.0 safetensors==0.8.0 numpy==2.4.6
+    # the resnet1 case and resnet18 checkpoints: torchvision's resnet18 + FrozenBatchNorm2d
+    # (0.29.2 is the newest on PyPI; its Python model code runs on torch 2.15, --no-deps)
+    /tmp/venv-torch/bin/pip install --no-deps torchvision==0.29.2 && /tmp/venv-torch/bin/pip install pillow
     cd <repo root>
     # fixtures (both cases; needs the raw ACT copies in --act-dir for the cross-check, see below)
     /tmp/venv-torch/bin/python scripts/policy_reference.py fixtures                 # -> tests/data/policy/
@@ -78,6 +81,18 @@ total: init 379 KB, expected 776 KB, batch 15 KB, expected.json 43 KB, config 0.
     updated or decayed; the zero-grad decoder layers are still decayed).
 * ``small.expected.json``: config, the safetensors key lists, parameter names and shapes,
   which parameters have no grad, conventions, versions, the ACT cross-check results.
+
+Case ``resnet1`` (the ``parity-small`` trunk on ACT's trainable ResNet-18, 64x96 pixels -> 2x3 grid;
+``resnet1.expected.json`` only, 130 KB): torchvision's ``resnet18(weights=None,
+norm_layer=FrozenBatchNorm2d)`` through ``IntermediateLayerGetter({"layer4": "0"})`` as DETR/ACT
+build it, conv1/bn1/layer1 ``requires_grad_(False)``; the schema's ``pattern`` init (backbone
+k = 2000 + index among its sorted state_dict names; convolutions 1/sqrt(fan_in): with Kaiming's
+2/fan_in the residual blocks grow the activations to ~500 and torch's own f32 gradients are then
+1e-3 off its f64 ones; at 1/sqrt(fan_in) they agree to 1.9e-6); pixels pattern key 1000 (2, 2, 3,
+64, 96), qpos/actions/eps 1001-1003, sample 1 padded in its last 2 steps; ACT's two AdamW groups
+(backbone at lr_backbone 1e-5). The JSON holds layer4's camera-0 map (sum, samples), the step-0
+loss terms and outputs, per parameter the hat1 gradient fields and the samples after one step, and
+the total loss before each of 5 steps.
 
 Case ``hat1`` (the schema's full ``hat`` preset, dropout 0; weights NOT committed):
 * ``hat1.expected.json`` only (246 KB). Weights: the schema's ``pattern`` init (below). Batch B = 2 by the
@@ -196,6 +211,10 @@ CONFIG_KEYS = [
     "dropout", "latent_dim", "chunk", "state_dim", "action_dim", "decoder_output",
     "feature_strategy", "feature_dim", "grid", "cameras", "camera_pos", "kl_weight", "eef_weight",
 ]
+# Optional keys (absent = DINOv2 features outside the model).
+BACKBONE_KEYS = ["backbone", "image_size"]
+BACKBONE_PREFIX = "model.backbones.0.0.body."
+LR_BACKBONE = 1e-5
 
 _HAT = dict(
     hidden_dim=512, nheads=8, enc_layers=4, cvae_enc_layers=4, dec_layers=7, dim_feedforward=3200,
@@ -216,6 +235,11 @@ PRESETS = {
         feature_dim=8, grid=[2, 3], cameras=2,
     ),
 }
+# The parity-small trunk on ACT's trainable ResNet-18: 64x96 pixels -> a 2x3 grid of 512 channels.
+PRESETS["parity-resnet"] = dict(
+    PRESETS["parity-small"], feature_strategy="ACT_linear", feature_dim=512, backbone="resnet18",
+    image_size=[64, 96],
+)
 STRATEGY_MULT = {"ACT_linear": 1, "linear": 2, "linear4": 8}
 EEF_SLICES = {128: ((80, 89), (30, 39)), 54: ((6, 15), (15, 24))}
 
@@ -231,8 +255,11 @@ def config_from_json(d: dict) -> dict:
     missing = [k for k in CONFIG_KEYS if k not in d and k != "dropout"]
     if missing:
         raise SystemExit(f"config.json lacks {missing}")
-    cfg = {k: d[k] for k in CONFIG_KEYS if k in d}
+    cfg = {k: d[k] for k in CONFIG_KEYS + BACKBONE_KEYS if k in d}
     cfg.setdefault("dropout", 0.1)
+    cfg.setdefault("backbone", "dinov2")
+    if cfg["backbone"] not in ("dinov2", "resnet18"):
+        raise SystemExit(f"backbone {cfg['backbone']!r}")
     if cfg["decoder_output"] not in ("first", "last"):
         raise SystemExit(f"decoder_output {cfg['decoder_output']!r}")
     if cfg["camera_pos"] not in ("hat", "act"):
@@ -366,9 +393,32 @@ class Transformer(nn.Module):
                 nn.init.xavier_uniform_(prm)
 
 
+class ResnetBody(nn.Module):
+    """DETR's ``Backbone``: torchvision's resnet18 with ``FrozenBatchNorm2d`` up to layer4
+    (``IntermediateLayerGetter``, return ``{"layer4": "0"}``); conv1 and layer1 frozen."""
+
+    def __init__(self):
+        super().__init__()
+        from torchvision.models import resnet18
+        from torchvision.models._utils import IntermediateLayerGetter
+        from torchvision.ops.misc import FrozenBatchNorm2d
+
+        net = resnet18(weights=None, norm_layer=FrozenBatchNorm2d)
+        for name, prm in net.named_parameters():
+            if "layer2" not in name and "layer3" not in name and "layer4" not in name:
+                prm.requires_grad_(False)
+        self.body = IntermediateLayerGetter(net, return_layers={"layer4": "0"})
+
+    def forward(self, x):
+        return self.body(x)["0"]
+
+
 class DetrVae(nn.Module):
     def __init__(self, cfg: dict):
         super().__init__()
+        if cfg.get("backbone", "dinov2") == "resnet18":
+            # ACT: backbones = ModuleList([Joiner(Backbone, PositionEmbedding)]), one shared.
+            self.backbones = nn.ModuleList([nn.ModuleList([ResnetBody()])])
         d, q = cfg["hidden_dim"], cfg["chunk"]
         s, a, lat = cfg["state_dim"], cfg["action_dim"], cfg["latent_dim"]
         self.cfg = dict(cfg)
@@ -390,6 +440,8 @@ class DetrVae(nn.Module):
         self.additional_pos_embed = nn.Embedding(2, d)
 
     def image_tokens(self, features: torch.Tensor):
+        if hasattr(self, "backbones"):  # pixels (B, K, 3, H, W) through the shared ResNet
+            features = torch.stack([self.backbones[0][0](features[:, i]) for i in range(features.shape[1])], 1)
         b, k, _, h, w = features.shape
         assert k == self.cfg["cameras"] and [h, w] == list(self.cfg["grid"]), features.shape
         base = sine_position_embedding(h, w, self.cfg["hidden_dim"]).to(features.device)
@@ -483,9 +535,33 @@ def fan_in(shape) -> int:
     return int(np.prod(shape[1:])) if len(shape) > 1 else int(shape[0])
 
 
+BN_SUFFIXES = (".weight", ".bias", ".running_mean", ".running_var")
+
+
+def is_backbone_bn(name: str) -> bool:
+    return (name.startswith(BACKBONE_PREFIX) and name.endswith(BN_SUFFIXES)
+            and not name.endswith(("conv1.weight", "conv2.weight", "downsample.0.weight")))
+
+
 def pattern_init(policy: Policy) -> None:
-    params = dict(policy.named_parameters())
+    params = {n: p for n, p in policy.named_parameters() if not n.startswith(BACKBONE_PREFIX)}
+    backbone = {n: t for n, t in policy.state_dict(keep_vars=True).items() if n.startswith(BACKBONE_PREFIX)}
     with torch.no_grad():
+        # Backbone: k = 2000 + index among its sorted names (parameters and batch-norm buffers);
+        # convolutions scale 1/sqrt(fan_in) as the trunk; batch norm weight 1 + p(0.25), bias and
+        # running_mean p(0.1), running_var 1 + p(0.5) (f32 additions).
+        for j, name in enumerate(sorted(backbone)):
+            t, k, shape = backbone[name], 2000 + j, tuple(backbone[name].shape)
+            if is_backbone_bn(name):
+                if name.endswith(".running_var"):
+                    v = pattern_values(shape, k, 0.5) + 1.0
+                elif name.endswith(".weight"):
+                    v = pattern_values(shape, k, 0.25) + 1.0
+                else:
+                    v = pattern_values(shape, k, 0.1)
+            else:
+                v = pattern_values(shape, k, 1.0 / math.sqrt(fan_in(shape)))
+            t.copy_(v)
         for k, name in enumerate(sorted(params)):
             p = params[name]
             if LN_RE.search(name):
@@ -1036,6 +1112,103 @@ def case_hat1(out: Path, act_dir: Path, skip_act: bool, dump: Path | None) -> No
                       "threads": torch.get_num_threads(), "loss": float(total.detach())}))
 
 
+def make_adamw(policy: nn.Module) -> torch.optim.AdamW:
+    """ACT's optimizer: the trainable non-backbone parameters at lr, the trainable backbone ones
+    (layer2-4 of a ResNet) in a second group at lr_backbone; same betas, eps, weight decay."""
+    main = [p for n, p in policy.named_parameters() if not n.startswith(BACKBONE_PREFIX) and p.requires_grad]
+    back = [p for n, p in policy.named_parameters() if n.startswith(BACKBONE_PREFIX) and p.requires_grad]
+    groups = [{"params": main}] + ([{"params": back, "lr": LR_BACKBONE}] if back else [])
+    return torch.optim.AdamW(groups, **ADAMW)
+
+
+RESNET_STEPS = 5
+
+
+def case_resnet1(out: Path) -> None:
+    """The parity-small trunk on ACT's trainable ResNet-18 (torchvision), pattern init."""
+    cfg = dict(PRESETS["parity-resnet"], dropout=0.0)
+    policy = build_policy(cfg)
+    pattern_init(policy)
+    b, (ih, iw) = 2, cfg["image_size"]
+    mk = lambda shape, k: pattern_values(shape, k, 1.0)  # noqa: E731
+    pixels = mk((b, cfg["cameras"], 3, ih, iw), 1000)
+    qpos, actions = mk((b, cfg["state_dim"]), 1001), mk((b, cfg["chunk"], cfg["action_dim"]), 1002)
+    eps = mk((b, cfg["latent_dim"]), 1003)
+    is_pad = torch.zeros(b, cfg["chunk"], dtype=torch.bool)
+    is_pad[1, -2:] = True
+    policy.train()
+    opt = make_adamw(policy)
+    params = dict(policy.named_parameters())
+    with torch.no_grad():
+        feat = policy.model.backbones[0][0](pixels[:, 0])
+    losses, per_param, first = [], {}, {}
+    for t in range(RESNET_STEPS):
+        opt.zero_grad(set_to_none=True)
+        a_hat, is_pad_hat, (mu, logvar) = policy(pixels, qpos, actions, is_pad, eps)
+        l1, kl, eef, total = loss_terms(cfg, actions, a_hat, is_pad, mu, logvar)
+        total.backward()
+        losses.append(float(total.detach()))
+        if t == 0:
+            first = dict(l1=l1, kl=kl, eef=eef, total=total, a_hat=a_hat, is_pad_hat=is_pad_hat,
+                         mu=mu, logvar=logvar)
+            for name in sorted(params):
+                g = params[name].grad
+                if g is None:
+                    per_param[name] = {"shape": list(params[name].shape), "grad_sum": None,
+                                       "grad_l2": None, "grad_max_abs": None, "grad_samples": None}
+                else:
+                    g64 = g.detach().double()
+                    per_param[name] = {"shape": list(g.shape), "grad_sum": float(g64.sum()),
+                                       "grad_l2": float(g64.pow(2).sum().sqrt()),
+                                       "grad_max_abs": float(g64.abs().max()), "grad_samples": samples(g)}
+                per_param[name]["param_samples_stable"] = sample_stability(
+                    name, params[name], cfg["hidden_dim"], per_param[name]["grad_max_abs"])
+        opt.step()
+        if t == 0:
+            for name in sorted(params):
+                per_param[name]["param_samples"] = samples(params[name])
+    buffers = sorted(n for n, _ in policy.named_buffers())
+    meta = {
+        "schema": "hp.policy/1",
+        "case": "resnet1",
+        "preset": "parity-resnet",
+        "config": {k: cfg[k] for k in CONFIG_KEYS + BACKBONE_KEYS},
+        "backbone": "torchvision resnet18(weights=None, norm_layer=FrozenBatchNorm2d) through "
+                    "IntermediateLayerGetter(return_layers={'layer4': '0'}), as DETR/ACT; conv1, bn1 "
+                    "and layer1 requires_grad False (DETR's rule); one backbone for both cameras",
+        "init": "pattern (trunk as hat1; backbone k = 2000 + index among its sorted state_dict names)",
+        "batch": {"B": b, "pattern_keys": {"pixels": 1000, "qpos": 1001, "actions": 1002, "eps": 1003},
+                  "scale": 1.0, "is_pad": "sample 0 none, sample 1 last 2 steps",
+                  "shapes": {"pixels": list(pixels.shape), "qpos": list(qpos.shape),
+                             "actions": list(actions.shape), "eps": list(eps.shape)}},
+        "optimizer": dict(name="torch.optim.AdamW", lr=ADAMW["lr"], lr_backbone=LR_BACKBONE,
+                          betas=list(ADAMW["betas"]), eps=ADAMW["eps"],
+                          weight_decay=ADAMW["weight_decay"], steps=RESNET_STEPS,
+                          groups="trainable non-backbone at lr; trainable backbone at lr_backbone"),
+        "sample_rule": "flat row-major indices (j*2654435761 + 12345) % N, j = 0..7, N = numel",
+        "backbone_out_cam0": {"shape": list(feat.shape), "sum": float(feat.double().sum()),
+                              "samples": samples(feat)},
+        "loss": {"l1": float(first["l1"].detach()), "kl": float(first["kl"].detach()),
+                 "eef": float(first["eef"].detach()), "loss": float(first["total"].detach())},
+        "losses": losses,
+        "losses_note": f"the total loss at step t = 0..{RESNET_STEPS - 1}, before that step's update, same batch and eps",
+        "a_hat": {"shape": list(first["a_hat"].shape), "sum": float(first["a_hat"].detach().double().sum()),
+                  "samples": samples(first["a_hat"])},
+        "is_pad_hat": {"sum": float(first["is_pad_hat"].detach().double().sum()),
+                       "samples": samples(first["is_pad_hat"])},
+        "mu": {"sum": float(first["mu"].detach().double().sum()), "samples": samples(first["mu"])},
+        "logvar": {"sum": float(first["logvar"].detach().double().sum()), "samples": samples(first["logvar"])},
+        "no_grad": [n for n in sorted(params) if per_param[n]["grad_sum"] is None],
+        "buffers": buffers,
+        "noise_driven": noise_driven_slices(policy, cfg["hidden_dim"]),
+        "param_samples_stable_rule": "as hat1 (param_samples after the first step)",
+        "parameters": per_param,
+        "versions": dict(versions(), torchvision=__import__("torchvision").__version__),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "resnet1.expected.json", meta)
+
+
 def versions() -> dict:
     import safetensors
 
@@ -1118,7 +1291,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="cmd")
     fx = sub.add_parser("fixtures", help="write tests/data/policy/ (default command)")
-    fx.add_argument("--case", choices=["small", "hat1", "all"], default="all")
+    fx.add_argument("--case", choices=["small", "hat1", "resnet1", "all"], default="all")
     fx.add_argument("--out", type=Path, default=DEFAULT_OUT)
     fx.add_argument("--act-dir", type=Path, default=DEFAULT_ACT_DIR)
     fx.add_argument("--skip-act", action="store_true")
@@ -1139,6 +1312,8 @@ def main() -> int:
             case_small(args.out, args.act_dir, args.skip_act)
         if args.case in ("hat1", "all"):
             case_hat1(args.out, args.act_dir, args.skip_act, args.dump)
+        if args.case in ("resnet1", "all"):
+            case_resnet1(args.out)
         return 0
     if args.cmd == "check-checkpoint":
         setup_torch(2)

@@ -54,4 +54,5 @@ target/py-check/bin/python scripts/check_rrd.py target/synth-check/build/out/vis
 # the same chunk; only where a torch venv was made (scripts/policy_reference.py, ~5.6 GB).
 if [ -x target/venv-torch/bin/python ]; then
   target/venv-torch/bin/python scripts/policy_reference.py check-checkpoint target/policy-checkpoint
+  target/venv-torch/bin/python scripts/policy_reference.py check-checkpoint target/policy-checkpoint-resnet18
 fi

@@ -568,7 +568,9 @@ fn resolve_params(
             },
         };
         let value = canonical(spec.ty, value);
-        if spec.ty == ParamType::Path {
+        // An empty path is "not given" (a stage's optional file): nothing to resolve or hash.
+        let empty = value.as_str().is_some_and(str::is_empty);
+        if spec.ty == ParamType::Path && !empty {
             let s = value.as_str().unwrap_or_default().to_string();
             let span = at.map(|a| a.span.clone()).unwrap_or(decl.name.span.clone());
             let path = manifest.resolve(

@@ -245,3 +245,84 @@ fn the_small_preset_learns_on_the_synthetic_world() {
         "validation L1 {first} -> {last}: not halved"
     );
 }
+
+/// The original ACT backbone: ResNet-18 trained inside the step (layer2–4 at
+/// `lr_backbone`), on 64×96 pixels so the 2-core CPU can run it; robot data only
+/// (`human_ratio = 0`, the ACT baseline). The validation L1 falls, the checkpoint holds
+/// the backbone under ACT's names with its batch-norm buffers, and `train predict` needs
+/// no encoder weights.
+#[test]
+fn the_resnet18_backbone_trains_on_the_synthetic_world() {
+    let case = Case::new("train-resnet");
+    let world = case.dir.join("world");
+    let o = Command::new(bin_dir().join("synth"))
+        .args(["generate", "--out"])
+        .arg(&world)
+        .args(["--human", "2", "--robot", "4", "--seed", "6"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let demo = std::fs::read_to_string(repo_root().join("manifests/demo.toml")).unwrap();
+    let head: String = demo
+        .split("[stages.slow]")
+        .next()
+        .unwrap()
+        .replace("data/synth/", "world/")
+        .replace("[pipeline]\nroot = \"..\"\n", "")
+        .replace("schema = \"hp.manifest/1\"\n", "");
+    manifest(
+        &case,
+        &head,
+        "backbone = \"resnet18\", image_size = \"64x96\", human_ratio = 0.0, lr = 3e-4, \
+         steps = 60, batch = 4, val_every = 30, ckpt_every = 30, log_every = 10, val_samples = 8",
+    );
+    case.pipeline(&["run"]).ok();
+    let vals: Vec<f64> = log(&case)
+        .iter()
+        .filter_map(|e| e["val_l1"].as_f64())
+        .collect();
+    eprintln!("resnet18 on the synthetic world: validation L1 {vals:?}");
+    assert_eq!(vals.len(), 3);
+    assert!(vals[2] < vals[0], "validation L1 {vals:?} did not fall");
+    let ck = case.dir.join("build/out/train/checkpoint");
+    let cfg: J =
+        serde_json::from_str(&case.read("build/out/train/checkpoint/config.json")).unwrap();
+    assert_eq!(cfg["model"]["backbone"], "resnet18");
+    assert_eq!(cfg["model"]["grid"], serde_json::json!([2, 3]));
+    assert!(cfg["provenance"]["backbone_weights_digest"].is_null());
+    let bytes = std::fs::read(ck.join("model.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let names: Vec<String> = st.names().into_iter().map(|s| s.to_string()).collect();
+    for n in [
+        "model.backbones.0.0.body.conv1.weight",
+        "model.backbones.0.0.body.bn1.running_var",
+        "model.backbones.0.0.body.layer4.1.conv2.weight",
+        "model.backbones.0.0.body.layer2.0.downsample.1.running_mean",
+        "model.input_proj.weight",
+    ] {
+        assert!(names.iter().any(|x| x == n), "{n} missing");
+    }
+    assert_eq!(
+        st.tensor("model.input_proj.weight").unwrap().shape(),
+        [64, 512, 1, 1]
+    );
+    // Robot episodes only: predict on one, with no --weights.
+    let index: J = serde_json::from_str(&case.read("build/out/shard/shards/index.json")).unwrap();
+    let ep = index["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["embodiment"] != "human")
+        .unwrap();
+    let o = Command::new(bin_dir().join("train"))
+        .args(["predict", "--checkpoint"])
+        .arg(&ck)
+        .arg("--shards")
+        .arg(case.dir.join("build/out/shard/shards"))
+        .args(["--episode", ep["episode"].as_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let p: J = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(!p["points"].as_array().unwrap().is_empty());
+}

@@ -48,6 +48,18 @@ pub enum CameraPos {
     Act,
 }
 
+/// Where the image features come from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Backbone {
+    /// Frozen DINOv2 ViT-S/14 outside the model (HAT): the model takes its feature maps.
+    #[default]
+    Dinov2,
+    /// ResNet-18 inside the model (the original ACT), `layer2`–`layer4` trained at
+    /// `lr_backbone`: the model takes ImageNet-normalised pixels of `image_size`.
+    Resnet18,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PolicyConfig {
@@ -71,6 +83,11 @@ pub struct PolicyConfig {
     pub camera_pos: CameraPos,
     pub kl_weight: f64,
     pub eef_weight: f64,
+    #[serde(default)]
+    pub backbone: Backbone,
+    /// The pixel input (H, W) of a trainable backbone; `[0, 0]` for DINOv2 features.
+    #[serde(default)]
+    pub image_size: [usize; 2],
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -105,6 +122,8 @@ impl PolicyConfig {
             camera_pos: CameraPos::Hat,
             kl_weight: 10.0,
             eef_weight: 2.0,
+            backbone: Backbone::Dinov2,
+            image_size: [0, 0],
         }
     }
 
@@ -142,6 +161,17 @@ impl PolicyConfig {
             "small" => Ok(PolicyConfig::small()),
             other => Err(ConfigError::UnknownPreset(other.into())),
         }
+    }
+
+    /// The original ACT's backbone on `h × w` pixels: ResNet-18, its 512-channel
+    /// `layer4` map (patch tokens only, as `ACT_linear`) on a `⌈h/32⌉ × ⌈w/32⌉` grid.
+    pub fn with_resnet18(mut self, h: usize, w: usize) -> PolicyConfig {
+        self.backbone = Backbone::Resnet18;
+        self.image_size = [h, w];
+        self.grid = crate::backbone::grid(h, w);
+        self.feature_dim = crate::backbone::CHANNELS;
+        self.feature_strategy = FeatureStrategy::ActLinear;
+        self
     }
 
     /// Channels of one camera's feature map.
@@ -189,6 +219,26 @@ impl PolicyConfig {
         }
         if self.cameras == 0 || self.grid[0] == 0 || self.grid[1] == 0 {
             return bad("cameras and grid must be positive".into());
+        }
+        if self.backbone == Backbone::Resnet18 {
+            let [h, w] = self.image_size;
+            if h == 0 || w == 0 {
+                return bad("the resnet18 backbone needs a positive image_size".into());
+            }
+            if self.grid != crate::backbone::grid(h, w)
+                || self.feature_dim != crate::backbone::CHANNELS
+                || self.feature_strategy != FeatureStrategy::ActLinear
+            {
+                return bad(format!(
+                    "the resnet18 backbone on {h}×{w} pixels gives a {:?} grid of {} channels \
+                     (ACT_linear); the configuration says {:?}, {}, {:?}",
+                    crate::backbone::grid(h, w),
+                    crate::backbone::CHANNELS,
+                    self.grid,
+                    self.feature_dim,
+                    self.feature_strategy
+                ));
+            }
         }
         self.eef_ranges()?;
         Ok(())

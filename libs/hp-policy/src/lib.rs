@@ -8,6 +8,7 @@
 //! the CVAE noise) comes from `hp_core::rng` keyed by the seed, so training on the CPU is
 //! a pure function of its inputs.
 
+pub mod backbone;
 pub mod checkpoint;
 pub mod config;
 pub mod features;
@@ -18,7 +19,7 @@ pub mod optim;
 pub mod params;
 pub mod sampler;
 
-pub use config::{CameraPos, DecoderOutput, FeatureStrategy, PolicyConfig};
+pub use config::{Backbone, CameraPos, DecoderOutput, FeatureStrategy, PolicyConfig};
 pub use loss::Loss;
 pub use model::{Inputs, Outputs, Policy, Target};
 pub use optim::{AdamW, AdamWConfig};

@@ -2,7 +2,7 @@
 
 use candle_core::{DType, Device, Tensor};
 
-use crate::config::{CameraPos, DecoderOutput, PolicyConfig};
+use crate::config::{Backbone, CameraPos, DecoderOutput, PolicyConfig};
 use crate::nn::{AttentionWeights, Dropout, attention, layer_norm, linear, padding_mask};
 use crate::params::{POS_TABLE, Params};
 use crate::{PolicyError, Result};
@@ -11,7 +11,8 @@ const LN_EPS: f64 = 1e-5;
 
 /// One batch of model inputs.
 pub struct Inputs<'a> {
-    /// (B, K, C_in, h, w).
+    /// (B, K, C_in, h, w) feature maps; for a trainable backbone (`resnet18`) the
+    /// (B, K, 3, H, W) ImageNet-normalised pixels instead.
     pub features: &'a Tensor,
     /// (B, S).
     pub qpos: &'a Tensor,
@@ -218,9 +219,36 @@ impl Policy {
         Ok((info.narrow(1, 0, l)?, info.narrow(1, l, l)?))
     }
 
+    /// A trainable backbone's maps (B, K, 512, h, w) of (B, K, 3, H, W) pixels.
+    fn backbone_maps(&self, pixels: &Tensor) -> Result<Tensor> {
+        let c = &self.config;
+        let (b, k, ch, h, w) = pixels.dims5()?;
+        if ch != 3 || [h, w] != c.image_size {
+            return Err(PolicyError::Input(format!(
+                "pixels are {:?}, the resnet18 backbone takes (B, {}, 3, {}, {})",
+                pixels.dims(),
+                c.cameras,
+                c.image_size[0],
+                c.image_size[1]
+            )));
+        }
+        let get = |name: &str| self.params.get(name);
+        let y = crate::backbone::forward(&pixels.reshape((b * k, ch, h, w))?, &get)?;
+        let (_, cout, gh, gw) = y.dims4()?;
+        Ok(y.reshape((b, k, cout, gh, gw))?)
+    }
+
     /// The image tokens (B, h·K·w, D).
     fn image_tokens(&self, features: &Tensor) -> Result<Tensor> {
         let c = &self.config;
+        let maps;
+        let features = match c.backbone {
+            Backbone::Dinov2 => features,
+            Backbone::Resnet18 => {
+                maps = self.backbone_maps(features)?;
+                &maps
+            }
+        };
         let (b, k, cin, h, w) = features.dims5()?;
         let [gh, gw] = c.grid;
         if k != c.cameras || cin != c.feature_channels() || h != gh || w != gw {

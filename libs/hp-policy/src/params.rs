@@ -8,7 +8,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor, Var};
 use hp_core::rng::Rng;
 
-use crate::config::PolicyConfig;
+use crate::config::{Backbone, PolicyConfig};
 use crate::{PolicyError, Result};
 
 /// How a parameter is initialised from scratch.
@@ -22,6 +22,10 @@ pub enum Init {
     Normal,
     /// Xavier-uniform: U(±√(6/(fan_in + fan_out))).
     Xavier,
+    /// torchvision's convolutions: `kaiming_normal_(mode = "fan_out")`, N(0, 2/fan_out).
+    KaimingFanOut {
+        fan_out: usize,
+    },
     Ones,
     Zeros,
 }
@@ -32,6 +36,8 @@ pub struct ParamSpec {
     pub name: String,
     pub shape: Vec<usize>,
     pub init: Init,
+    /// A parameter the optimizer updates; `false`: a buffer (saved, loaded, no gradient).
+    pub trainable: bool,
 }
 
 fn push(out: &mut Vec<ParamSpec>, name: String, shape: &[usize], init: Init) {
@@ -39,6 +45,7 @@ fn push(out: &mut Vec<ParamSpec>, name: String, shape: &[usize], init: Init) {
         name,
         shape: shape.to_vec(),
         init,
+        trainable: true,
     });
 }
 
@@ -91,8 +98,18 @@ fn encoder_layer(out: &mut Vec<ParamSpec>, prefix: &str, c: &PolicyConfig, xavie
     layer_norm(out, &format!("{prefix}.norm2"), d);
 }
 
-/// Every parameter of the model in a fixed order (names as PyTorch's `state_dict`).
+/// Every parameter and loaded buffer of the model in a fixed order (names as PyTorch's
+/// `state_dict`): the trunk's, then the trainable backbone's when there is one.
 pub fn param_specs(c: &PolicyConfig) -> Vec<ParamSpec> {
+    let mut out = trunk_specs(c);
+    if c.backbone == Backbone::Resnet18 {
+        out.extend(crate::backbone::specs());
+    }
+    out
+}
+
+/// The transformer's parameters (every backbone but the frozen DINOv2 feeds it).
+fn trunk_specs(c: &PolicyConfig) -> Vec<ParamSpec> {
     let (d, l) = (c.hidden_dim, c.latent_dim);
     let mut out = Vec::new();
     for i in 0..c.enc_layers {
@@ -241,10 +258,27 @@ impl Params {
         Ok(BTreeMap::from([(POS_TABLE.to_string(), t)]))
     }
 
+    fn from_specs(
+        c: &PolicyConfig,
+        device: &Device,
+        tensors: impl IntoIterator<Item = (ParamSpec, Tensor)>,
+    ) -> Result<Params> {
+        let mut vars = BTreeMap::new();
+        let mut buffers = Params::buffers(c, device)?;
+        for (spec, t) in tensors {
+            if spec.trainable {
+                vars.insert(spec.name, Var::from_tensor(&t)?);
+            } else {
+                buffers.insert(spec.name, t);
+            }
+        }
+        Ok(Params { vars, buffers })
+    }
+
     /// Fresh parameters: PyTorch's initialisation rules with a seeded stream per name.
     pub fn init(c: &PolicyConfig, seed: u64, device: &Device) -> Result<Params> {
         c.validate()?;
-        let mut vars = BTreeMap::new();
+        let mut out = Vec::new();
         for spec in param_specs(c) {
             let n: usize = spec.shape.iter().product();
             let mut rng = Rng::keyed(seed, spec.name.as_bytes(), 0, 0);
@@ -262,23 +296,30 @@ impl Params {
                     (0..n).map(|_| rng.range(-b, b) as f32).collect()
                 }
                 Init::Normal => (0..n).map(|_| normal(&mut rng) as f32).collect(),
+                Init::KaimingFanOut { fan_out } => {
+                    let std = (2.0 / fan_out as f64).sqrt();
+                    (0..n).map(|_| (std * normal(&mut rng)) as f32).collect()
+                }
             };
             let t = Tensor::from_vec(v, spec.shape.as_slice(), device)?;
-            vars.insert(spec.name, Var::from_tensor(&t)?);
+            out.push((spec, t));
         }
-        Ok(Params {
-            vars,
-            buffers: Params::buffers(c, device)?,
-        })
+        Params::from_specs(c, device, out)
     }
 
     /// The parity `pattern` initialisation (`schemas/hp.policy.v1.md`).
     pub fn pattern(c: &PolicyConfig, device: &Device) -> Result<Params> {
         c.validate()?;
-        let mut specs = param_specs(c);
-        specs.sort_by(|a, b| a.name.cmp(&b.name));
-        let mut vars = BTreeMap::new();
-        for (k, spec) in specs.into_iter().enumerate() {
+        let mut trunk = trunk_specs(c);
+        trunk.sort_by(|a, b| a.name.cmp(&b.name));
+        let mut backbone = if c.backbone == Backbone::Resnet18 {
+            crate::backbone::specs()
+        } else {
+            Vec::new()
+        };
+        backbone.sort_by(|a, b| a.name.cmp(&b.name));
+        let mut out = Vec::new();
+        for (k, spec) in trunk.into_iter().enumerate() {
             let n: usize = spec.shape.iter().product();
             let t = if is_layer_norm(&spec.name) {
                 let v: f32 = if spec.name.ends_with(".weight") {
@@ -295,12 +336,31 @@ impl Params {
                 };
                 pattern_tensor(&spec.shape, k as u64, 1.0 / (fan_in as f64).sqrt(), device)?
             };
-            vars.insert(spec.name, Var::from_tensor(&t)?);
+            out.push((spec, t));
         }
-        Ok(Params {
-            vars,
-            buffers: Params::buffers(c, device)?,
-        })
+        // The backbone: k = 2000 + its index among the sorted backbone names; convolutions
+        // as the trunk's (1/√fan_in: Kaiming's 2/fan_in makes every residual block double
+        // the activations, and the f32 gradients then lose 1e-3 to rounding in PyTorch
+        // itself); batch norms near the identity (positive variance).
+        for (j, spec) in backbone.into_iter().enumerate() {
+            let k = 2000 + j as u64;
+            let shape = spec.shape.as_slice();
+            let p = |scale: f64| pattern_tensor(shape, k, scale, device);
+            let t = if crate::backbone::is_batch_norm(&spec.name) {
+                if spec.name.ends_with(".running_var") {
+                    (p(0.5)? + 1.0)?
+                } else if spec.name.ends_with(".weight") {
+                    (p(0.25)? + 1.0)?
+                } else {
+                    p(0.1)?
+                }
+            } else {
+                let fan_in: usize = spec.shape[1..].iter().product();
+                p(1.0 / (fan_in as f64).sqrt())?
+            };
+            out.push((spec, t));
+        }
+        Params::from_specs(c, device, out)
     }
 
     /// Load a `state_dict` file: every expected tensor present with its shape and f32, no
@@ -310,26 +370,14 @@ impl Params {
         let mut map = candle_core::safetensors::load(path, device).map_err(|e| {
             PolicyError::Checkpoint(format!("{}: cannot read safetensors: {e}", path.display()))
         })?;
-        let mut vars = BTreeMap::new();
+        let mut out = Vec::new();
         for spec in param_specs(c) {
-            let t = map.remove(&spec.name).ok_or_else(|| {
-                PolicyError::Checkpoint(format!("{}: missing `{}`", path.display(), spec.name))
-            })?;
-            if t.dims() != spec.shape.as_slice() || t.dtype() != DType::F32 {
-                return Err(PolicyError::Checkpoint(format!(
-                    "{}: `{}` is {:?} {:?}, expected {:?} F32",
-                    path.display(),
-                    spec.name,
-                    t.dtype(),
-                    t.dims(),
-                    spec.shape
-                )));
-            }
-            vars.insert(spec.name, Var::from_tensor(&t)?);
+            let t = take(&mut map, &spec, &spec.name, path)?;
+            out.push((spec, t));
         }
-        let buffers = Params::buffers(c, device)?;
+        let params = Params::from_specs(c, device, out)?;
         if let Some(t) = map.remove(POS_TABLE) {
-            let want = &buffers[POS_TABLE];
+            let want = &params.buffers[POS_TABLE];
             let ok = t.dims() == want.dims()
                 && crate::nn::max_abs_diff(&t.to_dtype(DType::F32)?, want)? <= 1e-6;
             if !ok {
@@ -345,7 +393,56 @@ impl Params {
                 path.display()
             )));
         }
-        Ok(Params { vars, buffers })
+        Ok(params)
+    }
+
+    /// Replace the backbone's tensors by a pretrained ResNet-18 file: torchvision's names
+    /// (`conv1.weight`, `layer1.0.bn1.running_mean`, …; `fc.*` and `num_batches_tracked`
+    /// are ignored) or ACT's (`model.backbones.0.0.body.` + those). Returns how many
+    /// tensors were replaced.
+    pub fn load_backbone(&mut self, c: &PolicyConfig, path: &Path) -> Result<usize> {
+        if c.backbone != Backbone::Resnet18 {
+            return Err(PolicyError::Checkpoint(format!(
+                "{}: backbone weights given, but the backbone is {:?}",
+                path.display(),
+                c.backbone
+            )));
+        }
+        let device = self.get(POS_TABLE)?.device().clone();
+        let raw = candle_core::safetensors::load(path, &device).map_err(|e| {
+            PolicyError::Checkpoint(format!("{}: cannot read safetensors: {e}", path.display()))
+        })?;
+        let prefix = crate::backbone::PREFIX;
+        let mut map: HashMap<String, Tensor> = raw
+            .into_iter()
+            .map(|(k, v)| match k.strip_prefix(prefix) {
+                Some(rest) => (rest.to_string(), v),
+                None => (k, v),
+            })
+            .collect();
+        let specs = crate::backbone::specs();
+        for spec in &specs {
+            let short = &spec.name[prefix.len()..];
+            let t = take(&mut map, spec, short, path)?;
+            match self.vars.get(&spec.name) {
+                Some(v) => v.set(&t)?,
+                None => {
+                    self.buffers.insert(spec.name.clone(), t);
+                }
+            }
+        }
+        let mut extra: Vec<&String> = map
+            .keys()
+            .filter(|k| !k.starts_with("fc.") && !k.ends_with(".num_batches_tracked"))
+            .collect();
+        extra.sort();
+        if let Some(k) = extra.first() {
+            return Err(PolicyError::Checkpoint(format!(
+                "{}: unexpected tensor `{k}` (not a ResNet-18)",
+                path.display()
+            )));
+        }
+        Ok(specs.len())
     }
 
     /// Every parameter and buffer, as a `state_dict` file (deterministic bytes).
@@ -374,6 +471,30 @@ impl Params {
     pub fn numel(&self) -> usize {
         self.vars.values().map(|v| v.elem_count()).sum()
     }
+}
+
+/// Remove tensor `key` from a loaded file as `spec` wants it: its shape, f32 (f16 and
+/// bf16 are widened).
+fn take(
+    map: &mut HashMap<String, Tensor>,
+    spec: &ParamSpec,
+    key: &str,
+    path: &Path,
+) -> Result<Tensor> {
+    let t = map
+        .remove(key)
+        .ok_or_else(|| PolicyError::Checkpoint(format!("{}: missing `{key}`", path.display())))?;
+    let float = matches!(t.dtype(), DType::F32 | DType::F16 | DType::BF16);
+    if t.dims() != spec.shape.as_slice() || !float {
+        return Err(PolicyError::Checkpoint(format!(
+            "{}: `{key}` is {:?} {:?}, expected {:?} F32",
+            path.display(),
+            t.dtype(),
+            t.dims(),
+            spec.shape
+        )));
+    }
+    Ok(t.to_dtype(DType::F32)?)
 }
 
 /// A standard normal draw (Box–Muller on the seeded stream).

@@ -33,6 +33,8 @@ fn tiny(decoder_output: DecoderOutput) -> PolicyConfig {
         camera_pos: crate::CameraPos::Hat,
         kl_weight: 10.0,
         eef_weight: 2.0,
+        backbone: crate::Backbone::Dinov2,
+        image_size: [0, 0],
     }
 }
 
@@ -66,9 +68,12 @@ fn batch(c: &PolicyConfig, b: usize) -> Batch {
     for q in c.chunk - 2..c.chunk {
         pad[(b - 1) * c.chunk + q] = 1;
     }
+    let features = match c.backbone {
+        crate::Backbone::Dinov2 => [b, c.cameras, c.feature_channels(), h, w],
+        crate::Backbone::Resnet18 => [b, c.cameras, 3, c.image_size[0], c.image_size[1]],
+    };
     Batch {
-        features: pattern_tensor(&[b, c.cameras, c.feature_channels(), h, w], 1000, 1.0, &dev)
-            .unwrap(),
+        features: pattern_tensor(&features, 1000, 1.0, &dev).unwrap(),
         qpos: pattern_tensor(&[b, c.state_dim], 1001, 1.0, &dev).unwrap(),
         actions: pattern_tensor(&[b, c.chunk, c.action_dim], 1002, 1.0, &dev).unwrap(),
         is_pad: Tensor::from_vec(pad, (b, c.chunk), &dev).unwrap(),
@@ -91,8 +96,15 @@ fn train_step(policy: &Policy, opt: &mut AdamW, bt: &Batch, step: u64) -> f32 {
 /// zeros.
 #[test]
 fn every_parameter_gets_a_gradient() {
-    for dec in [DecoderOutput::First, DecoderOutput::Last] {
-        let c = tiny(dec);
+    let cases = [
+        tiny(DecoderOutput::First),
+        tiny(DecoderOutput::Last),
+        // The trainable ResNet-18: layer2–4 get gradients, conv1/layer1/batch norms are
+        // buffers (DETR's rule) and get none.
+        tiny(DecoderOutput::Last).with_resnet18(64, 96),
+    ];
+    for c in cases {
+        let dec = c.decoder_output;
         let policy = Policy::new(c.clone(), Params::init(&c, 3, &Device::Cpu).unwrap()).unwrap();
         let bt = batch(&c, 3);
         // At initialisation the attention biases are 0, which zeroes a few more gradients
@@ -151,6 +163,22 @@ fn every_parameter_gets_a_gradient() {
             smallest > 1e-5,
             "{dec:?}: the smallest real gradient is {smallest}"
         );
+        if c.backbone == crate::Backbone::Resnet18 {
+            let prefix = crate::backbone::PREFIX;
+            let trained = policy.params.vars.keys().filter(|n| n.starts_with(prefix));
+            assert_eq!(
+                trained.count(),
+                15,
+                "layer2–4: 2 blocks × 2 convs + downsample"
+            );
+            let frozen = policy
+                .params
+                .buffers
+                .keys()
+                .filter(|n| n.starts_with(prefix));
+            // conv1 + bn1, layer1 (2 × (2 convs + 2 batch norms of 4)), layers 2–4 (5 batch norms of 4).
+            assert_eq!(frozen.count(), 1 + 4 + 2 * (2 + 2 * 4) + 3 * 5 * 4);
+        }
     }
 }
 
@@ -449,6 +477,7 @@ fn small_policy_equals_pytorch() {
         beta2: o["betas"][1].as_f64().unwrap(),
         eps: o["eps"].as_f64().unwrap(),
         weight_decay: o["weight_decay"].as_f64().unwrap(),
+        ..AdamWConfig::default()
     });
     let losses = vals(&want["losses"]);
     let steps = losses.len();
@@ -489,13 +518,14 @@ fn small_policy_equals_pytorch() {
 /// One full-size `hat` step (73 M parameters, the `pattern` weights and batch, so nothing
 /// large is committed) against PyTorch: loss terms, outputs, every gradient (sum, L2 and
 /// samples) and the weights after one AdamW step.
-#[test]
-fn full_hat_step_equals_pytorch() {
-    let meta = json("hat1.expected.json");
+/// One `pattern` case of the reference (`hat1`, `resnet1`): the forward pass, the loss
+/// terms, every gradient's sum, L2 and samples, the parameters' samples after one AdamW
+/// step, and the total loss of `meta["losses"]` steps when listed. `input` names the
+/// image input (`features` or `pixels`), `pad_last` the padded steps of sample 1.
+fn pattern_case(meta: &serde_json::Value, input: &str, pad_last: usize) -> (usize, f64) {
     let c = config_from(&meta["config"]);
     let dev = Device::Cpu;
     let params = Params::pattern(&c, &dev).unwrap();
-    assert_eq!(params.numel(), 73_120_833);
     let policy = Policy::new(c.clone(), params).unwrap();
     let sh = &meta["batch"]["shapes"];
     let shape = |k: &str| -> Vec<usize> {
@@ -508,26 +538,23 @@ fn full_hat_step_equals_pytorch() {
     };
     let keys = &meta["batch"]["pattern_keys"];
     let pat = |k: &str| pattern_tensor(&shape(k), keys[k].as_u64().unwrap(), 1.0, &dev).unwrap();
-    let (features, qpos, actions, eps) = (pat("features"), pat("qpos"), pat("actions"), pat("eps"));
-    let mut pad = vec![0u8; 200];
-    for q in 70..100 {
-        pad[100 + q] = 1;
+    let (features, qpos, actions, eps) = (pat(input), pat("qpos"), pat("actions"), pat("eps"));
+    let q = c.chunk;
+    let mut pad = vec![0u8; 2 * q];
+    for p in &mut pad[2 * q - pad_last..] {
+        *p = 1;
     }
-    let is_pad = Tensor::from_vec(pad, (2, 100), &dev).unwrap();
-    let out = policy
-        .forward(
-            &Inputs {
-                features: &features,
-                qpos: &qpos,
-                target: Some(Target {
-                    actions: &actions,
-                    is_pad: &is_pad,
-                    eps: &eps,
-                }),
-            },
-            &mut Dropout::off(),
-        )
-        .unwrap();
+    let is_pad = Tensor::from_vec(pad, (2, q), &dev).unwrap();
+    let inputs = Inputs {
+        features: &features,
+        qpos: &qpos,
+        target: Some(Target {
+            actions: &actions,
+            is_pad: &is_pad,
+            eps: &eps,
+        }),
+    };
+    let out = policy.forward(&inputs, &mut Dropout::off()).unwrap();
     let loss = Loss::compute(&c, &out, &actions, &is_pad).unwrap();
     for (name, t) in [
         ("l1", &loss.l1),
@@ -627,10 +654,76 @@ fn full_hat_step_equals_pytorch() {
             assert!(d <= tol, "{name}[{i}] after one step: {} vs {w}", v[i]);
         }
     }
+    // Further steps: the total loss before each update.
+    if let Some(losses) = meta["losses"].as_array() {
+        for (t, w) in losses.iter().enumerate().skip(1) {
+            let out = policy.forward(&inputs, &mut Dropout::off()).unwrap();
+            let loss = Loss::compute(&c, &out, &actions, &is_pad).unwrap();
+            let (g, w) = (scalar(&loss.total), w.as_f64().unwrap());
+            assert!(
+                (g - w).abs() <= 1e-5 * w.abs(),
+                "loss at step {t}: {g} vs {w}"
+            );
+            let grads = loss.total.backward().unwrap();
+            opt.step(&policy.params.vars, &grads).unwrap();
+        }
+    }
+    (checked, worst)
+}
+
+#[test]
+fn full_hat_step_equals_pytorch() {
+    let meta = json("hat1.expected.json");
+    let c = config_from(&meta["config"]);
+    assert_eq!(
+        Params::pattern(&c, &Device::Cpu).unwrap().numel(),
+        73_120_833
+    );
+    let (checked, worst) = pattern_case(&meta, "features", 30);
     assert!(checked > 1500);
     eprintln!(
         "full hat step vs PyTorch: {checked} gradient samples, worst {worst:e} of the tensor's largest"
     );
+}
+
+/// The trainable ResNet-18 (ACT's backbone) against torchvision's: its `layer4` map, the
+/// loss, every gradient (conv1/layer1 frozen: none, as `requires_grad = False`), one step
+/// of the two-group AdamW (backbone at `lr_backbone`), and the loss over five steps.
+#[test]
+fn resnet_backbone_equals_torchvision() {
+    let meta = json("resnet1.expected.json");
+    let c = config_from(&meta["config"]);
+    let dev = Device::Cpu;
+    let params = Params::pattern(&c, &dev).unwrap();
+    let get = |n: &str| params.get(n);
+    let shape: Vec<usize> = meta["batch"]["shapes"]["pixels"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as usize)
+        .collect();
+    let pixels = pattern_tensor(&shape, 1000, 1.0, &dev).unwrap();
+    let cam0 = pixels.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
+    let map = crate::backbone::forward(&cam0, &get).unwrap();
+    let want = &meta["backbone_out_cam0"];
+    let v = vals(&map);
+    let sum: f64 = v.iter().map(|&x| f64::from(x)).sum();
+    let ws = want["sum"].as_f64().unwrap();
+    assert!(
+        (sum - ws).abs() <= 1e-5 * ws.abs(),
+        "layer4 sum {sum} vs {ws}"
+    );
+    for (j, w) in want["samples"].as_array().unwrap().iter().enumerate() {
+        let i = ((j as u64 * 2654435761 + 12345) % v.len() as u64) as usize;
+        let w = w.as_f64().unwrap();
+        assert!(
+            (f64::from(v[i]) - w).abs() <= 1e-5 * w.abs().max(1.0),
+            "layer4[{i}]"
+        );
+    }
+    let (checked, worst) = pattern_case(&meta, "pixels", 2);
+    assert!(checked > 500, "{checked}");
+    eprintln!("resnet18 vs torchvision: {checked} gradient samples, worst {worst:e}");
 }
 
 /// A checkpoint folder round-trips (the loaded model predicts what the saved one did, and
@@ -639,15 +732,27 @@ fn full_hat_step_equals_pytorch() {
 /// check-checkpoint` (PyTorch loading it strictly, without our code).
 #[test]
 fn checkpoints_round_trip_and_load_into_pytorch() {
-    use crate::checkpoint::{
-        self, CheckpointConfig, GroupTables, Loaded, Normalization, Space, Table,
-    };
     let mut c = tiny(DecoderOutput::First);
     c.state_dim = 128;
     c.action_dim = 128;
+    checkpoint_case(&c, "policy-checkpoint");
+    // With the trainable ResNet-18: its parameters and batch-norm buffers travel too.
+    checkpoint_case(
+        &c.clone().with_resnet18(64, 96),
+        "policy-checkpoint-resnet18",
+    );
+}
+
+fn checkpoint_case(c: &PolicyConfig, name: &str) {
+    use crate::checkpoint::{
+        self, CheckpointConfig, GroupTables, Loaded, Normalization, Space, Table,
+    };
+    let c = c.clone();
     let dev = Device::Cpu;
     let params = Params::init(&c, 21, &dev).unwrap();
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/policy-checkpoint");
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../target")
+        .join(name);
     let _ = std::fs::remove_dir_all(&dir);
     let table = |k: f64| Table {
         mean: (0..54).map(|i| k * i as f64 / 54.0).collect(),
@@ -720,4 +825,25 @@ fn checkpoints_round_trip_and_load_into_pytorch() {
     let e = Loaded::load(&dir, &dev).err().unwrap().to_string();
     assert!(e.contains("normalization.json"), "{e}");
     checkpoint::save(&dir, &policy.params, &cfg, &norm).unwrap();
+}
+
+/// The optimizer's moments hold no autograd history: a leaf's gradient can record the ops
+/// that made it (a convolution's kernel gradient convolves the forward activations), and
+/// moments built from it kept every step's graph alive (+426 MB a step on ResNet-18
+/// before the fix).
+#[test]
+fn optimizer_state_keeps_no_graph() {
+    let c = tiny(DecoderOutput::Last).with_resnet18(32, 32);
+    let policy = Policy::new(c.clone(), Params::init(&c, 3, &Device::Cpu).unwrap()).unwrap();
+    let bt = batch(&c, 2);
+    let mut opt = AdamW::new(AdamWConfig::default());
+    train_step(&policy, &mut opt, &bt, 0);
+    let state = opt.state_tensors().unwrap();
+    assert!(state.len() > 100);
+    let tracking: Vec<&String> = state
+        .iter()
+        .filter(|(_, t)| t.track_op())
+        .map(|(k, _)| k)
+        .collect();
+    assert!(tracking.is_empty(), "moments with a graph: {tracking:?}");
 }

@@ -14,7 +14,7 @@
 //! job's scratch folder; a rerun after a kill continues from there and reaches the same
 //! weights as an uninterrupted run (every draw is keyed by the step).
 //!
-//! `train predict --checkpoint DIR --shards DIR --episode ID --weights FILE` prints the
+//! `train predict --checkpoint DIR --shards DIR --episode ID [--weights FILE]` prints the
 //! denormalized chunks at the authors' replanning points (every `chunk − 10` frames).
 
 use std::path::{Path, PathBuf};
@@ -28,7 +28,7 @@ use hp_policy::checkpoint::{self, CheckpointConfig, Loaded, Normalization, Space
 use hp_policy::nn::Dropout;
 use hp_policy::params::normal;
 use hp_policy::sampler::{Draw, Episode, Sampler};
-use hp_policy::{AdamW, AdamWConfig, Inputs, Loss, Params, Policy, PolicyConfig, Target};
+use hp_policy::{AdamW, AdamWConfig, Backbone, Inputs, Loss, Params, Policy, PolicyConfig, Target};
 use serde_json::{Value, json};
 
 mod data;
@@ -71,8 +71,33 @@ fn description() -> StageDescription {
     .param(
         "weights",
         ParamType::Path,
-        None,
-        "frozen DINOv2 safetensors (facebook/dinov2-small layout; config.json beside it)",
+        Some(json!("")),
+        "frozen DINOv2 safetensors (facebook/dinov2-small layout; config.json beside it); \
+         required with backbone = dinov2",
+    )
+    .param(
+        "backbone",
+        ParamType::String,
+        Some(json!("dinov2")),
+        "dinov2 (HAT: frozen, outside the model) or resnet18 (ACT: trained, layer2–4)",
+    )
+    .param(
+        "image_size",
+        ParamType::String,
+        Some(json!("96x128")),
+        "HxW pixels of the resnet18 input (grid ⌈H/32⌉×⌈W/32⌉; ACT's cameras: 480x640)",
+    )
+    .param(
+        "lr_backbone",
+        ParamType::Float,
+        Some(json!(1e-5)),
+        "AdamW learning rate of the resnet18 backbone (ACT: 1e-5)",
+    )
+    .param(
+        "backbone_weights",
+        ParamType::Path,
+        Some(json!("")),
+        "pretrained ResNet-18 safetensors (torchvision names); empty = torchvision's random init",
     )
     .param("steps", ParamType::Int, Some(json!(200)), "optimizer steps")
     .param(
@@ -432,6 +457,32 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let weights = PathBuf::from(job.param_str("weights")?);
     let preset = job.param_str("preset")?;
     let mut model = PolicyConfig::preset(preset).map_err(StageError::from_error)?;
+    let backbone = job.param_str("backbone")?;
+    match backbone {
+        "dinov2" => {}
+        "resnet18" => {
+            let size = job.param_str("image_size")?;
+            let bad = || {
+                StageError::internal(format!(
+                    "parameter `image_size`: `{size}` is not HxW (e.g. 96x128)"
+                ))
+            };
+            let (h, w) = size.split_once('x').ok_or_else(bad)?;
+            let (h, w): (usize, usize) = (
+                h.trim().parse().map_err(|_| bad())?,
+                w.trim().parse().map_err(|_| bad())?,
+            );
+            if h == 0 || w == 0 || h > 4096 || w > 4096 {
+                return Err(bad());
+            }
+            model = model.with_resnet18(h, w);
+        }
+        other => {
+            return Err(StageError::internal(format!(
+                "parameter `backbone`: `{other}` is not dinov2 or resnet18"
+            )));
+        }
+    }
     let space_name = job.param_str("space")?;
     let space = Space::from_name(space_name).ok_or_else(|| {
         StageError::internal(format!(
@@ -448,14 +499,24 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     if dropout >= 0.0 {
         model.dropout = dropout;
     }
-    let mut enc = Encoder::load(
-        &weights,
-        model.feature_strategy,
-        job.param_f64("feature_cache_mb")?,
-        &device,
-    )?;
-    model.feature_dim = enc.model.config.hidden_size;
+    let cache_mb = job.param_f64("feature_cache_mb")?;
+    let mut enc = match model.backbone {
+        Backbone::Dinov2 => {
+            if weights.as_os_str().is_empty() {
+                return Err(StageError::internal(
+                    "parameter `weights`: the dinov2 backbone needs its safetensors file",
+                ));
+            }
+            let enc = Encoder::load(&weights, model.feature_strategy, cache_mb, &device)?;
+            if let Some(m) = &enc.model {
+                model.feature_dim = m.config.hidden_size;
+            }
+            enc
+        }
+        Backbone::Resnet18 => Encoder::pixels(cache_mb, &device),
+    };
     model.validate().map_err(StageError::from_error)?;
+    let backbone_weights = PathBuf::from(job.param_str("backbone_weights")?);
     let s = Settings {
         model: model.clone(),
         space,
@@ -470,6 +531,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         adam: AdamWConfig {
             lr: job.param_f64("lr")?,
             weight_decay: job.param_f64("weight_decay")?,
+            lr_backbone: job.param_f64("lr_backbone")?,
             ..AdamWConfig::default()
         },
     };
@@ -546,7 +608,17 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             (p, o, g)
         }
         None => (
-            Params::init(&model, s.seed, &device).map_err(StageError::from_error)?,
+            {
+                let mut p =
+                    Params::init(&model, s.seed, &device).map_err(StageError::from_error)?;
+                if !backbone_weights.as_os_str().is_empty() {
+                    let n = p.load_backbone(&model, &backbone_weights).map_err(|e| {
+                        StageError::bad_input(&backbone_weights, None, e.to_string())
+                    })?;
+                    tracing::info!("backbone: {n} tensors from {}", backbone_weights.display());
+                }
+                p
+            },
             AdamW::new(s.adam),
             Progress {
                 step: 0,
@@ -598,10 +670,19 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         }
     }
     let out = job.output_dir("checkpoint")?;
-    let weights_digest = hp_core::digest::hash_file_bytes(&weights)
-        .map_err(|e| StageError::io(&weights, e))?
-        .1
-        .to_string();
+    let digest_of = |p: &Path| -> Result<Value, StageError> {
+        if p.as_os_str().is_empty() {
+            return Ok(Value::Null);
+        }
+        Ok(json!(
+            hp_core::digest::hash_file_bytes(p)
+                .map_err(|e| StageError::io(p, e))?
+                .1
+                .to_string()
+        ))
+    };
+    let weights_digest = digest_of(&weights)?;
+    let backbone_digest = digest_of(&backbone_weights)?;
     let shards_digest = job
         .inputs
         .get("shards")
@@ -613,6 +694,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     // The parameters as given, but no path of this machine: the weights by content.
     let mut params_rec = job.params.clone();
     params_rec.remove("weights");
+    params_rec.remove("backbone_weights");
     let cfg = CheckpointConfig {
         schema: checkpoint::SCHEMA.into(),
         model: model.clone(),
@@ -620,7 +702,8 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         step: progress.step,
         provenance: json!({
             "shards_digest": shards_digest, "stats_digest": store.index.stats_digest,
-            "dinov2_digest": weights_digest, "params": params_rec,
+            "dinov2_digest": weights_digest, "backbone_weights_digest": backbone_digest,
+            "params": params_rec,
             "train_episodes": train_eps.len(), "val_episodes": val_eps.len(),
         }),
     };
@@ -638,7 +721,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     Ok(())
 }
 
-/// `train predict --checkpoint DIR --shards DIR --episode ID --weights FILE`.
+/// `train predict --checkpoint DIR --shards DIR --episode ID [--weights FILE]`.
 fn predict_cli(args: &[String]) -> ExitCode {
     hp_core::stage::init_logging();
     let get = |flag: &str| -> Option<String> {
@@ -646,15 +729,16 @@ fn predict_cli(args: &[String]) -> ExitCode {
             .position(|a| a == flag)
             .and_then(|i| args.get(i + 1).cloned())
     };
-    let (Some(ckpt), Some(shards), Some(id), Some(weights)) = (
-        get("--checkpoint"),
-        get("--shards"),
-        get("--episode"),
-        get("--weights"),
-    ) else {
-        eprintln!("usage: train predict --checkpoint DIR --shards DIR --episode ID --weights FILE");
+    let (Some(ckpt), Some(shards), Some(id)) =
+        (get("--checkpoint"), get("--shards"), get("--episode"))
+    else {
+        eprintln!(
+            "usage: train predict --checkpoint DIR --shards DIR --episode ID [--weights FILE] \
+             (the DINOv2 weights; not for a resnet18 checkpoint)"
+        );
         return ExitCode::from(2);
     };
+    let weights = get("--weights").unwrap_or_default();
     match predict(
         Path::new(&ckpt),
         Path::new(&shards),
@@ -679,7 +763,15 @@ fn predict(ckpt: &Path, shards: &Path, id: &str, weights: &Path) -> Result<Value
     let device = Device::Cpu;
     let loaded = Loaded::load(ckpt, &device).map_err(StageError::from_error)?;
     let c = loaded.config.model.clone();
-    let mut enc = Encoder::load(weights, c.feature_strategy, 64.0, &device)?;
+    let mut enc = match c.backbone {
+        Backbone::Resnet18 => Encoder::pixels(64.0, &device),
+        Backbone::Dinov2 if weights.as_os_str().is_empty() => {
+            return Err(StageError::internal(
+                "a dinov2 checkpoint needs --weights (the frozen encoder)",
+            ));
+        }
+        Backbone::Dinov2 => Encoder::load(weights, c.feature_strategy, 64.0, &device)?,
+    };
     let index = data::read_index(shards)?;
     let i = index
         .episodes
