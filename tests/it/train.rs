@@ -326,3 +326,49 @@ fn the_resnet18_backbone_trains_on_the_synthetic_world() {
     let p: J = serde_json::from_slice(&o.stdout).unwrap();
     assert!(!p["points"].as_array().unwrap().is_empty());
 }
+
+/// The `encode` stage's features stand in for the online encoder on stored images (its
+/// `grid` = the preset's, the same weights): the run reads them (`features_from_encode`)
+/// and, since both paths keep the same f16 features, reaches a bit-identical checkpoint;
+/// features of another grid are refused with a warning per episode and encoded online.
+#[test]
+fn encode_features_are_used_where_they_fit() {
+    let with_encode = |case: &Case, grid: &str| {
+        manifest(case, &ph2d_inputs(), SHORT);
+        let text = case.read("m.toml").replace(
+            "inputs = { shards = \"shard.shards\" }",
+            "inputs = { shards = \"shard.shards\", features = \"encode.features\" }",
+        );
+        case.manifest(&format!(
+            "{text}[stages.encode]\nuses = \"encode\"\ninputs = {{ episodes = [\"human.episodes\", \"robot.episodes\"] }}\n\
+             params = {{ weights = \"weights/model.safetensors\", outputs = [\"patch\"], grid = \"{grid}\" }}\n"
+        ));
+    };
+    let online = Case::new("train-online");
+    manifest(&online, &ph2d_inputs(), SHORT);
+    online.pipeline(&["run"]).ok();
+    let pre = Case::new("train-encoded");
+    with_encode(&pre, "8x11");
+    pre.pipeline(&["run"]).ok();
+    let r = pre.report();
+    let train = r.stage("train");
+    let used = train["counters"]["features_from_encode"].as_u64().unwrap();
+    assert!(used > 0, "{train}");
+    assert_eq!(train["warnings"].as_array().unwrap().len(), 0, "{train}");
+    let ckpt = "build/out/train/checkpoint/model.safetensors";
+    assert!(
+        std::fs::read(online.dir.join(ckpt)).unwrap() == std::fs::read(pre.dir.join(ckpt)).unwrap(),
+        "encode features and the online encoder give different checkpoints"
+    );
+    let other = Case::new("train-encoded-16x22");
+    with_encode(&other, "16x22");
+    other.pipeline(&["run"]).ok();
+    let r = other.report();
+    let train = r.stage("train");
+    assert_eq!(train["counters"]["features_from_encode"], 0);
+    let w = train["warnings"].as_array().unwrap();
+    assert!(
+        !w.is_empty() && w[0].as_str().unwrap().contains("grid 16x22"),
+        "{w:?}"
+    );
+}

@@ -6,7 +6,7 @@ use candle_core::{Device, Tensor};
 use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
 use hp_dinov2::dinov2::{Dinov2, Dinov2Config};
 use hp_dinov2::features::{self, Selection};
-use hp_dinov2::preprocess::frame_to_pixels;
+use hp_dinov2::preprocess::frame_to_pixels_at;
 use hp_episode::ChannelOrder;
 use serde_json::json;
 
@@ -27,6 +27,12 @@ pub fn description() -> StageDescription {
             "any of patch, cls, inter2, inter5, inter8, inter11 (get_intermediate_layers with the final norm)",
         )
         .param("batch", ParamType::Int, Some(json!(8)), "frames per forward pass (bounds memory)")
+        .param(
+            "grid",
+            ParamType::String,
+            Some(json!("16x22")),
+            "patch grid HxW: the input is 14·grid pixels (the authors' 224×308; train's small preset: 8x11)",
+        )
 }
 
 pub fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
@@ -37,6 +43,21 @@ pub fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let sel = Selection::parse(&outputs)
         .map_err(|e| StageError::internal(format!("parameter `outputs`: {e}")))?;
     let batch = job.param_i64("batch")?.clamp(1, 256) as usize;
+    let grid_text = job.param_str("grid")?;
+    let grid = grid_text
+        .split_once('x')
+        .and_then(|(h, w)| {
+            Some((
+                h.trim().parse::<usize>().ok()?,
+                w.trim().parse::<usize>().ok()?,
+            ))
+        })
+        .filter(|&(h, w)| (1..=256).contains(&h) && (1..=256).contains(&w))
+        .ok_or_else(|| {
+            StageError::internal(format!(
+                "parameter `grid`: `{grid_text}` is not HxW (e.g. 16x22)"
+            ))
+        })?;
     let device = Device::Cpu;
     // A wrong weights file is the manifest's fault, not the episode's: internal (exit 2).
     let model = Dinov2::load(&weights, &Dinov2Config::vit_small(), &device)
@@ -80,8 +101,16 @@ pub fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             let img = hp_episode::jpeg::decode_rgb(jpeg).map_err(|e| {
                 StageError::bad_input(dir, Some(frame), format!("{} image: {e}", cameras[c]))
             })?;
-            let x = frame_to_pixels(&img.px, img.h, img.w, bgr, &device)
-                .map_err(StageError::internal)?;
+            let p = model.config.patch_size;
+            let x = frame_to_pixels_at(
+                &img.px,
+                img.h,
+                img.w,
+                bgr,
+                (grid.0 * p, grid.1 * p),
+                &device,
+            )
+            .map_err(StageError::internal)?;
             pending[c].push(x);
         }
         frame += 1;
@@ -103,7 +132,7 @@ pub fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     md.insert("frames".to_string(), frame.to_string());
     md.insert("cameras".to_string(), cameras.join(","));
     md.insert("selection".to_string(), sel.describe());
-    md.insert("grid".to_string(), "16x22".to_string());
+    md.insert("grid".to_string(), format!("{}x{}", grid.0, grid.1));
     md.insert("model_digest".to_string(), digest.to_string());
     md.insert(
         "channel_order".to_string(),
@@ -221,6 +250,7 @@ mod tests {
                 ),
                 ("outputs".to_string(), json!(["patch", "cls"])),
                 ("batch".to_string(), json!(3)),
+                ("grid".to_string(), json!("16x22")),
             ]),
             inputs: BTreeMap::from([(
                 "episodes".to_string(),

@@ -33,6 +33,16 @@ impl EpisodeInfo {
     }
 }
 
+/// One row of a shard's image table (`schemas/hp.shards.v2.md`).
+pub struct ImageRow {
+    /// The row of the episode's own `images.parquet` (= the `encode` stage's frame).
+    pub source_image: i32,
+    /// 0 = the stored image; k ≥ 1 = augment variant k − 1.
+    pub variant: i32,
+    pub left: Vec<u8>,
+    pub right: Option<Vec<u8>>,
+}
+
 pub struct Index {
     pub episodes: Vec<EpisodeInfo>,
     /// Per shard: the frame and image table files.
@@ -322,11 +332,7 @@ impl Store {
     /// The (left, right) JPEG bytes of row `row` of shard `shard`'s image table. The row
     /// group holding it stays decoded until another is needed: neighbouring rows (one
     /// image's variants, an episode's frames) cost no further reads.
-    pub fn image(
-        &mut self,
-        shard: usize,
-        row: i32,
-    ) -> Result<(Vec<u8>, Option<Vec<u8>>), StageError> {
+    pub fn image(&mut self, shard: usize, row: i32) -> Result<ImageRow, StageError> {
         let path = &self.index.files[shard].1;
         let bad = |why: String| StageError::bad_input(path, None, why);
         let row = u64::try_from(row).map_err(|_| bad(format!("image row {row}")))?;
@@ -345,6 +351,15 @@ impl Store {
             .data()
             .to_vec();
         let right = r.get_bytes(4).ok().map(|b| b.data().to_vec());
-        Ok((left, right))
+        let int = |i: usize, what: &str| {
+            r.get_int(i)
+                .map_err(|e| bad(format!("image row {row}: `{what}`: {e}")))
+        };
+        Ok(ImageRow {
+            source_image: int(1, "source_image")?,
+            variant: int(2, "variant")?,
+            left,
+            right,
+        })
     }
 }

@@ -6,21 +6,126 @@
 //! row): PH2D's patch tokens would be ~2 TB in f16, so encoding online is the path that
 //! scales, and the cache holds what a run revisits.
 
-use std::collections::HashMap;
-use std::path::Path;
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 use hp_core::StageError;
 use hp_dinov2::dinov2::{Dinov2, Dinov2Config};
-use hp_dinov2::features::Selection;
+use hp_dinov2::features::{FrameFile, Selection};
 use hp_policy::{FeatureStrategy, PolicyConfig};
 
 use crate::data::{Cache, Store};
 
+/// The `encode` stage's feature files (`hp.features/1`, one per episode), used for the
+/// stored image (variant 0) of an episode they cover when they fit the model: the same
+/// grid, the same DINOv2 weights (by digest), the tensors the strategy needs. Anything
+/// else is encoded online, with one warning per episode saying why. Only headers are
+/// held; each use reads one frame's bytes.
+pub struct Precomputed {
+    files: BTreeMap<String, PathBuf>,
+    opened: BTreeMap<String, Option<FrameFile>>,
+    model_digest: String,
+    pub used: u64,
+    pub warnings: Vec<String>,
+}
+
+impl Precomputed {
+    pub fn new(files: BTreeMap<String, PathBuf>, model_digest: String) -> Precomputed {
+        Precomputed {
+            files,
+            opened: BTreeMap::new(),
+            model_digest,
+            used: 0,
+            warnings: Vec::new(),
+        }
+    }
+
+    fn file(&mut self, c: &PolicyConfig, episode: &str) -> Option<&FrameFile> {
+        if !self.opened.contains_key(episode) {
+            let path = self.files.get(episode)?;
+            let checked = FrameFile::open(path).and_then(|f| {
+                let grid = format!("{}x{}", c.grid[0], c.grid[1]);
+                let got = |k: &str| f.metadata.get(k).cloned().unwrap_or_default();
+                if got("grid") != grid {
+                    return Err(format!("grid {} ≠ the model's {grid}", got("grid")));
+                }
+                if got("model_digest") != self.model_digest {
+                    return Err("made with other DINOv2 weights (model_digest)".into());
+                }
+                Ok(f)
+            });
+            let entry = match checked {
+                Ok(f) => Some(f),
+                Err(why) => {
+                    let w = format!("episode `{episode}`: encode features not used: {why}");
+                    tracing::warn!("{w}");
+                    self.warnings.push(w);
+                    None
+                }
+            };
+            self.opened.insert(episode.to_string(), entry);
+        }
+        self.opened.get(episode).and_then(Option::as_ref)
+    }
+
+    /// The maps of frame `frame` of `episode`, or `None` (not covered or not fitting).
+    fn maps(
+        &mut self,
+        c: &PolicyConfig,
+        episode: &str,
+        frame: i32,
+    ) -> Result<Option<Tensor>, StageError> {
+        let Some(f) = self.file(c, episode) else {
+            return Ok(None);
+        };
+        let cameras: Vec<String> = f
+            .metadata
+            .get("cameras")
+            .map(|s| s.split(',').map(str::to_string).collect())
+            .unwrap_or_default();
+        let read = || -> Result<Tensor, String> {
+            let frame = usize::try_from(frame).map_err(|_| format!("frame {frame}"))?;
+            let mut tensors = HashMap::new();
+            for cam in &cameras {
+                for (patch, cls) in hp_policy::features::sources(c.feature_strategy, cam) {
+                    for name in std::iter::once(patch).chain(cls) {
+                        // Block 11 with the final norm is the last layer: either name.
+                        let alias = name
+                            .replace(".patch", ".inter11.patch")
+                            .replace(".cls", ".inter11.cls");
+                        let found = [&name, &alias]
+                            .into_iter()
+                            .find(|n| f.frames(n).is_some())
+                            .ok_or_else(|| format!("no `{name}` (encode `outputs`)"))?;
+                        tensors.insert(name.clone(), f.frame(found, frame)?);
+                    }
+                }
+            }
+            hp_policy::features::frame_maps(c, &tensors, &cameras, 0).map_err(|e| e.to_string())
+        };
+        match read() {
+            Ok(t) => {
+                self.used += 1;
+                Ok(Some(t))
+            }
+            Err(why) => {
+                let w = format!("episode `{episode}`: encode features not used: {why}");
+                tracing::warn!("{w}");
+                self.warnings.push(w);
+                self.opened.insert(episode.to_string(), None);
+                Ok(None)
+            }
+        }
+    }
+}
+
 pub struct Encoder {
     /// `None`: pixels for a trainable backbone.
     pub model: Option<Dinov2>,
+    /// The `encode` stage's features, where given.
+    pub pre: Option<Precomputed>,
     sel: Selection,
     cache: Cache<(usize, i32), Tensor>,
     device: Device,
@@ -31,6 +136,7 @@ impl Encoder {
     pub fn pixels(cache_mb: f64, device: &Device) -> Encoder {
         Encoder {
             model: None,
+            pre: None,
             sel: Selection {
                 patch: false,
                 cls: false,
@@ -60,6 +166,7 @@ impl Encoder {
         let sel = Selection::parse(&items).map_err(StageError::internal)?;
         Ok(Encoder {
             model: Some(model),
+            pre: None,
             sel,
             cache: Cache::new((cache_mb.max(0.0) * 1e6) as usize),
             device: device.clone(),
@@ -70,19 +177,29 @@ impl Encoder {
         (self.cache.hits, self.cache.misses)
     }
 
-    /// The maps of image row `row` of an episode's shard.
+    /// The maps of image row `row` of episode `episode`'s shard.
     pub fn maps(
         &mut self,
         store: &mut Store,
         c: &PolicyConfig,
-        shard: usize,
+        (episode, shard): (&str, usize),
         row: i32,
         bgr: bool,
     ) -> Result<Arc<Tensor>, StageError> {
         if let Some(t) = self.cache.get(&(shard, row)) {
             return Ok(t);
         }
-        let (left, right) = store.image(shard, row)?;
+        let image = store.image(shard, row)?;
+        if image.variant == 0
+            && let Some(pre) = &mut self.pre
+            && let Some(maps) = pre.maps(c, episode, image.source_image)?
+        {
+            let bytes = maps.elem_count() * 4;
+            let maps = Arc::new(maps);
+            self.cache.insert((shard, row), maps.clone(), bytes);
+            return Ok(maps);
+        }
+        let (left, right) = (image.left, image.right);
         let path = &store.index.files[shard].1.clone();
         let mut tensors: HashMap<String, Tensor> = HashMap::new();
         let mut cameras = vec!["left".to_string()];

@@ -5,8 +5,10 @@
 //! shards' normalized columns (the state, the chunk of `chunk` actions padded past the
 //! episode's end, the state zeroed with probability `cond_mask_prob` as the authors'
 //! condition dropout) and the frame's image (an augmented variant when the shards carry
-//! them), encodes the images with the frozen DINOv2 (cached), and takes one AdamW step on
-//! L1 + 10·KL + 2·EEF. Validation (every `val_every` steps and before the first) is the
+//! them), encodes the images with the frozen DINOv2 (cached; the `encode` stage's features
+//! stand in for stored images when the optional `features` input is connected and fits) or,
+//! with `backbone = resnet18`, hands the pixels to the model's trainable ResNet-18, and
+//! takes one AdamW step on L1 + 10·KL + 2·EEF. Validation (every `val_every` steps and before the first) is the
 //! masked L1 of the z = 0 prediction on a fixed set of windows of the validation
 //! episodes (`split = val`, or a keyed `val_fraction` of each side when none is labelled).
 //!
@@ -49,6 +51,13 @@ fn description() -> StageDescription {
         PortKind::Artifact,
         data::SHARDS_SCHEMA,
         "training shards with state_norm / action_norm",
+    )
+    .optional_input(
+        "features",
+        PortKind::Collection,
+        hp_dinov2::features::SCHEMA,
+        "the encode stage's DINOv2 features (its `grid` = the preset's, the same weights): \
+         used for stored images; variants and uncovered episodes are encoded online",
     )
     .output(
         "checkpoint",
@@ -341,7 +350,7 @@ fn build(
                 format!("episode `{}` frame {t}: image row {row} + variant {variant} is out of range", info.id),
             )
         })?;
-        maps.push(enc.maps(store, c, info.shard, at, info.bgr)?);
+        maps.push(enc.maps(store, c, (&info.id, info.shard), at, info.bgr)?);
         for _ in 0..c.latent_dim {
             eps.push(normal(&mut rng) as f32);
         }
@@ -515,6 +524,24 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         }
         Backbone::Resnet18 => Encoder::pixels(cache_mb, &device),
     };
+    if job.has_input("features") {
+        if model.backbone != Backbone::Dinov2 {
+            return Err(StageError::internal(
+                "input `features`: DINOv2 features, but the backbone is resnet18",
+            ));
+        }
+        let mut files = std::collections::BTreeMap::new();
+        for ep in job.collection("features")? {
+            let ep = ep?;
+            files.insert(ep.id, ep.path.join("features.safetensors"));
+        }
+        let digest = hp_core::digest::hash_file_bytes(&weights)
+            .map_err(|e| StageError::io(&weights, e))?
+            .1
+            .to_string();
+        tracing::info!("encode features for {} episodes", files.len());
+        enc.pre = Some(encoder::Precomputed::new(files, digest));
+    }
     model.validate().map_err(StageError::from_error)?;
     let backbone_weights = PathBuf::from(job.param_str("backbone_weights")?);
     let s = Settings {
@@ -718,6 +745,10 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     report.count("parameters", policy.params.numel() as u64);
     report.count("feature_cache_hits", hits);
     report.count("feature_cache_misses", misses);
+    if let Some(pre) = &enc.pre {
+        report.count("features_from_encode", pre.used);
+        report.warnings.extend(pre.warnings.iter().cloned());
+    }
     Ok(())
 }
 
@@ -788,7 +819,7 @@ fn predict(ckpt: &Path, shards: &Path, id: &str, weights: &Path) -> Result<Value
     for t in (0..info.frames as usize).step_by(every) {
         let row =
             ep.image[t].ok_or_else(|| StageError::bad_input(shards, Some(t as u64), "no image"))?;
-        let maps = enc.maps(&mut store, &c, info.shard, row, info.bgr)?;
+        let maps = enc.maps(&mut store, &c, (&info.id, info.shard), row, info.bgr)?;
         // The shards store the normalized state: predict from it as it is.
         let p = loaded
             .predict_normalized(&maps, &ep.state_norm[t], &info.embodiment)
