@@ -372,3 +372,25 @@ fn encode_features_are_used_where_they_fit() {
         "{w:?}"
     );
 }
+
+/// `device`: a CPU build (what `scripts/test.sh` builds) refuses CUDA with what to do,
+/// and a wrong name precisely (exit 2, the manifest's fault, not the data's).
+#[test]
+fn a_cpu_build_refuses_cuda_precisely() {
+    for (device, want) in [
+        ("cuda:0", "--features cuda"),
+        ("gpu", "not cpu, cuda or cuda:N"),
+    ] {
+        let case = Case::new(&format!("train-device-{}", device.replace(':', "")));
+        manifest(
+            &case,
+            &ph2d_inputs(),
+            &format!("{SHORT}, device = \"{device}\""),
+        );
+        let run = case.pipeline(&["run"]);
+        assert_eq!(run.code, 2, "{}", run.stderr);
+        let r = case.report();
+        let msg = r.0["failures"][0]["message"].as_str().unwrap().to_string();
+        assert!(msg.contains(want), "{device}: {msg}");
+    }
+}

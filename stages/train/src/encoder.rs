@@ -194,6 +194,9 @@ impl Encoder {
             && let Some(pre) = &mut self.pre
             && let Some(maps) = pre.maps(c, episode, image.source_image)?
         {
+            let maps = maps
+                .to_device(&self.device)
+                .map_err(StageError::from_error)?;
             let bytes = maps.elem_count() * 4;
             let maps = Arc::new(maps);
             self.cache.insert((shard, row), maps.clone(), bytes);

@@ -194,6 +194,12 @@ fn description() -> StageDescription {
         "log the loss every N steps",
     )
     .param(
+        "device",
+        ParamType::String,
+        Some(json!("cpu")),
+        "cpu, or cuda / cuda:N with a build of `--features cuda` (bit-identical resumes are a CPU guarantee)",
+    )
+    .param(
         "feature_cache_mb",
         ParamType::Float,
         Some(json!(512.0)),
@@ -460,8 +466,29 @@ fn load_progress(
     Ok(Some((params, opt, progress)))
 }
 
+/// `cpu`, `cuda` or `cuda:N`; CUDA needs a build with `--features cuda`.
+fn device_of(name: &str) -> Result<Device, StageError> {
+    let ordinal = match name {
+        "cpu" => return Ok(Device::Cpu),
+        "cuda" => Some(0),
+        other => other
+            .strip_prefix("cuda:")
+            .and_then(|n| n.parse::<usize>().ok()),
+    };
+    let ordinal = ordinal.ok_or_else(|| {
+        StageError::internal(format!(
+            "parameter `device`: `{name}` is not cpu, cuda or cuda:N"
+        ))
+    })?;
+    Device::new_cuda(ordinal).map_err(|e| {
+        StageError::internal(format!(
+            "parameter `device`: {name}: {e} (CUDA needs `cargo build --features cuda` and a GPU)"
+        ))
+    })
+}
+
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
-    let device = Device::Cpu;
+    let device = device_of(job.param_str("device")?)?;
     let shards = job.artifact_input("shards")?.to_path_buf();
     let weights = PathBuf::from(job.param_str("weights")?);
     let preset = job.param_str("preset")?;
