@@ -1249,19 +1249,26 @@ def check_checkpoint(d: Path) -> int:
 # bench
 
 
-def bench(preset: str, batch: int, threads: int, steps: int) -> None:
+def bench(preset: str, batch: int, threads: int, steps: int, resnet18: str | None = None) -> None:
     torch.set_num_threads(threads)
     cfg = dict(PRESETS[preset])
+    if resnet18:
+        ih, iw = (int(v) for v in resnet18.split("x"))
+        cfg.update(backbone="resnet18", image_size=[ih, iw], feature_dim=512, feature_strategy="ACT_linear",
+                   grid=[-(-ih // 32), -(-iw // 32)])
     policy = build_policy(cfg)
     policy.train()
     g = torch.Generator().manual_seed(SEED)
     h, w = cfg["grid"]
-    f = torch.randn(batch, cfg["cameras"], c_in(cfg), h, w, generator=g)
+    if resnet18:
+        f = torch.randn(batch, cfg["cameras"], 3, ih, iw, generator=g)
+    else:
+        f = torch.randn(batch, cfg["cameras"], c_in(cfg), h, w, generator=g)
     q = torch.randn(batch, cfg["state_dim"], generator=g)
     a = torch.randn(batch, cfg["chunk"], cfg["action_dim"], generator=g)
     p = torch.zeros(batch, cfg["chunk"], dtype=torch.bool)
     p[batch // 2:, -cfg["chunk"] // 4:] = True
-    opt = torch.optim.AdamW(policy.parameters(), **ADAMW)
+    opt = make_adamw(policy)
     times = []
     for _ in range(steps + 1):
         eps = torch.randn(batch, cfg["latent_dim"], generator=g)
@@ -1275,7 +1282,7 @@ def bench(preset: str, batch: int, threads: int, steps: int) -> None:
     rss_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     print(json.dumps({
         "bench": "policy_reference", "impl": "pytorch", "device": "cpu", "preset": preset,
-        "batch": batch, "threads": threads, "steps": steps,
+        "batch": batch, "threads": threads, "steps": steps, "backbone": cfg.get("backbone", "dinov2"),
         "step_s_median": round(statistics.median(times[1:]), 4),
         "step_s": [round(t, 4) for t in times[1:]], "warmup_s": round(times[0], 4),
         "peak_rss_mib": round(rss_kib / 1024, 1),
@@ -1303,6 +1310,7 @@ def main() -> int:
     bn.add_argument("--batch", type=int, default=64)
     bn.add_argument("--threads", type=int, default=2)
     bn.add_argument("--steps", type=int, default=5)
+    bn.add_argument("--resnet18", default=None, help="HxW: ACT's trainable ResNet-18 on pixels")
     args = ap.parse_args()
     if args.cmd in (None, "fixtures"):
         if args.cmd is None:
@@ -1319,7 +1327,7 @@ def main() -> int:
         setup_torch(2)
         return check_checkpoint(args.dir)
     if args.cmd == "bench":
-        bench(args.preset, args.batch, args.threads, args.steps)
+        bench(args.preset, args.batch, args.threads, args.steps, args.resnet18)
         return 0
     return 2
 

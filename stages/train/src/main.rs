@@ -856,7 +856,7 @@ fn predict(ckpt: &Path, shards: &Path, id: &str, weights: &Path) -> Result<Value
     Ok(json!({"episode": id, "replan_every": every, "chunk": c.chunk, "points": points}))
 }
 
-/// `train bench --preset small|hat|act --batch N --steps N`: forward + backward + AdamW
+/// `train bench --preset small|hat|act [--resnet18 HxW] --batch N --steps N`: forward + backward + AdamW
 /// step time on a fixed random batch of the preset's shapes (dropout on), and the peak
 /// RSS, as one JSON line: the same measurement as `scripts/policy_reference.py bench`.
 fn bench_cli(args: &[String]) -> ExitCode {
@@ -867,13 +867,21 @@ fn bench_cli(args: &[String]) -> ExitCode {
             .unwrap_or_else(|| d.to_string())
     };
     let run = || -> Result<Value, hp_policy::PolicyError> {
-        let c = PolicyConfig::preset(&get("--preset", "small"))?;
+        let mut c = PolicyConfig::preset(&get("--preset", "small"))?;
+        if let Some((h, w)) = get("--resnet18", "").split_once('x') {
+            // The trainable ResNet-18 on HxW pixels instead of DINOv2 features.
+            c = c.with_resnet18(h.parse().unwrap_or(96), w.parse().unwrap_or(128));
+        }
         let batch: usize = get("--batch", "64").parse().unwrap_or(64);
         let steps: usize = get("--steps", "5").parse().unwrap_or(5);
         let dev = Device::Cpu;
         let [h, w] = c.grid;
         let pat = |shape: &[usize], k: u64| hp_policy::params::pattern_tensor(shape, k, 1.0, &dev);
-        let features = pat(&[batch, c.cameras, c.feature_channels(), h, w], 1000)?;
+        let input = match c.backbone {
+            Backbone::Dinov2 => [batch, c.cameras, c.feature_channels(), h, w],
+            Backbone::Resnet18 => [batch, c.cameras, 3, c.image_size[0], c.image_size[1]],
+        };
+        let features = pat(&input, 1000)?;
         let qpos = pat(&[batch, c.state_dim], 1001)?;
         let actions = pat(&[batch, c.chunk, c.action_dim], 1002)?;
         let mut pad = vec![0u8; batch * c.chunk];
@@ -916,6 +924,7 @@ fn bench_cli(args: &[String]) -> ExitCode {
             .unwrap_or(0.0);
         Ok(json!({
             "bench": "train", "impl": "rust-candle", "device": "cpu", "preset": c.preset,
+            "backbone": c.backbone, "image_size": c.image_size,
             "batch": batch, "steps": steps,
             "threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all".into()),
             "step_s_median": measured[measured.len() / 2],
