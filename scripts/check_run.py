@@ -33,6 +33,30 @@ def main() -> None:
         cfg = json.loads((ckpt / "config.json").read_text())
         if cfg.get("schema") != "hp.policy/1":
             fail.append(f"checkpoint schema {cfg.get('schema')}")
+    if "retarget" in stages:
+        import pyarrow.parquet as pq
+
+        import os
+
+        # Episode outputs are links into the object store: walk through them.
+        sides = sorted(
+            Path(d) / "retarget.json"
+            for d, _, files in os.walk(build / "out/retarget/retarget", followlinks=True)
+            if "retarget.json" in files
+        )
+        if not sides:
+            fail.append("retarget wrote no retarget.json")
+        for side in sides:
+            v = json.loads(side.read_text())
+            t = pq.read_table(side.parent / "retarget.parquet")
+            s = v["summary"]
+            if v.get("schema") != "hp.retarget/1" or t.num_rows != s["frames"] or t.num_rows == 0:
+                fail.append(f"{side}: schema {v.get('schema')}, {t.num_rows} rows, {s['frames']} frames")
+            if not s["followable"] or s["frames_bad_target"]:
+                fail.append(f"{side}: a robot episode its own robot cannot follow: {s}")
+            for arm in ("left", "right"):
+                if s["sides"][arm]["pos_err_mm"]["p99"] > 1.0 or s["sides"][arm]["rot_err_deg"]["p99"] > 1.0:
+                    fail.append(f"{side}: {arm} p99 error {s['sides'][arm]}")
     if fail:
         print("check_run: FAIL:\n  " + "\n  ".join(fail))
         sys.exit(1)

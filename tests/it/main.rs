@@ -12,6 +12,7 @@ mod kinematics;
 mod logs;
 mod orchestrator;
 mod protocol;
+mod retarget;
 mod shard;
 mod slow;
 mod stats;

@@ -1,0 +1,404 @@
+//! `retarget`: a canonical episode's human-centric wrist trajectory (the 54-D `state` or
+//! `action`) onto a humanoid's arms, and how well it fits, frame by frame
+//! (`hp.retarget/1`).
+//!
+//! Each frame's two wrist poses (the head offset added back, as the authors' IK target)
+//! are solved by the domain core's IK (`hp_core::ik`: damped least squares, position :
+//! orientation 10 : 1 as pink's `FrameTask`, joint limits never left), warm-started from
+//! the previous frame's solution. Mode `exact` solves every frame to convergence. The
+//! forward kinematics of the solution then gives the error against the target.
+//!
+//! Output (map, one per episode): `retarget.parquet`, one row per frame: `t_ns`, the arm
+//! joints (`q_left`, `q_right`, in the order `retarget.json` names), the wrist position
+//! (mm) and orientation (deg) errors per side (null where the target was not a valid pose),
+//! how many arm joints sit at a URDF limit, `unreachable` (an error above the thresholds),
+//! `bad_target` (why a frame's target was unusable: NaN, a degenerate rot6d); and
+//! `retarget.json`, the episode's summary (error quantiles, counts, peak joint speeds,
+//! `followable`). Bad targets are counted and skipped (the warm start carries over); the
+//! episode goes on. With `quarantine_unfollowable`, an episode above
+//! `max_unreachable_fraction` is quarantined with that reason.
+//!
+//! Not yet (issue 17): the Inspire hand retargeting, the authors' controller mode, URDF
+//! velocity limits (peak speeds are reported, not judged), a retargeted episode for
+//! `visualize`.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::Path;
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use hp_core::geometry::angle_between;
+use hp_core::ik::{ArmChain, IkOptions};
+use hp_core::kinematics::{Robot, RobotKind, Side};
+use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
+use hp_episode::ListCol;
+use parquet::basic::Compression;
+use parquet::column::writer::ColumnWriter;
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
+use parquet::file::writer::SerializedFileWriter;
+use parquet::schema::parser::parse_message_type;
+use serde_json::{Value, json};
+
+const SCHEMA: &str = "hp.retarget/1";
+
+fn description() -> StageDescription {
+    StageDescription::new(
+        "retarget",
+        1,
+        StageKind::Map,
+        "human-centric wrist trajectories onto a humanoid's arms (IK), with per-frame errors",
+    )
+    .input(
+        "episodes",
+        PortKind::Episode,
+        hp_episode::SCHEMA,
+        "canonical episode (human, robot, or predicted)",
+    )
+    .output(
+        "retarget",
+        PortKind::Episode,
+        SCHEMA,
+        "retarget.parquet (per frame) and retarget.json (summary)",
+    )
+    .param(
+        "robot",
+        ParamType::String,
+        Some(json!("auto")),
+        "h1_inspire_hat, h1_2_inspire, h1_inspire; auto = the episode's robot, h1_inspire_hat for humans",
+    )
+    .param(
+        "mode",
+        ParamType::String,
+        Some(json!("exact")),
+        "exact: every frame solved to convergence, warm-started (the authors' controller mode is not built yet)",
+    )
+    .param(
+        "source",
+        ParamType::String,
+        Some(json!("state")),
+        "which 54-D vector to follow: state or action",
+    )
+    .param(
+        "unreachable_mm",
+        ParamType::Float,
+        Some(json!(10.0)),
+        "a frame is unreachable above this wrist position error",
+    )
+    .param(
+        "unreachable_deg",
+        ParamType::Float,
+        Some(json!(10.0)),
+        "… or above this wrist orientation error",
+    )
+    .param(
+        "max_unreachable_fraction",
+        ParamType::Float,
+        Some(json!(0.05)),
+        "an episode with more unreachable (or bad) frames is not followable",
+    )
+    .param(
+        "quarantine_unfollowable",
+        ParamType::Bool,
+        Some(json!(false)),
+        "quarantine episodes that are not followable (else only label them)",
+    )
+}
+
+fn main() -> ExitCode {
+    hp_core::stage::stage_main(description(), run)
+}
+
+/// One frame's result.
+struct Row {
+    t_ns: i64,
+    q: [Vec<f64>; 2],
+    pos_err_mm: [Option<f64>; 2],
+    rot_err_deg: [Option<f64>; 2],
+    at_limit: i32,
+    unreachable: bool,
+    bad_target: Option<String>,
+}
+
+fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
+    let ep = job.episode_input("episodes")?;
+    let dir = &ep.path;
+    let meta =
+        hp_episode::read_meta(dir).map_err(|e| StageError::bad_input(dir, None, e.to_string()))?;
+    let wanted = job.param_str("robot")?;
+    let robot_name = match wanted {
+        "auto" if RobotKind::from_name(&meta.embodiment).is_ok() => meta.embodiment.as_str(),
+        "auto" => "h1_inspire_hat",
+        other => other,
+    };
+    let kind = RobotKind::from_name(robot_name)
+        .map_err(|e| StageError::internal(format!("parameter `robot`: {e}")))?;
+    let mode = job.param_str("mode")?;
+    if mode != "exact" {
+        return Err(StageError::internal(format!(
+            "parameter `mode`: `{mode}`: only `exact` is built (the authors' controller mode is issue 17's next step)"
+        )));
+    }
+    let source = job.param_str("source")?;
+    if source != "state" && source != "action" {
+        return Err(StageError::internal(format!(
+            "parameter `source`: `{source}` is not state or action"
+        )));
+    }
+    let thr_mm = job.param_f64("unreachable_mm")?;
+    let thr_deg = job.param_f64("unreachable_deg")?;
+    let robot = Robot::new(kind).map_err(StageError::from_error)?;
+    let arms = [
+        ArmChain::new(&robot, Side::Left, None).map_err(StageError::from_error)?,
+        ArmChain::new(&robot, Side::Right, None).map_err(StageError::from_error)?,
+    ];
+    let opts: Vec<IkOptions> = arms.iter().map(|a| IkOptions::for_dof(a.dof())).collect();
+    let frames_path = dir.join(hp_episode::FRAMES_FILE);
+    let frames = hp_episode::read_frames(&frames_path)
+        .map_err(|e| StageError::bad_input(&frames_path, None, e.to_string()))?;
+
+    let mut warm: [Option<Vec<f64>>; 2] = [None, None];
+    let mut rows = Vec::with_capacity(frames.len());
+    let mut bad_frames = 0u64;
+    for (i, f) in frames.iter().enumerate() {
+        let u = if source == "state" {
+            &f.state
+        } else {
+            &f.action
+        };
+        let mut row = Row {
+            t_ns: f.t_ns,
+            q: [Vec::new(), Vec::new()],
+            pos_err_mm: [None, None],
+            rot_err_deg: [None, None],
+            at_limit: 0,
+            unreachable: false,
+            bad_target: None,
+        };
+        for (s, arm) in arms.iter().enumerate() {
+            let side = arm.side.name();
+            let target = match arm.target_from_unified(u) {
+                Ok(t) => t,
+                Err(e) => {
+                    row.bad_target = Some(format!("{side} wrist: {e}"));
+                    row.q[s] = warm[s].clone().unwrap_or_default();
+                    continue;
+                }
+            };
+            let sol = match arm.solve(&target, warm[s].as_deref(), &opts[s]) {
+                Ok(sol) => sol,
+                Err(e) => {
+                    row.bad_target = Some(format!("{side} wrist: {e}"));
+                    row.q[s] = warm[s].clone().unwrap_or_default();
+                    continue;
+                }
+            };
+            let fk = arm.fk(&sol.q);
+            let pos = (fk.translation_m - target.translation_m).norm() * 1000.0;
+            let rot = angle_between(&fk.rotation, &target.rotation).to_degrees();
+            row.pos_err_mm[s] = Some(pos);
+            row.rot_err_deg[s] = Some(rot);
+            row.unreachable |= !(pos <= thr_mm && rot <= thr_deg);
+            row.at_limit += sol.at_limit.len() as i32;
+            row.q[s] = sol.q.clone();
+            warm[s] = Some(sol.q);
+        }
+        if let Some(why) = &row.bad_target {
+            bad_frames += 1;
+            if bad_frames <= 5 {
+                tracing::warn!("{}: frame {i}: {why}", frames_path.display());
+            }
+        }
+        rows.push(row);
+    }
+
+    let out = job.output_dir("retarget")?;
+    write_table(&out.join("retarget.parquet"), &rows, &arms)?;
+    let summary = summarize(&rows, &arms, bad_frames, job)?;
+    let followable = summary["followable"].as_bool().unwrap_or(false);
+    let side = json!({
+        "schema": SCHEMA, "episode": ep.id, "embodiment": meta.embodiment,
+        "robot": kind.name(), "mode": mode, "source": source,
+        "thresholds": {"unreachable_mm": thr_mm, "unreachable_deg": thr_deg,
+                       "max_unreachable_fraction": job.param_f64("max_unreachable_fraction")?},
+        "joints": {"left": arms[0].names, "right": arms[1].names},
+        "summary": summary,
+    });
+    let p = out.join("retarget.json");
+    std::fs::write(
+        &p,
+        serde_json::to_string_pretty(&side).map_err(StageError::from_error)? + "\n",
+    )
+    .map_err(|e| StageError::io(&p, e))?;
+    let n = rows.len() as u64;
+    let unreachable = rows.iter().filter(|r| r.unreachable).count() as u64;
+    report.count("frames", n);
+    report.count("frames_bad_target", bad_frames);
+    report.count("frames_unreachable", unreachable);
+    report.count("episodes_followable", followable as u64);
+    if !followable && job.param_bool("quarantine_unfollowable")? {
+        return Err(StageError::bad_input(
+            dir,
+            None,
+            format!(
+                "{} cannot follow this episode: {unreachable} unreachable and {bad_frames} bad of {n} frames",
+                kind.name()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The q-quantile (nearest rank) of `v` (sorted here); `None` when empty.
+fn quantile(v: &mut [f64], q: f64) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let k = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
+    Some(v[k])
+}
+
+fn summarize(
+    rows: &[Row],
+    arms: &[ArmChain; 2],
+    bad_frames: u64,
+    job: &Job,
+) -> Result<Value, StageError> {
+    let n = rows.len();
+    let unreachable = rows.iter().filter(|r| r.unreachable).count();
+    let mut per_side = BTreeMap::new();
+    for (s, arm) in arms.iter().enumerate() {
+        let mut pos: Vec<f64> = rows.iter().filter_map(|r| r.pos_err_mm[s]).collect();
+        let mut rot: Vec<f64> = rows.iter().filter_map(|r| r.rot_err_deg[s]).collect();
+        // Peak joint speeds (rad/s) between consecutive valid frames.
+        let mut speed = vec![0.0f64; arm.dof()];
+        for w in rows.windows(2) {
+            let dt = (w[1].t_ns - w[0].t_ns) as f64 * 1e-9;
+            if dt <= 0.0 || w[0].q[s].len() != arm.dof() || w[1].q[s].len() != arm.dof() {
+                continue;
+            }
+            for (k, sp) in speed.iter_mut().enumerate() {
+                *sp = sp.max((w[1].q[s][k] - w[0].q[s][k]).abs() / dt);
+            }
+        }
+        let speeds: BTreeMap<&str, f64> = arm
+            .names
+            .iter()
+            .map(String::as_str)
+            .zip(speed.iter().copied())
+            .collect();
+        per_side.insert(
+            arm.side.name(),
+            json!({
+                "pos_err_mm": {"p50": quantile(&mut pos, 0.5), "p95": quantile(&mut pos, 0.95),
+                               "p99": quantile(&mut pos, 0.99), "max": quantile(&mut pos, 1.0)},
+                "rot_err_deg": {"p50": quantile(&mut rot, 0.5), "p95": quantile(&mut rot, 0.95),
+                                "p99": quantile(&mut rot, 0.99), "max": quantile(&mut rot, 1.0)},
+                "peak_joint_speed_rad_s": speeds,
+            }),
+        );
+    }
+    let limit = job.param_f64("max_unreachable_fraction")?;
+    let frac = if n == 0 {
+        1.0
+    } else {
+        (unreachable as f64 + bad_frames as f64) / n as f64
+    };
+    Ok(json!({
+        "frames": n,
+        "frames_unreachable": unreachable,
+        "frames_bad_target": bad_frames,
+        "frames_at_limit": rows.iter().filter(|r| r.at_limit > 0).count(),
+        "unfollowable_fraction": frac,
+        "followable": n > 0 && frac <= limit,
+        "sides": per_side,
+    }))
+}
+
+const TABLE: &str = "
+message hp_retarget {
+  REQUIRED INT64 t_ns;
+  REQUIRED group q_left (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
+  REQUIRED group q_right (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
+  OPTIONAL DOUBLE pos_err_mm_left;
+  OPTIONAL DOUBLE pos_err_mm_right;
+  OPTIONAL DOUBLE rot_err_deg_left;
+  OPTIONAL DOUBLE rot_err_deg_right;
+  REQUIRED INT32 at_limit;
+  REQUIRED BOOLEAN unreachable;
+  OPTIONAL BYTE_ARRAY bad_target (UTF8);
+}";
+
+fn write_table(path: &Path, rows: &[Row], arms: &[ArmChain; 2]) -> Result<(), StageError> {
+    let e =
+        |x: parquet::errors::ParquetError| StageError::internal(format!("{}: {x}", path.display()));
+    let schema = Arc::new(parse_message_type(TABLE).map_err(e)?);
+    let names = json!({"left": arms[0].names, "right": arms[1].names}).to_string();
+    let props = WriterProperties::builder()
+        .set_created_by("hp retarget (parquet-rs)".into())
+        .set_key_value_metadata(Some(vec![
+            KeyValue::new("hp.schema".to_string(), SCHEMA.to_string()),
+            KeyValue::new("hp.joints".to_string(), names),
+        ]))
+        .set_compression(Compression::UNCOMPRESSED)
+        .build();
+    let file = File::create(path).map_err(|x| StageError::io(path, x))?;
+    let mut w = SerializedFileWriter::new(file, schema, Arc::new(props)).map_err(e)?;
+    let mut g = w.next_row_group().map_err(e)?;
+    let t: Vec<i64> = rows.iter().map(|r| r.t_ns).collect();
+    let mut q = [ListCol::new(), ListCol::new()];
+    for r in rows {
+        for (s, col) in q.iter_mut().enumerate() {
+            col.push(Some(&r.q[s]), false);
+        }
+    }
+    let opt = |f: &dyn Fn(&Row) -> Option<f64>| -> (Vec<f64>, Vec<i16>) {
+        let v = rows.iter().filter_map(f).collect();
+        let d = rows.iter().map(|r| f(r).is_some() as i16).collect();
+        (v, d)
+    };
+    let doubles = [
+        opt(&|r| r.pos_err_mm[0]),
+        opt(&|r| r.pos_err_mm[1]),
+        opt(&|r| r.rot_err_deg[0]),
+        opt(&|r| r.rot_err_deg[1]),
+    ];
+    let at_limit: Vec<i32> = rows.iter().map(|r| r.at_limit).collect();
+    let unreachable: Vec<bool> = rows.iter().map(|r| r.unreachable).collect();
+    let bad: Vec<parquet::data_type::ByteArray> = rows
+        .iter()
+        .filter_map(|r| r.bad_target.as_ref().map(|s| s.as_bytes().to_vec().into()))
+        .collect();
+    let bad_def: Vec<i16> = rows.iter().map(|r| r.bad_target.is_some() as i16).collect();
+    let mut col = 0;
+    while let Some(mut cw) = g.next_column().map_err(e)? {
+        let res = match (col, cw.untyped()) {
+            (0, ColumnWriter::Int64ColumnWriter(w)) => w.write_batch(&t, None, None).map(|_| ()),
+            (1 | 2, w) => q[col - 1].write(w),
+            (3..=6, ColumnWriter::DoubleColumnWriter(w)) => {
+                let (v, d) = &doubles[col - 3];
+                w.write_batch(v, Some(d), None).map(|_| ())
+            }
+            (7, ColumnWriter::Int32ColumnWriter(w)) => {
+                w.write_batch(&at_limit, None, None).map(|_| ())
+            }
+            (8, ColumnWriter::BoolColumnWriter(w)) => {
+                w.write_batch(&unreachable, None, None).map(|_| ())
+            }
+            (9, ColumnWriter::ByteArrayColumnWriter(w)) => {
+                w.write_batch(&bad, Some(&bad_def), None).map(|_| ())
+            }
+            _ => Err(parquet::errors::ParquetError::General(format!(
+                "unexpected column {col}"
+            ))),
+        };
+        res.map_err(e)?;
+        cw.close().map_err(e)?;
+        col += 1;
+    }
+    g.close().map_err(e)?;
+    w.close().map_err(e)?;
+    Ok(())
+}

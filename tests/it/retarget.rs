@@ -1,0 +1,230 @@
+//! `retarget` (arms, mode `exact`): robot episodes → unified state → IK → FK reproduces
+//! the state; human episodes run onto HAT's H1 with their per-frame errors; bad targets
+//! (NaN, a degenerate rot6d) are counted per frame and the episode goes on.
+
+use std::collections::BTreeMap;
+use std::process::Command;
+
+use parquet::file::reader::{FileReader, SerializedFileReader};
+use parquet::record::RowAccessor;
+use serde_json::{Value as J, json};
+
+use crate::support::{Case, bin_dir, repo_root};
+
+/// Every episode output of `stage` (ids with `/` nest their folders): (id, summary, dir).
+fn outputs(case: &Case, stage: &str) -> Vec<(String, J, std::path::PathBuf)> {
+    fn walk(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.join("retarget.json").is_file() {
+                out.push(p);
+            } else if p.is_dir() {
+                walk(&p, out);
+            }
+        }
+    }
+    let mut dirs = Vec::new();
+    walk(
+        &case.dir.join("build/out").join(stage).join("retarget"),
+        &mut dirs,
+    );
+    let mut out: Vec<_> = dirs
+        .into_iter()
+        .map(|d| {
+            let v: J =
+                serde_json::from_str(&std::fs::read_to_string(d.join("retarget.json")).unwrap())
+                    .unwrap();
+            (v["episode"].as_str().unwrap().to_string(), v, d)
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+/// The synthetic world's H1_2 episodes: their state came from FK of the logged joints, so
+/// the arms can reach every frame: FK of the IK solution is within 1 mm and 1° on 99 % of
+/// frames (the summary's p99), none is bad, every episode is followable. Human episodes
+/// onto HAT's H1 run through with their errors reported.
+#[test]
+fn robot_states_round_trip_and_humans_get_per_frame_errors() {
+    let case = Case::new("retarget");
+    let world = case.dir.join("world");
+    let o = Command::new(bin_dir().join("synth"))
+        .args(["generate", "--out"])
+        .arg(&world)
+        .args(["--human", "2", "--robot", "3", "--seed", "8"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let demo = std::fs::read_to_string(repo_root().join("manifests/demo.toml")).unwrap();
+    let head: String = demo
+        .split("[stages.slow]")
+        .next()
+        .unwrap()
+        .replace("data/synth/", "world/")
+        .replace("[pipeline]\nroot = \"..\"\n", "");
+    case.manifest(&format!(
+        "{head}
+[stages.retarget]
+uses = \"retarget\"
+inputs = {{ episodes = \"robot.episodes\" }}
+[stages.retarget_human]
+uses = \"retarget\"
+inputs = {{ episodes = \"human.episodes\" }}
+params = {{ robot = \"h1_inspire_hat\" }}
+"
+    ));
+    case.pipeline(&["run"]).ok();
+    let robots = outputs(&case, "retarget");
+    assert_eq!(robots.len(), 3);
+    for (id, v, _) in &robots {
+        let s = &v["summary"];
+        assert_eq!(v["robot"], "h1_2_inspire", "{id}");
+        assert_eq!(s["frames_bad_target"], 0, "{id}");
+        assert_eq!(s["followable"], true, "{id}: {s}");
+        for side in ["left", "right"] {
+            let p99 = s["sides"][side]["pos_err_mm"]["p99"].as_f64().unwrap();
+            let r99 = s["sides"][side]["rot_err_deg"]["p99"].as_f64().unwrap();
+            assert!(
+                p99 <= 1.0 && r99 <= 1.0,
+                "{id} {side}: p99 {p99} mm, {r99} deg"
+            );
+        }
+        eprintln!("{id}: {}", s["sides"]);
+    }
+    // The per-frame table: one row per frame, seven joints per arm.
+    let (_, v, dir) = &robots[0];
+    let table = dir.join("retarget.parquet");
+    let r = SerializedFileReader::new(std::fs::File::open(&table).unwrap()).unwrap();
+    assert_eq!(
+        r.metadata().file_metadata().num_rows(),
+        v["summary"]["frames"].as_i64().unwrap()
+    );
+    let row = r.get_row_iter(None).unwrap().next().unwrap().unwrap();
+    assert_eq!(row.get_list(1).unwrap().len(), 7);
+    assert!(row.get_double(3).unwrap() <= 1.0, "left error, frame 0");
+    let humans = outputs(&case, "retarget_human");
+    assert_eq!(humans.len(), 2);
+    for (id, v, _) in &humans {
+        let s = &v["summary"];
+        assert_eq!(v["robot"], "h1_inspire_hat");
+        assert!(s["frames"].as_u64().unwrap() > 0);
+        assert!(s["sides"]["left"]["pos_err_mm"]["p50"].is_number(), "{id}");
+        eprintln!("human {id} onto h1_inspire_hat: {s}");
+    }
+}
+
+/// NaN wrists and a zero rot6d are counted per frame with their reason, the warm start
+/// carries over, the other frames are solved; quarantining an unfollowable episode names
+/// the counts.
+#[test]
+fn bad_targets_are_counted_and_the_episode_goes_on() {
+    let case = Case::new("retarget-bad");
+    // A robot episode of the synthetic world, through ingest, as the stage's input.
+    let world = case.dir.join("world");
+    let o = Command::new(bin_dir().join("synth"))
+        .args(["generate", "--out"])
+        .arg(&world)
+        .args(["--human", "1", "--robot", "1", "--seed", "9"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let demo = std::fs::read_to_string(repo_root().join("manifests/demo.toml")).unwrap();
+    let head: String = demo
+        .split("[stages.slow]")
+        .next()
+        .unwrap()
+        .replace("data/synth/", "world/")
+        .replace("[pipeline]\nroot = \"..\"\n", "");
+    case.manifest(&head);
+    case.pipeline(&["run"]).ok();
+    let robot = std::fs::read_dir(case.dir.join("build/out/robot/episodes"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    let ep = case.dir.join("bad-episode");
+    std::fs::create_dir_all(&ep).unwrap();
+    for f in [hp_episode::META_FILE, hp_episode::IMAGES_FILE] {
+        std::fs::copy(robot.join(f), ep.join(f)).unwrap();
+    }
+    let mut frames = hp_episode::read_frames(&robot.join(hp_episode::FRAMES_FILE)).unwrap();
+    let n = frames.len();
+    frames[3].state[15] = f64::NAN; // right wrist rot6d
+    frames[4].state[22] = f64::INFINITY; // right wrist position (y)
+    for v in &mut frames[5].state[6..12] {
+        *v = 0.0; // left wrist rot6d: no rotation
+    }
+    hp_episode::write_frames(&ep.join(hp_episode::FRAMES_FILE), &frames).unwrap();
+    let run = |params: J, tag: &str| -> (i32, J) {
+        let out = case.dir.join(format!("out-{tag}"));
+        let _ = std::fs::remove_dir_all(&out);
+        std::fs::create_dir_all(&out).unwrap();
+        let mut p: BTreeMap<String, J> = serde_json::from_value(json!({
+            "robot": "auto", "mode": "exact", "source": "state", "unreachable_mm": 10.0,
+            "unreachable_deg": 10.0, "max_unreachable_fraction": 0.05,
+            "quarantine_unfollowable": false,
+        }))
+        .unwrap();
+        for (k, v) in params.as_object().unwrap() {
+            p.insert(k.clone(), v.clone());
+        }
+        let job = json!({
+            "schema": "hp.job/2", "stage": "retarget", "version": 1, "instance": "retarget",
+            "kind": "map", "key": "0", "episode": "bad", "params": p,
+            "inputs": {"episodes": {"kind": "episode", "episode": {"id": "bad", "path": ep, "digest": "0"}}},
+            "outputs": {"retarget": out}, "report": case.dir.join(format!("report-{tag}.json")),
+        });
+        let jf = case.dir.join(format!("job-{tag}.json"));
+        std::fs::write(&jf, job.to_string()).unwrap();
+        let o = Command::new(bin_dir().join("retarget"))
+            .args(["run", "--job"])
+            .arg(&jf)
+            .output()
+            .unwrap();
+        let report: J = serde_json::from_str(
+            &std::fs::read_to_string(case.dir.join(format!("report-{tag}.json"))).unwrap(),
+        )
+        .unwrap();
+        let _ = out;
+        (o.status.code().unwrap(), report)
+    };
+    let (code, report) = run(json!({}), "label");
+    assert_eq!(code, 0, "{report}");
+    assert_eq!(report["counters"]["frames_bad_target"], 3, "{report}");
+    assert_eq!(report["counters"]["frames"], n as u64);
+    let side: J = serde_json::from_str(
+        &std::fs::read_to_string(case.dir.join("out-label/retarget.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(side["summary"]["frames_bad_target"], 3);
+    let t = SerializedFileReader::new(
+        std::fs::File::open(case.dir.join("out-label/retarget.parquet")).unwrap(),
+    )
+    .unwrap();
+    let rows: Vec<_> = t.get_row_iter(None).unwrap().map(|r| r.unwrap()).collect();
+    let why = |i: usize| {
+        rows[i]
+            .get_string(9)
+            .map(|s| s.to_string())
+            .unwrap_or_default()
+    };
+    assert!(why(3).contains("right wrist"), "{}", why(3));
+    assert!(
+        why(4).contains("right wrist") && why(4).contains("finite"),
+        "{}",
+        why(4)
+    );
+    assert!(why(5).contains("left wrist"), "{}", why(5));
+    assert!(rows[6].get_string(9).is_err(), "frame 6 is fine");
+    assert!(rows[6].get_double(3).unwrap() <= 1.0);
+    // Unfollowable by a strict threshold, and quarantined when asked.
+    let (code, report) = run(
+        json!({"max_unreachable_fraction": 0.0, "quarantine_unfollowable": true}),
+        "quarantine",
+    );
+    assert_eq!(code, 1, "{report}");
+    let msg = report.to_string();
+    assert!(msg.contains("3 bad of"), "{msg}");
+}
