@@ -105,11 +105,22 @@ params = {{ robot = \"h1_inspire_hat\" }}
     assert!(row.get_double(3).unwrap() <= 1.0, "left error, frame 0");
     let humans = outputs(&case, "retarget_human");
     assert_eq!(humans.len(), 2);
+    let t = SerializedFileReader::new(
+        std::fs::File::open(humans[0].2.join("retarget.parquet")).unwrap(),
+    )
+    .unwrap();
+    let row = t.get_row_iter(None).unwrap().next().unwrap().unwrap();
+    assert_eq!(row.get_list(10).unwrap().len(), 6, "q_hand_left");
+    assert_eq!(row.get_list(16).unwrap().len(), 26, "qpos26");
     for (id, v, _) in &humans {
         let s = &v["summary"];
         assert_eq!(v["robot"], "h1_inspire_hat");
         assert!(s["frames"].as_u64().unwrap() > 0);
         assert!(s["sides"]["left"]["pos_err_mm"]["p50"].is_number(), "{id}");
+        // Human captures carry hand landmarks: both hands are retargeted on every frame.
+        for side in ["left", "right"] {
+            assert_eq!(s["hands"][side]["frames"], s["frames"], "{id} {side} hand");
+        }
         eprintln!("human {id} onto h1_inspire_hat: {s}");
     }
 }
@@ -227,4 +238,118 @@ fn bad_targets_are_counted_and_the_episode_goes_on() {
     assert_eq!(code, 1, "{report}");
     let msg = report.to_string();
     assert!(msg.contains("3 bad of"), "{msg}");
+}
+
+/// The Inspire hand against `dex_retargeting` (`scripts/hand_retarget_reference.py`, its
+/// VectorOptimizer with HAT's 7 vectors, scales, projection and bounds): our FK of the
+/// tips equals pinocchio's at its solutions; our targets and projection flags are its;
+/// along each 49-frame trajectory (warm-started, as it is) our objective is ≤ its + 1 %
+/// on every frame, and our fingertip errors are no worse at p50 / p95.
+#[test]
+fn hands_match_dex_retargeting() {
+    use hp_core::hand::{HandOptions, HandRetargeter};
+    use hp_core::kinematics::{Robot, RobotKind, Side};
+    let fx: J = serde_json::from_str(
+        &std::fs::read_to_string(repo_root().join("tests/data/retarget/inspire_vectors.json"))
+            .unwrap(),
+    )
+    .unwrap();
+    let robot = Robot::new(RobotKind::from_name("h1_inspire_hat").unwrap()).unwrap();
+    let f64s = |v: &J| -> Vec<f64> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    };
+    for side in [Side::Left, Side::Right] {
+        let h = &fx["hands"][side.name()];
+        let hr = HandRetargeter::new(&robot, side).unwrap();
+        let opts = HandOptions::for_side(side);
+        assert_eq!(
+            opts.projection_threshold_m,
+            h["projection_threshold_m"].as_f64().unwrap()
+        );
+        for (k, b) in h["opt_bounds"].as_array().unwrap().iter().enumerate() {
+            assert_eq!(
+                hr.bounds[k],
+                (b[0].as_f64().unwrap(), b[1].as_f64().unwrap()),
+                "bound {k}"
+            );
+        }
+        let frames = h["frames"].as_array().unwrap();
+        let mut last: Option<[f64; 6]> = None;
+        let (mut ours_err, mut dex_err) = (Vec::new(), Vec::new());
+        let mut worst_ratio = 0.0f64;
+        let mut fk_diff = 0.0f64;
+        for f in frames {
+            let lm: Vec<f64> = f["landmarks"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .flat_map(f64s)
+                .collect();
+            let qd: Vec<f64> = f64s(&f["q_star"]);
+            let qd: [f64; 6] = qd.try_into().unwrap();
+            // FK at dex's solution.
+            let tips = hr.tips(&qd).unwrap();
+            for (t, want) in tips.iter().zip(f["robot_tips"].as_array().unwrap()) {
+                let w = f64s(want);
+                fk_diff = fk_diff.max((0..3).map(|a| (t[a] - w[a]).abs()).fold(0.0, f64::max));
+            }
+            let tg = hr.targets(&lm, &opts).unwrap();
+            let proj: Vec<bool> = f["projected"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|b| b.as_bool().unwrap())
+                .collect();
+            assert_eq!(tg.projected.to_vec(), proj, "frame {}", f["index"]);
+            let e_dex = hr.objective(&qd, &tg, &opts).unwrap();
+            let want = f["objective_numpy"].as_f64().unwrap();
+            assert!(
+                (e_dex - want).abs() <= 1e-9 * want.max(1.0),
+                "E(q_dex) {e_dex} vs {want}"
+            );
+            let s = hr.solve(&lm, last.as_ref(), &opts).unwrap();
+            let ratio = s.objective / f["objective_dex"].as_f64().unwrap();
+            worst_ratio = worst_ratio.max(ratio);
+            assert!(
+                s.objective <= 1.01 * f["objective_dex"].as_f64().unwrap() + 1e-9,
+                "{} frame {}: ours {} vs dex {} (restarts {})",
+                side.name(),
+                f["index"],
+                s.objective,
+                f["objective_dex"],
+                f["objective_restarts_min"]
+            );
+            ours_err.extend(s.tip_err_mm);
+            dex_err.extend(f64s(&f["tip_vector_err_mm"]));
+            last = Some(s.q);
+        }
+        assert!(
+            fk_diff <= 1e-9,
+            "{}: tips differ from pinocchio's by {fk_diff} m",
+            side.name()
+        );
+        let q = |v: &mut Vec<f64>, p: f64| {
+            v.sort_by(f64::total_cmp);
+            v[((p * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1]
+        };
+        let (o50, o95, d50, d95) = (
+            q(&mut ours_err, 0.5),
+            q(&mut ours_err, 0.95),
+            q(&mut dex_err, 0.5),
+            q(&mut dex_err, 0.95),
+        );
+        eprintln!(
+            "{}: objective ours/dex worst {worst_ratio:.4}; tip errors p50 {o50:.2} vs {d50:.2} mm, p95 {o95:.2} vs {d95:.2} mm; FK {fk_diff:e} m",
+            side.name()
+        );
+        assert!(
+            o50 <= d50 * 1.01 && o95 <= d95 * 1.01,
+            "{}: tip errors worse than dex",
+            side.name()
+        );
+    }
 }

@@ -11,6 +11,7 @@
 
 pub mod digest;
 pub mod geometry;
+pub mod hand;
 pub mod human;
 pub mod ik;
 pub mod kinematics;

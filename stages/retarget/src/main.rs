@@ -12,15 +12,18 @@
 //! joints (`q_left`, `q_right`, in the order `retarget.json` names), the wrist position
 //! (mm) and orientation (deg) errors per side (null where the target was not a valid pose),
 //! how many arm joints sit at a URDF limit, `unreachable` (an error above the thresholds),
-//! `bad_target` (why a frame's target was unusable: NaN, a degenerate rot6d); and
+//! `bad_target` (why a frame's target was unusable: NaN, a degenerate rot6d); where the
+//! episode has human hand landmarks, both Inspire hands (`hp_core::hand`: HAT's 7-vector
+//! objective, DexPilot projection, warm-started), their objective and fingertip vector
+//! errors (mm), and the 26-D Inspire-order vector the authors deploy (`qpos26`); and
 //! `retarget.json`, the episode's summary (error quantiles, counts, peak joint speeds,
-//! `followable`). Bad targets are counted and skipped (the warm start carries over); the
+//! hand error quantiles, `followable`). Bad targets are counted and skipped (the warm start carries over); the
 //! episode goes on. With `quarantine_unfollowable`, an episode above
 //! `max_unreachable_fraction` is quarantined with that reason.
 //!
-//! Not yet (issue 17): the Inspire hand retargeting, the authors' controller mode, URDF
-//! velocity limits (peak speeds are reported, not judged), a retargeted episode for
-//! `visualize`.
+//! Not yet (issue 17): hands for robot episodes (they carry joints, not landmarks), the
+//! authors' controller mode and input filters, the output low-pass, URDF velocity limits
+//! (peak speeds are reported, not judged), a retargeted episode for `visualize`.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -29,6 +32,7 @@ use std::process::ExitCode;
 use std::sync::Arc;
 
 use hp_core::geometry::angle_between;
+use hp_core::hand::{HandOptions, HandRetargeter, HandSolution};
 use hp_core::ik::{ArmChain, IkOptions};
 use hp_core::kinematics::{Robot, RobotKind, Side};
 use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
@@ -119,6 +123,10 @@ struct Row {
     at_limit: i32,
     unreachable: bool,
     bad_target: Option<String>,
+    /// Per hand, where the frame has landmarks.
+    hands: [Option<HandSolution>; 2],
+    /// The 26-D Inspire-order vector (arms + hands), where both hands were solved.
+    qpos26: Option<Vec<f64>>,
 }
 
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
@@ -157,6 +165,21 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let frames_path = dir.join(hp_episode::FRAMES_FILE);
     let frames = hp_episode::read_frames(&frames_path)
         .map_err(|e| StageError::bad_input(&frames_path, None, e.to_string()))?;
+    // Hands: where the episode has human landmarks (25 per hand, hand-base frame).
+    let hands = if frames.iter().any(|f| f.hand_keypoints.is_some()) {
+        Some([
+            HandRetargeter::new(&robot, Side::Left).map_err(StageError::from_error)?,
+            HandRetargeter::new(&robot, Side::Right).map_err(StageError::from_error)?,
+        ])
+    } else {
+        None
+    };
+    let hand_opts = [
+        HandOptions::for_side(Side::Left),
+        HandOptions::for_side(Side::Right),
+    ];
+    let qpos26_names = robot.qpos26_names().map_err(StageError::from_error)?;
+    let mut hand_warm: [Option<[f64; 6]>; 2] = [None, None];
 
     let mut warm: [Option<Vec<f64>>; 2] = [None, None];
     let mut rows = Vec::with_capacity(frames.len());
@@ -175,6 +198,8 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             at_limit: 0,
             unreachable: false,
             bad_target: None,
+            hands: [None, None],
+            qpos26: None,
         };
         for (s, arm) in arms.iter().enumerate() {
             let side = arm.side.name();
@@ -203,6 +228,25 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             row.at_limit += sol.at_limit.len() as i32;
             row.q[s] = sol.q.clone();
             warm[s] = Some(sol.q);
+        }
+        if let (Some(hr), Some(kp)) = (&hands, &f.hand_keypoints) {
+            let per = 3 * hp_core::hand::LANDMARKS;
+            for s in 0..2 {
+                let lm = kp.get(s * per..(s + 1) * per).unwrap_or(&[]);
+                match hr[s].solve(lm, hand_warm[s].as_ref(), &hand_opts[s]) {
+                    Ok(sol) => {
+                        hand_warm[s] = Some(sol.q);
+                        row.hands[s] = Some(sol);
+                    }
+                    Err(e) => {
+                        row.bad_target
+                            .get_or_insert_with(|| format!("{} hand: {e}", hr[s].side.name()));
+                    }
+                }
+            }
+            if let [Some(l), Some(r)] = &row.hands {
+                row.qpos26 = Some(qpos26(&qpos26_names, &arms, &row.q, [&l.q, &r.q]));
+            }
         }
         if let Some(why) = &row.bad_target {
             bad_frames += 1;
@@ -248,6 +292,35 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         ));
     }
     Ok(())
+}
+
+/// The 26-D vector in `names`' order (per side 7 arm slots, a 5-DoF arm's last ones 0,
+/// then the 6 hand joints).
+fn qpos26(
+    names: &[Option<String>],
+    arms: &[ArmChain; 2],
+    q_arm: &[Vec<f64>; 2],
+    q_hand: [&[f64; 6]; 2],
+) -> Vec<f64> {
+    let hand_names = [
+        hp_core::hand::joint_names(Side::Left),
+        hp_core::hand::joint_names(Side::Right),
+    ];
+    names
+        .iter()
+        .map(|n| {
+            let Some(n) = n else { return 0.0 };
+            for s in 0..2 {
+                if let Some(k) = arms[s].names.iter().position(|a| a == n) {
+                    return q_arm[s].get(k).copied().unwrap_or(0.0);
+                }
+                if let Some(k) = hand_names[s].iter().position(|a| a == n) {
+                    return q_hand[s][k];
+                }
+            }
+            0.0
+        })
+        .collect()
 }
 
 /// The q-quantile (nearest rank) of `v` (sorted here); `None` when empty.
@@ -300,6 +373,25 @@ fn summarize(
             }),
         );
     }
+    let mut hands = BTreeMap::new();
+    for (s, side) in ["left", "right"].iter().enumerate() {
+        let sols: Vec<&HandSolution> = rows.iter().filter_map(|r| r.hands[s].as_ref()).collect();
+        if sols.is_empty() {
+            continue;
+        }
+        let mut tips: Vec<f64> = sols.iter().flat_map(|h| h.tip_err_mm).collect();
+        let mut obj: Vec<f64> = sols.iter().map(|h| h.objective).collect();
+        hands.insert(
+            *side,
+            json!({
+                "frames": sols.len(),
+                "tip_err_mm": {"p50": quantile(&mut tips, 0.5), "p95": quantile(&mut tips, 0.95),
+                               "max": quantile(&mut tips, 1.0)},
+                "objective": {"p50": quantile(&mut obj, 0.5), "p95": quantile(&mut obj, 0.95)},
+                "frames_projected": sols.iter().filter(|h| h.projected.iter().any(|p| *p)).count(),
+            }),
+        );
+    }
     let limit = job.param_f64("max_unreachable_fraction")?;
     let frac = if n == 0 {
         1.0
@@ -314,6 +406,7 @@ fn summarize(
         "unfollowable_fraction": frac,
         "followable": n > 0 && frac <= limit,
         "sides": per_side,
+        "hands": hands,
     }))
 }
 
@@ -329,6 +422,13 @@ message hp_retarget {
   REQUIRED INT32 at_limit;
   REQUIRED BOOLEAN unreachable;
   OPTIONAL BYTE_ARRAY bad_target (UTF8);
+  OPTIONAL group q_hand_left (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
+  OPTIONAL group q_hand_right (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
+  OPTIONAL DOUBLE hand_objective_left;
+  OPTIONAL DOUBLE hand_objective_right;
+  OPTIONAL group tip_err_mm_left (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
+  OPTIONAL group tip_err_mm_right (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
+  OPTIONAL group qpos26 (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
 }";
 
 fn write_table(path: &Path, rows: &[Row], arms: &[ArmChain; 2]) -> Result<(), StageError> {
@@ -372,6 +472,20 @@ fn write_table(path: &Path, rows: &[Row], arms: &[ArmChain; 2]) -> Result<(), St
         .filter_map(|r| r.bad_target.as_ref().map(|s| s.as_bytes().to_vec().into()))
         .collect();
     let bad_def: Vec<i16> = rows.iter().map(|r| r.bad_target.is_some() as i16).collect();
+    // Hand columns (10..=16).
+    let mut hand_lists: Vec<ListCol> = (0..5).map(|_| ListCol::new()).collect();
+    for r in rows {
+        for s in 0..2 {
+            let h = r.hands[s].as_ref();
+            hand_lists[s].push(h.map(|h| &h.q[..]), true);
+            hand_lists[2 + s].push(h.map(|h| &h.tip_err_mm[..]), true);
+        }
+        hand_lists[4].push(r.qpos26.as_deref(), true);
+    }
+    let hand_obj = [
+        opt(&|r| r.hands[0].as_ref().map(|h| h.objective)),
+        opt(&|r| r.hands[1].as_ref().map(|h| h.objective)),
+    ];
     let mut col = 0;
     while let Some(mut cw) = g.next_column().map_err(e)? {
         let res = match (col, cw.untyped()) {
@@ -390,6 +504,13 @@ fn write_table(path: &Path, rows: &[Row], arms: &[ArmChain; 2]) -> Result<(), St
             (9, ColumnWriter::ByteArrayColumnWriter(w)) => {
                 w.write_batch(&bad, Some(&bad_def), None).map(|_| ())
             }
+            (10 | 11, w) => hand_lists[col - 10].write(w),
+            (12 | 13, ColumnWriter::DoubleColumnWriter(w)) => {
+                let (v, d) = &hand_obj[col - 12];
+                w.write_batch(v, Some(d), None).map(|_| ())
+            }
+            (14 | 15, w) => hand_lists[col - 12].write(w),
+            (16, w) => hand_lists[4].write(w),
             _ => Err(parquet::errors::ParquetError::General(format!(
                 "unexpected column {col}"
             ))),
