@@ -353,3 +353,78 @@ fn hands_match_dex_retargeting() {
         );
     }
 }
+
+/// The authors' input filters (`hp_core::filters`) against a numpy transcription of their
+/// equations with pinocchio's SE(3) (`scripts/filters_reference.py`): 80 frames with a
+/// tracking glitch that makes the wrist filter clip both its twist speed and acceleration.
+#[test]
+fn the_authors_filters_match_their_numpy_transcription() {
+    use hp_core::filters::{ConstrainedSe3LowPass, LowPass, Se3LowPass};
+    use hp_core::geometry::{Pose, frame};
+    type P = Pose<frame::Pelvis, frame::Link>;
+    let fx: J = serde_json::from_str(
+        &std::fs::read_to_string(repo_root().join("tests/data/filters/filters.json")).unwrap(),
+    )
+    .unwrap();
+    let pose = |v: &J| -> P {
+        let m = nalgebra::Matrix4::from_fn(|r, c| v[r][c].as_f64().unwrap());
+        Pose::from_matrix(&m).unwrap()
+    };
+    let diff = |a: &P, b: &P| -> f64 { (a.to_matrix() - b.to_matrix()).abs().max() };
+    let poses = |k: &str| -> Vec<P> {
+        fx["inputs"][k]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(pose)
+            .collect()
+    };
+    let (wrist, head) = (poses("wrist"), poses("head"));
+    let out = &fx["outputs"];
+    let (mut c, mut s5, mut s9) = (
+        ConstrainedSe3LowPass::new(0.5),
+        Se3LowPass::new(0.5),
+        Se3LowPass::new(0.9),
+    );
+    let mut worst = 0.0f64;
+    for k in 0..wrist.len() {
+        worst = worst.max(diff(
+            &c.next(&wrist[k]),
+            &pose(&out["wrist_constrained_0.5"][k]),
+        ));
+        worst = worst.max(diff(&s5.next(&wrist[k]), &pose(&out["wrist_se3_0.5"][k])));
+        worst = worst.max(diff(&s9.next(&head[k]), &pose(&out["head_se3_0.9"][k])));
+    }
+    let mut lp = LowPass::new(0.5);
+    for (x, want) in fx["inputs"]["tips"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(out["tips_lp_0.5"].as_array().unwrap())
+    {
+        let x: Vec<f64> = x
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        for (a, b) in lp.next(&x).iter().zip(want.as_array().unwrap()) {
+            worst = worst.max((a - b.as_f64().unwrap()).abs());
+        }
+    }
+    let clipped = fx["wrist_clipped"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|b| b.as_bool().unwrap())
+        .count();
+    assert!(clipped >= 3, "the fixture must exercise the clips");
+    assert!(
+        worst <= 1e-9,
+        "filters differ from the transcription by {worst}"
+    );
+    eprintln!(
+        "filters vs numpy/pinocchio: worst {worst:e} over {} frames ({clipped} clipped)",
+        wrist.len()
+    );
+}

@@ -10,6 +10,7 @@
 //! stage binary builds fast.
 
 pub mod digest;
+pub mod filters;
 pub mod geometry;
 pub mod hand;
 pub mod human;
