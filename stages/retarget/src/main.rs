@@ -111,7 +111,139 @@ fn description() -> StageDescription {
 }
 
 fn main() -> ExitCode {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.first().map(String::as_str) == Some("bench") {
+        return match bench(&args[1..]) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("retarget bench: {e}");
+                ExitCode::from(1)
+            }
+        };
+    }
     hp_core::stage::stage_main(description(), run)
+}
+
+/// `retarget bench [--arms FILE] [--hands FILE] [--repeats N]`: the same frames as
+/// `scripts/bench_retarget.py` (pink arms, dex_retargeting hands), one JSON line each:
+/// frames/s (median of N passes after a warm-up) and peak RSS, one thread.
+fn bench(args: &[String]) -> Result<(), String> {
+    let get = |flag: &str, d: &str| -> String {
+        args.iter()
+            .position(|a| a == flag)
+            .and_then(|i| args.get(i + 1).cloned())
+            .unwrap_or_else(|| d.to_string())
+    };
+    let repeats: usize = get("--repeats", "5").parse().map_err(|e| format!("--repeats: {e}"))?;
+    let read = |p: &str| -> Result<Value, String> {
+        let t = std::fs::read_to_string(p).map_err(|e| format!("{p}: {e}"))?;
+        serde_json::from_str(&t).map_err(|e| format!("{p}: {e}"))
+    };
+    let arms_file = read(&get("--arms", "tests/data/retarget/arm_targets.json"))?;
+    let hands_file = read(&get("--hands", "tests/data/retarget/inspire_vectors.json"))?;
+    let robot = Robot::new(RobotKind::H1InspireHat).map_err(|e| e.to_string())?;
+    let peak = || -> f64 {
+        std::fs::read_to_string("/proc/self/status")
+            .ok()
+            .and_then(|s| {
+                s.lines()
+                    .find(|l| l.starts_with("VmHWM:"))
+                    .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+            })
+            .unwrap_or(0.0)
+            / 1024.0
+    };
+    let median = |mut v: Vec<f64>| -> f64 {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let nums = |v: &Value| -> Vec<f64> {
+        v.as_array()
+            .map(|a| a.iter().filter_map(Value::as_f64).collect())
+            .unwrap_or_default()
+    };
+    // Arms: both sides, warm-started along the 200 targets, frame 0 from the neutral pose.
+    let mut targets = Vec::new();
+    for side in [Side::Left, Side::Right] {
+        let s = &arms_file["sides"][side.name()];
+        let arm = ArmChain::new(&robot, side, None).map_err(|e| e.to_string())?;
+        let mut poses = Vec::new();
+        for (p, r) in s["position"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .zip(s["rotation"].as_array().into_iter().flatten())
+        {
+            let (p, r) = (nums(p), nums(r));
+            let m = nalgebra::Matrix3::from_row_slice(&r);
+            let rot = hp_core::geometry::rotation_from_matrix(&m).map_err(|e| e.to_string())?;
+            poses.push(hp_core::kinematics::LinkPose::new(
+                rot,
+                nalgebra::Vector3::new(p[0], p[1], p[2]),
+            ));
+        }
+        targets.push((arm, poses));
+    }
+    let mut times = Vec::new();
+    let (mut converged, mut frames, mut iterations) = (0usize, 0usize, Vec::new());
+    for pass in 0..=repeats {
+        let t0 = std::time::Instant::now();
+        for (arm, poses) in &targets {
+            let opts = IkOptions::for_dof(arm.dof());
+            let mut warm: Option<Vec<f64>> = None;
+            for t in poses {
+                let sol = arm.solve(t, warm.as_deref(), &opts).map_err(|e| e.to_string())?;
+                if pass == 0 {
+                    frames += 1;
+                    converged += sol.converged as usize;
+                    iterations.push(sol.iterations as f64);
+                }
+                warm = Some(sol.q);
+            }
+        }
+        if pass > 0 {
+            times.push(frames as f64 / t0.elapsed().as_secs_f64());
+        }
+    }
+    println!(
+        "{}",
+        json!({"bench": "retarget", "impl": "rust", "what": "arms_exact", "frames": frames,
+               "frames_per_s": median(times), "converged_fraction": converged as f64 / frames as f64,
+               "iterations_median": median(iterations), "peak_rss_mib": peak(), "threads": 1})
+    );
+    // Hands: 49 + 49 fixture frames, warm-started per hand, each pass from the mid-range.
+    let mut times = Vec::new();
+    let mut n = 0;
+    for pass in 0..=repeats {
+        let t0 = std::time::Instant::now();
+        let mut count = 0;
+        for side in [Side::Left, Side::Right] {
+            let hr = HandRetargeter::new(&robot, side).map_err(|e| e.to_string())?;
+            let opts = HandOptions::for_side(side);
+            let mut last = None;
+            for f in hands_file["hands"][side.name()]["frames"].as_array().into_iter().flatten() {
+                let lm: Vec<f64> = f["landmarks"]
+                    .as_array()
+                    .into_iter()
+                    .flatten()
+                    .flat_map(nums)
+                    .collect();
+                let s = hr.solve(&lm, last.as_ref(), &opts).map_err(|e| e.to_string())?;
+                last = Some(s.q);
+                count += 1;
+            }
+        }
+        n = count;
+        if pass > 0 {
+            times.push(count as f64 / t0.elapsed().as_secs_f64());
+        }
+    }
+    println!(
+        "{}",
+        json!({"bench": "retarget", "impl": "rust", "what": "hands", "frames": n,
+               "frames_per_s": median(times), "peak_rss_mib": peak(), "threads": 1})
+    );
+    Ok(())
 }
 
 /// One frame's result.
