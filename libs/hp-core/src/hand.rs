@@ -299,16 +299,9 @@ impl HandRetargeter {
         tg: &Targets,
         opts: &HandOptions,
     ) -> Result<([f64; 6], usize), HandError> {
-        let reg = |x: &[f64; 6]| -> f64 {
-            opts.regularizer
-                * x.iter()
-                    .zip(last)
-                    .map(|(a, b)| (a - b) * (a - b))
-                    .sum::<f64>()
-        };
         let mut x = start;
         self.clamp(&mut x);
-        let mut f = self.objective(&x, tg, opts)? + reg(&x);
+        let mut f = self.objective(&x, tg, opts)?;
         let mut damping = 1e-6;
         let mut it = 0;
         while it < opts.max_iterations {
@@ -412,24 +405,41 @@ impl HandRetargeter {
             starts.push(mid);
             starts.push(std::array::from_fn(|k| self.bounds[k].0));
         }
-        let mut best: Option<([f64; 6], f64, usize)> = None;
+        let mut best: Option<([f64; 6], f64)> = None;
         let mut iterations = 0;
         for s in starts {
             let (x, it) = self.descend(s, &anchor, &tg, opts)?;
             iterations += it;
-            let reg: f64 = x
-                .iter()
-                .zip(&anchor)
-                .map(|(a, b)| (a - b) * (a - b))
-                .sum::<f64>()
-                * opts.regularizer;
-            let f = self.objective(&x, &tg, opts)? + reg;
-            // The warm start wins ties (continuity along the trajectory).
-            if best.as_ref().is_none_or(|b| f < b.1 - 1e-10) {
-                best = Some((x, f, it));
+            let f = self.objective(&x, &tg, opts)?;
+            // The warm start (first) stays unless a restart is clearly better.
+            if best.as_ref().is_none_or(|b| f < 0.99 * b.1) {
+                best = Some((x, f));
             }
         }
-        let (x, _, _) = best.expect("at least one start");
+        let (x, _) = best.expect("at least one start");
+        let mut s = self.evaluate_targets(&tg, x, opts)?;
+        s.iterations = iterations;
+        Ok(s)
+    }
+
+    /// The objective, fingertip errors and limits at given joints `x` (e.g. after the
+    /// authors' output low-pass).
+    pub fn evaluate(
+        &self,
+        landmarks: &[f64],
+        x: [f64; 6],
+        opts: &HandOptions,
+    ) -> Result<HandSolution, HandError> {
+        let tg = self.targets(landmarks, opts)?;
+        self.evaluate_targets(&tg, x, opts)
+    }
+
+    fn evaluate_targets(
+        &self,
+        tg: &Targets,
+        x: [f64; 6],
+        opts: &HandOptions,
+    ) -> Result<HandSolution, HandError> {
         let v = self.robot_vectors(&x)?;
         let tip_err_mm = std::array::from_fn(|i| (v[i] - tg.scaled[i]).norm() * 1000.0);
         let at_limit = (0..6)
@@ -437,10 +447,10 @@ impl HandRetargeter {
             .count();
         Ok(HandSolution {
             q: x,
-            objective: self.objective(&x, &tg, opts)?,
+            objective: self.objective(&x, tg, opts)?,
             tip_err_mm,
             projected: tg.projected,
-            iterations,
+            iterations: 0,
             at_limit,
         })
     }
