@@ -72,6 +72,10 @@ inputs = {{ episodes = \"robot.episodes\" }}
 uses = \"retarget\"
 inputs = {{ episodes = \"human.episodes\" }}
 params = {{ robot = \"h1_inspire_hat\" }}
+[stages.retarget_authors]
+uses = \"retarget\"
+inputs = {{ episodes = [\"robot.episodes\", \"human.episodes\"] }}
+params = {{ mode = \"authors\", robot = \"h1_inspire_hat\" }}
 "
     ));
     case.pipeline(&["run"]).ok();
@@ -122,6 +126,18 @@ params = {{ robot = \"h1_inspire_hat\" }}
             assert_eq!(s["hands"][side]["frames"], s["frames"], "{id} {side} hand");
         }
         eprintln!("human {id} onto h1_inspire_hat: {s}");
+    }
+    // The authors' controller (filters, one pink step per frame, low-passes) on the same
+    // episodes: it runs through, lags the targets, and its hands follow the landmarks.
+    let authors = outputs(&case, "retarget_authors");
+    assert_eq!(authors.len(), 5);
+    for (id, v, _) in &authors {
+        let s = &v["summary"];
+        assert_eq!(v["mode"], "authors");
+        assert_eq!(s["frames_bad_target"], 0, "{id}");
+        let p50 = s["sides"]["left"]["pos_err_mm"]["p50"].as_f64().unwrap();
+        assert!(p50.is_finite(), "{id}");
+        eprintln!("authors mode {id}: {}", s["sides"]);
     }
 }
 
@@ -426,5 +442,52 @@ fn the_authors_filters_match_their_numpy_transcription() {
     eprintln!(
         "filters vs numpy/pinocchio: worst {worst:e} over {} frames ({clipped} clipped)",
         wrist.len()
+    );
+}
+
+/// The authors' arm controller step (`ArmChain::pink_step`) against pink 4.4.0 itself
+/// (`scripts/pink_step_reference.py`, quadprog): 60 steps per arm from q = 0 along the
+/// benchmark targets, each from pink's own `q_before`: the frame error, the velocity and
+/// the bounds, including the start-up steps where a joint bound is active.
+#[test]
+fn the_authors_arm_step_matches_pink() {
+    use hp_core::ik::{ArmChain, PinkOptions};
+    use hp_core::kinematics::{LinkPose, Robot, RobotKind, Side};
+    let fx: J = serde_json::from_str(
+        &std::fs::read_to_string(repo_root().join("tests/data/retarget/pink_steps.json")).unwrap(),
+    )
+    .unwrap();
+    let robot = Robot::new(RobotKind::H1InspireHat).unwrap();
+    let nums = |v: &J| -> Vec<f64> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    };
+    let opts = PinkOptions::default();
+    let (mut worst, mut active) = (0.0f64, 0);
+    for side in [Side::Left, Side::Right] {
+        let arm = ArmChain::new(&robot, side, None).unwrap();
+        for st in fx["sides"][side.name()]["steps"].as_array().unwrap() {
+            let q = nums(&st["q_before"]);
+            let p = nums(&st["target_position"]);
+            let r = nalgebra::Matrix3::from_row_slice(&nums(&st["target_rotation"]));
+            let target = LinkPose::new(
+                hp_core::geometry::rotation_from_matrix(&r).unwrap(),
+                nalgebra::Vector3::new(p[0], p[1], p[2]),
+            );
+            let dq = arm.pink_step(&q, &target, &opts).unwrap();
+            let v = nums(&st["v"]);
+            for (a, b) in dq.iter().zip(&v) {
+                worst = worst.max((a / opts.dt - b).abs());
+            }
+            active += st["bound_active"].as_bool().unwrap() as usize;
+        }
+    }
+    assert!(active >= 2, "the fixture exercises the bounds");
+    assert!(worst <= 1e-6, "v differs from pink's by {worst} rad/s");
+    eprintln!(
+        "pink step: worst |v − v_pink| {worst:e} rad/s over 120 steps ({active} with a bound active)"
     );
 }

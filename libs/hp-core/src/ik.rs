@@ -10,7 +10,7 @@
 
 use nalgebra::{Rotation3, Unit, Vector3};
 
-use crate::geometry::{GeomError, Pose, rotation_from_rot6d};
+use crate::geometry::{GeomError, Pose, frame, rotation_from_rot6d};
 use crate::kinematics::{H1_HEAD_POS_M, KinError, LinkPose, LocalPose, Robot, Side, joint_motion};
 use crate::layout;
 
@@ -67,6 +67,111 @@ impl Default for IkOptions {
             restarts: true,
         }
     }
+}
+
+/// The authors' arm controller (pink) settings, `hat-reference.md` §5.1.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PinkOptions {
+    pub position_cost: f64,
+    pub orientation_cost: f64,
+    pub lm_damping: f64,
+    pub gain: f64,
+    pub posture_cost: f64,
+    /// The posture target (arm joints); empty = 0.
+    pub posture: Vec<f64>,
+    pub damping_cost: f64,
+    /// pink's `solve_ik(damping = 1e-12)`.
+    pub tikhonov: f64,
+    /// `ConfigurationLimit(config_limit_gain = 0.5)`: each step covers at most this share of
+    /// the distance to a limit.
+    pub limit_gain: f64,
+    pub dt: f64,
+}
+
+impl Default for PinkOptions {
+    fn default() -> Self {
+        PinkOptions {
+            position_cost: 10.0,
+            orientation_cost: 1.0,
+            lm_damping: 1e-2,
+            gain: 0.5,
+            posture_cost: 1e-3,
+            posture: Vec::new(),
+            damping_cost: 0.1,
+            tikhonov: 1e-12,
+            limit_gain: 0.5,
+            dt: 1.0 / 60.0,
+        }
+    }
+}
+
+/// `min ½xᵀHx + cᵀx` subject to `lo ≤ x ≤ hi` (H symmetric positive definite, small n), by
+/// a primal active set: solve the free joints with the others at their bounds, pin the
+/// free ones that leave the box, release the pinned ones whose multiplier has the wrong
+/// sign; at most a few passes for 7 joints.
+pub fn box_qp(
+    h: &nalgebra::DMatrix<f64>,
+    c: &nalgebra::DVector<f64>,
+    lo: &[f64],
+    hi: &[f64],
+) -> Vec<f64> {
+    let n = c.len();
+    // 0 free, -1 at lo, +1 at hi.
+    let mut state = vec![0i8; n];
+    let mut x = vec![0.0; n];
+    for _ in 0..4 * n + 4 {
+        let free: Vec<usize> = (0..n).filter(|&i| state[i] == 0).collect();
+        for i in 0..n {
+            x[i] = match state[i] {
+                -1 => lo[i],
+                1 => hi[i],
+                _ => x[i],
+            };
+        }
+        if !free.is_empty() {
+            let m = free.len();
+            let mut hf = nalgebra::DMatrix::<f64>::zeros(m, m);
+            let mut rhs = nalgebra::DVector::<f64>::zeros(m);
+            for (p, &i) in free.iter().enumerate() {
+                rhs[p] = -c[i];
+                for j in 0..n {
+                    if state[j] != 0 {
+                        rhs[p] -= h[(i, j)] * x[j];
+                    }
+                }
+                for (q, &j) in free.iter().enumerate() {
+                    hf[(p, q)] = h[(i, j)];
+                }
+            }
+            if let Some(ch) = hf.cholesky() {
+                let sol = ch.solve(&rhs);
+                for (p, &i) in free.iter().enumerate() {
+                    x[i] = sol[p];
+                }
+            }
+        }
+        // Pin the worst violation first, then check multipliers.
+        let viol = free
+            .iter()
+            .map(|&i| (i, (lo[i] - x[i]).max(x[i] - hi[i])))
+            .filter(|&(_, v)| v > 1e-15)
+            .max_by(|a, b| a.1.total_cmp(&b.1));
+        if let Some((i, _)) = viol {
+            state[i] = if x[i] < lo[i] { -1 } else { 1 };
+            continue;
+        }
+        let grad: Vec<f64> = (0..n)
+            .map(|i| (0..n).map(|j| h[(i, j)] * x[j]).sum::<f64>() + c[i])
+            .collect();
+        let wrong = (0..n)
+            .filter(|&i| (state[i] == -1 && grad[i] < -1e-15) || (state[i] == 1 && grad[i] > 1e-15))
+            .max_by(|&a, &b| grad[a].abs().total_cmp(&grad[b].abs()));
+        match wrong {
+            Some(i) => state[i] = 0,
+            None => break,
+        }
+    }
+    x
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -268,6 +373,88 @@ impl ArmChain {
             iterations: used,
             at_limit,
         })
+    }
+
+    /// One step of the authors' arm controller (pink's differential IK as HAT configures
+    /// it, `hat-reference.md` §5.1): the QP `min ½ΔqᵀHΔq + cᵀΔq` over the arm joints with
+    /// `0.5·(lower − q) ≤ Δq ≤ 0.5·(upper − q)`, where the frame task (body twist error
+    /// `e = log6(T_b⁻¹T_t)`, Jacobian `J = −Jlog6(T_t⁻¹T_b)·J_body`, weights `W` = position
+    /// cost ×3, orientation cost ×3, `μ = lm_damping·‖W·gain·e‖²`) gives
+    /// `H = (WJ)ᵀWJ + μI`, `c = (W·gain·e)ᵀWJ`, the posture task `cost²·I` and
+    /// `cost²·(q − q_posture)`, the damping task `cost²·I`, and pink's Tikhonov 1e-12·I.
+    /// `Jlog6` is taken by central differences of our `log6` (right perturbation).
+    /// Returns `Δq` (the velocity is `Δq/dt`); the caller integrates `q + Δq`.
+    pub fn pink_step(
+        &self,
+        q: &[f64],
+        target: &LinkPose,
+        c: &PinkOptions,
+    ) -> Result<Vec<f64>, IkError> {
+        use crate::filters::{exp6, log6};
+        use nalgebra::{DMatrix, DVector, Matrix6, Vector6};
+        let n = self.dof();
+        if q.len() != n {
+            return Err(IkError::WrongLength {
+                expected: n,
+                found: q.len(),
+            });
+        }
+        let mut jac = [[0.0; 6]; MAX_DOF];
+        let tb = self.fk_jacobian(q, &mut jac);
+        let rt = tb.rotation.matrix().transpose();
+        // Body Jacobian: the world-aligned columns rotated into the frame.
+        let mut jb = DMatrix::<f64>::zeros(6, n);
+        for k in 0..n {
+            let lin = rt * Vector3::new(jac[k][0], jac[k][1], jac[k][2]);
+            let ang = rt * Vector3::new(jac[k][3], jac[k][4], jac[k][5]);
+            for a in 0..3 {
+                jb[(a, k)] = lin[a];
+                jb[(3 + a, k)] = ang[a];
+            }
+        }
+        let e = log6(&(tb.inverse() * *target));
+        let ttb = target.inverse() * tb;
+        let h = 1e-6;
+        let mut jlog = Matrix6::<f64>::zeros();
+        for a in 0..6 {
+            let mut d = Vector6::zeros();
+            d[a] = h;
+            let plus = log6(&(ttb * exp6::<frame::Link, frame::Link>(&d)));
+            let minus = log6(&(ttb * exp6::<frame::Link, frame::Link>(&(-d))));
+            jlog.set_column(a, &((plus - minus) / (2.0 * h)));
+        }
+        let jtask = -(DMatrix::from_iterator(6, 6, jlog.iter().copied())) * &jb;
+        let w = [
+            c.position_cost,
+            c.position_cost,
+            c.position_cost,
+            c.orientation_cost,
+            c.orientation_cost,
+            c.orientation_cost,
+        ];
+        let mut wj = jtask.clone();
+        let mut we = DVector::<f64>::zeros(6);
+        for a in 0..6 {
+            for k in 0..n {
+                wj[(a, k)] *= w[a];
+            }
+            we[a] = -w[a] * c.gain * e[a];
+        }
+        let mu = c.lm_damping * we.dot(&we);
+        let mut hm = wj.transpose() * &wj + DMatrix::identity(n, n) * (mu + c.tikhonov);
+        let mut cv = -(wj.transpose() * &we);
+        let cp2 = c.posture_cost * c.posture_cost;
+        for k in 0..n {
+            hm[(k, k)] += cp2 + c.damping_cost * c.damping_cost;
+            cv[k] += cp2 * (q[k] - c.posture.get(k).copied().unwrap_or(0.0));
+        }
+        let lo: Vec<f64> = (0..n)
+            .map(|k| c.limit_gain * (self.limits[k].0 - q[k]))
+            .collect();
+        let hi: Vec<f64> = (0..n)
+            .map(|k| c.limit_gain * (self.limits[k].1 - q[k]))
+            .collect();
+        Ok(box_qp(&hm, &cv, &lo, &hi))
     }
 
     /// Solve the damped normal equations with an active set: a joint at a limit whose

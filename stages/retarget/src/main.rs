@@ -21,9 +21,17 @@
 //! episode goes on. With `quarantine_unfollowable`, an episode above
 //! `max_unreachable_fraction` is quarantined with that reason.
 //!
-//! Not yet (issue 17): hands for robot episodes (they carry joints, not landmarks), the
-//! authors' controller mode and input filters, the output low-pass, URDF velocity limits
-//! (peak speeds are reported, not judged), a retargeted episode for `visualize`.
+//! Mode `authors` is their deployment controller instead (`hat-reference.md` §5.1–5.2):
+//! the wrist targets through `LPConstrainedSE3Filter(0.5)`, one pink step per frame
+//! (`ArmChain::pink_step`, checked against pink itself) from the previous output, the
+//! output low-pass `interp(q_prev, q, 0.5)`; the landmarks through `LPFilter(0.5)`, the
+//! hands warm-started without restarts and low-passed by 0.5. One controller step per
+//! episode frame, whatever the episode's rate (the authors run at 60 Hz); the errors are
+//! against the unfiltered targets, so they show what the robot did.
+//!
+//! Not yet (issue 17): hands for robot episodes (they carry joints, not landmarks), URDF
+//! velocity limits (peak speeds are reported, not judged), a retargeted episode for
+//! `visualize`.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -31,9 +39,11 @@ use std::path::Path;
 use std::process::ExitCode;
 use std::sync::Arc;
 
+use hp_core::filters::{ConstrainedSe3LowPass, LowPass};
 use hp_core::geometry::angle_between;
+use hp_core::geometry::frame::{Link, Pelvis};
 use hp_core::hand::{HandOptions, HandRetargeter, HandSolution};
-use hp_core::ik::{ArmChain, IkOptions};
+use hp_core::ik::{ArmChain, IkOptions, PinkOptions};
 use hp_core::kinematics::{Robot, RobotKind, Side};
 use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
 use hp_episode::ListCol;
@@ -76,7 +86,9 @@ fn description() -> StageDescription {
         "mode",
         ParamType::String,
         Some(json!("exact")),
-        "exact: every frame solved to convergence, warm-started (the authors' controller mode is not built yet)",
+        "exact: every frame solved to convergence, warm-started; authors: their controller (wrist filter \
+         LPConstrainedSE3(0.5), one pink step per frame at gain 0.5, output low-pass 0.5; landmarks \
+         LPFilter(0.5), hands warm-started without restarts, output low-pass 0.5)",
     )
     .param(
         "source",
@@ -134,7 +146,9 @@ fn bench(args: &[String]) -> Result<(), String> {
             .and_then(|i| args.get(i + 1).cloned())
             .unwrap_or_else(|| d.to_string())
     };
-    let repeats: usize = get("--repeats", "5").parse().map_err(|e| format!("--repeats: {e}"))?;
+    let repeats: usize = get("--repeats", "5")
+        .parse()
+        .map_err(|e| format!("--repeats: {e}"))?;
     let read = |p: &str| -> Result<Value, String> {
         let t = std::fs::read_to_string(p).map_err(|e| format!("{p}: {e}"))?;
         serde_json::from_str(&t).map_err(|e| format!("{p}: {e}"))
@@ -192,7 +206,9 @@ fn bench(args: &[String]) -> Result<(), String> {
             let opts = IkOptions::for_dof(arm.dof());
             let mut warm: Option<Vec<f64>> = None;
             for t in poses {
-                let sol = arm.solve(t, warm.as_deref(), &opts).map_err(|e| e.to_string())?;
+                let sol = arm
+                    .solve(t, warm.as_deref(), &opts)
+                    .map_err(|e| e.to_string())?;
                 if pass == 0 {
                     frames += 1;
                     converged += sol.converged as usize;
@@ -221,14 +237,20 @@ fn bench(args: &[String]) -> Result<(), String> {
             let hr = HandRetargeter::new(&robot, side).map_err(|e| e.to_string())?;
             let opts = HandOptions::for_side(side);
             let mut last = None;
-            for f in hands_file["hands"][side.name()]["frames"].as_array().into_iter().flatten() {
+            for f in hands_file["hands"][side.name()]["frames"]
+                .as_array()
+                .into_iter()
+                .flatten()
+            {
                 let lm: Vec<f64> = f["landmarks"]
                     .as_array()
                     .into_iter()
                     .flatten()
                     .flat_map(nums)
                     .collect();
-                let s = hr.solve(&lm, last.as_ref(), &opts).map_err(|e| e.to_string())?;
+                let s = hr
+                    .solve(&lm, last.as_ref(), &opts)
+                    .map_err(|e| e.to_string())?;
                 last = Some(s.q);
                 count += 1;
             }
@@ -275,11 +297,15 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let kind = RobotKind::from_name(robot_name)
         .map_err(|e| StageError::internal(format!("parameter `robot`: {e}")))?;
     let mode = job.param_str("mode")?;
-    if mode != "exact" {
-        return Err(StageError::internal(format!(
-            "parameter `mode`: `{mode}`: only `exact` is built (the authors' controller mode is issue 17's next step)"
-        )));
-    }
+    let authors = match mode {
+        "exact" => false,
+        "authors" => true,
+        other => {
+            return Err(StageError::internal(format!(
+                "parameter `mode`: `{other}` is not exact or authors"
+            )));
+        }
+    };
     let source = job.param_str("source")?;
     if source != "state" && source != "action" {
         return Err(StageError::internal(format!(
@@ -312,6 +338,22 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     ];
     let qpos26_names = robot.qpos26_names().map_err(StageError::from_error)?;
     let mut hand_warm: [Option<[f64; 6]>; 2] = [None, None];
+    // The authors' controller state: filters, joints (arms start at 0, as their body).
+    let pink = PinkOptions::default();
+    let mut wrist_filter = [
+        ConstrainedSe3LowPass::<Pelvis, Link>::new(0.5),
+        ConstrainedSe3LowPass::<Pelvis, Link>::new(0.5),
+    ];
+    let mut landmark_filter = [LowPass::new(0.5), LowPass::new(0.5)];
+    let mut q_ctrl: [Vec<f64>; 2] = [vec![0.0; arms[0].dof()], vec![0.0; arms[1].dof()]];
+    if authors {
+        for s in 0..2 {
+            // Their posture target and start: q = 0 clamped into the limits.
+            for (k, v) in q_ctrl[s].iter_mut().enumerate() {
+                *v = v.clamp(arms[s].limits[k].0, arms[s].limits[k].1);
+            }
+        }
+    }
 
     let mut warm: [Option<Vec<f64>>; 2] = [None, None];
     let mut rows = Vec::with_capacity(frames.len());
@@ -343,12 +385,44 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                     continue;
                 }
             };
-            let sol = match arm.solve(&target, warm[s].as_deref(), &opts[s]) {
-                Ok(sol) => sol,
-                Err(e) => {
-                    row.bad_target = Some(format!("{side} wrist: {e}"));
-                    row.q[s] = warm[s].clone().unwrap_or_default();
-                    continue;
+            let sol = if authors {
+                let filtered = wrist_filter[s].next(&target);
+                let q0 = q_ctrl[s].clone();
+                match arm.pink_step(&q0, &filtered, &pink) {
+                    Ok(dq) => {
+                        // q + Δq, then the output low-pass interp(q_prev, q, 0.5).
+                        let q: Vec<f64> = q0.iter().zip(&dq).map(|(a, d)| a + 0.5 * d).collect();
+                        q_ctrl[s] = q.clone();
+                        let at_limit = q
+                            .iter()
+                            .zip(&arm.limits)
+                            .zip(&arm.names)
+                            .filter(|((v, (lo, hi)), _)| **v <= lo + 1e-9 || **v >= hi - 1e-9)
+                            .map(|(_, n)| n.clone())
+                            .collect();
+                        hp_core::ik::IkSolution {
+                            q,
+                            position_residual_m: f64::NAN,
+                            orientation_residual_rad: f64::NAN,
+                            iterations: 1,
+                            converged: false,
+                            at_limit,
+                        }
+                    }
+                    Err(e) => {
+                        row.bad_target = Some(format!("{side} wrist: {e}"));
+                        row.q[s] = q0;
+                        continue;
+                    }
+                }
+            } else {
+                match arm.solve(&target, warm[s].as_deref(), &opts[s]) {
+                    Ok(sol) => sol,
+                    Err(e) => {
+                        row.bad_target = Some(format!("{side} wrist: {e}"));
+                        row.q[s] = warm[s].clone().unwrap_or_default();
+                        continue;
+                    }
                 }
             };
             let fk = arm.fk(&sol.q);
@@ -364,8 +438,27 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         if let (Some(hr), Some(kp)) = (&hands, &f.hand_keypoints) {
             let per = 3 * hp_core::hand::LANDMARKS;
             for s in 0..2 {
-                let lm = kp.get(s * per..(s + 1) * per).unwrap_or(&[]);
-                match hr[s].solve(lm, hand_warm[s].as_ref(), &hand_opts[s]) {
+                let raw = kp.get(s * per..(s + 1) * per).unwrap_or(&[]);
+                let filtered;
+                let lm = if authors && raw.iter().all(|v| v.is_finite()) {
+                    filtered = landmark_filter[s].next(raw);
+                    &filtered[..]
+                } else {
+                    raw
+                };
+                let mut o = hand_opts[s].clone();
+                o.restarts = !authors;
+                let solved = hr[s].solve(lm, hand_warm[s].as_ref(), &o).and_then(|sol| {
+                    match (authors, hand_warm[s]) {
+                        // The authors' output low-pass interp(q_last, q*, 0.5).
+                        (true, Some(last)) => {
+                            let q = std::array::from_fn(|k| last[k] + 0.5 * (sol.q[k] - last[k]));
+                            hr[s].evaluate(lm, q, &o)
+                        }
+                        _ => Ok(sol),
+                    }
+                });
+                match solved {
                     Ok(sol) => {
                         hand_warm[s] = Some(sol.q);
                         row.hands[s] = Some(sol);
