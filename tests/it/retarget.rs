@@ -86,6 +86,13 @@ params = {{ mode = \"authors\", robot = \"h1_inspire_hat\" }}
         assert_eq!(v["robot"], "h1_2_inspire", "{id}");
         assert_eq!(s["frames_bad_target"], 0, "{id}");
         assert_eq!(s["followable"], true, "{id}: {s}");
+        assert!(s["frames_over_velocity"].is_u64(), "{id}");
+        // H1_2's URDF gives every arm joint a velocity limit.
+        let ratio = &s["sides"]["right"]["peak_speed_over_urdf_limit"];
+        assert!(
+            ratio.as_object().unwrap().values().all(J::is_number),
+            "{ratio}"
+        );
         for side in ["left", "right"] {
             let p99 = s["sides"][side]["pos_err_mm"]["p99"].as_f64().unwrap();
             let r99 = s["sides"][side]["rot_err_deg"]["p99"].as_f64().unwrap();
@@ -107,6 +114,7 @@ params = {{ mode = \"authors\", robot = \"h1_inspire_hat\" }}
     let row = r.get_row_iter(None).unwrap().next().unwrap().unwrap();
     assert_eq!(row.get_list(1).unwrap().len(), 7);
     assert!(row.get_double(3).unwrap() <= 1.0, "left error, frame 0");
+    assert_eq!(row.get_int(17).unwrap(), 0, "over_velocity, frame 0");
     let humans = outputs(&case, "retarget_human");
     assert_eq!(humans.len(), 2);
     let t = SerializedFileReader::new(

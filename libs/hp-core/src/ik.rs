@@ -197,6 +197,8 @@ pub struct ArmChain {
     pub side: Side,
     pub names: Vec<String>,
     pub limits: Vec<(f64, f64)>,
+    /// The URDF's velocity limits (rad/s), where given.
+    pub velocity_limits: Vec<Option<f64>>,
     segments: Vec<Segment>,
     tip: LocalPose,
     neutral: Vec<f64>,
@@ -231,6 +233,7 @@ impl ArmChain {
         }
         let names: Vec<String> = arm.iter().map(|&i| model.q_names[i].clone()).collect();
         let limits: Vec<(f64, f64)> = arm.iter().map(|&i| model.limits[i]).collect();
+        let velocity_limits = arm.iter().map(|&i| model.velocity_limits[i]).collect();
         let neutral = limits
             .iter()
             .map(|&(lo, hi)| 0.0f64.clamp(lo, hi))
@@ -239,6 +242,7 @@ impl ArmChain {
             side,
             names,
             limits,
+            velocity_limits,
             segments,
             tip: acc,
             neutral,

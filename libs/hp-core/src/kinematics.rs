@@ -156,6 +156,8 @@ pub struct Model {
     pub q_names: Vec<String>,
     pub q_index: BTreeMap<String, usize>,
     pub limits: Vec<(f64, f64)>,
+    /// The URDF's `<limit velocity>` per configuration index, where given.
+    pub velocity_limits: Vec<Option<f64>>,
     /// `mimic[i] = Some((source index, multiplier, offset))`.
     pub mimic: Vec<Option<(usize, f64, f64)>>,
     /// Extra fixed frames: name → (parent link, offset in the parent link frame).
@@ -175,10 +177,12 @@ impl Model {
         let mut joints = Vec::with_capacity(order.len());
         let mut q_names = Vec::new();
         let mut limits = Vec::new();
+        let mut velocity_limits = Vec::new();
         for j in &order {
             let q_index = j.kind.is_actuated().then(|| {
                 q_names.push(j.name.clone());
                 limits.push(j.limit.unwrap_or((0.0, 0.0)));
+                velocity_limits.push(j.velocity);
                 q_names.len() - 1
             });
             joints.push(ModelJoint {
@@ -217,6 +221,7 @@ impl Model {
             q_names,
             q_index,
             limits,
+            velocity_limits,
             mimic,
             frames: BTreeMap::new(),
         })

@@ -68,6 +68,8 @@ pub struct Joint {
     pub axis: Vector3<f64>,
     /// `(lower, upper)`; continuous joints get `(-π, π)` for sampling and clamping.
     pub limit: Option<(f64, f64)>,
+    /// `<limit velocity>` (rad/s or m/s), where given.
+    pub velocity: Option<f64>,
     pub mimic: Option<Mimic>,
 }
 
@@ -334,6 +336,19 @@ fn parse_joint(node: roxmltree::Node<'_, '_>) -> Result<Joint, UrdfError> {
             Some((lower, upper))
         }
     };
+    let velocity = match (
+        kind,
+        child_el("limit").and_then(|l| l.attribute("velocity")),
+    ) {
+        (JointType::Fixed, _) | (_, None) => None,
+        (_, Some(v)) => {
+            let v = parse_f64(&name, "velocity", v)?;
+            if v < 0.0 {
+                return Err(bad(format!("negative velocity limit {v}")));
+            }
+            Some(v)
+        }
+    };
     let mimic = match child_el("mimic") {
         Some(m) => Some(Mimic {
             joint: m
@@ -358,6 +373,7 @@ fn parse_joint(node: roxmltree::Node<'_, '_>) -> Result<Joint, UrdfError> {
         origin_rpy: rpy,
         axis,
         limit,
+        velocity,
         mimic,
     })
 }

@@ -29,9 +29,12 @@
 //! episode frame, whatever the episode's rate (the authors run at 60 Hz); the errors are
 //! against the unfiltered targets, so they show what the robot did.
 //!
-//! Not yet (issue 17): hands for robot episodes (they carry joints, not landmarks), URDF
-//! velocity limits (peak speeds are reported, not judged), a retargeted episode for
-//! `visualize`.
+//! Joint speeds are judged against the URDF's `<limit velocity>` (`over_velocity` per
+//! frame; the summary's peak speed over the limit and peak accelerations: the URDFs give no
+//! acceleration limits).
+//!
+//! Not yet (issue 17): hands for robot episodes (they carry joints, not landmarks), a
+//! retargeted episode for `visualize`.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -281,6 +284,8 @@ struct Row {
     hands: [Option<HandSolution>; 2],
     /// The 26-D Inspire-order vector (arms + hands), where both hands were solved.
     qpos26: Option<Vec<f64>>,
+    /// Arm joints moving faster than their URDF velocity limit since the previous frame.
+    over_velocity: i32,
 }
 
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
@@ -356,7 +361,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     }
 
     let mut warm: [Option<Vec<f64>>; 2] = [None, None];
-    let mut rows = Vec::with_capacity(frames.len());
+    let mut rows: Vec<Row> = Vec::with_capacity(frames.len());
     let mut bad_frames = 0u64;
     for (i, f) in frames.iter().enumerate() {
         let u = if source == "state" {
@@ -374,6 +379,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             bad_target: None,
             hands: [None, None],
             qpos26: None,
+            over_velocity: 0,
         };
         for (s, arm) in arms.iter().enumerate() {
             let side = arm.side.name();
@@ -434,6 +440,20 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             row.at_limit += sol.at_limit.len() as i32;
             row.q[s] = sol.q.clone();
             warm[s] = Some(sol.q);
+        }
+        if let Some(prev) = rows.last() {
+            let dt = (row.t_ns - prev.t_ns) as f64 * 1e-9;
+            for (s, arm) in arms.iter().enumerate() {
+                if dt <= 0.0 || prev.q[s].len() != row.q[s].len() {
+                    continue;
+                }
+                for (k, lim) in arm.velocity_limits.iter().enumerate() {
+                    let speed = (row.q[s][k] - prev.q[s][k]).abs() / dt;
+                    if lim.is_some_and(|l| speed > l) {
+                        row.over_velocity += 1;
+                    }
+                }
+            }
         }
         if let (Some(hr), Some(kp)) = (&hands, &f.hand_keypoints) {
             let per = 3 * hp_core::hand::LANDMARKS;
@@ -587,6 +607,35 @@ fn summarize(
             .map(String::as_str)
             .zip(speed.iter().copied())
             .collect();
+        // Peak speed over the URDF limit, and peak accelerations (rad/s², three frames).
+        let ratio: BTreeMap<&str, Option<f64>> = arm
+            .names
+            .iter()
+            .zip(&arm.velocity_limits)
+            .zip(&speed)
+            .map(|((n, l), sp)| (n.as_str(), l.filter(|l| *l > 0.0).map(|l| sp / l)))
+            .collect();
+        let mut acc = vec![0.0f64; arm.dof()];
+        for w in rows.windows(3) {
+            let (d1, d2) = (
+                (w[1].t_ns - w[0].t_ns) as f64 * 1e-9,
+                (w[2].t_ns - w[1].t_ns) as f64 * 1e-9,
+            );
+            if d1 <= 0.0 || d2 <= 0.0 || w.iter().any(|r| r.q[s].len() != arm.dof()) {
+                continue;
+            }
+            for (k, a) in acc.iter_mut().enumerate() {
+                let v1 = (w[1].q[s][k] - w[0].q[s][k]) / d1;
+                let v2 = (w[2].q[s][k] - w[1].q[s][k]) / d2;
+                *a = a.max(((v2 - v1) / (0.5 * (d1 + d2))).abs());
+            }
+        }
+        let accs: BTreeMap<&str, f64> = arm
+            .names
+            .iter()
+            .map(String::as_str)
+            .zip(acc.iter().copied())
+            .collect();
         per_side.insert(
             arm.side.name(),
             json!({
@@ -595,6 +644,8 @@ fn summarize(
                 "rot_err_deg": {"p50": quantile(&mut rot, 0.5), "p95": quantile(&mut rot, 0.95),
                                 "p99": quantile(&mut rot, 0.99), "max": quantile(&mut rot, 1.0)},
                 "peak_joint_speed_rad_s": speeds,
+                "peak_speed_over_urdf_limit": ratio,
+                "peak_joint_acceleration_rad_s2": accs,
             }),
         );
     }
@@ -628,6 +679,7 @@ fn summarize(
         "frames_unreachable": unreachable,
         "frames_bad_target": bad_frames,
         "frames_at_limit": rows.iter().filter(|r| r.at_limit > 0).count(),
+        "frames_over_velocity": rows.iter().filter(|r| r.over_velocity > 0).count(),
         "unfollowable_fraction": frac,
         "followable": n > 0 && frac <= limit,
         "sides": per_side,
@@ -654,6 +706,7 @@ message hp_retarget {
   OPTIONAL group tip_err_mm_left (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
   OPTIONAL group tip_err_mm_right (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
   OPTIONAL group qpos26 (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
+  REQUIRED INT32 over_velocity;
 }";
 
 fn write_table(path: &Path, rows: &[Row], arms: &[ArmChain; 2]) -> Result<(), StageError> {
@@ -691,6 +744,7 @@ fn write_table(path: &Path, rows: &[Row], arms: &[ArmChain; 2]) -> Result<(), St
         opt(&|r| r.rot_err_deg[1]),
     ];
     let at_limit: Vec<i32> = rows.iter().map(|r| r.at_limit).collect();
+    let over_velocity: Vec<i32> = rows.iter().map(|r| r.over_velocity).collect();
     let unreachable: Vec<bool> = rows.iter().map(|r| r.unreachable).collect();
     let bad: Vec<parquet::data_type::ByteArray> = rows
         .iter()
@@ -736,6 +790,9 @@ fn write_table(path: &Path, rows: &[Row], arms: &[ArmChain; 2]) -> Result<(), St
             }
             (14 | 15, w) => hand_lists[col - 12].write(w),
             (16, w) => hand_lists[4].write(w),
+            (17, ColumnWriter::Int32ColumnWriter(w)) => {
+                w.write_batch(&over_velocity, None, None).map(|_| ())
+            }
             _ => Err(parquet::errors::ParquetError::General(format!(
                 "unexpected column {col}"
             ))),
