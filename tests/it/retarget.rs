@@ -48,21 +48,7 @@ fn outputs(case: &Case, stage: &str) -> Vec<(String, J, std::path::PathBuf)> {
 #[test]
 fn robot_states_round_trip_and_humans_get_per_frame_errors() {
     let case = Case::new("retarget");
-    let world = case.dir.join("world");
-    let o = Command::new(bin_dir().join("synth"))
-        .args(["generate", "--out"])
-        .arg(&world)
-        .args(["--human", "2", "--robot", "3", "--seed", "8"])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let demo = std::fs::read_to_string(repo_root().join("manifests/demo.toml")).unwrap();
-    let head: String = demo
-        .split("[stages.slow]")
-        .next()
-        .unwrap()
-        .replace("data/synth/", "world/")
-        .replace("[pipeline]\nroot = \"..\"\n", "");
+    let head = crate::support::synth_world_head(&case, 2, 3, 8, true);
     case.manifest(&format!(
         "{head}
 [stages.retarget]
@@ -156,21 +142,7 @@ params = {{ mode = \"authors\", robot = \"h1_inspire_hat\" }}
 fn bad_targets_are_counted_and_the_episode_goes_on() {
     let case = Case::new("retarget-bad");
     // A robot episode of the synthetic world, through ingest, as the stage's input.
-    let world = case.dir.join("world");
-    let o = Command::new(bin_dir().join("synth"))
-        .args(["generate", "--out"])
-        .arg(&world)
-        .args(["--human", "1", "--robot", "1", "--seed", "9"])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let demo = std::fs::read_to_string(repo_root().join("manifests/demo.toml")).unwrap();
-    let head: String = demo
-        .split("[stages.slow]")
-        .next()
-        .unwrap()
-        .replace("data/synth/", "world/")
-        .replace("[pipeline]\nroot = \"..\"\n", "");
+    let head = crate::support::synth_world_head(&case, 1, 1, 9, true);
     case.manifest(&head);
     case.pipeline(&["run"]).ok();
     let robot = std::fs::read_dir(case.dir.join("build/out/robot/episodes"))

@@ -255,3 +255,36 @@ pub fn tiny_dinov2(dir: &Path) {
         serde_json::from_str(&std::fs::read_to_string(data.join("tiny.json")).unwrap()).unwrap();
     std::fs::write(dir.join("config.json"), cfg["config"].to_string()).unwrap();
 }
+
+/// A synthetic world of `human` + `robot` episodes (seeded) in `case.dir/world`, and the
+/// demo manifest's inputs and ingest stages pointed at it (everything before
+/// `[stages.slow]`, without `[pipeline] root`; `schema` kept when `keep_schema`).
+pub fn synth_world_head(
+    case: &Case,
+    human: u32,
+    robot: u32,
+    seed: u32,
+    keep_schema: bool,
+) -> String {
+    let world = case.dir.join("world");
+    let o = std::process::Command::new(bin_dir().join("synth"))
+        .args(["generate", "--out"])
+        .arg(&world)
+        .args(["--human", &human.to_string(), "--robot", &robot.to_string()])
+        .args(["--seed", &seed.to_string()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let demo = std::fs::read_to_string(repo_root().join("manifests/demo.toml")).unwrap();
+    let head = demo
+        .split("[stages.slow]")
+        .next()
+        .unwrap()
+        .replace("data/synth/", "world/")
+        .replace("[pipeline]\nroot = \"..\"\n", "");
+    if keep_schema {
+        head
+    } else {
+        head.replace("schema = \"hp.manifest/1\"\n", "")
+    }
+}

@@ -210,23 +210,7 @@ fn training_is_deterministic_and_resumes_after_kill_9() {
 #[test]
 fn the_small_preset_learns_on_the_synthetic_world() {
     let case = Case::new("train-synth");
-    let world = case.dir.join("world");
-    let o = Command::new(bin_dir().join("synth"))
-        .args(["generate", "--out"])
-        .arg(&world)
-        .args(["--human", "6", "--robot", "4", "--seed", "5"])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let demo = std::fs::read_to_string(repo_root().join("manifests/demo.toml")).unwrap();
-    // The demo's inputs and ingest stages, on this world.
-    let head: String = demo
-        .split("[stages.slow]")
-        .next()
-        .unwrap()
-        .replace("data/synth/", "world/")
-        .replace("[pipeline]\nroot = \"..\"\n", "")
-        .replace("schema = \"hp.manifest/1\"\n", "");
+    let head = crate::support::synth_world_head(&case, 6, 4, 5, false);
     manifest(
         &case,
         &head,
@@ -254,22 +238,7 @@ fn the_small_preset_learns_on_the_synthetic_world() {
 #[test]
 fn the_resnet18_backbone_trains_on_the_synthetic_world() {
     let case = Case::new("train-resnet");
-    let world = case.dir.join("world");
-    let o = Command::new(bin_dir().join("synth"))
-        .args(["generate", "--out"])
-        .arg(&world)
-        .args(["--human", "2", "--robot", "4", "--seed", "6"])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let demo = std::fs::read_to_string(repo_root().join("manifests/demo.toml")).unwrap();
-    let head: String = demo
-        .split("[stages.slow]")
-        .next()
-        .unwrap()
-        .replace("data/synth/", "world/")
-        .replace("[pipeline]\nroot = \"..\"\n", "")
-        .replace("schema = \"hp.manifest/1\"\n", "");
+    let head = crate::support::synth_world_head(&case, 2, 4, 6, false);
     manifest(
         &case,
         &head,

@@ -212,22 +212,14 @@ impl Encoder {
             let img = hp_episode::jpeg::decode_rgb(jpeg).map_err(|e| {
                 StageError::bad_input(path, None, format!("image row {row} {cam}: {e}"))
             })?;
-            let Some(model) = &self.model else {
-                let size = (c.image_size[0], c.image_size[1]);
-                let x = hp_dinov2::preprocess::frame_to_pixels_at(
-                    &img.px,
-                    img.h,
-                    img.w,
-                    bgr,
-                    size,
-                    &self.device,
-                )
-                .map_err(StageError::from_error)?;
-                pixels.push(x.squeeze(0).map_err(StageError::from_error)?);
-                continue;
+            // The trainable backbone's input size, or DINOv2's patch grid in pixels.
+            let size = match &self.model {
+                Some(m) => (
+                    c.grid[0] * m.config.patch_size,
+                    c.grid[1] * m.config.patch_size,
+                ),
+                None => (c.image_size[0], c.image_size[1]),
             };
-            let p = model.config.patch_size;
-            let size = (c.grid[0] * p, c.grid[1] * p);
             let x = hp_dinov2::preprocess::frame_to_pixels_at(
                 &img.px,
                 img.h,
@@ -237,6 +229,10 @@ impl Encoder {
                 &self.device,
             )
             .map_err(StageError::from_error)?;
+            let Some(model) = &self.model else {
+                pixels.push(x.squeeze(0).map_err(StageError::from_error)?);
+                continue;
+            };
             let f = model
                 .forward(&x, &self.sel.intermediate)
                 .map_err(StageError::from_error)?;
