@@ -73,6 +73,9 @@ params = {{ mode = \"authors\", robot = \"h1_inspire_hat\" }}
         assert_eq!(s["frames_bad_target"], 0, "{id}");
         assert_eq!(s["followable"], true, "{id}: {s}");
         assert!(s["frames_over_velocity"].is_u64(), "{id}");
+        // Robot episodes have no landmarks: the hands come from the state's fingertips.
+        assert_eq!(s["hands_from"], "fingertips", "{id}");
+        assert_eq!(s["hands"]["left"]["frames"], s["frames"], "{id}");
         // H1_2's URDF gives every arm joint a velocity limit.
         let ratio = &s["sides"]["right"]["peak_speed_over_urdf_limit"];
         assert!(
@@ -101,6 +104,11 @@ params = {{ mode = \"authors\", robot = \"h1_inspire_hat\" }}
     assert_eq!(row.get_list(1).unwrap().len(), 7);
     assert!(row.get_double(3).unwrap() <= 1.0, "left error, frame 0");
     assert_eq!(row.get_int(17).unwrap(), 0, "over_velocity, frame 0");
+    assert_eq!(
+        row.get_list(16).unwrap().len(),
+        26,
+        "qpos26 of a robot frame"
+    );
     let humans = outputs(&case, "retarget_human");
     assert_eq!(humans.len(), 2);
     let t = SerializedFileReader::new(
@@ -116,6 +124,7 @@ params = {{ mode = \"authors\", robot = \"h1_inspire_hat\" }}
         assert!(s["frames"].as_u64().unwrap() > 0);
         assert!(s["sides"]["left"]["pos_err_mm"]["p50"].is_number(), "{id}");
         // Human captures carry hand landmarks: both hands are retargeted on every frame.
+        assert_eq!(s["hands_from"], "landmarks", "{id}");
         for side in ["left", "right"] {
             assert_eq!(s["hands"][side]["frames"], s["frames"], "{id} {side} hand");
         }

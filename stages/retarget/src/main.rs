@@ -33,8 +33,11 @@
 //! frame; the summary's peak speed over the limit and peak accelerations: the URDFs give no
 //! acceleration limits).
 //!
-//! Not yet (issue 17): hands for robot episodes (they carry joints, not landmarks), a
-//! retargeted episode for `visualize`.
+//! Hands come from the human landmarks where the episode has them, else from the 54-D
+//! vector's five fingertips per hand (robots, policy predictions): HAT's vectors use only
+//! the wrist and the tips.
+//!
+//! Not yet (issue 17): a retargeted episode for `visualize`.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -286,6 +289,8 @@ struct Row {
     qpos26: Option<Vec<f64>>,
     /// Arm joints moving faster than their URDF velocity limit since the previous frame.
     over_velocity: i32,
+    /// The hands were solved from the 54-D fingertips (no landmarks).
+    hands_from_tips: bool,
 }
 
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
@@ -328,15 +333,13 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let frames_path = dir.join(hp_episode::FRAMES_FILE);
     let frames = hp_episode::read_frames(&frames_path)
         .map_err(|e| StageError::bad_input(&frames_path, None, e.to_string()))?;
-    // Hands: where the episode has human landmarks (25 per hand, hand-base frame).
-    let hands = if frames.iter().any(|f| f.hand_keypoints.is_some()) {
-        Some([
-            HandRetargeter::new(&robot, Side::Left).map_err(StageError::from_error)?,
-            HandRetargeter::new(&robot, Side::Right).map_err(StageError::from_error)?,
-        ])
-    } else {
-        None
-    };
+    // Hands: from the human landmarks (25 per hand, hand-base frame) where the episode has
+    // them, else from the 54-D vector's fingertips (robots, predictions): the 7 vectors
+    // only use the wrist (the hand-base origin) and the five tips.
+    let hands = [
+        HandRetargeter::new(&robot, Side::Left).map_err(StageError::from_error)?,
+        HandRetargeter::new(&robot, Side::Right).map_err(StageError::from_error)?,
+    ];
     let hand_opts = [
         HandOptions::for_side(Side::Left),
         HandOptions::for_side(Side::Right),
@@ -380,6 +383,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             hands: [None, None],
             qpos26: None,
             over_velocity: 0,
+            hands_from_tips: false,
         };
         for (s, arm) in arms.iter().enumerate() {
             let side = arm.side.name();
@@ -455,8 +459,14 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 }
             }
         }
-        if let (Some(hr), Some(kp)) = (&hands, &f.hand_keypoints) {
+        {
+            let hr = &hands;
             let per = 3 * hp_core::hand::LANDMARKS;
+            let from_tips = f.hand_keypoints.is_none();
+            let kp: Vec<f64> = match &f.hand_keypoints {
+                Some(kp) => kp.clone(),
+                None => landmarks_from_tips(u),
+            };
             for s in 0..2 {
                 let raw = kp.get(s * per..(s + 1) * per).unwrap_or(&[]);
                 let filtered;
@@ -482,6 +492,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                     Ok(sol) => {
                         hand_warm[s] = Some(sol.q);
                         row.hands[s] = Some(sol);
+                        row.hands_from_tips = from_tips;
                     }
                     Err(e) => {
                         row.bad_target
@@ -537,6 +548,21 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         ));
     }
     Ok(())
+}
+
+/// 2 × 25 landmarks (hand-base frames) from a 54-D vector: the wrist at the origin, the
+/// five fingertips at WebXR joints 4, 9, 14, 19, 24, the others unused (zero).
+fn landmarks_from_tips(u: &[f64; hp_core::layout::DIM]) -> Vec<f64> {
+    let per = 3 * hp_core::hand::LANDMARKS;
+    let mut out = vec![0.0; 2 * per];
+    for (s, side) in [Side::Left, Side::Right].into_iter().enumerate() {
+        for k in 0..5 {
+            let f = hp_core::layout::fingertip(side, k);
+            let j = 4 + 5 * k;
+            out[s * per + 3 * j..s * per + 3 * j + 3].copy_from_slice(&u[f.offset..f.offset + 3]);
+        }
+    }
+    out
 }
 
 /// The 26-D vector in `names`' order (per side 7 arm slots, a 5-DoF arm's last ones 0,
@@ -680,6 +706,7 @@ fn summarize(
         "frames_bad_target": bad_frames,
         "frames_at_limit": rows.iter().filter(|r| r.at_limit > 0).count(),
         "frames_over_velocity": rows.iter().filter(|r| r.over_velocity > 0).count(),
+        "hands_from": if rows.iter().any(|r| r.hands_from_tips) { "fingertips" } else { "landmarks" },
         "unfollowable_fraction": frac,
         "followable": n > 0 && frac <= limit,
         "sides": per_side,
