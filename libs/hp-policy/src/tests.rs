@@ -847,3 +847,66 @@ fn optimizer_state_keeps_no_graph() {
         .collect();
     assert!(tracking.is_empty(), "moments with a graph: {tracking:?}");
 }
+
+/// A pretrained ResNet-18 file in torchvision's names (what `torch.save(resnet18().
+/// state_dict())` + safetensors gives, `fc.*` and `num_batches_tracked` included) replaces
+/// every backbone tensor, trainable or buffer; a file of another network is refused.
+#[test]
+fn pretrained_backbone_weights_load_by_torchvision_names() {
+    let c = tiny(DecoderOutput::Last).with_resnet18(32, 32);
+    let dev = Device::Cpu;
+    let src = Params::pattern(&c, &dev).unwrap();
+    let prefix = crate::backbone::PREFIX;
+    let mut file: HashMap<String, Tensor> = HashMap::new();
+    for (k, v) in &src.vars {
+        if let Some(short) = k.strip_prefix(prefix) {
+            file.insert(short.to_string(), v.as_tensor().clone());
+        }
+    }
+    for (k, v) in &src.buffers {
+        if let Some(short) = k.strip_prefix(prefix) {
+            file.insert(short.to_string(), v.clone());
+        }
+    }
+    file.insert(
+        "fc.weight".into(),
+        Tensor::zeros((1000, 512), candle_core::DType::F32, &dev).unwrap(),
+    );
+    file.insert(
+        "bn1.num_batches_tracked".into(),
+        Tensor::zeros(1, candle_core::DType::I64, &dev).unwrap(),
+    );
+    let dir = std::env::temp_dir().join(format!("hp-policy-resnet-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("resnet18.safetensors");
+    candle_core::safetensors::save(&file, &path).unwrap();
+    let mut p = Params::init(&c, 5, &dev).unwrap();
+    assert_eq!(
+        p.load_backbone(&c, &path).unwrap(),
+        crate::backbone::specs().len()
+    );
+    for name in [
+        "model.backbones.0.0.body.layer4.1.conv2.weight",
+        "model.backbones.0.0.body.bn1.running_var",
+        "model.backbones.0.0.body.conv1.weight",
+    ] {
+        let d = crate::nn::max_abs_diff(p.get(name).unwrap(), src.get(name).unwrap()).unwrap();
+        assert_eq!(d, 0.0, "{name}");
+    }
+    assert!(
+        p.vars
+            .contains_key("model.backbones.0.0.body.layer4.1.conv2.weight"),
+        "still trainable"
+    );
+    file.insert(
+        "layer1.2.conv1.weight".into(),
+        Tensor::zeros((64, 64, 3, 3), candle_core::DType::F32, &dev).unwrap(),
+    );
+    candle_core::safetensors::save(&file, &path).unwrap();
+    let e = p.load_backbone(&c, &path).err().unwrap().to_string();
+    assert!(
+        e.contains("unexpected tensor `layer1.2.conv1.weight`"),
+        "{e}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
