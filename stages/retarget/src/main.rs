@@ -195,6 +195,14 @@ fn bench(args: &[String]) -> Result<(), String> {
             .zip(s["rotation"].as_array().into_iter().flatten())
         {
             let (p, r) = (nums(p), nums(r));
+            if p.len() != 3 || r.len() != 9 {
+                return Err(format!(
+                    "{} target: position {} and rotation {} values, expected 3 and 9",
+                    side.name(),
+                    p.len(),
+                    r.len()
+                ));
+            }
             let m = nalgebra::Matrix3::from_row_slice(&r);
             let rot = hp_core::geometry::rotation_from_matrix(&m).map_err(|e| e.to_string())?;
             poses.push(hp_core::kinematics::LinkPose::new(
