@@ -544,10 +544,12 @@ pub enum StatsFileError {
     },
 }
 
-/// Read the groups' normalization tables from a `stats.json` (`hp.stats/1`).
-pub fn read_normalization(
+/// Read a JSON file into `T` and check its `schema` field (via `schema_of`) against `schema`.
+pub(crate) fn read_schema_json<T: serde::de::DeserializeOwned>(
     path: &std::path::Path,
-) -> Result<BTreeMap<String, GroupNorm>, StatsFileError> {
+    schema: &str,
+    schema_of: impl Fn(&T) -> &str,
+) -> Result<T, StatsFileError> {
     let fmt = |reason: String| StatsFileError::Format {
         path: path.to_path_buf(),
         reason,
@@ -556,13 +558,25 @@ pub fn read_normalization(
         path: path.to_path_buf(),
         source,
     })?;
+    let v: T = serde_json::from_str(&text).map_err(|e| fmt(e.to_string()))?;
+    hp_core::schema::check_compatible(schema, schema_of(&v)).map_err(fmt)?;
+    Ok(v)
+}
+
+/// Read the groups' normalization tables from a `stats.json` (`hp.stats/1`).
+pub fn read_normalization(
+    path: &std::path::Path,
+) -> Result<BTreeMap<String, GroupNorm>, StatsFileError> {
+    let fmt = |reason: String| StatsFileError::Format {
+        path: path.to_path_buf(),
+        reason,
+    };
     #[derive(Deserialize)]
     struct File {
         schema: String,
         groups: BTreeMap<String, GroupNorm>,
     }
-    let f: File = serde_json::from_str(&text).map_err(|e| fmt(e.to_string()))?;
-    hp_core::schema::check_compatible(SCHEMA, &f.schema).map_err(fmt)?;
+    let f: File = read_schema_json(path, SCHEMA, |f: &File| &f.schema)?;
     for (g, n) in &f.groups {
         for (what, t) in [("state", &n.state), ("action", &n.action)] {
             if t.mean.len() != DIM || t.std_clipped.len() != DIM {

@@ -96,17 +96,7 @@ impl Normalization {
     }
 
     pub fn read(path: &Path) -> Result<Normalization, StatsFileError> {
-        let fmt = |reason: String| StatsFileError::Format {
-            path: path.to_path_buf(),
-            reason,
-        };
-        let text = std::fs::read_to_string(path).map_err(|source| StatsFileError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let n: Normalization = serde_json::from_str(&text).map_err(|e| fmt(e.to_string()))?;
-        hp_core::schema::check_compatible(SCHEMA, &n.schema).map_err(fmt)?;
-        Ok(n)
+        crate::read_schema_json(path, SCHEMA, |n: &Normalization| &n.schema)
     }
 
     /// The group an embodiment is normalized by.
