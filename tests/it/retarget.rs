@@ -92,6 +92,39 @@ params = {{ mode = \"authors\", robot = \"h1_inspire_hat\" }}
         }
         eprintln!("{id}: {}", s["sides"]);
     }
+    // The retargeted episode: the robot's full configuration per frame and its FK state,
+    // whose wrists reproduce the followed state within 1 mm on 99 % of frames.
+    for (id, _, dir) in &robots {
+        let (meta, frames) = retargeted(dir);
+        let src = hp_episode::read_frames(
+            &case
+                .dir
+                .join("build/out/robot/episodes")
+                .join(id)
+                .join("frames.parquet"),
+        )
+        .unwrap();
+        assert_eq!(meta["embodiment"], "h1_2_inspire");
+        assert_eq!(
+            meta["transforms"].as_array().unwrap().last().unwrap()["stage"],
+            "retarget"
+        );
+        assert_eq!(frames.len(), src.len());
+        let nq = meta["joint_names"].as_array().unwrap().len();
+        let close = frames
+            .iter()
+            .zip(&src)
+            .filter(|(a, b)| {
+                assert_eq!(a.joint_pos.as_ref().unwrap().len(), nq);
+                wrist_gap(&a.state, &b.state).0 <= 1e-3
+            })
+            .count();
+        assert!(
+            close as f64 >= 0.99 * frames.len() as f64,
+            "{id}: {close} of {} frames within 1 mm",
+            frames.len()
+        );
+    }
     // The per-frame table: one row per frame, seven joints per arm.
     let (_, v, dir) = &robots[0];
     let table = dir.join("retarget.parquet");
@@ -180,7 +213,7 @@ fn bad_targets_are_counted_and_the_episode_goes_on() {
         let mut p: BTreeMap<String, J> = serde_json::from_value(json!({
             "robot": "auto", "mode": "exact", "source": "state", "unreachable_mm": 10.0,
             "unreachable_deg": 10.0, "max_unreachable_fraction": 0.05,
-            "quarantine_unfollowable": false,
+            "quarantine_unfollowable": false, "tips": "hat",
         }))
         .unwrap();
         for (k, v) in params.as_object().unwrap() {
@@ -479,4 +512,217 @@ fn the_authors_arm_step_matches_pink() {
     eprintln!(
         "pink step: worst |v − v_pink| {worst:e} rad/s over 120 steps ({active} with a bound active)"
     );
+}
+
+/// The retargeted episode (`episode.json` + `frames.parquet` beside the table) of `dir`:
+/// its sidecar and frames.
+fn retargeted(dir: &std::path::Path) -> (J, Vec<hp_episode::Frame>) {
+    let meta: J =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("episode.json")).unwrap()).unwrap();
+    let frames = hp_episode::read_frames(&dir.join("frames.parquet")).unwrap();
+    (meta, frames)
+}
+
+/// Worst wrist position (m) and rot6d (abs) difference between two 54-D vectors.
+fn wrist_gap(a: &[f64; 54], b: &[f64; 54]) -> (f64, f64) {
+    let mut pos: f64 = 0.0;
+    let mut rot: f64 = 0.0;
+    for side in [
+        hp_core::kinematics::Side::Left,
+        hp_core::kinematics::Side::Right,
+    ] {
+        let p = hp_core::layout::wrist_pos(side);
+        let r = hp_core::layout::wrist_rot6d(side);
+        let d: f64 = (0..3)
+            .map(|k| (a[p.offset + k] - b[p.offset + k]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        pos = pos.max(d);
+        for k in 0..6 {
+            rot = rot.max((a[r.offset + k] - b[r.offset + k]).abs());
+        }
+    }
+    (pos, rot)
+}
+
+/// HAT's 5-DoF H1: a 6-D wrist pose fixes its arm (no null space), so IK from the FK of
+/// the logged joints must find the logged joints themselves. synth's H1 episodes →
+/// ingest (FK) → `retarget` (exact) → the retargeted episode's arm joints equal the logged
+/// ones, and its FK state reproduces the ingested wrists; on H1_2 (7-DoF, redundant) only
+/// the wrists are compared.
+#[test]
+fn unique_arm_solutions_recover_the_logged_joints() {
+    let case = Case::new("retarget-h1");
+    let cfg = case.dir.join("synth.toml");
+    std::fs::write(
+        &cfg,
+        "seed = 11\nrobot_kind = \"h1_inspire\"\nrobot_camera = [64, 48]\n[human]\nepisodes = 0\n[robot]\nepisodes = 3\n",
+    )
+    .unwrap();
+    let o = Command::new(bin_dir().join("synth"))
+        .args(["generate", "--out"])
+        .arg(case.dir.join("data"))
+        .arg("--config")
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    case.manifest(
+        r#"schema = "hp.manifest/1"
+[inputs.bags]
+glob = "data/robot/*"
+schema = "raw.robot-log/1"
+with = { labels = "{stem}/labels.json" }
+[stages.ingest]
+uses = "ingest-robot"
+inputs = { logs = "inputs.bags" }
+params = { robot = "h1_inspire" }
+[stages.retarget]
+uses = "retarget"
+inputs = { episodes = "ingest.episodes" }
+"#,
+    );
+    case.pipeline(&["run"]).ok();
+    let outs = outputs(&case, "retarget");
+    assert_eq!(outs.len(), 3);
+    let (mut dq, mut worst_pos, mut worst_rot, mut frames_n) = (Vec::new(), 0.0f64, 0.0f64, 0);
+    for (id, v, dir) in &outs {
+        assert_eq!(v["robot"], "h1_inspire", "{id}");
+        assert_eq!(v["summary"]["frames_bad_target"], 0, "{id}");
+        let src_dir = case.dir.join("build/out/ingest/episodes").join(id);
+        let src_meta: J =
+            serde_json::from_str(&std::fs::read_to_string(src_dir.join("episode.json")).unwrap())
+                .unwrap();
+        let src = hp_episode::read_frames(&src_dir.join("frames.parquet")).unwrap();
+        let (meta, frames) = retargeted(dir);
+        assert_eq!(meta["embodiment"], "h1_inspire", "{id}");
+        assert_eq!(meta["schema"], "hp.episode/1");
+        assert_eq!(frames.len(), src.len(), "{id}");
+        let names: Vec<&str> = meta["joint_names"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|n| n.as_str().unwrap())
+            .collect();
+        let logged: Vec<&str> = src_meta["joint_names"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|n| n.as_str().unwrap())
+            .collect();
+        let arm: Vec<&str> = v["joints"]["left"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .chain(v["joints"]["right"].as_array().unwrap())
+            .map(|n| n.as_str().unwrap())
+            .collect();
+        assert_eq!(arm.len(), 10, "two 5-DoF arms");
+        for (a, b) in frames.iter().zip(&src) {
+            let (qa, qb) = (a.joint_pos.as_ref().unwrap(), b.joint_pos.as_ref().unwrap());
+            let mut worst: f64 = 0.0;
+            for n in &arm {
+                let ia = names.iter().position(|x| x == n).unwrap();
+                let ib = logged.iter().position(|x| x == n).unwrap();
+                worst = worst.max((qa[ia] - qb[ib]).abs());
+            }
+            dq.push(worst);
+            let (p, r) = wrist_gap(&a.state, &b.state);
+            worst_pos = worst_pos.max(p);
+            worst_rot = worst_rot.max(r);
+            frames_n += 1;
+        }
+    }
+    dq.sort_by(f64::total_cmp);
+    let at = |q: f64| dq[((q * dq.len() as f64).ceil() as usize).clamp(1, dq.len()) - 1];
+    let (p50, p99, max) = (at(0.5), at(0.99), at(1.0));
+    eprintln!(
+        "H1 5-DoF over {frames_n} frames: arm joints off the logged ones p50 {p50:.2e} p99 {p99:.2e} max {max:.2e} rad; wrist {:.3} mm, rot6d {worst_rot:.2e}",
+        worst_pos * 1e3
+    );
+    assert!(frames_n > 100);
+    // IK stops at 1e-5 m / 1e-4 rad: near the wrist's singular poses that tolerance
+    // leaves up to ~1e-3 rad in the joints; the branch is the logged one (a flip is ≥ 0.1).
+    assert!(
+        p99 <= 2e-3 && max <= 5e-3,
+        "arm joints off the logged ones: {p50} {p99} {max} rad"
+    );
+    assert!(
+        worst_pos <= 1e-4 && worst_rot <= 1e-4,
+        "{worst_pos} m, {worst_rot}"
+    );
+}
+
+/// PH2D robot files (`tests/data/ph2d`, written by h5py from `scripts/ph2d_fixtures.py`).
+/// Neither fixture's state is the FK of a configuration, so neither can round-trip: the H1
+/// file's state is a noisy copy of the teleop command, which a 5-DoF arm cannot follow
+/// exactly (its errors are reported, the episode labelled); the H1_2 file keeps the other
+/// state option (raw qpos in 100:126, the 54-D wrists all zero), so every frame is a bad
+/// target, counted with its reason, and the episode is not followable. A run of bad frames
+/// from frame 0 once panicked here (joint speeds between two frames without a solution).
+#[test]
+fn ph2d_robot_files_report_what_their_state_allows() {
+    let case = Case::new("retarget-ph2d");
+    let root = repo_root().join("tests/data/ph2d");
+    case.manifest(&format!(
+        r#"schema = "hp.manifest/1"
+[inputs.h1_2]
+paths = [{a:?}]
+schema = "raw.human-capture/1"
+[inputs.h1]
+paths = [{b:?}]
+schema = "raw.human-capture/1"
+[stages.ph2d_h1_2]
+uses = "ingest-human"
+inputs = {{ captures = "inputs.h1_2" }}
+[stages.ph2d_h1]
+uses = "ingest-human"
+inputs = {{ captures = "inputs.h1" }}
+[stages.retarget_h1_2]
+uses = "retarget"
+inputs = {{ episodes = "ph2d_h1_2.episodes" }}
+[stages.retarget_h1]
+uses = "retarget"
+inputs = {{ episodes = "ph2d_h1.episodes" }}
+"#,
+        a = root
+            .join("402-pick_fixture_robot/processed_episode_0.hdf5")
+            .display()
+            .to_string(),
+        b = root
+            .join("302-grasp_fixture_robot/processed_episode_0.hdf5")
+            .display()
+            .to_string(),
+    ));
+    let r = case.pipeline(&["run"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let mut outs = outputs(&case, "retarget_h1_2");
+    outs.extend(outputs(&case, "retarget_h1"));
+    assert_eq!(outs.len(), 2);
+    let mut kinds = Vec::new();
+    for (id, v, _) in &outs {
+        let s = &v["summary"];
+        let p99 = |side: &str, k: &str| s["sides"][side][k]["p99"].as_f64().unwrap();
+        kinds.push(v["robot"].as_str().unwrap().to_string());
+        if v["robot"] == "h1_2_inspire" {
+            assert_eq!(s["frames_bad_target"], s["frames"], "{id}: raw-qpos state");
+            assert_eq!(s["followable"], false);
+        } else {
+            assert_eq!(v["robot"], "h1_inspire");
+            assert_eq!(s["frames_bad_target"], 0, "{id}");
+            let worst = [
+                p99("left", "pos_err_mm"),
+                p99("right", "pos_err_mm"),
+                p99("left", "rot_err_deg"),
+                p99("right", "rot_err_deg"),
+            ];
+            eprintln!("{id} (h1_inspire): p99 mm/mm/deg/deg {worst:?}");
+            assert!(
+                worst.iter().any(|w| *w > 1.0),
+                "{id}: a 5-DoF arm follows a noisy 6-D command exactly? {worst:?}"
+            );
+        }
+    }
+    kinds.sort();
+    assert_eq!(kinds, ["h1_2_inspire", "h1_inspire"]);
 }

@@ -37,7 +37,9 @@
 //! vector's five fingertips per hand (robots, policy predictions): HAT's vectors use only
 //! the wrist and the tips.
 //!
-//! Not yet (issue 17): a retargeted episode for `visualize`.
+//! Beside the table, the folder holds the retargeted trajectory as a canonical episode of
+//! the robot (`episode.json`, `frames.parquet`: the full joint configuration and the
+//! robot's unified state by FK), which `visualize` draws beside the human it came from.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -50,7 +52,7 @@ use hp_core::geometry::angle_between;
 use hp_core::geometry::frame::{Link, Pelvis};
 use hp_core::hand::{HandOptions, HandRetargeter, HandSolution};
 use hp_core::ik::{ArmChain, IkOptions, PinkOptions};
-use hp_core::kinematics::{Robot, RobotKind, Side};
+use hp_core::kinematics::{Robot, RobotKind, Side, TipConvention};
 use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
 use hp_episode::ListCol;
 use parquet::basic::Compression;
@@ -119,6 +121,12 @@ fn description() -> StageDescription {
         ParamType::Float,
         Some(json!(0.05)),
         "an episode with more unreachable (or bad) frames is not followable",
+    )
+    .param(
+        "tips",
+        ParamType::String,
+        Some(json!("hat")),
+        "fingertip convention of the retargeted episode's FK state: `hat` (the authors' hand-only model) or `clean` (as ingest-robot's `tips`)",
     )
     .param(
         "quarantine_unfollowable",
@@ -332,6 +340,14 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     }
     let thr_mm = job.param_f64("unreachable_mm")?;
     let thr_deg = job.param_f64("unreachable_deg")?;
+    let tips = match job.param_str("tips")? {
+        t @ ("hat" | "clean") => TipConvention::from_name(t).unwrap_or(TipConvention::HatQuirk),
+        other => {
+            return Err(StageError::internal(format!(
+                "parameter `tips`: `{other}` is not hat or clean"
+            )));
+        }
+    };
     let robot = Robot::new(kind).map_err(StageError::from_error)?;
     let arms = [
         ArmChain::new(&robot, Side::Left, None).map_err(StageError::from_error)?,
@@ -456,7 +472,8 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         if let Some(prev) = rows.last() {
             let dt = (row.t_ns - prev.t_ns) as f64 * 1e-9;
             for (s, arm) in arms.iter().enumerate() {
-                if dt <= 0.0 || prev.q[s].len() != row.q[s].len() {
+                // Both frames need a solution (a run of bad frames at the start has none).
+                if dt <= 0.0 || prev.q[s].len() != arm.dof() || row.q[s].len() != arm.dof() {
                     continue;
                 }
                 for (k, lim) in arm.velocity_limits.iter().enumerate() {
@@ -523,6 +540,27 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
 
     let out = job.output_dir("retarget")?;
     write_table(&out.join("retarget.parquet"), &rows, &arms)?;
+    let heads: Vec<[f64; 6]> = frames
+        .iter()
+        .map(|f| {
+            let u = if source == "state" {
+                &f.state
+            } else {
+                &f.action
+            };
+            std::array::from_fn(|k| u[k])
+        })
+        .collect();
+    write_episode(
+        out,
+        &meta,
+        &robot,
+        &arms,
+        &rows,
+        &heads,
+        tips,
+        [mode, source],
+    )?;
     let summary = summarize(&rows, &arms, bad_frames, job)?;
     let followable = summary["followable"].as_bool().unwrap_or(false);
     let side = json!({
@@ -555,6 +593,108 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             ),
         ));
     }
+    Ok(())
+}
+
+/// The retargeted trajectory as a canonical episode of the robot (`hp.episode/1` in the
+/// same folder): `joint_pos` the full configuration (every URDF joint, `joint_names`;
+/// arms from the rows, hands from their solutions with the mimic joints expanded, both
+/// carried over frames without a solution, the zero configuration clamped into the
+/// limits before the first), `state` the robot's unified state by FK of it (the head slot
+/// from the followed vector: the robot has no head link), `action` the next frame's state
+/// (the last frame's own), no images.
+#[allow(clippy::too_many_arguments)]
+fn write_episode(
+    out: &Path,
+    src: &hp_episode::EpisodeMeta,
+    robot: &Robot,
+    arms: &[ArmChain; 2],
+    rows: &[Row],
+    heads: &[[f64; 6]],
+    tips: TipConvention,
+    [mode, source]: [&str; 2],
+) -> Result<(), StageError> {
+    let model = &robot.model;
+    let index = |name: &str| -> Result<usize, StageError> {
+        model.q_index.get(name).copied().ok_or_else(|| {
+            StageError::internal(format!("{}: no joint `{name}`", robot.kind.name()))
+        })
+    };
+    let arm_idx: Vec<Vec<usize>> = arms
+        .iter()
+        .map(|a| a.names.iter().map(|n| index(n)).collect())
+        .collect::<Result<_, _>>()?;
+    let hand_idx: Vec<Vec<usize>> = [Side::Left, Side::Right]
+        .iter()
+        .map(|s| {
+            hp_core::hand::joint_names(*s)
+                .iter()
+                .map(|n| index(n))
+                .collect()
+        })
+        .collect::<Result<_, _>>()?;
+    let mut q = vec![0.0f64; model.nq()];
+    for (s, arm) in arms.iter().enumerate() {
+        for (k, &i) in arm_idx[s].iter().enumerate() {
+            q[i] = 0.0f64.clamp(arm.limits[k].0, arm.limits[k].1);
+        }
+    }
+    let mut frames = Vec::with_capacity(rows.len());
+    for (r, head) in rows.iter().zip(heads) {
+        for s in 0..2 {
+            if r.q[s].len() == arm_idx[s].len() {
+                for (&i, v) in arm_idx[s].iter().zip(&r.q[s]) {
+                    q[i] = *v;
+                }
+            }
+            if let Some(h) = &r.hands[s] {
+                for (&i, v) in hand_idx[s].iter().zip(&h.q) {
+                    q[i] = *v;
+                }
+            }
+        }
+        model.apply_mimic(&mut q);
+        // A non-unit head rot6d (a bad frame) takes the identity: the state stays valid.
+        let head = if hp_core::geometry::rotation_from_rot6d(head).is_ok() {
+            *head
+        } else {
+            [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
+        };
+        let state = robot
+            .unified_state(&q, head, tips)
+            .map_err(StageError::from_error)?;
+        frames.push(hp_episode::Frame {
+            t_ns: r.t_ns,
+            state,
+            action: state,
+            joint_pos: Some(q.clone()),
+            image: None,
+            state_hat_extras: None,
+            action_hat_extras: None,
+            hand_keypoints: None,
+        });
+    }
+    for i in 1..frames.len() {
+        frames[i - 1].action = frames[i].state;
+    }
+    let mut meta = src.clone();
+    meta.embodiment = robot.kind.name().to_string();
+    if meta.labels.embodiment.is_some() {
+        meta.labels.embodiment = Some(meta.embodiment.clone());
+    }
+    meta.images = 0;
+    meta.cameras.clear();
+    meta.image_size = None;
+    meta.jpeg_row_len.clear();
+    meta.joint_names = model.q_names.clone();
+    meta.digests.clear();
+    meta.transforms.push(json!({
+        "stage": "retarget", "from_embodiment": src.embodiment, "robot": robot.kind.name(),
+        "mode": mode, "source": source,
+        "tips": match tips { TipConvention::HatQuirk => "hat", TipConvention::Clean => "clean" },
+    }));
+    hp_episode::finish_episode(out, meta, &frames)
+        .map_err(|e| StageError::internal(e.to_string()))?;
     Ok(())
 }
 
