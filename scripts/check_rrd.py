@@ -382,6 +382,19 @@ def check_episode(ck: Checker, root: Path, rec: dict, summary: list[str], byte_r
             ck.expect(bool((c.cat(c.lengths) >= 1).all()), "/world/robot/skeleton: a row without strips")
     else:
         ck.expect("/world/robot/skeleton" not in data, "/world/robot/skeleton present but the index says robot_skeleton=false")
+    if rec.get("retargeted_to"):
+        # The retargeted robot beside the episode: skeleton, wrists, tips, errors per frame.
+        c = rows("/world/retarget/skeleton", "LineStrips3D:strips", "frame", n, inner=2, t_ns=t_ns)
+        if c is not None and len(c.cat(c.lengths)):
+            ck.expect(bool((c.cat(c.lengths) >= 1).all()), "/world/retarget/skeleton: a row without strips")
+        for s in ("left", "right"):
+            rows(f"/world/retarget/{s}_wrist", "Transform3D:translation", "frame", n, per_row=1, t_ns=t_ns)
+            rows(f"/world/retarget/{s}_wrist/fingertips", "Points3D:positions", "frame", n, per_row=5, t_ns=t_ns)
+            for k in ("pos_err_mm", "rot_err_deg"):
+                rows(f"/retarget/{s}/{k}", "Scalars:scalars", "frame", n, per_row=1, t_ns=t_ns)
+    else:
+        extra = sorted(e for e in data if e.startswith(("/world/retarget", "/retarget/")))
+        ck.expect(not extra, f"{extra[:3]} present but the index says retargeted_to=null")
     cams = ["left", "right"] if stereo else ["left"]
     blob_bytes = 0
 
@@ -433,6 +446,7 @@ def check_episode(ck: Checker, root: Path, rec: dict, summary: list[str], byte_r
     summary.append(
         f"{rec['file']:<28} {rec['embodiment']:<14} frames={n} images={n_img}{' stereo' if stereo else ''}"
         f"{' hand' if rec.get('hand_keypoints') else ''}{' robot' if rec.get('robot_skeleton') else ''}"
+        f"{' retargeted->' + str(rec['retargeted_to']) if rec.get('retargeted_to') else ''}"
         f"{f' slowed={m}' if m is not None else ''}{f' augment={len(aug)}x{k_n}' if k_n else ''}"
         f"  entities={len([e for e in data if not e.startswith('/__properties')])} chunks={n_chunks} v{version}"
         f"  camera blobs {'-' if not n_img else '= source JPEG bytes' if blob_bytes == jpeg_bytes else f'{human(blob_bytes)} (source {human(jpeg_bytes)}: re-encoded?)'}"

@@ -57,6 +57,31 @@ def main() -> None:
             for arm in ("left", "right"):
                 if s["sides"][arm]["pos_err_mm"]["p99"] > 1.0 or s["sides"][arm]["rot_err_deg"]["p99"] > 1.0:
                     fail.append(f"{side}: {arm} p99 error {s['sides'][arm]}")
+    for stage in ("retarget", "retarget-human"):
+        if stage not in stages:
+            continue
+        import os
+
+        import pyarrow.parquet as pq
+
+        # Beside each table, the retargeted trajectory as a canonical episode of the robot.
+        for d, _, files in os.walk(build / "out" / stage / "retarget", followlinks=True):
+            if "retarget.json" not in files:
+                continue
+            v = json.loads((Path(d) / "retarget.json").read_text())
+            if "episode.json" not in files or "frames.parquet" not in files:
+                fail.append(f"{stage}/{v['episode']}: no retargeted episode beside the table")
+                continue
+            m = json.loads((Path(d) / "episode.json").read_text())
+            n = pq.read_metadata(Path(d) / "frames.parquet").num_rows
+            if m.get("schema") != "hp.episode/1" or m.get("embodiment") != v["robot"] or n != v["summary"]["frames"]:
+                fail.append(f"{stage}/{v['episode']}: episode {m.get('schema')} {m.get('embodiment')} with {n} frames")
+    vis = build / "out/visualize/recordings/index.json"
+    if "visualize" in stages and "retarget-human" in stages and vis.is_file():
+        recs = json.loads(vis.read_text())["recordings"]
+        kinds = {("human" if r["embodiment"] == "human" else "robot") for r in recs if r.get("retargeted_to")}
+        if kinds != {"human", "robot"}:
+            fail.append(f"visualize drew a retargeted robot beside {sorted(kinds)}, expected a human and a robot episode")
     if fail:
         print("check_run: FAIL:\n  " + "\n  ".join(fail))
         sys.exit(1)

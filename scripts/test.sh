@@ -47,7 +47,7 @@ sed 's|data/synth/|./|' manifests/demo.toml > target/synth-check/manifests/demo.
 bash scripts/tiny-dinov2.sh target/synth-check/data/dinov2-tiny
 target/debug/pipeline -m target/synth-check/manifests/demo.toml run --stage-dir target/debug
 target/py-check/bin/python scripts/check_run.py target/synth-check/build \
-  human human_mcap robot slow episode-stats stats export-ph2d augment shard visualize train retarget
+  human human_mcap robot slow episode-stats stats export-ph2d augment shard visualize train retarget retarget-human
 target/py-check/bin/python scripts/check_episodes.py target/synth-check/build/out
 target/py-check/bin/python scripts/check_rrd.py target/synth-check/build/out/visualize/recordings
 # PyTorch loads a checkpoint we wrote (the hp-policy test leaves it in target/) and predicts

@@ -1,6 +1,6 @@
 //! `visualize`: Rerun recordings of a selection of episodes (human raw recordings with
 //! 25-joint hands, slowed and augmented; a robot bag with its FK skeleton; PH2D) and of
-//! the dataset statistics. The Python `rerun-sdk` of the same version checks entity
+//! the dataset statistics, with the retargeted robot beside each episode. The Python `rerun-sdk` of the same version checks entity
 //! paths, archetypes, timelines and row counts (`scripts/check_rrd.py`) when a Python
 //! with it is present (`HP_PYTHON`, or the `target/py-check` venv `scripts/test.sh`
 //! makes); the Rust side checks the index, the selection and the files.
@@ -46,9 +46,12 @@ inputs = {{ episodes = ["human.episodes", "robot.episodes"] }}
 [stages.stats]
 uses = "stats"
 inputs = {{ stats = "episode-stats.stats" }}
+[stages.retarget]
+uses = "retarget"
+inputs = {{ episodes = ["human.episodes", "robot.episodes"] }}
 [stages.visualize]
 uses = "visualize"
-inputs = {{ episodes = ["human.episodes", "robot.episodes"], slowed = "slow.episodes", variants = "augment.variants", stats = "stats.report" }}
+inputs = {{ episodes = ["human.episodes", "robot.episodes"], slowed = "slow.episodes", variants = "augment.variants", stats = "stats.report", retargeted = "retarget.retarget" }}
 params = {params}
 "#,
         rec = root
@@ -116,6 +119,16 @@ fn recordings_hold_the_documented_entities_and_the_python_sdk_agrees() {
         ph2d["robot_skeleton"], true,
         "PH2D robots: FK of the 26 qpos slots"
     );
+    // Every episode was retargeted (humans onto HAT's H1, robots onto their own robot):
+    // the robot is drawn beside the episode's hands and wrists.
+    for r in recs {
+        let want = if r["embodiment"] == "human" {
+            "h1_inspire_hat"
+        } else {
+            r["embodiment"].as_str().unwrap()
+        };
+        assert_eq!(r["retargeted_to"], want, "{}", r["file"]);
+    }
     let out = case.dir.join("build/out/visualize/recordings");
     for r in recs {
         let f = out.join(r["file"].as_str().unwrap());

@@ -16,6 +16,9 @@
 //! | `/world/{left,right}_wrist/fingertips` | Points3D, the 5 fingertips of the state | always |
 //! | `/world/{left,right}_wrist/hand/joints`, `…/hand/bones` | Points3D (25) + LineStrips3D (5 fingers) | human captures with landmarks |
 //! | `/world/robot/skeleton` | LineStrips3D, one segment per URDF joint from FK | robot episodes with joints |
+//! | `/world/retarget/skeleton` | LineStrips3D (orange), the retargeted robot by FK | with `retargeted` connected |
+//! | `/world/retarget/{left,right}_wrist`, `…/fingertips` | Transform3D + axes, Points3D: the robot's wrists and tips | with `retargeted` |
+//! | `/retarget/{left,right}/{pos_err_mm,rot_err_deg}` | Scalars: robot wrist vs the episode's | with `retargeted` |
 //! | `/cameras/left`, `/cameras/right` | EncodedImage (JPEG) per image | episodes with images |
 //! | `/state/<field>` | Scalars, one series per dimension | always |
 //! | `/slowed/state/<field>` | Scalars on `slow_frame` | human episodes, with `slowed` connected |
@@ -83,6 +86,12 @@ fn description() -> StageDescription {
         PortKind::Collection,
         "hp.augment/1",
         "the augment stage's output (a few frames' variants are shown)",
+    )
+    .optional_input(
+        "retargeted",
+        PortKind::Collection,
+        "hp.retarget/1",
+        "the retarget stage's output: the robot drawn beside the episode's hands and wrists",
     )
     .optional_input(
         "stats",
@@ -285,11 +294,12 @@ fn skeleton(robot: &Robot, q: &[f64]) -> Option<Vec<Vec<[f32; 3]>>> {
 
 struct Extra<'a> {
     slowed: Option<&'a Path>,
+    retargeted: Option<&'a Path>,
     variants: Option<&'a Path>,
     augment_frames: usize,
 }
 
-fn episode_blueprint(stereo: bool, slowed: bool, variants: usize) -> Blueprint {
+fn episode_blueprint(stereo: bool, slowed: bool, retarget: bool, variants: usize) -> Blueprint {
     let mut cams: Vec<ContainerLike> = vec![
         Spatial2DView::new("left camera")
             .with_origin("/cameras/left")
@@ -309,6 +319,13 @@ fn episode_blueprint(stereo: bool, slowed: bool, variants: usize) -> Blueprint {
         series.push(
             TimeSeriesView::new("slowed state")
                 .with_origin("/slowed/state")
+                .into(),
+        );
+    }
+    if retarget {
+        series.push(
+            TimeSeriesView::new("retargeting error")
+                .with_origin("/retarget")
                 .into(),
         );
     }
@@ -410,8 +427,35 @@ fn record_episode(
         }
         None => None,
     };
+    // The retargeted robot (`hp.retarget/1`: a canonical episode of the robot beside the
+    // table), frame for frame with this episode.
+    let retarget = match extra.retargeted {
+        Some(rp) => {
+            let rmeta = hp_episode::read_meta(rp)
+                .map_err(|e| StageError::bad_input(rp, None, e.to_string()))?;
+            let p = rp.join(hp_episode::FRAMES_FILE);
+            let rframes = hp_episode::read_frames(&p)
+                .map_err(|e| StageError::bad_input(&p, None, e.to_string()))?;
+            if rframes.len() != frames.len() {
+                return Err(StageError::bad_input(
+                    &p,
+                    None,
+                    format!(
+                        "{} retargeted frames for an episode of {}",
+                        rframes.len(),
+                        frames.len()
+                    ),
+                ));
+            }
+            let rrobot = RobotKind::from_name(&rmeta.embodiment)
+                .and_then(Robot::new)
+                .map_err(|e| StageError::bad_input(rp, None, e.to_string()))?;
+            Some((rmeta, rframes, rrobot))
+        }
+        None => None,
+    };
     Blueprint::send(
-        &episode_blueprint(stereo, slowed.is_some(), k_variants),
+        &episode_blueprint(stereo, slowed.is_some(), retarget.is_some(), k_variants),
         &rec,
         BlueprintActivation {
             make_active: true,
@@ -574,6 +618,69 @@ fn record_episode(
                 }
             }
         }
+        if let Some((rmeta, rframes, rrobot)) = &retarget {
+            let rf = &rframes[i];
+            if let Some(strips) = rf.joint_pos.as_ref().and_then(|q| {
+                // The canonical episode names every URDF joint in the model's order.
+                (rmeta.joint_names == rrobot.model.q_names)
+                    .then(|| skeleton(rrobot, q))
+                    .flatten()
+            }) {
+                rec.log(
+                    "world/retarget/skeleton",
+                    &rerun::LineStrips3D::new(strips)
+                        .with_radii([0.006])
+                        .with_colors([rerun::Color::from_rgb(255, 140, 0)]),
+                )
+                .map_err(&rerr)?;
+            }
+            let r = &rf.state;
+            for side in ["left", "right"] {
+                let wrist = format!("world/retarget/{side}_wrist");
+                let pos_f = field(&format!("{side}_wrist_pos_m"));
+                let rot_f = field(&format!("{side}_wrist_rot6d"));
+                rec.log(
+                    wrist.as_str(),
+                    &transform(&r[rot_f.clone()], f32x3(&r[pos_f.clone()])),
+                )
+                .map_err(&rerr)?;
+                rec.log(wrist.as_str(), &rerun::TransformAxes3D::new(0.05))
+                    .map_err(&rerr)?;
+                let tips: Vec<[f32; 3]> = ["thumb", "index", "middle", "ring", "pinky"]
+                    .iter()
+                    .map(|t| f32x3(&r[field(&format!("{side}_{t}_tip_pos_m"))]))
+                    .collect();
+                rec.log(
+                    format!("{wrist}/fingertips"),
+                    &rerun::Points3D::new(tips)
+                        .with_radii([0.006])
+                        .with_colors([rerun::Color::from_rgb(255, 140, 0)]),
+                )
+                .map_err(&rerr)?;
+                // How far the robot's wrist is from this episode's (the followed state).
+                let d_mm = (0..3)
+                    .map(|k| (r[pos_f.start + k] - s[pos_f.start + k]).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+                    * 1e3;
+                let deg = match (
+                    rotation_from_rot6d(&r[rot_f.clone()]),
+                    rotation_from_rot6d(&s[rot_f]),
+                ) {
+                    (Ok(a), Ok(b)) => hp_core::geometry::angle_between(&a, &b).to_degrees(),
+                    _ => f64::NAN,
+                };
+                for (name, v) in [("pos_err_mm", d_mm), ("rot_err_deg", deg)] {
+                    if v.is_finite() {
+                        rec.log(
+                            format!("retarget/{side}/{name}"),
+                            &rerun::Scalars::single(v),
+                        )
+                        .map_err(&rerr)?;
+                    }
+                }
+            }
+        }
         log_series(&rec, "state", s).map_err(&rerr)?;
     }
     if let Some(sl) = &slowed {
@@ -600,6 +707,7 @@ fn record_episode(
         "hand_keypoints": hands,
         "robot_skeleton": skel,
         "slowed_frames": slowed.as_ref().map(Vec::len),
+        "retargeted_to": retarget.as_ref().map(|(m, _, _)| m.embodiment.clone()),
         "augment_frames": aug_frames,
         "variants": k_variants,
         "bytes": bytes,
@@ -768,6 +876,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let (chosen, total) = select(job)?;
     let slowed = by_id(job, "slowed", &chosen)?;
     let variants = by_id(job, "variants", &chosen)?;
+    let retargeted = by_id(job, "retargeted", &chosen)?;
     let augment_frames = job.param_i64("augment_frames")?.max(0) as usize;
     let mut entries = Vec::new();
     for (ep, meta) in &chosen {
@@ -777,6 +886,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 .map(PathBuf::as_path)
                 .filter(|_| meta.is_human()),
             variants: variants.get(&ep.id).map(PathBuf::as_path),
+            retargeted: retargeted.get(&ep.id).map(PathBuf::as_path),
             augment_frames,
         };
         let e = record_episode(ep, meta, out, &extra)?;
