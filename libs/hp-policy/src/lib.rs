@@ -18,6 +18,7 @@ pub mod nn;
 pub mod optim;
 pub mod params;
 pub mod sampler;
+pub mod vision;
 
 pub use config::{Backbone, CameraPos, DecoderOutput, FeatureStrategy, PolicyConfig};
 pub use loss::Loss;

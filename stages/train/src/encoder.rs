@@ -12,8 +12,8 @@ use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 use hp_core::StageError;
-use hp_dinov2::dinov2::{Dinov2, Dinov2Config};
-use hp_dinov2::features::{FrameFile, Selection};
+use hp_dinov2::features::FrameFile;
+use hp_policy::vision::ImageEncoder;
 use hp_policy::{FeatureStrategy, PolicyConfig};
 
 use crate::data::{Cache, Store};
@@ -122,11 +122,10 @@ impl Precomputed {
 }
 
 pub struct Encoder {
-    /// `None`: pixels for a trainable backbone.
-    pub model: Option<Dinov2>,
+    /// JPEGs → the model's input (`hp_policy::vision`).
+    pub vision: ImageEncoder,
     /// The `encode` stage's features, where given.
     pub pre: Option<Precomputed>,
-    sel: Selection,
     cache: Cache<(usize, i32), Tensor>,
     device: Device,
 }
@@ -135,13 +134,8 @@ impl Encoder {
     /// The pixel source of a trainable backbone (no encoder weights).
     pub fn pixels(cache_mb: f64, device: &Device) -> Encoder {
         Encoder {
-            model: None,
+            vision: ImageEncoder::pixels(device),
             pre: None,
-            sel: Selection {
-                patch: false,
-                cls: false,
-                intermediate: Vec::new(),
-            },
             cache: Cache::new((cache_mb.max(0.0) * 1e6) as usize),
             device: device.clone(),
         }
@@ -153,21 +147,10 @@ impl Encoder {
         cache_mb: f64,
         device: &Device,
     ) -> Result<Encoder, StageError> {
-        let model = Dinov2::load(weights, &Dinov2Config::vit_small(), device)
-            .map_err(StageError::from_error)?;
-        let items: Vec<String> = match strategy {
-            FeatureStrategy::ActLinear => vec!["patch".into()],
-            FeatureStrategy::Linear => vec!["patch".into(), "cls".into()],
-            FeatureStrategy::Linear4 => ["patch", "cls", "inter2", "inter5", "inter8"]
-                .iter()
-                .map(|s| s.to_string())
-                .collect(),
-        };
-        let sel = Selection::parse(&items).map_err(StageError::internal)?;
         Ok(Encoder {
-            model: Some(model),
+            vision: ImageEncoder::dinov2(weights, strategy, device)
+                .map_err(|e| StageError::bad_input(weights, None, e.to_string()))?,
             pre: None,
-            sel,
             cache: Cache::new((cache_mb.max(0.0) * 1e6) as usize),
             device: device.clone(),
         })
@@ -202,59 +185,11 @@ impl Encoder {
             self.cache.insert((shard, row), maps.clone(), bytes);
             return Ok(maps);
         }
-        let (left, right) = (image.left, image.right);
-        let path = &store.index.files[shard].1.clone();
-        let mut tensors: HashMap<String, Tensor> = HashMap::new();
-        let mut cameras = vec!["left".to_string()];
-        let mut pixels = Vec::new();
-        for (cam, jpeg) in [("left", Some(&left)), ("right", right.as_ref())] {
-            let Some(jpeg) = jpeg else { continue };
-            let img = hp_episode::jpeg::decode_rgb(jpeg).map_err(|e| {
-                StageError::bad_input(path, None, format!("image row {row} {cam}: {e}"))
-            })?;
-            // The trainable backbone's input size, or DINOv2's patch grid in pixels.
-            let size = match &self.model {
-                Some(m) => (
-                    c.grid[0] * m.config.patch_size,
-                    c.grid[1] * m.config.patch_size,
-                ),
-                None => (c.image_size[0], c.image_size[1]),
-            };
-            let x = hp_dinov2::preprocess::frame_to_pixels_at(
-                &img.px,
-                img.h,
-                img.w,
-                bgr,
-                size,
-                &self.device,
-            )
-            .map_err(StageError::from_error)?;
-            let Some(model) = &self.model else {
-                pixels.push(x.squeeze(0).map_err(StageError::from_error)?);
-                continue;
-            };
-            let f = model
-                .forward(&x, &self.sel.intermediate)
-                .map_err(StageError::from_error)?;
-            for (k, v) in hp_dinov2::features::tensors_for(cam, &f, &self.sel)
-                .map_err(StageError::from_error)?
-            {
-                tensors.insert(k, v);
-            }
-            if cam == "right" {
-                cameras.push("right".into());
-            }
-        }
-        let maps = if self.model.is_some() {
-            hp_policy::features::frame_maps(c, &tensors, &cameras, 0)
-                .map_err(StageError::from_error)?
-        } else {
-            // A mono episode's left camera stands in for the right one, as for the maps.
-            let views: Vec<&Tensor> = (0..c.cameras)
-                .map(|k| pixels.get(k).unwrap_or(&pixels[0]))
-                .collect();
-            Tensor::stack(&views, 0).map_err(StageError::from_error)?
-        };
+        let path = &store.index.files[shard].1;
+        let maps = self
+            .vision
+            .maps_jpeg(c, &image.left, image.right.as_deref(), bgr)
+            .map_err(|e| StageError::bad_input(path, None, format!("image row {row}: {e}")))?;
         let bytes = maps.elem_count() * 4;
         let maps = Arc::new(maps);
         self.cache.insert((shard, row), maps.clone(), bytes);

@@ -544,7 +544,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 ));
             }
             let enc = Encoder::load(&weights, model.feature_strategy, cache_mb, &device)?;
-            if let Some(m) = &enc.model {
+            if let Some(m) = &enc.vision.model {
                 model.feature_dim = m.config.hidden_size;
             }
             enc
