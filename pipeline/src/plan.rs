@@ -299,7 +299,7 @@ impl Plan {
                     // Kinds: episodes flow from inputs and map stages; artifacts from reduce.
                     let fits = match spec.kind {
                         PortKind::Episode | PortKind::Collection => kind == StageKind::Map,
-                        PortKind::Artifact => kind == StageKind::Reduce,
+                        PortKind::Artifact | PortKind::Artifacts => kind == StageKind::Reduce,
                     };
                     if !fits {
                         let what = if kind == StageKind::Map {
@@ -314,7 +314,9 @@ impl Plan {
                                     "port `{}` takes {}, but `{}` gives {what}",
                                     spec.name,
                                     match spec.kind {
-                                        PortKind::Artifact => "an artifact of a reduce stage",
+                                        PortKind::Artifact | PortKind::Artifacts => {
+                                            "an artifact of a reduce stage"
+                                        }
                                         _ => "episodes (from an input or a map stage)",
                                     },
                                     s.value

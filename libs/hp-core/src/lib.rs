@@ -26,6 +26,6 @@ pub mod urdf;
 
 pub use labels::Labels;
 pub use stage::{
-    EpisodeInput, ExitStatus, Job, JobInput, ParamSpec, ParamType, PortKind, PortSpec,
-    QuarantineItem, StageDescription, StageError, StageKind, StageReport,
+    ArtifactItem, EpisodeInput, ExitStatus, Job, JobInput, ParamSpec, ParamType, PortKind,
+    PortSpec, QuarantineItem, StageDescription, StageError, StageKind, StageReport,
 };

@@ -42,6 +42,9 @@ pub enum PortKind {
     Collection,
     /// One directory produced by a reduce stage.
     Artifact,
+    /// One or more directories produced by reduce stages, in the manifest's order, each
+    /// named by its source (`stage.port`): e.g. the checkpoints `evaluate` compares.
+    Artifacts,
 }
 
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -313,6 +316,19 @@ pub enum JobInput {
         path: PathBuf,
         digest: String,
     },
+    Artifacts {
+        items: Vec<ArtifactItem>,
+    },
+}
+
+/// One artifact of an [`JobInput::Artifacts`] port.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArtifactItem {
+    /// The manifest's source, `stage.port`.
+    pub source: String,
+    pub path: PathBuf,
+    pub digest: String,
 }
 
 /// The job file: everything one execution of a stage may use.
@@ -412,6 +428,16 @@ impl Job {
             Some(JobInput::Artifact { path, .. }) => Ok(path),
             _ => Err(StageError::internal(format!(
                 "job has no artifact input `{port}`"
+            ))),
+        }
+    }
+
+    /// The artifacts of an `artifacts` port, in the manifest's order.
+    pub fn artifact_inputs(&self, port: &str) -> Result<&[ArtifactItem], StageError> {
+        match self.inputs.get(port) {
+            Some(JobInput::Artifacts { items }) => Ok(items),
+            _ => Err(StageError::internal(format!(
+                "job has no artifacts input `{port}`"
             ))),
         }
     }

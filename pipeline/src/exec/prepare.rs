@@ -76,6 +76,7 @@ impl Scheduler<'_> {
                 }
                 PortKind::Collection => self.gather_collection(port, &mut g),
                 PortKind::Artifact => self.gather_artifact(port, &mut g),
+                PortKind::Artifacts => self.gather_artifacts(port, &mut g),
             };
             if let Err(skip) = gathered {
                 self.tasks[t].st = St::Skipped {
@@ -253,6 +254,54 @@ impl Scheduler<'_> {
             },
         );
         g.lists.push((file, list));
+        Ok(())
+    }
+
+    /// The artifacts of every source of an `artifacts` port, in the manifest's order; the
+    /// key (and the recorded input digest) covers their names and digests in that order.
+    fn gather_artifacts(&self, port: &PortPlan, g: &mut Gathered) -> Result<(), Skip> {
+        let mut items = Vec::new();
+        let mut set = KeyBuilder::new("hp-artifacts/1");
+        set.u64(port.sources.len() as u64);
+        for src in &port.sources {
+            let Src::Stage { stage, port: p } = src else {
+                unreachable!("validated: artifacts come from reduce stages")
+            };
+            let upname = self.plan.stages[*stage].name.clone();
+            let source = format!("{upname}.{p}");
+            let up = &self.tasks[self.base[*stage]];
+            let (path, digest) = match &up.st {
+                St::Done { outputs, .. } if outputs.contains_key(p) => {
+                    let d = outputs[p];
+                    set.str(&source).digest(&d);
+                    (self.store.object_path(&d), d.to_hex())
+                }
+                St::Stale(_) => {
+                    g.stale_upstream.get_or_insert(upname.clone());
+                    set.str(&source).str("pending");
+                    (
+                        PathBuf::from(format!("<pending: {source}>")),
+                        "pending".to_string(),
+                    )
+                }
+                _ => {
+                    return Err(Skip {
+                        reason: format!("blocked: `{upname}` produced no `{p}`"),
+                        upstream_failed: true,
+                    });
+                }
+            };
+            items.push(hp_core::ArtifactItem {
+                source,
+                path,
+                digest,
+            });
+        }
+        let d = set.finish();
+        g.key.digest(&d);
+        g.digests.insert(port.name.clone(), d.to_hex());
+        g.inputs
+            .insert(port.name.clone(), JobInput::Artifacts { items });
         Ok(())
     }
 

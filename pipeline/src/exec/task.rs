@@ -135,7 +135,7 @@ impl Graph {
                 for src in &port.sources {
                     if let Src::Stage { stage, .. } = src {
                         match port.kind {
-                            PortKind::Artifact => deps.push(base[*stage]),
+                            PortKind::Artifact | PortKind::Artifacts => deps.push(base[*stage]),
                             PortKind::Collection => {
                                 deps.extend((0..stage_len(plan, *stage)).map(|j| base[*stage] + j))
                             }
