@@ -57,6 +57,59 @@ pub(crate) struct Config {
     pub(crate) human_format: String,
     pub(crate) human: Dist,
     pub(crate) robot: Dist,
+    /// Held-out robot test sets (`robot_test/`), drawn from their own seed stream.
+    pub(crate) test: TestProtocol,
+}
+
+/// The evaluation protocol: robot test episodes per generalization axis. `id` draws
+/// from the robot's own (narrow) distribution; each `ood_*` axis swaps one factor for
+/// the values the robot never saw (every other background, every other object, every
+/// other placement cell, uniformly), keeping the rest of the robot's distribution.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub(crate) struct TestProtocol {
+    /// Episodes per axis (0: no test set).
+    pub(crate) per_axis: usize,
+    /// Which axes: `id`, `ood_background`, `ood_object`, `ood_placement`.
+    pub(crate) axes: Vec<String>,
+}
+
+impl Default for TestProtocol {
+    fn default() -> Self {
+        TestProtocol {
+            per_axis: 0,
+            axes: AXES.iter().map(|s| s.to_string()).collect(),
+        }
+    }
+}
+
+pub(crate) const AXES: [&str; 4] = ["id", "ood_background", "ood_object", "ood_placement"];
+
+impl Dist {
+    /// The robot's distribution with `axis`' factor replaced by its unseen values.
+    pub(crate) fn held_out(&self, axis: &str) -> anyhow::Result<Dist> {
+        let mut d = self.clone();
+        let unseen = |all: &[&str], seen: &[String]| -> Vec<String> {
+            all.iter()
+                .filter(|v| !seen.iter().any(|s| s == *v))
+                .map(|v| v.to_string())
+                .collect()
+        };
+        match axis {
+            "id" => {}
+            "ood_background" => d.backgrounds = unseen(&world::BACKGROUNDS, &self.backgrounds),
+            "ood_object" => d.objects = unseen(&world::OBJECTS, &self.objects),
+            "ood_placement" => {
+                d.cells = (0..9u8).filter(|c| !self.cells.contains(c)).collect();
+                d.cell_weights = Vec::new();
+            }
+            other => anyhow::bail!("test axis `{other}`: not one of {AXES:?}"),
+        }
+        if d.backgrounds.is_empty() || d.objects.is_empty() || d.cells.is_empty() {
+            anyhow::bail!("test axis `{axis}`: the robot's distribution leaves no unseen value");
+        }
+        Ok(d)
+    }
 }
 
 impl Default for Config {
@@ -72,6 +125,7 @@ impl Default for Config {
             robot_camera: (640, 480),
             robot_opentv: false,
             robot_kind: "h1_2_inspire".into(),
+            test: TestProtocol::default(),
             human: Dist {
                 episodes: 200,
                 ..Dist::default()
@@ -96,13 +150,20 @@ pub(crate) struct Scene {
     pub(crate) object: String,
     pub(crate) placement: u8,
     pub(crate) description: String,
+    /// Test episodes: `test_<axis>`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub(crate) split: Option<String>,
 }
 
 impl Scene {
     /// The labels file beside an episode (`<stem>.labels.json`, a bag's `labels.json`).
     pub(crate) fn labels(&self, embodiment: &str) -> serde_json::Value {
-        json!({"task": self.task, "embodiment": embodiment, "background": self.background, "object": self.object,
-                "placement": self.placement, "description": self.description})
+        let mut v = json!({"task": self.task, "embodiment": embodiment, "background": self.background, "object": self.object,
+                "placement": self.placement, "description": self.description});
+        if let Some(s) = &self.split {
+            v["split"] = json!(s);
+        }
+        v
     }
 }
 
@@ -127,6 +188,7 @@ pub(crate) fn draw_scene(d: &Dist, rng: &mut Rng) -> Scene {
         object,
         placement,
         description,
+        split: None,
     }
 }
 

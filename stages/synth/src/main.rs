@@ -2,7 +2,7 @@
 //! formats real labs have (layout: `schemas/synth.md`).
 //!
 //! ```text
-//! synth generate --out DIR [--config synth.toml] [--human N] [--robot M] [--seed S] [--skip-existing]
+//! synth generate --out DIR [--config synth.toml] [--human N] [--robot M] [--test K] [--seed S] [--skip-existing]
 //! synth generate --out DIR --ph2d-numeric --human 27000 --robot 500   # benchmark data, no images
 //! ```
 //!
@@ -13,6 +13,9 @@
 //! - robot episodes: H1_2 + Inspire joint trajectories from the domain core's IK on the
 //!   same task waypoints at robot speed, as ROS 2 bags (MCAP): `/joint_states` 50 Hz,
 //!   `/cam/left/compressed` 30 Hz (640×480 JPEG), teleop commands 30 Hz;
+//! - with `--test K`: K held-out robot test episodes per generalization axis (I.D., O.O.D.
+//!   background / object / placement) under `robot_test/`, labelled `split = test_<axis>`,
+//!   their truth with the grasp point;
 //! - beside each episode, `<stem>.labels.json` (task, embodiment, background, object,
 //!   placement, description) and `<stem>.truth.json` (what it was made from); a robot
 //!   bag folder holds them as `labels.json` and `truth.json`.
@@ -67,6 +70,9 @@ enum Cmd {
         human: Option<usize>,
         #[arg(long)]
         robot: Option<usize>,
+        /// Held-out robot test episodes per axis (`test.per_axis`), into OUT/robot_test/.
+        #[arg(long)]
+        test: Option<usize>,
         #[arg(long)]
         seed: Option<u64>,
         /// Worker threads (default: the cores).
@@ -92,7 +98,19 @@ fn generate(
     numeric: bool,
 ) -> Result<()> {
     let k = kit(&cfg.robot_kind)?;
-    let total = cfg.human.episodes + cfg.robot.episodes;
+    let n_test = cfg.test.per_axis * cfg.test.axes.len();
+    let total = cfg.human.episodes + cfg.robot.episodes + n_test;
+    // Axis names → their index in the protocol's fixed order (checked before any work).
+    let axes: Vec<usize> =
+        cfg.test
+            .axes
+            .iter()
+            .map(|a| {
+                config::AXES.iter().position(|x| x == a).ok_or_else(|| {
+                    anyhow::anyhow!("test axis `{a}`: not one of {:?}", config::AXES)
+                })
+            })
+            .collect::<Result<_>>()?;
     let next = std::sync::atomic::AtomicUsize::new(0);
     let errors = std::sync::Mutex::new(Vec::new());
     std::thread::scope(|s| {
@@ -105,6 +123,14 @@ fn generate(
                     }
                     let r = if numeric {
                         numeric_episode(&k, cfg, i, out)
+                    } else if i >= cfg.human.episodes + cfg.robot.episodes {
+                        let j = i - cfg.human.episodes - cfg.robot.episodes;
+                        let (axis, idx) = (axes[j / cfg.test.per_axis], j % cfg.test.per_axis);
+                        let prefix = format!("t{idx:04}_{}_", config::AXES[axis]);
+                        if skip_existing && exists(&out.join("robot_test"), &prefix, "truth.json") {
+                            continue;
+                        }
+                        robot::test_episode(&k, cfg, axis, idx, out)
                     } else if i < cfg.robot.episodes {
                         if skip_existing
                             && exists(&out.join("robot"), &format!("r{i:04}_"), "truth.json")
@@ -166,6 +192,7 @@ fn main() -> ExitCode {
             config,
             human,
             robot,
+            test,
             seed,
             jobs,
             skip_existing,
@@ -179,6 +206,9 @@ fn main() -> ExitCode {
             }
             if let Some(n) = robot {
                 cfg.robot.episodes = n;
+            }
+            if let Some(n) = test {
+                cfg.test.per_axis = n;
             }
             if let Some(s) = seed {
                 cfg.seed = s;

@@ -17,17 +17,63 @@ use crate::opentv::{OtFrame, write_opentv};
 use crate::render::{self, Camera, Cloth};
 use crate::world::{self, Rng, Trajectory};
 
+/// A training robot episode: `robot/r<idx>_<task>`.
 pub(crate) fn robot_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
-    let mut rng = Rng::derive(cfg.seed, 2, idx as u64);
-    let sc = draw_scene(&cfg.robot, &mut rng);
+    let spec = Spec {
+        dist: &cfg.robot,
+        stream: 2,
+        folder: "robot",
+        prefix: format!("r{idx:04}"),
+        split: None,
+    };
+    episode(k, cfg, &spec, idx, out)
+}
+
+/// A held-out test episode of `axis` (`schemas/synth.md` § Test sets):
+/// `robot_test/t<axis>_<idx>_<task>`, labelled `split = test_<axis>`, drawn from its own
+/// seed stream so that adding test episodes never changes the training ones.
+pub(crate) fn test_episode(
+    k: &Kit,
+    cfg: &Config,
+    axis: usize,
+    idx: usize,
+    out: &Path,
+) -> Result<()> {
+    let name = crate::config::AXES
+        .get(axis)
+        .copied()
+        .ok_or_else(|| anyhow::anyhow!("test axis {axis}"))?;
+    let dist = cfg.robot.held_out(name)?;
+    let spec = Spec {
+        dist: &dist,
+        stream: 20 + axis as u64,
+        folder: "robot_test",
+        prefix: format!("t{idx:04}_{name}"),
+        split: Some(format!("test_{name}")),
+    };
+    episode(k, cfg, &spec, idx, out)
+}
+
+struct Spec<'a> {
+    dist: &'a crate::config::Dist,
+    stream: u64,
+    folder: &'a str,
+    prefix: String,
+    split: Option<String>,
+}
+
+fn episode(k: &Kit, cfg: &Config, spec: &Spec, idx: usize, out: &Path) -> Result<()> {
+    let mut rng = Rng::derive(cfg.seed, spec.stream, idx as u64);
+    let mut sc = draw_scene(spec.dist, &mut rng);
+    sc.split = spec.split.clone();
     let look = world::look(&sc.object);
     let obj0 = k.table.cell_center(sc.placement)
         + Vector3::new(rng.range(-0.02, 0.02), rng.range(-0.02, 0.02), 0.0);
     let traj = Trajectory::plan(&sc.task, obj0, look.height_m, k.rest, 1.0, &mut rng);
     let t0_ns: i64 = 1_700_000_000_000_000_000 + idx as i64 * 1_000_000_000_000;
-    let dir = out.join("robot");
+    let dir = out.join(spec.folder);
     std::fs::create_dir_all(&dir)?;
-    let name = format!("r{idx:04}_{}", sc.task);
+    let name = format!("{}_{}", spec.prefix, sc.task);
     let bag = dir.join(&name);
     if bag.exists() {
         std::fs::remove_dir_all(&bag)?;
@@ -150,10 +196,18 @@ pub(crate) fn robot_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Re
         )?;
     }
     write_json(&bag.join("labels.json"), &sc.labels(k.robot.kind.name()))?;
+    // The grasp: the key at which a hand closes on the object, in the pelvis frame and
+    // in the unified space (pelvis minus the head position), with the camera frame.
+    let grasp = traj.grasp().map(|(t_s, hand, p)| {
+        let side = if hand == 0 { "left" } else { "right" };
+        json!({"t_s": t_s, "frame": (t_s * FPS).round() as u64, "hand": side,
+               "pos_m_pelvis": [p.x, p.y, p.z],
+               "wrist_pos_m_unified": [p.x - H1_HEAD_POS_M[0], p.y - H1_HEAD_POS_M[1], p.z - H1_HEAD_POS_M[2]]})
+    });
     write_json(
         &bag.join("truth.json"),
         &json!({"kind": "robot", "scene": sc, "duration_s": traj.duration_s, "joint_names": names,
-                "joint_states": js_truth, "ik_worst_position_residual_m": ik_worst}),
+                "joint_states": js_truth, "ik_worst_position_residual_m": ik_worst, "grasp": grasp}),
     )?;
     Ok(())
 }

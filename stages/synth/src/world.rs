@@ -292,6 +292,14 @@ impl Trajectory {
         }
     }
 
+    /// The grasp: the first key at which a hand carries the object (time, hand, that
+    /// hand's position).
+    pub fn grasp(&self) -> Option<(f64, usize, Vector3<f64>)> {
+        self.keys
+            .iter()
+            .find_map(|k| k.carried_by.map(|h| (k.t_s, h, k.hands[h].pos_m)))
+    }
+
     fn segment(&self, t: f64) -> (usize, f64) {
         let t = t.clamp(0.0, self.duration_s);
         let k = self
