@@ -6,6 +6,7 @@
 
 mod augment;
 mod encode;
+mod evaluate;
 mod ingest_human;
 mod ingest_robot;
 mod kinematics;

@@ -1,0 +1,639 @@
+//! `evaluate`: policies on held-out test episodes, offline, per generalization axis
+//! (`hp.evaluate/1`, `schemas/hp.evaluate.v1.md`).
+//!
+//! A reduce stage. Inputs: the checkpoints of one or more `train` instances (an
+//! `artifacts` port: each is a model, named by its stage), the test episodes (canonical
+//! episodes labelled `split = test_<axis>`, as `synth --test` writes them), and optionally
+//! the raw test logs whose `truth.json` gives each episode's grasp. Named baselines can be
+//! added as rows: `oracle` (the recorded actions: zero error, the metrics' own check) and
+//! `hold` (the first state forever).
+//!
+//! Per (model, episode): the policy is queried at the authors' replanning points (every
+//! `chunk − replan_margin` frames, z = 0) from the frame's state and images, and each
+//! predicted chunk is compared with the recorded actions it covers: L1 (raw and
+//! normalized), wrist position (mm) and orientation (deg) errors, fingertip error (mm),
+//! hand open/close agreement, and at the grasp frame the predicted wrist against the true
+//! grasp point (`goal_mm`) with a success proxy (`goal_mm ≤ success_mm`, hand closed).
+//!
+//! Outputs: `episodes.parquet` (one row per model and episode), `metrics.json` (tables per
+//! axis in the paper's shape — rows models, columns I.D. and each O.O.D. axis — with
+//! counts and 95 % Wilson intervals; per task; a 3×3 placement heat map per model) and
+//! `report.md`. The tables are grouped in plain Rust, not polars: see ARCHITECTURE.md.
+
+mod metrics;
+mod table;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use candle_core::Device;
+use hp_core::kinematics::Side;
+use hp_core::layout::DIM;
+use hp_core::stage::stage_main;
+use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
+use hp_episode::{ChannelOrder, EpisodeMeta, ImageReader};
+use hp_policy::checkpoint::Loaded;
+use hp_policy::vision::ImageEncoder;
+use serde_json::{Value, json};
+
+use metrics::{EpisodeMetrics, Grasp, score, wilson};
+
+const SCHEMA: &str = "hp.evaluate/1";
+const AXES: [&str; 4] = ["id", "ood_background", "ood_object", "ood_placement"];
+const AXIS_TITLES: [&str; 4] = [
+    "I.D.",
+    "O.O.D. background",
+    "O.O.D. object",
+    "O.O.D. placement",
+];
+
+fn description() -> StageDescription {
+    StageDescription::new(
+        "evaluate",
+        1,
+        StageKind::Reduce,
+        "policies on held-out test episodes: offline metrics and success per generalization axis",
+    )
+    .optional_input(
+        "checkpoints",
+        PortKind::Artifacts,
+        hp_policy::checkpoint::SCHEMA,
+        "train checkpoints, one model each (named by their stage)",
+    )
+    .input(
+        "episodes",
+        PortKind::Collection,
+        hp_episode::SCHEMA,
+        "test episodes (labels `split = test_<axis>`); others are skipped",
+    )
+    .optional_input(
+        "truth",
+        PortKind::Collection,
+        "raw.robot-log/1",
+        "the raw test logs: `truth.json` gives each episode's grasp (synth)",
+    )
+    .output(
+        "report",
+        PortKind::Artifact,
+        SCHEMA,
+        "episodes.parquet, metrics.json, report.md",
+    )
+    .param(
+        "baselines",
+        ParamType::StringList,
+        Some(json!([])),
+        "extra rows: `oracle` (the recorded actions), `hold` (the first state forever)",
+    )
+    .param(
+        "baseline_chunk",
+        ParamType::Int,
+        Some(json!(100)),
+        "the baselines' chunk length (HAT's 100)",
+    )
+    .param(
+        "replan_margin",
+        ParamType::Int,
+        Some(json!(10)),
+        "replan every chunk − margin frames (the authors: 10)",
+    )
+    .param(
+        "success_mm",
+        ParamType::Float,
+        Some(json!(30.0)),
+        "success proxy: the predicted grasp-hand wrist within this of the true grasp point (and the hand closed)",
+    )
+    .param(
+        "weights",
+        ParamType::Path,
+        Some(json!("")),
+        "the frozen DINOv2 safetensors the dinov2 checkpoints were trained with",
+    )
+}
+
+fn main() -> ExitCode {
+    stage_main(description(), run)
+}
+
+/// A row of the tables: a checkpoint or a baseline.
+enum Kind {
+    Checkpoint(Box<(Loaded, ImageEncoder)>),
+    Oracle,
+    Hold,
+}
+
+struct Model {
+    name: String,
+    source: String,
+    kind: Kind,
+    chunk: usize,
+}
+
+/// One (model, episode) result with the episode's labels.
+struct Row {
+    model: usize,
+    episode: String,
+    axis: usize,
+    task: Option<String>,
+    background: Option<String>,
+    object: Option<String>,
+    placement: Option<u8>,
+    m: EpisodeMetrics,
+}
+
+fn to54(v: &[f32]) -> [f64; DIM] {
+    std::array::from_fn(|k| v.get(k).map_or(f64::NAN, |x| f64::from(*x)))
+}
+
+/// The grasps of the raw test logs (`truth.json`'s `grasp`), by episode id.
+fn read_truth(job: &Job) -> Result<BTreeMap<String, Grasp>, StageError> {
+    let mut out = BTreeMap::new();
+    if !job.has_input("truth") {
+        return Ok(out);
+    }
+    for e in job.collection("truth")? {
+        let e = e?;
+        let p = e.path.join("truth.json");
+        if !p.is_file() {
+            continue;
+        }
+        let v: Value = std::fs::read_to_string(&p)
+            .map_err(|x| x.to_string())
+            .and_then(|t| serde_json::from_str(&t).map_err(|x| x.to_string()))
+            .map_err(|x| StageError::bad_input(&p, None, x))?;
+        let g = &v["grasp"];
+        if g.is_null() {
+            continue;
+        }
+        let bad = |what: &str| StageError::bad_input(&p, None, format!("grasp: {what}"));
+        let frame = g["frame"].as_u64().ok_or_else(|| bad("no `frame`"))? as usize;
+        let side = match g["hand"].as_str() {
+            Some("left") => Side::Left,
+            Some("right") => Side::Right,
+            _ => return Err(bad("`hand` is not left or right")),
+        };
+        let pos: Vec<f64> = g["wrist_pos_m_unified"]
+            .as_array()
+            .map(|a| a.iter().filter_map(Value::as_f64).collect())
+            .unwrap_or_default();
+        let wrist_pos_m: [f64; 3] = pos
+            .try_into()
+            .map_err(|_| bad("`wrist_pos_m_unified` is not 3 numbers"))?;
+        out.insert(
+            e.id,
+            Grasp {
+                frame,
+                side,
+                wrist_pos_m,
+            },
+        );
+    }
+    Ok(out)
+}
+
+fn models(job: &Job) -> Result<Vec<Model>, StageError> {
+    let mut out = Vec::new();
+    let device = Device::Cpu;
+    let weights = PathBuf::from(job.param_str("weights")?);
+    if job.has_input("checkpoints") {
+        for item in job.artifact_inputs("checkpoints")? {
+            let loaded = Loaded::load(&item.path, &device)
+                .map_err(|e| StageError::bad_input(&item.path, None, e.to_string()))?;
+            let w = (!weights.as_os_str().is_empty()).then_some(weights.as_path());
+            let enc = ImageEncoder::for_model(&loaded.config.model, w, &device).map_err(|e| {
+                StageError::bad_input(&item.path, None, format!("{e} (parameter `weights`)"))
+            })?;
+            let name = item
+                .source
+                .split('.')
+                .next()
+                .unwrap_or(&item.source)
+                .to_string();
+            out.push(Model {
+                name,
+                source: item.source.clone(),
+                chunk: loaded.config.model.chunk,
+                kind: Kind::Checkpoint(Box::new((loaded, enc))),
+            });
+        }
+    }
+    let chunk = job.param_i64("baseline_chunk")?.max(1) as usize;
+    for b in job.param_str_list("baselines")? {
+        let kind = match b.as_str() {
+            "oracle" => Kind::Oracle,
+            "hold" => Kind::Hold,
+            other => {
+                return Err(StageError::internal(format!(
+                    "parameter `baselines`: `{other}` is not oracle or hold"
+                )));
+            }
+        };
+        out.push(Model {
+            name: b.clone(),
+            source: format!("baseline:{b}"),
+            kind,
+            chunk,
+        });
+    }
+    if out.is_empty() {
+        return Err(StageError::internal(
+            "nothing to evaluate: connect `checkpoints` or name `baselines`",
+        ));
+    }
+    Ok(out)
+}
+
+/// The JPEGs of the image rows in `rows` (sorted), read in one pass.
+type Jpegs = BTreeMap<u32, (Vec<u8>, Option<Vec<u8>>)>;
+
+fn read_images(dir: &Path, rows: &[u32]) -> Result<Jpegs, StageError> {
+    let mut out = BTreeMap::new();
+    if rows.is_empty() {
+        return Ok(out);
+    }
+    let p = dir.join(hp_episode::IMAGES_FILE);
+    let mut r =
+        ImageReader::open(&p).map_err(|e| StageError::bad_input(&p, None, e.to_string()))?;
+    let last = *rows.iter().max().unwrap_or(&0);
+    let mut i = 0u32;
+    while i <= last {
+        let Some(row) = r
+            .next_row()
+            .map_err(|e| StageError::bad_input(&p, None, e.to_string()))?
+        else {
+            return Err(StageError::bad_input(
+                &p,
+                None,
+                format!("image row {last} past the end ({i} rows)"),
+            ));
+        };
+        if rows.binary_search(&i).is_ok() {
+            out.insert(i, (row.left, row.right));
+        }
+        i += 1;
+    }
+    Ok(out)
+}
+
+fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
+    let out = job.output_dir("report")?;
+    let mut models = models(job)?;
+    let truth = read_truth(job)?;
+    let margin = job.param_i64("replan_margin")?.max(0) as usize;
+    let success_mm = job.param_f64("success_mm")?;
+    let mut rows: Vec<Row> = Vec::new();
+    let mut skipped = 0u64;
+    for e in job.collection("episodes")? {
+        let e = e?;
+        let meta: EpisodeMeta = hp_episode::read_meta(&e.path)
+            .map_err(|x| StageError::bad_input(&e.path, None, x.to_string()))?;
+        let split = meta.labels.split.clone().unwrap_or_default();
+        let Some(axis) = split
+            .strip_prefix("test_")
+            .and_then(|a| AXES.iter().position(|x| *x == a))
+        else {
+            skipped += 1;
+            continue;
+        };
+        let fp = e.path.join(hp_episode::FRAMES_FILE);
+        let frames = hp_episode::read_frames(&fp)
+            .map_err(|x| StageError::bad_input(&fp, None, x.to_string()))?;
+        if frames.is_empty() {
+            return Err(StageError::bad_input(&fp, None, "no frames"));
+        }
+        let actions: Vec<[f64; DIM]> = frames.iter().map(|f| f.action).collect();
+        let grasp = truth.get(&e.id);
+        // The image rows every checkpoint's replanning points need, read once.
+        let mut need: Vec<u32> = Vec::new();
+        for m in &models {
+            if matches!(m.kind, Kind::Checkpoint(..)) {
+                let every = m.chunk.saturating_sub(margin).max(1);
+                need.extend(
+                    (0..frames.len())
+                        .step_by(every)
+                        .filter_map(|t| frames[t].image),
+                );
+            }
+        }
+        need.sort_unstable();
+        need.dedup();
+        let jpegs = read_images(&e.path, &need)?;
+        let bgr = meta.image_channel_order == ChannelOrder::Bgr;
+        // Baselines normalize with the first checkpoint's statistics, where there is one.
+        let first_norm = models.iter().find_map(|m| match &m.kind {
+            Kind::Checkpoint(b) => Some(&b.0.norm),
+            _ => None,
+        });
+        let mut results = Vec::with_capacity(models.len());
+        for m in &models {
+            let every = m.chunk.saturating_sub(margin).max(1);
+            let mut chunks = Vec::new();
+            for t in (0..frames.len()).step_by(every) {
+                let chunk: Vec<[f64; DIM]> = match &m.kind {
+                    Kind::Oracle => (0..m.chunk)
+                        .map(|k| actions[(t + k).min(actions.len() - 1)])
+                        .collect(),
+                    Kind::Hold => vec![frames[0].state; m.chunk],
+                    Kind::Checkpoint(b) => {
+                        let (loaded, enc) = &**b;
+                        let Some(row) = frames[t].image else {
+                            return Err(StageError::bad_input(
+                                &fp,
+                                Some(t as u64),
+                                "a replanning frame without an image",
+                            ));
+                        };
+                        let (left, right) = &jpegs[&row];
+                        let maps = enc
+                            .maps_jpeg(&loaded.config.model, left, right.as_deref(), bgr)
+                            .map_err(|x| {
+                                StageError::bad_input(
+                                    e.path.join(hp_episode::IMAGES_FILE),
+                                    Some(t as u64),
+                                    x.to_string(),
+                                )
+                            })?;
+                        let p = loaded
+                            .predict(&maps, &frames[t].state, &meta.embodiment)
+                            .map_err(|x| {
+                                StageError::bad_input(
+                                    &e.path,
+                                    Some(t as u64),
+                                    format!("model `{}`: {x}", m.name),
+                                )
+                            })?;
+                        p.unified.iter().map(|u| to54(u)).collect()
+                    }
+                };
+                chunks.push((t, chunk));
+            }
+            let norm = match &m.kind {
+                Kind::Checkpoint(b) => Some(&b.0.norm),
+                _ => first_norm,
+            };
+            let group = match norm {
+                Some(n) => Some(n.group(&meta.embodiment).map_err(|x| {
+                    StageError::bad_input(&e.path, None, format!("model `{}`: {x}", m.name))
+                })?),
+                None => None,
+            };
+            let f = |a: &[f64; DIM]| -> Vec<f32> {
+                match (norm, group) {
+                    (Some(n), Some(g)) => n.normalize(&g.action, a),
+                    _ => Vec::new(),
+                }
+            };
+            let normalize: Option<metrics::Normalize<'_>> = group
+                .is_some()
+                .then_some(&f as &dyn Fn(&[f64; DIM]) -> Vec<f32>);
+            results.push(score(&actions, &chunks, normalize, grasp, success_mm));
+        }
+        for (k, m) in results.into_iter().enumerate() {
+            report.count("predictions", m.points);
+            rows.push(Row {
+                model: k,
+                episode: e.id.clone(),
+                axis,
+                task: meta.task.clone().or_else(|| meta.labels.task.clone()),
+                background: meta.labels.background.clone(),
+                object: meta.labels.object.clone(),
+                placement: meta.labels.placement,
+                m,
+            });
+        }
+        report.count("episodes", 1);
+    }
+    report.count("episodes_not_test", skipped);
+    if rows.is_empty() {
+        return Err(StageError::bad_input(
+            PathBuf::from("episodes"),
+            None,
+            format!("no test episodes (labels `split = test_<axis>`); {skipped} others skipped"),
+        ));
+    }
+    rows.sort_by(|a, b| (a.model, &a.episode).cmp(&(b.model, &b.episode)));
+    table::write_episodes(&out.join("episodes.parquet"), &rows, &models)?;
+    let metrics = summarize(&rows, &models, job, &truth)?;
+    let p = out.join("metrics.json");
+    std::fs::write(
+        &p,
+        serde_json::to_string_pretty(&metrics).map_err(StageError::from_error)? + "\n",
+    )
+    .map_err(|x| StageError::io(&p, x))?;
+    let p = out.join("report.md");
+    std::fs::write(&p, report_md(&metrics, &models)).map_err(|x| StageError::io(&p, x))?;
+    // The encoders are dropped only here: their weights stay loaded across episodes.
+    models.clear();
+    Ok(())
+}
+
+fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
+    let (s, n) = v
+        .filter(|x| x.is_finite())
+        .fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    (n > 0).then(|| s / n as f64)
+}
+
+/// One cell of a table: the rows' success counts with the Wilson interval and means.
+fn cell(rows: &[&Row]) -> Value {
+    let scored: Vec<bool> = rows.iter().filter_map(|r| r.m.success).collect();
+    let k = scored.iter().filter(|s| **s).count() as u64;
+    let n = scored.len() as u64;
+    json!({
+        "episodes": rows.len(),
+        "scored": n,
+        "successes": k,
+        "rate": (n > 0).then(|| k as f64 / n as f64),
+        "wilson95": wilson(k, n).map(|(lo, hi)| [lo, hi]),
+        "goal_mm": mean(rows.iter().filter_map(|r| r.m.goal_mm)),
+        "l1": mean(rows.iter().map(|r| r.m.l1)),
+        "l1_norm": mean(rows.iter().filter_map(|r| r.m.l1_norm)),
+        "wrist_pos_mm": mean(rows.iter().map(|r| r.m.wrist_pos_mm)),
+        "wrist_rot_deg": mean(rows.iter().map(|r| r.m.wrist_rot_deg)),
+        "tip_mm": mean(rows.iter().map(|r| r.m.tip_mm)),
+        "hand_agreement": mean(rows.iter().filter_map(|r| r.m.hand_agreement)),
+    })
+}
+
+fn summarize(
+    rows: &[Row],
+    models: &[Model],
+    job: &Job,
+    truth: &BTreeMap<String, Grasp>,
+) -> Result<Value, StageError> {
+    let mut by_axis = serde_json::Map::new();
+    let mut by_task = serde_json::Map::new();
+    let mut heat = serde_json::Map::new();
+    for (k, m) in models.iter().enumerate() {
+        let mine: Vec<&Row> = rows.iter().filter(|r| r.model == k).collect();
+        let mut axes = serde_json::Map::new();
+        for (a, name) in AXES.iter().enumerate() {
+            let sel: Vec<&Row> = mine.iter().copied().filter(|r| r.axis == a).collect();
+            if !sel.is_empty() {
+                axes.insert(name.to_string(), cell(&sel));
+            }
+        }
+        axes.insert("all".into(), cell(&mine));
+        by_axis.insert(m.name.clone(), Value::Object(axes));
+        let mut tasks: BTreeMap<String, serde_json::Map<String, Value>> = BTreeMap::new();
+        let task_names: std::collections::BTreeSet<String> =
+            mine.iter().filter_map(|r| r.task.clone()).collect();
+        for t in &task_names {
+            for (a, name) in AXES.iter().enumerate() {
+                let sel: Vec<&Row> = mine
+                    .iter()
+                    .copied()
+                    .filter(|r| r.axis == a && r.task.as_deref() == Some(t))
+                    .collect();
+                if !sel.is_empty() {
+                    tasks
+                        .entry(t.clone())
+                        .or_default()
+                        .insert(name.to_string(), cell(&sel));
+                }
+            }
+        }
+        by_task.insert(
+            m.name.clone(),
+            Value::Object(
+                tasks
+                    .into_iter()
+                    .map(|(t, v)| (t, Value::Object(v)))
+                    .collect(),
+            ),
+        );
+        // The 3×3 placement grid (row-major cells, rows away from the body).
+        let grid: Vec<Vec<Value>> = (0..3u8)
+            .map(|r| {
+                (0..3u8)
+                    .map(|c| {
+                        let sel: Vec<&Row> = mine
+                            .iter()
+                            .copied()
+                            .filter(|x| x.placement == Some(3 * r + c))
+                            .collect();
+                        let v = cell(&sel);
+                        json!({"successes": v["successes"], "scored": v["scored"], "rate": v["rate"]})
+                    })
+                    .collect()
+            })
+            .collect();
+        heat.insert(m.name.clone(), json!(grid));
+    }
+    let n_eps = rows
+        .iter()
+        .map(|r| r.episode.as_str())
+        .collect::<std::collections::BTreeSet<_>>()
+        .len();
+    Ok(json!({
+        "schema": SCHEMA,
+        "models": models.iter().map(|m| json!({
+            "name": m.name, "source": m.source, "chunk": m.chunk,
+            "kind": match &m.kind { Kind::Checkpoint(..) => "checkpoint", Kind::Oracle => "oracle", Kind::Hold => "hold" },
+            "step": match &m.kind { Kind::Checkpoint(b) => json!(b.0.config.step), _ => Value::Null },
+            "preset": match &m.kind { Kind::Checkpoint(b) => b.0.config.provenance["params"]["preset"].clone(), _ => Value::Null },
+        })).collect::<Vec<_>>(),
+        "axes": AXES,
+        "episodes": n_eps,
+        "episodes_with_truth": rows.iter().filter(|r| r.model == 0 && truth.contains_key(&r.episode)).count(),
+        "thresholds": {"success_mm": job.param_f64("success_mm")?, "replan_margin": job.param_i64("replan_margin")?,
+                       "min_closure_range_m": metrics::MIN_CLOSURE_RANGE_M},
+        "by_axis": by_axis,
+        "by_task": by_task,
+        "placement_heatmap": heat,
+    }))
+}
+
+fn pct(v: &Value) -> String {
+    match (v["rate"].as_f64(), v["wilson95"].as_array()) {
+        (Some(r), Some(w)) => format!(
+            "{}/{} = {:.0} % [{:.0}, {:.0}]",
+            v["successes"],
+            v["scored"],
+            100.0 * r,
+            100.0 * w[0].as_f64().unwrap_or(0.0),
+            100.0 * w[1].as_f64().unwrap_or(0.0)
+        ),
+        _ => "–".into(),
+    }
+}
+
+fn num(v: &Value, k: &str, digits: usize) -> String {
+    v[k].as_f64()
+        .map_or("–".into(), |x| format!("{x:.digits$}"))
+}
+
+fn report_md(m: &Value, models: &[Model]) -> String {
+    let mut s = String::from("# Evaluation on held-out test episodes\n\n");
+    s += &format!(
+        "{} test episodes; success proxy: the predicted grasp-hand wrist within {} mm of the \
+         true grasp point at the grasp frame, the hand closed. Rates with 95 % Wilson intervals.\n\n",
+        m["episodes"], m["thresholds"]["success_mm"]
+    );
+    let header = |s: &mut String, first: &str| {
+        *s += &format!("| {first} | {} |\n", AXIS_TITLES.join(" | "));
+        *s += &format!("|---|{}\n", "---|".repeat(AXES.len()));
+    };
+    let table = |s: &mut String, title: &str, f: &dyn Fn(&Value) -> String| {
+        *s += &format!("## {title}\n\n");
+        header(s, "model");
+        for md in models {
+            let row = &m["by_axis"][&md.name];
+            let cells: Vec<String> = AXES.iter().map(|a| f(&row[*a])).collect();
+            *s += &format!("| {} | {} |\n", md.name, cells.join(" | "));
+        }
+        *s += "\n";
+    };
+    table(&mut s, "Success rate (Table 1)", &pct);
+    table(&mut s, "Goal error (mm)", &|v| num(v, "goal_mm", 1));
+    table(&mut s, "Normalized L1 of the chunk", &|v| {
+        num(v, "l1_norm", 3)
+    });
+    table(&mut s, "Wrist position error (mm)", &|v| {
+        num(v, "wrist_pos_mm", 1)
+    });
+    table(&mut s, "Wrist orientation error (deg)", &|v| {
+        num(v, "wrist_rot_deg", 1)
+    });
+    table(&mut s, "Fingertip error (mm)", &|v| num(v, "tip_mm", 1));
+    table(&mut s, "Hand open/close agreement", &|v| {
+        num(v, "hand_agreement", 3)
+    });
+    s += "## Success rate per task\n\n";
+    for md in models {
+        s += &format!("### {}\n\n", md.name);
+        header(&mut s, "task");
+        if let Some(tasks) = m["by_task"][&md.name].as_object() {
+            for (t, row) in tasks {
+                let cells: Vec<String> = AXES.iter().map(|a| pct(&row[*a])).collect();
+                s += &format!("| {t} | {} |\n", cells.join(" | "));
+            }
+        }
+        s += "\n";
+    }
+    s += "## Success per placement cell (rows away from the body, columns left to right)\n\n";
+    for md in models {
+        s += &format!(
+            "### {}\n\n| | left | centre | right |\n|---|---|---|---|\n",
+            md.name
+        );
+        if let Some(grid) = m["placement_heatmap"][&md.name].as_array() {
+            for (r, row) in grid.iter().enumerate() {
+                let cells: Vec<String> = row
+                    .as_array()
+                    .into_iter()
+                    .flatten()
+                    .map(|c| match c["rate"].as_f64() {
+                        Some(x) => {
+                            format!("{:.0} % ({}/{})", 100.0 * x, c["successes"], c["scored"])
+                        }
+                        None => "–".into(),
+                    })
+                    .collect();
+                s += &format!("| row {r} | {} |\n", cells.join(" | "));
+            }
+        }
+        s += "\n";
+    }
+    s
+}

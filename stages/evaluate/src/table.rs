@@ -1,0 +1,188 @@
+//! `episodes.parquet`: one row per (model, episode), flat columns that pyarrow and polars
+//! read as they are.
+
+use std::fs::File;
+use std::path::Path;
+use std::sync::Arc;
+
+use hp_core::StageError;
+use parquet::basic::Compression;
+use parquet::column::writer::ColumnWriter;
+use parquet::data_type::ByteArray;
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
+use parquet::file::writer::SerializedFileWriter;
+use parquet::schema::parser::parse_message_type;
+
+use crate::{AXES, Model, Row, SCHEMA};
+
+/// A nullable column.
+enum Col {
+    Str(Vec<Option<String>>),
+    I64(Vec<Option<i64>>),
+    F64(Vec<Option<f64>>),
+    Bool(Vec<Option<bool>>),
+}
+
+impl Col {
+    fn parquet_type(&self) -> &'static str {
+        match self {
+            Col::Str(_) => "BYTE_ARRAY",
+            Col::I64(_) => "INT64",
+            Col::F64(_) => "DOUBLE",
+            Col::Bool(_) => "BOOLEAN",
+        }
+    }
+
+    fn write(&self, w: &mut ColumnWriter<'_>) -> parquet::errors::Result<()> {
+        fn split<T: Clone>(v: &[Option<T>]) -> (Vec<T>, Vec<i16>) {
+            (
+                v.iter().flatten().cloned().collect(),
+                v.iter().map(|x| x.is_some() as i16).collect(),
+            )
+        }
+        let bad = || parquet::errors::ParquetError::General("column type".into());
+        match (self, w) {
+            (Col::Str(v), ColumnWriter::ByteArrayColumnWriter(w)) => {
+                let (x, d) = split(v);
+                let x: Vec<ByteArray> = x.into_iter().map(|s| s.into_bytes().into()).collect();
+                w.write_batch(&x, Some(&d), None).map(|_| ())
+            }
+            (Col::I64(v), ColumnWriter::Int64ColumnWriter(w)) => {
+                let (x, d) = split(v);
+                w.write_batch(&x, Some(&d), None).map(|_| ())
+            }
+            (Col::F64(v), ColumnWriter::DoubleColumnWriter(w)) => {
+                let (x, d) = split(v);
+                w.write_batch(&x, Some(&d), None).map(|_| ())
+            }
+            (Col::Bool(v), ColumnWriter::BoolColumnWriter(w)) => {
+                let (x, d) = split(v);
+                w.write_batch(&x, Some(&d), None).map(|_| ())
+            }
+            _ => Err(bad()),
+        }
+    }
+}
+
+pub(crate) fn write_episodes(
+    path: &Path,
+    rows: &[Row],
+    models: &[Model],
+) -> Result<(), StageError> {
+    let e =
+        |x: parquet::errors::ParquetError| StageError::internal(format!("{}: {x}", path.display()));
+    let fin = |x: f64| x.is_finite().then_some(x);
+    let cols: Vec<(&str, Col)> = vec![
+        (
+            "model",
+            Col::Str(
+                rows.iter()
+                    .map(|r| Some(models[r.model].name.clone()))
+                    .collect(),
+            ),
+        ),
+        (
+            "episode",
+            Col::Str(rows.iter().map(|r| Some(r.episode.clone())).collect()),
+        ),
+        (
+            "axis",
+            Col::Str(
+                rows.iter()
+                    .map(|r| Some(AXES[r.axis].to_string()))
+                    .collect(),
+            ),
+        ),
+        (
+            "task",
+            Col::Str(rows.iter().map(|r| r.task.clone()).collect()),
+        ),
+        (
+            "background",
+            Col::Str(rows.iter().map(|r| r.background.clone()).collect()),
+        ),
+        (
+            "object",
+            Col::Str(rows.iter().map(|r| r.object.clone()).collect()),
+        ),
+        (
+            "placement",
+            Col::I64(rows.iter().map(|r| r.placement.map(i64::from)).collect()),
+        ),
+        (
+            "points",
+            Col::I64(rows.iter().map(|r| Some(r.m.points as i64)).collect()),
+        ),
+        (
+            "steps",
+            Col::I64(rows.iter().map(|r| Some(r.m.steps as i64)).collect()),
+        ),
+        ("l1", Col::F64(rows.iter().map(|r| fin(r.m.l1)).collect())),
+        (
+            "l1_norm",
+            Col::F64(rows.iter().map(|r| r.m.l1_norm.and_then(fin)).collect()),
+        ),
+        (
+            "wrist_pos_mm",
+            Col::F64(rows.iter().map(|r| fin(r.m.wrist_pos_mm)).collect()),
+        ),
+        (
+            "wrist_rot_deg",
+            Col::F64(rows.iter().map(|r| fin(r.m.wrist_rot_deg)).collect()),
+        ),
+        (
+            "tip_mm",
+            Col::F64(rows.iter().map(|r| fin(r.m.tip_mm)).collect()),
+        ),
+        (
+            "hand_agreement",
+            Col::F64(rows.iter().map(|r| r.m.hand_agreement).collect()),
+        ),
+        (
+            "goal_mm",
+            Col::F64(rows.iter().map(|r| r.m.goal_mm.and_then(fin)).collect()),
+        ),
+        (
+            "grasp_closed",
+            Col::Bool(rows.iter().map(|r| r.m.grasp_closed).collect()),
+        ),
+        (
+            "success",
+            Col::Bool(rows.iter().map(|r| r.m.success).collect()),
+        ),
+    ];
+    let fields: Vec<String> = cols
+        .iter()
+        .map(|(n, c)| {
+            let utf8 = if matches!(c, Col::Str(_)) {
+                " (UTF8)"
+            } else {
+                ""
+            };
+            format!("  OPTIONAL {} {n}{utf8};", c.parquet_type())
+        })
+        .collect();
+    let message = format!("message hp_evaluate {{\n{}\n}}", fields.join("\n"));
+    let schema = Arc::new(parse_message_type(&message).map_err(e)?);
+    let props = WriterProperties::builder()
+        .set_created_by("hp evaluate (parquet-rs)".into())
+        .set_key_value_metadata(Some(vec![KeyValue::new(
+            "hp.schema".to_string(),
+            SCHEMA.to_string(),
+        )]))
+        .set_compression(Compression::UNCOMPRESSED)
+        .build();
+    let file = File::create(path).map_err(|x| StageError::io(path, x))?;
+    let mut w = SerializedFileWriter::new(file, schema, Arc::new(props)).map_err(e)?;
+    let mut g = w.next_row_group().map_err(e)?;
+    let mut k = 0;
+    while let Some(mut cw) = g.next_column().map_err(e)? {
+        cols[k].1.write(cw.untyped()).map_err(e)?;
+        cw.close().map_err(e)?;
+        k += 1;
+    }
+    g.close().map_err(e)?;
+    w.close().map_err(e)?;
+    Ok(())
+}
