@@ -395,6 +395,17 @@ def check_episode(ck: Checker, root: Path, rec: dict, summary: list[str], byte_r
     else:
         extra = sorted(e for e in data if e.startswith(("/world/retarget", "/retarget/")))
         ck.expect(not extra, f"{extra[:3]} present but the index says retargeted_to=null")
+    models = rec.get("predicted_models") or []
+    if models:
+        # evaluate's chunks at their replanning frames: one path per model, side and point.
+        for s in ("left", "right"):
+            rows(f"/world/recorded/{s}_wrist_future", "LineStrips3D:strips", "frame", int(rec["recorded_points"]), per_row=1, exact_index=False, index_bound=n)
+            for md in models:
+                pts = int(rec["predicted_points"][md])
+                rows(f"/world/predicted/{md}/{s}_wrist", "LineStrips3D:strips", "frame", pts, per_row=1, exact_index=False, index_bound=n)
+    else:
+        extra = sorted(e for e in data if e.startswith(("/world/predicted", "/world/recorded")))
+        ck.expect(not extra, f"{extra[:3]} present but the index lists no predicted_models")
     cams = ["left", "right"] if stereo else ["left"]
     blob_bytes = 0
 
@@ -443,10 +454,12 @@ def check_episode(ck: Checker, root: Path, rec: dict, summary: list[str], byte_r
         ck.warn(f"entities outside the layout: {others[:6]}{' ...' if len(others) > 6 else ''}")
     version = file_version(path)
     ck.expect(version is not None, "not an RRD file (no RRF2 header)")
+    pred = (" predicted=" + ",".join(f"{md}x{rec['predicted_points'][md]}" for md in models)) if models else ""
     summary.append(
         f"{rec['file']:<28} {rec['embodiment']:<14} frames={n} images={n_img}{' stereo' if stereo else ''}"
         f"{' hand' if rec.get('hand_keypoints') else ''}{' robot' if rec.get('robot_skeleton') else ''}"
         f"{' retargeted->' + str(rec['retargeted_to']) if rec.get('retargeted_to') else ''}"
+        f"{pred}"
         f"{f' slowed={m}' if m is not None else ''}{f' augment={len(aug)}x{k_n}' if k_n else ''}"
         f"  entities={len([e for e in data if not e.startswith('/__properties')])} chunks={n_chunks} v{version}"
         f"  camera blobs {'-' if not n_img else '= source JPEG bytes' if blob_bytes == jpeg_bytes else f'{human(blob_bytes)} (source {human(jpeg_bytes)}: re-encoded?)'}"

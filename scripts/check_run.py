@@ -76,6 +76,28 @@ def main() -> None:
             n = pq.read_metadata(Path(d) / "frames.parquet").num_rows
             if m.get("schema") != "hp.episode/1" or m.get("embodiment") != v["robot"] or n != v["summary"]["frames"]:
                 fail.append(f"{stage}/{v['episode']}: episode {m.get('schema')} {m.get('embodiment')} with {n} frames")
+    if "evaluate" in stages:
+        import pyarrow.parquet as pq
+
+        rep = build / "out/evaluate/report"
+        m = json.loads((rep / "metrics.json").read_text())
+        t = pq.read_table(rep / "episodes.parquet").to_pylist()
+        names = [x["name"] for x in m["models"]]
+        if m.get("schema") != "hp.evaluate/1" or len(t) != len(names) * m["episodes"] or not (rep / "report.md").is_file():
+            fail.append(f"evaluate: schema {m.get('schema')}, {len(t)} rows for {names} x {m['episodes']} episodes")
+        if m["episodes_with_truth"] != m["episodes"]:
+            fail.append(f"evaluate: {m['episodes_with_truth']} of {m['episodes']} test episodes have their truth")
+        for axis in m["axes"]:
+            if not all(axis in m["by_axis"][n] for n in names):
+                fail.append(f"evaluate: axis {axis} missing from a model's row")
+        for r in t:
+            if r["model"] == "oracle" and (r["success"] is not True or r["l1"] != 0.0 or r["wrist_pos_mm"] != 0.0):
+                fail.append(f"evaluate: the recorded actions do not score zero error and success: {r}")
+    ve = build / "out/visualize-eval/recordings/index.json"
+    if "visualize-eval" in stages:
+        recs = json.loads(ve.read_text())["recordings"]
+        if not recs or not all(r.get("predicted_models") and r.get("predicted_points") for r in recs):
+            fail.append(f"visualize-eval: recordings without predicted chunks: {[r['file'] for r in recs]}")
     vis = build / "out/visualize/recordings/index.json"
     if "visualize" in stages and "retarget-human" in stages and vis.is_file():
         recs = json.loads(vis.read_text())["recordings"]

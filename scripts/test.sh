@@ -16,6 +16,10 @@ command -v ffmpeg >/dev/null 2>&1 || need+=(ffmpeg)
 if [ ${#need[@]} -gt 0 ]; then
   apt-get update -q && apt-get install -y -q "${need[@]}"
 fi
+# chromium: a real browser opens evaluate's report.html in a test (122 MB, no recommends).
+if ! command -v chromium >/dev/null 2>&1; then
+  apt-get update -q && apt-get install -y -q --no-install-recommends chromium
+fi
 rustup component list --installed 2>/dev/null | grep -q '^rustfmt' || rustup component add rustfmt clippy || true
 
 cargo fmt --all -- --check
@@ -38,7 +42,7 @@ cargo build --workspace --bins --locked
 cargo test --workspace --locked
 
 rm -rf target/synth-check
-target/debug/synth generate --out target/synth-check --human 2 --robot 1 --seed 11
+target/debug/synth generate --out target/synth-check --human 2 --robot 1 --test 1 --seed 11
 target/py-check/bin/python scripts/synth_convert_ros.py target/synth-check
 target/py-check/bin/python scripts/check_synth.py target/synth-check
 # ... and pyarrow and polars read the canonical episodes ingest makes of it.
@@ -47,9 +51,10 @@ sed 's|data/synth/|./|' manifests/demo.toml > target/synth-check/manifests/demo.
 bash scripts/tiny-dinov2.sh target/synth-check/data/dinov2-tiny
 target/debug/pipeline -m target/synth-check/manifests/demo.toml run --stage-dir target/debug
 target/py-check/bin/python scripts/check_run.py target/synth-check/build \
-  human human_mcap robot slow episode-stats stats export-ph2d augment shard visualize train retarget retarget-human
+  human human_mcap robot slow episode-stats stats export-ph2d augment shard visualize train retarget retarget-human robot_test evaluate visualize-eval
 target/py-check/bin/python scripts/check_episodes.py target/synth-check/build/out
 target/py-check/bin/python scripts/check_rrd.py target/synth-check/build/out/visualize/recordings
+target/py-check/bin/python scripts/check_rrd.py target/synth-check/build/out/visualize-eval/recordings
 # PyTorch loads a checkpoint we wrote (the hp-policy test leaves it in target/) and predicts
 # the same chunk; only where a torch venv was made (scripts/policy_reference.py, ~5.6 GB).
 if [ -x target/venv-torch/bin/python ]; then

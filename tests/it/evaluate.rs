@@ -228,3 +228,214 @@ params = {{ baselines = ["oracle", "hold"], baseline_chunk = {}, replan_margin =
     let last: J = serde_json::from_str(&case.read("build/reports/last-run.json")).unwrap();
     eprintln!("{}", serde_json::to_string(&last["stages"]).unwrap());
 }
+
+/// The demo manifest on a world with a held-out test set: two `train` instances (another
+/// seed) through one `artifacts` port, with the baselines, give one row per model and
+/// test episode; the table names the models by their stage; a rerun is cached, and
+/// changing one model's parameter reruns only it and the evaluation.
+#[test]
+fn checkpoints_of_several_train_instances_are_compared_per_axis() {
+    let case = Case::new("evaluate-models");
+    let o = std::process::Command::new(crate::support::bin_dir().join("synth"))
+        .args(["generate", "--out"])
+        .arg(case.dir.join("world"))
+        .args(["--human", "2", "--robot", "2", "--test", "1", "--seed", "5"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    crate::support::tiny_dinov2(&case.dir.join("data/dinov2-tiny"));
+    let demo = std::fs::read_to_string(repo_root().join("manifests/demo.toml"))
+        .unwrap()
+        .replace("data/synth/", "world/")
+        .replace("[pipeline]\nroot = \"..\"\n", "")
+        .replace("steps = 60,", "steps = 3,")
+        .replace(
+            "checkpoints = [\"train.checkpoint\"]",
+            "checkpoints = [\"train.checkpoint\", \"train_b.checkpoint\"]",
+        );
+    let with_b = |steps: u32| {
+        format!(
+            "{demo}
+[stages.train_b]
+uses = \"train\"
+inputs = {{ shards = \"shard.shards\" }}
+params = {{ preset = \"small\", weights = \"data/dinov2-tiny/model.safetensors\", steps = {steps}, batch = 4, val_every = 2, ckpt_every = 2, val_samples = 4, seed = 7 }}
+"
+        )
+    };
+    case.manifest(&with_b(3));
+    let r = case.pipeline(&["run", "evaluate"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let out = case.dir.join("build/out/evaluate/report");
+    let m: J =
+        serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+    let names: Vec<&str> = m["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["train", "train_b", "oracle", "hold"]);
+    assert_eq!(m["models"][1]["source"], "train_b.checkpoint");
+    assert_eq!(m["models"][0]["kind"], "checkpoint");
+    assert_eq!(m["episodes"], 4, "one test episode per axis");
+    assert_eq!(m["episodes_with_truth"], 4);
+    let rows = table(&out.join("episodes.parquet"));
+    assert_eq!(rows.len(), 16);
+    for name in &names {
+        for axis in ["id", "ood_background", "ood_object", "ood_placement"] {
+            let c = &m["by_axis"][name][axis];
+            assert_eq!(c["episodes"], 1, "{name} {axis}");
+            assert_eq!(c["scored"], 1, "{name} {axis}: the grasp is known");
+            assert!(c["l1_norm"].is_number(), "{name} {axis}: {c}");
+        }
+        let grid = m["placement_heatmap"][name].as_array().unwrap();
+        assert_eq!(grid.len(), 3);
+        let scored: u64 = grid
+            .iter()
+            .flat_map(|r| r.as_array().unwrap())
+            .map(|c| c["scored"].as_u64().unwrap())
+            .sum();
+        assert_eq!(scored, 4, "{name}: every test episode in one cell");
+    }
+    assert_eq!(m["by_axis"]["oracle"]["all"]["successes"], 4);
+    assert_eq!(m["by_axis"]["hold"]["all"]["successes"], 0);
+    // The two checkpoints differ (seeds), so their rows do.
+    let l1 = |model: &str| -> Vec<f64> {
+        rows.iter()
+            .filter(|r| r["model"] == Field::Str(model.into()))
+            .map(|r| f64_of(&r["l1"]).unwrap())
+            .collect()
+    };
+    assert_ne!(l1("train"), l1("train_b"));
+    let before = std::fs::read(out.join("metrics.json")).unwrap();
+    let r = case.pipeline(&["run", "evaluate"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let last: J = serde_json::from_str(&case.read("build/reports/last-run.json")).unwrap();
+    let ran = |stage: &str| -> u64 {
+        last["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["stage"] == stage)
+            .map_or(0, |s| s["ran"].as_u64().unwrap())
+    };
+    assert_eq!((ran("train"), ran("train_b"), ran("evaluate")), (0, 0, 0));
+    // One model's parameter changes: it and the evaluation rerun, nothing else.
+    case.manifest(&with_b(4));
+    let r = case.pipeline(&["run", "evaluate"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let last: J = serde_json::from_str(&case.read("build/reports/last-run.json")).unwrap();
+    let ran = |stage: &str| -> u64 {
+        last["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["stage"] == stage)
+            .map_or(0, |s| s["ran"].as_u64().unwrap())
+    };
+    assert_eq!((ran("train"), ran("train_b"), ran("evaluate")), (0, 1, 1));
+    assert_ne!(std::fs::read(out.join("metrics.json")).unwrap(), before);
+}
+
+/// `report.html` in a real browser: headless Chromium (Debian's `chromium`, which
+/// `scripts/test.sh` installs) loads the page from disk without console errors, and the
+/// DOM it builds holds every table and plot: the success and goal charts with a bar per
+/// model and axis, axis labels and a legend, one 3×3 heat map per model.
+#[test]
+fn the_html_report_renders_in_headless_chromium() {
+    let chromium = ["chromium", "chromium-browser"]
+        .iter()
+        .find(|b| {
+            std::process::Command::new(b)
+                .arg("--version")
+                .output()
+                .is_ok_and(|o| o.status.success())
+        })
+        .expect("no chromium on PATH: `apt-get install chromium` (scripts/test.sh does)");
+    let fx: J = serde_json::from_str(
+        &std::fs::read_to_string(repo_root().join("tests/data/evaluate/cases.json")).unwrap(),
+    )
+    .unwrap();
+    let case = Case::new("evaluate-html");
+    write_cases(&case, &fx);
+    case.manifest(
+        r#"schema = "hp.manifest/1"
+[inputs.tests]
+glob = "eps/*"
+schema = "hp.episode/1"
+[inputs.truth]
+glob = "truth/*"
+schema = "raw.robot-log/1"
+[stages.evaluate]
+uses = "evaluate"
+inputs = { episodes = "inputs.tests", truth = "inputs.truth" }
+params = { baselines = ["oracle", "hold"], baseline_chunk = 20 }
+"#,
+    );
+    let r = case.pipeline(&["run"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let page = case.dir.join("build/out/evaluate/report/report.html");
+    let url = format!("file://{}", std::fs::canonicalize(&page).unwrap().display());
+    let profile = case.dir.join("chromium-profile");
+    let shot = case.dir.join("report.png");
+    let run = |extra: &[&str]| {
+        std::process::Command::new(chromium)
+            .args([
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--no-first-run",
+                "--enable-logging=stderr",
+                "--v=0",
+            ])
+            .arg(format!("--user-data-dir={}", profile.display()))
+            .args(extra)
+            .arg(&url)
+            .output()
+            .unwrap()
+    };
+    let o = run(&["--dump-dom"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let dom = String::from_utf8_lossy(&o.stdout).to_string();
+    let log = String::from_utf8_lossy(&o.stderr).to_string();
+    for bad in ["Uncaught", ":CONSOLE", "Failed to load", "net::ERR_"] {
+        assert!(!log.contains(bad), "the page logged `{bad}`:\n{log}");
+    }
+    let count = |needle: &str| dom.matches(needle).count();
+    for id in [
+        "table-success",
+        "table-goal",
+        "table-l1",
+        "table-wrist-pos",
+        "table-wrist-rot",
+        "table-tip",
+        "table-hand",
+        "plot-success",
+        "plot-goal",
+        "heatmap-oracle",
+        "heatmap-hold",
+    ] {
+        assert_eq!(count(&format!("id=\"{id}\"")), 1, "{id} in the DOM");
+    }
+    // 2 models × 3 axes with episodes, in each of the two charts.
+    assert_eq!(count("class=\"bar\""), 2 * 2 * 3, "bars");
+    assert_eq!(count("class=\"cell\""), 2 * 9, "heat-map cells");
+    assert_eq!(count("class=\"legend-entry\""), 2 * 2 + 2 * 3, "legends");
+    assert!(count("class=\"axis-label\"") >= 4 + 2, "axis labels");
+    assert!(dom.contains(">I.D.<") && dom.contains(">O.O.D. placement<"));
+    assert!(dom.contains(">oracle<") && dom.contains(">hold<"));
+    // And it paints: a screenshot of the page is a real PNG.
+    let o = run(&[
+        &format!("--screenshot={}", shot.display()),
+        "--window-size=1200,2400",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let png = std::fs::read(&shot).unwrap();
+    assert_eq!(&png[1..4], b"PNG", "screenshot");
+    assert!(
+        png.len() > 20_000,
+        "a near-empty screenshot: {} bytes",
+        png.len()
+    );
+}

@@ -230,6 +230,17 @@ pub fn assert_snapshot(case: &Case, name: &str, text: &str) {
     settings.bind(|| insta::assert_snapshot!(name, text));
 }
 
+/// `manifests/demo.toml` without its held-out test set (the `robot_test` input, its ingest
+/// and `evaluate`), for cases whose world has no test episodes.
+pub fn demo_without_test_set() -> String {
+    std::fs::read_to_string(repo_root().join("manifests/demo.toml"))
+        .unwrap()
+        .split("\n\n")
+        .filter(|block| !block.contains("robot_test"))
+        .collect::<Vec<_>>()
+        .join("\n\n")
+}
+
 /// The stages of `manifests/demo.toml` but `skip`, for `pipeline run <stages…>`: tests
 /// about ingest leave the (separately tested) training out.
 pub fn demo_stages_but(skip: &[&str]) -> Vec<String> {
@@ -275,7 +286,7 @@ pub fn synth_world_head(
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let demo = std::fs::read_to_string(repo_root().join("manifests/demo.toml")).unwrap();
+    let demo = demo_without_test_set();
     let head = demo
         .split("[stages.slow]")
         .next()

@@ -37,15 +37,19 @@ fn demo_case(name: &str, synth_args: &[&str]) -> Case {
     synth(&case.dir.join("data/synth"), synth_args);
     std::fs::create_dir_all(case.dir.join("manifests")).unwrap();
     crate::support::tiny_dinov2(&case.dir.join("data/dinov2-tiny"));
-    std::fs::copy(
-        repo_root().join("manifests/demo.toml"),
+    std::fs::write(
         case.dir.join("manifests/demo.toml"),
+        crate::support::demo_without_test_set(),
     )
     .unwrap();
     let o = Command::new(pipeline_bin())
         .current_dir(&case.dir)
         .args(["-m", "manifests/demo.toml", "run"])
-        .args(crate::support::demo_stages_but(&["train"]))
+        .args(crate::support::demo_stages_but(&[
+            "train",
+            "robot_test",
+            "evaluate",
+        ]))
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -354,15 +358,19 @@ fn synth_is_deterministic_and_dropouts_are_repaired_and_counted() {
     std::os::unix::fs::symlink(&a, case2.dir.join("data/synth")).unwrap();
     std::fs::create_dir_all(case2.dir.join("manifests")).unwrap();
     crate::support::tiny_dinov2(&case2.dir.join("data/dinov2-tiny"));
-    std::fs::copy(
-        repo_root().join("manifests/demo.toml"),
+    std::fs::write(
         case2.dir.join("manifests/demo.toml"),
+        crate::support::demo_without_test_set(),
     )
     .unwrap();
     let o = Command::new(pipeline_bin())
         .current_dir(&case2.dir)
         .args(["-m", "manifests/demo.toml", "run"])
-        .args(crate::support::demo_stages_but(&["train"]))
+        .args(crate::support::demo_stages_but(&[
+            "train",
+            "robot_test",
+            "evaluate",
+        ]))
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

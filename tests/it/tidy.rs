@@ -230,7 +230,7 @@ fn heavy_dependencies_stay_where_they_are_needed() {
     let allowed: &[(&str, &[&str])] = &[
         (
             "candle-core",
-            &["hp-dinov2", "hp-policy", "encode", "train"],
+            &["hp-dinov2", "hp-policy", "encode", "train", "evaluate"],
         ),
         ("candle-nn", &["hp-dinov2"]),
         ("rerun", &["visualize"]),

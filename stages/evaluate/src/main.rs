@@ -18,8 +18,10 @@
 //! Outputs: `episodes.parquet` (one row per model and episode), `metrics.json` (tables per
 //! axis in the paper's shape — rows models, columns I.D. and each O.O.D. axis — with
 //! counts and 95 % Wilson intervals; per task; a 3×3 placement heat map per model) and
-//! `report.md`. The tables are grouped in plain Rust, not polars: see ARCHITECTURE.md.
+//! `report.md` and `report.html` (the same tables with SVG plots: success and goal error per
+//! axis, the placement heat maps; self-contained, no script). The tables are grouped in plain Rust, not polars: see ARCHITECTURE.md.
 
+mod html;
 mod metrics;
 mod table;
 
@@ -77,7 +79,7 @@ fn description() -> StageDescription {
         "report",
         PortKind::Artifact,
         SCHEMA,
-        "episodes.parquet, metrics.json, report.md",
+        "episodes.parquet, chunks.parquet, metrics.json, report.md, report.html",
     )
     .param(
         "baselines",
@@ -102,6 +104,12 @@ fn description() -> StageDescription {
         ParamType::Float,
         Some(json!(30.0)),
         "success proxy: the predicted grasp-hand wrist within this of the true grasp point (and the hand closed)",
+    )
+    .param(
+        "record_chunks",
+        ParamType::Int,
+        Some(json!(4)),
+        "test episodes (a seeded sample by id) whose predicted chunks go to chunks.parquet, for `visualize`",
     )
     .param(
         "weights",
@@ -283,6 +291,10 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let success_mm = job.param_f64("success_mm")?;
     let mut rows: Vec<Row> = Vec::new();
     let mut skipped = 0u64;
+    // The predicted chunks of a seeded sample of episodes (the smallest keys), for
+    // `visualize`: (key, id) → [(model, t, chunk)].
+    let keep = job.param_i64("record_chunks")?.max(0) as usize;
+    let mut kept: table::KeptChunks = BTreeMap::new();
     for e in job.collection("episodes")? {
         let e = e?;
         let meta: EpisodeMeta = hp_episode::read_meta(&e.path)
@@ -387,6 +399,14 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 .is_some()
                 .then_some(&f as &dyn Fn(&[f64; DIM]) -> Vec<f32>);
             results.push(score(&actions, &chunks, normalize, grasp, success_mm));
+            if keep > 0 {
+                let key = hp_core::rng::Rng::keyed(0, e.id.as_bytes(), 0, 0).next_u64();
+                let slot = kept.entry((key, e.id.clone())).or_default();
+                slot.extend(chunks.into_iter().map(|(t, c)| (m.name.clone(), t, c)));
+            }
+        }
+        while kept.len() > keep {
+            kept.pop_last();
         }
         for (k, m) in results.into_iter().enumerate() {
             report.count("predictions", m.points);
@@ -413,6 +433,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     }
     rows.sort_by(|a, b| (a.model, &a.episode).cmp(&(b.model, &b.episode)));
     table::write_episodes(&out.join("episodes.parquet"), &rows, &models)?;
+    table::write_chunks(&out.join("chunks.parquet"), kept)?;
     let metrics = summarize(&rows, &models, job, &truth)?;
     let p = out.join("metrics.json");
     std::fs::write(
@@ -422,6 +443,10 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     .map_err(|x| StageError::io(&p, x))?;
     let p = out.join("report.md");
     std::fs::write(&p, report_md(&metrics, &models)).map_err(|x| StageError::io(&p, x))?;
+    let names: Vec<String> = models.iter().map(|m| m.name.clone()).collect();
+    let p = out.join("report.html");
+    std::fs::write(&p, html::report_html(&metrics, &names, &pct, &num))
+        .map_err(|x| StageError::io(&p, x))?;
     // The encoders are dropped only here: their weights stay loaded across episodes.
     models.clear();
     Ok(())

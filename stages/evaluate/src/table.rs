@@ -186,3 +186,71 @@ pub(crate) fn write_episodes(
     w.close().map_err(e)?;
     Ok(())
 }
+
+/// Kept predicted chunks: (sample key, episode) → [(model, frame, chunk)].
+pub(crate) type KeptChunks = std::collections::BTreeMap<
+    (u64, String),
+    Vec<(String, usize, Vec<[f64; hp_core::layout::DIM]>)>,
+>;
+
+/// `chunks.parquet`: `model`, `episode`, `frame` (the replanning point), `chunk` (Q × 54
+/// values, row-major: the predicted unified actions for frames `frame .. frame + Q`),
+/// rows by episode id, then model order, then frame.
+pub(crate) fn write_chunks(path: &Path, kept: KeptChunks) -> Result<(), StageError> {
+    let e =
+        |x: parquet::errors::ParquetError| StageError::internal(format!("{}: {x}", path.display()));
+    let mut by_id: Vec<_> = kept.into_iter().map(|((_, id), v)| (id, v)).collect();
+    by_id.sort_by(|a, b| a.0.cmp(&b.0));
+    let (mut model, mut episode, mut frame) = (Vec::new(), Vec::new(), Vec::new());
+    let mut chunk = hp_episode::ListCol::<f64>::new();
+    for (id, v) in &by_id {
+        for (m, t, c) in v {
+            model.push(ByteArray::from(m.as_bytes().to_vec()));
+            episode.push(ByteArray::from(id.as_bytes().to_vec()));
+            frame.push(*t as i64);
+            let flat: Vec<f64> = c.iter().flatten().copied().collect();
+            chunk.push(Some(&flat), false);
+        }
+    }
+    let message = "message hp_evaluate_chunks {
+  REQUIRED BYTE_ARRAY model (UTF8);
+  REQUIRED BYTE_ARRAY episode (UTF8);
+  REQUIRED INT64 frame;
+  REQUIRED group chunk (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
+}";
+    let schema = Arc::new(parse_message_type(message).map_err(e)?);
+    let props = WriterProperties::builder()
+        .set_created_by("hp evaluate (parquet-rs)".into())
+        .set_key_value_metadata(Some(vec![KeyValue::new(
+            "hp.schema".to_string(),
+            SCHEMA.to_string(),
+        )]))
+        .build();
+    let file = File::create(path).map_err(|x| StageError::io(path, x))?;
+    let mut w = SerializedFileWriter::new(file, schema, Arc::new(props)).map_err(e)?;
+    let mut g = w.next_row_group().map_err(e)?;
+    let mut k = 0;
+    while let Some(mut cw) = g.next_column().map_err(e)? {
+        let r = match (k, cw.untyped()) {
+            (0, ColumnWriter::ByteArrayColumnWriter(w)) => {
+                w.write_batch(&model, None, None).map(|_| ())
+            }
+            (1, ColumnWriter::ByteArrayColumnWriter(w)) => {
+                w.write_batch(&episode, None, None).map(|_| ())
+            }
+            (2, ColumnWriter::Int64ColumnWriter(w)) => {
+                w.write_batch(&frame, None, None).map(|_| ())
+            }
+            (3, w) => chunk.write(w),
+            _ => Err(parquet::errors::ParquetError::General(format!(
+                "column {k}"
+            ))),
+        };
+        r.map_err(e)?;
+        cw.close().map_err(e)?;
+        k += 1;
+    }
+    g.close().map_err(e)?;
+    w.close().map_err(e)?;
+    Ok(())
+}

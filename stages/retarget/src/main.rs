@@ -68,7 +68,7 @@ const SCHEMA: &str = "hp.retarget/1";
 fn description() -> StageDescription {
     StageDescription::new(
         "retarget",
-        1,
+        2,
         StageKind::Map,
         "human-centric wrist trajectories onto a humanoid's arms (IK), with per-frame errors",
     )

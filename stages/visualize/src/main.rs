@@ -19,6 +19,8 @@
 //! | `/world/retarget/skeleton` | LineStrips3D (orange), the retargeted robot by FK | with `retargeted` connected |
 //! | `/world/retarget/{left,right}_wrist`, `…/fingertips` | Transform3D + axes, Points3D: the robot's wrists and tips | with `retargeted` |
 //! | `/retarget/{left,right}/{pos_err_mm,rot_err_deg}` | Scalars: robot wrist vs the episode's | with `retargeted` |
+//! | `/world/predicted/<model>/{left,right}_wrist` | LineStrips3D: a predicted chunk's wrist path, at its replanning frame | with `evaluation` connected, episodes whose chunks it kept |
+//! | `/world/recorded/{left,right}_wrist_future` | LineStrips3D: the recorded actions' wrist path over the same frames | same |
 //! | `/cameras/left`, `/cameras/right` | EncodedImage (JPEG) per image | episodes with images |
 //! | `/state/<field>` | Scalars, one series per dimension | always |
 //! | `/slowed/state/<field>` | Scalars on `slow_frame` | human episodes, with `slowed` connected |
@@ -65,7 +67,7 @@ const RERUN_VERSION: &str = "0.36.3";
 fn description() -> StageDescription {
     StageDescription::new(
         "visualize",
-        1,
+        2,
         StageKind::Reduce,
         "Rerun recordings of selected episodes and of the dataset statistics",
     )
@@ -92,6 +94,12 @@ fn description() -> StageDescription {
         PortKind::Collection,
         "hp.retarget/1",
         "the retarget stage's output: the robot drawn beside the episode's hands and wrists",
+    )
+    .optional_input(
+        "evaluation",
+        PortKind::Artifact,
+        "hp.evaluate/1",
+        "the evaluate stage's report: its recorded chunks drawn over the episode's actions",
     )
     .optional_input(
         "stats",
@@ -295,6 +303,8 @@ fn skeleton(robot: &Robot, q: &[f64]) -> Option<Vec<Vec<[f32; 3]>>> {
 struct Extra<'a> {
     slowed: Option<&'a Path>,
     retargeted: Option<&'a Path>,
+    /// This episode's predicted chunks (`evaluate`'s chunks.parquet): (model, frame, Q × 54).
+    chunks: &'a [(String, usize, Vec<f64>)],
     variants: Option<&'a Path>,
     augment_frames: usize,
 }
@@ -681,6 +691,41 @@ fn record_episode(
                 }
             }
         }
+        // Predicted chunks at their replanning frame: each model's wrist paths beside
+        // the recorded actions' paths over the same frames.
+        let here: Vec<&(String, usize, Vec<f64>)> =
+            extra.chunks.iter().filter(|c| c.1 == i).collect();
+        if !here.is_empty() {
+            let q = here[0].2.len() / hp_core::layout::DIM;
+            for side in ["left", "right"] {
+                let pos = field(&format!("{side}_wrist_pos_m"));
+                let future: Vec<[f32; 3]> = frames[i..(i + q).min(frames.len())]
+                    .iter()
+                    .map(|f| f32x3(&f.action[pos.clone()]))
+                    .collect();
+                rec.log(
+                    format!("world/recorded/{side}_wrist_future"),
+                    &rerun::LineStrips3D::new([future])
+                        .with_radii([0.003])
+                        .with_colors([rerun::Color::from_rgb(40, 40, 40)]),
+                )
+                .map_err(&rerr)?;
+                for (k, (model, _, chunk)) in here.iter().enumerate() {
+                    let path: Vec<[f32; 3]> = chunk
+                        .chunks_exact(hp_core::layout::DIM)
+                        .map(|u| f32x3(&u[pos.clone()]))
+                        .collect();
+                    let c = CHUNK_COLOURS[k % CHUNK_COLOURS.len()];
+                    rec.log(
+                        format!("world/predicted/{model}/{side}_wrist"),
+                        &rerun::LineStrips3D::new([path])
+                            .with_radii([0.003])
+                            .with_colors([rerun::Color::from_rgb(c[0], c[1], c[2])]),
+                    )
+                    .map_err(&rerr)?;
+                }
+            }
+        }
         log_series(&rec, "state", s).map_err(&rerr)?;
     }
     if let Some(sl) = &slowed {
@@ -697,6 +742,19 @@ fn record_episode(
         .map_err(|e| StageError::io(&path, e))?
         .len();
     let jpeg_bytes = std::fs::metadata(&images_path).map_or(0, |m| m.len());
+    let mut predicted_models: Vec<&str> = extra.chunks.iter().map(|c| c.0.as_str()).collect();
+    predicted_models.dedup();
+    let mut predicted_points: BTreeMap<&str, usize> = BTreeMap::new();
+    for c in extra.chunks {
+        *predicted_points.entry(c.0.as_str()).or_default() += 1;
+    }
+    // The recorded path is drawn once per frame that has any model's chunk.
+    let recorded_points = extra
+        .chunks
+        .iter()
+        .map(|c| c.1)
+        .collect::<std::collections::BTreeSet<_>>()
+        .len();
     Ok(json!({
         "file": file,
         "episode": ep.id,
@@ -708,6 +766,9 @@ fn record_episode(
         "robot_skeleton": skel,
         "slowed_frames": slowed.as_ref().map(Vec::len),
         "retargeted_to": retarget.as_ref().map(|(m, _, _)| m.embodiment.clone()),
+        "predicted_models": predicted_models,
+        "predicted_points": predicted_points,
+        "recorded_points": recorded_points,
         "augment_frames": aug_frames,
         "variants": k_variants,
         "bytes": bytes,
@@ -871,9 +932,58 @@ fn by_id(
     Ok(out)
 }
 
+/// The colours of the models' predicted paths (the recorded path is dark grey).
+const CHUNK_COLOURS: [[u8; 3]; 4] = [[27, 108, 168], [224, 123, 57], [58, 157, 93], [178, 58, 72]];
+
+/// `evaluate`'s recorded chunks of the chosen episodes: id → [(model, frame, Q × 54)], in
+/// the file's order (models as evaluate lists them, frames ascending).
+type Chunks = BTreeMap<String, Vec<(String, usize, Vec<f64>)>>;
+
+fn read_chunks(job: &Job, chosen: &[(EpisodeInput, EpisodeMeta)]) -> Result<Chunks, StageError> {
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    use parquet::record::{Field, RowAccessor};
+    let mut out: Chunks = BTreeMap::new();
+    if !job.has_input("evaluation") {
+        return Ok(out);
+    }
+    let p = job.artifact_input("evaluation")?.join("chunks.parquet");
+    let bad = |e: String| StageError::bad_input(&p, None, e);
+    let f = std::fs::File::open(&p).map_err(|e| StageError::io(&p, e))?;
+    let r = SerializedFileReader::new(f).map_err(|e| bad(e.to_string()))?;
+    for row in r.get_row_iter(None).map_err(|e| bad(e.to_string()))? {
+        let row = row.map_err(|e| bad(e.to_string()))?;
+        let episode = row.get_string(1).map_err(|e| bad(e.to_string()))?;
+        if !chosen.iter().any(|(c, _)| &c.id == episode) {
+            continue;
+        }
+        let model = row.get_string(0).map_err(|e| bad(e.to_string()))?.clone();
+        let frame = row.get_long(2).map_err(|e| bad(e.to_string()))?;
+        let list = row.get_list(3).map_err(|e| bad(e.to_string()))?;
+        let values: Vec<f64> = list
+            .elements()
+            .iter()
+            .map(|v| match v {
+                Field::Double(x) => Ok(*x),
+                other => Err(bad(format!("chunk value {other:?}"))),
+            })
+            .collect::<Result<_, _>>()?;
+        if values.is_empty() || !values.len().is_multiple_of(hp_core::layout::DIM) || frame < 0 {
+            return Err(bad(format!(
+                "a chunk of {} values at frame {frame}",
+                values.len()
+            )));
+        }
+        out.entry(episode.clone())
+            .or_default()
+            .push((model, frame as usize, values));
+    }
+    Ok(out)
+}
+
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let out = job.output_dir("recordings")?;
     let (chosen, total) = select(job)?;
+    let chunks = read_chunks(job, &chosen)?;
     let slowed = by_id(job, "slowed", &chosen)?;
     let variants = by_id(job, "variants", &chosen)?;
     let retargeted = by_id(job, "retargeted", &chosen)?;
@@ -887,6 +997,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 .filter(|_| meta.is_human()),
             variants: variants.get(&ep.id).map(PathBuf::as_path),
             retargeted: retargeted.get(&ep.id).map(PathBuf::as_path),
+            chunks: chunks.get(&ep.id).map_or(&[], Vec::as_slice),
             augment_frames,
         };
         let e = record_episode(ep, meta, out, &extra)?;
