@@ -103,6 +103,9 @@ struct RawStage {
     inputs: BTreeMap<Key, Spanned<toml::Value>>,
     #[serde(default)]
     params: BTreeMap<Key, Spanned<toml::Value>>,
+    /// Parameter → the values to expand the stage over (DVC's `matrix`).
+    #[serde(default)]
+    matrix: BTreeMap<Key, Spanned<toml::Value>>,
 }
 
 /// A located value.
@@ -159,6 +162,9 @@ pub struct StageDecl {
     pub uses: At<String>,
     pub inputs: BTreeMap<String, (Range<usize>, Vec<At<SourceRef>>)>,
     pub params: BTreeMap<String, (Range<usize>, At<toml::Value>)>,
+    /// An instance of a `matrix` stage: the parameters of its point (in key order);
+    /// empty otherwise.
+    pub matrix: Vec<(String, toml::Value)>,
 }
 
 #[derive(Clone, Debug)]
@@ -270,6 +276,7 @@ impl Manifest {
         }
 
         let mut stages = Vec::new();
+        let mut families: BTreeMap<String, usize> = BTreeMap::new();
         for (name, st) in &raw.stages {
             check_name(&source, name)?;
             let s = st.get_ref();
@@ -298,16 +305,108 @@ impl Manifest {
                 }
                 ins.insert(port.get_ref().clone(), (port.span(), refs));
             }
-            stages.push(StageDecl {
-                name: at(name),
-                uses: at(&s.uses),
-                inputs: ins,
-                params: s
-                    .params
-                    .iter()
-                    .map(|(k, v)| (k.get_ref().clone(), (k.span(), at(v))))
-                    .collect(),
-            });
+            let params: BTreeMap<String, (Range<usize>, At<toml::Value>)> = s
+                .params
+                .iter()
+                .map(|(k, v)| (k.get_ref().clone(), (k.span(), at(v))))
+                .collect();
+            if s.matrix.is_empty() {
+                stages.push(StageDecl {
+                    name: at(name),
+                    uses: at(&s.uses),
+                    inputs: ins,
+                    params,
+                    matrix: Vec::new(),
+                });
+                continue;
+            }
+            // A matrix: one instance `<name>@<i>` per point of the product of the value
+            // lists (keys in order, the last varying fastest), each with its own params.
+            let mut axes: Vec<(String, Range<usize>, Vec<At<toml::Value>>)> = Vec::new();
+            for (k, v) in &s.matrix {
+                let key = k.get_ref().clone();
+                if params.contains_key(&key) {
+                    return Err(source.error(
+                        k.span(),
+                        format!("matrix parameter `{key}` is also set in `params`"),
+                    ));
+                }
+                let values = match v.get_ref() {
+                    toml::Value::Array(a) if !a.is_empty() => a
+                        .iter()
+                        .map(|x| At {
+                            value: x.clone(),
+                            span: v.span(),
+                        })
+                        .collect(),
+                    _ => {
+                        return Err(source.error(
+                            v.span(),
+                            format!("matrix `{key}`: a non-empty array of values"),
+                        ));
+                    }
+                };
+                axes.push((key, k.span(), values));
+            }
+            let total: usize = axes.iter().map(|a| a.2.len()).product();
+            if total > 4096 {
+                return Err(source.error(
+                    st.span(),
+                    format!(
+                        "matrix of `{}`: {total} instances (at most 4096)",
+                        name.get_ref()
+                    ),
+                ));
+            }
+            for i in 0..total {
+                let mut rest = i;
+                let mut point = vec![0usize; axes.len()];
+                for (a, axis) in axes.iter().enumerate().rev() {
+                    point[a] = rest % axis.2.len();
+                    rest /= axis.2.len();
+                }
+                let mut p = params.clone();
+                let mut m = Vec::new();
+                for (a, (key, kspan, values)) in axes.iter().enumerate() {
+                    let v = &values[point[a]];
+                    p.insert(key.clone(), (kspan.clone(), v.clone()));
+                    m.push((key.clone(), v.value.clone()));
+                }
+                stages.push(StageDecl {
+                    name: At {
+                        value: format!("{}@{i}", name.get_ref()),
+                        span: name.span(),
+                    },
+                    uses: at(&s.uses),
+                    inputs: ins.clone(),
+                    params: p,
+                    matrix: m,
+                });
+            }
+            families.insert(name.get_ref().clone(), total);
+        }
+        // A source naming a matrix stage means all its instances, in order.
+        for st in &mut stages {
+            for (_, refs) in st.inputs.values_mut() {
+                let mut out = Vec::new();
+                for r in refs.drain(..) {
+                    match &r.value {
+                        SourceRef::Stage { stage, port } if families.contains_key(stage) => {
+                            for i in 0..families[stage] {
+                                out.push(At {
+                                    value: SourceRef::Stage {
+                                        stage: format!("{stage}@{i}"),
+                                        port: port.clone(),
+                                    },
+                                    span: r.span.clone(),
+                                });
+                            }
+                        }
+                        _ => out.push(r),
+                    }
+                }
+                *refs = out;
+            }
         }
 
         let mut label_rules = Vec::new();

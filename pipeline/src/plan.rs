@@ -68,6 +68,8 @@ pub struct StagePlan {
     pub ep_src: Vec<EpSrc>,
     /// Indices of the stages this one reads from.
     pub upstream: BTreeSet<usize>,
+    /// A matrix instance's point (parameter → value); empty otherwise.
+    pub matrix: BTreeMap<String, Value>,
 }
 
 impl StagePlan {
@@ -427,6 +429,12 @@ impl Plan {
                 episodes,
                 ep_src,
                 upstream,
+                matrix: decl
+                    .matrix
+                    .iter()
+                    .map(|(k, v)| Ok((k.clone(), toml_to_json(v)?)))
+                    .collect::<Result<_, String>>()
+                    .map_err(|m| manifest.error(decl.name.span.clone(), m))?,
             });
         }
         Ok(Plan {
@@ -447,15 +455,27 @@ impl Plan {
         }
         let mut sel = vec![false; self.stages.len()];
         for t in targets {
-            let i = self.stage_index(t).ok_or_else(|| {
+            // A matrix stage's name selects all its instances (`<name>@<i>`).
+            let family: Vec<usize> = (0..self.stages.len())
+                .filter(|&i| {
+                    self.stages[i]
+                        .name
+                        .strip_prefix(t.as_str())
+                        .and_then(|r| r.strip_prefix('@'))
+                        .is_some_and(|n| n.chars().all(|c| c.is_ascii_digit()))
+                })
+                .collect();
+            if self.stage_index(t).is_none() && family.is_empty() {
                 let names: Vec<&str> = self.stages.iter().map(|s| s.name.as_str()).collect();
-                format!(
+                return Err(format!(
                     "no stage `{t}` in {} (stages: {})",
                     self.manifest.source.file.display(),
                     names.join(", ")
-                )
-            })?;
-            sel[i] = true;
+                ));
+            }
+            for i in self.stage_index(t).into_iter().chain(family) {
+                sel[i] = true;
+            }
         }
         for i in (0..self.stages.len()).rev() {
             if sel[i] {

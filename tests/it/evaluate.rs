@@ -229,12 +229,13 @@ params = {{ baselines = ["oracle", "hold"], baseline_chunk = {}, replan_margin =
     eprintln!("{}", serde_json::to_string(&last["stages"]).unwrap());
 }
 
-/// The demo manifest on a world with a held-out test set: two `train` instances (another
-/// seed) through one `artifacts` port, with the baselines, give one row per model and
-/// test episode; the table names the models by their stage; a rerun is cached, and
-/// changing one model's parameter reruns only it and the evaluation.
+/// The demo manifest on a world with a held-out test set, its `train` stage expanded by a
+/// `matrix` over two seeds: the instances `train@0`, `train@1` reach `evaluate` through one
+/// `artifacts` port (`train.checkpoint` means all of them) beside the baselines; each
+/// row is labelled by its parameters; a rerun is cached, and changing one matrix value
+/// reruns only its instance and the evaluation. Matrix errors name the manifest line.
 #[test]
-fn checkpoints_of_several_train_instances_are_compared_per_axis() {
+fn a_matrix_of_train_instances_is_compared_per_axis() {
     let case = Case::new("evaluate-models");
     let o = std::process::Command::new(crate::support::bin_dir().join("synth"))
         .args(["generate", "--out"])
@@ -248,22 +249,14 @@ fn checkpoints_of_several_train_instances_are_compared_per_axis() {
         .unwrap()
         .replace("data/synth/", "world/")
         .replace("[pipeline]\nroot = \"..\"\n", "")
-        .replace("steps = 60,", "steps = 3,")
-        .replace(
-            "checkpoints = [\"train.checkpoint\"]",
-            "checkpoints = [\"train.checkpoint\", \"train_b.checkpoint\"]",
-        );
-    let with_b = |steps: u32| {
-        format!(
-            "{demo}
-[stages.train_b]
-uses = \"train\"
-inputs = {{ shards = \"shard.shards\" }}
-params = {{ preset = \"small\", weights = \"data/dinov2-tiny/model.safetensors\", steps = {steps}, batch = 4, val_every = 2, ckpt_every = 2, val_samples = 4, seed = 7 }}
-"
+        .replace("steps = 60,", "steps = 3,");
+    let with_matrix = |seeds: &str| {
+        demo.replace(
+            "[stages.train]\nuses = \"train\"\n",
+            &format!("[stages.train]\nuses = \"train\"\nmatrix = {{ seed = {seeds} }}\n"),
         )
     };
-    case.manifest(&with_b(3));
+    case.manifest(&with_matrix("[0, 7]"));
     let r = case.pipeline(&["run", "evaluate"]);
     assert_eq!(r.code, 0, "{}", r.stderr);
     let out = case.dir.join("build/out/evaluate/report");
@@ -275,8 +268,10 @@ params = {{ preset = \"small\", weights = \"data/dinov2-tiny/model.safetensors\"
         .iter()
         .map(|x| x["name"].as_str().unwrap())
         .collect();
-    assert_eq!(names, ["train", "train_b", "oracle", "hold"]);
-    assert_eq!(m["models"][1]["source"], "train_b.checkpoint");
+    assert_eq!(names, ["train@0", "train@1", "oracle", "hold"]);
+    assert_eq!(m["models"][1]["source"], "train@1.checkpoint");
+    assert_eq!(m["models"][1]["params"], serde_json::json!({"seed": 7}));
+    assert_eq!(m["models"][1]["label"], "train@1 (seed=7)");
     assert_eq!(m["models"][0]["kind"], "checkpoint");
     assert_eq!(m["episodes"], 4, "one test episode per axis");
     assert_eq!(m["episodes_with_truth"], 4);
@@ -300,6 +295,8 @@ params = {{ preset = \"small\", weights = \"data/dinov2-tiny/model.safetensors\"
     }
     assert_eq!(m["by_axis"]["oracle"]["all"]["successes"], 4);
     assert_eq!(m["by_axis"]["hold"]["all"]["successes"], 0);
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("| train@1 (seed=7) |"), "{md}");
     // The two checkpoints differ (seeds), so their rows do.
     let l1 = |model: &str| -> Vec<f64> {
         rows.iter()
@@ -307,35 +304,58 @@ params = {{ preset = \"small\", weights = \"data/dinov2-tiny/model.safetensors\"
             .map(|r| f64_of(&r["l1"]).unwrap())
             .collect()
     };
-    assert_ne!(l1("train"), l1("train_b"));
+    assert_ne!(l1("train@0"), l1("train@1"));
+    let ran = |case: &Case| -> BTreeMap<String, u64> {
+        let last: J = serde_json::from_str(&case.read("build/reports/last-run.json")).unwrap();
+        last["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| {
+                (
+                    s["stage"].as_str().unwrap().to_string(),
+                    s["ran"].as_u64().unwrap(),
+                )
+            })
+            .collect()
+    };
     let before = std::fs::read(out.join("metrics.json")).unwrap();
     let r = case.pipeline(&["run", "evaluate"]);
     assert_eq!(r.code, 0, "{}", r.stderr);
-    let last: J = serde_json::from_str(&case.read("build/reports/last-run.json")).unwrap();
-    let ran = |stage: &str| -> u64 {
-        last["stages"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|s| s["stage"] == stage)
-            .map_or(0, |s| s["ran"].as_u64().unwrap())
-    };
-    assert_eq!((ran("train"), ran("train_b"), ran("evaluate")), (0, 0, 0));
-    // One model's parameter changes: it and the evaluation rerun, nothing else.
-    case.manifest(&with_b(4));
+    let n = ran(&case);
+    assert_eq!((n["train@0"], n["train@1"], n["evaluate"]), (0, 0, 0));
+    // `pipeline run train` selects the whole family.
+    let r = case.pipeline(&["run", "train"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    assert!(
+        r.stderr.contains("train@0") && r.stderr.contains("train@1"),
+        "{}",
+        r.stderr
+    );
+    // One matrix value changes: its instance and the evaluation rerun, nothing else.
+    case.manifest(&with_matrix("[0, 8]"));
     let r = case.pipeline(&["run", "evaluate"]);
     assert_eq!(r.code, 0, "{}", r.stderr);
-    let last: J = serde_json::from_str(&case.read("build/reports/last-run.json")).unwrap();
-    let ran = |stage: &str| -> u64 {
-        last["stages"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|s| s["stage"] == stage)
-            .map_or(0, |s| s["ran"].as_u64().unwrap())
-    };
-    assert_eq!((ran("train"), ran("train_b"), ran("evaluate")), (0, 1, 1));
+    let n = ran(&case);
+    assert_eq!((n["train@0"], n["train@1"], n["evaluate"]), (0, 1, 1));
     assert_ne!(std::fs::read(out.join("metrics.json")).unwrap(), before);
+    // Matrix errors name the line.
+    for (bad, why) in [("[]", "a non-empty array"), ("[\"x\"]", "parameter `seed`")] {
+        case.manifest(&with_matrix(bad));
+        let r = case.pipeline(&["run", "evaluate"]);
+        assert_ne!(r.code, 0);
+        assert!(
+            r.stderr.contains("m.toml:") && r.stderr.contains(why),
+            "{bad}: {}",
+            r.stderr
+        );
+    }
+    case.manifest(&demo.replace(
+        "[stages.train]\nuses = \"train\"\n",
+        "[stages.train]\nuses = \"train\"\nmatrix = { batch = [4, 8] }\n",
+    ));
+    let r = case.pipeline(&["run", "evaluate"]);
+    assert!(r.stderr.contains("also set in `params`"), "{}", r.stderr);
 }
 
 /// `report.html` in a real browser: headless Chromium (Debian's `chromium`, which

@@ -241,10 +241,10 @@ pub fn demo_without_test_set() -> String {
         .join("\n\n")
 }
 
-/// The stages of `manifests/demo.toml` but `skip`, for `pipeline run <stages…>`: tests
+/// The stages of `manifests/demo.toml` (without its test set) but `skip`, for `pipeline run <stages…>`: tests
 /// about ingest leave the (separately tested) training out.
 pub fn demo_stages_but(skip: &[&str]) -> Vec<String> {
-    let text = std::fs::read_to_string(repo_root().join("manifests/demo.toml")).unwrap();
+    let text = demo_without_test_set();
     text.lines()
         .filter_map(|l| l.strip_prefix("[stages.")?.strip_suffix(']'))
         .filter(|s| !skip.contains(s))

@@ -45,11 +45,7 @@ fn demo_case(name: &str, synth_args: &[&str]) -> Case {
     let o = Command::new(pipeline_bin())
         .current_dir(&case.dir)
         .args(["-m", "manifests/demo.toml", "run"])
-        .args(crate::support::demo_stages_but(&[
-            "train",
-            "robot_test",
-            "evaluate",
-        ]))
+        .args(crate::support::demo_stages_but(&["train"]))
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -366,11 +362,7 @@ fn synth_is_deterministic_and_dropouts_are_repaired_and_counted() {
     let o = Command::new(pipeline_bin())
         .current_dir(&case2.dir)
         .args(["-m", "manifests/demo.toml", "run"])
-        .args(crate::support::demo_stages_but(&[
-            "train",
-            "robot_test",
-            "evaluate",
-        ]))
+        .args(crate::support::demo_stages_but(&["train"]))
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

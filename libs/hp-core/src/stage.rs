@@ -329,6 +329,10 @@ pub struct ArtifactItem {
     pub source: String,
     pub path: PathBuf,
     pub digest: String,
+    /// The source stage's matrix point (parameter → value), where it is a matrix
+    /// instance (`<stage>@<i>`).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub params: BTreeMap<String, Value>,
 }
 
 /// The job file: everything one execution of a stage may use.

@@ -295,6 +295,7 @@ impl Scheduler<'_> {
                 source,
                 path,
                 digest,
+                params: self.plan.stages[*stage].matrix.clone(),
             });
         }
         let d = set.finish();

@@ -50,7 +50,7 @@ fn bars(
     id: &str,
     title: &str,
     y_label: &str,
-    models: &[String],
+    models: &[(String, String)],
     value: &dyn Fn(&str, &str) -> Option<f64>,
     whiskers: Interval<'_>,
     y_max: f64,
@@ -98,19 +98,19 @@ fn bars(
         for (k, model) in models.iter().enumerate() {
             let x = gx + bw * k as f64;
             let colour = PALETTE[k % PALETTE.len()];
-            match value(model, axis) {
+            match value(&model.0, axis) {
                 Some(v) => {
                     let _ = write!(
                         s,
                         r#"<rect class="bar" data-model="{}" data-axis="{axis}" x="{x:.1}" y="{:.1}" width="{:.1}" height="{:.1}" fill="{colour}"><title>{}: {}</title></rect>"#,
-                        esc(model),
+                        esc(&model.0),
                         y(v),
                         bw * 0.9,
                         (t + ph - y(v)).max(0.0),
-                        esc(model),
+                        esc(&model.1),
                         esc(&fmt_tick(v))
                     );
-                    if let Some((lo, hi)) = whiskers(model, axis) {
+                    if let Some((lo, hi)) = whiskers(&model.0, axis) {
                         let cx = x + bw * 0.45;
                         let _ = write!(
                             s,
@@ -163,7 +163,7 @@ fn bars(
             PALETTE[k % PALETTE.len()],
             l + pw + 38.0,
             ly + 10.5,
-            esc(model)
+            esc(&model.1)
         );
     }
     s += "</g></svg>";
@@ -171,7 +171,7 @@ fn bars(
 }
 
 /// One model's 3×3 placement grid, coloured by success rate.
-fn heatmap(m: &Value, model: &str) -> String {
+fn heatmap(m: &Value, model: &str, label: &str) -> String {
     let (cell, l, t) = (90.0, 80.0, 40.0);
     let (w, h) = (l + 3.0 * cell + 150.0, t + 3.0 * cell + 50.0);
     let id = format!("heatmap-{}", esc(model));
@@ -185,7 +185,7 @@ fn heatmap(m: &Value, model: &str) -> String {
         s,
         r#"<text class="plot-title" x="{}" y="22" text-anchor="middle">{}: success per placement cell</text>"#,
         l + 1.5 * cell,
-        esc(model)
+        esc(label)
     );
     let grid = m["placement_heatmap"][model].as_array();
     for r in 0..3 {
@@ -267,7 +267,7 @@ fn table(
     id: &str,
     caption: &str,
     m: &Value,
-    models: &[String],
+    models: &[(String, String)],
     f: &dyn Fn(&Value) -> String,
 ) -> String {
     let mut s = format!(
@@ -278,8 +278,8 @@ fn table(
         let _ = write!(s, "<th>{}</th>", esc(t));
     }
     s += "</tr></thead><tbody>";
-    for model in models {
-        let _ = write!(s, "<tr><th>{}</th>", esc(model));
+    for (model, label) in models {
+        let _ = write!(s, "<tr><th>{}</th>", esc(label));
         for a in AXES {
             let _ = write!(s, "<td>{}</td>", esc(&f(&m["by_axis"][model][a])));
         }
@@ -291,7 +291,7 @@ fn table(
 
 pub(crate) fn report_html(
     m: &Value,
-    models: &[String],
+    models: &[(String, String)],
     pct: &dyn Fn(&Value) -> String,
     num: &dyn Fn(&Value, &str, usize) -> String,
 ) -> String {
@@ -348,7 +348,7 @@ svg { display: block; margin: 1em 0 2em; font-size: 12px; }
     );
     let top = models
         .iter()
-        .flat_map(|md| AXES.iter().filter_map(|a| get(m, md, a, "goal_mm")))
+        .flat_map(|md| AXES.iter().filter_map(|a| get(m, &md.0, a, "goal_mm")))
         .fold(0.0, f64::max);
     s += &bars(
         "plot-goal",
@@ -386,8 +386,8 @@ svg { display: block; margin: 1em 0 2em; font-size: 12px; }
         s += &table(id, caption, m, models, &|v| num(v, key, digits));
     }
     s += "<h2>Success per placement cell</h2>";
-    for model in models {
-        s += &heatmap(m, model);
+    for (model, label) in models {
+        s += &heatmap(m, model, label);
     }
     s += "</body></html>\n";
     s

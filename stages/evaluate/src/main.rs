@@ -133,8 +133,25 @@ enum Kind {
 struct Model {
     name: String,
     source: String,
+    /// A matrix instance's parameters (how the manifest expanded its `train` stage).
+    params: serde_json::Map<String, Value>,
     kind: Kind,
     chunk: usize,
+}
+
+impl Model {
+    /// The row label: the name, with a matrix instance's parameters.
+    fn label(&self) -> String {
+        if self.params.is_empty() {
+            return self.name.clone();
+        }
+        let p: Vec<String> = self
+            .params
+            .iter()
+            .map(|(k, v)| format!("{k}={v}"))
+            .collect();
+        format!("{} ({})", self.name, p.join(", "))
+    }
 }
 
 /// One (model, episode) result with the episode's labels.
@@ -213,13 +230,13 @@ fn models(job: &Job) -> Result<Vec<Model>, StageError> {
             })?;
             let name = item
                 .source
-                .split('.')
-                .next()
-                .unwrap_or(&item.source)
+                .rsplit_once('.')
+                .map_or(item.source.as_str(), |(stage, _)| stage)
                 .to_string();
             out.push(Model {
                 name,
                 source: item.source.clone(),
+                params: item.params.clone().into_iter().collect(),
                 chunk: loaded.config.model.chunk,
                 kind: Kind::Checkpoint(Box::new((loaded, enc))),
             });
@@ -239,6 +256,7 @@ fn models(job: &Job) -> Result<Vec<Model>, StageError> {
         out.push(Model {
             name: b.clone(),
             source: format!("baseline:{b}"),
+            params: serde_json::Map::new(),
             kind,
             chunk,
         });
@@ -443,7 +461,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     .map_err(|x| StageError::io(&p, x))?;
     let p = out.join("report.md");
     std::fs::write(&p, report_md(&metrics, &models)).map_err(|x| StageError::io(&p, x))?;
-    let names: Vec<String> = models.iter().map(|m| m.name.clone()).collect();
+    let names: Vec<(String, String)> = models.iter().map(|m| (m.name.clone(), m.label())).collect();
     let p = out.join("report.html");
     std::fs::write(&p, html::report_html(&metrics, &names, &pct, &num))
         .map_err(|x| StageError::io(&p, x))?;
@@ -553,7 +571,7 @@ fn summarize(
     Ok(json!({
         "schema": SCHEMA,
         "models": models.iter().map(|m| json!({
-            "name": m.name, "source": m.source, "chunk": m.chunk,
+            "name": m.name, "source": m.source, "chunk": m.chunk, "params": m.params, "label": m.label(),
             "kind": match &m.kind { Kind::Checkpoint(..) => "checkpoint", Kind::Oracle => "oracle", Kind::Hold => "hold" },
             "step": match &m.kind { Kind::Checkpoint(b) => json!(b.0.config.step), _ => Value::Null },
             "preset": match &m.kind { Kind::Checkpoint(b) => b.0.config.provenance["params"]["preset"].clone(), _ => Value::Null },
@@ -605,7 +623,7 @@ fn report_md(m: &Value, models: &[Model]) -> String {
         for md in models {
             let row = &m["by_axis"][&md.name];
             let cells: Vec<String> = AXES.iter().map(|a| f(&row[*a])).collect();
-            *s += &format!("| {} | {} |\n", md.name, cells.join(" | "));
+            *s += &format!("| {} | {} |\n", md.label(), cells.join(" | "));
         }
         *s += "\n";
     };
@@ -626,7 +644,7 @@ fn report_md(m: &Value, models: &[Model]) -> String {
     });
     s += "## Success rate per task\n\n";
     for md in models {
-        s += &format!("### {}\n\n", md.name);
+        s += &format!("### {}\n\n", md.label());
         header(&mut s, "task");
         if let Some(tasks) = m["by_task"][&md.name].as_object() {
             for (t, row) in tasks {
