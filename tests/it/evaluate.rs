@@ -94,13 +94,14 @@ fn write_cases(case: &Case, fx: &J) {
     }
 }
 
-#[test]
-fn metrics_match_their_numpy_transcription() {
+/// A case with the fixture's episodes and truth, evaluated by the baselines with the
+/// fixture's parameters; returns the fixture.
+fn fixture_case(name: &str) -> (Case, J) {
     let fx: J = serde_json::from_str(
         &std::fs::read_to_string(repo_root().join("tests/data/evaluate/cases.json")).unwrap(),
     )
     .unwrap();
-    let case = Case::new("evaluate-metrics");
+    let case = Case::new(name);
     write_cases(&case, &fx);
     let p = &fx["params"];
     case.manifest(&format!(
@@ -120,6 +121,12 @@ params = {{ baselines = ["oracle", "hold"], baseline_chunk = {}, replan_margin =
     ));
     let r = case.pipeline(&["run"]);
     assert_eq!(r.code, 0, "{}", r.stderr);
+    (case, fx)
+}
+
+#[test]
+fn metrics_match_their_numpy_transcription() {
+    let (case, fx) = fixture_case("evaluate-metrics");
     let out = case.dir.join("build/out/evaluate/report");
     let rows = table(&out.join("episodes.parquet"));
     let want = &fx["expected"];
@@ -373,28 +380,7 @@ fn the_html_report_renders_in_headless_chromium() {
                 .is_ok_and(|o| o.status.success())
         })
         .expect("no chromium on PATH: `apt-get install chromium` (scripts/test.sh does)");
-    let fx: J = serde_json::from_str(
-        &std::fs::read_to_string(repo_root().join("tests/data/evaluate/cases.json")).unwrap(),
-    )
-    .unwrap();
-    let case = Case::new("evaluate-html");
-    write_cases(&case, &fx);
-    case.manifest(
-        r#"schema = "hp.manifest/1"
-[inputs.tests]
-glob = "eps/*"
-schema = "hp.episode/1"
-[inputs.truth]
-glob = "truth/*"
-schema = "raw.robot-log/1"
-[stages.evaluate]
-uses = "evaluate"
-inputs = { episodes = "inputs.tests", truth = "inputs.truth" }
-params = { baselines = ["oracle", "hold"], baseline_chunk = 20 }
-"#,
-    );
-    let r = case.pipeline(&["run"]);
-    assert_eq!(r.code, 0, "{}", r.stderr);
+    let (case, _) = fixture_case("evaluate-html");
     let page = case.dir.join("build/out/evaluate/report/report.html");
     let url = format!("file://{}", std::fs::canonicalize(&page).unwrap().display());
     let profile = case.dir.join("chromium-profile");

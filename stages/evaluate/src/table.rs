@@ -65,13 +65,43 @@ impl Col {
     }
 }
 
+/// Write one row group of `message`'s columns, `column(k, writer)` filling column `k`.
+fn write_parquet(
+    path: &Path,
+    message: &str,
+    compression: Compression,
+    mut column: impl FnMut(usize, &mut ColumnWriter<'_>) -> parquet::errors::Result<()>,
+) -> Result<(), StageError> {
+    let e =
+        |x: parquet::errors::ParquetError| StageError::internal(format!("{}: {x}", path.display()));
+    let schema = Arc::new(parse_message_type(message).map_err(e)?);
+    let props = WriterProperties::builder()
+        .set_created_by("hp evaluate (parquet-rs)".into())
+        .set_key_value_metadata(Some(vec![KeyValue::new(
+            "hp.schema".to_string(),
+            SCHEMA.to_string(),
+        )]))
+        .set_compression(compression)
+        .build();
+    let file = File::create(path).map_err(|x| StageError::io(path, x))?;
+    let mut w = SerializedFileWriter::new(file, schema, Arc::new(props)).map_err(e)?;
+    let mut g = w.next_row_group().map_err(e)?;
+    let mut k = 0;
+    while let Some(mut cw) = g.next_column().map_err(e)? {
+        column(k, cw.untyped()).map_err(e)?;
+        cw.close().map_err(e)?;
+        k += 1;
+    }
+    g.close().map_err(e)?;
+    w.close().map_err(e)?;
+    Ok(())
+}
+
 pub(crate) fn write_episodes(
     path: &Path,
     rows: &[Row],
     models: &[Model],
 ) -> Result<(), StageError> {
-    let e =
-        |x: parquet::errors::ParquetError| StageError::internal(format!("{}: {x}", path.display()));
     let fin = |x: f64| x.is_finite().then_some(x);
     let cols: Vec<(&str, Col)> = vec![
         (
@@ -164,27 +194,9 @@ pub(crate) fn write_episodes(
         })
         .collect();
     let message = format!("message hp_evaluate {{\n{}\n}}", fields.join("\n"));
-    let schema = Arc::new(parse_message_type(&message).map_err(e)?);
-    let props = WriterProperties::builder()
-        .set_created_by("hp evaluate (parquet-rs)".into())
-        .set_key_value_metadata(Some(vec![KeyValue::new(
-            "hp.schema".to_string(),
-            SCHEMA.to_string(),
-        )]))
-        .set_compression(Compression::UNCOMPRESSED)
-        .build();
-    let file = File::create(path).map_err(|x| StageError::io(path, x))?;
-    let mut w = SerializedFileWriter::new(file, schema, Arc::new(props)).map_err(e)?;
-    let mut g = w.next_row_group().map_err(e)?;
-    let mut k = 0;
-    while let Some(mut cw) = g.next_column().map_err(e)? {
-        cols[k].1.write(cw.untyped()).map_err(e)?;
-        cw.close().map_err(e)?;
-        k += 1;
-    }
-    g.close().map_err(e)?;
-    w.close().map_err(e)?;
-    Ok(())
+    write_parquet(path, &message, Compression::UNCOMPRESSED, |k, w| {
+        cols[k].1.write(w)
+    })
 }
 
 /// Kept predicted chunks: (sample key, episode) → [(model, frame, chunk)].
@@ -197,8 +209,6 @@ pub(crate) type KeptChunks = std::collections::BTreeMap<
 /// values, row-major: the predicted unified actions for frames `frame .. frame + Q`),
 /// rows by episode id, then model order, then frame.
 pub(crate) fn write_chunks(path: &Path, kept: KeptChunks) -> Result<(), StageError> {
-    let e =
-        |x: parquet::errors::ParquetError| StageError::internal(format!("{}: {x}", path.display()));
     let mut by_id: Vec<_> = kept.into_iter().map(|((_, id), v)| (id, v)).collect();
     by_id.sort_by(|a, b| a.0.cmp(&b.0));
     let (mut model, mut episode, mut frame) = (Vec::new(), Vec::new(), Vec::new());
@@ -218,20 +228,11 @@ pub(crate) fn write_chunks(path: &Path, kept: KeptChunks) -> Result<(), StageErr
   REQUIRED INT64 frame;
   REQUIRED group chunk (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
 }";
-    let schema = Arc::new(parse_message_type(message).map_err(e)?);
-    let props = WriterProperties::builder()
-        .set_created_by("hp evaluate (parquet-rs)".into())
-        .set_key_value_metadata(Some(vec![KeyValue::new(
-            "hp.schema".to_string(),
-            SCHEMA.to_string(),
-        )]))
-        .build();
-    let file = File::create(path).map_err(|x| StageError::io(path, x))?;
-    let mut w = SerializedFileWriter::new(file, schema, Arc::new(props)).map_err(e)?;
-    let mut g = w.next_row_group().map_err(e)?;
-    let mut k = 0;
-    while let Some(mut cw) = g.next_column().map_err(e)? {
-        let r = match (k, cw.untyped()) {
+    write_parquet(
+        path,
+        message,
+        Compression::ZSTD(Default::default()),
+        |k, w| match (k, w) {
             (0, ColumnWriter::ByteArrayColumnWriter(w)) => {
                 w.write_batch(&model, None, None).map(|_| ())
             }
@@ -245,12 +246,6 @@ pub(crate) fn write_chunks(path: &Path, kept: KeptChunks) -> Result<(), StageErr
             _ => Err(parquet::errors::ParquetError::General(format!(
                 "column {k}"
             ))),
-        };
-        r.map_err(e)?;
-        cw.close().map_err(e)?;
-        k += 1;
-    }
-    g.close().map_err(e)?;
-    w.close().map_err(e)?;
-    Ok(())
+        },
+    )
 }
