@@ -55,6 +55,13 @@ target/py-check/bin/python scripts/check_run.py target/synth-check/build \
 target/py-check/bin/python scripts/check_episodes.py target/synth-check/build/out
 target/py-check/bin/python scripts/check_rrd.py target/synth-check/build/out/visualize/recordings
 target/py-check/bin/python scripts/check_rrd.py target/synth-check/build/out/visualize-eval/recordings
+# A tiny copy of the paper's Table 1 manifest end to end (ACT robot-only, HAT robot-only and
+# co-trained through a matrix, evaluated per axis); scripts/table1.sh's defaults are the
+# benchmark size.
+rm -rf data/table1 build-table1
+TABLE1_BIN=target/debug bash scripts/table1.sh 2 2 1 3 > target/table1-tiny.log 2>&1 || { tail -30 target/table1-tiny.log; exit 1; }
+target/py-check/bin/python scripts/check_run.py build-table1 \
+  human robot robot_test slow episode-stats stats augment shard act hat@0 hat@1 evaluate
 # PyTorch loads a checkpoint we wrote (the hp-policy test leaves it in target/) and predicts
 # the same chunk; only where a torch venv was made (scripts/policy_reference.py, ~5.6 GB).
 if [ -x target/venv-torch/bin/python ]; then
