@@ -303,7 +303,7 @@ fn read_images(dir: &Path, rows: &[u32]) -> Result<Jpegs, StageError> {
 
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let out = job.output_dir("report")?;
-    let mut models = models(job)?;
+    let models = models(job)?;
     let truth = read_truth(job)?;
     let margin = job.param_i64("replan_margin")?.max(0) as usize;
     let success_mm = job.param_f64("success_mm")?;
@@ -465,8 +465,6 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let p = out.join("report.html");
     std::fs::write(&p, html::report_html(&metrics, &names, &pct, &num))
         .map_err(|x| StageError::io(&p, x))?;
-    // The encoders are dropped only here: their weights stay loaded across episodes.
-    models.clear();
     Ok(())
 }
 
