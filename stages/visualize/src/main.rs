@@ -460,7 +460,10 @@ fn record_episode(
             let rrobot = RobotKind::from_name(&rmeta.embodiment)
                 .and_then(Robot::new)
                 .map_err(|e| StageError::bad_input(rp, None, e.to_string()))?;
-            Some((rmeta, rframes, rrobot))
+            // The canonical episode names every URDF joint in the model's order: checked
+            // once here, not per frame.
+            let same_joints = rmeta.joint_names == rrobot.model.q_names;
+            Some((rmeta, rframes, rrobot, same_joints))
         }
         None => None,
     };
@@ -628,14 +631,14 @@ fn record_episode(
                 }
             }
         }
-        if let Some((rmeta, rframes, rrobot)) = &retarget {
+        if let Some((_, rframes, rrobot, same_joints)) = &retarget {
             let rf = &rframes[i];
-            if let Some(strips) = rf.joint_pos.as_ref().and_then(|q| {
-                // The canonical episode names every URDF joint in the model's order.
-                (rmeta.joint_names == rrobot.model.q_names)
-                    .then(|| skeleton(rrobot, q))
-                    .flatten()
-            }) {
+            if let Some(strips) = rf
+                .joint_pos
+                .as_ref()
+                .filter(|_| *same_joints)
+                .and_then(|q| skeleton(rrobot, q))
+            {
                 rec.log(
                     "world/retarget/skeleton",
                     &rerun::LineStrips3D::new(strips)
@@ -765,7 +768,7 @@ fn record_episode(
         "hand_keypoints": hands,
         "robot_skeleton": skel,
         "slowed_frames": slowed.as_ref().map(Vec::len),
-        "retargeted_to": retarget.as_ref().map(|(m, _, _)| m.embodiment.clone()),
+        "retargeted_to": retarget.as_ref().map(|(m, _, _, _)| m.embodiment.clone()),
         "predicted_models": predicted_models,
         "predicted_points": predicted_points,
         "recorded_points": recorded_points,
