@@ -405,13 +405,20 @@ fn write_dag(plan: &Plan, dot: bool, out: &mut impl Write) -> Result<()> {
         )?;
     }
     for s in &plan.stages {
+        // A matrix instance's point, inherited parameters named by their stage.
+        let point: String = s.matrix.iter().map(|(k, v)| format!(" {k}={v}")).collect();
         writeln!(
             out,
-            "{} = {} v{} ({:?})",
+            "{} = {} v{} ({:?}){}",
             s.name,
             s.desc.name,
             s.desc.version,
-            s.kind()
+            s.kind(),
+            if point.is_empty() {
+                String::new()
+            } else {
+                format!(" at{point}")
+            }
         )?;
         for p in &s.inputs {
             let srcs: Vec<String> = p.sources.iter().map(src_name).collect();

@@ -106,6 +106,9 @@ struct RawStage {
     /// Parameter → the values to expand the stage over (DVC's `matrix`).
     #[serde(default)]
     matrix: BTreeMap<Key, Spanned<toml::Value>>,
+    /// A matrix stage (or one expanded over one) to follow instance by instance: one
+    /// instance of this stage per instance of that one, its sources from the same line.
+    over: Option<Spanned<String>>,
 }
 
 /// A located value.
@@ -162,9 +165,12 @@ pub struct StageDecl {
     pub uses: At<String>,
     pub inputs: BTreeMap<String, (Range<usize>, Vec<At<SourceRef>>)>,
     pub params: BTreeMap<String, (Range<usize>, At<toml::Value>)>,
-    /// An instance of a `matrix` stage: the parameters of its point (in key order);
-    /// empty otherwise.
+    /// An instance of a `matrix` stage: the parameters of its point (in key order), after
+    /// those it inherits through `over` (named `<stage>.<param>`); empty otherwise.
     pub matrix: Vec<(String, toml::Value)>,
+    /// The instance of each family this instance descends from through `over`, itself
+    /// included (family → instance index); empty for a plain stage.
+    pub lineage: BTreeMap<String, usize>,
 }
 
 #[derive(Clone, Debug)]
@@ -275,124 +281,70 @@ impl Manifest {
             });
         }
 
-        let mut stages = Vec::new();
-        let mut families: BTreeMap<String, usize> = BTreeMap::new();
-        for (name, st) in &raw.stages {
-            check_name(&source, name)?;
-            let s = st.get_ref();
-            let mut ins = BTreeMap::new();
-            for (port, srcs) in &s.inputs {
-                let bad = || {
-                    source.error(
-                        srcs.span(),
-                        "a port's source is a string `inputs.<name>` or `<stage>.<port>`, or an array of them",
-                    )
-                };
-                let list: Vec<&str> = match srcs.get_ref() {
-                    toml::Value::String(x) => vec![x.as_str()],
-                    toml::Value::Array(v) => v
-                        .iter()
-                        .map(|x| x.as_str().ok_or_else(bad))
-                        .collect::<Result<_, _>>()?,
-                    _ => return Err(bad()),
-                };
-                let mut refs = Vec::new();
-                for x in list {
-                    refs.push(At {
-                        value: parse_source(x).map_err(|m| source.error(srcs.span(), m))?,
-                        span: srcs.span(),
-                    });
-                }
-                ins.insert(port.get_ref().clone(), (port.span(), refs));
-            }
-            let params: BTreeMap<String, (Range<usize>, At<toml::Value>)> = s
-                .params
-                .iter()
-                .map(|(k, v)| (k.get_ref().clone(), (k.span(), at(v))))
-                .collect();
-            if s.matrix.is_empty() {
-                stages.push(StageDecl {
-                    name: at(name),
-                    uses: at(&s.uses),
-                    inputs: ins,
-                    params,
-                    matrix: Vec::new(),
-                });
-                continue;
-            }
-            // A matrix: one instance `<name>@<i>` per point of the product of the value
-            // lists (keys in order, the last varying fastest), each with its own params.
-            let mut axes: Vec<(String, Range<usize>, Vec<At<toml::Value>>)> = Vec::new();
-            for (k, v) in &s.matrix {
-                let key = k.get_ref().clone();
-                if params.contains_key(&key) {
-                    return Err(source.error(
-                        k.span(),
-                        format!("matrix parameter `{key}` is also set in `params`"),
-                    ));
-                }
-                let values = match v.get_ref() {
-                    toml::Value::Array(a) if !a.is_empty() => a
-                        .iter()
-                        .map(|x| At {
-                            value: x.clone(),
-                            span: v.span(),
-                        })
-                        .collect(),
-                    _ => {
-                        return Err(source.error(
-                            v.span(),
-                            format!("matrix `{key}`: a non-empty array of values"),
-                        ));
+        // Stages expand in `over` order (a stage after the one it follows), then are
+        // listed by name as before.
+        let mut done: BTreeMap<String, Vec<StageDecl>> = BTreeMap::new();
+        let mut left: Vec<(&Key, &Spanned<RawStage>)> = raw.stages.iter().collect();
+        while !left.is_empty() {
+            let mut next = Vec::new();
+            for (name, st) in left.iter().copied() {
+                let up = match &st.get_ref().over {
+                    None => None,
+                    Some(o) => {
+                        let on = o.get_ref();
+                        if on == name.get_ref() {
+                            return Err(source.error(o.span(), "a stage cannot follow itself"));
+                        }
+                        if !raw.stages.keys().any(|k| k.get_ref() == on) {
+                            return Err(source.error(o.span(), format!("`over`: no stage `{on}`")));
+                        }
+                        match done.get(on) {
+                            None => {
+                                next.push((name, st));
+                                continue;
+                            }
+                            Some(v) if v.iter().all(|d| d.lineage.is_empty()) => {
+                                return Err(source.error(
+                                    o.span(),
+                                    format!(
+                                        "`over = \"{on}\"`: `{on}` has no `matrix` (nor an `over`) to follow"
+                                    ),
+                                ));
+                            }
+                            Some(v) => Some((on.clone(), v.clone())),
+                        }
                     }
                 };
-                axes.push((key, k.span(), values));
+                let decls = expand_stage(&source, name, st, up.as_ref())?;
+                done.insert(name.get_ref().clone(), decls);
             }
-            let total: usize = axes.iter().map(|a| a.2.len()).product();
-            if total > 4096 {
-                return Err(source.error(
-                    st.span(),
-                    format!(
-                        "matrix of `{}`: {total} instances (at most 4096)",
-                        name.get_ref()
-                    ),
-                ));
+            if next.len() == left.len() {
+                let (_, st) = next[0];
+                let o = st.get_ref().over.as_ref().expect("only `over` stages wait");
+                return Err(source.error(o.span(), "`over` stages follow each other in a cycle"));
             }
-            for i in 0..total {
-                let mut rest = i;
-                let mut point = vec![0usize; axes.len()];
-                for (a, axis) in axes.iter().enumerate().rev() {
-                    point[a] = rest % axis.2.len();
-                    rest /= axis.2.len();
-                }
-                let mut p = params.clone();
-                let mut m = Vec::new();
-                for (a, (key, kspan, values)) in axes.iter().enumerate() {
-                    let v = &values[point[a]];
-                    p.insert(key.clone(), (kspan.clone(), v.clone()));
-                    m.push((key.clone(), v.value.clone()));
-                }
-                stages.push(StageDecl {
-                    name: At {
-                        value: format!("{}@{i}", name.get_ref()),
-                        span: name.span(),
-                    },
-                    uses: at(&s.uses),
-                    inputs: ins.clone(),
-                    params: p,
-                    matrix: m,
-                });
-            }
-            families.insert(name.get_ref().clone(), total);
+            left = next;
         }
-        // A source naming a matrix stage means all its instances, in order.
+        let families: BTreeMap<String, usize> = done
+            .iter()
+            .filter(|(_, v)| v.iter().any(|d| !d.lineage.is_empty()))
+            .map(|(k, v)| (k.clone(), v.len()))
+            .collect();
+        let mut stages: Vec<StageDecl> = done.into_values().flatten().collect();
+        // A source naming a matrix stage means all its instances, in order, or, for an
+        // instance that descends from one of them through `over`, that one alone.
         for st in &mut stages {
+            let lineage = st.lineage.clone();
             for (_, refs) in st.inputs.values_mut() {
                 let mut out = Vec::new();
                 for r in refs.drain(..) {
                     match &r.value {
                         SourceRef::Stage { stage, port } if families.contains_key(stage) => {
-                            for i in 0..families[stage] {
+                            let which: Vec<usize> = match lineage.get(stage) {
+                                Some(&i) => vec![i],
+                                None => (0..families[stage]).collect(),
+                            };
+                            for i in which {
                                 out.push(At {
                                     value: SourceRef::Stage {
                                         stage: format!("{stage}@{i}"),
@@ -479,6 +431,143 @@ impl Manifest {
         }
         resolve_inside(&self.root, &p.value).map_err(|m| self.error(p.span.clone(), m))
     }
+}
+
+/// One `[stages.<name>]` table as its instances: itself alone, or `<name>@<i>` for each
+/// point of its `matrix` and, with `over`, each instance of the stage it follows (that
+/// stage's instance varying slowest). `up` is the followed stage's name and instances.
+fn expand_stage(
+    source: &Source,
+    name: &Key,
+    st: &Spanned<RawStage>,
+    up: Option<&(String, Vec<StageDecl>)>,
+) -> Result<Vec<StageDecl>, ManifestError> {
+    check_name(source, name)?;
+    let s = st.get_ref();
+    let mut ins = BTreeMap::new();
+    for (port, srcs) in &s.inputs {
+        let bad = || {
+            source.error(
+                srcs.span(),
+                "a port's source is a string `inputs.<name>` or `<stage>.<port>`, or an array of them",
+            )
+        };
+        let list: Vec<&str> = match srcs.get_ref() {
+            toml::Value::String(x) => vec![x.as_str()],
+            toml::Value::Array(v) => v
+                .iter()
+                .map(|x| x.as_str().ok_or_else(bad))
+                .collect::<Result<_, _>>()?,
+            _ => return Err(bad()),
+        };
+        let mut refs = Vec::new();
+        for x in list {
+            refs.push(At {
+                value: parse_source(x).map_err(|m| source.error(srcs.span(), m))?,
+                span: srcs.span(),
+            });
+        }
+        ins.insert(port.get_ref().clone(), (port.span(), refs));
+    }
+    let params: BTreeMap<String, (Range<usize>, At<toml::Value>)> = s
+        .params
+        .iter()
+        .map(|(k, v)| (k.get_ref().clone(), (k.span(), at(v))))
+        .collect();
+    if s.matrix.is_empty() && up.is_none() {
+        return Ok(vec![StageDecl {
+            name: at(name),
+            uses: at(&s.uses),
+            inputs: ins,
+            params,
+            matrix: Vec::new(),
+            lineage: BTreeMap::new(),
+        }]);
+    }
+    // The points of the product of the value lists (keys in order, the last varying
+    // fastest), each with its own params.
+    let mut axes: Vec<(String, Range<usize>, Vec<At<toml::Value>>)> = Vec::new();
+    for (k, v) in &s.matrix {
+        let key = k.get_ref().clone();
+        if params.contains_key(&key) {
+            return Err(source.error(
+                k.span(),
+                format!("matrix parameter `{key}` is also set in `params`"),
+            ));
+        }
+        let values = match v.get_ref() {
+            toml::Value::Array(a) if !a.is_empty() => a
+                .iter()
+                .map(|x| At {
+                    value: x.clone(),
+                    span: v.span(),
+                })
+                .collect(),
+            _ => {
+                return Err(source.error(
+                    v.span(),
+                    format!("matrix `{key}`: a non-empty array of values"),
+                ));
+            }
+        };
+        axes.push((key, k.span(), values));
+    }
+    let points: usize = axes.iter().map(|a| a.2.len()).product();
+    let ups = up.map_or(1, |(_, v)| v.len());
+    let total = points.saturating_mul(ups);
+    if total > 4096 {
+        return Err(source.error(
+            st.span(),
+            format!(
+                "matrix of `{}`: {total} instances (at most 4096)",
+                name.get_ref()
+            ),
+        ));
+    }
+    let mut out = Vec::with_capacity(total);
+    for k in 0..total {
+        let (u, i) = (k / points, k % points);
+        let mut rest = i;
+        let mut point = vec![0usize; axes.len()];
+        for (a, axis) in axes.iter().enumerate().rev() {
+            point[a] = rest % axis.2.len();
+            rest /= axis.2.len();
+        }
+        let mut p = params.clone();
+        let mut m = Vec::new();
+        let mut lineage = BTreeMap::new();
+        if let Some((family, decls)) = up {
+            // The followed instance's point, its own parameters named by their stage.
+            let d = &decls[u];
+            for (key, v) in &d.matrix {
+                let key = if key.contains('.') {
+                    key.clone()
+                } else {
+                    format!("{family}.{key}")
+                };
+                m.push((key, v.clone()));
+            }
+            lineage = d.lineage.clone();
+        }
+        for (a, (key, kspan, values)) in axes.iter().enumerate() {
+            let v = &values[point[a]];
+            p.insert(key.clone(), (kspan.clone(), v.clone()));
+            m.push((key.clone(), v.value.clone()));
+        }
+        lineage.insert(name.get_ref().clone(), k);
+        out.push(StageDecl {
+            name: At {
+                value: format!("{}@{k}", name.get_ref()),
+                span: name.span(),
+            },
+            uses: at(&s.uses),
+            inputs: ins.clone(),
+            params: p,
+            matrix: m,
+            lineage,
+        });
+    }
+    Ok(out)
 }
 
 fn check_name(source: &Source, name: &Spanned<String>) -> Result<(), ManifestError> {

@@ -573,6 +573,110 @@ fn dag_text_and_dot() {
     crate::support::assert_snapshot(&case, "orchestrator_dag_dot", &dot);
 }
 
+/// `over`: a stage expanded instance by instance after a matrix stage (DVC's
+/// `foreach` over an upstream matrix), its sources resolved along the line; the point
+/// inherited with names qualified by their stage; `pipeline run <family>`, a changed
+/// value reruns its line only; errors at their line.
+#[test]
+fn over_follows_a_matrix_instance_by_instance() {
+    let case = Case::new("over");
+    case.episodes(2);
+    let chain = |factors: &str| {
+        CHAIN
+            .replace(
+                "params = { factor = 2 }",
+                &format!("matrix = {{ factor = {factors} }}"),
+            )
+            .replace(
+                "params = { factor = 1, offset = 1 }",
+                "over = \"double\"\nparams = { factor = 1 }\nmatrix = { offset = [1, 10] }",
+            )
+            .replace(
+                "inputs = { episodes = \"plus.episodes\" }",
+                "inputs = { episodes = \"plus.episodes\" }\nover = \"plus\"",
+            )
+    };
+    case.manifest(&chain("[2, 3]"));
+    let dag = case.pipeline(&["dag"]).ok().stdout;
+    for line in [
+        "double@1 = hp-test-map v1 (Map) at factor=3",
+        "plus@2 = hp-test-map v1 (Map) at double.factor=3 offset=1",
+        "  <- episodes [Episode test.numbers/1] from double@1.episodes",
+        "sum@3 = hp-test-reduce v1 (Reduce) at double.factor=3 plus.offset=10",
+        "  <- episodes [Collection test.numbers/1] from plus@3.episodes",
+    ] {
+        assert!(dag.contains(line), "{line}\n{dag}");
+    }
+    assert!(!dag.contains("sum@4"), "{dag}");
+    case.pipeline(&["run", "sum"]).ok();
+    // ep_0 = 0, 1, 2 and ep_1 = 1, 2, 3: sum = 9 × factor + 6 × offset.
+    let total = |k: usize| -> f64 {
+        let v: serde_json::Value =
+            serde_json::from_str(&case.read(&format!("build/out/sum@{k}/summary/summary.json")))
+                .unwrap();
+        v["total"].as_f64().unwrap()
+    };
+    assert_eq!(
+        [total(0), total(1), total(2), total(3)],
+        [24.0, 78.0, 33.0, 87.0]
+    );
+    // One factor changes: its line reruns (double@1, plus@2, plus@3, sum@2, sum@3).
+    case.manifest(&chain("[2, 4]"));
+    case.pipeline(&["run"]).ok();
+    let r = case.report();
+    let ran: Vec<(String, u64)> = r.0["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| {
+            (
+                s["stage"].as_str().unwrap().to_string(),
+                s["ran"].as_u64().unwrap(),
+            )
+        })
+        .filter(|(_, n)| *n > 0)
+        .collect();
+    let names: Vec<&str> = ran.iter().map(|(s, _)| s.as_str()).collect();
+    assert_eq!(
+        names,
+        ["double@1", "plus@2", "plus@3", "sum@2", "sum@3"],
+        "{ran:?}"
+    );
+    assert_eq!([total(2), total(3)], [42.0, 96.0]);
+    for (text, why) in [
+        (
+            CHAIN.replace(
+                "inputs = { episodes = \"plus.episodes\" }",
+                "inputs = { episodes = \"plus.episodes\" }\nover = \"plus\"",
+            ),
+            "`plus` has no `matrix`",
+        ),
+        (
+            CHAIN.replace(
+                "inputs = { episodes = \"plus.episodes\" }",
+                "inputs = { episodes = \"plus.episodes\" }\nover = \"nope\"",
+            ),
+            "no stage `nope`",
+        ),
+        (
+            chain("[2]").replace(
+                "inputs = { episodes = \"inputs.raw\" }",
+                "inputs = { episodes = \"inputs.raw\" }\nover = \"sum\"",
+            ),
+            "in a cycle",
+        ),
+    ] {
+        case.manifest(&text);
+        let r = case.pipeline(&["dag"]);
+        assert_eq!(r.code, 1, "{why}: {}", r.stderr);
+        assert!(
+            r.stderr.contains("m.toml:") && r.stderr.contains(why),
+            "{why}: {}",
+            r.stderr
+        );
+    }
+}
+
 /// What `status` says before a build, after one, and after one episode and one
 /// parameter changed.
 #[test]
