@@ -230,6 +230,79 @@ fn the_small_preset_learns_on_the_synthetic_world() {
     );
 }
 
+/// `limit`: a seeded subset of one embodiment's training episodes, nested as it grows
+/// (the 1 kept is among the 2 kept), validation untouched, counted in the report; a
+/// malformed rule is refused with the entry.
+#[test]
+fn limit_keeps_a_nested_subset_of_training_episodes() {
+    let case = Case::new("train-limit");
+    let head = crate::support::synth_world_head(&case, 6, 2, 3, false);
+    let kept = |limit: &str| -> (Vec<String>, Vec<String>, J) {
+        manifest(
+            &case,
+            &head,
+            &format!(
+                "steps = 2, batch = 4, val_every = 2, ckpt_every = 2, log_every = 1, val_samples = 2, limit = {limit}"
+            ),
+        );
+        let r = case.pipeline(&["run"]);
+        assert_eq!(r.code, 0, "{limit}: {}", r.stderr);
+        let v: J =
+            serde_json::from_str(&case.read("build/out/train/checkpoint/train_log.json")).unwrap();
+        let ids = |side: &str| -> Vec<String> {
+            v["episodes"][side]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_str().unwrap().to_string())
+                .collect()
+        };
+        (
+            ids("train"),
+            ids("val"),
+            case.report().stage("train")["counters"].clone(),
+        )
+    };
+    let human = |ids: &[String]| -> Vec<String> {
+        ids.iter().filter(|i| i.starts_with('h')).cloned().collect()
+    };
+    let (all, val_all, _) = kept("[]");
+    let (two, val_two, c2) = kept("[\"human=40%\"]");
+    let (one, val_one, c1) = kept("[\"human=1\"]");
+    assert_eq!(human(&all).len(), 5, "{all:?}");
+    assert_eq!(human(&two).len(), 2, "{two:?}");
+    assert_eq!(human(&one).len(), 1, "{one:?}");
+    assert!(human(&two).iter().all(|i| all.contains(i)));
+    assert!(
+        human(&one).iter().all(|i| two.contains(i)),
+        "{one:?} not in {two:?}"
+    );
+    // Robots untouched, validation untouched.
+    let robots = |ids: &[String]| ids.len() - human(ids).len();
+    assert_eq!(
+        (robots(&all), robots(&two), robots(&one)),
+        (robots(&all), robots(&all), robots(&all))
+    );
+    assert_eq!(val_all, val_two);
+    assert_eq!(val_all, val_one);
+    assert_eq!(
+        (
+            c2["limit_human_kept"].as_u64(),
+            c2["limit_human_of"].as_u64()
+        ),
+        (Some(2), Some(5))
+    );
+    assert_eq!(c1["limit_human_kept"], 1);
+    manifest(&case, &head, &format!("{SHORT}, limit = [\"human=half\"]"));
+    let r = case.pipeline(&["run"]);
+    assert_eq!(r.code, 2, "{}", r.stderr);
+    let msg = case.report().0["failures"][0]["message"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert!(msg.contains("`human=half`"), "{msg}");
+}
+
 /// The original ACT backbone: ResNet-18 trained inside the step (layer2–4 at
 /// `lr_backbone`), on 64×96 pixels so the 2-core CPU can run it; robot data only
 /// (`human_ratio = 0`, the ACT baseline). The validation L1 falls, the checkpoint holds

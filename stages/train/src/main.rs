@@ -140,6 +140,13 @@ fn description() -> StageDescription {
         "share of human samples (0: robot only, the ACT baseline; 1: human only)",
     )
     .param(
+        "limit",
+        ParamType::StringList,
+        Some(json!([])),
+        "training episodes kept per embodiment, `<embodiment>=<n>` or `<embodiment>=<p>%` \
+         (`human` = every human embodiment; a seeded subset, nested as n grows; validation unchanged)",
+    )
+    .param(
         "cond_mask_prob",
         ParamType::Float,
         Some(json!(0.1)),
@@ -286,6 +293,83 @@ fn split(episodes: &[EpisodeInfo], fraction: f64, seed: u64) -> (Vec<usize>, Vec
     train.sort();
     val.sort();
     (train, val)
+}
+
+/// A `limit` rule: the embodiment it keeps a subset of, and how many.
+#[derive(Debug, PartialEq)]
+enum Keep {
+    Count(usize),
+    Percent(f64),
+}
+
+fn parse_limit(rules: &[String]) -> Result<Vec<(String, Keep)>, String> {
+    let mut out: Vec<(String, Keep)> = Vec::new();
+    for r in rules {
+        let bad = || format!("`limit` entry `{r}`: want `<embodiment>=<n>` or `<embodiment>=<p>%`");
+        let (who, n) = r.split_once('=').ok_or_else(bad)?;
+        let (who, n) = (who.trim(), n.trim());
+        if who.is_empty() {
+            return Err(bad());
+        }
+        let keep = match n.strip_suffix('%') {
+            Some(p) => {
+                let p: f64 = p.trim().parse().map_err(|_| bad())?;
+                if !(0.0..=100.0).contains(&p) {
+                    return Err(format!("`limit` entry `{r}`: a percentage in [0, 100]"));
+                }
+                Keep::Percent(p)
+            }
+            None => Keep::Count(n.parse().map_err(|_| bad())?),
+        };
+        if out.iter().any(|(w, _)| w == who) {
+            return Err(format!("`limit`: `{who}` appears twice"));
+        }
+        out.push((who.to_string(), keep));
+    }
+    Ok(out)
+}
+
+/// Apply `limit` to the training episodes: per rule, the embodiment's episodes in a keyed
+/// order (seeded like the split, so a smaller subset is inside a larger one), the first
+/// `n` (or `p` % rounded) kept. Returns the kept indices, sorted, and per rule the
+/// embodiment, how many it kept and of how many.
+fn apply_limit(
+    episodes: &[EpisodeInfo],
+    train: Vec<usize>,
+    rules: &[(String, Keep)],
+    seed: u64,
+) -> (Vec<usize>, Vec<(String, usize, usize)>) {
+    let matches = |who: &str, e: &EpisodeInfo| {
+        if who == "human" {
+            e.is_human()
+        } else {
+            e.embodiment == who
+        }
+    };
+    let mut drop = std::collections::BTreeSet::new();
+    let mut lines = Vec::new();
+    for (who, keep) in rules {
+        let mut side: Vec<(u64, usize)> = train
+            .iter()
+            .copied()
+            .filter(|&i| matches(who, &episodes[i]))
+            .map(|i| {
+                (
+                    Rng::keyed(seed, episodes[i].id.as_bytes(), 1, 0).next_u64(),
+                    i,
+                )
+            })
+            .collect();
+        side.sort();
+        let n = match keep {
+            Keep::Count(n) => (*n).min(side.len()),
+            Keep::Percent(p) => ((side.len() as f64 * p / 100.0).round() as usize).min(side.len()),
+        };
+        lines.push((who.clone(), n, side.len()));
+        drop.extend(side[n..].iter().map(|&(_, i)| i));
+    }
+    let kept = train.into_iter().filter(|i| !drop.contains(i)).collect();
+    (kept, lines)
 }
 
 /// One batch as tensors.
@@ -593,6 +677,14 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let norm =
         Normalization::read(&shards.join("normalization.json")).map_err(StageError::from_error)?;
     let (train_eps, val_eps) = split(&index.episodes, job.param_f64("val_fraction")?, s.seed);
+    let rules = parse_limit(&job.param_str_list("limit")?).map_err(StageError::internal)?;
+    let (train_eps, lines) = apply_limit(&index.episodes, train_eps, &rules, s.seed);
+    for (who, n, of) in lines {
+        tracing::info!("limit {who}: {n} of {of} training episodes");
+        report.count(&format!("limit_{who}_kept"), n as u64);
+        report.count(&format!("limit_{who}_of"), of as u64);
+    }
+    report.count("train_episodes", train_eps.len() as u64);
     let as_sampler = |ids: &[usize]| -> Vec<Episode> {
         ids.iter()
             .map(|&i| {
@@ -763,9 +855,17 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     };
     checkpoint::save(out, &policy.params, &cfg, &norm).map_err(StageError::from_error)?;
     let log_path = out.join("train_log.json");
-    let text =
-        serde_json::to_string_pretty(&json!({"schema": "hp.train-log/1", "log": progress.log}))
-            .map_err(StageError::from_error)?;
+    let ids = |v: &[usize]| -> Vec<&str> {
+        v.iter()
+            .map(|&i| store.index.episodes[i].id.as_str())
+            .collect()
+    };
+    let text = serde_json::to_string_pretty(&json!({
+        "schema": "hp.train-log/1",
+        "episodes": {"train": ids(&train_eps), "val": ids(&val_eps)},
+        "log": progress.log,
+    }))
+    .map_err(StageError::from_error)?;
     std::fs::write(&log_path, text + "\n").map_err(|e| StageError::io(&log_path, e))?;
     let (hits, misses) = enc.stats();
     report.count("steps", s.steps);
