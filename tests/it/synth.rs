@@ -463,7 +463,22 @@ inputs = { logs = "inputs.teleop" }
 fn synth_h1_episodes_ingest_to_their_fk() {
     let case = Case::new("synth-h1");
     let cfg = case.dir.join("synth.toml");
-    std::fs::write(&cfg, "seed = 6\nrobot_kind = \"h1_inspire\"\nrobot_camera = [64, 48]\n[human]\nepisodes = 0\n[robot]\nepisodes = 1\n").unwrap();
+    let text = "seed = 6\nrobot_kind = \"h1_inspire\"\nid_prefix = \"b_\"\nrobot_camera = [64, 48]\n[human]\nepisodes = 0\n[robot]\nepisodes = 1\n";
+    // An id prefix that would leave the output folder is refused, naming the file.
+    std::fs::write(&cfg, text.replace("\"b_\"", "\"../b_\"")).unwrap();
+    let o = Command::new(bin_dir().join("synth"))
+        .args(["generate", "--out"])
+        .arg(case.dir.join("data"))
+        .arg("--config")
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("synth.toml") && err.contains("id_prefix"),
+        "{err}"
+    );
+    std::fs::write(&cfg, text).unwrap();
     synth(
         &case.dir.join("data"),
         &["--config", &cfg.display().to_string()],
@@ -486,6 +501,10 @@ params = { robot = "h1_inspire" }
         .flatten()
     {
         let name = e.file_name().to_string_lossy().to_string();
+        assert!(
+            name.starts_with("b_r0000_"),
+            "{name}: the config's id_prefix"
+        );
         let truth = read_json(&e.path().join("truth.json"));
         check_robot_kind(
             &case.dir.join("build/out/ingest/episodes").join(&name),

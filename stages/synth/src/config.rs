@@ -52,6 +52,9 @@ pub(crate) struct Config {
     pub(crate) robot_opentv: bool,
     /// The robot: `h1_2_inspire` (7-DoF arms) or `h1_inspire` (5-DoF arms).
     pub(crate) robot_kind: String,
+    /// Put before every episode folder name (`b_r0000_pour`), so two worlds can feed one
+    /// manifest without their episode ids colliding.
+    pub(crate) id_prefix: String,
     /// Human capture formats: `hat` (the authors' recording layout), `mcap` (a native
     /// capture: raw y-up XR poses + 320x240 JPEG stereo), or `both`.
     pub(crate) human_format: String,
@@ -125,6 +128,7 @@ impl Default for Config {
             robot_camera: (640, 480),
             robot_opentv: false,
             robot_kind: "h1_2_inspire".into(),
+            id_prefix: String::new(),
             test: TestProtocol::default(),
             human: Dist {
                 episodes: 200,
@@ -214,5 +218,19 @@ pub(crate) fn load_config(p: &Path) -> Result<Config> {
     let over: toml::Value = toml::from_str(&text).with_context(|| format!("{}", p.display()))?;
     let mut base = toml::Value::try_from(Config::default())?;
     merge(&mut base, over);
-    base.try_into().with_context(|| format!("{}", p.display()))
+    let cfg: Config = base
+        .try_into()
+        .with_context(|| format!("{}", p.display()))?;
+    if !cfg
+        .id_prefix
+        .chars()
+        .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+    {
+        anyhow::bail!(
+            "{}: id_prefix `{}`: letters, digits, `_` and `-` only (it starts folder names)",
+            p.display(),
+            cfg.id_prefix
+        );
+    }
+    Ok(cfg)
 }

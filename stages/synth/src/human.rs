@@ -40,7 +40,9 @@ pub(crate) fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Re
     let sway_f = rng.range(0.2, 0.5);
     let head_pos0 = Vector3::from(H1_HEAD_POS_M);
 
-    let dir = out.join("human").join(format!("h{idx:04}_{}", sc.task));
+    let dir = out
+        .join("human")
+        .join(format!("{}h{idx:04}_{}", cfg.id_prefix, sc.task));
     std::fs::create_dir_all(&dir)?;
     let stem = "episode_0";
     let mut poses = Poses::with_capacity(n_frames);

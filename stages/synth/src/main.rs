@@ -126,14 +126,18 @@ fn generate(
                     } else if i >= cfg.human.episodes + cfg.robot.episodes {
                         let j = i - cfg.human.episodes - cfg.robot.episodes;
                         let (axis, idx) = (axes[j / cfg.test.per_axis], j % cfg.test.per_axis);
-                        let prefix = format!("t{idx:04}_{}_", config::AXES[axis]);
+                        let prefix = format!("{}t{idx:04}_{}_", cfg.id_prefix, config::AXES[axis]);
                         if skip_existing && exists(&out.join("robot_test"), &prefix, "truth.json") {
                             continue;
                         }
                         robot::test_episode(&k, cfg, axis, idx, out)
                     } else if i < cfg.robot.episodes {
                         if skip_existing
-                            && exists(&out.join("robot"), &format!("r{i:04}_"), "truth.json")
+                            && exists(
+                                &out.join("robot"),
+                                &format!("{}r{i:04}_", cfg.id_prefix),
+                                "truth.json",
+                            )
                         {
                             continue;
                         }
@@ -143,7 +147,7 @@ fn generate(
                         if skip_existing
                             && exists(
                                 &out.join("human"),
-                                &format!("h{h:04}_"),
+                                &format!("{}h{h:04}_", cfg.id_prefix),
                                 "episode_0.truth.json",
                             )
                         {

@@ -23,7 +23,7 @@ pub(crate) fn robot_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Re
         dist: &cfg.robot,
         stream: 2,
         folder: "robot",
-        prefix: format!("r{idx:04}"),
+        prefix: format!("{}r{idx:04}", cfg.id_prefix),
         split: None,
     };
     episode(k, cfg, &spec, idx, out)
@@ -48,7 +48,7 @@ pub(crate) fn test_episode(
         dist: &dist,
         stream: 20 + axis as u64,
         folder: "robot_test",
-        prefix: format!("t{idx:04}_{name}"),
+        prefix: format!("{}t{idx:04}_{name}", cfg.id_prefix),
         split: Some(format!("test_{name}")),
     };
     episode(k, cfg, &spec, idx, out)
