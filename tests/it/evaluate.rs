@@ -5,6 +5,7 @@
 //! scores what numpy says.
 
 use std::collections::BTreeMap;
+use std::path::Path;
 
 use parquet::file::reader::{FileReader, SerializedFileReader};
 use parquet::record::{Field, Row};
@@ -257,6 +258,14 @@ fn a_matrix_of_train_instances_is_compared_per_axis() {
         .replace("data/synth/", "world/")
         .replace("[pipeline]\nroot = \"..\"\n", "")
         .replace("steps = 60,", "steps = 3,");
+    let demo = demo.replace(
+        "baselines = [\"oracle\", \"hold\"]",
+        "baselines = [\"oracle\", \"hold\"], sweep = \"h1_2_inspire\"",
+    );
+    assert!(
+        demo.contains("sweep = "),
+        "the demo's evaluate params changed"
+    );
     let with_matrix = |seeds: &str| {
         demo.replace(
             "[stages.train]\nuses = \"train\"\n",
@@ -304,6 +313,43 @@ fn a_matrix_of_train_instances_is_compared_per_axis() {
     assert_eq!(m["by_axis"]["hold"]["all"]["successes"], 0);
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("| train@1 (seed=7) |"), "{md}");
+    // `sweep`: one family (`train`), a point per instance at its count of H1_2 training
+    // episodes (from the checkpoint), the baselines left out; drawn in the browser.
+    let sw = &m["sweep"];
+    assert_eq!(sw["embodiment"], "h1_2_inspire");
+    let series = sw["series"].as_array().unwrap();
+    assert_eq!(series.len(), 1, "{sw}");
+    assert_eq!(series[0]["family"], "train");
+    let pts = series[0]["points"].as_array().unwrap();
+    assert_eq!(pts.len(), 2, "{sw}");
+    for (p, name) in pts.iter().zip(["train@0", "train@1"]) {
+        assert_eq!(p["model"], name);
+        let cfg: J =
+            serde_json::from_str(&case.read(&format!("build/out/{name}/checkpoint/config.json")))
+                .unwrap();
+        let x = &cfg["provenance"]["train_episodes_by_embodiment"]["h1_2_inspire"];
+        assert!(x.as_u64().is_some_and(|x| x >= 1), "{cfg}");
+        assert_eq!(&p["x"], x);
+        assert_eq!(p["scored"], m["by_axis"][name]["all"]["scored"]);
+    }
+    assert!(
+        md.contains("## Success against training episodes of `h1_2_inspire`"),
+        "{md}"
+    );
+    let (ok, dom, log) = chromium(&case.dir, &out.join("report.html"), &["--dump-dom"]);
+    assert!(ok, "{log}");
+    for id in ["plot-sweep-success", "plot-sweep-goal"] {
+        assert_eq!(dom.matches(&format!("id=\"{id}\"")).count(), 1, "{id}");
+    }
+    assert_eq!(
+        dom.matches("class=\"point\"").count(),
+        2 * 2,
+        "a marker per point and chart"
+    );
+    assert!(
+        dom.contains(">training episodes of h1_2_inspire<"),
+        "x axis label"
+    );
     // The two checkpoints differ (seeds), so their rows do.
     let l1 = |model: &str| -> Vec<f64> {
         rows.iter()
@@ -369,9 +415,9 @@ fn a_matrix_of_train_instances_is_compared_per_axis() {
 /// `scripts/test.sh` installs) loads the page from disk without console errors, and the
 /// DOM it builds holds every table and plot: the success and goal charts with a bar per
 /// model and axis, axis labels and a legend, one 3×3 heat map per model.
-#[test]
-fn the_html_report_renders_in_headless_chromium() {
-    let chromium = ["chromium", "chromium-browser"]
+/// Headless Chromium on `page` with `extra` flags: (status ok, DOM on stdout, log).
+fn chromium(dir: &Path, page: &Path, extra: &[&str]) -> (bool, String, String) {
+    let browser = ["chromium", "chromium-browser"]
         .iter()
         .find(|b| {
             std::process::Command::new(b)
@@ -380,34 +426,42 @@ fn the_html_report_renders_in_headless_chromium() {
                 .is_ok_and(|o| o.status.success())
         })
         .expect("no chromium on PATH: `apt-get install chromium` (scripts/test.sh does)");
-    let (case, _) = fixture_case("evaluate-html");
-    let page = case.dir.join("build/out/evaluate/report/report.html");
-    let url = format!("file://{}", std::fs::canonicalize(&page).unwrap().display());
-    let profile = case.dir.join("chromium-profile");
-    let shot = case.dir.join("report.png");
-    let run = |extra: &[&str]| {
-        std::process::Command::new(chromium)
-            .args([
-                "--headless",
-                "--no-sandbox",
-                "--disable-gpu",
-                "--no-first-run",
-                "--enable-logging=stderr",
-                "--v=0",
-            ])
-            .arg(format!("--user-data-dir={}", profile.display()))
-            .args(extra)
-            .arg(&url)
-            .output()
-            .unwrap()
-    };
-    let o = run(&["--dump-dom"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let dom = String::from_utf8_lossy(&o.stdout).to_string();
+    let url = format!("file://{}", std::fs::canonicalize(page).unwrap().display());
+    let o = std::process::Command::new(browser)
+        .args([
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--no-first-run",
+            "--enable-logging=stderr",
+            "--v=0",
+        ])
+        .arg(format!(
+            "--user-data-dir={}",
+            dir.join("chromium-profile").display()
+        ))
+        .args(extra)
+        .arg(&url)
+        .output()
+        .unwrap();
     let log = String::from_utf8_lossy(&o.stderr).to_string();
     for bad in ["Uncaught", ":CONSOLE", "Failed to load", "net::ERR_"] {
         assert!(!log.contains(bad), "the page logged `{bad}`:\n{log}");
     }
+    (
+        o.status.success(),
+        String::from_utf8_lossy(&o.stdout).to_string(),
+        log,
+    )
+}
+
+#[test]
+fn the_html_report_renders_in_headless_chromium() {
+    let (case, _) = fixture_case("evaluate-html");
+    let page = case.dir.join("build/out/evaluate/report/report.html");
+    let shot = case.dir.join("report.png");
+    let (ok, dom, log) = chromium(&case.dir, &page, &["--dump-dom"]);
+    assert!(ok, "{log}");
     let count = |needle: &str| dom.matches(needle).count();
     for id in [
         "table-success",
@@ -432,11 +486,15 @@ fn the_html_report_renders_in_headless_chromium() {
     assert!(dom.contains(">I.D.<") && dom.contains(">O.O.D. placement<"));
     assert!(dom.contains(">oracle<") && dom.contains(">hold<"));
     // And it paints: a screenshot of the page is a real PNG.
-    let o = run(&[
-        &format!("--screenshot={}", shot.display()),
-        "--window-size=1200,2400",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (ok, _, log) = chromium(
+        &case.dir,
+        &page,
+        &[
+            &format!("--screenshot={}", shot.display()),
+            "--window-size=1200,2400",
+        ],
+    );
+    assert!(ok, "{log}");
     let png = std::fs::read(&shot).unwrap();
     assert_eq!(&png[1..4], b"PNG", "screenshot");
     assert!(

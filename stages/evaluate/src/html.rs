@@ -1,7 +1,8 @@
 //! `report.html`: one self-contained page (inline CSS and SVG, no script, no external
 //! resource) with the tables of `report.md` and vector plots with axis labels and
-//! legends: success per axis with its Wilson interval, goal error per axis, and the
-//! placement heat map of each model. Element ids (`table-*`, `plot-*`, `heatmap-*`) are
+//! legends: success per axis with its Wilson interval, goal error per axis, the
+//! placement heat map of each model, and with `sweep` success and goal error against
+//! one embodiment's training episodes (`plot-sweep-*`). Element ids (`table-*`, `plot-*`, `heatmap-*`) are
 //! stable for tests and for linking.
 
 use std::fmt::Write as _;
@@ -10,11 +11,11 @@ use serde_json::Value;
 
 use crate::{AXES, AXIS_TITLES};
 
-const PALETTE: [&str; 8] = [
+pub(crate) const PALETTE: [&str; 8] = [
     "#1b6ca8", "#e07b39", "#3a9d5d", "#b23a48", "#7b5ea7", "#8c6d31", "#c2528b", "#4d4d4d",
 ];
 
-fn esc(s: &str) -> String {
+pub(crate) fn esc(s: &str) -> String {
     s.replace('&', "&amp;")
         .replace('<', "&lt;")
         .replace('>', "&gt;")
@@ -27,7 +28,7 @@ fn get(m: &Value, model: &str, axis: &str, key: &str) -> Option<f64> {
 }
 
 /// The smallest of 1, 2, 5 × 10^k at or above `x` (the y-axis top).
-fn nice_ceiling(x: f64) -> f64 {
+pub(crate) fn nice_ceiling(x: f64) -> f64 {
     if x <= 0.0 || !x.is_finite() {
         return 1.0;
     }
@@ -338,6 +339,29 @@ svg { display: block; margin: 1em 0 2em; font-size: 12px; }
         1.0,
         &|v| format!("{:.0}", 100.0 * v),
     );
+    if m["sweep"].is_object() {
+        let sw = &m["sweep"];
+        let emb = sw["embodiment"].as_str().unwrap_or("");
+        let _ = write!(s, "<h2>Against training episodes of {}</h2>", esc(emb));
+        s += &crate::sweep::sweep_svg(
+            sw,
+            "plot-sweep-success",
+            &format!("Success against training episodes of {emb} (all test axes)"),
+            "rate",
+            "success rate (%)",
+            &PALETTE,
+            &esc,
+        );
+        s += &crate::sweep::sweep_svg(
+            sw,
+            "plot-sweep-goal",
+            &format!("Goal error against training episodes of {emb}"),
+            "goal_mm",
+            "goal error (mm)",
+            &PALETTE,
+            &esc,
+        );
+    }
     s += "<h2>Goal error</h2>";
     s += &table(
         "table-goal",

@@ -23,6 +23,7 @@
 
 mod html;
 mod metrics;
+mod sweep;
 mod table;
 
 use std::collections::BTreeMap;
@@ -117,6 +118,12 @@ fn description() -> StageDescription {
         Some(json!("")),
         "the frozen DINOv2 safetensors the dinov2 checkpoints were trained with",
     )
+    .param(
+        "sweep",
+        ParamType::String,
+        Some(json!("")),
+        "an embodiment: also plot success against the checkpoints' training episodes of it, a line per stage family",
+    )
 }
 
 fn main() -> ExitCode {
@@ -148,7 +155,11 @@ impl Model {
         let p: Vec<String> = self
             .params
             .iter()
-            .map(|(k, v)| format!("{k}={v}"))
+            .map(|(k, v)| match v {
+                // Strings bare (`normalization=shared`), other values as JSON.
+                Value::String(s) => format!("{k}={s}"),
+                v => format!("{k}={v}"),
+            })
             .collect();
         format!("{} ({})", self.name, p.join(", "))
     }
@@ -452,7 +463,12 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     rows.sort_by(|a, b| (a.model, &a.episode).cmp(&(b.model, &b.episode)));
     table::write_episodes(&out.join("episodes.parquet"), &rows, &models)?;
     table::write_chunks(&out.join("chunks.parquet"), kept)?;
-    let metrics = summarize(&rows, &models, job, &truth)?;
+    let mut metrics = summarize(&rows, &models, job, &truth)?;
+    let sweep_of = job.param_str("sweep")?;
+    if !sweep_of.is_empty() {
+        metrics["sweep"] =
+            sweep::sweep(sweep_of, &models, &metrics["by_axis"]).map_err(StageError::internal)?;
+    }
     let p = out.join("metrics.json");
     std::fs::write(
         &p,
@@ -626,6 +642,9 @@ fn report_md(m: &Value, models: &[Model]) -> String {
         *s += "\n";
     };
     table(&mut s, "Success rate (Table 1)", &pct);
+    if m["sweep"].is_object() {
+        s += &sweep::sweep_md(&m["sweep"], &pct);
+    }
     table(&mut s, "Goal error (mm)", &|v| num(v, "goal_mm", 1));
     table(&mut s, "Normalized L1 of the chunk", &|v| {
         num(v, "l1_norm", 3)

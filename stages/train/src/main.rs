@@ -841,6 +841,14 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let mut params_rec = job.params.clone();
     params_rec.remove("weights");
     params_rec.remove("backbone_weights");
+    // How many episodes of each embodiment it trained on (`evaluate`'s `sweep` axis).
+    let mut by_embodiment: std::collections::BTreeMap<&str, usize> =
+        std::collections::BTreeMap::new();
+    for &i in &train_eps {
+        *by_embodiment
+            .entry(store.index.episodes[i].embodiment.as_str())
+            .or_default() += 1;
+    }
     let cfg = CheckpointConfig {
         schema: checkpoint::SCHEMA.into(),
         model: model.clone(),
@@ -851,6 +859,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             "dinov2_digest": weights_digest, "backbone_weights_digest": backbone_digest,
             "params": params_rec,
             "train_episodes": train_eps.len(), "val_episodes": val_eps.len(),
+            "train_episodes_by_embodiment": by_embodiment,
         }),
     };
     checkpoint::save(out, &policy.params, &cfg, &norm).map_err(StageError::from_error)?;
