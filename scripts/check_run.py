@@ -76,23 +76,40 @@ def main() -> None:
             n = pq.read_metadata(Path(d) / "frames.parquet").num_rows
             if m.get("schema") != "hp.episode/1" or m.get("embodiment") != v["robot"] or n != v["summary"]["frames"]:
                 fail.append(f"{stage}/{v['episode']}: episode {m.get('schema')} {m.get('embodiment')} with {n} frames")
-    if "evaluate" in stages:
+    # Every evaluate stage (`evaluate`, the table1 manifest's `ablations`, …) by its output.
+    for stage in stages:
+        rep = build / "out" / stage / "report"
+        if not (rep / "metrics.json").is_file():
+            if stage == "evaluate":
+                fail.append("evaluate wrote no metrics.json")
+            continue
         import pyarrow.parquet as pq
 
-        rep = build / "out/evaluate/report"
         m = json.loads((rep / "metrics.json").read_text())
         t = pq.read_table(rep / "episodes.parquet").to_pylist()
         names = [x["name"] for x in m["models"]]
         if m.get("schema") != "hp.evaluate/1" or len(t) != len(names) * m["episodes"] or not (rep / "report.md").is_file():
-            fail.append(f"evaluate: schema {m.get('schema')}, {len(t)} rows for {names} x {m['episodes']} episodes")
+            fail.append(f"{stage}: schema {m.get('schema')}, {len(t)} rows for {names} x {m['episodes']} episodes")
         if m["episodes_with_truth"] != m["episodes"]:
-            fail.append(f"evaluate: {m['episodes_with_truth']} of {m['episodes']} test episodes have their truth")
+            fail.append(f"{stage}: {m['episodes_with_truth']} of {m['episodes']} test episodes have their truth")
         for axis in m["axes"]:
             if not all(axis in m["by_axis"][n] for n in names):
-                fail.append(f"evaluate: axis {axis} missing from a model's row")
+                fail.append(f"{stage}: axis {axis} missing from a model's row")
         for r in t:
             if r["model"] == "oracle" and (r["success"] is not True or r["l1"] != 0.0 or r["wrist_pos_mm"] != 0.0):
-                fail.append(f"evaluate: the recorded actions do not score zero error and success: {r}")
+                fail.append(f"{stage}: the recorded actions do not score zero error and success: {r}")
+        if "sweep" in m:
+            series = m["sweep"]["series"]
+            ckpts = [x["name"] for x in m["models"] if x["kind"] == "checkpoint"]
+            pts = [p["model"] for f in series for p in f["points"]]
+            if sorted(pts) != sorted(ckpts) or not all(isinstance(p["x"], int) for f in series for p in f["points"]):
+                fail.append(f"{stage}: sweep points {pts} for checkpoints {ckpts}")
+            if "plot-sweep-success" not in (rep / "report.html").read_text():
+                fail.append(f"{stage}: report.html lacks the sweep plot")
+        # A matrix instance's row carries its point, and its label says it.
+        for x in m["models"]:
+            if "@" in x["name"] and (not x.get("params") or "(" not in x.get("label", "")):
+                fail.append(f"{stage}: matrix instance {x['name']} without its parameters: {x}")
     ve = build / "out/visualize-eval/recordings/index.json"
     if "visualize-eval" in stages:
         recs = json.loads(ve.read_text())["recordings"]

@@ -58,10 +58,21 @@ target/py-check/bin/python scripts/check_rrd.py target/synth-check/build/out/vis
 # A tiny copy of the paper's Table 1 manifest end to end (ACT robot-only, HAT robot-only and
 # co-trained through a matrix, evaluated per axis); scripts/table1.sh's defaults are the
 # benchmark size.
-rm -rf data/table1 build-table1
-TABLE1_BIN=target/debug bash scripts/table1.sh 2 2 1 3 > target/table1-tiny.log 2>&1 || { tail -30 target/table1-tiny.log; exit 1; }
-target/py-check/bin/python scripts/check_run.py build-table1 \
-  human robot robot_test slow episode-stats stats augment shard act hat@0 hat@1 evaluate
+rm -rf data/table1-tiny build-table1-tiny
+TABLE1_BIN=target/debug TABLE1_NAME=table1-tiny TABLE1_TARGETS="evaluate ablations" bash scripts/table1.sh 2 2 1 3 \
+  > target/table1-tiny.log 2>&1 || { tail -30 target/table1-tiny.log; exit 1; }
+target/py-check/bin/python scripts/check_run.py build-table1-tiny \
+  human robot robot_test slow@0 slow@1 episode-stats@0 episode-stats@1 stats@0 stats@1 augment \
+  shard@0 shard@1 shard@2 shard@3 act hat-robot hat@0 hat@1 hat@2 hat@3 \
+  humans@0 humans@1 evaluate ablations
+# And the cross-embodiment manifest (Humanoid B = the 5-DoF H1, 4 demonstrations, alone vs
+# co-trained, success against B's training episodes).
+rm -rf data/xemb-tiny-a data/xemb-tiny-b build-xemb-tiny
+XEMB_BIN=target/debug XEMB_NAME=xemb-tiny bash scripts/cross_embodiment.sh 2 2 4 1 3 \
+  > target/xemb-tiny.log 2>&1 || { tail -30 target/xemb-tiny.log; exit 1; }
+target/py-check/bin/python scripts/check_run.py build-xemb-tiny \
+  human robot robot_b robot_b_test slow episode-stats stats augment shard \
+  alone@0 alone@1 alone@2 alone@3 cotrained@0 cotrained@1 cotrained@2 cotrained@3 evaluate
 # PyTorch loads a checkpoint we wrote (the hp-policy test leaves it in target/) and predicts
 # the same chunk; only where a torch venv was made (scripts/policy_reference.py, ~5.6 GB).
 if [ -x target/venv-torch/bin/python ]; then

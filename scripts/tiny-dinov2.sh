@@ -8,6 +8,12 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:?usage: tiny-dinov2.sh DIR}
 mkdir -p "$out"
-cp tests/data/dinov2/tiny.model.safetensors "$out/model.safetensors"
+# Atomically (a copy, then a rename), and only where it differs: a run already training
+# from this folder never sees a half-written file.
+cmp -s tests/data/dinov2/tiny.model.safetensors "$out/model.safetensors" || {
+  cp tests/data/dinov2/tiny.model.safetensors "$out/.model.safetensors.$$"
+  mv -f "$out/.model.safetensors.$$" "$out/model.safetensors"
+}
 python3 -c 'import json, sys; print(json.dumps(json.load(open(sys.argv[1]))["config"]))' \
-  tests/data/dinov2/tiny.json > "$out/config.json"
+  tests/data/dinov2/tiny.json > "$out/.config.json.$$"
+if cmp -s "$out/.config.json.$$" "$out/config.json"; then rm -f "$out/.config.json.$$"; else mv -f "$out/.config.json.$$" "$out/config.json"; fi
