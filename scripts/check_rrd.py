@@ -292,14 +292,27 @@ def check_rows(
     return c
 
 
+def episode_object(root: Path, digest: str) -> Path | None:
+    """`<store>/objects/<d[:2]>/<d>` for the store holding `root` (a committed output)."""
+    if len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest):
+        return None
+    for parent in root.resolve().parents:
+        if parent.name == "objects":
+            p = parent / digest[:2] / digest
+            return p if p.is_dir() else None
+    return None
+
+
 def check_episode(ck: Checker, root: Path, rec: dict, summary: list[str], byte_rows: list[tuple]) -> None:
     path = root / rec["file"]
     n = rec.get("frames")
     n_img = rec.get("images")
-    ep = Path(rec["episode_dir"])
-    if not ep.is_absolute():
-        ck.fail(f"episode_dir {ep} is not absolute")
-        ep = root / ep
+    # The episode by its content digest in the store the recordings live in (the index
+    # holds no path of the machine).
+    ep = episode_object(root, rec.get("episode_digest", ""))
+    if ep is None:
+        ck.fail(f"{rec['file']}: episode_digest {rec.get('episode_digest')!r} is not an object of the store beside {root}")
+        ep = root
     # --- the index against the canonical episode
     t_ns = None
     jpeg_bytes = 0
@@ -592,7 +605,7 @@ def main() -> int:
     for rec in recs:
         ck = Checker(rec.get("file", "?"))
         checkers.append(ck)
-        for key in ("file", "episode", "episode_dir", "embodiment", "frames", "images"):
+        for key in ("file", "episode", "episode_digest", "embodiment", "frames", "images"):
             if key not in rec:
                 ck.fail(f"index entry lacks {key!r}")
         if ck.failures:

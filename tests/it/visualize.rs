@@ -99,6 +99,17 @@ fn recordings_hold_the_documented_entities_and_the_python_sdk_agrees() {
     assert_eq!(idx["dataset"], "dataset.rrd");
     let recs = idx["recordings"].as_array().unwrap();
     assert_eq!(recs.len(), 3, "sample = 0 records every episode");
+    // No path of this machine in the index: each episode by its store object's digest.
+    let text = case.read("build/out/visualize/recordings/index.json");
+    assert!(
+        !text.contains(&case.dir.display().to_string()),
+        "an absolute path in index.json"
+    );
+    for r in recs {
+        let d = r["episode_digest"].as_str().unwrap();
+        let obj = case.dir.join("build/.hp/objects").join(&d[..2]).join(d);
+        assert!(obj.join("frames.parquet").is_file(), "{}: {d}", r["file"]);
+    }
     let by_emb = |e: &str| recs.iter().find(|r| r["embodiment"] == e).unwrap();
     let human = recs
         .iter()

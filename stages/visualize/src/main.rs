@@ -67,7 +67,7 @@ const RERUN_VERSION: &str = "0.36.3";
 fn description() -> StageDescription {
     StageDescription::new(
         "visualize",
-        2,
+        3,
         StageKind::Reduce,
         "Rerun recordings of selected episodes and of the dataset statistics",
     )
@@ -761,7 +761,8 @@ fn record_episode(
     Ok(json!({
         "file": file,
         "episode": ep.id,
-        "episode_dir": absolute(dir),
+        // By content digest, not path: the index holds no path of this machine.
+        "episode_digest": ep.digest,
         "embodiment": meta.embodiment,
         "frames": frames.len(),
         "images": images_logged,
@@ -778,13 +779,6 @@ fn record_episode(
         "images_parquet_bytes": jpeg_bytes,
         "recoded_jpeg": meta.image_channel_order == ChannelOrder::Bgr,
     }))
-}
-
-fn absolute(p: &Path) -> String {
-    std::fs::canonicalize(p)
-        .unwrap_or_else(|_| p.to_path_buf())
-        .display()
-        .to_string()
 }
 
 /// `dataset.rrd` from the stats report.
