@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use crate::world::{self, Rng};
+use hp_world::world::{self, Rng};
 
 /// The distributions, set per embodiment.
 #[derive(Clone, Debug, Serialize, Deserialize)]

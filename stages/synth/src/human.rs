@@ -12,10 +12,10 @@ use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 use serde_json::json;
 
 use crate::config::{Config, draw_scene};
-use crate::kit::{FPS, Kit, human_unified, mat4, tips_in_base, webxr_joints};
 use crate::media::{jpeg, mp4_writer, write_json};
-use crate::render::{self, Camera, Cloth};
-use crate::world::{self, HandPose, Look, Rng, Trajectory};
+use hp_world::kit::{FPS, Kit, human_unified, mat4, tips_in_base, webxr_joints};
+use hp_world::render::{self, Camera, Cloth};
+use hp_world::world::{self, HandPose, Look, Rng, Trajectory};
 
 const TAIL_S: f64 = 3.0;
 const T0_S: f64 = 1_739_000_000.0;

@@ -24,14 +24,11 @@
 
 mod config;
 mod human;
-mod kit;
 mod media;
 mod numeric;
 mod opentv;
-mod render;
 mod robot;
 mod summary;
-mod world;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -40,8 +37,8 @@ use anyhow::{Result, bail};
 use clap::{Parser, Subcommand};
 
 use config::{Config, load_config};
+use hp_world::kit::kit;
 use human::human_episode;
-use kit::kit;
 use media::write_json;
 use numeric::numeric_episode;
 use robot::robot_episode;

@@ -9,8 +9,8 @@ use hp_core::layout;
 use nalgebra::{Rotation3, Vector3};
 
 use crate::config::{Config, draw_scene};
-use crate::kit::{FPS, Kit, human_unified, tips_in_base};
-use crate::world::{self, Rng, Trajectory};
+use hp_world::kit::{FPS, Kit, human_unified, tips_in_base};
+use hp_world::world::{self, Rng, Trajectory};
 
 /// One benchmark episode: PH2D processed HDF5, numbers only (human: the unified vector of
 /// the trajectory at 30 Hz, state = previous action with the head zeroed; robot: the

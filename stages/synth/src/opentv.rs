@@ -10,11 +10,11 @@ use hp_core::layout;
 use nalgebra::{Rotation3, Vector3};
 use serde_json::json;
 
-use crate::kit::{Kit, full_q, hand_q, human_unified, mat4, tips_in_base, webxr_joints};
 use crate::media::{mp4_writer, write_json};
-use crate::render::{self, Camera, Cloth};
-use crate::robot::draw_robot;
-use crate::world::{self, HandPose, Table, Trajectory};
+use hp_world::kit::draw_robot;
+use hp_world::kit::{Kit, full_q, hand_q, human_unified, mat4, tips_in_base, webxr_joints};
+use hp_world::render::{self, Camera, Cloth};
+use hp_world::world::{self, HandPose, Table, Trajectory};
 
 /// One head-camera frame of a robot episode, for the OpenTeleVision copy: time since the
 /// episode start (ns), arm joints, hand closures, and the commanded hand poses.

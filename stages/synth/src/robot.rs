@@ -6,16 +6,16 @@ use std::path::Path;
 
 use anyhow::{Result, bail};
 use hp_core::ik::IkOptions;
-use hp_core::kinematics::{H1_HEAD_POS_M, Side};
+use hp_core::kinematics::H1_HEAD_POS_M;
 use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 use serde_json::json;
 
 use crate::config::{Config, draw_scene};
-use crate::kit::{FPS, Kit, full_q};
 use crate::media::{jpeg, write_json};
 use crate::opentv::{OtFrame, write_opentv};
-use crate::render::{self, Camera, Cloth};
-use crate::world::{self, Rng, Trajectory};
+use hp_world::kit::{FPS, Kit, draw_robot, full_q};
+use hp_world::render::{self, Camera, Cloth};
+use hp_world::world::{self, Rng, Trajectory};
 
 /// A training robot episode: `robot/r<idx>_<task>`.
 pub(crate) fn robot_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
@@ -209,49 +209,5 @@ fn episode(k: &Kit, cfg: &Config, spec: &Spec, idx: usize, out: &Path) -> Result
         &json!({"kind": "robot", "scene": sc, "duration_s": traj.duration_s, "joint_names": names,
                 "joint_states": js_truth, "ik_worst_position_residual_m": ik_worst, "grasp": grasp}),
     )?;
-    Ok(())
-}
-
-/// The robot's arms and hands as FK puts them, drawn into a camera view.
-pub(crate) fn draw_robot(
-    img: &mut [u8],
-    stride: usize,
-    x0: usize,
-    cam: &Camera,
-    k: &Kit,
-    q: &[f64],
-) -> Result<()> {
-    let poses = k.robot.model.link_poses(q)?;
-    for side in [Side::Left, Side::Right] {
-        let links: Vec<String> = ["shoulder_pitch_link", "elbow_link", "wrist_yaw_link"]
-            .iter()
-            .map(|l| format!("{}_{l}", side.name()))
-            .chain([k.robot.hand_base(side)])
-            .chain((0..5).map(|f| k.robot.tip_frame(side, f)))
-            .collect();
-        let pts: Vec<Vector3<f64>> = links
-            .iter()
-            .filter_map(|l| {
-                k.robot
-                    .model
-                    .frame_pose(&poses, l)
-                    .ok()
-                    .map(|x| x.translation_m)
-            })
-            .collect();
-        if pts.len() == 9 {
-            let bones = [
-                (0, 1),
-                (1, 2),
-                (2, 3),
-                (3, 4),
-                (3, 5),
-                (3, 6),
-                (3, 7),
-                (3, 8),
-            ];
-            render::skeleton(img, stride, x0, cam, &pts, &bones, 0.014, [120, 125, 135]);
-        }
-    }
     Ok(())
 }

@@ -5,25 +5,27 @@
 
 use std::collections::BTreeMap;
 
-use anyhow::Result;
 use hp_core::geometry::rot6d_from_rotation;
 use hp_core::ik::ArmChain;
-use hp_core::kinematics::{FINGERS, Robot, RobotKind, Side};
+use hp_core::kinematics::{FINGERS, KinError, Robot, RobotKind, Side};
 use hp_core::layout;
 use nalgebra::{Rotation3, Vector3};
 
+use crate::render::{self, Camera};
 use crate::world::{HandPose, Table};
 
+type Result<T> = std::result::Result<T, KinError>;
+
 /// The robot and the rest poses both embodiments start from.
-pub(crate) struct Kit {
-    pub(crate) robot: Robot,
-    pub(crate) arms: [ArmChain; 2],
-    pub(crate) rest_q: [Vec<f64>; 2],
-    pub(crate) rest: [HandPose; 2],
-    pub(crate) table: Table,
+pub struct Kit {
+    pub robot: Robot,
+    pub arms: [ArmChain; 2],
+    pub rest_q: [Vec<f64>; 2],
+    pub rest: [HandPose; 2],
+    pub table: Table,
 }
 
-pub(crate) fn kit(kind: &str) -> Result<Kit> {
+pub fn kit(kind: &str) -> Result<Kit> {
     let robot = Robot::new(RobotKind::from_name(kind)?)?;
     let arms = [
         ArmChain::new(&robot, Side::Left, None)?,
@@ -67,13 +69,13 @@ pub(crate) fn kit(kind: &str) -> Result<Kit> {
 }
 
 /// Robot hand joints (HAND_ORDER) for a closure in [0, 1].
-pub(crate) fn hand_q(closure: f64) -> [f64; 6] {
+pub fn hand_q(closure: f64) -> [f64; 6] {
     let f = 0.1 + 1.35 * closure;
     [f, f, f, f, 1.0, 0.05 + 0.4 * closure]
 }
 
 /// The full configuration for arm and hand values of both sides.
-pub(crate) fn full_q(k: &Kit, arm: &[Vec<f64>; 2], closure: [f64; 2]) -> Result<Vec<f64>> {
+pub fn full_q(k: &Kit, arm: &[Vec<f64>; 2], closure: [f64; 2]) -> Result<Vec<f64>> {
     let mut by_name = BTreeMap::new();
     for (s, side) in [Side::Left, Side::Right].into_iter().enumerate() {
         for (name, v) in k.arms[s].names.iter().zip(&arm[s]) {
@@ -93,7 +95,7 @@ pub(crate) fn full_q(k: &Kit, arm: &[Vec<f64>; 2], closure: [f64; 2]) -> Result<
 
 /// Fingertips in the hand-base frame for a closure (from the robot hand's FK, so human
 /// and robot hands share one geometry).
-pub(crate) fn tips_in_base(k: &Kit, side: Side, closure: f64) -> Result<[Vector3<f64>; 5]> {
+pub fn tips_in_base(k: &Kit, side: Side, closure: f64) -> Result<[Vector3<f64>; 5]> {
     let q = full_q(k, &k.rest_q.clone(), [closure, closure])?;
     let poses = k.robot.model.link_poses(&q)?;
     let base = k.robot.model.frame_pose(&poses, &k.robot.hand_base(side))?;
@@ -111,7 +113,7 @@ pub(crate) fn tips_in_base(k: &Kit, side: Side, closure: f64) -> Result<[Vector3
 
 /// The 25 WebXR joints in the hand-base frame from the five tips: 0 wrist at the origin,
 /// each finger's joints along a slightly bent line to its tip.
-pub(crate) fn webxr_joints(tips: &[Vector3<f64>; 5]) -> [Vector3<f64>; 25] {
+pub fn webxr_joints(tips: &[Vector3<f64>; 5]) -> [Vector3<f64>; 25] {
     let mut j = [Vector3::zeros(); 25];
     let normal = tips[1]
         .cross(&tips[4])
@@ -134,14 +136,14 @@ pub(crate) fn webxr_joints(tips: &[Vector3<f64>; 5]) -> [Vector3<f64>; 25] {
     j
 }
 
-pub(crate) const FPS: f64 = 30.0;
+pub const FPS: f64 = 30.0;
 
 fn rot6(r: &Rotation3<f64>) -> [f64; 6] {
     rot6d_from_rotation(r)
 }
 
 /// The unified 54-D vector of a human pose (what ingest must reproduce).
-pub(crate) fn human_unified(
+pub fn human_unified(
     head: &Rotation3<f64>,
     wrists: &[(Rotation3<f64>, Vector3<f64>); 2],
     tips: &[[Vector3<f64>; 5]; 2],
@@ -171,7 +173,7 @@ pub(crate) fn human_unified(
 }
 
 /// A pose as the authors' recordings store it: a row-major 4×4 matrix.
-pub(crate) fn mat4(r: &Rotation3<f64>, p: &Vector3<f64>) -> [f64; 16] {
+pub fn mat4(r: &Rotation3<f64>, p: &Vector3<f64>) -> [f64; 16] {
     let m = r.matrix();
     [
         m[(0, 0)],
@@ -191,4 +193,48 @@ pub(crate) fn mat4(r: &Rotation3<f64>, p: &Vector3<f64>) -> [f64; 16] {
         0.0,
         1.0,
     ]
+}
+
+/// The robot's arms and hands as FK puts them, drawn into a camera view.
+pub fn draw_robot(
+    img: &mut [u8],
+    stride: usize,
+    x0: usize,
+    cam: &Camera,
+    k: &Kit,
+    q: &[f64],
+) -> Result<()> {
+    let poses = k.robot.model.link_poses(q)?;
+    for side in [Side::Left, Side::Right] {
+        let links: Vec<String> = ["shoulder_pitch_link", "elbow_link", "wrist_yaw_link"]
+            .iter()
+            .map(|l| format!("{}_{l}", side.name()))
+            .chain([k.robot.hand_base(side)])
+            .chain((0..5).map(|f| k.robot.tip_frame(side, f)))
+            .collect();
+        let pts: Vec<Vector3<f64>> = links
+            .iter()
+            .filter_map(|l| {
+                k.robot
+                    .model
+                    .frame_pose(&poses, l)
+                    .ok()
+                    .map(|x| x.translation_m)
+            })
+            .collect();
+        if pts.len() == 9 {
+            let bones = [
+                (0, 1),
+                (1, 2),
+                (2, 3),
+                (3, 4),
+                (3, 5),
+                (3, 6),
+                (3, 7),
+                (3, 8),
+            ];
+            render::skeleton(img, stride, x0, cam, &pts, &bones, 0.014, [120, 125, 135]);
+        }
+    }
+    Ok(())
 }
