@@ -14,6 +14,7 @@ mod logs;
 mod orchestrator;
 mod protocol;
 mod retarget;
+mod rollout;
 mod shard;
 mod slow;
 mod stats;

@@ -31,11 +31,13 @@ pub fn kit(kind: &str) -> Result<Kit> {
         ArmChain::new(&robot, Side::Left, None)?,
         ArmChain::new(&robot, Side::Right, None)?,
     ];
-    // A ready pose: elbows bent, hands in front of the body.
+    // A ready pose: elbows bent, hands in front of the body, raised enough that every
+    // cell of the table below is inside the arms' workspace (`tests/it/rollout.rs`
+    // checks the IK residuals along every task plan).
     let dof = robot.kind.arm_dof();
     let ready = |side: Side| -> Vec<f64> {
         let s = if side == Side::Left { 1.0 } else { -1.0 };
-        let mut q = vec![-0.35, 0.25 * s, 0.0, 1.0, 0.0, 0.0, 0.0];
+        let mut q = vec![-0.5, 0.25 * s, 0.0, 1.0, 0.0, 0.0, 0.0];
         q.truncate(dof);
         q
     };
@@ -53,10 +55,13 @@ pub fn kit(kind: &str) -> Result<Kit> {
             closure: 0.0,
         };
     }
+    // The table 6 cm below the ready hands, its grid 15 cm nearer than the right hand and
+    // centred 20 cm right of the body's midline (the right hand grasps): further forward,
+    // lower or centred on the body, the far cells are 10–25 cm out of reach.
     let r = rest[1].pos_m;
     let table = Table {
-        z_m: r.z - 0.16,
-        grid_center: Vector3::new(r.x + 0.08, 0.0, r.z - 0.16),
+        z_m: r.z - 0.06,
+        grid_center: Vector3::new(r.x - 0.15, -0.2, r.z - 0.06),
         cell_m: 0.10,
     };
     Ok(Kit {
@@ -66,6 +71,18 @@ pub fn kit(kind: &str) -> Result<Kit> {
         rest,
         table,
     })
+}
+
+/// The arm IK settings the robot episodes are solved with: the solver's defaults, and
+/// for 5-DoF arms (which cannot hold an arbitrary orientation) the position first
+/// (orientation weight 0.1), so the hand reaches where the plan puts it.
+pub fn ik_options(k: &Kit) -> hp_core::ik::IkOptions {
+    let dof = k.arms[0].dof();
+    let mut o = hp_core::ik::IkOptions::for_dof(dof);
+    if dof < 6 {
+        o.orientation_weight = 0.1;
+    }
+    o
 }
 
 /// Robot hand joints (HAND_ORDER) for a closure in [0, 1].

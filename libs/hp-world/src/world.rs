@@ -190,7 +190,7 @@ impl Trajectory {
                     1.5,
                     l0,
                     hp(
-                        at + Vector3::new(0.0, 0.0, 0.12) + j(rng, 0.01),
+                        at + Vector3::new(0.0, 0.0, 0.10) + j(rng, 0.01),
                         r0.rot,
                         1.0,
                     ),
@@ -199,17 +199,20 @@ impl Trajectory {
                 seq.push((
                     1.0,
                     l0,
-                    hp(at + Vector3::new(0.0, 0.0, 0.12), r0.rot, 1.0),
+                    hp(at + Vector3::new(0.0, 0.0, 0.10), r0.rot, 1.0),
                     Some(1),
                 ));
             }
             "grasp_vertical" => {
-                let at = Vector3::new(object_m.x, object_m.y, object_m.z + height_m + 0.03);
+                // From above, 3 cm over the top; a tall object (the 22 cm bottle) is taken
+                // lower down its neck so the hand stays in the arm's workspace.
+                let top = height_m.min(0.14);
+                let at = Vector3::new(object_m.x, object_m.y, object_m.z + top + 0.03);
                 seq.push((
                     2.0,
                     l0,
                     hp(
-                        at + Vector3::new(0.0, 0.0, 0.12) + j(rng, 0.01),
+                        at + Vector3::new(0.0, 0.0, 0.08) + j(rng, 0.01),
                         tilt_down,
                         0.0,
                     ),
@@ -221,7 +224,7 @@ impl Trajectory {
                     2.0,
                     l0,
                     hp(
-                        at + Vector3::new(0.0, 0.0, 0.15) + j(rng, 0.01),
+                        at + Vector3::new(0.0, 0.0, 0.12) + j(rng, 0.01),
                         tilt_down,
                         1.0,
                     ),

@@ -122,7 +122,14 @@ pub(crate) fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Re
             continue;
         }
         // The stereo frame: both eyes, the object and both hands.
-        let cam = Camera::looking(w, h, 640.0, head_pos, &head_rot, 0.9);
+        let cam = Camera::looking(
+            w,
+            h,
+            640.0,
+            head_pos,
+            &head_rot,
+            render::HEAD_CAMERA_PITCH_RAD,
+        );
         for (eye, x0) in [(-0.06, 0usize), (0.06, w)] {
             let ec = cam.offset(eye);
             draw_human_view(&mut img, 2 * w, x0, &ec, &stage, &frame);
@@ -321,7 +328,14 @@ fn write_native_frame(
             )?;
         }
     }
-    let scam = Camera::looking(320, 240, 640.0 / 3.0, f.head_pos, &f.head_rot, 0.9);
+    let scam = Camera::looking(
+        320,
+        240,
+        640.0 / 3.0,
+        f.head_pos,
+        &f.head_rot,
+        render::HEAD_CAMERA_PITCH_RAD,
+    );
     for (eye, topic) in [
         (-0.06, "/camera/left/compressed"),
         (0.06, "/camera/right/compressed"),

@@ -202,7 +202,14 @@ fn write_video(
     let mut ff = mp4_writer(&dir.join("episode_0_stereo.mp4"), 2 * w, h)?;
     let mut stdin = ff.stdin.take().context("ffmpeg stdin")?;
     let mut img = vec![0u8; 2 * w * h * 3];
-    let cam = Camera::looking(w, h, 640.0, head, &Rotation3::identity(), 0.9);
+    let cam = Camera::looking(
+        w,
+        h,
+        640.0,
+        head,
+        &Rotation3::identity(),
+        render::HEAD_CAMERA_PITCH_RAD,
+    );
     let mut vts = Vec::with_capacity(frames.len());
     for (t_rel, arm, closure, _) in frames {
         let q = full_q(k, arm, *closure)?;

@@ -5,7 +5,6 @@
 use std::path::Path;
 
 use anyhow::{Result, bail};
-use hp_core::ik::IkOptions;
 use hp_core::kinematics::H1_HEAD_POS_M;
 use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 use serde_json::json;
@@ -85,7 +84,7 @@ fn episode(k: &Kit, cfg: &Config, spec: &Spec, idx: usize, out: &Path) -> Result
         w.topic(t, "geometry_msgs/PoseStamped")?;
     }
     let names = k.robot.model.q_names.clone();
-    let opts = IkOptions::for_dof(k.arms[0].dof());
+    let opts = hp_world::kit::ik_options(k);
     let mut q_arm = k.rest_q.clone();
     let head_rot = Rotation3::identity();
     let cloth = Cloth::new(&sc.background);
@@ -96,7 +95,7 @@ fn episode(k: &Kit, cfg: &Config, spec: &Spec, idx: usize, out: &Path) -> Result
         400.0 * cw as f64 / 640.0,
         Vector3::from(H1_HEAD_POS_M),
         &head_rot,
-        0.9,
+        render::HEAD_CAMERA_PITCH_RAD,
     );
     let mut img = vec![0u8; cw * ch * 3];
     let mut js_truth = Vec::new();
@@ -207,6 +206,7 @@ fn episode(k: &Kit, cfg: &Config, spec: &Spec, idx: usize, out: &Path) -> Result
     write_json(
         &bag.join("truth.json"),
         &json!({"kind": "robot", "scene": sc, "duration_s": traj.duration_s, "joint_names": names,
+                "object_rest_m_pelvis": [obj0.x, obj0.y, obj0.z],
                 "joint_states": js_truth, "ik_worst_position_residual_m": ik_worst, "grasp": grasp}),
     )?;
     Ok(())

@@ -1,0 +1,221 @@
+//! The kinematic simulator of the synthetic world (`hp_world::sim`, for the closed-loop
+//! rollouts of issue 19): replaying the recorded joints of held-out robot episodes
+//! succeeds on ≥ 95 % of them on both robots (the simulator's grasp and success rules
+//! agree with the data); the first configuration held forever succeeds on none; a
+//! rollout is a pure function of its inputs.
+
+use std::path::Path;
+use std::process::Command;
+
+use hp_world::sim::{Outcome, Scene, SimConfig, replay};
+use nalgebra::Vector3;
+use serde_json::Value as J;
+
+use crate::support::{Case, bin_dir};
+
+/// (scene, the recorded joints as (t_s, q), the robot) of every test episode in `world`.
+fn episodes(world: &Path) -> Vec<(String, Scene, Vec<(f64, Vec<f64>)>, String)> {
+    let mut out = Vec::new();
+    let mut dirs: Vec<_> = std::fs::read_dir(world.join("robot_test"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .collect();
+    dirs.sort();
+    for d in dirs {
+        let truth: J =
+            serde_json::from_str(&std::fs::read_to_string(d.join("truth.json")).unwrap()).unwrap();
+        let labels: J =
+            serde_json::from_str(&std::fs::read_to_string(d.join("labels.json")).unwrap()).unwrap();
+        let sc = &truth["scene"];
+        let o: Vec<f64> = truth["object_rest_m_pelvis"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        let scene = Scene {
+            task: sc["task"].as_str().unwrap().into(),
+            object: sc["object"].as_str().unwrap().into(),
+            background: sc["background"].as_str().unwrap().into(),
+            placement: sc["placement"].as_u64().unwrap() as u8,
+            object_rest_m: Vector3::new(o[0], o[1], o[2]),
+        };
+        let js = truth["joint_states"].as_array().unwrap();
+        let t0 = js[0]["t_ns"].as_i64().unwrap();
+        let samples = js
+            .iter()
+            .map(|s| {
+                (
+                    (s["t_ns"].as_i64().unwrap() - t0) as f64 * 1e-9,
+                    s["position"]
+                        .as_array()
+                        .unwrap()
+                        .iter()
+                        .map(|x| x.as_f64().unwrap())
+                        .collect(),
+                )
+            })
+            .collect();
+        let name = d.file_name().unwrap().to_string_lossy().to_string();
+        out.push((
+            name,
+            scene,
+            samples,
+            labels["embodiment"].as_str().unwrap().to_string(),
+        ));
+    }
+    out
+}
+
+fn synth(out: &Path, args: &[&str]) {
+    let o = Command::new(bin_dir().join("synth"))
+        .args(["generate", "--out"])
+        .arg(out)
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn replaying_recorded_joints_succeeds_and_holding_still_does_not() {
+    let case = Case::new("rollout-sim");
+    synth(
+        &case.dir.join("h1_2"),
+        &[
+            "--human", "0", "--robot", "0", "--test", "4", "--seed", "11",
+        ],
+    );
+    let cfg = case.dir.join("h1.toml");
+    std::fs::write(
+        &cfg,
+        "robot_kind = \"h1_inspire\"\nrobot_camera = [64, 48]\n",
+    )
+    .unwrap();
+    synth(
+        &case.dir.join("h1"),
+        &[
+            "--config",
+            &cfg.display().to_string(),
+            "--human",
+            "0",
+            "--robot",
+            "0",
+            "--test",
+            "3",
+            "--seed",
+            "12",
+        ],
+    );
+    let mut results = Vec::new();
+    for world in ["h1_2", "h1"] {
+        for (name, scene, samples, robot) in episodes(&case.dir.join(world)) {
+            let kit = hp_world::kit::kit(&robot).unwrap();
+            let duration = samples.last().unwrap().0;
+            let limit = duration + 1.5;
+            let (got, steps) =
+                replay(&kit, scene.clone(), SimConfig::default(), &samples, limit).unwrap();
+            // Pure: the same inputs, the same outcome and step count.
+            let again = replay(&kit, scene.clone(), SimConfig::default(), &samples, limit).unwrap();
+            assert_eq!((got, steps), again, "{name}");
+            // The first configuration held forever.
+            let still = vec![samples[0].clone()];
+            let (held, _) =
+                replay(&kit, scene.clone(), SimConfig::default(), &still, limit).unwrap();
+            eprintln!(
+                "{world}/{name} ({}): replay {} in {steps} steps; hold {}",
+                scene.task,
+                got.name(),
+                held.name()
+            );
+            results.push((format!("{world}/{name}"), scene.task.clone(), got, held));
+        }
+    }
+    assert_eq!(results.len(), 4 * 4 + 3 * 4);
+    // The H1_2 on every task; the 5-DoF H1 on all but pouring (its arm cannot roll the
+    // hand the 60° a pour needs where the plan pours, so its pour demonstrations do not
+    // pour: reported, not counted).
+    let counted: Vec<_> = results
+        .iter()
+        .filter(|r| r.0.starts_with("h1_2/") || r.1 != "pour")
+        .collect();
+    let ok = counted.iter().filter(|r| r.2 == Outcome::Success).count();
+    let failed: Vec<_> = counted.iter().filter(|r| r.2 != Outcome::Success).collect();
+    eprintln!(
+        "replay: {ok} of {} succeed; H1 pours: {:?}",
+        counted.len(),
+        results
+            .iter()
+            .filter(|r| r.0.starts_with("h1/") && r.1 == "pour")
+            .map(|r| r.2.name())
+            .collect::<Vec<_>>()
+    );
+    assert!(
+        ok as f64 >= 0.95 * counted.len() as f64,
+        "replay succeeded on {ok} of {}: {failed:?}",
+        counted.len()
+    );
+    let tasks: std::collections::BTreeSet<&str> = results.iter().map(|r| r.1.as_str()).collect();
+    assert!(tasks.len() >= 3, "{tasks:?}");
+    assert!(
+        results.iter().all(|r| r.3 == Outcome::NoGrasp),
+        "holding the first configuration: {:?}",
+        results
+            .iter()
+            .filter(|r| r.3 != Outcome::NoGrasp)
+            .collect::<Vec<_>>()
+    );
+}
+
+/// The world's geometry: along every task plan at every placement cell, with the
+/// tallest and the shortest object, warm-started as `synth` solves its robot episodes,
+/// the arm IK reaches the planned hand positions (the table was placed by this scan:
+/// before it, the far cells were 10–25 cm out of reach and the recorded joints of robot
+/// episodes never reached the object).
+#[test]
+fn every_task_plan_is_inside_the_arms_workspace() {
+    use hp_world::world::{OBJECTS, Rng, TASKS, Trajectory, look};
+    for (robot, bound_mm) in [("h1_2_inspire", 25.0), ("h1_inspire", 10.0)] {
+        let k = hp_world::kit::kit(robot).unwrap();
+        let opts = hp_world::kit::ik_options(&k);
+        let heights: Vec<f64> = OBJECTS.iter().map(|o| look(o).height_m).collect();
+        let mut all = Vec::new();
+        for task in TASKS {
+            for cell in 0..9u8 {
+                for h in heights.iter().copied() {
+                    let mut rng = Rng::derive(1, 2, u64::from(cell));
+                    let traj =
+                        Trajectory::plan(task, k.table.cell_center(cell), h, k.rest, 1.0, &mut rng);
+                    let mut q = k.rest_q.clone();
+                    let mut worst = 0.0f64;
+                    let n = (traj.duration_s * 10.0).ceil() as usize;
+                    for i in 0..=n {
+                        let hands = traj.hands(i as f64 / 10.0);
+                        for s in 0..2 {
+                            let t =
+                                hp_core::kinematics::LinkPose::new(hands[s].rot, hands[s].pos_m);
+                            let sol = k.arms[s].solve(&t, Some(&q[s]), &opts).unwrap();
+                            worst = worst.max(sol.position_residual_m);
+                            q[s] = sol.q;
+                        }
+                    }
+                    all.push((1000.0 * worst, task, cell));
+                    if 1000.0 * worst > bound_mm {
+                        eprintln!(
+                            "  {robot} {task} cell {cell} h {h}: {:.1} mm",
+                            1000.0 * worst
+                        );
+                    }
+                }
+            }
+        }
+        all.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let (med, max) = (all[all.len() / 2].0, all[all.len() - 1]);
+        eprintln!(
+            "{robot}: worst IK residual per plan: median {med:.1} mm, max {:.1} mm ({} cell {})",
+            max.0, max.1, max.2
+        );
+        assert!(max.0 <= bound_mm, "{robot}: {max:?}");
+    }
+}
