@@ -13,8 +13,11 @@ use serde_json::Value as J;
 
 use crate::support::{Case, bin_dir};
 
-/// (scene, the recorded joints as (t_s, q), the robot) of every test episode in `world`.
-fn episodes(world: &Path) -> Vec<(String, Scene, Vec<(f64, Vec<f64>)>, String)> {
+/// Recorded joints as (t_s, full configuration).
+type Joints = Vec<(f64, Vec<f64>)>;
+
+/// (name, scene, the recorded joints, the robot) of every test episode in `world`.
+fn episodes(world: &Path) -> Vec<(String, Scene, Joints, String)> {
     let mut out = Vec::new();
     let mut dirs: Vec<_> = std::fs::read_dir(world.join("robot_test"))
         .unwrap()
