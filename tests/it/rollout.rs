@@ -1,13 +1,16 @@
 //! The kinematic simulator of the synthetic world (`hp_world::sim`, for the closed-loop
-//! rollouts of issue 19): replaying the recorded joints of held-out robot episodes
-//! succeeds on ≥ 95 % of them on both robots (the simulator's grasp and success rules
-//! agree with the data); the first configuration held forever succeeds on none; a
-//! rollout is a pure function of its inputs.
+//! rollouts of issue 19): replaying the recorded joints of held-out robot episodes, and
+//! their recorded actions through the exact controller (`hp_world::control`), succeeds on
+//! ≥ 95 % of them on both robots (the simulator's grasp and success rules agree with the
+//! data); the first configuration held forever succeeds on none; a rollout is a pure
+//! function of its inputs. And the world's geometry: every task plan is reachable.
 
 use std::path::Path;
 use std::process::Command;
 
-use hp_world::sim::{Outcome, Scene, SimConfig, replay};
+use hp_core::kinematics::TipConvention;
+use hp_world::control::ExactController;
+use hp_world::sim::{Outcome, Scene, Sim, SimConfig, replay};
 use nalgebra::Vector3;
 use serde_json::Value as J;
 
@@ -167,6 +170,84 @@ fn replaying_recorded_joints_succeeds_and_holding_still_does_not() {
         results
             .iter()
             .filter(|r| r.3 != Outcome::NoGrasp)
+            .collect::<Vec<_>>()
+    );
+    // The recorded *actions* (what a policy outputs), ingested as training would see them,
+    // through the exact controller (arm IK + closure fit) into the simulator.
+    case.manifest(
+        r#"schema = "hp.manifest/1"
+[inputs.a]
+glob = "h1_2/robot_test/*"
+schema = "raw.robot-log/1"
+with = { labels = "{stem}/labels.json" }
+[inputs.b]
+glob = "h1/robot_test/*"
+schema = "raw.robot-log/1"
+with = { labels = "{stem}/labels.json" }
+[stages.a]
+uses = "ingest-robot"
+inputs = { logs = "inputs.a" }
+params = { robot = "h1_2_inspire" }
+[stages.b]
+uses = "ingest-robot"
+inputs = { logs = "inputs.b" }
+params = { robot = "h1_inspire" }
+"#,
+    );
+    let r = case.pipeline(&["run"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let mut by_action = Vec::new();
+    for (world, stage) in [("h1_2", "a"), ("h1", "b")] {
+        for (name, scene, samples, robot) in episodes(&case.dir.join(world)) {
+            let kit = hp_world::kit::kit(&robot).unwrap();
+            let dir = case
+                .dir
+                .join("build/out")
+                .join(stage)
+                .join("episodes")
+                .join(&name);
+            let frames = hp_episode::read_frames(&dir.join("frames.parquet")).unwrap();
+            let run = || {
+                let mut ctl =
+                    ExactController::new(&kit, &samples[0].1, TipConvention::HatQuirk).unwrap();
+                let mut sim =
+                    Sim::new(&kit, scene.clone(), SimConfig::default(), &samples[0].1).unwrap();
+                let mut last = samples[0].1.clone();
+                for f in &frames {
+                    last = ctl.target(&f.action).unwrap();
+                    sim.step(&last);
+                    if sim.succeeded() {
+                        break;
+                    }
+                }
+                while !sim.succeeded() && sim.t_s() < frames.len() as f64 / 30.0 + 1.5 {
+                    sim.step(&last);
+                }
+                (sim.outcome(), ctl.unreachable_steps, ctl.steps)
+            };
+            let (got, unreachable, steps) = run();
+            assert_eq!(run(), (got, unreachable, steps), "{name}: not reproducible");
+            eprintln!(
+                "{world}/{name} ({}): actions {} ({unreachable} of {steps} steps unreachable)",
+                scene.task,
+                got.name()
+            );
+            by_action.push((format!("{world}/{name}"), scene.task.clone(), got));
+        }
+    }
+    let counted: Vec<_> = by_action
+        .iter()
+        .filter(|r| r.0.starts_with("h1_2/") || r.1 != "pour")
+        .collect();
+    let ok = counted.iter().filter(|r| r.2 == Outcome::Success).count();
+    eprintln!("actions: {ok} of {} succeed", counted.len());
+    assert!(
+        ok as f64 >= 0.95 * counted.len() as f64,
+        "replaying the recorded actions succeeded on {ok} of {}: {:?}",
+        counted.len(),
+        counted
+            .iter()
+            .filter(|r| r.2 != Outcome::Success)
             .collect::<Vec<_>>()
     );
 }

@@ -6,6 +6,7 @@
 //! the success rule of each task). One copy
 //! of each, so a rollout sees exactly the scenes the training data came from.
 
+pub mod control;
 pub mod kit;
 pub mod render;
 pub mod sim;
