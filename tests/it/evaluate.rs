@@ -415,6 +415,85 @@ fn a_matrix_of_train_instances_is_compared_per_axis() {
 /// `scripts/test.sh` installs) loads the page from disk without console errors, and the
 /// DOM it builds holds every table and plot: the success and goal charts with a bar per
 /// model and axis, axis labels and a legend, one 3×3 heat map per model.
+/// `closed_loop = true`: every model also rolls out in the simulator, per test episode:
+/// the recorded actions (`oracle`) through the exact controller succeed, the first state
+/// held (`hold`) never grasps, the trained checkpoint's rollouts all end with an outcome;
+/// the tables per axis carry Wilson intervals and the report says it.
+#[test]
+fn closed_loop_rollouts_are_scored_per_axis() {
+    let case = Case::new("evaluate-closed");
+    let o = std::process::Command::new(crate::support::bin_dir().join("synth"))
+        .args(["generate", "--out"])
+        .arg(case.dir.join("world"))
+        .args(["--human", "2", "--robot", "2", "--test", "2", "--seed", "9"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    crate::support::tiny_dinov2(&case.dir.join("data/dinov2-tiny"));
+    let demo = std::fs::read_to_string(repo_root().join("manifests/demo.toml"))
+        .unwrap()
+        .replace("data/synth/", "world/")
+        .replace("[pipeline]\nroot = \"..\"\n", "")
+        .replace("steps = 60,", "steps = 3,")
+        .replace(
+            "baselines = [\"oracle\", \"hold\"]",
+            "baselines = [\"oracle\", \"hold\"], closed_loop = true",
+        );
+    assert!(
+        demo.contains("closed_loop = true"),
+        "the demo's evaluate params changed"
+    );
+    case.manifest(&demo);
+    let r = case.pipeline(&["run", "evaluate"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let out = case.dir.join("build/out/evaluate/report");
+    let m: J =
+        serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+    let cl = &m["closed_loop"];
+    let rows = cl["rollouts"].as_array().unwrap();
+    assert_eq!(rows.len(), 3 * 8, "3 models x 8 test episodes: {cl}");
+    let all = |model: &str| &cl["by_axis"][model]["all"];
+    assert_eq!(all("oracle")["rollouts"], 8);
+    let oracle_ok = all("oracle")["successes"].as_u64().unwrap();
+    let pours = rows
+        .iter()
+        .filter(|r| r["model"] == "oracle" && r["task"] == "pour")
+        .count();
+    eprintln!(
+        "closed loop: {}",
+        serde_json::to_string(&cl["by_axis"]).unwrap()
+    );
+    assert!(
+        oracle_ok >= 7,
+        "the recorded actions succeed in the simulator: {oracle_ok}/8 ({pours} pours)"
+    );
+    assert_eq!(all("hold")["successes"], 0);
+    assert_eq!(all("hold")["outcomes"]["no_grasp"], 8);
+    let ckpt = all("train");
+    let n: u64 = ckpt["outcomes"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(n, 8, "{ckpt}");
+    assert!(
+        all("oracle")["wilson95"]
+            .as_array()
+            .is_some_and(|w| w.len() == 2)
+    );
+    for axis in ["id", "ood_background", "ood_object", "ood_placement"] {
+        assert_eq!(cl["by_axis"]["oracle"][axis]["rollouts"], 2, "{axis}");
+    }
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("## Closed-loop success"), "{md}");
+    // The same rollouts again: identical.
+    let before = std::fs::read(out.join("metrics.json")).unwrap();
+    let r = case.pipeline(&["run", "evaluate", "--force"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    assert_eq!(std::fs::read(out.join("metrics.json")).unwrap(), before);
+}
+
 /// Headless Chromium on `page` with `extra` flags: (status ok, DOM on stdout, log).
 fn chromium(dir: &Path, page: &Path, extra: &[&str]) -> (bool, String, String) {
     let browser = ["chromium", "chromium-browser"]

@@ -21,6 +21,7 @@
 //! `report.md` and `report.html` (the same tables with SVG plots: success and goal error per
 //! axis, the placement heat maps; self-contained, no script). The tables are grouped in plain Rust, not polars: see ARCHITECTURE.md.
 
+mod closed;
 mod html;
 mod metrics;
 mod sweep;
@@ -117,6 +118,18 @@ fn description() -> StageDescription {
         ParamType::Path,
         Some(json!("")),
         "the frozen DINOv2 safetensors the dinov2 checkpoints were trained with",
+    )
+    .param(
+        "closed_loop",
+        ParamType::Bool,
+        Some(json!(false)),
+        "also roll every model out in the synthetic world's simulator (schemas/hp.rollout.v1.md; needs `truth`)",
+    )
+    .param(
+        "rollout_camera",
+        ParamType::String,
+        Some(json!("640x480")),
+        "WxH of the head camera rendered for closed-loop rollouts (synth's robot_camera)",
     )
     .param(
         "sweep",
@@ -324,6 +337,28 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     // `visualize`: (key, id) → [(model, t, chunk)].
     let keep = job.param_i64("record_chunks")?.max(0) as usize;
     let mut kept: table::KeptChunks = BTreeMap::new();
+    // Read leniently: a job planned by a `pipeline` that described an older `evaluate`
+    // (a run already under way when the binary was rebuilt) lacks them.
+    let closed_loop = job
+        .params
+        .get("closed_loop")
+        .and_then(Value::as_bool)
+        .unwrap_or(false);
+    let camera = parse_wxh(
+        job.params
+            .get("rollout_camera")
+            .and_then(Value::as_str)
+            .unwrap_or("640x480"),
+    )
+    .ok_or_else(|| StageError::internal("parameter `rollout_camera`: want WxH, e.g. 640x480"))?;
+    let scenes = if closed_loop {
+        read_scenes(job)?
+    } else {
+        BTreeMap::new()
+    };
+    let mut kits: BTreeMap<String, hp_world::kit::Kit> = BTreeMap::new();
+    let mut rollouts: Vec<(usize, usize, closed::Rollout)> = Vec::new();
+    let mut rollout_rows: Vec<Value> = Vec::new();
     for e in job.collection("episodes")? {
         let e = e?;
         let meta: EpisodeMeta = hp_episode::read_meta(&e.path)
@@ -365,6 +400,36 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             Kind::Checkpoint(b) => Some(&b.0.norm),
             _ => None,
         });
+        if closed_loop {
+            let st = scenes.get(&e.id).ok_or_else(|| {
+                StageError::bad_input(
+                    &e.path,
+                    None,
+                    format!(
+                        "closed_loop: no scene for `{}` among the `truth` logs",
+                        e.id
+                    ),
+                )
+            })?;
+            if !kits.contains_key(&meta.embodiment) {
+                let k = hp_world::kit::kit(&meta.embodiment).map_err(|x| {
+                    StageError::bad_input(&e.path, None, format!("closed_loop: {x}"))
+                })?;
+                kits.insert(meta.embodiment.clone(), k);
+            }
+            let kit = &kits[&meta.embodiment];
+            for (k, m) in models.iter().enumerate() {
+                let r = closed::rollout(m, kit, st, &frames, &meta.embodiment, margin, camera)
+                    .map_err(|x| {
+                        StageError::bad_input(&e.path, None, format!("closed loop: {x}"))
+                    })?;
+                rollout_rows.push(json!({"model": m.name, "episode": e.id, "axis": AXES[axis],
+                    "task": st.scene.task, "placement": st.scene.placement, "outcome": r.outcome.name(),
+                    "steps": r.steps, "unreachable_steps": r.unreachable_steps}));
+                report.count("rollouts", 1);
+                rollouts.push((k, axis, r));
+            }
+        }
         let mut results = Vec::with_capacity(models.len());
         for m in &models {
             let every = m.chunk.saturating_sub(margin).max(1);
@@ -464,6 +529,14 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     table::write_episodes(&out.join("episodes.parquet"), &rows, &models)?;
     table::write_chunks(&out.join("chunks.parquet"), kept)?;
     let mut metrics = summarize(&rows, &models, job, &truth)?;
+    if closed_loop {
+        metrics["closed_loop"] = json!({
+            "time_limit": format!("the recorded duration + {} s", closed::LIMIT_TAIL_S),
+            "controller": "exact (arm IK to convergence, closure fitted to the fingertips)",
+            "by_axis": closed::tables(&models, &rollouts, &AXES),
+            "rollouts": rollout_rows,
+        });
+    }
     let sweep_of = job.param_str("sweep")?;
     if !sweep_of.is_empty() {
         metrics["sweep"] =
@@ -642,6 +715,34 @@ fn report_md(m: &Value, models: &[Model]) -> String {
         *s += "\n";
     };
     table(&mut s, "Success rate (Table 1)", &pct);
+    if m["closed_loop"].is_object() {
+        s += "## Closed-loop success\n\nClosed loop in the simulator (schemas/hp.rollout.v1.md): success rate per axis.\n\n";
+        let cl = &m["closed_loop"]["by_axis"];
+        header(&mut s, "model");
+        for md in models {
+            let cells: Vec<String> = AXES
+                .iter()
+                .map(|a| {
+                    let c = &cl[&md.name][*a];
+                    match (
+                        c["successes"].as_u64(),
+                        c["rollouts"].as_u64(),
+                        c["wilson95"].as_array(),
+                    ) {
+                        (Some(k), Some(n), Some(w)) => format!(
+                            "{k}/{n} = {:.0} % [{:.0}, {:.0}]",
+                            100.0 * k as f64 / n as f64,
+                            100.0 * w[0].as_f64().unwrap_or(0.0),
+                            100.0 * w[1].as_f64().unwrap_or(0.0)
+                        ),
+                        _ => "–".into(),
+                    }
+                })
+                .collect();
+            s += &format!("| {} | {} |\n", md.label(), cells.join(" | "));
+        }
+        s += "\n";
+    }
     if m["sweep"].is_object() {
         s += &sweep::sweep_md(&m["sweep"], &pct);
     }
@@ -696,4 +797,34 @@ fn report_md(m: &Value, models: &[Model]) -> String {
         s += "\n";
     }
     s
+}
+
+fn parse_wxh(s: &str) -> Option<(usize, usize)> {
+    let (w, h) = s.split_once('x')?;
+    let (w, h) = (w.trim().parse().ok()?, h.trim().parse().ok()?);
+    (w > 0 && h > 0 && w <= 4096 && h <= 4096).then_some((w, h))
+}
+
+/// The scenes of the raw test logs (`truth.json`), by episode id, for closed loops.
+fn read_scenes(job: &Job) -> Result<BTreeMap<String, closed::SceneTruth>, StageError> {
+    let mut out = BTreeMap::new();
+    if !job.has_input("truth") {
+        return Err(StageError::internal(
+            "closed_loop needs the raw test logs: connect `truth`",
+        ));
+    }
+    for e in job.collection("truth")? {
+        let e = e?;
+        let p = e.path.join("truth.json");
+        if !p.is_file() {
+            continue;
+        }
+        let v: Value = std::fs::read_to_string(&p)
+            .map_err(|x| x.to_string())
+            .and_then(|t| serde_json::from_str(&t).map_err(|x| x.to_string()))
+            .map_err(|x| StageError::bad_input(&p, None, x))?;
+        let st = closed::scene_truth(&v).map_err(|x| StageError::bad_input(&p, None, x))?;
+        out.insert(e.id, st);
+    }
+    Ok(out)
 }

@@ -1,0 +1,208 @@
+//! Closed-loop rollouts in the synthetic world (`closed_loop = true`,
+//! `schemas/hp.rollout.v1.md`): per (model, test episode), the episode's scene (from the
+//! raw log's `truth.json`) in `hp_world::sim`, the robot at the episode's first recorded
+//! configuration, driven for the recorded duration plus `LIMIT_TAIL_S`:
+//! - a checkpoint: at each replanning step (every `chunk − replan_margin`) the head camera
+//!   is rendered at the simulator's state (`hp_world::render`, the robot drawn as in
+//!   `synth`'s episodes), the policy predicts a chunk from it and the FK state, and the
+//!   chunk's actions go through the exact controller (`hp_world::control`) one per step;
+//! - `oracle`: the recorded actions through the same controller (the simulator's check);
+//! - `hold`: the first configuration held.
+//!
+//! A rollout is a pure function of (checkpoint, scene): no randomness, z = 0.
+
+use std::collections::BTreeMap;
+
+use hp_core::kinematics::TipConvention;
+use hp_core::layout::DIM;
+use hp_episode::Frame;
+use hp_policy::vision::Rgb;
+use hp_world::control::ExactController;
+use hp_world::kit::{Kit, draw_robot};
+use hp_world::render::{self, Camera, Cloth, HEAD_CAMERA_PITCH_RAD};
+use hp_world::sim::{Outcome, Scene, Sim, SimConfig};
+use nalgebra::{Rotation3, Vector3};
+use serde_json::Value;
+
+use crate::{Kind, Model, to54};
+
+/// Seconds a rollout may run past the recorded episode's length.
+pub(crate) const LIMIT_TAIL_S: f64 = 3.0;
+
+/// What a test episode's `truth.json` gives a rollout.
+pub(crate) struct SceneTruth {
+    pub scene: Scene,
+    pub q0: Vec<f64>,
+    pub duration_s: f64,
+}
+
+/// The scene of one raw test log, or why it has none.
+pub(crate) fn scene_truth(v: &Value) -> Result<SceneTruth, String> {
+    let sc = &v["scene"];
+    let s = |k: &str| -> Result<String, String> {
+        sc[k]
+            .as_str()
+            .map(str::to_string)
+            .ok_or_else(|| format!("scene.{k} missing"))
+    };
+    let o: Vec<f64> = v["object_rest_m_pelvis"]
+        .as_array()
+        .map(|a| a.iter().filter_map(Value::as_f64).collect())
+        .unwrap_or_default();
+    if o.len() != 3 {
+        return Err(
+            "object_rest_m_pelvis is not 3 numbers (a world from before the simulator)".into(),
+        );
+    }
+    let q0: Vec<f64> = v["joint_states"][0]["position"]
+        .as_array()
+        .map(|a| a.iter().filter_map(Value::as_f64).collect())
+        .ok_or("joint_states[0].position missing")?;
+    Ok(SceneTruth {
+        scene: Scene {
+            task: s("task")?,
+            object: s("object")?,
+            background: s("background")?,
+            placement: sc["placement"].as_u64().ok_or("scene.placement missing")? as u8,
+            object_rest_m: Vector3::new(o[0], o[1], o[2]),
+        },
+        q0,
+        duration_s: v["duration_s"].as_f64().ok_or("duration_s missing")?,
+    })
+}
+
+pub(crate) struct Rollout {
+    pub outcome: Outcome,
+    pub steps: usize,
+    pub unreachable_steps: usize,
+}
+
+/// One rollout of `model` in `st`'s scene. `frames` are the recorded episode's (the
+/// oracle's actions, the head orientation of the state); `camera` the head camera's size.
+pub(crate) fn rollout(
+    model: &Model,
+    kit: &Kit,
+    st: &SceneTruth,
+    frames: &[Frame],
+    embodiment: &str,
+    margin: usize,
+    camera: (usize, usize),
+) -> Result<Rollout, String> {
+    let tips = TipConvention::HatQuirk;
+    let mut ctl = ExactController::new(kit, &st.q0, tips).map_err(|e| e.to_string())?;
+    let mut sim =
+        Sim::new(kit, st.scene.clone(), SimConfig::default(), &st.q0).map_err(|e| e.to_string())?;
+    let limit = st.duration_s + LIMIT_TAIL_S;
+    let head_rot6d: [f64; 6] = std::array::from_fn(|k| frames.first().map_or(0.0, |f| f.state[k]));
+    let (cw, ch) = camera;
+    let cam = Camera::looking(
+        cw,
+        ch,
+        400.0 * cw as f64 / 640.0,
+        Vector3::from(hp_core::kinematics::H1_HEAD_POS_M),
+        &Rotation3::identity(),
+        HEAD_CAMERA_PITCH_RAD,
+    );
+    let cloth = Cloth::new(&st.scene.background);
+    let look = hp_world::world::look(&st.scene.object);
+    let mut img = vec![0u8; cw * ch * 3];
+    let every = model.chunk.saturating_sub(margin).max(1);
+    let mut chunk: Vec<[f64; DIM]> = Vec::new();
+    let mut at = 0usize;
+    let mut step = 0usize;
+    let mut target = st.q0.clone();
+    while sim.t_s() + 1e-9 < limit && !sim.succeeded() {
+        match &model.kind {
+            Kind::Hold => {}
+            Kind::Oracle => {
+                if let Some(f) = frames.get(step) {
+                    target = ctl.target(&f.action).map_err(|e| e.to_string())?;
+                }
+            }
+            Kind::Checkpoint(b) => {
+                if step.is_multiple_of(every) || at >= chunk.len() {
+                    let (loaded, enc) = &**b;
+                    render::scene(
+                        &mut img,
+                        cw,
+                        0,
+                        &cam,
+                        &kit.table,
+                        &cloth,
+                        &look,
+                        &sim.object_m(),
+                    );
+                    draw_robot(&mut img, cw, 0, &cam, kit, sim.q()).map_err(|e| e.to_string())?;
+                    let maps = enc
+                        .maps_rgb(
+                            &loaded.config.model,
+                            &[Rgb {
+                                camera: "left",
+                                h: ch,
+                                w: cw,
+                                px: &img,
+                            }],
+                            false,
+                        )
+                        .map_err(|e| e.to_string())?;
+                    let state = kit
+                        .robot
+                        .unified_state(sim.q(), head_rot6d, tips)
+                        .map_err(|e| e.to_string())?;
+                    let p = loaded
+                        .predict(&maps, &state, embodiment)
+                        .map_err(|e| format!("model `{}`: {e}", model.name))?;
+                    chunk = p.unified.iter().map(|u| to54(u)).collect();
+                    at = 0;
+                }
+                if let Some(u) = chunk.get(at) {
+                    target = ctl.target(u).map_err(|e| e.to_string())?;
+                }
+                at += 1;
+            }
+        }
+        sim.step(&target);
+        step += 1;
+    }
+    Ok(Rollout {
+        outcome: sim.outcome(),
+        steps: step,
+        unreachable_steps: ctl.unreachable_steps,
+    })
+}
+
+/// Success per model and axis (and `all`), with Wilson intervals and outcome counts.
+pub(crate) fn tables(models: &[Model], rows: &[(usize, usize, Rollout)], axes: &[&str]) -> Value {
+    let mut out = serde_json::Map::new();
+    for (k, m) in models.iter().enumerate() {
+        let mut per = serde_json::Map::new();
+        for (a, name) in axes
+            .iter()
+            .enumerate()
+            .map(|(a, n)| (Some(a), *n))
+            .chain([(None, "all")])
+        {
+            let sel: Vec<&Rollout> = rows
+                .iter()
+                .filter(|r| r.0 == k && a.is_none_or(|a| r.1 == a))
+                .map(|r| &r.2)
+                .collect();
+            if sel.is_empty() {
+                continue;
+            }
+            let n = sel.len() as u64;
+            let s = sel.iter().filter(|r| r.outcome == Outcome::Success).count() as u64;
+            let mut outcomes: BTreeMap<&str, u64> = BTreeMap::new();
+            for r in &sel {
+                *outcomes.entry(r.outcome.name()).or_default() += 1;
+            }
+            per.insert(
+                name.to_string(),
+                serde_json::json!({"rollouts": n, "successes": s, "rate": s as f64 / n as f64,
+                    "wilson95": crate::metrics::wilson(s, n).map(|(lo, hi)| [lo, hi]), "outcomes": outcomes}),
+            );
+        }
+        out.insert(m.name.clone(), Value::Object(per));
+    }
+    Value::Object(out)
+}
