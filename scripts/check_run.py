@@ -106,6 +106,16 @@ def main() -> None:
                 fail.append(f"{stage}: sweep points {pts} for checkpoints {ckpts}")
             if "plot-sweep-success" not in (rep / "report.html").read_text():
                 fail.append(f"{stage}: report.html lacks the sweep plot")
+        if "closed_loop" in m:
+            cl = m["closed_loop"]["by_axis"]
+            for x in m["models"]:
+                n = cl.get(x["name"], {}).get("all", {}).get("rollouts")
+                if n != m["episodes"]:
+                    fail.append(f"{stage}: closed loop of {x['name']}: {n} rollouts for {m['episodes']} episodes")
+            if "hold" in cl and cl["hold"]["all"]["successes"] != 0:
+                fail.append(f"{stage}: holding still succeeded in the simulator: {cl['hold']['all']}")
+            if "oracle" in cl and cl["oracle"]["all"]["successes"] == 0:
+                fail.append(f"{stage}: the recorded actions never succeed in the simulator: {cl['oracle']['all']}")
         # A matrix instance's row carries its point, and its label says it.
         for x in m["models"]:
             if "@" in x["name"] and (not x.get("params") or "(" not in x.get("label", "")):
