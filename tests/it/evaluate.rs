@@ -237,6 +237,26 @@ fn metrics_match_their_numpy_transcription() {
     eprintln!("{}", serde_json::to_string(&last["stages"]).unwrap());
 }
 
+/// A synthetic world (2 human, 2 robot episodes, `test` per axis, `seed`) in
+/// `case.dir/world`, the tiny DINOv2 in `data/`, and the demo manifest pointed at them
+/// with 3 training steps.
+fn demo_with_test_set(case: &Case, test: u32, seed: u32) -> String {
+    let o = std::process::Command::new(crate::support::bin_dir().join("synth"))
+        .args(["generate", "--out"])
+        .arg(case.dir.join("world"))
+        .args(["--human", "2", "--robot", "2"])
+        .args(["--test", &test.to_string(), "--seed", &seed.to_string()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    crate::support::tiny_dinov2(&case.dir.join("data/dinov2-tiny"));
+    std::fs::read_to_string(repo_root().join("manifests/demo.toml"))
+        .unwrap()
+        .replace("data/synth/", "world/")
+        .replace("[pipeline]\nroot = \"..\"\n", "")
+        .replace("steps = 60,", "steps = 3,")
+}
+
 /// The demo manifest on a world with a held-out test set, its `train` stage expanded by a
 /// `matrix` over two seeds: the instances `train@0`, `train@1` reach `evaluate` through one
 /// `artifacts` port (`train.checkpoint` means all of them) beside the baselines; each
@@ -245,19 +265,7 @@ fn metrics_match_their_numpy_transcription() {
 #[test]
 fn a_matrix_of_train_instances_is_compared_per_axis() {
     let case = Case::new("evaluate-models");
-    let o = std::process::Command::new(crate::support::bin_dir().join("synth"))
-        .args(["generate", "--out"])
-        .arg(case.dir.join("world"))
-        .args(["--human", "2", "--robot", "2", "--test", "1", "--seed", "5"])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    crate::support::tiny_dinov2(&case.dir.join("data/dinov2-tiny"));
-    let demo = std::fs::read_to_string(repo_root().join("manifests/demo.toml"))
-        .unwrap()
-        .replace("data/synth/", "world/")
-        .replace("[pipeline]\nroot = \"..\"\n", "")
-        .replace("steps = 60,", "steps = 3,");
+    let demo = demo_with_test_set(&case, 1, 5);
     let demo = demo.replace(
         "baselines = [\"oracle\", \"hold\"]",
         "baselines = [\"oracle\", \"hold\"], sweep = \"h1_2_inspire\"",
@@ -422,23 +430,10 @@ fn a_matrix_of_train_instances_is_compared_per_axis() {
 #[test]
 fn closed_loop_rollouts_are_scored_per_axis() {
     let case = Case::new("evaluate-closed");
-    let o = std::process::Command::new(crate::support::bin_dir().join("synth"))
-        .args(["generate", "--out"])
-        .arg(case.dir.join("world"))
-        .args(["--human", "2", "--robot", "2", "--test", "2", "--seed", "9"])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    crate::support::tiny_dinov2(&case.dir.join("data/dinov2-tiny"));
-    let demo = std::fs::read_to_string(repo_root().join("manifests/demo.toml"))
-        .unwrap()
-        .replace("data/synth/", "world/")
-        .replace("[pipeline]\nroot = \"..\"\n", "")
-        .replace("steps = 60,", "steps = 3,")
-        .replace(
-            "baselines = [\"oracle\", \"hold\"]",
-            "baselines = [\"oracle\", \"hold\"], closed_loop = true",
-        );
+    let demo = demo_with_test_set(&case, 2, 9).replace(
+        "baselines = [\"oracle\", \"hold\"]",
+        "baselines = [\"oracle\", \"hold\"], closed_loop = true",
+    );
     assert!(
         demo.contains("closed_loop = true"),
         "the demo's evaluate params changed"

@@ -194,9 +194,9 @@ fn to54(v: &[f32]) -> [f64; DIM] {
     std::array::from_fn(|k| v.get(k).map_or(f64::NAN, |x| f64::from(*x)))
 }
 
-/// The grasps of the raw test logs (`truth.json`'s `grasp`), by episode id.
-fn read_truth(job: &Job) -> Result<BTreeMap<String, Grasp>, StageError> {
-    let mut out = BTreeMap::new();
+/// The raw test logs' `truth.json` files (those that have one): (episode id, path, JSON).
+fn truth_files(job: &Job) -> Result<Vec<(String, PathBuf, Value)>, StageError> {
+    let mut out = Vec::new();
     if !job.has_input("truth") {
         return Ok(out);
     }
@@ -210,11 +210,20 @@ fn read_truth(job: &Job) -> Result<BTreeMap<String, Grasp>, StageError> {
             .map_err(|x| x.to_string())
             .and_then(|t| serde_json::from_str(&t).map_err(|x| x.to_string()))
             .map_err(|x| StageError::bad_input(&p, None, x))?;
+        out.push((e.id, p, v));
+    }
+    Ok(out)
+}
+
+/// The grasps of the raw test logs (`truth.json`'s `grasp`), by episode id.
+fn read_truth(logs: &[(String, PathBuf, Value)]) -> Result<BTreeMap<String, Grasp>, StageError> {
+    let mut out = BTreeMap::new();
+    for (id, p, v) in logs {
         let g = &v["grasp"];
         if g.is_null() {
             continue;
         }
-        let bad = |what: &str| StageError::bad_input(&p, None, format!("grasp: {what}"));
+        let bad = |what: &str| StageError::bad_input(p, None, format!("grasp: {what}"));
         let frame = g["frame"].as_u64().ok_or_else(|| bad("no `frame`"))? as usize;
         let side = match g["hand"].as_str() {
             Some("left") => Side::Left,
@@ -229,7 +238,7 @@ fn read_truth(job: &Job) -> Result<BTreeMap<String, Grasp>, StageError> {
             .try_into()
             .map_err(|_| bad("`wrist_pos_m_unified` is not 3 numbers"))?;
         out.insert(
-            e.id,
+            id.clone(),
             Grasp {
                 frame,
                 side,
@@ -328,7 +337,8 @@ fn read_images(dir: &Path, rows: &[u32]) -> Result<Jpegs, StageError> {
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let out = job.output_dir("report")?;
     let models = models(job)?;
-    let truth = read_truth(job)?;
+    let logs = truth_files(job)?;
+    let truth = read_truth(&logs)?;
     let margin = job.param_i64("replan_margin")?.max(0) as usize;
     let success_mm = job.param_f64("success_mm")?;
     let mut rows: Vec<Row> = Vec::new();
@@ -351,8 +361,13 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             .unwrap_or("640x480"),
     )
     .ok_or_else(|| StageError::internal("parameter `rollout_camera`: want WxH, e.g. 640x480"))?;
+    if closed_loop && !job.has_input("truth") {
+        return Err(StageError::internal(
+            "closed_loop needs the raw test logs: connect `truth`",
+        ));
+    }
     let scenes = if closed_loop {
-        read_scenes(job)?
+        read_scenes(&logs)?
     } else {
         BTreeMap::new()
     };
@@ -806,25 +821,13 @@ fn parse_wxh(s: &str) -> Option<(usize, usize)> {
 }
 
 /// The scenes of the raw test logs (`truth.json`), by episode id, for closed loops.
-fn read_scenes(job: &Job) -> Result<BTreeMap<String, closed::SceneTruth>, StageError> {
+fn read_scenes(
+    logs: &[(String, PathBuf, Value)],
+) -> Result<BTreeMap<String, closed::SceneTruth>, StageError> {
     let mut out = BTreeMap::new();
-    if !job.has_input("truth") {
-        return Err(StageError::internal(
-            "closed_loop needs the raw test logs: connect `truth`",
-        ));
-    }
-    for e in job.collection("truth")? {
-        let e = e?;
-        let p = e.path.join("truth.json");
-        if !p.is_file() {
-            continue;
-        }
-        let v: Value = std::fs::read_to_string(&p)
-            .map_err(|x| x.to_string())
-            .and_then(|t| serde_json::from_str(&t).map_err(|x| x.to_string()))
-            .map_err(|x| StageError::bad_input(&p, None, x))?;
-        let st = closed::scene_truth(&v).map_err(|x| StageError::bad_input(&p, None, x))?;
-        out.insert(e.id, st);
+    for (id, p, v) in logs {
+        let st = closed::scene_truth(v).map_err(|x| StageError::bad_input(p, None, x))?;
+        out.insert(id.clone(), st);
     }
     Ok(out)
 }
