@@ -482,6 +482,11 @@ fn closed_loop_rollouts_are_scored_per_axis() {
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("## Closed-loop success"), "{md}");
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(
+        html.contains("id=\"table-closed-loop\"") && html.contains("2/2 [34, 100]"),
+        "closed loop in report.html"
+    );
     // The same rollouts again: identical.
     let before = std::fs::read(out.join("metrics.json")).unwrap();
     let r = case.pipeline(&["run", "evaluate", "--force"]);

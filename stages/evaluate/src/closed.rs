@@ -164,8 +164,14 @@ pub(crate) fn rollout(
         sim.step(&target);
         step += 1;
     }
+    // A failed rollout whose controller missed most of its targets is `unreachable`.
+    let outcome = match sim.outcome() {
+        Outcome::Success => Outcome::Success,
+        _ if 2 * ctl.unreachable_steps > ctl.steps.max(1) => Outcome::Unreachable,
+        o => o,
+    };
     Ok(Rollout {
-        outcome: sim.outcome(),
+        outcome,
         steps: step,
         unreachable_steps: ctl.unreachable_steps,
     })
