@@ -480,8 +480,31 @@ fn closed_loop_rollouts_are_scored_per_axis() {
     for axis in ["id", "ood_background", "ood_object", "ood_placement"] {
         assert_eq!(cl["by_axis"]["oracle"][axis]["rollouts"], 2, "{axis}");
     }
+    // The placement heat map counts every rollout once, in its scene's cell.
+    for model in ["oracle", "hold", "train"] {
+        let grid = cl["placement_heatmap"][model].as_array().unwrap();
+        let (n, s): (u64, u64) = grid
+            .iter()
+            .flat_map(|r| r.as_array().unwrap())
+            .map(|c| {
+                (
+                    c["rollouts"].as_u64().unwrap(),
+                    c["successes"].as_u64().unwrap(),
+                )
+            })
+            .fold((0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+        assert_eq!(
+            (n, s),
+            (8, all(model)["successes"].as_u64().unwrap()),
+            "{model}"
+        );
+    }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("## Closed-loop success"), "{md}");
+    assert!(
+        md.contains("Closed-loop success per placement cell"),
+        "{md}"
+    );
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
     assert!(
         html.contains("id=\"table-closed-loop\"") && html.contains("2/2 [34, 100]"),

@@ -73,6 +73,8 @@ pub(crate) fn scene_truth(v: &Value) -> Result<SceneTruth, String> {
 
 pub(crate) struct Rollout {
     pub outcome: Outcome,
+    /// The scene's placement cell (0..=8, row-major, rows away from the body).
+    pub placement: u8,
     pub steps: usize,
     pub unreachable_steps: usize,
 }
@@ -172,6 +174,7 @@ pub(crate) fn rollout(
     };
     Ok(Rollout {
         outcome,
+        placement: st.scene.placement,
         steps: step,
         unreachable_steps: ctl.unreachable_steps,
     })
@@ -209,6 +212,33 @@ pub(crate) fn tables(models: &[Model], rows: &[(usize, usize, Rollout)], axes: &
             );
         }
         out.insert(m.name.clone(), Value::Object(per));
+    }
+    Value::Object(out)
+}
+
+/// Closed-loop success per placement cell: per model a 3×3 grid (row-major, rows away
+/// from the body) of `{successes, rollouts, rate}`.
+pub(crate) fn heatmap(models: &[Model], rows: &[(usize, usize, Rollout)]) -> Value {
+    let mut out = serde_json::Map::new();
+    for (k, m) in models.iter().enumerate() {
+        let grid: Vec<Vec<Value>> = (0..3u8)
+            .map(|r| {
+                (0..3u8)
+                    .map(|c| {
+                        let sel: Vec<&Rollout> = rows
+                            .iter()
+                            .filter(|x| x.0 == k && x.2.placement == 3 * r + c)
+                            .map(|x| &x.2)
+                            .collect();
+                        let n = sel.len() as u64;
+                        let s = sel.iter().filter(|x| x.outcome == Outcome::Success).count() as u64;
+                        serde_json::json!({"successes": s, "rollouts": n,
+                            "rate": (n > 0).then(|| s as f64 / n as f64)})
+                    })
+                    .collect()
+            })
+            .collect();
+        out.insert(m.name.clone(), serde_json::json!(grid));
     }
     Value::Object(out)
 }

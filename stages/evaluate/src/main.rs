@@ -549,6 +549,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             "time_limit": format!("the recorded duration + {} s", closed::LIMIT_TAIL_S),
             "controller": "exact (arm IK to convergence, closure fitted to the fingertips)",
             "by_axis": closed::tables(&models, &rollouts, &AXES),
+            "placement_heatmap": closed::heatmap(&models, &rollouts),
             "rollouts": rollout_rows,
         });
     }
@@ -756,7 +757,23 @@ fn report_md(m: &Value, models: &[Model]) -> String {
                 .collect();
             s += &format!("| {} | {} |\n", md.label(), cells.join(" | "));
         }
-        s += "\n";
+        s += "\nClosed-loop success per placement cell (rows away from the body, columns left to right):\n\n";
+        for md in models {
+            s += &format!("{}: ", md.name);
+            let grid = &m["closed_loop"]["placement_heatmap"][&md.name];
+            let rows: Vec<String> = (0..3)
+                .map(|r| {
+                    (0..3)
+                        .map(|c| {
+                            let x = &grid[r][c];
+                            format!("{}/{}", x["successes"], x["rollouts"])
+                        })
+                        .collect::<Vec<_>>()
+                        .join(" ")
+                })
+                .collect();
+            s += &format!("{}\n\n", rows.join(" | "));
+        }
     }
     if m["sweep"].is_object() {
         s += &sweep::sweep_md(&m["sweep"], &pct);
