@@ -364,36 +364,28 @@ svg { display: block; margin: 1em 0 2em; font-size: 12px; }
     }
     if m["closed_loop"].is_object() {
         s += "<h2>Closed-loop success (simulator)</h2>";
-        let cl = &m["closed_loop"]["by_axis"];
-        s += r#"<table id="table-closed-loop"><caption>closed-loop success per test axis (rollouts in the kinematic simulator)</caption><thead><tr><th>model</th>"#;
-        for t in AXIS_TITLES {
-            let _ = write!(s, "<th>{}</th>", esc(t));
-        }
-        s += "</tr></thead><tbody>";
-        for (model, label) in models {
-            let _ = write!(s, "<tr><th>{}</th>", esc(label));
-            for a in AXES {
-                let c = &cl[model][a];
-                let cell = match (c["successes"].as_u64(), c["rollouts"].as_u64()) {
-                    (Some(k), Some(n)) => {
-                        let w = c["wilson95"].as_array();
-                        let lo = w
-                            .and_then(|w| w.first())
-                            .and_then(Value::as_f64)
-                            .unwrap_or(0.0);
-                        let hi = w
-                            .and_then(|w| w.get(1))
-                            .and_then(Value::as_f64)
-                            .unwrap_or(0.0);
-                        format!("{k}/{n} [{:.0}, {:.0}]", 100.0 * lo, 100.0 * hi)
-                    }
-                    _ => "–".into(),
-                };
-                let _ = write!(s, "<td>{}</td>", esc(&cell));
-            }
-            s += "</tr>";
-        }
-        s += "</tbody></table>";
+        // `closed_loop` has `by_axis` in the offline tables' shape: the same table.
+        s += &table(
+            "table-closed-loop",
+            "closed-loop success per test axis (rollouts in the kinematic simulator)",
+            &m["closed_loop"],
+            models,
+            &|c| match (c["successes"].as_u64(), c["rollouts"].as_u64()) {
+                (Some(k), Some(n)) => {
+                    let w = c["wilson95"].as_array();
+                    let lo = w
+                        .and_then(|w| w.first())
+                        .and_then(Value::as_f64)
+                        .unwrap_or(0.0);
+                    let hi = w
+                        .and_then(|w| w.get(1))
+                        .and_then(Value::as_f64)
+                        .unwrap_or(0.0);
+                    format!("{k}/{n} [{:.0}, {:.0}]", 100.0 * lo, 100.0 * hi)
+                }
+                _ => "–".into(),
+            },
+        );
     }
     s += "<h2>Goal error</h2>";
     s += &table(
