@@ -424,9 +424,11 @@ fn a_matrix_of_train_instances_is_compared_per_axis() {
 /// DOM it builds holds every table and plot: the success and goal charts with a bar per
 /// model and axis, axis labels and a legend, one 3×3 heat map per model.
 /// `closed_loop = true`: every model also rolls out in the simulator, per test episode:
-/// the recorded actions (`oracle`) through the exact controller succeed, the first state
+/// the recorded actions (`oracle`) through the authors' controller succeed, the first state
 /// held (`hold`) never grasps, the trained checkpoint's rollouts all end with an outcome;
-/// the tables per axis carry Wilson intervals and the report says it.
+/// the tables per axis carry Wilson intervals and the report says it. One rollout run
+/// alone by its scene id (`evaluate rollout`) gives the same row; temporal ensembling
+/// queries every step and is as reproducible.
 #[test]
 fn closed_loop_rollouts_are_scored_per_axis() {
     let case = Case::new("evaluate-closed");
@@ -515,6 +517,65 @@ fn closed_loop_rollouts_are_scored_per_axis() {
     let r = case.pipeline(&["run", "evaluate", "--force"]);
     assert_eq!(r.code, 0, "{}", r.stderr);
     assert_eq!(std::fs::read(out.join("metrics.json")).unwrap(), before);
+    // One rollout alone, by its scene id (the episode id), outside the pipeline: the same
+    // row, for the checkpoint and both baselines.
+    let episodes = case.dir.join("build/out/robot_test/episodes");
+    let scene = rows[0]["episode"].as_str().unwrap();
+    let rollout = |model: &[&str], extra: &[&str]| -> Vec<J> {
+        let o = std::process::Command::new(crate::support::bin_dir().join("evaluate"))
+            .arg("rollout")
+            .args(model)
+            .arg("--episode")
+            .arg(episodes.join(scene))
+            .arg("--truth")
+            .arg(case.dir.join("world/robot_test"))
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8(o.stdout)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    let ckpt_dir = case.dir.join("build/out/train/checkpoint");
+    let ckpt_dir = ckpt_dir.to_str().unwrap();
+    let weights = case.dir.join("data/dinov2-tiny/model.safetensors");
+    let weights = weights.to_str().unwrap();
+    let ckpt = [
+        "--checkpoint",
+        ckpt_dir,
+        "--name",
+        "train",
+        "--weights",
+        weights,
+    ];
+    for (model, args) in [
+        ("train", &ckpt[..]),
+        ("oracle", &["--baseline", "oracle"][..]),
+        ("hold", &["--baseline", "hold"][..]),
+    ] {
+        let want = rows
+            .iter()
+            .find(|r| r["model"] == model && r["episode"] == scene)
+            .unwrap();
+        assert_eq!(&rollout(args, &[])[0], want, "{model} on {scene} alone");
+    }
+    // Temporal ensembling (ACT's, k = 0.01): the policy is queried every step, and the
+    // rollout is as reproducible; `--timings` says where the time went.
+    let te = rollout(&ckpt, &["--temporal-ensemble", "0.01", "--timings"]);
+    assert_eq!(te.len(), 2, "{te:?}");
+    assert_eq!(te[0]["policy_queries"], te[0]["steps"], "{te:?}");
+    let t = &te[1]["timings"];
+    for k in ["render_s", "encode_s", "predict_s", "controller_s", "simulator_s", "rollouts_per_min"] {
+        assert!(t[k].as_f64().is_some_and(|x| x >= 0.0), "{k}: {t}");
+    }
+    assert_eq!(
+        rollout(&ckpt, &["--temporal-ensemble", "0.01"])[0],
+        te[0],
+        "ensembled rollouts are reproducible"
+    );
 }
 
 /// Headless Chromium on `page` with `extra` flags: (status ok, DOM on stdout, log).

@@ -9,7 +9,7 @@ use std::path::Path;
 use std::process::Command;
 
 use hp_core::kinematics::TipConvention;
-use hp_world::control::ExactController;
+use hp_world::control::controller;
 use hp_world::sim::{Outcome, Scene, Sim, SimConfig, replay};
 use nalgebra::Vector3;
 use serde_json::Value as J;
@@ -196,22 +196,51 @@ params = { robot = "h1_inspire" }
     );
     let r = case.pipeline(&["run"]);
     assert_eq!(r.code, 0, "{}", r.stderr);
+    // Both controllers: the exact one (arm IK to convergence) and the authors' (filters,
+    // pink steps at 60 Hz, low-passes), which lags behind the actions.
+    for name in ["exact", "authors"] {
+        let by_action = replay_actions(&case, name);
+        let counted: Vec<_> = by_action
+            .iter()
+            .filter(|r| r.0.starts_with("h1_2/") || r.1 != "pour")
+            .collect();
+        let ok = counted.iter().filter(|r| r.2 == Outcome::Success).count();
+        eprintln!(
+            "actions, {name} controller: {ok} of {} succeed",
+            counted.len()
+        );
+        assert!(
+            ok as f64 >= 0.95 * counted.len() as f64,
+            "replaying the recorded actions through the {name} controller succeeded on {ok} of {}: {:?}",
+            counted.len(),
+            counted
+                .iter()
+                .filter(|r| r.2 != Outcome::Success)
+                .collect::<Vec<_>>()
+        );
+    }
+}
+
+/// Each ingested robot test episode's recorded actions through controller `name` into
+/// the simulator: (world/episode, task, outcome), checked reproducible.
+fn replay_actions(case: &Case, name: &str) -> Vec<(String, String, Outcome)> {
     let mut by_action = Vec::new();
     for (world, stage) in [("h1_2", "a"), ("h1", "b")] {
-        for (name, scene, samples, robot) in episodes(&case.dir.join(world)) {
+        for (ep, scene, samples, robot) in episodes(&case.dir.join(world)) {
             let kit = hp_world::kit::kit(&robot).unwrap();
             let dir = case
                 .dir
                 .join("build/out")
                 .join(stage)
                 .join("episodes")
-                .join(&name);
+                .join(&ep);
             let frames = hp_episode::read_frames(&dir.join("frames.parquet")).unwrap();
             let run = || {
+                let cfg = SimConfig::default();
                 let mut ctl =
-                    ExactController::new(&kit, &samples[0].1, TipConvention::HatQuirk).unwrap();
-                let mut sim =
-                    Sim::new(&kit, scene.clone(), SimConfig::default(), &samples[0].1).unwrap();
+                    controller(name, &kit, &samples[0].1, TipConvention::HatQuirk, cfg.dt_s)
+                        .unwrap();
+                let mut sim = Sim::new(&kit, scene.clone(), cfg, &samples[0].1).unwrap();
                 let mut last = samples[0].1.clone();
                 for f in &frames {
                     last = ctl.target(&f.action).unwrap();
@@ -220,36 +249,28 @@ params = { robot = "h1_inspire" }
                         break;
                     }
                 }
+                // The time limit: the recorded duration + 1.5 s, the last action held.
+                let tail = frames.last().map(|f| f.action);
                 while !sim.succeeded() && sim.t_s() < frames.len() as f64 / 30.0 + 1.5 {
+                    if let Some(u) = &tail {
+                        last = ctl.target(u).unwrap();
+                    }
                     sim.step(&last);
                 }
-                (sim.outcome(), ctl.unreachable_steps, ctl.steps)
+                let (steps, unreachable) = ctl.counts();
+                (sim.outcome(), unreachable, steps)
             };
             let (got, unreachable, steps) = run();
-            assert_eq!(run(), (got, unreachable, steps), "{name}: not reproducible");
+            assert_eq!(run(), (got, unreachable, steps), "{ep}: not reproducible");
             eprintln!(
-                "{world}/{name} ({}): actions {} ({unreachable} of {steps} steps unreachable)",
+                "{world}/{ep} ({}), {name}: actions {} ({unreachable} of {steps} steps unreachable)",
                 scene.task,
                 got.name()
             );
-            by_action.push((format!("{world}/{name}"), scene.task.clone(), got));
+            by_action.push((format!("{world}/{ep}"), scene.task.clone(), got));
         }
     }
-    let counted: Vec<_> = by_action
-        .iter()
-        .filter(|r| r.0.starts_with("h1_2/") || r.1 != "pour")
-        .collect();
-    let ok = counted.iter().filter(|r| r.2 == Outcome::Success).count();
-    eprintln!("actions: {ok} of {} succeed", counted.len());
-    assert!(
-        ok as f64 >= 0.95 * counted.len() as f64,
-        "replaying the recorded actions succeeded on {ok} of {}: {:?}",
-        counted.len(),
-        counted
-            .iter()
-            .filter(|r| r.2 != Outcome::Success)
-            .collect::<Vec<_>>()
-    );
+    by_action
 }
 
 /// The world's geometry: along every task plan at every placement cell, with the

@@ -666,3 +666,49 @@ fn cholesky_solve(
     }
     Some(x)
 }
+
+/// The authors' deployment controller for one arm (`hat-reference.md` §5.1–5.2), one
+/// control tick at a time: the wrist target through `LPConstrainedSE3Filter(0.5)`, one
+/// pink step (`ArmChain::pink_step`) from the controller's last output, then the output
+/// low-pass `interp(q_prev, q_prev + Δq, 0.5)`. `retarget`'s `authors` mode and the
+/// closed-loop simulator (`hp_world::control`) both drive their arms with it.
+#[derive(Clone, Debug)]
+pub struct AuthorsArm {
+    filter: crate::filters::ConstrainedSe3LowPass<frame::Pelvis, frame::Link>,
+    /// The controller's last output (the arm's joints, in `ArmChain::names` order).
+    pub q: Vec<f64>,
+    pub pink: PinkOptions,
+}
+
+impl AuthorsArm {
+    /// Starting at `q0` (clamped into the URDF limits), pink's default settings.
+    pub fn new(arm: &ArmChain, q0: &[f64]) -> Result<AuthorsArm, IkError> {
+        if q0.len() != arm.dof() {
+            return Err(IkError::WrongLength {
+                expected: arm.dof(),
+                found: q0.len(),
+            });
+        }
+        let q = q0
+            .iter()
+            .zip(&arm.limits)
+            .map(|(v, (lo, hi))| v.clamp(*lo, *hi))
+            .collect();
+        Ok(AuthorsArm {
+            filter: crate::filters::ConstrainedSe3LowPass::new(0.5),
+            q,
+            pink: PinkOptions::default(),
+        })
+    }
+
+    /// One tick toward `target` (the unfiltered wrist pose in the pelvis frame); the new
+    /// joints. On an error the joints stay where they were (the filter has seen the target).
+    pub fn step(&mut self, arm: &ArmChain, target: &LinkPose) -> Result<&[f64], IkError> {
+        let filtered = self.filter.next(target);
+        let dq = arm.pink_step(&self.q, &filtered, &self.pink)?;
+        for (v, d) in self.q.iter_mut().zip(&dq) {
+            *v += 0.5 * d;
+        }
+        Ok(&self.q)
+    }
+}

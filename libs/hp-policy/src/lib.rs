@@ -11,6 +11,7 @@
 pub mod backbone;
 pub mod checkpoint;
 pub mod config;
+pub mod ensemble;
 pub mod features;
 pub mod loss;
 pub mod model;

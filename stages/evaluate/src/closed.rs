@@ -17,7 +17,7 @@ use hp_core::kinematics::TipConvention;
 use hp_core::layout::DIM;
 use hp_episode::Frame;
 use hp_policy::vision::Rgb;
-use hp_world::control::ExactController;
+use hp_world::control::controller;
 use hp_world::kit::{Kit, draw_robot};
 use hp_world::render::{self, Camera, Cloth, HEAD_CAMERA_PITCH_RAD};
 use hp_world::sim::{Outcome, Scene, Sim, SimConfig};
@@ -77,26 +77,66 @@ pub(crate) struct Rollout {
     pub placement: u8,
     pub steps: usize,
     pub unreachable_steps: usize,
+    /// Policy queries (renders, encodes, predictions).
+    pub queries: usize,
+}
+
+/// How the loop runs, the same for every rollout of a stage run.
+#[derive(Clone, Debug)]
+pub(crate) struct LoopConfig {
+    /// Replan every `chunk − margin` steps (without temporal ensembling).
+    pub margin: usize,
+    /// The head camera's (width, height).
+    pub camera: (usize, usize),
+    /// `authors` or `exact` (`hp_world::control::controller`).
+    pub control: String,
+    /// Temporal ensembling (ACT's): query the policy every step and act on the average of
+    /// every chunk's prediction for this step, weighted `exp(−k·i)`, i = 0 the oldest.
+    pub ensemble_k: Option<f64>,
+}
+
+/// Where a rollout's time goes (seconds), for `evaluate rollout --timings` and the stage's
+/// log; never written into outputs.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct Timing {
+    pub render_s: f64,
+    /// Image encoding (DINOv2 / ResNet-18 feature maps).
+    pub encode_s: f64,
+    /// The transformer's prediction (and the FK state it reads).
+    pub predict_s: f64,
+    pub control_s: f64,
+    pub sim_s: f64,
+    pub queries: usize,
+    pub steps: usize,
+}
+
+impl Timing {
+    pub fn json(&self) -> Value {
+        serde_json::json!({"render_s": self.render_s, "encode_s": self.encode_s, "predict_s": self.predict_s,
+            "controller_s": self.control_s, "simulator_s": self.sim_s,
+            "policy_queries": self.queries, "steps": self.steps})
+    }
 }
 
 /// One rollout of `model` in `st`'s scene. `frames` are the recorded episode's (the
-/// oracle's actions, the head orientation of the state); `camera` the head camera's size.
+/// oracle's actions, the head orientation of the state).
 pub(crate) fn rollout(
     model: &Model,
     kit: &Kit,
     st: &SceneTruth,
     frames: &[Frame],
     embodiment: &str,
-    margin: usize,
-    camera: (usize, usize),
+    lc: &LoopConfig,
+    timing: &mut Timing,
 ) -> Result<Rollout, String> {
     let tips = TipConvention::HatQuirk;
-    let mut ctl = ExactController::new(kit, &st.q0, tips).map_err(|e| e.to_string())?;
-    let mut sim =
-        Sim::new(kit, st.scene.clone(), SimConfig::default(), &st.q0).map_err(|e| e.to_string())?;
+    let cfg = SimConfig::default();
+    let mut ctl =
+        controller(&lc.control, kit, &st.q0, tips, cfg.dt_s).map_err(|e| e.to_string())?;
+    let mut sim = Sim::new(kit, st.scene.clone(), cfg, &st.q0).map_err(|e| e.to_string())?;
     let limit = st.duration_s + LIMIT_TAIL_S;
     let head_rot6d: [f64; 6] = std::array::from_fn(|k| frames.first().map_or(0.0, |f| f.state[k]));
-    let (cw, ch) = camera;
+    let (cw, ch) = lc.camera;
     let cam = Camera::looking(
         cw,
         ch,
@@ -108,22 +148,26 @@ pub(crate) fn rollout(
     let cloth = Cloth::new(&st.scene.background);
     let look = hp_world::world::look(&st.scene.object);
     let mut img = vec![0u8; cw * ch * 3];
-    let every = model.chunk.saturating_sub(margin).max(1);
-    let mut chunk: Vec<[f64; DIM]> = Vec::new();
-    let mut at = 0usize;
+    let every = match lc.ensemble_k {
+        Some(_) => 1,
+        None => model.chunk.saturating_sub(lc.margin).max(1),
+    };
+    // The live chunks: (the step they were predicted at, the chunk).
+    let mut chunks: Vec<(usize, Vec<[f64; DIM]>)> = Vec::new();
     let mut step = 0usize;
+    let mut queries = 0usize;
     let mut target = st.q0.clone();
+    let clock = std::time::Instant::now;
     while sim.t_s() + 1e-9 < limit && !sim.succeeded() {
-        match &model.kind {
-            Kind::Hold => {}
-            Kind::Oracle => {
-                if let Some(f) = frames.get(step) {
-                    target = ctl.target(&f.action).map_err(|e| e.to_string())?;
-                }
-            }
+        let action: Option<[f64; DIM]> = match &model.kind {
+            Kind::Hold => None,
+            // The recorded actions, the last one held past the episode's end.
+            Kind::Oracle => frames.get(step).or(frames.last()).map(|f| f.action),
             Kind::Checkpoint(b) => {
-                if step.is_multiple_of(every) || at >= chunk.len() {
+                let stale = chunks.last().is_none_or(|(s, c)| step >= s + c.len());
+                if step.is_multiple_of(every) || stale {
                     let (loaded, enc) = &**b;
+                    let t0 = clock();
                     render::scene(
                         &mut img,
                         cw,
@@ -135,6 +179,7 @@ pub(crate) fn rollout(
                         &sim.object_m(),
                     );
                     draw_robot(&mut img, cw, 0, &cam, kit, sim.q()).map_err(|e| e.to_string())?;
+                    let t1 = clock();
                     let maps = enc
                         .maps_rgb(
                             &loaded.config.model,
@@ -147,6 +192,7 @@ pub(crate) fn rollout(
                             false,
                         )
                         .map_err(|e| e.to_string())?;
+                    let t2 = clock();
                     let state = kit
                         .robot
                         .unified_state(sim.q(), head_rot6d, tips)
@@ -154,30 +200,59 @@ pub(crate) fn rollout(
                     let p = loaded
                         .predict(&maps, &state, embodiment)
                         .map_err(|e| format!("model `{}`: {e}", model.name))?;
-                    chunk = p.unified.iter().map(|u| to54(u)).collect();
-                    at = 0;
+                    timing.render_s += (t1 - t0).as_secs_f64();
+                    timing.encode_s += (t2 - t1).as_secs_f64();
+                    timing.predict_s += t2.elapsed().as_secs_f64();
+                    queries += 1;
+                    if lc.ensemble_k.is_none() {
+                        chunks.clear();
+                    }
+                    chunks.push((step, p.unified.iter().map(|u| to54(u)).collect()));
                 }
-                if let Some(u) = chunk.get(at) {
-                    target = ctl.target(u).map_err(|e| e.to_string())?;
+                match lc.ensemble_k {
+                    None => chunks
+                        .last()
+                        .and_then(|(s, c)| c.get(step - s).or(c.last()).copied()),
+                    Some(k) => {
+                        chunks.retain(|(s, c)| step < s + c.len());
+                        hp_policy::ensemble::temporal_ensemble(&chunks, step, k)
+                    }
                 }
-                at += 1;
             }
+        };
+        if let Some(u) = action {
+            let t0 = clock();
+            target = ctl.target(&u).map_err(|e| e.to_string())?;
+            timing.control_s += t0.elapsed().as_secs_f64();
         }
+        let t0 = clock();
         sim.step(&target);
+        timing.sim_s += t0.elapsed().as_secs_f64();
         step += 1;
     }
+    timing.queries += queries;
+    timing.steps += step;
     // A failed rollout whose controller missed most of its targets is `unreachable`.
+    let (ctl_steps, unreachable_steps) = ctl.counts();
     let outcome = match sim.outcome() {
         Outcome::Success => Outcome::Success,
-        _ if 2 * ctl.unreachable_steps > ctl.steps.max(1) => Outcome::Unreachable,
+        _ if 2 * unreachable_steps > ctl_steps.max(1) => Outcome::Unreachable,
         o => o,
     };
     Ok(Rollout {
         outcome,
         placement: st.scene.placement,
         steps: step,
-        unreachable_steps: ctl.unreachable_steps,
+        unreachable_steps,
+        queries,
     })
+}
+
+/// A rollout as `metrics.json`'s `closed_loop.rollouts` row (and `evaluate rollout`'s line).
+pub(crate) fn row(model: &Model, episode: &str, axis: &str, st: &SceneTruth, r: &Rollout) -> Value {
+    serde_json::json!({"model": model.name, "episode": episode, "axis": axis,
+        "task": st.scene.task, "placement": st.scene.placement, "outcome": r.outcome.name(),
+        "steps": r.steps, "unreachable_steps": r.unreachable_steps, "policy_queries": r.queries})
 }
 
 /// Success per model and axis (and `all`), with Wilson intervals and outcome counts.

@@ -21,6 +21,7 @@
 //! `report.md` and `report.html` (the same tables with SVG plots: success and goal error per
 //! axis, the placement heat maps; self-contained, no script). The tables are grouped in plain Rust, not polars: see ARCHITECTURE.md.
 
+mod cli;
 mod closed;
 mod html;
 mod metrics;
@@ -132,6 +133,18 @@ fn description() -> StageDescription {
         "WxH of the head camera rendered for closed-loop rollouts (synth's robot_camera)",
     )
     .param(
+        "controller",
+        ParamType::String,
+        Some(json!("authors")),
+        "closed-loop controller from actions to joints: authors (their filters and pink steps at 60 Hz, retarget's authors mode) or exact (arm IK to convergence)",
+    )
+    .param(
+        "temporal_ensemble",
+        ParamType::Float,
+        Some(json!(0.0)),
+        "closed loops: 0 = replan every chunk − replan_margin steps; k > 0 = ACT's temporal ensembling (query every step, chunks averaged with weights exp(−k·i), ACT's k = 0.01)",
+    )
+    .param(
         "sweep",
         ParamType::String,
         Some(json!("")),
@@ -140,6 +153,10 @@ fn description() -> StageDescription {
 }
 
 fn main() -> ExitCode {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.first().map(String::as_str) == Some("rollout") {
+        return cli::main(&args[1..]);
+    }
     stage_main(description(), run)
 }
 
@@ -255,24 +272,17 @@ fn models(job: &Job) -> Result<Vec<Model>, StageError> {
     let weights = PathBuf::from(job.param_str("weights")?);
     if job.has_input("checkpoints") {
         for item in job.artifact_inputs("checkpoints")? {
-            let loaded = Loaded::load(&item.path, &device)
-                .map_err(|e| StageError::bad_input(&item.path, None, e.to_string()))?;
             let w = (!weights.as_os_str().is_empty()).then_some(weights.as_path());
-            let enc = ImageEncoder::for_model(&loaded.config.model, w, &device).map_err(|e| {
-                StageError::bad_input(&item.path, None, format!("{e} (parameter `weights`)"))
-            })?;
             let name = item
                 .source
                 .rsplit_once('.')
                 .map_or(item.source.as_str(), |(stage, _)| stage)
                 .to_string();
-            out.push(Model {
-                name,
-                source: item.source.clone(),
-                params: item.params.clone().into_iter().collect(),
-                chunk: loaded.config.model.chunk,
-                kind: Kind::Checkpoint(Box::new((loaded, enc))),
-            });
+            let mut m = load_checkpoint(&item.path, w, &device, name)
+                .map_err(|e| StageError::bad_input(&item.path, None, e))?;
+            m.source = item.source.clone();
+            m.params = item.params.clone().into_iter().collect();
+            out.push(m);
         }
     }
     let chunk = job.param_i64("baseline_chunk")?.max(1) as usize;
@@ -300,6 +310,26 @@ fn models(job: &Job) -> Result<Vec<Model>, StageError> {
         ));
     }
     Ok(out)
+}
+
+/// A checkpoint folder as a model named `name` (its encoder from `weights` where the
+/// checkpoint uses DINOv2).
+fn load_checkpoint(
+    path: &Path,
+    weights: Option<&Path>,
+    device: &Device,
+    name: String,
+) -> Result<Model, String> {
+    let loaded = Loaded::load(path, device).map_err(|e| e.to_string())?;
+    let enc = ImageEncoder::for_model(&loaded.config.model, weights, device)
+        .map_err(|e| format!("{e} (parameter `weights`)"))?;
+    Ok(Model {
+        name,
+        source: path.display().to_string(),
+        params: serde_json::Map::new(),
+        chunk: loaded.config.model.chunk,
+        kind: Kind::Checkpoint(Box::new((loaded, enc))),
+    })
 }
 
 /// The JPEGs of the image rows in `rows` (sorted), read in one pass.
@@ -361,6 +391,34 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             .unwrap_or("640x480"),
     )
     .ok_or_else(|| StageError::internal("parameter `rollout_camera`: want WxH, e.g. 640x480"))?;
+    let control = job
+        .params
+        .get("controller")
+        .and_then(Value::as_str)
+        .unwrap_or("authors")
+        .to_string();
+    if !matches!(control.as_str(), "authors" | "exact") {
+        return Err(StageError::internal(format!(
+            "parameter `controller`: `{control}` is not authors or exact"
+        )));
+    }
+    let ensemble = job
+        .params
+        .get("temporal_ensemble")
+        .and_then(Value::as_f64)
+        .unwrap_or(0.0);
+    if !(ensemble >= 0.0 && ensemble.is_finite()) {
+        return Err(StageError::internal(format!(
+            "parameter `temporal_ensemble`: {ensemble} is not a finite k ≥ 0"
+        )));
+    }
+    let lc = closed::LoopConfig {
+        margin,
+        camera,
+        control: control.clone(),
+        ensemble_k: (ensemble > 0.0).then_some(ensemble),
+    };
+    let mut timing = closed::Timing::default();
     if closed_loop && !job.has_input("truth") {
         return Err(StageError::internal(
             "closed_loop needs the raw test logs: connect `truth`",
@@ -434,13 +492,11 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             }
             let kit = &kits[&meta.embodiment];
             for (k, m) in models.iter().enumerate() {
-                let r = closed::rollout(m, kit, st, &frames, &meta.embodiment, margin, camera)
+                let r = closed::rollout(m, kit, st, &frames, &meta.embodiment, &lc, &mut timing)
                     .map_err(|x| {
                         StageError::bad_input(&e.path, None, format!("closed loop: {x}"))
                     })?;
-                rollout_rows.push(json!({"model": m.name, "episode": e.id, "axis": AXES[axis],
-                    "task": st.scene.task, "placement": st.scene.placement, "outcome": r.outcome.name(),
-                    "steps": r.steps, "unreachable_steps": r.unreachable_steps}));
+                rollout_rows.push(closed::row(m, &e.id, AXES[axis], st, &r));
                 report.count("rollouts", 1);
                 rollouts.push((k, axis, r));
             }
@@ -545,9 +601,24 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     table::write_chunks(&out.join("chunks.parquet"), kept)?;
     let mut metrics = summarize(&rows, &models, job, &truth)?;
     if closed_loop {
+        tracing::info!(
+            "closed loop: {} rollouts, {} steps, {} policy queries; render {:.1} s, encode {:.1} s, predict {:.1} s, controller {:.1} s, simulator {:.1} s",
+            rollouts.len(),
+            timing.steps,
+            timing.queries,
+            timing.render_s,
+            timing.encode_s,
+            timing.predict_s,
+            timing.control_s,
+            timing.sim_s
+        );
         metrics["closed_loop"] = json!({
+            "temporal_ensemble": lc.ensemble_k,
             "time_limit": format!("the recorded duration + {} s", closed::LIMIT_TAIL_S),
-            "controller": "exact (arm IK to convergence, closure fitted to the fingertips)",
+            "controller": match control.as_str() {
+                "exact" => "exact (arm IK to convergence, closure fitted to the fingertips)",
+                _ => "authors (wrist filter, pink steps and output low-pass at 60 Hz; fingertip low-pass, closure fitted)",
+            },
             "by_axis": closed::tables(&models, &rollouts, &AXES),
             "placement_heatmap": closed::heatmap(&models, &rollouts),
             "rollouts": rollout_rows,

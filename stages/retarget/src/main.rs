@@ -47,11 +47,10 @@ use std::path::Path;
 use std::process::ExitCode;
 use std::sync::Arc;
 
-use hp_core::filters::{ConstrainedSe3LowPass, LowPass};
+use hp_core::filters::LowPass;
 use hp_core::geometry::angle_between;
-use hp_core::geometry::frame::{Link, Pelvis};
 use hp_core::hand::{HandOptions, HandRetargeter, HandSolution};
-use hp_core::ik::{ArmChain, IkOptions, PinkOptions};
+use hp_core::ik::{ArmChain, AuthorsArm, IkOptions};
 use hp_core::kinematics::{Robot, RobotKind, Side, TipConvention};
 use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
 use hp_episode::ListCol;
@@ -370,22 +369,13 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     ];
     let qpos26_names = robot.qpos26_names().map_err(StageError::from_error)?;
     let mut hand_warm: [Option<[f64; 6]>; 2] = [None, None];
-    // The authors' controller state: filters, joints (arms start at 0, as their body).
-    let pink = PinkOptions::default();
-    let mut wrist_filter = [
-        ConstrainedSe3LowPass::<Pelvis, Link>::new(0.5),
-        ConstrainedSe3LowPass::<Pelvis, Link>::new(0.5),
+    // The authors' controller (`hp_core::ik::AuthorsArm`): arms start at q = 0 clamped
+    // into the limits, as their body; the landmarks' low-pass.
+    let mut ctrl = [
+        AuthorsArm::new(&arms[0], &vec![0.0; arms[0].dof()]).map_err(StageError::from_error)?,
+        AuthorsArm::new(&arms[1], &vec![0.0; arms[1].dof()]).map_err(StageError::from_error)?,
     ];
     let mut landmark_filter = [LowPass::new(0.5), LowPass::new(0.5)];
-    let mut q_ctrl: [Vec<f64>; 2] = [vec![0.0; arms[0].dof()], vec![0.0; arms[1].dof()]];
-    if authors {
-        for s in 0..2 {
-            // Their posture target and start: q = 0 clamped into the limits.
-            for (k, v) in q_ctrl[s].iter_mut().enumerate() {
-                *v = v.clamp(arms[s].limits[k].0, arms[s].limits[k].1);
-            }
-        }
-    }
 
     let mut warm: [Option<Vec<f64>>; 2] = [None, None];
     let mut rows: Vec<Row> = Vec::with_capacity(frames.len());
@@ -420,13 +410,9 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 }
             };
             let sol = if authors {
-                let filtered = wrist_filter[s].next(&target);
-                let q0 = q_ctrl[s].clone();
-                match arm.pink_step(&q0, &filtered, &pink) {
-                    Ok(dq) => {
-                        // q + Δq, then the output low-pass interp(q_prev, q, 0.5).
-                        let q: Vec<f64> = q0.iter().zip(&dq).map(|(a, d)| a + 0.5 * d).collect();
-                        q_ctrl[s] = q.clone();
+                match ctrl[s].step(arm, &target) {
+                    Ok(q) => {
+                        let q = q.to_vec();
                         let at_limit = q
                             .iter()
                             .zip(&arm.limits)
@@ -445,7 +431,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                     }
                     Err(e) => {
                         row.bad_target = Some(format!("{side} wrist: {e}"));
-                        row.q[s] = q0;
+                        row.q[s] = ctrl[s].q.clone();
                         continue;
                     }
                 }
