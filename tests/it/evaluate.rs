@@ -568,7 +568,14 @@ fn closed_loop_rollouts_are_scored_per_axis() {
     assert_eq!(te.len(), 2, "{te:?}");
     assert_eq!(te[0]["policy_queries"], te[0]["steps"], "{te:?}");
     let t = &te[1]["timings"];
-    for k in ["render_s", "encode_s", "predict_s", "controller_s", "simulator_s", "rollouts_per_min"] {
+    for k in [
+        "render_s",
+        "encode_s",
+        "predict_s",
+        "controller_s",
+        "simulator_s",
+        "rollouts_per_min",
+    ] {
         assert!(t[k].as_f64().is_some_and(|x| x >= 0.0), "{k}: {t}");
     }
     assert_eq!(
