@@ -419,6 +419,30 @@ def check_episode(ck: Checker, root: Path, rec: dict, summary: list[str], byte_r
     else:
         extra = sorted(e for e in data if e.startswith(("/world/predicted", "/world/recorded")))
         ck.expect(not extra, f"{extra[:3]} present but the index lists no predicted_models")
+    # evaluate's recorded closed-loop rollouts: per model the robot, object and held hand
+    # every step, the plans and head-camera images at the replanning steps, the outcome.
+    rolled = rec.get("rollouts") or {}
+    for md, r in sorted(rolled.items()):
+        steps = int(r["steps"])
+        c = rows(f"/world/rollout/{md}/skeleton", "LineStrips3D:strips", "rollout_step", steps, inner=2)
+        if c is not None and len(c.cat(c.lengths)):
+            ck.expect(bool((c.cat(c.lengths) >= 1).all()), f"/world/rollout/{md}/skeleton: a row without strips")
+        rows(f"/world/rollout/{md}/object", "Points3D:positions", "rollout_step", steps, per_row=1)
+        rows(f"/rollout/{md}/held", "Scalars:scalars", "rollout_step", steps, per_row=1)
+        if int(r["plans"]):
+            for s in ("left", "right"):
+                rows(f"/world/rollout/{md}/plan/{s}_wrist", "LineStrips3D:strips", "rollout_step", int(r["plans"]), per_row=1, exact_index=False, index_bound=steps)
+        ck.expect(int(r["images"]) >= 1, f"rollout {md}: no head-camera image")
+        ic = rows(f"/rollout/{md}/camera", "EncodedImage:blob", "rollout_step", int(r["images"]), per_row=1, exact_index=False, index_bound=steps)
+        if ic is not None:
+            ck.expect(bool(ic.cat(ic.jpeg_soi).astype(bool).all()), f"/rollout/{md}/camera: a blob that is not a JPEG")
+        oc = component(ck, data, f"/rollout/{md}/outcome", "TextLog:text")
+        expected.add(f"/rollout/{md}/outcome")
+        if oc is not None:
+            ck.expect(oc.temporal_rows == 1, f"/rollout/{md}/outcome: {oc.temporal_rows} rows, expected 1")
+    if not rolled:
+        extra = sorted(e for e in data if e.startswith(("/world/rollout", "/rollout/")))
+        ck.expect(not extra, f"{extra[:3]} present but the index lists no rollouts")
     cams = ["left", "right"] if stereo else ["left"]
     blob_bytes = 0
 
@@ -468,6 +492,8 @@ def check_episode(ck: Checker, root: Path, rec: dict, summary: list[str], byte_r
     version = file_version(path)
     ck.expect(version is not None, "not an RRD file (no RRF2 header)")
     pred = (" predicted=" + ",".join(f"{md}x{rec['predicted_points'][md]}" for md in models)) if models else ""
+    if rolled:
+        pred += " rollouts=" + ",".join(f"{md}:{r['outcome']}x{r['steps']}" for md, r in sorted(rolled.items()))
     summary.append(
         f"{rec['file']:<28} {rec['embodiment']:<14} frames={n} images={n_img}{' stereo' if stereo else ''}"
         f"{' hand' if rec.get('hand_keypoints') else ''}{' robot' if rec.get('robot_skeleton') else ''}"

@@ -125,6 +125,14 @@ def main() -> None:
         recs = json.loads(ve.read_text())["recordings"]
         if not recs or not all(r.get("predicted_models") and r.get("predicted_points") for r in recs):
             fail.append(f"visualize-eval: recordings without predicted chunks: {[r['file'] for r in recs]}")
+        em = build / "out/evaluate/report/metrics.json"
+        if em.is_file() and "closed_loop" in json.loads(em.read_text()):
+            names = sorted(x["name"] for x in json.loads(em.read_text())["models"])
+            if not all(sorted((r.get("rollouts") or {}).keys()) == names for r in recs):
+                fail.append(f"visualize-eval: recordings without every model's rollout {names}: "
+                            f"{[(r['file'], sorted((r.get('rollouts') or {}).keys())) for r in recs]}")
+        if not (build / "out/evaluate/report/rollouts.parquet").is_file():
+            fail.append("evaluate: no rollouts.parquet")
     vis = build / "out/visualize/recordings/index.json"
     if "visualize" in stages and "retarget-human" in stages and vis.is_file():
         recs = json.loads(vis.read_text())["recordings"]

@@ -432,13 +432,10 @@ fn a_matrix_of_train_instances_is_compared_per_axis() {
 #[test]
 fn closed_loop_rollouts_are_scored_per_axis() {
     let case = Case::new("evaluate-closed");
-    let demo = demo_with_test_set(&case, 2, 9).replace(
-        "baselines = [\"oracle\", \"hold\"]",
-        "baselines = [\"oracle\", \"hold\"], closed_loop = true",
-    );
+    let demo = demo_with_test_set(&case, 2, 9);
     assert!(
         demo.contains("closed_loop = true"),
-        "the demo's evaluate params changed"
+        "the demo's evaluate has closed loops"
     );
     case.manifest(&demo);
     let r = case.pipeline(&["run", "evaluate"]);
@@ -512,11 +509,65 @@ fn closed_loop_rollouts_are_scored_per_axis() {
         html.contains("id=\"table-closed-loop\"") && html.contains("2/2 [34, 100]"),
         "closed loop in report.html"
     );
+    // In a real browser: the closed-loop heat maps, one per model, nine cells each.
+    let (ok, dom, log) = chromium(&case.dir, &out.join("report.html"), &["--dump-dom"]);
+    assert!(ok, "{log}");
+    for model in ["train", "oracle", "hold"] {
+        assert_eq!(
+            dom.matches(&format!("id=\"heatmap-closed-loop-{model}\""))
+                .count(),
+            1,
+            "{model}"
+        );
+    }
+    assert_eq!(
+        dom.matches("class=\"cell\"").count(),
+        2 * 3 * 9,
+        "heat-map cells"
+    );
     // The same rollouts again: identical.
     let before = std::fs::read(out.join("metrics.json")).unwrap();
     let r = case.pipeline(&["run", "evaluate", "--force"]);
     assert_eq!(r.code, 0, "{}", r.stderr);
     assert_eq!(std::fs::read(out.join("metrics.json")).unwrap(), before);
+    // The recorded rollouts (the episodes whose chunks are kept, every model) drawn by
+    // `visualize`: the robot every step and the final state (steps + 1), head-camera
+    // images, the outcome of the metrics' row.
+    let r = case.pipeline(&["run", "visualize-eval"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let index: J = serde_json::from_str(
+        &std::fs::read_to_string(
+            case.dir
+                .join("build/out/visualize-eval/recordings/index.json"),
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    let mut drawn = 0;
+    for rec in index["recordings"].as_array().unwrap() {
+        let rolled = rec["rollouts"].as_object().unwrap();
+        let chunked = !rec["predicted_models"].as_array().unwrap().is_empty();
+        assert_eq!(!rolled.is_empty(), chunked, "{rec}");
+        for (model, v) in rolled {
+            let row = rows
+                .iter()
+                .find(|x| x["model"] == model.as_str() && x["episode"] == rec["episode"])
+                .unwrap();
+            assert_eq!(v["outcome"], row["outcome"], "{model}: {v}");
+            assert_eq!(v["steps"].as_u64(), row["steps"].as_u64().map(|s| s + 1));
+            assert!(v["images"].as_u64().unwrap() >= 1, "{v}");
+            let plans = v["plans"].as_u64().unwrap();
+            assert_eq!(plans > 0, model == "train", "{model}: {v}");
+            drawn += 1;
+        }
+        assert!(
+            case.dir
+                .join("build/out/visualize-eval/recordings")
+                .join(rec["file"].as_str().unwrap())
+                .is_file()
+        );
+    }
+    assert!(drawn >= 3, "no recorded rollouts drawn: {index}");
     // One rollout alone, by its scene id (the episode id), outside the pipeline: the same
     // row, for the checkpoint and both baselines.
     let episodes = case.dir.join("build/out/robot_test/episodes");

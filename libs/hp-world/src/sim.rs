@@ -218,6 +218,11 @@ impl<'k> Sim<'k> {
         self.object_m
     }
 
+    /// The hand holding the object now (0 left, 1 right), if any.
+    pub fn held(&self) -> Option<usize> {
+        self.hold.as_ref().map(|h| h.hand)
+    }
+
     /// The hands where FK puts them, with their closure from the finger joints (the
     /// inverse of `kit::hand_q`).
     pub fn hands(&self) -> [HandPose; 2] {

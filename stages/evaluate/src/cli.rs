@@ -192,6 +192,7 @@ fn one(
         &meta.embodiment,
         lc,
         timing,
+        None,
     )?;
     Ok(closed::row(model, &id, &axis, &st, &r))
 }

@@ -118,8 +118,32 @@ impl Timing {
     }
 }
 
+/// A recorded rollout (for `visualize`): the simulator's state before every step and at
+/// the end, and every `chunk − replan_margin` steps the head camera (JPEG) and, for a
+/// checkpoint, the chunk it predicted there.
+#[derive(Default)]
+pub(crate) struct Trace {
+    pub steps: Vec<TraceStep>,
+}
+
+pub(crate) struct TraceStep {
+    /// The full configuration (the robot's URDF joints, in `Robot::model.q_names` order).
+    pub q: Vec<f64>,
+    /// The object's position (m, pelvis frame).
+    pub object_m: [f64; 3],
+    /// The hand holding the object (0 left, 1 right).
+    pub held: Option<usize>,
+    pub plan: Option<Vec<[f64; DIM]>>,
+    pub jpeg: Option<Vec<u8>>,
+}
+
+/// JPEG quality of the recorded head-camera images.
+const TRACE_JPEG_QUALITY: u8 = 75;
+
 /// One rollout of `model` in `st`'s scene. `frames` are the recorded episode's (the
-/// oracle's actions, the head orientation of the state).
+/// oracle's actions, the head orientation of the state). With `trace`, the rollout is
+/// recorded into it (the same rollout: recording changes nothing it computes).
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn rollout(
     model: &Model,
     kit: &Kit,
@@ -128,6 +152,7 @@ pub(crate) fn rollout(
     embodiment: &str,
     lc: &LoopConfig,
     timing: &mut Timing,
+    mut trace: Option<&mut Trace>,
 ) -> Result<Rollout, String> {
     let tips = TipConvention::HatQuirk;
     let cfg = SimConfig::default();
@@ -148,9 +173,14 @@ pub(crate) fn rollout(
     let cloth = Cloth::new(&st.scene.background);
     let look = hp_world::world::look(&st.scene.object);
     let mut img = vec![0u8; cw * ch * 3];
+    let nominal = model.chunk.saturating_sub(lc.margin).max(1);
     let every = match lc.ensemble_k {
         Some(_) => 1,
-        None => model.chunk.saturating_sub(lc.margin).max(1),
+        None => nominal,
+    };
+    let draw = |img: &mut [u8], sim: &Sim| -> Result<(), String> {
+        render::scene(img, cw, 0, &cam, &kit.table, &cloth, &look, &sim.object_m());
+        draw_robot(img, cw, 0, &cam, kit, sim.q()).map_err(|e| e.to_string())
     };
     // The live chunks: (the step they were predicted at, the chunk).
     let mut chunks: Vec<(usize, Vec<[f64; DIM]>)> = Vec::new();
@@ -159,6 +189,8 @@ pub(crate) fn rollout(
     let mut target = st.q0.clone();
     let clock = std::time::Instant::now;
     while sim.t_s() + 1e-9 < limit && !sim.succeeded() {
+        let mut rendered = false;
+        let mut planned: Option<Vec<[f64; DIM]>> = None;
         let action: Option<[f64; DIM]> = match &model.kind {
             Kind::Hold => None,
             // The recorded actions, the last one held past the episode's end.
@@ -168,17 +200,8 @@ pub(crate) fn rollout(
                 if step.is_multiple_of(every) || stale {
                     let (loaded, enc) = &**b;
                     let t0 = clock();
-                    render::scene(
-                        &mut img,
-                        cw,
-                        0,
-                        &cam,
-                        &kit.table,
-                        &cloth,
-                        &look,
-                        &sim.object_m(),
-                    );
-                    draw_robot(&mut img, cw, 0, &cam, kit, sim.q()).map_err(|e| e.to_string())?;
+                    draw(&mut img, &sim)?;
+                    rendered = true;
                     let t1 = clock();
                     let maps = enc
                         .maps_rgb(
@@ -207,7 +230,11 @@ pub(crate) fn rollout(
                     if lc.ensemble_k.is_none() {
                         chunks.clear();
                     }
-                    chunks.push((step, p.unified.iter().map(|u| to54(u)).collect()));
+                    let c: Vec<[f64; DIM]> = p.unified.iter().map(|u| to54(u)).collect();
+                    if trace.is_some() {
+                        planned = Some(c.clone());
+                    }
+                    chunks.push((step, c));
                 }
                 match lc.ensemble_k {
                     None => chunks
@@ -220,6 +247,19 @@ pub(crate) fn rollout(
                 }
             }
         };
+        if let Some(tr) = trace.as_deref_mut() {
+            let (plan, jpeg) = if step.is_multiple_of(nominal) {
+                if !rendered {
+                    draw(&mut img, &sim)?;
+                }
+                let j = hp_episode::jpeg::encode_rgb(&img, cw, ch, TRACE_JPEG_QUALITY)
+                    .map_err(|e| e.to_string())?;
+                (planned, Some(j))
+            } else {
+                (None, None)
+            };
+            tr.steps.push(trace_step(&sim, plan, jpeg));
+        }
         if let Some(u) = action {
             let t0 = clock();
             target = ctl.target(&u).map_err(|e| e.to_string())?;
@@ -229,6 +269,9 @@ pub(crate) fn rollout(
         sim.step(&target);
         timing.sim_s += t0.elapsed().as_secs_f64();
         step += 1;
+    }
+    if let Some(tr) = trace {
+        tr.steps.push(trace_step(&sim, None, None));
     }
     timing.queries += queries;
     timing.steps += step;
@@ -246,6 +289,17 @@ pub(crate) fn rollout(
         unreachable_steps,
         queries,
     })
+}
+
+fn trace_step(sim: &Sim, plan: Option<Vec<[f64; DIM]>>, jpeg: Option<Vec<u8>>) -> TraceStep {
+    let o = sim.object_m();
+    TraceStep {
+        q: sim.q().to_vec(),
+        object_m: [o.x, o.y, o.z],
+        held: sim.held(),
+        plan,
+        jpeg,
+    }
 }
 
 /// A rollout as `metrics.json`'s `closed_loop.rollouts` row (and `evaluate rollout`'s line).

@@ -1,7 +1,8 @@
 //! `report.html`: one self-contained page (inline CSS and SVG, no script, no external
 //! resource) with the tables of `report.md` and vector plots with axis labels and
 //! legends: success per axis with its Wilson interval, goal error per axis, the
-//! placement heat map of each model, and with `sweep` success and goal error against
+//! placement heat map of each model (and, with `closed_loop`, the closed-loop table and
+//! heat maps, `heatmap-closed-loop-<model>`), and with `sweep` success and goal error against
 //! one embodiment's training episodes (`plot-sweep-*`). Element ids (`table-*`, `plot-*`, `heatmap-*`) are
 //! stable for tests and for linking.
 
@@ -172,23 +173,31 @@ fn bars(
 }
 
 /// One model's 3×3 placement grid, coloured by success rate.
-fn heatmap(m: &Value, model: &str, label: &str) -> String {
+/// A 3×3 placement heat map of `grids[model]` (cells `{successes, <count>, rate}`), as
+/// `<svg id="<prefix>-<model>">`: the offline success proxy (`heatmap`, count `scored`) or
+/// the closed-loop success (`heatmap-closed-loop`, count `rollouts`).
+fn heatmap(
+    grids: &Value,
+    model: &str,
+    label: &str,
+    (prefix, what, count): (&str, &str, &str),
+) -> String {
     let (cell, l, t) = (90.0, 80.0, 40.0);
     let (w, h) = (l + 3.0 * cell + 150.0, t + 3.0 * cell + 50.0);
-    let id = format!("heatmap-{}", esc(model));
+    let id = format!("{prefix}-{}", esc(model));
     let mut s = String::new();
     let _ = write!(
         s,
-        r#"<svg id="{id}" class="heatmap" xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {w} {h}" width="{w}" height="{h}" role="img"><title>success per placement cell: {}</title>"#,
+        r#"<svg id="{id}" class="heatmap" xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {w} {h}" width="{w}" height="{h}" role="img"><title>{what} per placement cell: {}</title>"#,
         esc(model)
     );
     let _ = write!(
         s,
-        r#"<text class="plot-title" x="{}" y="22" text-anchor="middle">{}: success per placement cell</text>"#,
+        r#"<text class="plot-title" x="{}" y="22" text-anchor="middle">{}: {what} per placement cell</text>"#,
         l + 1.5 * cell,
         esc(label)
     );
-    let grid = m["placement_heatmap"][model].as_array();
+    let grid = grids[model].as_array();
     for r in 0..3 {
         for c in 0..3 {
             let v = grid.and_then(|g| g.get(r)).and_then(|row| row.get(c));
@@ -208,7 +217,7 @@ fn heatmap(m: &Value, model: &str, label: &str) -> String {
             };
             let label = match (rate, v) {
                 (Some(x), Some(v)) => {
-                    format!("{:.0} % ({}/{})", 100.0 * x, v["successes"], v["scored"])
+                    format!("{:.0} % ({}/{})", 100.0 * x, v["successes"], v[count])
                 }
                 _ => "–".into(),
             };
@@ -436,7 +445,23 @@ svg { display: block; margin: 1em 0 2em; font-size: 12px; }
     }
     s += "<h2>Success per placement cell</h2>";
     for (model, label) in models {
-        s += &heatmap(m, model, label);
+        s += &heatmap(
+            &m["placement_heatmap"],
+            model,
+            label,
+            ("heatmap", "success", "scored"),
+        );
+    }
+    if m["closed_loop"].is_object() {
+        s += "<h2>Closed-loop success per placement cell (simulator)</h2>";
+        for (model, label) in models {
+            s += &heatmap(
+                &m["closed_loop"]["placement_heatmap"],
+                model,
+                label,
+                ("heatmap-closed-loop", "closed-loop success", "rollouts"),
+            );
+        }
     }
     s += "</body></html>\n";
     s

@@ -36,7 +36,9 @@ use candle_core::Device;
 use hp_core::kinematics::Side;
 use hp_core::layout::DIM;
 use hp_core::stage::stage_main;
-use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
+use hp_core::{
+    EpisodeInput, Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport,
+};
 use hp_episode::{ChannelOrder, EpisodeMeta, ImageReader};
 use hp_policy::checkpoint::Loaded;
 use hp_policy::vision::ImageEncoder;
@@ -112,7 +114,7 @@ fn description() -> StageDescription {
         "record_chunks",
         ParamType::Int,
         Some(json!(4)),
-        "test episodes (a seeded sample by id) whose predicted chunks go to chunks.parquet, for `visualize`",
+        "test episodes (a seeded sample by id) whose predicted chunks go to chunks.parquet and, with closed_loop, whose rollouts go to rollouts.parquet, for `visualize`",
     )
     .param(
         "weights",
@@ -312,6 +314,11 @@ fn models(job: &Job) -> Result<Vec<Model>, StageError> {
     Ok(out)
 }
 
+/// The seeded key that picks the episodes whose chunks (and rollouts) are recorded.
+fn chunk_key(id: &str) -> u64 {
+    hp_core::rng::Rng::keyed(0, id.as_bytes(), 0, 0).next_u64()
+}
+
 /// A checkpoint folder as a model named `name` (its encoder from `weights` where the
 /// checkpoint uses DINOv2).
 fn load_checkpoint(
@@ -432,10 +439,37 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let mut kits: BTreeMap<String, hp_world::kit::Kit> = BTreeMap::new();
     let mut rollouts: Vec<(usize, usize, closed::Rollout)> = Vec::new();
     let mut rollout_rows: Vec<Value> = Vec::new();
-    for e in job.collection("episodes")? {
-        let e = e?;
-        let meta: EpisodeMeta = hp_episode::read_meta(&e.path)
-            .map_err(|x| StageError::bad_input(&e.path, None, x.to_string()))?;
+    let episodes: Vec<(EpisodeInput, EpisodeMeta)> = job
+        .collection("episodes")?
+        .map(|e| {
+            let e = e?;
+            let meta: EpisodeMeta = hp_episode::read_meta(&e.path)
+                .map_err(|x| StageError::bad_input(&e.path, None, x.to_string()))?;
+            Ok((e, meta))
+        })
+        .collect::<Result<_, StageError>>()?;
+    // The recorded rollouts: those of the episodes whose chunks are kept (the same seeded
+    // sample: the `record_chunks` smallest keys among the test episodes).
+    let traced: std::collections::BTreeSet<String> = {
+        let mut keys: Vec<(u64, &str)> = episodes
+            .iter()
+            .filter(|(_, m)| {
+                m.labels
+                    .split
+                    .as_deref()
+                    .and_then(|s| s.strip_prefix("test_"))
+                    .is_some_and(|a| AXES.contains(&a))
+            })
+            .map(|(e, _)| (chunk_key(&e.id), e.id.as_str()))
+            .collect();
+        keys.sort_unstable();
+        keys.into_iter()
+            .take(if closed_loop { keep } else { 0 })
+            .map(|(_, id)| id.to_string())
+            .collect()
+    };
+    let mut traces: Vec<table::RolloutTrace> = Vec::new();
+    for (e, meta) in episodes {
         let split = meta.labels.split.clone().unwrap_or_default();
         let Some(axis) = split
             .strip_prefix("test_")
@@ -492,11 +526,27 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             }
             let kit = &kits[&meta.embodiment];
             for (k, m) in models.iter().enumerate() {
-                let r = closed::rollout(m, kit, st, &frames, &meta.embodiment, &lc, &mut timing)
-                    .map_err(|x| {
-                        StageError::bad_input(&e.path, None, format!("closed loop: {x}"))
-                    })?;
+                let mut trace = traced.contains(&e.id).then(closed::Trace::default);
+                let r = closed::rollout(
+                    m,
+                    kit,
+                    st,
+                    &frames,
+                    &meta.embodiment,
+                    &lc,
+                    &mut timing,
+                    trace.as_mut(),
+                )
+                .map_err(|x| StageError::bad_input(&e.path, None, format!("closed loop: {x}")))?;
                 rollout_rows.push(closed::row(m, &e.id, AXES[axis], st, &r));
+                if let Some(t) = trace {
+                    traces.push(table::RolloutTrace {
+                        model: m.name.clone(),
+                        episode: e.id.clone(),
+                        outcome: r.outcome.name(),
+                        trace: t,
+                    });
+                }
                 report.count("rollouts", 1);
                 rollouts.push((k, axis, r));
             }
@@ -565,7 +615,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 .then_some(&f as &dyn Fn(&[f64; DIM]) -> Vec<f32>);
             results.push(score(&actions, &chunks, normalize, grasp, success_mm));
             if keep > 0 {
-                let key = hp_core::rng::Rng::keyed(0, e.id.as_bytes(), 0, 0).next_u64();
+                let key = chunk_key(&e.id);
                 let slot = kept.entry((key, e.id.clone())).or_default();
                 slot.extend(chunks.into_iter().map(|(t, c)| (m.name.clone(), t, c)));
             }
@@ -599,6 +649,8 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     rows.sort_by(|a, b| (a.model, &a.episode).cmp(&(b.model, &b.episode)));
     table::write_episodes(&out.join("episodes.parquet"), &rows, &models)?;
     table::write_chunks(&out.join("chunks.parquet"), kept)?;
+    traces.sort_by(|a, b| (&a.episode, &a.model).cmp(&(&b.episode, &b.model)));
+    table::write_rollouts(&out.join("rollouts.parquet"), &traces)?;
     let mut metrics = summarize(&rows, &models, job, &truth)?;
     if closed_loop {
         tracing::info!(

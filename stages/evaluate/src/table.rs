@@ -249,3 +249,81 @@ pub(crate) fn write_chunks(path: &Path, kept: KeptChunks) -> Result<(), StageErr
         },
     )
 }
+
+/// One recorded closed-loop rollout.
+pub(crate) struct RolloutTrace {
+    pub model: String,
+    pub episode: String,
+    pub outcome: &'static str,
+    pub trace: crate::closed::Trace,
+}
+
+/// `rollouts.parquet`: the recorded rollouts, one row per (episode, model, step) in that
+/// order: `step`, `t_ns` (step × the simulator's period), the full configuration `q`, the
+/// object (`object_m`, pelvis frame), the hand holding it (`held`: 0 left, 1 right, −1
+/// none), the chunk predicted at the step (`plan`, Q × 54, empty where none), the head
+/// camera (`image`, JPEG, empty where none) and the rollout's `outcome` on every row.
+pub(crate) fn write_rollouts(path: &Path, traces: &[RolloutTrace]) -> Result<(), StageError> {
+    let dt_ns = (1e9 * hp_world::sim::SimConfig::default().dt_s).round() as i64;
+    let (mut model, mut episode, mut outcome) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut step, mut t_ns, mut held, mut image) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut q = hp_episode::ListCol::<f64>::new();
+    let mut object = hp_episode::ListCol::<f64>::new();
+    let mut plan = hp_episode::ListCol::<f64>::new();
+    for r in traces {
+        for (k, s) in r.trace.steps.iter().enumerate() {
+            model.push(ByteArray::from(r.model.as_bytes().to_vec()));
+            episode.push(ByteArray::from(r.episode.as_bytes().to_vec()));
+            outcome.push(ByteArray::from(r.outcome.as_bytes().to_vec()));
+            step.push(k as i64);
+            t_ns.push((k as i64).saturating_mul(dt_ns));
+            held.push(s.held.map_or(-1, |h| h as i32));
+            image.push(ByteArray::from(s.jpeg.clone().unwrap_or_default()));
+            q.push(Some(&s.q), false);
+            object.push(Some(&s.object_m), false);
+            let flat: Vec<f64> = s.plan.iter().flatten().flatten().copied().collect();
+            plan.push(Some(&flat), false);
+        }
+    }
+    let message = "message hp_evaluate_rollouts {
+  REQUIRED BYTE_ARRAY model (UTF8);
+  REQUIRED BYTE_ARRAY episode (UTF8);
+  REQUIRED INT64 step;
+  REQUIRED INT64 t_ns;
+  REQUIRED group q (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
+  REQUIRED group object_m (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
+  REQUIRED INT32 held;
+  REQUIRED group plan (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
+  REQUIRED BYTE_ARRAY image;
+  REQUIRED BYTE_ARRAY outcome (UTF8);
+}";
+    write_parquet(
+        path,
+        message,
+        Compression::ZSTD(Default::default()),
+        |k, w| match (k, w) {
+            (0, ColumnWriter::ByteArrayColumnWriter(w)) => {
+                w.write_batch(&model, None, None).map(|_| ())
+            }
+            (1, ColumnWriter::ByteArrayColumnWriter(w)) => {
+                w.write_batch(&episode, None, None).map(|_| ())
+            }
+            (2, ColumnWriter::Int64ColumnWriter(w)) => w.write_batch(&step, None, None).map(|_| ()),
+            (3, ColumnWriter::Int64ColumnWriter(w)) => w.write_batch(&t_ns, None, None).map(|_| ()),
+            (4, w) => q.write(w),
+            (5, w) => object.write(w),
+            (6, ColumnWriter::Int32ColumnWriter(w)) => w.write_batch(&held, None, None).map(|_| ()),
+            (7, w) => plan.write(w),
+            (8, ColumnWriter::ByteArrayColumnWriter(w)) => {
+                w.write_batch(&image, None, None).map(|_| ())
+            }
+            (9, ColumnWriter::ByteArrayColumnWriter(w)) => {
+                w.write_batch(&outcome, None, None).map(|_| ())
+            }
+            _ => Err(parquet::errors::ParquetError::General(format!(
+                "column {k}"
+            ))),
+        },
+    )
+}

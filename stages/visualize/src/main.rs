@@ -7,7 +7,8 @@
 //! Per selected episode, `<id>.rrd` (application `hp-visualize`, recording id = the
 //! episode id). Timelines: `frame` (sequence, the episode's frame index) and `time`
 //! (duration since the first frame); slowed data uses `slow_frame` and `time` (the
-//! slowed clock, α times longer). Entities:
+//! slowed clock, α times longer); `evaluate`'s recorded rollouts use `rollout_step` and
+//! `time` (the simulator's clock, from the episode's first configuration). Entities:
 //!
 //! | entity | archetype | when |
 //! |---|---|---|
@@ -21,6 +22,10 @@
 //! | `/retarget/{left,right}/{pos_err_mm,rot_err_deg}` | Scalars: robot wrist vs the episode's | with `retargeted` |
 //! | `/world/predicted/<model>/{left,right}_wrist` | LineStrips3D: a predicted chunk's wrist path, at its replanning frame | with `evaluation` connected, episodes whose chunks it kept |
 //! | `/world/recorded/{left,right}_wrist_future` | LineStrips3D: the recorded actions' wrist path over the same frames | same |
+//! | `/world/rollout/<model>/skeleton`, `…/object` | LineStrips3D, Points3D per `rollout_step`: the simulated robot by FK and the object | with `evaluation` connected, episodes whose rollouts it recorded (`closed_loop`) |
+//! | `/world/rollout/<model>/plan/{left,right}_wrist` | LineStrips3D: the chunk predicted at a replanning step | same, checkpoints |
+//! | `/rollout/<model>/camera` | EncodedImage: the rendered head camera every replanning step | same |
+//! | `/rollout/<model>/held`, `…/outcome` | Scalars (−1 none, 0 left, 1 right), TextLog at the end | same |
 //! | `/cameras/left`, `/cameras/right` | EncodedImage (JPEG) per image | episodes with images |
 //! | `/state/<field>` | Scalars, one series per dimension | always |
 //! | `/slowed/state/<field>` | Scalars on `slow_frame` | human episodes, with `slowed` connected |
@@ -99,7 +104,7 @@ fn description() -> StageDescription {
         "evaluation",
         PortKind::Artifact,
         "hp.evaluate/1",
-        "the evaluate stage's report: its recorded chunks drawn over the episode's actions",
+        "the evaluate stage's report: its recorded chunks drawn over the episode's actions, and its recorded closed-loop rollouts",
     )
     .optional_input(
         "stats",
@@ -305,11 +310,19 @@ struct Extra<'a> {
     retargeted: Option<&'a Path>,
     /// This episode's predicted chunks (`evaluate`'s chunks.parquet): (model, frame, Q × 54).
     chunks: &'a [(String, usize, Vec<f64>)],
+    /// This episode's recorded closed-loop rollouts (`evaluate`'s rollouts.parquet).
+    rollouts: &'a [RolloutRec],
     variants: Option<&'a Path>,
     augment_frames: usize,
 }
 
-fn episode_blueprint(stereo: bool, slowed: bool, retarget: bool, variants: usize) -> Blueprint {
+fn episode_blueprint(
+    stereo: bool,
+    slowed: bool,
+    retarget: bool,
+    variants: usize,
+    rollouts: &[&str],
+) -> Blueprint {
     let mut cams: Vec<ContainerLike> = vec![
         Spatial2DView::new("left camera")
             .with_origin("/cameras/left")
@@ -345,6 +358,17 @@ fn episode_blueprint(stereo: bool, slowed: bool, retarget: bool, variants: usize
             .map(|k| {
                 Spatial2DView::new(format!("augment v{k}"))
                     .with_origin(format!("/augment/v{k}"))
+                    .into()
+            })
+            .collect();
+        right.push(Horizontal::new(views).into());
+    }
+    if !rollouts.is_empty() {
+        let views: Vec<ContainerLike> = rollouts
+            .iter()
+            .map(|m| {
+                Spatial2DView::new(format!("rollout {m}: head camera"))
+                    .with_origin(format!("/rollout/{m}/camera"))
                     .into()
             })
             .collect();
@@ -468,7 +492,17 @@ fn record_episode(
         None => None,
     };
     Blueprint::send(
-        &episode_blueprint(stereo, slowed.is_some(), retarget.is_some(), k_variants),
+        &episode_blueprint(
+            stereo,
+            slowed.is_some(),
+            retarget.is_some(),
+            k_variants,
+            &extra
+                .rollouts
+                .iter()
+                .map(|r| r.model.as_str())
+                .collect::<Vec<_>>(),
+        ),
         &rec,
         BlueprintActivation {
             make_active: true,
@@ -738,6 +772,72 @@ fn record_episode(
             log_series(&rec, "slowed/state", &f.state).map_err(&rerr)?;
         }
     }
+    // Closed-loop rollouts in the same world, on their own step timeline (`time` shared:
+    // a rollout starts at the episode's first configuration).
+    let mut rollouts_index = serde_json::Map::new();
+    for r in extra.rollouts {
+        let m = &r.model;
+        let (mut images, mut plans) = (0usize, 0usize);
+        for (k, st) in r.steps.iter().enumerate() {
+            rec.set_time_sequence("rollout_step", k as i64);
+            rec.set_duration_secs("time", st.t_ns as f64 * 1e-9);
+            if let Some(strips) = robot.as_ref().and_then(|rb| skeleton(rb, &st.q)) {
+                rec.log(
+                    format!("world/rollout/{m}/skeleton"),
+                    &rerun::LineStrips3D::new(strips)
+                        .with_radii([0.006])
+                        .with_colors([rerun::Color::from_rgb(58, 157, 93)]),
+                )
+                .map_err(&rerr)?;
+            }
+            let o = st.object_m;
+            rec.log(
+                format!("world/rollout/{m}/object"),
+                &rerun::Points3D::new([[
+                    (o[0] - H1_HEAD_POS_M[0]) as f32,
+                    (o[1] - H1_HEAD_POS_M[1]) as f32,
+                    (o[2] - H1_HEAD_POS_M[2]) as f32,
+                ]])
+                .with_radii([0.02]),
+            )
+            .map_err(&rerr)?;
+            rec.log(
+                format!("rollout/{m}/held"),
+                &rerun::Scalars::single(f64::from(st.held)),
+            )
+            .map_err(&rerr)?;
+            if !st.plan.is_empty() {
+                plans += 1;
+                for side in ["left", "right"] {
+                    let pos = field(&format!("{side}_wrist_pos_m"));
+                    let path: Vec<[f32; 3]> = st
+                        .plan
+                        .chunks_exact(hp_core::layout::DIM)
+                        .map(|u| f32x3(&u[pos.clone()]))
+                        .collect();
+                    rec.log(
+                        format!("world/rollout/{m}/plan/{side}_wrist"),
+                        &rerun::LineStrips3D::new([path]).with_radii([0.003]),
+                    )
+                    .map_err(&rerr)?;
+                }
+            }
+            if !st.jpeg.is_empty() {
+                images += 1;
+                rec.log(format!("rollout/{m}/camera"), &encoded(st.jpeg.clone()))
+                    .map_err(&rerr)?;
+            }
+        }
+        rec.log(
+            format!("rollout/{m}/outcome"),
+            &rerun::TextLog::new(format!("{m}: {}", r.outcome)),
+        )
+        .map_err(&rerr)?;
+        rollouts_index.insert(
+            m.clone(),
+            json!({"steps": r.steps.len(), "images": images, "plans": plans, "outcome": r.outcome}),
+        );
+    }
     rec.flush_blocking()
         .map_err(|e| StageError::internal(format!("{}: {e}", path.display())))?;
     drop(rec);
@@ -773,6 +873,7 @@ fn record_episode(
         "predicted_models": predicted_models,
         "predicted_points": predicted_points,
         "recorded_points": recorded_points,
+        "rollouts": rollouts_index,
         "augment_frames": aug_frames,
         "variants": k_variants,
         "bytes": bytes,
@@ -977,10 +1078,106 @@ fn read_chunks(job: &Job, chosen: &[(EpisodeInput, EpisodeMeta)]) -> Result<Chun
     Ok(out)
 }
 
+/// One recorded rollout of `evaluate` (`rollouts.parquet`).
+struct RolloutRec {
+    model: String,
+    outcome: String,
+    steps: Vec<RolloutStep>,
+}
+
+struct RolloutStep {
+    t_ns: i64,
+    q: Vec<f64>,
+    object_m: [f64; 3],
+    held: i32,
+    /// Q × 54, empty where the step has no plan.
+    plan: Vec<f64>,
+    /// JPEG, empty where the step has no image.
+    jpeg: Vec<u8>,
+}
+
+/// `evaluate`'s recorded rollouts of the chosen episodes: id → rollouts in the file's
+/// order (models as evaluate lists them, steps ascending). None where the evaluation has
+/// no `rollouts.parquet` (a report from before closed loops).
+fn read_rollouts(
+    job: &Job,
+    chosen: &[(EpisodeInput, EpisodeMeta)],
+) -> Result<BTreeMap<String, Vec<RolloutRec>>, StageError> {
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    use parquet::record::{Field, List, RowAccessor};
+    let mut out: BTreeMap<String, Vec<RolloutRec>> = BTreeMap::new();
+    if !job.has_input("evaluation") {
+        return Ok(out);
+    }
+    let p = job.artifact_input("evaluation")?.join("rollouts.parquet");
+    if !p.is_file() {
+        return Ok(out);
+    }
+    let bad = |e: String| StageError::bad_input(&p, None, e);
+    let f = std::fs::File::open(&p).map_err(|e| StageError::io(&p, e))?;
+    let r = SerializedFileReader::new(f).map_err(|e| bad(e.to_string()))?;
+    let doubles = |l: &List| -> Result<Vec<f64>, StageError> {
+        l.elements()
+            .iter()
+            .map(|v| match v {
+                Field::Double(x) => Ok(*x),
+                other => Err(bad(format!("rollout value {other:?}"))),
+            })
+            .collect()
+    };
+    for (i, row) in r
+        .get_row_iter(None)
+        .map_err(|e| bad(e.to_string()))?
+        .enumerate()
+    {
+        let row = row.map_err(|e| bad(e.to_string()))?;
+        let e = |x: parquet::errors::ParquetError| {
+            StageError::bad_input(&p, Some(i as u64), x.to_string())
+        };
+        let episode = row.get_string(1).map_err(e)?;
+        if !chosen.iter().any(|(c, _)| &c.id == episode) {
+            continue;
+        }
+        let model = row.get_string(0).map_err(e)?;
+        let step = row.get_long(2).map_err(e)?;
+        let object = doubles(row.get_list(5).map_err(e)?)?;
+        let object_m: [f64; 3] = object
+            .try_into()
+            .map_err(|_| StageError::bad_input(&p, Some(i as u64), "object_m is not 3 numbers"))?;
+        let plan = doubles(row.get_list(7).map_err(e)?)?;
+        if !plan.len().is_multiple_of(hp_core::layout::DIM) {
+            return Err(StageError::bad_input(
+                &p,
+                Some(i as u64),
+                format!("a plan of {} values", plan.len()),
+            ));
+        }
+        let st = RolloutStep {
+            t_ns: row.get_long(3).map_err(e)?,
+            q: doubles(row.get_list(4).map_err(e)?)?,
+            object_m,
+            held: row.get_int(6).map_err(e)?,
+            plan,
+            jpeg: row.get_bytes(8).map_err(e)?.data().to_vec(),
+        };
+        let list = out.entry(episode.clone()).or_default();
+        match list.last_mut() {
+            Some(r) if &r.model == model && step > 0 => r.steps.push(st),
+            _ => list.push(RolloutRec {
+                model: model.clone(),
+                outcome: row.get_string(9).map_err(e)?.clone(),
+                steps: vec![st],
+            }),
+        }
+    }
+    Ok(out)
+}
+
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let out = job.output_dir("recordings")?;
     let (chosen, total) = select(job)?;
     let chunks = read_chunks(job, &chosen)?;
+    let rollouts = read_rollouts(job, &chosen)?;
     let slowed = by_id(job, "slowed", &chosen)?;
     let variants = by_id(job, "variants", &chosen)?;
     let retargeted = by_id(job, "retargeted", &chosen)?;
@@ -995,6 +1192,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             variants: variants.get(&ep.id).map(PathBuf::as_path),
             retargeted: retargeted.get(&ep.id).map(PathBuf::as_path),
             chunks: chunks.get(&ep.id).map_or(&[], Vec::as_slice),
+            rollouts: rollouts.get(&ep.id).map_or(&[], Vec::as_slice),
             augment_frames,
         };
         let e = record_episode(ep, meta, out, &extra)?;
