@@ -474,3 +474,109 @@ inputs = {{ captures = "export.ph2d" }}
         }
     }
 }
+
+/// A native MCAP capture (synth's) with one more head pose that has no header stamp and a
+/// log time past the i64 clock (≥ 2^63 ns): it is counted (`messages_without_time`) and
+/// not used; the episode equals the one ingested from the untouched capture. Before the
+/// fix the log time wrapped to i64::MIN and the zero stamp became a time, a head frame
+/// 56 years before the others.
+#[test]
+fn native_messages_without_a_time_are_counted_not_used() {
+    let case = Case::new("ingest-human-native-time");
+    let world = case.dir.join("world");
+    let o = std::process::Command::new(crate::support::bin_dir().join("synth"))
+        .args(["generate", "--out"])
+        .arg(&world)
+        .args(["--human", "1", "--robot", "1", "--seed", "3"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let session = std::fs::read_dir(world.join("human"))
+        .unwrap()
+        .flatten()
+        .next()
+        .unwrap()
+        .path();
+    let src = session.join("episode_0.mcap");
+    let dst_dir = case.dir.join("bad").join(session.file_name().unwrap());
+    std::fs::create_dir_all(&dst_dir).unwrap();
+    std::fs::copy(
+        session.join("episode_0.labels.json"),
+        dst_dir.join("episode_0.labels.json"),
+    )
+    .unwrap();
+    let mut w = hp_logs::write::Ros2BagWriter::create_file(&dst_dir, "episode_0.mcap").unwrap();
+    let mut topics = std::collections::BTreeMap::new();
+    let mut msgs: Vec<(String, u64, Vec<u8>)> = Vec::new();
+    hp_logs::read(
+        &src,
+        &mut |c| {
+            topics.insert(c.id, (c.topic.clone(), c.msgtype.clone()));
+        },
+        &mut |c, m| {
+            msgs.push((c.topic.clone(), m.log_time_ns, m.data.to_vec()));
+            hp_logs::Flow::Continue
+        },
+    )
+    .unwrap();
+    for (topic, ty) in topics.values() {
+        w.topic(topic, ty).unwrap();
+    }
+    for (topic, t, data) in &msgs {
+        w.write(topic, *t, data).unwrap();
+    }
+    w.write(
+        "/xr/head",
+        1u64 << 63,
+        &hp_logs::write::pose_stamped(0, "xr_world", [0.0, 1.6, 0.0], [0.0, 0.0, 0.0, 1.0]),
+    )
+    .unwrap();
+    w.finish_mcap_only().unwrap();
+    case.manifest(&format!(
+        r#"schema = "hp.manifest/1"
+[inputs.good]
+glob = {:?}
+schema = "raw.human-capture/1"
+with = {{ labels = "{{stem}}.labels.json" }}
+[inputs.bad]
+glob = {:?}
+schema = "raw.human-capture/1"
+with = {{ labels = "{{stem}}.labels.json" }}
+[stages.good]
+uses = "ingest-human"
+inputs = {{ captures = "inputs.good" }}
+[stages.bad]
+uses = "ingest-human"
+inputs = {{ captures = "inputs.bad" }}
+"#,
+        format!("{}/*/episode_0.mcap", world.join("human").display()),
+        format!("{}/*/episode_0.mcap", case.dir.join("bad").display()),
+    ));
+    let r = case.pipeline(&["run"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let rep = case.report();
+    assert!(rep.quarantined().is_empty(), "{:?}", rep.quarantined());
+    assert_eq!(rep.stage("bad")["counters"]["messages_without_time"], 1);
+    assert_eq!(rep.stage("good")["counters"]["messages_without_time"], 0);
+    let id = format!(
+        "{}/episode_0",
+        session.file_name().unwrap().to_string_lossy()
+    );
+    let frames = |stage: &str| {
+        hp_episode::read_frames(
+            &case
+                .dir
+                .join("build/out")
+                .join(stage)
+                .join("episodes")
+                .join(&id)
+                .join("frames.parquet"),
+        )
+        .unwrap()
+    };
+    let (good, bad) = (frames("good"), frames("bad"));
+    assert_eq!(good.len(), bad.len());
+    for (a, b) in good.iter().zip(&bad) {
+        assert_eq!((a.t_ns, a.state, a.action), (b.t_ns, b.state, b.action));
+    }
+}

@@ -523,3 +523,169 @@ fn raw_image_topics_are_encoded_once() {
         assert!(mad < 12.0, "frame {i}: mean abs difference {mad}");
     }
 }
+
+/// A log time past the i64 nanosecond clock (≥ 2^63 ns) on a message without a header
+/// stamp (a joint state, an image and a command): each is rejected, counted and named in a
+/// warning; the rest of the log ingests on its own clock. Before the fix the log time
+/// wrapped to i64::MIN, paired the two bad messages into the first frame and overflowed
+/// `t − t0` (a panic in debug builds, a garbage clock in release).
+#[test]
+fn log_times_past_the_i64_clock_are_rejected_not_overflowed() {
+    let case = Case::new("ingest-robot-log-time");
+    let bag = case.dir.join("bags/extreme_log_time");
+    let robot = Robot::new(RobotKind::H1_2Inspire).unwrap();
+    let names = robot.model.q_names.clone();
+    let q = vec![0.0; names.len()];
+    let mut w = hp_logs::write::Ros2BagWriter::create(&bag).unwrap();
+    w.topic("/joint_states", "sensor_msgs/JointState").unwrap();
+    w.topic("/cam/left/compressed", "sensor_msgs/CompressedImage")
+        .unwrap();
+    w.topic("/teleop/head", "geometry_msgs/PoseStamped")
+        .unwrap();
+    let jpeg = hp_episode::jpeg::encode_rgb(&vec![128u8; 64 * 48 * 3], 64, 48, 80).unwrap();
+    let t0: i64 = 1_700_000_000_000_000_000;
+    let mut events: Vec<(i64, u8)> = (0..30).map(|i| (t0 + i * 20_000_000, 0)).collect();
+    events.extend((0..18).map(|i| (t0 + i * 33_333_333, 1)));
+    events.sort();
+    let far = 1u64 << 63;
+    for (t, kind) in events {
+        match kind {
+            0 => w
+                .write(
+                    "/joint_states",
+                    t as u64,
+                    &hp_logs::write::joint_state(t, &names, &q),
+                )
+                .unwrap(),
+            _ => w
+                .write(
+                    "/cam/left/compressed",
+                    t as u64,
+                    &hp_logs::write::compressed_image(t, "cam", "jpeg", &jpeg),
+                )
+                .unwrap(),
+        }
+    }
+    // No header stamp (0), the log time past the clock.
+    w.write(
+        "/joint_states",
+        far,
+        &hp_logs::write::joint_state(0, &names, &q),
+    )
+    .unwrap();
+    w.write(
+        "/cam/left/compressed",
+        far,
+        &hp_logs::write::compressed_image(0, "cam", "jpeg", &jpeg),
+    )
+    .unwrap();
+    w.write(
+        "/teleop/head",
+        u64::MAX,
+        &hp_logs::write::pose_stamped(0, "pelvis", H1_HEAD_POS_M, [0.0, 0.0, 0.0, 1.0]),
+    )
+    .unwrap();
+    w.finish().unwrap();
+    case.manifest(&manifest(&[bag], ""));
+    let r = case.pipeline(&["run"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    assert!(case.report().quarantined().is_empty());
+    let dir = episode_dir(&case, "extreme_log_time");
+    let meta = hp_episode::read_meta(&dir).unwrap();
+    assert_eq!(
+        meta.repairs["joint_states_rejected"], 1,
+        "{:?}",
+        meta.repairs
+    );
+    assert_eq!(meta.repairs["images_rejected"], 1, "{:?}", meta.repairs);
+    assert_eq!(meta.repairs["commands_rejected"], 1, "{:?}", meta.repairs);
+    assert_eq!(meta.t0_ns, t0);
+    let frames = hp_episode::read_frames(&dir.join("frames.parquet")).unwrap();
+    assert_eq!(frames.len(), 18);
+    assert_eq!(frames[0].t_ns, 0);
+    assert!(frames.windows(2).all(|w| w[1].t_ns > w[0].t_ns));
+    assert!(frames.last().unwrap().t_ns < 1_000_000_000);
+    let warned = std::fs::read_to_string(case.dir.join("build/reports/last-run.json")).unwrap();
+    assert!(warned.contains("past the i64 clock"), "{warned}");
+}
+
+/// OpenTeleVision clocks that do not fit the i64 nanosecond clock: a teleop timestamp in
+/// epoch milliseconds written as seconds (`/obs/timestamp`'s last), and a video timestamp of
+/// 1e300 s. Each episode is quarantined with the file and frame named; before the fix
+/// `ms × 1e6` overflowed (a panic in debug builds).
+#[test]
+fn opentv_clocks_past_the_i64_clock_are_quarantined_by_frame() {
+    let src = repo_root().join("tests/data/opentv/602-opentv_fixture_h1_2-2025_02_12-10_15_30");
+    let case = Case::new("ingest-opentv-clock");
+    let dir = case.dir.join("teleop/s");
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut last = 0;
+    for (k, stem) in ["episode_0", "episode_1"].iter().enumerate() {
+        for suffix in [".hdf5", "_meta.json", "_stereo.mp4", "_vid_timestamps.json"] {
+            std::fs::copy(
+                src.join(format!("{stem}{suffix}")),
+                dir.join(format!("{stem}{suffix}")),
+            )
+            .unwrap();
+        }
+        if k == 0 {
+            let f = hdf5_metno::File::open_rw(dir.join("episode_0.hdf5")).unwrap();
+            let d = f.dataset("obs/timestamp").unwrap();
+            let mut v: Vec<f64> = d.read_raw().unwrap();
+            // The last one (the clock still increases).
+            *v.last_mut().unwrap() *= 1000.0;
+            last = v.len() - 1;
+            d.write_raw(&v).unwrap();
+        } else {
+            let p = dir.join("episode_1_vid_timestamps.json");
+            let mut j: J = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+            j["video_frame_timestamps"][2] = serde_json::json!(1e300);
+            std::fs::write(&p, j.to_string()).unwrap();
+        }
+    }
+    case.manifest(&format!(
+        r#"schema = "hp.manifest/1"
+[inputs.teleop]
+glob = {:?}
+schema = "raw.robot-log/1"
+with = {{ meta = "{{stem}}_meta.json", video = "{{stem}}_stereo.mp4", video_timestamps = "{{stem}}_vid_timestamps.json" }}
+[stages.ingest]
+uses = "ingest-robot"
+inputs = {{ logs = "inputs.teleop" }}
+"#,
+        format!("{}/*/episode_*.hdf5", case.dir.join("teleop").display())
+    ));
+    let r = case.pipeline(&["run"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let q = case.report().quarantined();
+    assert_eq!(q.len(), 2, "{q:?}");
+    let item = |id: &str| -> &J {
+        q.iter()
+            .find(|x| x["episode"] == id)
+            .unwrap_or_else(|| panic!("{id} not quarantined: {q:?}"))
+    };
+    let q0 = item("s/episode_0");
+    assert_eq!(
+        (&q0["file"], q0["frame"].as_u64()),
+        (&J::from("episode_0.hdf5"), Some(last as u64))
+    );
+    assert!(
+        q0["reason"]
+            .as_str()
+            .unwrap()
+            .contains("epoch milliseconds written as seconds"),
+        "{q0}"
+    );
+    let q1 = item("s/episode_1");
+    assert_eq!(
+        (&q1["file"], q1["frame"].as_u64()),
+        (&J::from("episode_1_vid_timestamps.json"), Some(2))
+    );
+    assert!(
+        q1["reason"]
+            .as_str()
+            .unwrap()
+            .contains("video_frame_timestamps[2] = 1e300 s"),
+        "{q1}"
+    );
+}

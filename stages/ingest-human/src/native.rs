@@ -72,6 +72,7 @@ pub fn ingest(
     let mut hands: [Vec<(i64, Vec<Xr>)>; 2] = [Vec::new(), Vec::new()];
     let mut cams: [Vec<(i64, Vec<u8>)>; 2] = [Vec::new(), Vec::new()];
     let mut undecodable = 0u64;
+    let mut bad_time = 0u64;
     let mut on_msg = |c: &Connection, m: RawMessage<'_>| -> Flow {
         let known = c.topic == HEAD
             || HANDS.contains(&c.topic.as_str())
@@ -84,23 +85,39 @@ pub fn ingest(
             undecodable += 1;
             return Flow::Continue;
         };
-        let t_log = m.log_time_ns as i64;
+        // The header stamp when set (> 0), else the log time where it fits the i64 clock
+        // (< 2^63 ns); a message with neither has no time and is counted, not used.
+        let t_log = i64::try_from(m.log_time_ns).ok();
+        let mut when = |stamp: Option<i64>| {
+            let t = stamp.filter(|&s| s > 0).or(t_log);
+            bad_time += u64::from(t.is_none());
+            t
+        };
         if c.topic == HEAD {
             match hp_logs::typed::pose_stamped(&v) {
-                Ok(p) => head.push((
-                    p.stamp_ns.unwrap_or(t_log),
-                    Some((p.position_m, p.orientation_xyzw)),
-                )),
+                Ok(p) => {
+                    if let Some(t) = when(p.stamp_ns) {
+                        head.push((t, Some((p.position_m, p.orientation_xyzw))));
+                    }
+                }
                 Err(_) => undecodable += 1,
             }
         } else if let Some(k) = HANDS.iter().position(|t| *t == c.topic) {
             match hp_logs::typed::pose_array(&v) {
-                Ok((stamp, poses)) => hands[k].push((stamp.unwrap_or(t_log), poses)),
+                Ok((stamp, poses)) => {
+                    if let Some(t) = when(stamp) {
+                        hands[k].push((t, poses));
+                    }
+                }
                 Err(_) => undecodable += 1,
             }
         } else if let Some(k) = CAMS.iter().position(|t| *t == c.topic) {
             match hp_logs::typed::any_compressed_image(v) {
-                Ok(img) => cams[k].push((img.stamp_ns.unwrap_or(t_log), img.data)),
+                Ok(img) => {
+                    if let Some(t) = when(img.stamp_ns) {
+                        cams[k].push((t, img.data));
+                    }
+                }
                 Err(_) => undecodable += 1,
             }
         }
@@ -117,6 +134,7 @@ pub fn ingest(
         report.count("captures_truncated", 1);
     }
     report.count("messages_undecodable", undecodable);
+    report.count("messages_without_time", bad_time);
     for (t, v) in [
         (HEAD, head.len()),
         (HANDS[0], hands[0].len()),

@@ -96,12 +96,30 @@ pub fn ingest(
         })
         .collect();
     let rejected = qpos26.iter().filter(|q| q.is_none()).count() as u64;
-    // The authors' clock: integer milliseconds, 10 ms earlier.
-    let t_ms: Vec<i64> = ts_s
+    // The authors' clock: integer milliseconds, 10 ms earlier. Clocks are bounded by
+    // |t| < 4e9 s (year 2096 as epoch seconds) so that nanoseconds and their differences
+    // fit i64: epoch milliseconds written as seconds do not.
+    let t_ns: Vec<i64> = ts_s
         .iter()
-        .map(|s| (s * 1000.0).trunc() as i64 + prm.time_offset_ms)
-        .collect();
-    let t_ns: Vec<i64> = t_ms.iter().map(|m| m * 1_000_000).collect();
+        .enumerate()
+        .map(|(i, s)| {
+            let t = (s * 1000.0).trunc();
+            (t.is_finite() && t.abs() < 4.0e12)
+                .then(|| (t as i64).checked_add(prm.time_offset_ms))
+                .flatten()
+                .filter(|m| m.abs() < 4_000_000_000_000)
+                .map(|m| m * 1_000_000)
+                .ok_or_else(|| {
+                    bad(
+                        &h5,
+                        Some(i as u64),
+                        format!(
+                            "timestamp {s:?} s is not a clock time (|t| < 4e9 s; epoch milliseconds written as seconds?)"
+                        ),
+                    )
+                })
+        })
+        .collect::<Result<_, _>>()?;
     let mut poses = poses;
     let lost = poses.iter().filter(|p| p.is_none()).count() as u64;
     let (interp, held) = cmd::repair(&mut poses, &ts_s, prm.max_gap_frames).map_err(|(a, b)| {
@@ -129,6 +147,17 @@ pub fn ingest(
                 "unreadable, or no `video_frame_timestamps` list".into(),
             )
         })?;
+    if let Some((i, vt)) = vts
+        .iter()
+        .enumerate()
+        .find(|(_, v)| !(v.is_finite() && v.abs() < 4.0e9))
+    {
+        return Err(bad(
+            &name_of(&vts_path),
+            Some(i as u64),
+            format!("video_frame_timestamps[{i}] = {vt:?} s is not a clock time (|t| < 4e9 s)"),
+        ));
+    }
     let video_path = companion(ep, "video", "_stereo.mp4");
     let vname = name_of(&video_path);
     let mut frames_in = video::Frames::open(&video_path).map_err(|e| bad(&vname, None, e))?;

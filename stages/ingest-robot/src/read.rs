@@ -60,11 +60,15 @@ pub struct Streams {
     pub notes: Vec<String>,
 }
 
-/// Message time for synchronisation: the header stamp when set, else the log time.
-fn msg_time(stamp: Option<i64>, log_ns: u64) -> i64 {
+/// Message time for synchronisation: the header stamp when set, else the log time. A log
+/// time past the i64 nanosecond clock (≥ 2^63 ns, year 2262) is not a time: the message is
+/// rejected (times stay in 0..=i64::MAX, so their differences never overflow).
+fn msg_time(stamp: Option<i64>, log_ns: u64) -> Result<i64, String> {
     match stamp {
-        Some(s) if s > 0 => s,
-        _ => log_ns as i64,
+        Some(s) if s > 0 => Ok(s),
+        _ => i64::try_from(log_ns).map_err(|_| {
+            format!("no header stamp and log time {log_ns} ns is past the i64 clock (≥ 2^63 ns)")
+        }),
     }
 }
 
@@ -131,7 +135,14 @@ impl Collector<'_> {
                 return Flow::Continue;
             }
         };
-        let t = msg_time(js.stamp_ns, log_ns);
+        let t = match msg_time(js.stamp_ns, log_ns) {
+            Ok(t) => t,
+            Err(e) => {
+                self.bad(&c.topic, e);
+                self.rejected.joint_states += 1;
+                return Flow::Continue;
+            }
+        };
         if self.last_joint_t.is_some_and(|l| t < l) {
             self.out_of_order += 1;
         }
@@ -203,9 +214,9 @@ impl Collector<'_> {
         } else {
             hp_logs::typed::compressed_image(value)
         };
-        match img {
-            Ok(img) => self.cams[k].push(ImageSample {
-                t_ns: msg_time(img.stamp_ns, log_ns),
+        match img.and_then(|img| Ok((msg_time(img.stamp_ns, log_ns)?, img))) {
+            Ok((t_ns, img)) => self.cams[k].push(ImageSample {
+                t_ns,
                 data: img.data,
             }),
             Err(e) => {
@@ -235,8 +246,16 @@ impl Collector<'_> {
             self.rejected.commands += 1;
             return;
         }
+        let t_ns = match msg_time(p.stamp_ns, log_ns) {
+            Ok(t) => t,
+            Err(e) => {
+                self.bad(&c.topic, e);
+                self.rejected.commands += 1;
+                return;
+            }
+        };
         let sample = PoseSample {
-            t_ns: msg_time(p.stamp_ns, log_ns),
+            t_ns,
             position_m: p.position_m,
             rot6d: rot6d_from_rotation(&rotation_from_quaternion(&quat)),
         };
