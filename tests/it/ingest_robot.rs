@@ -689,3 +689,153 @@ inputs = {{ logs = "inputs.teleop" }}
         "{q1}"
     );
 }
+
+/// A rosbag2 folder whose `metadata.yaml` lists its data file as `../<file>` (or by an
+/// absolute path) would read bytes outside the bag folder, outside the content digest:
+/// the episode is quarantined, naming the entry; the same bag with the file inside ingests.
+#[test]
+fn bag_files_outside_the_bag_folder_are_rejected() {
+    let case = Case::new("ingest-robot-escape");
+    let robot = Robot::new(RobotKind::H1_2Inspire).unwrap();
+    let names = robot.model.q_names.clone();
+    let q = vec![0.0; names.len()];
+    let jpeg = hp_episode::jpeg::encode_rgb(&vec![128u8; 64 * 48 * 3], 64, 48, 80).unwrap();
+    let write = |bag: &Path| {
+        let mut w = hp_logs::write::Ros2BagWriter::create(bag).unwrap();
+        w.topic("/joint_states", "sensor_msgs/JointState").unwrap();
+        w.topic("/cam/left/compressed", "sensor_msgs/CompressedImage")
+            .unwrap();
+        let t0: i64 = 1_700_000_000_000_000_000;
+        for i in 0..10 {
+            let t = t0 + i * 33_333_333;
+            w.write(
+                "/joint_states",
+                t as u64,
+                &hp_logs::write::joint_state(t, &names, &q),
+            )
+            .unwrap();
+            w.write(
+                "/cam/left/compressed",
+                t as u64,
+                &hp_logs::write::compressed_image(t, "cam", "jpeg", &jpeg),
+            )
+            .unwrap();
+        }
+        w.finish().unwrap();
+    };
+    let bags = case.dir.join("bags");
+    let mut paths = Vec::new();
+    for (name, how) in [
+        ("inside", None),
+        ("dotdot", Some("../")),
+        ("absolute", Some("/")),
+    ] {
+        let bag = bags.join(name);
+        write(&bag);
+        if let Some(how) = how {
+            let meta = bag.join("metadata.yaml");
+            let text = std::fs::read_to_string(&meta).unwrap();
+            let file = std::fs::read_dir(&bag)
+                .unwrap()
+                .flatten()
+                .map(|e| e.file_name().to_string_lossy().to_string())
+                .find(|n| n.ends_with(".mcap"))
+                .unwrap();
+            // The data file moves out of the folder, metadata.yaml points at it.
+            let outside = bags.join(format!("{name}-{file}"));
+            std::fs::rename(bag.join(&file), &outside).unwrap();
+            let target = match how {
+                "../" => format!("../{name}-{file}"),
+                _ => outside.display().to_string(),
+            };
+            assert!(text.contains(&file), "{text}");
+            std::fs::write(&meta, text.replace(&file, &target)).unwrap();
+        }
+        paths.push(bag);
+    }
+    case.manifest(&manifest(&paths, ""));
+    let r = case.pipeline(&["run"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let q = case.report().quarantined();
+    assert_eq!(q.len(), 2, "{q:?}");
+    for id in ["dotdot", "absolute"] {
+        let x = q.iter().find(|x| x["episode"] == id).unwrap();
+        let why = x["reason"].as_str().unwrap();
+        assert!(
+            why.contains("relative_file_paths[0]") && why.contains("leaves the bag folder"),
+            "{id}: {why}"
+        );
+    }
+    assert_eq!(meta_of(&case, "inside").frames, 10);
+}
+
+/// A stereo log whose right-eye JPEG at one frame claims 60000 × 60000 pixels (and
+/// another a size unlike the left eye's): those frames are dropped and counted as
+/// undecodable, never decoded at the claimed size; the other frames keep both eyes.
+#[test]
+fn a_right_eye_unlike_the_left_is_dropped_not_decoded() {
+    let case = Case::new("ingest-robot-right-eye");
+    let robot = Robot::new(RobotKind::H1_2Inspire).unwrap();
+    let names = robot.model.q_names.clone();
+    let q = vec![0.0; names.len()];
+    let jpeg = hp_episode::jpeg::encode_rgb(&vec![128u8; 64 * 48 * 3], 64, 48, 80).unwrap();
+    let other = hp_episode::jpeg::encode_rgb(&vec![128u8; 32 * 24 * 3], 32, 24, 80).unwrap();
+    let mut absurd = jpeg.clone();
+    let sof = absurd.windows(2).position(|w| w == [0xFF, 0xC0]).unwrap();
+    absurd[sof + 5..sof + 9].copy_from_slice(&[0xEA, 0x60, 0xEA, 0x60]);
+    let bag = case.dir.join("bags/stereo");
+    let mut w = hp_logs::write::Ros2BagWriter::create(&bag).unwrap();
+    w.topic("/joint_states", "sensor_msgs/JointState").unwrap();
+    for t in ["/cam/left/compressed", "/cam/right/compressed"] {
+        w.topic(t, "sensor_msgs/CompressedImage").unwrap();
+    }
+    let t0: i64 = 1_700_000_000_000_000_000;
+    for i in 0..10 {
+        let t = t0 + i * 33_333_333;
+        w.write(
+            "/joint_states",
+            t as u64,
+            &hp_logs::write::joint_state(t, &names, &q),
+        )
+        .unwrap();
+        w.write(
+            "/cam/left/compressed",
+            t as u64,
+            &hp_logs::write::compressed_image(t, "left", "jpeg", &jpeg),
+        )
+        .unwrap();
+        let right = match i {
+            4 => &absurd,
+            7 => &other,
+            _ => &jpeg,
+        };
+        w.write(
+            "/cam/right/compressed",
+            t as u64,
+            &hp_logs::write::compressed_image(t, "right", "jpeg", right),
+        )
+        .unwrap();
+    }
+    w.finish().unwrap();
+    case.manifest(&manifest(
+        &[bag],
+        "params = { image_topics = [\"/cam/left/compressed\", \"/cam/right/compressed\"] }",
+    ));
+    let r = case.pipeline(&["run"]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let m = meta_of(&case, "stereo");
+    assert_eq!(m.repairs["images_undecodable"], 2, "{:?}", m.repairs);
+    assert_eq!(m.frames, 8);
+    assert_eq!(m.cameras, vec!["left", "right"]);
+    let mut r = hp_episode::ImageReader::open(&episode_dir(&case, "stereo").join("images.parquet"))
+        .unwrap();
+    let mut n = 0;
+    while let Some(row) = r.next_row().unwrap() {
+        assert_eq!(
+            hp_episode::jpeg_size(row.right.as_ref().unwrap()),
+            Some((64, 48))
+        );
+        n += 1;
+    }
+    assert_eq!(n, 8);
+}

@@ -10,7 +10,7 @@ pub enum JpegError {
     NoHeader,
     #[error("{0:?} JPEGs are not supported")]
     Unsupported(jpeg_decoder::PixelFormat),
-    #[error("image {axis} {size} is too large for JPEG")]
+    #[error("image {axis} {size} is too large")]
     TooLarge { axis: &'static str, size: usize },
     #[error("JPEG encoding: {0}")]
     Encode(#[from] jpeg_encoder::EncodingError),
@@ -23,9 +23,24 @@ pub struct Rgb {
     pub px: Vec<u8>,
 }
 
-/// Decode to RGB (grayscale JPEGs are widened); other pixel formats are an error.
+/// The most pixels `decode_rgb` decodes: 2^26 (8192 × 8192, 192 MiB of RGB). The size is
+/// read from the header and checked before the decoder allocates (a header may claim
+/// 65535 × 65535: 12 GiB).
+pub const MAX_PIXELS: usize = 1 << 26;
+
+/// Decode to RGB (grayscale JPEGs are widened); other pixel formats are an error, and so
+/// is an image of more than `MAX_PIXELS`.
 pub fn decode_rgb(jpeg: &[u8]) -> Result<Rgb, JpegError> {
     let mut d = jpeg_decoder::Decoder::new(jpeg);
+    d.read_info()?;
+    let head = d.info().ok_or(JpegError::NoHeader)?;
+    let pixels = usize::from(head.width) * usize::from(head.height);
+    if pixels > MAX_PIXELS {
+        return Err(JpegError::TooLarge {
+            axis: "pixel count",
+            size: pixels,
+        });
+    }
     let px = d.decode()?;
     let info = d.info().ok_or(JpegError::NoHeader)?;
     let px = match info.pixel_format {
@@ -62,4 +77,29 @@ pub fn encode_rgb(px: &[u8], w: usize, h: usize, quality: u8) -> Result<Vec<u8>,
         jpeg_encoder::ColorType::Rgb,
     )?;
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A header that claims 60000 × 60000 pixels is refused from the header, before the
+    /// decoder allocates (it would need 10 GiB); the true image still decodes.
+    #[test]
+    fn a_header_claiming_a_huge_image_is_refused_before_decoding() {
+        let small = encode_rgb(&[90u8; 16 * 8 * 3], 16, 8, 80).unwrap();
+        assert_eq!(decode_rgb(&small).unwrap().px.len(), 16 * 8 * 3);
+        let mut big = small.clone();
+        let sof = big
+            .windows(2)
+            .position(|w| w == [0xFF, 0xC0])
+            .expect("a baseline SOF0 marker");
+        // SOF0: FF C0, length (2), precision (1), height (2), width (2).
+        big[sof + 5..sof + 9].copy_from_slice(&[0xEA, 0x60, 0xEA, 0x60]);
+        match decode_rgb(&big) {
+            Err(JpegError::TooLarge { size, .. }) => assert_eq!(size, 60000 * 60000),
+            Err(e) => panic!("refused for another reason: {e}"),
+            Ok(_) => panic!("decoded a 60000 x 60000 claim"),
+        }
+    }
 }

@@ -51,6 +51,25 @@ pub fn read_metadata(path: &Path) -> Result<BagMetadata, LogError> {
     if meta.relative_file_paths.is_empty() {
         return Err(LogError::container(path, "`relative_file_paths` is empty"));
     }
+    // Files stay inside the bag folder (the content digest covers only the folder): no
+    // absolute paths, no `..`.
+    for (i, f) in meta.relative_file_paths.iter().enumerate() {
+        use std::path::Component;
+        let inside = Path::new(f)
+            .components()
+            .all(|c| matches!(c, Component::Normal(_) | Component::CurDir))
+            && Path::new(f)
+                .components()
+                .any(|c| matches!(c, Component::Normal(_)));
+        if !inside {
+            return Err(LogError::container(
+                path,
+                format!(
+                    "relative_file_paths[{i}] `{f}` leaves the bag folder (absolute, empty or with `..`)"
+                ),
+            ));
+        }
+    }
     if let Some(topics) = info["topics_with_message_count"].as_vec() {
         for t in topics {
             let m = &t["topic_metadata"];

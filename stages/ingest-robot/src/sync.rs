@@ -78,10 +78,16 @@ pub fn frames(s: &Streams, prm: &Params, file_label: &str) -> Result<Synced, Sta
         }
         let right = if images.len() == 2 {
             match nearest(&s.cams[1], img.t_ns, |i| i.t_ns) {
+                // The right eye's header says the left eye's size (a stereo pair), else
+                // it is undecodable for this episode (never an unchecked size).
                 Some((ri, d))
-                    if d <= tol_ns && hp_episode::jpeg_size(&s.cams[1][ri].data).is_some() =>
+                    if d <= tol_ns && hp_episode::jpeg_size(&s.cams[1][ri].data) == Some(size) =>
                 {
                     Some(ri)
+                }
+                Some((_, d)) if d <= tol_ns => {
+                    out.bad_jpeg += 1;
+                    continue;
                 }
                 _ => {
                     out.unsynced += 1;
