@@ -13,6 +13,9 @@ command -v pkg-config >/dev/null 2>&1 || need+=(pkg-config)
 pkg-config --exists hdf5 2>/dev/null || need+=(libhdf5-dev)
 # ffmpeg: ingest-human decodes the authors' mp4s with it; synth encodes its own.
 command -v ffmpeg >/dev/null 2>&1 || need+=(ffmpeg)
+# Python with venv (Debian splits ensurepip into python3-venv) for the independent checkers.
+command -v python3 >/dev/null 2>&1 || need+=(python3)
+python3 -c 'import ensurepip' >/dev/null 2>&1 || need+=(python3-venv)
 if [ ${#need[@]} -gt 0 ]; then
   apt-get update -q && apt-get install -y -q "${need[@]}"
 fi
@@ -20,7 +23,13 @@ fi
 if ! command -v chromium >/dev/null 2>&1; then
   apt-get update -q && apt-get install -y -q --no-install-recommends chromium
 fi
-rustup component list --installed 2>/dev/null | grep -q '^rustfmt' || rustup component add rustfmt clippy || true
+# Each component on its own (rustfmt present does not mean clippy is); a toolchain
+# without rustup must bring both.
+if command -v rustup >/dev/null 2>&1; then
+  for c in rustfmt clippy; do
+    rustup component list --installed 2>/dev/null | grep -q "^$c" || rustup component add "$c"
+  done
+fi
 
 cargo fmt --all -- --check
 cargo clippy --workspace --all-targets --locked -- -D warnings
