@@ -456,3 +456,52 @@ fn garbage_and_empty_files_are_clear_errors() {
     assert_eq!(r.report.messages, 0);
     assert!(r.report.truncated, "{:?}", r.report.problems);
 }
+
+/// A decompression bomb: an MCAP file of 17 MiB (a 17 MiB private record pads it) whose
+/// one chunk (with a CRC, so the reader decompresses it whole to check it) claims 1 GiB
+/// uncompressed. Record and chunk sizes are bounded by 256 MiB
+/// (and by 64 × the file size), checked before anything is allocated: reading stops with
+/// the record named too large, never allocating the claimed gigabyte.
+#[test]
+fn an_mcap_chunk_claiming_a_gigabyte_is_refused_before_allocating() {
+    let dir = std::env::temp_dir().join(format!("hp-mcap-bomb-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("bomb.mcap");
+    let mut b: Vec<u8> = b"\x89MCAP0\r\n".to_vec();
+    let record = |b: &mut Vec<u8>, op: u8, body: &[u8]| {
+        b.push(op);
+        b.extend((body.len() as u64).to_le_bytes());
+        b.extend(body);
+    };
+    let string = |s: &str| {
+        let mut v = (s.len() as u32).to_le_bytes().to_vec();
+        v.extend(s.as_bytes());
+        v
+    };
+    // Header: profile, library.
+    let mut h = string("ros2");
+    h.extend(string("test"));
+    record(&mut b, 0x01, &h);
+    // A private record (opcode ≥ 0x80, skipped by readers) of 17 MiB.
+    record(&mut b, 0x80, &vec![0u8; 17 << 20]);
+    // Chunk: start, end, uncompressed size (1 GiB), crc, compression, records.
+    let mut c = Vec::new();
+    c.extend(0u64.to_le_bytes());
+    c.extend(1u64.to_le_bytes());
+    c.extend((1u64 << 30).to_le_bytes());
+    c.extend(0xDEAD_BEEFu32.to_le_bytes());
+    c.extend(string("zstd"));
+    let junk = [0x28u8, 0xB5, 0x2F, 0xFD, 0, 0, 0, 0];
+    c.extend((junk.len() as u64).to_le_bytes());
+    c.extend(junk);
+    record(&mut b, 0x06, &c);
+    std::fs::write(&path, &b).unwrap();
+    let report = hp_logs::read(&path, &mut |_| {}, &mut |_, _| Flow::Continue).unwrap();
+    std::fs::remove_dir_all(&dir).ok();
+    assert!(report.truncated, "{:?}", report.problems);
+    let why = report.problems.join("; ");
+    assert!(
+        why.contains("a chunk claims 1073741824 bytes, over the bound"),
+        "{why}"
+    );
+}

@@ -97,6 +97,10 @@ pub fn read(
     Ok(report)
 }
 
+/// The largest MCAP record (or uncompressed chunk) read: 256 MiB. Writers chunk at about
+/// 1 MiB (the official default 768 KiB); a single message above this is not a teleop log.
+pub const MAX_RECORD_BYTES: usize = 256 << 20;
+
 /// Stream the records of one MCAP file into `report`. Connection ids are
 /// `id_base + channel id`, so several files of one bag do not collide.
 pub(crate) fn stream(
@@ -108,10 +112,13 @@ pub(crate) fn stream(
 ) -> Result<BTreeMap<u16, String>, LogError> {
     let mut f = std::fs::File::open(path).map_err(|e| LogError::io(path, e))?;
     let len = f.metadata().map_err(|e| LogError::io(path, e))?.len();
+    // Every record's length and every chunk's uncompressed size is checked against this
+    // before the reader allocates: 64 × the file (compressed chunks), at least 1 MiB, at
+    // most `MAX_RECORD_BYTES` (decompression bombs, absurd length fields).
     let limit = usize::try_from(len)
         .unwrap_or(usize::MAX)
         .saturating_mul(64)
-        .clamp(1 << 20, 1 << 32);
+        .clamp(1 << 20, MAX_RECORD_BYTES);
     let mut r = LinearReader::new_with_options(
         LinearReaderOptions::default()
             .with_prevalidate_chunk_crcs(true)
@@ -263,6 +270,12 @@ fn describe_stop(path: &Path, fed: u64, len: u64, e: &McapError) -> String {
         }
         McapError::BadMagic => "bad magic bytes (not MCAP, or damaged)".to_string(),
         McapError::BadChunkCrc { .. } => format!("a chunk is damaged: {e}"),
+        McapError::ChunkTooLarge(n) => format!(
+            "a chunk claims {n} bytes, over the bound of 64 × the file size and at most {MAX_RECORD_BYTES} (damaged, or a decompression bomb)"
+        ),
+        McapError::RecordTooLarge { opcode, len } => format!(
+            "a record (opcode {opcode:#04x}) claims {len} bytes, over the bound of 64 × the file size and at most {MAX_RECORD_BYTES} (damaged)"
+        ),
         other => other.to_string(),
     };
     format!(
