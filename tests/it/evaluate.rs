@@ -498,8 +498,27 @@ fn closed_loop_rollouts_are_scored_per_axis() {
             "{model}"
         );
     }
+    // Per task: the tasks' rollouts and successes add up to the model's.
+    for model in ["oracle", "hold", "train"] {
+        let tasks = cl["by_task"][model].as_object().unwrap();
+        let (n, s) = tasks
+            .values()
+            .map(|t| {
+                (
+                    t["all"]["rollouts"].as_u64().unwrap(),
+                    t["all"]["successes"].as_u64().unwrap(),
+                )
+            })
+            .fold((0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
+        assert_eq!(
+            (n, s),
+            (8, all(model)["successes"].as_u64().unwrap()),
+            "{model}: {tasks:?}"
+        );
+    }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("## Closed-loop success"), "{md}");
+    assert!(md.contains("Closed-loop success per task"), "{md}");
     assert!(
         md.contains("Closed-loop success per placement cell"),
         "{md}"

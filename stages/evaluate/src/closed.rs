@@ -73,6 +73,8 @@ pub(crate) fn scene_truth(v: &Value) -> Result<SceneTruth, String> {
 
 pub(crate) struct Rollout {
     pub outcome: Outcome,
+    /// The scene's task.
+    pub task: String,
     /// The scene's placement cell (0..=8, row-major, rows away from the body).
     pub placement: u8,
     pub steps: usize,
@@ -284,6 +286,7 @@ pub(crate) fn rollout(
     };
     Ok(Rollout {
         outcome,
+        task: st.scene.task.clone(),
         placement: st.scene.placement,
         steps: step,
         unreachable_steps,
@@ -313,36 +316,73 @@ pub(crate) fn row(model: &Model, episode: &str, axis: &str, st: &SceneTruth, r: 
 pub(crate) fn tables(models: &[Model], rows: &[(usize, usize, Rollout)], axes: &[&str]) -> Value {
     let mut out = serde_json::Map::new();
     for (k, m) in models.iter().enumerate() {
-        let mut per = serde_json::Map::new();
-        for (a, name) in axes
+        out.insert(
+            m.name.clone(),
+            axis_cells(rows.iter().filter(|r| r.0 == k), axes),
+        );
+    }
+    Value::Object(out)
+}
+
+/// Success per model, task and axis (and `all`), the cells as `tables`'.
+pub(crate) fn tables_by_task(
+    models: &[Model],
+    rows: &[(usize, usize, Rollout)],
+    axes: &[&str],
+) -> Value {
+    let mut out = serde_json::Map::new();
+    for (k, m) in models.iter().enumerate() {
+        let tasks: std::collections::BTreeSet<&str> = rows
             .iter()
-            .enumerate()
-            .map(|(a, n)| (Some(a), *n))
-            .chain([(None, "all")])
-        {
-            let sel: Vec<&Rollout> = rows
-                .iter()
-                .filter(|r| r.0 == k && a.is_none_or(|a| r.1 == a))
-                .map(|r| &r.2)
-                .collect();
-            if sel.is_empty() {
-                continue;
-            }
-            let n = sel.len() as u64;
-            let s = sel.iter().filter(|r| r.outcome == Outcome::Success).count() as u64;
-            let mut outcomes: BTreeMap<&str, u64> = BTreeMap::new();
-            for r in &sel {
-                *outcomes.entry(r.outcome.name()).or_default() += 1;
-            }
+            .filter(|r| r.0 == k)
+            .map(|r| r.2.task.as_str())
+            .collect();
+        let mut per = serde_json::Map::new();
+        for t in tasks {
             per.insert(
-                name.to_string(),
-                serde_json::json!({"rollouts": n, "successes": s, "rate": s as f64 / n as f64,
-                    "wilson95": crate::metrics::wilson(s, n).map(|(lo, hi)| [lo, hi]), "outcomes": outcomes}),
+                t.to_string(),
+                axis_cells(rows.iter().filter(|r| r.0 == k && r.2.task == t), axes),
             );
         }
         out.insert(m.name.clone(), Value::Object(per));
     }
     Value::Object(out)
+}
+
+/// `{axis | "all": {rollouts, successes, rate, wilson95, outcomes}}` of some rollouts
+/// (axes without any left out).
+fn axis_cells<'a>(
+    rows: impl Iterator<Item = &'a (usize, usize, Rollout)> + Clone,
+    axes: &[&str],
+) -> Value {
+    let mut per = serde_json::Map::new();
+    for (a, name) in axes
+        .iter()
+        .enumerate()
+        .map(|(a, n)| (Some(a), *n))
+        .chain([(None, "all")])
+    {
+        let sel: Vec<&Rollout> = rows
+            .clone()
+            .filter(|r| a.is_none_or(|a| r.1 == a))
+            .map(|r| &r.2)
+            .collect();
+        if sel.is_empty() {
+            continue;
+        }
+        let n = sel.len() as u64;
+        let s = sel.iter().filter(|r| r.outcome == Outcome::Success).count() as u64;
+        let mut outcomes: BTreeMap<&str, u64> = BTreeMap::new();
+        for r in &sel {
+            *outcomes.entry(r.outcome.name()).or_default() += 1;
+        }
+        per.insert(
+            name.to_string(),
+            serde_json::json!({"rollouts": n, "successes": s, "rate": s as f64 / n as f64,
+                "wilson95": crate::metrics::wilson(s, n).map(|(lo, hi)| [lo, hi]), "outcomes": outcomes}),
+        );
+    }
+    Value::Object(per)
 }
 
 /// Closed-loop success per placement cell: per model a 3×3 grid (row-major, rows away

@@ -672,6 +672,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 _ => "authors (wrist filter, pink steps and output low-pass at 60 Hz; fingertip low-pass, closure fitted)",
             },
             "by_axis": closed::tables(&models, &rollouts, &AXES),
+            "by_task": closed::tables_by_task(&models, &rollouts, &AXES),
             "placement_heatmap": closed::heatmap(&models, &rollouts),
             "rollouts": rollout_rows,
         });
@@ -879,6 +880,25 @@ fn report_md(m: &Value, models: &[Model]) -> String {
                 })
                 .collect();
             s += &format!("| {} | {} |\n", md.label(), cells.join(" | "));
+        }
+        s += "\nClosed-loop success per task (successes/rollouts per axis, then all):\n\n";
+        s += "| model | task | I.D. | O.O.D. background | O.O.D. object | O.O.D. placement | all |\n|---|---|---|---|---|---|---|\n";
+        for md in models {
+            if let Some(tasks) = m["closed_loop"]["by_task"][&md.name].as_object() {
+                for (t, row) in tasks {
+                    let cells: Vec<String> = AXES
+                        .iter()
+                        .chain(&["all"])
+                        .map(|a| {
+                            match (row[*a]["successes"].as_u64(), row[*a]["rollouts"].as_u64()) {
+                                (Some(k), Some(n)) => format!("{k}/{n}"),
+                                _ => "–".into(),
+                            }
+                        })
+                        .collect();
+                    s += &format!("| {} | {t} | {} |\n", md.name, cells.join(" | "));
+                }
+            }
         }
         s += "\nClosed-loop success per placement cell (rows away from the body, columns left to right):\n\n";
         for md in models {
