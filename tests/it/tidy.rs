@@ -235,6 +235,7 @@ fn heavy_dependencies_stay_where_they_are_needed() {
         ("candle-nn", &["hp-dinov2"]),
         ("rerun", &["visualize"]),
         ("re_sdk", &["visualize"]),
+        ("re_sdk_types", &["visualize"]),
         (
             "hdf5-metno",
             &[

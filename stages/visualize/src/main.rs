@@ -45,6 +45,17 @@
 //! `index.json` lists the recordings; `scripts/check_rrd.py` checks them with the Python
 //! SDK of the same version.
 
+/// The Rerun SDK through `re_sdk` and `re_sdk_types` (the crates the umbrella `rerun`
+/// re-exports), under the umbrella's paths: `rerun` itself also links the data platform
+/// client (`re_redap_client`, `re_auth` and with them aws-lc-sys, the slowest crate of a
+/// cold build) and the chunk store, which saving recordings never uses.
+mod rerun {
+    pub use re_sdk::*;
+    pub use re_sdk_types::archetypes::*;
+    pub use re_sdk_types::components::{Color, MediaType};
+    pub use re_sdk_types::datatypes;
+}
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
