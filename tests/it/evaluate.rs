@@ -544,6 +544,11 @@ fn closed_loop_rollouts_are_scored_per_axis() {
         2 * 3 * 9,
         "heat-map cells"
     );
+    assert_eq!(
+        dom.matches("id=\"table-closed-loop-task\"").count(),
+        1,
+        "the per-task table"
+    );
     // The same rollouts again: identical.
     let before = std::fs::read(out.join("metrics.json")).unwrap();
     let r = case.pipeline(&["run", "evaluate", "--force"]);

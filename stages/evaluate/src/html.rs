@@ -395,6 +395,30 @@ svg { display: block; margin: 1em 0 2em; font-size: 12px; }
                 _ => "–".into(),
             },
         );
+        // Per task: rows (model, task), columns the axes and all, `k/n`.
+        s += r#"<table id="table-closed-loop-task"><caption>closed-loop success per task (successes/rollouts)</caption><thead><tr><th>model</th><th>task</th>"#;
+        for t in AXIS_TITLES.iter().chain(&["all"]) {
+            let _ = write!(s, "<th>{}</th>", esc(t));
+        }
+        s += "</tr></thead><tbody>";
+        for (model, label) in models {
+            let Some(tasks) = m["closed_loop"]["by_task"][model].as_object() else {
+                continue;
+            };
+            for (task, row) in tasks {
+                let _ = write!(s, "<tr><th>{}</th><td>{}</td>", esc(label), esc(task));
+                for a in AXES.iter().chain(&["all"]) {
+                    let c = &row[*a];
+                    let cell = match (c["successes"].as_u64(), c["rollouts"].as_u64()) {
+                        (Some(k), Some(n)) => format!("{k}/{n}"),
+                        _ => "–".into(),
+                    };
+                    let _ = write!(s, "<td>{}</td>", esc(&cell));
+                }
+                s += "</tr>";
+            }
+        }
+        s += "</tbody></table>";
     }
     s += "<h2>Goal error</h2>";
     s += &table(
