@@ -524,6 +524,49 @@ fn raw_image_topics_are_encoded_once() {
     }
 }
 
+/// A small H1_2 robot bag from our own writer, for edge cases the fixture tools cannot
+/// write (clocks past i64, escaping paths, mismatched eyes): every URDF joint at 0, a
+/// 64×48 grey JPEG, the clock from `TINY_T0`.
+struct TinyBag {
+    w: hp_logs::write::Ros2BagWriter,
+    names: Vec<String>,
+    q: Vec<f64>,
+    jpeg: Vec<u8>,
+}
+
+const TINY_T0: i64 = 1_700_000_000_000_000_000;
+
+impl TinyBag {
+    fn create(bag: &Path, cameras: &[&str]) -> TinyBag {
+        let names = Robot::new(RobotKind::H1_2Inspire).unwrap().model.q_names;
+        let mut w = hp_logs::write::Ros2BagWriter::create(bag).unwrap();
+        w.topic("/joint_states", "sensor_msgs/JointState").unwrap();
+        for c in cameras {
+            w.topic(c, "sensor_msgs/CompressedImage").unwrap();
+        }
+        let jpeg = hp_episode::jpeg::encode_rgb(&vec![128u8; 64 * 48 * 3], 64, 48, 80).unwrap();
+        TinyBag {
+            w,
+            q: vec![0.0; names.len()],
+            names,
+            jpeg,
+        }
+    }
+
+    /// A joint state stamped `stamp_ns`, logged at `log_ns`.
+    fn joints(&mut self, stamp_ns: i64, log_ns: u64) {
+        let m = hp_logs::write::joint_state(stamp_ns, &self.names, &self.q);
+        self.w.write("/joint_states", log_ns, &m).unwrap();
+    }
+
+    /// An image on `topic` stamped `stamp_ns`, logged at `log_ns` (the grey JPEG if none).
+    fn image(&mut self, topic: &str, stamp_ns: i64, log_ns: u64, jpeg: Option<&[u8]>) {
+        let m =
+            hp_logs::write::compressed_image(stamp_ns, "cam", "jpeg", jpeg.unwrap_or(&self.jpeg));
+        self.w.write(topic, log_ns, &m).unwrap();
+    }
+}
+
 /// A log time past the i64 nanosecond clock (≥ 2^63 ns) on a message without a header
 /// stamp (a joint state, an image and a command): each is rejected, counted and named in a
 /// warning; the rest of the log ingests on its own clock. Before the fix the log time
@@ -533,52 +576,24 @@ fn raw_image_topics_are_encoded_once() {
 fn log_times_past_the_i64_clock_are_rejected_not_overflowed() {
     let case = Case::new("ingest-robot-log-time");
     let bag = case.dir.join("bags/extreme_log_time");
-    let robot = Robot::new(RobotKind::H1_2Inspire).unwrap();
-    let names = robot.model.q_names.clone();
-    let q = vec![0.0; names.len()];
-    let mut w = hp_logs::write::Ros2BagWriter::create(&bag).unwrap();
-    w.topic("/joint_states", "sensor_msgs/JointState").unwrap();
-    w.topic("/cam/left/compressed", "sensor_msgs/CompressedImage")
+    let mut tb = TinyBag::create(&bag, &["/cam/left/compressed"]);
+    tb.w.topic("/teleop/head", "geometry_msgs/PoseStamped")
         .unwrap();
-    w.topic("/teleop/head", "geometry_msgs/PoseStamped")
-        .unwrap();
-    let jpeg = hp_episode::jpeg::encode_rgb(&vec![128u8; 64 * 48 * 3], 64, 48, 80).unwrap();
-    let t0: i64 = 1_700_000_000_000_000_000;
+    let t0 = TINY_T0;
     let mut events: Vec<(i64, u8)> = (0..30).map(|i| (t0 + i * 20_000_000, 0)).collect();
     events.extend((0..18).map(|i| (t0 + i * 33_333_333, 1)));
     events.sort();
-    let far = 1u64 << 63;
     for (t, kind) in events {
         match kind {
-            0 => w
-                .write(
-                    "/joint_states",
-                    t as u64,
-                    &hp_logs::write::joint_state(t, &names, &q),
-                )
-                .unwrap(),
-            _ => w
-                .write(
-                    "/cam/left/compressed",
-                    t as u64,
-                    &hp_logs::write::compressed_image(t, "cam", "jpeg", &jpeg),
-                )
-                .unwrap(),
+            0 => tb.joints(t, t as u64),
+            _ => tb.image("/cam/left/compressed", t, t as u64, None),
         }
     }
     // No header stamp (0), the log time past the clock.
-    w.write(
-        "/joint_states",
-        far,
-        &hp_logs::write::joint_state(0, &names, &q),
-    )
-    .unwrap();
-    w.write(
-        "/cam/left/compressed",
-        far,
-        &hp_logs::write::compressed_image(0, "cam", "jpeg", &jpeg),
-    )
-    .unwrap();
+    let far = 1u64 << 63;
+    tb.joints(0, far);
+    tb.image("/cam/left/compressed", 0, far, None);
+    let mut w = tb.w;
     w.write(
         "/teleop/head",
         u64::MAX,
@@ -696,32 +711,14 @@ inputs = {{ logs = "inputs.teleop" }}
 #[test]
 fn bag_files_outside_the_bag_folder_are_rejected() {
     let case = Case::new("ingest-robot-escape");
-    let robot = Robot::new(RobotKind::H1_2Inspire).unwrap();
-    let names = robot.model.q_names.clone();
-    let q = vec![0.0; names.len()];
-    let jpeg = hp_episode::jpeg::encode_rgb(&vec![128u8; 64 * 48 * 3], 64, 48, 80).unwrap();
     let write = |bag: &Path| {
-        let mut w = hp_logs::write::Ros2BagWriter::create(bag).unwrap();
-        w.topic("/joint_states", "sensor_msgs/JointState").unwrap();
-        w.topic("/cam/left/compressed", "sensor_msgs/CompressedImage")
-            .unwrap();
-        let t0: i64 = 1_700_000_000_000_000_000;
+        let mut tb = TinyBag::create(bag, &["/cam/left/compressed"]);
         for i in 0..10 {
-            let t = t0 + i * 33_333_333;
-            w.write(
-                "/joint_states",
-                t as u64,
-                &hp_logs::write::joint_state(t, &names, &q),
-            )
-            .unwrap();
-            w.write(
-                "/cam/left/compressed",
-                t as u64,
-                &hp_logs::write::compressed_image(t, "cam", "jpeg", &jpeg),
-            )
-            .unwrap();
+            let t = TINY_T0 + i * 33_333_333;
+            tb.joints(t, t as u64);
+            tb.image("/cam/left/compressed", t, t as u64, None);
         }
-        w.finish().unwrap();
+        tb.w.finish().unwrap();
     };
     let bags = case.dir.join("bags");
     let mut paths = Vec::new();
@@ -775,48 +772,24 @@ fn bag_files_outside_the_bag_folder_are_rejected() {
 #[test]
 fn a_right_eye_unlike_the_left_is_dropped_not_decoded() {
     let case = Case::new("ingest-robot-right-eye");
-    let robot = Robot::new(RobotKind::H1_2Inspire).unwrap();
-    let names = robot.model.q_names.clone();
-    let q = vec![0.0; names.len()];
-    let jpeg = hp_episode::jpeg::encode_rgb(&vec![128u8; 64 * 48 * 3], 64, 48, 80).unwrap();
+    let bag = case.dir.join("bags/stereo");
+    let mut tb = TinyBag::create(&bag, &["/cam/left/compressed", "/cam/right/compressed"]);
     let other = hp_episode::jpeg::encode_rgb(&vec![128u8; 32 * 24 * 3], 32, 24, 80).unwrap();
-    let mut absurd = jpeg.clone();
+    let mut absurd = tb.jpeg.clone();
     let sof = absurd.windows(2).position(|w| w == [0xFF, 0xC0]).unwrap();
     absurd[sof + 5..sof + 9].copy_from_slice(&[0xEA, 0x60, 0xEA, 0x60]);
-    let bag = case.dir.join("bags/stereo");
-    let mut w = hp_logs::write::Ros2BagWriter::create(&bag).unwrap();
-    w.topic("/joint_states", "sensor_msgs/JointState").unwrap();
-    for t in ["/cam/left/compressed", "/cam/right/compressed"] {
-        w.topic(t, "sensor_msgs/CompressedImage").unwrap();
-    }
-    let t0: i64 = 1_700_000_000_000_000_000;
     for i in 0..10 {
-        let t = t0 + i * 33_333_333;
-        w.write(
-            "/joint_states",
-            t as u64,
-            &hp_logs::write::joint_state(t, &names, &q),
-        )
-        .unwrap();
-        w.write(
-            "/cam/left/compressed",
-            t as u64,
-            &hp_logs::write::compressed_image(t, "left", "jpeg", &jpeg),
-        )
-        .unwrap();
+        let t = TINY_T0 + i * 33_333_333;
+        tb.joints(t, t as u64);
+        tb.image("/cam/left/compressed", t, t as u64, None);
         let right = match i {
-            4 => &absurd,
-            7 => &other,
-            _ => &jpeg,
+            4 => Some(&absurd[..]),
+            7 => Some(&other[..]),
+            _ => None,
         };
-        w.write(
-            "/cam/right/compressed",
-            t as u64,
-            &hp_logs::write::compressed_image(t, "right", "jpeg", right),
-        )
-        .unwrap();
+        tb.image("/cam/right/compressed", t, t as u64, right);
     }
-    w.finish().unwrap();
+    tb.w.finish().unwrap();
     case.manifest(&manifest(
         &[bag],
         "params = { image_topics = [\"/cam/left/compressed\", \"/cam/right/compressed\"] }",
