@@ -374,16 +374,10 @@ fn meta_of(case: &Case, id: &str) -> hp_episode::EpisodeMeta {
     hp_episode::read_meta(&episode_dir(case, id)).unwrap()
 }
 
-/// The OpenTeleVision teleop HDF5 (`scripts/opentv_fixtures.py`, h5py + OpenCV): joints
-/// from `/obs/qpos` through `teleop_qpos_layout` (hands mapped back from [0, 1]), on the
-/// authors' clock (integer ms − 10), actions from the VR command, states their FK.
-#[test]
-fn opentv_teleop_hdf5_ingests_to_the_written_joints_and_commands() {
-    let dir = repo_root().join("tests/data/opentv");
-    let e: J =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("expected.json")).unwrap()).unwrap();
-    let case = Case::new("ingest-opentv");
-    case.manifest(&format!(
+/// A manifest ingesting the OpenTeleVision sessions under `dir` (`<session>/episode_*.hdf5`
+/// with their meta, video and video timestamps).
+fn opentv_manifest(dir: &Path) -> String {
+    format!(
         r#"schema = "hp.manifest/1"
 [inputs.teleop]
 glob = {:?}
@@ -394,7 +388,19 @@ uses = "ingest-robot"
 inputs = {{ logs = "inputs.teleop" }}
 "#,
         format!("{}/*/episode_*.hdf5", dir.display())
-    ));
+    )
+}
+
+/// The OpenTeleVision teleop HDF5 (`scripts/opentv_fixtures.py`, h5py + OpenCV): joints
+/// from `/obs/qpos` through `teleop_qpos_layout` (hands mapped back from [0, 1]), on the
+/// authors' clock (integer ms − 10), actions from the VR command, states their FK.
+#[test]
+fn opentv_teleop_hdf5_ingests_to_the_written_joints_and_commands() {
+    let dir = repo_root().join("tests/data/opentv");
+    let e: J =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("expected.json")).unwrap()).unwrap();
+    let case = Case::new("ingest-opentv");
+    case.manifest(&opentv_manifest(&dir));
     case.pipeline(&["run"]).ok();
     let robot = Robot::new(RobotKind::H1_2Inspire).unwrap();
     let session = e["session"].as_str().unwrap();
@@ -658,18 +664,7 @@ fn opentv_clocks_past_the_i64_clock_are_quarantined_by_frame() {
             std::fs::write(&p, j.to_string()).unwrap();
         }
     }
-    case.manifest(&format!(
-        r#"schema = "hp.manifest/1"
-[inputs.teleop]
-glob = {:?}
-schema = "raw.robot-log/1"
-with = {{ meta = "{{stem}}_meta.json", video = "{{stem}}_stereo.mp4", video_timestamps = "{{stem}}_vid_timestamps.json" }}
-[stages.ingest]
-uses = "ingest-robot"
-inputs = {{ logs = "inputs.teleop" }}
-"#,
-        format!("{}/*/episode_*.hdf5", case.dir.join("teleop").display())
-    ));
+    case.manifest(&opentv_manifest(&case.dir.join("teleop")));
     let r = case.pipeline(&["run"]);
     assert_eq!(r.code, 0, "{}", r.stderr);
     let q = case.report().quarantined();
