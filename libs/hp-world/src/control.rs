@@ -15,7 +15,7 @@
 //! low-passes it by 0.5 per tick as their hand output.
 
 use hp_core::filters::LowPass;
-use hp_core::ik::{AuthorsArm, IkOptions};
+use hp_core::ik::{AuthorsArm, IkError, IkOptions};
 use hp_core::kinematics::{KinError, Side, TipConvention};
 use hp_core::layout;
 
@@ -32,6 +32,17 @@ pub const AUTHORS_HZ: f64 = 60.0;
 /// also includes the lag of a low-passed controller behind a moving target).
 pub const EXACT_UNREACHABLE_M: f64 = 0.01;
 pub const AUTHORS_UNREACHABLE_M: f64 = 0.05;
+
+/// Why a controller could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum ControlError {
+    #[error("controller `{0}` (want exact or authors)")]
+    Unknown(String),
+    #[error(transparent)]
+    Kinematics(#[from] KinError),
+    #[error("authors controller: {0}")]
+    Ik(#[from] IkError),
+}
 
 /// Actions in, joint targets out, with the count of steps whose wrist target was missed.
 pub trait Controller {
@@ -50,13 +61,11 @@ pub fn controller<'k>(
     q0: &[f64],
     tips: TipConvention,
     dt_s: f64,
-) -> Result<Box<dyn Controller + 'k>, KinError> {
+) -> Result<Box<dyn Controller + 'k>, ControlError> {
     match name {
         "exact" => Ok(Box::new(ExactController::new(kit, q0, tips)?)),
         "authors" => Ok(Box::new(AuthorsController::new(kit, q0, tips, dt_s)?)),
-        other => Err(KinError::UnknownJoint(format!(
-            "controller `{other}` (want exact or authors)"
-        ))),
+        other => Err(ControlError::Unknown(other.to_string())),
     }
 }
 
