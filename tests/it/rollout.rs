@@ -1,7 +1,7 @@
 //! The kinematic simulator of the synthetic world (`hp_world::sim`, for the closed-loop
 //! rollouts of issue 19): replaying the recorded joints of held-out robot episodes, and
 //! their recorded actions through the exact controller (`hp_world::control`), succeeds on
-//! ≥ 95 % of them on both robots (the simulator's grasp and success rules agree with the
+//! ≥ 95 % of them on all three robots (the simulator's grasp and success rules agree with the
 //! data); the first configuration held forever succeeds on none; a rollout is a pure
 //! function of its inputs. And the world's geometry: every task plan is reachable.
 
@@ -74,6 +74,9 @@ fn episodes(world: &Path) -> Vec<(String, Scene, Joints, String)> {
     out
 }
 
+/// The three test worlds (H1_2, the 5-DoF H1, HAT's H1) and the ingest stage of each.
+const WORLDS: [(&str, &str); 3] = [("h1_2", "a"), ("h1", "b"), ("hat", "c")];
+
 fn synth(out: &Path, args: &[&str]) {
     let o = Command::new(bin_dir().join("synth"))
         .args(["generate", "--out"])
@@ -114,8 +117,30 @@ fn replaying_recorded_joints_succeeds_and_holding_still_does_not() {
             "12",
         ],
     );
+    // HAT's own H1 (7-DoF arms, OpenTeleVision's URDF).
+    let cfg = case.dir.join("hat.toml");
+    std::fs::write(
+        &cfg,
+        "robot_kind = \"h1_inspire_hat\"\nrobot_camera = [64, 48]\n",
+    )
+    .unwrap();
+    synth(
+        &case.dir.join("hat"),
+        &[
+            "--config",
+            &cfg.display().to_string(),
+            "--human",
+            "0",
+            "--robot",
+            "0",
+            "--test",
+            "2",
+            "--seed",
+            "13",
+        ],
+    );
     let mut results = Vec::new();
-    for world in ["h1_2", "h1"] {
+    for world in WORLDS.map(|w| w.0) {
         for (name, scene, samples, robot) in episodes(&case.dir.join(world)) {
             let kit = hp_world::kit::kit(&robot).unwrap();
             let duration = samples.last().unwrap().0;
@@ -138,29 +163,22 @@ fn replaying_recorded_joints_succeeds_and_holding_still_does_not() {
             results.push((format!("{world}/{name}"), scene.task.clone(), got, held));
         }
     }
-    assert_eq!(results.len(), 4 * 4 + 3 * 4);
-    // The H1_2 on every task; the 5-DoF H1 on all but pouring (its arm cannot roll the
-    // hand the 60° a pour needs where the plan pours, so its pour demonstrations do not
-    // pour: reported, not counted).
-    let counted: Vec<_> = results
-        .iter()
-        .filter(|r| r.0.starts_with("h1_2/") || r.1 != "pour")
-        .collect();
-    let ok = counted.iter().filter(|r| r.2 == Outcome::Success).count();
-    let failed: Vec<_> = counted.iter().filter(|r| r.2 != Outcome::Success).collect();
-    eprintln!(
-        "replay: {ok} of {} succeed; H1 pours: {:?}",
-        counted.len(),
-        results
-            .iter()
-            .filter(|r| r.0.starts_with("h1/") && r.1 == "pour")
-            .map(|r| r.2.name())
-            .collect::<Vec<_>>()
+    assert_eq!(results.len(), 4 * 4 + 3 * 4 + 2 * 4);
+    // Every episode counts, the 5-DoF H1's pours too (they turn the hand about its wrist
+    // roll, `Kit::pour_axis`).
+    let ok = results.iter().filter(|r| r.2 == Outcome::Success).count();
+    let failed: Vec<_> = results.iter().filter(|r| r.2 != Outcome::Success).collect();
+    eprintln!("replay: {ok} of {} succeed", results.len());
+    assert!(
+        ok as f64 >= 0.95 * results.len() as f64,
+        "replay succeeded on {ok} of {}: {failed:?}",
+        results.len()
     );
     assert!(
-        ok as f64 >= 0.95 * counted.len() as f64,
-        "replay succeeded on {ok} of {}: {failed:?}",
-        counted.len()
+        ["h1/", "hat/"].iter().all(|w| results
+            .iter()
+            .any(|r| r.0.starts_with(w) && r.1 == "pour" && r.2 == Outcome::Success)),
+        "no pour of the 5-DoF H1 or of HAT's H1 was replayed: {results:?}"
     );
     let tasks: std::collections::BTreeSet<&str> = results.iter().map(|r| r.1.as_str()).collect();
     assert!(tasks.len() >= 3, "{tasks:?}");
@@ -184,6 +202,10 @@ with = { labels = "{stem}/labels.json" }
 glob = "h1/robot_test/*"
 schema = "raw.robot-log/1"
 with = { labels = "{stem}/labels.json" }
+[inputs.c]
+glob = "hat/robot_test/*"
+schema = "raw.robot-log/1"
+with = { labels = "{stem}/labels.json" }
 [stages.a]
 uses = "ingest-robot"
 inputs = { logs = "inputs.a" }
@@ -192,6 +214,10 @@ params = { robot = "h1_2_inspire" }
 uses = "ingest-robot"
 inputs = { logs = "inputs.b" }
 params = { robot = "h1_inspire" }
+[stages.c]
+uses = "ingest-robot"
+inputs = { logs = "inputs.c" }
+params = { robot = "h1_inspire_hat" }
 "#,
     );
     let r = case.pipeline(&["run"]);
@@ -200,10 +226,7 @@ params = { robot = "h1_inspire" }
     // pink steps at 60 Hz, low-passes), which lags behind the actions.
     for name in ["exact", "authors"] {
         let by_action = replay_actions(&case, name);
-        let counted: Vec<_> = by_action
-            .iter()
-            .filter(|r| r.0.starts_with("h1_2/") || r.1 != "pour")
-            .collect();
+        let counted: Vec<_> = by_action.iter().collect();
         let ok = counted.iter().filter(|r| r.2 == Outcome::Success).count();
         eprintln!(
             "actions, {name} controller: {ok} of {} succeed",
@@ -225,7 +248,7 @@ params = { robot = "h1_inspire" }
 /// the simulator: (world/episode, task, outcome), checked reproducible.
 fn replay_actions(case: &Case, name: &str) -> Vec<(String, String, Outcome)> {
     let mut by_action = Vec::new();
-    for (world, stage) in [("h1_2", "a"), ("h1", "b")] {
+    for (world, stage) in WORLDS {
         for (ep, scene, samples, robot) in episodes(&case.dir.join(world)) {
             let kit = hp_world::kit::kit(&robot).unwrap();
             let dir = case
@@ -281,7 +304,11 @@ fn replay_actions(case: &Case, name: &str) -> Vec<(String, String, Outcome)> {
 #[test]
 fn every_task_plan_is_inside_the_arms_workspace() {
     use hp_world::world::{OBJECTS, Rng, TASKS, Trajectory, look};
-    for (robot, bound_mm) in [("h1_2_inspire", 25.0), ("h1_inspire", 10.0)] {
+    for (robot, bound_mm) in [
+        ("h1_2_inspire", 25.0),
+        ("h1_inspire", 10.0),
+        ("h1_inspire_hat", 25.0),
+    ] {
         let k = hp_world::kit::kit(robot).unwrap();
         let opts = hp_world::kit::ik_options(&k);
         let heights: Vec<f64> = OBJECTS.iter().map(|o| look(o).height_m).collect();
@@ -290,8 +317,15 @@ fn every_task_plan_is_inside_the_arms_workspace() {
             for cell in 0..9u8 {
                 for h in heights.iter().copied() {
                     let mut rng = Rng::derive(1, 2, u64::from(cell));
-                    let traj =
-                        Trajectory::plan(task, k.table.cell_center(cell), h, k.rest, 1.0, &mut rng);
+                    let traj = Trajectory::plan(
+                        task,
+                        k.table.cell_center(cell),
+                        h,
+                        k.rest,
+                        &k.pour_axis,
+                        1.0,
+                        &mut rng,
+                    );
                     let mut q = k.rest_q.clone();
                     let mut worst = 0.0f64;
                     let n = (traj.duration_s * 10.0).ceil() as usize;

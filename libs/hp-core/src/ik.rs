@@ -253,6 +253,25 @@ impl ArmChain {
         self.segments.len()
     }
 
+    /// Joint `k`'s axis in the hand-base frame at arm values `q` (turning the hand about
+    /// it needs that one joint alone).
+    pub fn axis_in_hand(&self, q: &[f64], k: usize) -> Option<Unit<Vector3<f64>>> {
+        if k >= self.dof() || q.len() != self.dof() {
+            return None;
+        }
+        let mut t = LinkPose::identity();
+        let mut axis = Vector3::zeros();
+        for (i, s) in self.segments.iter().enumerate() {
+            t = t * s.pre;
+            if i == k {
+                axis = t.rotation * s.axis.into_inner();
+            }
+            t = t * Pose::new(Rotation3::from_axis_angle(&s.axis, q[i]), Vector3::zeros());
+        }
+        let end = t * self.tip;
+        Some(Unit::new_normalize(end.rotation.inverse() * axis))
+    }
+
     /// Forward kinematics of the hand base (pelvis frame) for arm values `q`.
     pub fn fk(&self, q: &[f64]) -> LinkPose {
         let mut t = LinkPose::identity();

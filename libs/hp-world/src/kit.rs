@@ -9,7 +9,7 @@ use hp_core::geometry::rot6d_from_rotation;
 use hp_core::ik::ArmChain;
 use hp_core::kinematics::{FINGERS, KinError, Robot, RobotKind, Side};
 use hp_core::layout;
-use nalgebra::{Rotation3, Vector3};
+use nalgebra::{Rotation3, Unit, Vector3};
 
 use crate::render::{self, Camera};
 use crate::world::{HandPose, Table};
@@ -22,6 +22,9 @@ pub struct Kit {
     pub arms: [ArmChain; 2],
     pub rest_q: [Vec<f64>; 2],
     pub rest: [HandPose; 2],
+    /// The axis (in the right hand's frame) a pour turns the hand about: the hand's x on
+    /// the H1_2, the forearm roll on the two H1s (see `kit`).
+    pub pour_axis: Unit<Vector3<f64>>,
     pub table: Table,
 }
 
@@ -64,22 +67,35 @@ pub fn kit(kind: &str) -> Result<Kit> {
         grid_center: Vector3::new(r.x - 0.15, -0.2, r.z - 0.06),
         cell_m: 0.10,
     };
+    // H1_2's wrist pitches the hand through a pour about its x everywhere on the table;
+    // the H1 (no wrist pitch) and HAT's H1 (wrist pitch −0.47..0.35 rad) cannot there
+    // (IK 27–48 mm off at the far cells), so they pour by rolling the forearm (the fifth
+    // arm joint of each: the H1's hand joint, HAT's elbow roll), as a person does.
+    let pour_axis = match robot.kind {
+        RobotKind::H1_2Inspire => Vector3::x_axis(),
+        _ => arms[1]
+            .axis_in_hand(&rest_q[1], 4)
+            .ok_or_else(|| KinError::UnknownJoint("the forearm roll (arm joint 5)".into()))?,
+    };
     Ok(Kit {
         robot,
         arms,
         rest_q,
         rest,
+        pour_axis,
         table,
     })
 }
 
 /// The arm IK settings the robot episodes are solved with: the solver's defaults, and
-/// for 5-DoF arms (which cannot hold an arbitrary orientation) the position first
-/// (orientation weight 0.1), so the hand reaches where the plan puts it.
+/// for 5-DoF arms (which cannot hold an arbitrary orientation) and HAT's H1 (whose wrist
+/// pitches −0.47..0.35 rad only: holding the plan's orientation left its hand a median
+/// 8 mm, at worst 58 mm, from the plan) the position first (orientation weight 0.1), so
+/// the hand reaches where the plan puts it.
 pub fn ik_options(k: &Kit) -> hp_core::ik::IkOptions {
     let dof = k.arms[0].dof();
     let mut o = hp_core::ik::IkOptions::for_dof(dof);
-    if dof < 6 {
+    if dof < 6 || k.robot.kind == RobotKind::H1InspireHat {
         o.orientation_weight = 0.1;
     }
     o

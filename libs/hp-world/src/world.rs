@@ -3,7 +3,7 @@
 //! (the robot's pelvis frame, z up; the human's head sits where the robot's would).
 
 use hp_core::geometry::{rotation_from_rpy, slerp};
-use nalgebra::{Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Rotation3, Unit, UnitQuaternion, Vector3};
 
 pub use hp_core::rng::Rng;
 
@@ -146,13 +146,15 @@ fn min_jerk(s: f64) -> f64 {
 }
 
 impl Trajectory {
-    /// Plan `task` on `object_m` from the rest poses; `speed` scales every segment's
-    /// duration (1 = robot speed); `jitter` draws the per-episode variation.
+    /// Plan `task` on `object_m` from the rest poses; a pour turns the right hand 1.4 rad
+    /// about `pour_axis` (in that hand's frame; `Kit::pour_axis`); `speed` scales every
+    /// segment's duration (1 = robot speed); `rng` draws the per-episode variation.
     pub fn plan(
         task: &str,
         object_m: Vector3<f64>,
         height_m: f64,
         rest: [HandPose; 2],
+        pour_axis: &Unit<Vector3<f64>>,
         speed: f64,
         rng: &mut Rng,
     ) -> Trajectory {
@@ -167,7 +169,7 @@ impl Trajectory {
             closure: c,
         };
         let tilt_down = r0.rot * rotation_from_rpy(0.0, 0.9, 0.0);
-        let pour_rot = r0.rot * rotation_from_rpy(1.4, 0.0, 0.0);
+        let pour_rot = r0.rot * Rotation3::from_axis_angle(pour_axis, 1.4);
         let side_off = Vector3::new(-0.02, 0.09, 0.0);
         // (segment duration at robot speed, left, right, carried_by)
         let mut seq: Vec<(f64, HandPose, HandPose, Option<usize>)> = vec![(0.0, l0, r0, None)];

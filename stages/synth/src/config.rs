@@ -50,7 +50,8 @@ pub(crate) struct Config {
     pub(crate) robot_camera: (usize, usize),
     /// Also write each robot episode in the OpenTeleVision teleop HDF5 layout (+ mp4).
     pub(crate) robot_opentv: bool,
-    /// The robot: `h1_2_inspire` (7-DoF arms) or `h1_inspire` (5-DoF arms).
+    /// The robot: `h1_2_inspire` (7-DoF arms), `h1_inspire` (5-DoF arms) or HAT's own
+    /// `h1_inspire_hat` (7-DoF arms).
     pub(crate) robot_kind: String,
     /// Put before every episode folder name (`b_r0000_pour`), so two worlds can feed one
     /// manifest without their episode ids colliding.

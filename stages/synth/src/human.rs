@@ -32,6 +32,7 @@ pub(crate) fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Re
         obj0,
         look.height_m,
         k.rest,
+        &k.pour_axis,
         1.0 / speedup,
         &mut rng,
     );

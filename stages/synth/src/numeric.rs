@@ -28,7 +28,15 @@ pub(crate) fn numeric_episode(k: &Kit, cfg: &Config, i: usize, out: &Path) -> Re
     } else {
         1.0
     };
-    let traj = Trajectory::plan(&sc.task, obj0, look.height_m, k.rest, speed, &mut rng);
+    let traj = Trajectory::plan(
+        &sc.task,
+        obj0,
+        look.height_m,
+        k.rest,
+        &k.pour_axis,
+        speed,
+        &mut rng,
+    );
     let n = (traj.duration_s * FPS).ceil() as usize + 1;
     let tips_open = [
         tips_in_base(k, Side::Left, 0.0)?,

@@ -68,7 +68,15 @@ fn episode(k: &Kit, cfg: &Config, spec: &Spec, idx: usize, out: &Path) -> Result
     let look = world::look(&sc.object);
     let obj0 = k.table.cell_center(sc.placement)
         + Vector3::new(rng.range(-0.02, 0.02), rng.range(-0.02, 0.02), 0.0);
-    let traj = Trajectory::plan(&sc.task, obj0, look.height_m, k.rest, 1.0, &mut rng);
+    let traj = Trajectory::plan(
+        &sc.task,
+        obj0,
+        look.height_m,
+        k.rest,
+        &k.pour_axis,
+        1.0,
+        &mut rng,
+    );
     let t0_ns: i64 = 1_700_000_000_000_000_000 + idx as i64 * 1_000_000_000_000;
     let dir = out.join(spec.folder);
     std::fs::create_dir_all(&dir)?;
