@@ -143,12 +143,15 @@ impl Cloth {
     }
 }
 
-/// The table top's extent in the task frame.
 /// How far the head cameras look down (rad below horizontal): the table's cells lie
 /// 74–95° below the head (`kit`'s table is where the arms reach, nearly under the head),
 /// so a 60° field of view centred 77° down sees them all.
 pub const HEAD_CAMERA_PITCH_RAD: f64 = 1.35;
+/// The stereo head camera's eyes: the left at −this, the right at +this along the
+/// camera's x (human captures, robot episodes and the closed loop alike).
+pub const EYE_OFFSET_M: f64 = 0.06;
 
+/// The table top's extent in the task frame.
 pub const TABLE_X_M: (f64, f64) = (0.05, 0.95);
 pub const TABLE_Y_M: (f64, f64) = (-0.7, 0.7);
 

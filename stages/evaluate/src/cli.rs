@@ -189,7 +189,7 @@ fn one(
         &kits[&meta.embodiment],
         &st,
         &frames,
-        &meta.embodiment,
+        &meta,
         lc,
         timing,
         None,

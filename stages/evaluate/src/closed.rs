@@ -19,7 +19,7 @@ use hp_episode::Frame;
 use hp_policy::vision::Rgb;
 use hp_world::control::controller;
 use hp_world::kit::{Kit, draw_robot};
-use hp_world::render::{self, Camera, Cloth, HEAD_CAMERA_PITCH_RAD};
+use hp_world::render::{self, Camera, Cloth, EYE_OFFSET_M, HEAD_CAMERA_PITCH_RAD};
 use hp_world::sim::{Outcome, Scene, Sim, SimConfig};
 use nalgebra::{Rotation3, Vector3};
 use serde_json::Value;
@@ -151,7 +151,7 @@ pub(crate) fn rollout(
     kit: &Kit,
     st: &SceneTruth,
     frames: &[Frame],
-    embodiment: &str,
+    meta: &hp_episode::EpisodeMeta,
     lc: &LoopConfig,
     timing: &mut Timing,
     mut trace: Option<&mut Trace>,
@@ -174,15 +174,31 @@ pub(crate) fn rollout(
     );
     let cloth = Cloth::new(&st.scene.background);
     let look = hp_world::world::look(&st.scene.object);
-    let mut img = vec![0u8; cw * ch * 3];
+    // The head camera as the test episode has it: a stereo pair (eyes ±EYE_OFFSET_M),
+    // or the left eye alone.
+    let eyes: Vec<(&str, Camera)> = [("left", -EYE_OFFSET_M), ("right", EYE_OFFSET_M)]
+        .into_iter()
+        .filter(|(name, _)| meta.cameras.iter().any(|c| c == name))
+        .map(|(name, off)| (name, cam.offset(off)))
+        .collect();
+    if eyes.is_empty() {
+        return Err(format!(
+            "the test episode's cameras {:?} have no `left`",
+            meta.cameras
+        ));
+    }
+    let mut imgs = vec![vec![0u8; cw * ch * 3]; eyes.len()];
     let nominal = model.chunk.saturating_sub(lc.margin).max(1);
     let every = match lc.ensemble_k {
         Some(_) => 1,
         None => nominal,
     };
-    let draw = |img: &mut [u8], sim: &Sim| -> Result<(), String> {
-        render::scene(img, cw, 0, &cam, &kit.table, &cloth, &look, &sim.object_m());
-        draw_robot(img, cw, 0, &cam, kit, sim.q()).map_err(|e| e.to_string())
+    let draw = |imgs: &mut [Vec<u8>], sim: &Sim| -> Result<(), String> {
+        for (img, (_, cam)) in imgs.iter_mut().zip(&eyes) {
+            render::scene(img, cw, 0, cam, &kit.table, &cloth, &look, &sim.object_m());
+            draw_robot(img, cw, 0, cam, kit, sim.q()).map_err(|e| e.to_string())?;
+        }
+        Ok(())
     };
     // The live chunks: (the step they were predicted at, the chunk).
     let mut chunks: Vec<(usize, Vec<[f64; DIM]>)> = Vec::new();
@@ -202,20 +218,21 @@ pub(crate) fn rollout(
                 if step.is_multiple_of(every) || stale {
                     let (loaded, enc) = &**b;
                     let t0 = clock();
-                    draw(&mut img, &sim)?;
+                    draw(&mut imgs, &sim)?;
                     rendered = true;
                     let t1 = clock();
+                    let views: Vec<Rgb> = eyes
+                        .iter()
+                        .zip(&imgs)
+                        .map(|((name, _), img)| Rgb {
+                            camera: name,
+                            h: ch,
+                            w: cw,
+                            px: img,
+                        })
+                        .collect();
                     let maps = enc
-                        .maps_rgb(
-                            &loaded.config.model,
-                            &[Rgb {
-                                camera: "left",
-                                h: ch,
-                                w: cw,
-                                px: &img,
-                            }],
-                            false,
-                        )
+                        .maps_rgb(&loaded.config.model, &views, false)
                         .map_err(|e| e.to_string())?;
                     let t2 = clock();
                     let state = kit
@@ -223,7 +240,7 @@ pub(crate) fn rollout(
                         .unified_state(sim.q(), head_rot6d, tips)
                         .map_err(|e| e.to_string())?;
                     let p = loaded
-                        .predict(&maps, &state, embodiment)
+                        .predict(&maps, &state, &meta.embodiment)
                         .map_err(|e| format!("model `{}`: {e}", model.name))?;
                     timing.render_s += (t1 - t0).as_secs_f64();
                     timing.encode_s += (t2 - t1).as_secs_f64();
@@ -252,9 +269,9 @@ pub(crate) fn rollout(
         if let Some(tr) = trace.as_deref_mut() {
             let (plan, jpeg) = if step.is_multiple_of(nominal) {
                 if !rendered {
-                    draw(&mut img, &sim)?;
+                    draw(&mut imgs, &sim)?;
                 }
-                let j = hp_episode::jpeg::encode_rgb(&img, cw, ch, TRACE_JPEG_QUALITY)
+                let j = hp_episode::jpeg::encode_rgb(&imgs[0], cw, ch, TRACE_JPEG_QUALITY)
                     .map_err(|e| e.to_string())?;
                 (planned, Some(j))
             } else {

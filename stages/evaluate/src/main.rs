@@ -527,17 +527,11 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             let kit = &kits[&meta.embodiment];
             for (k, m) in models.iter().enumerate() {
                 let mut trace = traced.contains(&e.id).then(closed::Trace::default);
-                let r = closed::rollout(
-                    m,
-                    kit,
-                    st,
-                    &frames,
-                    &meta.embodiment,
-                    &lc,
-                    &mut timing,
-                    trace.as_mut(),
-                )
-                .map_err(|x| StageError::bad_input(&e.path, None, format!("closed loop: {x}")))?;
+                let r =
+                    closed::rollout(m, kit, st, &frames, &meta, &lc, &mut timing, trace.as_mut())
+                        .map_err(|x| {
+                        StageError::bad_input(&e.path, None, format!("closed loop: {x}"))
+                    })?;
                 rollout_rows.push(closed::row(m, &e.id, AXES[axis], st, &r));
                 if let Some(t) = trace {
                     traces.push(table::RolloutTrace {

@@ -131,7 +131,7 @@ pub(crate) fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Re
             &head_rot,
             render::HEAD_CAMERA_PITCH_RAD,
         );
-        for (eye, x0) in [(-0.06, 0usize), (0.06, w)] {
+        for (eye, x0) in [(-render::EYE_OFFSET_M, 0usize), (render::EYE_OFFSET_M, w)] {
             let ec = cam.offset(eye);
             draw_human_view(&mut img, 2 * w, x0, &ec, &stage, &frame);
         }

@@ -12,7 +12,8 @@
 //!   stop gesture at the end, optional tracking dropouts;
 //! - robot episodes: H1_2 + Inspire joint trajectories from the domain core's IK on the
 //!   same task waypoints at robot speed, as ROS 2 bags (MCAP): `/joint_states` 50 Hz,
-//!   `/cam/left/compressed` 30 Hz (640×480 JPEG), teleop commands 30 Hz;
+//!   `/cam/{left,right}/compressed` 30 Hz (a stereo pair, 640×480 JPEG each), teleop
+//!   commands 30 Hz;
 //! - with `--test K`: K held-out robot test episodes per generalization axis (I.D., O.O.D.
 //!   background / object / placement) under `robot_test/`, labelled `split = test_<axis>`,
 //!   their truth with the grasp point;

@@ -213,7 +213,7 @@ fn write_video(
     let mut vts = Vec::with_capacity(frames.len());
     for (t_rel, arm, closure, _) in frames {
         let q = full_q(k, arm, *closure)?;
-        for (eye, x0) in [(-0.06, 0usize), (0.06, w)] {
+        for (eye, x0) in [(-render::EYE_OFFSET_M, 0usize), (render::EYE_OFFSET_M, w)] {
             let ec = cam.offset(eye);
             render::scene(
                 &mut img,

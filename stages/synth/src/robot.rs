@@ -88,6 +88,7 @@ fn episode(k: &Kit, cfg: &Config, spec: &Spec, idx: usize, out: &Path) -> Result
     let mut w = hp_logs::write::Ros2BagWriter::create(&bag)?;
     w.topic("/joint_states", "sensor_msgs/JointState")?;
     w.topic("/cam/left/compressed", "sensor_msgs/CompressedImage")?;
+    w.topic("/cam/right/compressed", "sensor_msgs/CompressedImage")?;
     for t in ["/teleop/left_wrist", "/teleop/right_wrist", "/teleop/head"] {
         w.topic(t, "geometry_msgs/PoseStamped")?;
     }
@@ -157,19 +158,27 @@ fn episode(k: &Kit, cfg: &Config, spec: &Spec, idx: usize, out: &Path) -> Result
                 t_ns as u64,
                 &hp_logs::write::pose_stamped(t_ns, "pelvis", H1_HEAD_POS_M, [0.0, 0.0, 0.0, 1.0]),
             )?;
-            // The head camera sees the robot's arms and hands where FK puts them.
-            render::scene(
-                &mut img,
-                cw,
-                0,
-                &cam,
-                &k.table,
-                &cloth,
-                &look,
-                &traj.object(t),
-            );
-            if let Some(q) = &last_q {
-                draw_robot(&mut img, cw, 0, &cam, k, q)?;
+            // The stereo head camera sees the robot's arms and hands where FK puts them.
+            let mut eyes = Vec::with_capacity(2);
+            for (eye, topic, frame_id) in [
+                (-render::EYE_OFFSET_M, "/cam/left/compressed", "cam_left"),
+                (render::EYE_OFFSET_M, "/cam/right/compressed", "cam_right"),
+            ] {
+                let ec = cam.offset(eye);
+                render::scene(
+                    &mut img,
+                    cw,
+                    0,
+                    &ec,
+                    &k.table,
+                    &cloth,
+                    &look,
+                    &traj.object(t),
+                );
+                if let Some(q) = &last_q {
+                    draw_robot(&mut img, cw, 0, &ec, k, q)?;
+                }
+                eyes.push((topic, frame_id, jpeg(&img, cw, ch, 90)?));
             }
             ot.push((
                 t_rel,
@@ -177,13 +186,14 @@ fn episode(k: &Kit, cfg: &Config, spec: &Spec, idx: usize, out: &Path) -> Result
                 [hands[0].closure, hands[1].closure],
                 hands,
             ));
-            let jpeg = jpeg(&img, cw, ch, 90)?;
             let stamp = t_ns - 5_000_000;
-            w.write(
-                "/cam/left/compressed",
-                t_ns as u64,
-                &hp_logs::write::compressed_image(stamp, "cam_left", "jpeg", &jpeg),
-            )?;
+            for (topic, frame_id, jpeg) in eyes {
+                w.write(
+                    topic,
+                    t_ns as u64,
+                    &hp_logs::write::compressed_image(stamp, frame_id, "jpeg", &jpeg),
+                )?;
+            }
         }
     }
     w.finish()?;
