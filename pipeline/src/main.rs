@@ -68,6 +68,10 @@ enum Cmd {
         /// Also write the run report here (it always goes to <build>/reports/last-run.json).
         #[arg(long)]
         report: Option<PathBuf>,
+        /// Re-hash every cached output before serving it; a damaged one is set aside
+        /// (`.hp/damaged/`) and its task rebuilt.
+        #[arg(long)]
+        verify: bool,
     },
     /// Show each stage as fresh or stale, with the first reason.
     Status {
@@ -83,6 +87,13 @@ enum Cmd {
     },
     /// Remove cache entries the lock file no longer references.
     Gc,
+    /// Re-hash every object the lock file references and report those whose bytes no
+    /// longer match their digest (exit 1 if any); --repair sets them aside so that the
+    /// next run rebuilds them.
+    Verify {
+        #[arg(long)]
+        repair: bool,
+    },
     /// Validate the manifest against the stages, run nothing.
     Check,
 }
@@ -162,6 +173,7 @@ fn real_main(cli: Cli) -> Result<u8> {
                 force: false,
                 targets: stages,
                 rehash: false,
+                verify: false,
             };
             let outcome = exec::execute(&plan, &store, &opts)?;
             if json {
@@ -219,6 +231,54 @@ fn real_main(cli: Cli) -> Result<u8> {
             )?;
             Ok(0)
         }
+        Cmd::Verify { repair } => {
+            let _lock = match RunLock::acquire(&store.root, true)? {
+                LockOutcome::Acquired(l) => l,
+                LockOutcome::Busy(m) => {
+                    eprintln!("pipeline: {m}");
+                    return Ok(EXIT_BUSY);
+                }
+            };
+            let lock = store.read_lock()?;
+            let r = store.verify(&lock, repair)?;
+            for p in r.damaged.iter().chain(&r.missing) {
+                let what = if p.set_aside {
+                    "damaged, set aside"
+                } else if r.missing.iter().any(|m| m.digest == p.digest) {
+                    "missing"
+                } else {
+                    "damaged"
+                };
+                writeln!(
+                    out,
+                    "{what}: object {} ({}), used by {}",
+                    p.digest,
+                    p.problem,
+                    p.used_by.join(", ")
+                )?;
+            }
+            writeln!(
+                out,
+                "verified {} objects ({} bytes): {} intact, {} damaged, {} missing",
+                r.intact + r.damaged.len() as u64 + r.missing.len() as u64,
+                r.bytes,
+                r.intact,
+                r.damaged.len(),
+                r.missing.len()
+            )?;
+            if !r.damaged.is_empty() {
+                if repair {
+                    writeln!(out, "the next `pipeline run` rebuilds what was set aside")?;
+                } else {
+                    writeln!(
+                        out,
+                        "`pipeline verify --repair` sets them aside for the next run to rebuild"
+                    )?;
+                }
+                return Ok(EXIT_BAD_INPUT);
+            }
+            Ok(0)
+        }
         Cmd::Run {
             stages,
             jobs,
@@ -227,6 +287,7 @@ fn real_main(cli: Cli) -> Result<u8> {
             no_wait,
             rehash,
             report,
+            verify,
         } => {
             if let Err(e) = plan.selection(&stages) {
                 eprintln!("pipeline: error: {e}");
@@ -238,6 +299,7 @@ fn real_main(cli: Cli) -> Result<u8> {
                 force,
                 targets: stages,
                 rehash,
+                verify,
             };
             if dry_run {
                 let outcome = exec::execute(&plan, &store, &opts)?;

@@ -703,6 +703,24 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
                 }
             }
         }
+        // A companion is a file beside its episode: no pattern may climb out of the
+        // episode's folder (`../..`) or name an absolute path.
+        for (role, pat) in &input.with {
+            let pp = Path::new(&pat.value);
+            if pp.is_absolute()
+                || pp
+                    .components()
+                    .any(|c| c == std::path::Component::ParentDir)
+            {
+                return Err(manifest.error(
+                    pat.span.clone(),
+                    format!(
+                        "companion `{role}` of input `{}`: `{}` leaves the episode's folder (a companion is a file beside the episode, or below it)",
+                        input.name.value, pat.value
+                    ),
+                ));
+            }
+        }
         let mut episodes = Vec::new();
         for (path, base) in found {
             let rel = path.strip_prefix(&base).unwrap_or(&path);

@@ -129,6 +129,111 @@ impl Store {
         self.object_path(d).is_dir()
     }
 
+    /// Re-hash object `d`: `Ok(None)` when its bytes still have its digest, else what
+    /// they hash to now (or why they cannot be read).
+    pub fn check_object(&self, d: &Digest) -> Result<Option<String>, String> {
+        match digest::hash_tree(&self.object_path(d)) {
+            Ok(now) if now == *d => Ok(None),
+            Ok(now) => Ok(Some(now.to_hex())),
+            Err(e) => Err(e.to_string()),
+        }
+    }
+
+    /// Move a damaged object out of the store (into `.hp/damaged/<digest>`, kept for
+    /// inspection), so that no run serves it and the next one rebuilds it.
+    pub fn set_aside(&self, d: &Digest) -> Result<PathBuf> {
+        let dir = self.hp().join("damaged");
+        fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let to = dir.join(d.to_hex());
+        if to.exists() {
+            fs::remove_dir_all(&to).with_context(|| format!("replacing {}", to.display()))?;
+        }
+        let from = self.object_path(d);
+        fs::rename(&from, &to).with_context(|| format!("moving {} aside", from.display()))?;
+        Ok(to)
+    }
+
+    /// Re-hash every object the lock file references (on all cores), in digest order:
+    /// the ones whose bytes no longer match their digest, with the tasks that use them;
+    /// `repair` sets them aside so that the next run rebuilds them.
+    pub fn verify(&self, lock: &LockFile, repair: bool) -> Result<VerifyReport> {
+        let mut users: BTreeMap<String, Vec<String>> = BTreeMap::new();
+        for (stage, st) in &lock.stages {
+            for (task, t) in &st.tasks {
+                for (port, d) in &t.outputs {
+                    let at = if task == REDUCE_TASK {
+                        format!("{stage}/{port}")
+                    } else {
+                        format!("{stage}/{port}/{task}")
+                    };
+                    users.entry(d.clone()).or_default().push(at);
+                }
+            }
+        }
+        let list: Vec<(&String, &Vec<String>)> = users.iter().collect();
+        let workers = std::thread::available_parallelism().map_or(2, |n| n.get());
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let results: Vec<std::sync::Mutex<Option<Checked>>> =
+            list.iter().map(|_| std::sync::Mutex::new(None)).collect();
+        std::thread::scope(|sc| {
+            for _ in 0..workers.min(list.len()).max(1) {
+                sc.spawn(|| {
+                    loop {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        let Some((hex, _)) = list.get(i) else { break };
+                        let r = match Digest::from_hex(hex) {
+                            None => Checked::Damaged(format!("`{hex}` is not a digest")),
+                            Some(d) if !self.has_object(&d) => Checked::Missing,
+                            Some(d) => match self.check_object(&d) {
+                                Ok(None) => Checked::Intact(
+                                    digest::tree_size(&self.object_path(&d)).unwrap_or(0),
+                                ),
+                                Ok(Some(now)) => {
+                                    Checked::Damaged(format!("its bytes hash to {now}"))
+                                }
+                                Err(e) => Checked::Damaged(format!("unreadable: {e}")),
+                            },
+                        };
+                        if let Ok(mut slot) = results[i].lock() {
+                            *slot = Some(r);
+                        }
+                    }
+                });
+            }
+        });
+        let mut report = VerifyReport::default();
+        for ((hex, used_by), r) in list.into_iter().zip(results) {
+            let r = r.into_inner().ok().flatten();
+            match r {
+                Some(Checked::Intact(bytes)) => {
+                    report.intact += 1;
+                    report.bytes += bytes;
+                }
+                Some(Checked::Missing) => report.missing.push(ObjectProblem {
+                    digest: hex.clone(),
+                    used_by: used_by.clone(),
+                    problem: "missing from the store".into(),
+                    set_aside: false,
+                }),
+                Some(Checked::Damaged(problem)) => {
+                    let mut set_aside = false;
+                    if repair && let Some(d) = Digest::from_hex(hex) {
+                        self.set_aside(&d)?;
+                        set_aside = true;
+                    }
+                    report.damaged.push(ObjectProblem {
+                        digest: hex.clone(),
+                        used_by: used_by.clone(),
+                        problem,
+                        set_aside,
+                    });
+                }
+                None => anyhow::bail!("verifying {hex}: a worker stopped"),
+            }
+        }
+        Ok(report)
+    }
+
     pub fn read_run_record(&self, key: &Digest) -> Option<RunRecord> {
         let text = fs::read_to_string(self.run_record_path(key)).ok()?;
         let r: RunRecord = serde_json::from_str(&text).ok()?;
@@ -288,6 +393,32 @@ impl Store {
         }
         Ok(report)
     }
+}
+
+enum Checked {
+    Intact(u64),
+    Missing,
+    Damaged(String),
+}
+
+/// What `pipeline verify` found, in digest order.
+#[derive(Debug, Default)]
+pub struct VerifyReport {
+    pub intact: u64,
+    /// Bytes of the intact objects.
+    pub bytes: u64,
+    pub damaged: Vec<ObjectProblem>,
+    pub missing: Vec<ObjectProblem>,
+}
+
+#[derive(Debug)]
+pub struct ObjectProblem {
+    pub digest: String,
+    /// `stage/port/episode` (map) or `stage/port` (reduce) of every task output it is.
+    pub used_by: Vec<String>,
+    pub problem: String,
+    /// Moved into `.hp/damaged/` (`--repair`).
+    pub set_aside: bool,
 }
 
 #[derive(Debug, Default)]

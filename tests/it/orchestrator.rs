@@ -347,6 +347,24 @@ fn bad_manifests_exit_1_naming_the_file_and_line() {
             "escapes the project root",
         ),
         (
+            "companion climbs out",
+            base.replace(
+                "glob = \"raw/*.txt\"",
+                "glob = \"raw/*.txt\"\nwith = { meta = \"../../{stem}.json\" }",
+            ),
+            6,
+            "companion `meta` of input `raw`: `../../{stem}.json` leaves the episode's folder",
+        ),
+        (
+            "absolute companion",
+            base.replace(
+                "glob = \"raw/*.txt\"",
+                "glob = \"raw/*.txt\"\nwith = { meta = \"/etc/passwd\" }",
+            ),
+            6,
+            "`/etc/passwd` leaves the episode's folder",
+        ),
+        (
             "build escapes the root",
             format!("{base}\n[pipeline]\nbuild = \"../elsewhere\"\n"),
             24,
@@ -798,4 +816,78 @@ fn labels_reach_the_stages_and_unions_need_unique_ids() {
         "{}",
         r.stderr
     );
+}
+
+/// `pipeline verify` re-hashes the store: a damaged object is named with the tasks that
+/// use it (exit 1), `--repair` sets it aside, and the next run rebuilds exactly its task
+/// to the clean run's bytes; `run --verify` does the same in one step; an intact store
+/// verifies clean (exit 0).
+#[test]
+fn verify_finds_a_damaged_object_and_the_next_run_rebuilds_it() {
+    let case = Case::new("verify");
+    case.episodes(3);
+    case.manifest(CHAIN);
+    case.pipeline(&["run"]).ok();
+    let clean = case.outputs();
+    let v = case.pipeline(&["verify"]).ok().stdout;
+    assert!(
+        v.contains("verified 7 objects") && v.contains("7 intact, 0 damaged, 0 missing"),
+        "{v}"
+    );
+    // Damage the `plus` output of one episode through its view link (a bit flip).
+    let damaged_file = |case: &Case| -> std::path::PathBuf {
+        let ep = case.dir.join("build/out/plus/episodes");
+        let mut eps: Vec<_> = std::fs::read_dir(&ep).unwrap().flatten().collect();
+        eps.sort_by_key(|e| e.file_name());
+        let obj = std::fs::canonicalize(eps[1].path()).unwrap();
+        let mut files: Vec<_> = std::fs::read_dir(&obj)
+            .unwrap()
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.is_file())
+            .collect();
+        files.sort();
+        files.remove(0)
+    };
+    let flip = |f: &std::path::Path| {
+        let mut b = std::fs::read(f).unwrap();
+        b[0] ^= 0x20;
+        std::fs::write(f, b).unwrap();
+    };
+    flip(&damaged_file(&case));
+    let v = case.pipeline(&["verify"]);
+    assert_eq!(v.code, 1, "{}{}", v.stdout, v.stderr);
+    assert!(
+        v.stdout.contains("damaged: object ") && v.stdout.contains("used by plus/episodes/"),
+        "{}",
+        v.stdout
+    );
+    assert!(v.stdout.contains("6 intact, 1 damaged"), "{}", v.stdout);
+    // Without --repair nothing moved: a plain run still trusts the store (on demand).
+    let r = case.pipeline(&["verify", "--repair"]);
+    assert_eq!(r.code, 1, "{}", r.stdout);
+    assert!(r.stdout.contains("damaged, set aside"), "{}", r.stdout);
+    assert_eq!(
+        std::fs::read_dir(case.dir.join("build/.hp/damaged"))
+            .unwrap()
+            .count(),
+        1
+    );
+    case.pipeline(&["run"]).ok();
+    assert_eq!(case.report().ran_cached("plus"), (1, 2));
+    assert_eq!(
+        case.report().ran_cached("sum"),
+        (0, 1),
+        "same bytes, same key"
+    );
+    assert_eq!(case.outputs(), clean);
+    let v = case.pipeline(&["verify"]).ok().stdout;
+    assert!(v.contains("7 intact, 0 damaged"), "{v}");
+    // `run --verify`: found and rebuilt in the run itself.
+    flip(&damaged_file(&case));
+    let r = case.pipeline(&["run", "--verify"]).ok();
+    assert!(r.stderr.contains("is damaged"), "{}", r.stderr);
+    assert_eq!(case.report().ran_cached("plus"), (1, 2));
+    assert_eq!(case.outputs(), clean);
+    assert_eq!(case.pipeline(&["verify"]).code, 0);
 }

@@ -49,6 +49,8 @@ pub struct Options {
     pub force: bool,
     pub targets: Vec<String>,
     pub rehash: bool,
+    /// Re-hash cached outputs before serving them (`run --verify`).
+    pub verify: bool,
 }
 
 /// What `run`, `status` and `--dry-run` return.

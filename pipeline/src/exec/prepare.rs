@@ -462,7 +462,35 @@ impl Scheduler<'_> {
             .iter()
             .map(|(p, d)| Some((p.clone(), Digest::from_hex(d)?)))
             .collect();
-        parsed.filter(|o| o.values().all(|d| self.store.has_object(d)))
+        let parsed = parsed.filter(|o| o.values().all(|d| self.store.has_object(d)))?;
+        if self.opts.verify && self.opts.mode == Mode::Run {
+            for d in parsed.values() {
+                let problem = match self.store.check_object(d) {
+                    Ok(None) => continue,
+                    Ok(Some(now)) => format!("its bytes hash to {now}"),
+                    Err(e) => format!("unreadable: {e}"),
+                };
+                // Not served: set aside, and the task runs again.
+                match self.store.set_aside(d) {
+                    Ok(to) => tracing::warn!(
+                        "object {} is damaged ({problem}): set aside in {}, rebuilding",
+                        d.to_hex(),
+                        to.display()
+                    ),
+                    Err(e) => {
+                        // The rebuilt output must not find the damaged one in its place.
+                        let gone = std::fs::remove_dir_all(self.store.object_path(d));
+                        tracing::warn!(
+                            "object {} is damaged ({problem}) and could not be set aside ({e:#}; removed: {}); rebuilding",
+                            d.to_hex(),
+                            gone.is_ok()
+                        )
+                    }
+                }
+                return None;
+            }
+        }
+        Some(parsed)
     }
 }
 
