@@ -15,6 +15,8 @@ pkg-config --exists hdf5 2>/dev/null || need+=(libhdf5-dev)
 command -v ffmpeg >/dev/null 2>&1 || need+=(ffmpeg)
 # Python with venv (Debian splits ensurepip into python3-venv) for the independent checkers.
 command -v python3 >/dev/null 2>&1 || need+=(python3)
+# systemd-analyze: a test verifies the units deploy/install.sh writes.
+command -v systemd-analyze >/dev/null 2>&1 || need+=(systemd)
 python3 -c 'import ensurepip' >/dev/null 2>&1 || need+=(python3-venv)
 if [ ${#need[@]} -gt 0 ]; then
   apt-get update -q && apt-get install -y -q "${need[@]}"

@@ -5,6 +5,7 @@
 //! command does this).
 
 mod augment;
+mod deploy;
 mod encode;
 mod evaluate;
 mod ingest_human;
