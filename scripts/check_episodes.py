@@ -13,8 +13,12 @@ what polars counts, and `state_norm` / `action_norm` equal numpy's float32
 `stats_digest` among the stats artifacts under ROOT, or the only one).
 Augmentation variants (hp.augment/1) open with pyarrow with one row per (image, variant).
 
+Every artifact kind named by --expect (default: all four: episodes, ph2d, shards, augment)
+must be present at least once, so a stage that silently wrote nothing fails the check;
+`--expect episodes` checks a root that holds canonical episodes only.
+
     target/py-check/bin/pip install pyarrow polars h5py blake3
-    target/py-check/bin/python scripts/check_episodes.py build/out
+    target/py-check/bin/python scripts/check_episodes.py build/out [--expect episodes,shards]
 """
 
 import json
@@ -34,10 +38,23 @@ def fail(msg: str) -> None:
 
 
 def main() -> None:
-    root = Path(sys.argv[1])
+    args = sys.argv[1:]
+    expect = {"episodes", "ph2d", "shards", "augment"}
+    if "--expect" in args:
+        i = args.index("--expect")
+        if i + 1 >= len(args):
+            fail("--expect needs a comma-separated list of kinds")
+        expect = set(args[i + 1].split(","))
+        del args[i:i + 2]
+        unknown = expect - {"episodes", "ph2d", "shards", "augment"}
+        if unknown:
+            fail(f"--expect: unknown kinds {sorted(unknown)} (episodes, ph2d, shards, augment)")
+    if len(args) != 1:
+        fail("usage: check_episodes.py ROOT [--expect episodes,ph2d,shards,augment]")
+    root = Path(args[0])
     # build/out holds links into the store: follow them.
     episodes = sorted({Path(d) for d, _, files in os.walk(root, followlinks=True) if "episode.json" in files})
-    if not episodes:
+    if not episodes and "episodes" in expect:
         fail(f"no episodes under {root}")
     frames_total = 0
     for ep in episodes:
@@ -81,6 +98,10 @@ def main() -> None:
                     fail(f"{x}: attribute {a} missing")
     n_shards = check_shards(root)
     n_aug = check_augment(root)
+    found = {"episodes": len(episodes), "ph2d": len(exports), "shards": n_shards, "augment": n_aug}
+    absent = sorted(k for k in expect if found[k] == 0)
+    if absent:
+        fail(f"no {', '.join(absent)} under {root} (found {found})")
     print(f"check_episodes: ok: {len(episodes)} episodes, {frames_total} frames, {len(exports)} PH2D exports, {n_shards} shards, {n_aug} augment files")
 
 

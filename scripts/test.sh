@@ -4,6 +4,8 @@
 # (dev, with optimised dependencies) and runs every test.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# Where a (cold) run's time goes: one line per phase, seconds since the start.
+phase() { echo "test.sh: $1 at ${SECONDS} s" >&2; }
 
 # System packages, installed only when missing: a C compiler (blake3, sqlite, zstd),
 # and the HDF5 library with pkg-config (ingest-human reads PH2D files through it).
@@ -33,8 +35,25 @@ if command -v rustup >/dev/null 2>&1; then
   done
 fi
 
+phase "system packages"
 cargo fmt --all -- --check
-cargo clippy --workspace --all-targets --locked -- -D warnings
+# Clippy lints while building: clippy-driver wraps rustc for the workspace's own crates,
+# as `cargo clippy` does, but with code generation, so the dependencies compile once
+# rather than once checked for `cargo clippy` and once built (about 6 of a cold run's
+# minutes). The same lints as `cargo clippy --workspace --all-targets -- -D warnings`:
+# every target is built below (bins, lib and bin unit tests, the integration tests; the
+# workspace has no examples or benches). CLIPPY_ARGS is how cargo-clippy hands its
+# arguments to clippy-driver. Set HP_PLAIN_CLIPPY=1 to run `cargo clippy` instead.
+if [ "${HP_PLAIN_CLIPPY:-0}" = 1 ]; then
+  cargo clippy --workspace --all-targets --locked -- -D warnings
+else
+  RUSTC_WORKSPACE_WRAPPER="$(command -v clippy-driver)" || {
+    echo "test.sh: clippy-driver not found (rustup component add clippy)" >&2
+    exit 1
+  }
+  export RUSTC_WORKSPACE_WRAPPER
+  export CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
+fi
 # Independent tools open what we write (rosbags, the official mcap reader, h5py, pyarrow,
 # polars, the Rerun SDK of the version we link). They live in target/py-check; the Rust
 # tests stay Python-free, except that the visualize test also runs scripts/check_rrd.py
@@ -48,9 +67,13 @@ if [ "$(cat target/py-check/.reqs 2>/dev/null)" != "$PY_REQS" ]; then
   echo "$PY_REQS" > target/py-check/.reqs
 fi
 
-# The integration tests drive the real binaries, so build them first.
+phase "python venv"
+# The integration tests drive the real binaries, so build them first (and, with the
+# wrapper above, lint them).
 cargo build --workspace --bins --locked
+phase "build"
 cargo test --workspace --locked
+phase "cargo test"
 
 rm -rf target/synth-check
 target/debug/synth generate --out target/synth-check --human 2 --robot 1 --test 1 --seed 11
@@ -66,6 +89,7 @@ target/py-check/bin/python scripts/check_run.py target/synth-check/build \
 target/py-check/bin/python scripts/check_episodes.py target/synth-check/build/out
 target/py-check/bin/python scripts/check_rrd.py target/synth-check/build/out/visualize/recordings
 target/py-check/bin/python scripts/check_rrd.py target/synth-check/build/out/visualize-eval/recordings
+phase "demo and its checks"
 # A tiny copy of the paper's Table 1 manifest end to end (ACT robot-only, HAT robot-only and
 # co-trained through a matrix, evaluated per axis); scripts/table1.sh's defaults are the
 # benchmark size.
@@ -76,6 +100,7 @@ target/py-check/bin/python scripts/check_run.py build-table1-tiny \
   human robot robot_test slow@0 slow@1 episode-stats@0 episode-stats@1 stats@0 stats@1 augment \
   shard@0 shard@1 shard@2 shard@3 act hat-robot hat@0 hat@1 hat@2 hat@3 \
   humans@0 humans@1 evaluate ablations
+phase "tiny Table 1"
 # And the cross-embodiment manifest (Humanoid B = the 5-DoF H1, 4 demonstrations, alone vs
 # co-trained, success against B's training episodes).
 rm -rf data/xemb-tiny-a data/xemb-tiny-b build-xemb-tiny
@@ -84,9 +109,11 @@ XEMB_BIN=target/debug XEMB_NAME=xemb-tiny bash scripts/cross_embodiment.sh 2 2 4
 target/py-check/bin/python scripts/check_run.py build-xemb-tiny \
   human robot robot_b robot_b_test slow episode-stats stats augment shard \
   alone@0 alone@1 alone@2 alone@3 cotrained@0 cotrained@1 cotrained@2 cotrained@3 evaluate
+phase "tiny cross-embodiment"
 # PyTorch loads a checkpoint we wrote (the hp-policy test leaves it in target/) and predicts
 # the same chunk; only where a torch venv was made (scripts/policy_reference.py, ~5.6 GB).
 if [ -x target/venv-torch/bin/python ]; then
   target/venv-torch/bin/python scripts/policy_reference.py check-checkpoint target/policy-checkpoint
   target/venv-torch/bin/python scripts/policy_reference.py check-checkpoint target/policy-checkpoint-resnet18
 fi
+phase "done"
