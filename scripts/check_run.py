@@ -1,5 +1,6 @@
 """The demo's inventory, from its run report and outputs: every stage of the manifest ran
-(or was cached), nothing was quarantined or failed, and every artifact kind is there.
+(or was cached), nothing was quarantined or failed, every artifact kind is there, and no
+output holds a path of this machine (the project or build root, $HOME).
 
     python3 scripts/check_run.py BUILD_DIR STAGE...
 """
@@ -139,10 +140,49 @@ def main() -> None:
         kinds = {("human" if r["embodiment"] == "human" else "robot") for r in recs if r.get("retargeted_to")}
         if kinds != {"human", "robot"}:
             fail.append(f"visualize drew a retargeted robot beside {sorted(kinds)}, expected a human and a robot episode")
+    scanned = machine_paths(build, fail)
     if fail:
         print("check_run: FAIL:\n  " + "\n  ".join(fail))
         sys.exit(1)
-    print(f"check_run: ok: {len(stages)} stages, no quarantines or failures")
+    print(f"check_run: ok: {len(stages)} stages, no quarantines or failures, no machine paths in {scanned} output files")
+
+
+def machine_paths(build: Path, fail: list) -> int:
+    """No output holds a path of this machine: every file under out/ (through the store
+    links; Rerun recordings aside, whose SDK writes its own metadata) and the lock file,
+    as bytes, and for Parquet also every string column and the footer's key-values after
+    decompression, must not contain the absolute project root, the build root or $HOME."""
+    import os
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    build = build.resolve()
+    needles = {str(build), str(build.parent), str(Path.cwd().resolve())}
+    home = os.path.expanduser("~")
+    if home not in ("", "/", "~"):
+        needles.add(home)
+    needles = sorted(n.encode() for n in needles if len(n) > 1)
+    files = [build / "pipeline.lock"]
+    for d, _, fs in os.walk(build / "out", followlinks=True):
+        files += [Path(d) / f for f in fs if not f.endswith(".rrd")]
+    for f in files:
+        data = f.read_bytes()
+        texts = [data]
+        if f.suffix == ".parquet":
+            pf = pq.ParquetFile(f)
+            kv = pf.metadata.metadata or {}
+            texts += list(kv.keys()) + list(kv.values())
+            t = pf.read()
+            for name in t.column_names:
+                col = t.column(name)
+                if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
+                    texts.append("\n".join(x for x in col.to_pylist() if x).encode())
+        for n in needles:
+            if any(n in x for x in texts):
+                fail.append(f"{f.relative_to(build) if f.is_relative_to(build) else f}: holds the machine path {n.decode()}")
+                break
+    return len(files)
 
 
 if __name__ == "__main__":
