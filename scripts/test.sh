@@ -37,23 +37,13 @@ fi
 
 phase "system packages"
 cargo fmt --all -- --check
-# Clippy lints while building: clippy-driver wraps rustc for the workspace's own crates,
-# as `cargo clippy` does, but with code generation, so the dependencies compile once
-# rather than once checked for `cargo clippy` and once built (about 6 of a cold run's
-# minutes). The same lints as `cargo clippy --workspace --all-targets -- -D warnings`:
-# every target is built below (bins, lib and bin unit tests, the integration tests; the
-# workspace has no examples or benches). CLIPPY_ARGS is how cargo-clippy hands its
-# arguments to clippy-driver. Set HP_PLAIN_CLIPPY=1 to run `cargo clippy` instead.
-if [ "${HP_PLAIN_CLIPPY:-0}" = 1 ]; then
-  cargo clippy --workspace --all-targets --locked -- -D warnings
-else
-  RUSTC_WORKSPACE_WRAPPER="$(command -v clippy-driver)" || {
-    echo "test.sh: clippy-driver not found (rustup component add clippy)" >&2
-    exit 1
-  }
-  export RUSTC_WORKSPACE_WRAPPER
-  export CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
-fi
+# Clippy in check mode: its dependency builds share nothing with the dev build below
+# (about 6 minutes of a cold run). Linting inside the build instead (clippy-driver as
+# RUSTC_WORKSPACE_WRAPPER) was tried and measured: clippy-driver compiles with
+# mir-opt-level 0, so the workspace's own numeric code came out slower and the cold build
+# phase took 1,324 s instead of 649 s (+ 355 s of clippy).
+cargo clippy --workspace --all-targets --locked -- -D warnings
+phase "fmt and clippy"
 # Independent tools open what we write (rosbags, the official mcap reader, h5py, pyarrow,
 # polars, the Rerun SDK of the version we link). They live in target/py-check; the Rust
 # tests stay Python-free, except that the visualize test also runs scripts/check_rrd.py
@@ -68,8 +58,7 @@ if [ "$(cat target/py-check/.reqs 2>/dev/null)" != "$PY_REQS" ]; then
 fi
 
 phase "python venv"
-# The integration tests drive the real binaries, so build them first (and, with the
-# wrapper above, lint them).
+# The integration tests drive the real binaries, so build them first.
 cargo build --workspace --bins --locked
 phase "build"
 cargo test --workspace --locked
