@@ -1,0 +1,92 @@
+#!/usr/bin/env bash
+# Kill anywhere (issue 22): SIGKILL `pipeline run` of the demo manifest at seeded random
+# moments, and separately a stage process it started, rerun after each kill, and compare
+# every output (through the store links; Rerun recordings aside, whose SDK ids are
+# time-based) and the lock file with a clean run in another folder: byte-identical.
+#
+#   bash scripts/kill-anywhere.sh [KILLS [SEED]]      # default 20 kills, seed 1
+#   BIN=target/release bash scripts/kill-anywhere.sh  # stage binaries (default target/debug)
+#
+# The kills are chained: run, kill at a random moment (0.5–12 s in), run again, …, so they
+# fall across all stages as the build advances; odd kills hit `pipeline`, even kills one
+# of its stage processes (pipeline then records a failed task and goes on; the next run
+# redoes it). Needs the binaries built and the Python venv scripts/test.sh makes
+# (target/py-check) for the ROS 1 / sqlite3 copies of synth's bags.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+kills=${1:-20}
+seed=${2:-1}
+bin=${BIN:-target/debug}
+py=target/py-check/bin/python
+work=target/kill-anywhere
+[ -x "$bin/pipeline" ] || { echo "kill-anywhere: build first (cargo build --workspace --bins)" >&2; exit 1; }
+[ -x "$py" ] || { echo "kill-anywhere: needs the venv of scripts/test.sh ($py)" >&2; exit 1; }
+rm -rf "$work"
+mkdir -p "$work"
+# One world, two project folders (clean/ and killed/) that see it alike.
+"$bin/synth" generate --out "$work/clean" --human 2 --robot 1 --test 1 --seed 11 >/dev/null
+"$py" scripts/synth_convert_ros.py "$work/clean" >/dev/null
+mkdir -p "$work/clean/manifests"
+sed 's|data/synth/|./|' manifests/demo.toml > "$work/clean/manifests/demo.toml"
+bash scripts/tiny-dinov2.sh "$work/clean/data/dinov2-tiny"
+cp -a "$work/clean" "$work/killed"
+
+run() { "$bin/pipeline" -m "$1/manifests/demo.toml" run --stage-dir "$bin" "${@:2}"; }
+start=$SECONDS
+run "$work/clean" >"$work/clean.log" 2>&1 || { tail -20 "$work/clean.log"; exit 1; }
+clean_s=$((SECONDS - start))
+echo "kill-anywhere: clean run ${clean_s} s"
+
+RANDOM=$seed
+killed_pipeline=0
+killed_stage=0
+for k in $(seq 1 "$kills"); do
+  delay_ms=$((500 + RANDOM % 11500))
+  run "$work/killed" >"$work/killed-$k.log" 2>&1 &
+  pid=$!
+  sleep "$(awk "BEGIN { print $delay_ms / 1000 }")"
+  if ! kill -0 "$pid" 2>/dev/null; then
+    wait "$pid" || true
+    echo "kill $k: the run finished before ${delay_ms} ms; starting over from it"
+    continue
+  fi
+  if [ $((k % 2)) = 1 ]; then
+    kill -9 "$pid" 2>/dev/null || true
+    what="pipeline"
+    killed_pipeline=$((killed_pipeline + 1))
+  else
+    child=$(pgrep -P "$pid" | head -1 || true)
+    if [ -n "$child" ]; then
+      what="stage $(tr '\0' ' ' < "/proc/$child/cmdline" 2>/dev/null | awk '{print $1}' | xargs -r basename)"
+      kill -9 "$child" 2>/dev/null || true
+      killed_stage=$((killed_stage + 1))
+    else
+      what="pipeline (no stage was running)"
+      kill -9 "$pid" 2>/dev/null || true
+      killed_pipeline=$((killed_pipeline + 1))
+    fi
+  fi
+  wait "$pid" 2>/dev/null || true
+  # What the interrupted run had reached: the stages with committed work.
+  done_stages=$(grep -c '"status": "ok"' "$work/killed/build/pipeline.lock" 2>/dev/null || echo 0)
+  echo "kill $k: ${what} at ${delay_ms} ms (tasks committed so far: ${done_stages})"
+done
+run "$work/killed" >"$work/killed-final.log" 2>&1 || { tail -20 "$work/killed-final.log"; exit 1; }
+
+sums() {
+  (cd "$1/build/out" && find -L . -type f ! -name '*.rrd' -print0 | sort -z | xargs -0 sha256sum)
+}
+sums "$work/clean" >"$work/clean.sums"
+sums "$work/killed" >"$work/killed.sums"
+files=$(wc -l <"$work/clean.sums")
+if ! diff -q "$work/clean.sums" "$work/killed.sums" >/dev/null; then
+  echo "kill-anywhere: FAIL: outputs differ from the clean run:" >&2
+  diff "$work/clean.sums" "$work/killed.sums" | head -20 >&2
+  exit 1
+fi
+if ! cmp -s "$work/clean/build/pipeline.lock" "$work/killed/build/pipeline.lock"; then
+  echo "kill-anywhere: FAIL: the lock files differ" >&2
+  diff "$work/clean/build/pipeline.lock" "$work/killed/build/pipeline.lock" | head -20 >&2
+  exit 1
+fi
+echo "kill-anywhere: ok: ${killed_pipeline} kills of pipeline, ${killed_stage} of a stage process; ${files} output files and the lock file byte-identical to the clean run"
