@@ -7,8 +7,10 @@
 #   bash scripts/kill-anywhere.sh [KILLS [SEED]]      # default 20 kills, seed 1
 #   BIN=target/release bash scripts/kill-anywhere.sh  # stage binaries (default target/debug)
 #
-# The kills are chained: run, kill at a random moment (0.5–12 s in), run again, …, so they
-# fall across all stages as the build advances; odd kills hit `pipeline`, even kills one
+# The kills are chained: run, kill at a random moment (0.5 s up to the clean run's length),
+# run again, …, so they fall across all stages as the build advances; a run that finishes
+# before its kill completes the chain: it is compared with the clean run and the next kill
+# starts a new chain from an empty build root. Odd kills hit `pipeline`, even kills one
 # of its stage processes (pipeline then records a failed task and goes on; the next run
 # redoes it). Needs the binaries built and the Python venv scripts/test.sh makes
 # (target/py-check) for the ROS 1 / sqlite3 copies of synth's bags.
@@ -37,17 +39,45 @@ run "$work/clean" >"$work/clean.log" 2>&1 || { tail -20 "$work/clean.log"; exit 
 clean_s=$((SECONDS - start))
 echo "kill-anywhere: clean run ${clean_s} s"
 
+sums() {
+  (cd "$1/build/out" && find -L . -type f ! -name '*.rrd' -print0 | sort -z | xargs -0 sha256sum)
+}
+# The killed chain's outputs and lock against the clean run's.
+compare() {
+  sums "$work/killed" >"$work/killed.sums"
+  if ! diff -q "$work/clean.sums" "$work/killed.sums" >/dev/null; then
+    echo "kill-anywhere: FAIL: outputs differ from the clean run:" >&2
+    diff "$work/clean.sums" "$work/killed.sums" | head -20 >&2
+    exit 1
+  fi
+  if ! cmp -s "$work/clean/build/pipeline.lock" "$work/killed/build/pipeline.lock"; then
+    echo "kill-anywhere: FAIL: the lock files differ" >&2
+    diff "$work/clean/build/pipeline.lock" "$work/killed/build/pipeline.lock" | head -20 >&2
+    exit 1
+  fi
+  chains=$((chains + 1))
+}
+sums "$work/clean" >"$work/clean.sums"
+files=$(wc -l <"$work/clean.sums")
+clean_ms=$((clean_s * 1000))
+[ "$clean_ms" -gt 1000 ] || clean_ms=1000
 RANDOM=$seed
 killed_pipeline=0
 killed_stage=0
+chains=0
 for k in $(seq 1 "$kills"); do
-  delay_ms=$((500 + RANDOM % 11500))
-  run "$work/killed" >"$work/killed-$k.log" 2>&1 &
+  delay_ms=$((500 + (RANDOM * 32768 + RANDOM) % clean_ms))
+  # Started directly (not through `run`, a function, which `&` would wrap in a subshell)
+  # so that $! is pipeline itself.
+  "$bin/pipeline" -m "$work/killed/manifests/demo.toml" run --stage-dir "$bin" \
+    >"$work/killed-$k.log" 2>&1 &
   pid=$!
   sleep "$(awk "BEGIN { print $delay_ms / 1000 }")"
   if ! kill -0 "$pid" 2>/dev/null; then
-    wait "$pid" || true
-    echo "kill $k: the run finished before ${delay_ms} ms; starting over from it"
+    wait "$pid" || { tail -20 "$work/killed-$k.log"; exit 1; }
+    compare
+    echo "kill $k: the run finished before ${delay_ms} ms: chain ${chains} byte-identical; a new chain from an empty build root"
+    rm -rf "$work/killed/build"
     continue
   fi
   if [ $((k % 2)) = 1 ]; then
@@ -67,26 +97,11 @@ for k in $(seq 1 "$kills"); do
     fi
   fi
   wait "$pid" 2>/dev/null || true
-  # What the interrupted run had reached: the stages with committed work.
-  done_stages=$(grep -c '"status": "ok"' "$work/killed/build/pipeline.lock" 2>/dev/null || echo 0)
-  echo "kill $k: ${what} at ${delay_ms} ms (tasks committed so far: ${done_stages})"
+  # What the build had reached: the tasks with a run record (the lock file is written
+  # only when a run ends).
+  done_tasks=$(find "$work/killed/build/.hp/runs" -name '*.json' 2>/dev/null | wc -l)
+  echo "kill $k: ${what} at ${delay_ms} ms (tasks committed so far: ${done_tasks})"
 done
 run "$work/killed" >"$work/killed-final.log" 2>&1 || { tail -20 "$work/killed-final.log"; exit 1; }
-
-sums() {
-  (cd "$1/build/out" && find -L . -type f ! -name '*.rrd' -print0 | sort -z | xargs -0 sha256sum)
-}
-sums "$work/clean" >"$work/clean.sums"
-sums "$work/killed" >"$work/killed.sums"
-files=$(wc -l <"$work/clean.sums")
-if ! diff -q "$work/clean.sums" "$work/killed.sums" >/dev/null; then
-  echo "kill-anywhere: FAIL: outputs differ from the clean run:" >&2
-  diff "$work/clean.sums" "$work/killed.sums" | head -20 >&2
-  exit 1
-fi
-if ! cmp -s "$work/clean/build/pipeline.lock" "$work/killed/build/pipeline.lock"; then
-  echo "kill-anywhere: FAIL: the lock files differ" >&2
-  diff "$work/clean/build/pipeline.lock" "$work/killed/build/pipeline.lock" | head -20 >&2
-  exit 1
-fi
-echo "kill-anywhere: ok: ${killed_pipeline} kills of pipeline, ${killed_stage} of a stage process; ${files} output files and the lock file byte-identical to the clean run"
+compare
+echo "kill-anywhere: ok: ${killed_pipeline} kills of pipeline, ${killed_stage} of a stage process, in ${chains} chains; each chain's ${files} output files and lock file byte-identical to the clean run"

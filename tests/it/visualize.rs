@@ -145,7 +145,10 @@ fn recordings_hold_the_documented_entities_and_the_python_sdk_agrees() {
         let f = out.join(r["file"].as_str().unwrap());
         let head = std::fs::read(&f).unwrap();
         assert_eq!(&head[..4], b"RRF2", "{}: an .rrd file", f.display());
-        assert_eq!(r["bytes"], head.len() as u64);
+        assert!(
+            r.get("bytes").is_none(),
+            "the size of an .rrd varies between runs"
+        );
         // Size within a small factor of the episode's JPEG bytes.
         let jpeg = r["images_parquet_bytes"].as_u64().unwrap() as f64;
         assert!((head.len() as f64) < 4.0 * jpeg + 2e6, "{}", f.display());

@@ -83,7 +83,7 @@ const RERUN_VERSION: &str = "0.36.3";
 fn description() -> StageDescription {
     StageDescription::new(
         "visualize",
-        3,
+        4,
         StageKind::Reduce,
         "Rerun recordings of selected episodes and of the dataset statistics",
     )
@@ -852,9 +852,6 @@ fn record_episode(
     rec.flush_blocking()
         .map_err(|e| StageError::internal(format!("{}: {e}", path.display())))?;
     drop(rec);
-    let bytes = std::fs::metadata(&path)
-        .map_err(|e| StageError::io(&path, e))?
-        .len();
     let jpeg_bytes = std::fs::metadata(&images_path).map_or(0, |m| m.len());
     let mut predicted_models: Vec<&str> = extra.chunks.iter().map(|c| c.0.as_str()).collect();
     predicted_models.dedup();
@@ -887,7 +884,6 @@ fn record_episode(
         "rollouts": rollouts_index,
         "augment_frames": aug_frames,
         "variants": k_variants,
-        "bytes": bytes,
         "images_parquet_bytes": jpeg_bytes,
         "recoded_jpeg": meta.image_channel_order == ChannelOrder::Bgr,
     }))
