@@ -2,7 +2,8 @@
 # Kill anywhere (issue 22): SIGKILL `pipeline run` of the demo manifest at seeded random
 # moments, and separately a stage process it started, rerun after each kill, and compare
 # every output (through the store links; Rerun recordings aside, whose SDK ids are
-# time-based) and the lock file with a clean run in another folder: byte-identical.
+# time-based) and the lock file (but the digests of those recordings) with a clean run
+# in another folder: byte-identical.
 #
 #   bash scripts/kill-anywhere.sh [KILLS [SEED]]      # default 20 kills, seed 1
 #   BIN=target/release bash scripts/kill-anywhere.sh  # stage binaries (default target/debug)
@@ -50,7 +51,10 @@ compare() {
     diff "$work/clean.sums" "$work/killed.sums" | head -20 >&2
     exit 1
   fi
-  if ! cmp -s "$work/clean/build/pipeline.lock" "$work/killed/build/pipeline.lock"; then
+  # The lock too, but for the digests of the `recordings` outputs: they hash the .rrd
+  # files (ARCHITECTURE.md invariant 7's one exception), and nothing consumes them.
+  if ! diff -q <(grep -v '"recordings": "' "$work/clean/build/pipeline.lock") \
+      <(grep -v '"recordings": "' "$work/killed/build/pipeline.lock") >/dev/null; then
     echo "kill-anywhere: FAIL: the lock files differ" >&2
     diff "$work/clean/build/pipeline.lock" "$work/killed/build/pipeline.lock" | head -20 >&2
     exit 1
