@@ -215,12 +215,8 @@ fn real_main(cli: Cli) -> Result<u8> {
             Ok(0)
         }
         Cmd::Gc => {
-            let _lock = match RunLock::acquire(&store.root, true)? {
-                LockOutcome::Acquired(l) => l,
-                LockOutcome::Busy(m) => {
-                    eprintln!("pipeline: {m}");
-                    return Ok(EXIT_BUSY);
-                }
+            let Some(_run_lock) = exclusive(&store)? else {
+                return Ok(EXIT_BUSY);
             };
             let lock = store.read_lock()?;
             let r = store.gc(&lock)?;
@@ -232,12 +228,8 @@ fn real_main(cli: Cli) -> Result<u8> {
             Ok(0)
         }
         Cmd::Verify { repair } => {
-            let _lock = match RunLock::acquire(&store.root, true)? {
-                LockOutcome::Acquired(l) => l,
-                LockOutcome::Busy(m) => {
-                    eprintln!("pipeline: {m}");
-                    return Ok(EXIT_BUSY);
-                }
+            let Some(_run_lock) = exclusive(&store)? else {
+                return Ok(EXIT_BUSY);
             };
             let lock = store.read_lock()?;
             let r = store.verify(&lock, repair)?;
@@ -331,6 +323,18 @@ fn real_main(cli: Cli) -> Result<u8> {
             }
             summary(&outcome.report, &report_path);
             Ok(outcome.report.exit_code)
+        }
+    }
+}
+
+/// The build root to ourselves (waiting for a run at work), for `gc` and `verify`; `None`
+/// (said on stderr) when it stays busy.
+fn exclusive(store: &Store) -> Result<Option<RunLock>> {
+    match RunLock::acquire(&store.root, true)? {
+        LockOutcome::Acquired(l) => Ok(Some(l)),
+        LockOutcome::Busy(m) => {
+            eprintln!("pipeline: {m}");
+            Ok(None)
         }
     }
 }

@@ -77,6 +77,31 @@ fn episodes(world: &Path) -> Vec<(String, Scene, Joints, String)> {
 /// The three test worlds (H1_2, the 5-DoF H1, HAT's H1) and the ingest stage of each.
 const WORLDS: [(&str, &str); 3] = [("h1_2", "a"), ("h1", "b"), ("hat", "c")];
 
+/// A test world of robot `kind` (small camera, no training episodes) in `case.dir/<world>`.
+fn synth_robot(case: &Case, world: &str, kind: &str, test: u32, seed: u32) {
+    let cfg = case.dir.join(format!("{world}.toml"));
+    std::fs::write(
+        &cfg,
+        format!("robot_kind = \"{kind}\"\nrobot_camera = [64, 48]\n"),
+    )
+    .unwrap();
+    synth(
+        &case.dir.join(world),
+        &[
+            "--config",
+            &cfg.display().to_string(),
+            "--human",
+            "0",
+            "--robot",
+            "0",
+            "--test",
+            &test.to_string(),
+            "--seed",
+            &seed.to_string(),
+        ],
+    );
+}
+
 fn synth(out: &Path, args: &[&str]) {
     let o = Command::new(bin_dir().join("synth"))
         .args(["generate", "--out"])
@@ -96,49 +121,9 @@ fn replaying_recorded_joints_succeeds_and_holding_still_does_not() {
             "--human", "0", "--robot", "0", "--test", "4", "--seed", "11",
         ],
     );
-    let cfg = case.dir.join("h1.toml");
-    std::fs::write(
-        &cfg,
-        "robot_kind = \"h1_inspire\"\nrobot_camera = [64, 48]\n",
-    )
-    .unwrap();
-    synth(
-        &case.dir.join("h1"),
-        &[
-            "--config",
-            &cfg.display().to_string(),
-            "--human",
-            "0",
-            "--robot",
-            "0",
-            "--test",
-            "3",
-            "--seed",
-            "12",
-        ],
-    );
+    synth_robot(&case, "h1", "h1_inspire", 3, 12);
     // HAT's own H1 (7-DoF arms, OpenTeleVision's URDF).
-    let cfg = case.dir.join("hat.toml");
-    std::fs::write(
-        &cfg,
-        "robot_kind = \"h1_inspire_hat\"\nrobot_camera = [64, 48]\n",
-    )
-    .unwrap();
-    synth(
-        &case.dir.join("hat"),
-        &[
-            "--config",
-            &cfg.display().to_string(),
-            "--human",
-            "0",
-            "--robot",
-            "0",
-            "--test",
-            "2",
-            "--seed",
-            "13",
-        ],
-    );
+    synth_robot(&case, "hat", "h1_inspire_hat", 2, 13);
     let mut results = Vec::new();
     for world in WORLDS.map(|w| w.0) {
         for (name, scene, samples, robot) in episodes(&case.dir.join(world)) {
