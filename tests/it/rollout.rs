@@ -288,7 +288,7 @@ fn replay_actions(case: &Case, name: &str) -> Vec<(String, String, Outcome)> {
 /// episodes never reached the object).
 #[test]
 fn every_task_plan_is_inside_the_arms_workspace() {
-    use hp_world::world::{OBJECTS, Rng, TASKS, Trajectory, look};
+    use hp_world::world::{OBJECTS, Rng, TASKS, look};
     for (robot, bound_mm) in [
         ("h1_2_inspire", 25.0),
         ("h1_inspire", 10.0),
@@ -302,15 +302,7 @@ fn every_task_plan_is_inside_the_arms_workspace() {
             for cell in 0..9u8 {
                 for h in heights.iter().copied() {
                     let mut rng = Rng::derive(1, 2, u64::from(cell));
-                    let traj = Trajectory::plan(
-                        task,
-                        k.table.cell_center(cell),
-                        h,
-                        k.rest,
-                        &k.pour_axis,
-                        1.0,
-                        &mut rng,
-                    );
+                    let traj = k.plan(task, k.table.cell_center(cell), h, 1.0, &mut rng);
                     let mut q = k.rest_q.clone();
                     let mut worst = 0.0f64;
                     let n = (traj.duration_s * 10.0).ceil() as usize;

@@ -206,7 +206,7 @@ impl<'k> AuthorsController<'k> {
         let qa = arm_joints(kit, q0)?;
         let arm = |s: usize| {
             AuthorsArm::new(&kit.arms[s], &qa[s])
-                .map_err(|e| KinError::UnknownJoint(format!("authors controller: {e}")))
+                .map_err(|e| KinError::Model(format!("authors controller: {e}")))
         };
         let fit = ClosureFit::new(kit, tips)?;
         // The closures of q0: its fingertips fitted.

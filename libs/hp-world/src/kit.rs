@@ -12,7 +12,7 @@ use hp_core::layout;
 use nalgebra::{Rotation3, Unit, Vector3};
 
 use crate::render::{self, Camera};
-use crate::world::{HandPose, Table};
+use crate::world::{HandPose, Rng, Table, Trajectory};
 
 type Result<T> = std::result::Result<T, KinError>;
 
@@ -26,6 +26,28 @@ pub struct Kit {
     /// the H1_2, the forearm roll on the two H1s (see `kit`).
     pub pour_axis: Unit<Vector3<f64>>,
     pub table: Table,
+}
+
+impl Kit {
+    /// `Trajectory::plan` from this kit's rest poses with its pour axis.
+    pub fn plan(
+        &self,
+        task: &str,
+        object_m: Vector3<f64>,
+        height_m: f64,
+        speed: f64,
+        rng: &mut Rng,
+    ) -> Trajectory {
+        Trajectory::plan(
+            task,
+            object_m,
+            height_m,
+            self.rest,
+            &self.pour_axis,
+            speed,
+            rng,
+        )
+    }
 }
 
 pub fn kit(kind: &str) -> Result<Kit> {
@@ -73,9 +95,11 @@ pub fn kit(kind: &str) -> Result<Kit> {
     // arm joint of each: the H1's hand joint, HAT's elbow roll), as a person does.
     let pour_axis = match robot.kind {
         RobotKind::H1_2Inspire => Vector3::x_axis(),
-        _ => arms[1]
-            .axis_in_hand(&rest_q[1], 4)
-            .ok_or_else(|| KinError::UnknownJoint("the forearm roll (arm joint 5)".into()))?,
+        _ => arms[1].axis_in_hand(&rest_q[1], 4).ok_or_else(|| {
+            KinError::Model(format!(
+                "{kind}: the right arm has no fifth joint (the forearm roll a pour turns)"
+            ))
+        })?,
     };
     Ok(Kit {
         robot,

@@ -15,7 +15,7 @@ use crate::config::{Config, draw_scene};
 use crate::media::{jpeg, mp4_writer, write_json};
 use hp_world::kit::{FPS, Kit, human_unified, mat4, tips_in_base, webxr_joints};
 use hp_world::render::{self, Camera, Cloth};
-use hp_world::world::{self, HandPose, Look, Rng, Trajectory};
+use hp_world::world::{self, HandPose, Look, Rng};
 
 const TAIL_S: f64 = 3.0;
 const T0_S: f64 = 1_739_000_000.0;
@@ -27,15 +27,7 @@ pub(crate) fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Re
     let obj0 = k.table.cell_center(sc.placement)
         + Vector3::new(rng.range(-0.02, 0.02), rng.range(-0.02, 0.02), 0.0);
     let speedup = rng.range(cfg.human_speedup.0, cfg.human_speedup.1);
-    let traj = Trajectory::plan(
-        &sc.task,
-        obj0,
-        look.height_m,
-        k.rest,
-        &k.pour_axis,
-        1.0 / speedup,
-        &mut rng,
-    );
+    let traj = k.plan(&sc.task, obj0, look.height_m, 1.0 / speedup, &mut rng);
     let n_frames = ((traj.duration_s + TAIL_S) * FPS).ceil() as usize;
     let sway = rng.range(0.0, cfg.sway_m);
     let sway_f = rng.range(0.2, 0.5);

@@ -10,7 +10,7 @@ use nalgebra::{Rotation3, Vector3};
 
 use crate::config::{Config, draw_scene};
 use hp_world::kit::{FPS, Kit, human_unified, tips_in_base};
-use hp_world::world::{self, Rng, Trajectory};
+use hp_world::world::{self, Rng};
 
 /// One benchmark episode: PH2D processed HDF5, numbers only (human: the unified vector of
 /// the trajectory at 30 Hz, state = previous action with the head zeroed; robot: the
@@ -28,15 +28,7 @@ pub(crate) fn numeric_episode(k: &Kit, cfg: &Config, i: usize, out: &Path) -> Re
     } else {
         1.0
     };
-    let traj = Trajectory::plan(
-        &sc.task,
-        obj0,
-        look.height_m,
-        k.rest,
-        &k.pour_axis,
-        speed,
-        &mut rng,
-    );
+    let traj = k.plan(&sc.task, obj0, look.height_m, speed, &mut rng);
     let n = (traj.duration_s * FPS).ceil() as usize + 1;
     let tips_open = [
         tips_in_base(k, Side::Left, 0.0)?,

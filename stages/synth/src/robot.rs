@@ -14,7 +14,7 @@ use crate::media::{jpeg, write_json};
 use crate::opentv::{OtFrame, write_opentv};
 use hp_world::kit::{FPS, Kit, draw_robot, full_q};
 use hp_world::render::{self, Camera, Cloth};
-use hp_world::world::{self, Rng, Trajectory};
+use hp_world::world::{self, Rng};
 
 /// A training robot episode: `robot/r<idx>_<task>`.
 pub(crate) fn robot_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Result<()> {
@@ -68,15 +68,7 @@ fn episode(k: &Kit, cfg: &Config, spec: &Spec, idx: usize, out: &Path) -> Result
     let look = world::look(&sc.object);
     let obj0 = k.table.cell_center(sc.placement)
         + Vector3::new(rng.range(-0.02, 0.02), rng.range(-0.02, 0.02), 0.0);
-    let traj = Trajectory::plan(
-        &sc.task,
-        obj0,
-        look.height_m,
-        k.rest,
-        &k.pour_axis,
-        1.0,
-        &mut rng,
-    );
+    let traj = k.plan(&sc.task, obj0, look.height_m, 1.0, &mut rng);
     let t0_ns: i64 = 1_700_000_000_000_000_000 + idx as i64 * 1_000_000_000_000;
     let dir = out.join(spec.folder);
     std::fs::create_dir_all(&dir)?;
