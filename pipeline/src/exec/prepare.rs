@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Result;
 
 use hp_core::digest::{Digest, KeyBuilder};
-use hp_core::{EpisodeInput, Job, JobInput, Labels, PortKind, StageKind};
+use hp_core::{EpisodeInput, Job, JobInput, Labels, PortKind, QuarantineItem, StageKind};
 
 use crate::plan::{EpSrc, PortPlan, Src};
 use crate::ports::Ports;
@@ -413,6 +413,19 @@ impl Scheduler<'_> {
         Ok(())
     }
 
+    /// What a cached reduce task set aside (its run record's items); map tasks set
+    /// nothing aside (an item of their own episode makes them quarantined), so their
+    /// cache hits read no record.
+    fn set_aside(&self, s: usize, key: &Digest) -> Vec<QuarantineItem> {
+        if self.plan.stages[s].kind() != StageKind::Reduce {
+            return Vec::new();
+        }
+        self.store
+            .read_run_record(key)
+            .map(|r| r.quarantined)
+            .unwrap_or_default()
+    }
+
     /// A cache hit: the lock file's entry for this task, then the run cache.
     fn lookup(&self, s: usize, name: &str, key: &Digest) -> Option<St> {
         let st = &self.plan.stages[s];
@@ -430,6 +443,7 @@ impl Scheduler<'_> {
                         return Some(St::Done {
                             outputs,
                             how: How::Cached,
+                            set_aside: self.set_aside(s, key),
                         });
                     }
                 }
@@ -448,6 +462,11 @@ impl Scheduler<'_> {
             TaskStatus::Ok => self.committed(&r.outputs).map(|outputs| St::Done {
                 outputs,
                 how: How::Cached,
+                set_aside: if self.plan.stages[s].kind() == StageKind::Reduce {
+                    r.quarantined
+                } else {
+                    Vec::new()
+                },
             }),
             TaskStatus::Quarantined => Some(St::Quarantined {
                 items: r.quarantined,

@@ -87,10 +87,13 @@ impl Scheduler<'_> {
         for t in self.base[s]..self.base[s] + n {
             c.tasks += 1;
             match &self.tasks[t].st {
-                St::Done { how, .. } => match how {
-                    How::Ran => c.ran += 1,
-                    How::Cached => c.cached += 1,
-                },
+                St::Done { how, set_aside, .. } => {
+                    c.quarantined += set_aside.len() as u64;
+                    match how {
+                        How::Ran => c.ran += 1,
+                        How::Cached => c.cached += 1,
+                    }
+                }
                 St::Quarantined { how, .. } => {
                     c.quarantined += 1;
                     match how {
@@ -151,6 +154,16 @@ impl Scheduler<'_> {
                 warnings.extend(task.warnings.iter().cloned());
                 let episode = task.ep.map(|i| st.episodes[i].clone());
                 match &task.st {
+                    St::Done { set_aside, how, .. } => {
+                        for item in set_aside {
+                            quarantined.push(QuarantineEntry {
+                                stage: st.name.clone(),
+                                episode: Some(item.item.clone()),
+                                item: item.clone(),
+                                cached: *how == How::Cached,
+                            });
+                        }
+                    }
                     St::Quarantined { items, how } => {
                         for item in items {
                             quarantined.push(QuarantineEntry {

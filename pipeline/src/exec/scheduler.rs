@@ -99,6 +99,7 @@ impl Scheduler<'_> {
                             TaskStatus::Ok => St::Done {
                                 outputs: ex.outputs,
                                 how: How::Ran,
+                                set_aside: ex.report.quarantined,
                             },
                             TaskStatus::Quarantined => St::Quarantined {
                                 items: ex.report.quarantined,

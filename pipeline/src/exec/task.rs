@@ -25,6 +25,10 @@ pub(super) enum St {
     Done {
         outputs: Ports<Digest>,
         how: How,
+        /// Items a reduce task set aside while succeeding (an export quarantines the
+        /// episodes it cannot hold and writes the rest): in the run report beside the
+        /// quarantined tasks.
+        set_aside: Vec<QuarantineItem>,
     },
     Quarantined {
         items: Vec<QuarantineItem>,
