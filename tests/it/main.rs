@@ -8,6 +8,7 @@ mod augment;
 mod deploy;
 mod encode;
 mod evaluate;
+mod export_lerobot;
 mod ingest_human;
 mod ingest_robot;
 mod kinematics;
