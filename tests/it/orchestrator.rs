@@ -891,3 +891,88 @@ fn verify_finds_a_damaged_object_and_the_next_run_rebuilds_it() {
     assert_eq!(case.outputs(), clean);
     assert_eq!(case.pipeline(&["verify"]).code, 0);
 }
+
+/// A tmpfs mounted on a case's build root, unmounted when dropped (even when the test fails).
+struct Tmpfs(std::path::PathBuf);
+
+impl Tmpfs {
+    fn mount(dir: &std::path::Path, size: &str) -> Tmpfs {
+        std::fs::create_dir_all(dir).unwrap();
+        let o = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(dir)
+            .output()
+            .expect("mount runs");
+        assert!(
+            o.status.success(),
+            "this test mounts a small tmpfs and needs root (CI runs as root): {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        Tmpfs(dir.to_path_buf())
+    }
+
+    fn resize(&self, size: &str) {
+        let o = std::process::Command::new("mount")
+            .args(["-o", &format!("remount,size={size}")])
+            .arg(&self.0)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount").arg(&self.0).status();
+    }
+}
+
+/// The build root on a 3 MB filesystem, for outputs of about 5 MB: the run fails, each
+/// failure names its task and says the disk is full, nothing partial is in the store
+/// (`pipeline verify`), and once there is space the rerun completes with outputs and a
+/// lock byte-identical to a clean run's.
+#[test]
+fn a_full_disk_fails_clearly_commits_nothing_partial_and_the_rerun_equals_a_clean_run() {
+    let write = |case: &Case| {
+        for i in 0..8 {
+            let text: String = (0..40_000)
+                .map(|k| format!("{}\n", i * 100_000 + k))
+                .collect();
+            case.write(&format!("raw/ep_{i}.txt"), &text);
+        }
+        case.manifest(CHAIN);
+    };
+    let clean = Case::new("disk-clean");
+    write(&clean);
+    clean.pipeline(&["run"]).ok();
+
+    let case = Case::new("disk-full");
+    write(&case);
+    let fs = Tmpfs::mount(&case.dir.join("build"), "3m");
+    let run = case.pipeline(&["run"]);
+    assert_eq!(run.code, 2, "{}", run.stderr);
+    let failed: Vec<&str> = run
+        .stderr
+        .lines()
+        .filter(|l| l.contains("FAILED"))
+        .collect();
+    assert!(!failed.is_empty(), "{}", run.stderr);
+    for l in &failed {
+        assert!(
+            l.contains("the build's filesystem is full") && l.contains("free space and rerun"),
+            "{l}"
+        );
+        assert!(l.contains("double/ep_") || l.contains("plus/ep_"), "{l}");
+    }
+    let verify = case.pipeline(&["verify"]);
+    assert_eq!(verify.code, 0, "{}{}", verify.stdout, verify.stderr);
+    assert!(verify.stdout.contains(" 0 damaged"), "{}", verify.stdout);
+
+    fs.resize("64m");
+    case.pipeline(&["run"]).ok();
+    let (a, b) = (case.outputs(), clean.outputs());
+    assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
+    for (k, v) in &a {
+        assert!(v == &b[k], "{k} differs from a clean run");
+    }
+}

@@ -851,6 +851,11 @@ pub fn init_logging() {
         .with_writer(std::io::stderr)
         .with_target(false)
         .without_time()
+        // A stage's stderr is a log file in the build root: when that disk is full, a
+        // failed write must not become a panic (tracing-subscriber reports its own write
+        // errors with `eprintln!`, which panics, exit 101) but leave the stage's own exit
+        // status, which `pipeline` explains.
+        .log_internal_errors(false)
         .try_init();
 }
 

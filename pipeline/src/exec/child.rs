@@ -2,7 +2,7 @@
 //! wrote only where it may, and the commit of its outputs with a run record.
 
 use std::fs;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
@@ -106,7 +106,7 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
         code => {
             let log = keep_log();
             Err(format!(
-                "{} exited with {} (log: {}){}{}",
+                "{} exited with {} (log: {}){}{}{}",
                 item.binary
                     .file_name()
                     .unwrap_or_default()
@@ -114,9 +114,26 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
                 code.map_or("a signal".to_string(), |c| format!("code {c}")),
                 log.display(),
                 if tail.is_empty() { "" } else { ": " },
-                tail
+                tail,
+                disk_full(&item.tmp).unwrap_or_default()
             ))
         }
+    }
+}
+
+/// Whether the build's filesystem is full, probed by writing 64 KiB into the task's work
+/// folder: a stage that ran out of space usually cannot say so (its stderr is a file on
+/// the same disk), so the failure names the cause here.
+fn disk_full(tmp: &Path) -> Option<String> {
+    let probe = tmp.join(".space-probe");
+    let r = fs::write(&probe, vec![0u8; 64 << 10]);
+    let _ = fs::remove_file(&probe);
+    match r {
+        Err(e) if e.kind() == std::io::ErrorKind::StorageFull => Some(format!(
+            "; the build's filesystem is full (writing {}: {e}): free space and rerun — nothing of this task was committed",
+            probe.display()
+        )),
+        _ => None,
     }
 }
 
