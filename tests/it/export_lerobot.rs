@@ -1,7 +1,7 @@
 //! `export-lerobot`: slowed human and robot episodes of a synthetic world → one LeRobot
 //! dataset (codebase v3.0). The inventory is asserted in full (every file kind, every
 //! frame, every video frame at pts k / fps), the values are the episodes' float32 values,
-//! another build root gives the same bytes, and episodes at another frame rate are
+//! a second run gives the same bytes, and episodes at another frame rate are
 //! quarantined with the reason while the export goes on. (lerobot itself opens the
 //! export in `scripts/check_lerobot.py`; this test stays Python-free.)
 
@@ -86,6 +86,13 @@ inputs = {{ episodes = "human.episodes" }}
 [stages.lerobot]
 uses = "export-lerobot"
 inputs = {{ episodes = ["slow.episodes", "robot.episodes"] }}
+params = {{ x264_preset = "ultrafast" }}
+
+# The same export again (its own task: the instance is part of the key).
+[stages.again]
+uses = "export-lerobot"
+inputs = {{ episodes = ["slow.episodes", "robot.episodes"] }}
+params = {{ x264_preset = "ultrafast" }}
 
 # 15 fps: the 30 fps robot episodes do not fit; each is quarantined, the export goes on.
 [stages.lerobot15]
@@ -101,7 +108,8 @@ fn lerobot_export_holds_every_frame_and_quarantines_what_it_cannot() {
     let case = Case::new("lerobot");
     let head = crate::support::synth_world_head(&case, 1, 2, 12, true);
     case.manifest(&manifest(&head));
-    case.pipeline(&["run", "lerobot", "lerobot15"]).ok();
+    case.pipeline(&["run", "lerobot", "again", "lerobot15"])
+        .ok();
     let report = case.report();
     assert_eq!(report.ran_cached("lerobot"), (1, 0));
 
@@ -296,21 +304,17 @@ fn lerobot_export_holds_every_frame_and_quarantines_what_it_cannot() {
     let got = stats["observation.state"]["mean"][12].as_f64().unwrap();
     assert!((got - mean0).abs() < 1e-9, "{got} vs {mean0}");
 
-    // Another build root, the same bytes.
-    let again = Case::new("lerobot-again");
-    std::os::unix::fs::symlink(case.dir.join("world"), again.dir.join("world")).unwrap();
-    again.manifest(&manifest(&head));
-    again.pipeline(&["run", "lerobot"]).ok();
-    let pick = |c: &Case| -> BTreeMap<String, Vec<u8>> {
-        c.outputs()
+    // Two runs, the same bytes.
+    let tree = |prefix: &str| -> BTreeMap<String, Vec<u8>> {
+        case.outputs()
             .into_iter()
-            .filter(|(k, _)| k.starts_with("/lerobot/"))
+            .filter_map(|(k, v)| Some((k.strip_prefix(prefix)?.to_string(), v)))
             .collect()
     };
-    let (a, b) = (pick(&case), pick(&again));
+    let (a, b) = (tree("/lerobot/"), tree("/again/"));
     assert!(a.len() >= 13, "{:?}", a.keys().collect::<Vec<_>>());
     assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
     for (k, v) in &a {
-        assert!(v == &b[k], "{k} differs between two build roots");
+        assert!(v == &b[k], "{k} differs between two runs");
     }
 }

@@ -90,6 +90,12 @@ fn description() -> StageDescription {
         "the encoder's constant rate factor (lower: better quality, larger files)",
     )
     .param(
+        "x264_preset",
+        ParamType::String,
+        Some(json!("medium")),
+        "h264 only: x264's preset (ultrafast … veryslow; lerobot: x264's default, medium)",
+    )
+    .param(
         "gop",
         ParamType::Int,
         Some(json!(2)),
@@ -540,6 +546,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let codec = video::Codec {
         name: job.param_str("vcodec")?.to_string(),
         crf: job.param_i64("crf")?,
+        x264_preset: job.param_str("x264_preset")?.to_string(),
         gop: job.param_i64("gop")?.max(1),
     };
     codec.check()?;

@@ -20,12 +20,33 @@ pub struct Codec {
     /// `h264` (libx264, the default) or `libsvtav1` (lerobot's default).
     pub name: String,
     pub crf: i64,
+    /// x264's speed/size trade-off (`medium`, x264's and lerobot's default; tests use
+    /// `ultrafast`).
+    pub x264_preset: String,
     /// Keyframe interval (lerobot: 2, so a random frame decodes after at most one other).
     pub gop: i64,
 }
 
 impl Codec {
     pub fn check(&self) -> Result<(), StageError> {
+        const PRESETS: [&str; 10] = [
+            "ultrafast",
+            "superfast",
+            "veryfast",
+            "faster",
+            "fast",
+            "medium",
+            "slow",
+            "slower",
+            "veryslow",
+            "placebo",
+        ];
+        if !PRESETS.contains(&self.x264_preset.as_str()) {
+            return Err(StageError::internal(format!(
+                "x264_preset `{}`: one of {PRESETS:?}",
+                self.x264_preset
+            )));
+        }
         match self.name.as_str() {
             "h264" | "libsvtav1" => Ok(()),
             other => Err(StageError::internal(format!(
@@ -57,7 +78,7 @@ impl Codec {
                 "-c:v".into(),
                 "libx264".into(),
                 "-preset".into(),
-                "medium".into(),
+                self.x264_preset.clone(),
                 "-threads".into(),
                 "1".into(),
             ],
