@@ -7,25 +7,10 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use parquet::file::reader::{FileReader, SerializedFileReader};
-use parquet::record::{Field, Row};
+use parquet::record::Field;
 use serde_json::Value as J;
 
-use crate::support::{Case, repo_root};
-
-/// The rows of a flat Parquet table as name → value maps.
-fn table(path: &std::path::Path) -> Vec<BTreeMap<String, Field>> {
-    let r = SerializedFileReader::new(std::fs::File::open(path).unwrap()).unwrap();
-    r.get_row_iter(None)
-        .unwrap()
-        .map(|row: Result<Row, _>| {
-            row.unwrap()
-                .get_column_iter()
-                .map(|(n, v)| (n.clone(), v.clone()))
-                .collect()
-        })
-        .collect()
-}
+use crate::support::{Case, parquet_rows as table, repo_root};
 
 fn f64_of(f: &Field) -> Option<f64> {
     match f {

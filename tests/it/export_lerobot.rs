@@ -9,25 +9,10 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
 
-use parquet::file::reader::{FileReader, SerializedFileReader};
 use parquet::record::Field;
 use serde_json::Value as J;
 
-use crate::support::Case;
-
-fn rows(path: &Path) -> Vec<BTreeMap<String, Field>> {
-    let r = SerializedFileReader::new(std::fs::File::open(path).unwrap())
-        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    r.get_row_iter(None)
-        .unwrap()
-        .map(|row| {
-            row.unwrap()
-                .get_column_iter()
-                .map(|(n, v)| (n.clone(), v.clone()))
-                .collect()
-        })
-        .collect()
-}
+use crate::support::{Case, parquet_rows as rows};
 
 fn long(f: &Field) -> i64 {
     match f {

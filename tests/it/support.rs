@@ -31,6 +31,22 @@ pub fn repo_root() -> PathBuf {
         .to_path_buf()
 }
 
+/// The rows of a flat Parquet table as column name → value maps.
+pub fn parquet_rows(path: &Path) -> Vec<BTreeMap<String, parquet::record::Field>> {
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    let r = SerializedFileReader::new(std::fs::File::open(path).unwrap())
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    r.get_row_iter(None)
+        .unwrap()
+        .map(|row| {
+            row.unwrap()
+                .get_column_iter()
+                .map(|(n, v)| (n.clone(), v.clone()))
+                .collect()
+        })
+        .collect()
+}
+
 /// A fresh project folder for one test.
 pub struct Case {
     pub dir: PathBuf,
