@@ -225,22 +225,36 @@ def check_layout(ds: Path, info: dict, hp: dict, eps: list, data: pa.Table) -> d
     return cols
 
 
+def closer_to_own(e: int, cam: str, own: float, other: float | None) -> None:
+    """A stereo frame pair differs little (6 cm between the eyes), so the mean |diff| bound
+    alone would pass swapped cameras: each camera must also be nearer its own eye's images."""
+    if other is not None and not own < other:
+        fail(f"episode {e} {cam}: the video is nearer the other camera's images ({own * 255:.2f} vs {other * 255:.2f}/255)")
+
+
 def check_frames_with_ffmpeg(ds: Path, info: dict, eps: list) -> float:
     worst = 0.0
     episodes = pq.read_table(ds / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
-    for cam_i, (cam, f) in enumerate((k, f) for k, f in info["features"].items() if f["dtype"] == "video"):
-        h, w, _ = f["shape"]
-        for e, (row, ep) in enumerate(zip(episodes, eps)):
+    cams = [(k, f) for k, f in info["features"].items() if f["dtype"] == "video"]
+    for e, (row, ep) in enumerate(zip(episodes, eps)):
+        refs = [reference_frames(ep, i, f["shape"][1], f["shape"][0]) for i, (_, f) in enumerate(cams)]
+        for cam_i, (cam, f) in enumerate(cams):
+            h, w, _ = f["shape"]
             video = ds / info["video_path"].format(video_key=cam, chunk_index=row[f"videos/{cam}/chunk_index"],
                                                    file_index=row[f"videos/{cam}/file_index"])
-            got = ffmpeg_rgb(["-i", str(video)], w, h)
-            want = reference_frames(ep, cam_i, w, h)
+            got = ffmpeg_rgb(["-i", str(video)], w, h).astype(np.float32)
+            want = refs[cam_i]
             if got.shape != want.shape:
                 fail(f"episode {e} {cam}: decoded {got.shape}, episode {want.shape}")
-            d = np.abs(got.astype(np.float32) - want.astype(np.float32)).mean(axis=(1, 2, 3)) / 255.0
+            d = np.abs(got - want.astype(np.float32)).mean(axis=(1, 2, 3)) / 255.0
             worst = max(worst, float(d.max()))
             if d.max() > MAX_MEAN_ABS:
                 fail(f"episode {e} {cam}: frame {int(d.argmax())} differs by {d.max() * 255:.1f}/255 on average")
+            other = None
+            if len(cams) == 2 and not np.array_equal(refs[0], refs[1]):
+                o = refs[1 - cam_i].astype(np.float32)
+                other = float(np.abs(got - o).mean()) / 255.0
+            closer_to_own(e, cam, float(d.mean()), other)
     return worst
 
 
@@ -260,6 +274,9 @@ def check_with_lerobot(ds: Path, info: dict, hp: dict, eps: list) -> float:
         for ci, cam, f in cams:
             h, w, _ = f["shape"]
             refs[cam] = reference_frames(ep, ci, w, h)
+        stereo = len(cams) == 2 and not np.array_equal(refs[cams[0][1]], refs[cams[1][1]])
+        own = {cam: 0.0 for _, cam, _ in cams}
+        other = {cam: 0.0 for _, cam, _ in cams}
         for k in range(len(ep["state"])):
             item = d[i]
             if int(item["episode_index"]) != e or int(item["frame_index"]) != k or int(item["index"]) != i:
@@ -273,14 +290,21 @@ def check_with_lerobot(ds: Path, info: dict, hp: dict, eps: list) -> float:
                 fail(f"lerobot item {i}: task {item['task']!r}")
             if item["hp.episode_id"] != hp["episodes"][e]["id"]:
                 fail(f"lerobot item {i}: hp.episode_id {item['hp.episode_id']!r}")
-            for _, cam, f in cams:
+            for ci, cam, f in cams:
                 img = item[cam].numpy()  # (3, H, W) float in [0, 1]
                 want = refs[cam][k].transpose(2, 0, 1).astype(np.float32) / 255.0
                 diff = float(np.abs(img - want).mean())
                 worst = max(worst, diff)
                 if diff > MAX_MEAN_ABS:
                     fail(f"lerobot item {i} {cam}: decoded frame differs by {diff * 255:.1f}/255 on average")
+                own[cam] += diff
+                if stereo:
+                    o = refs[cams[1 - ci][1]][k].transpose(2, 0, 1).astype(np.float32) / 255.0
+                    other[cam] += float(np.abs(img - o).mean())
             i += 1
+        n = len(ep["state"])
+        for _, cam, _ in cams:
+            closer_to_own(e, cam, own[cam] / n, other[cam] / n if stereo else None)
     # Action chunks through delta_timestamps (dataset_from/to_index, clamped at the ends).
     chunk = LeRobotDataset("hp/export", root=ds, delta_timestamps={"action": [j / fps for j in range(4)]})
     for e, ep in enumerate(eps):
