@@ -383,6 +383,7 @@ impl Dataset {
         let mut rows_a = Vec::with_capacity(n);
         let mut timestamp = Vec::with_capacity(n);
         let mut t_ns = Vec::with_capacity(n);
+        let placement = meta.labels.placement.map_or(-1, i64::from);
         for (k, f) in frames.iter().enumerate() {
             let s: Vec<f32> = f.state.iter().map(|&v| v as f32).collect();
             let a: Vec<f32> = f.action.iter().map(|&v| v as f32).collect();
@@ -399,7 +400,6 @@ impl Dataset {
             let ts = (k as f64 / fps) as f32;
             timestamp.push(ts);
             t_ns.push(f.t_ns);
-            let placement = meta.labels.placement.map_or(-1, i64::from);
             self.scalar("hp.placement", placement as f64);
             self.scalar("hp.t_ns", f.t_ns as f64);
             self.scalar("timestamp", f64::from(ts));
@@ -413,7 +413,6 @@ impl Dataset {
         let l = &meta.labels;
         let rep = |s: &Option<String>| vec![s.clone(); n];
         let i64s = |f: &dyn Fn(usize) -> i64| (0..n).map(f).collect::<Vec<_>>();
-        let placement = l.placement.map_or(-1, i64::from);
         let columns = vec![
             ("observation.state", Col::F32List(state)),
             ("action", Col::F32List(action)),
@@ -506,22 +505,12 @@ impl Dataset {
             };
             let row = rows.get(idx)?;
             for (ci, enc) in encoders.iter_mut().enumerate() {
-                let jpeg: &[u8] = if ci == 1 {
-                    row.right.as_deref().unwrap_or(&row.left)
-                } else {
-                    &row.left
-                };
-                enc.push(jpeg)?;
+                enc.push(camera_jpeg(row, ci))?;
             }
             while next_sample.peek().is_some_and(|&&s| s == k) {
                 next_sample.next();
                 for ci in 0..self.cams.len() {
-                    let jpeg: &[u8] = if ci == 1 {
-                        row.right.as_deref().unwrap_or(&row.left)
-                    } else {
-                        &row.left
-                    };
-                    let mut img = hp_episode::jpeg::decode_rgb(jpeg)
+                    let mut img = hp_episode::jpeg::decode_rgb(camera_jpeg(row, ci))
                         .map_err(|x| StageError::bad_input(dir, Some(k as u64), x.to_string()))?;
                     if meta.image_channel_order == ChannelOrder::Bgr {
                         hp_episode::jpeg::swap_rb(&mut img.px);
@@ -534,6 +523,15 @@ impl Dataset {
             enc.finish()?;
         }
         Ok(())
+    }
+}
+
+/// The JPEG camera `ci` (0 left, 1 right) shows for an image row: a mono row's left image
+/// on both.
+fn camera_jpeg(row: &ImageRow, ci: usize) -> &[u8] {
+    match (ci, &row.right) {
+        (1, Some(r)) => r,
+        _ => &row.left,
     }
 }
 
