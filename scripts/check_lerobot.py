@@ -6,8 +6,9 @@ DATASET is the export (build/out/<stage>/lerobot); EPISODES_ROOT holds the canon
 episodes (build/out): each exported episode is found there by the BLAKE3 of its
 frames.parquet (hp-export.json records it).
 
-With `lerobot` importable (its own venv: `pip install lerobot==0.4.4`, which pulls
-PyTorch), the dataset is opened by lerobot itself, offline: `LeRobotDataset(repo_id,
+With `lerobot` importable (its own venv, 8.3 GB with PyTorch:
+`python3 -m venv target/lerobot-venv && target/lerobot-venv/bin/pip install lerobot==0.4.4`;
+`scripts/test.sh` uses it when it exists), the dataset is opened by lerobot itself, offline: `LeRobotDataset(repo_id,
 root=DATASET)`, every frame is read (`ds[i]`, videos decoded by lerobot's default
 backend), and state, action, timestamps, task strings, our label columns and the decoded
 camera frames are compared with the episodes; a `delta_timestamps` dataset reads action
