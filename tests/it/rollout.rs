@@ -6,7 +6,6 @@
 //! function of its inputs. And the world's geometry: every task plan is reachable.
 
 use std::path::Path;
-use std::process::Command;
 
 use hp_core::kinematics::TipConvention;
 use hp_world::control::controller;
@@ -14,7 +13,7 @@ use hp_world::sim::{Outcome, Scene, Sim, SimConfig, replay};
 use nalgebra::Vector3;
 use serde_json::Value as J;
 
-use crate::support::{Case, bin_dir};
+use crate::support::{Case, synth};
 
 /// Recorded joints as (t_s, full configuration).
 type Joints = Vec<(f64, Vec<f64>)>;
@@ -100,16 +99,6 @@ fn synth_robot(case: &Case, world: &str, kind: &str, test: u32, seed: u32) {
             &seed.to_string(),
         ],
     );
-}
-
-fn synth(out: &Path, args: &[&str]) {
-    let o = Command::new(bin_dir().join("synth"))
-        .args(["generate", "--out"])
-        .arg(out)
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
 #[test]

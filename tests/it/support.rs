@@ -283,6 +283,21 @@ pub fn tiny_dinov2(dir: &Path) {
     std::fs::write(dir.join("config.json"), cfg["config"].to_string()).unwrap();
 }
 
+/// `synth generate --out OUT ARGS…`, which must succeed.
+pub fn synth(out: &Path, args: &[&str]) {
+    let o = Command::new(bin_dir().join("synth"))
+        .args(["generate", "--out"])
+        .arg(out)
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "synth: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
 /// A synthetic world of `human` + `robot` episodes (seeded) in `case.dir/world`, and the
 /// demo manifest's inputs and ingest stages pointed at it (everything before
 /// `[stages.slow]`, without `[pipeline] root`; `schema` kept when `keep_schema`).
@@ -294,14 +309,17 @@ pub fn synth_world_head(
     keep_schema: bool,
 ) -> String {
     let world = case.dir.join("world");
-    let o = std::process::Command::new(bin_dir().join("synth"))
-        .args(["generate", "--out"])
-        .arg(&world)
-        .args(["--human", &human.to_string(), "--robot", &robot.to_string()])
-        .args(["--seed", &seed.to_string()])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    synth(
+        &world,
+        &[
+            "--human",
+            &human.to_string(),
+            "--robot",
+            &robot.to_string(),
+            "--seed",
+            &seed.to_string(),
+        ],
+    );
     let demo = demo_without_test_set();
     let head = demo
         .split("[stages.slow]")

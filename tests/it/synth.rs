@@ -9,21 +9,7 @@ use std::process::Command;
 use hp_core::kinematics::{Robot, RobotKind, TipConvention};
 use serde_json::Value as J;
 
-use crate::support::{Case, bin_dir, pipeline_bin, repo_root};
-
-fn synth(out: &Path, args: &[&str]) {
-    let o = Command::new(bin_dir().join("synth"))
-        .args(["generate", "--out"])
-        .arg(out)
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(
-        o.status.success(),
-        "synth: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-}
+use crate::support::{Case, bin_dir, pipeline_bin, repo_root, synth};
 
 fn read_json(p: &Path) -> J {
     serde_json::from_str(
