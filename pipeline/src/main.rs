@@ -5,7 +5,6 @@
 //! episode contents: to it, artifacts are directories known by their digests.
 
 mod exec;
-mod manifest;
 mod plan;
 mod ports;
 mod store;
@@ -15,7 +14,10 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
+// The manifest parser is a library (the fuzzer and the tests reach it); `crate::manifest`
+// keeps its old path inside this binary.
 use clap::{Parser, Subcommand};
+use hp_manifest as manifest;
 
 use crate::exec::{Mode, Options};
 use crate::manifest::Manifest;

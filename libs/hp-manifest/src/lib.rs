@@ -1,4 +1,6 @@
-//! Loading a TOML manifest with source positions, so every error can point at its line.
+//! The pipeline manifest: a TOML file loaded with source positions, so every error can
+//! point at its line. A library apart from `pipeline` so that the fuzzer and the tests can
+//! reach the parser.
 
 use std::collections::BTreeMap;
 use std::fmt;
