@@ -9,6 +9,7 @@ mod deploy;
 mod encode;
 mod evaluate;
 mod export_lerobot;
+mod fuzz;
 mod ingest_human;
 mod ingest_robot;
 mod kinematics;

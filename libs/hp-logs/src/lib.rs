@@ -14,6 +14,7 @@ pub mod bag1;
 pub mod bag2;
 pub mod builtin;
 pub mod decode;
+pub mod mcapcheck;
 pub mod mcapfile;
 pub mod msgdef;
 pub mod typed;

@@ -12,13 +12,31 @@ use mcap::records::Record;
 use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
 
+use crate::mcapcheck;
 use crate::msgdef::ros2_type_name;
 use crate::{Connection, Flow, LogError, MsgEncoding, RawMessage, ReadReport};
 
-/// Read the summary section (via the footer) if the file has one.
+/// Read the summary section (via the footer) if the file has one. Only after every
+/// top-level record's length fields were found to fit and the footer's offsets point at
+/// records ([`mcapcheck::walk`]): the summary reader allocates by those fields.
 pub fn read_summary(path: &Path) -> Result<Option<mcap::Summary>, LogError> {
     let mut f = std::fs::File::open(path).map_err(|e| LogError::io(path, e))?;
     let len = f.metadata().map_err(|e| LogError::io(path, e))?.len();
+    let walk = mcapcheck::walk(&mut f, len, record_limit(len) as u64)
+        .map_err(|e| LogError::io(path, e))?;
+    if let Some((at, why)) = walk.bad {
+        return Err(LogError::container(
+            path,
+            format!("summary: not read, the {why} at byte {at}"),
+        ));
+    }
+    if !walk.summary_ok {
+        return Err(LogError::container(
+            path,
+            "summary: not read, no footer whose offsets point at records",
+        ));
+    }
+    f.rewind().map_err(|e| LogError::io(path, e))?;
     let mut r =
         SummaryReader::new_with_options(SummaryReaderOptions::default().with_file_size(len));
     while let Some(ev) = r.next_event() {
@@ -101,6 +119,16 @@ pub fn read(
 /// 1 MiB (the official default 768 KiB); a single message above this is not a teleop log.
 pub const MAX_RECORD_BYTES: usize = 256 << 20;
 
+/// Every record's length and every chunk's uncompressed size is checked against this
+/// before the reader allocates: 64 × the file (compressed chunks), at least 1 MiB, at most
+/// `MAX_RECORD_BYTES` (decompression bombs, absurd length fields).
+fn record_limit(file_len: u64) -> usize {
+    usize::try_from(file_len)
+        .unwrap_or(usize::MAX)
+        .saturating_mul(64)
+        .clamp(1 << 20, MAX_RECORD_BYTES)
+}
+
 /// Stream the records of one MCAP file into `report`. Connection ids are
 /// `id_base + channel id`, so several files of one bag do not collide.
 pub(crate) fn stream(
@@ -112,13 +140,19 @@ pub(crate) fn stream(
 ) -> Result<BTreeMap<u16, String>, LogError> {
     let mut f = std::fs::File::open(path).map_err(|e| LogError::io(path, e))?;
     let len = f.metadata().map_err(|e| LogError::io(path, e))?.len();
-    // Every record's length and every chunk's uncompressed size is checked against this
-    // before the reader allocates: 64 × the file (compressed chunks), at least 1 MiB, at
-    // most `MAX_RECORD_BYTES` (decompression bombs, absurd length fields).
-    let limit = usize::try_from(len)
-        .unwrap_or(usize::MAX)
-        .saturating_mul(64)
-        .clamp(1 << 20, MAX_RECORD_BYTES);
+    let limit = record_limit(len);
+    // The reader is fed the bytes before the first top-level record whose length fields
+    // do not fit (records inside chunks are checked one by one below).
+    let walk = mcapcheck::walk(&mut f, len, limit as u64).map_err(|e| LogError::io(path, e))?;
+    f.rewind().map_err(|e| LogError::io(path, e))?;
+    let feed_end = walk.bad.as_ref().map_or(len, |(at, _)| *at);
+    if let Some((at, why)) = &walk.bad {
+        report.truncated = true;
+        report.problems.push(format!(
+            "{}: the {why} at byte {at} (damaged); reading stopped there",
+            path.display()
+        ));
+    }
     let mut r = LinearReader::new_with_options(
         LinearReaderOptions::default()
             .with_prevalidate_chunk_crcs(true)
@@ -137,17 +171,37 @@ pub(crate) fn stream(
             Ok(ev) => ev,
             Err(e) => {
                 report.truncated = true;
-                report.problems.push(describe_stop(path, fed, len, &e));
+                // Reading stopped at the damaged record the walk found: already said.
+                if walk.bad.is_none() || fed < feed_end {
+                    report.problems.push(describe_stop(path, fed, len, &e));
+                }
                 break;
             }
         };
         match ev {
             LinearReadEvent::ReadRequest(n) => {
-                let got = f.read(r.insert(n)).map_err(|e| LogError::io(path, e))?;
+                // Never more than the bytes left to feed: the reader sizes its buffer by
+                // the request, and a request comes from a length field (a chunk header
+                // claiming a 4 GiB compression name asked for 4 GiB; `tests/data/fuzz`).
+                let room = usize::try_from(feed_end.saturating_sub(fed)).unwrap_or(usize::MAX);
+                let got = if room == 0 {
+                    0
+                } else {
+                    let buf = r.insert(n.min(room));
+                    f.read(buf).map_err(|e| LogError::io(path, e))?
+                };
                 r.notify_read(got);
                 fed += got as u64;
             }
             LinearReadEvent::Record { data, opcode } => {
+                if let Err(why) = mcapcheck::fields(opcode, data) {
+                    report.truncated = true;
+                    report.problems.push(format!(
+                        "{}: the {why} before byte {fed} (damaged); reading stopped",
+                        path.display()
+                    ));
+                    break;
+                }
                 let rec = match mcap::parse_record(opcode, data) {
                     Ok(rec) => rec,
                     Err(e) => {
