@@ -15,7 +15,15 @@ How to rerun (Python 3.11; PyPI only, no other network access needed)::
     /tmp/venv-torch/bin/python scripts/dinov2_fixtures.py                 # tiny case -> tests/data/dinov2/
     /tmp/venv-torch/bin/python scripts/dinov2_fixtures.py --case vits     # ViT-S case -> target/dinov2-vits/ (~90 MB, not committed)
     /tmp/venv-torch/bin/python scripts/dinov2_fixtures.py --case vits --out DIR
+    /tmp/venv-torch/bin/python scripts/dinov2_fixtures.py --case vits-seeded  # seeded ViT-S -> tests/data/dinov2/
     /tmp/venv-torch/bin/python scripts/dinov2_fixtures.py --bench         # CPU benchmark, JSON report on stdout
+
+Any venv with these four packages will do; ``target/`` is git-ignored, so e.g.::
+
+    python3 -m venv target/venv-dinov2
+    target/venv-dinov2/bin/pip install torch==2.15.0 transformers==5.27.1 safetensors==0.8.0 numpy==2.4.6
+    HF_HUB_OFFLINE=1 target/venv-dinov2/bin/python scripts/dinov2_fixtures.py --case vits-seeded
+    cargo test -p hp-dinov2 --locked vits_seeded_dinov2_equals_pytorch
 
 Versions used to generate the committed files: torch 2.15.0 (+cu132 PyPI wheel, run on CPU),
 transformers 5.27.1, safetensors 0.8.0, numpy 2.4.6, CPython 3.11.7. (The default PyPI torch
@@ -35,6 +43,23 @@ Files written per case C in {tiny, vits}
 
 Determinism: ``torch.manual_seed(0)``; parameters re-randomised from one ``torch.Generator``
 seeded 0; images from one ``numpy.random.default_rng(0)``. No timestamps are written.
+
+Case vits-seeded (committed, ~0.4 MB): ViT-S/14 parity in CI without the weights
+---------------------------------------------------------------------------------
+The ``facebook/dinov2-small`` architecture (the vits config, 37x37+1 position embeddings) with
+every weight drawn from a counter-based integer hash (splitmix64 of the seed, FNV-1a 64 of the
+hub key and the element index; exact definition in SEEDED_GENERATOR and in the JSON), which the
+Rust test (``vits_seeded_dinov2_equals_pytorch`` in libs/hp-dinov2/src/tests.rs) regenerates bit
+for bit in memory. No weights file is written. Written to tests/data/dinov2/:
+
+* ``vits-seeded.json``: the generator, per tensor its shape, kind and exact checksums of the
+  float32 bits (the Rust test checks these first, so a generator mismatch is reported as such),
+  the images' checksums, versions, self-checks, and the sensitivity of the output to mistakes.
+* ``vits-seeded.io.safetensors``: per input (a 240x320 frame through the pipeline's resize to
+  224x308, and a 224x224 image normalised directly; both hash-generated, uint8): a sample of the
+  model's input pixels, and for a fixed subset of patch tokens (``tokens_R``) the final patch
+  tokens, the CLS token, get_intermediate_layers(2, 5, 8, 11, norm=True) and the interpolated
+  position embedding.
 """
 
 from __future__ import annotations
@@ -106,7 +131,10 @@ CASES = {
         weight_std=0.02,
         default_out="target/dinov2-vits",
     ),
+    # the vits config with hash-generated weights (no weights file written: see write_seeded)
+    "vits-seeded": dict(default_out="tests/data/dinov2", seeded=True),
 }
+CASES["vits-seeded"]["config"] = CASES["vits"]["config"]
 
 BIAS_STD = 0.02
 LN_WEIGHT_STD = 0.1
@@ -376,13 +404,13 @@ def _interp_variant(**kw):
     return fn
 
 
-def sensitivity(model: Dinov2Model, io) -> dict:
-    """Max |patch_224x308(variant) - patch_224x308|: how far plausible Rust mistakes move the output."""
+def sensitivity(model: Dinov2Model, io, x_key: str = "pixels_224x308", ref_key: str = "patch_224x308") -> dict:
+    """Max |patch(variant) - patch| on io[x_key]: how far plausible Rust mistakes move the output."""
     import copy
     import types
 
-    x = io["pixels_224x308"]
-    ref = io["patch_224x308"]
+    x = io[x_key]
+    ref = io[ref_key]
     d = model.config.hidden_size
 
     def scale_all_d(m):
@@ -594,6 +622,279 @@ def write_case(case: str, out_dir: Path) -> None:
 
 
 # ----------------------------------------------------------------------------------------------
+# vits-seeded: ViT-S/14 weights from a counter-based integer hash, regenerated bit for bit by
+# the Rust test (libs/hp-dinov2/src/tests.rs, `seeded`), so only the outputs are committed.
+
+SEEDED_SEED = 0x005E_EDD1_0002
+U64 = (1 << 64) - 1
+GAMMA = 0x9E3779B97F4A7C15
+FNV_OFFSET = 0xCBF29CE484222325
+FNV_PRIME = 0x100000001B3
+# kind -> (offset, half-width); every constant is dyadic, hence exact in float32
+SEEDED_KINDS = {
+    "token": (0.0, 0.25),
+    "layer_scale": (0.5, 0.375),
+    "ln_weight": (1.0, 0.125),
+    "bias": (0.0, 0.03125),
+    "weight": (0.0, 0.0625),
+}
+SEEDED_TOKEN_STRIDE = 17
+SEEDED_PIXEL_STRIDE = 101
+SEEDED_CHECKER = 40
+# input name -> (image H, W, how it reaches the model)
+SEEDED_INPUTS = {
+    "240x320": (240, 320, "frame"),
+    "224x224": (224, 224, "direct"),
+}
+SEEDED_FIRST_VALUES = (
+    "embeddings.position_embeddings",
+    "encoder.layer.0.attention.attention.query.weight",
+    "encoder.layer.11.layer_scale2.lambda1",
+)
+SEEDED_GENERATOR = (
+    "mix64(z) = splitmix64 finaliser: z ^= z >> 30; z *= 0xbf58476d1ce4e5b9; z ^= z >> 27; "
+    "z *= 0x94d049bb133111eb; z ^= z >> 31 (all mod 2^64). "
+    "fnv1a64(name) = FNV-1a 64 over the UTF-8 bytes of the hub key (offset 0xcbf29ce484222325, "
+    "prime 0x100000001b3). key = mix64(fnv1a64(name) ^ mix64(seed)). "
+    "For the element with row-major index i: u = mix64(key + (i + 1) * 0x9e3779b97f4a7c15 mod 2^64) "
+    "(the (i+1)-th output of splitmix64 started at key); n = (u >> 40) - 2^23 (integer in [-2^23, 2^23)); "
+    "s = f32(n) / 2^23 (exact, in [-1, 1)); value = f32(offset) + f32(half_width) * s, two float32 "
+    "operations rounded to nearest even (no fused multiply-add). "
+    "Kind by hub key: embeddings.{cls_token,mask_token,position_embeddings} -> token; *.lambda1 -> "
+    "layer_scale; *.norm1.weight, *.norm2.weight, layernorm.weight -> ln_weight; *.bias -> bias; "
+    "other *.weight -> weight. (offset, half_width) per kind: " + json.dumps(SEEDED_KINDS) + "."
+)
+SEEDED_IMAGE_RULE = (
+    "uint8 HWC RGB, H x W: noise[y,x,c] = top 8 bits (u >> 56) of the stream of the name "
+    "'image_HxW' (same key and u as the weights, row-major index (y*W + x)*3 + c); "
+    "smooth = (x*255 // (W-1), y*255 // (H-1), (x+y)*255 // (W+H-2)); pixel = noise where "
+    f"(x // {SEEDED_CHECKER} + y // {SEEDED_CHECKER}) is odd, else smooth"
+)
+
+
+def mix64(z: int) -> int:
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & U64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & U64
+    return z ^ (z >> 31)
+
+
+def mix64_np(z: np.ndarray) -> np.ndarray:
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+def fnv1a64(name: str) -> int:
+    h = FNV_OFFSET
+    for b in name.encode():
+        h = ((h ^ b) * FNV_PRIME) & U64
+    return h
+
+
+def seeded_stream(seed: int, name: str, n: int) -> np.ndarray:
+    key = mix64(fnv1a64(name) ^ mix64(seed))
+    with np.errstate(over="ignore"):
+        z = np.uint64(key) + np.arange(1, n + 1, dtype=np.uint64) * np.uint64(GAMMA)
+        return mix64_np(z)
+
+
+def seeded_kind(name: str) -> str:
+    if name in TOKEN_PARAMS:
+        return "token"
+    if name.endswith(".lambda1"):
+        return "layer_scale"
+    if name.endswith((".norm1.weight", ".norm2.weight")) or name == "layernorm.weight":
+        return "ln_weight"
+    if name.endswith(".bias"):
+        return "bias"
+    if name.endswith(".weight"):
+        return "weight"
+    raise ValueError(f"unclassified tensor {name}")
+
+
+def seeded_tensor(seed: int, name: str, shape: tuple[int, ...]) -> np.ndarray:
+    offset, half = SEEDED_KINDS[seeded_kind(name)]
+    n = int(np.prod(shape))
+    u = seeded_stream(seed, name, n)
+    s = ((u >> np.uint64(40)).astype(np.int64) - (1 << 23)).astype(np.float32) / np.float32(1 << 23)
+    v = np.float32(offset) + np.float32(half) * s
+    assert v.dtype == np.float32
+    return v.reshape(shape)
+
+
+def seeded_image(seed: int, h: int, w: int) -> np.ndarray:
+    noise = (seeded_stream(seed, f"image_{h}x{w}", h * w * 3) >> np.uint64(56)).astype(np.int64)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.int64)
+    smooth = np.stack([xx * 255 // (w - 1), yy * 255 // (h - 1), (xx + yy) * 255 // (w + h - 2)], axis=-1)
+    odd = (((xx // SEEDED_CHECKER) + (yy // SEEDED_CHECKER)) % 2 == 1)[..., None]
+    return np.where(odd, noise.reshape(h, w, 3), smooth).astype(np.uint8)
+
+
+def tensor_checksum(v: np.ndarray) -> dict:
+    """Exact integer checksums of the float32 bit patterns (row-major) plus an exactly rounded sum."""
+    import math
+
+    bits = np.ascontiguousarray(v, dtype=np.float32).reshape(-1).view(np.uint32).astype(np.uint64)
+    with np.errstate(over="ignore"):
+        weighted = bits * np.arange(1, bits.size + 1, dtype=np.uint64)
+        return {
+            "bits_sum": int(bits.sum(dtype=np.uint64)),
+            "bits_weighted_sum": int(weighted.sum(dtype=np.uint64)),
+            "sum": math.fsum(v.reshape(-1).astype(np.float64).tolist()),
+        }
+
+
+def byte_checksum(img: np.ndarray) -> dict:
+    b = img.reshape(-1).astype(np.uint64)
+    with np.errstate(over="ignore"):
+        return {
+            "sum": int(b.sum(dtype=np.uint64)),
+            "weighted_sum": int((b * np.arange(1, b.size + 1, dtype=np.uint64)).sum(dtype=np.uint64)),
+        }
+
+
+def seeded_tokens(n: int) -> list[int]:
+    idx = list(range(0, n, SEEDED_TOKEN_STRIDE))
+    return idx if idx[-1] == n - 1 else idx + [n - 1]
+
+
+def frame_pixels(img: np.ndarray) -> torch.Tensor:
+    """hp_dinov2::preprocess::frame_to_pixels: /255, antialiased bilinear resize to 224x308, ImageNet."""
+    x = torch.from_numpy(img).permute(2, 0, 1).float()[None] / 255.0
+    x = torch.nn.functional.interpolate(x, size=(224, 308), mode="bilinear", align_corners=False, antialias=True)
+    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32)
+    std = torch.tensor(IMAGENET_STD, dtype=torch.float32)
+    return ((x - mean[None, :, None, None]) / std[None, :, None, None]).contiguous()
+
+
+def write_seeded(case: str, out_dir: Path) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    seed = SEEDED_SEED
+    torch.manual_seed(SEED)
+    cfg = Dinov2Config(**CASES[case]["config"], attn_implementation="eager")
+    model = Dinov2Model(cfg).float().eval()
+    installed = model.state_dict()
+    by_hub = {hub_key(k): k for k in installed}
+    assert len(by_hub) == len(installed)
+    weights = {name: seeded_tensor(seed, name, tuple(installed[k].shape)) for name, k in by_hub.items()}
+    model.load_state_dict({by_hub[n]: torch.from_numpy(v) for n, v in weights.items()}, strict=True)
+    for n, v in weights.items():
+        assert torch.equal(model.state_dict()[by_hub[n]], torch.from_numpy(v)), n
+
+    io: dict[str, torch.Tensor] = {}
+    checks: dict[str, float] = {}
+    hidden_std: dict[str, list[float]] = {}
+    images: dict[str, dict] = {}
+    sens_io: dict[str, torch.Tensor] = {}
+    n_layers = cfg.num_hidden_layers
+    with torch.no_grad():
+        for res, (h, w, how) in SEEDED_INPUTS.items():
+            img = seeded_image(seed, h, w)
+            images[res] = {"shape": [h, w, 3], "path": how, **byte_checksum(img)}
+            x = frame_pixels(img) if how == "frame" else to_pixels(img[None])
+            ph, pw = x.shape[2] // 14, x.shape[3] // 14
+            tok = seeded_tokens(ph * pw)
+            tok_t = torch.tensor(tok, dtype=torch.int64)
+            io[f"tokens_{res}"] = tok_t
+            io[f"pixels_{res}"] = x.reshape(-1)[::SEEDED_PIXEL_STRIDE].contiguous()
+            out = model(pixel_values=x, output_hidden_states=True)
+            hs = out.hidden_states
+            assert len(hs) == n_layers + 1
+            hidden_std[res] = [float(t.std()) for t in hs]
+            last = out.last_hidden_state
+            io[f"patch_{res}"] = last[:, 1:, :][:, tok_t].contiguous()
+            io[f"cls_{res}"] = last[:, 0, :].contiguous()
+            for k in INTER_LAYERS:
+                hk = model.layernorm(hs[k + 1])
+                io[f"inter{k}_patch_{res}"] = hk[:, 1:, :][:, tok_t].contiguous()
+                io[f"inter{k}_cls_{res}"] = hk[:, 0, :].contiguous()
+            emb = model.embeddings
+            no_pos = torch.cat((emb.cls_token, emb.patch_embeddings(x)), dim=1)
+            pos = emb.interpolate_pos_encoding(no_pos, x.shape[2], x.shape[3])
+            io[f"pos_interp_{res}"] = pos[:, 1:, :][:, tok_t].contiguous()
+            ref = numpy_pos_interp(emb.position_embeddings.detach().numpy(), ph, pw, True)
+            checks[f"max_abs_pos_interp_vs_numpy_bicubic_f32_coords_{res}"] = float(
+                np.abs(pos[:, 1:, :].numpy().astype(np.float64) - ref).max()
+            )
+            checks[f"max_abs_inter11_patch_minus_patch_{res}"] = float(
+                (io[f"inter11_patch_{res}"] - io[f"patch_{res}"]).abs().max()
+            )
+            checks[f"max_abs_patch_{res}"] = float(last[:, 1:].abs().max())
+            if how == "frame":
+                sens_io = {"x": x, "ref": last[:, 1:, :]}
+        # how far one weight moved by 2^-k moves the kept patch tokens
+        for k in (10, 6):
+            m2 = Dinov2Model(cfg).float().eval()
+            m2.load_state_dict(model.state_dict())
+            m2.encoder.layer[6].mlp.fc1.weight[100, 200] += 2.0**-k
+            checks[f"max_abs_patch_240x320_one_weight_plus_2^-{k}(encoder.layer.6.mlp.fc1.weight[100,200])"] = float(
+                (m2(pixel_values=sens_io["x"]).last_hidden_state[:, 1:][:, io["tokens_240x320"]]
+                 - io["patch_240x320"]).abs().max()
+            )
+    sens = sensitivity(model, sens_io, "x", "ref")
+
+    io_path = out_dir / f"{case}.io.safetensors"
+    versions = {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "transformers": transformers.__version__,
+        "safetensors": safetensors.__version__,
+        "numpy": np.__version__,
+    }
+    save_file({k: v.contiguous() for k, v in io.items()}, str(io_path),
+              # one key: safetensors writes several in no fixed order
+              metadata={"fixture": json.dumps({"case": case, "seed": seed, "torch": torch.__version__,
+                                               "transformers": transformers.__version__,
+                                               "described_in": f"{case}.json"}, sort_keys=True)})
+    os.chmod(io_path, 0o644)
+    meta = {
+        "case": case,
+        "generator_script": "scripts/dinov2_fixtures.py",
+        "rerun": f"HF_HUB_OFFLINE=1 target/venv-dinov2/bin/python scripts/dinov2_fixtures.py --case {case}",
+        "versions": versions,
+        "config": {**CASES[case]["config"], "num_channels": 3, "attn_implementation": "eager"},
+        "seed": seed,
+        "generator": SEEDED_GENERATOR,
+        "kinds": {k: {"offset": o, "half_width": a} for k, (o, a) in SEEDED_KINDS.items()},
+        "images": {"rule": SEEDED_IMAGE_RULE, **images},
+        "inputs": {
+            "240x320 (frame)": "hp_dinov2::preprocess::frame_to_pixels: /255 in float32, "
+            "interpolate(size=(224, 308), mode='bilinear', align_corners=False, antialias=True), "
+            "(x - mean) / std -> (1, 3, 224, 308), grid 16x22",
+            "224x224 (direct)": "normalize_u8_hwc: (x / 255 - mean) / std in float32 -> (1, 3, 224, 224), grid 16x16",
+        },
+        "outputs": {
+            "tokens_R": f"int64 patch-token indices kept: range(0, h*w, {SEEDED_TOKEN_STRIDE}) plus h*w-1",
+            "pixels_R": f"model input pixels, flattened NCHW, every {SEEDED_PIXEL_STRIDE}th value",
+            "patch_R": "out.last_hidden_state[:, 1:, :][:, tokens_R]  (1, T, 384)",
+            "cls_R": "out.last_hidden_state[:, 0, :]  (1, 384)",
+            "inter{k}_patch_R / inter{k}_cls_R": "model.layernorm(out.hidden_states[k+1]) for k in (2,5,8,11), "
+            "[:, 1:, :][:, tokens_R] / [:, 0, :]",
+            "pos_interp_R": "embeddings.interpolate_pos_encoding(...)[:, 1:, :][:, tokens_R]",
+        },
+        "tensors": {
+            name: {
+                "shape": list(v.shape),
+                "kind": seeded_kind(name),
+                **tensor_checksum(v),
+                **({"first": [float(t) for t in v.reshape(-1)[:4]]} if name in SEEDED_FIRST_VALUES else {}),
+            }
+            for name, v in sorted(weights.items())
+        },
+        "hidden_state_std": hidden_std,
+        "checks": checks,
+        "sensitivity_max_abs_patch_240x320": sens,
+        "tolerance_hint": "Rust vs these files: max abs diff <= 1e-4 (outputs), <= 1e-5 (pos_interp), f32",
+        "files": {io_path.name: {"bytes": io_path.stat().st_size, "sha256": sha256(io_path)}},
+    }
+    json_path = out_dir / f"{case}.json"
+    json_path.write_text(json.dumps(meta, indent=1) + "\n")
+    print(json.dumps({"case": case, "out": str(out_dir), "checks": checks, "sensitivity": sens,
+                      "hidden_state_std": hidden_std,
+                      "files": {p.name: p.stat().st_size for p in (io_path, json_path)}}, indent=2))
+
+
+# ----------------------------------------------------------------------------------------------
 # benchmark
 
 BENCH_THREADS = 2
@@ -681,7 +982,10 @@ def main() -> None:
         bench()
         return
     out = args.out if args.out is not None else REPO / CASES[args.case]["default_out"]
-    write_case(args.case, out)
+    if CASES[args.case].get("seeded"):
+        write_seeded(args.case, out)
+    else:
+        write_case(args.case, out)
 
 
 if __name__ == "__main__":

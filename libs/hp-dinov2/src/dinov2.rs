@@ -207,6 +207,19 @@ impl Dinov2 {
                 config.layer_norm_eps = eps;
             }
         }
+        Dinov2::from_tensor_map(&ps, &tensors, &config, device)
+    }
+
+    /// [`Dinov2::load`] on tensors already in memory, with the same checks; `origin` names
+    /// them in errors, and `fallback` gives what the weights cannot (head count, eps).
+    pub(crate) fn from_tensor_map(
+        origin: &str,
+        tensors: &HashMap<String, Tensor>,
+        fallback: &Dinov2Config,
+        device: &Device,
+    ) -> Result<Dinov2, WeightsError> {
+        let ps = origin.to_string();
+        let mut config = fallback.clone();
         // Sizes the weights themselves state.
         let shape = |n: &str| tensors.get(n).map(|t| t.dims().to_vec());
         let missing = |n: &str| WeightsError::Missing {
@@ -274,7 +287,7 @@ impl Dinov2 {
                 layers: config.num_layers,
             });
         }
-        Ok(Dinov2::from_tensors(config, &tensors, device))
+        Ok(Dinov2::from_tensors(config, tensors, device))
     }
 
     fn from_tensors(config: Dinov2Config, t: &HashMap<String, Tensor>, device: &Device) -> Dinov2 {

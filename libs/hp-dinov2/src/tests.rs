@@ -121,6 +121,243 @@ fn vits_dinov2_equals_pytorch() {
     eprintln!("ViT-S/14 DINOv2 vs PyTorch: worst |Δ| = {worst:e}");
 }
 
+/// The hash-seeded ViT-S/14 weights of `scripts/dinov2_fixtures.py --case vits-seeded`,
+/// regenerated bit for bit (the definition, in words, is `generator` in vits-seeded.json).
+mod seeded {
+    pub const SEED: u64 = 0x005E_EDD1_0002;
+    const GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
+    /// (kind, offset, half-width): dyadic, so exact in f32.
+    pub const KINDS: [(&str, f32, f32); 5] = [
+        ("token", 0.0, 0.25),
+        ("layer_scale", 0.5, 0.375),
+        ("ln_weight", 1.0, 0.125),
+        ("bias", 0.0, 0.03125),
+        ("weight", 0.0, 0.0625),
+    ];
+    const CHECKER: usize = 40;
+
+    /// The splitmix64 finaliser.
+    fn mix64(mut z: u64) -> u64 {
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    fn fnv1a64(name: &str) -> u64 {
+        name.bytes().fold(0xCBF2_9CE4_8422_2325, |h, b| {
+            (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01B3)
+        })
+    }
+
+    /// Element i of `name`'s stream: the (i+1)-th splitmix64 output from the tensor's key.
+    fn stream(name: &str, n: usize) -> impl Iterator<Item = u64> {
+        let key = mix64(fnv1a64(name) ^ mix64(SEED));
+        (1..=n as u64).map(move |i| mix64(key.wrapping_add(i.wrapping_mul(GAMMA))))
+    }
+
+    pub fn kind(name: &str) -> &'static str {
+        if matches!(
+            name,
+            "embeddings.cls_token" | "embeddings.mask_token" | "embeddings.position_embeddings"
+        ) {
+            "token"
+        } else if name.ends_with(".lambda1") {
+            "layer_scale"
+        } else if name.ends_with(".norm1.weight")
+            || name.ends_with(".norm2.weight")
+            || name == "layernorm.weight"
+        {
+            "ln_weight"
+        } else if name.ends_with(".bias") {
+            "bias"
+        } else {
+            assert!(name.ends_with(".weight"), "unclassified tensor {name}");
+            "weight"
+        }
+    }
+
+    pub fn tensor(name: &str, n: usize) -> Vec<f32> {
+        let k = kind(name);
+        let &(_, offset, half) = KINDS.iter().find(|(n, ..)| *n == k).unwrap();
+        stream(name, n)
+            .map(|u| {
+                let s = ((u >> 40) as i64 - (1 << 23)) as f32 / (1u32 << 23) as f32;
+                offset + half * s
+            })
+            .collect()
+    }
+
+    /// uint8 HWC: the stream's top byte on odd checker cells, integer gradients elsewhere.
+    pub fn image(h: usize, w: usize) -> Vec<u8> {
+        let noise: Vec<u8> = stream(&format!("image_{h}x{w}"), h * w * 3)
+            .map(|u| (u >> 56) as u8)
+            .collect();
+        let mut img = Vec::with_capacity(h * w * 3);
+        for y in 0..h {
+            for x in 0..w {
+                let smooth = [
+                    x * 255 / (w - 1),
+                    y * 255 / (h - 1),
+                    (x + y) * 255 / (w + h - 2),
+                ];
+                for (c, s) in smooth.into_iter().enumerate() {
+                    let odd = (x / CHECKER + y / CHECKER) % 2 == 1;
+                    img.push(if odd {
+                        noise[(y * w + x) * 3 + c]
+                    } else {
+                        s as u8
+                    });
+                }
+            }
+        }
+        img
+    }
+
+    /// (Σ bits, Σ bits·(i+1) mod 2^64) of the f32 bit patterns, as the script writes them.
+    pub fn checksum(v: &[f32]) -> (u64, u64) {
+        v.iter().enumerate().fold((0u64, 0u64), |(s, ws), (i, x)| {
+            let b = u64::from(x.to_bits());
+            (s + b, ws.wrapping_add(b.wrapping_mul(i as u64 + 1)))
+        })
+    }
+
+    /// (Σ bytes, Σ bytes·(i+1)).
+    pub fn byte_checksum(v: &[u8]) -> (u64, u64) {
+        v.iter().enumerate().fold((0u64, 0u64), |(s, ws), (i, &x)| {
+            (s + u64::from(x), ws + u64::from(x) * (i as u64 + 1))
+        })
+    }
+}
+
+/// ViT-S/14 parity in CI without the 88 MB weights: the weights are regenerated from the
+/// seeded hash (checked against the script's checksums first, so a generator mismatch is
+/// reported as one) and the outputs compared with the committed `vits-seeded.io.safetensors`.
+#[test]
+fn vits_seeded_dinov2_equals_pytorch() {
+    let dev = Device::Cpu;
+    let dir = repo_root().join("tests/data/dinov2");
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("vits-seeded.json")).unwrap())
+            .unwrap();
+    // The generator: its constants, the tensor set, then every tensor's bits.
+    assert_eq!(meta["seed"].as_u64(), Some(seeded::SEED), "generator seed");
+    for (kind, offset, half) in seeded::KINDS {
+        let k = &meta["kinds"][kind];
+        assert_eq!(
+            (k["offset"].as_f64(), k["half_width"].as_f64()),
+            (Some(f64::from(offset)), Some(f64::from(half))),
+            "generator constants of kind {kind}"
+        );
+    }
+    let cfg = Dinov2Config::vit_small();
+    let expected = crate::dinov2::expected_tensors(&cfg);
+    let listed = meta["tensors"].as_object().unwrap();
+    let mut names: Vec<&str> = expected.iter().map(|(n, _)| n.as_str()).collect();
+    names.sort_unstable();
+    assert_eq!(
+        listed.keys().map(String::as_str).collect::<Vec<_>>(),
+        names,
+        "the script's ViT-S/14 tensors are the loader's"
+    );
+    let mut weights = std::collections::HashMap::new();
+    for (name, shape) in &expected {
+        let want = &listed[name];
+        assert_eq!(want["shape"], serde_json::json!(shape), "{name}: shape");
+        assert_eq!(want["kind"], seeded::kind(name), "{name}: kind");
+        let v = seeded::tensor(name, shape.iter().product());
+        let (bits, weighted) = seeded::checksum(&v);
+        assert_eq!(
+            (Some(bits), Some(weighted)),
+            (
+                want["bits_sum"].as_u64(),
+                want["bits_weighted_sum"].as_u64()
+            ),
+            "seeded generator mismatch (not a model mismatch): tensor `{name}`"
+        );
+        let sum: f64 = v.iter().map(|&x| f64::from(x)).sum();
+        let abs: f64 = v.iter().map(|&x| f64::from(x).abs()).sum();
+        assert!(
+            (sum - want["sum"].as_f64().unwrap()).abs() <= 1e-9 * (1.0 + abs),
+            "seeded generator mismatch: tensor `{name}` sums to {sum}"
+        );
+        if let Some(first) = want.get("first").and_then(|f| f.as_array()) {
+            let first: Vec<f32> = first.iter().map(|x| x.as_f64().unwrap() as f32).collect();
+            assert_eq!(
+                v[..first.len()],
+                first[..],
+                "seeded generator: {name} starts"
+            );
+        }
+        weights.insert(
+            name.clone(),
+            Tensor::from_vec(v, shape.clone(), &dev).unwrap(),
+        );
+    }
+    let model = Dinov2::from_tensor_map("seeded ViT-S/14", &weights, &cfg, &dev).unwrap();
+    drop(weights);
+
+    let io = load_io(&dir.join("vits-seeded.io.safetensors"));
+    let mut worst = 0.0f32;
+    for (res, h, w, frame) in [("240x320", 240, 320, true), ("224x224", 224, 224, false)] {
+        let img = seeded::image(h, w);
+        let want = &meta["images"][res];
+        assert_eq!(
+            Some(seeded::byte_checksum(&img)),
+            want["sum"].as_u64().zip(want["weighted_sum"].as_u64()),
+            "seeded generator mismatch: image {res}"
+        );
+        // The frame goes the pipeline's way (resize to 224×308), the other straight in.
+        let pixels = if frame {
+            crate::preprocess::frame_to_pixels(&img, h, w, false, &dev).unwrap()
+        } else {
+            normalize_u8_hwc(&img, 1, h, w, &dev).unwrap()
+        };
+        let flat = pixels.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let sample: Vec<f32> = flat.into_iter().step_by(101).collect();
+        let want: Vec<f32> = io[&format!("pixels_{res}")].to_vec1::<f32>().unwrap();
+        assert_eq!(sample.len(), want.len(), "{res}: pixel sample");
+        let d = sample
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        // Normalisation alone is bit-exact; the resize is within 1e-5 of PyTorch on [0, 1].
+        assert!(
+            d <= if frame { 1e-5 } else { 0.0 },
+            "{res}: pixels differ by {d}"
+        );
+        let tokens = &io[&format!("tokens_{res}")];
+        let pick = |t: &Tensor| t.index_select(tokens, 1).unwrap();
+        let (_, _, ph, pw) = pixels.dims4().unwrap();
+        let (gh, gw) = (ph / 14, pw / 14);
+        let pos = model.position_embedding(gh, gw).unwrap();
+        let d = max_abs_diff(
+            &pick(&pos.narrow(1, 1, gh * gw).unwrap()),
+            &io[&format!("pos_interp_{res}")],
+        )
+        .unwrap();
+        assert!(
+            d <= 1e-5,
+            "{res}: interpolated position embedding differs by {d}"
+        );
+        let f = model.forward(&pixels, &[2, 5, 8, 11]).unwrap();
+        let mut check = |name: String, got: &Tensor| {
+            let d = max_abs_diff(got, &io[&name]).unwrap();
+            // 2e-5, not the random cases' 1e-4: measured worst 5.5e-6 (other machines move
+            // it by ~1e-6), and a LayerNorm eps of 1e-5 instead of 1e-6 moves it 1.9e-4.
+            assert!(d <= 2e-5, "vits-seeded {name}: max |Δ| = {d}");
+            worst = worst.max(d);
+        };
+        check(format!("patch_{res}"), &pick(&f.patch));
+        check(format!("cls_{res}"), &f.cls);
+        for (k, p, c) in &f.intermediate {
+            check(format!("inter{k}_patch_{res}"), &pick(p));
+            check(format!("inter{k}_cls_{res}"), c);
+        }
+    }
+    eprintln!("seeded ViT-S/14 DINOv2 vs PyTorch: worst |Δ| = {worst:e}");
+}
+
 #[test]
 fn bad_weights_are_precise_errors() {
     let dev = Device::Cpu;
