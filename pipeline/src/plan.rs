@@ -647,7 +647,7 @@ fn canonical(ty: ParamType, v: Value) -> Value {
 pub fn hash_path(path: &Path) -> std::io::Result<Digest> {
     let meta = std::fs::metadata(path)?;
     if meta.is_dir() {
-        digest::hash_tree(path)
+        digest::hash_input_tree(path)
     } else {
         let (size, d) = digest::hash_file_bytes(path)?;
         Ok(digest::file_digest(size, &d))

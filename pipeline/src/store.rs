@@ -666,7 +666,7 @@ impl StatCache {
     pub fn digest(&mut self, path: &Path, use_hints: bool) -> io::Result<Digest> {
         let meta = fs::metadata(path)?;
         if meta.is_dir() {
-            return digest::hash_tree(path);
+            return digest::hash_input_tree(path);
         }
         let key = path.to_string_lossy().to_string();
         let stamp = (

@@ -976,3 +976,59 @@ fn a_full_disk_fails_clearly_commits_nothing_partial_and_the_rerun_equals_a_clea
         assert!(v == &b[k], "{k} differs from a clean run");
     }
 }
+
+/// Symbolic links in raw inputs are followed, by decision (issue 22): labs keep data on
+/// other disks and link it into the project, and git-annex and DVC check files out as
+/// links. What the manifest spells must stay inside the project root (tested above); what
+/// a link points to is hashed as content, so the cache follows a change behind the link,
+/// and no path outside the project reaches the outputs or the lock. (Artifacts in the
+/// store still refuse links.)
+#[test]
+fn symlinked_inputs_are_hashed_by_what_they_point_to_and_leave_no_outside_path() {
+    let plain = Case::new("links-plain");
+    plain.episodes(3);
+    plain.manifest(CHAIN);
+    plain.pipeline(&["run"]).ok();
+
+    let case = Case::new("links");
+    let elsewhere = case.dir.with_file_name(format!(
+        "{}-elsewhere",
+        case.dir.file_name().unwrap().to_string_lossy()
+    ));
+    let _ = std::fs::remove_dir_all(&elsewhere);
+    std::fs::create_dir_all(&elsewhere).unwrap();
+    for i in 0..3 {
+        std::fs::write(
+            elsewhere.join(format!("ep_{i}.txt")),
+            format!("{}\n{}\n{}\n", i, i + 1, i + 2),
+        )
+        .unwrap();
+    }
+    // raw/ is a link to the folder outside the project, and its ep_2.txt a link again.
+    let deeper = elsewhere.join("deeper");
+    std::fs::create_dir_all(&deeper).unwrap();
+    std::fs::rename(elsewhere.join("ep_2.txt"), deeper.join("two.txt")).unwrap();
+    std::os::unix::fs::symlink(deeper.join("two.txt"), elsewhere.join("ep_2.txt")).unwrap();
+    std::fs::remove_dir_all(case.dir.join("raw")).unwrap();
+    std::os::unix::fs::symlink(&elsewhere, case.dir.join("raw")).unwrap();
+    case.manifest(CHAIN);
+    case.pipeline(&["run"]).ok();
+    let (a, b) = (case.outputs(), plain.outputs());
+    assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
+    for (k, v) in &a {
+        assert!(v == &b[k], "{k} differs from the same inputs without links");
+        let text = String::from_utf8_lossy(v);
+        assert!(
+            !text.contains(&*elsewhere.to_string_lossy()),
+            "{k} names the folder outside the project"
+        );
+    }
+    // A change behind a link reruns that episode and nothing else.
+    std::fs::write(elsewhere.join("ep_1.txt"), "7\n8\n9\n").unwrap();
+    case.pipeline(&["run"]).ok();
+    assert_eq!(case.report().ran_cached("double"), (1, 2));
+    std::fs::write(deeper.join("two.txt"), "5\n").unwrap();
+    case.pipeline(&["run"]).ok();
+    assert_eq!(case.report().ran_cached("double"), (1, 2));
+    std::fs::remove_dir_all(&elsewhere).unwrap();
+}

@@ -115,8 +115,22 @@ pub fn file_digest(size: u64, content: &Digest) -> Digest {
 /// kind, size and content hash. Symbolic links and non-UTF-8 names are rejected, since
 /// they cannot be hashed portably.
 pub fn hash_tree(root: &Path) -> io::Result<Digest> {
+    tree_digest(root, None)
+}
+
+/// The identity of a raw input folder (a ROS 2 bag, a capture): as [`hash_tree`], but
+/// symbolic links are followed and hashed as what they point to, so a folder whose files
+/// are links (git-annex, DVC's link cache, data on another disk) has the digest of the
+/// same folder holding the files, and a change behind a link changes it. A dangling link
+/// or a folder link back into its own ancestors is an error naming it.
+pub fn hash_input_tree(root: &Path) -> io::Result<Digest> {
+    let mut ancestors = vec![fs::canonicalize(root)?];
+    tree_digest(root, Some(&mut ancestors))
+}
+
+fn tree_digest(root: &Path, follow: Option<&mut Vec<std::path::PathBuf>>) -> io::Result<Digest> {
     let mut entries = Vec::new();
-    walk(root, "", &mut entries)?;
+    walk(root, "", &mut entries, follow)?;
     entries.sort();
     let mut k = KeyBuilder::new("hp-tree/1");
     k.u64(entries.len() as u64);
@@ -131,7 +145,14 @@ pub fn hash_tree(root: &Path) -> io::Result<Digest> {
 
 type Entry = (String, u8, u64, Option<Digest>);
 
-fn walk(dir: &Path, prefix: &str, out: &mut Vec<Entry>) -> io::Result<()> {
+/// `follow`: `None` refuses symbolic links (artifacts); `Some(ancestors)` follows them,
+/// with the canonical folders being walked, to refuse a loop.
+fn walk(
+    dir: &Path,
+    prefix: &str,
+    out: &mut Vec<Entry>,
+    mut follow: Option<&mut Vec<std::path::PathBuf>>,
+) -> io::Result<()> {
     for entry in fs::read_dir(dir)? {
         let entry = entry?;
         let name = entry.file_name();
@@ -146,15 +167,42 @@ fn walk(dir: &Path, prefix: &str, out: &mut Vec<Entry>) -> io::Result<()> {
         } else {
             format!("{prefix}/{name}")
         };
-        let ft = entry.file_type()?;
+        let mut ft = entry.file_type()?;
         if ft.is_symlink() {
-            return Err(io::Error::new(
-                io::ErrorKind::InvalidData,
-                format!("symbolic link {} in an artifact", entry.path().display()),
-            ));
-        } else if ft.is_dir() {
+            let Some(ancestors) = follow.as_deref_mut() else {
+                return Err(io::Error::new(
+                    io::ErrorKind::InvalidData,
+                    format!("symbolic link {} in an artifact", entry.path().display()),
+                ));
+            };
+            let target = fs::canonicalize(entry.path()).map_err(|e| {
+                io::Error::new(
+                    e.kind(),
+                    format!("symbolic link {}: {e}", entry.path().display()),
+                )
+            })?;
+            if ancestors.contains(&target) {
+                return Err(io::Error::new(
+                    io::ErrorKind::InvalidData,
+                    format!(
+                        "symbolic link {} loops back to {}",
+                        entry.path().display(),
+                        target.display()
+                    ),
+                ));
+            }
+            ft = fs::metadata(&target)?.file_type();
+        }
+        if ft.is_dir() {
             out.push((rel.clone(), 1, 0, None));
-            walk(&entry.path(), &rel, out)?;
+            match follow.as_deref_mut() {
+                Some(ancestors) => {
+                    ancestors.push(fs::canonicalize(entry.path())?);
+                    walk(&entry.path(), &rel, out, Some(&mut *ancestors))?;
+                    ancestors.pop();
+                }
+                None => walk(&entry.path(), &rel, out, None)?,
+            }
         } else {
             let (size, d) = hash_file_bytes(&entry.path())?;
             out.push((rel, 0, size, Some(d)));
@@ -184,6 +232,49 @@ pub fn tree_size(root: &Path) -> io::Result<u64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn input_trees_follow_links_and_artifacts_refuse_them() {
+        let base = std::env::temp_dir().join(format!("hp-digest-links-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&base);
+        let (real, linked, elsewhere) = (
+            base.join("real"),
+            base.join("linked"),
+            base.join("elsewhere"),
+        );
+        for d in [&real, &linked, &elsewhere] {
+            fs::create_dir_all(d.join("sub")).unwrap();
+        }
+        fs::write(real.join("a.mcap"), b"bytes").unwrap();
+        fs::write(real.join("sub/m.yaml"), b"yaml").unwrap();
+        fs::write(elsewhere.join("a.mcap"), b"bytes").unwrap();
+        fs::write(elsewhere.join("sub/m.yaml"), b"yaml").unwrap();
+        std::os::unix::fs::symlink(elsewhere.join("a.mcap"), linked.join("a.mcap")).unwrap();
+        fs::remove_dir(linked.join("sub")).unwrap();
+        std::os::unix::fs::symlink(elsewhere.join("sub"), linked.join("sub")).unwrap();
+
+        // The same content, through links or not: the same digest.
+        let want = hash_tree(&real).unwrap();
+        assert_eq!(hash_input_tree(&real).unwrap(), want);
+        assert_eq!(hash_input_tree(&linked).unwrap(), want);
+        // A change behind a link is a change of the input.
+        fs::write(elsewhere.join("a.mcap"), b"other").unwrap();
+        assert_ne!(hash_input_tree(&linked).unwrap(), want);
+        // Artifacts refuse links; a dangling link and a loop are named.
+        let e = hash_tree(&linked).unwrap_err().to_string();
+        assert!(
+            e.contains("symbolic link") && e.contains("in an artifact"),
+            "{e}"
+        );
+        std::os::unix::fs::symlink(base.join("nowhere"), linked.join("gone")).unwrap();
+        let e = hash_input_tree(&linked).unwrap_err().to_string();
+        assert!(e.contains("gone"), "{e}");
+        fs::remove_file(linked.join("gone")).unwrap();
+        std::os::unix::fs::symlink(&linked, linked.join("sub2")).unwrap();
+        let e = hash_input_tree(&linked).unwrap_err().to_string();
+        assert!(e.contains("sub2") && e.contains("loops back"), "{e}");
+        fs::remove_dir_all(&base).unwrap();
+    }
 
     #[test]
     fn hex_round_trip() {
