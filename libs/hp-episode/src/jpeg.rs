@@ -12,6 +12,10 @@ pub enum JpegError {
     Unsupported(jpeg_decoder::PixelFormat),
     #[error("image {axis} {size} is too large")]
     TooLarge { axis: &'static str, size: usize },
+    #[error(
+        "a {bytes}-byte JPEG claims {w} × {h} pixels, more than {MAX_PIXELS_PER_BYTE} per byte: not a camera image (a decompression bomb?)"
+    )]
+    Bomb { w: u16, h: u16, bytes: usize },
     #[error("JPEG encoding: {0}")]
     Encode(#[from] jpeg_encoder::EncodingError),
 }
@@ -28,8 +32,16 @@ pub struct Rgb {
 /// 65535 × 65535: 12 GiB).
 pub const MAX_PIXELS: usize = 1 << 26;
 
+/// The most pixels `decode_rgb` decodes per byte of JPEG: 1024. Baseline JPEG spends at
+/// least two bits per 8×8 block and component (a DC code and an end-of-block code), so a
+/// flat colour image is at most ~170 pixels per byte and a flat grey one ~256; camera
+/// images are 5–50. More is a decompression bomb: a 735-byte file claiming 65526 × 248
+/// pixels took 1.4 s to decode (found by the fuzzer, `tests/data/fuzz/jpeg/`).
+pub const MAX_PIXELS_PER_BYTE: usize = 1024;
+
 /// Decode to RGB (grayscale JPEGs are widened); other pixel formats are an error, and so
-/// is an image of more than `MAX_PIXELS`.
+/// is an image of more than `MAX_PIXELS`, or of more than `MAX_PIXELS_PER_BYTE` pixels
+/// per byte of input.
 pub fn decode_rgb(jpeg: &[u8]) -> Result<Rgb, JpegError> {
     let mut d = jpeg_decoder::Decoder::new(jpeg);
     d.read_info()?;
@@ -39,6 +51,13 @@ pub fn decode_rgb(jpeg: &[u8]) -> Result<Rgb, JpegError> {
         return Err(JpegError::TooLarge {
             axis: "pixel count",
             size: pixels,
+        });
+    }
+    if pixels > jpeg.len().saturating_mul(MAX_PIXELS_PER_BYTE) {
+        return Err(JpegError::Bomb {
+            w: head.width,
+            h: head.height,
+            bytes: jpeg.len(),
         });
     }
     let px = d.decode()?;
@@ -101,5 +120,26 @@ mod tests {
             Err(e) => panic!("refused for another reason: {e}"),
             Ok(_) => panic!("decoded a 60000 x 60000 claim"),
         }
+    }
+
+    /// The fuzzer's finding: 735 bytes claiming 65526 × 248 pixels (16 M, under
+    /// `MAX_PIXELS`) decoded for 1.4 s. Refused by pixels per byte; a flat 640 × 480 image
+    /// (the best-compressing camera frame there is) still decodes.
+    #[test]
+    fn a_tiny_jpeg_claiming_millions_of_pixels_is_refused_and_a_flat_frame_is_not() {
+        let bomb = std::fs::read(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../tests/data/fuzz/jpeg/slow-735-bytes-claiming-65526x248-pixels.jpg"
+        ))
+        .unwrap();
+        match decode_rgb(&bomb) {
+            Err(JpegError::Bomb { w, h, bytes }) => assert_eq!((w, h, bytes), (65526, 248, 735)),
+            Err(e) => panic!("refused for another reason: {e}"),
+            Ok(_) => panic!("decoded the bomb"),
+        }
+        let flat = encode_rgb(&[128u8; 640 * 480 * 3], 640, 480, 95).unwrap();
+        let ratio = 640 * 480 / flat.len();
+        assert!(ratio < MAX_PIXELS_PER_BYTE / 4, "{ratio} pixels per byte");
+        assert_eq!(decode_rgb(&flat).unwrap().w, 640);
     }
 }
