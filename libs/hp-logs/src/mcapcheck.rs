@@ -148,6 +148,17 @@ pub fn fields(opcode: u8, body: &[u8]) -> Result<(), String> {
     r.map_err(|e| format!("record (opcode {opcode:#04x}): {e}"))
 }
 
+/// The records inside an uncompressed chunk: each opcode and length fits in what is left.
+fn chunk_framing(records: &[u8]) -> Result<(), String> {
+    let mut f = Fields { b: records, at: 0 };
+    while f.left() > 0 {
+        f.skip(1, "an inner record's opcode")
+            .and_then(|_| f.prefixed64("an inner record"))
+            .map_err(|e| format!("record (opcode {:#04x}): {e}", op::CHUNK))?;
+    }
+    Ok(())
+}
+
 /// What [`walk`] found in a file's top-level records.
 #[derive(Debug, Default)]
 pub struct Walk {
@@ -221,6 +232,14 @@ pub fn walk<R: Read + Seek>(r: &mut R, file_len: u64, limit: u64) -> std::io::Re
                             Err(format!(
                                 "record (opcode {opcode:#04x}): the records claim {rec} bytes, {left} are left in the record"
                             ))
+                        } else if clen == 0 && rec <= limit {
+                            // An uncompressed chunk: the reader subtracts each inner
+                            // record's length from what the chunk has left, unchecked
+                            // (an overflow panic in debug builds: found by the fuzzer).
+                            match body(r, rec, limit)? {
+                                Some(b) => chunk_framing(&b),
+                                None => break,
+                            }
                         } else {
                             Ok(())
                         }
