@@ -159,6 +159,44 @@ fn chunk_framing(records: &[u8]) -> Result<(), String> {
     Ok(())
 }
 
+/// A compressed chunk's records decode to exactly `want` bytes (at most `limit` decoded).
+/// Compressions the reader does not know are left to it (it names them).
+fn chunk_decodes(name: &[u8], data: &[u8], want: u64, limit: u64) -> Result<(), String> {
+    use std::io::Read as _;
+    if want > limit {
+        return Ok(()); // the reader refuses it before allocating, and says so
+    }
+    let cap = want.saturating_add(1);
+    let mut out = Vec::new();
+    let got = match name {
+        b"zstd" => {
+            zstd::stream::read::Decoder::new(data).and_then(|d| d.take(cap).read_to_end(&mut out))
+        }
+        b"lz4" => lz4_flex::frame::FrameDecoder::new(data)
+            .take(cap)
+            .read_to_end(&mut out),
+        _ => return Ok(()),
+    };
+    let what = String::from_utf8_lossy(name);
+    match got.map(|n| n as u64) {
+        // The records inside must be framed within it too: the reader's decompression
+        // loop asks for a record's full length and spins when the chunk cannot give it.
+        Ok(n) if n == want => chunk_framing(&out),
+        Ok(n) if n > want => Err(format!(
+            "record (opcode {:#04x}): the {what} data decodes to more than the {want} bytes the chunk states",
+            op::CHUNK
+        )),
+        Ok(n) => Err(format!(
+            "record (opcode {:#04x}): the {what} data decodes to {n} bytes, the chunk states {want}",
+            op::CHUNK
+        )),
+        Err(e) => Err(format!(
+            "record (opcode {:#04x}): the {what} data does not decode: {e}",
+            op::CHUNK
+        )),
+    }
+}
+
 /// What [`walk`] found in a file's top-level records.
 #[derive(Debug, Default)]
 pub struct Walk {
@@ -199,15 +237,23 @@ pub fn walk<R: Read + Seek>(r: &mut R, file_len: u64, limit: u64) -> std::io::Re
         le.copy_from_slice(&head[1..]);
         let len = u64::from_le_bytes(le);
         let body_start = pos + 9;
-        let Some(end) = body_start.checked_add(len).filter(|&e| e <= file_len) else {
-            break; // truncated, or a length past the end: the stream says
-        };
+        // A record past the end of the file is truncation (the stream says), but a chunk
+        // is still checked as far as the file holds it: the reader decompresses what is
+        // there (a chunk stating 8,224 bytes of zstd in 0 hung it, in a cut file).
+        let end = body_start.checked_add(len).unwrap_or(u64::MAX);
+        let fits = end <= file_len;
+        if !fits && opcode != op::CHUNK {
+            break;
+        }
         starts.insert(pos);
         let checked = match opcode {
             op::MESSAGE => Ok(()),
             op::CHUNK => {
                 // The header only: 28 fixed bytes, the compression, the records' length.
                 let mut h = [0u8; 32];
+                if body_start + 32 > file_len {
+                    break;
+                }
                 if len < 32 {
                     Err(format!(
                         "record (opcode {opcode:#04x}): a chunk of {len} bytes"
@@ -222,6 +268,8 @@ pub fn walk<R: Read + Seek>(r: &mut R, file_len: u64, limit: u64) -> std::io::Re
                             "record (opcode {opcode:#04x}): the compression claims {clen} bytes, {} are left in the record",
                             len - 32
                         ))
+                    } else if body_start + 40 + clen > file_len {
+                        break;
                     } else {
                         r.seek(SeekFrom::Current(clen as i64))?;
                         let mut n = [0u8; 8];
@@ -232,6 +280,21 @@ pub fn walk<R: Read + Seek>(r: &mut R, file_len: u64, limit: u64) -> std::io::Re
                             Err(format!(
                                 "record (opcode {opcode:#04x}): the records claim {rec} bytes, {left} are left in the record"
                             ))
+                        } else if clen > 0 && rec <= limit {
+                            // A compressed chunk: mcap 0.25's reader loops forever when the
+                            // data runs out before the stated uncompressed size (found by
+                            // the fuzzer: a 6 KB file hung it). Decode it once here.
+                            let mut name = vec![0u8; clen as usize];
+                            r.seek(SeekFrom::Start(pos + 9 + 32))?;
+                            r.read_exact(&mut name)?;
+                            r.seek(SeekFrom::Current(8))?;
+                            let mut size = [0u8; 8];
+                            size.copy_from_slice(&h[16..24]);
+                            let want = u64::from_le_bytes(size);
+                            match body(r, rec, limit)? {
+                                Some(b) => chunk_decodes(&name, &b, want, limit),
+                                None => break,
+                            }
                         } else if clen == 0 && rec <= limit {
                             // An uncompressed chunk: the reader subtracts each inner
                             // record's length from what the chunk has left, unchecked
@@ -288,6 +351,9 @@ pub fn walk<R: Read + Seek>(r: &mut R, file_len: u64, limit: u64) -> std::io::Re
         if let Err(e) = checked {
             out.bad = Some((pos, e));
             return Ok(out);
+        }
+        if !fits {
+            break;
         }
         pos = end;
         r.seek(SeekFrom::Start(pos))?;
