@@ -89,7 +89,11 @@ for k in $(seq 1 "$kills"); do
     what="pipeline"
     killed_pipeline=$((killed_pipeline + 1))
   else
-    child=$(pgrep -P "$pid" | head -1 || true)
+    # A seeded random one of its stage processes (the first by pid was export-ph2d, a
+    # long reduction, in 10 of 10 stage kills of the first full run).
+    mapfile -t children < <(pgrep -P "$pid" || true)
+    child=""
+    [ ${#children[@]} -gt 0 ] && child=${children[$((RANDOM % ${#children[@]}))]}
     if [ -n "$child" ]; then
       what="stage $(tr '\0' ' ' < "/proc/$child/cmdline" 2>/dev/null | awk '{print $1}' | xargs -r basename)"
       kill -9 "$child" 2>/dev/null || true
