@@ -68,11 +68,26 @@ mod largest {
 #[global_allocator]
 static ALLOCATOR: largest::Tracking = largest::Tracking;
 
-/// Run one input and check the allocation bound, naming the input.
+/// Run one input on a thread of its own and check the allocation bound and the time,
+/// naming the input: a finding that was an endless loop fails after 20 s instead of
+/// hanging the test run (the spinning thread ends with the process).
 fn run_bounded(t: Target, what: &str, bytes: &[u8]) {
-    largest::reset();
-    hp_fuzz::run(t, bytes);
-    let n = largest::get();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let input = bytes.to_vec();
+    std::thread::spawn(move || {
+        largest::reset();
+        hp_fuzz::run(t, &input);
+        let _ = tx.send(largest::get());
+    });
+    let n = match rx.recv_timeout(std::time::Duration::from_secs(20)) {
+        Ok(n) => n,
+        Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+            panic!("fuzz target {}: {what} still runs after 20 s", t.name())
+        }
+        Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+            panic!("fuzz target {}: {what} panicked", t.name())
+        }
+    };
     assert!(
         n <= MAX_ALLOC,
         "fuzz target {}: {what} made an allocation of {n} bytes (bound {MAX_ALLOC})",
