@@ -240,7 +240,7 @@ pub fn walk<R: Read + Seek>(r: &mut R, file_len: u64, limit: u64) -> std::io::Re
         // A record past the end of the file is truncation (the stream says), but a chunk
         // is still checked as far as the file holds it: the reader decompresses what is
         // there (a chunk stating 8,224 bytes of zstd in 0 hung it, in a cut file).
-        let end = body_start.checked_add(len).unwrap_or(u64::MAX);
+        let end = body_start.saturating_add(len);
         let fits = end <= file_len;
         if !fits && opcode != op::CHUNK {
             break;
