@@ -174,6 +174,21 @@ fn broken_ph2d_files_are_quarantined_with_precise_reasons() {
         r3.contains("`action` has 6 frames but `observation.state` has 5"),
         "{r3}"
     );
+    // Headers that state more than their files hold (`scripts/hdf5_hostile_fixtures.py`):
+    // refused before any read, naming the dataset (without the check, `read_raw` asks the
+    // allocator for the whole 4 TiB table).
+    let (r4, _) = reason("sparse_4tib_tables");
+    assert!(
+        r4.contains("`action` has shape [8589934592, 128]") && r4.contains("read whole"),
+        "{r4}"
+    );
+    let (r5, _) = reason("sparse_image_rows");
+    assert!(
+        r5.contains("`observation.image.left` has shape [6, 8388608]")
+            && r5.contains("0 bytes in the file"),
+        "{r5}"
+    );
+    assert_eq!(q.len(), 5, "{q:?}");
     // And a file that is not HDF5 at all, through a second input.
     let case2 = Case::new("ingest-ph2d-garbage");
     case2.write("raw/x.hdf5", "plain text, not HDF5");

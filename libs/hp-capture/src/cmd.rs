@@ -44,10 +44,11 @@ fn load_err(frame: Option<u64>, reason: impl Into<String>) -> LoadError {
 /// non-finite matrix or non-finite keypoints, i.e. lost tracking). `prefix` is the group
 /// the keys live under (`""` for the file root). Errors carry the frame, if any.
 pub fn load(file: &hdf5::File, prefix: &str) -> Result<(Vec<f64>, Vec<Option<Pose>>), LoadError> {
+    let ts_key = format!("{prefix}obs/timestamp");
     let ts = file
-        .dataset(&format!("{prefix}obs/timestamp"))
-        .and_then(|d| d.read_raw::<f64>())
-        .map_err(|e| load_err(None, format!("{prefix}/obs/timestamp: {e}")))?;
+        .dataset(&ts_key)
+        .map_err(|e| load_err(None, format!("{prefix}/obs/timestamp: {e}")))
+        .and_then(|d| crate::read_checked::<f64>(&d, &ts_key).map_err(|e| load_err(None, e)))?;
     let n = ts.len();
     if n < 2 {
         return Err(load_err(None, format!("only {n} pose frames")));
@@ -68,8 +69,8 @@ pub fn load(file: &hdf5::File, prefix: &str) -> Result<(Vec<f64>, Vec<Option<Pos
             ));
         }
         raw.push(
-            d.read_raw::<f64>()
-                .map_err(|e| load_err(None, format!("/{prefix}{key}: {e}")))?,
+            crate::read_checked::<f64>(&d, &format!("/{prefix}{key}"))
+                .map_err(|e| load_err(None, e))?,
         );
     }
     if let Some(i) = ts.iter().position(|t| !t.is_finite()) {

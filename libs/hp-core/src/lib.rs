@@ -12,6 +12,7 @@
 pub mod digest;
 pub mod filters;
 pub mod geometry;
+pub mod h5shape;
 pub mod hand;
 pub mod human;
 pub mod ik;

@@ -49,10 +49,16 @@ pub enum Target {
     EpisodeMeta,
     /// A JPEG: the header (`jpeg_size`) and the full decode with its pixel cap.
     Jpeg,
+    /// The sizes an HDF5 header states for a PH2D file's four datasets (`action`,
+    /// `observation.state`, the two image datasets; see [`hdf5_shape_input`]) through
+    /// `hp_core::h5shape`, the checks `ingest-human` runs before it reads anything. The
+    /// bytes the stage would then allocate must be within the stated bounds. (The HDF5
+    /// format itself is parsed by the HDF5 C library, not by code of ours.)
+    Hdf5Shape,
 }
 
 impl Target {
-    pub const ALL: [Target; 12] = [
+    pub const ALL: [Target; 13] = [
         Target::Mcap,
         Target::Bag1,
         Target::Bag2Metadata,
@@ -65,6 +71,7 @@ impl Target {
         Target::Job,
         Target::EpisodeMeta,
         Target::Jpeg,
+        Target::Hdf5Shape,
     ];
 
     pub fn name(self) -> &'static str {
@@ -81,6 +88,7 @@ impl Target {
             Target::Job => "job",
             Target::EpisodeMeta => "episode-meta",
             Target::Jpeg => "jpeg",
+            Target::Hdf5Shape => "hdf5-shape",
         }
     }
 
@@ -191,7 +199,83 @@ pub fn run(target: Target, data: &[u8]) {
             let _ = hp_episode::jpeg_size(data);
             let _ = hp_episode::jpeg::decode_rgb(data);
         }
+        Target::Hdf5Shape => {
+            use hp_core::h5shape::{self, FLOOR_BYTES, MAX_BYTES, MAX_INFLATION};
+            let d = hdf5_shape_input(data);
+            for x in &d {
+                if let Ok(b) = h5shape::read_bytes("x", x) {
+                    let allowed = x
+                        .storage_bytes
+                        .saturating_mul(MAX_INFLATION)
+                        .max(FLOOR_BYTES);
+                    assert!(b as u64 <= MAX_BYTES.min(allowed), "{x:?} reads {b} bytes");
+                }
+            }
+            if d.len() >= 2
+                && let Ok(s) = h5shape::ph2d_shapes(&d[0], &d[1], 128, [d.get(2), d.get(3)])
+            {
+                // What ingest-human then reads: both tables and each image dataset whole.
+                assert!(s.frames as u64 * 128 * 4 <= MAX_BYTES, "{s:?}");
+                for (k, len) in s.image_row_len.iter().enumerate() {
+                    if let Some(len) = len {
+                        assert!((s.frames as u64).saturating_mul(*len as u64) <= MAX_BYTES);
+                        assert_eq!(d[2 + k].shape, [s.frames as u64, *len as u64]);
+                    }
+                }
+            }
+        }
     }
+}
+
+/// The `hdf5-shape` target's input: up to four datasets, each a rank byte (mod 4), that
+/// many little-endian `u64` dimensions, an element-size byte and a little-endian `u64` of
+/// bytes in the file; a dataset cut short ends the list.
+pub fn hdf5_shape_input(mut data: &[u8]) -> Vec<hp_core::h5shape::DatasetInfo> {
+    fn u64_le(data: &mut &[u8]) -> Option<u64> {
+        let (b, rest) = data.split_first_chunk::<8>()?;
+        *data = rest;
+        Some(u64::from_le_bytes(*b))
+    }
+    let mut out = Vec::new();
+    while out.len() < 4 {
+        let Some((&rank, rest)) = data.split_first() else {
+            break;
+        };
+        data = rest;
+        let Some(shape) = (0..rank % 4)
+            .map(|_| u64_le(&mut data))
+            .collect::<Option<Vec<_>>>()
+        else {
+            break;
+        };
+        let Some((&elem, rest)) = data.split_first() else {
+            break;
+        };
+        data = rest;
+        let Some(storage_bytes) = u64_le(&mut data) else {
+            break;
+        };
+        out.push(hp_core::h5shape::DatasetInfo {
+            shape,
+            elem_bytes: elem as u64,
+            storage_bytes,
+        });
+    }
+    out
+}
+
+/// The `hdf5-shape` encoding of `datasets` (the inverse of [`hdf5_shape_input`]).
+pub fn hdf5_shape_bytes(datasets: &[hp_core::h5shape::DatasetInfo]) -> Vec<u8> {
+    let mut b = Vec::new();
+    for d in datasets {
+        b.push(d.shape.len() as u8);
+        for x in &d.shape {
+            b.extend_from_slice(&x.to_le_bytes());
+        }
+        b.push(d.elem_bytes as u8);
+        b.extend_from_slice(&d.storage_bytes.to_le_bytes());
+    }
+    b
 }
 
 /// Read every message of a log and decode it by its connection's definition, as the
@@ -357,6 +441,32 @@ pub fn builtin_seeds(target: Target) -> Vec<(String, Vec<u8>)> {
         Target::Job => {
             out.push(("map".into(), JOB_MAP.as_bytes().to_vec()));
             out.push(("reduce".into(), JOB_REDUCE.as_bytes().to_vec()));
+        }
+        Target::Hdf5Shape => {
+            // The PH2D fixtures' layouts (tests/data/ph2d): stereo, mono, compressed rows.
+            use hp_core::h5shape::DatasetInfo;
+            let d = |shape: &[u64], elem: u64, storage: u64| DatasetInfo {
+                shape: shape.to_vec(),
+                elem_bytes: elem,
+                storage_bytes: storage,
+            };
+            let t = d(&[16, 128], 4, 8192);
+            let img = d(&[16, 30_000], 1, 480_000);
+            let packed = d(&[16, 30_000], 1, 4_000);
+            for (name, set) in [
+                (
+                    "stereo",
+                    vec![t.clone(), t.clone(), img.clone(), img.clone()],
+                ),
+                ("mono", vec![t.clone(), t.clone(), img]),
+                (
+                    "gzip-rows",
+                    vec![t.clone(), t.clone(), packed.clone(), packed],
+                ),
+                ("no-images", vec![t.clone(), t]),
+            ] {
+                out.push((name.into(), hdf5_shape_bytes(&set)));
+            }
         }
         _ => {}
     }

@@ -22,6 +22,7 @@ use std::path::Path;
 use std::process::ExitCode;
 
 use hdf5_metno as hdf5;
+use hp_core::h5shape::{self, DatasetInfo};
 use hp_core::layout::{self, DIM, HAT_DIM};
 use hp_core::stage::stage_main;
 use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
@@ -204,44 +205,52 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         })?;
     let embodiment = canonical_embodiment(&raw_embodiment);
 
-    // The two 128-D tables.
-    let read_table = |key: &str| -> Result<(usize, Vec<f32>), StageError> {
-        let d = file.dataset(key).map_err(|_| {
+    // Every dataset's size as the header states it, checked before anything is read
+    // (`hp_core::h5shape`: a sparse dataset of a few bytes can declare terabytes).
+    let info = |key: &str| -> Result<Option<(hdf5::Dataset, DatasetInfo)>, StageError> {
+        if !file.link_exists(key) {
+            return Ok(None);
+        }
+        let d = file
+            .dataset(key)
+            .map_err(|e| bad(None, format!("`{key}`: {e}")))?;
+        let dt = d.dtype().map_err(|e| bad(None, format!("`{key}`: {e}")))?;
+        let i = DatasetInfo {
+            shape: d.shape().iter().map(|&x| x as u64).collect(),
+            elem_bytes: dt.size() as u64,
+            storage_bytes: d.storage_size(),
+        };
+        Ok(Some((d, i)))
+    };
+    let table = |key: &str| {
+        info(key)?.ok_or_else(|| {
             bad(
                 None,
                 format!("no `{key}` dataset: not a PH2D processed file"),
             )
-        })?;
-        let shape = d.shape();
-        if shape.len() != 2 || shape[1] != HAT_DIM {
-            return Err(bad(
-                None,
-                format!("`{key}` has shape {shape:?}, expected (N, {HAT_DIM})"),
-            ));
-        }
-        let dt = d.dtype().map_err(|e| bad(None, e.to_string()))?;
-        if dt.size() != 4 {
-            return Err(bad(
-                None,
-                format!("`{key}` is not float32 ({} bytes per value)", dt.size()),
-            ));
-        }
-        let v = d
-            .read_raw::<f32>()
-            .map_err(|e| bad(None, format!("`{key}`: {e}")))?;
-        Ok((shape[0], v))
+        })
     };
-    let (n, action) = read_table("action")?;
-    let (ns, state) = read_table("observation.state")?;
-    if n != ns {
-        return Err(bad(
-            None,
-            format!("`action` has {n} frames but `observation.state` has {ns}"),
-        ));
-    }
-    if n == 0 {
-        return Err(bad(None, "no frames".into()));
-    }
+    let (action_d, action_i) = table("action")?;
+    let (state_d, state_i) = table("observation.state")?;
+    let cams = ["observation.image.left", "observation.image.right"];
+    let image_ds = [info(cams[0])?, info(cams[1])?];
+    let shapes = h5shape::ph2d_shapes(
+        &action_i,
+        &state_i,
+        HAT_DIM as u64,
+        [
+            image_ds[0].as_ref().map(|x| &x.1),
+            image_ds[1].as_ref().map(|x| &x.1),
+        ],
+    )
+    .map_err(|e| bad(None, e))?;
+    let n = shapes.frames;
+    let read_f32 = |key: &str, d: &hdf5::Dataset| {
+        d.read_raw::<f32>()
+            .map_err(|e| bad(None, format!("`{key}`: {e}")))
+    };
+    let action = read_f32("action", &action_d)?;
+    let state = read_f32("observation.state", &state_d)?;
     let split = |v: &[f32],
                  key: &str,
                  i: usize|
@@ -267,36 +276,16 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     };
 
     // Images: one JPEG per row, zero-padded; mono files repeat left as right.
-    let cams = ["observation.image.left", "observation.image.right"];
     let mut rows: Vec<Option<(usize, Vec<u8>)>> = Vec::new();
-    for key in cams {
-        if !file.link_exists(key) {
+    for (k, d) in image_ds.iter().enumerate() {
+        let (Some((d, _)), Some(len)) = (d, shapes.image_row_len[k]) else {
             rows.push(None);
             continue;
-        }
-        let d = file
-            .dataset(key)
-            .map_err(|e| bad(None, format!("`{key}`: {e}")))?;
-        let shape = d.shape();
-        if shape.len() != 2 || shape[0] != n {
-            return Err(bad(
-                None,
-                format!("`{key}` has shape {shape:?}, expected ({n}, row length)"),
-            ));
-        }
-        if shape[1] > 16 << 20 {
-            return Err(bad(
-                None,
-                format!(
-                    "`{key}`: rows of {} bytes are not plausible JPEGs",
-                    shape[1]
-                ),
-            ));
-        }
+        };
         let v = d
             .read_raw::<u8>()
-            .map_err(|e| bad(None, format!("`{key}`: {e}")))?;
-        rows.push(Some((shape[1], v)));
+            .map_err(|e| bad(None, format!("`{}`: {e}", cams[k])))?;
+        rows.push(Some((len, v)));
     }
     let jpeg = |cam: usize, i: usize| -> Result<Option<Vec<u8>>, StageError> {
         let Some((len, v)) = &rows[cam] else {

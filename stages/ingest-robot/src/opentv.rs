@@ -55,9 +55,7 @@ pub fn ingest(
             ),
         ));
     }
-    let qraw = qd
-        .read_raw::<f64>()
-        .map_err(|e| bad(&h5, None, format!("/obs/qpos: {e}")))?;
+    let qraw = hp_capture::read_checked::<f64>(&qd, "/obs/qpos").map_err(|e| bad(&h5, None, e))?;
     let names26 = robot.qpos26_names().map_err(StageError::from_error)?;
     let slot: Vec<Option<usize>> = names26
         .iter()
