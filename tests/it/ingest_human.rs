@@ -35,9 +35,12 @@ schema = "raw.human-capture/1"
 match = "302-*"
 task = "grasp"
 
+# Read losslessly: the H1_2 file's raw-qpos state stays as stored (its FK state is
+# `retarget::ph2d_robot_files_report_what_their_state_allows`).
 [stages.ingest]
 uses = "ingest-human"
 inputs = {{ captures = "inputs.ph2d" }}
+params = {{ qpos_state = "keep" }}
 "#
     )
 }
@@ -419,15 +422,18 @@ fn ph2d_export_round_trips_bit_for_bit() {
 [inputs.ph2d]
 glob = {:?}
 schema = "raw.human-capture/1"
+# Bit for bit: the H1_2 file's raw-qpos state is kept as stored, not replaced by its FK.
 [stages.ingest]
 uses = "ingest-human"
 inputs = {{ captures = "inputs.ph2d" }}
+params = {{ qpos_state = "keep" }}
 [stages.export]
 uses = "export-ph2d"
 inputs = {{ episodes = "ingest.episodes" }}
 [stages.again]
 uses = "ingest-human"
 inputs = {{ captures = "export.ph2d" }}
+params = {{ qpos_state = "keep" }}
 "#,
         format!("{}/*/processed_episode_*.hdf5", ph2d().display())
     ));

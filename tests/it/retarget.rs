@@ -653,13 +653,16 @@ inputs = { episodes = "ingest.episodes" }
     );
 }
 
-/// PH2D robot files (`tests/data/ph2d`, written by h5py from `scripts/ph2d_fixtures.py`).
-/// Neither fixture's state is the FK of a configuration, so neither can round-trip: the H1
-/// file's state is a noisy copy of the teleop command, which a 5-DoF arm cannot follow
-/// exactly (its errors are reported, the episode labelled); the H1_2 file keeps the other
-/// state option (raw qpos in 100:126, the 54-D wrists all zero), so every frame is a bad
-/// target, counted with its reason, and the episode is not followable. A run of bad frames
-/// from frame 0 once panicked here (joint speeds between two frames without a solution).
+/// PH2D robot files (`tests/data/ph2d`, written by h5py from `scripts/ph2d_fixtures.py`),
+/// one of each of the authors' two robot-state options (`hat-reference.md` §2.5):
+/// - the H1_2 file stores raw qpos in 100:126 with the 54-D state zero; `ingest-human`
+///   computes the unified state by FK of those joints (`qpos_state = "fk"`, the default),
+///   so the file round-trips: FK of the retargeted joints is within 1 mm / 1° of it on
+///   ≥ 99 % of frames. Kept as stored (`qpos_state = "keep"`) every frame is a bad target,
+///   counted with its reason, and the episode is not followable — a run of bad frames from
+///   frame 0 once panicked here (joint speeds between two frames without a solution);
+/// - the H1 file's state is a noisy copy of the teleop command, which a 5-DoF arm cannot
+///   follow exactly: its errors are reported and the episode labelled.
 #[test]
 fn ph2d_robot_files_report_what_their_state_allows() {
     let case = Case::new("retarget-ph2d");
@@ -675,12 +678,19 @@ schema = "raw.human-capture/1"
 [stages.ph2d_h1_2]
 uses = "ingest-human"
 inputs = {{ captures = "inputs.h1_2" }}
+[stages.ph2d_h1_2_keep]
+uses = "ingest-human"
+inputs = {{ captures = "inputs.h1_2" }}
+params = {{ qpos_state = "keep" }}
 [stages.ph2d_h1]
 uses = "ingest-human"
 inputs = {{ captures = "inputs.h1" }}
 [stages.retarget_h1_2]
 uses = "retarget"
 inputs = {{ episodes = "ph2d_h1_2.episodes" }}
+[stages.retarget_h1_2_keep]
+uses = "retarget"
+inputs = {{ episodes = "ph2d_h1_2_keep.episodes" }}
 [stages.retarget_h1]
 uses = "retarget"
 inputs = {{ episodes = "ph2d_h1.episodes" }}
@@ -696,33 +706,80 @@ inputs = {{ episodes = "ph2d_h1.episodes" }}
     ));
     let r = case.pipeline(&["run"]);
     assert_eq!(r.code, 0, "{}", r.stderr);
-    let mut outs = outputs(&case, "retarget_h1_2");
-    outs.extend(outputs(&case, "retarget_h1"));
-    assert_eq!(outs.len(), 2);
-    let mut kinds = Vec::new();
-    for (id, v, _) in &outs {
-        let s = &v["summary"];
-        let p99 = |side: &str, k: &str| s["sides"][side][k]["p99"].as_f64().unwrap();
-        kinds.push(v["robot"].as_str().unwrap().to_string());
-        if v["robot"] == "h1_2_inspire" {
-            assert_eq!(s["frames_bad_target"], s["frames"], "{id}: raw-qpos state");
-            assert_eq!(s["followable"], false);
-        } else {
-            assert_eq!(v["robot"], "h1_inspire");
-            assert_eq!(s["frames_bad_target"], 0, "{id}");
-            let worst = [
-                p99("left", "pos_err_mm"),
-                p99("right", "pos_err_mm"),
-                p99("left", "rot_err_deg"),
-                p99("right", "rot_err_deg"),
-            ];
-            eprintln!("{id} (h1_inspire): p99 mm/mm/deg/deg {worst:?}");
-            assert!(
-                worst.iter().any(|w| *w > 1.0),
-                "{id}: a 5-DoF arm follows a noisy 6-D command exactly? {worst:?}"
-            );
+    let p99 = |s: &J, side: &str, k: &str| s["sides"][side][k]["p99"].as_f64().unwrap();
+
+    // The qpos file, state by FK: joints and transform recorded, every frame followed.
+    fn episode_dirs(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.join("episode.json").is_file() {
+                out.push(p);
+            } else if p.is_dir() {
+                episode_dirs(&p, out);
+            }
         }
     }
-    kinds.sort();
-    assert_eq!(kinds, ["h1_2_inspire", "h1_inspire"]);
+    let mut ingested = Vec::new();
+    episode_dirs(
+        &case.dir.join("build/out/ph2d_h1_2/episodes"),
+        &mut ingested,
+    );
+    assert_eq!(ingested.len(), 1);
+    let meta: J =
+        serde_json::from_str(&std::fs::read_to_string(ingested[0].join("episode.json")).unwrap())
+            .unwrap();
+    assert_eq!(meta["embodiment"], "h1_2_inspire");
+    assert_eq!(meta["joint_names"].as_array().unwrap().len(), 26);
+    assert_eq!(
+        meta["transforms"][0]["state"], "fk_of_stored_qpos",
+        "{meta}"
+    );
+    let frames = hp_episode::read_frames(&ingested[0].join(hp_episode::FRAMES_FILE)).unwrap();
+    for f in &frames {
+        let q = f.joint_pos.as_ref().expect("the stored qpos as joints");
+        assert_eq!(q.len(), 26);
+        // Arms in radians as stored; the Inspire hand mapped back from [0, 1] (1 = open).
+        assert!((0..6).all(|j| (0.0..=1.7).contains(&q[7 + j])), "{q:?}");
+        assert!(f.state.iter().any(|x| *x != 0.0), "FK state");
+    }
+    let fk = outputs(&case, "retarget_h1_2");
+    assert_eq!(fk.len(), 1);
+    let s = &fk[0].1["summary"];
+    assert_eq!(fk[0].1["robot"], "h1_2_inspire");
+    assert_eq!(s["frames_bad_target"], 0, "{s}");
+    assert_eq!(s["followable"], true, "{s}");
+    let worst = [
+        p99(s, "left", "pos_err_mm"),
+        p99(s, "right", "pos_err_mm"),
+        p99(s, "left", "rot_err_deg"),
+        p99(s, "right", "rot_err_deg"),
+    ];
+    eprintln!("402 (h1_2_inspire, FK state): p99 mm/mm/deg/deg {worst:?}");
+    assert!(worst.iter().all(|w| *w <= 1.0), "{worst:?}");
+
+    // The same file kept as stored: nothing to follow, counted, no panic.
+    let keep = outputs(&case, "retarget_h1_2_keep");
+    assert_eq!(keep.len(), 1);
+    let s = &keep[0].1["summary"];
+    assert_eq!(s["frames_bad_target"], s["frames"], "raw-qpos state kept");
+    assert_eq!(s["followable"], false);
+
+    // The H1 file: a noisy command a 5-DoF arm cannot follow exactly.
+    let h1 = outputs(&case, "retarget_h1");
+    assert_eq!(h1.len(), 1);
+    let (id, v, _) = &h1[0];
+    let s = &v["summary"];
+    assert_eq!(v["robot"], "h1_inspire");
+    assert_eq!(s["frames_bad_target"], 0, "{id}");
+    let worst = [
+        p99(s, "left", "pos_err_mm"),
+        p99(s, "right", "pos_err_mm"),
+        p99(s, "left", "rot_err_deg"),
+        p99(s, "right", "rot_err_deg"),
+    ];
+    eprintln!("{id} (h1_inspire): p99 mm/mm/deg/deg {worst:?}");
+    assert!(
+        worst.iter().any(|w| *w > 1.0),
+        "{id}: a 5-DoF arm follows a noisy 6-D command exactly? {worst:?}"
+    );
 }

@@ -13,9 +13,12 @@ fn manifest(glob: &str) -> String {
 [inputs.ph2d]
 glob = {glob:?}
 schema = "raw.human-capture/1"
+# The authors' statistics are over the stored values: the H1_2 file's raw-qpos state
+# stays as stored (zeros in the 54-D slots), not its FK.
 [stages.ingest]
 uses = "ingest-human"
 inputs = {{ captures = "inputs.ph2d" }}
+params = {{ qpos_state = "keep" }}
 [stages.episode-stats]
 uses = "episode-stats"
 inputs = {{ episodes = "ingest.episodes" }}

@@ -23,6 +23,7 @@ use std::process::ExitCode;
 
 use hdf5_metno as hdf5;
 use hp_core::h5shape::{self, DatasetInfo};
+use hp_core::kinematics::{Robot, RobotKind, TipConvention};
 use hp_core::layout::{self, DIM, HAT_DIM};
 use hp_core::stage::stage_main;
 use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
@@ -32,7 +33,7 @@ use serde_json::json;
 fn description() -> StageDescription {
     StageDescription::new(
         "ingest-human",
-        2,
+        3,
         StageKind::Map,
         "human demonstrations (PH2D processed HDF5, the authors' raw recordings) -> canonical episodes",
     )
@@ -91,12 +92,34 @@ fn description() -> StageDescription {
         "recordings: JPEG quality of the 320x240 frames (the authors: 50)",
     )
     .param(
+        "qpos_state",
+        ParamType::String,
+        Some(json!("fk")),
+        "PH2D robot files that store raw joint positions as state (qpos in [100:126], the 54-D state zero): `fk` computes the unified state by forward kinematics of those joints (the head slot from the command, as the authors do), `keep` keeps the stored zeros",
+    )
+    .param(
+        "qpos_hands_normalized",
+        ParamType::Bool,
+        Some(json!(true)),
+        "the Inspire hand joints in stored qpos are normalised to [0, 1] with 1 = open (the real robot's convention), mapped back by q = (1 - x)(upper - lower) + lower",
+    )
+    .param(
+        "tips",
+        ParamType::String,
+        Some(json!("hat")),
+        "fingertip convention of a state computed by FK: `hat` (the authors' hand-only model) or `clean` (the actual hand-base frame); see schemas/hp.unified-space.v1.json",
+    )
+    .param(
         "skip_description",
         ParamType::String,
         Some(json!("drop")),
         "episodes whose description is exactly this are skipped (quarantined as such)",
     )
 }
+
+/// Where the 26 stored qpos values sit in [`Frame::state_hat_extras`] (after the head
+/// position and the two keypoint-0 slots).
+const QPOS_EXTRAS: std::ops::Range<usize> = 9..HAT_EXTRAS_DIM;
 
 fn main() -> ExitCode {
     hdf5::silence_errors(true);
@@ -275,6 +298,47 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         Ok((u.map(|x| x as f64), any.then_some(extras)))
     };
 
+    // The other robot-state option (`hat-reference.md` §2.5): raw qpos in [100:126] with
+    // the 54-D state all zero. With `qpos_state = "fk"` the unified state becomes the FK of
+    // those joints, as every other robot episode's state is (`ingest-robot`).
+    let qpos_fk = match job.param_str("qpos_state")? {
+        "keep" => None,
+        "fk" => {
+            let mut stores_qpos = true;
+            let mut any_qpos = false;
+            for i in 0..n {
+                let (s, sx) = split(&state, "observation.state", i)?;
+                stores_qpos &= s.iter().all(|x| *x == 0.0);
+                any_qpos |= sx.is_some_and(|x| x[QPOS_EXTRAS].iter().any(|v| *v != 0.0));
+            }
+            match RobotKind::from_name(&embodiment) {
+                Ok(kind) if stores_qpos && any_qpos => {
+                    let robot = Robot::new(kind).map_err(StageError::from_error)?;
+                    let names = robot.qpos26_names().map_err(StageError::from_error)?;
+                    let tips = job.param_str("tips")?;
+                    let tips = TipConvention::from_name(tips).ok_or_else(|| {
+                        StageError::internal(format!(
+                            "parameter `tips` must be `hat` or `clean`, not `{tips}`"
+                        ))
+                    })?;
+                    Some((robot, names, tips, job.param_bool("qpos_hands_normalized")?))
+                }
+                Err(_) if stores_qpos && any_qpos => {
+                    report.warnings.push(format!(
+                        "the state is raw qpos but `{embodiment}` is not a robot this pipeline has a model of: kept as stored"
+                    ));
+                    None
+                }
+                _ => None,
+            }
+        }
+        other => {
+            return Err(StageError::internal(format!(
+                "parameter `qpos_state` must be `fk` or `keep`, not `{other}`"
+            )));
+        }
+    };
+
     // Images: one JPEG per row, zero-padded; mono files repeat left as right.
     let mut rows: Vec<Option<(usize, Vec<u8>)>> = Vec::new();
     for (k, d) in image_ds.iter().enumerate() {
@@ -319,7 +383,32 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let dt_ns = 1e9 / fps;
     for i in 0..n {
         let (a, ax) = split(&action, "action", i)?;
-        let (s, sx) = split(&state, "observation.state", i)?;
+        let (mut s, sx) = split(&state, "observation.state", i)?;
+        let mut joint_pos = None;
+        if let Some((robot, _, tips, hands_normalized)) = &qpos_fk {
+            let stored = sx.map_or([0.0; 26], |x| {
+                std::array::from_fn(|k| x[QPOS_EXTRAS.start + k])
+            });
+            // Hand slots 7..13 and 20..26 of the 26-D vector, in HAND_ORDER.
+            let v: [f64; 26] = std::array::from_fn(|k| {
+                let hand = k % 13;
+                if *hands_normalized && hand >= 7 {
+                    let j = hand - 7;
+                    (1.0 - stored[k]) * (layout::INSPIRE_UPPER[j] - layout::INSPIRE_LOWER[j])
+                        + layout::INSPIRE_LOWER[j]
+                } else {
+                    stored[k]
+                }
+            });
+            let q = robot
+                .q_from_qpos26(&v)
+                .map_err(|e| bad(Some(i as u64), format!("qpos state: {e}")))?;
+            let head6: [f64; 6] = std::array::from_fn(|k| a[k]);
+            s = robot
+                .unified_state(&q, head6, *tips)
+                .map_err(|e| bad(Some(i as u64), format!("FK of the qpos state: {e}")))?;
+            joint_pos = Some(v.to_vec());
+        }
         let image = match jpeg(0, i)? {
             Some(left) => {
                 let sz = hp_episode::jpeg_size(&left).expect("checked");
@@ -344,7 +433,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             t_ns: (i as f64 * dt_ns).round() as i64,
             state: s,
             action: a,
-            joint_pos: None,
+            joint_pos,
             image,
             state_hat_extras: sx,
             action_hat_extras: ax,
@@ -392,6 +481,21 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     meta.image_size = size.map(|(w, h)| [w, h]);
     meta.jpeg_row_len = rows.iter().flatten().map(|(l, _)| *l as u64).collect();
     meta.executions = executions;
+    if let Some((_, names, _, hands_normalized)) = &qpos_fk {
+        meta.joint_names = names
+            .iter()
+            .enumerate()
+            .map(|(k, n)| n.clone().unwrap_or_else(|| format!("unused_{k}")))
+            .collect();
+        meta.transforms.push(json!({
+            "stage": "ingest-human",
+            "state": "fk_of_stored_qpos",
+            "tips": job.param_str("tips")?,
+            "hands_normalized": hands_normalized,
+            "head": "command",
+        }));
+        report.count("frames_state_from_qpos", frames.len() as u64);
+    }
     report.count("frames_written", frames.len() as u64);
     hp_episode::finish_episode(&out_dir, meta, &frames).map_err(StageError::from_error)?;
     Ok(())
