@@ -282,7 +282,9 @@ fn bad_targets_are_counted_and_the_episode_goes_on() {
 /// VectorOptimizer with HAT's 7 vectors, scales, projection and bounds): our FK of the
 /// tips equals pinocchio's at its solutions; our targets and projection flags are its;
 /// along each 49-frame trajectory (warm-started, as it is) our objective is ≤ its + 1 %
-/// on every frame, and our fingertip errors are no worse at p50 / p95.
+/// on every frame (measured: ≤ its own, worst ratio 0.99998), and our fingertip errors are
+/// no worse at p50 / p95 (left 20.74 / 62.329 mm vs 21.10 / 62.329, right 22.43 / 53.64
+/// vs 22.43 / 55.88).
 #[test]
 fn hands_match_dex_retargeting() {
     use hp_core::hand::{HandOptions, HandRetargeter};
@@ -384,8 +386,9 @@ fn hands_match_dex_retargeting() {
             "{}: objective ours/dex worst {worst_ratio:.4}; tip errors p50 {o50:.2} vs {d50:.2} mm, p95 {o95:.2} vs {d95:.2} mm; FK {fk_diff:e} m",
             side.name()
         );
+        // No worse: up to 1 µm, far below what dex's float32 q* moves a tip (~1e-5 mm).
         assert!(
-            o50 <= d50 * 1.01 && o95 <= d95 * 1.01,
+            o50 <= d50 + 1e-3 && o95 <= d95 + 1e-3,
             "{}: tip errors worse than dex",
             side.name()
         );

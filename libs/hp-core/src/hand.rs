@@ -22,7 +22,11 @@
 //! as a true term 4e-3·‖q − q_last‖² it pulls harder: 1.2 % above dex_retargeting's `E` on
 //! one fixture frame.) Restarts from the mid-range and the open hand replace the warm-started
 //! solution only when they lower `E` by more than 1 %, so the trajectory stays continuous
-//! unless the warm start is stuck in a clearly worse basin.
+//! unless the warm start is stuck in a clearly worse basin. Last, the chosen solution is
+//! polished on `E` alone (no regulariser) from where it stands: the regularised descent
+//! stops where `∇E + 2·4e-3·(q − q_last)` vanishes, up to 0.2 % above dex_retargeting's `E`
+//! and 0.4 % worse at the fingertips on some frames of the fixture; polished, `E` is at or
+//! below dex's on every fixture frame and the tip errors at or below its p50 / p95.
 
 use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
@@ -417,6 +421,14 @@ impl HandRetargeter {
             }
         }
         let (x, _) = best.expect("at least one start");
+        // The regulariser has shaped the path; the solution is where `E` itself stops
+        // decreasing, nearest that path (the same basin, so the trajectory stays smooth).
+        let polish = HandOptions {
+            regularizer: 0.0,
+            ..opts.clone()
+        };
+        let (x, it) = self.descend(x, &x, &tg, &polish)?;
+        iterations += it;
         let mut s = self.evaluate_targets(&tg, x, opts)?;
         s.iterations = iterations;
         Ok(s)

@@ -67,7 +67,7 @@ const SCHEMA: &str = "hp.retarget/1";
 fn description() -> StageDescription {
     StageDescription::new(
         "retarget",
-        2,
+        3,
         StageKind::Map,
         "human-centric wrist trajectories onto a humanoid's arms (IK), with per-frame errors",
     )
