@@ -1,8 +1,10 @@
 #!/usr/bin/env python3
 """Independent oracle for the Inspire-hand vector retargeter (HAT's 7 vectors), via ``dex_retargeting``.
 
-Writes ``tests/data/retarget/inspire_vectors.json``: for a short left and right hand trajectory
-(human WebXR landmarks already in the Inspire hand-base convention), the raw optimum q* that
+Writes ``tests/data/retarget/inspire_vectors.json`` (default mode) or, with ``--synth-episodes``,
+``tests/data/retarget/inspire_vectors_synth.json`` (see "Synth mode" below): for a short left and
+right hand trajectory (human WebXR landmarks already in the Inspire hand-base convention), the raw
+optimum q* that
 ``dex_retargeting``'s nlopt/SLSQP ``VectorOptimizer`` finds for HAT's 7-vector objective
 (/work/shared/reference/hat-reference.md section 5.2), that objective at q* as reported by the
 optimizer AND recomputed here in numpy, the robot fingertip positions at q* and the 5
@@ -20,6 +22,9 @@ libraries included, about 5 GB on disk; only the CPU is used)::
         pytransform3d==3.18.0 scipy==1.17.1
     cd <repo root>
     /tmp/venv-dex/bin/python scripts/hand_retarget_reference.py [--shared /work/shared]
+
+Synth mode (``inspire_vectors_synth.json``) also needs ``pyarrow`` in the same venv
+(``/tmp/venv-dex/bin/pip install pyarrow``; 26.0.1 was used) and the synth episodes, see below.
 
 Deterministic: two runs give byte-identical JSON (checked with sha256). Keys are sorted,
 floats are Python's shortest round-trip ``repr`` (never rounded, except the input landmarks,
@@ -137,7 +142,67 @@ What dex_retargeting's stock VectorOptimizer computes, and what was changed to g
   tell a warm-start local optimum (``objective_dex`` above it) from a solver regression.
   Warm-started SLSQP stops in such a local optimum on a few frames per hand.
 
-Runtime: about 15 s on 2 CPU cores (mostly the restarts).
+Synth mode (``--synth-episodes DIR [DIR ...] --out tests/data/retarget/inspire_vectors_synth.json``)
+--------------------------------------------------------------------------------------------------
+The same comparison on the synthetic world's human hands (the ``synth`` stage's 25-joint WebXR
+hands, after ``ingest-human``), instead of the keyframe trajectory. Everything from "Objective and
+solver" above is unchanged (same optimizer set-up, same restarts and seeds, same JSON keys and
+layout); only the landmarks and labels differ:
+
+* Each DIR is a canonical episode folder (``.../episodes/<name>/episode_<n>``) holding
+  ``frames.parquet``; its column ``hand_keypoints`` (LIST<DOUBLE>, 150 values per row) is the 25
+  WebXR joints of the LEFT hand then the RIGHT hand, xyz each, in that hand's base frame (metres):
+  values ``[0:75]`` reshaped to 25x3 are the left landmarks, ``[75:150]`` the right. That is
+  already this script's hand-base convention (checked on every frame used, as for the keyframes:
+  wrist landmark exactly 0, left thumb tip z > 0, right z < 0, all fingertips at y < 0); the
+  values are used as they are (float64, NOT rounded).
+* Frames: every ``--synth-stride``-th row (default 1: every row) of each episode, episodes in the
+  order given; per hand ONE warm-started chain over all of them (the first frame of the second
+  episode is warm-started from the last frame of the first; frame 0 from ``q_init``). Labels are
+  ``synth:<name>@<row>`` (``synth:<name>/episode_<n>@<row>`` when n != 0). With the two episodes
+  below (62 and 40 rows) that is 102 frames per hand.
+* ``inputs.synth_episodes`` records each episode (``<name>/episode_<n>``, no absolute path), the
+  sha256 of its ``frames.parquet``, its row count and the rows used; ``trajectory`` describes the
+  selection. ``versions`` also lists ``pyarrow``.
+* In these two episodes the LEFT hand holds one constant open pose (the tasks are right-handed;
+  its landmarks vary by ~1e-16 m between rows), so the left chain is 102 near-identical frames
+  (the chain settles within a few frames; from the 4th on nlopt stops after 3 evaluations).
+  The right hand moves (pour / vertical grasp). One frame is projected: ``h0000_pour`` row 21
+  (right hand, thumb->index 0.01447 m <= 0.015); thumb->middle never comes under 0.028 m and
+  the left hand's thumb->index is 0.113 m. The projection is covered mostly by the default
+  mode's file.
+
+The synth episodes are regenerated from the repository's own binaries (``cargo build`` first;
+deterministic for a given seed) in an empty folder, e.g. ``/tmp/synthhands``::
+
+    cd /tmp/synthhands
+    <repo>/target/debug/synth generate --out world --human 2 --robot 0 --seed 8
+    <repo>/target/debug/pipeline -m pipeline.toml run
+
+with this ``pipeline.toml`` (one ``ingest-human`` stage over the raw recordings, the authors'
+layout)::
+
+    schema = "hp.manifest/1"
+    [inputs.human]
+    glob = "world/human/*/episode_*.hdf5"
+    schema = "raw.human-capture/1"
+    with = { meta = "{stem}_meta.json", video = "{stem}_stereo.mp4", video_timestamps = "{stem}_vid_timestamps.json", labels = "{stem}.labels.json" }
+    [stages.human]
+    uses = "ingest-human"
+    inputs = { captures = "inputs.human" }
+
+(``pipeline`` runs the stage binaries, here ``ingest-human``, found next to itself), which writes
+``build/out/human/episodes/{h0000_pour,h0001_grasp_vertical}/episode_0/``. Then::
+
+    /tmp/venv-dex/bin/python scripts/hand_retarget_reference.py \
+        --synth-episodes /tmp/synthhands/build/out/human/episodes/h0000_pour/episode_0 \
+                         /tmp/synthhands/build/out/human/episodes/h0001_grasp_vertical/episode_0 \
+        --out tests/data/retarget/inspire_vectors_synth.json
+
+Compare the recorded sha256 of each ``frames.parquet`` with the regenerated one: if the synth or
+ingest stages changed, the landmarks (and so every number in the file) change with them.
+
+Runtime: about 15-20 s on 2 CPU cores per mode (mostly the restarts).
 
 JSON layout: see tests/data/retarget/README.md.
 """
@@ -164,6 +229,7 @@ from dex_retargeting.robot_wrapper import RobotWrapper
 
 REPO = Path(__file__).resolve().parent.parent
 OUT = REPO / "tests" / "data" / "retarget" / "inspire_vectors.json"
+OUT_SYNTH = REPO / "tests" / "data" / "retarget" / "inspire_vectors_synth.json"
 
 URDF_HAND = {
     "left": "assets/robots/inspire_hand/inspire_hand_left.urdf",
@@ -218,6 +284,7 @@ LANDMARK_DECIMALS = 9
 TIP_HUMAN = [4, 9, 14, 19, 24]
 RESTARTS = 12  # seeded uniform random starts per frame for objective_restarts_min
 SEED = 20250322
+SYNTH_STRIDE = 1  # synth mode: every row of each episode (62 + 40 rows -> 102 frames per hand)
 
 
 def sha256(path: Path) -> str:
@@ -313,6 +380,50 @@ def trajectory(keys: dict) -> tuple[list[np.ndarray], list[str]]:
     return [np.round(f, LANDMARK_DECIMALS) for f in frames], labels
 
 
+def check_handbase(side: str, lm: np.ndarray, what: str) -> None:
+    """The hand-base convention: thumb on +z (left) / -z (right), fingertips along -y, wrist at 0."""
+    sgn = 1.0 if side == "left" else -1.0
+    assert lm.shape == (25, 3), (side, what, lm.shape)
+    assert sgn * lm[4, 2] > 0, (side, what, "thumb tip z", lm[4])
+    assert np.all(lm[TIP_HUMAN, 1] < 0), (side, what, "fingertip y", lm[TIP_HUMAN])
+    assert np.all(lm[0] == 0.0), (side, what, "wrist", lm[0])
+
+
+def load_synth(dirs: list[Path], stride: int) -> tuple[dict, list[dict]]:
+    """Canonical episodes -> per hand (landmarks, labels) over every ``stride``-th row, in order."""
+    import pyarrow.parquet as pq
+
+    traj = {"left": ([], []), "right": ([], [])}
+    records = []
+    for d in dirs:
+        d = Path(d)
+        ep_name, task_name = d.name, d.parent.name  # .../episodes/<task_name>/episode_<n>
+        episode = f"{task_name}/{ep_name}"
+        tag = task_name if ep_name == "episode_0" else episode
+        path = d / "frames.parquet"
+        table = pq.read_table(path, columns=["hand_keypoints"])
+        rows = table.column("hand_keypoints").to_pylist()
+        used = list(range(0, len(rows), stride))
+        for r in used:
+            kp = rows[r]
+            assert kp is not None and len(kp) == 150, (episode, r)
+            a = np.array(kp, dtype=np.float64).reshape(2, 25, 3)
+            for si, side in enumerate(("left", "right")):
+                lm = a[si].copy()
+                check_handbase(side, lm, f"{episode} row {r}")
+                traj[side][0].append(lm)
+                traj[side][1].append(f"synth:{tag}@{r}")
+        records.append(
+            {
+                "episode": episode,
+                "frames_parquet_sha256": sha256(path),
+                "rows": len(rows),
+                "rows_used": used,
+            }
+        )
+    return traj, records
+
+
 def smooth_l1(d: np.ndarray, beta: float) -> np.ndarray:
     return np.where(d < beta, 0.5 * d * d / beta, d - 0.5 * beta)
 
@@ -394,7 +505,7 @@ def h1_vectors(h1: RobotWrapper, hand_names: list[str], qhand: np.ndarray, side:
     return np.array([loc[t] - loc[o] for o, t in zip(ORIGIN_LINKS, TASK_LINKS)])
 
 
-def run_side(shared: Path, side: str, keys: dict, h1: RobotWrapper) -> tuple[dict, dict]:
+def run_side(shared: Path, side: str, traj: tuple[list, list], h1: RobotWrapper) -> tuple[dict, dict]:
     p = "L_" if side == "left" else "R_"
     retargeting = build_retargeting(shared, side)
     opt = retargeting.optimizer
@@ -406,7 +517,7 @@ def run_side(shared: Path, side: str, keys: dict, h1: RobotWrapper) -> tuple[dic
     task = [p + n for n in TASK_LINKS]
     tips = [p + n for n in TASK_LINKS[:5]]
     q_init = [float(v) for v in retargeting.last_qpos]
-    frames_lm, labels = trajectory(keys[side])
+    frames_lm, labels = traj
     scales = np.array(SCALES)[:, None]
     out_frames = []
     diff_obj = 0.0
@@ -495,20 +606,33 @@ def dump(obj, level=0) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--shared", type=Path, default=Path(os.environ.get("HP_SHARED", "/work/shared")))
-    ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--out", type=Path, default=None, help=f"default {OUT.relative_to(REPO)}, "
+                    f"with --synth-episodes {OUT_SYNTH.relative_to(REPO)}")
+    ap.add_argument("--synth-episodes", type=Path, nargs="+", default=None, metavar="DIR",
+                    help="canonical episode folders (with frames.parquet) to take the hands from, in order")
+    ap.add_argument("--synth-stride", type=int, default=SYNTH_STRIDE, metavar="K",
+                    help="synth mode: every K-th row of each episode (default %(default)s)")
     args = ap.parse_args()
+    synth = args.synth_episodes is not None
+    if args.out is None:
+        args.out = OUT_SYNTH if synth else OUT
     shared = args.shared
     torch.set_num_threads(1)
     logging.getLogger("dex_retargeting.yourdfpy").setLevel(logging.ERROR)  # mesh files are not shipped
     check_hat_yml(shared)
-    keys = load_keyframes(shared)
+    if synth:
+        assert args.synth_stride >= 1
+        trajs, synth_records = load_synth(args.synth_episodes, args.synth_stride)
+    else:
+        keys = load_keyframes(shared)
+        trajs = {side: trajectory(keys[side]) for side in ("left", "right")}
     h1 = RobotWrapper(str(shared / URDF_H1))
 
     hands, checks = {}, {}
     with tempfile.TemporaryDirectory(prefix="hand-retarget-") as td:
         tempfile.tempdir = td  # RetargetingConfig.build() writes a URDF copy into mkdtemp()
         try:
-            results = {side: run_side(shared, side, keys, h1) for side in ("left", "right")}
+            results = {side: run_side(shared, side, trajs[side], h1) for side in ("left", "right")}
         finally:
             tempfile.tempdir = None
     for side in ("left", "right"):
@@ -520,6 +644,8 @@ def main() -> None:
     )
 
     pkgs = ["dex_retargeting", "torch", "six", "pin", "nlopt", "numpy", "scipy", "pyyaml", "lxml", "anytree", "pytransform3d"]
+    if synth:
+        pkgs.append("pyarrow")
     doc = {
         "generator": "scripts/hand_retarget_reference.py",
         "reference": "/work/shared/reference/hat-reference.md sections 1.3, 5.2, 5.3",
@@ -580,6 +706,21 @@ def main() -> None:
         "checks": checks,
         "hands": hands,
     }
+    if synth:
+        for k in ("iwer_poses", "gestures"):
+            del doc["inputs"][k]
+        doc["inputs"]["synth_episodes"] = synth_records
+        n = len(hands["left"]["frames"])
+        doc["trajectory"] = {
+            "source": "synth stage human episodes after ingest-human (canonical episodes), column hand_keypoints",
+            "episodes": [r["episode"] for r in synth_records],
+            "stride": args.synth_stride,
+            "frames_per_hand": n,
+            "selection": "rows 0, K, 2K, ... of each episode's frames.parquet (K = stride), episodes in this order; "
+            "one warm-started chain per hand over all of them",
+            "landmarks": "hand_keypoints[0:75] (left) / [75:150] (right) reshaped 25x3, hand-base frame, used as they are (not rounded)",
+            "labels": "synth:<episode folder>@<row> (episode_0), else synth:<episode folder>/episode_<n>@<row>",
+        }
     text = dump(doc) + "\n"
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(text)

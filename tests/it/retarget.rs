@@ -220,7 +220,7 @@ fn bad_targets_are_counted_and_the_episode_goes_on() {
             p.insert(k.clone(), v.clone());
         }
         let job = json!({
-            "schema": "hp.job/2", "stage": "retarget", "version": 2, "instance": "retarget",
+            "schema": "hp.job/2", "stage": "retarget", "version": 3, "instance": "retarget",
             "kind": "map", "key": "0", "episode": "bad", "params": p,
             "inputs": {"episodes": {"kind": "episode", "episode": {"id": "bad", "path": ep, "digest": "0"}}},
             "outputs": {"retarget": out}, "report": case.dir.join(format!("report-{tag}.json")),
@@ -279,19 +279,30 @@ fn bad_targets_are_counted_and_the_episode_goes_on() {
 }
 
 /// The Inspire hand against `dex_retargeting` (`scripts/hand_retarget_reference.py`, its
-/// VectorOptimizer with HAT's 7 vectors, scales, projection and bounds): our FK of the
-/// tips equals pinocchio's at its solutions; our targets and projection flags are its;
-/// along each 49-frame trajectory (warm-started, as it is) our objective is ≤ its + 1 %
-/// on every frame (measured: ≤ its own, worst ratio 0.99998), and our fingertip errors are
-/// no worse at p50 / p95 (left 20.74 / 62.329 mm vs 21.10 / 62.329, right 22.43 / 53.64
-/// vs 22.43 / 55.88).
+/// VectorOptimizer with HAT's 7 vectors, scales, projection and bounds), on two sets of
+/// human hand trajectories: `inspire_vectors.json` (49 frames per hand between the WebXR
+/// IWER poses of oracle-data and HAT's gestures, 14 and 12 of them projected) and
+/// `inspire_vectors_synth.json` (102 frames per hand of the synthetic world's 25-joint
+/// hands, two episodes' `hand_keypoints`). Our FK of the tips equals pinocchio's at its
+/// solutions; our targets and projection flags are its; along each trajectory
+/// (warm-started, as it is) our objective is ≤ its + 1 % on every frame (measured: worst
+/// ratio 0.99998 and 1.0000), and our fingertip errors are no worse at p50 / p95 (mm,
+/// ours vs dex: IWER left 20.74 / 62.33 vs 21.10 / 62.33, right 22.43 / 53.64 vs
+/// 22.43 / 55.88; synth left 20.66 / 39.95 vs 20.66 / 39.95, right 10.87 / 39.95 vs
+/// 10.89 / 39.95).
 #[test]
 fn hands_match_dex_retargeting() {
+    for fixture in ["inspire_vectors.json", "inspire_vectors_synth.json"] {
+        hands_match_dex_on(fixture);
+    }
+}
+
+fn hands_match_dex_on(fixture: &str) {
     use hp_core::hand::{HandOptions, HandRetargeter};
     use hp_core::kinematics::{Robot, RobotKind, Side};
+    let path = repo_root().join("tests/data/retarget").join(fixture);
     let fx: J = serde_json::from_str(
-        &std::fs::read_to_string(repo_root().join("tests/data/retarget/inspire_vectors.json"))
-            .unwrap(),
+        &std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display())),
     )
     .unwrap();
     let robot = Robot::new(RobotKind::from_name("h1_inspire_hat").unwrap()).unwrap();
@@ -383,13 +394,14 @@ fn hands_match_dex_retargeting() {
             q(&mut dex_err, 0.95),
         );
         eprintln!(
-            "{}: objective ours/dex worst {worst_ratio:.4}; tip errors p50 {o50:.2} vs {d50:.2} mm, p95 {o95:.2} vs {d95:.2} mm; FK {fk_diff:e} m",
-            side.name()
+            "{fixture} {}: {} frames; objective ours/dex worst {worst_ratio:.5}; tip errors p50 {o50:.3} vs {d50:.3} mm, p95 {o95:.3} vs {d95:.3} mm; FK {fk_diff:e} m",
+            side.name(),
+            frames.len()
         );
         // No worse: up to 1 µm, far below what dex's float32 q* moves a tip (~1e-5 mm).
         assert!(
             o50 <= d50 + 1e-3 && o95 <= d95 + 1e-3,
-            "{}: tip errors worse than dex",
+            "{fixture} {}: tip errors worse than dex",
             side.name()
         );
     }
