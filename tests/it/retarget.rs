@@ -62,6 +62,10 @@ params = {{ robot = \"h1_inspire_hat\" }}
 uses = \"retarget\"
 inputs = {{ episodes = [\"robot.episodes\", \"human.episodes\"] }}
 params = {{ mode = \"authors\", robot = \"h1_inspire_hat\" }}
+[stages.retarget_scaled]
+uses = \"retarget\"
+inputs = {{ episodes = \"robot.episodes\" }}
+params = {{ head_offset_m = [0.2, 0.0, 0.51], scaling = 0.98 }}
 "
     ));
     case.pipeline(&["run"]).ok();
@@ -170,10 +174,79 @@ params = {{ mode = \"authors\", robot = \"h1_inspire_hat\" }}
     for (id, v, _) in &authors {
         let s = &v["summary"];
         assert_eq!(v["mode"], "authors");
+        assert_eq!(
+            v["filters"],
+            json!({"wrist": 0.5, "fingertips": 0.5, "output": 0.5})
+        );
         assert_eq!(s["frames_bad_target"], 0, "{id}");
         let p50 = s["sides"]["left"]["pos_err_mm"]["p50"].as_f64().unwrap();
         assert!(p50.is_finite(), "{id}");
         eprintln!("authors mode {id}: {}", s["sides"]);
+    }
+    // The authors' target map (§5.1): x and y scaled, then the head offset added. With
+    // the head 1 cm higher and scaling 0.98 the robot's FK wrists (its state subtracts its
+    // own head position, 0.2 / 0 / 0.5) are (0.98 x, 0.98 y, z + 0.01) of the followed
+    // state, within 1 mm wherever the stage reports the arm reached its target (synth's
+    // horizontal grasp runs near the edge of the H1_2's workspace: 162 of 207 frames).
+    let scaled = outputs(&case, "retarget_scaled");
+    assert_eq!(scaled.len(), 3);
+    for (id, v, dir) in &scaled {
+        assert_eq!(
+            v["target_map"],
+            json!({"head_offset_m": [0.2, 0.0, 0.51], "scaling": 0.98})
+        );
+        assert_eq!(v["filters"], J::Null);
+        let (_, frames) = retargeted(dir);
+        let src = hp_episode::read_frames(
+            &case
+                .dir
+                .join("build/out/robot/episodes")
+                .join(id)
+                .join("frames.parquet"),
+        )
+        .unwrap();
+        let mut want = Vec::with_capacity(src.len());
+        for f in &src {
+            let mut u = f.state;
+            for side in hp_core::layout::Side::BOTH {
+                let o = hp_core::layout::wrist_pos(side).offset;
+                u[o] *= 0.98;
+                u[o + 1] *= 0.98;
+                u[o + 2] += 0.01;
+            }
+            want.push(u);
+        }
+        // Frames the stage reports as reached (both wrists within 0.5 mm of its targets):
+        // there its targets must be the scaled, raised ones, not the unscaled ones.
+        let t =
+            SerializedFileReader::new(std::fs::File::open(dir.join("retarget.parquet")).unwrap())
+                .unwrap();
+        let reached: Vec<bool> = t
+            .get_row_iter(None)
+            .unwrap()
+            .map(|r| {
+                let r = r.unwrap();
+                [3, 4]
+                    .iter()
+                    .all(|&c| r.get_double(c).is_ok_and(|e| e <= 0.5))
+            })
+            .collect();
+        assert_eq!(reached.len(), frames.len());
+        let n_reached = reached.iter().filter(|r| **r).count();
+        let (mut at_scaled, mut at_unscaled) = (0, 0);
+        for ((f, w), (u, r)) in frames.iter().zip(&want).zip(src.iter().zip(&reached)) {
+            if *r {
+                at_scaled += (wrist_gap(&f.state, w).0 <= 1e-3) as usize;
+                at_unscaled += (wrist_gap(&f.state, &u.state).0 <= 1e-3) as usize;
+            }
+        }
+        eprintln!(
+            "{id}: {n_reached} of {} frames reached, {at_scaled} at the scaled target",
+            frames.len()
+        );
+        assert!(2 * n_reached >= frames.len(), "{id}: {n_reached} reached");
+        assert_eq!(at_scaled, n_reached, "{id}");
+        assert_eq!(at_unscaled, 0, "{id}");
     }
 }
 
@@ -213,7 +286,8 @@ fn bad_targets_are_counted_and_the_episode_goes_on() {
         let mut p: BTreeMap<String, J> = serde_json::from_value(json!({
             "robot": "auto", "mode": "exact", "source": "state", "unreachable_mm": 10.0,
             "unreachable_deg": 10.0, "max_unreachable_fraction": 0.05,
-            "quarantine_unfollowable": false, "tips": "hat",
+            "quarantine_unfollowable": false, "tips": "hat", "head_offset_m": [0.2, 0.0, 0.5],
+            "scaling": 1.0, "wrist_filter": 0.5, "fingertip_filter": 0.5, "output_filter": 0.5,
         }))
         .unwrap();
         for (k, v) in params.as_object().unwrap() {

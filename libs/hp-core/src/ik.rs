@@ -302,6 +302,16 @@ impl ArmChain {
 
     /// A hand-base target from a unified state (the authors add the head offset back).
     pub fn target_from_unified(&self, u: &[f64]) -> Result<LinkPose, IkError> {
+        self.target_from_unified_with(u, &TargetMap::default())
+    }
+
+    /// A hand-base target from a unified state through `map` (the authors'
+    /// `PinkMotionControl`: x and y scaled, then the head position added).
+    pub fn target_from_unified_with(
+        &self,
+        u: &[f64],
+        map: &TargetMap,
+    ) -> Result<LinkPose, IkError> {
         if u.len() != layout::DIM {
             return Err(IkError::WrongLength {
                 expected: layout::DIM,
@@ -311,8 +321,11 @@ impl ArmChain {
         let rot = layout::wrist_rot6d(self.side);
         let pos = layout::wrist_pos(self.side);
         let r = rotation_from_rot6d(&u[rot.offset..rot.offset + 6])?;
-        let p = Vector3::new(u[pos.offset], u[pos.offset + 1], u[pos.offset + 2])
-            + Vector3::from(H1_HEAD_POS_M);
+        let p = Vector3::new(
+            map.scaling * u[pos.offset],
+            map.scaling * u[pos.offset + 1],
+            u[pos.offset + 2],
+        ) + Vector3::from(map.head_offset_m);
         if !p.iter().all(|v| v.is_finite()) {
             return Err(IkError::NonFiniteTarget);
         }
@@ -686,6 +699,26 @@ fn cholesky_solve(
     Some(x)
 }
 
+/// How a unified wrist position becomes an IK target in the pelvis frame
+/// (`hat-reference.md` §5.1): `(s·x, s·y, z) + head_offset_m`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TargetMap {
+    /// The head position in the pelvis frame the wrists are relative to.
+    pub head_offset_m: [f64; 3],
+    /// The authors' `scaling_factor`, applied to x and y.
+    pub scaling: f64,
+}
+
+impl Default for TargetMap {
+    /// The authors' values: [`H1_HEAD_POS_M`], scaling 1.
+    fn default() -> TargetMap {
+        TargetMap {
+            head_offset_m: H1_HEAD_POS_M,
+            scaling: 1.0,
+        }
+    }
+}
+
 /// The authors' deployment controller for one arm (`hat-reference.md` §5.1–5.2), one
 /// control tick at a time: the wrist target through `LPConstrainedSE3Filter(0.5)`, one
 /// pink step (`ArmChain::pink_step`) from the controller's last output, then the output
@@ -697,11 +730,24 @@ pub struct AuthorsArm {
     /// The controller's last output (the arm's joints, in `ArmChain::names` order).
     pub q: Vec<f64>,
     pub pink: PinkOptions,
+    /// The output low-pass `interp(q_prev, q, output_alpha)` (theirs: 0.5).
+    pub output_alpha: f64,
 }
 
 impl AuthorsArm {
-    /// Starting at `q0` (clamped into the URDF limits), pink's default settings.
+    /// Starting at `q0` (clamped into the URDF limits), pink's default settings, the
+    /// authors' filters (wrist `LPConstrainedSE3Filter(0.5)`, output low-pass 0.5).
     pub fn new(arm: &ArmChain, q0: &[f64]) -> Result<AuthorsArm, IkError> {
+        AuthorsArm::with_filters(arm, q0, 0.5, 0.5)
+    }
+
+    /// As [`AuthorsArm::new`] with the wrist filter's and the output low-pass's alphas.
+    pub fn with_filters(
+        arm: &ArmChain,
+        q0: &[f64],
+        wrist_alpha: f64,
+        output_alpha: f64,
+    ) -> Result<AuthorsArm, IkError> {
         if q0.len() != arm.dof() {
             return Err(IkError::WrongLength {
                 expected: arm.dof(),
@@ -714,9 +760,10 @@ impl AuthorsArm {
             .map(|(v, (lo, hi))| v.clamp(*lo, *hi))
             .collect();
         Ok(AuthorsArm {
-            filter: crate::filters::ConstrainedSe3LowPass::new(0.5),
+            filter: crate::filters::ConstrainedSe3LowPass::new(wrist_alpha),
             q,
             pink: PinkOptions::default(),
+            output_alpha,
         })
     }
 
@@ -726,7 +773,7 @@ impl AuthorsArm {
         let filtered = self.filter.next(target);
         let dq = arm.pink_step(&self.q, &filtered, &self.pink)?;
         for (v, d) in self.q.iter_mut().zip(&dq) {
-            *v += 0.5 * d;
+            *v += self.output_alpha * d;
         }
         Ok(&self.q)
     }

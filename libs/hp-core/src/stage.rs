@@ -415,6 +415,14 @@ impl Job {
             .ok_or_else(|| StageError::internal(format!("parameter `{name}` is not a string list")))
     }
 
+    /// A `float-list` parameter.
+    pub fn param_f64_list(&self, name: &str) -> Result<Vec<f64>, StageError> {
+        self.param(name)?
+            .as_array()
+            .and_then(|a| a.iter().map(Value::as_f64).collect())
+            .ok_or_else(|| StageError::internal(format!("parameter `{name}` is not a float list")))
+    }
+
     /// The single episode of a map job's episode port.
     pub fn episode_input(&self, port: &str) -> Result<&EpisodeInput, StageError> {
         match self.inputs.get(port) {

@@ -50,7 +50,7 @@ use std::sync::Arc;
 use hp_core::filters::LowPass;
 use hp_core::geometry::angle_between;
 use hp_core::hand::{HandOptions, HandRetargeter, HandSolution};
-use hp_core::ik::{ArmChain, AuthorsArm, IkOptions};
+use hp_core::ik::{ArmChain, AuthorsArm, IkOptions, TargetMap};
 use hp_core::kinematics::{Robot, RobotKind, Side, TipConvention};
 use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
 use hp_episode::ListCol;
@@ -94,8 +94,9 @@ fn description() -> StageDescription {
         ParamType::String,
         Some(json!("exact")),
         "exact: every frame solved to convergence, warm-started; authors: their controller (wrist filter \
-         LPConstrainedSE3(0.5), one pink step per frame at gain 0.5, output low-pass 0.5; landmarks \
-         LPFilter(0.5), hands warm-started without restarts, output low-pass 0.5)",
+         LPConstrainedSE3(wrist_filter), one pink step per frame at gain 0.5, output low-pass \
+         output_filter; landmarks LPFilter(fingertip_filter), hands warm-started without restarts, \
+         output low-pass output_filter; all 0.5 as theirs)",
     )
     .param(
         "source",
@@ -126,6 +127,36 @@ fn description() -> StageDescription {
         ParamType::String,
         Some(json!("hat")),
         "fingertip convention of the retargeted episode's FK state: `hat` (the authors' hand-only model) or `clean` (as ingest-robot's `tips`)",
+    )
+    .param(
+        "head_offset_m",
+        ParamType::FloatList,
+        Some(json!(hp_core::kinematics::H1_HEAD_POS_M)),
+        "the head position in the pelvis frame, added to a wrist position to make the IK target (the authors' head_pos)",
+    )
+    .param(
+        "scaling",
+        ParamType::Float,
+        Some(json!(1.0)),
+        "wrist x and y are multiplied by this before the head offset is added (the authors' scaling_factor)",
+    )
+    .param(
+        "wrist_filter",
+        ParamType::Float,
+        Some(json!(0.5)),
+        "authors mode: alpha of the wrist targets' LPConstrainedSE3Filter",
+    )
+    .param(
+        "fingertip_filter",
+        ParamType::Float,
+        Some(json!(0.5)),
+        "authors mode: alpha of the hand landmarks' LPFilter",
+    )
+    .param(
+        "output_filter",
+        ParamType::Float,
+        Some(json!(0.5)),
+        "authors mode: alpha of the output low-pass interp(q_prev, q, alpha), arms and hands",
     )
     .param(
         "quarantine_unfollowable",
@@ -347,6 +378,39 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             )));
         }
     };
+    let head = job.param_f64_list("head_offset_m")?;
+    let target_map = TargetMap {
+        head_offset_m: match head[..] {
+            [x, y, z] if head.iter().all(|v| v.is_finite()) => [x, y, z],
+            _ => {
+                return Err(StageError::internal(format!(
+                    "parameter `head_offset_m` must be 3 finite numbers, not {head:?}"
+                )));
+            }
+        },
+        scaling: job.param_f64("scaling")?,
+    };
+    if !(target_map.scaling.is_finite() && target_map.scaling > 0.0) {
+        return Err(StageError::internal(format!(
+            "parameter `scaling` must be > 0, not {}",
+            target_map.scaling
+        )));
+    }
+    let alpha = |name: &str| -> Result<f64, StageError> {
+        let a = job.param_f64(name)?;
+        if a > 0.0 && a <= 1.0 {
+            Ok(a)
+        } else {
+            Err(StageError::internal(format!(
+                "parameter `{name}` must be in (0, 1], not {a}"
+            )))
+        }
+    };
+    let (wrist_alpha, tip_alpha, out_alpha) = (
+        alpha("wrist_filter")?,
+        alpha("fingertip_filter")?,
+        alpha("output_filter")?,
+    );
     let robot = Robot::new(kind).map_err(StageError::from_error)?;
     let arms = [
         ArmChain::new(&robot, Side::Left, None).map_err(StageError::from_error)?,
@@ -371,11 +435,12 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let mut hand_warm: [Option<[f64; 6]>; 2] = [None, None];
     // The authors' controller (`hp_core::ik::AuthorsArm`): arms start at q = 0 clamped
     // into the limits, as their body; the landmarks' low-pass.
-    let mut ctrl = [
-        AuthorsArm::new(&arms[0], &vec![0.0; arms[0].dof()]).map_err(StageError::from_error)?,
-        AuthorsArm::new(&arms[1], &vec![0.0; arms[1].dof()]).map_err(StageError::from_error)?,
-    ];
-    let mut landmark_filter = [LowPass::new(0.5), LowPass::new(0.5)];
+    let authors_arm = |a: &ArmChain| {
+        AuthorsArm::with_filters(a, &vec![0.0; a.dof()], wrist_alpha, out_alpha)
+            .map_err(StageError::from_error)
+    };
+    let mut ctrl = [authors_arm(&arms[0])?, authors_arm(&arms[1])?];
+    let mut landmark_filter = [LowPass::new(tip_alpha), LowPass::new(tip_alpha)];
 
     let mut warm: [Option<Vec<f64>>; 2] = [None, None];
     let mut rows: Vec<Row> = Vec::with_capacity(frames.len());
@@ -401,7 +466,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         };
         for (s, arm) in arms.iter().enumerate() {
             let side = arm.side.name();
-            let target = match arm.target_from_unified(u) {
+            let target = match arm.target_from_unified_with(u, &target_map) {
                 Ok(t) => t,
                 Err(e) => {
                     row.bad_target = Some(format!("{side} wrist: {e}"));
@@ -493,7 +558,8 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                     match (authors, hand_warm[s]) {
                         // The authors' output low-pass interp(q_last, q*, 0.5).
                         (true, Some(last)) => {
-                            let q = std::array::from_fn(|k| last[k] + 0.5 * (sol.q[k] - last[k]));
+                            let q =
+                                std::array::from_fn(|k| last[k] + out_alpha * (sol.q[k] - last[k]));
                             hr[s].evaluate(lm, q, &o)
                         }
                         _ => Ok(sol),
@@ -554,6 +620,12 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         "robot": kind.name(), "mode": mode, "source": source,
         "thresholds": {"unreachable_mm": thr_mm, "unreachable_deg": thr_deg,
                        "max_unreachable_fraction": job.param_f64("max_unreachable_fraction")?},
+        "target_map": {"head_offset_m": target_map.head_offset_m, "scaling": target_map.scaling},
+        "filters": if authors {
+            json!({"wrist": wrist_alpha, "fingertips": tip_alpha, "output": out_alpha})
+        } else {
+            json!(null)
+        },
         "joints": {"left": arms[0].names, "right": arms[1].names},
         "summary": summary,
     });
