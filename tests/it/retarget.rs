@@ -11,22 +11,25 @@ use serde_json::{Value as J, json};
 
 use crate::support::{Case, bin_dir, repo_root};
 
-/// Every episode output of `stage` (ids with `/` nest their folders): (id, summary, dir).
-fn outputs(case: &Case, stage: &str) -> Vec<(String, J, std::path::PathBuf)> {
-    fn walk(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
-        for e in std::fs::read_dir(dir).unwrap() {
-            let p = e.unwrap().path();
-            if p.join("retarget.json").is_file() {
-                out.push(p);
-            } else if p.is_dir() {
-                walk(&p, out);
-            }
+/// The folders below `dir` that hold a file `name` (ids with `/` nest their folders).
+fn dirs_holding(dir: &std::path::Path, name: &str) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.join(name).is_file() {
+            out.push(p);
+        } else if p.is_dir() {
+            out.extend(dirs_holding(&p, name));
         }
     }
-    let mut dirs = Vec::new();
-    walk(
+    out
+}
+
+/// Every episode output of `stage`: (id, summary, dir).
+fn outputs(case: &Case, stage: &str) -> Vec<(String, J, std::path::PathBuf)> {
+    let dirs = dirs_holding(
         &case.dir.join("build/out").join(stage).join("retarget"),
-        &mut dirs,
+        "retarget.json",
     );
     let mut out: Vec<_> = dirs
         .into_iter()
@@ -798,20 +801,9 @@ inputs = {{ episodes = "ph2d_h1.episodes" }}
     let p99 = |s: &J, side: &str, k: &str| s["sides"][side][k]["p99"].as_f64().unwrap();
 
     // The qpos file, state by FK: joints and transform recorded, every frame followed.
-    fn episode_dirs(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
-        for e in std::fs::read_dir(dir).unwrap() {
-            let p = e.unwrap().path();
-            if p.join("episode.json").is_file() {
-                out.push(p);
-            } else if p.is_dir() {
-                episode_dirs(&p, out);
-            }
-        }
-    }
-    let mut ingested = Vec::new();
-    episode_dirs(
+    let ingested = dirs_holding(
         &case.dir.join("build/out/ph2d_h1_2/episodes"),
-        &mut ingested,
+        "episode.json",
     );
     assert_eq!(ingested.len(), 1);
     let meta: J =
@@ -827,8 +819,22 @@ inputs = {{ episodes = "ph2d_h1.episodes" }}
     for f in &frames {
         let q = f.joint_pos.as_ref().expect("the stored qpos as joints");
         assert_eq!(q.len(), 26);
-        // Arms in radians as stored; the Inspire hand mapped back from [0, 1] (1 = open).
-        assert!((0..6).all(|j| (0.0..=1.7).contains(&q[7 + j])), "{q:?}");
+        // Arms in radians as stored; the Inspire hand mapped back from [0, 1] (1 = open):
+        // q = (1 − x)(upper − lower) + lower. The stored values stay in the extras.
+        let stored = &f.state_hat_extras.expect("the stored qpos")[9..35];
+        for k in 0..26 {
+            let j = k % 13;
+            let want = if j < 7 {
+                stored[k]
+            } else {
+                let (lo, hi) = (
+                    hp_core::layout::INSPIRE_LOWER[j - 7],
+                    hp_core::layout::INSPIRE_UPPER[j - 7],
+                );
+                (1.0 - stored[k]) * (hi - lo) + lo
+            };
+            assert_eq!(q[k], want, "qpos26[{k}]");
+        }
         assert!(f.state.iter().any(|x| *x != 0.0), "FK state");
     }
     let fk = outputs(&case, "retarget_h1_2");
