@@ -72,6 +72,10 @@ params = {{ head_offset_m = [0.2, 0.0, 0.51], scaling = 0.98 }}
 "
     ));
     case.pipeline(&["run"]).ok();
+    let ingested = |id: &str| {
+        let p = case.dir.join("build/out/robot/episodes").join(id);
+        hp_episode::read_frames(&p.join(hp_episode::FRAMES_FILE)).unwrap()
+    };
     let robots = outputs(&case, "retarget");
     assert_eq!(robots.len(), 3);
     for (id, v, _) in &robots {
@@ -103,14 +107,7 @@ params = {{ head_offset_m = [0.2, 0.0, 0.51], scaling = 0.98 }}
     // whose wrists reproduce the followed state within 1 mm on 99 % of frames.
     for (id, _, dir) in &robots {
         let (meta, frames) = retargeted(dir);
-        let src = hp_episode::read_frames(
-            &case
-                .dir
-                .join("build/out/robot/episodes")
-                .join(id)
-                .join("frames.parquet"),
-        )
-        .unwrap();
+        let src = ingested(id);
         assert_eq!(meta["embodiment"], "h1_2_inspire");
         assert_eq!(
             meta["transforms"].as_array().unwrap().last().unwrap()["stage"],
@@ -200,14 +197,7 @@ params = {{ head_offset_m = [0.2, 0.0, 0.51], scaling = 0.98 }}
         );
         assert_eq!(v["filters"], J::Null);
         let (_, frames) = retargeted(dir);
-        let src = hp_episode::read_frames(
-            &case
-                .dir
-                .join("build/out/robot/episodes")
-                .join(id)
-                .join("frames.parquet"),
-        )
-        .unwrap();
+        let src = ingested(id);
         let mut want = Vec::with_capacity(src.len());
         for f in &src {
             let mut u = f.state;
