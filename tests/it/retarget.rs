@@ -788,7 +788,16 @@ inputs = {{ episodes = "ph2d_h1.episodes" }}
     ));
     let r = case.pipeline(&["run"]);
     assert_eq!(r.code, 0, "{}", r.stderr);
-    let p99 = |s: &J, side: &str, k: &str| s["sides"][side][k]["p99"].as_f64().unwrap();
+    // p99 wrist errors: left mm, right mm, left deg, right deg.
+    let worst_p99 = |s: &J| -> [f64; 4] {
+        [
+            ("left", "pos_err_mm"),
+            ("right", "pos_err_mm"),
+            ("left", "rot_err_deg"),
+            ("right", "rot_err_deg"),
+        ]
+        .map(|(side, k)| s["sides"][side][k]["p99"].as_f64().unwrap())
+    };
 
     // The qpos file, state by FK: joints and transform recorded, every frame followed.
     let ingested = dirs_holding(
@@ -833,12 +842,7 @@ inputs = {{ episodes = "ph2d_h1.episodes" }}
     assert_eq!(fk[0].1["robot"], "h1_2_inspire");
     assert_eq!(s["frames_bad_target"], 0, "{s}");
     assert_eq!(s["followable"], true, "{s}");
-    let worst = [
-        p99(s, "left", "pos_err_mm"),
-        p99(s, "right", "pos_err_mm"),
-        p99(s, "left", "rot_err_deg"),
-        p99(s, "right", "rot_err_deg"),
-    ];
+    let worst = worst_p99(s);
     eprintln!("402 (h1_2_inspire, FK state): p99 mm/mm/deg/deg {worst:?}");
     assert!(worst.iter().all(|w| *w <= 1.0), "{worst:?}");
 
@@ -856,12 +860,7 @@ inputs = {{ episodes = "ph2d_h1.episodes" }}
     let s = &v["summary"];
     assert_eq!(v["robot"], "h1_inspire");
     assert_eq!(s["frames_bad_target"], 0, "{id}");
-    let worst = [
-        p99(s, "left", "pos_err_mm"),
-        p99(s, "right", "pos_err_mm"),
-        p99(s, "left", "rot_err_deg"),
-        p99(s, "right", "rot_err_deg"),
-    ];
+    let worst = worst_p99(s);
     eprintln!("{id} (h1_inspire): p99 mm/mm/deg/deg {worst:?}");
     assert!(
         worst.iter().any(|w| *w > 1.0),
