@@ -412,6 +412,30 @@ fn bad_manifests_exit_1_naming_the_file_and_line() {
             "unknown field `extra`",
         ),
         (
+            "a Slurm value sbatch would split",
+            format!("{base}\n[slurm]\npartition = \"gpu a100\"\n"),
+            23,
+            "`slurm.partition` = \"gpu a100\": one word",
+        ),
+        (
+            "a stage's Slurm table with no CPU",
+            base.replace(
+                "params = { factor = 2 }",
+                "params = { factor = 2 }\nslurm = { cpus = 0 }",
+            ),
+            13,
+            "`slurm.cpus` must be at least 1",
+        ),
+        (
+            "an unknown Slurm resource",
+            base.replace(
+                "params = { factor = 2 }",
+                "params = { factor = 2 }\nslurm = { gpus = 1 }",
+            ),
+            13,
+            "unknown field `gpus`",
+        ),
+        (
             "TOML syntax",
             format!("{base}\n[stages.broken\n"),
             23,

@@ -72,6 +72,73 @@ struct RawManifest {
     stages: BTreeMap<Key, Spanned<RawStage>>,
     #[serde(default)]
     labels: Vec<Spanned<BTreeMap<Key, Spanned<toml::Value>>>>,
+    /// What `pipeline run --executor slurm` asks the cluster for.
+    slurm: Option<Spanned<RawSlurm>>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSlurm {
+    partition: Option<String>,
+    account: Option<String>,
+    time: Option<String>,
+    mem: Option<String>,
+    cpus: Option<u32>,
+    retries: Option<u32>,
+    max_jobs: Option<u32>,
+}
+
+/// What one stage's Slurm jobs ask for (`[slurm]` defaults, a stage's `slurm = {…}`
+/// overriding them field by field). None of it enters a cache key: where a task ran does
+/// not change what it wrote.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SlurmResources {
+    /// `--partition`.
+    pub partition: Option<String>,
+    /// `--account`.
+    pub account: Option<String>,
+    /// `--time` (Slurm's formats: `MM`, `HH:MM:SS`, `D-HH`, …).
+    pub time: Option<String>,
+    /// `--mem` (`4G`, `500M`).
+    pub mem: Option<String>,
+    /// `--cpus-per-task`; also the stage's thread budget (`RAYON_NUM_THREADS`). Default 1.
+    pub cpus: Option<u32>,
+}
+
+impl SlurmResources {
+    /// `self`'s fields, those it leaves unset taken from `base`.
+    pub fn or(&self, base: &SlurmResources) -> SlurmResources {
+        SlurmResources {
+            partition: self.partition.clone().or_else(|| base.partition.clone()),
+            account: self.account.clone().or_else(|| base.account.clone()),
+            time: self.time.clone().or_else(|| base.time.clone()),
+            mem: self.mem.clone().or_else(|| base.mem.clone()),
+            cpus: self.cpus.or(base.cpus),
+        }
+    }
+}
+
+/// The manifest's `[slurm]` table.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SlurmConfig {
+    /// Defaults for every stage.
+    pub defaults: SlurmResources,
+    /// How often a task whose job failed (not exit 0, not exit 1 = bad input) is
+    /// submitted again before it is reported failed. Default 2.
+    pub retries: u32,
+    /// Jobs submitted at once (the default of `--jobs` with `--executor slurm`). Default 32.
+    pub max_jobs: u32,
+}
+
+impl Default for SlurmConfig {
+    fn default() -> Self {
+        SlurmConfig {
+            defaults: SlurmResources::default(),
+            retries: 2,
+            max_jobs: 32,
+        }
+    }
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -111,6 +178,8 @@ struct RawStage {
     /// A matrix stage (or one expanded over one) to follow instance by instance: one
     /// instance of this stage per instance of that one, its sources from the same line.
     over: Option<Spanned<String>>,
+    /// This stage's Slurm resources (over `[slurm]`'s).
+    slurm: Option<Spanned<SlurmResources>>,
 }
 
 /// A located value.
@@ -173,6 +242,8 @@ pub struct StageDecl {
     /// The instance of each family this instance descends from through `over`, itself
     /// included (family → instance index); empty for a plain stage.
     pub lineage: BTreeMap<String, usize>,
+    /// `[slurm]`'s defaults with the stage's own `slurm = {…}` over them.
+    pub slurm: SlurmResources,
 }
 
 #[derive(Clone, Debug)]
@@ -193,6 +264,7 @@ pub struct Manifest {
     pub inputs: Vec<Input>,
     pub stages: Vec<StageDecl>,
     pub label_rules: Vec<LabelRule>,
+    pub slurm: SlurmConfig,
 }
 
 impl Manifest {
@@ -283,6 +355,30 @@ impl Manifest {
             });
         }
 
+        let slurm = match &raw.slurm {
+            None => SlurmConfig::default(),
+            Some(sp) => {
+                let r = sp.get_ref();
+                let d = SlurmConfig::default();
+                let c = SlurmConfig {
+                    defaults: SlurmResources {
+                        partition: r.partition.clone(),
+                        account: r.account.clone(),
+                        time: r.time.clone(),
+                        mem: r.mem.clone(),
+                        cpus: r.cpus,
+                    },
+                    retries: r.retries.unwrap_or(d.retries),
+                    max_jobs: r.max_jobs.unwrap_or(d.max_jobs),
+                };
+                check_slurm(&c.defaults).map_err(|m| source.error(sp.span(), m))?;
+                if c.max_jobs == 0 {
+                    return Err(source.error(sp.span(), "`slurm.max_jobs` must be at least 1"));
+                }
+                c
+            }
+        };
+
         // Stages expand in `over` order (a stage after the one it follows), then are
         // listed by name as before.
         let mut done: BTreeMap<String, Vec<StageDecl>> = BTreeMap::new();
@@ -317,7 +413,7 @@ impl Manifest {
                         }
                     }
                 };
-                let decls = expand_stage(&source, name, st, up.as_ref())?;
+                let decls = expand_stage(&source, name, st, up.as_ref(), &slurm.defaults)?;
                 done.insert(name.get_ref().clone(), decls);
             }
             if next.len() == left.len() {
@@ -411,6 +507,7 @@ impl Manifest {
             inputs,
             stages,
             label_rules,
+            slurm,
         })
     }
 
@@ -435,6 +532,44 @@ impl Manifest {
     }
 }
 
+/// A stage's Slurm resources: its own over the manifest's defaults, checked.
+fn stage_slurm(
+    source: &Source,
+    s: &RawStage,
+    defaults: &SlurmResources,
+) -> Result<SlurmResources, ManifestError> {
+    match &s.slurm {
+        None => Ok(defaults.clone()),
+        Some(sp) => {
+            check_slurm(sp.get_ref()).map_err(|m| source.error(sp.span(), m))?;
+            Ok(sp.get_ref().or(defaults))
+        }
+    }
+}
+
+/// Values that would reach `sbatch`'s command line: no empty strings, no whitespace or
+/// control characters (each is one argument), at least one CPU.
+fn check_slurm(r: &SlurmResources) -> Result<(), String> {
+    for (k, v) in [
+        ("partition", &r.partition),
+        ("account", &r.account),
+        ("time", &r.time),
+        ("mem", &r.mem),
+    ] {
+        if let Some(v) = v
+            && (v.is_empty() || v.chars().any(|c| c.is_whitespace() || c.is_control()))
+        {
+            return Err(format!(
+                "`slurm.{k}` = {v:?}: one word, without spaces or control characters"
+            ));
+        }
+    }
+    if r.cpus == Some(0) {
+        return Err("`slurm.cpus` must be at least 1".into());
+    }
+    Ok(())
+}
+
 /// One `[stages.<name>]` table as its instances: itself alone, or `<name>@<i>` for each
 /// point of its `matrix` and, with `over`, each instance of the stage it follows (that
 /// stage's instance varying slowest). `up` is the followed stage's name and instances.
@@ -443,6 +578,7 @@ fn expand_stage(
     name: &Key,
     st: &Spanned<RawStage>,
     up: Option<&(String, Vec<StageDecl>)>,
+    defaults: &SlurmResources,
 ) -> Result<Vec<StageDecl>, ManifestError> {
     check_name(source, name)?;
     let s = st.get_ref();
@@ -484,6 +620,7 @@ fn expand_stage(
             params,
             matrix: Vec::new(),
             lineage: BTreeMap::new(),
+            slurm: stage_slurm(source, s, defaults)?,
         }]);
     }
     // The points of the product of the value lists (keys in order, the last varying
@@ -567,6 +704,7 @@ fn expand_stage(
             params: p,
             matrix: m,
             lineage,
+            slurm: stage_slurm(source, s, defaults)?,
         });
     }
     Ok(out)
