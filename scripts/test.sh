@@ -84,6 +84,17 @@ $lerobot_py scripts/check_lerobot.py target/synth-check/build/out/export-lerobot
 target/py-check/bin/python scripts/check_rrd.py target/synth-check/build/out/visualize/recordings
 target/py-check/bin/python scripts/check_rrd.py target/synth-check/build/out/visualize-eval/recordings
 phase "demo and its checks"
+# The Slurm executor on a real single-node cluster (slurmctld + slurmd + munged from
+# Debian, on loopback; installed and started by scripts/slurm-up.sh, stopped after): its
+# integration tests (byte-identical to local, retries, Ctrl-C, reattach), then the demo's
+# data stages on the cluster against the same stages run locally.
+eval "$(bash scripts/slurm-up.sh)"
+trap 'bash scripts/slurm-down.sh' EXIT
+cargo test --locked -p tests -- --ignored slurm::
+bash scripts/slurm-demo-check.sh target/synth-check target/debug
+bash scripts/slurm-down.sh
+trap - EXIT
+phase "slurm"
 # A tiny copy of the paper's Table 1 manifest end to end (ACT robot-only, HAT robot-only and
 # co-trained through a matrix, evaluated per axis); scripts/table1.sh's defaults are the
 # benchmark size.

@@ -25,10 +25,13 @@ use crate::plan::{Plan, PlanError, Registry, Src};
 use crate::store::{LockOutcome, RunLock, Store};
 
 /// Exit codes: 0 ok, 1 bad input (manifest, or quarantine the manifest makes fatal),
-/// 2 internal error (a stage failed), 3 the build root is busy (`--no-wait`).
+/// 2 internal error (a stage failed), 3 the build root is busy (`--no-wait`), 130
+/// interrupted (Slurm runs; a local run dies with its children on Ctrl-C).
 const EXIT_BAD_INPUT: u8 = 1;
 const EXIT_INTERNAL: u8 = 2;
 const EXIT_BUSY: u8 = 3;
+/// Ctrl-C (SIGINT / SIGTERM) with `--executor slurm` (the shell's 128 + SIGINT).
+const EXIT_INTERRUPTED: u8 = 130;
 
 #[derive(Parser)]
 #[command(
@@ -52,9 +55,14 @@ enum Cmd {
     /// Run the named stages and whatever upstream is stale (no names: everything).
     Run {
         stages: Vec<String>,
-        /// Parallel stage processes.
-        #[arg(short, long, default_value_t = default_jobs())]
-        jobs: usize,
+        /// Parallel stage processes (with `--executor slurm`: jobs submitted at once;
+        /// default `[slurm] max_jobs`, else the machine's cores).
+        #[arg(short, long)]
+        jobs: Option<usize>,
+        /// Where stage processes run: `local` children, or `slurm` jobs (`sbatch`; the
+        /// build root on a filesystem the nodes share; resources from `[slurm]`).
+        #[arg(long, value_enum, default_value_t = Executor::Local)]
+        executor: Executor,
         /// Rerun the selected stages even when the cache has their outputs.
         #[arg(long)]
         force: bool,
@@ -98,6 +106,12 @@ enum Cmd {
     },
     /// Validate the manifest against the stages, run nothing.
     Check,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum Executor {
+    Local,
+    Slurm,
 }
 
 fn default_jobs() -> usize {
@@ -176,6 +190,7 @@ fn real_main(cli: Cli) -> Result<u8> {
                 targets: stages,
                 rehash: false,
                 verify: false,
+                slurm: None,
             };
             let outcome = exec::execute(&plan, &store, &opts)?;
             if json {
@@ -276,6 +291,7 @@ fn real_main(cli: Cli) -> Result<u8> {
         Cmd::Run {
             stages,
             jobs,
+            executor,
             force,
             dry_run,
             no_wait,
@@ -287,6 +303,20 @@ fn real_main(cli: Cli) -> Result<u8> {
                 eprintln!("pipeline: error: {e}");
                 return Ok(EXIT_BAD_INPUT);
             }
+            let slurm = (executor == Executor::Slurm).then(|| {
+                let abs = std::path::absolute(&store.root).unwrap_or(store.root.clone());
+                let mut k = hp_core::digest::KeyBuilder::new("hp-slurm-root/1");
+                k.str(&abs.to_string_lossy());
+                std::sync::Arc::new(exec::slurm::SlurmRun {
+                    retries: plan.manifest.slurm.retries,
+                    root_tag: k.finish().to_hex()[..8].to_string(),
+                })
+            });
+            let jobs = jobs.unwrap_or(if slurm.is_some() {
+                plan.manifest.slurm.max_jobs as usize
+            } else {
+                default_jobs()
+            });
             let opts = Options {
                 mode: if dry_run { Mode::DryRun } else { Mode::Run },
                 jobs,
@@ -294,6 +324,7 @@ fn real_main(cli: Cli) -> Result<u8> {
                 targets: stages,
                 rehash,
                 verify,
+                slurm,
             };
             if dry_run {
                 let outcome = exec::execute(&plan, &store, &opts)?;
@@ -313,6 +344,9 @@ fn real_main(cli: Cli) -> Result<u8> {
                 }
             };
             store.prepare()?;
+            if opts.slurm.is_some() {
+                exec::slurm::install_interrupt().context("catching Ctrl-C")?;
+            }
             let outcome = exec::execute(&plan, &store, &opts)?;
             let lock_digest = store.write_lock(&outcome.lock)?;
             store.sync_view(&outcome.lock, &lock_digest)?;
@@ -324,6 +358,12 @@ fn real_main(cli: Cli) -> Result<u8> {
                 store::write_atomic(p, &bytes)?;
             }
             summary(&outcome.report, &report_path);
+            if exec::slurm::interrupted() {
+                eprintln!(
+                    "pipeline: interrupted: every Slurm job of this run was cancelled; what finished before is committed"
+                );
+                return Ok(EXIT_INTERRUPTED);
+            }
             Ok(outcome.report.exit_code)
         }
     }

@@ -71,6 +71,12 @@ impl Store {
         self.hp().join("scratch").join(key.to_hex())
     }
 
+    /// The Slurm executor's work folders (`<key>/`), kept across runs until their task
+    /// is committed: a killed run's rerun reattaches to the jobs in them.
+    pub fn slurm_dir(&self) -> PathBuf {
+        self.hp().join("slurm")
+    }
+
     pub fn tmp_dir(&self, key: &Digest) -> PathBuf {
         let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
         self.hp().join("tmp").join(format!(

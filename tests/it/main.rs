@@ -20,6 +20,7 @@ mod retarget;
 mod rollout;
 mod shard;
 mod slow;
+mod slurm;
 mod stats;
 mod support;
 mod synth;

@@ -4,11 +4,15 @@
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
+use std::sync::Arc;
 use std::time::Duration;
 
 use hp_core::digest::Digest;
 use hp_core::{EpisodeInput, Job, QuarantineItem, StageReport};
 
+use hp_manifest::SlurmResources;
+
+use super::slurm::{self, SlurmRun};
 use crate::ports::Ports;
 use crate::store::{RunRecord, Store, TaskStatus};
 
@@ -23,6 +27,16 @@ pub(super) struct WorkItem {
     pub members: Vec<(PathBuf, Vec<EpisodeInput>)>,
     pub tmp: PathBuf,
     pub log_name: PathBuf,
+    /// Where the job runs: a local child process (`None`), or a Slurm job with the
+    /// stage's resources.
+    pub slurm: Option<(SlurmResources, Arc<SlurmRun>)>,
+}
+
+/// How a stage process ended.
+pub(super) enum Exit {
+    Code(i32),
+    /// Killed by a signal, cancelled, timed out, …: said in words.
+    Other(String),
 }
 
 pub(super) struct Executed {
@@ -45,9 +59,18 @@ pub(super) fn run_one(store: &Store, item: WorkItem) -> Result<Executed, String>
 }
 
 fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
-    let job_path = write_work_files(item)?;
     let log_path = item.tmp.join("stderr.log");
-    let status = spawn(item, &job_path, &log_path)?;
+    let status = match &item.slurm {
+        None => spawn(item, &write_work_files(item)?, &log_path)?,
+        Some((res, cfg)) => {
+            let job_path = if slurm::claim(item, cfg)? {
+                item.tmp.join("job.json")
+            } else {
+                write_work_files(item)?
+            };
+            slurm::run(item, res, cfg, &job_path, &log_path)?
+        }
+    };
     let stderr = fs::read_to_string(&log_path).unwrap_or_default();
     let tail = tail_lines(&stderr, 8);
     // Logs of quarantined and failed tasks are kept under `logs/`.
@@ -61,8 +84,8 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
     };
     check_writes(item)?;
 
-    match status.code() {
-        Some(0) => {
+    match status {
+        Exit::Code(0) => {
             let report = StageReport::read(&item.job.report)
                 .map_err(|e| format!("exited 0 but its report is unusable: {e}"))?;
             let episode = item.job.episode.as_deref();
@@ -82,7 +105,7 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
             };
             record(store, item, status, outputs, report)
         }
-        Some(1) => {
+        Exit::Code(1) => {
             let mut report = StageReport::read(&item.job.report).unwrap_or_default();
             if report.quarantined.is_empty() {
                 report.quarantined.push(QuarantineItem {
@@ -103,15 +126,18 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
             keep_log();
             record(store, item, TaskStatus::Quarantined, Ports::new(), report)
         }
-        code => {
+        exit => {
             let log = keep_log();
             Err(format!(
-                "{} exited with {} (log: {}){}{}{}",
+                "{} {} (log: {}){}{}{}",
                 item.binary
                     .file_name()
                     .unwrap_or_default()
                     .to_string_lossy(),
-                code.map_or("a signal".to_string(), |c| format!("code {c}")),
+                match exit {
+                    Exit::Code(c) => format!("exited with code {c}"),
+                    Exit::Other(how) => how,
+                },
                 log.display(),
                 if tail.is_empty() { "" } else { ": " },
                 tail,
@@ -164,7 +190,7 @@ fn spawn(
     item: &WorkItem,
     job_path: &std::path::Path,
     log_path: &std::path::Path,
-) -> Result<std::process::ExitStatus, String> {
+) -> Result<Exit, String> {
     let log = fs::File::create(log_path).map_err(|e| format!("{}: {e}", log_path.display()))?;
     let mut cmd = Command::new(&item.binary);
     cmd.arg("run")
@@ -177,14 +203,25 @@ fn spawn(
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         cmd.env("RAYON_NUM_THREADS", item.threads.to_string());
     }
-    cmd.status()
-        .map_err(|e| format!("cannot start {}: {e}", item.binary.display()))
+    let status = cmd
+        .status()
+        .map_err(|e| format!("cannot start {}: {e}", item.binary.display()))?;
+    Ok(match status.code() {
+        Some(c) => Exit::Code(c),
+        None => Exit::Other("was killed by a signal".into()),
+    })
 }
 
 /// A stage writes only under its output folders (and its report).
 fn check_writes(item: &WorkItem) -> Result<(), String> {
     let tmp = &item.tmp;
-    let allowed = ["job.json", "stderr.log", "report.json", "out"];
+    let allowed = [
+        "job.json",
+        "stderr.log",
+        "report.json",
+        "out",
+        slurm::STATE_FILE,
+    ];
     if let Ok(entries) = fs::read_dir(tmp) {
         for e in entries.flatten() {
             let n = e.file_name().to_string_lossy().to_string();

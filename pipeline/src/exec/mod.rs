@@ -12,6 +12,7 @@
 //! - `prepare.rs`: a ready task's inputs, cache key and cache lookup, or its job;
 //! - `stale.rs`: why a task would run (`status`, `--dry-run`);
 //! - `child.rs`: one stage process and the commit of its outputs;
+//! - `slurm.rs`: the same process as a Slurm job (`run --executor slurm`);
 //! - `report.rs`: the run report and per-stage status;
 //! - `lock.rs`: the new lock file;
 //! - `progress.rs`: the progress bar or plain progress lines.
@@ -31,6 +32,7 @@ mod prepare;
 mod progress;
 mod report;
 mod scheduler;
+pub mod slurm;
 mod stale;
 mod task;
 
@@ -51,6 +53,8 @@ pub struct Options {
     pub rehash: bool,
     /// Re-hash cached outputs before serving them (`run --verify`).
     pub verify: bool,
+    /// Run tasks as Slurm jobs (`run --executor slurm`) instead of local children.
+    pub slurm: Option<std::sync::Arc<slurm::SlurmRun>>,
 }
 
 /// What `run`, `status` and `--dry-run` return.
@@ -82,6 +86,14 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
         dry_jobs: Vec::new(),
     };
     sched.run()?;
+    if opts.slurm.is_some() {
+        // A killed run's jobs that this run did not reattach to (their tasks were not
+        // reached, or are no longer in the plan).
+        let n = slurm::sweep(&store.slurm_dir());
+        if n > 0 {
+            tracing::info!("removed {n} Slurm work folders a killed run left");
+        }
+    }
     let report = sched.report(started.elapsed(), &selection);
     let stage_status = sched.stage_status(&selection);
     let dry_jobs = std::mem::take(&mut sched.dry_jobs);

@@ -126,16 +126,39 @@ impl Scheduler<'_> {
             self.tasks[t].st = St::Stale(reason);
             return Ok(None);
         }
-        let tmp = self.store.tmp_dir(&key);
+        // Slurm work folders are named by the key alone, so a rerun after a killed
+        // orchestrator finds its jobs there.
+        let tmp = match &self.opts.slurm {
+            None => self.store.tmp_dir(&key),
+            Some(_) => self.store.slurm_dir().join(key.to_hex()),
+        };
         let job = self.job(t, &key, g.inputs, &tmp);
         let st = &self.plan.stages[s];
+        let slurm = self.opts.slurm.as_ref().map(|cfg| {
+            let res = self
+                .plan
+                .manifest
+                .stages
+                .iter()
+                .find(|d| d.name.value == st.name)
+                .map_or_else(
+                    || self.plan.manifest.slurm.defaults.clone(),
+                    |d| d.slurm.clone(),
+                );
+            (res, std::sync::Arc::clone(cfg))
+        });
         let log_name = match ep {
             Some(i) => PathBuf::from(&st.name).join(format!("{}.log", st.episodes[i])),
             None => PathBuf::from(format!("{}.log", st.name)),
         };
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let threads = match &slurm {
+            Some((res, _)) => res.cpus.unwrap_or(1).max(1) as usize,
+            None => (cores / self.opts.jobs.max(1)).max(1),
+        };
         Ok(Some(WorkItem {
-            threads: (cores / self.opts.jobs.max(1)).max(1),
+            threads,
+            slurm,
             task: t,
             key,
             binary: st.binary.clone(),

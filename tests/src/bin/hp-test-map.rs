@@ -3,7 +3,10 @@
 //! Input: a text file (or a folder holding `values.txt`) with one number per line.
 //! A line `BAD` is rejected as bad input (exit 1, naming the frame = line number); a line
 //! `CRASH` is an internal error (exit 2). `sleep_ms` slows each episode down so tests
-//! can kill a run in the middle of a stage.
+//! can kill a run in the middle of a stage. A line `FLAKY` fails (exit 2) the first time
+//! an episode meets it and passes after, where `HP_TEST_FLAKY_DIR` names a folder to keep
+//! that memory in (the retry tests; an environment variable, so the cache keys do not
+//! change).
 
 use std::fmt::Write as _;
 use std::process::ExitCode;
@@ -67,6 +70,17 @@ fn main() -> ExitCode {
             }
             if line == "CRASH" {
                 return Err(StageError::internal("asked to crash"));
+            }
+            if line == "FLAKY" {
+                if let Some(d) = std::env::var_os("HP_TEST_FLAKY_DIR") {
+                    let mark = std::path::Path::new(&d).join(&ep.id);
+                    if !mark.exists() {
+                        std::fs::write(&mark, "failed once\n")
+                            .map_err(|e| StageError::io(&mark, e))?;
+                        return Err(StageError::internal("flaky: failing the first time"));
+                    }
+                }
+                continue;
             }
             let v: f64 = line.parse().map_err(|_| {
                 StageError::bad_input(&file, Some(i as u64), format!("`{line}` is not a number"))
