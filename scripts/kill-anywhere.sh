@@ -7,6 +7,13 @@
 #
 #   bash scripts/kill-anywhere.sh [KILLS [SEED]]      # default 20 kills, seed 1
 #   BIN=target/release bash scripts/kill-anywhere.sh  # stage binaries (default target/debug)
+#   EXECUTOR=slurm bash scripts/kill-anywhere.sh      # the killed runs on Slurm (SLURM_CONF
+#                                                     # set: eval "$(bash scripts/slurm-up.sh)")
+#
+# On Slurm a stage process is a job's (slurmstepd's child, not pipeline's): a stage kill
+# SIGKILLs a seeded random running one of this build's jobs (the job fails, pipeline
+# submits it again), and a pipeline kill leaves its jobs running for the next run to
+# reattach to. The clean run is always local, so the comparison is also local vs Slurm.
 #
 # The kills are chained: run, kill at a random moment (0.5 s up to the clean run's length),
 # run again, …, so they fall across all stages as the build advances; a run that finishes
@@ -20,6 +27,12 @@ cd "$(dirname "$0")/.."
 kills=${1:-20}
 seed=${2:-1}
 bin=${BIN:-target/debug}
+executor=${EXECUTOR:-local}
+case $executor in
+  local) exec_args=() ;;
+  slurm) exec_args=(--executor slurm); : "${SLURM_CONF:?EXECUTOR=slurm needs SLURM_CONF (scripts/slurm-up.sh)}" ;;
+  *) echo "kill-anywhere: EXECUTOR is local or slurm" >&2; exit 1 ;;
+esac
 py=target/py-check/bin/python
 work=target/kill-anywhere
 [ -x "$bin/pipeline" ] || { echo "kill-anywhere: build first (cargo build --workspace --bins)" >&2; exit 1; }
@@ -73,7 +86,7 @@ for k in $(seq 1 "$kills"); do
   delay_ms=$((500 + (RANDOM * 32768 + RANDOM) % clean_ms))
   # Started directly (not through `run`, a function, which `&` would wrap in a subshell)
   # so that $! is pipeline itself.
-  "$bin/pipeline" -m "$work/killed/manifests/demo.toml" run --stage-dir "$bin" \
+  "$bin/pipeline" -m "$work/killed/manifests/demo.toml" run --stage-dir "$bin" "${exec_args[@]}" \
     >"$work/killed-$k.log" 2>&1 &
   pid=$!
   sleep "$(awk "BEGIN { print $delay_ms / 1000 }")"
@@ -91,7 +104,13 @@ for k in $(seq 1 "$kills"); do
   else
     # A seeded random one of its stage processes (the first by pid was export-ph2d, a
     # long reduction, in 10 of 10 stage kills of the first full run).
-    mapfile -t children < <(pgrep -P "$pid" || true)
+    if [ "$executor" = slurm ]; then
+      # The stage processes of this build's jobs: their command line names a job file
+      # in the build's Slurm work folders.
+      mapfile -t children < <(pgrep -f -- "$work/killed/build/.hp/slurm/" | grep -vx "$pid" || true)
+    else
+      mapfile -t children < <(pgrep -P "$pid" || true)
+    fi
     child=""
     [ ${#children[@]} -gt 0 ] && child=${children[$((RANDOM % ${#children[@]}))]}
     if [ -n "$child" ]; then
@@ -110,6 +129,12 @@ for k in $(seq 1 "$kills"); do
   done_tasks=$(find "$work/killed/build/.hp/runs" -name '*.json' 2>/dev/null | wc -l)
   echo "kill $k: ${what} at ${delay_ms} ms (tasks committed so far: ${done_tasks})"
 done
-run "$work/killed" >"$work/killed-final.log" 2>&1 || { tail -20 "$work/killed-final.log"; exit 1; }
+run "$work/killed" "${exec_args[@]}" >"$work/killed-final.log" 2>&1 || { tail -20 "$work/killed-final.log"; exit 1; }
 compare
-echo "kill-anywhere: ok: ${killed_pipeline} kills of pipeline, ${killed_stage} of a stage process, in ${chains} chains; each chain's ${files} output files and lock file byte-identical to the clean run"
+if [ "$executor" = slurm ]; then
+  [ -z "$(ls -A "$work/killed/build/.hp/slurm" 2>/dev/null)" ] ||
+    { echo "kill-anywhere: FAIL: Slurm work folders left" >&2; exit 1; }
+  left=$(squeue -h -t PENDING,RUNNING -o '%i %j' | grep ' hp-' || true)
+  [ -z "$left" ] || { echo "kill-anywhere: FAIL: jobs left in the queue: $left" >&2; exit 1; }
+fi
+echo "kill-anywhere ($executor): ok: ${killed_pipeline} kills of pipeline, ${killed_stage} of a stage process, in ${chains} chains; each chain's ${files} output files and lock file byte-identical to the clean run"

@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# Benchmark (not a test): what the Slurm executor costs per job, side by side in one run
+# with the local executor on the same manifest (map -> map -> reduce over N tiny episodes,
+# 2N+1 tasks; release build), on the cluster of scripts/slurm-up.sh.
+#
+#   eval "$(bash scripts/slurm-up.sh)"; bash scripts/bench-slurm.sh [N]   (default 100)
+#
+# Prints wall time and the orchestrator's peak RSS per executor, the Slurm overhead per
+# job ((slurm − local) / tasks × concurrent jobs), and a no-op rerun on each.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+N=${1:-100}
+: "${SLURM_CONF:?eval \"\$(bash scripts/slurm-up.sh)\" first}"
+cargo build --release --locked -p pipeline -p tests --bins >&2
+P=$PWD/target/release/pipeline
+work=$(mktemp -d -p "$PWD/target")
+trap 'rm -rf "$work"' EXIT
+for ex in local slurm; do
+  mkdir -p "$work/$ex/raw"
+  for i in $(seq 0 $((N - 1))); do printf '%s\n%s\n' "$i" "$((i + 1))" > "$work/$ex/raw/ep_$i.txt"; done
+  cat > "$work/$ex/m.toml" <<'TOML'
+[inputs.raw]
+glob = "raw/*.txt"
+schema = "test.numbers/1"
+labels = { task = "pour", embodiment = "human" }
+
+[stages.double]
+uses = "hp-test-map"
+inputs = { episodes = "inputs.raw" }
+params = { factor = 2 }
+
+[stages.plus]
+uses = "hp-test-map"
+inputs = { episodes = "double.episodes" }
+params = { factor = 1, offset = 1 }
+
+[stages.sum]
+uses = "hp-test-reduce"
+inputs = { episodes = "plus.episodes" }
+TOML
+done
+cpus=$(sinfo -h -o %c | head -1)
+measure() { # label, dir, args...
+  local label=$1 dir=$2; shift 2
+  /usr/bin/time -f "%e %M" -o "$work/time" "$P" -m "$dir/m.toml" "$@" >/dev/null 2>"$work/err" || { cat "$work/err"; exit 1; }
+  read -r wall rss < "$work/time"
+  echo "$wall"
+  printf "%-14s %8s s  %7.1f MiB orchestrator peak\n" "$label" "$wall" "$(echo "$rss/1024" | bc -l)" >&2
+}
+echo "episodes: $N, tasks: $((2 * N + 1)), cluster CPUs: $cpus, local --jobs $(nproc)" >&2
+t_local=$(measure "local run" "$work/local" run --jobs "$(nproc)")
+t_slurm=$(measure "slurm run" "$work/slurm" run --executor slurm)
+measure "local no-op" "$work/local" run >/dev/null
+measure "slurm no-op" "$work/slurm" run --executor slurm >/dev/null
+cmp "$work/local/build/pipeline.lock" "$work/slurm/build/pipeline.lock" && echo "locks identical" >&2
+awk -v l="$t_local" -v s="$t_slurm" -v n="$((2 * N + 1))" -v c="$cpus" \
+  'BEGIN { printf "slurm overhead: %.3f s of wall per task; %.2f s per job at %d jobs at once\n", (s - l) / n, (s - l) / n * c, c }' >&2
