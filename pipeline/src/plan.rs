@@ -70,6 +70,8 @@ pub struct StagePlan {
     pub upstream: BTreeSet<usize>,
     /// A matrix instance's point (parameter → value); empty otherwise.
     pub matrix: BTreeMap<String, Value>,
+    /// Episodes per process (map stages; `batch` in the manifest).
+    pub batch: u32,
 }
 
 impl StagePlan {
@@ -435,6 +437,7 @@ impl Plan {
                     .map(|(k, v)| Ok((k.clone(), toml_to_json(v)?)))
                     .collect::<Result<_, String>>()
                     .map_err(|m| manifest.error(decl.name.span.clone(), m))?,
+                batch: decl.batch,
             });
         }
         Ok(Plan {

@@ -5,6 +5,7 @@
 //! command does this).
 
 mod augment;
+mod batch;
 mod deploy;
 mod encode;
 mod evaluate;

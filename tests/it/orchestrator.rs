@@ -986,7 +986,13 @@ fn a_full_disk_fails_clearly_commits_nothing_partial_and_the_rerun_equals_a_clea
             l.contains("the build's filesystem is full") && l.contains("free space and rerun"),
             "{l}"
         );
-        assert!(l.contains("double/ep_") || l.contains("plus/ep_"), "{l}");
+        // The progress line (`FAILED double/ep_3`) or the summary's (`FAILED: double ep_3`).
+        assert!(
+            ["double/ep_", "plus/ep_", "double ep_", "plus ep_"]
+                .iter()
+                .any(|t| l.contains(t)),
+            "{l}"
+        );
     }
     let verify = case.pipeline(&["verify"]);
     assert_eq!(verify.code, 0, "{}{}", verify.stdout, verify.stderr);

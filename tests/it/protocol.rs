@@ -279,4 +279,55 @@ fn schema_files_match_what_is_written() {
     )
     .unwrap();
     val.conforms(&url[hp_core::schema::STAGE_DESCRIPTION], &d, "description");
+
+    // A batch by hand (`run --batch`): three jobs, one good, one bad input, one whose
+    // stage version is wrong; each outcome a results line, the process exit 0.
+    let batch_url = url[hp_core::schema::JOB_BATCH].clone();
+    let by_hand = Case::new("schemas-batch");
+    by_hand.write("raw/e.txt", "1.5\n2\n");
+    by_hand.write("raw/bad.txt", "nope\n");
+    let mut paths = Vec::new();
+    for (i, file) in ["raw/e.txt", "raw/bad.txt", "raw/e.txt"].iter().enumerate() {
+        let mut j = self::job(&by_hand, file);
+        let d = by_hand.dir.join(format!("t{i}"));
+        std::fs::create_dir_all(d.join("out")).unwrap();
+        j["outputs"]["episodes"] = json!(d.join("out"));
+        j["report"] = json!(d.join("report.json"));
+        if i == 2 {
+            j["version"] = json!(99);
+        }
+        let p = d.join("job.json");
+        std::fs::write(&p, j.to_string()).unwrap();
+        paths.push(p);
+    }
+    let batch = json!({"schema": hp_core::schema::JOB_BATCH, "jobs": paths,
+        "results": by_hand.dir.join("results.jsonl")});
+    val.conforms(&batch_url, &batch, "batch");
+    by_hand.write("batch.json", &batch.to_string());
+    let out = Command::new(bin_dir().join("hp-test-map"))
+        .args(["run", "--batch"])
+        .arg(by_hand.dir.join("batch.json"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0), "{out:?}");
+    let mut lines: Vec<Value> = by_hand
+        .read("results.jsonl")
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    lines.sort_by_key(|l| l["item"].as_u64());
+    for l in &lines {
+        val.conforms(&format!("{batch_url}#/$defs/result"), l, "results line");
+    }
+    let exits: Vec<u64> = lines.iter().map(|l| l["exit"].as_u64().unwrap()).collect();
+    assert_eq!(exits, [0, 1, 2]);
+    assert!(
+        lines[2]["message"]
+            .as_str()
+            .unwrap()
+            .contains("this is hp-test-map v1")
+    );
+    assert_eq!(by_hand.read("t0/out/values.txt"), "15\n20\n");
+    let q: Value = serde_json::from_str(&by_hand.read("t1/report.json")).unwrap();
+    assert_eq!(q["quarantined"][0]["frame"], 0);
 }

@@ -27,6 +27,7 @@ pub mod urdf;
 
 pub use labels::Labels;
 pub use stage::{
-    ArtifactItem, EpisodeInput, ExitStatus, Job, JobInput, ParamSpec, ParamType, PortKind,
-    PortSpec, QuarantineItem, StageDescription, StageError, StageKind, StageReport,
+    ArtifactItem, BatchResult, EpisodeInput, ExitStatus, Job, JobBatch, JobInput, ParamSpec,
+    ParamType, PortKind, PortSpec, QuarantineItem, StageDescription, StageError, StageKind,
+    StageReport,
 };

@@ -6,6 +6,9 @@
 
 /// The job file `pipeline` writes for one stage execution.
 pub const JOB: &str = "hp.job/2";
+/// Many job files of one map stage for one process (`run --batch`), and the results
+/// lines it appends (`$defs/result`).
+pub const JOB_BATCH: &str = "hp.job-batch/1";
 /// What `<stage> describe` prints.
 pub const STAGE_DESCRIPTION: &str = "hp.stage-description/1";
 /// The structured report a stage writes next to its outputs.
@@ -25,6 +28,7 @@ pub const UNIFIED_SPACE: &str = "hp.unified-space/1";
 /// Every protocol schema id, for the tests that keep `schemas/` in step with the code.
 pub const ALL: &[&str] = &[
     JOB,
+    JOB_BATCH,
     STAGE_DESCRIPTION,
     STAGE_REPORT,
     LOCK,

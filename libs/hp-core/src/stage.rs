@@ -8,6 +8,11 @@
 //! * `<stage> run --job <job.json>` executes one [`Job`]: it reads only the job's inputs,
 //!   writes only under the job's output directories and its report path, logs to stderr,
 //!   and exits with an [`ExitStatus`]: 0 done, 1 bad input, 2 internal error.
+//! * `<stage> run --batch <batch.json>` executes many jobs of one map stage in one process
+//!   ([`JobBatch`], `hp.job-batch/1`), in parallel on rayon's pool: each job exactly as
+//!   `run --job` would, its outcome appended to the batch's results file as it finishes
+//!   (so what finished before a crash is still known). The process exits 0 once every
+//!   outcome is written, whatever the outcomes; the stage code still sees one job.
 //!
 //! A *map* stage gets one episode per job (port kind [`PortKind::Episode`]) and produces
 //! one episode per output port; a *reduce* stage gets whole collections
@@ -723,7 +728,7 @@ impl StageError {
 /// Panics inside `run` become exit code 2 with the panic message logged.
 pub fn stage_main<F>(description: StageDescription, run: F) -> ExitCode
 where
-    F: FnOnce(&Job, &mut StageReport) -> Result<(), StageError> + std::panic::UnwindSafe,
+    F: Fn(&Job, &mut StageReport) -> Result<(), StageError> + Sync,
 {
     init_logging();
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -748,11 +753,12 @@ where
             }
             ExitStatus::Done.into()
         }
-        ["run", "--job", path] => run_job(&description, Path::new(path), run).into(),
+        ["run", "--job", path] => run_job(&description, Path::new(path), &run).0.into(),
+        ["run", "--batch", path] => run_batch(&description, Path::new(path), &run).into(),
         _ => {
             let _ = writeln!(
                 std::io::stderr(),
-                "{name} {}: {}\n\nusage:\n  {name} describe       print the stage description (JSON)\n  {name} run --job FILE  run one job file written by `pipeline`",
+                "{name} {}: {}\n\nusage:\n  {name} describe       print the stage description (JSON)\n  {name} run --job FILE  run one job file written by `pipeline`\n  {name} run --batch FILE  run a batch of them (hp.job-batch/1)",
                 description.version,
                 description.summary
             );
@@ -761,19 +767,110 @@ where
     }
 }
 
-fn run_job<F>(desc: &StageDescription, path: &Path, run: F) -> ExitStatus
+/// Many jobs of one map stage for one process (`run --batch`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JobBatch {
+    pub schema: String,
+    /// The job files, each as `run --job` takes it.
+    pub jobs: Vec<PathBuf>,
+    /// Where each job's [`BatchResult`] is appended (JSON lines) as it finishes.
+    pub results: PathBuf,
+}
+
+/// One job's outcome in a batch: what its exit status would have been alone.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BatchResult {
+    /// The job's index in [`JobBatch::jobs`].
+    pub item: usize,
+    /// 0 done, 1 bad input, 2 internal error.
+    pub exit: u8,
+    /// An internal error's message (the log has it too, among the other jobs' lines).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub message: Option<String>,
+}
+
+impl JobBatch {
+    pub fn read(path: &Path) -> Result<JobBatch, StageError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| StageError::internal(format!("reading batch {}: {e}", path.display())))?;
+        let v: Value = serde_json::from_str(&text)
+            .map_err(|e| StageError::internal(format!("batch {}: {e}", path.display())))?;
+        let found = v.get("schema").and_then(Value::as_str).unwrap_or("");
+        schema::check_compatible(schema::JOB_BATCH, found)
+            .map_err(|e| StageError::internal(format!("batch {}: {e}", path.display())))?;
+        serde_json::from_value(v)
+            .map_err(|e| StageError::internal(format!("batch {}: {e}", path.display())))
+    }
+}
+
+fn run_batch<F>(desc: &StageDescription, path: &Path, run: &F) -> ExitStatus
 where
-    F: FnOnce(&Job, &mut StageReport) -> Result<(), StageError> + std::panic::UnwindSafe,
+    F: Fn(&Job, &mut StageReport) -> Result<(), StageError> + Sync,
 {
-    let job = match Job::read(path) {
-        Ok(j) => j,
+    use rayon::prelude::*;
+    let batch = match JobBatch::read(path) {
+        Ok(b) => b,
         Err(e) => {
             tracing::error!("{e}");
             return ExitStatus::Internal;
         }
     };
+    let file = match std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&batch.results)
+    {
+        Ok(f) => std::sync::Mutex::new(f),
+        Err(e) => {
+            tracing::error!("opening {}: {e}", batch.results.display());
+            return ExitStatus::Internal;
+        }
+    };
+    let written = batch
+        .jobs
+        .par_iter()
+        .enumerate()
+        .map(|(item, job)| {
+            let (status, message) = run_job(desc, job, run);
+            let line = BatchResult {
+                item,
+                exit: status as u8,
+                message,
+            };
+            let mut f = file.lock().unwrap_or_else(|p| p.into_inner());
+            serde_json::to_string(&line)
+                .map_err(|e| e.to_string())
+                .and_then(|l| writeln!(f, "{l}").map_err(|e| e.to_string()))
+                .map_err(|e| tracing::error!("writing {}: {e}", batch.results.display()))
+                .is_ok()
+        })
+        .filter(|ok| !ok)
+        .count();
+    if written == 0 {
+        ExitStatus::Done
+    } else {
+        ExitStatus::Internal
+    }
+}
+
+/// One job, as `run --job` runs it: its exit status and, for an internal error, the
+/// message.
+fn run_job<F>(desc: &StageDescription, path: &Path, run: &F) -> (ExitStatus, Option<String>)
+where
+    F: Fn(&Job, &mut StageReport) -> Result<(), StageError> + Sync,
+{
+    let internal = |m: String| (ExitStatus::Internal, Some(m));
+    let job = match Job::read(path) {
+        Ok(j) => j,
+        Err(e) => {
+            tracing::error!("{e}");
+            return internal(e.to_string());
+        }
+    };
     if job.stage != desc.name || job.version != desc.version {
-        tracing::error!(
+        let m = format!(
             "job {} was planned for {} v{}, this is {} v{}",
             path.display(),
             job.stage,
@@ -781,17 +878,20 @@ where
             desc.name,
             desc.version
         );
-        return ExitStatus::Internal;
+        tracing::error!("{m}");
+        return internal(m);
     }
     let span = tracing::info_span!("stage", name = %job.instance, episode = job.episode.as_deref().unwrap_or("-"));
     let _enter = span.enter();
-    let result = std::panic::catch_unwind(|| {
+    // A panic is caught and reported like an internal error; nothing of this job's is
+    // used after it (its report is not written).
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
         let mut report = StageReport::default();
         let r = run(&job, &mut report);
         (r, report)
-    });
-    let (status, report) = match result {
-        Ok((Ok(()), report)) => (ExitStatus::Done, report),
+    }));
+    let (status, report, message) = match result {
+        Ok((Ok(()), report)) => (ExitStatus::Done, report, None),
         Ok((
             Err(StageError::BadInput {
                 file,
@@ -810,11 +910,11 @@ where
                 frame,
                 reason,
             });
-            (ExitStatus::BadInput, report)
+            (ExitStatus::BadInput, report, None)
         }
         Ok((Err(e @ StageError::Internal { .. }), report)) => {
             tracing::error!("{e}");
-            (ExitStatus::Internal, report)
+            (ExitStatus::Internal, report, Some(e.to_string()))
         }
         Err(panic) => {
             let msg = panic
@@ -823,22 +923,23 @@ where
                 .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
                 .unwrap_or_else(|| "unknown panic".into());
             tracing::error!("internal error: panic: {msg}");
-            return ExitStatus::Internal;
+            return internal(format!("internal error: panic: {msg}"));
         }
     };
     match serde_json::to_vec_pretty(&report) {
         Ok(bytes) => {
             if let Err(e) = std::fs::write(&job.report, bytes) {
-                tracing::error!("writing report {}: {e}", job.report.display());
-                return ExitStatus::Internal;
+                let m = format!("writing report {}: {e}", job.report.display());
+                tracing::error!("{m}");
+                return internal(m);
             }
         }
         Err(e) => {
             tracing::error!("serialising report: {e}");
-            return ExitStatus::Internal;
+            return internal(format!("serialising report: {e}"));
         }
     }
-    status
+    (status, message)
 }
 
 /// Logging to stderr via `tracing`, at the level `RUST_LOG` names (`error`, `warn`,

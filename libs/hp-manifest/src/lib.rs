@@ -150,7 +150,12 @@ struct RawPipeline {
     quarantine_fatal: bool,
     #[serde(default)]
     stage_path: Vec<Spanned<String>>,
+    /// Episodes per map-stage process (a stage's own `batch` overrides it).
+    batch: Option<Spanned<u32>>,
 }
+
+/// Episodes one map-stage process takes at most when the manifest does not say.
+pub const DEFAULT_BATCH: u32 = 16;
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -180,6 +185,8 @@ struct RawStage {
     over: Option<Spanned<String>>,
     /// This stage's Slurm resources (over `[slurm]`'s).
     slurm: Option<Spanned<SlurmResources>>,
+    /// Episodes per process of this (map) stage.
+    batch: Option<Spanned<u32>>,
 }
 
 /// A located value.
@@ -244,6 +251,9 @@ pub struct StageDecl {
     pub lineage: BTreeMap<String, usize>,
     /// `[slurm]`'s defaults with the stage's own `slurm = {…}` over them.
     pub slurm: SlurmResources,
+    /// Episodes per process (map stages; the stage's `batch`, else `[pipeline] batch`,
+    /// else [`DEFAULT_BATCH`]); 1 runs each episode in a process of its own.
+    pub batch: u32,
 }
 
 #[derive(Clone, Debug)]
@@ -379,6 +389,14 @@ impl Manifest {
             }
         };
 
+        let batch = match &raw.pipeline.batch {
+            None => DEFAULT_BATCH,
+            Some(b) if *b.get_ref() == 0 => {
+                return Err(source.error(b.span(), "`batch` must be at least 1"));
+            }
+            Some(b) => *b.get_ref(),
+        };
+
         // Stages expand in `over` order (a stage after the one it follows), then are
         // listed by name as before.
         let mut done: BTreeMap<String, Vec<StageDecl>> = BTreeMap::new();
@@ -413,7 +431,7 @@ impl Manifest {
                         }
                     }
                 };
-                let decls = expand_stage(&source, name, st, up.as_ref(), &slurm.defaults)?;
+                let decls = expand_stage(&source, name, st, up.as_ref(), &slurm.defaults, batch)?;
                 done.insert(name.get_ref().clone(), decls);
             }
             if next.len() == left.len() {
@@ -547,6 +565,15 @@ fn stage_slurm(
     }
 }
 
+/// A stage's episodes per process: its own `batch`, else the manifest's.
+fn stage_batch(source: &Source, s: &RawStage, default: u32) -> Result<u32, ManifestError> {
+    match &s.batch {
+        None => Ok(default),
+        Some(b) if *b.get_ref() == 0 => Err(source.error(b.span(), "`batch` must be at least 1")),
+        Some(b) => Ok(*b.get_ref()),
+    }
+}
+
 /// Values that would reach `sbatch`'s command line: no empty strings, no whitespace or
 /// control characters (each is one argument), at least one CPU.
 fn check_slurm(r: &SlurmResources) -> Result<(), String> {
@@ -579,6 +606,7 @@ fn expand_stage(
     st: &Spanned<RawStage>,
     up: Option<&(String, Vec<StageDecl>)>,
     defaults: &SlurmResources,
+    batch: u32,
 ) -> Result<Vec<StageDecl>, ManifestError> {
     check_name(source, name)?;
     let s = st.get_ref();
@@ -621,6 +649,7 @@ fn expand_stage(
             matrix: Vec::new(),
             lineage: BTreeMap::new(),
             slurm: stage_slurm(source, s, defaults)?,
+            batch: stage_batch(source, s, batch)?,
         }]);
     }
     // The points of the product of the value lists (keys in order, the last varying
@@ -705,6 +734,7 @@ fn expand_stage(
             matrix: m,
             lineage,
             slurm: stage_slurm(source, s, defaults)?,
+            batch: stage_batch(source, s, batch)?,
         });
     }
     Ok(out)

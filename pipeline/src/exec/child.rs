@@ -60,8 +60,10 @@ pub(super) fn run_one(store: &Store, item: WorkItem) -> Result<Executed, String>
 
 fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
     let log_path = item.tmp.join("stderr.log");
+    let with_disk = |e: String| format!("{e}{}", disk_full(&item.tmp).unwrap_or_default());
     let status = match &item.slurm {
-        None => spawn(item, &write_work_files(item)?, &log_path)?,
+        None => spawn(item, &write_work_files(item).map_err(with_disk)?, &log_path)
+            .map_err(with_disk)?,
         Some((res, cfg)) => {
             let job_path = if slurm::claim(item, cfg)? {
                 item.tmp.join("job.json")
@@ -73,13 +75,126 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
     };
     let stderr = fs::read_to_string(&log_path).unwrap_or_default();
     let tail = tail_lines(&stderr, 8);
+    finish(store, item, status, &stderr, tail)
+}
+
+/// Run a batch of one map stage's jobs in one child process (`run --batch`), then check
+/// and commit each job's outputs by its own outcome, as [`run_one`] does for one. A job
+/// the process did not finish (it crashed or was killed) fails; the others keep theirs.
+pub(super) fn run_batch(
+    store: &Store,
+    items: Vec<WorkItem>,
+) -> Vec<(usize, Result<Executed, String>)> {
+    let first = &items[0];
+    let dir = store.tmp_dir(&first.key);
+    let r = run_batch_inner(&dir, store, &items);
+    let _ = fs::remove_dir_all(&dir);
+    for item in &items {
+        let _ = fs::remove_dir_all(&item.tmp);
+    }
+    r
+}
+
+fn run_batch_inner(
+    dir: &Path,
+    store: &Store,
+    items: &[WorkItem],
+) -> Vec<(usize, Result<Executed, String>)> {
+    let mut out: Vec<(usize, Result<Executed, String>)> = Vec::new();
+    let mut ready: Vec<(&WorkItem, PathBuf)> = Vec::new();
+    for item in items {
+        match write_work_files(item) {
+            Ok(p) => ready.push((item, p)),
+            Err(e) => out.push((
+                item.task,
+                Err(format!("{e}{}", disk_full(&item.tmp).unwrap_or_default())),
+            )),
+        }
+    }
+    let fail_all = |ready: &[(&WorkItem, PathBuf)], out: &mut Vec<_>, msg: String| {
+        let msg = format!("{msg}{}", disk_full(dir).unwrap_or_default());
+        for (item, _) in ready {
+            out.push((item.task, Err(msg.clone())));
+        }
+    };
+    if ready.is_empty() {
+        return out;
+    }
+    let results = dir.join("results.jsonl");
+    let batch = hp_core::JobBatch {
+        schema: hp_core::schema::JOB_BATCH.to_string(),
+        jobs: ready.iter().map(|(_, p)| p.clone()).collect(),
+        results: results.clone(),
+    };
+    let log_path = dir.join("stderr.log");
+    let batch_path = dir.join("batch.json");
+    let spawned = fs::create_dir_all(dir)
+        .map_err(|e| format!("{}: {e}", dir.display()))
+        .and_then(|()| serde_json::to_vec_pretty(&batch).map_err(|e| e.to_string()))
+        .and_then(|b| fs::write(&batch_path, b).map_err(|e| format!("{}: {e}", dir.display())))
+        .and_then(|()| spawn_cmd(ready[0].0, &["run", "--batch"], &batch_path, &log_path));
+    let exit = match spawned {
+        Ok(e) => e,
+        Err(e) => {
+            fail_all(&ready, &mut out, e);
+            return out;
+        }
+    };
+    let stderr = fs::read_to_string(&log_path).unwrap_or_default();
+    // Each finished job's outcome, by its index in the batch.
+    let mut outcome: Vec<Option<hp_core::BatchResult>> = vec![None; ready.len()];
+    for line in fs::read_to_string(&results).unwrap_or_default().lines() {
+        if let Ok(r) = serde_json::from_str::<hp_core::BatchResult>(line)
+            && r.item < outcome.len()
+        {
+            let i = r.item;
+            outcome[i] = Some(r);
+        }
+    }
+    let how = match &exit {
+        Exit::Code(c) => format!("exited with code {c}"),
+        Exit::Other(h) => h.clone(),
+    };
+    for ((item, _), r) in ready.iter().zip(outcome) {
+        let res = match r {
+            Some(r) => {
+                let tail = r.message.clone().unwrap_or_else(|| tail_lines(&stderr, 8));
+                finish(store, item, Exit::Code(i32::from(r.exit)), &stderr, tail)
+            }
+            None => finish(
+                store,
+                item,
+                Exit::Other(format!(
+                    "{how} before this episode of its batch of {} finished",
+                    batch.jobs.len()
+                )),
+                &stderr,
+                tail_lines(&stderr, 8),
+            ),
+        };
+        out.push((item.task, res));
+    }
+    out
+}
+
+/// Check what a finished job wrote and commit it by its exit (`stderr`: its log, kept
+/// under `logs/` for quarantined and failed tasks; `tail`: what a failure says).
+fn finish(
+    store: &Store,
+    item: &WorkItem,
+    status: Exit,
+    stderr: &str,
+    tail: String,
+) -> Result<Executed, String> {
+    // A commit that fails for want of space says so, as a stage's failure does.
+    let with_disk = |e: String| format!("{e}{}", disk_full(&item.tmp).unwrap_or_default());
     // Logs of quarantined and failed tasks are kept under `logs/`.
     let keep_log = || {
         let path = store.root.join("logs").join(&item.log_name);
         if let Some(p) = path.parent() {
             let _ = fs::create_dir_all(p);
         }
-        let _ = fs::write(&path, &stderr);
+        let _ = fs::write(&path, stderr);
         path
     };
     check_writes(item)?;
@@ -93,7 +208,9 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
                 episode.is_some_and(|id| report.quarantined.iter().any(|q| q.item == id));
             let mut outputs = Ports::new();
             for (port, dir) in &item.job.outputs {
-                let d = store.commit_dir(dir).map_err(|e| format!("{e:#}"))?;
+                let d = store
+                    .commit_dir(dir)
+                    .map_err(|e| with_disk(format!("{e:#}")))?;
                 outputs.insert(port.clone(), d);
             }
             let status = if quarantined {
@@ -103,7 +220,7 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
             } else {
                 TaskStatus::Ok
             };
-            record(store, item, status, outputs, report)
+            record(store, item, status, outputs, report).map_err(with_disk)
         }
         Exit::Code(1) => {
             let mut report = StageReport::read(&item.job.report).unwrap_or_default();
@@ -124,7 +241,7 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
                 });
             }
             keep_log();
-            record(store, item, TaskStatus::Quarantined, Ports::new(), report)
+            record(store, item, TaskStatus::Quarantined, Ports::new(), report).map_err(with_disk)
         }
         exit => {
             let log = keep_log();
@@ -151,6 +268,11 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
 /// folder: a stage that ran out of space usually cannot say so (its stderr is a file on
 /// the same disk), so the failure names the cause here.
 fn disk_full(tmp: &Path) -> Option<String> {
+    // A work folder that could not even be made: probe where it would have been.
+    let tmp = match tmp.parent() {
+        Some(p) if !tmp.exists() => p,
+        _ => tmp,
+    };
     let probe = tmp.join(".space-probe");
     let r = fs::write(&probe, vec![0u8; 64 << 10]);
     let _ = fs::remove_file(&probe);
@@ -191,11 +313,21 @@ fn spawn(
     job_path: &std::path::Path,
     log_path: &std::path::Path,
 ) -> Result<Exit, String> {
+    spawn_cmd(item, &["run", "--job"], job_path, log_path)
+}
+
+/// Run `<stage> <args…> <file>` (a job or a batch) with stderr to `log_path`, the
+/// thread budget of `item`, and wait for it.
+fn spawn_cmd(
+    item: &WorkItem,
+    args: &[&str],
+    file: &std::path::Path,
+    log_path: &std::path::Path,
+) -> Result<Exit, String> {
     let log = fs::File::create(log_path).map_err(|e| format!("{}: {e}", log_path.display()))?;
     let mut cmd = Command::new(&item.binary);
-    cmd.arg("run")
-        .arg("--job")
-        .arg(job_path)
+    cmd.args(args)
+        .arg(file)
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(log);

@@ -13,7 +13,7 @@ use hp_core::{EpisodeInput, Labels, PortKind};
 use crate::plan::{EpSrc, Plan, Src};
 use crate::store::{LockFile, Store, TaskStatus};
 
-use super::child::{WorkItem, WorkResult, run_one};
+use super::child::{WorkItem, WorkResult, run_batch, run_one};
 use super::progress::Progress;
 use super::task::{EpArt, How, St, Task, stage_len};
 use super::{Mode, Options, RawDigests};
@@ -34,9 +34,11 @@ impl Scheduler<'_> {
         let total = self.tasks.len();
         let mut ready: VecDeque<usize> = (0..total).filter(|&t| self.tasks[t].deps == 0).collect();
         let jobs = self.opts.jobs.max(1);
-        let (work_tx, work_rx) = mpsc::channel::<WorkItem>();
+        let (work_tx, work_rx) = mpsc::channel::<Vec<WorkItem>>();
         let work_rx = Arc::new(Mutex::new(work_rx));
-        let (done_tx, done_rx) = mpsc::channel::<WorkResult>();
+        // One message per process: a batch's results arrive together, so the episodes it
+        // makes ready downstream are packed together again.
+        let (done_tx, done_rx) = mpsc::channel::<Vec<WorkResult>>();
         let progress = Progress::new(total, self.opts.mode == Mode::Run);
         let mut resolved = 0usize;
         let mut stage_done = vec![0usize; self.plan.stages.len()];
@@ -48,24 +50,31 @@ impl Scheduler<'_> {
                     let store = self.store;
                     scope.spawn(move || {
                         loop {
-                            let item = {
+                            let mut items = {
                                 let Ok(guard) = rx.lock() else { return };
                                 match guard.recv() {
-                                    Ok(item) => item,
+                                    Ok(items) => items,
                                     Err(_) => return,
                                 }
                             };
                             let start = Instant::now();
-                            let task = item.task;
-                            let result = run_one(store, item);
-                            if tx
-                                .send(WorkResult {
+                            let results = if items.len() == 1 {
+                                let item = items.remove(0);
+                                vec![(item.task, run_one(store, item))]
+                            } else {
+                                run_batch(store, items)
+                            };
+                            // A batch's wall time, shared out among its tasks.
+                            let duration = start.elapsed() / results.len().max(1) as u32;
+                            let msg = results
+                                .into_iter()
+                                .map(|(task, result)| WorkResult {
                                     task,
                                     result,
-                                    duration: start.elapsed(),
+                                    duration,
                                 })
-                                .is_err()
-                            {
+                                .collect();
+                            if tx.send(msg).is_err() {
                                 return;
                             }
                         }
@@ -74,48 +83,87 @@ impl Scheduler<'_> {
             }
             drop(done_tx);
             let mut in_flight = 0usize;
+            // Processes sent and not yet back (batches count once).
+            let mut processes = 0usize;
             loop {
+                let mut prepared = Vec::new();
                 while let Some(t) = ready.pop_front() {
                     if let Some(item) = self.prepare(t)? {
                         in_flight += 1;
                         progress.started(&self.describe_task(t));
-                        work_tx.send(item).context("worker pool stopped")?;
+                        prepared.push(item);
                     } else {
                         self.resolved(t, &mut ready, &mut resolved, &mut stage_done, &progress);
                     }
                 }
+                for batch in self.pack(prepared, jobs.saturating_sub(processes)) {
+                    processes += 1;
+                    work_tx.send(batch).context("worker pool stopped")?;
+                }
                 if in_flight == 0 {
                     break;
                 }
-                let r = done_rx.recv().context("worker pool stopped")?;
-                in_flight -= 1;
-                let t = r.task;
-                self.tasks[t].duration = r.duration;
-                match r.result {
-                    Ok(ex) => {
-                        self.tasks[t].counters = ex.report.counters.clone();
-                        self.tasks[t].warnings = ex.report.warnings.clone();
-                        self.tasks[t].st = match ex.status {
-                            TaskStatus::Ok => St::Done {
-                                outputs: ex.outputs,
-                                how: How::Ran,
-                                set_aside: ex.report.quarantined,
-                            },
-                            TaskStatus::Quarantined => St::Quarantined {
-                                items: ex.report.quarantined,
-                                how: How::Ran,
-                            },
-                        };
+                let results = done_rx.recv().context("worker pool stopped")?;
+                processes -= 1;
+                for r in results {
+                    in_flight -= 1;
+                    let t = r.task;
+                    self.tasks[t].duration = r.duration;
+                    match r.result {
+                        Ok(ex) => {
+                            self.tasks[t].counters = ex.report.counters.clone();
+                            self.tasks[t].warnings = ex.report.warnings.clone();
+                            self.tasks[t].st = match ex.status {
+                                TaskStatus::Ok => St::Done {
+                                    outputs: ex.outputs,
+                                    how: How::Ran,
+                                    set_aside: ex.report.quarantined,
+                                },
+                                TaskStatus::Quarantined => St::Quarantined {
+                                    items: ex.report.quarantined,
+                                    how: How::Ran,
+                                },
+                            };
+                        }
+                        Err(msg) => self.tasks[t].st = St::Failed(msg),
                     }
-                    Err(msg) => self.tasks[t].st = St::Failed(msg),
+                    self.resolved(t, &mut ready, &mut resolved, &mut stage_done, &progress);
                 }
-                self.resolved(t, &mut ready, &mut resolved, &mut stage_done, &progress);
             }
             drop(work_tx);
             Ok(())
         })?;
         progress.finish();
         Ok(())
+    }
+
+    /// The ready work as batches: a map stage's tasks go into processes of at most its
+    /// `batch` episodes, but into no fewer processes than there are idle workers (so a
+    /// few ready episodes still spread over the cores); everything else, and every task
+    /// of a Slurm run (one job per task for now), goes alone.
+    fn pack(&self, items: Vec<WorkItem>, idle: usize) -> Vec<Vec<WorkItem>> {
+        let mut by_stage: BTreeMap<usize, Vec<WorkItem>> = BTreeMap::new();
+        let mut out = Vec::new();
+        for item in items {
+            let s = self.tasks[item.task].stage;
+            let batch = self.plan.stages[s].batch;
+            if self.opts.slurm.is_some() || self.tasks[item.task].ep.is_none() || batch <= 1 {
+                out.push(vec![item]);
+            } else {
+                by_stage.entry(s).or_default().push(item);
+            }
+        }
+        for (s, items) in by_stage {
+            let n = items.len();
+            let batch = self.plan.stages[s].batch.max(1) as usize;
+            let groups = n.div_ceil(batch).max(idle.min(n)).max(1);
+            let size = n.div_ceil(groups);
+            let mut it = items.into_iter().peekable();
+            while it.peek().is_some() {
+                out.push(it.by_ref().take(size).collect());
+            }
+        }
+        out
     }
 
     pub(super) fn describe_task(&self, t: usize) -> String {
