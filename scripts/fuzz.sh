@@ -17,7 +17,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${1:-1000000}
 shift || true
-all="mcap bag1 bag2-metadata db3 msgdef cdr ros1-wire urdf manifest job episode-meta jpeg hdf5-shape"
+all="mcap bag1 bag2-metadata db3 msgdef cdr ros1-wire urdf manifest job episode-meta jpeg hdf5-shape episode-sketch"
 targets=${*:-$all}
 oracle=../shared/oracle-data
 host=$(rustc -vV | sed -n 's/^host: //p')

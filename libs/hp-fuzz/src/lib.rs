@@ -55,10 +55,13 @@ pub enum Target {
     /// bytes the stage would then allocate must be within the stated bounds. (The HDF5
     /// format itself is parsed by the HDF5 C library, not by code of ours.)
     Hdf5Shape,
+    /// An `episode-stats.sketch` (the binary quantile sketches `stats` reads once per
+    /// pass): what it accepts must re-encode to sketches that decode to the same.
+    EpisodeSketch,
 }
 
 impl Target {
-    pub const ALL: [Target; 13] = [
+    pub const ALL: [Target; 14] = [
         Target::Mcap,
         Target::Bag1,
         Target::Bag2Metadata,
@@ -72,6 +75,7 @@ impl Target {
         Target::EpisodeMeta,
         Target::Jpeg,
         Target::Hdf5Shape,
+        Target::EpisodeSketch,
     ];
 
     pub fn name(self) -> &'static str {
@@ -89,6 +93,7 @@ impl Target {
             Target::EpisodeMeta => "episode-meta",
             Target::Jpeg => "jpeg",
             Target::Hdf5Shape => "hdf5-shape",
+            Target::EpisodeSketch => "episode-sketch",
         }
     }
 
@@ -198,6 +203,16 @@ pub fn run(target: Target, data: &[u8]) {
         Target::Jpeg => {
             let _ = hp_episode::jpeg_size(data);
             let _ = hp_episode::jpeg::decode_rgb(data);
+        }
+        Target::EpisodeSketch => {
+            use hp_stats::sketch::{decode, encode};
+            if let Ok((frames, state, action)) = decode(data) {
+                let again = decode(&encode(frames, &state, &action));
+                assert!(
+                    again.is_ok_and(|(f, s, a)| (f, &s, &a) == (frames, &state, &action)),
+                    "an accepted sketch does not survive its own round trip"
+                );
+            }
         }
         Target::Hdf5Shape => {
             use hp_core::h5shape::{self, FLOOR_BYTES, MAX_BYTES, MAX_INFLATION};
@@ -441,6 +456,31 @@ pub fn builtin_seeds(target: Target) -> Vec<(String, Vec<u8>)> {
         Target::Job => {
             out.push(("map".into(), JOB_MAP.as_bytes().to_vec()));
             out.push(("reduce".into(), JOB_REDUCE.as_bytes().to_vec()));
+        }
+        Target::EpisodeSketch => {
+            // What episode-stats writes: a smooth series, one with extremes, and none.
+            let rows = |n: usize, far: bool| -> Vec<[f64; hp_core::layout::DIM]> {
+                (0..n)
+                    .map(|i| {
+                        std::array::from_fn(|k| match (far, i, k) {
+                            (true, 0, 0) => -1e300,
+                            (true, 1, 1) => 1e300,
+                            _ => ((i * 31 + k * 7) % 97) as f64 * 3e-3 - 0.1,
+                        })
+                    })
+                    .collect()
+            };
+            for (name, n, far) in [
+                ("smooth", 40, false),
+                ("extremes", 12, true),
+                ("empty", 0, false),
+            ] {
+                let s = hp_stats::Summary::of(&rows(n, far));
+                out.push((
+                    name.into(),
+                    hp_stats::sketch::encode(n as u64, &s.sketch, &s.sketch),
+                ));
+            }
         }
         Target::Hdf5Shape => {
             // The PH2D fixtures' layouts (tests/data/ph2d): stereo, mono, compressed rows.

@@ -1,4 +1,4 @@
-//! Dataset statistics that merge: per-episode summaries (`hp.episode-stats/1`, written by
+//! Dataset statistics that merge: per-episode summaries (`hp.episode-stats/2`, written by
 //! the `episode-stats` map stage and cached per episode) are combined by the `stats`
 //! reduce stage, so adding episodes merges instead of recomputing.
 //!
@@ -13,11 +13,12 @@
 use std::collections::BTreeMap;
 
 pub mod normalization;
+pub mod sketch;
 
 use hp_core::layout::DIM;
 use serde::{Deserialize, Serialize};
 
-pub const EPISODE_SCHEMA: &str = "hp.episode-stats/1";
+pub const EPISODE_SCHEMA: &str = "hp.episode-stats/2";
 pub const SCHEMA: &str = "hp.stats/1";
 /// Histogram bin width (in each dimension's unit: m, or unitless for 6D rotations).
 pub const BIN: f64 = 1e-4;
@@ -37,7 +38,9 @@ pub struct Summary {
     pub m2: Vec<f64>,
     pub min: Vec<f64>,
     pub max: Vec<f64>,
-    /// Per dimension: (bin index, count), sorted by bin.
+    /// Per dimension: (bin index, count), sorted by bin. Empty in `episode-stats.json`
+    /// (`hp.episode-stats/2`): the sketches live in `episode-stats.sketch` ([`sketch`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub sketch: Vec<Vec<(i64, u64)>>,
 }
 
@@ -58,7 +61,9 @@ impl Summary {
     /// Summarise a series (one episode).
     pub fn of(rows: &[[f64; DIM]]) -> Summary {
         let mut s = Summary::default();
-        let mut bins: Vec<BTreeMap<i64, u64>> = vec![BTreeMap::new(); DIM];
+        // Bin indices per dimension, sorted and run-length counted at the end (an ordered
+        // map per value was most of the stage's time).
+        let mut bins: Vec<Vec<i64>> = (0..DIM).map(|_| Vec::with_capacity(rows.len())).collect();
         for (i, r) in rows.iter().enumerate() {
             let n = (i + 1) as f64;
             for k in 0..DIM {
@@ -68,11 +73,24 @@ impl Summary {
                 s.m2[k] += d * (x - s.mean[k]);
                 s.min[k] = s.min[k].min(x);
                 s.max[k] = s.max[k].max(x);
-                *bins[k].entry((x / BIN).floor() as i64).or_insert(0) += 1;
+                bins[k].push((x / BIN).floor() as i64);
             }
         }
         s.count = rows.len() as u64;
-        s.sketch = bins.into_iter().map(|b| b.into_iter().collect()).collect();
+        s.sketch = bins
+            .into_iter()
+            .map(|mut b| {
+                b.sort_unstable();
+                let mut runs: Vec<(i64, u64)> = Vec::new();
+                for v in b {
+                    match runs.last_mut() {
+                        Some((last, c)) if *last == v => *c += 1,
+                        _ => runs.push((v, 1)),
+                    }
+                }
+                runs
+            })
+            .collect();
         s
     }
 

@@ -1,6 +1,7 @@
 //! `episode-stats`: one canonical episode → its mergeable statistics
-//! (`hp.episode-stats/1`: moments and quantile sketches of state and action, frames,
-//! duration, labels). Cached per episode, so `stats` only merges when episodes arrive.
+//! (`hp.episode-stats/2`: `episode-stats.json` with the moments of state and action,
+//! frames, duration and labels; `episode-stats.sketch` with their quantile sketches in
+//! binary). Cached per episode, so `stats` only merges when episodes arrive.
 
 use std::process::ExitCode;
 
@@ -11,7 +12,7 @@ use hp_stats::{EPISODE_SCHEMA, EpisodeStats, Summary};
 fn description() -> StageDescription {
     StageDescription::new(
         "episode-stats",
-        1,
+        2,
         StageKind::Map,
         "one episode's mergeable statistics",
     )
@@ -25,7 +26,7 @@ fn description() -> StageDescription {
         "stats",
         PortKind::Episode,
         EPISODE_SCHEMA,
-        "episode-stats.json",
+        "episode-stats.json + episode-stats.sketch",
     )
 }
 
@@ -57,7 +58,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         (Some(a), Some(b)) => (b.t_ns - a.t_ns) as f64 * 1e-9,
         _ => 0.0,
     };
-    let s = EpisodeStats {
+    let mut s = EpisodeStats {
         schema: EPISODE_SCHEMA.into(),
         episode: ep.id.clone(),
         embodiment: meta.embodiment.clone(),
@@ -68,7 +69,13 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         action: Summary::of(&actions),
     };
     report.count("frames", frames.len() as u64);
-    let out = job.output_dir("stats")?.join("episode-stats.json");
+    let dir = job.output_dir("stats")?;
+    let sketch = hp_stats::sketch::encode(s.frames, &s.state.sketch, &s.action.sketch);
+    let out = dir.join(hp_stats::sketch::SKETCH_FILE);
+    std::fs::write(&out, sketch).map_err(|e| StageError::io(&out, e))?;
+    s.state.sketch.clear();
+    s.action.sketch.clear();
+    let out = dir.join("episode-stats.json");
     let text = serde_json::to_string(&s).map_err(StageError::from_error)?;
     std::fs::write(&out, text + "\n").map_err(|e| StageError::io(&out, e))
 }

@@ -57,16 +57,29 @@ struct Group {
 
 /// What the later passes read of an episode's statistics.
 #[derive(serde::Deserialize)]
-struct Sketches {
+struct Meta {
     embodiment: String,
+    frames: u64,
     duration_s: f64,
-    state: SketchOnly,
-    action: SketchOnly,
 }
 
-#[derive(serde::Deserialize)]
-struct SketchOnly {
-    sketch: Vec<Vec<(i64, u64)>>,
+/// An episode's sketches (`episode-stats.sketch`), checked against its frames.
+fn read_sketches(
+    dir: &std::path::Path,
+    frames: u64,
+) -> Result<(hp_stats::sketch::Sketch, hp_stats::sketch::Sketch), StageError> {
+    let p = dir.join(hp_stats::sketch::SKETCH_FILE);
+    let bytes = std::fs::read(&p).map_err(|e| StageError::bad_input(&p, None, e.to_string()))?;
+    let (n, state, action) = hp_stats::sketch::decode(&bytes)
+        .map_err(|e| StageError::bad_input(&p, None, e.to_string()))?;
+    if frames != n {
+        return Err(StageError::bad_input(
+            &p,
+            None,
+            format!("sketches of {n} frames beside an episode-stats.json of {frames}"),
+        ));
+    }
+    Ok((state, action))
 }
 
 /// The groups an episode counts in: its embodiment, every robot together (or every
@@ -207,7 +220,8 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     while first || sel.values().flatten().any(|s| s.pending()) {
         for ep in job.collection("stats")? {
             let ep = ep?;
-            let s: Sketches = read_json(&ep.path.join("episode-stats.json"))?;
+            let s: Meta = read_json(&ep.path.join("episode-stats.json"))?;
+            let (state, action) = read_sketches(&ep.path, s.frames)?;
             for g in group_names(&s.embodiment) {
                 let (Some(sl), Some(h)) = (sel.get_mut(g.as_str()), hist.get_mut(g.as_str()))
                 else {
@@ -216,11 +230,11 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                         ep.path.display()
                     )));
                 };
-                sl[0].add(&s.state.sketch);
-                sl[1].add(&s.action.sketch);
+                sl[0].add(&state);
+                sl[1].add(&action);
                 if first {
-                    h[0].add(&s.state.sketch);
-                    h[1].add(&s.action.sketch);
+                    h[0].add(&state);
+                    h[1].add(&action);
                 }
             }
             if first && longest > 0.0 {

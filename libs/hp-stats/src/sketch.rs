@@ -1,0 +1,239 @@
+//! `episode-stats.sketch`: one episode's quantile sketches (state and action) in a compact
+//! binary form, beside the small `episode-stats.json` that holds the moments and labels.
+//!
+//! The sketches are most of an episode's statistics (one sorted `(bin, count)` list per
+//! dimension, ~390 KB as JSON for a 300-frame episode) and `stats` reads them once per
+//! quantile pass, so their parse speed is the reduce's speed. Layout (little-endian):
+//!
+//! | bytes | |
+//! |---|---|
+//! | 8 | magic `HPSKETCH` |
+//! | 1 | format version (1) |
+//! | 8 | frames (u64): every dimension's counts sum to it |
+//! | 2 | dimensions per series (u16, = 54) |
+//! | … | for state then action, per dimension: the number of pairs (LEB128), then the pairs: the first bin as a zigzag LEB128 `i64`, each next bin as the LEB128 gap − 1 to the previous one (bins strictly increase), each count as LEB128 count − 1 |
+//!
+//! Equal in content to the JSON sketch (`hp.episode-stats/1`), bin for bin; a file that is
+//! truncated, has trailing bytes, unsorted bins or counts that do not sum to its frames
+//! is refused with the byte offset, and no size read from the file is allocated before
+//! the bytes that back it are known to be there.
+
+use hp_core::layout::DIM;
+
+pub const SKETCH_FILE: &str = "episode-stats.sketch";
+const MAGIC: &[u8; 8] = b"HPSKETCH";
+const VERSION: u8 = 1;
+
+/// One series' sketch: per dimension, (bin, count) sorted by bin.
+pub type Sketch = Vec<Vec<(i64, u64)>>;
+
+#[derive(Debug, thiserror::Error)]
+#[error("episode-stats.sketch at byte {offset}: {what}")]
+pub struct SketchError {
+    pub offset: usize,
+    pub what: String,
+}
+
+fn put(out: &mut Vec<u8>, mut v: u64) {
+    while v >= 0x80 {
+        out.push((v as u8) | 0x80);
+        v >>= 7;
+    }
+    out.push(v as u8);
+}
+
+/// The file's bytes for an episode of `frames` frames.
+pub fn encode(frames: u64, state: &[Vec<(i64, u64)>], action: &[Vec<(i64, u64)>]) -> Vec<u8> {
+    let pairs: usize = state.iter().chain(action).map(Vec::len).sum();
+    let mut out = Vec::with_capacity(19 + 2 * DIM + 3 * pairs);
+    out.extend_from_slice(MAGIC);
+    out.push(VERSION);
+    out.extend_from_slice(&frames.to_le_bytes());
+    out.extend_from_slice(&(DIM as u16).to_le_bytes());
+    for series in [state, action] {
+        for k in 0..DIM {
+            let dim = series.get(k).map_or(&[][..], Vec::as_slice);
+            put(&mut out, dim.len() as u64);
+            let mut prev: Option<i64> = None;
+            for &(b, c) in dim {
+                match prev {
+                    None => put(&mut out, ((b << 1) ^ (b >> 63)) as u64),
+                    // Sorted bins: the gap is ≥ 1 (a wrapping difference reads back exactly).
+                    Some(p) => put(&mut out, (b.wrapping_sub(p) as u64).wrapping_sub(1)),
+                }
+                put(&mut out, c.saturating_sub(1));
+                prev = Some(b);
+            }
+        }
+    }
+    out
+}
+
+struct Reader<'a> {
+    bytes: &'a [u8],
+    at: usize,
+}
+
+impl Reader<'_> {
+    fn fail(&self, what: impl Into<String>) -> SketchError {
+        SketchError {
+            offset: self.at,
+            what: what.into(),
+        }
+    }
+
+    fn take(&mut self, n: usize) -> Result<&[u8], SketchError> {
+        let end = self
+            .at
+            .checked_add(n)
+            .filter(|&e| e <= self.bytes.len())
+            .ok_or_else(|| self.fail("truncated"))?;
+        let s = &self.bytes[self.at..end];
+        self.at = end;
+        Ok(s)
+    }
+
+    fn varint(&mut self) -> Result<u64, SketchError> {
+        let mut v = 0u64;
+        for shift in (0..64).step_by(7) {
+            let Some(&b) = self.bytes.get(self.at) else {
+                return Err(self.fail("truncated"));
+            };
+            self.at += 1;
+            let bits = u64::from(b & 0x7f);
+            if shift == 63 && bits > 1 {
+                return Err(self.fail("a number longer than 64 bits"));
+            }
+            v |= bits << shift;
+            if b & 0x80 == 0 {
+                return Ok(v);
+            }
+        }
+        Err(self.fail("a number longer than 64 bits"))
+    }
+}
+
+/// The frames and the (state, action) sketches of a file's bytes.
+pub fn decode(bytes: &[u8]) -> Result<(u64, Sketch, Sketch), SketchError> {
+    let mut r = Reader { bytes, at: 0 };
+    if r.take(MAGIC.len())? != MAGIC {
+        return Err(SketchError {
+            offset: 0,
+            what: "not an episode-stats sketch (bad magic)".into(),
+        });
+    }
+    let version = r.take(1)?[0];
+    if version != VERSION {
+        return Err(r.fail(format!(
+            "format version {version}; this reader knows {VERSION}"
+        )));
+    }
+    let frames = u64::from_le_bytes(r.take(8)?.try_into().expect("8 bytes"));
+    let dims = u16::from_le_bytes(r.take(2)?.try_into().expect("2 bytes"));
+    if usize::from(dims) != DIM {
+        return Err(r.fail(format!("{dims} dimensions per series, expected {DIM}")));
+    }
+    let mut series = [Vec::with_capacity(DIM), Vec::with_capacity(DIM)];
+    for s in &mut series {
+        for k in 0..DIM {
+            let n = r.varint()?;
+            // Each pair takes at least two bytes: more pairs than bytes left is a lie.
+            let left = (bytes.len() - r.at) as u64;
+            if n > left / 2 {
+                return Err(r.fail(format!("dimension {k} claims {n} pairs in {left} bytes")));
+            }
+            let mut dim = Vec::with_capacity(n as usize);
+            let mut sum = 0u64;
+            let mut prev: Option<i64> = None;
+            for _ in 0..n {
+                let v = r.varint()?;
+                let b = match prev {
+                    None => ((v >> 1) as i64) ^ -((v & 1) as i64),
+                    Some(p) => {
+                        // The exact gap wraps back to the bin; past i64::MAX it lands at or
+                        // below the previous one.
+                        let b = p.wrapping_add(v.wrapping_add(1) as i64);
+                        if b <= p {
+                            return Err(r.fail("bins beyond the i64 range"));
+                        }
+                        b
+                    }
+                };
+                let c = r
+                    .varint()?
+                    .checked_add(1)
+                    .ok_or_else(|| r.fail("a count beyond u64"))?;
+                sum = sum
+                    .checked_add(c)
+                    .ok_or_else(|| r.fail("counts beyond u64"))?;
+                dim.push((b, c));
+                prev = Some(b);
+            }
+            if sum != frames && !(n == 0 && frames == 0) {
+                return Err(r.fail(format!(
+                    "dimension {k}'s counts sum to {sum}, not to its {frames} frames"
+                )));
+            }
+            s.push(dim);
+        }
+    }
+    if r.at != bytes.len() {
+        return Err(r.fail(format!("{} trailing bytes", bytes.len() - r.at)));
+    }
+    let [state, action] = series;
+    Ok((frames, state, action))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Summary;
+
+    fn rows(n: usize) -> Vec<[f64; DIM]> {
+        (0..n)
+            .map(|i| std::array::from_fn(|k| ((i * 31 + k * 7) % 97) as f64 * 3e-3 - 0.1))
+            .collect()
+    }
+
+    #[test]
+    fn round_trips_bin_for_bin() {
+        let mut r = rows(300);
+        r[3][0] = -1e300;
+        r[4][1] = 1e300;
+        r[5][2] = 0.0;
+        let (s, a) = (Summary::of(&r), Summary::of(&r[..200]));
+        // Action with fewer frames than state is refused (counts must sum to frames).
+        let bytes = encode(300, &s.sketch, &s.sketch);
+        let (f, ds, da) = decode(&bytes).unwrap();
+        assert_eq!((f, &ds, &da), (300, &s.sketch, &s.sketch));
+        assert!(decode(&encode(300, &s.sketch, &a.sketch)).is_err());
+        let empty = Summary::of(&[]);
+        let (f, ds, _) = decode(&encode(0, &empty.sketch, &empty.sketch)).unwrap();
+        assert_eq!((f, ds), (0, vec![Vec::new(); DIM]));
+    }
+
+    #[test]
+    fn damaged_files_are_refused_not_trusted() {
+        let s = Summary::of(&rows(50));
+        let bytes = encode(50, &s.sketch, &s.sketch);
+        for cut in [0, 5, 9, 18, bytes.len() / 2, bytes.len() - 1] {
+            assert!(decode(&bytes[..cut]).is_err(), "cut at {cut}");
+        }
+        let mut extra = bytes.clone();
+        extra.push(0);
+        assert!(decode(&extra).unwrap_err().what.contains("trailing"));
+        // A pair count far beyond the file: refused before allocating.
+        let mut huge = bytes[..19].to_vec();
+        huge.extend_from_slice(&[0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0x7f]);
+        assert!(decode(&huge).unwrap_err().what.contains("claims"));
+        let mut frames = bytes.clone();
+        frames[9] ^= 1;
+        assert!(decode(&frames).unwrap_err().what.contains("sum to"));
+        // Every single-byte flip either decodes or is refused: never a panic.
+        for i in 0..bytes.len() {
+            let mut b = bytes.clone();
+            b[i] ^= 0x55;
+            let _ = decode(&b);
+        }
+    }
+}
