@@ -6,12 +6,66 @@ use std::process::{Command, Output};
 
 use serde_json::Value;
 
-/// The folder holding `pipeline` and the stage binaries (`target/<profile>/`).
+/// The folder holding `pipeline` and the stage binaries (`target/<profile>/`). `cargo
+/// test -p tests` does not rebuild them (they are not its dependencies), so the first
+/// call checks each binary against the sources cargo's dep-info file lists for it and
+/// fails with the command to run if one is older than a source it was built from.
 pub fn bin_dir() -> PathBuf {
+    static CHECKED: std::sync::OnceLock<()> = std::sync::OnceLock::new();
     let map = PathBuf::from(env!("CARGO_BIN_EXE_hp-test-map"));
-    map.parent()
+    let dir = map
+        .parent()
         .expect("binaries live in a folder")
-        .to_path_buf()
+        .to_path_buf();
+    CHECKED.get_or_init(|| {
+        let stale = stale_binaries(&dir);
+        assert!(
+            stale.is_empty(),
+            "stage binaries older than their sources (`cargo test -p tests` does not rebuild \
+             them): run `cargo build --workspace --bins` first; stale: {stale:?}"
+        );
+    });
+    dir
+}
+
+/// The binaries in `dir` older than a source listed in their `<name>.d` dep-info file.
+fn stale_binaries(dir: &Path) -> Vec<String> {
+    let mtime = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+    let mut stale = Vec::new();
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return stale;
+    };
+    let mut deps: Vec<PathBuf> = entries
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "d"))
+        .collect();
+    deps.sort();
+    for d in deps {
+        let bin = d.with_extension("");
+        let (Some(built), Ok(text)) = (mtime(&bin), std::fs::read_to_string(&d)) else {
+            continue;
+        };
+        // `target: dep dep …` on the first line; spaces inside paths are escaped.
+        let Some((_, list)) = text.lines().next().and_then(|l| l.split_once(": ")) else {
+            continue;
+        };
+        let list = list.replace("\\ ", "\u{0}");
+        let newer = list
+            .split(' ')
+            .filter(|s| !s.is_empty())
+            .map(|s| PathBuf::from(s.replace('\u{0}', " ")))
+            .find(|src| mtime(src).is_some_and(|m| m > built));
+        if let Some(src) = newer {
+            let name = bin.file_name().map(|n| n.to_string_lossy().into_owned());
+            stale.push(format!(
+                "{} (older than {})",
+                name.unwrap_or_default(),
+                src.display()
+            ));
+        }
+    }
+    stale
 }
 
 pub fn pipeline_bin() -> PathBuf {
