@@ -56,23 +56,19 @@ fn job_states(ids: &[u64]) -> Vec<(u64, String, String)> {
         return Vec::new();
     }
     let list: Vec<String> = ids.iter().map(u64::to_string).collect();
-    let out = Command::new("squeue")
-        .args(["-h", "-t", "all", "-o", "%i %T %j", "-j", &list.join(",")])
-        .output()
-        .unwrap();
-    String::from_utf8_lossy(&out.stdout)
-        .lines()
-        .filter_map(|l| {
-            let mut w = l.split_whitespace();
-            Some((w.next()?.parse().ok()?, w.next()?.into(), w.next()?.into()))
-        })
-        .collect()
+    squeue(&["-j", &list.join(",")])
 }
 
 /// Every job whose name is in `names` (all states).
 fn jobs_named(names: &[String]) -> Vec<(u64, String, String)> {
+    squeue(&["-n", &names.join(",")])
+}
+
+/// (id, state, name) of the jobs `squeue` lists in every state for `select`.
+fn squeue(select: &[&str]) -> Vec<(u64, String, String)> {
     let out = Command::new("squeue")
-        .args(["-h", "-t", "all", "-o", "%i %T %j", "-n", &names.join(",")])
+        .args(["-h", "-t", "all", "-o", "%i %T %j"])
+        .args(select)
         .output()
         .unwrap();
     String::from_utf8_lossy(&out.stdout)
