@@ -5,7 +5,7 @@
 #    approach (h5py + numpy mean/std over all frames concatenated, scripts/bench_stats.py)
 #    on the same PH2D-sized synth data (`synth --ph2d-numeric`), one core each.
 # 2. Peak memory of every stage process at N1 and N2 episodes (default 1000 and 10000):
-#    ingest-human, slow and episode-stats (one process per episode), the `stats` reduce and
+#    ingest-human, slow and episode-stats (one process per batch of episodes), the `stats` reduce and
 #    the `shard` reduce (one process over all episodes). Each must stay flat (within
 #    10 %); the reference's grows with the data. The orchestrator's own peak is reported
 #    beside them: it holds the DAG's index (ids, digests, the lock), not episode data.
