@@ -22,26 +22,7 @@ for i in range(n):
     with open(os.path.join(d, f"ep_{i:05d}.txt"), "w") as f:
         f.write(f"{i}\n{i+1}\n{i+2}\n")
 PY
-cat > "$work/m.toml" <<'TOML'
-[inputs.raw]
-glob = "raw/*.txt"
-schema = "test.numbers/1"
-labels = { task = "pour", embodiment = "human" }
-
-[stages.double]
-uses = "hp-test-map"
-inputs = { episodes = "inputs.raw" }
-params = { factor = 2 }
-
-[stages.plus]
-uses = "hp-test-map"
-inputs = { episodes = "double.episodes" }
-params = { factor = 1, offset = 1 }
-
-[stages.sum]
-uses = "hp-test-reduce"
-inputs = { episodes = "plus.episodes" }
-TOML
+cp tests/data/chain.toml "$work/m.toml"
 measure() { # label, args...
   local label=$1; shift
   /usr/bin/time -f "%e %M" -o "$work/time" "$P" -m "$work/m.toml" "$@" >/dev/null 2>"$work/err" || { cat "$work/err"; exit 1; }

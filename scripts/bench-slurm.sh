@@ -18,26 +18,7 @@ trap 'rm -rf "$work"' EXIT
 for ex in local slurm; do
   mkdir -p "$work/$ex/raw"
   for i in $(seq 0 $((N - 1))); do printf '%s\n%s\n' "$i" "$((i + 1))" > "$work/$ex/raw/ep_$i.txt"; done
-  cat > "$work/$ex/m.toml" <<'TOML'
-[inputs.raw]
-glob = "raw/*.txt"
-schema = "test.numbers/1"
-labels = { task = "pour", embodiment = "human" }
-
-[stages.double]
-uses = "hp-test-map"
-inputs = { episodes = "inputs.raw" }
-params = { factor = 2 }
-
-[stages.plus]
-uses = "hp-test-map"
-inputs = { episodes = "double.episodes" }
-params = { factor = 1, offset = 1 }
-
-[stages.sum]
-uses = "hp-test-reduce"
-inputs = { episodes = "plus.episodes" }
-TOML
+  cp tests/data/chain.toml "$work/$ex/m.toml"
 done
 cpus=$(sinfo -h -o %c | head -1)
 measure() { # label, dir, args...

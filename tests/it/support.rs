@@ -255,29 +255,9 @@ impl Report {
     }
 }
 
-/// A three-stage chain (map -> map -> reduce) over `raw/*.txt`.
-pub const CHAIN: &str = r#"
-schema = "hp.manifest/1"
-
-[inputs.raw]
-glob = "raw/*.txt"
-schema = "test.numbers/1"
-labels = { task = "pour", embodiment = "human" }
-
-[stages.double]
-uses = "hp-test-map"
-inputs = { episodes = "inputs.raw" }
-params = { factor = 2 }
-
-[stages.plus]
-uses = "hp-test-map"
-inputs = { episodes = "double.episodes" }
-params = { factor = 1, offset = 1 }
-
-[stages.sum]
-uses = "hp-test-reduce"
-inputs = { episodes = "plus.episodes" }
-"#;
+/// A three-stage chain (map -> map -> reduce) over `raw/*.txt` (`tests/data/chain.toml`, which
+/// the orchestrator and Slurm benchmarks use too).
+pub const CHAIN: &str = concat!("\n", include_str!("../data/chain.toml"));
 
 /// `text` against the committed snapshot `tests/it/snapshots/<name>.snap`,
 /// with the case folder, 64-hex digests and 16-hex key prefixes redacted. A mismatch
