@@ -828,7 +828,7 @@ where
             return ExitStatus::Internal;
         }
     };
-    let written = batch
+    let unwritten = batch
         .jobs
         .par_iter()
         .enumerate()
@@ -848,7 +848,7 @@ where
         })
         .filter(|ok| !ok)
         .count();
-    if written == 0 {
+    if unwritten == 0 {
         ExitStatus::Done
     } else {
         ExitStatus::Internal
