@@ -165,11 +165,82 @@ fn a_batch_process_killed_midway_keeps_what_it_finished() {
     );
     let msg = r.0["failures"][0]["message"].as_str().unwrap().to_string();
     assert!(
-        msg.contains("killed by a signal before this episode of its batch of 12 finished"),
+        msg.contains("was killed by signal 9 before this episode of its batch of 12 finished"),
         "{msg}"
     );
     // The rerun does only what was lost, and ends where a clean run ends.
     case.pipeline(&["run"]).ok();
     assert_eq!(case.report().ran_cached("double"), (failed, ran));
     assert_eq!(case.outputs(), clean.outputs());
+}
+
+/// A stage process that crashes (SIGABRT, as libhdf5 does on some malformed files) in a
+/// batch: the episodes it did not finish run again one per process, the one whose input
+/// crashes the stage alone is quarantined naming the signal, the others are built; a
+/// stage killed from outside (SIGKILL, above) stays a failure instead.
+#[test]
+fn an_episode_that_crashes_its_stage_is_quarantined_alone() {
+    let case = Case::new("batch-crash");
+    let clean = Case::new("batch-crash-clean");
+    for c in [&case, &clean] {
+        c.episodes(12);
+        c.manifest(&format!("{CHAIN}\n[pipeline]\nbatch = 12\n"));
+    }
+    case.write("raw/ep_5.txt", "1\nABORT\n");
+    clean.write("raw/ep_5.txt", "1\nBAD\n");
+    let stages = counting_stages();
+    for c in [&case, &clean] {
+        let run = c
+            .command(&["run", "--jobs", "1"])
+            .env("PIPELINE_STAGE_PATH", &stages)
+            .env("HP_INVOCATIONS", c.dir.join("invocations.log"))
+            .output()
+            .unwrap();
+        assert_eq!(
+            run.status.code(),
+            Some(0),
+            "a quarantine does not fail the run: {}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+    }
+    let r = case.report();
+    assert_eq!(r.ran_cached("double"), (12, 0));
+    assert_eq!(r.count("double", "quarantined"), 1);
+    assert_eq!(r.count("double", "failed"), 0);
+    assert_eq!(r.ran_cached("plus"), (11, 0));
+    let q = &r.quarantined()[0];
+    assert_eq!(q["episode"], "ep_5");
+    let reason = q["reason"].as_str().unwrap();
+    assert!(
+        reason.contains("the stage crashed (SIGABRT) on this episode, alone in its own process")
+            && reason.contains("logs/"),
+        "{reason}"
+    );
+    // The same batch processes as the clean run (one per map stage), and besides them
+    // the episodes the crashed batch had not finished, one process each.
+    assert_eq!(
+        processes(&case, "run --batch"),
+        processes(&clean, "run --batch")
+    );
+    assert!(
+        processes(&case, "run --job") > processes(&clean, "run --job"),
+        "the crashed episode ran alone"
+    );
+    // Everything else equals a run where that episode was quarantined for bad input.
+    let lock = std::fs::read_to_string(case.dir.join("build/pipeline.lock")).unwrap();
+    assert!(lock.contains("SIGABRT"), "the verdict is in the lock");
+    assert!(
+        !lock.contains(&*case.dir.to_string_lossy()),
+        "no machine path in the lock"
+    );
+    // (the lock aside: that episode's input and reason differ).
+    let built = |c: &Case| {
+        let mut o = c.outputs();
+        o.remove("pipeline.lock");
+        o
+    };
+    assert!(built(&case) == built(&clean), "the outputs differ");
+    // The verdict is cached: a rerun runs nothing.
+    case.pipeline(&["run"]).ok();
+    assert_eq!(case.report().ran_cached("double"), (0, 12));
 }

@@ -35,8 +35,39 @@ pub(super) struct WorkItem {
 /// How a stage process ended.
 pub(super) enum Exit {
     Code(i32),
-    /// Killed by a signal, cancelled, timed out, …: said in words.
+    /// A local child ended by this signal.
+    Signal(i32),
+    /// Cancelled, timed out, a Slurm job's end, …: said in words.
     Other(String),
+}
+
+impl Exit {
+    fn how(&self) -> String {
+        match self {
+            Exit::Code(c) => format!("exited with code {c}"),
+            Exit::Signal(s) => match crash_name(*s) {
+                Some(name) => format!("crashed ({name})"),
+                None => format!("was killed by signal {s}"),
+            },
+            Exit::Other(how) => how.clone(),
+        }
+    }
+}
+
+/// The signals a process raises on itself when it crashes (a fault in native code such
+/// as the HDF5 C library, `abort()`, an allocation that failed), by name. SIGKILL and
+/// SIGTERM are not among them: they come from outside (a person, the OOM killer, a
+/// cancelled job), say nothing about the input, and leave the task failed.
+fn crash_name(sig: i32) -> Option<&'static str> {
+    use signal_hook::consts as c;
+    Some(match sig {
+        c::SIGSEGV => "SIGSEGV",
+        c::SIGBUS => "SIGBUS",
+        c::SIGABRT => "SIGABRT",
+        c::SIGFPE => "SIGFPE",
+        c::SIGILL => "SIGILL",
+        _ => return None,
+    })
 }
 
 pub(super) struct Executed {
@@ -151,16 +182,18 @@ fn run_batch_inner(
             outcome[i] = Some(r);
         }
     }
-    let how = match &exit {
-        Exit::Code(c) => format!("exited with code {c}"),
-        Exit::Other(h) => h.clone(),
-    };
-    for ((item, _), r) in ready.iter().zip(outcome) {
+    let how = exit.how();
+    // A batch that crashed on its own (not one killed from outside) runs the episodes it
+    // did not finish again, each alone in its own process: the one whose input crashes
+    // the stage is found and quarantined by itself, and the others are built.
+    let crashed = matches!(exit, Exit::Signal(s) if crash_name(s).is_some());
+    for ((item, job_path), r) in ready.iter().zip(outcome) {
         let res = match r {
             Some(r) => {
                 let tail = r.message.clone().unwrap_or_else(|| tail_lines(&stderr, 8));
                 finish(store, item, Exit::Code(i32::from(r.exit)), &stderr, tail)
             }
+            None if crashed => run_alone(store, item, job_path),
             None => finish(
                 store,
                 item,
@@ -175,6 +208,22 @@ fn run_batch_inner(
         out.push((item.task, res));
     }
     out
+}
+
+/// Run one job of a crashed batch again in a process of its own, from empty output
+/// folders (the batch may have left some of its files there).
+fn run_alone(store: &Store, item: &WorkItem, job_path: &Path) -> Result<Executed, String> {
+    let io = |p: &Path, e: std::io::Error| format!("{}: {e}", p.display());
+    for dir in item.job.outputs.values() {
+        let _ = fs::remove_dir_all(dir);
+        fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+    }
+    let _ = fs::remove_file(&item.job.report);
+    let log_path = item.tmp.join("stderr.log");
+    let status = spawn(item, job_path, &log_path)?;
+    let stderr = fs::read_to_string(&log_path).unwrap_or_default();
+    let tail = tail_lines(&stderr, 8);
+    finish(store, item, status, &stderr, tail)
 }
 
 /// Check what a finished job wrote and commit it by its exit (`stderr`: its log, kept
@@ -243,6 +292,34 @@ fn finish(
             keep_log();
             record(store, item, TaskStatus::Quarantined, Ports::new(), report).map_err(with_disk)
         }
+        // A stage that crashes on one episode, alone in its process, crashes on that
+        // episode's input: quarantined (named by the signal), the rebuild goes on. What it
+        // wrote is dropped; its log is kept.
+        Exit::Signal(sig)
+            if let (Some(name), Some(episode)) = (crash_name(sig), &item.job.episode) =>
+        {
+            keep_log();
+            let report = StageReport {
+                quarantined: vec![QuarantineItem {
+                    item: episode.clone(),
+                    file: None,
+                    frame: None,
+                    reason: format!(
+                        "the stage crashed ({name}) on this episode, alone in its own process: \
+                         a native library (the HDF5 C library, a codec) failed on its input, \
+                         or the stage has a bug; its log is logs/{}{}",
+                        item.log_name.display(),
+                        if tail.is_empty() {
+                            String::new()
+                        } else {
+                            format!(": {tail}")
+                        }
+                    ),
+                }],
+                ..StageReport::default()
+            };
+            record(store, item, TaskStatus::Quarantined, Ports::new(), report).map_err(with_disk)
+        }
         exit => {
             let log = keep_log();
             Err(format!(
@@ -251,10 +328,7 @@ fn finish(
                     .file_name()
                     .unwrap_or_default()
                     .to_string_lossy(),
-                match exit {
-                    Exit::Code(c) => format!("exited with code {c}"),
-                    Exit::Other(how) => how,
-                },
+                exit.how(),
                 log.display(),
                 if tail.is_empty() { "" } else { ": " },
                 tail,
@@ -338,9 +412,11 @@ fn spawn_cmd(
     let status = cmd
         .status()
         .map_err(|e| format!("cannot start {}: {e}", item.binary.display()))?;
-    Ok(match status.code() {
-        Some(c) => Exit::Code(c),
-        None => Exit::Other("was killed by a signal".into()),
+    use std::os::unix::process::ExitStatusExt;
+    Ok(match (status.code(), status.signal()) {
+        (Some(c), _) => Exit::Code(c),
+        (None, Some(s)) => Exit::Signal(s),
+        (None, None) => Exit::Other("ended without an exit code or a signal".into()),
     })
 }
 

@@ -68,6 +68,11 @@ fn main() -> ExitCode {
             if line.is_empty() {
                 continue;
             }
+            if line == "ABORT" {
+                // What a native library does on input it cannot handle (libhdf5's failed
+                // assertions, an allocation that failed): the process ends on SIGABRT.
+                std::process::abort();
+            }
             if line == "CRASH" {
                 return Err(StageError::internal("asked to crash"));
             }
