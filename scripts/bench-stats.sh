@@ -11,13 +11,22 @@
 #    beside them: it holds the DAG's index (ids, digests, the lock), not episode data.
 #
 #   bash scripts/bench-stats.sh [N1 N2]
+#   SYNTH_CONFIG=scripts/bench-long-episodes.toml bash scripts/bench-stats.sh 200 2000
+#       # synth's distributions overridden: human episodes of ~200–400 frames (issue 20's
+#       # 2,000-episode set) instead of ~66
+#
+# "cold" is the whole PH2D HDF5 → canonical episodes → statistics path (ingest at
+# --jobs 2, episode-stats at --jobs 1, the stats reduce) against the reference's loop;
+# "stats alone" is the reduce by itself (what a changed stats parameter reruns).
 #
 # Peaks are the largest process of the run (`/usr/bin/time -v` over the pipeline and its
 # stage processes). Ingest (PH2D → canonical episodes) runs first and is reported apart.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-/tmp/venv-h5/bin/python}
-B=target/bench-stats
+B=target/bench-stats${SYNTH_CONFIG:+-$(basename "$SYNTH_CONFIG" .toml)}
+synth_cfg=()
+[ -n "${SYNTH_CONFIG:-}" ] && synth_cfg=(--config "$SYNTH_CONFIG")
 N1=${1:-1000}; N2=${2:-10000}
 cargo build --release -q --locked -p pipeline -p ingest-human -p episode-stats -p stats -p shard -p slow -p synth
 # Stage processes run through a wrapper that records each one's peak RSS (KiB), so the
@@ -30,12 +39,12 @@ done
 maxrss() { sort -n "$W/$1.rss" | tail -1; }  # KiB
 peak() { awk '/Maximum resident set size/ {print $6}' "$1"; }  # KiB
 wall() { awk '/Elapsed \(wall clock\)/ {n=split($8,a,":"); s=0; for(i=1;i<=n;i++) s=s*60+a[i]; print s}' "$1"; }
-echo "| episodes | frames | ingest s | episode-stats s | stats (reduce) s | shard s | slow s | ours frames/s | ingest process peak MiB | slow process peak MiB | episode-stats process peak MiB | stats process peak MiB | shard process peak MiB | orchestrator peak MiB (stats run) | ref s | ref frames/s | ref peak MiB |"
-echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+echo "| episodes | frames | ingest s | episode-stats s | stats (reduce) s | shard s | slow s | ours frames/s | ingest process peak MiB | slow process peak MiB | episode-stats process peak MiB | stats process peak MiB | shard process peak MiB | orchestrator peak MiB (stats run) | ref s | ref frames/s | ref peak MiB | cold (ingest + episode-stats + stats) s | cold vs ref | stats alone vs ref |"
+echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 : > $B/peaks.tsv
 for N in $N1 $N2; do
   D=$B/n$N
-  [ -d $D/data/ph2d ] || target/debug/synth generate --out $D/data --ph2d-numeric --human "$N" --robot $((N / 20)) >/dev/null 2>&1
+  [ -d $D/data/ph2d ] || target/release/synth generate "${synth_cfg[@]}" --out $D/data --ph2d-numeric --human "$N" --robot $((N / 20)) >/dev/null 2>&1
   cat > $D/m.toml <<TOML
 schema = "hp.manifest/1"
 [pipeline]
@@ -80,7 +89,9 @@ ing, mt, st, sh, sl = (float(x) for x in sys.argv[2:7])
 ip, slp, mp, sp, shp, pp = (f"{int(x) / 1024:.1f}" for x in sys.argv[7:13])
 ref, rp = json.load(open(sys.argv[13])), f"{int(sys.argv[14]) / 1024:.0f}"
 f = ref["frames"]
-print(f"| {n} | {f} | {ing:.1f} | {mt:.1f} | {st:.1f} | {sh:.1f} | {sl:.1f} | {f/(mt+st):.0f} | {ip} | {slp} | {mp} | {sp} | {shp} | {pp} | {ref['seconds']:.1f} | {f/ref['seconds']:.0f} | {rp} |")
+cold, rs = ing + mt + st, ref["seconds"]
+ratio = lambda ours: f"{rs / ours:.2f}x faster" if ours <= rs else f"{ours / rs:.2f}x slower"
+print(f"| {n} | {f} | {ing:.1f} | {mt:.1f} | {st:.1f} | {sh:.1f} | {sl:.1f} | {f/(mt+st):.0f} | {ip} | {slp} | {mp} | {sp} | {shp} | {pp} | {rs:.1f} | {f/rs:.0f} | {rp} | {cold:.1f} | {ratio(cold)} | {ratio(st)} |")
 PY
 done
 echo "(episode-stats per episode + the stats reduce, whole pipeline runs, --jobs 1; process peaks (RSS) from the wrapper; orchestrator = the pipeline process of the stats run; ref: loop time of h5py + numpy, peak of its process)"

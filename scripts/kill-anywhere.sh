@@ -9,14 +9,21 @@
 #   BIN=target/release bash scripts/kill-anywhere.sh  # stage binaries (default target/debug)
 #   EXECUTOR=slurm bash scripts/kill-anywhere.sh      # the killed runs on Slurm (SLURM_CONF
 #                                                     # set: eval "$(bash scripts/slurm-up.sh)")
+#   CLEAN=target/synth-check bash scripts/kill-anywhere.sh 3   # reuse a finished clean run
+#
+# CLEAN names a project folder laid out as scripts/test.sh's demo makes it (synth's world
+# with seed 11, manifests/demo.toml, its build/ a finished run of the same binaries): the
+# killed copy is made from it without its build folders, and the clean run is not redone
+# (CI's reduced count saves a demo run this way). Outputs hold no path of the machine, so
+# a clean run in another folder compares as well as one made here.
 #
 # On Slurm a stage process is a job's (slurmstepd's child, not pipeline's): a stage kill
 # SIGKILLs a seeded random running one of this build's jobs (the job fails, pipeline
 # submits it again), and a pipeline kill leaves its jobs running for the next run to
 # reattach to. The clean run is always local, so the comparison is also local vs Slurm.
 #
-# The kills are chained: run, kill at a random moment (0.5 s up to the clean run's length),
-# run again, …, so they fall across all stages as the build advances; a run that finishes
+# The kills are chained: run, kill at a random moment (0.5 s up to what is left of the
+# clean run's length once the chain's earlier runs are counted), run again, …, so they fall across all stages as the build advances; a run that finishes
 # before its kill completes the chain: it is compared with the clean run and the next kill
 # starts a new chain from an empty build root. Odd kills hit `pipeline`, even kills one
 # of its stage processes (pipeline then records a failed task and goes on; the next run
@@ -39,19 +46,31 @@ work=target/kill-anywhere
 [ -x "$py" ] || { echo "kill-anywhere: needs the venv of scripts/test.sh ($py)" >&2; exit 1; }
 rm -rf "$work"
 mkdir -p "$work"
-# One world, two project folders (clean/ and killed/) that see it alike.
-"$bin/synth" generate --out "$work/clean" --human 2 --robot 1 --test 1 --seed 11 >/dev/null
-"$py" scripts/synth_convert_ros.py "$work/clean" >/dev/null
-mkdir -p "$work/clean/manifests"
-sed 's|data/synth/|./|' manifests/demo.toml > "$work/clean/manifests/demo.toml"
-bash scripts/tiny-dinov2.sh "$work/clean/data/dinov2-tiny"
-cp -a "$work/clean" "$work/killed"
-
 run() { "$bin/pipeline" -m "$1/manifests/demo.toml" run --stage-dir "$bin" "${@:2}"; }
-start=$SECONDS
-run "$work/clean" >"$work/clean.log" 2>&1 || { tail -20 "$work/clean.log"; exit 1; }
-clean_s=$((SECONDS - start))
-echo "kill-anywhere: clean run ${clean_s} s"
+if [ -n "${CLEAN:-}" ]; then
+  clean=$CLEAN
+  [ -f "$clean/build/reports/last-run.json" ] && [ -f "$clean/build/pipeline.lock" ] ||
+    { echo "kill-anywhere: CLEAN=$clean holds no finished run (build/reports/last-run.json)" >&2; exit 1; }
+  mkdir -p "$work/killed"
+  (cd "$clean" && find . -mindepth 1 -maxdepth 1 ! -name 'build' ! -name 'build-*' -print0 |
+    xargs -0 -I{} cp -a {} "$OLDPWD/$work/killed/")
+  clean_s=$(python3 -c 'import json,sys; print(round(json.load(open(sys.argv[1]))["duration_s"]))' \
+    "$clean/build/reports/last-run.json")
+  echo "kill-anywhere: the clean run of $clean (${clean_s} s)"
+else
+  clean=$work/clean
+  # One world, two project folders (clean/ and killed/) that see it alike.
+  "$bin/synth" generate --out "$clean" --human 2 --robot 1 --test 1 --seed 11 >/dev/null
+  "$py" scripts/synth_convert_ros.py "$clean" >/dev/null
+  mkdir -p "$clean/manifests"
+  sed 's|data/synth/|./|' manifests/demo.toml > "$clean/manifests/demo.toml"
+  bash scripts/tiny-dinov2.sh "$clean/data/dinov2-tiny"
+  cp -a "$clean" "$work/killed"
+  start=$SECONDS
+  run "$clean" >"$work/clean.log" 2>&1 || { tail -20 "$work/clean.log"; exit 1; }
+  clean_s=$((SECONDS - start))
+  echo "kill-anywhere: clean run ${clean_s} s"
+fi
 
 sums() {
   (cd "$1/build/out" && find -L . -type f ! -name '*.rrd' -print0 | sort -z | xargs -0 sha256sum)
@@ -66,15 +85,15 @@ compare() {
   fi
   # The lock too, but for the digests of the `recordings` outputs: they hash the .rrd
   # files (ARCHITECTURE.md invariant 7's one exception), and nothing consumes them.
-  if ! diff -q <(grep -v '"recordings": "' "$work/clean/build/pipeline.lock") \
+  if ! diff -q <(grep -v '"recordings": "' "$clean/build/pipeline.lock") \
       <(grep -v '"recordings": "' "$work/killed/build/pipeline.lock") >/dev/null; then
     echo "kill-anywhere: FAIL: the lock files differ" >&2
-    diff "$work/clean/build/pipeline.lock" "$work/killed/build/pipeline.lock" | head -20 >&2
+    diff "$clean/build/pipeline.lock" "$work/killed/build/pipeline.lock" | head -20 >&2
     exit 1
   fi
   chains=$((chains + 1))
 }
-sums "$work/clean" >"$work/clean.sums"
+sums "$clean" >"$work/clean.sums"
 files=$(wc -l <"$work/clean.sums")
 clean_ms=$((clean_s * 1000))
 [ "$clean_ms" -gt 1000 ] || clean_ms=1000
@@ -82,8 +101,11 @@ RANDOM=$seed
 killed_pipeline=0
 killed_stage=0
 chains=0
+chain_ms=0  # how long the current chain's killed runs had run
 for k in $(seq 1 "$kills"); do
-  delay_ms=$((500 + (RANDOM * 32768 + RANDOM) % clean_ms))
+  left_ms=$((clean_ms - chain_ms))
+  [ "$left_ms" -gt 1000 ] || left_ms=1000
+  delay_ms=$((500 + (RANDOM * 32768 + RANDOM) % left_ms))
   # Started directly (not through `run`, a function, which `&` would wrap in a subshell)
   # so that $! is pipeline itself.
   "$bin/pipeline" -m "$work/killed/manifests/demo.toml" run --stage-dir "$bin" "${exec_args[@]}" \
@@ -95,6 +117,7 @@ for k in $(seq 1 "$kills"); do
     compare
     echo "kill $k: the run finished before ${delay_ms} ms: chain ${chains} byte-identical; a new chain from an empty build root"
     rm -rf "$work/killed/build"
+    chain_ms=0
     continue
   fi
   if [ $((k % 2)) = 1 ]; then
@@ -124,6 +147,7 @@ for k in $(seq 1 "$kills"); do
     fi
   fi
   wait "$pid" 2>/dev/null || true
+  chain_ms=$((chain_ms + delay_ms))
   # What the build had reached: the tasks with a run record (the lock file is written
   # only when a run ends).
   done_tasks=$(find "$work/killed/build/.hp/runs" -name '*.json' 2>/dev/null | wc -l)

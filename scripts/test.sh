@@ -84,6 +84,12 @@ $lerobot_py scripts/check_lerobot.py target/synth-check/build/out/export-lerobot
 target/py-check/bin/python scripts/check_rrd.py target/synth-check/build/out/visualize/recordings
 target/py-check/bin/python scripts/check_rrd.py target/synth-check/build/out/visualize-eval/recordings
 phase "demo and its checks"
+# Kill anywhere, reduced (the full 20 kills: scripts/kill-anywhere.sh alone): 3 SIGKILLs
+# (pipeline, a stage process, pipeline) at moments seeded by the commit, each rerun, and
+# every output and the lock compared with the demo's clean run above.
+kill_seed=$((16#$(git rev-parse --short=6 HEAD 2>/dev/null || echo 1)))
+CLEAN=target/synth-check bash scripts/kill-anywhere.sh 3 "$kill_seed"
+phase "kill anywhere"
 # The Slurm executor on a real single-node cluster (slurmctld + slurmd + munged from
 # Debian, on loopback; installed and started by scripts/slurm-up.sh, stopped after): its
 # integration tests (byte-identical to local, retries, Ctrl-C, reattach), then the demo's
@@ -92,6 +98,9 @@ eval "$(bash scripts/slurm-up.sh)"
 trap 'bash scripts/slurm-down.sh' EXIT
 cargo test --locked -p tests -- --ignored slurm::
 bash scripts/slurm-demo-check.sh target/synth-check target/debug
+# And killed on the cluster: a pipeline kill (its jobs go on, the rerun reattaches) and a
+# kill of a job's stage process (the job fails and is submitted again).
+CLEAN=target/synth-check EXECUTOR=slurm bash scripts/kill-anywhere.sh 2 "$kill_seed"
 bash scripts/slurm-down.sh
 trap - EXIT
 phase "slurm"
