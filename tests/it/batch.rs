@@ -9,7 +9,7 @@ use crate::support::{CHAIN, Case, bin_dir};
 /// A folder of wrappers for the two test stages that log every invocation's arguments
 /// (one line per process, to `$HP_INVOCATIONS`) before running the real binary. One
 /// folder for every case: the lock records a stage binary's digest.
-fn counting_stages() -> std::path::PathBuf {
+pub(crate) fn counting_stages() -> std::path::PathBuf {
     let dir = Case::new("batch-wrappers").dir;
     for s in ["hp-test-map", "hp-test-reduce"] {
         let w = dir.join(s);
@@ -28,7 +28,7 @@ fn counting_stages() -> std::path::PathBuf {
     dir
 }
 
-fn processes(case: &Case, how: &str) -> usize {
+pub(crate) fn processes(case: &Case, how: &str) -> usize {
     std::fs::read_to_string(case.dir.join("invocations.log"))
         .unwrap_or_default()
         .lines()

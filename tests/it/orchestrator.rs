@@ -418,6 +418,12 @@ fn bad_manifests_exit_1_naming_the_file_and_line() {
             "`slurm.partition` = \"gpu a100\": one word",
         ),
         (
+            "Slurm batches of no episode",
+            format!("{base}\n[slurm]\nbatch = 0\n"),
+            23,
+            "`slurm.batch` must be at least 1",
+        ),
+        (
             "a stage's Slurm table with no CPU",
             base.replace(
                 "params = { factor = 2 }",

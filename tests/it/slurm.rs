@@ -13,8 +13,13 @@ use crate::support::{CHAIN, Case};
 
 const NEEDS: &str = "needs a Slurm cluster: scripts/slurm-up.sh, then `cargo test -- --ignored slurm::` (scripts/test.sh does both)";
 
-/// CHAIN with Slurm resources: the defaults, and a stage of its own asking for 2 CPUs.
+/// CHAIN with Slurm resources: the defaults, and a stage of its own asking for 2 CPUs;
+/// one job per task (`[slurm] batch = 1`; [`chain_in_batches`] for batch jobs).
 fn chain_on_slurm(extra_double_params: &str) -> String {
+    format!("{}batch = 1\n", chain_with_slurm(extra_double_params))
+}
+
+fn chain_with_slurm(extra_double_params: &str) -> String {
     let m = CHAIN.replace(
         "params = { factor = 2 }",
         &format!(
@@ -278,6 +283,147 @@ fn a_killed_orchestrator_reattaches_to_its_jobs_instead_of_resubmitting() {
         all.len(),
         3,
         "one job per `double` task, none submitted again: {all:?}"
+    );
+    assert!(all.iter().all(|(_, st, _)| st == "COMPLETED"), "{all:?}");
+    assert_eq!(clean.outputs(), case.outputs());
+    assert!(slurm_dir_is_empty(&case));
+}
+
+/// CHAIN on Slurm with `[slurm] batch = 4`: map tasks go four episodes to a job.
+fn chain_in_batches(extra_double_params: &str) -> String {
+    format!("{}batch = 4\n", chain_with_slurm(extra_double_params))
+}
+
+#[test]
+#[ignore = "needs a Slurm cluster: scripts/slurm-up.sh, then `cargo test -- --ignored slurm::` (scripts/test.sh does both)"]
+fn slurm_batches_run_many_episodes_per_job_and_equal_a_local_run() {
+    cluster();
+    let local = Case::new("slurm-batch-local");
+    let remote = Case::new("slurm-batch-slurm");
+    for c in [&local, &remote] {
+        c.episodes(10);
+        c.manifest(&chain_in_batches(""));
+    }
+    local.pipeline(&["run"]).ok();
+    let stages = crate::batch::counting_stages();
+    let run = remote
+        .command(&["run", "--executor", "slurm"])
+        .env("PIPELINE_STAGE_PATH", &stages)
+        .env("HP_INVOCATIONS", remote.dir.join("invocations.log"))
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    // 10 episodes at 4 per job: 3 batch jobs for `double`, 3 for `plus` (whatever
+    // finished together), and the reduction's one job.
+    assert_eq!(crate::batch::processes(&remote, "run --batch"), 6);
+    assert_eq!(crate::batch::processes(&remote, "run --job"), 1);
+    let r = remote.report();
+    assert_eq!(r.ran_cached("double"), (10, 0));
+    assert_eq!(r.ran_cached("plus"), (10, 0));
+    // The wrappers are other binaries than the local run's: the lock's `binary` digests
+    // differ, everything else is equal.
+    let built = |c: &Case| {
+        let mut o = c.outputs();
+        o.remove("pipeline.lock");
+        o
+    };
+    assert!(built(&local) == built(&remote), "outputs differ");
+    assert!(slurm_dir_is_empty(&remote), "work folders left behind");
+}
+
+#[test]
+#[ignore = "needs a Slurm cluster: scripts/slurm-up.sh, then `cargo test -- --ignored slurm::` (scripts/test.sh does both)"]
+fn a_slurm_batch_retries_only_its_failed_episodes() {
+    cluster();
+    let case = Case::new("slurm-batch-retry");
+    let flaky = case.dir.join("flaky-memory");
+    std::fs::create_dir_all(&flaky).unwrap();
+    case.episodes(4);
+    case.write("raw/ep_1.txt", "1\nFLAKY\n2\n");
+    case.write("raw/ep_2.txt", "CRASH\n");
+    case.manifest(&chain_in_batches(""));
+    let run = case
+        .command(&["run", "--executor", "slurm"])
+        .env("HP_TEST_FLAKY_DIR", &flaky)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(run.status.code(), Some(2), "{stderr}");
+    assert!(
+        stderr.contains("2 of its 4 tasks not done: submitting them again"),
+        "{stderr}"
+    );
+    let r = case.report();
+    assert!(flaky.join("ep_1").exists());
+    assert_eq!(r.count("double", "failed"), 1, "{stderr}");
+    assert_eq!(r.ran_cached("plus"), (3, 0));
+    assert_eq!(
+        case.read("build/out/plus/episodes/ep_1/values.txt"),
+        "3\n5\n"
+    );
+    assert_eq!(r.0["failures"][0]["episode"], "ep_2");
+    let log = case.read("build/logs/double/ep_2.log");
+    assert!(
+        log.contains("slurm attempt 1 of 2 (a batch of 4)")
+            && log.contains("slurm attempt 2 of 2 (a batch of 2)"),
+        "{log}"
+    );
+    assert_eq!(log.matches("asked to crash").count(), 2, "{log}");
+    assert!(slurm_dir_is_empty(&case));
+}
+
+#[test]
+#[ignore = "needs a Slurm cluster: scripts/slurm-up.sh, then `cargo test -- --ignored slurm::` (scripts/test.sh does both)"]
+fn a_killed_orchestrator_reattaches_to_its_batch_jobs() {
+    cluster();
+    let clean = Case::new("slurm-batch-reattach-clean");
+    let case = Case::new("slurm-batch-reattach");
+    for c in [&clean, &case] {
+        c.episodes(3);
+        c.manifest(&chain_in_batches(", sleep_ms = 3000"));
+    }
+    clean.pipeline(&["run"]).ok();
+    let mut child = case
+        .command(&["run", "--executor", "slurm"])
+        .spawn()
+        .unwrap();
+    // Three tasks' state files, all naming the one batch job.
+    let mut first = Vec::new();
+    wait_for(
+        "the batch job named by 3 tasks",
+        Duration::from_secs(60),
+        || {
+            first = job_ids(&case);
+            first.len() == 3
+        },
+    );
+    child.kill().unwrap();
+    child.wait().unwrap();
+    first.dedup();
+    assert_eq!(
+        first.len(),
+        1,
+        "one batch job for the 3 episodes: {first:?}"
+    );
+    let names: Vec<String> = job_states(&first)
+        .into_iter()
+        .map(|(_, _, name)| name)
+        .collect();
+    let r = case.pipeline(&["run", "--executor", "slurm"]).ok();
+    assert!(
+        r.stderr.contains("reattached to slurm batch job"),
+        "{}",
+        r.stderr
+    );
+    let all = jobs_named(&names);
+    assert_eq!(
+        all.len(),
+        1,
+        "the batch job was not submitted again: {all:?}"
     );
     assert!(all.iter().all(|(_, st, _)| st == "COMPLETED"), "{all:?}");
     assert_eq!(clean.outputs(), case.outputs());

@@ -86,6 +86,7 @@ struct RawSlurm {
     cpus: Option<u32>,
     retries: Option<u32>,
     max_jobs: Option<u32>,
+    batch: Option<u32>,
 }
 
 /// What one stage's Slurm jobs ask for (`[slurm]` defaults, a stage's `slurm = {…}`
@@ -129,6 +130,9 @@ pub struct SlurmConfig {
     pub retries: u32,
     /// Jobs submitted at once (the default of `--jobs` with `--executor slurm`). Default 32.
     pub max_jobs: u32,
+    /// Episodes per job for map stages (one `run --batch` process per job). Default 16;
+    /// 1: one job per task.
+    pub batch: u32,
 }
 
 impl Default for SlurmConfig {
@@ -137,6 +141,7 @@ impl Default for SlurmConfig {
             defaults: SlurmResources::default(),
             retries: 2,
             max_jobs: 32,
+            batch: 16,
         }
     }
 }
@@ -380,10 +385,14 @@ impl Manifest {
                     },
                     retries: r.retries.unwrap_or(d.retries),
                     max_jobs: r.max_jobs.unwrap_or(d.max_jobs),
+                    batch: r.batch.unwrap_or(d.batch),
                 };
                 check_slurm(&c.defaults).map_err(|m| source.error(sp.span(), m))?;
                 if c.max_jobs == 0 {
                     return Err(source.error(sp.span(), "`slurm.max_jobs` must be at least 1"));
+                }
+                if c.batch == 0 {
+                    return Err(source.error(sp.span(), "`slurm.batch` must be at least 1"));
                 }
                 c
             }

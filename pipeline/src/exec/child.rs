@@ -118,7 +118,10 @@ pub(super) fn run_batch(
 ) -> Vec<(usize, Result<Executed, String>)> {
     let first = &items[0];
     let dir = store.tmp_dir(&first.key);
-    let r = run_batch_inner(&dir, store, &items);
+    let r = match &first.slurm {
+        None => run_batch_inner(&dir, store, &items),
+        Some((res, cfg)) => run_batch_slurm(store, &items, res, cfg),
+    };
     let _ = fs::remove_dir_all(&dir);
     for item in &items {
         let _ = fs::remove_dir_all(&item.tmp);
@@ -203,6 +206,66 @@ fn run_batch_inner(
                 )),
                 &stderr,
                 tail_lines(&stderr, 8),
+            ),
+        };
+        out.push((item.task, res));
+    }
+    out
+}
+
+/// A batch on the cluster: each task's work files (or those a killed run left, with the
+/// batch job it was in), the batch jobs (`slurm::run_batch`), then each task committed
+/// by its own result as locally.
+fn run_batch_slurm(
+    store: &Store,
+    items: &[WorkItem],
+    res: &SlurmResources,
+    cfg: &SlurmRun,
+) -> Vec<(usize, Result<Executed, String>)> {
+    let mut out = Vec::new();
+    let mut ready: Vec<(&WorkItem, PathBuf)> = Vec::new();
+    for item in items {
+        let job = match slurm::claim(item, cfg) {
+            Ok(true) => Ok(item.tmp.join("job.json")),
+            Ok(false) => write_work_files(item),
+            Err(e) => Err(e),
+        };
+        match job {
+            Ok(p) => ready.push((item, p)),
+            Err(e) => out.push((item.task, Err(e))),
+        }
+    }
+    if ready.is_empty() {
+        return out;
+    }
+    let done = match slurm::run_batch(&ready, res, cfg) {
+        Ok(d) => d,
+        Err(e) => {
+            for (item, _) in &ready {
+                out.push((item.task, Err(e.clone())));
+            }
+            return out;
+        }
+    };
+    let n = ready.len();
+    for ((item, _), r) in ready.iter().zip(done.results) {
+        let res = match r {
+            Some(r) => {
+                let tail = r
+                    .message
+                    .clone()
+                    .unwrap_or_else(|| tail_lines(&done.log, 8));
+                finish(store, item, Exit::Code(i32::from(r.exit)), &done.log, tail)
+            }
+            None => finish(
+                store,
+                item,
+                Exit::Other(format!(
+                    "{} before this episode of its batch of {n} finished",
+                    done.how
+                )),
+                &done.log,
+                tail_lines(&done.log, 8),
             ),
         };
         out.push((item.task, res));

@@ -85,6 +85,14 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
         tasks: graph.tasks,
         dry_jobs: Vec::new(),
     };
+    if let Some(cfg) = &opts.slurm
+        && opts.mode == Mode::Run
+    {
+        let n = slurm::cancel_orphans(cfg).map_err(anyhow::Error::msg)?;
+        if n > 0 {
+            tracing::info!("cancelled {n} held Slurm jobs a killed run left unnamed");
+        }
+    }
     sched.run()?;
     if opts.slurm.is_some() {
         // A killed run's jobs that this run did not reattach to (their tasks were not

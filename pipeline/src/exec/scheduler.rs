@@ -139,15 +139,22 @@ impl Scheduler<'_> {
 
     /// The ready work as batches: a map stage's tasks go into processes of at most its
     /// `batch` episodes, but into no fewer processes than there are idle workers (so a
-    /// few ready episodes still spread over the cores); everything else, and every task
-    /// of a Slurm run (one job per task for now), goes alone.
+    /// few ready episodes still spread over the cores); everything else goes alone. On
+    /// Slurm the size is `[slurm] batch` (default 16; 1: one job per task), and the batches
+    /// are full ones: a job's start costs far more than a local process's, and the
+    /// cluster, not this machine's cores, runs them side by side.
     fn pack(&self, items: Vec<WorkItem>, idle: usize) -> Vec<Vec<WorkItem>> {
+        let slurm_batch = self
+            .opts
+            .slurm
+            .as_ref()
+            .map(|_| self.plan.manifest.slurm.batch);
+        let batch_of = |s: usize| slurm_batch.unwrap_or(self.plan.stages[s].batch);
         let mut by_stage: BTreeMap<usize, Vec<WorkItem>> = BTreeMap::new();
         let mut out = Vec::new();
         for item in items {
             let s = self.tasks[item.task].stage;
-            let batch = self.plan.stages[s].batch;
-            if self.opts.slurm.is_some() || self.tasks[item.task].ep.is_none() || batch <= 1 {
+            if self.tasks[item.task].ep.is_none() || batch_of(s) <= 1 {
                 out.push(vec![item]);
             } else {
                 by_stage.entry(s).or_default().push(item);
@@ -155,8 +162,12 @@ impl Scheduler<'_> {
         }
         for (s, items) in by_stage {
             let n = items.len();
-            let batch = self.plan.stages[s].batch.max(1) as usize;
-            let groups = n.div_ceil(batch).max(idle.min(n)).max(1);
+            let batch = batch_of(s).max(1) as usize;
+            let groups = if slurm_batch.is_some() {
+                n.div_ceil(batch)
+            } else {
+                n.div_ceil(batch).max(idle.min(n)).max(1)
+            };
             let size = n.div_ceil(groups);
             let mut it = items.into_iter().peekable();
             while it.peek().is_some() {

@@ -66,6 +66,16 @@ pub struct SlurmRun {
 struct State {
     job: u64,
     attempt: u32,
+    /// A batch job's: its folder (a name in the Slurm work folder) and this task's
+    /// index among its jobs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    batch: Option<BatchRef>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct BatchRef {
+    dir: String,
+    index: usize,
 }
 
 pub(super) const STATE_FILE: &str = "slurm.json";
@@ -111,9 +121,21 @@ pub(super) fn run(
                     .map_err(|e| format!("{}: {e}", log_path.display()))?;
                 let _ = writeln!(log, "pipeline: slurm attempt {attempt} of {total}");
                 drop(log);
-                let id = submit(item, res, &name, job_path, log_path)?;
-                let st =
-                    serde_json::to_vec(&State { job: id, attempt }).map_err(|e| e.to_string())?;
+                let id = submit(
+                    item,
+                    res,
+                    &name,
+                    &item.tmp,
+                    &["run", "--job"],
+                    job_path,
+                    log_path,
+                )?;
+                let st = serde_json::to_vec(&State {
+                    job: id,
+                    attempt,
+                    batch: None,
+                })
+                .map_err(|e| e.to_string())?;
                 fs::write(&state_path, st).map_err(|e| format!("{}: {e}", state_path.display()))?;
                 release(id)?;
                 id
@@ -188,12 +210,14 @@ fn sh_quote(p: &Path) -> String {
     format!("'{}'", p.to_string_lossy().replace('\'', r"'\''"))
 }
 
-/// `sbatch --hold` (released once the folder names the job): the stage's own command,
-/// stderr appended to the task's log.
+/// `sbatch --hold` (released once the folder names the job): the stage's own command
+/// (`<binary> <args…> <file>`, run in `dir`), stderr appended to the task's log.
 fn submit(
     item: &WorkItem,
     res: &SlurmResources,
     name: &str,
+    dir: &Path,
+    args: &[&str],
     job_path: &Path,
     log_path: &Path,
 ) -> Result<u64, String> {
@@ -203,7 +227,7 @@ fn submit(
         .arg("--hold")
         .arg(format!("--job-name={name}"))
         .arg("--chdir")
-        .arg(&item.tmp)
+        .arg(dir)
         .arg("--output=/dev/null")
         .arg("--error")
         .arg(log_path)
@@ -225,8 +249,9 @@ fn submit(
         cmd.env("RAYON_NUM_THREADS", cpus.to_string());
     }
     let script = format!(
-        "#!/bin/sh\nexec {} run --job {}\n",
+        "#!/bin/sh\nexec {} {} {}\n",
         sh_quote(&item.binary),
+        args.join(" "),
         sh_quote(job_path)
     );
     cmd.stdin(Stdio::piped())
@@ -418,6 +443,246 @@ fn cancel_and_wait(id: u64) {
             _ => return,
         }
     }
+}
+
+/// What became of a batch's tasks on the cluster: each one's result line (its exit), or
+/// none when no attempt finished it; the batch jobs' logs, every attempt's; and how the
+/// last job ended, for the tasks it did not finish.
+pub(super) struct BatchDone {
+    pub results: Vec<Option<hp_core::BatchResult>>,
+    pub log: String,
+    pub how: String,
+}
+
+/// Run a batch of one map stage's tasks (their work files written, or left by a killed
+/// run) as `run --batch` jobs: first wait for, and take the results of, the batch jobs a
+/// killed run left them in; then submit the tasks not finished (none, one with exit 2)
+/// as one batch job, again up to `[slurm] retries` times. Each task's state file names
+/// its batch job and its index in it, so a rerun reattaches task by task.
+pub(super) fn run_batch(
+    items: &[(&WorkItem, PathBuf)],
+    res: &SlurmResources,
+    cfg: &SlurmRun,
+) -> Result<BatchDone, String> {
+    let n = items.len();
+    let slurm_dir = items[0]
+        .0
+        .tmp
+        .parent()
+        .ok_or("a Slurm work folder has no parent")?
+        .to_path_buf();
+    let total = cfg.retries + 1;
+    let mut results: Vec<Option<hp_core::BatchResult>> = vec![None; n];
+    let mut next_attempt = vec![1u32; n];
+    let mut log = String::new();
+    let mut how = String::from("no batch job ran");
+    // Batch jobs a killed run left these tasks in.
+    let mut left: std::collections::BTreeMap<u64, (String, Vec<(usize, usize)>)> =
+        Default::default();
+    for (i, (item, _)) in items.iter().enumerate() {
+        if let Some(s) = read_state(&item.tmp.join(STATE_FILE)) {
+            next_attempt[i] = s.attempt + 1;
+            match s.batch {
+                Some(b) => left
+                    .entry(s.job)
+                    .or_insert((b.dir, Vec::new()))
+                    .1
+                    .push((i, b.index)),
+                // A job of its own (the manifest's `batch` was 1 then): it starts over.
+                None => cancel_and_wait(s.job),
+            }
+        }
+    }
+    for (job, (dir, members)) in left {
+        let dir = slurm_dir.join(dir);
+        if query(job)?.is_some_and(|s| !s.terminal()) {
+            tracing::info!(
+                "{}: reattached to slurm batch job {job}",
+                items[0].0.job.stage
+            );
+            let end = wait(job)?;
+            how = format!("slurm batch job {job} ended {}", end.state);
+        }
+        let jobs = members
+            .iter()
+            .map(|&(_, index)| index + 1)
+            .max()
+            .unwrap_or(0);
+        let lines = read_results(&dir.join("results.jsonl"), jobs);
+        for (i, index) in members {
+            results[i] = lines.get(index).cloned().flatten();
+        }
+        log.push_str(&fs::read_to_string(dir.join("stderr.log")).unwrap_or_default());
+        // The folder stays until the run's end (`sweep`): the killed run's batch may hold
+        // tasks that this run packed into other batches.
+    }
+    loop {
+        let todo: Vec<usize> = (0..n)
+            .filter(|&i| {
+                results[i].as_ref().is_none_or(|r| r.exit >= 2) && next_attempt[i] <= total
+            })
+            .collect();
+        if todo.is_empty() {
+            break;
+        }
+        if interrupted() {
+            return Err("interrupted (Ctrl-C): not run".into());
+        }
+        let attempt = todo.iter().map(|&i| next_attempt[i]).max().unwrap_or(1);
+        let first = items[todo[0]].0;
+        let key16 = &first.key.to_hex()[..16];
+        // Never the folder of a batch a killed run left: its first task would have a
+        // state file, so this attempt's number is past the one that folder is named by.
+        let dir_name = format!("batch-{key16}-{attempt}");
+        let dir = slurm_dir.join(&dir_name);
+        let r = batch_attempt(items, &todo, res, cfg, &dir, &dir_name, attempt);
+        let _ = fs::remove_dir_all(&dir);
+        let (id, end, lines, text) = r?;
+        how = format!(
+            "slurm batch job {id} (attempt {attempt} of {total}) ended {}{}",
+            end.state,
+            if end.signal != 0 {
+                format!(", signal {}", end.signal)
+            } else {
+                format!(", exit code {}", end.code)
+            }
+        );
+        for (index, &i) in todo.iter().enumerate() {
+            results[i] = lines.get(index).cloned().flatten();
+            next_attempt[i] += 1;
+        }
+        log.push_str(&text);
+        let unfinished = todo
+            .iter()
+            .filter(|&&i| results[i].as_ref().is_none_or(|r| r.exit >= 2))
+            .count();
+        if unfinished > 0 && todo.iter().any(|&i| next_attempt[i] <= total) {
+            tracing::warn!(
+                "{}: {how}; {unfinished} of its {} tasks not done: submitting them again",
+                first.job.stage,
+                todo.len()
+            );
+        }
+    }
+    Ok(BatchDone { results, log, how })
+}
+
+type AttemptEnd = (u64, JobState, Vec<Option<hp_core::BatchResult>>, String);
+
+/// One batch job in `dir` for the tasks `todo` of `items`: submitted held, named in each
+/// task's state file, released, waited for; its result lines and log.
+fn batch_attempt(
+    items: &[(&WorkItem, PathBuf)],
+    todo: &[usize],
+    res: &SlurmResources,
+    cfg: &SlurmRun,
+    dir: &Path,
+    dir_name: &str,
+    attempt: u32,
+) -> Result<AttemptEnd, String> {
+    let total = cfg.retries + 1;
+    let first = items[todo[0]].0;
+    let key16 = &first.key.to_hex()[..16];
+    {
+        let io = |p: &Path, e: std::io::Error| format!("{}: {e}", p.display());
+        let _ = fs::remove_dir_all(dir);
+        fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+        let results_path = dir.join("results.jsonl");
+        let batch = hp_core::JobBatch {
+            schema: hp_core::schema::JOB_BATCH.to_string(),
+            jobs: todo.iter().map(|&i| items[i].1.clone()).collect(),
+            results: results_path.clone(),
+        };
+        let batch_path = dir.join("batch.json");
+        fs::write(
+            &batch_path,
+            serde_json::to_vec_pretty(&batch).map_err(|e| e.to_string())?,
+        )
+        .map_err(|e| io(&batch_path, e))?;
+        for &i in todo {
+            reset_outputs(items[i].0)?;
+        }
+        let log_path = dir.join("stderr.log");
+        fs::write(
+            &log_path,
+            format!(
+                "pipeline: slurm attempt {attempt} of {total} (a batch of {})\n",
+                todo.len()
+            ),
+        )
+        .map_err(|e| io(&log_path, e))?;
+        let name = format!("hp-{}-b{key16}", cfg.root_tag);
+        let id = submit(
+            first,
+            res,
+            &name,
+            dir,
+            &["run", "--batch"],
+            &batch_path,
+            &log_path,
+        )?;
+        for (index, &i) in todo.iter().enumerate() {
+            let st = serde_json::to_vec(&State {
+                job: id,
+                attempt,
+                batch: Some(BatchRef {
+                    dir: dir_name.to_string(),
+                    index,
+                }),
+            })
+            .map_err(|e| e.to_string())?;
+            let p = items[i].0.tmp.join(STATE_FILE);
+            if let Err(e) = fs::write(&p, st) {
+                cancel(id);
+                return Err(io(&p, e));
+            }
+        }
+        release(id)?;
+        let end = wait(id)?;
+        let lines = read_results(&results_path, todo.len());
+        let text = fs::read_to_string(&log_path).unwrap_or_default();
+        Ok((id, end, lines, text))
+    }
+}
+
+/// A batch job's result lines by index, for its `n` jobs (a line that does not parse or
+/// names no job is dropped: that task then counts as not finished).
+fn read_results(p: &Path, n: usize) -> Vec<Option<hp_core::BatchResult>> {
+    let mut out: Vec<Option<hp_core::BatchResult>> = vec![None; n];
+    for line in fs::read_to_string(p).unwrap_or_default().lines() {
+        if let Ok(r) = serde_json::from_str::<hp_core::BatchResult>(line)
+            && r.item < n
+        {
+            let i = r.item;
+            out[i] = Some(r);
+        }
+    }
+    out
+}
+
+/// Held jobs of this build root that no work folder names: a run killed between `sbatch
+/// --hold` and writing the state files left them (the build root's run lock says no
+/// other run of it is at work). Cancelled before a run submits anything.
+pub fn cancel_orphans(cfg: &SlurmRun) -> Result<usize, String> {
+    let out = Command::new("squeue")
+        .args(["-h", "-t", "PENDING", "-o", "%i %j %r"])
+        .stdin(Stdio::null())
+        .output()
+        .map_err(|e| format!("cannot run squeue: {e}"))?;
+    let prefix = format!("hp-{}-", cfg.root_tag);
+    let mut n = 0;
+    for l in String::from_utf8_lossy(&out.stdout).lines() {
+        let mut w = l.split_whitespace();
+        if let (Some(id), Some(name), Some(reason)) = (w.next(), w.next(), w.next())
+            && name.starts_with(&prefix)
+            && reason.starts_with("JobHeld")
+            && let Ok(id) = id.parse()
+        {
+            cancel_and_wait(id);
+            n += 1;
+        }
+    }
+    Ok(n)
 }
 
 /// The Slurm work folders a run did not use (a killed run's tasks that this run did not
