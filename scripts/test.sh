@@ -58,8 +58,11 @@ if [ "$(cat target/py-check/.reqs 2>/dev/null)" != "$PY_REQS" ]; then
 fi
 
 phase "python venv"
-# The integration tests drive the real binaries, so build them first.
-cargo build --workspace --bins --locked
+# The integration tests drive the real binaries, so build them first — with the test
+# targets, so that the features of shared crates unify as `cargo test` will see them
+# (dev-dependencies turn on more of them): built with `--bins` alone, arrow and every
+# crate above it were compiled twice on a cold machine.
+cargo build --workspace --bins --tests --locked
 phase "build"
 cargo test --workspace --locked
 phase "cargo test"

@@ -151,26 +151,24 @@ fn a_slurm_run_equals_a_local_run_byte_for_byte() {
     assert!(again.stderr.contains("nothing to do"), "{}", again.stderr);
 }
 
-#[test]
-#[ignore = "needs a Slurm cluster: scripts/slurm-up.sh, then `cargo test -- --ignored slurm::` (scripts/test.sh does both)"]
-fn a_failing_slurm_task_is_retried_then_reported_with_its_log() {
-    cluster();
-    let case = Case::new("slurm-retry");
+/// Four episodes on Slurm under `manifest`: ep_1 fails its first attempt, ep_2 every
+/// attempt. Checks what both retry tests share (ep_1 built on its retry, ep_2 the one
+/// failure, the run's exit 2) and gives back the run's stderr and report.
+fn run_flaky_and_crashing(case: &Case, manifest: &str) -> (String, crate::support::Report) {
     let flaky = case.dir.join("flaky-memory");
     std::fs::create_dir_all(&flaky).unwrap();
     case.episodes(4);
     case.write("raw/ep_1.txt", "1\nFLAKY\n2\n");
     case.write("raw/ep_2.txt", "CRASH\n");
-    case.manifest(&chain_on_slurm(""));
+    case.manifest(manifest);
     let run = case
         .command(&["run", "--executor", "slurm"])
         .env("HP_TEST_FLAKY_DIR", &flaky)
         .output()
         .unwrap();
-    let stderr = String::from_utf8_lossy(&run.stderr);
+    let stderr = String::from_utf8_lossy(&run.stderr).to_string();
     assert_eq!(run.status.code(), Some(2), "{stderr}");
     let r = case.report();
-    // ep_1 failed once, then passed on its retry; ep_2 crashed on both attempts.
     assert!(flaky.join("ep_1").exists());
     assert_eq!(r.count("double", "failed"), 1, "{stderr}");
     assert_eq!(r.ran_cached("plus"), (3, 0));
@@ -179,8 +177,18 @@ fn a_failing_slurm_task_is_retried_then_reported_with_its_log() {
         "3\n5\n",
         "the retried episode's output"
     );
+    assert_eq!(r.0["failures"][0]["episode"], "ep_2");
+    (stderr, r)
+}
+
+#[test]
+#[ignore = "needs a Slurm cluster: scripts/slurm-up.sh, then `cargo test -- --ignored slurm::` (scripts/test.sh does both)"]
+fn a_failing_slurm_task_is_retried_then_reported_with_its_log() {
+    cluster();
+    let case = Case::new("slurm-retry");
+    // ep_1 failed once, then passed on its retry; ep_2 crashed on both attempts.
+    let (_, r) = run_flaky_and_crashing(&case, &chain_on_slurm(""));
     let f = &r.0["failures"][0];
-    assert_eq!(f["episode"], "ep_2");
     let msg = f["message"].as_str().unwrap();
     assert!(
         msg.contains("attempt 2 of 2") && msg.contains("ended FAILED, exit code 2"),
@@ -340,32 +348,12 @@ fn slurm_batches_run_many_episodes_per_job_and_equal_a_local_run() {
 fn a_slurm_batch_retries_only_its_failed_episodes() {
     cluster();
     let case = Case::new("slurm-batch-retry");
-    let flaky = case.dir.join("flaky-memory");
-    std::fs::create_dir_all(&flaky).unwrap();
-    case.episodes(4);
-    case.write("raw/ep_1.txt", "1\nFLAKY\n2\n");
-    case.write("raw/ep_2.txt", "CRASH\n");
-    case.manifest(&chain_in_batches(""));
-    let run = case
-        .command(&["run", "--executor", "slurm"])
-        .env("HP_TEST_FLAKY_DIR", &flaky)
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&run.stderr);
-    assert_eq!(run.status.code(), Some(2), "{stderr}");
+    // One batch job of 4; then ep_1 and ep_2 again in a batch of 2.
+    let (stderr, _) = run_flaky_and_crashing(&case, &chain_in_batches(""));
     assert!(
         stderr.contains("2 of its 4 tasks not done: submitting them again"),
         "{stderr}"
     );
-    let r = case.report();
-    assert!(flaky.join("ep_1").exists());
-    assert_eq!(r.count("double", "failed"), 1, "{stderr}");
-    assert_eq!(r.ran_cached("plus"), (3, 0));
-    assert_eq!(
-        case.read("build/out/plus/episodes/ep_1/values.txt"),
-        "3\n5\n"
-    );
-    assert_eq!(r.0["failures"][0]["episode"], "ep_2");
     let log = case.read("build/logs/double/ep_2.log");
     assert!(
         log.contains("slurm attempt 1 of 2 (a batch of 4)")

@@ -146,13 +146,8 @@ pub(super) fn run(
             "COMPLETED" => Exit::Code(0),
             "FAILED" if end.signal == 0 && end.code == 1 => Exit::Code(1),
             _ => Exit::Other(format!(
-                "slurm job {id} (attempt {attempt} of {total}) ended {}{}",
-                end.state,
-                if end.signal != 0 {
-                    format!(", signal {}", end.signal)
-                } else {
-                    format!(", exit code {}", end.code)
-                }
+                "slurm job {id} (attempt {attempt} of {total}) ended {}",
+                end.describe()
             )),
         };
         match exit {
@@ -310,6 +305,15 @@ pub(super) struct JobState {
 }
 
 impl JobState {
+    /// `FAILED, exit code 2`, `CANCELLED, signal 15`.
+    fn describe(&self) -> String {
+        if self.signal != 0 {
+            format!("{}, signal {}", self.state, self.signal)
+        } else {
+            format!("{}, exit code {}", self.state, self.code)
+        }
+    }
+
     fn terminal(&self) -> bool {
         matches!(
             self.state.as_str(),
@@ -539,13 +543,8 @@ pub(super) fn run_batch(
         let _ = fs::remove_dir_all(&dir);
         let (id, end, lines, text) = r?;
         how = format!(
-            "slurm batch job {id} (attempt {attempt} of {total}) ended {}{}",
-            end.state,
-            if end.signal != 0 {
-                format!(", signal {}", end.signal)
-            } else {
-                format!(", exit code {}", end.code)
-            }
+            "slurm batch job {id} (attempt {attempt} of {total}) ended {}",
+            end.describe()
         );
         for (index, &i) in todo.iter().enumerate() {
             results[i] = lines.get(index).cloned().flatten();
