@@ -103,7 +103,7 @@ cargo test --locked -p tests -- --ignored slurm::
 bash scripts/slurm-demo-check.sh target/synth-check target/debug
 # And killed on the cluster: a pipeline kill (its jobs go on, the rerun reattaches) and a
 # kill of a job's stage process (the job fails and is submitted again).
-CLEAN=target/synth-check EXECUTOR=slurm bash scripts/kill-anywhere.sh 2 "$kill_seed"
+CLEAN=target/synth-check EXECUTOR=slurm bash scripts/kill-anywhere.sh 2 "$((kill_seed + 1))"
 bash scripts/slurm-down.sh
 trap - EXIT
 phase "slurm"
