@@ -64,6 +64,8 @@ impl Camera {
         })
     }
 
+    /// The ray through pixel coordinates (u, v): what `Rays` computes row by row.
+    #[cfg(test)]
     fn ray(&self, u: f64, v: f64) -> Vector3<f64> {
         self.rot * Vector3::new((u - self.cx) / self.fx, (v - self.cy) / self.fy, 1.0)
     }
@@ -137,9 +139,37 @@ impl Cloth {
     }
 
     fn at(&self, x_m: f64, y_m: f64) -> [u8; 3] {
-        let u = ((x_m / TILE_M).rem_euclid(1.0) * TILE as f64) as usize % TILE;
-        let v = ((y_m / TILE_M).rem_euclid(1.0) * TILE as f64) as usize % TILE;
+        let u = (wrap01(x_m / TILE_M) * TILE as f64) as usize % TILE;
+        let v = (wrap01(y_m / TILE_M) * TILE as f64) as usize % TILE;
         self.tile[v * TILE + u]
+    }
+}
+
+/// `x.rem_euclid(1.0)`, bit for bit, without the software `fmod` it calls (a tenth of a
+/// synthetic world's time): both are one rounding of the same real number, x − ⌊x⌋. ⌊x⌋
+/// by truncation, not `f64::floor` (a libm call on baseline x86-64): exact for |x| < 2⁶³,
+/// and the cloth is only looked up on the table (|x| < 2).
+fn wrap01(x: f64) -> f64 {
+    let t = x as i64 as f64;
+    x - if t > x { t - 1.0 } else { t }
+}
+
+/// The table, its cloth and the wall as a camera sees them: what `scene` draws before the
+/// object. A camera that does not move (the robot's head, the closed loop's eyes) draws
+/// it once and `scene_over` copies it each frame.
+pub struct Backdrop {
+    width: usize,
+    rgb: Vec<u8>,
+}
+
+impl Backdrop {
+    pub fn new(cam: &Camera, table: &Table, cloth: &Cloth) -> Backdrop {
+        let mut rgb = vec![0u8; cam.width * cam.height * 3];
+        backdrop(&mut rgb, cam.width, 0, cam, table, cloth);
+        Backdrop {
+            width: cam.width,
+            rgb,
+        }
     }
 }
 
@@ -168,32 +198,100 @@ pub fn scene(
     look: &Look,
     object_m: &Vector3<f64>,
 ) {
-    for v in 0..cam.height {
-        for u in 0..cam.width {
-            let d = cam.ray(u as f64 + 0.5, v as f64 + 0.5);
-            let mut c = [170u8, 180, 190];
-            if d.z < -1e-9 {
-                let t = (table.z_m - cam.pos_m.z) / d.z;
-                let hit = cam.pos_m + d * t;
-                if hit.x >= TABLE_X_M.0
-                    && hit.x <= TABLE_X_M.1
-                    && hit.y >= TABLE_Y_M.0
-                    && hit.y <= TABLE_Y_M.1
-                {
-                    c = cloth.at(hit.x, hit.y);
-                } else {
-                    c = [90, 90, 95];
-                }
-            } else {
-                let g = (v as f64 / cam.height as f64 * 40.0) as u8;
-                c[0] -= g / 2;
-                c[1] -= g / 2;
-            }
-            let i = (v * stride + x0 + u) * 3;
-            img[i..i + 3].copy_from_slice(&c);
-        }
+    backdrop(img, stride, x0, cam, table, cloth);
+    object(img, stride, x0, cam, look, object_m);
+}
+
+/// `scene` for a camera whose backdrop was drawn once (`Backdrop::new` with this camera):
+/// the same pixels, the per-pixel ray casting of table and wall left out.
+pub fn scene_over(
+    img: &mut [u8],
+    stride: usize,
+    x0: usize,
+    cam: &Camera,
+    back: &Backdrop,
+    look: &Look,
+    object_m: &Vector3<f64>,
+) {
+    let row = back.width * 3;
+    for (v, src) in back.rgb.chunks_exact(row).enumerate() {
+        let i = (v * stride + x0) * 3;
+        img[i..i + row].copy_from_slice(src);
     }
     object(img, stride, x0, cam, look, object_m);
+}
+
+/// Every pixel's ray, `cam.ray(u + ½, v + ½)` bit for bit (a unit test holds them equal on
+/// every pixel): R·(x, y, 1) summed in nalgebra's order, (R₀·x + R₁·y) + R₂, with R₀·x per
+/// column and R₁·y per row computed once instead of a matrix product per pixel.
+struct Rays {
+    /// R₀·x of each column.
+    rx: Vec<[f64; 3]>,
+    r1: [f64; 3],
+    r2: [f64; 3],
+}
+
+impl Rays {
+    fn new(cam: &Camera) -> Rays {
+        let m = cam.rot.matrix();
+        let col = |j: usize| [m[(0, j)], m[(1, j)], m[(2, j)]];
+        let r0 = col(0);
+        Rays {
+            rx: (0..cam.width)
+                .map(|u| {
+                    let x = (u as f64 + 0.5 - cam.cx) / cam.fx;
+                    r0.map(|m| m * x)
+                })
+                .collect(),
+            r1: col(1),
+            r2: col(2),
+        }
+    }
+
+    /// R₁·y of row `v`.
+    fn row(&self, cam: &Camera, v: usize) -> [f64; 3] {
+        let y = (v as f64 + 0.5 - cam.cy) / cam.fy;
+        self.r1.map(|m| m * y)
+    }
+
+    fn at(&self, ry: &[f64; 3], u: usize) -> [f64; 3] {
+        let rx = &self.rx[u];
+        [
+            (rx[0] + ry[0]) + self.r2[0],
+            (rx[1] + ry[1]) + self.r2[1],
+            (rx[2] + ry[2]) + self.r2[2],
+        ]
+    }
+}
+
+/// Table (its cloth) and wall, each pixel's ray cast once.
+fn backdrop(img: &mut [u8], stride: usize, x0: usize, cam: &Camera, table: &Table, cloth: &Cloth) {
+    let rays = Rays::new(cam);
+    let dz_m = table.z_m - cam.pos_m.z;
+    for v in 0..cam.height {
+        let ry = rays.row(cam, v);
+        let g = (v as f64 / cam.height as f64 * 40.0) as u8;
+        let wall = [170 - g / 2, 180 - g / 2, 190];
+        let start = (v * stride + x0) * 3;
+        let out = &mut img[start..start + cam.width * 3];
+        for (u, px) in out.chunks_exact_mut(3).enumerate() {
+            let d = rays.at(&ry, u);
+            let c = if d[2] < -1e-9 {
+                let t = dz_m / d[2];
+                let (hx, hy) = (cam.pos_m.x + d[0] * t, cam.pos_m.y + d[1] * t);
+                if (TABLE_X_M.0..=TABLE_X_M.1).contains(&hx)
+                    && (TABLE_Y_M.0..=TABLE_Y_M.1).contains(&hy)
+                {
+                    cloth.at(hx, hy)
+                } else {
+                    [90, 90, 95]
+                }
+            } else {
+                wall
+            };
+            px.copy_from_slice(&c);
+        }
+    }
 }
 
 /// Ray-cast the object inside its projected bounding box.
@@ -227,10 +325,12 @@ fn object(
     let u1 = (bb.2.ceil() as usize).min(cam.width);
     let v0 = bb.1.floor().max(0.0) as usize;
     let v1 = (bb.3.ceil() as usize).min(cam.height);
+    let rays = Rays::new(cam);
+    let o = cam.pos_m - base;
     for v in v0..v1 {
+        let ry = rays.row(cam, v);
         for u in u0..u1 {
-            let d = cam.ray(u as f64 + 0.5, v as f64 + 0.5);
-            let o = cam.pos_m - base;
+            let d = Vector3::from(rays.at(&ry, u));
             let hit = match look.shape {
                 Shape::Cylinder { radius_m } => {
                     // Side: |(o + t d)_xy| = r; top: z = h.
@@ -384,6 +484,153 @@ fn disk(
             if dx * dx + dy * dy <= r * r {
                 let i = (y * stride + x0 + x) * 3;
                 img[i..i + 3].copy_from_slice(&color);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Rotation3;
+
+    /// The renderer before `backdrop`: one `cam.ray` and one `rem_euclid` per pixel.
+    fn per_pixel(img: &mut [u8], cam: &Camera, table: &Table, tile: &Cloth) {
+        for v in 0..cam.height {
+            for u in 0..cam.width {
+                let d = cam.ray(u as f64 + 0.5, v as f64 + 0.5);
+                let mut c = [170u8, 180, 190];
+                if d.z < -1e-9 {
+                    let t = (table.z_m - cam.pos_m.z) / d.z;
+                    let hit = cam.pos_m + d * t;
+                    if hit.x >= TABLE_X_M.0
+                        && hit.x <= TABLE_X_M.1
+                        && hit.y >= TABLE_Y_M.0
+                        && hit.y <= TABLE_Y_M.1
+                    {
+                        let iu = ((hit.x / TILE_M).rem_euclid(1.0) * TILE as f64) as usize % TILE;
+                        let iv = ((hit.y / TILE_M).rem_euclid(1.0) * TILE as f64) as usize % TILE;
+                        c = tile.tile[iv * TILE + iu];
+                    } else {
+                        c = [90, 90, 95];
+                    }
+                } else {
+                    let g = (v as f64 / cam.height as f64 * 40.0) as u8;
+                    c[0] -= g / 2;
+                    c[1] -= g / 2;
+                }
+                let i = (v * cam.width + u) * 3;
+                img[i..i + 3].copy_from_slice(&c);
+            }
+        }
+    }
+
+    fn cameras() -> Vec<Camera> {
+        let head = Vector3::new(0.2, 0.0, 0.5);
+        let mut cams = Vec::new();
+        for (w, h) in [(640, 480), (320, 240), (97, 61)] {
+            let still = Camera::looking(
+                w,
+                h,
+                400.0 * w as f64 / 640.0,
+                head,
+                &Rotation3::identity(),
+                HEAD_CAMERA_PITCH_RAD,
+            );
+            cams.push(still.offset(-EYE_OFFSET_M));
+            cams.push(still.offset(EYE_OFFSET_M));
+            // A swaying, turning human head.
+            let turned = Rotation3::from_euler_angles(0.03, -0.11, 0.27);
+            cams.push(Camera::looking(
+                w,
+                h,
+                500.0,
+                head + Vector3::new(-0.01, 0.02, 0.03),
+                &turned,
+                0.9,
+            ));
+        }
+        cams
+    }
+
+    #[test]
+    fn wrap01_is_rem_euclid_bit_for_bit() {
+        let mut rng = crate::world::Rng::new(3);
+        let mut xs = vec![
+            0.0,
+            -0.0,
+            1.0,
+            -1.0,
+            -2.0,
+            1e-300,
+            -1e-300,
+            -1e-17,
+            0.5,
+            -0.5,
+            1e15 + 0.3,
+            -1e15 - 0.3,
+            f64::from_bits(1.0f64.to_bits() - 1),
+            -f64::from_bits(1.0f64.to_bits() - 1),
+        ];
+        xs.extend((0..100_000).map(|_| rng.range(-4.0, 4.0)));
+        xs.extend((0..10_000).map(|_| rng.range(-1e-6, 1e-6)));
+        for x in xs {
+            let (a, b) = (wrap01(x), x.rem_euclid(1.0));
+            // -0.0 and 0.0 index the same texel.
+            assert!(
+                a == b && (a * 256.0) as usize == (b * 256.0) as usize,
+                "{x}: {a} vs {b}"
+            );
+        }
+    }
+
+    #[test]
+    fn rays_are_the_cameras_bit_for_bit() {
+        for cam in cameras() {
+            let rays = Rays::new(&cam);
+            for v in 0..cam.height {
+                let ry = rays.row(&cam, v);
+                for u in 0..cam.width {
+                    let want = cam.ray(u as f64 + 0.5, v as f64 + 0.5);
+                    let got = rays.at(&ry, u);
+                    assert!(
+                        (0..3).all(|k| got[k].to_bits() == want[k].to_bits()),
+                        "pixel ({u}, {v}) of {}x{}: {got:?} vs {want:?}",
+                        cam.width,
+                        cam.height
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_backdrop_is_the_per_pixel_ray_cast_bit_for_bit() {
+        let table = Table {
+            z_m: 0.0,
+            grid_center: Vector3::new(0.45, 0.0, 0.0),
+            cell_m: 0.12,
+        };
+        let look = crate::world::look("cup");
+        for name in ["wooden", "blue_check", "paper"] {
+            let cloth = Cloth::new(name);
+            for cam in cameras() {
+                let mut want = vec![0u8; cam.width * cam.height * 3];
+                per_pixel(&mut want, &cam, &table, &cloth);
+                let mut got = vec![0u8; want.len()];
+                backdrop(&mut got, cam.width, 0, &cam, &table, &cloth);
+                assert!(got == want, "{name}, {}x{}", cam.width, cam.height);
+                // The scene with its object, drawn through the backdrop or not: equal.
+                let obj = Vector3::new(0.45, -0.05, 0.0);
+                scene(&mut want, cam.width, 0, &cam, &table, &cloth, &look, &obj);
+                let back = Backdrop::new(&cam, &table, &cloth);
+                scene_over(&mut got, cam.width, 0, &cam, &back, &look, &obj);
+                assert!(
+                    got == want,
+                    "scene_over, {name}, {}x{}",
+                    cam.width,
+                    cam.height
+                );
             }
         }
     }

@@ -19,7 +19,7 @@ use hp_episode::Frame;
 use hp_policy::vision::Rgb;
 use hp_world::control::controller;
 use hp_world::kit::{Kit, draw_robot};
-use hp_world::render::{self, Camera, Cloth, EYE_OFFSET_M, HEAD_CAMERA_PITCH_RAD};
+use hp_world::render::{self, Backdrop, Camera, Cloth, EYE_OFFSET_M, HEAD_CAMERA_PITCH_RAD};
 use hp_world::sim::{Outcome, Scene, Sim, SimConfig};
 use nalgebra::{Rotation3, Vector3};
 use serde_json::Value;
@@ -176,10 +176,15 @@ pub(crate) fn rollout(
     let look = hp_world::world::look(&st.scene.object);
     // The head camera as the test episode has it: a stereo pair (eyes ±EYE_OFFSET_M),
     // or the left eye alone.
-    let eyes: Vec<(&str, Camera)> = [("left", -EYE_OFFSET_M), ("right", EYE_OFFSET_M)]
+    // The head does not move: each eye's table and wall are drawn once per rollout.
+    let eyes: Vec<(&str, Camera, Backdrop)> = [("left", -EYE_OFFSET_M), ("right", EYE_OFFSET_M)]
         .into_iter()
         .filter(|(name, _)| meta.cameras.iter().any(|c| c == name))
-        .map(|(name, off)| (name, cam.offset(off)))
+        .map(|(name, off)| {
+            let ec = cam.offset(off);
+            let back = Backdrop::new(&ec, &kit.table, &cloth);
+            (name, ec, back)
+        })
         .collect();
     if eyes.is_empty() {
         return Err(format!(
@@ -194,8 +199,8 @@ pub(crate) fn rollout(
         None => nominal,
     };
     let draw = |imgs: &mut [Vec<u8>], sim: &Sim| -> Result<(), String> {
-        for (img, (_, cam)) in imgs.iter_mut().zip(&eyes) {
-            render::scene(img, cw, 0, cam, &kit.table, &cloth, &look, &sim.object_m());
+        for (img, (_, cam, back)) in imgs.iter_mut().zip(&eyes) {
+            render::scene_over(img, cw, 0, cam, back, &look, &sim.object_m());
             draw_robot(img, cw, 0, cam, kit, sim.q()).map_err(|e| e.to_string())?;
         }
         Ok(())
@@ -224,7 +229,7 @@ pub(crate) fn rollout(
                     let views: Vec<Rgb> = eyes
                         .iter()
                         .zip(&imgs)
-                        .map(|((name, _), img)| Rgb {
+                        .map(|((name, _, _), img)| Rgb {
                             camera: name,
                             h: ch,
                             w: cw,

@@ -13,7 +13,7 @@ use serde_json::json;
 use crate::media::{mp4_writer, write_json};
 use hp_world::kit::draw_robot;
 use hp_world::kit::{Kit, full_q, hand_q, human_unified, mat4, tips_in_base, webxr_joints};
-use hp_world::render::{self, Camera, Cloth};
+use hp_world::render::{self, Backdrop, Camera, Cloth};
 use hp_world::world::{self, HandPose, Table, Trajectory};
 
 /// One head-camera frame of a robot episode, for the OpenTeleVision copy: time since the
@@ -210,22 +210,23 @@ fn write_video(
         &Rotation3::identity(),
         render::HEAD_CAMERA_PITCH_RAD,
     );
+    // The head does not move: each eye's table and wall are drawn once.
+    let eyes: Vec<(Camera, Backdrop, usize)> =
+        [(-render::EYE_OFFSET_M, 0usize), (render::EYE_OFFSET_M, w)]
+            .into_iter()
+            .map(|(eye, x0)| {
+                let ec = cam.offset(eye);
+                let back = Backdrop::new(&ec, table, cloth);
+                (ec, back, x0)
+            })
+            .collect();
     let mut vts = Vec::with_capacity(frames.len());
     for (t_rel, arm, closure, _) in frames {
         let q = full_q(k, arm, *closure)?;
-        for (eye, x0) in [(-render::EYE_OFFSET_M, 0usize), (render::EYE_OFFSET_M, w)] {
-            let ec = cam.offset(eye);
-            render::scene(
-                &mut img,
-                2 * w,
-                x0,
-                &ec,
-                table,
-                cloth,
-                look,
-                &traj.object(*t_rel as f64 * 1e-9),
-            );
-            draw_robot(&mut img, 2 * w, x0, &ec, k, &q)?;
+        for (ec, back, x0) in &eyes {
+            let object_m = traj.object(*t_rel as f64 * 1e-9);
+            render::scene_over(&mut img, 2 * w, *x0, ec, back, look, &object_m);
+            draw_robot(&mut img, 2 * w, *x0, ec, k, &q)?;
         }
         stdin.write_all(&img)?;
         vts.push((t0_ns + t_rel) as f64 * 1e-9);

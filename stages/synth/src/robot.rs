@@ -13,7 +13,7 @@ use crate::config::{Config, draw_scene};
 use crate::media::{jpeg, write_json};
 use crate::opentv::{OtFrame, write_opentv};
 use hp_world::kit::{FPS, Kit, draw_robot, full_q};
-use hp_world::render::{self, Camera, Cloth};
+use hp_world::render::{self, Backdrop, Camera, Cloth};
 use hp_world::world::{self, Rng};
 
 /// A training robot episode: `robot/r<idx>_<task>`.
@@ -99,6 +99,18 @@ fn episode(k: &Kit, cfg: &Config, spec: &Spec, idx: usize, out: &Path) -> Result
         render::HEAD_CAMERA_PITCH_RAD,
     );
     let mut img = vec![0u8; cw * ch * 3];
+    // The head does not move: each eye's table and wall are drawn once.
+    let eye_cams: Vec<(Camera, Backdrop, &str, &str)> = [
+        (-render::EYE_OFFSET_M, "/cam/left/compressed", "cam_left"),
+        (render::EYE_OFFSET_M, "/cam/right/compressed", "cam_right"),
+    ]
+    .into_iter()
+    .map(|(eye, topic, frame_id)| {
+        let ec = cam.offset(eye);
+        let back = Backdrop::new(&ec, &k.table, &cloth);
+        (ec, back, topic, frame_id)
+    })
+    .collect();
     let mut js_truth = Vec::new();
     let mut ik_worst = 0.0f64;
     let n_js = (traj.duration_s * 50.0).ceil() as usize + 1;
@@ -152,25 +164,12 @@ fn episode(k: &Kit, cfg: &Config, spec: &Spec, idx: usize, out: &Path) -> Result
             )?;
             // The stereo head camera sees the robot's arms and hands where FK puts them.
             let mut eyes = Vec::with_capacity(2);
-            for (eye, topic, frame_id) in [
-                (-render::EYE_OFFSET_M, "/cam/left/compressed", "cam_left"),
-                (render::EYE_OFFSET_M, "/cam/right/compressed", "cam_right"),
-            ] {
-                let ec = cam.offset(eye);
-                render::scene(
-                    &mut img,
-                    cw,
-                    0,
-                    &ec,
-                    &k.table,
-                    &cloth,
-                    &look,
-                    &traj.object(t),
-                );
+            for (ec, back, topic, frame_id) in &eye_cams {
+                render::scene_over(&mut img, cw, 0, ec, back, &look, &traj.object(t));
                 if let Some(q) = &last_q {
-                    draw_robot(&mut img, cw, 0, &ec, k, q)?;
+                    draw_robot(&mut img, cw, 0, ec, k, q)?;
                 }
-                eyes.push((topic, frame_id, jpeg(&img, cw, ch, 90)?));
+                eyes.push((*topic, *frame_id, jpeg(&img, cw, ch, 90)?));
             }
             ot.push((
                 t_rel,
