@@ -99,7 +99,8 @@ phase "kill anywhere"
 # data stages on the cluster against the same stages run locally.
 eval "$(bash scripts/slurm-up.sh)"
 trap 'bash scripts/slurm-down.sh' EXIT
-cargo test --locked -p tests -- --ignored slurm::
+# `--workspace --test it`, not `-p tests`: the workspace's feature set, so nothing is rebuilt.
+cargo test --workspace --locked --test it -- --ignored slurm::
 bash scripts/slurm-demo-check.sh target/synth-check target/debug
 # And killed on the cluster: a pipeline kill (its jobs go on, the rerun reattaches) and a
 # kill of a job's stage process (the job fails and is submitted again).
