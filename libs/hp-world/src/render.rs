@@ -158,7 +158,8 @@ fn wrap01(x: f64) -> f64 {
 /// object. A camera that does not move (the robot's head, the closed loop's eyes) draws
 /// it once and `scene_over` copies it each frame.
 pub struct Backdrop {
-    width: usize,
+    /// The camera it was drawn for, the one `scene_over` draws the object with.
+    cam: Camera,
     rgb: Vec<u8>,
 }
 
@@ -166,10 +167,11 @@ impl Backdrop {
     pub fn new(cam: &Camera, table: &Table, cloth: &Cloth) -> Backdrop {
         let mut rgb = vec![0u8; cam.width * cam.height * 3];
         backdrop(&mut rgb, cam.width, 0, cam, table, cloth);
-        Backdrop {
-            width: cam.width,
-            rgb,
-        }
+        Backdrop { cam: *cam, rgb }
+    }
+
+    pub fn camera(&self) -> &Camera {
+        &self.cam
     }
 }
 
@@ -202,23 +204,22 @@ pub fn scene(
     object(img, stride, x0, cam, look, object_m);
 }
 
-/// `scene` for a camera whose backdrop was drawn once (`Backdrop::new` with this camera):
-/// the same pixels, the per-pixel ray casting of table and wall left out.
+/// `scene` through the backdrop's camera, its table and wall drawn once: the same pixels,
+/// the per-pixel ray casting of table and wall left out.
 pub fn scene_over(
     img: &mut [u8],
     stride: usize,
     x0: usize,
-    cam: &Camera,
     back: &Backdrop,
     look: &Look,
     object_m: &Vector3<f64>,
 ) {
-    let row = back.width * 3;
+    let row = back.cam.width * 3;
     for (v, src) in back.rgb.chunks_exact(row).enumerate() {
         let i = (v * stride + x0) * 3;
         img[i..i + row].copy_from_slice(src);
     }
-    object(img, stride, x0, cam, look, object_m);
+    object(img, stride, x0, &back.cam, look, object_m);
 }
 
 /// Every pixel's ray, `cam.ray(u + ½, v + ½)` bit for bit (a unit test holds them equal on
@@ -624,7 +625,7 @@ mod tests {
                 let obj = Vector3::new(0.45, -0.05, 0.0);
                 scene(&mut want, cam.width, 0, &cam, &table, &cloth, &look, &obj);
                 let back = Backdrop::new(&cam, &table, &cloth);
-                scene_over(&mut got, cam.width, 0, &cam, &back, &look, &obj);
+                scene_over(&mut got, cam.width, 0, &back, &look, &obj);
                 assert!(
                     got == want,
                     "scene_over, {name}, {}x{}",

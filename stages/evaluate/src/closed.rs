@@ -177,14 +177,10 @@ pub(crate) fn rollout(
     // The head camera as the test episode has it: a stereo pair (eyes ±EYE_OFFSET_M),
     // or the left eye alone.
     // The head does not move: each eye's table and wall are drawn once per rollout.
-    let eyes: Vec<(&str, Camera, Backdrop)> = [("left", -EYE_OFFSET_M), ("right", EYE_OFFSET_M)]
+    let eyes: Vec<(&str, Backdrop)> = [("left", -EYE_OFFSET_M), ("right", EYE_OFFSET_M)]
         .into_iter()
         .filter(|(name, _)| meta.cameras.iter().any(|c| c == name))
-        .map(|(name, off)| {
-            let ec = cam.offset(off);
-            let back = Backdrop::new(&ec, &kit.table, &cloth);
-            (name, ec, back)
-        })
+        .map(|(name, off)| (name, Backdrop::new(&cam.offset(off), &kit.table, &cloth)))
         .collect();
     if eyes.is_empty() {
         return Err(format!(
@@ -199,9 +195,9 @@ pub(crate) fn rollout(
         None => nominal,
     };
     let draw = |imgs: &mut [Vec<u8>], sim: &Sim| -> Result<(), String> {
-        for (img, (_, cam, back)) in imgs.iter_mut().zip(&eyes) {
-            render::scene_over(img, cw, 0, cam, back, &look, &sim.object_m());
-            draw_robot(img, cw, 0, cam, kit, sim.q()).map_err(|e| e.to_string())?;
+        for (img, (_, back)) in imgs.iter_mut().zip(&eyes) {
+            render::scene_over(img, cw, 0, back, &look, &sim.object_m());
+            draw_robot(img, cw, 0, back.camera(), kit, sim.q()).map_err(|e| e.to_string())?;
         }
         Ok(())
     };
@@ -229,7 +225,7 @@ pub(crate) fn rollout(
                     let views: Vec<Rgb> = eyes
                         .iter()
                         .zip(&imgs)
-                        .map(|((name, _, _), img)| Rgb {
+                        .map(|((name, _), img)| Rgb {
                             camera: name,
                             h: ch,
                             w: cw,

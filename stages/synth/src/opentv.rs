@@ -211,22 +211,17 @@ fn write_video(
         render::HEAD_CAMERA_PITCH_RAD,
     );
     // The head does not move: each eye's table and wall are drawn once.
-    let eyes: Vec<(Camera, Backdrop, usize)> =
-        [(-render::EYE_OFFSET_M, 0usize), (render::EYE_OFFSET_M, w)]
-            .into_iter()
-            .map(|(eye, x0)| {
-                let ec = cam.offset(eye);
-                let back = Backdrop::new(&ec, table, cloth);
-                (ec, back, x0)
-            })
-            .collect();
+    let eyes: Vec<(Backdrop, usize)> = [(-render::EYE_OFFSET_M, 0usize), (render::EYE_OFFSET_M, w)]
+        .into_iter()
+        .map(|(eye, x0)| (Backdrop::new(&cam.offset(eye), table, cloth), x0))
+        .collect();
     let mut vts = Vec::with_capacity(frames.len());
     for (t_rel, arm, closure, _) in frames {
         let q = full_q(k, arm, *closure)?;
-        for (ec, back, x0) in &eyes {
+        for (back, x0) in &eyes {
             let object_m = traj.object(*t_rel as f64 * 1e-9);
-            render::scene_over(&mut img, 2 * w, *x0, ec, back, look, &object_m);
-            draw_robot(&mut img, 2 * w, *x0, ec, k, &q)?;
+            render::scene_over(&mut img, 2 * w, *x0, back, look, &object_m);
+            draw_robot(&mut img, 2 * w, *x0, back.camera(), k, &q)?;
         }
         stdin.write_all(&img)?;
         vts.push((t0_ns + t_rel) as f64 * 1e-9);

@@ -100,15 +100,17 @@ fn episode(k: &Kit, cfg: &Config, spec: &Spec, idx: usize, out: &Path) -> Result
     );
     let mut img = vec![0u8; cw * ch * 3];
     // The head does not move: each eye's table and wall are drawn once.
-    let eye_cams: Vec<(Camera, Backdrop, &str, &str)> = [
+    let eye_cams: Vec<(Backdrop, &str, &str)> = [
         (-render::EYE_OFFSET_M, "/cam/left/compressed", "cam_left"),
         (render::EYE_OFFSET_M, "/cam/right/compressed", "cam_right"),
     ]
     .into_iter()
     .map(|(eye, topic, frame_id)| {
-        let ec = cam.offset(eye);
-        let back = Backdrop::new(&ec, &k.table, &cloth);
-        (ec, back, topic, frame_id)
+        (
+            Backdrop::new(&cam.offset(eye), &k.table, &cloth),
+            topic,
+            frame_id,
+        )
     })
     .collect();
     let mut js_truth = Vec::new();
@@ -164,10 +166,10 @@ fn episode(k: &Kit, cfg: &Config, spec: &Spec, idx: usize, out: &Path) -> Result
             )?;
             // The stereo head camera sees the robot's arms and hands where FK puts them.
             let mut eyes = Vec::with_capacity(2);
-            for (ec, back, topic, frame_id) in &eye_cams {
-                render::scene_over(&mut img, cw, 0, ec, back, &look, &traj.object(t));
+            for (back, topic, frame_id) in &eye_cams {
+                render::scene_over(&mut img, cw, 0, back, &look, &traj.object(t));
                 if let Some(q) = &last_q {
-                    draw_robot(&mut img, cw, 0, ec, k, q)?;
+                    draw_robot(&mut img, cw, 0, back.camera(), k, q)?;
                 }
                 eyes.push((*topic, *frame_id, jpeg(&img, cw, ch, 90)?));
             }
