@@ -160,14 +160,20 @@ fn wrap01(x: f64) -> f64 {
 pub struct Backdrop {
     /// The camera it was drawn for, the one `scene_over` draws the object with.
     cam: Camera,
+    rays: Rays,
     rgb: Vec<u8>,
 }
 
 impl Backdrop {
     pub fn new(cam: &Camera, table: &Table, cloth: &Cloth) -> Backdrop {
+        let rays = Rays::new(cam);
         let mut rgb = vec![0u8; cam.width * cam.height * 3];
-        backdrop(&mut rgb, cam.width, 0, cam, table, cloth);
-        Backdrop { cam: *cam, rgb }
+        backdrop(&mut rgb, cam.width, 0, cam, &rays, table, cloth);
+        Backdrop {
+            cam: *cam,
+            rays,
+            rgb,
+        }
     }
 
     pub fn camera(&self) -> &Camera {
@@ -200,8 +206,9 @@ pub fn scene(
     look: &Look,
     object_m: &Vector3<f64>,
 ) {
-    backdrop(img, stride, x0, cam, table, cloth);
-    object(img, stride, x0, cam, look, object_m);
+    let rays = Rays::new(cam);
+    backdrop(img, stride, x0, cam, &rays, table, cloth);
+    object(img, stride, x0, cam, &rays, look, object_m);
 }
 
 /// `scene` through the backdrop's camera, its table and wall drawn once: the same pixels,
@@ -219,7 +226,7 @@ pub fn scene_over(
         let i = (v * stride + x0) * 3;
         img[i..i + row].copy_from_slice(src);
     }
-    object(img, stride, x0, &back.cam, look, object_m);
+    object(img, stride, x0, &back.cam, &back.rays, look, object_m);
 }
 
 /// Every pixel's ray, `cam.ray(u + ½, v + ½)` bit for bit (a unit test holds them equal on
@@ -230,6 +237,8 @@ struct Rays {
     rx: Vec<[f64; 3]>,
     r1: [f64; 3],
     r2: [f64; 3],
+    cy: f64,
+    fy: f64,
 }
 
 impl Rays {
@@ -246,12 +255,14 @@ impl Rays {
                 .collect(),
             r1: col(1),
             r2: col(2),
+            cy: cam.cy,
+            fy: cam.fy,
         }
     }
 
     /// R₁·y of row `v`.
-    fn row(&self, cam: &Camera, v: usize) -> [f64; 3] {
-        let y = (v as f64 + 0.5 - cam.cy) / cam.fy;
+    fn row(&self, v: usize) -> [f64; 3] {
+        let y = (v as f64 + 0.5 - self.cy) / self.fy;
         self.r1.map(|m| m * y)
     }
 
@@ -266,11 +277,18 @@ impl Rays {
 }
 
 /// Table (its cloth) and wall, each pixel's ray cast once.
-fn backdrop(img: &mut [u8], stride: usize, x0: usize, cam: &Camera, table: &Table, cloth: &Cloth) {
-    let rays = Rays::new(cam);
+fn backdrop(
+    img: &mut [u8],
+    stride: usize,
+    x0: usize,
+    cam: &Camera,
+    rays: &Rays,
+    table: &Table,
+    cloth: &Cloth,
+) {
     let dz_m = table.z_m - cam.pos_m.z;
     for v in 0..cam.height {
-        let ry = rays.row(cam, v);
+        let ry = rays.row(v);
         let g = (v as f64 / cam.height as f64 * 40.0) as u8;
         let wall = [170 - g / 2, 180 - g / 2, 190];
         let start = (v * stride + x0) * 3;
@@ -301,6 +319,7 @@ fn object(
     stride: usize,
     x0: usize,
     cam: &Camera,
+    rays: &Rays,
     look: &Look,
     base: &Vector3<f64>,
 ) {
@@ -326,10 +345,9 @@ fn object(
     let u1 = (bb.2.ceil() as usize).min(cam.width);
     let v0 = bb.1.floor().max(0.0) as usize;
     let v1 = (bb.3.ceil() as usize).min(cam.height);
-    let rays = Rays::new(cam);
     let o = cam.pos_m - base;
     for v in v0..v1 {
-        let ry = rays.row(cam, v);
+        let ry = rays.row(v);
         for u in u0..u1 {
             let d = Vector3::from(rays.at(&ry, u));
             let hit = match look.shape {
@@ -590,7 +608,7 @@ mod tests {
         for cam in cameras() {
             let rays = Rays::new(&cam);
             for v in 0..cam.height {
-                let ry = rays.row(&cam, v);
+                let ry = rays.row(v);
                 for u in 0..cam.width {
                     let want = cam.ray(u as f64 + 0.5, v as f64 + 0.5);
                     let got = rays.at(&ry, u);
@@ -619,7 +637,15 @@ mod tests {
                 let mut want = vec![0u8; cam.width * cam.height * 3];
                 per_pixel(&mut want, &cam, &table, &cloth);
                 let mut got = vec![0u8; want.len()];
-                backdrop(&mut got, cam.width, 0, &cam, &table, &cloth);
+                backdrop(
+                    &mut got,
+                    cam.width,
+                    0,
+                    &cam,
+                    &Rays::new(&cam),
+                    &table,
+                    &cloth,
+                );
                 assert!(got == want, "{name}, {}x{}", cam.width, cam.height);
                 // The scene with its object, drawn through the backdrop or not: equal.
                 let obj = Vector3::new(0.45, -0.05, 0.0);
