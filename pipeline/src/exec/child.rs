@@ -91,7 +91,7 @@ pub(super) fn run_one(store: &Store, item: WorkItem) -> Result<Executed, String>
 
 fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
     let log_path = item.tmp.join("stderr.log");
-    let with_disk = |e: String| format!("{e}{}", disk_full(&item.tmp).unwrap_or_default());
+    let with_disk = |e: String| format!("{e}{}", disk_full(&item.tmp, &e).unwrap_or_default());
     let status = match &item.slurm {
         None => spawn(item, &write_work_files(item).map_err(with_disk)?, &log_path)
             .map_err(with_disk)?,
@@ -141,12 +141,15 @@ fn run_batch_inner(
             Ok(p) => ready.push((item, p)),
             Err(e) => out.push((
                 item.task,
-                Err(format!("{e}{}", disk_full(&item.tmp).unwrap_or_default())),
+                Err(format!(
+                    "{e}{}",
+                    disk_full(&item.tmp, &e).unwrap_or_default()
+                )),
             )),
         }
     }
     let fail_all = |ready: &[(&WorkItem, PathBuf)], out: &mut Vec<_>, msg: String| {
-        let msg = format!("{msg}{}", disk_full(dir).unwrap_or_default());
+        let msg = format!("{msg}{}", disk_full(dir, &msg).unwrap_or_default());
         for (item, _) in ready {
             out.push((item.task, Err(msg.clone())));
         }
@@ -299,7 +302,7 @@ fn finish(
     tail: String,
 ) -> Result<Executed, String> {
     // A commit that fails for want of space says so, as a stage's failure does.
-    let with_disk = |e: String| format!("{e}{}", disk_full(&item.tmp).unwrap_or_default());
+    let with_disk = |e: String| format!("{e}{}", disk_full(&item.tmp, &e).unwrap_or_default());
     // Logs of quarantined and failed tasks are kept under `logs/`.
     let keep_log = || {
         let path = store.root.join("logs").join(&item.log_name);
@@ -395,16 +398,30 @@ fn finish(
                 log.display(),
                 if tail.is_empty() { "" } else { ": " },
                 tail,
-                disk_full(&item.tmp).unwrap_or_default()
+                disk_full(&item.tmp, stderr).unwrap_or_default()
             ))
         }
     }
 }
 
-/// Whether the build's filesystem is full, probed by writing 64 KiB into the task's work
-/// folder: a stage that ran out of space usually cannot say so (its stderr is a file on
-/// the same disk), so the failure names the cause here.
-fn disk_full(tmp: &Path) -> Option<String> {
+/// Whether the build's filesystem is full: the failure (`said`: an error, or the stage's
+/// stderr) names ENOSPC, or a probe of 64 KiB into the task's work folder fails. A stage
+/// that ran out of space usually cannot say so (its stderr is a file on the same disk),
+/// so the probe names the cause; the probe alone is not enough, because by the time it
+/// runs another task may have freed what this one lacked (CI at stop 33 saw exactly that:
+/// a stage's own `No space left on device` with a probe that then succeeded).
+fn disk_full(tmp: &Path, said: &str) -> Option<String> {
+    const ENOSPC: [&str; 2] = ["(os error 28)", "No space left on device"];
+    if let Some(line) = said
+        .lines()
+        .rev()
+        .find(|l| ENOSPC.iter().any(|m| l.contains(m)))
+    {
+        return Some(format!(
+            "; the build's filesystem is full ({}): free space and rerun — nothing of this task was committed",
+            line.trim()
+        ));
+    }
     // A work folder that could not even be made: probe where it would have been.
     let tmp = match tmp.parent() {
         Some(p) if !tmp.exists() => p,
@@ -556,4 +573,25 @@ fn record(
 fn tail_lines(s: &str, n: usize) -> String {
     let lines: Vec<&str> = s.lines().filter(|l| !l.trim().is_empty()).collect();
     lines[lines.len().saturating_sub(n)..].join(" | ")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A stage's own ENOSPC names the cause even when the probe then finds space (another
+    /// task freed some in between); other failures on a disk with space name nothing.
+    #[test]
+    fn a_stage_that_says_enospc_is_a_full_disk_even_if_the_probe_finds_space() {
+        let dir = std::env::temp_dir().join(format!("hp-disk-full-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let said =
+            "hp-test-map: writing report /x/report.json: No space left on device (os error 28)\n";
+        let m = disk_full(&dir, said).expect("ENOSPC in the stage's words");
+        assert!(m.contains("the build's filesystem is full"), "{m}");
+        assert!(m.contains("report.json"), "{m}");
+        assert!(m.contains("free space and rerun"), "{m}");
+        assert_eq!(disk_full(&dir, "hp-test-map: bad input on line 3\n"), None);
+        let _ = fs::remove_dir_all(&dir);
+    }
 }
