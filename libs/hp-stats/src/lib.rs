@@ -252,8 +252,12 @@ struct Window {
 
 impl Window {
     fn new(start: i64, end: i64) -> Window {
+        Window::with_slots(start, end, SLOTS)
+    }
+
+    fn with_slots(start: i64, end: i64, slots: i64) -> Window {
         let len = end - start;
-        let width = (len + SLOTS - 1) / SLOTS;
+        let width = (len + slots - 1) / slots;
         let n = ((len + width - 1) / width) as usize;
         Window {
             start,
@@ -267,6 +271,30 @@ impl Window {
 impl QuantileSelect {
     /// For a merged summary's count, min and max (moments merged in a first pass).
     pub fn new(count: u64, min: &[f64], max: &[f64]) -> QuantileSelect {
+        QuantileSelect::build(count, min, max, false)
+    }
+
+    /// The same selection with one counter per bin of each dimension's range: answered
+    /// in one pass, in [`QuantileSelect::dense_counters`] counters (use it where that
+    /// fits the memory at hand; [`QuantileSelect::new`] needs at most `DIM × 5 × SLOTS`).
+    pub fn new_dense(count: u64, min: &[f64], max: &[f64]) -> QuantileSelect {
+        QuantileSelect::build(count, min, max, true)
+    }
+
+    /// The counters [`QuantileSelect::new_dense`] allocates for this range: the bins
+    /// from bin(min) to bin(max) of every dimension (saturating; absurd ranges are
+    /// astronomically many).
+    pub fn dense_counters(min: &[f64], max: &[f64]) -> u64 {
+        (0..DIM)
+            .filter(|&k| min[k].is_finite() && max[k].is_finite())
+            .map(|k| {
+                let bin = |x: f64| ((x / BIN).floor() as i64).clamp(-BIN_LIMIT, BIN_LIMIT);
+                (bin(max[k]) - bin(min[k])).max(0) as u64 + 1
+            })
+            .fold(0u64, u64::saturating_add)
+    }
+
+    fn build(count: u64, min: &[f64], max: &[f64], dense: bool) -> QuantileSelect {
         let dims = (0..DIM)
             .map(|k| {
                 let usable = count > 0 && min[k].is_finite() && max[k].is_finite();
@@ -275,7 +303,12 @@ impl QuantileSelect {
                     // Bins are clamped to ±2^60 (1e14 units) so that the window arithmetic
                     // cannot overflow on absurd values; a quantile beyond them stays None.
                     let bin = |x: f64| ((x / BIN).floor() as i64).clamp(-BIN_LIMIT, BIN_LIMIT);
-                    windows.push(Window::new(bin(min[k]), bin(max[k]) + 1));
+                    let (start, end) = (bin(min[k]), bin(max[k]) + 1);
+                    windows.push(if dense {
+                        Window::with_slots(start, end, end - start)
+                    } else {
+                        Window::new(start, end)
+                    });
                 }
                 let targets = QUANTILES
                     .iter()
@@ -307,11 +340,54 @@ impl QuantileSelect {
             for w in &mut d.windows {
                 // Sketches are sorted by bin: skip to the window.
                 let from = sk.partition_point(|&(b, _)| b < w.start);
-                for &(b, c) in &sk[from..] {
-                    if b >= w.end {
-                        break;
+                let within = sk[from..].iter().take_while(|&&(b, _)| b < w.end);
+                if w.width == 1 {
+                    // A window of single bins (the last pass, or dense): no division.
+                    for &(b, c) in within {
+                        w.counts[(b - w.start) as usize] += c;
                     }
-                    w.counts[((b - w.start) / w.width) as usize] += c;
+                } else {
+                    for &(b, c) in within {
+                        w.counts[((b - w.start) / w.width) as usize] += c;
+                    }
+                }
+            }
+        }
+    }
+
+    /// The same open windows with every count zero: a counter for part of the sketches
+    /// (another thread's), added back with [`QuantileSelect::merge_counts`]. Counts are
+    /// integers, so the sum is the same in any order.
+    pub fn empty_like(&self) -> QuantileSelect {
+        QuantileSelect {
+            min: self.min.clone(),
+            max: self.max.clone(),
+            dims: self
+                .dims
+                .iter()
+                .map(|d| DimSelect {
+                    targets: d.targets.clone(),
+                    windows: d
+                        .windows
+                        .iter()
+                        .map(|w| Window {
+                            counts: vec![0; w.counts.len()],
+                            ..*w
+                        })
+                        .collect(),
+                })
+                .collect(),
+        }
+    }
+
+    /// Add the counts of a selection made by [`QuantileSelect::empty_like`] of this one
+    /// in the same pass.
+    pub fn merge_counts(&mut self, other: &QuantileSelect) {
+        for (d, o) in self.dims.iter_mut().zip(&other.dims) {
+            for (w, ow) in d.windows.iter_mut().zip(&o.windows) {
+                debug_assert_eq!((w.start, w.end), (ow.start, ow.end));
+                for (c, oc) in w.counts.iter_mut().zip(&ow.counts) {
+                    *c += oc;
                 }
             }
         }
@@ -370,29 +446,107 @@ pub struct CoarseHistograms {
     min: Vec<f64>,
     max: Vec<f64>,
     pub counts: Vec<Vec<u64>>,
+    /// Per dimension, per slot boundary i (1..bins): the smallest sketch bin whose
+    /// centre falls in slot i or above, as far as any bin does. Empty where the range is
+    /// not finite.
+    edges: Vec<Vec<i64>>,
+}
+
+/// The histogram slot of sketch bin `b` over [lo, hi] in `bins` slots: its centre,
+/// clamped into the range. Never decreases as `b` grows (every step is monotone).
+fn coarse_slot(lo: f64, hi: f64, bins: usize, b: i64) -> usize {
+    let w = (hi - lo).max(f64::MIN_POSITIVE);
+    let v = ((b as f64 + 0.5) * BIN).clamp(lo, hi);
+    ((((v - lo) / w) * bins as f64) as usize).min(bins.saturating_sub(1))
+}
+
+/// The smallest m in [a, z) with `reached(m)`, or z if none, for a predicate that
+/// never turns false again once true.
+fn first_reached(mut a: i128, mut z: i128, reached: impl Fn(i128) -> bool) -> i128 {
+    while a < z {
+        let m = a + (z - a) / 2;
+        if reached(m) {
+            z = m;
+        } else {
+            a = m + 1;
+        }
+    }
+    a
 }
 
 impl CoarseHistograms {
     pub fn new(bins: usize, min: &[f64], max: &[f64]) -> CoarseHistograms {
+        let edges = (0..DIM)
+            .map(|k| {
+                let (lo, hi) = (min[k], max[k]);
+                if !(lo.is_finite() && hi.is_finite()) {
+                    return Vec::new();
+                }
+                // Bisection (in i128, so nothing overflows) near the range's own bins,
+                // widened to every i64 bin where the edge lies outside them.
+                let near = |x: f64| i128::from((x / BIN).floor() as i64);
+                let (min_b, max_b) = (i128::from(i64::MIN), i128::from(i64::MAX));
+                let (blo, bhi) = ((near(lo) - 2).max(min_b), (near(hi) + 2).min(max_b));
+                (1..bins)
+                    .map(|i| {
+                        let reached = |m: i128| coarse_slot(lo, hi, bins, m as i64) >= i;
+                        let (a, z) = if reached(blo) {
+                            (min_b, blo)
+                        } else if !reached(bhi) {
+                            (bhi, max_b + 1)
+                        } else {
+                            (blo, bhi)
+                        };
+                        first_reached(a, z, reached)
+                    })
+                    // No bin reaches a slot past the last edge found (a constant range).
+                    .map_while(|a| i64::try_from(a).ok())
+                    .collect()
+            })
+            .collect();
         CoarseHistograms {
             min: min.to_vec(),
             max: max.to_vec(),
             counts: vec![vec![0; bins]; DIM],
+            edges,
         }
     }
 
+    /// Count one summary's sketch: its bins are sorted, so the slot only moves forward,
+    /// past the precomputed edges (the same slot as [`coarse_slot`] computes per bin).
     pub fn add(&mut self, sketch: &[Vec<(i64, u64)>]) {
         for (k, sk) in sketch.iter().enumerate().take(DIM) {
             let (lo, hi) = (self.min[k], self.max[k]);
-            if !(lo.is_finite() && hi.is_finite()) {
+            if !(lo.is_finite() && hi.is_finite()) || self.counts[k].is_empty() {
                 continue;
             }
-            let bins = self.counts[k].len();
-            let w = (hi - lo).max(f64::MIN_POSITIVE);
+            let edges = &self.edges[k];
+            let counts = &mut self.counts[k];
+            let mut slot = 0usize;
             for &(b, n) in sk {
-                let v = ((b as f64 + 0.5) * BIN).clamp(lo, hi);
-                let i = (((v - lo) / w) * bins as f64) as usize;
-                self.counts[k][i.min(bins - 1)] += n;
+                while slot < edges.len() && b >= edges[slot] {
+                    slot += 1;
+                }
+                counts[slot] += n;
+            }
+        }
+    }
+
+    /// The same ranges with every count zero (see [`QuantileSelect::empty_like`]).
+    pub fn empty_like(&self) -> CoarseHistograms {
+        CoarseHistograms {
+            min: self.min.clone(),
+            max: self.max.clone(),
+            counts: self.counts.iter().map(|c| vec![0; c.len()]).collect(),
+            edges: self.edges.clone(),
+        }
+    }
+
+    /// Add the counts of histograms made by [`CoarseHistograms::empty_like`] of these.
+    pub fn merge_counts(&mut self, other: &CoarseHistograms) {
+        for (c, o) in self.counts.iter_mut().zip(&other.counts) {
+            for (a, b) in c.iter_mut().zip(o) {
+                *a += b;
             }
         }
     }
@@ -483,9 +637,32 @@ mod tests {
             passes, 3,
             "ranges past 6.5 units need a third pass, up to 1.6 km"
         );
+        // Dense: one counter per bin, one pass, the same answers.
+        let mut dense = QuantileSelect::new_dense(merged.count, &merged.min, &merged.max);
+        let bins = QuantileSelect::dense_counters(&merged.min, &merged.max);
+        let held: usize = dense
+            .dims
+            .iter()
+            .flat_map(|d| &d.windows)
+            .map(|w| w.counts.len())
+            .sum();
+        assert_eq!(held as u64, bins);
+        for p in &parts {
+            dense.add(&p.sketch);
+        }
+        dense.end_pass();
+        assert!(
+            !dense.pending(),
+            "a dense selection is answered in one pass"
+        );
         for k in 0..DIM {
             for (j, &(_, q)) in QUANTILES.iter().enumerate() {
                 assert_eq!(sel.quantile(k, j), merged.quantile(k, q), "dim {k} q {q}");
+                assert_eq!(
+                    dense.quantile(k, j),
+                    merged.quantile(k, q),
+                    "dense: dim {k} q {q}"
+                );
             }
         }
         let mut h = CoarseHistograms::new(40, &merged.min, &merged.max);
@@ -494,6 +671,111 @@ mod tests {
         }
         for k in 0..DIM {
             assert_eq!(h.counts[k].iter().sum::<u64>(), merged.count);
+        }
+    }
+
+    /// Counting the sketches in two halves (as two threads do) and merging the counts
+    /// narrows every pass exactly as counting them all in order.
+    #[test]
+    fn split_counts_merge_to_the_sequential_selection() {
+        let parts: Vec<Summary> = (0..30)
+            .map(|i| {
+                let mut r = rows(20 + i, 7 + i as u64);
+                if i == 4 {
+                    r[0][3] = 40.0;
+                }
+                Summary::of(&r)
+            })
+            .collect();
+        let mut m = Merger::default();
+        for p in &parts {
+            m.add(p);
+        }
+        let merged = m.finish();
+        let mut seq = QuantileSelect::new(merged.count, &merged.min, &merged.max);
+        let mut split = QuantileSelect::new(merged.count, &merged.min, &merged.max);
+        let mut hs = CoarseHistograms::new(40, &merged.min, &merged.max);
+        let mut hp = hs.empty_like();
+        let mut first = true;
+        while seq.pending() {
+            assert!(split.pending());
+            let (mut a, mut b) = (split.empty_like(), split.empty_like());
+            let (mut ha, mut hb) = (hp.empty_like(), hp.empty_like());
+            for (i, p) in parts.iter().enumerate() {
+                seq.add(&p.sketch);
+                if i % 3 == 0 {
+                    a.add(&p.sketch)
+                } else {
+                    b.add(&p.sketch)
+                }
+                if first {
+                    hs.add(&p.sketch);
+                    if i % 2 == 0 {
+                        ha.add(&p.sketch)
+                    } else {
+                        hb.add(&p.sketch)
+                    }
+                }
+            }
+            split.merge_counts(&b);
+            split.merge_counts(&a);
+            if first {
+                hp.merge_counts(&ha);
+                hp.merge_counts(&hb);
+            }
+            seq.end_pass();
+            split.end_pass();
+            first = false;
+        }
+        assert!(!split.pending());
+        assert_eq!(hs.counts, hp.counts);
+        for k in 0..DIM {
+            for (j, &(_, q)) in QUANTILES.iter().enumerate() {
+                assert_eq!(split.quantile(k, j), seq.quantile(k, j), "dim {k} q {j}");
+                assert_eq!(split.quantile(k, j), merged.quantile(k, q));
+            }
+        }
+    }
+
+    /// The edge walk puts every bin in the slot the per-bin formula gives, over random
+    /// sorted sketches, at the range's ends, beyond them and for absurd ranges.
+    #[test]
+    fn coarse_histograms_walk_equals_the_per_bin_slot() {
+        let mut x = 0x9e3779b97f4a7c15u64;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        };
+        let ranges = [
+            (-0.3, 0.7),
+            (0.0, 1e-4),
+            (2.5, 2.5),
+            (-1e300, 1e300),
+            (-7.0, -6.99),
+        ];
+        for (lo, hi) in ranges {
+            let h0 = CoarseHistograms::new(40, &[lo; DIM], &[hi; DIM]);
+            let blo = ((lo / BIN).floor() as i64).saturating_sub(50);
+            let bhi = ((hi / BIN).floor() as i64).saturating_add(50);
+            let span = (bhi as i128 - blo as i128).clamp(1, 1 << 40) as u64;
+            for _ in 0..20 {
+                let mut h = h0.empty_like();
+                let mut bins: Vec<i64> = (0..200)
+                    .map(|_| (blo as i128 + (next() % span) as i128) as i64)
+                    .chain([blo, bhi, i64::MIN, i64::MAX])
+                    .collect();
+                bins.sort_unstable();
+                bins.dedup();
+                let sk: Vec<(i64, u64)> = bins.iter().map(|&b| (b, 1 + next() % 3)).collect();
+                h.add(&vec![sk.clone(); DIM]);
+                let mut want = vec![0u64; 40];
+                for &(b, n) in &sk {
+                    want[coarse_slot(lo, hi, 40, b)] += n;
+                }
+                assert_eq!(h.counts[0], want, "range {lo}..{hi}");
+            }
         }
     }
 

@@ -94,6 +94,13 @@ impl Reader<'_> {
     }
 
     fn varint(&mut self) -> Result<u64, SketchError> {
+        // Most gaps and counts fit in one byte.
+        if let Some(&b) = self.bytes.get(self.at)
+            && b < 0x80
+        {
+            self.at += 1;
+            return Ok(u64::from(b));
+        }
         let mut v = 0u64;
         for shift in (0..64).step_by(7) {
             let Some(&b) = self.bytes.get(self.at) else {

@@ -14,6 +14,7 @@ use hp_core::layout::{DIM, FIELDS};
 use hp_core::stage::stage_main;
 use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
 use hp_stats::{BIN, EPISODE_SCHEMA, EpisodeStats, QUANTILES, SCHEMA, Summary};
+use rayon::prelude::*;
 use serde_json::{Value, json};
 
 mod plot;
@@ -55,12 +56,58 @@ struct Group {
     action: Summary,
 }
 
-/// What the later passes read of an episode's statistics.
-#[derive(serde::Deserialize)]
-struct Meta {
-    embodiment: String,
+/// What the quantile passes need of an episode, kept from the first pass so that they
+/// read its sketch and not its JSON again (three JSON parses per episode became one):
+/// 24 bytes an episode, 2.4 MB at 100k, the one thing here that grows with the
+/// episodes.
+struct Seen {
+    /// Index into the embodiments met, in order of first appearance.
+    embodiment: usize,
     frames: u64,
     duration_s: f64,
+}
+
+/// Episodes read in parallel at a time: every pass goes through the members in chunks
+/// of this many, and the chunk's results are merged in id order.
+const CHUNK: usize = 256;
+
+/// Memory for the dense quantile counters, every thread's copy together.
+const DENSE_BYTES: u64 = 48 << 20;
+
+/// The next chunk of a collection's episode folders.
+fn next_chunk(
+    members: &mut hp_core::stage::Members,
+) -> Result<Vec<std::path::PathBuf>, StageError> {
+    members
+        .by_ref()
+        .take(CHUNK)
+        .map(|m| m.map(|m| m.path))
+        .collect()
+}
+
+/// One thread's counts in a quantile pass: per group, state and action.
+struct Counts {
+    sel: Vec<[hp_stats::QuantileSelect; 2]>,
+    hist: Option<Vec<[hp_stats::CoarseHistograms; 2]>>,
+}
+
+impl Counts {
+    fn empty_like(
+        sel: &[[hp_stats::QuantileSelect; 2]],
+        hist: Option<&[[hp_stats::CoarseHistograms; 2]]>,
+    ) -> Counts {
+        Counts {
+            sel: sel
+                .iter()
+                .map(|[a, b]| [a.empty_like(), b.empty_like()])
+                .collect(),
+            hist: hist.map(|h| {
+                h.iter()
+                    .map(|[a, b]| [a.empty_like(), b.empty_like()])
+                    .collect()
+            }),
+        }
+    }
 }
 
 /// An episode's sketches (`episode-stats.sketch`), checked against its frames.
@@ -151,104 +198,203 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     // Per embodiment: episodes, sum, min and max of the durations.
     let mut lengths: BTreeMap<String, (u64, f64, f64, f64)> = BTreeMap::new();
     let mut longest = 0.0f64;
-    for ep in job.collection("stats")? {
-        let ep = ep?;
-        let p = ep.path.join("episode-stats.json");
-        let s: EpisodeStats = read_json(&p)?;
-        hp_core::schema::check_compatible(EPISODE_SCHEMA, &s.schema)
-            .map_err(|e| StageError::bad_input(&p, None, e))?;
-        n_eps += 1;
-        for g in group_names(&s.embodiment) {
-            let entry = groups.entry(g).or_default();
-            entry.episodes += 1;
-            entry.frames += s.frames;
-            entry.state.merge_moments(&s.state);
-            entry.action.merge_moments(&s.action);
+    let mut embodiments: Vec<String> = Vec::new();
+    let mut seen: Vec<Seen> = Vec::new();
+    // First pass: the JSON of a chunk parsed in parallel, merged in id order (the moments
+    // are floating point: their sums keep one order).
+    let mut members = job.collection("stats")?;
+    loop {
+        let chunk = next_chunk(&mut members)?;
+        if chunk.is_empty() {
+            break;
         }
-        let task = s.labels.task.clone().unwrap_or_else(|| "-".into());
-        let human = s.embodiment.contains("human");
-        let c = counts
-            .entry((task.clone(), s.embodiment.clone()))
-            .or_insert((0, 0));
-        c.0 += 1;
-        c.1 += s.frames;
-        for (k, v) in [
-            ("background", &s.labels.background),
-            ("object", &s.labels.object),
-        ] {
-            if let Some(v) = v {
-                *labels
-                    .entry(s.embodiment.clone())
-                    .or_default()
-                    .entry(k.into())
-                    .or_default()
-                    .entry(v.clone())
-                    .or_insert(0) += 1;
-            }
-        }
-        if let Some(p) = s.labels.placement.filter(|&p| p < 9) {
-            coverage.entry(s.embodiment.clone()).or_insert([0; 9])[p as usize] += 1;
-        }
-        let d = &mut durations.entry(task).or_default()[(!human) as usize];
-        d.0 += 1;
-        d.1 += s.duration_s;
-        let l = lengths.entry(s.embodiment.clone()).or_insert((
-            0,
-            0.0,
-            f64::INFINITY,
-            f64::NEG_INFINITY,
-        ));
-        l.0 += 1;
-        l.1 += s.duration_s;
-        l.2 = l.2.min(s.duration_s);
-        l.3 = l.3.max(s.duration_s);
-        longest = longest.max(s.duration_s);
-    }
-    // Quantile passes (at least one: it also counts the histograms).
-    let new_sel = |s: &Summary| hp_stats::QuantileSelect::new(s.count, &s.min, &s.max);
-    let new_hist = |s: &Summary| hp_stats::CoarseHistograms::new(HIST_BINS, &s.min, &s.max);
-    let mut sel: BTreeMap<&str, [hp_stats::QuantileSelect; 2]> = groups
-        .iter()
-        .map(|(g, v)| (g.as_str(), [new_sel(&v.state), new_sel(&v.action)]))
-        .collect();
-    let mut hist: BTreeMap<&str, [hp_stats::CoarseHistograms; 2]> = groups
-        .iter()
-        .map(|(g, v)| (g.as_str(), [new_hist(&v.state), new_hist(&v.action)]))
-        .collect();
-    let mut length_hist = [vec![0.0; LENGTH_BINS], vec![0.0; LENGTH_BINS]];
-    let mut first = true;
-    while first || sel.values().flatten().any(|s| s.pending()) {
-        for ep in job.collection("stats")? {
-            let ep = ep?;
-            let s: Meta = read_json(&ep.path.join("episode-stats.json"))?;
-            let (state, action) = read_sketches(&ep.path, s.frames)?;
+        let parsed: Vec<Result<EpisodeStats, StageError>> = chunk
+            .par_iter()
+            .map(|dir| {
+                let p = dir.join("episode-stats.json");
+                let s: EpisodeStats = read_json(&p)?;
+                hp_core::schema::check_compatible(EPISODE_SCHEMA, &s.schema)
+                    .map_err(|e| StageError::bad_input(&p, None, e))?;
+                Ok(s)
+            })
+            .collect();
+        for s in parsed {
+            let s = s?;
+            n_eps += 1;
+            let embodiment = match embodiments.iter().position(|e| *e == s.embodiment) {
+                Some(i) => i,
+                None => {
+                    embodiments.push(s.embodiment.clone());
+                    embodiments.len() - 1
+                }
+            };
+            seen.push(Seen {
+                embodiment,
+                frames: s.frames,
+                duration_s: s.duration_s,
+            });
             for g in group_names(&s.embodiment) {
-                let (Some(sl), Some(h)) = (sel.get_mut(g.as_str()), hist.get_mut(g.as_str()))
-                else {
-                    return Err(StageError::internal(format!(
-                        "{}: its statistics changed between passes",
-                        ep.path.display()
-                    )));
-                };
-                sl[0].add(&state);
-                sl[1].add(&action);
-                if first {
-                    h[0].add(&state);
-                    h[1].add(&action);
+                let entry = groups.entry(g).or_default();
+                entry.episodes += 1;
+                entry.frames += s.frames;
+                entry.state.merge_moments(&s.state);
+                entry.action.merge_moments(&s.action);
+            }
+            let task = s.labels.task.clone().unwrap_or_else(|| "-".into());
+            let human = s.embodiment.contains("human");
+            let c = counts
+                .entry((task.clone(), s.embodiment.clone()))
+                .or_insert((0, 0));
+            c.0 += 1;
+            c.1 += s.frames;
+            for (k, v) in [
+                ("background", &s.labels.background),
+                ("object", &s.labels.object),
+            ] {
+                if let Some(v) = v {
+                    *labels
+                        .entry(s.embodiment.clone())
+                        .or_default()
+                        .entry(k.into())
+                        .or_default()
+                        .entry(v.clone())
+                        .or_insert(0) += 1;
                 }
             }
-            if first && longest > 0.0 {
-                let k = (!s.embodiment.contains("human")) as usize;
-                let b =
-                    ((s.duration_s / longest * LENGTH_BINS as f64) as usize).min(LENGTH_BINS - 1);
-                length_hist[k][b] += 1.0;
+            if let Some(p) = s.labels.placement.filter(|&p| p < 9) {
+                coverage.entry(s.embodiment.clone()).or_insert([0; 9])[p as usize] += 1;
+            }
+            let d = &mut durations.entry(task).or_default()[(!human) as usize];
+            d.0 += 1;
+            d.1 += s.duration_s;
+            let l = lengths.entry(s.embodiment.clone()).or_insert((
+                0,
+                0.0,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+            ));
+            l.0 += 1;
+            l.1 += s.duration_s;
+            l.2 = l.2.min(s.duration_s);
+            l.3 = l.3.max(s.duration_s);
+            longest = longest.max(s.duration_s);
+        }
+    }
+    let mut length_hist = [vec![0.0; LENGTH_BINS], vec![0.0; LENGTH_BINS]];
+    if longest > 0.0 {
+        for e in &seen {
+            let k = (!embodiments[e.embodiment].contains("human")) as usize;
+            let b = ((e.duration_s / longest * LENGTH_BINS as f64) as usize).min(LENGTH_BINS - 1);
+            length_hist[k][b] += 1.0;
+        }
+    }
+    // Groups by index (in name order), and the groups each embodiment counts in.
+    let names: Vec<&str> = groups.keys().map(String::as_str).collect();
+    let in_groups: Vec<Vec<usize>> = embodiments
+        .iter()
+        .map(|e| {
+            group_names(e)
+                .iter()
+                .filter_map(|g| names.iter().position(|n| n == g))
+                .collect()
+        })
+        .collect();
+    // Quantile passes (at least one: it also counts the histograms), over the sketches
+    // only. The counts are integers, so their sum is the same in any order and split.
+    // One counter per bin of the range (answered in one pass) where every thread's
+    // copy of them fits DENSE_BYTES; else radix windows of 256 slots (2–3 passes).
+    let threads = rayon::current_num_threads().max(1);
+    let dense_bins: u64 = groups
+        .values()
+        .flat_map(|v| [&v.state, &v.action])
+        .map(|s| hp_stats::QuantileSelect::dense_counters(&s.min, &s.max))
+        .fold(0, u64::saturating_add);
+    let dense = dense_bins.saturating_mul(8 * (threads as u64 + 1)) <= DENSE_BYTES;
+    let new_sel = |s: &Summary| {
+        if dense {
+            hp_stats::QuantileSelect::new_dense(s.count, &s.min, &s.max)
+        } else {
+            hp_stats::QuantileSelect::new(s.count, &s.min, &s.max)
+        }
+    };
+    let new_hist = |s: &Summary| hp_stats::CoarseHistograms::new(HIST_BINS, &s.min, &s.max);
+    let mut sel: Vec<[hp_stats::QuantileSelect; 2]> = groups
+        .values()
+        .map(|v| [new_sel(&v.state), new_sel(&v.action)])
+        .collect();
+    let mut hist: Vec<[hp_stats::CoarseHistograms; 2]> = groups
+        .values()
+        .map(|v| [new_hist(&v.state), new_hist(&v.action)])
+        .collect();
+    let mut first = true;
+    while first || sel.iter().flatten().any(|s| s.pending()) {
+        // Each thread counts its share of every chunk into its own zeroed copy of the
+        // windows, kept for the whole pass and merged at its end.
+        let mut parts: Vec<Counts> = (0..threads)
+            .map(|_| Counts::empty_like(&sel, first.then_some(&hist[..])))
+            .collect();
+        let mut members = job.collection("stats")?;
+        let mut at = 0usize;
+        loop {
+            let chunk = next_chunk(&mut members)?;
+            if chunk.is_empty() {
+                break;
+            }
+            let Some(meta) = seen.get(at..at + chunk.len()) else {
+                return Err(StageError::internal(format!(
+                    "{}: more episodes than in the first pass",
+                    chunk[0].display()
+                )));
+            };
+            at += chunk.len();
+            let part = chunk.len().div_ceil(threads);
+            let counted: Vec<Result<(), StageError>> = parts
+                .par_iter_mut()
+                .zip(chunk.par_chunks(part).zip(meta.par_chunks(part)))
+                .map(|(c, (dirs, meta))| {
+                    for (dir, e) in dirs.iter().zip(meta) {
+                        let (state, action) = read_sketches(dir, e.frames)?;
+                        for &g in &in_groups[e.embodiment] {
+                            c.sel[g][0].add(&state);
+                            c.sel[g][1].add(&action);
+                            if let Some(h) = &mut c.hist {
+                                h[g][0].add(&state);
+                                h[g][1].add(&action);
+                            }
+                        }
+                    }
+                    Ok(())
+                })
+                .collect();
+            // The first failure in id order, as a sequential pass would report it.
+            counted.into_iter().collect::<Result<(), _>>()?;
+        }
+        if at != seen.len() {
+            return Err(StageError::internal(
+                "the stats collection lost episodes between passes".to_string(),
+            ));
+        }
+        for c in &parts {
+            for (s, cs) in sel.iter_mut().zip(&c.sel) {
+                s[0].merge_counts(&cs[0]);
+                s[1].merge_counts(&cs[1]);
+            }
+            if let Some(ch) = &c.hist {
+                for (h, chh) in hist.iter_mut().zip(ch) {
+                    h[0].merge_counts(&chh[0]);
+                    h[1].merge_counts(&chh[1]);
+                }
             }
         }
-        for s in sel.values_mut().flatten() {
+        for s in sel.iter_mut().flatten() {
             s.end_pass();
         }
         first = false;
     }
+    let sel: BTreeMap<&str, &[hp_stats::QuantileSelect; 2]> =
+        names.iter().copied().zip(sel.iter()).collect();
+    let hist: BTreeMap<&str, [hp_stats::CoarseHistograms; 2]> =
+        names.iter().copied().zip(hist).collect();
     let mut gjson = serde_json::Map::new();
     for (g, v) in &groups {
         let [ss, sa] = &sel[g.as_str()];
@@ -414,10 +560,10 @@ fn write_plots(
 ) -> Result<Vec<String>, StageError> {
     let pdir = dir.join("plots");
     std::fs::create_dir_all(&pdir).map_err(|e| StageError::io(&pdir, e))?;
-    let mut out = Vec::new();
+    // Drawn here, encoded at the end on the stage's threads.
+    let mut drawn: Vec<(String, plot::Canvas)> = Vec::new();
     let mut save = |name: &str, c: plot::Canvas| -> Result<(), StageError> {
-        c.save_png(&pdir.join(name)).map_err(StageError::internal)?;
-        out.push(name.to_string());
+        drawn.push((name.to_string(), c));
         Ok(())
     };
     let tasks: Vec<String> = durations.keys().cloned().collect();
@@ -506,5 +652,9 @@ fn write_plots(
             ),
         )?;
     }
-    Ok(out)
+    drawn
+        .par_iter()
+        .map(|(name, c)| c.save_png(&pdir.join(name)).map_err(StageError::internal))
+        .collect::<Result<(), _>>()?;
+    Ok(drawn.into_iter().map(|(name, _)| name).collect())
 }

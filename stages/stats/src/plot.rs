@@ -74,6 +74,9 @@ impl Canvas {
         let mut enc = png::Encoder::new(std::io::BufWriter::new(f), self.w as u32, self.h as u32);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
+        // Flat-colour plots: the fast deflate is a few times quicker and the files grow
+        // by little (stats spent ~5 % of a 2,000-episode reduce in the default one).
+        enc.set_compression(png::Compression::Fast);
         let mut w = enc.write_header().map_err(|e| err(&e))?;
         w.write_image_data(&self.px).map_err(|e| err(&e))?;
         w.finish().map_err(|e| err(&e))
