@@ -348,8 +348,8 @@ fn real_main(cli: Cli) -> Result<u8> {
                 exec::slurm::install_interrupt().context("catching Ctrl-C")?;
             }
             let outcome = exec::execute(&plan, &store, &opts)?;
-            let lock_digest = store.write_lock(&outcome.lock)?;
-            store.sync_view(&outcome.lock, &lock_digest)?;
+            store.write_lock(&outcome.lock)?;
+            store.sync_view(&outcome.lock)?;
             let report_path = store.root.join("reports").join("last-run.json");
             std::fs::create_dir_all(report_path.parent().expect("has parent"))?;
             let bytes = serde_json::to_vec_pretty(&outcome.report)?;

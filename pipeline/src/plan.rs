@@ -138,6 +138,29 @@ impl Registry {
         r
     }
 
+    /// Describe these stages at once, one thread each (every `describe` is a process
+    /// start: ~5 ms, and ~25 ms for a stage linking HDF5), so that [`Registry::describe`]
+    /// finds them cached.
+    pub fn prefetch<'a>(&mut self, names: impl IntoIterator<Item = &'a str>) {
+        let mut todo: Vec<&str> = names
+            .into_iter()
+            .filter(|n| !self.cache.contains_key(*n))
+            .collect();
+        todo.sort_unstable();
+        todo.dedup();
+        let this = &*self;
+        let done: Vec<_> = std::thread::scope(|s| {
+            let handles: Vec<_> = todo
+                .iter()
+                .map(|&n| s.spawn(move || (n, this.describe_uncached(n))))
+                .collect();
+            handles.into_iter().filter_map(|h| h.join().ok()).collect()
+        });
+        for (n, r) in done {
+            self.cache.insert(n.to_string(), r);
+        }
+    }
+
     fn describe_uncached(&self, name: &str) -> Result<(PathBuf, StageDescription), String> {
         if name.is_empty() || name.contains('/') || name.starts_with('.') {
             return Err(format!("`{name}` is not a stage name"));
@@ -200,6 +223,7 @@ impl Plan {
             .collect();
 
         // Describe every stage first; an unknown stage is an error at its `uses`.
+        registry.prefetch(manifest.stages.iter().map(|d| d.uses.value.as_str()));
         let mut described = Vec::new();
         for decl in &manifest.stages {
             let (bin, desc) = registry

@@ -270,77 +270,128 @@ impl Store {
         }
     }
 
-    /// Write the lock file if it changed; returns the digest of its bytes.
-    pub fn write_lock(&self, lock: &LockFile) -> Result<String> {
+    /// Write the lock file if it changed.
+    pub fn write_lock(&self, lock: &LockFile) -> Result<()> {
         let mut bytes = serde_json::to_vec_pretty(lock)?;
         bytes.push(b'\n');
-        let d = digest::KeyBuilder::new("hp-lock-bytes/1")
-            .bytes(&bytes)
-            .finish()
-            .to_hex();
         let path = self.lock_path();
         if !same_bytes(&path, &bytes) {
             write_atomic(&path, &bytes)?;
         }
-        Ok(d)
+        Ok(())
     }
 
-    /// Point `out/` at the committed outputs of the stages in `lock` (whose bytes have
-    /// the digest `lock_digest`; an unchanged lock with an intact view is a no-op).
-    pub fn sync_view(&self, lock: &LockFile, lock_digest: &str) -> Result<()> {
-        let marker = self.hp().join("view.digest");
+    /// Point `out/` at the committed outputs of the stages in `lock`, stage by stage: a
+    /// stage whose links are what its marker (`.hp/view/<stage>`, the digest of its
+    /// links) says, with its folder in place, is not looked at again. A run that changed
+    /// one stage re-links that stage only (a changed `stats` parameter used to re-read
+    /// every link of every stage: 6,300 `readlink`s at 2,000 episodes).
+    pub fn sync_view(&self, lock: &LockFile) -> Result<()> {
         let out = self.root.join("out");
-        if out.is_dir() && fs::read_to_string(&marker).ok().as_deref() == Some(lock_digest) {
-            return Ok(());
-        }
+        let markers = self.hp().join("view");
         fs::create_dir_all(&out)?;
-        let mut want: BTreeMap<PathBuf, PathBuf> = BTreeMap::new();
+        fs::create_dir_all(&markers)?;
+        // The marker of the whole view, before it went per stage.
+        let _ = fs::remove_file(self.hp().join("view.digest"));
         for (stage, st) in &lock.stages {
-            for (task, t) in &st.tasks {
-                if t.status != TaskStatus::Ok {
-                    continue;
-                }
+            // The digest of what the links are made from (no paths built for it).
+            let mut k = digest::KeyBuilder::new("hp-view-stage/1");
+            let mut links = 0usize;
+            for (task, t) in st.tasks.iter().filter(|(_, t)| t.status == TaskStatus::Ok) {
                 for (port, d) in &t.outputs {
-                    let Some(d) = Digest::from_hex(d) else {
-                        continue;
-                    };
-                    let mut rel = PathBuf::from(stage).join(port);
-                    if task != REDUCE_TASK {
-                        rel.push(task);
-                    }
-                    want.insert(rel, self.object_path(&d));
+                    k.str(task).str(port).str(d);
+                    links += 1;
                 }
             }
-        }
-        let mut have = Vec::new();
-        collect_links(&out, Path::new(""), &mut have)?;
-        let have_set: BTreeSet<PathBuf> = have.iter().cloned().collect();
-        for rel in &have {
-            let full = out.join(rel);
-            let keep = want.get(rel).is_some_and(|target| {
-                fs::read_link(&full).ok().as_deref()
-                    == Some(relative_target(&full, target, &self.root).as_path())
-            });
-            if !keep {
-                fs::remove_file(&full)?;
-            }
-        }
-        for (rel, target) in &want {
-            let full = out.join(rel);
-            if have_set.contains(rel) && full.symlink_metadata().is_ok() {
+            let d = k.finish().to_hex();
+            let marker = markers.join(stage);
+            let dir = out.join(stage);
+            // An empty stage (every task quarantined) has no folder, as before.
+            if (links == 0 || dir.is_dir())
+                && fs::read_to_string(&marker).ok().as_deref() == Some(d.as_str())
+            {
                 continue;
             }
+            let want = self.view_links(stage, st);
+            // The marker goes first: a run killed while re-linking leaves a marker that
+            // does not match, and the next run re-links the stage again.
+            let _ = fs::remove_file(&marker);
+            fs::create_dir_all(&dir)?;
+            self.sync_stage_view(&dir, &want)?;
+            if fs::read_dir(&dir)?.next().is_none() {
+                fs::remove_dir(&dir)?;
+            }
+            write_atomic(&marker, d.as_bytes())?;
+        }
+        // Whatever else is in `out/` (a stage no longer in the lock) goes.
+        let mut entries: Vec<_> = fs::read_dir(&out)?.filter_map(|e| e.ok()).collect();
+        entries.sort_by_key(|e| e.file_name());
+        for e in entries {
+            let name = e.file_name();
+            if lock.stages.contains_key(&*name.to_string_lossy()) {
+                continue;
+            }
+            if e.file_type()?.is_dir() {
+                fs::remove_dir_all(e.path())?;
+            } else {
+                fs::remove_file(e.path())?;
+            }
+            let _ = fs::remove_file(markers.join(&name));
+        }
+        Ok(())
+    }
+
+    /// A stage's links in `out/<stage>/`: (port/task, or port for a reduction) → object.
+    fn view_links(&self, stage: &str, st: &LockStage) -> BTreeMap<PathBuf, PathBuf> {
+        let mut want = BTreeMap::new();
+        let base = Path::new("out").join(stage);
+        for (task, t) in &st.tasks {
+            if t.status != TaskStatus::Ok {
+                continue;
+            }
+            for (port, d) in &t.outputs {
+                let Some(d) = Digest::from_hex(d) else {
+                    continue;
+                };
+                let mut rel = PathBuf::from(port);
+                if task != REDUCE_TASK {
+                    rel.push(task);
+                }
+                let target = relative_target(&base.join(&rel), &self.object_path(&d), &self.root);
+                want.insert(rel, target);
+            }
+        }
+        want
+    }
+
+    /// Make `dir` hold exactly the links `want` names (relative path → link target).
+    fn sync_stage_view(&self, dir: &Path, want: &BTreeMap<PathBuf, PathBuf>) -> Result<()> {
+        let mut have = Vec::new();
+        collect_links(dir, Path::new(""), &mut have)?;
+        let mut kept: BTreeSet<&Path> = BTreeSet::new();
+        for rel in &have {
+            let full = dir.join(rel);
+            match want.get(rel) {
+                Some(target) if fs::read_link(&full).ok().as_ref() == Some(target) => {
+                    kept.insert(rel);
+                }
+                _ => fs::remove_file(&full)?,
+            }
+        }
+        for (rel, target) in want {
+            if kept.contains(rel.as_path()) {
+                continue;
+            }
+            let full = dir.join(rel);
             if let Some(parent) = full.parent() {
                 fs::create_dir_all(parent)?;
             }
-            let link_target = relative_target(&full, target, &self.root);
             let tmp = full.with_extension(format!("tmp-link-{}", std::process::id()));
             let _ = fs::remove_file(&tmp);
-            std::os::unix::fs::symlink(&link_target, &tmp)?;
+            std::os::unix::fs::symlink(target, &tmp)?;
             fs::rename(&tmp, &full)?;
         }
-        remove_empty_dirs(&out)?;
-        write_atomic(&marker, lock_digest.as_bytes())?;
+        remove_empty_dirs(dir)?;
         Ok(())
     }
 
@@ -646,8 +697,21 @@ impl RunLock {
 #[derive(Default, Serialize, Deserialize)]
 pub struct StatCache {
     entries: BTreeMap<String, (u64, u64, i64, i64, String)>,
+    /// Stage binaries: the BLAKE3 of their bytes, under the same hints.
+    #[serde(default)]
+    binaries: BTreeMap<String, (u64, u64, i64, i64, String)>,
     #[serde(skip)]
     dirty: bool,
+}
+
+/// What a hint must match: size, inode, mtime and ctime (ns).
+fn stamp(meta: &fs::Metadata) -> (u64, u64, i64, i64) {
+    (
+        meta.len(),
+        meta.ino(),
+        meta.mtime() * 1_000_000_000 + meta.mtime_nsec(),
+        meta.ctime() * 1_000_000_000 + meta.ctime_nsec(),
+    )
 }
 
 impl StatCache {
@@ -676,12 +740,7 @@ impl StatCache {
             return digest::hash_input_tree(path);
         }
         let key = path.to_string_lossy().to_string();
-        let stamp = (
-            meta.len(),
-            meta.ino(),
-            meta.mtime() * 1_000_000_000 + meta.mtime_nsec(),
-            meta.ctime() * 1_000_000_000 + meta.ctime_nsec(),
-        );
+        let stamp = stamp(&meta);
         if use_hints
             && let Some((s, i, m, c, d)) = self.entries.get(&key)
             && (*s, *i, *m, *c) == stamp
@@ -698,9 +757,27 @@ impl StatCache {
     }
 }
 
-/// BLAKE3 of a stage binary, for provenance in the lock file.
-pub fn binary_digest(path: &Path) -> Result<String> {
-    let (_, d) =
-        digest::hash_file_bytes(path).with_context(|| format!("hashing {}", path.display()))?;
-    Ok(d.to_hex())
+impl StatCache {
+    /// BLAKE3 of a stage binary's bytes, for provenance in the lock file (never part of
+    /// a key), trusted from the hints as raw files are: each run hashed every selected
+    /// stage's binary twice before, ~80 % of a no-op demo run in a debug build (its
+    /// binaries are ~300 MB).
+    pub fn binary_digest(&mut self, path: &Path, use_hints: bool) -> Result<String> {
+        let meta = fs::metadata(path).with_context(|| format!("hashing {}", path.display()))?;
+        let key = path.to_string_lossy().to_string();
+        let stamp = stamp(&meta);
+        if use_hints
+            && let Some((s, i, m, c, d)) = self.binaries.get(&key)
+            && (*s, *i, *m, *c) == stamp
+        {
+            return Ok(d.clone());
+        }
+        let (_, d) =
+            digest::hash_file_bytes(path).with_context(|| format!("hashing {}", path.display()))?;
+        let d = d.to_hex();
+        self.binaries
+            .insert(key, (stamp.0, stamp.1, stamp.2, stamp.3, d.clone()));
+        self.dirty = true;
+        Ok(d)
+    }
 }

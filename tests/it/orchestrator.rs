@@ -746,6 +746,70 @@ fn status_says_what_is_stale_and_why() {
     crate::support::assert_snapshot(&case, "orchestrator_status", &out);
 }
 
+/// `out/` is re-linked stage by stage: a changed parameter replaces the links of the
+/// stages that reran and leaves the others' links untouched (same inodes, same targets);
+/// the view equals a clean run's; a stage gone from the manifest leaves `out/`; a stage
+/// folder removed by hand comes back.
+#[test]
+fn the_view_relinks_only_the_stages_that_changed() {
+    use std::os::unix::fs::MetadataExt;
+    let case = Case::new("view");
+    case.episodes(3);
+    case.manifest(CHAIN);
+    case.pipeline(&["run"]).ok();
+    let out = case.dir.join("build/out");
+    let links = |stage: &str| -> Vec<(u64, std::path::PathBuf)> {
+        let dir = out.join(stage).join("episodes");
+        let mut v: Vec<_> = std::fs::read_dir(&dir).unwrap().flatten().collect();
+        v.sort_by_key(|e| e.file_name());
+        v.iter()
+            .map(|e| {
+                let p = e.path();
+                (
+                    p.symlink_metadata().unwrap().ino(),
+                    std::fs::read_link(&p).unwrap(),
+                )
+            })
+            .collect()
+    };
+    let (double, plus) = (links("double"), links("plus"));
+    assert_eq!((double.len(), plus.len()), (3, 3));
+    case.manifest(&CHAIN.replace("offset = 1", "offset = 2"));
+    case.pipeline(&["run"]).ok();
+    // A link replaced is a new file (made beside the old one, then renamed over it).
+    assert_eq!(
+        links("double"),
+        double,
+        "double did not rerun: its links stay"
+    );
+    let now = links("plus");
+    assert!(
+        now.iter().zip(&plus).all(|(a, b)| a.1 != b.1),
+        "plus reran: its links point at the new objects"
+    );
+    let clean = Case::new("view-clean");
+    clean.episodes(3);
+    clean.manifest(&CHAIN.replace("offset = 1", "offset = 2"));
+    clean.pipeline(&["run"]).ok();
+    assert_eq!(case.outputs(), clean.outputs());
+
+    // The reduction dropped from the manifest: its folder leaves `out/`.
+    let without_sum = CHAIN.replace("offset = 1", "offset = 2");
+    let without_sum = &without_sum[..without_sum.find("[stages.sum]").unwrap()];
+    case.manifest(without_sum);
+    case.pipeline(&["run"]).ok();
+    assert!(!out.join("sum").exists());
+    assert_eq!(links("plus"), now);
+    // A stage folder deleted by hand is linked again by the next run.
+    std::fs::remove_dir_all(out.join("double")).unwrap();
+    case.pipeline(&["run"]).ok();
+    assert_eq!(links("double").len(), 3);
+    assert_eq!(
+        case.read("build/out/double/episodes/ep_1/values.txt"),
+        clean.read("build/out/double/episodes/ep_1/values.txt")
+    );
+}
+
 #[test]
 fn dry_run_prints_the_jobs_and_runs_nothing() {
     let case = Case::new("dry-run");

@@ -15,6 +15,7 @@ use super::task::{St, Task, stage_len, task_name};
 pub(super) fn new_lock(
     plan: &Plan,
     selection: &[bool],
+    binaries: &[Option<Result<String, String>>],
     base: &[usize],
     tasks: &mut [Task],
     old_lock: LockFile,
@@ -40,7 +41,11 @@ pub(super) fn new_lock(
             uses: st.desc.name.clone(),
             version: st.desc.version,
             params: st.key_params.clone(),
-            binary: crate::store::binary_digest(&st.binary)?,
+            binary: match &binaries[s] {
+                Some(Ok(d)) => d.clone(),
+                Some(Err(e)) => anyhow::bail!("{e}"),
+                None => anyhow::bail!("stage `{}`: its binary was not hashed", st.name),
+            },
             tasks: BTreeMap::new(),
         };
         for task in &mut tasks[base[s]..base[s] + stage_len(plan, s)] {

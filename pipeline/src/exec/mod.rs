@@ -72,7 +72,25 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
     let started = Instant::now();
     let selection = plan.selection(&opts.targets).map_err(anyhow::Error::msg)?;
     let old_lock = store.read_lock()?;
-    let raw = hash_raw_inputs(plan, store, opts)?;
+    let mut stat_cache = StatCache::load(store);
+    let raw = hash_raw_inputs(plan, &mut stat_cache, opts);
+    // The selected stages' binaries (provenance for the lock and `status`).
+    let binaries: Vec<Option<Result<String, String>>> = plan
+        .stages
+        .iter()
+        .zip(&selection)
+        .map(|(st, &sel)| {
+            sel.then(|| {
+                stat_cache
+                    .binary_digest(&st.binary, !opts.rehash)
+                    .map_err(|e| format!("{e:#}"))
+            })
+        })
+        .collect();
+    if opts.mode == Mode::Run {
+        stat_cache.save(store)?;
+    }
+    drop(stat_cache);
     let graph = task::Graph::build(plan, &selection);
 
     let mut sched = scheduler::Scheduler {
@@ -103,13 +121,20 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
         }
     }
     let report = sched.report(started.elapsed(), &selection);
-    let stage_status = sched.stage_status(&selection);
+    let stage_status = sched.stage_status(&selection, &binaries);
     let dry_jobs = std::mem::take(&mut sched.dry_jobs);
     let mut tasks = std::mem::take(&mut sched.tasks);
     drop(sched);
 
     let lock = if opts.mode == Mode::Run {
-        lock::new_lock(plan, &selection, &graph.base, &mut tasks, old_lock)?
+        lock::new_lock(
+            plan,
+            &selection,
+            &binaries,
+            &graph.base,
+            &mut tasks,
+            old_lock,
+        )?
     } else {
         LockFile::default()
     };
@@ -122,8 +147,7 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
 }
 
 /// Hash every raw episode (with the stat-cache fast path).
-fn hash_raw_inputs(plan: &Plan, store: &Store, opts: &Options) -> Result<RawDigests> {
-    let mut stat_cache = StatCache::load(store);
+fn hash_raw_inputs(plan: &Plan, stat_cache: &mut StatCache, opts: &Options) -> RawDigests {
     let mut raw: RawDigests = Vec::new();
     for set in &plan.inputs {
         let mut v = Vec::with_capacity(set.episodes.len());
@@ -147,8 +171,5 @@ fn hash_raw_inputs(plan: &Plan, store: &Store, opts: &Options) -> Result<RawDige
         }
         raw.push(v);
     }
-    if opts.mode == Mode::Run {
-        stat_cache.save(store)?;
-    }
-    Ok(raw)
+    raw
 }

@@ -230,7 +230,11 @@ impl Scheduler<'_> {
         }
     }
 
-    pub(super) fn stage_status(&self, selection: &[bool]) -> Vec<StageStatus> {
+    pub(super) fn stage_status(
+        &self,
+        selection: &[bool],
+        binaries: &[Option<Result<String, String>>],
+    ) -> Vec<StageStatus> {
         let mut out = Vec::new();
         for (s, st) in self.plan.stages.iter().enumerate() {
             if !selection[s] {
@@ -244,7 +248,7 @@ impl Scheduler<'_> {
             });
             let binary_changed = self.old_lock.stages.get(&st.name).is_some_and(|p| {
                 p.version == st.desc.version
-                    && crate::store::binary_digest(&st.binary).is_ok_and(|d| d != p.binary)
+                    && matches!(&binaries[s], Some(Ok(d)) if *d != p.binary)
             });
             out.push(StageStatus {
                 binary_changed,
