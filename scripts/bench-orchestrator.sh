@@ -13,7 +13,7 @@ N=${1:-10000}
 cargo build --release --locked -p pipeline -p tests --bins >&2
 P=$PWD/target/release/pipeline
 work=$(mktemp -d)
-trap 'rm -rf "$work"' EXIT
+trap '[ -n "${KEEP:-}" ] || rm -rf "$work"' EXIT
 mkdir -p "$work/raw"
 python3 - "$work/raw" "$N" <<'PY'
 import sys, os
