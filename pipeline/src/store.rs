@@ -135,6 +135,33 @@ impl Store {
         self.object_path(d).is_dir()
     }
 
+    /// Of these objects (hex digests), the ones not in the store: one listing of each
+    /// object shard they fall in rather than a `stat` each (a no-op run at 10k episodes
+    /// spent 18 % of its time stat-ing the lock's 20k outputs one by one).
+    pub fn missing_objects<'a>(
+        &self,
+        digests: impl IntoIterator<Item = &'a str>,
+    ) -> BTreeSet<String> {
+        let mut wanted: Vec<&str> = digests.into_iter().collect();
+        wanted.sort_unstable();
+        wanted.dedup();
+        let mut missing = BTreeSet::new();
+        for shard in wanted.chunk_by(|a, b| a.get(..2) == b.get(..2)) {
+            let names: BTreeSet<std::ffi::OsString> = shard[0]
+                .get(..2)
+                .and_then(|ab| fs::read_dir(self.hp().join("objects").join(ab)).ok())
+                .map(|rd| rd.filter_map(|e| e.ok()).map(|e| e.file_name()).collect())
+                .unwrap_or_default();
+            missing.extend(
+                shard
+                    .iter()
+                    .filter(|d| !names.contains(std::ffi::OsStr::new(d)))
+                    .map(|d| d.to_string()),
+            );
+        }
+        missing
+    }
+
     /// Re-hash object `d`: `Ok(None)` when its bytes still have its digest, else what
     /// they hash to now (or why they cannot be read).
     pub fn check_object(&self, d: &Digest) -> Result<Option<String>, String> {
@@ -270,15 +297,23 @@ impl Store {
         }
     }
 
-    /// Write the lock file if it changed.
+    /// Write the lock file if it changed. Serialized as a stream twice at most (compared
+    /// with the file on disk, then written if it differs), never held whole: at 100k
+    /// episodes the lock is ~85 MB of JSON.
     pub fn write_lock(&self, lock: &LockFile) -> Result<()> {
-        let mut bytes = serde_json::to_vec_pretty(lock)?;
-        bytes.push(b'\n');
         let path = self.lock_path();
-        if !same_bytes(&path, &bytes) {
-            write_atomic(&path, &bytes)?;
+        let emit = |w: &mut dyn Write| -> io::Result<()> {
+            serde_json::to_writer_pretty(&mut *w, lock)?;
+            w.write_all(b"\n")
+        };
+        if let Ok(f) = fs::File::open(&path) {
+            let mut same = io::BufWriter::with_capacity(64 << 10, SameAs::new(f));
+            emit(&mut same)?;
+            if same.into_inner().map_err(|e| e.into_error())?.finish() {
+                return Ok(());
+            }
         }
-        Ok(())
+        write_atomic_with(&path, emit)
     }
 
     /// Point `out/` at the committed outputs of the stages in `lock`, stage by stage: a
@@ -529,34 +564,71 @@ fn remove_empty_dirs(dir: &Path) -> io::Result<bool> {
     Ok(empty)
 }
 
-/// Write through a temporary file and a rename, so readers see the old or the new bytes.
-/// Whether the file at `path` holds exactly `bytes` (compared in chunks, not read whole).
-fn same_bytes(path: &Path, bytes: &[u8]) -> bool {
-    use std::io::Read;
-    let Ok(f) = fs::File::open(path) else {
-        return false;
-    };
-    if f.metadata().map(|m| m.len()).ok() != Some(bytes.len() as u64) {
-        return false;
-    }
-    let mut r = io::BufReader::new(f);
-    let mut buf = [0u8; 64 * 1024];
-    let mut at = 0;
-    loop {
-        match r.read(&mut buf) {
-            Ok(0) => return at == bytes.len(),
-            Ok(n) => {
-                if bytes.get(at..at + n) != Some(&buf[..n]) {
-                    return false;
-                }
-                at += n;
-            }
-            Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
-            Err(_) => return false,
+/// A writer that compares what it is given with a file's bytes, in chunks.
+struct SameAs {
+    r: io::BufReader<fs::File>,
+    differs: bool,
+    buf: Vec<u8>,
+}
+
+impl SameAs {
+    fn new(f: fs::File) -> SameAs {
+        SameAs {
+            r: io::BufReader::with_capacity(64 << 10, f),
+            differs: false,
+            buf: Vec::new(),
         }
+    }
+
+    /// Whether everything written equals the whole file.
+    fn finish(mut self) -> bool {
+        use std::io::Read;
+        !self.differs && matches!(self.r.read(&mut [0u8; 1]), Ok(0))
     }
 }
 
+impl Write for SameAs {
+    fn write(&mut self, b: &[u8]) -> io::Result<usize> {
+        use std::io::Read;
+        if !self.differs {
+            self.buf.resize(b.len(), 0);
+            self.differs = self.r.read_exact(&mut self.buf).is_err() || self.buf != b;
+        }
+        Ok(b.len())
+    }
+
+    fn flush(&mut self) -> io::Result<()> {
+        Ok(())
+    }
+}
+
+/// [`write_atomic`] for bytes made by a writer, streamed through a buffer.
+fn write_atomic_with(
+    path: &Path,
+    emit: impl FnOnce(&mut dyn Write) -> io::Result<()>,
+) -> Result<()> {
+    let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
+    let tmp = path.with_file_name(format!(
+        ".{}.tmp-{}-{n}",
+        path.file_name()
+            .map(|f| f.to_string_lossy())
+            .unwrap_or_default(),
+        std::process::id()
+    ));
+    {
+        let f = fs::File::create(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
+        let mut w = io::BufWriter::with_capacity(64 << 10, f);
+        if let Err(e) = emit(&mut w).and_then(|()| w.flush()) {
+            drop(w);
+            let _ = fs::remove_file(&tmp);
+            return Err(e).with_context(|| format!("writing {}", tmp.display()));
+        }
+    }
+    fs::rename(&tmp, path).with_context(|| format!("renaming onto {}", path.display()))?;
+    Ok(())
+}
+
+/// Write through a temporary file and a rename, so readers see the old or the new bytes.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
     let tmp = path.with_file_name(format!(

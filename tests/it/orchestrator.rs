@@ -810,6 +810,35 @@ fn the_view_relinks_only_the_stages_that_changed() {
     );
 }
 
+/// An object deleted from the store by hand (not by `gc`) is found missing by the
+/// listing of its shard, and its task runs again; the rest stays cached.
+#[test]
+fn an_object_deleted_by_hand_is_rebuilt() {
+    let case = Case::new("missing-object");
+    case.episodes(3);
+    case.manifest(CHAIN);
+    case.pipeline(&["run"]).ok();
+    let before = case.outputs();
+    let lock: Value = serde_json::from_str(&case.read("build/pipeline.lock")).unwrap();
+    let d = lock["stages"]["double"]["tasks"]["ep_1"]["outputs"]["episodes"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let obj = case.dir.join("build/.hp/objects").join(&d[..2]).join(&d);
+    assert!(obj.is_dir(), "{}", obj.display());
+    std::fs::remove_dir_all(&obj).unwrap();
+    let status = case.pipeline(&["status"]).ok().stdout;
+    assert!(
+        status.contains("1 of 3 tasks: episode `ep_1`: output missing from the cache"),
+        "{status}"
+    );
+    case.pipeline(&["run"]).ok();
+    let r = case.report();
+    assert_eq!(r.ran_cached("double"), (1, 2));
+    assert!(obj.is_dir());
+    assert_eq!(case.outputs(), before);
+}
+
 #[test]
 fn dry_run_prints_the_jobs_and_runs_nothing() {
     let case = Case::new("dry-run");

@@ -92,12 +92,21 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
     }
     drop(stat_cache);
     let graph = task::Graph::build(plan, &selection);
+    let missing = store.missing_objects(
+        old_lock
+            .stages
+            .values()
+            .flat_map(|st| st.tasks.values())
+            .filter(|t| t.status == crate::store::TaskStatus::Ok)
+            .flat_map(|t| t.outputs.values().map(String::as_str)),
+    );
 
     let mut sched = scheduler::Scheduler {
         plan,
         store,
         opts,
         old_lock: &old_lock,
+        missing: &missing,
         raw: &raw,
         base: &graph.base,
         tasks: graph.tasks,
@@ -125,6 +134,7 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
     let dry_jobs = std::mem::take(&mut sched.dry_jobs);
     let mut tasks = std::mem::take(&mut sched.tasks);
     drop(sched);
+    drop(missing);
 
     let lock = if opts.mode == Mode::Run {
         lock::new_lock(

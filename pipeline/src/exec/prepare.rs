@@ -462,7 +462,7 @@ impl Scheduler<'_> {
         {
             match prev.status {
                 TaskStatus::Ok => {
-                    if let Some(outputs) = self.committed(&prev.outputs) {
+                    if let Some(outputs) = self.committed_listed(&prev.outputs) {
                         return Some(St::Done {
                             outputs,
                             how: How::Cached,
@@ -496,6 +496,22 @@ impl Scheduler<'_> {
                 how: How::Cached,
             }),
         }
+    }
+
+    /// The old lock's outputs (hex digests) of a task, if every one of them is in the
+    /// store as listed before the run ([`Store::missing_objects`]); `run --verify`
+    /// checks each one as [`Self::committed`] does.
+    fn committed_listed(&self, outputs: &Ports<String>) -> Option<Ports<Digest>> {
+        if self.opts.verify && self.opts.mode == Mode::Run {
+            return self.committed(outputs);
+        }
+        if outputs.values().any(|d| self.missing.contains(d)) {
+            return None;
+        }
+        outputs
+            .iter()
+            .map(|(p, d)| Some((p.clone(), Digest::from_hex(d)?)))
+            .collect()
     }
 
     /// Recorded outputs (hex digests), if every one of them is in the store.

@@ -23,6 +23,8 @@ pub(super) struct Scheduler<'a> {
     pub store: &'a Store,
     pub opts: &'a Options,
     pub old_lock: &'a LockFile,
+    /// The old lock's outputs that are not in the store (listed once per shard).
+    pub missing: &'a std::collections::BTreeSet<String>,
     pub raw: &'a RawDigests,
     pub base: &'a [usize],
     pub tasks: Vec<Task>,
