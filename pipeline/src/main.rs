@@ -358,6 +358,9 @@ fn real_main(cli: Cli) -> Result<u8> {
                 store::write_atomic(p, &bytes)?;
             }
             summary(&outcome.report, &report_path);
+            // Not freed piece by piece: the process exits next (see `exec::execute`).
+            std::mem::forget(outcome.lock);
+            std::mem::forget(plan);
             if exec::slurm::interrupted() {
                 eprintln!(
                     "pipeline: interrupted: every Slurm job of this run was cancelled; what finished before is committed"

@@ -22,6 +22,8 @@ pub struct RawEpisode {
     pub labels: Labels,
     /// Set when a companion file is missing: the episode is quarantined at planning.
     pub problem: Option<String>,
+    /// What planning found at `path` (one `stat`, which hashing reuses).
+    pub stamp: Option<crate::store::Stamp>,
 }
 
 #[derive(Clone, Debug)]
@@ -752,7 +754,10 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
         for (path, base) in found {
             let rel = path.strip_prefix(&base).unwrap_or(&path);
             let mut id = rel.to_string_lossy().replace('\\', "/");
-            if path.is_file()
+            let stamp = std::fs::metadata(&path)
+                .ok()
+                .map(|m| crate::store::Stamp::of(&m));
+            if stamp.is_some_and(|s| s.is_file)
                 && let Some(ext) = rel.extension()
             {
                 id.truncate(id.len() - ext.len() - 1);
@@ -785,6 +790,7 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
                 companions,
                 labels,
                 problem,
+                stamp,
             });
         }
         episodes.sort_by(|a, b| a.id.cmp(&b.id));

@@ -776,14 +776,32 @@ pub struct StatCache {
     dirty: bool,
 }
 
-/// What a hint must match: size, inode, mtime and ctime (ns).
-fn stamp(meta: &fs::Metadata) -> (u64, u64, i64, i64) {
-    (
-        meta.len(),
-        meta.ino(),
-        meta.mtime() * 1_000_000_000 + meta.mtime_nsec(),
-        meta.ctime() * 1_000_000_000 + meta.ctime_nsec(),
-    )
+/// What a hint must match: size, inode, mtime and ctime (ns); and the file's kind.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Stamp {
+    pub len: u64,
+    pub ino: u64,
+    pub mtime_ns: i64,
+    pub ctime_ns: i64,
+    pub is_dir: bool,
+    pub is_file: bool,
+}
+
+impl Stamp {
+    pub fn of(meta: &fs::Metadata) -> Stamp {
+        Stamp {
+            len: meta.len(),
+            ino: meta.ino(),
+            mtime_ns: meta.mtime() * 1_000_000_000 + meta.mtime_nsec(),
+            ctime_ns: meta.ctime() * 1_000_000_000 + meta.ctime_nsec(),
+            is_dir: meta.is_dir(),
+            is_file: meta.is_file(),
+        }
+    }
+
+    fn hint(&self) -> (u64, u64, i64, i64) {
+        (self.len, self.ino, self.mtime_ns, self.ctime_ns)
+    }
 }
 
 impl StatCache {
@@ -807,12 +825,21 @@ impl StatCache {
 
     /// The content digest of a raw file or folder.
     pub fn digest(&mut self, path: &Path, use_hints: bool) -> io::Result<Digest> {
-        let meta = fs::metadata(path)?;
-        if meta.is_dir() {
+        self.digest_with(path, Stamp::of(&fs::metadata(path)?), use_hints)
+    }
+
+    /// [`StatCache::digest`] with the file's metadata already at hand.
+    pub fn digest_with(
+        &mut self,
+        path: &Path,
+        stamp: Stamp,
+        use_hints: bool,
+    ) -> io::Result<Digest> {
+        if stamp.is_dir {
             return digest::hash_input_tree(path);
         }
         let key = path.to_string_lossy().to_string();
-        let stamp = stamp(&meta);
+        let stamp = stamp.hint();
         if use_hints
             && let Some((s, i, m, c, d)) = self.entries.get(&key)
             && (*s, *i, *m, *c) == stamp
@@ -837,7 +864,7 @@ impl StatCache {
     pub fn binary_digest(&mut self, path: &Path, use_hints: bool) -> Result<String> {
         let meta = fs::metadata(path).with_context(|| format!("hashing {}", path.display()))?;
         let key = path.to_string_lossy().to_string();
-        let stamp = stamp(&meta);
+        let stamp = Stamp::of(&meta).hint();
         if use_hints
             && let Some((s, i, m, c, d)) = self.binaries.get(&key)
             && (*s, *i, *m, *c) == stamp

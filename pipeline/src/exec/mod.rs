@@ -146,8 +146,13 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
             old_lock,
         )?
     } else {
+        std::mem::forget(old_lock);
         LockFile::default()
     };
+    // The process ends soon after: freeing every task's maps one by one took ~5 % of a
+    // no-op run at 10k episodes, and the OS takes the memory back at once.
+    std::mem::forget(tasks);
+    std::mem::forget(raw);
     Ok(Outcome {
         report,
         stage_status,
@@ -166,17 +171,19 @@ fn hash_raw_inputs(plan: &Plan, stat_cache: &mut StatCache, opts: &Options) -> R
                 v.push(Err(p.clone()));
                 continue;
             }
-            let d = stat_cache
-                .digest(&e.path, !opts.rehash)
-                .and_then(|main| {
-                    let mut k = KeyBuilder::new("hp-raw-episode/1");
-                    k.digest(&main);
-                    for (role, c) in &e.companions {
-                        k.str(role).digest(&stat_cache.digest(c, !opts.rehash)?);
-                    }
-                    Ok(k.finish())
-                })
-                .map_err(|err| format!("cannot read {}: {err}", e.path.display()));
+            let d = match e.stamp {
+                Some(s) => stat_cache.digest_with(&e.path, s, !opts.rehash),
+                None => stat_cache.digest(&e.path, !opts.rehash),
+            }
+            .and_then(|main| {
+                let mut k = KeyBuilder::new("hp-raw-episode/1");
+                k.digest(&main);
+                for (role, c) in &e.companions {
+                    k.str(role).digest(&stat_cache.digest(c, !opts.rehash)?);
+                }
+                Ok(k.finish())
+            })
+            .map_err(|err| format!("cannot read {}: {err}", e.path.display()));
             v.push(d);
         }
         raw.push(v);
