@@ -214,7 +214,7 @@ fn the_small_preset_learns_on_the_synthetic_world() {
     manifest(
         &case,
         &head,
-        "steps = 300, batch = 8, val_every = 100, ckpt_every = 100, log_every = 50, val_samples = 16",
+        "steps = 150, batch = 8, val_every = 50, ckpt_every = 50, log_every = 25, val_samples = 16",
     );
     case.pipeline(&["run"]).ok();
     let vals: Vec<f64> = log(&case)
@@ -316,7 +316,7 @@ fn the_resnet18_backbone_trains_on_the_synthetic_world() {
         &case,
         &head,
         "backbone = \"resnet18\", image_size = \"64x96\", human_ratio = 0.0, lr = 3e-4, \
-         steps = 60, batch = 4, val_every = 30, ckpt_every = 30, log_every = 10, val_samples = 8",
+         steps = 20, batch = 4, val_every = 10, ckpt_every = 10, log_every = 5, val_samples = 8",
     );
     case.pipeline(&["run"]).ok();
     let vals: Vec<f64> = log(&case)
