@@ -358,7 +358,8 @@ impl Store {
             }
             write_atomic(&marker, d.as_bytes())?;
         }
-        // Whatever else is in `out/` (a stage no longer in the lock) goes.
+        // The links of a stage no longer in the lock go (and the folders they leave
+        // empty); files someone put in `out/` stay, as they always did.
         let mut entries: Vec<_> = fs::read_dir(&out)?.filter_map(|e| e.ok()).collect();
         entries.sort_by_key(|e| e.file_name());
         for e in entries {
@@ -366,10 +367,14 @@ impl Store {
             if lock.stages.contains_key(&*name.to_string_lossy()) {
                 continue;
             }
-            if e.file_type()?.is_dir() {
-                fs::remove_dir_all(e.path())?;
-            } else {
+            let ft = e.file_type()?;
+            if ft.is_symlink() {
                 fs::remove_file(e.path())?;
+            } else if ft.is_dir() {
+                self.sync_stage_view(&e.path(), &BTreeMap::new())?;
+                if fs::read_dir(e.path())?.next().is_none() {
+                    fs::remove_dir(e.path())?;
+                }
             }
             let _ = fs::remove_file(markers.join(&name));
         }
@@ -602,19 +607,24 @@ impl Write for SameAs {
     }
 }
 
-/// [`write_atomic`] for bytes made by a writer, streamed through a buffer.
-fn write_atomic_with(
-    path: &Path,
-    emit: impl FnOnce(&mut dyn Write) -> io::Result<()>,
-) -> Result<()> {
+/// The temporary file beside `path` that [`write_atomic`] renames onto it.
+fn tmp_beside(path: &Path) -> PathBuf {
     let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
-    let tmp = path.with_file_name(format!(
+    path.with_file_name(format!(
         ".{}.tmp-{}-{n}",
         path.file_name()
             .map(|f| f.to_string_lossy())
             .unwrap_or_default(),
         std::process::id()
-    ));
+    ))
+}
+
+/// [`write_atomic`] for bytes made by a writer, streamed through a buffer.
+fn write_atomic_with(
+    path: &Path,
+    emit: impl FnOnce(&mut dyn Write) -> io::Result<()>,
+) -> Result<()> {
+    let tmp = tmp_beside(path);
     {
         let f = fs::File::create(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
         let mut w = io::BufWriter::with_capacity(64 << 10, f);
@@ -630,14 +640,7 @@ fn write_atomic_with(
 
 /// Write through a temporary file and a rename, so readers see the old or the new bytes.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
-    let tmp = path.with_file_name(format!(
-        ".{}.tmp-{}-{n}",
-        path.file_name()
-            .map(|f| f.to_string_lossy())
-            .unwrap_or_default(),
-        std::process::id()
-    ));
+    let tmp = tmp_beside(path);
     {
         let mut f = fs::File::create(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
         f.write_all(bytes)

@@ -297,7 +297,9 @@ impl QuantileSelect {
     fn build(count: u64, min: &[f64], max: &[f64], dense: bool) -> QuantileSelect {
         let dims = (0..DIM)
             .map(|k| {
-                let usable = count > 0 && min[k].is_finite() && max[k].is_finite();
+                // min > max only from a damaged summary: no window (and no division by 0).
+                let usable =
+                    count > 0 && min[k].is_finite() && max[k].is_finite() && min[k] <= max[k];
                 let mut windows = Vec::new();
                 if usable {
                     // Bins are clamped to ±2^60 (1e14 units) so that the window arithmetic
@@ -479,7 +481,7 @@ impl CoarseHistograms {
         let edges = (0..DIM)
             .map(|k| {
                 let (lo, hi) = (min[k], max[k]);
-                if !(lo.is_finite() && hi.is_finite()) {
+                if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
                     return Vec::new();
                 }
                 // Bisection (in i128, so nothing overflows) near the range's own bins,
@@ -517,7 +519,7 @@ impl CoarseHistograms {
     pub fn add(&mut self, sketch: &[Vec<(i64, u64)>]) {
         for (k, sk) in sketch.iter().enumerate().take(DIM) {
             let (lo, hi) = (self.min[k], self.max[k]);
-            if !(lo.is_finite() && hi.is_finite()) || self.counts[k].is_empty() {
+            if !(lo.is_finite() && hi.is_finite() && lo <= hi) || self.counts[k].is_empty() {
                 continue;
             }
             let edges = &self.edges[k];
@@ -777,6 +779,31 @@ mod tests {
                 assert_eq!(h.counts[0], want, "range {lo}..{hi}");
             }
         }
+    }
+
+    /// A damaged merge whose min lies above its max answers nothing for that dimension,
+    /// radix or dense, without dividing by zero.
+    #[test]
+    fn an_inverted_range_answers_nothing() {
+        let s = Summary::of(&rows(20, 3));
+        let (mut min, mut max) = (s.min.clone(), s.max.clone());
+        (min[4], max[4]) = (0.5, 0.1);
+        for mut sel in [
+            QuantileSelect::new(s.count, &min, &max),
+            QuantileSelect::new_dense(s.count, &min, &max),
+        ] {
+            while sel.pending() {
+                sel.add(&s.sketch);
+                sel.end_pass();
+            }
+            assert_eq!(sel.quantile(4, 2), None);
+            assert_eq!(sel.quantile(5, 2), s.quantile(5, 0.5));
+        }
+        // The coarse histograms leave that dimension empty (f64::clamp would panic).
+        let mut h = CoarseHistograms::new(40, &min, &max);
+        h.add(&s.sketch);
+        assert_eq!(h.counts[4].iter().sum::<u64>(), 0);
+        assert_eq!(h.counts[5].iter().sum::<u64>(), s.count);
     }
 
     /// A damaged summary with absurd values must not make the selection overflow.

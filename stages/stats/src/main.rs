@@ -185,9 +185,10 @@ fn table(s: &Summary, sel: &hp_stats::QuantileSelect) -> Value {
 
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     // Streamed in id order (the members file's order), in passes over the episodes'
-    // statistics files: the first merges moments and counts; the next ones count the
-    // histograms and select the quantiles (`QuantileSelect`). Nothing is kept per
-    // episode, so memory does not grow with the number of episodes.
+    // statistics files: the first merges moments and counts from the JSON; the next ones
+    // count the histograms and select the quantiles (`QuantileSelect`) from the sketches.
+    // Per episode only a `Seen` (24 bytes) is kept; the counters' memory is bounded by
+    // the value range, not by the number of episodes.
     let mut groups: BTreeMap<String, Group> = BTreeMap::new();
     let mut n_eps = 0u64;
     let mut counts: BTreeMap<(String, String), (u64, u64)> = BTreeMap::new();
