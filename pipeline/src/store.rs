@@ -418,18 +418,30 @@ impl Store {
                 _ => fs::remove_file(&full)?,
             }
         }
+        // The links not kept were removed above, so a link is made in its place directly
+        // (one syscall); only where something else sits there does it go through a
+        // temporary link and a rename. Each folder is made once (links come in order).
+        let mut made: Option<PathBuf> = None;
         for (rel, target) in want {
             if kept.contains(rel.as_path()) {
                 continue;
             }
             let full = dir.join(rel);
-            if let Some(parent) = full.parent() {
+            if let Some(parent) = full.parent()
+                && made.as_deref() != Some(parent)
+            {
                 fs::create_dir_all(parent)?;
+                made = Some(parent.to_path_buf());
             }
-            let tmp = full.with_extension(format!("tmp-link-{}", std::process::id()));
-            let _ = fs::remove_file(&tmp);
-            std::os::unix::fs::symlink(target, &tmp)?;
-            fs::rename(&tmp, &full)?;
+            match std::os::unix::fs::symlink(target, &full) {
+                Err(e) if e.kind() == io::ErrorKind::AlreadyExists => {
+                    let tmp = full.with_extension(format!("tmp-link-{}", std::process::id()));
+                    let _ = fs::remove_file(&tmp);
+                    std::os::unix::fs::symlink(target, &tmp)?;
+                    fs::rename(&tmp, &full)?;
+                }
+                r => r?,
+            }
         }
         remove_empty_dirs(dir)?;
         Ok(())
