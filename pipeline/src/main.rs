@@ -348,7 +348,10 @@ fn real_main(cli: Cli) -> Result<u8> {
                 exec::slurm::install_interrupt().context("catching Ctrl-C")?;
             }
             let outcome = exec::execute(&plan, &store, &opts)?;
-            store.write_lock(&outcome.lock)?;
+            // Unchanged (a no-op run): not even compared with the file, unless it is gone.
+            if outcome.lock_changed || !store.lock_path().is_file() {
+                store.write_lock(&outcome.lock)?;
+            }
             store.sync_view(&outcome.lock)?;
             let report_path = store.root.join("reports").join("last-run.json");
             std::fs::create_dir_all(report_path.parent().expect("has parent"))?;

@@ -799,6 +799,10 @@ fn the_view_relinks_only_the_stages_that_changed() {
     case.manifest(without_sum);
     case.pipeline(&["run"]).ok();
     assert!(!out.join("sum").exists());
+    // A stage gone is a changed lock, written again.
+    let lock: Value = serde_json::from_str(&case.read("build/pipeline.lock")).unwrap();
+    assert!(lock["stages"].get("sum").is_none(), "{lock}");
+    assert!(lock["stages"].get("plus").is_some());
     assert_eq!(links("plus"), now);
     // A stage folder deleted by hand is linked again by the next run.
     std::fs::remove_dir_all(out.join("double")).unwrap();

@@ -63,6 +63,8 @@ pub struct Outcome {
     pub stage_status: Vec<StageStatus>,
     pub dry_jobs: Vec<String>,
     pub lock: LockFile,
+    /// Whether `lock` differs from the lock file the run started from.
+    pub lock_changed: bool,
 }
 
 /// Per raw input set, per episode: its digest, or why it cannot be read.
@@ -136,7 +138,7 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
     drop(sched);
     drop(missing);
 
-    let lock = if opts.mode == Mode::Run {
+    let (lock, lock_changed) = if opts.mode == Mode::Run {
         lock::new_lock(
             plan,
             &selection,
@@ -147,7 +149,7 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
         )?
     } else {
         std::mem::forget(old_lock);
-        LockFile::default()
+        (LockFile::default(), false)
     };
     // The process ends soon after: freeing every task's maps one by one took ~5 % of a
     // no-op run at 10k episodes, and the OS takes the memory back at once.
@@ -158,6 +160,7 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
         stage_status,
         dry_jobs,
         lock,
+        lock_changed,
     })
 }
 
