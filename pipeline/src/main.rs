@@ -348,7 +348,7 @@ fn real_main(cli: Cli) -> Result<u8> {
                 exec::slurm::install_interrupt().context("catching Ctrl-C")?;
             }
             let outcome = exec::execute(&plan, &store, &opts)?;
-            // Unchanged (a no-op run): not even compared with the file, unless it is gone.
+            // Unchanged (a no-op run): not written, unless the file is gone.
             if outcome.lock_changed || !store.lock_path().is_file() {
                 store.write_lock(&outcome.lock)?;
             }

@@ -297,23 +297,13 @@ impl Store {
         }
     }
 
-    /// Write the lock file if it changed. Serialized as a stream twice at most (compared
-    /// with the file on disk, then written if it differs), never held whole: at 100k
-    /// episodes the lock is ~85 MB of JSON.
+    /// Write the lock file, streamed (never held as text: ~85 MB of JSON at 100k
+    /// episodes). The caller writes it only when the run changed it.
     pub fn write_lock(&self, lock: &LockFile) -> Result<()> {
-        let path = self.lock_path();
-        let emit = |w: &mut dyn Write| -> io::Result<()> {
+        write_atomic_with(&self.lock_path(), |w| {
             serde_json::to_writer_pretty(&mut *w, lock)?;
             w.write_all(b"\n")
-        };
-        if let Ok(f) = fs::File::open(&path) {
-            let mut same = io::BufWriter::with_capacity(64 << 10, SameAs::new(f));
-            emit(&mut same)?;
-            if same.into_inner().map_err(|e| e.into_error())?.finish() {
-                return Ok(());
-            }
-        }
-        write_atomic_with(&path, emit)
+        })
     }
 
     /// Point `out/` at the committed outputs of the stages in `lock`, stage by stage: a
@@ -579,44 +569,6 @@ fn remove_empty_dirs(dir: &Path) -> io::Result<bool> {
         }
     }
     Ok(empty)
-}
-
-/// A writer that compares what it is given with a file's bytes, in chunks.
-struct SameAs {
-    r: io::BufReader<fs::File>,
-    differs: bool,
-    buf: Vec<u8>,
-}
-
-impl SameAs {
-    fn new(f: fs::File) -> SameAs {
-        SameAs {
-            r: io::BufReader::with_capacity(64 << 10, f),
-            differs: false,
-            buf: Vec::new(),
-        }
-    }
-
-    /// Whether everything written equals the whole file.
-    fn finish(mut self) -> bool {
-        use std::io::Read;
-        !self.differs && matches!(self.r.read(&mut [0u8; 1]), Ok(0))
-    }
-}
-
-impl Write for SameAs {
-    fn write(&mut self, b: &[u8]) -> io::Result<usize> {
-        use std::io::Read;
-        if !self.differs {
-            self.buf.resize(b.len(), 0);
-            self.differs = self.r.read_exact(&mut self.buf).is_err() || self.buf != b;
-        }
-        Ok(b.len())
-    }
-
-    fn flush(&mut self) -> io::Result<()> {
-        Ok(())
-    }
 }
 
 /// The temporary file beside `path` that [`write_atomic`] renames onto it.
