@@ -5,6 +5,8 @@
 //! episode contents: to it, artifacts are directories known by their digests.
 
 mod exec;
+mod hex;
+mod par;
 mod plan;
 mod ports;
 mod store;
@@ -22,7 +24,7 @@ use hp_manifest as manifest;
 use crate::exec::{Mode, Options};
 use crate::manifest::Manifest;
 use crate::plan::{Plan, PlanError, Registry, Src};
-use crate::store::{LockOutcome, RunLock, Store};
+use crate::store::{LockAhead, LockOutcome, RunLock, Store};
 
 /// Exit codes: 0 ok, 1 bad input (manifest, or quarantine the manifest makes fatal),
 /// 2 internal error (a stage failed), 3 the build root is busy (`--no-wait`), 130
@@ -130,11 +132,17 @@ fn main() -> ExitCode {
     }
 }
 
-fn load_plan(cli: &Cli) -> Result<std::result::Result<Plan, PlanError>> {
+/// The plan, and for the commands that read the lock file, its reading begun beside
+/// the planning.
+type Loaded = (std::result::Result<Plan, PlanError>, Option<LockAhead>);
+
+fn load_plan(cli: &Cli) -> Result<Loaded> {
     let manifest = match Manifest::load(&cli.manifest) {
         Ok(m) => m,
-        Err(e) => return Ok(Err(PlanError::Manifest(e))),
+        Err(e) => return Ok((Err(PlanError::Manifest(e)), None)),
     };
+    let ahead = matches!(cli.command, Cmd::Status { .. } | Cmd::Run { .. })
+        .then(|| Store::new(&manifest.build).read_lock_ahead());
     let mut dirs: Vec<PathBuf> = cli
         .stage_dirs
         .iter()
@@ -149,11 +157,12 @@ fn load_plan(cli: &Cli) -> Result<std::result::Result<Plan, PlanError>> {
         dirs.push(d.to_path_buf());
     }
     let mut registry = Registry::new(dirs);
-    Ok(Plan::build(manifest, &mut registry))
+    Ok((Plan::build(manifest, &mut registry), ahead))
 }
 
 fn real_main(cli: Cli) -> Result<u8> {
-    let plan = match load_plan(&cli)? {
+    let (plan, mut ahead) = load_plan(&cli)?;
+    let plan = match plan {
         Ok(p) => p,
         Err(e) => {
             eprintln!("{e}");
@@ -192,7 +201,7 @@ fn real_main(cli: Cli) -> Result<u8> {
                 verify: false,
                 slurm: None,
             };
-            let outcome = exec::execute(&plan, &store, &opts)?;
+            let outcome = exec::execute(&plan, &store, &opts, ahead.take())?;
             if json {
                 writeln!(
                     out,
@@ -327,7 +336,7 @@ fn real_main(cli: Cli) -> Result<u8> {
                 slurm,
             };
             if dry_run {
-                let outcome = exec::execute(&plan, &store, &opts)?;
+                let outcome = exec::execute(&plan, &store, &opts, ahead.take())?;
                 if outcome.dry_jobs.is_empty() {
                     writeln!(out, "# nothing to run: every selected task is fresh")?;
                 }
@@ -347,12 +356,12 @@ fn real_main(cli: Cli) -> Result<u8> {
             if opts.slurm.is_some() {
                 exec::slurm::install_interrupt().context("catching Ctrl-C")?;
             }
-            let outcome = exec::execute(&plan, &store, &opts)?;
+            let outcome = exec::execute(&plan, &store, &opts, ahead.take())?;
             // Unchanged (a no-op run): not written, unless the file is gone.
             if outcome.lock_changed || !store.lock_path().is_file() {
                 store.write_lock(&outcome.lock)?;
             }
-            store.sync_view(&outcome.lock)?;
+            store.sync_view(&outcome.lock, &outcome.view_delta)?;
             let report_path = store.root.join("reports").join("last-run.json");
             std::fs::create_dir_all(report_path.parent().expect("has parent"))?;
             let bytes = serde_json::to_vec_pretty(&outcome.report)?;

@@ -20,6 +20,9 @@ pub struct RawEpisode {
     pub path: PathBuf,
     pub companions: BTreeMap<String, PathBuf>,
     pub labels: Labels,
+    /// `labels` as JSON, as the episode's input digest hashes it: shared by the episodes
+    /// that have the same labels (most of an input's), made once rather than per task.
+    pub labels_json: std::sync::Arc<str>,
     /// Set when a companion file is missing: the episode is quarantined at planning.
     pub problem: Option<String>,
     /// What planning found at `path` (one `stat`, which hashing reuses).
@@ -751,12 +754,16 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
             }
         }
         let mut episodes = Vec::new();
-        for (path, base) in found {
+        let mut label_jsons: BTreeMap<String, std::sync::Arc<str>> = BTreeMap::new();
+        // One `stat` per file (hashing reuses it), on every core.
+        let stamps = crate::par::map(&found, 512, |(path, _)| {
+            std::fs::metadata(path)
+                .ok()
+                .map(|m| crate::store::Stamp::of(&m))
+        });
+        for ((path, base), stamp) in found.into_iter().zip(stamps) {
             let rel = path.strip_prefix(&base).unwrap_or(&path);
             let mut id = rel.to_string_lossy().replace('\\', "/");
-            let stamp = std::fs::metadata(&path)
-                .ok()
-                .map(|m| crate::store::Stamp::of(&m));
             if stamp.is_some_and(|s| s.is_file)
                 && let Some(ext) = rel.extension()
             {
@@ -784,11 +791,21 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
                     labels.overlay(&rule.labels);
                 }
             }
+            let json = serde_json::to_string(&labels).unwrap_or_default();
+            let labels_json = match label_jsons.get(&json) {
+                Some(j) => std::sync::Arc::clone(j),
+                None => {
+                    let j: std::sync::Arc<str> = json.as_str().into();
+                    label_jsons.insert(json, std::sync::Arc::clone(&j));
+                    j
+                }
+            };
             episodes.push(RawEpisode {
                 id,
                 path,
                 companions,
                 labels,
+                labels_json,
                 problem,
                 stamp,
             });

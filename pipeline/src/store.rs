@@ -26,6 +26,7 @@ use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+use crate::hex::Hex;
 use crate::ports::Ports;
 use hp_core::QuarantineItem;
 use hp_core::digest::{self, Digest};
@@ -138,28 +139,31 @@ impl Store {
     /// Of these objects (hex digests), the ones not in the store: one listing of each
     /// object shard they fall in rather than a `stat` each (a no-op run at 10k episodes
     /// spent 18 % of its time stat-ing the lock's 20k outputs one by one).
-    pub fn missing_objects<'a>(
-        &self,
-        digests: impl IntoIterator<Item = &'a str>,
-    ) -> BTreeSet<String> {
-        let mut wanted: Vec<&str> = digests.into_iter().collect();
+    pub fn missing_objects(&self, digests: impl IntoIterator<Item = Digest>) -> BTreeSet<Digest> {
+        let mut wanted: Vec<Digest> = digests.into_iter().collect();
         wanted.sort_unstable();
         wanted.dedup();
-        let mut missing = BTreeSet::new();
-        for shard in wanted.chunk_by(|a, b| a.get(..2) == b.get(..2)) {
-            let names: BTreeSet<std::ffi::OsString> = shard[0]
-                .get(..2)
-                .and_then(|ab| fs::read_dir(self.hp().join("objects").join(ab)).ok())
-                .map(|rd| rd.filter_map(|e| e.ok()).map(|e| e.file_name()).collect())
-                .unwrap_or_default();
-            missing.extend(
-                shard
-                    .iter()
-                    .filter(|d| !names.contains(std::ffi::OsStr::new(d)))
-                    .map(|d| d.to_string()),
-            );
-        }
-        missing
+        let shards: Vec<&[Digest]> = wanted.chunk_by(|a, b| a.0[0] == b.0[0]).collect();
+        // The shards are listed on every core: 256 folders of ~800 entries at 100k.
+        let missing = crate::par::map(&shards, 1, |shard| {
+            // The shard's objects as digests, sorted: a name that is not a digest is no
+            // object of ours.
+            let ab = &shard[0].to_hex()[..2];
+            let mut names: Vec<Digest> = match fs::read_dir(self.hp().join("objects").join(ab)) {
+                Ok(rd) => rd
+                    .filter_map(|e| e.ok())
+                    .filter_map(|e| Some(Hex::parse(e.file_name().to_str()?)?.0))
+                    .collect(),
+                Err(_) => Vec::new(),
+            };
+            names.sort_unstable();
+            shard
+                .iter()
+                .filter(|d| names.binary_search(d).is_err())
+                .copied()
+                .collect::<Vec<Digest>>()
+        });
+        missing.into_iter().flatten().collect()
     }
 
     /// Re-hash object `d`: `Ok(None)` when its bytes still have its digest, else what
@@ -190,7 +194,7 @@ impl Store {
     /// the ones whose bytes no longer match their digest, with the tasks that use them;
     /// `repair` sets them aside so that the next run rebuilds them.
     pub fn verify(&self, lock: &LockFile, repair: bool) -> Result<VerifyReport> {
-        let mut users: BTreeMap<String, Vec<String>> = BTreeMap::new();
+        let mut users: BTreeMap<Digest, Vec<String>> = BTreeMap::new();
         for (stage, st) in &lock.stages {
             for (task, t) in &st.tasks {
                 for (port, d) in &t.outputs {
@@ -199,11 +203,11 @@ impl Store {
                     } else {
                         format!("{stage}/{port}/{task}")
                     };
-                    users.entry(d.clone()).or_default().push(at);
+                    users.entry(d.0).or_default().push(at);
                 }
             }
         }
-        let list: Vec<(&String, &Vec<String>)> = users.iter().collect();
+        let list: Vec<(&Digest, &Vec<String>)> = users.iter().collect();
         let workers = std::thread::available_parallelism().map_or(2, |n| n.get());
         let next = std::sync::atomic::AtomicUsize::new(0);
         let results: Vec<std::sync::Mutex<Option<Checked>>> =
@@ -213,19 +217,19 @@ impl Store {
                 sc.spawn(|| {
                     loop {
                         let i = next.fetch_add(1, Ordering::Relaxed);
-                        let Some((hex, _)) = list.get(i) else { break };
-                        let r = match Digest::from_hex(hex) {
-                            None => Checked::Damaged(format!("`{hex}` is not a digest")),
-                            Some(d) if !self.has_object(&d) => Checked::Missing,
-                            Some(d) => match self.check_object(&d) {
+                        let Some(&(d, _)) = list.get(i) else { break };
+                        let r = if !self.has_object(d) {
+                            Checked::Missing
+                        } else {
+                            match self.check_object(d) {
                                 Ok(None) => Checked::Intact(
-                                    digest::tree_size(&self.object_path(&d)).unwrap_or(0),
+                                    digest::tree_size(&self.object_path(d)).unwrap_or(0),
                                 ),
                                 Ok(Some(now)) => {
                                     Checked::Damaged(format!("its bytes hash to {now}"))
                                 }
                                 Err(e) => Checked::Damaged(format!("unreadable: {e}")),
-                            },
+                            }
                         };
                         if let Ok(mut slot) = results[i].lock() {
                             *slot = Some(r);
@@ -235,7 +239,8 @@ impl Store {
             }
         });
         let mut report = VerifyReport::default();
-        for ((hex, used_by), r) in list.into_iter().zip(results) {
+        for ((d, used_by), r) in list.into_iter().zip(results) {
+            let hex = d.to_hex();
             let r = r.into_inner().ok().flatten();
             match r {
                 Some(Checked::Intact(bytes)) => {
@@ -250,8 +255,8 @@ impl Store {
                 }),
                 Some(Checked::Damaged(problem)) => {
                     let mut set_aside = false;
-                    if repair && let Some(d) = Digest::from_hex(hex) {
-                        self.set_aside(&d)?;
+                    if repair {
+                        self.set_aside(d)?;
                         set_aside = true;
                     }
                     report.damaged.push(ObjectProblem {
@@ -281,20 +286,15 @@ impl Store {
     }
 
     pub fn read_lock(&self) -> Result<LockFile> {
+        read_lock_file(&self.lock_path()).map(|(lock, _)| lock)
+    }
+
+    /// Start reading the lock file on another thread (a no-op run at 100k episodes spent
+    /// a quarter of its time parsing it, and as long again planning, one core each).
+    /// [`LockAhead::take`] serves it only if the file is still the one read.
+    pub fn read_lock_ahead(&self) -> LockAhead {
         let path = self.lock_path();
-        match fs::File::open(&path) {
-            Ok(f) => {
-                // Parsed from a buffered reader: the lock of a large build is megabytes,
-                // and holding its text beside the parsed form doubled the peak.
-                let lock: LockFile = serde_json::from_reader(io::BufReader::new(f))
-                    .with_context(|| format!("reading {}", path.display()))?;
-                schema::check_compatible(schema::LOCK, &lock.schema)
-                    .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-                Ok(lock)
-            }
-            Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(LockFile::default()),
-            Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
-        }
+        LockAhead(std::thread::spawn(move || read_lock_file(&path)))
     }
 
     /// Write the lock file, streamed (never held as text: ~85 MB of JSON at 100k
@@ -311,7 +311,7 @@ impl Store {
     /// links) says, with its folder in place, is not looked at again. A run that changed
     /// one stage re-links that stage only (a changed `stats` parameter used to re-read
     /// every link of every stage: 6,300 `readlink`s at 2,000 episodes).
-    pub fn sync_view(&self, lock: &LockFile) -> Result<()> {
+    pub fn sync_view(&self, lock: &LockFile, delta: &ViewDelta) -> Result<()> {
         let out = self.root.join("out");
         let markers = self.hp().join("view");
         fs::create_dir_all(&out)?;
@@ -319,30 +319,36 @@ impl Store {
         // The marker of the whole view, before it went per stage.
         let _ = fs::remove_file(self.hp().join("view.digest"));
         for (stage, st) in &lock.stages {
-            // The digest of what the links are made from (no paths built for it).
-            let mut k = digest::KeyBuilder::new("hp-view-stage/1");
-            let mut links = 0usize;
-            for (task, t) in st.tasks.iter().filter(|(_, t)| t.status == TaskStatus::Ok) {
-                for (port, d) in &t.outputs {
-                    k.str(task).str(port).str(d);
-                    links += 1;
-                }
+            let mut view = ViewDigest::new();
+            for (task, t) in &st.tasks {
+                view.add(task, t);
             }
-            let d = k.finish().to_hex();
+            let d = view.finish().to_hex();
             let marker = markers.join(stage);
             let dir = out.join(stage);
+            let on_disk = fs::read_to_string(&marker).ok();
             // An empty stage (every task quarantined) has no folder, as before.
-            if (links == 0 || dir.is_dir())
-                && fs::read_to_string(&marker).ok().as_deref() == Some(d.as_str())
-            {
+            if (view.links == 0 || dir.is_dir()) && on_disk.as_deref() == Some(d.as_str()) {
                 continue;
             }
-            let want = self.view_links(stage, st);
             // The marker goes first: a run killed while re-linking leaves a marker that
             // does not match, and the next run re-links the stage again.
             let _ = fs::remove_file(&marker);
-            fs::create_dir_all(&dir)?;
-            self.sync_stage_view(&dir, &want)?;
+            match delta.stages.get(stage) {
+                // The links on disk are the old lock's (its marker says so): only the
+                // tasks whose outputs changed are re-linked. One new episode at 100k
+                // re-read 100k links of each of its stages before (2.6 s).
+                Some(sd)
+                    if dir.is_dir() && on_disk.as_deref() == Some(sd.old.to_hex().as_str()) =>
+                {
+                    self.relink_tasks(stage, st, &dir, &sd.touched)?;
+                }
+                _ => {
+                    let want = self.view_links(stage, st);
+                    fs::create_dir_all(&dir)?;
+                    self.sync_stage_view(&dir, &want)?;
+                }
+            }
             if fs::read_dir(&dir)?.next().is_none() {
                 fs::remove_dir(&dir)?;
             }
@@ -371,6 +377,51 @@ impl Store {
         Ok(())
     }
 
+    /// Re-link these tasks of a stage whose other links are in place: each one's old
+    /// links (at any of `ports`) go, its new ones are made.
+    fn relink_tasks(
+        &self,
+        stage: &str,
+        st: &LockStage,
+        dir: &Path,
+        touched: &[(String, Vec<String>)],
+    ) -> Result<()> {
+        let base = Path::new("out").join(stage);
+        let mut removed = false;
+        for (task, ports) in touched {
+            let rel_of = |port: &str| {
+                let mut rel = PathBuf::from(port);
+                if task != REDUCE_TASK {
+                    rel.push(task);
+                }
+                rel
+            };
+            for port in ports {
+                match fs::remove_file(dir.join(rel_of(port))) {
+                    Ok(()) => removed = true,
+                    Err(e) if e.kind() == io::ErrorKind::NotFound => {}
+                    Err(e) => return Err(e).context(format!("re-linking {}", dir.display())),
+                }
+            }
+            let Some(t) = st.tasks.get(task).filter(|t| t.status == TaskStatus::Ok) else {
+                continue;
+            };
+            for (port, d) in &t.outputs {
+                let rel = rel_of(port);
+                let full = dir.join(&rel);
+                if let Some(parent) = full.parent() {
+                    fs::create_dir_all(parent)?;
+                }
+                let target = relative_target(&base.join(&rel), &self.object_path(&d.0), &self.root);
+                link_at(&target, &full).with_context(|| format!("linking {}", full.display()))?;
+            }
+        }
+        if removed {
+            remove_empty_dirs(dir)?;
+        }
+        Ok(())
+    }
+
     /// A stage's links in `out/<stage>/`: (port/task, or port for a reduction) → object.
     fn view_links(&self, stage: &str, st: &LockStage) -> BTreeMap<PathBuf, PathBuf> {
         let mut want = BTreeMap::new();
@@ -380,14 +431,11 @@ impl Store {
                 continue;
             }
             for (port, d) in &t.outputs {
-                let Some(d) = Digest::from_hex(d) else {
-                    continue;
-                };
                 let mut rel = PathBuf::from(port);
                 if task != REDUCE_TASK {
                     rel.push(task);
                 }
-                let target = relative_target(&base.join(&rel), &self.object_path(&d), &self.root);
+                let target = relative_target(&base.join(&rel), &self.object_path(&d.0), &self.root);
                 want.insert(rel, target);
             }
         }
@@ -423,15 +471,7 @@ impl Store {
                 fs::create_dir_all(parent)?;
                 made = Some(parent.to_path_buf());
             }
-            match std::os::unix::fs::symlink(target, &full) {
-                Err(e) if e.kind() == io::ErrorKind::AlreadyExists => {
-                    let tmp = full.with_extension(format!("tmp-link-{}", std::process::id()));
-                    let _ = fs::remove_file(&tmp);
-                    std::os::unix::fs::symlink(target, &tmp)?;
-                    fs::rename(&tmp, &full)?;
-                }
-                r => r?,
-            }
+            link_at(target, &full)?;
         }
         remove_empty_dirs(dir)?;
         Ok(())
@@ -443,8 +483,8 @@ impl Store {
         let mut keep_runs = BTreeSet::new();
         for st in lock.stages.values() {
             for t in st.tasks.values() {
-                keep_runs.insert(t.key.clone());
-                keep_objects.extend(t.outputs.values().cloned());
+                keep_runs.insert(t.key.to_string());
+                keep_objects.extend(t.outputs.values().map(Hex::to_string));
             }
         }
         let mut report = GcReport::default();
@@ -527,6 +567,20 @@ pub struct GcReport {
     pub bytes: u64,
 }
 
+/// A link at `full` to `target`: made in place (one system call), or, where something
+/// else sits there, through a temporary link and a rename.
+fn link_at(target: &Path, full: &Path) -> io::Result<()> {
+    match std::os::unix::fs::symlink(target, full) {
+        Err(e) if e.kind() == io::ErrorKind::AlreadyExists => {
+            let tmp = full.with_extension(format!("tmp-link-{}", std::process::id()));
+            let _ = fs::remove_file(&tmp);
+            std::os::unix::fs::symlink(target, &tmp)?;
+            fs::rename(&tmp, full)
+        }
+        r => r,
+    }
+}
+
 fn relative_target(link: &Path, target: &Path, root: &Path) -> PathBuf {
     let rel_link = link.strip_prefix(root).unwrap_or(link);
     let depth = rel_link.components().count().saturating_sub(1);
@@ -583,6 +637,57 @@ fn tmp_beside(path: &Path) -> PathBuf {
     ))
 }
 
+/// The lock file and, when it exists, the open file it was parsed from.
+fn read_lock_file(path: &Path) -> Result<(LockFile, Option<fs::File>)> {
+    match fs::File::open(path) {
+        Ok(f) => {
+            // Parsed from its bytes (85 MB at 100k episodes), which go before the run's
+            // peak: with digests held as bytes the parsed lock is smaller than its text,
+            // and parsing from a reader took 0.2–0.3 s longer at 100k.
+            let mut bytes = Vec::new();
+            io::Read::read_to_end(&mut &f, &mut bytes)
+                .with_context(|| format!("reading {}", path.display()))?;
+            let lock: LockFile = serde_json::from_slice(&bytes)
+                .with_context(|| format!("reading {}", path.display()))?;
+            schema::check_compatible(schema::LOCK, &lock.schema)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            Ok((lock, Some(f)))
+        }
+        Err(e) if e.kind() == io::ErrorKind::NotFound => Ok((LockFile::default(), None)),
+        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
+    }
+}
+
+/// The lock file, being read ahead ([`Store::read_lock_ahead`]).
+pub struct LockAhead(std::thread::JoinHandle<Result<(LockFile, Option<fs::File>)>>);
+
+impl LockAhead {
+    /// The lock read ahead, if `build/pipeline.lock` is still that file; else it is read
+    /// again. The lock is only ever replaced by a rename (a new inode), and the file read
+    /// is held open until here, so its inode cannot have been reused: a run that held the
+    /// build root meanwhile (while this one waited for it) is always seen.
+    pub fn take(self, store: &Store) -> Result<LockFile> {
+        let read = self
+            .0
+            .join()
+            .map_err(|_| anyhow::anyhow!("reading the lock file: the thread panicked"))?;
+        let now = fs::metadata(store.lock_path()).ok().map(|m| Stamp::of(&m));
+        match read {
+            Ok((lock, Some(f))) => {
+                let then = f.metadata().ok().map(|m| Stamp::of(&m));
+                if then.is_some() && then == now {
+                    return Ok(lock);
+                }
+            }
+            Ok((lock, None)) if now.is_none() => return Ok(lock),
+            _ => {}
+        }
+        // Changed, or unreadable (read again, so that the error is about the file there
+        // now).
+        store.read_lock()
+    }
+}
+
 /// [`write_atomic`] for bytes made by a writer, streamed through a buffer.
 fn write_atomic_with(
     path: &Path,
@@ -612,6 +717,49 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     }
     fs::rename(&tmp, path).with_context(|| format!("renaming onto {}", path.display()))?;
     Ok(())
+}
+
+/// The digest of a stage's links in `out/` (its marker in `.hp/view/`), made from the
+/// lock's entries (no paths built for it): each `ok` task's outputs in name order.
+pub struct ViewDigest {
+    k: digest::KeyBuilder,
+    pub links: usize,
+}
+
+impl ViewDigest {
+    pub fn new() -> Self {
+        ViewDigest {
+            k: digest::KeyBuilder::new("hp-view-stage/2"),
+            links: 0,
+        }
+    }
+
+    pub fn add(&mut self, task: &str, t: &LockTask) {
+        if t.status == TaskStatus::Ok {
+            for (port, d) in &t.outputs {
+                self.k.str(task).str(port).digest(&d.0);
+                self.links += 1;
+            }
+        }
+    }
+
+    pub fn finish(&self) -> Digest {
+        self.k.finish()
+    }
+}
+
+/// What a run changed in the stages it ran, for re-linking `out/` by difference.
+#[derive(Default)]
+pub struct ViewDelta {
+    pub stages: BTreeMap<String, StageDelta>,
+}
+
+pub struct StageDelta {
+    /// The [`ViewDigest`] of the stage's entries in the old lock.
+    pub old: Digest,
+    /// The tasks whose links differ from the old lock's, each with the ports of its old
+    /// and new links.
+    pub touched: Vec<(String, Vec<String>)>,
 }
 
 /// The key under which a reduce stage's one task appears in the lock file.
@@ -652,14 +800,14 @@ pub struct LockStage {
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LockTask {
-    pub key: String,
+    pub key: Hex,
     pub status: TaskStatus,
     /// Per input port: the digest of what arrived (episode + labels, artifact, or set).
-    pub inputs: Ports<String>,
+    pub inputs: Ports<Hex>,
     /// Reduce stages: per collection port, each member episode's input digest.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
-    pub members: BTreeMap<String, BTreeMap<String, String>>,
-    pub outputs: Ports<String>,
+    pub members: BTreeMap<String, BTreeMap<String, Hex>>,
+    pub outputs: Ports<Hex>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
 }

@@ -814,6 +814,86 @@ fn the_view_relinks_only_the_stages_that_changed() {
     );
 }
 
+/// Within a stage that reran, only the links of the episodes that changed are made
+/// again (an edited, an added, a removed and a newly quarantined episode); the others
+/// keep their inodes, and the view is the one a clean run makes.
+#[test]
+fn a_stage_that_reran_relinks_only_its_changed_episodes() {
+    use std::os::unix::fs::MetadataExt;
+    // (relative path, inode, target) of every link under `out/`.
+    fn view(build: &std::path::Path) -> Vec<(String, u64, std::path::PathBuf)> {
+        fn walk(dir: &std::path::Path, rel: &str, v: &mut Vec<(String, u64, std::path::PathBuf)>) {
+            let mut es: Vec<_> = std::fs::read_dir(dir).unwrap().flatten().collect();
+            es.sort_by_key(|e| e.file_name());
+            for e in es {
+                let name = format!("{rel}/{}", e.file_name().to_string_lossy());
+                let meta = e.path().symlink_metadata().unwrap();
+                if meta.file_type().is_symlink() {
+                    v.push((name, meta.ino(), std::fs::read_link(e.path()).unwrap()));
+                } else {
+                    walk(&e.path(), &name, v);
+                }
+            }
+        }
+        let mut v = Vec::new();
+        walk(&build.join("out"), "", &mut v);
+        v
+    }
+    let case = Case::new("view-episodes");
+    case.episodes(5);
+    case.manifest(CHAIN);
+    case.pipeline(&["run"]).ok();
+    let before = view(&case.dir.join("build"));
+    assert_eq!(before.len(), 11, "{before:?}");
+    case.write("raw/ep_1.txt", "100\n");
+    case.write("raw/ep_2.txt", "1\nBAD\n");
+    std::fs::remove_file(case.dir.join("raw/ep_3.txt")).unwrap();
+    case.write("raw/ep_9.txt", "9\n");
+    case.pipeline(&["run"]).ok();
+    let after = view(&case.dir.join("build"));
+    let find = |v: &[(String, u64, std::path::PathBuf)], p: &str| {
+        v.iter()
+            .find(|(n, ..)| n == p)
+            .map(|(_, i, t)| (*i, t.clone()))
+    };
+    for stage in ["double", "plus"] {
+        for ep in ["ep_0", "ep_4"] {
+            let p = format!("/{stage}/episodes/{ep}");
+            assert_eq!(find(&after, &p), find(&before, &p), "{p} was made again");
+        }
+        let p = format!("/{stage}/episodes/ep_1");
+        assert_ne!(
+            find(&after, &p).unwrap().1,
+            find(&before, &p).unwrap().1,
+            "{p}"
+        );
+        assert!(find(&after, &format!("/{stage}/episodes/ep_9")).is_some());
+        for gone in ["ep_2", "ep_3"] {
+            assert!(
+                find(&after, &format!("/{stage}/episodes/{gone}")).is_none(),
+                "{gone}"
+            );
+        }
+    }
+    let clean = Case::new("view-episodes-clean");
+    for (ep, text) in [
+        ("ep_0", "0\n1\n2\n"),
+        ("ep_1", "100\n"),
+        ("ep_2", "1\nBAD\n"),
+    ] {
+        clean.write(&format!("raw/{ep}.txt"), text);
+    }
+    clean.write("raw/ep_4.txt", "4\n5\n6\n");
+    clean.write("raw/ep_9.txt", "9\n");
+    clean.manifest(CHAIN);
+    clean.pipeline(&["run"]).ok();
+    let strip = |v: Vec<(String, u64, std::path::PathBuf)>| -> Vec<(String, std::path::PathBuf)> {
+        v.into_iter().map(|(n, _, t)| (n, t)).collect()
+    };
+    assert_eq!(strip(after), strip(view(&clean.dir.join("build"))));
+    assert_eq!(case.outputs(), clean.outputs());
+}
+
 /// An object deleted from the store by hand (not by `gc`) is found missing by the
 /// listing of its shard, and its task runs again; the rest stays cached.
 #[test]

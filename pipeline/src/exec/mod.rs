@@ -24,7 +24,7 @@ use anyhow::Result;
 use hp_core::digest::{Digest, KeyBuilder};
 
 use crate::plan::Plan;
-use crate::store::{LockFile, StatCache, Store};
+use crate::store::{LockAhead, LockFile, StatCache, Store, ViewDelta};
 
 mod child;
 mod lock;
@@ -65,15 +65,23 @@ pub struct Outcome {
     pub lock: LockFile,
     /// Whether `lock` differs from the lock file the run started from.
     pub lock_changed: bool,
+    /// What the run changed, for re-linking `out/` by difference.
+    pub view_delta: ViewDelta,
 }
 
 /// Per raw input set, per episode: its digest, or why it cannot be read.
 pub(crate) type RawDigests = Vec<Vec<Result<Digest, String>>>;
 
-pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
+/// `lock_ahead`: the lock file, if its reading was started early
+/// ([`Store::read_lock_ahead`]).
+pub fn execute(
+    plan: &Plan,
+    store: &Store,
+    opts: &Options,
+    lock_ahead: Option<LockAhead>,
+) -> Result<Outcome> {
     let started = Instant::now();
     let selection = plan.selection(&opts.targets).map_err(anyhow::Error::msg)?;
-    let old_lock = store.read_lock()?;
     let mut stat_cache = StatCache::load(store);
     let raw = hash_raw_inputs(plan, &mut stat_cache, opts);
     // The selected stages' binaries (provenance for the lock and `status`).
@@ -94,13 +102,19 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
     }
     drop(stat_cache);
     let graph = task::Graph::build(plan, &selection);
+    // Taken only now: the work above does not need it, and the lock may still be being
+    // read on its own thread.
+    let old_lock = match lock_ahead {
+        Some(ahead) => ahead.take(store)?,
+        None => store.read_lock()?,
+    };
     let missing = store.missing_objects(
         old_lock
             .stages
             .values()
             .flat_map(|st| st.tasks.values())
             .filter(|t| t.status == crate::store::TaskStatus::Ok)
-            .flat_map(|t| t.outputs.values().map(String::as_str)),
+            .flat_map(|t| t.outputs.values().map(|d| d.0)),
     );
 
     let mut sched = scheduler::Scheduler {
@@ -113,6 +127,11 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
         base: &graph.base,
         tasks: graph.tasks,
         dry_jobs: Vec::new(),
+        key_params_json: plan
+            .stages
+            .iter()
+            .map(|st| serde_json::to_string(&st.key_params))
+            .collect::<Result<_, _>>()?,
     };
     if let Some(cfg) = &opts.slurm
         && opts.mode == Mode::Run
@@ -138,7 +157,7 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
     drop(sched);
     drop(missing);
 
-    let (lock, lock_changed) = if opts.mode == Mode::Run {
+    let (lock, lock_changed, view_delta) = if opts.mode == Mode::Run {
         lock::new_lock(
             plan,
             &selection,
@@ -149,7 +168,7 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
         )?
     } else {
         std::mem::forget(old_lock);
-        (LockFile::default(), false)
+        (LockFile::default(), false, ViewDelta::default())
     };
     // The process ends soon after: freeing every task's maps one by one took ~5 % of a
     // no-op run at 10k episodes, and the OS takes the memory back at once.
@@ -161,6 +180,7 @@ pub fn execute(plan: &Plan, store: &Store, opts: &Options) -> Result<Outcome> {
         dry_jobs,
         lock,
         lock_changed,
+        view_delta,
     })
 }
 

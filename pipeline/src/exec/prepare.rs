@@ -9,6 +9,7 @@ use anyhow::Result;
 use hp_core::digest::{Digest, KeyBuilder};
 use hp_core::{EpisodeInput, Job, JobInput, Labels, PortKind, QuarantineItem, StageKind};
 
+use crate::hex::Hex;
 use crate::plan::{EpSrc, PortPlan, Src};
 use crate::ports::Ports;
 use crate::store::TaskStatus;
@@ -16,18 +17,26 @@ use crate::store::TaskStatus;
 use super::Mode;
 use super::child::WorkItem;
 use super::scheduler::Scheduler;
-use super::task::{Digests, EpArt, How, Members, St, task_name};
+use super::task::{Digests, EpArt, EpRef, How, Members, St, task_name};
 
 /// A collection's members file beside the job: `<port>.members.jsonl`.
 const MEMBERS_SUFFIX: &str = ".members.jsonl";
 
-/// What the input ports of a task resolved to so far.
+/// What the input ports of a task resolved to so far. The key needs digests only, so
+/// the job's inputs for episodes and collections are made ([`Scheduler::job_inputs`])
+/// only when the task runs or is shown: a no-op run at 100k episodes made 300k
+/// `EpisodeInput`s (paths, labels) just to drop them.
 struct Gathered {
     key: KeyBuilder,
+    /// Job inputs of the artifact ports, and of episodes still pending upstream.
     inputs: BTreeMap<String, JobInput>,
     digests: Digests,
-    members: Members,
-    /// Per collection port: its members file (relative) and the episodes in id order.
+    /// Per episode port: the ready episode.
+    episodes: Vec<(String, EpRef)>,
+    /// Per collection port: its ready episodes in id order, with their input digests.
+    collections: Vec<(String, Vec<(EpRef, Digest)>)>,
+    /// Per collection port: its members file (relative) and the episodes in id order
+    /// (made by [`Scheduler::job_inputs`]).
     lists: Vec<(PathBuf, Vec<EpisodeInput>)>,
     /// The first upstream stage that is stale (status and dry-run).
     stale_upstream: Option<String>,
@@ -57,13 +66,14 @@ impl Scheduler<'_> {
             } else {
                 "reduce"
             })
-            .str(&serde_json::to_string(&st.key_params)?)
+            .str(&self.key_params_json[s])
             .str(&name);
         let mut g = Gathered {
             key,
             inputs: BTreeMap::new(),
             digests: Ports::new(),
-            members: BTreeMap::new(),
+            episodes: Vec::new(),
+            collections: Vec::new(),
             lists: Vec::new(),
             stale_upstream: None,
         };
@@ -93,22 +103,29 @@ impl Scheduler<'_> {
         }
         let key = g.key.finish();
 
-        if let Some(up) = g.stale_upstream {
+        if let Some(up) = g.stale_upstream.take() {
             let reason = self.stale_reason(s, &name, None, None, Some(&up));
-            self.dry_job(t, &key, g.inputs, Some(&reason), false)?;
+            if self.opts.mode == Mode::DryRun {
+                let inputs = self.job_inputs(&mut g);
+                self.dry_job(t, &key, inputs, Some(&reason), false)?;
+            }
             self.tasks[t].st = St::Stale(reason);
             return Ok(None);
         }
         self.tasks[t].key = Some(key);
-        self.tasks[t].inputs = g.digests;
-        self.tasks[t].members = g.members;
-
         if !self.opts.force
-            && let Some(st_hit) = self.lookup(s, &name, &key)
+            && let Some((st_hit, lock_hit)) = self.lookup(s, &name, &key)
         {
             self.tasks[t].st = st_hit;
+            self.tasks[t].lock_hit = lock_hit;
+            if !lock_hit {
+                self.tasks[t].members = self.members(&g);
+                self.tasks[t].inputs = g.digests;
+            }
             return Ok(None);
         }
+        self.tasks[t].members = self.members(&g);
+        self.tasks[t].inputs = std::mem::take(&mut g.digests);
         if self.opts.mode != Mode::Run {
             let reason = if self.opts.force {
                 "forced (--force)".to_string()
@@ -122,17 +139,21 @@ impl Scheduler<'_> {
                     None,
                 )
             };
-            self.dry_job(t, &key, g.inputs, Some(&reason), true)?;
+            if self.opts.mode == Mode::DryRun {
+                let inputs = self.job_inputs(&mut g);
+                self.dry_job(t, &key, inputs, Some(&reason), true)?;
+            }
             self.tasks[t].st = St::Stale(reason);
             return Ok(None);
         }
+        let inputs = self.job_inputs(&mut g);
         // Slurm work folders are named by the key alone, so a rerun after a killed
         // orchestrator finds its jobs there.
         let tmp = match &self.opts.slurm {
             None => self.store.tmp_dir(&key),
             Some(_) => self.store.slurm_dir().join(key.to_hex()),
         };
-        let job = self.job(t, &key, g.inputs, &tmp);
+        let job = self.job(t, &key, inputs, &tmp);
         let st = &self.plan.stages[s];
         let slurm = self.opts.slurm.as_ref().map(|cfg| {
             let res = self
@@ -186,12 +207,11 @@ impl Scheduler<'_> {
             }
         };
         match art {
-            EpArt::Ready(e) => {
-                let d = episode_input_digest(&e);
+            EpArt::Ready(r) => {
+                let d = self.ep_digest(&r);
                 g.key.digest(&d);
-                g.digests.insert(port.name.clone(), d.to_hex());
-                g.inputs
-                    .insert(port.name.clone(), JobInput::Episode { episode: *e });
+                g.digests.insert(port.name.clone(), Hex(d));
+                g.episodes.push((port.name.clone(), r));
             }
             EpArt::Quarantined => {
                 return Err(Skip {
@@ -221,21 +241,21 @@ impl Scheduler<'_> {
     /// Every ready episode of a collection port's sources, in id order; quarantined
     /// ones are left out, a failed one blocks the task.
     fn gather_collection(&self, port: &PortPlan, g: &mut Gathered) -> Result<(), Skip> {
-        let mut list: Vec<EpisodeInput> = Vec::new();
+        let mut list: Vec<EpRef> = Vec::new();
         let mut blocked: Option<String> = None;
         for src in &port.sources {
             match src {
                 Src::Input(k) => {
                     for j in 0..self.plan.inputs[*k].episodes.len() {
-                        if let EpArt::Ready(e) = self.raw_art(*k, j) {
-                            list.push(*e);
+                        if let EpArt::Ready(r) = self.raw_art(*k, j) {
+                            list.push(r);
                         }
                     }
                 }
                 Src::Stage { stage, port: p } => {
                     for j in 0..self.plan.stages[*stage].episodes.len() {
                         match self.stage_art(*stage, j, p) {
-                            EpArt::Ready(e) => list.push(*e),
+                            EpArt::Ready(r) => list.push(r),
                             EpArt::Quarantined => {}
                             EpArt::Failed(why) => {
                                 blocked.get_or_insert(why);
@@ -254,30 +274,62 @@ impl Scheduler<'_> {
                 upstream_failed: true,
             });
         }
-        list.sort_by(|a, b| a.id.cmp(&b.id));
+        // Stable: one source's episodes are already in id order.
+        list.sort_by(|a, b| self.ep_id(a).cmp(self.ep_id(b)));
         let mut set = KeyBuilder::new("hp-collection/1");
         set.u64(list.len() as u64);
-        let mut m = BTreeMap::new();
-        for e in &list {
-            let d = episode_input_digest(e);
-            set.digest(&d);
-            m.insert(e.id.clone(), d.to_hex());
-        }
+        let members: Vec<(EpRef, Digest)> = list
+            .into_iter()
+            .map(|r| {
+                let d = self.ep_digest(&r);
+                set.digest(&d);
+                (r, d)
+            })
+            .collect();
         let sd = set.finish();
         g.key.digest(&sd);
-        g.digests.insert(port.name.clone(), sd.to_hex());
-        g.members.insert(port.name.clone(), m);
-        // Relative here; `job` places it in the task's work folder.
-        let file = PathBuf::from(format!("{}{MEMBERS_SUFFIX}", port.name));
-        g.inputs.insert(
-            port.name.clone(),
-            JobInput::Collection {
-                count: list.len() as u64,
-                members: file.clone(),
-            },
-        );
-        g.lists.push((file, list));
+        g.digests.insert(port.name.clone(), Hex(sd));
+        g.collections.push((port.name.clone(), members));
         Ok(())
+    }
+
+    /// Per collection port, each member's input digest by episode id (the lock's
+    /// `members`).
+    fn members(&self, g: &Gathered) -> Members {
+        g.collections
+            .iter()
+            .map(|(port, list)| {
+                let m = list
+                    .iter()
+                    .map(|(r, d)| (self.ep_id(r).to_string(), Hex(*d)))
+                    .collect();
+                (port.clone(), m)
+            })
+            .collect()
+    }
+
+    /// The job's inputs: the artifact ports' and pending ones as gathered, the ready
+    /// episodes and collections made now (the collections' lists into `g.lists`).
+    fn job_inputs(&self, g: &mut Gathered) -> BTreeMap<String, JobInput> {
+        let mut inputs = std::mem::take(&mut g.inputs);
+        for (port, r) in g.episodes.drain(..) {
+            let episode = self.episode_input(&r);
+            inputs.insert(port, JobInput::Episode { episode });
+        }
+        for (port, list) in g.collections.drain(..) {
+            let list: Vec<EpisodeInput> = list.iter().map(|(r, _)| self.episode_input(r)).collect();
+            // Relative here; `job` places it in the task's work folder.
+            let file = PathBuf::from(format!("{port}{MEMBERS_SUFFIX}"));
+            inputs.insert(
+                port,
+                JobInput::Collection {
+                    count: list.len() as u64,
+                    members: file.clone(),
+                },
+            );
+            g.lists.push((file, list));
+        }
+        inputs
     }
 
     /// The artifacts of every source of an `artifacts` port, in the manifest's order; the
@@ -323,7 +375,7 @@ impl Scheduler<'_> {
         }
         let d = set.finish();
         g.key.digest(&d);
-        g.digests.insert(port.name.clone(), d.to_hex());
+        g.digests.insert(port.name.clone(), Hex(d));
         g.inputs
             .insert(port.name.clone(), JobInput::Artifacts { items });
         Ok(())
@@ -339,7 +391,7 @@ impl Scheduler<'_> {
             St::Done { outputs, .. } if outputs.contains_key(p) => {
                 let d = outputs[p];
                 g.key.digest(&d);
-                g.digests.insert(port.name.clone(), d.to_hex());
+                g.digests.insert(port.name.clone(), Hex(d));
                 g.inputs.insert(
                     port.name.clone(),
                     JobInput::Artifact {
@@ -449,39 +501,40 @@ impl Scheduler<'_> {
             .unwrap_or_default()
     }
 
-    /// A cache hit: the lock file's entry for this task, then the run cache.
-    fn lookup(&self, s: usize, name: &str, key: &Digest) -> Option<St> {
+    /// A cache hit: the lock file's entry for this task (`true`), then the run cache.
+    fn lookup(&self, s: usize, name: &str, key: &Digest) -> Option<(St, bool)> {
         let st = &self.plan.stages[s];
-        let hex = key.to_hex();
         if let Some(prev) = self
             .old_lock
             .stages
             .get(&st.name)
             .and_then(|p| p.tasks.get(name))
-            .filter(|p| p.key == hex)
+            .filter(|p| p.key.0 == *key)
         {
             match prev.status {
                 TaskStatus::Ok => {
                     if let Some(outputs) = self.committed_listed(&prev.outputs) {
-                        return Some(St::Done {
+                        let done = St::Done {
                             outputs,
                             how: How::Cached,
                             set_aside: self.set_aside(s, key),
-                        });
+                        };
+                        return Some((done, true));
                     }
                 }
                 TaskStatus::Quarantined => {
                     if let Some(r) = self.store.read_run_record(key) {
-                        return Some(St::Quarantined {
+                        let quarantined = St::Quarantined {
                             items: r.quarantined,
                             how: How::Cached,
-                        });
+                        };
+                        return Some((quarantined, true));
                     }
                 }
             }
         }
         let r = self.store.read_run_record(key)?;
-        match r.status {
+        let st = match r.status {
             TaskStatus::Ok => self.committed(&r.outputs).map(|outputs| St::Done {
                 outputs,
                 how: How::Cached,
@@ -495,23 +548,22 @@ impl Scheduler<'_> {
                 items: r.quarantined,
                 how: How::Cached,
             }),
-        }
+        };
+        st.map(|st| (st, false))
     }
 
     /// The old lock's outputs (hex digests) of a task, if every one of them is in the
     /// store as listed before the run ([`Store::missing_objects`]); `run --verify`
     /// checks each one as [`Self::committed`] does.
-    fn committed_listed(&self, outputs: &Ports<String>) -> Option<Ports<Digest>> {
+    fn committed_listed(&self, outputs: &Ports<Hex>) -> Option<Ports<Digest>> {
+        let outputs: Ports<Digest> = outputs.iter().map(|(p, d)| (p.clone(), d.0)).collect();
         if self.opts.verify && self.opts.mode == Mode::Run {
-            return self.committed(outputs);
+            return self.checked(outputs);
         }
         if outputs.values().any(|d| self.missing.contains(d)) {
             return None;
         }
-        outputs
-            .iter()
-            .map(|(p, d)| Some((p.clone(), Digest::from_hex(d)?)))
-            .collect()
+        Some(outputs)
     }
 
     /// Recorded outputs (hex digests), if every one of them is in the store.
@@ -520,7 +572,15 @@ impl Scheduler<'_> {
             .iter()
             .map(|(p, d)| Some((p.clone(), Digest::from_hex(d)?)))
             .collect();
-        let parsed = parsed.filter(|o| o.values().all(|d| self.store.has_object(d)))?;
+        self.checked(parsed?)
+    }
+
+    /// These outputs, if every one of them is in the store (and, with `run --verify`,
+    /// still has its digest; a damaged one is set aside).
+    fn checked(&self, parsed: Ports<Digest>) -> Option<Ports<Digest>> {
+        if !parsed.values().all(|d| self.store.has_object(d)) {
+            return None;
+        }
         if self.opts.verify && self.opts.mode == Mode::Run {
             for d in parsed.values() {
                 let problem = match self.store.check_object(d) {
@@ -560,13 +620,4 @@ fn pending_episode(id: &str, upstream: &str) -> EpisodeInput {
         labels: Labels::default(),
         digest: "pending".into(),
     }
-}
-
-/// The digest of an episode as a consumer sees it: id, labels and content.
-fn episode_input_digest(e: &EpisodeInput) -> Digest {
-    let mut k = KeyBuilder::new("hp-episode-input/1");
-    k.str(&e.id)
-        .str(&serde_json::to_string(&e.labels).unwrap_or_default())
-        .str(&e.digest);
-    k.finish()
 }

@@ -8,14 +8,16 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 
-use hp_core::{EpisodeInput, Labels, PortKind};
+use hp_core::digest::{Digest, KeyBuilder};
+use hp_core::{EpisodeInput, PortKind};
 
-use crate::plan::{EpSrc, Plan, Src};
+use crate::hex::Hex;
+use crate::plan::{EpSrc, Plan, RawEpisode, Src};
 use crate::store::{LockFile, Store, TaskStatus};
 
 use super::child::{WorkItem, WorkResult, run_batch, run_one};
 use super::progress::Progress;
-use super::task::{EpArt, How, St, Task, stage_len};
+use super::task::{EpArt, EpRef, How, St, Task, stage_len};
 use super::{Mode, Options, RawDigests};
 
 pub(super) struct Scheduler<'a> {
@@ -24,11 +26,13 @@ pub(super) struct Scheduler<'a> {
     pub opts: &'a Options,
     pub old_lock: &'a LockFile,
     /// The old lock's outputs that are not in the store (listed once per shard).
-    pub missing: &'a std::collections::BTreeSet<String>,
+    pub missing: &'a std::collections::BTreeSet<hp_core::digest::Digest>,
     pub raw: &'a RawDigests,
     pub base: &'a [usize],
     pub tasks: Vec<Task>,
     pub dry_jobs: Vec<String>,
+    /// Per stage, its key parameters as JSON (as every task's key hashes them).
+    pub key_params_json: Vec<String>,
 }
 
 impl Scheduler<'_> {
@@ -225,23 +229,62 @@ impl Scheduler<'_> {
         }
     }
 
-    pub(super) fn labels_of(&self, s: usize, i: usize) -> &Labels {
+    /// The raw episode (input set, index) that map task (`s`, `i`) descends from.
+    pub(super) fn raw_origin(&self, s: usize, i: usize) -> (usize, usize) {
         match self.plan.stages[s].ep_src[i] {
-            EpSrc::Raw { input, index } => &self.plan.inputs[input].episodes[index].labels,
-            EpSrc::Stage { stage, index } => self.labels_of(stage, index),
+            EpSrc::Raw { input, index } => (input, index),
+            EpSrc::Stage { stage, index } => self.raw_origin(stage, index),
+        }
+    }
+
+    fn raw_episode(&self, src: EpSrc) -> &RawEpisode {
+        let (input, index) = match src {
+            EpSrc::Raw { input, index } => (input, index),
+            EpSrc::Stage { stage, index } => self.raw_origin(stage, index),
+        };
+        &self.plan.inputs[input].episodes[index]
+    }
+
+    /// The episode's id.
+    pub(super) fn ep_id(&self, r: &EpRef) -> &str {
+        match r.src {
+            EpSrc::Raw { input, index } => &self.plan.inputs[input].episodes[index].id,
+            EpSrc::Stage { stage, index } => &self.plan.stages[stage].episodes[index],
+        }
+    }
+
+    /// The digest of an episode as a consumer sees it: id, labels and content (the same
+    /// bytes as hashing its `EpisodeInput`, made without it).
+    pub(super) fn ep_digest(&self, r: &EpRef) -> Digest {
+        let mut k = KeyBuilder::new("hp-episode-input/1");
+        k.str(self.ep_id(r))
+            .str(&self.raw_episode(r.src).labels_json)
+            .str(Hex(r.content).write_to(&mut [0; 64]));
+        k.finish()
+    }
+
+    /// The episode as the job names it.
+    pub(super) fn episode_input(&self, r: &EpRef) -> EpisodeInput {
+        let raw = self.raw_episode(r.src);
+        let (path, companions) = match r.src {
+            EpSrc::Raw { .. } => (raw.path.clone(), raw.companions.clone()),
+            EpSrc::Stage { .. } => (self.store.object_path(&r.content), BTreeMap::new()),
+        };
+        EpisodeInput {
+            id: self.ep_id(r).to_string(),
+            path,
+            companions,
+            labels: raw.labels.clone(),
+            digest: r.content.to_hex(),
         }
     }
 
     pub(super) fn raw_art(&self, input: usize, index: usize) -> EpArt {
-        let e = &self.plan.inputs[input].episodes[index];
         match &self.raw[input][index] {
-            Ok(d) => EpArt::Ready(Box::new(EpisodeInput {
-                id: e.id.clone(),
-                path: e.path.clone(),
-                companions: e.companions.clone(),
-                labels: e.labels.clone(),
-                digest: d.to_hex(),
-            })),
+            Ok(d) => EpArt::Ready(EpRef {
+                src: EpSrc::Raw { input, index },
+                content: *d,
+            }),
             Err(_) => EpArt::Quarantined,
         }
     }
@@ -252,13 +295,10 @@ impl Scheduler<'_> {
         let st = &self.plan.stages[stage];
         match &self.tasks[t].st {
             St::Done { outputs, .. } => match outputs.get(port) {
-                Some(d) => EpArt::Ready(Box::new(EpisodeInput {
-                    id: st.episodes[index].clone(),
-                    path: self.store.object_path(d),
-                    companions: BTreeMap::new(),
-                    labels: self.labels_of(stage, index).clone(),
-                    digest: d.to_hex(),
-                })),
+                Some(d) => EpArt::Ready(EpRef {
+                    src: EpSrc::Stage { stage, index },
+                    content: *d,
+                }),
                 None => EpArt::Failed(format!("`{}` did not produce port `{port}`", st.name)),
             },
             St::Quarantined { .. } => EpArt::Quarantined,

@@ -89,7 +89,7 @@ impl Scheduler<'_> {
                 return format!("{episode}input `{port}` changed");
             }
         }
-        if key.map(|k| k.to_hex()) == Some(prev_t.key.clone()) {
+        if key == Some(&prev_t.key.0) {
             return format!("{episode}output missing from the cache");
         }
         format!("{episode}cache key changed (schema or protocol version)")

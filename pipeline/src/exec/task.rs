@@ -6,8 +6,9 @@ use std::time::Duration;
 use serde::Serialize;
 
 use hp_core::digest::Digest;
-use hp_core::{EpisodeInput, PortKind, QuarantineItem, StageKind};
+use hp_core::{PortKind, QuarantineItem, StageKind};
 
+use crate::hex::Hex;
 use crate::plan::{EpSrc, Plan, Src};
 use crate::ports::Ports;
 use crate::store::REDUCE_TASK;
@@ -52,6 +53,10 @@ pub(super) struct Task {
     pub dependents: Vec<usize>,
     pub st: St,
     pub key: Option<Digest>,
+    /// Resolved from the old lock's entry of the same name and key: the new lock keeps
+    /// that entry as it is (its inputs are the ones the key was made from), so neither
+    /// `inputs` nor `members` is filled in.
+    pub lock_hit: bool,
     pub inputs: Digests,
     pub members: Members,
     pub counters: BTreeMap<String, u64>,
@@ -59,14 +64,23 @@ pub(super) struct Task {
     pub duration: Duration,
 }
 
-/// Per input port, a digest (hex).
-pub(super) type Digests = Ports<String>;
-/// Per collection port, each member episode's input digest (hex).
-pub(super) type Members = BTreeMap<String, BTreeMap<String, String>>;
+/// Per input port, a digest.
+pub(super) type Digests = Ports<Hex>;
+/// Per collection port, each member episode's input digest.
+pub(super) type Members = BTreeMap<String, BTreeMap<String, Hex>>;
+
+/// A ready episode as a consumer sees it: where it comes from and its content digest
+/// (a raw file's, or the upstream output's). Enough for the cache key; the job's
+/// `EpisodeInput` (paths, labels) is made from it only when the task runs.
+#[derive(Clone, Copy)]
+pub(super) struct EpRef {
+    pub src: EpSrc,
+    pub content: Digest,
+}
 
 /// An episode as seen from a consumer.
 pub(super) enum EpArt {
-    Ready(Box<EpisodeInput>),
+    Ready(EpRef),
     Quarantined,
     Failed(String),
     Stale(String),
@@ -91,9 +105,14 @@ pub(super) fn stage_len(plan: &Plan, s: usize) -> usize {
 
 /// The task's name in the lock file: its episode, or the reduce marker.
 pub(super) fn task_name(plan: &Plan, task: &Task) -> String {
+    task_name_str(plan, task).to_string()
+}
+
+/// [`task_name`], borrowed.
+pub(super) fn task_name_str<'a>(plan: &'a Plan, task: &Task) -> &'a str {
     match task.ep {
-        Some(i) => plan.stages[task.stage].episodes[i].clone(),
-        None => REDUCE_TASK.to_string(),
+        Some(i) => &plan.stages[task.stage].episodes[i],
+        None => REDUCE_TASK,
     }
 }
 
@@ -118,6 +137,7 @@ impl Graph {
                     dependents: Vec::new(),
                     st: St::Pending,
                     key: None,
+                    lock_hit: false,
                     inputs: Ports::new(),
                     members: BTreeMap::new(),
                     counters: BTreeMap::new(),
