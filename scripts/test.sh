@@ -36,6 +36,28 @@ if command -v rustup >/dev/null 2>&1; then
 fi
 
 phase "system packages"
+# Independent tools open what we write (rosbags, the official mcap reader, h5py, pyarrow,
+# polars, the Rerun SDK of the version we link). They live in target/py-check; the Rust
+# tests stay Python-free, except that the visualize test also runs scripts/check_rrd.py
+# with this venv when it exists. Installed in the background while clippy and the build
+# keep the cores busy (pip mostly waits on downloads and unpacking), and waited for
+# before any test runs.
+PY_REQS="rosbags==0.11.9 mcap==1.6.0 mcap-ros2-support==0.6.0 h5py numpy pyarrow polars blake3 rerun-sdk==0.36.3"
+venv_pid=""
+if [ "$(cat target/py-check/.reqs 2>/dev/null)" != "$PY_REQS" ]; then
+  mkdir -p target
+  (
+    set -e
+    rm -rf target/py-check
+    python3 -m venv target/py-check
+    # shellcheck disable=SC2086
+    target/py-check/bin/pip install -q $PY_REQS
+    echo "$PY_REQS" > target/py-check/.reqs
+  ) > target/py-check.log 2>&1 &
+  venv_pid=$!
+  # A failing check below ends the script; the install's shell is stopped with it.
+  trap 'kill "$venv_pid" 2>/dev/null || true' EXIT
+fi
 cargo fmt --all -- --check
 # Clippy in check mode: its dependency builds share nothing with the dev build below
 # (about 6 minutes of a cold run). Linting inside the build instead (clippy-driver as
@@ -44,26 +66,17 @@ cargo fmt --all -- --check
 # phase took 1,324 s instead of 649 s (+ 355 s of clippy).
 cargo clippy --workspace --all-targets --locked -- -D warnings
 phase "fmt and clippy"
-# Independent tools open what we write (rosbags, the official mcap reader, h5py, pyarrow,
-# polars, the Rerun SDK of the version we link). They live in target/py-check; the Rust
-# tests stay Python-free, except that the visualize test also runs scripts/check_rrd.py
-# with this venv when it exists.
-PY_REQS="rosbags==0.11.9 mcap==1.6.0 mcap-ros2-support==0.6.0 h5py numpy pyarrow polars blake3 rerun-sdk==0.36.3"
-if [ "$(cat target/py-check/.reqs 2>/dev/null)" != "$PY_REQS" ]; then
-  rm -rf target/py-check
-  python3 -m venv target/py-check
-  # shellcheck disable=SC2086
-  target/py-check/bin/pip install -q $PY_REQS
-  echo "$PY_REQS" > target/py-check/.reqs
-fi
-
-phase "python venv"
 # The integration tests drive the real binaries, so build them first — with the test
 # targets, so that the features of shared crates unify as `cargo test` will see them
 # (dev-dependencies turn on more of them): built with `--bins` alone, 68 crates (arrow
 # and everything above it) were compiled twice on a cold machine, 389 s of 2 cores.
 cargo build --workspace --bins --tests --locked
 phase "build"
+if [ -n "$venv_pid" ]; then
+  wait "$venv_pid" || { cat target/py-check.log; echo "test.sh: the Python venv failed" >&2; exit 1; }
+  trap - EXIT
+fi
+phase "python venv"
 cargo test --workspace --locked
 phase "cargo test"
 
