@@ -91,9 +91,24 @@ impl Scheduler<'_> {
             let mut in_flight = 0usize;
             // Processes sent and not yet back (batches count once).
             let mut processes = 0usize;
+            // Jobs are made only as workers can take them: a first build at 100k
+            // episodes made all 100k jobs of its first stage at once and queued them
+            // (paths, labels, collections), 600 MB above a no-op run's peak. Two full
+            // batches per worker keep every worker fed and every batch full.
+            let max_batch = self
+                .plan
+                .stages
+                .iter()
+                .map(|st| self.batch_of(st.batch))
+                .max()
+                .unwrap_or(1)
+                .max(1) as usize;
+            let limit = jobs.saturating_mul(max_batch).saturating_mul(2);
             loop {
                 let mut prepared = Vec::new();
-                while let Some(t) = ready.pop_front() {
+                while in_flight < limit
+                    && let Some(t) = ready.pop_front()
+                {
                     if let Some(item) = self.prepare(t)? {
                         in_flight += 1;
                         progress.started(&self.describe_task(t));
@@ -150,12 +165,8 @@ impl Scheduler<'_> {
     /// are full ones: a job's start costs far more than a local process's, and the
     /// cluster, not this machine's cores, runs them side by side.
     fn pack(&self, items: Vec<WorkItem>, idle: usize) -> Vec<Vec<WorkItem>> {
-        let slurm_batch = self
-            .opts
-            .slurm
-            .as_ref()
-            .map(|_| self.plan.manifest.slurm.batch);
-        let batch_of = |s: usize| slurm_batch.unwrap_or(self.plan.stages[s].batch);
+        let batch_of = |s: usize| self.batch_of(self.plan.stages[s].batch);
+        let slurm_batch = self.opts.slurm.is_some();
         let mut by_stage: BTreeMap<usize, Vec<WorkItem>> = BTreeMap::new();
         let mut out = Vec::new();
         for item in items {
@@ -169,7 +180,7 @@ impl Scheduler<'_> {
         for (s, items) in by_stage {
             let n = items.len();
             let batch = batch_of(s).max(1) as usize;
-            let groups = if slurm_batch.is_some() {
+            let groups = if slurm_batch {
                 n.div_ceil(batch)
             } else {
                 n.div_ceil(batch).max(idle.min(n)).max(1)
@@ -181,6 +192,15 @@ impl Scheduler<'_> {
             }
         }
         out
+    }
+
+    /// Episodes per process of a map stage whose own size is `stage_batch`: on Slurm,
+    /// `[slurm] batch` for every stage.
+    fn batch_of(&self, stage_batch: u32) -> u32 {
+        match &self.opts.slurm {
+            Some(_) => self.plan.manifest.slurm.batch,
+            None => stage_batch,
+        }
     }
 
     pub(super) fn describe_task(&self, t: usize) -> String {
