@@ -995,3 +995,64 @@ impl StatCache {
         Ok(d)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lock_with(stage: &str) -> LockFile {
+        let mut lock = LockFile::default();
+        lock.stages.insert(
+            stage.to_string(),
+            LockStage {
+                uses: "hp-test-map".into(),
+                version: 1,
+                params: BTreeMap::new(),
+                binary: "b".into(),
+                tasks: BTreeMap::new(),
+            },
+        );
+        lock
+    }
+
+    /// The lock read ahead is served only while the file is the one read: a lock written
+    /// meanwhile (a run that held the build root while this one waited) is read again,
+    /// and so are a lock made or removed meanwhile.
+    #[test]
+    fn a_lock_replaced_while_read_ahead_is_read_again() {
+        let dir = std::env::temp_dir().join(format!("hp-lock-ahead-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        fs::create_dir_all(&dir).unwrap();
+        let store = Store::new(&dir);
+        let stages = |l: LockFile| l.stages.into_keys().collect::<Vec<_>>();
+
+        store.write_lock(&lock_with("a")).unwrap();
+        let ahead = store.read_lock_ahead();
+        assert_eq!(
+            stages(ahead.take(&store).unwrap()),
+            ["a"],
+            "unchanged: served"
+        );
+
+        for (before, after) in [(Some("a"), Some("b")), (None, Some("c")), (Some("d"), None)] {
+            let _ = fs::remove_file(store.lock_path());
+            if let Some(s) = before {
+                store.write_lock(&lock_with(s)).unwrap();
+            }
+            let ahead = store.read_lock_ahead();
+            // Long enough for the thread to have read the file as it was.
+            std::thread::sleep(std::time::Duration::from_millis(100));
+            match after {
+                Some(s) => store.write_lock(&lock_with(s)).unwrap(),
+                None => fs::remove_file(store.lock_path()).unwrap(),
+            }
+            let want: Vec<String> = after.into_iter().map(String::from).collect();
+            assert_eq!(
+                stages(ahead.take(&store).unwrap()),
+                want,
+                "{before:?} -> {after:?}"
+            );
+        }
+        let _ = fs::remove_dir_all(&dir);
+    }
+}
