@@ -132,7 +132,7 @@ pub(super) fn new_lock(
                 (Next::Drop, Some((k, o))) => {
                     changed = true;
                     if let Some(l) = links(&o) {
-                        touched.push((k, l.iter().map(|(p, _)| p.clone()).collect()));
+                        touched.push((k, ports_of(l)));
                     }
                 }
                 // A fresh entry is compared with the old one of its name.
@@ -141,11 +141,8 @@ pub(super) fn new_lock(
                     changed |= old_t.is_none_or(|o| *o != f);
                     let (was, now) = (old_t.and_then(links), links(&f));
                     if was != now {
-                        let mut ports: Vec<String> = was
-                            .into_iter()
-                            .chain(now)
-                            .flat_map(|l| l.iter().map(|(p, _)| p.clone()))
-                            .collect();
+                        let mut ports: Vec<String> =
+                            was.into_iter().chain(now).flat_map(ports_of).collect();
                         ports.sort();
                         ports.dedup();
                         touched.push((name.to_string(), ports));
@@ -191,8 +188,13 @@ fn gone(
 ) {
     view.add(&k, &o);
     if let Some(l) = links(&o) {
-        touched.push((k, l.iter().map(|(p, _)| p.clone()).collect()));
+        touched.push((k, ports_of(l)));
     }
+}
+
+/// The ports a task's links are at.
+fn ports_of(l: &Ports<Hex>) -> Vec<String> {
+    l.iter().map(|(p, _)| p.clone()).collect()
 }
 
 /// The outputs a task links into `out/` (an `ok` task's).

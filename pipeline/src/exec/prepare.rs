@@ -17,7 +17,7 @@ use crate::store::TaskStatus;
 use super::Mode;
 use super::child::WorkItem;
 use super::scheduler::Scheduler;
-use super::task::{Digests, EpArt, EpRef, How, Members, St, task_name};
+use super::task::{Digests, EpArt, EpRef, How, Members, St, task_name_str};
 
 /// A collection's members file beside the job: `<port>.members.jsonl`.
 const MEMBERS_SUFFIX: &str = ".members.jsonl";
@@ -56,7 +56,9 @@ impl Scheduler<'_> {
         let s = self.tasks[t].stage;
         let ep = self.tasks[t].ep;
         let st = &self.plan.stages[s];
-        let name = task_name(self.plan, &self.tasks[t]);
+        // Borrowed from the plan (not from `self`): no allocation per task.
+        let plan = self.plan;
+        let name = task_name_str(plan, &self.tasks[t]);
 
         let mut key = KeyBuilder::new("hp-task-key/1");
         key.str(&st.desc.name)
@@ -67,7 +69,7 @@ impl Scheduler<'_> {
                 "reduce"
             })
             .str(&self.key_params_json[s])
-            .str(&name);
+            .str(name);
         let mut g = Gathered {
             key,
             inputs: BTreeMap::new(),
@@ -104,7 +106,7 @@ impl Scheduler<'_> {
         let key = g.key.finish();
 
         if let Some(up) = g.stale_upstream.take() {
-            let reason = self.stale_reason(s, &name, None, None, Some(&up));
+            let reason = self.stale_reason(s, name, None, None, Some(&up));
             if self.opts.mode == Mode::DryRun {
                 let inputs = self.job_inputs(&mut g);
                 self.dry_job(t, &key, inputs, Some(&reason), false)?;
@@ -114,7 +116,7 @@ impl Scheduler<'_> {
         }
         self.tasks[t].key = Some(key);
         if !self.opts.force
-            && let Some((st_hit, lock_hit)) = self.lookup(s, &name, &key)
+            && let Some((st_hit, lock_hit)) = self.lookup(s, name, &key)
         {
             self.tasks[t].st = st_hit;
             self.tasks[t].lock_hit = lock_hit;
@@ -133,7 +135,7 @@ impl Scheduler<'_> {
                 let task = &self.tasks[t];
                 self.stale_reason(
                     s,
-                    &name,
+                    name,
                     Some((&task.inputs, &task.members)),
                     Some(&key),
                     None,

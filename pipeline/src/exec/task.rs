@@ -104,11 +104,6 @@ pub(super) fn stage_len(plan: &Plan, s: usize) -> usize {
 }
 
 /// The task's name in the lock file: its episode, or the reduce marker.
-pub(super) fn task_name(plan: &Plan, task: &Task) -> String {
-    task_name_str(plan, task).to_string()
-}
-
-/// [`task_name`], borrowed.
 pub(super) fn task_name_str<'a>(plan: &'a Plan, task: &Task) -> &'a str {
     match task.ep {
         Some(i) => &plan.stages[task.stage].episodes[i],
