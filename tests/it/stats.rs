@@ -78,6 +78,37 @@ fn stats_equal_numpy_and_merge_like_a_recompute() {
     let report = case.read("build/out/stats/report/report.md");
     crate::support::assert_snapshot(&case, "stats_report_md", &report);
 
+    // With no memory for dense counters the quantiles take radix passes (each episode
+    // counted into every group, the histograms in the first pass): the same files, byte
+    // for byte, as the one dense pass above.
+    let radix = Case::new("stats-radix");
+    radix.manifest(
+        &manifest(&format!("{}/*/processed_episode_*.hdf5", ph2d.display())).replace(
+            "inputs = { stats = \"episode-stats.stats\" }",
+            "inputs = { stats = \"episode-stats.stats\" }\nparams = { dense_mib = 0 }",
+        ),
+    );
+    radix.pipeline(&["run"]).ok();
+    let passes = |c: &Case| c.report().stage("stats")["counters"]["quantile_passes"].clone();
+    assert_eq!(
+        passes(&case),
+        1,
+        "the fixtures' ranges fit the dense counters"
+    );
+    assert_eq!(
+        passes(&radix),
+        2,
+        "ranges up to 6.5 units: two radix passes"
+    );
+    for f in ["stats.json", "histograms.json", "report.md"] {
+        let at = format!("build/out/stats/report/{f}");
+        // Not assert_eq: a difference would print two 100 KB files.
+        assert!(
+            radix.read(&at) == case.read(&at),
+            "{f}: radix and dense differ"
+        );
+    }
+
     // Incremental: one episode first missing, then added: only it is summarised again,
     // and the merge equals the fresh build byte for byte.
     let inc = Case::new("stats-incremental");

@@ -338,23 +338,94 @@ impl QuantileSelect {
 
     /// Count one summary's sketch into the open windows.
     pub fn add(&mut self, sketch: &[Vec<(i64, u64)>]) {
-        for (d, sk) in self.dims.iter_mut().zip(sketch) {
-            for w in &mut d.windows {
-                // Sketches are sorted by bin: skip to the window.
-                let from = sk.partition_point(|&(b, _)| b < w.start);
-                let within = sk[from..].iter().take_while(|&&(b, _)| b < w.end);
-                if w.width == 1 {
-                    // A window of single bins (the last pass, or dense): no division.
-                    for &(b, c) in within {
-                        w.counts[(b - w.start) as usize] += c;
-                    }
-                } else {
-                    for &(b, c) in within {
-                        w.counts[((b - w.start) / w.width) as usize] += c;
-                    }
+        for (k, sk) in sketch.iter().enumerate().take(self.dims.len()) {
+            self.add_dim(k, sk);
+        }
+    }
+
+    /// Count one dimension's sketch (sorted by bin) into its open windows; the number of
+    /// its pairs that fell in none of them, where it has any (in a dense selection, whose
+    /// one window is the whole range of the merged summaries, a pair outside it
+    /// contradicts their moments). A dimension without a window (its range not finite, or
+    /// every quantile found) counts nothing and returns 0.
+    pub fn add_dim(&mut self, k: usize, sk: &[(i64, u64)]) -> usize {
+        let Some(d) = self.dims.get_mut(k) else {
+            return 0;
+        };
+        if d.windows.is_empty() {
+            return 0;
+        }
+        let mut counted = 0;
+        for w in &mut d.windows {
+            // Sketches are sorted by bin: skip to the window.
+            let from = sk.partition_point(|&(b, _)| b < w.start);
+            let to = from + sk[from..].partition_point(|&(b, _)| b < w.end);
+            let within = &sk[from..to];
+            counted += within.len();
+            if w.width == 1 {
+                // A window of single bins (the last pass, or dense): no division.
+                for &(b, c) in within {
+                    w.counts[(b - w.start) as usize] += c;
+                }
+            } else {
+                for &(b, c) in within {
+                    w.counts[((b - w.start) / w.width) as usize] += c;
                 }
             }
         }
+        sk.len().saturating_sub(counted)
+    }
+
+    /// Whether every open window counts single bins from the first bin of its range to
+    /// the last (made by [`QuantileSelect::new_dense`], before [`QuantileSelect::end_pass`]).
+    pub fn is_dense(&self) -> bool {
+        self.dims.iter().all(|d| match &d.windows[..] {
+            [] => true,
+            [w] => w.width == 1 && d.targets.iter().all(|t| t.window == Some(0)),
+            _ => false,
+        })
+    }
+
+    /// Add the counts of `part`, a dense selection of a subset of the summaries this
+    /// dense one merges (an embodiment of a group): its bins lie inside this one's range,
+    /// and are added at their offset. The counts are the same as if `part`'s sketches had
+    /// been added here. Refused (nothing added) where either is not dense, or a range of
+    /// `part` reaches outside this one's.
+    pub fn add_dense(&mut self, part: &QuantileSelect) -> Result<(), String> {
+        if !self.is_dense() || !part.is_dense() || self.dims.len() != part.dims.len() {
+            return Err("dense counts added to or from a selection that is not dense".into());
+        }
+        let mut at = Vec::with_capacity(self.dims.len());
+        for (k, (d, p)) in self.dims.iter().zip(&part.dims).enumerate() {
+            match (d.windows.first(), p.windows.first()) {
+                (Some(w), Some(pw)) if pw.start >= w.start && pw.end <= w.end => {
+                    at.push(Some((pw.start - w.start) as usize))
+                }
+                // Where the whole range is unusable here (not finite), the merged
+                // selection has no window either way: nothing is counted.
+                (None, _) => at.push(None),
+                (Some(_), None) => at.push(None),
+                (Some(w), Some(pw)) => {
+                    return Err(format!(
+                        "dimension {k}: bins {}..{} outside the merged range {}..{}",
+                        pw.start, pw.end, w.start, w.end
+                    ));
+                }
+            }
+        }
+        for ((d, p), at) in self.dims.iter_mut().zip(&part.dims).zip(at) {
+            let (Some(at), Some(pw)) = (at, p.windows.first()) else {
+                continue;
+            };
+            let w = &mut d.windows[0];
+            for (c, pc) in w.counts[at..at + pw.counts.len()]
+                .iter_mut()
+                .zip(&pw.counts)
+            {
+                *c += pc;
+            }
+        }
+        Ok(())
     }
 
     /// The same open windows with every count zero: a counter for part of the sketches
@@ -534,6 +605,36 @@ impl CoarseHistograms {
         }
     }
 
+    /// Count a dense selection's counters (see [`QuantileSelect::is_dense`]) as if each
+    /// bin were a sketch pair: the same counts as adding every sketch that selection
+    /// counted, where it counted all their pairs. Refused (nothing counted) where `sel` is
+    /// not dense.
+    pub fn add_dense(&mut self, sel: &QuantileSelect) -> Result<(), String> {
+        if !sel.is_dense() {
+            return Err("histograms counted from a selection that is not dense".into());
+        }
+        for (k, d) in sel.dims.iter().enumerate().take(DIM) {
+            let Some(w) = d.windows.first() else { continue };
+            let (lo, hi) = (self.min[k], self.max[k]);
+            if !(lo.is_finite() && hi.is_finite() && lo <= hi) || self.counts[k].is_empty() {
+                continue;
+            }
+            let edges = &self.edges[k];
+            let counts = &mut self.counts[k];
+            let mut slot = 0usize;
+            for (b, &n) in (w.start..).zip(&w.counts) {
+                if n == 0 {
+                    continue;
+                }
+                while slot < edges.len() && b >= edges[slot] {
+                    slot += 1;
+                }
+                counts[slot] += n;
+            }
+        }
+        Ok(())
+    }
+
     /// The same ranges with every count zero (see [`QuantileSelect::empty_like`]).
     pub fn empty_like(&self) -> CoarseHistograms {
         CoarseHistograms {
@@ -674,6 +775,84 @@ mod tests {
         for k in 0..DIM {
             assert_eq!(h.counts[k].iter().sum::<u64>(), merged.count);
         }
+    }
+
+    /// The dense reduce's way (`stats`): each summary counted once, into the dense
+    /// counters of its own part (an embodiment, over that part's range), and the whole's
+    /// counters and histograms made from the parts' counters, give the same counts and
+    /// answers as adding every sketch to the whole. A part reaching outside the whole's
+    /// range is refused, and a dimension with no usable range counts nothing.
+    #[test]
+    fn dense_parts_add_up_to_the_whole() {
+        let parts: Vec<Summary> = (0..12)
+            .map(|i| Summary::of(&rows(20 + 3 * i, 40 + i as u64)))
+            .collect();
+        let merge = |ps: &[Summary]| {
+            let mut m = Merger::default();
+            for p in ps {
+                m.add(p);
+            }
+            m.finish()
+        };
+        let (a, b) = parts.split_at(5);
+        let (ma, mb, all) = (merge(a), merge(b), merge(&parts));
+        let mut direct = QuantileSelect::new_dense(all.count, &all.min, &all.max);
+        let mut direct_h = CoarseHistograms::new(30, &all.min, &all.max);
+        for p in &parts {
+            direct.add(&p.sketch);
+            direct_h.add(&p.sketch);
+        }
+        let mut whole = QuantileSelect::new_dense(all.count, &all.min, &all.max);
+        for (m, ps) in [(&ma, a), (&mb, b)] {
+            let mut part = QuantileSelect::new_dense(m.count, &m.min, &m.max);
+            for p in ps {
+                for (k, sk) in p.sketch.iter().enumerate() {
+                    assert_eq!(part.add_dim(k, sk), 0, "every pair in its part's range");
+                }
+            }
+            whole.add_dense(&part).unwrap();
+            // The part's range does not hold the whole's: refused, nothing added.
+            let before = part.dims[0].windows[0].counts.clone();
+            assert!(part.add_dense(&direct).is_err());
+            assert_eq!(part.dims[0].windows[0].counts, before);
+        }
+        let mut h = CoarseHistograms::new(30, &all.min, &all.max);
+        h.add_dense(&whole).unwrap();
+        assert_eq!(h.counts, direct_h.counts);
+        for (d, w) in direct.dims.iter().zip(&whole.dims) {
+            let counts = |s: &DimSelect| {
+                s.windows
+                    .iter()
+                    .map(|w| w.counts.clone())
+                    .collect::<Vec<_>>()
+            };
+            assert_eq!(counts(d), counts(w));
+        }
+        direct.end_pass();
+        whole.end_pass();
+        assert!(!whole.pending());
+        for k in 0..DIM {
+            for (j, &(_, q)) in QUANTILES.iter().enumerate() {
+                assert_eq!(whole.quantile(k, j), all.quantile(k, q), "dim {k} q {q}");
+            }
+        }
+        // Not dense (a radix selection over a wide range): refused both ways.
+        let mut wide_max = all.max.clone();
+        wide_max[0] = 1_000.0;
+        let mut radix = QuantileSelect::new(all.count, &all.min, &wide_max);
+        assert!(!radix.is_dense());
+        assert!(radix.add_dense(&whole).is_err());
+        assert!(h.add_dense(&radix).is_err());
+        // A pair outside the dense range is reported, not counted.
+        let mut part = QuantileSelect::new_dense(ma.count, &ma.min, &ma.max);
+        let outside = [(i64::MIN / 2, 1), (i64::MAX / 2, 2)];
+        assert_eq!(part.add_dim(0, &outside), 2);
+        // No usable range (not finite): nothing counted, nothing reported.
+        let mut inf_min = all.min.clone();
+        inf_min[3] = f64::NEG_INFINITY;
+        let mut no_range = QuantileSelect::new_dense(all.count, &inf_min, &all.max);
+        assert_eq!(no_range.add_dim(3, &parts[0].sketch[3]), 0);
+        assert!(no_range.add_dense(&whole).is_ok());
     }
 
     /// Counting the sketches in two halves (as two threads do) and merging the counts

@@ -93,6 +93,7 @@ impl Reader<'_> {
         Ok(s)
     }
 
+    #[inline(always)]
     fn varint(&mut self) -> Result<u64, SketchError> {
         // Most gaps and counts fit in one byte.
         if let Some(&b) = self.bytes.get(self.at)
@@ -101,6 +102,11 @@ impl Reader<'_> {
             self.at += 1;
             return Ok(u64::from(b));
         }
+        self.varint_long()
+    }
+
+    #[cold]
+    fn varint_long(&mut self) -> Result<u64, SketchError> {
         let mut v = 0u64;
         for shift in (0..64).step_by(7) {
             let Some(&b) = self.bytes.get(self.at) else {
@@ -122,7 +128,18 @@ impl Reader<'_> {
 
 /// The frames and the (state, action) sketches of a file's bytes.
 pub fn decode(bytes: &[u8]) -> Result<(u64, Sketch, Sketch), SketchError> {
-    let mut r = Reader { bytes, at: 0 };
+    let mut series = [Vec::with_capacity(DIM), Vec::with_capacity(DIM)];
+    let frames = decode_each(bytes, |s, _, pairs| series[s].push(pairs.to_vec()))?;
+    let [state, action] = series;
+    Ok((frames, state, action))
+}
+
+/// The frames a file's header states (the rest is not read).
+pub fn frames(bytes: &[u8]) -> Result<u64, SketchError> {
+    header(&mut Reader { bytes, at: 0 })
+}
+
+fn header(r: &mut Reader) -> Result<u64, SketchError> {
     if r.take(MAGIC.len())? != MAGIC {
         return Err(SketchError {
             offset: 0,
@@ -140,8 +157,22 @@ pub fn decode(bytes: &[u8]) -> Result<(u64, Sketch, Sketch), SketchError> {
     if usize::from(dims) != DIM {
         return Err(r.fail(format!("{dims} dimensions per series, expected {DIM}")));
     }
-    let mut series = [Vec::with_capacity(DIM), Vec::with_capacity(DIM)];
-    for s in &mut series {
+    Ok(frames)
+}
+
+/// Decode a file's bytes one dimension at a time, without allocating per dimension:
+/// `each(series, dimension, pairs)` (series 0 = state, 1 = action; pairs sorted by bin)
+/// for every dimension in file order, each checked as [`decode`] checks it before it is
+/// handed over. Returns the frames. On an error, the dimensions before it were handed
+/// over already: a caller that counts them must drop its counts.
+pub fn decode_each(
+    bytes: &[u8],
+    mut each: impl FnMut(usize, usize, &[(i64, u64)]),
+) -> Result<u64, SketchError> {
+    let mut r = Reader { bytes, at: 0 };
+    let frames = header(&mut r)?;
+    let mut dim: Vec<(i64, u64)> = Vec::new();
+    for s in 0..2 {
         for k in 0..DIM {
             let n = r.varint()?;
             // Each pair takes at least two bytes: more pairs than bytes left is a lie.
@@ -149,7 +180,8 @@ pub fn decode(bytes: &[u8]) -> Result<(u64, Sketch, Sketch), SketchError> {
             if n > left / 2 {
                 return Err(r.fail(format!("dimension {k} claims {n} pairs in {left} bytes")));
             }
-            let mut dim = Vec::with_capacity(n as usize);
+            dim.clear();
+            dim.reserve(n as usize);
             let mut sum = 0u64;
             let mut prev: Option<i64> = None;
             for _ in 0..n {
@@ -181,14 +213,13 @@ pub fn decode(bytes: &[u8]) -> Result<(u64, Sketch, Sketch), SketchError> {
                     "dimension {k}'s counts sum to {sum}, not to its {frames} frames"
                 )));
             }
-            s.push(dim);
+            each(s, k, &dim);
         }
     }
     if r.at != bytes.len() {
         return Err(r.fail(format!("{} trailing bytes", bytes.len() - r.at)));
     }
-    let [state, action] = series;
-    Ok((frames, state, action))
+    Ok(frames)
 }
 
 #[cfg(test)]

@@ -44,6 +44,12 @@ fn description() -> StageDescription {
         Some(serde_json::json!(4.0)),
         "the slow-down factor in use, drawn beside the empirical alpha",
     )
+    .param(
+        "dense_mib",
+        ParamType::Int,
+        Some(serde_json::json!(DENSE_MIB)),
+        "memory (MiB) for one counter per quantile bin, which answers every quantile in one pass over the sketches; where the value ranges need more, 2-3 radix passes (the same results, bit for bit)",
+    )
 }
 
 /// A group's first-pass totals: episodes, frames, and the moments (min, max) of state
@@ -71,8 +77,9 @@ struct Seen {
 /// of this many, and the chunk's results are merged in id order.
 const CHUNK: usize = 256;
 
-/// Memory for the dense quantile counters, every thread's copy together.
-const DENSE_BYTES: u64 = 48 << 20;
+/// Memory for the dense quantile counters, every thread's copy together (MiB; the
+/// `dense_mib` parameter's default).
+const DENSE_MIB: i64 = 48;
 
 /// The next chunk of a collection's episode folders.
 fn next_chunk(
@@ -302,15 +309,43 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         .collect();
     // Quantile passes (at least one: it also counts the histograms), over the sketches
     // only. The counts are integers, so their sum is the same in any order and split.
-    // One counter per bin of the range (answered in one pass) where every thread's
-    // copy of them fits DENSE_BYTES; else radix windows of 256 slots (2–3 passes).
+    // One counter per bin of the range (answered in one pass) where the counters fit
+    // `dense_mib`; else radix windows of 256 slots (2–3 passes).
     let threads = rayon::current_num_threads().max(1);
-    let dense_bins: u64 = groups
-        .values()
-        .flat_map(|v| [&v.state, &v.action])
-        .map(|s| hp_stats::QuantileSelect::dense_counters(&s.min, &s.max))
+    let dense_mib = job.param_i64("dense_mib")?;
+    let dense_bytes = u64::try_from(dense_mib)
+        .map_err(|_| {
+            StageError::internal(format!(
+                "parameter `dense_mib` must be >= 0, got {dense_mib}"
+            ))
+        })?
+        .saturating_mul(1 << 20);
+    let dense_of = |g: &Group| {
+        [&g.state, &g.action]
+            .map(|s| hp_stats::QuantileSelect::dense_counters(&s.min, &s.max))
+            .into_iter()
+            .fold(0, u64::saturating_add)
+    };
+    // Dense: every thread counts an episode once, into its embodiment's counters (over
+    // the range of the group named after it, which holds all of the embodiment's bins);
+    // each group's counters are then the sum of its embodiments', and its histograms are
+    // read off them. So the memory is one copy of every embodiment's counters per
+    // thread, and one of every group's.
+    let own: Vec<usize> = embodiments
+        .iter()
+        .map(|e| names.iter().position(|n| n == e))
+        .collect::<Option<_>>()
+        .ok_or_else(|| StageError::internal("an embodiment without its own group".to_string()))?;
+    let own_bins = own
+        .iter()
+        .map(|&g| dense_of(&groups[names[g]]))
         .fold(0, u64::saturating_add);
-    let dense = dense_bins.saturating_mul(8 * (threads as u64 + 1)) <= DENSE_BYTES;
+    let group_bins = groups.values().map(dense_of).fold(0, u64::saturating_add);
+    let dense = own_bins
+        .saturating_mul(threads as u64)
+        .saturating_add(group_bins)
+        .saturating_mul(8)
+        <= dense_bytes;
     let new_sel = |s: &Summary| {
         if dense {
             hp_stats::QuantileSelect::new_dense(s.count, &s.min, &s.max)
@@ -327,71 +362,13 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         .values()
         .map(|v| [new_hist(&v.state), new_hist(&v.action)])
         .collect();
-    let mut first = true;
-    while first || sel.iter().flatten().any(|s| s.pending()) {
-        // Each thread counts its share of every chunk into its own zeroed copy of the
-        // windows, kept for the whole pass and merged at its end.
-        let mut parts: Vec<Counts> = (0..threads)
-            .map(|_| Counts::empty_like(&sel, first.then_some(&hist[..])))
-            .collect();
-        let mut members = job.collection("stats")?;
-        let mut at = 0usize;
-        loop {
-            let chunk = next_chunk(&mut members)?;
-            if chunk.is_empty() {
-                break;
-            }
-            let Some(meta) = seen.get(at..at + chunk.len()) else {
-                return Err(StageError::internal(format!(
-                    "{}: more episodes than in the first pass",
-                    chunk[0].display()
-                )));
-            };
-            at += chunk.len();
-            let part = chunk.len().div_ceil(threads);
-            let counted: Vec<Result<(), StageError>> = parts
-                .par_iter_mut()
-                .zip(chunk.par_chunks(part).zip(meta.par_chunks(part)))
-                .map(|(c, (dirs, meta))| {
-                    for (dir, e) in dirs.iter().zip(meta) {
-                        let (state, action) = read_sketches(dir, e.frames)?;
-                        for &g in &in_groups[e.embodiment] {
-                            c.sel[g][0].add(&state);
-                            c.sel[g][1].add(&action);
-                            if let Some(h) = &mut c.hist {
-                                h[g][0].add(&state);
-                                h[g][1].add(&action);
-                            }
-                        }
-                    }
-                    Ok(())
-                })
-                .collect();
-            // The first failure in id order, as a sequential pass would report it.
-            counted.into_iter().collect::<Result<(), _>>()?;
-        }
-        if at != seen.len() {
-            return Err(StageError::internal(
-                "the stats collection lost episodes between passes".to_string(),
-            ));
-        }
-        for c in &parts {
-            for (s, cs) in sel.iter_mut().zip(&c.sel) {
-                s[0].merge_counts(&cs[0]);
-                s[1].merge_counts(&cs[1]);
-            }
-            if let Some(ch) = &c.hist {
-                for (h, chh) in hist.iter_mut().zip(ch) {
-                    h[0].merge_counts(&chh[0]);
-                    h[1].merge_counts(&chh[1]);
-                }
-            }
-        }
-        for s in sel.iter_mut().flatten() {
-            s.end_pass();
-        }
-        first = false;
-    }
+    let passes = if dense {
+        dense_pass(job, &seen, &own, &in_groups, threads, &mut sel, &mut hist)?;
+        1
+    } else {
+        radix_passes(job, &seen, &in_groups, threads, &mut sel, &mut hist)?
+    };
+    report.count("quantile_passes", passes);
     let sel: BTreeMap<&str, &[hp_stats::QuantileSelect; 2]> =
         names.iter().copied().zip(sel.iter()).collect();
     let hist: BTreeMap<&str, [hp_stats::CoarseHistograms; 2]> =
@@ -540,6 +517,193 @@ const HIST_BINS: usize = 40;
 const LENGTH_BINS: usize = 20;
 
 /// Per dimension: `lo`, `hi` and `counts` of [`HIST_BINS`] equal bins, from the sketches.
+/// A chunk of the collection's episode folders, with their `Seen` from the first pass.
+type Chunk<'a> = (Vec<std::path::PathBuf>, &'a [Seen]);
+
+/// The first pass's chunk of the collection and its episodes' `Seen`, checked to be the
+/// same episodes in the same order.
+fn pass_chunk<'a>(
+    members: &mut hp_core::stage::Members,
+    seen: &'a [Seen],
+    at: &mut usize,
+) -> Result<Option<Chunk<'a>>, StageError> {
+    let chunk = next_chunk(members)?;
+    if chunk.is_empty() {
+        if *at != seen.len() {
+            return Err(StageError::internal(
+                "the stats collection lost episodes between passes".to_string(),
+            ));
+        }
+        return Ok(None);
+    }
+    let Some(meta) = seen.get(*at..*at + chunk.len()) else {
+        return Err(StageError::internal(format!(
+            "{}: more episodes than in the first pass",
+            chunk[0].display()
+        )));
+    };
+    *at += chunk.len();
+    Ok(Some((chunk, meta)))
+}
+
+/// One pass over the sketches into dense counters (`QuantileSelect::new_dense` in
+/// `sel`): each episode is decoded without allocating and counted once, into its
+/// embodiment's counters (`own[e]`: the group named after it); then every group's
+/// counters are the sum of its embodiments', and its histograms are read off them.
+/// Equal, count for count, to adding every sketch to every group it counts in.
+fn dense_pass(
+    job: &Job,
+    seen: &[Seen],
+    own: &[usize],
+    in_groups: &[Vec<usize>],
+    threads: usize,
+    sel: &mut [[hp_stats::QuantileSelect; 2]],
+    hist: &mut [[hp_stats::CoarseHistograms; 2]],
+) -> Result<(), StageError> {
+    let empty = || -> Vec<[hp_stats::QuantileSelect; 2]> {
+        own.iter()
+            .map(|&g| [sel[g][0].empty_like(), sel[g][1].empty_like()])
+            .collect()
+    };
+    let mut parts: Vec<Vec<[hp_stats::QuantileSelect; 2]>> =
+        (0..threads).map(|_| empty()).collect();
+    let mut members = job.collection("stats")?;
+    let mut at = 0usize;
+    while let Some((chunk, meta)) = pass_chunk(&mut members, seen, &mut at)? {
+        let part = chunk.len().div_ceil(threads);
+        let counted: Vec<Result<(), StageError>> = parts
+            .par_iter_mut()
+            .zip(chunk.par_chunks(part).zip(meta.par_chunks(part)))
+            .map(|(c, (dirs, meta))| {
+                for (dir, e) in dirs.iter().zip(meta) {
+                    let p = dir.join(hp_stats::sketch::SKETCH_FILE);
+                    let bytes = std::fs::read(&p)
+                        .map_err(|err| StageError::bad_input(&p, None, err.to_string()))?;
+                    let bad = |what: String| StageError::bad_input(&p, None, what);
+                    let n = hp_stats::sketch::frames(&bytes).map_err(|x| bad(x.to_string()))?;
+                    if n != e.frames {
+                        return Err(bad(format!(
+                            "sketches of {n} frames beside an episode-stats.json of {}",
+                            e.frames
+                        )));
+                    }
+                    let own = &mut c[e.embodiment];
+                    let mut outside = 0usize;
+                    hp_stats::sketch::decode_each(&bytes, |s, k, pairs| {
+                        outside += own[s].add_dim(k, pairs);
+                    })
+                    .map_err(|x| bad(x.to_string()))?;
+                    if outside > 0 {
+                        return Err(bad(format!(
+                            "{outside} sketch bins outside the min and max of its episode-stats.json"
+                        )));
+                    }
+                }
+                Ok(())
+            })
+            .collect();
+        // The first failure in id order, as a sequential pass would report it.
+        counted.into_iter().collect::<Result<(), _>>()?;
+    }
+    // Every thread's counts into the first's.
+    let Some((by_embodiment, rest)) = parts.split_first_mut() else {
+        return Err(StageError::internal("no counting threads".to_string()));
+    };
+    for c in rest.iter() {
+        for (s, cs) in by_embodiment.iter_mut().zip(c) {
+            s[0].merge_counts(&cs[0]);
+            s[1].merge_counts(&cs[1]);
+        }
+    }
+    for (e, groups) in in_groups.iter().enumerate() {
+        for &g in groups {
+            for i in 0..2 {
+                sel[g][i]
+                    .add_dense(&by_embodiment[e][i])
+                    .map_err(StageError::internal)?;
+            }
+        }
+    }
+    for (s, h) in sel.iter_mut().zip(hist) {
+        for i in 0..2 {
+            h[i].add_dense(&s[i]).map_err(StageError::internal)?;
+            s[i].end_pass();
+        }
+    }
+    if sel.iter().flatten().any(|s| s.pending()) {
+        return Err(StageError::internal(
+            "a dense quantile selection left a window open".to_string(),
+        ));
+    }
+    Ok(())
+}
+
+/// Radix passes over the sketches (`QuantileSelect::new` in `sel`), where dense
+/// counters would not fit: each episode counted into every group it counts in, the
+/// histograms in the first pass, until every quantile's window is one bin. Returns the
+/// passes taken.
+fn radix_passes(
+    job: &Job,
+    seen: &[Seen],
+    in_groups: &[Vec<usize>],
+    threads: usize,
+    sel: &mut [[hp_stats::QuantileSelect; 2]],
+    hist: &mut [[hp_stats::CoarseHistograms; 2]],
+) -> Result<u64, StageError> {
+    let mut passes = 0;
+    let mut first = true;
+    while first || sel.iter().flatten().any(|s| s.pending()) {
+        // Each thread counts its share of every chunk into its own zeroed copy of the
+        // windows, kept for the whole pass and merged at its end.
+        let mut parts: Vec<Counts> = (0..threads)
+            .map(|_| Counts::empty_like(sel, first.then_some(&hist[..])))
+            .collect();
+        let mut members = job.collection("stats")?;
+        let mut at = 0usize;
+        while let Some((chunk, meta)) = pass_chunk(&mut members, seen, &mut at)? {
+            let part = chunk.len().div_ceil(threads);
+            let counted: Vec<Result<(), StageError>> = parts
+                .par_iter_mut()
+                .zip(chunk.par_chunks(part).zip(meta.par_chunks(part)))
+                .map(|(c, (dirs, meta))| {
+                    for (dir, e) in dirs.iter().zip(meta) {
+                        let (state, action) = read_sketches(dir, e.frames)?;
+                        for &g in &in_groups[e.embodiment] {
+                            c.sel[g][0].add(&state);
+                            c.sel[g][1].add(&action);
+                            if let Some(h) = &mut c.hist {
+                                h[g][0].add(&state);
+                                h[g][1].add(&action);
+                            }
+                        }
+                    }
+                    Ok(())
+                })
+                .collect();
+            // The first failure in id order, as a sequential pass would report it.
+            counted.into_iter().collect::<Result<(), _>>()?;
+        }
+        for c in &parts {
+            for (s, cs) in sel.iter_mut().zip(&c.sel) {
+                s[0].merge_counts(&cs[0]);
+                s[1].merge_counts(&cs[1]);
+            }
+            if let Some(ch) = &c.hist {
+                for (h, chh) in hist.iter_mut().zip(ch) {
+                    h[0].merge_counts(&chh[0]);
+                    h[1].merge_counts(&chh[1]);
+                }
+            }
+        }
+        for s in sel.iter_mut().flatten() {
+            s.end_pass();
+        }
+        first = false;
+        passes += 1;
+    }
+    Ok(passes)
+}
+
 fn histograms(h: &hp_stats::CoarseHistograms) -> Value {
     (0..DIM)
         .map(|k| {
