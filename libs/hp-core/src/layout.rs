@@ -253,15 +253,39 @@ pub enum LayoutError {
 
 /// Whether index `i` of the 128-D vector is padding (never written by the authors).
 pub fn is_hat_padding(i: usize) -> bool {
-    let used = FIELDS
-        .iter()
-        .any(|f| (f.hat128_offset..f.hat128_offset + f.len).contains(&i));
-    !(used
-        || HAT_HEAD_POS.contains(&i)
-        || HAT_LEFT_KEYPOINT0.contains(&i)
-        || HAT_RIGHT_KEYPOINT0.contains(&i)
-        || HAT_QPOS.contains(&i))
+    HAT_PADDING.get(i).copied().unwrap_or(true)
 }
+
+/// Per index of the 128-D vector: padding (not a field of [`FIELDS`] nor one of the
+/// extras). A table, because `from_hat128` checks every index of every frame.
+const HAT_PADDING: [bool; HAT_DIM] = {
+    let mut pad = [true; HAT_DIM];
+    let mut f = 0;
+    while f < FIELDS.len() {
+        let mut i = FIELDS[f].hat128_offset;
+        while i < FIELDS[f].hat128_offset + FIELDS[f].len {
+            pad[i] = false;
+            i += 1;
+        }
+        f += 1;
+    }
+    let extras = [
+        HAT_HEAD_POS,
+        HAT_LEFT_KEYPOINT0,
+        HAT_RIGHT_KEYPOINT0,
+        HAT_QPOS,
+    ];
+    let mut e = 0;
+    while e < extras.len() {
+        let mut i = extras[e].start;
+        while i < extras[e].end {
+            pad[i] = false;
+            i += 1;
+        }
+        e += 1;
+    }
+    pad
+};
 
 /// 54-D → 128-D, bit for bit; padding is zero.
 pub fn to_hat128<T: Copy + Default>(
