@@ -64,13 +64,12 @@ struct Group {
 
 /// What the quantile passes need of an episode, kept from the first pass so that they
 /// read its sketch and not its JSON again (three JSON parses per episode became one):
-/// 24 bytes an episode, 2.4 MB at 100k, the one thing here that grows with the
-/// episodes.
+/// 8 bytes an episode, 0.8 MB at 100k, the one thing here that grows with the
+/// episodes (the durations are counted per distinct value instead).
 struct Seen {
+    frames: u32,
     /// Index into the embodiments met, in order of first appearance.
-    embodiment: usize,
-    frames: u64,
-    duration_s: f64,
+    embodiment: u16,
 }
 
 /// Episodes read in parallel at a time: every pass goes through the members in chunks
@@ -194,7 +193,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     // Streamed in id order (the members file's order), in passes over the episodes'
     // statistics files: the first merges moments and counts from the JSON; the next ones
     // count the histograms and select the quantiles (`QuantileSelect`) from the sketches.
-    // Per episode only a `Seen` (24 bytes) is kept; the counters' memory is bounded by
+    // Per episode only a `Seen` (8 bytes) is kept; the counters' memory is bounded by
     // the value range, not by the number of episodes.
     let mut groups: BTreeMap<String, Group> = BTreeMap::new();
     let mut n_eps = 0u64;
@@ -208,6 +207,9 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let mut longest = 0.0f64;
     let mut embodiments: Vec<String> = Vec::new();
     let mut seen: Vec<Seen> = Vec::new();
+    // Episodes per (robot?, duration): the length histogram needs the longest first,
+    // and distinct durations are few (frames over the rate).
+    let mut durations_seen: BTreeMap<(bool, u64), u64> = BTreeMap::new();
     // First pass: the JSON of a chunk parsed in parallel, merged in id order (the moments
     // are floating point: their sums keep one order).
     let mut members = job.collection("stats")?;
@@ -226,7 +228,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 Ok(s)
             })
             .collect();
-        for s in parsed {
+        for (s, dir) in parsed.into_iter().zip(&chunk) {
             let s = s?;
             n_eps += 1;
             let embodiment = match embodiments.iter().position(|e| *e == s.embodiment) {
@@ -236,11 +238,18 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                     embodiments.len() - 1
                 }
             };
+            let too_many = |what: &str| {
+                StageError::bad_input(dir.join("episode-stats.json"), None, what.to_string())
+            };
             seen.push(Seen {
-                embodiment,
-                frames: s.frames,
-                duration_s: s.duration_s,
+                frames: u32::try_from(s.frames)
+                    .map_err(|_| too_many("more than 2^32 frames in one episode"))?,
+                embodiment: u16::try_from(embodiment)
+                    .map_err(|_| too_many("more than 65,536 embodiments in the dataset"))?,
             });
+            *durations_seen
+                .entry((!s.embodiment.contains("human"), s.duration_s.to_bits()))
+                .or_insert(0u64) += 1;
             for g in group_names(&s.embodiment) {
                 let entry = groups.entry(g).or_default();
                 entry.episodes += 1;
@@ -290,10 +299,10 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     }
     let mut length_hist = [vec![0.0; LENGTH_BINS], vec![0.0; LENGTH_BINS]];
     if longest > 0.0 {
-        for e in &seen {
-            let k = (!embodiments[e.embodiment].contains("human")) as usize;
-            let b = ((e.duration_s / longest * LENGTH_BINS as f64) as usize).min(LENGTH_BINS - 1);
-            length_hist[k][b] += 1.0;
+        for (&(robot, bits), &n) in &durations_seen {
+            let d = f64::from_bits(bits);
+            let b = ((d / longest * LENGTH_BINS as f64) as usize).min(LENGTH_BINS - 1);
+            length_hist[robot as usize][b] += n as f64;
         }
     }
     // Groups by index (in name order), and the groups each embodiment counts in.
@@ -581,13 +590,13 @@ fn dense_pass(
                         .map_err(|err| StageError::bad_input(&p, None, err.to_string()))?;
                     let bad = |what: String| StageError::bad_input(&p, None, what);
                     let n = hp_stats::sketch::frames(&bytes).map_err(|x| bad(x.to_string()))?;
-                    if n != e.frames {
+                    if n != u64::from(e.frames) {
                         return Err(bad(format!(
                             "sketches of {n} frames beside an episode-stats.json of {}",
                             e.frames
                         )));
                     }
-                    let own = &mut c[e.embodiment];
+                    let own = &mut c[usize::from(e.embodiment)];
                     let mut outside = 0usize;
                     hp_stats::sketch::decode_each(&bytes, |s, k, pairs| {
                         outside += own[s].add_dim(k, pairs);
@@ -667,8 +676,8 @@ fn radix_passes(
                 .zip(chunk.par_chunks(part).zip(meta.par_chunks(part)))
                 .map(|(c, (dirs, meta))| {
                     for (dir, e) in dirs.iter().zip(meta) {
-                        let (state, action) = read_sketches(dir, e.frames)?;
-                        for &g in &in_groups[e.embodiment] {
+                        let (state, action) = read_sketches(dir, u64::from(e.frames))?;
+                        for &g in &in_groups[usize::from(e.embodiment)] {
                             c.sel[g][0].add(&state);
                             c.sel[g][1].add(&action);
                             if let Some(h) = &mut c.hist {
