@@ -489,6 +489,7 @@ fn spawn_cmd(
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         cmd.env("RAYON_NUM_THREADS", item.threads.to_string());
     }
+    super::stage_malloc_env(&mut cmd);
     let status = cmd
         .status()
         .map_err(|e| format!("cannot start {}: {e}", item.binary.display()))?;
