@@ -28,6 +28,8 @@ B=target/bench-stats${SYNTH_CONFIG:+-$(basename "$SYNTH_CONFIG" .toml)}
 synth_cfg=()
 [ -n "${SYNTH_CONFIG:-}" ] && synth_cfg=(--config "$SYNTH_CONFIG")
 N1=${1:-1000}; N2=${2:-10000}
+# The reference runs up to this many episodes (its memory grows with the frames).
+REF_MAX=${REF_MAX:-20000}
 cargo build --release -q --locked -p pipeline -p ingest-human -p episode-stats -p stats -p shard -p slow -p synth
 # Stage processes run through a wrapper that records each one's peak RSS (KiB), so the
 # stages' memory is told apart from the orchestrator's.
@@ -80,16 +82,28 @@ TOML
     || { tail -20 $D/shard.time; exit 1; }
   /usr/bin/time -v target/release/pipeline -m $D/m.toml run slow --jobs 2 --stage-dir $W 2> $D/slow.time >/dev/null \
     || { tail -20 $D/slow.time; exit 1; }
-  /usr/bin/time -v $PY scripts/bench_stats.py $D/data > $D/ref.json 2> $D/ref.time || { cat $D/ref.time; exit 1; }
+  if [ "$N" -le "$REF_MAX" ]; then
+    /usr/bin/time -v $PY scripts/bench_stats.py $D/data > $D/ref.json 2> $D/ref.time || { cat $D/ref.time; exit 1; }
+  else
+    # The reference holds every frame twice (the lists and their concatenation): at
+    # 100k episodes of ~66 frames that is ~14 GB before numpy's temporaries.
+    echo '{"skipped": true}' > $D/ref.json; : > $D/ref.time
+  fi
   printf '%s\t%s\t%s\t%s\t%s\t%s\t%s\n' "$N" "$(maxrss ingest-human)" "$(maxrss slow)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(maxrss shard)" "$(peak $D/stats.time)" >> $B/peaks.tsv
   python3 - "$N" "$(wall $D/ingest.time)" "$(wall $D/map.time)" "$(wall $D/stats.time)" "$(wall $D/shard.time)" "$(wall $D/slow.time)" "$(maxrss ingest-human)" "$(maxrss slow)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(maxrss shard)" "$(peak $D/stats.time)" $D/ref.json "$(peak $D/ref.time)" <<'PY'
 import json, sys
 n = sys.argv[1]
 ing, mt, st, sh, sl = (float(x) for x in sys.argv[2:7])
 ip, slp, mp, sp, shp, pp = (f"{int(x) / 1024:.1f}" for x in sys.argv[7:13])
-ref, rp = json.load(open(sys.argv[13])), f"{int(sys.argv[14]) / 1024:.0f}"
+ref = json.load(open(sys.argv[13]))
+cold = ing + mt + st
+if ref.get("skipped"):
+    # Frames from the canonical episodes' count in the stats run's output instead.
+    print(f"| {n} | - | {ing:.1f} | {mt:.1f} | {st:.1f} | {sh:.1f} | {sl:.1f} | - | {ip} | {slp} | {mp} | {sp} | {shp} | {pp} | (not run: REF_MAX) | - | - | {cold:.1f} | - | - |")
+    sys.exit(0)
+rp = f"{int(sys.argv[14]) / 1024:.0f}"
 f = ref["frames"]
-cold, rs = ing + mt + st, ref["seconds"]
+rs = ref["seconds"]
 ratio = lambda ours: f"{rs / ours:.2f}x faster" if ours <= rs else f"{ours / rs:.2f}x slower"
 print(f"| {n} | {f} | {ing:.1f} | {mt:.1f} | {st:.1f} | {sh:.1f} | {sl:.1f} | {f/(mt+st):.0f} | {ip} | {slp} | {mp} | {sp} | {shp} | {pp} | {rs:.1f} | {f/rs:.0f} | {rp} | {cold:.1f} | {ratio(cold)} | {ratio(st)} |")
 PY
