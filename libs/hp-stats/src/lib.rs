@@ -589,19 +589,25 @@ impl CoarseHistograms {
     /// past the precomputed edges (the same slot as [`coarse_slot`] computes per bin).
     pub fn add(&mut self, sketch: &[Vec<(i64, u64)>]) {
         for (k, sk) in sketch.iter().enumerate().take(DIM) {
-            let (lo, hi) = (self.min[k], self.max[k]);
-            if !(lo.is_finite() && hi.is_finite() && lo <= hi) || self.counts[k].is_empty() {
-                continue;
+            self.count_sorted(k, sk.iter().copied());
+        }
+    }
+
+    /// Count (bin, count) pairs sorted by bin into dimension `k`'s slots; nothing where
+    /// its range is not finite.
+    fn count_sorted(&mut self, k: usize, pairs: impl Iterator<Item = (i64, u64)>) {
+        let (lo, hi) = (self.min[k], self.max[k]);
+        if !(lo.is_finite() && hi.is_finite() && lo <= hi) || self.counts[k].is_empty() {
+            return;
+        }
+        let edges = &self.edges[k];
+        let counts = &mut self.counts[k];
+        let mut slot = 0usize;
+        for (b, n) in pairs {
+            while slot < edges.len() && b >= edges[slot] {
+                slot += 1;
             }
-            let edges = &self.edges[k];
-            let counts = &mut self.counts[k];
-            let mut slot = 0usize;
-            for &(b, n) in sk {
-                while slot < edges.len() && b >= edges[slot] {
-                    slot += 1;
-                }
-                counts[slot] += n;
-            }
+            counts[slot] += n;
         }
     }
 
@@ -615,22 +621,8 @@ impl CoarseHistograms {
         }
         for (k, d) in sel.dims.iter().enumerate().take(DIM) {
             let Some(w) = d.windows.first() else { continue };
-            let (lo, hi) = (self.min[k], self.max[k]);
-            if !(lo.is_finite() && hi.is_finite() && lo <= hi) || self.counts[k].is_empty() {
-                continue;
-            }
-            let edges = &self.edges[k];
-            let counts = &mut self.counts[k];
-            let mut slot = 0usize;
-            for (b, &n) in (w.start..).zip(&w.counts) {
-                if n == 0 {
-                    continue;
-                }
-                while slot < edges.len() && b >= edges[slot] {
-                    slot += 1;
-                }
-                counts[slot] += n;
-            }
+            let bins = (w.start..).zip(w.counts.iter().copied());
+            self.count_sorted(k, bins.filter(|&(_, n)| n > 0));
         }
         Ok(())
     }

@@ -555,6 +555,35 @@ fn pass_chunk<'a>(
     Ok(Some((chunk, meta)))
 }
 
+/// One pass over the collection in chunks, each chunk split over the threads in order:
+/// `count(part, episode folder, seen)` for every episode, into its thread's `part`. The
+/// first failure in id order is returned, as a sequential pass would report it.
+fn count_pass<C: Send>(
+    job: &Job,
+    seen: &[Seen],
+    parts: &mut [C],
+    count: impl Fn(&mut C, &std::path::Path, &Seen) -> Result<(), StageError> + Sync,
+) -> Result<(), StageError> {
+    let threads = parts.len().max(1);
+    let mut members = job.collection("stats")?;
+    let mut at = 0usize;
+    while let Some((chunk, meta)) = pass_chunk(&mut members, seen, &mut at)? {
+        let part = chunk.len().div_ceil(threads);
+        let counted: Vec<Result<(), StageError>> = parts
+            .par_iter_mut()
+            .zip(chunk.par_chunks(part).zip(meta.par_chunks(part)))
+            .map(|(c, (dirs, meta))| {
+                for (dir, e) in dirs.iter().zip(meta) {
+                    count(c, dir, e)?;
+                }
+                Ok(())
+            })
+            .collect();
+        counted.into_iter().collect::<Result<(), _>>()?;
+    }
+    Ok(())
+}
+
 /// One pass over the sketches into dense counters (`QuantileSelect::new_dense` in
 /// `sel`): each episode is decoded without allocating and counted once, into its
 /// embodiment's counters (`own[e]`: the group named after it); then every group's
@@ -576,44 +605,31 @@ fn dense_pass(
     };
     let mut parts: Vec<Vec<[hp_stats::QuantileSelect; 2]>> =
         (0..threads).map(|_| empty()).collect();
-    let mut members = job.collection("stats")?;
-    let mut at = 0usize;
-    while let Some((chunk, meta)) = pass_chunk(&mut members, seen, &mut at)? {
-        let part = chunk.len().div_ceil(threads);
-        let counted: Vec<Result<(), StageError>> = parts
-            .par_iter_mut()
-            .zip(chunk.par_chunks(part).zip(meta.par_chunks(part)))
-            .map(|(c, (dirs, meta))| {
-                for (dir, e) in dirs.iter().zip(meta) {
-                    let p = dir.join(hp_stats::sketch::SKETCH_FILE);
-                    let bytes = std::fs::read(&p)
-                        .map_err(|err| StageError::bad_input(&p, None, err.to_string()))?;
-                    let bad = |what: String| StageError::bad_input(&p, None, what);
-                    let n = hp_stats::sketch::frames(&bytes).map_err(|x| bad(x.to_string()))?;
-                    if n != u64::from(e.frames) {
-                        return Err(bad(format!(
-                            "sketches of {n} frames beside an episode-stats.json of {}",
-                            e.frames
-                        )));
-                    }
-                    let own = &mut c[usize::from(e.embodiment)];
-                    let mut outside = 0usize;
-                    hp_stats::sketch::decode_each(&bytes, |s, k, pairs| {
-                        outside += own[s].add_dim(k, pairs);
-                    })
-                    .map_err(|x| bad(x.to_string()))?;
-                    if outside > 0 {
-                        return Err(bad(format!(
-                            "{outside} sketch bins outside the min and max of its episode-stats.json"
-                        )));
-                    }
-                }
-                Ok(())
-            })
-            .collect();
-        // The first failure in id order, as a sequential pass would report it.
-        counted.into_iter().collect::<Result<(), _>>()?;
-    }
+    count_pass(job, seen, &mut parts, |c, dir, e| {
+        let p = dir.join(hp_stats::sketch::SKETCH_FILE);
+        let bytes =
+            std::fs::read(&p).map_err(|err| StageError::bad_input(&p, None, err.to_string()))?;
+        let bad = |what: String| StageError::bad_input(&p, None, what);
+        let n = hp_stats::sketch::frames(&bytes).map_err(|x| bad(x.to_string()))?;
+        if n != u64::from(e.frames) {
+            return Err(bad(format!(
+                "sketches of {n} frames beside an episode-stats.json of {}",
+                e.frames
+            )));
+        }
+        let own = &mut c[usize::from(e.embodiment)];
+        let mut outside = 0usize;
+        hp_stats::sketch::decode_each(&bytes, |s, k, pairs| {
+            outside += own[s].add_dim(k, pairs);
+        })
+        .map_err(|x| bad(x.to_string()))?;
+        if outside > 0 {
+            return Err(bad(format!(
+                "{outside} sketch bins outside the min and max of its episode-stats.json"
+            )));
+        }
+        Ok(())
+    })?;
     // Every thread's counts into the first's.
     let Some((by_embodiment, rest)) = parts.split_first_mut() else {
         return Err(StageError::internal("no counting threads".to_string()));
@@ -667,31 +683,18 @@ fn radix_passes(
         let mut parts: Vec<Counts> = (0..threads)
             .map(|_| Counts::empty_like(sel, first.then_some(&hist[..])))
             .collect();
-        let mut members = job.collection("stats")?;
-        let mut at = 0usize;
-        while let Some((chunk, meta)) = pass_chunk(&mut members, seen, &mut at)? {
-            let part = chunk.len().div_ceil(threads);
-            let counted: Vec<Result<(), StageError>> = parts
-                .par_iter_mut()
-                .zip(chunk.par_chunks(part).zip(meta.par_chunks(part)))
-                .map(|(c, (dirs, meta))| {
-                    for (dir, e) in dirs.iter().zip(meta) {
-                        let (state, action) = read_sketches(dir, u64::from(e.frames))?;
-                        for &g in &in_groups[usize::from(e.embodiment)] {
-                            c.sel[g][0].add(&state);
-                            c.sel[g][1].add(&action);
-                            if let Some(h) = &mut c.hist {
-                                h[g][0].add(&state);
-                                h[g][1].add(&action);
-                            }
-                        }
-                    }
-                    Ok(())
-                })
-                .collect();
-            // The first failure in id order, as a sequential pass would report it.
-            counted.into_iter().collect::<Result<(), _>>()?;
-        }
+        count_pass(job, seen, &mut parts, |c, dir, e| {
+            let (state, action) = read_sketches(dir, u64::from(e.frames))?;
+            for &g in &in_groups[usize::from(e.embodiment)] {
+                c.sel[g][0].add(&state);
+                c.sel[g][1].add(&action);
+                if let Some(h) = &mut c.hist {
+                    h[g][0].add(&state);
+                    h[g][1].add(&action);
+                }
+            }
+            Ok(())
+        })?;
         for c in &parts {
             for (s, cs) in sel.iter_mut().zip(&c.sel) {
                 s[0].merge_counts(&cs[0]);
