@@ -397,21 +397,20 @@ impl QuantileSelect {
         }
         let mut at = Vec::with_capacity(self.dims.len());
         for (k, (d, p)) in self.dims.iter().zip(&part.dims).enumerate() {
-            match (d.windows.first(), p.windows.first()) {
+            // Where either has no window (a range not finite here, or nothing counted
+            // there), nothing is added: the merged selection has no window either way.
+            at.push(match (d.windows.first(), p.windows.first()) {
                 (Some(w), Some(pw)) if pw.start >= w.start && pw.end <= w.end => {
-                    at.push(Some((pw.start - w.start) as usize))
+                    Some((pw.start - w.start) as usize)
                 }
-                // Where the whole range is unusable here (not finite), the merged
-                // selection has no window either way: nothing is counted.
-                (None, _) => at.push(None),
-                (Some(_), None) => at.push(None),
                 (Some(w), Some(pw)) => {
                     return Err(format!(
                         "dimension {k}: bins {}..{} outside the merged range {}..{}",
                         pw.start, pw.end, w.start, w.end
                     ));
                 }
-            }
+                _ => None,
+            });
         }
         for ((d, p), at) in self.dims.iter_mut().zip(&part.dims).zip(at) {
             let (Some(at), Some(pw)) = (at, p.windows.first()) else {
