@@ -376,8 +376,10 @@ impl QuantileSelect {
         sk.len().saturating_sub(counted)
     }
 
-    /// Whether every open window counts single bins from the first bin of its range to
-    /// the last (made by [`QuantileSelect::new_dense`], before [`QuantileSelect::end_pass`]).
+    /// Whether each dimension has at most one open window, of single bins, that every
+    /// quantile of it is still looking in: what [`QuantileSelect::new_dense`] makes (and
+    /// [`QuantileSelect::new`] for a range of at most [`SLOTS`] bins, the same window).
+    /// [`QuantileSelect::add_dense`] checks the ranges themselves.
     pub fn is_dense(&self) -> bool {
         self.dims.iter().all(|d| match &d.windows[..] {
             [] => true,
