@@ -271,3 +271,67 @@ fn readme_test_command_is_what_ci_runs() {
     assert!(readme.contains("bash scripts/test.sh"));
     assert!(ci.contains("bash scripts/test.sh"));
 }
+
+/// Each package's feature sets in `cargo tree` of the workspace, with or without the
+/// dev-dependencies: package (name and version) → the feature lists it is built with.
+fn feature_sets(edges: &str) -> BTreeMap<String, std::collections::BTreeSet<String>> {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let out = std::process::Command::new(cargo)
+        .current_dir(repo_root())
+        .args([
+            "tree",
+            "--workspace",
+            "--locked",
+            "--offline",
+            "--prefix",
+            "none",
+        ])
+        .args(["-e", edges, "-f", "{p}|{f}"])
+        .output()
+        .expect("cargo tree runs");
+    assert!(
+        out.status.success(),
+        "cargo tree: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut sets: BTreeMap<String, std::collections::BTreeSet<String>> = BTreeMap::new();
+    for line in String::from_utf8(out.stdout).unwrap().lines() {
+        let Some((pkg, features)) = line.split_once('|') else {
+            continue;
+        };
+        let pkg: Vec<&str> = pkg.split_whitespace().take(2).collect();
+        let features = features.trim_end_matches(" (*)").trim();
+        sets.entry(pkg.join(" "))
+            .or_default()
+            .insert(features.to_string());
+    }
+    sets
+}
+
+/// `cargo build --workspace --bins` (the demo) and `--bins --tests` (the test suite)
+/// build every shared crate with the same features, so neither rebuilds what the other
+/// built (the features dev-dependencies add are named in `tests/Cargo.toml`).
+#[test]
+fn bins_and_tests_share_one_feature_set() {
+    let bins = feature_sets("normal,build");
+    let tests = feature_sets("normal,build,dev");
+    let differ: Vec<String> = bins
+        .iter()
+        .filter_map(|(pkg, f)| {
+            let t = tests.get(pkg)?;
+            (t != f).then(|| format!("{pkg}: bins {f:?}, tests {t:?}"))
+        })
+        .collect();
+    assert!(
+        differ.is_empty(),
+        "dev-dependencies change the features of shared crates (add them to \
+         tests/Cargo.toml's [dependencies]):\n{}",
+        differ.join("\n")
+    );
+    // Read, not empty: the workspace builds a few hundred packages.
+    assert!(
+        bins.len() > 100,
+        "cargo tree listed {} packages",
+        bins.len()
+    );
+}
