@@ -8,19 +8,40 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 command -v ffmpeg >/dev/null 2>&1 || { apt-get update -q && apt-get install -y -q ffmpeg; }
 command -v pkg-config >/dev/null 2>&1 && pkg-config --exists hdf5 || { apt-get update -q && apt-get install -y -q pkg-config libhdf5-dev; }
+# Seconds per part, summed up at the end (the build, the synthetic world, the pipeline).
+t0=$SECONDS
+if [ -x target/debug/pipeline ]; then
+  echo "demo: building the stage binaries (a warm target/ takes seconds)" >&2
+else
+  echo "demo: building the orchestrator, 14 stages and 2 tools from cold: about 15 min on" \
+    "2 cores, most of it candle (the policy, DINOv2), the Rerun SDK, arrow/parquet and" \
+    "the HDF5 bindings, with optimised dependencies (the dev profile: no second, release" \
+    "build); later runs reuse target/" >&2
+fi
 cargo build --workspace --bins --locked
+t_build=$((SECONDS - t0))
 H=${1:-24}; R=${2:-8}; T=${3:-2}
 B=target/debug
+echo "demo: the synthetic world ($H human, $R robot, $T test episodes per axis)" >&2
+t0=$SECONDS
 $B/synth generate --out data/synth --human "$H" --robot "$R" --test "$T" --skip-existing
 bash scripts/tiny-dinov2.sh data/dinov2-tiny
+t_world=$((SECONDS - t0))
 P="$B/pipeline -m manifests/demo.toml"
 $P dag
 $P status | tail -3
+t0=$SECONDS
 $P run
+t_run=$((SECONDS - t0)); t0=$SECONDS
 $P run                                   # nothing to do
+t_noop=$((SECONDS - t0))
 # One more robot capture arrives: only it is ingested.
 $B/synth generate --out data/synth --human "$H" --robot "$((R + 1))" --test "$T" --skip-existing
+t0=$SECONDS
 $P status | tail -3
 $P run
+t_new=$((SECONDS - t0))
+echo "demo: build ${t_build} s, world ${t_world} s, pipeline $((t_run + t_noop + t_new)) s" \
+  "(first run ${t_run} s, no-op ${t_noop} s, one new capture ${t_new} s)" >&2
 echo "episodes: build/out/human/episodes/ and build/out/robot/episodes/ (hp.episode/1)"
 echo "evaluation: build/out/evaluate/report/report.md (hp.evaluate/1)"
