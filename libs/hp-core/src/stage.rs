@@ -599,6 +599,42 @@ pub struct QuarantineItem {
     pub reason: String,
 }
 
+/// A second collection read alongside the one a reduce walks, matched by id: both are in
+/// increasing id order, so [`ById::take`] moves forward only (e.g. `shard`'s augment
+/// variants, `export-lerobot`'s pre-encoded videos).
+pub struct ById {
+    members: Members,
+    next: Option<EpisodeInput>,
+}
+
+impl ById {
+    pub fn new(members: Members) -> ById {
+        ById {
+            members,
+            next: None,
+        }
+    }
+
+    /// The member with id `id`, if the collection has one. Ids asked for must increase;
+    /// members with smaller ids are passed over.
+    pub fn take(&mut self, id: &str) -> Result<Option<EpisodeInput>, StageError> {
+        loop {
+            if self.next.is_none() {
+                match self.members.next() {
+                    Some(e) => self.next = Some(e?),
+                    None => return Ok(None),
+                }
+            }
+            let cur = self.next.as_ref().expect("just set");
+            match cur.id.as_str().cmp(id) {
+                std::cmp::Ordering::Less => self.next = None,
+                std::cmp::Ordering::Equal => return Ok(self.next.take()),
+                std::cmp::Ordering::Greater => return Ok(None),
+            }
+        }
+    }
+}
+
 /// What a stage reports besides its outputs: quarantined items, repair counters, warnings.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

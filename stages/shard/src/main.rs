@@ -16,7 +16,7 @@
 //!
 //! Streams: one episode's frames, one row group per table, and the per-shard lines.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::ExitCode;
 use std::sync::Arc;
 
@@ -120,34 +120,6 @@ fn close(w: Open, n: usize, shards: &mut Vec<Value>) -> Result<(), StageError> {
     Ok(())
 }
 
-/// The augment outputs of a collection, consumed in id order alongside the episodes.
-struct VariantStream {
-    members: hp_core::stage::Members,
-    next: Option<EpisodeInput>,
-}
-
-impl VariantStream {
-    /// The variants folder of episode `id`, if the stream has one.
-    fn take(&mut self, id: &str) -> Result<Option<PathBuf>, StageError> {
-        loop {
-            if self.next.is_none() {
-                match self.members.next() {
-                    Some(e) => self.next = Some(e?),
-                    None => return Ok(None),
-                }
-            }
-            let cur = self.next.as_ref().expect("just set");
-            match cur.id.as_str().cmp(id) {
-                std::cmp::Ordering::Less => self.next = None,
-                std::cmp::Ordering::Equal => {
-                    return Ok(self.next.take().map(|e| e.path));
-                }
-                std::cmp::Ordering::Greater => return Ok(None),
-            }
-        }
-    }
-}
-
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let target_mb = job.param_f64("target_mb")?;
     if !(target_mb.is_finite() && target_mb > 0.0) {
@@ -171,10 +143,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         _ => None,
     };
     let mut variants = if job.has_input("variants") {
-        Some(VariantStream {
-            members: job.collection("variants")?,
-            next: None,
-        })
+        Some(hp_core::stage::ById::new(job.collection("variants")?))
     } else {
         None
     };
@@ -208,7 +177,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             .map_err(|e| StageError::bad_input(&frames_path, None, e.to_string()))?;
         let images_path = d.join(hp_episode::IMAGES_FILE);
         let aug = match variants.as_mut() {
-            Some(v) => v.take(&ep.id)?.map(|p| p.join("augment.parquet")),
+            Some(v) => v.take(&ep.id)?.map(|p| p.path.join("augment.parquet")),
             None => None,
         };
         let est = [Some(&frames_path), Some(&images_path), aug.as_ref()]
