@@ -26,6 +26,12 @@ def main() -> None:
             fail.append(f"stage {s}: {seen[s]}")
         if not (build / "out" / s).exists():
             fail.append(f"no outputs of {s} under {build / 'out'}")
+    # The LeRobot export wired to lerobot-videos copies every video it exports.
+    if "lerobot-videos" in stages and "export-lerobot" in stages and seen.get("export-lerobot", {}).get("ran"):
+        e = seen["export-lerobot"]
+        c = e.get("counters", {})
+        if c.get("videos_encoded", 0) or c.get("videos_reused", 0) != c.get("videos_written") or e.get("warnings"):
+            fail.append(f"export-lerobot encoded videos lerobot-videos had made: {c}, {e.get('warnings')}")
     ckpt = build / "out/train/checkpoint"
     if "train" in stages:
         for f in ("model.safetensors", "config.json", "normalization.json", "train_log.json"):

@@ -90,7 +90,7 @@ sed 's|data/synth/|./|' manifests/demo.toml > target/synth-check/manifests/demo.
 bash scripts/tiny-dinov2.sh target/synth-check/data/dinov2-tiny
 target/debug/pipeline -m target/synth-check/manifests/demo.toml run --stage-dir target/debug
 target/py-check/bin/python scripts/check_run.py target/synth-check/build \
-  human human_mcap robot slow episode-stats stats export-ph2d export-lerobot augment shard visualize train retarget retarget-human robot_test evaluate visualize-eval
+  human human_mcap robot slow episode-stats stats export-ph2d lerobot-videos export-lerobot augment shard visualize train retarget retarget-human robot_test evaluate visualize-eval
 target/py-check/bin/python scripts/check_episodes.py target/synth-check/build/out
 # The LeRobot export: by lerobot itself where its venv exists (scripts/check_lerobot.py
 # says how to make it; 8 GB with PyTorch), else pyarrow and ffmpeg on the same layout.

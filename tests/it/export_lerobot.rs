@@ -73,10 +73,30 @@ uses = "export-lerobot"
 inputs = {{ episodes = ["slow.episodes", "robot.episodes"] }}
 params = {{ x264_preset = "ultrafast" }}
 
-# The same export again (its own task: the instance is part of the key).
+# Each episode's cameras encoded ahead, at the export's size (the robot's 640x480: the
+# human episode is scaled), and without a size (each episode's own).
+[stages.videos]
+uses = "lerobot-videos"
+inputs = {{ episodes = ["slow.episodes", "robot.episodes"] }}
+params = {{ x264_preset = "ultrafast", image_size = [640, 480] }}
+
+[stages.videos_native]
+uses = "lerobot-videos"
+inputs = {{ episodes = ["slow.episodes", "robot.episodes"] }}
+params = {{ x264_preset = "ultrafast" }}
+
+# The same export again (its own task: the instance is part of the key), copying the
+# videos encoded ahead.
 [stages.again]
 uses = "export-lerobot"
-inputs = {{ episodes = ["slow.episodes", "robot.episodes"] }}
+inputs = {{ episodes = ["slow.episodes", "robot.episodes"], videos = "videos.videos" }}
+params = {{ x264_preset = "ultrafast" }}
+
+# And from the videos at the episodes' own sizes: the human episode's do not fit, so it
+# is encoded again here, with a warning that says which parameter to set.
+[stages.partly]
+uses = "export-lerobot"
+inputs = {{ episodes = ["slow.episodes", "robot.episodes"], videos = "videos_native.videos" }}
 params = {{ x264_preset = "ultrafast" }}
 
 # 15 fps: the 30 fps robot episodes do not fit; each is quarantined, the export goes on.
@@ -93,10 +113,35 @@ fn lerobot_export_holds_every_frame_and_quarantines_what_it_cannot() {
     let case = Case::new("lerobot");
     let head = crate::support::synth_world_head(&case, 1, 2, 12, true);
     case.manifest(&manifest(&head));
-    case.pipeline(&["run", "lerobot", "again", "lerobot15"])
+    case.pipeline(&["run", "lerobot", "again", "partly", "lerobot15"])
         .ok();
     let report = case.report();
     assert_eq!(report.ran_cached("lerobot"), (1, 0));
+    // Videos: all encoded by the plain export; all copied by the one wired to videos at
+    // its size; the human episode's two encoded again by the one wired to native sizes.
+    let counter = |stage: &str, what: &str| report.stage(stage)["counters"][what].as_u64();
+    for (stage, reused, encoded) in [("lerobot", 0, 6), ("again", 6, 0), ("partly", 4, 2)] {
+        assert_eq!(counter(stage, "videos_reused"), Some(reused), "{stage}");
+        assert_eq!(counter(stage, "videos_encoded"), Some(encoded), "{stage}");
+    }
+    assert_eq!(counter("videos", "videos_written"), Some(6));
+    assert_eq!(counter("videos", "episodes_rescaled"), Some(1));
+    let warnings = report.stage("partly")["warnings"]
+        .as_array()
+        .unwrap()
+        .clone();
+    assert_eq!(warnings.len(), 1, "{warnings:?}");
+    let w = warnings[0].as_str().unwrap();
+    assert!(
+        w.contains("videos encoded again") && w.contains("image_size = [640, 480]"),
+        "{w}"
+    );
+    assert!(
+        report.stage("again")["warnings"]
+            .as_array()
+            .unwrap()
+            .is_empty()
+    );
 
     // The 15 fps export: both robot episodes quarantined, with the reason, nothing else.
     let q = report.quarantined();
@@ -289,17 +334,20 @@ fn lerobot_export_holds_every_frame_and_quarantines_what_it_cannot() {
     let got = stats["observation.state"]["mean"][12].as_f64().unwrap();
     assert!((got - mean0).abs() < 1e-9, "{got} vs {mean0}");
 
-    // Two runs, the same bytes.
+    // Three runs, the same bytes: encoded here, copied, partly copied.
     let tree = |prefix: &str| -> BTreeMap<String, Vec<u8>> {
         case.outputs()
             .into_iter()
             .filter_map(|(k, v)| Some((k.strip_prefix(prefix)?.to_string(), v)))
             .collect()
     };
-    let (a, b) = (tree("/lerobot/"), tree("/again/"));
+    let a = tree("/lerobot/");
     assert!(a.len() >= 13, "{:?}", a.keys().collect::<Vec<_>>());
-    assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
-    for (k, v) in &a {
-        assert!(v == &b[k], "{k} differs between two runs");
+    for other in ["/again/", "/partly/"] {
+        let b = tree(other);
+        assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
+        for (k, v) in &a {
+            assert!(v == &b[k], "{k} differs between lerobot and {other}");
+        }
     }
 }

@@ -14,8 +14,10 @@ use std::process::{Child, ChildStdin, Command, Stdio};
 
 use hp_core::StageError;
 
-/// How the videos are encoded (the stage's `vcodec`, `crf` and `gop` parameters).
-#[derive(Clone, Debug)]
+/// How the videos are encoded (the stages' `vcodec`, `crf`, `x264_preset` and `gop`
+/// parameters).
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Codec {
     /// `h264` (libx264, the default) or `libsvtav1` (lerobot's default).
     pub name: String,

@@ -21,22 +21,22 @@
 //! from `images.parquet` to ffmpeg as stored.
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use hp_core::layout::DIM;
-use hp_core::stage::stage_main;
+use hp_core::stage::{ById, stage_main};
 use hp_core::{
     EpisodeInput, Job, ParamType, PortKind, QuarantineItem, StageDescription, StageError,
     StageKind, StageReport,
 };
-use hp_episode::{ChannelOrder, EpisodeMeta, Frame, ImageReader, ImageRow};
+use hp_episode::{ChannelOrder, EpisodeMeta, Frame};
+use hp_lerobot::{Camera, Codec, EpisodeVideos};
 use parquet::file::metadata::KeyValue;
 use serde_json::{Value, json};
 
 mod stats;
 mod table;
-mod video;
 
 use table::Col;
 
@@ -47,7 +47,7 @@ const CODEBASE_VERSION: &str = "v3.0";
 const CHUNK: u64 = 1000;
 
 fn description() -> StageDescription {
-    StageDescription::new(
+    let d = StageDescription::new(
         "export-lerobot",
         1,
         StageKind::Reduce,
@@ -64,42 +64,19 @@ fn description() -> StageDescription {
         PortKind::Artifact,
         SCHEMA,
         "a LeRobot dataset folder: LeRobotDataset(repo_id, root=<this folder>)",
-    )
-    .param(
-        "fps",
-        ParamType::Int,
-        Some(json!(30)),
-        "the dataset's frame rate; timestamps are frame_index / fps",
+    );
+    hp_lerobot::codec_params(d)
+    .optional_input(
+        "videos",
+        PortKind::Collection,
+        hp_lerobot::VIDEOS_SCHEMA,
+        "lerobot-videos outputs, matched to the episodes by id: an episode's videos are copied from there when they were encoded as this export would encode them, else encoded here",
     )
     .param(
         "fps_tolerance",
         ParamType::Float,
         Some(json!(0.05)),
         "an episode whose median frame interval is further than this fraction from 1/fps is quarantined",
-    )
-    .param(
-        "vcodec",
-        ParamType::String,
-        Some(json!("h264")),
-        "h264 (libx264) or libsvtav1 (lerobot's default)",
-    )
-    .param(
-        "crf",
-        ParamType::Int,
-        Some(json!(23)),
-        "the encoder's constant rate factor (lower: better quality, larger files)",
-    )
-    .param(
-        "x264_preset",
-        ParamType::String,
-        Some(json!("medium")),
-        "h264 only: x264's preset (ultrafast … veryslow; lerobot: x264's default, medium)",
-    )
-    .param(
-        "gop",
-        ParamType::Int,
-        Some(json!(2)),
-        "keyframe interval in frames (lerobot: 2)",
     )
     .param(
         "image_size",
@@ -143,7 +120,7 @@ fn plan_cameras(job: &Job) -> Result<Vec<Cam>, StageError> {
         stereo |= meta.cameras.iter().any(|c| c == "right");
         let s = match meta.image_size {
             Some([w, h]) => Some((w, h)),
-            None => first_image_size(&ep.path),
+            None => hp_lerobot::first_image_size(&ep.path),
         };
         if let Some((w, h)) = s
             && size
@@ -186,60 +163,6 @@ fn plan_cameras(job: &Job) -> Result<Vec<Cam>, StageError> {
             h,
         })
         .collect())
-}
-
-fn first_image_size(dir: &Path) -> Option<(u32, u32)> {
-    let mut r = ImageReader::open(&dir.join(hp_episode::IMAGES_FILE)).ok()?;
-    let row = r.next_row().ok()??;
-    hp_episode::jpeg_size(&row.left)
-}
-
-/// Image rows by index, read forward (frames reference non-decreasing rows: one per
-/// frame, or the nearest source frame's after `slow`); a step back reopens the file.
-struct Rows {
-    path: std::path::PathBuf,
-    reader: ImageReader,
-    next: u32,
-    current: Option<(u32, ImageRow)>,
-}
-
-impl Rows {
-    fn open(dir: &Path) -> Result<Rows, StageError> {
-        let path = dir.join(hp_episode::IMAGES_FILE);
-        let reader = ImageReader::open(&path)
-            .map_err(|e| StageError::bad_input(&path, None, e.to_string()))?;
-        Ok(Rows {
-            path,
-            reader,
-            next: 0,
-            current: None,
-        })
-    }
-
-    fn get(&mut self, k: u32) -> Result<&ImageRow, StageError> {
-        if self.current.as_ref().is_some_and(|(i, _)| *i == k) {
-            return Ok(&self.current.as_ref().expect("checked").1);
-        }
-        if k < self.next {
-            self.reader = ImageReader::open(&self.path)
-                .map_err(|e| StageError::bad_input(&self.path, None, e.to_string()))?;
-            self.next = 0;
-        }
-        loop {
-            let row = self
-                .reader
-                .next_row()
-                .map_err(|e| StageError::bad_input(&self.path, None, e.to_string()))?
-                .ok_or_else(|| {
-                    StageError::bad_input(&self.path, None, format!("image row {k} is missing"))
-                })?;
-            self.next += 1;
-            if self.next - 1 == k {
-                self.current = Some((k, row));
-                return Ok(&self.current.as_ref().expect("just set").1);
-            }
-        }
-    }
 }
 
 /// Why an episode cannot be a LeRobot episode, before anything of it is written.
@@ -315,12 +238,15 @@ struct Totals {
     mono_duplicated: u64,
     rescaled: u64,
     swapped: u64,
+    /// Videos copied from `lerobot-videos`, and encoded here.
+    videos_reused: u64,
+    videos_encoded: u64,
 }
 
 struct Dataset {
     fps: i64,
     cams: Vec<Cam>,
-    codec: video::Codec,
+    codec: Codec,
     tasks: BTreeMap<String, i64>,
     task_order: Vec<String>,
     episodes: Vec<EpisodeRow>,
@@ -330,8 +256,9 @@ struct Dataset {
     state: stats::Vector,
     action: stats::Vector,
     scalars: BTreeMap<&'static str, stats::Scalar>,
-    images: Vec<stats::Camera>,
+    images: Vec<Camera>,
     totals: Totals,
+    warnings: Vec<String>,
 }
 
 /// Scalar features with statistics: (key, histogram bin, integer-valued).
@@ -359,6 +286,7 @@ impl Dataset {
         ep: &EpisodeInput,
         meta: &EpisodeMeta,
         frames: &[Frame],
+        pre: Option<&Path>,
     ) -> Result<(), StageError> {
         let e = self.episodes.len() as u64;
         let (chunk, file) = chunk_file(e);
@@ -373,7 +301,7 @@ impl Dataset {
 
         // Videos first: every camera's ffmpeg runs while the next frame is read.
         if !self.cams.is_empty() {
-            self.encode(root, e, &ep.path, meta, frames)?;
+            self.encode(root, e, ep, meta, frames, pre)?;
         }
 
         let fps = self.fps as f64;
@@ -450,33 +378,23 @@ impl Dataset {
         Ok(())
     }
 
+    /// An episode's videos: copied from its `lerobot-videos` output (`pre`) when that
+    /// was encoded exactly as this export would encode it, else encoded here.
     fn encode(
         &mut self,
         root: &Path,
         e: u64,
-        dir: &Path,
+        ep: &EpisodeInput,
         meta: &EpisodeMeta,
         frames: &[Frame],
+        pre: Option<&Path>,
     ) -> Result<(), StageError> {
         let (chunk, file) = chunk_file(e);
-        let size = meta
-            .image_size
-            .map(|[w, h]| (w, h))
-            .or_else(|| first_image_size(dir));
-        let mut encoders = Vec::new();
-        for c in &self.cams {
-            let out = root.join(format!(
-                "videos/{}/chunk-{chunk:03}/file-{file:03}.mp4",
-                c.key
-            ));
-            let scale = size.filter(|&s| s != (c.w, c.h)).map(|_| (c.w, c.h));
-            let f = video::Filters {
-                swap_rb: meta.image_channel_order == ChannelOrder::Bgr,
-                scale_to: scale,
-            };
-            encoders.push(video::Encoder::spawn(&out, self.fps, &self.codec, &f)?);
-        }
-        if size.is_some_and(|s| s != (self.cams[0].w, self.cams[0].h)) {
+        let dir = &ep.path;
+        let size = hp_lerobot::native_size(dir, meta);
+        let target = (self.cams[0].w, self.cams[0].h);
+        let scale = size.filter(|&s| s != target).map(|_| target);
+        if scale.is_some() {
             self.totals.rescaled += 1;
         }
         if meta.image_channel_order == ChannelOrder::Bgr {
@@ -486,73 +404,107 @@ impl Dataset {
         if self.cams.len() > 1 && !stereo_src {
             self.totals.mono_duplicated += 1;
         }
-        let sampled = stats::sample_indices(frames.len());
-        let mut next_sample = sampled.iter().peekable();
-        let mut rows = Rows::open(dir)?;
-        // A frame without an image shows the last one before it (or the first after).
-        let first = frames.iter().find_map(|f| f.image);
-        let mut last = first;
-        for (k, f) in frames.iter().enumerate() {
-            let idx = match f.image {
-                Some(i) => {
-                    last = Some(i);
-                    i
-                }
-                None => {
-                    self.totals.images_held += 1;
-                    last.ok_or_else(|| StageError::bad_input(dir, Some(k as u64), "no image"))?
-                }
-            };
-            let row = rows.get(idx)?;
-            for (ci, enc) in encoders.iter_mut().enumerate() {
-                enc.push(camera_jpeg(row, ci))?;
-            }
-            while next_sample.peek().is_some_and(|&&s| s == k) {
-                next_sample.next();
-                for ci in 0..self.cams.len() {
-                    let mut img = hp_episode::jpeg::decode_rgb(camera_jpeg(row, ci))
-                        .map_err(|x| StageError::bad_input(dir, Some(k as u64), x.to_string()))?;
-                    if meta.image_channel_order == ChannelOrder::Bgr {
-                        hp_episode::jpeg::swap_rb(&mut img.px);
+        let outs: Vec<PathBuf> = self
+            .cams
+            .iter()
+            .map(|c| {
+                root.join(format!(
+                    "videos/{}/chunk-{chunk:03}/file-{file:03}.mp4",
+                    c.key
+                ))
+            })
+            .collect();
+        if let Some(pre) = pre {
+            match self.reusable(pre, ep, meta, frames, target) {
+                Ok(v) => {
+                    for (ci, out) in outs.iter().enumerate() {
+                        // A mono episode's left camera on both, as when encoded here.
+                        let k = ci.min(v.files.len() - 1);
+                        copy_file(&pre.join(&v.files[k]), out)?;
+                        self.images[ci].merge(&v.image_stats[k]);
                     }
-                    self.images[ci].add(&img.px, img.w, img.h);
+                    self.totals.images_held +=
+                        frames.iter().filter(|f| f.image.is_none()).count() as u64;
+                    self.totals.videos_reused += outs.len() as u64;
+                    return Ok(());
                 }
+                Err(why) => self
+                    .warnings
+                    .push(format!("{}: videos encoded again: {why}", ep.id)),
             }
         }
-        for enc in encoders {
-            enc.finish()?;
+        let enc =
+            hp_lerobot::encode_episode(dir, meta, frames, &outs, self.fps, &self.codec, scale)?;
+        self.totals.images_held += enc.images_held;
+        for (st, add) in self.images.iter_mut().zip(&enc.image_stats) {
+            st.merge(add);
         }
+        self.totals.videos_encoded += outs.len() as u64;
         Ok(())
+    }
+
+    /// `pre`'s sidecar, if its videos are what [`Dataset::encode`] would make of this
+    /// episode; else why not.
+    fn reusable(
+        &self,
+        pre: &Path,
+        ep: &EpisodeInput,
+        meta: &EpisodeMeta,
+        frames: &[Frame],
+        size: (u32, u32),
+    ) -> Result<EpisodeVideos, String> {
+        let v = EpisodeVideos::read(pre)?;
+        let digest = |f: &str| meta.digests.get(f).cloned().unwrap_or_default();
+        let mut differs = Vec::new();
+        if v.episode != ep.id {
+            differs.push(format!("episode {} (not {})", v.episode, ep.id));
+        }
+        if v.frames_blake3 != digest(hp_episode::FRAMES_FILE)
+            || v.images_blake3 != digest(hp_episode::IMAGES_FILE)
+            || v.frames != frames.len() as u64
+        {
+            differs.push("another version of the episode".into());
+        }
+        if v.fps != self.fps {
+            differs.push(format!("fps {} (here {})", v.fps, self.fps));
+        }
+        if v.codec != self.codec {
+            differs.push(format!("codec {:?} (here {:?})", v.codec, self.codec));
+        }
+        if (v.width, v.height) != size {
+            differs.push(format!(
+                "size {}x{} (here {}x{}: give lerobot-videos image_size = [{}, {}])",
+                v.width, v.height, size.0, size.1, size.0, size.1
+            ));
+        }
+        if v.files.is_empty() {
+            differs.push("no videos".into());
+        }
+        if differs.is_empty() {
+            Ok(v)
+        } else {
+            Err(differs.join("; "))
+        }
     }
 }
 
-/// The JPEG camera `ci` (0 left, 1 right) shows for an image row: a mono row's left image
-/// on both.
-fn camera_jpeg(row: &ImageRow, ci: usize) -> &[u8] {
-    match (ci, &row.right) {
-        (1, Some(r)) => r,
-        _ => &row.left,
+fn copy_file(from: &Path, to: &Path) -> Result<(), StageError> {
+    if let Some(p) = to.parent() {
+        std::fs::create_dir_all(p).map_err(|e| StageError::io(p, e))?;
     }
+    std::fs::copy(from, to)
+        .map(drop)
+        .map_err(|e| StageError::io(from, e))
 }
 
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
-    let fps = job.param_i64("fps")?;
-    if !(1..=1000).contains(&fps) {
-        return Err(StageError::internal(format!("fps {fps}: not in 1..=1000")));
-    }
+    let (fps, codec) = hp_lerobot::codec_from_job(job)?;
     let tol = job.param_f64("fps_tolerance")?;
-    let codec = video::Codec {
-        name: job.param_str("vcodec")?.to_string(),
-        crf: job.param_i64("crf")?,
-        x264_preset: job.param_str("x264_preset")?.to_string(),
-        gop: job.param_i64("gop")?.max(1),
-    };
-    codec.check()?;
     let root = job.output_dir("lerobot")?;
     let cams = plan_cameras(job)?;
     let mut ds = Dataset {
         fps,
-        images: cams.iter().map(|_| stats::Camera::new()).collect(),
+        images: cams.iter().map(|_| Camera::new()).collect(),
         cams,
         codec,
         tasks: BTreeMap::new(),
@@ -567,6 +519,12 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             .map(|&(k, bin, int)| (k, stats::Scalar::new(bin, int)))
             .collect(),
         totals: Totals::default(),
+        warnings: Vec::new(),
+    };
+    let mut pre = if job.has_input("videos") {
+        Some(ById::new(job.collection("videos")?))
+    } else {
+        None
     };
     let mut quarantined = Vec::new();
     for ep in job.collection("episodes")? {
@@ -596,7 +554,11 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             quarantined.push(quarantine(frame, hp_episode::FRAMES_FILE, reason));
             continue;
         }
-        ds.add(root, &ep, &meta, &frames)?;
+        let pre = match pre.as_mut() {
+            Some(p) => p.take(&ep.id)?.map(|v| v.path),
+            None => None,
+        };
+        ds.add(root, &ep, &meta, &frames, pre.as_deref())?;
     }
     for q in &quarantined {
         report.quarantine(q.clone());
@@ -614,6 +576,9 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     report.count("episodes_mono_duplicated", ds.totals.mono_duplicated);
     report.count("episodes_rescaled", ds.totals.rescaled);
     report.count("episodes_rb_swapped", ds.totals.swapped);
+    report.count("videos_reused", ds.totals.videos_reused);
+    report.count("videos_encoded", ds.totals.videos_encoded);
+    report.warnings.append(&mut ds.warnings);
     write_meta(root, ds, job, &quarantined)
 }
 
@@ -878,7 +843,7 @@ fn write_meta(
         "codebase_version": CODEBASE_VERSION,
         "stage": {"name": job.stage, "version": job.version},
         "params": job.params,
-        "ffmpeg": video::ffmpeg_version(),
+        "ffmpeg": hp_lerobot::video::ffmpeg_version(),
         "cameras": ds.cams.iter().map(|c| json!({"key": c.key, "width": c.w, "height": c.h})).collect::<Vec<_>>(),
         "episodes": ds.ids.iter().enumerate().map(|(i, (id, d))| json!({"episode_index": i, "id": id, "frames_blake3": d})).collect::<Vec<_>>(),
         "quarantined": quarantined.iter().map(|q| json!({"id": q.item, "file": q.file, "frame": q.frame, "reason": q.reason})).collect::<Vec<_>>(),

@@ -6,10 +6,8 @@
 //! - Integer scalars (frame, episode, task indices, placement) and the timestamps: exact
 //!   moments, quantiles from a histogram of the values (exact for integers, 1 ms bins for
 //!   `hp.t_ns`).
-//! - Cameras: lerobot's sampling (`sample_indices`: `max(100, n^0.75)` frames, at most
-//!   10,000, evenly spaced; every 4th pixel of a 640-wide frame, as
-//!   `auto_downsample_height_width`), per channel over [0, 1], shape (3, 1, 1); exact from
-//!   a 256-bin histogram per channel.
+//! - Cameras: `hp_lerobot::camera` (lerobot's sampling and downsampling, exact from a
+//!   256-bin histogram per channel), merged here across episodes.
 //!
 //! Unlike lerobot (which interpolates within a 5,000-bin histogram per episode and averages
 //! the episodes' quantiles weighted by their counts), quantiles here are of the whole
@@ -133,134 +131,9 @@ impl Vector {
     }
 }
 
-/// lerobot's `estimate_num_samples` and `sample_indices`: which frames of an episode of
-/// `n` frames its image statistics read.
-pub fn sample_indices(n: usize) -> Vec<usize> {
-    if n == 0 {
-        return Vec::new();
-    }
-    let min = n.min(100);
-    let k = ((n as f64).powf(0.75) as usize).clamp(min, 10_000.max(min));
-    if k == 1 {
-        return vec![0];
-    }
-    let step = (n - 1) as f64 / (k - 1) as f64;
-    // numpy rounds halves to even.
-    (0..k)
-        .map(|i| (i as f64 * step).round_ties_even() as usize)
-        .collect()
-}
-
-/// One camera's per-channel histograms over the sampled frames.
-pub struct Camera {
-    frames: u64,
-    hist: [[u64; 256]; 3],
-}
-
-impl Camera {
-    pub fn new() -> Camera {
-        Camera {
-            frames: 0,
-            hist: [[0; 256]; 3],
-        }
-    }
-
-    /// A sampled frame (RGB, row-major), downsampled as lerobot does.
-    pub fn add(&mut self, px: &[u8], w: usize, h: usize) {
-        self.frames += 1;
-        let f = if w.max(h) < 300 {
-            1
-        } else if w > h {
-            (w / 150).max(1)
-        } else {
-            (h / 150).max(1)
-        };
-        for y in (0..h).step_by(f) {
-            for x in (0..w).step_by(f) {
-                let i = 3 * (y * w + x);
-                if let Some(p) = px.get(i..i + 3) {
-                    for (h, &v) in self.hist.iter_mut().zip(p) {
-                        h[usize::from(v)] += 1;
-                    }
-                }
-            }
-        }
-    }
-
-    pub fn json(&self) -> Value {
-        let per = |f: &dyn Fn(&[u64; 256]) -> f64| -> Value {
-            json!(
-                self.hist
-                    .iter()
-                    .map(|h| json!([[f(h) / 255.0]]))
-                    .collect::<Vec<_>>()
-            )
-        };
-        let total = |h: &[u64; 256]| h.iter().sum::<u64>();
-        let mean = |h: &[u64; 256]| {
-            let n = total(h).max(1) as f64;
-            h.iter()
-                .enumerate()
-                .map(|(v, &c)| v as f64 * c as f64)
-                .sum::<f64>()
-                / n
-        };
-        let std = |h: &[u64; 256]| {
-            let n = total(h).max(1) as f64;
-            let m = mean(h);
-            (h.iter()
-                .enumerate()
-                .map(|(v, &c)| (v as f64 - m).powi(2) * c as f64)
-                .sum::<f64>()
-                / n)
-                .sqrt()
-        };
-        let first = |h: &[u64; 256]| h.iter().position(|&c| c > 0).unwrap_or(0) as f64;
-        let last = |h: &[u64; 256]| h.iter().rposition(|&c| c > 0).unwrap_or(0) as f64;
-        let quant = |q: f64| {
-            move |h: &[u64; 256]| {
-                let n = total(h);
-                let rank = ((q * n as f64).ceil() as u64).clamp(1, n.max(1));
-                let mut cum = 0;
-                for (v, &c) in h.iter().enumerate() {
-                    cum += c;
-                    if cum >= rank {
-                        return v as f64;
-                    }
-                }
-                255.0
-            }
-        };
-        let mut m = serde_json::Map::new();
-        m.insert("min".into(), per(&first));
-        m.insert("max".into(), per(&last));
-        m.insert("mean".into(), per(&mean));
-        m.insert("std".into(), per(&std));
-        m.insert("count".into(), json!([self.frames]));
-        for (name, q) in QUANTILES {
-            m.insert(name.into(), per(&quant(q)));
-        }
-        Value::Object(m)
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn samples_match_lerobot() {
-        // numpy: np.round(np.linspace(0, n - 1, k)).astype(int) with lerobot's k.
-        assert_eq!(sample_indices(5), vec![0, 1, 2, 3, 4]);
-        let s = sample_indices(300);
-        assert_eq!(s.len(), 100);
-        assert_eq!(&s[..4], &[0, 3, 6, 9]);
-        assert_eq!(*s.last().unwrap(), 299);
-        // 1000 frames: int(1000 ** 0.75) = 177 samples.
-        assert_eq!(sample_indices(1000).len(), 177);
-        assert!(sample_indices(0).is_empty());
-        assert_eq!(sample_indices(1), vec![0]);
-    }
 
     #[test]
     fn scalar_quantiles_are_inverted_cdf() {
