@@ -1245,3 +1245,36 @@ fn symlinked_inputs_are_hashed_by_what_they_point_to_and_leave_no_outside_path()
     assert_eq!(case.report().ran_cached("double"), (1, 2));
     std::fs::remove_dir_all(&elsewhere).unwrap();
 }
+
+#[test]
+fn the_longest_chain_of_stages_starts_first() {
+    // `side` reads the raw episodes and nothing reads it: first in first out, its tasks
+    // (ready with double's) started before the rest of the longer chain double → plus → sum.
+    let case = Case::new("longest-chain-first");
+    case.episodes(2);
+    case.manifest(&CHAIN.replace(
+        "[stages.double]",
+        "[stages.side]\nuses = \"hp-test-map\"\ninputs = { episodes = \"inputs.raw\" }\nparams = { factor = 3 }\n\n[stages.double]",
+    ));
+    let out = case
+        .pipeline(&["run", "--dry-run", "--jobs", "1"])
+        .ok()
+        .stdout;
+    let order: Vec<&str> = out
+        .lines()
+        .filter_map(|l| l.strip_prefix("# job ")?.split(' ').next())
+        .collect();
+    assert_eq!(
+        order,
+        [
+            "double/ep_0",
+            "double/ep_1",
+            "plus/ep_0",
+            "plus/ep_1",
+            "side/ep_0",
+            "side/ep_1",
+            "sum"
+        ],
+        "{out}"
+    );
+}

@@ -2,7 +2,8 @@
 //! in the main thread (cache lookups are cheap) and, on a miss, handed to one of
 //! `--jobs` worker threads, each driving one child process.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::cmp::Reverse;
+use std::collections::{BTreeMap, BinaryHeap};
 use std::sync::{Arc, Mutex, mpsc};
 use std::time::Instant;
 
@@ -35,10 +36,53 @@ pub(super) struct Scheduler<'a> {
     pub key_params_json: Vec<String>,
 }
 
+/// The ready tasks, the ones furthest from the end of the DAG first (the stage's height:
+/// the longest chain of stages from it to a stage nothing reads), in the order they became
+/// ready among equals. So the long chains start first and short side branches fill the
+/// gaps: in the demo, the 33 `lerobot-videos` tasks (height 2) became ready with the
+/// `augment` tasks (height 5, in front of `shard` → `train` → `evaluate`) and, first in
+/// first out, held both workers while the chain to `evaluate` waited (first run 118 → 138 s).
+/// The order changes when tasks run, never what they make.
+pub(super) struct Ready {
+    height: Vec<u32>,
+    heap: BinaryHeap<(u32, Reverse<u64>, usize)>,
+    seq: u64,
+}
+
+impl Ready {
+    fn new(plan: &Plan) -> Ready {
+        // Stages are in topological order: a stage's upstream ones come before it.
+        let mut height = vec![1u32; plan.stages.len()];
+        for i in (0..plan.stages.len()).rev() {
+            for &u in &plan.stages[i].upstream {
+                height[u] = height[u].max(height[i] + 1);
+            }
+        }
+        Ready {
+            height,
+            heap: BinaryHeap::new(),
+            seq: 0,
+        }
+    }
+
+    fn push(&mut self, task: usize, stage: usize) {
+        self.heap
+            .push((self.height[stage], Reverse(self.seq), task));
+        self.seq += 1;
+    }
+
+    fn pop(&mut self) -> Option<usize> {
+        self.heap.pop().map(|(_, _, t)| t)
+    }
+}
+
 impl Scheduler<'_> {
     pub(super) fn run(&mut self) -> Result<()> {
         let total = self.tasks.len();
-        let mut ready: VecDeque<usize> = (0..total).filter(|&t| self.tasks[t].deps == 0).collect();
+        let mut ready = Ready::new(self.plan);
+        for t in (0..total).filter(|&t| self.tasks[t].deps == 0) {
+            ready.push(t, self.tasks[t].stage);
+        }
         let jobs = self.opts.jobs.max(1);
         let (work_tx, work_rx) = mpsc::channel::<Vec<WorkItem>>();
         let work_rx = Arc::new(Mutex::new(work_rx));
@@ -107,7 +151,7 @@ impl Scheduler<'_> {
             loop {
                 let mut prepared = Vec::new();
                 while in_flight < limit
-                    && let Some(t) = ready.pop_front()
+                    && let Some(t) = ready.pop()
                 {
                     if let Some(item) = self.prepare(t)? {
                         in_flight += 1;
@@ -215,7 +259,7 @@ impl Scheduler<'_> {
     pub(super) fn resolved(
         &mut self,
         t: usize,
-        ready: &mut VecDeque<usize>,
+        ready: &mut Ready,
         resolved: &mut usize,
         stage_done: &mut [usize],
         progress: &Progress,
@@ -244,7 +288,7 @@ impl Scheduler<'_> {
         for d in std::mem::take(&mut self.tasks[t].dependents) {
             self.tasks[d].deps -= 1;
             if self.tasks[d].deps == 0 {
-                ready.push_back(d);
+                ready.push(d, self.tasks[d].stage);
             }
         }
     }
