@@ -78,6 +78,25 @@ pub fn codec_from_job(job: &Job) -> Result<(i64, Codec), StageError> {
     Ok((fps, codec))
 }
 
+/// The `image_size` parameter both stages take: `[width, height]` (2..=8192 each), or
+/// `None` for `[]`.
+pub fn image_size_from_job(job: &Job) -> Result<Option<(u32, u32)>, StageError> {
+    let asked: Vec<i64> = job
+        .param("image_size")?
+        .as_array()
+        .map(|a| a.iter().filter_map(serde_json::Value::as_i64).collect())
+        .unwrap_or_default();
+    match asked.as_slice() {
+        [] => Ok(None),
+        [w, h] if (2..=8192).contains(w) && (2..=8192).contains(h) => {
+            Ok(Some((*w as u32, *h as u32)))
+        }
+        other => Err(StageError::internal(format!(
+            "image_size {other:?}: give [width, height] (2..=8192) or []"
+        ))),
+    }
+}
+
 /// The `hp.lerobot-videos/1` sidecar: one episode's cameras as `lerobot-videos` encoded
 /// them. `export-lerobot` copies the videos only if every field it checks is what it
 /// would have used itself; otherwise it encodes the episode again.

@@ -129,21 +129,8 @@ fn plan_cameras(job: &Job) -> Result<Vec<Cam>, StageError> {
             size = Some((w, h));
         }
     }
-    let asked = job.param("image_size")?;
-    let asked: Vec<i64> = asked
-        .as_array()
-        .map(|a| a.iter().filter_map(Value::as_i64).collect())
-        .unwrap_or_default();
-    match asked.as_slice() {
-        [] => {}
-        [w, h] if (2..=8192).contains(w) && (2..=8192).contains(h) => {
-            size = size.map(|_| (*w as u32, *h as u32));
-        }
-        other => {
-            return Err(StageError::internal(format!(
-                "image_size {other:?}: give [width, height] (2..=8192) or []"
-            )));
-        }
+    if let Some(asked) = hp_lerobot::image_size_from_job(job)? {
+        size = size.map(|_| asked);
     }
     let Some((w, h)) = size else {
         return Ok(Vec::new());

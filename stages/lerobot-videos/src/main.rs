@@ -17,7 +17,7 @@ use std::process::ExitCode;
 use hp_core::stage::stage_main;
 use hp_core::{Job, ParamType, PortKind, StageDescription, StageError, StageKind, StageReport};
 use hp_lerobot::{EpisodeVideos, VIDEOS_FILE, VIDEOS_SCHEMA};
-use serde_json::{Value, json};
+use serde_json::json;
 
 fn description() -> StageDescription {
     let d = StageDescription::new(
@@ -52,20 +52,7 @@ fn main() -> ExitCode {
 
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let (fps, codec) = hp_lerobot::codec_from_job(job)?;
-    let asked: Vec<i64> = job
-        .param("image_size")?
-        .as_array()
-        .map(|a| a.iter().filter_map(Value::as_i64).collect())
-        .unwrap_or_default();
-    let asked = match asked.as_slice() {
-        [] => None,
-        [w, h] if (2..=8192).contains(w) && (2..=8192).contains(h) => Some((*w as u32, *h as u32)),
-        other => {
-            return Err(StageError::internal(format!(
-                "image_size {other:?}: give [width, height] (2..=8192) or []"
-            )));
-        }
-    };
+    let asked = hp_lerobot::image_size_from_job(job)?;
     let ep = job.episode_input("episodes")?;
     let dir = &ep.path;
     let meta =
