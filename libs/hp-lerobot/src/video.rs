@@ -1,6 +1,6 @@
 //! One camera of one episode → an mp4 at a constant frame rate, by the `ffmpeg` binary
-//! (Debian's `ffmpeg` package; the stage already needs it on every machine that runs
-//! `ingest-human`). The stored JPEGs are piped in as they are (`image2pipe`, ffmpeg's
+//! (Debian's `ffmpeg` package; `ingest-human` already needs it on every machine that
+//! runs the pipeline). The stored JPEGs are piped in as they are (`image2pipe`, ffmpeg's
 //! own MJPEG decoder), so frame k has pts k / fps exactly, as lerobot's decoders check
 //! (±1e-4 s).
 //!

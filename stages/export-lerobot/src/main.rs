@@ -6,7 +6,9 @@
 //! - `data/chunk-CCC/file-FFF.parquet`: one file per episode, rows in global `index`
 //!   order; `timestamp` = `frame_index / fps`;
 //! - `videos/observation.images.<camera>/chunk-CCC/file-FFF.mp4`: one per episode and
-//!   camera, constant frame rate, encoded by ffmpeg (`video.rs`);
+//!   camera, constant frame rate, encoded by ffmpeg (`hp_lerobot`), or copied from the
+//!   episode's `lerobot-videos` output (the `videos` input) when that was encoded with the
+//!   same parameters at the same size (the same bytes, without encoding again);
 //! - `meta/episodes/chunk-000/file-000.parquet`, `meta/tasks.parquet` (the language
 //!   descriptions, the task text as the pandas index lerobot reads), `meta/stats.json`
 //!   (`stats.rs`);
