@@ -144,6 +144,12 @@ impl EpisodeVideos {
     }
 }
 
+/// The episode's digest of one of its files (`frames.parquet`, `images.parquet`), as its
+/// sidecar records it; empty if it records none.
+pub fn file_digest(meta: &EpisodeMeta, file: &str) -> String {
+    meta.digests.get(file).cloned().unwrap_or_default()
+}
+
 /// The size an episode's first image has, from its header.
 pub fn first_image_size(dir: &Path) -> Option<(u32, u32)> {
     let mut r = ImageReader::open(&dir.join(hp_episode::IMAGES_FILE)).ok()?;

@@ -39,10 +39,11 @@ pub(super) struct Scheduler<'a> {
 /// The ready tasks, the ones furthest from the end of the DAG first (the stage's height:
 /// the longest chain of stages from it to a stage nothing reads), in the order they became
 /// ready among equals. So the long chains start first and short side branches fill the
-/// gaps: in the demo, the 33 `lerobot-videos` tasks (height 2) became ready with the
-/// `augment` tasks (height 5, in front of `shard` → `train` → `evaluate`) and, first in
-/// first out, held both workers while the chain to `evaluate` waited (first run 118 → 138 s).
-/// The order changes when tasks run, never what they make.
+/// gaps: in the demo, the 33 `lerobot-videos` tasks (height 2) become ready with the
+/// `augment` tasks (height 5, in front of `shard` → `train` → `evaluate`), and first in
+/// first out they could take both workers ahead of that chain. The order changes when
+/// tasks run, never what they make (ARCHITECTURE.md: on the 2-core demo the difference
+/// was within the machine's noise).
 pub(super) struct Ready {
     height: Vec<u32>,
     heap: BinaryHeap<(u32, Reverse<u64>, usize)>,

@@ -357,11 +357,7 @@ impl Dataset {
             length: n as u64,
             from,
         });
-        let digest = meta
-            .digests
-            .get(hp_episode::FRAMES_FILE)
-            .cloned()
-            .unwrap_or_default();
+        let digest = hp_lerobot::file_digest(meta, hp_episode::FRAMES_FILE);
         self.ids.push((ep.id.clone(), digest));
         self.embodiments.insert(meta.embodiment.clone());
         Ok(())
@@ -443,7 +439,7 @@ impl Dataset {
         size: (u32, u32),
     ) -> Result<EpisodeVideos, String> {
         let v = EpisodeVideos::read(pre)?;
-        let digest = |f: &str| meta.digests.get(f).cloned().unwrap_or_default();
+        let digest = |f: &str| hp_lerobot::file_digest(meta, f);
         let mut differs = Vec::new();
         if v.episode != ep.id {
             differs.push(format!("episode {} (not {})", v.episode, ep.id));

@@ -69,8 +69,8 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let mut sidecar = EpisodeVideos {
         schema: VIDEOS_SCHEMA.into(),
         episode: ep.id.clone(),
-        frames_blake3: digest(&meta, hp_episode::FRAMES_FILE),
-        images_blake3: digest(&meta, hp_episode::IMAGES_FILE),
+        frames_blake3: hp_lerobot::file_digest(&meta, hp_episode::FRAMES_FILE),
+        images_blake3: hp_lerobot::file_digest(&meta, hp_episode::IMAGES_FILE),
         frames: frames.len() as u64,
         fps,
         codec,
@@ -102,8 +102,4 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let path = out.join(VIDEOS_FILE);
     let text = serde_json::to_string(&sidecar).map_err(StageError::from_error)? + "\n";
     std::fs::write(&path, text).map_err(|e| StageError::io(&path, e))
-}
-
-fn digest(meta: &hp_episode::EpisodeMeta, file: &str) -> String {
-    meta.digests.get(file).cloned().unwrap_or_default()
 }
