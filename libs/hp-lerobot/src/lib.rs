@@ -151,7 +151,7 @@ pub fn file_digest(meta: &EpisodeMeta, file: &str) -> String {
 }
 
 /// The size an episode's first image has, from its header.
-pub fn first_image_size(dir: &Path) -> Option<(u32, u32)> {
+fn first_image_size(dir: &Path) -> Option<(u32, u32)> {
     let mut r = ImageReader::open(&dir.join(hp_episode::IMAGES_FILE)).ok()?;
     let row = r.next_row().ok()??;
     hp_episode::jpeg_size(&row.left)

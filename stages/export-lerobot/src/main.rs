@@ -120,10 +120,7 @@ fn plan_cameras(job: &Job) -> Result<Vec<Cam>, StageError> {
             continue;
         }
         stereo |= meta.cameras.iter().any(|c| c == "right");
-        let s = match meta.image_size {
-            Some([w, h]) => Some((w, h)),
-            None => hp_lerobot::first_image_size(&ep.path),
-        };
+        let s = hp_lerobot::native_size(&ep.path, &meta);
         if let Some((w, h)) = s
             && size
                 .is_none_or(|(bw, bh)| u64::from(w) * u64::from(h) > u64::from(bw) * u64::from(bh))
