@@ -398,7 +398,9 @@ fn finish(
                 log.display(),
                 if tail.is_empty() { "" } else { ": " },
                 tail,
-                disk_full(&item.tmp, stderr).unwrap_or_default()
+                // The failure's own words too: in a batch they are the job's result line,
+                // not in the shared log (which a full disk may have cut short).
+                disk_full(&item.tmp, &format!("{stderr}\n{tail}")).unwrap_or_default()
             ))
         }
     }
