@@ -59,12 +59,20 @@ if [ "$(cat target/py-check/.reqs 2>/dev/null)" != "$PY_REQS" ]; then
   trap 'kill "$venv_pid" 2>/dev/null || true' EXIT
 fi
 cargo fmt --all -- --check
-# Clippy in check mode: its dependency builds share nothing with the dev build below
-# (about 6 minutes of a cold run). Linting inside the build instead (clippy-driver as
-# RUSTC_WORKSPACE_WRAPPER) was tried and measured: clippy-driver compiles with
-# mir-opt-level 0, so the workspace's own numeric code came out slower and the cold build
-# phase took 1,324 s instead of 649 s (+ 355 s of clippy).
-cargo clippy --workspace --all-targets --locked -- -D warnings
+# Clippy. On a cold target/ (CI's clean clone) the lints ride along with the build below:
+# HP_LINT=1 makes scripts/rustc-lint.sh (the workspace's rustc wrapper, .cargo/config.toml)
+# lint every unit of our crates with clippy-driver at -D warnings before compiling it.
+# `cargo clippy` would instead check every dependency again in check-mode units that
+# share nothing with the build: about 6 minutes of a cold run, for ~20 s of linting our
+# own code. (Linting *as* the compile, clippy-driver as the wrapper, was measured too:
+# it compiles with mir-opt-level 0, so the workspace's numeric code came out slower and
+# the cold build took 1,324 s instead of 649 s.) On a warm target/, whose units may have
+# been built without HP_LINT, `cargo clippy` as before: its check-mode units are cached.
+if [ -d target/debug/.fingerprint ]; then
+  cargo clippy --workspace --all-targets --locked -- -D warnings
+else
+  export HP_LINT=1
+fi
 phase "fmt and clippy"
 # The integration tests drive the real binaries, so build them first — with the test
 # targets, so that the features of shared crates unify as `cargo test` will see them

@@ -335,3 +335,103 @@ fn bins_and_tests_share_one_feature_set() {
         bins.len()
     );
 }
+
+/// `cargo build` of a scratch package (its own workspace, no dependencies) through
+/// `scripts/rustc-lint.sh` as the workspace wrapper: (exit success, stderr).
+fn build_through_the_lint_wrapper(dir: &std::path::Path, lint: bool) -> (bool, String) {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let mut cmd = std::process::Command::new(cargo);
+    cmd.current_dir(dir)
+        .args(["build", "--tests", "--offline", "--target-dir"])
+        .arg(dir.join("target"))
+        .env(
+            "RUSTC_WORKSPACE_WRAPPER",
+            repo_root().join("scripts/rustc-lint.sh"),
+        )
+        .env_remove("HP_LINT");
+    if lint {
+        cmd.env("HP_LINT", "1");
+    }
+    let out = cmd.output().expect("cargo runs");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// The lints ride along with the build (`scripts/rustc-lint.sh`, which `.cargo/config.toml`
+/// names and `scripts/test.sh` turns on with HP_LINT=1 on a cold target/): with HP_LINT=1
+/// a clippy finding fails the build, in the library and in its `#[cfg(test)]` code alike,
+/// naming the lint; without it the same code builds. And what that build covers is what
+/// `cargo clippy --all-targets` would: no workspace package has benches or examples.
+#[test]
+fn clippy_lints_fail_the_build_through_the_wrapper() {
+    let config = std::fs::read_to_string(repo_root().join(".cargo/config.toml")).unwrap();
+    assert!(
+        config.contains("rustc-workspace-wrapper = \"scripts/rustc-lint.sh\""),
+        "{config}"
+    );
+    let test_sh = std::fs::read_to_string(repo_root().join("scripts/test.sh")).unwrap();
+    assert!(
+        test_sh.contains("HP_LINT=1"),
+        "test.sh never lints in the build"
+    );
+    let case = crate::support::Case::new("lint-wrapper");
+    case.write(
+        "Cargo.toml",
+        "[package]\nname = \"probe\"\nversion = \"0.1.0\"\nedition = \"2024\"\n\n[workspace]\n",
+    );
+    let clean = "pub fn id(x: bool) -> bool {\n    x\n}\n";
+    for (code, lint) in [
+        (
+            format!("{clean}pub fn flagged(x: bool) -> bool {{\n    x == true\n}}\n"),
+            "bool_comparison",
+        ),
+        (
+            format!(
+                "{clean}#[cfg(test)]\nmod tests {{\n    #[test]\n    fn t() {{\n        let v = vec![1];\n        assert_eq!(v.iter().count(), 1);\n    }}\n}}\n"
+            ),
+            "iter_count",
+        ),
+    ] {
+        case.write("src/lib.rs", &code);
+        let (ok, stderr) = build_through_the_lint_wrapper(&case.dir, true);
+        assert!(!ok, "HP_LINT=1 built code clippy flags ({lint}):\n{stderr}");
+        assert!(stderr.contains(lint), "{lint} not named:\n{stderr}");
+        let (ok, stderr) = build_through_the_lint_wrapper(&case.dir, false);
+        assert!(ok, "without HP_LINT the same code must build:\n{stderr}");
+    }
+    case.write("src/lib.rs", clean);
+    let (ok, stderr) = build_through_the_lint_wrapper(&case.dir, true);
+    assert!(ok, "clean code failed the lint:\n{stderr}");
+
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let out = std::process::Command::new(cargo)
+        .current_dir(repo_root())
+        .args([
+            "metadata",
+            "--no-deps",
+            "--format-version",
+            "1",
+            "--offline",
+        ])
+        .output()
+        .expect("cargo metadata runs");
+    assert!(out.status.success());
+    let meta: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let mut kinds = std::collections::BTreeSet::new();
+    for p in meta["packages"].as_array().unwrap() {
+        for t in p["targets"].as_array().unwrap() {
+            for k in t["kind"].as_array().unwrap() {
+                kinds.insert(k.as_str().unwrap().to_string());
+            }
+        }
+    }
+    assert!(kinds.contains("bin") && kinds.contains("test"), "{kinds:?}");
+    for k in ["bench", "example"] {
+        assert!(
+            !kinds.contains(k),
+            "a {k} target: `cargo build --bins --tests` no longer lints every target"
+        );
+    }
+}
