@@ -104,12 +104,7 @@ fn synth_robot(case: &Case, world: &str, kind: &str, test: u32, seed: u32) {
 #[test]
 fn replaying_recorded_joints_succeeds_and_holding_still_does_not() {
     let case = Case::new("rollout-sim");
-    synth(
-        &case.dir.join("h1_2"),
-        &[
-            "--human", "0", "--robot", "0", "--test", "4", "--seed", "11",
-        ],
-    );
+    synth_robot(&case, "h1_2", "h1_2_inspire", 4, 11);
     synth_robot(&case, "h1", "h1_inspire", 3, 12);
     // HAT's own H1 (7-DoF arms, OpenTeleVision's URDF).
     synth_robot(&case, "hat", "h1_inspire_hat", 2, 13);
