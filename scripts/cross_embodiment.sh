@@ -9,6 +9,7 @@
 #
 # XEMB_BIN=target/debug uses binaries built already (CI's tiny run).
 # XEMB_NAME=x puts the worlds in data/x-a, data/x-b and the build in build-x.
+# SYNTH_FLAGS: more `synth generate` flags for both worlds (CI's tiny run: small cameras).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 H=${1:-40}; RA=${2:-16}; RB=${3:-44}; T=${4:-5}; STEPS=${5:-300}
@@ -18,10 +19,13 @@ NAME=${XEMB_NAME:-xemb}
 start=$(date +%s)
 # World A: the table1 world's humans and H1_2 (same seed; its own folder, so a table1 run
 # is never disturbed).
-$B/synth generate --out "data/$NAME-a" --human "$H" --robot "$RA" --test 0 --seed 1 --skip-existing
+# shellcheck disable=SC2086
+$B/synth generate --out "data/$NAME-a" --human "$H" --robot "$RA" --test 0 --seed 1 --skip-existing \
+  ${SYNTH_FLAGS:-}
 # Humanoid B: 44 episodes by default, so ~40 stay for training after validation.
+# shellcheck disable=SC2086
 $B/synth generate --out "data/$NAME-b" --config manifests/humanoid_b.synth.toml \
-  --robot "$RB" --test "$T" --skip-existing
+  --robot "$RB" --test "$T" --skip-existing ${SYNTH_FLAGS:-}
 bash scripts/tiny-dinov2.sh data/dinov2-tiny
 echo "xemb: worlds ($H human, $RA H1_2, $RB H1, $T test per axis) in $(( $(date +%s) - start )) s"
 m=manifests/cross_embodiment.toml

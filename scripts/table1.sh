@@ -8,6 +8,7 @@
 # TABLE1_NAME=x puts the world in data/x and the build in build-x (CI: table1-tiny).
 # TABLE1_TARGETS picks the stages (default `evaluate`: Table 1 alone; `evaluate ablations`
 # adds the Table 3 ablations, five more trainings).
+# SYNTH_FLAGS: more `synth generate` flags (CI's tiny run: small cameras).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 H=${1:-40}; R=${2:-16}; T=${3:-5}; STEPS=${4:-300}
@@ -15,7 +16,9 @@ B=${TABLE1_BIN:-target/release}
 NAME=${TABLE1_NAME:-table1}
 [ -n "${TABLE1_BIN:-}" ] || cargo build --release --workspace --bins --locked
 start=$(date +%s)
-$B/synth generate --out "data/$NAME" --human "$H" --robot "$R" --test "$T" --seed 1 --skip-existing
+# shellcheck disable=SC2086
+$B/synth generate --out "data/$NAME" --human "$H" --robot "$R" --test "$T" --seed 1 --skip-existing \
+  ${SYNTH_FLAGS:-}
 bash scripts/tiny-dinov2.sh data/dinov2-tiny
 echo "table1: world ($H human, $R robot, $T test per axis) in $(( $(date +%s) - start )) s"
 m=manifests/table1.toml

@@ -131,9 +131,11 @@ trap - EXIT
 phase "slurm"
 # A tiny copy of the paper's Table 1 manifest end to end (ACT robot-only, HAT robot-only and
 # co-trained through a matrix, evaluated per axis); scripts/table1.sh's defaults are the
-# benchmark size.
+# benchmark size. Small cameras (64x48 robot frames, 640x360 human eyes; the demo above ran
+# the full sizes): the tables are about the manifests, not the pictures.
+small_cameras="--robot-camera 64x48 --human-camera 640x360"
 rm -rf data/table1-tiny build-table1-tiny
-TABLE1_BIN=target/debug TABLE1_NAME=table1-tiny TABLE1_TARGETS="evaluate ablations" bash scripts/table1.sh 2 2 1 3 \
+SYNTH_FLAGS=$small_cameras TABLE1_BIN=target/debug TABLE1_NAME=table1-tiny TABLE1_TARGETS="evaluate ablations" bash scripts/table1.sh 2 2 1 3 \
   > target/table1-tiny.log 2>&1 || { tail -30 target/table1-tiny.log; exit 1; }
 target/py-check/bin/python scripts/check_run.py build-table1-tiny \
   human robot robot_test slow@0 slow@1 episode-stats@0 episode-stats@1 stats@0 stats@1 augment \
@@ -143,7 +145,7 @@ phase "tiny Table 1"
 # And the cross-embodiment manifest (Humanoid B = the 5-DoF H1, 4 demonstrations, alone vs
 # co-trained, success against B's training episodes).
 rm -rf data/xemb-tiny-a data/xemb-tiny-b build-xemb-tiny
-XEMB_BIN=target/debug XEMB_NAME=xemb-tiny bash scripts/cross_embodiment.sh 2 2 4 1 3 \
+SYNTH_FLAGS=$small_cameras XEMB_BIN=target/debug XEMB_NAME=xemb-tiny bash scripts/cross_embodiment.sh 2 2 4 1 3 \
   > target/xemb-tiny.log 2>&1 || { tail -30 target/xemb-tiny.log; exit 1; }
 target/py-check/bin/python scripts/check_run.py build-xemb-tiny \
   human robot robot_b robot_b_test slow episode-stats stats augment shard \

@@ -231,6 +231,7 @@ fn demo_with_test_set(case: &Case, test: u32, seed: u32) -> String {
         .arg(case.dir.join("world"))
         .args(["--human", "2", "--robot", "2"])
         .args(["--test", &test.to_string(), "--seed", &seed.to_string()])
+        .args(crate::support::SMALL_CAMERAS)
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

@@ -111,7 +111,8 @@ params = {{ fps = 15 }}
 #[test]
 fn lerobot_export_holds_every_frame_and_quarantines_what_it_cannot() {
     let case = Case::new("lerobot");
-    let head = crate::support::synth_world_head(&case, 1, 2, 12, true);
+    let head =
+        crate::support::synth_world_head(&case, (1, 2, 12), &["--human-camera", "640x360"], true);
     case.manifest(&manifest(&head));
     case.pipeline(&["run", "lerobot", "again", "partly", "lerobot15"])
         .ok();

@@ -509,6 +509,7 @@ fn native_messages_without_a_time_are_counted_not_used() {
         .args(["generate", "--out"])
         .arg(&world)
         .args(["--human", "1", "--robot", "1", "--seed", "3"])
+        .args(crate::support::SMALL_CAMERAS)
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

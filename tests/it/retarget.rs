@@ -51,7 +51,8 @@ fn outputs(case: &Case, stage: &str) -> Vec<(String, J, std::path::PathBuf)> {
 #[test]
 fn robot_states_round_trip_and_humans_get_per_frame_errors() {
     let case = Case::new("retarget");
-    let head = crate::support::synth_world_head(&case, 2, 3, 8, true);
+    let head =
+        crate::support::synth_world_head(&case, (2, 3, 8), &crate::support::SMALL_CAMERAS, true);
     case.manifest(&format!(
         "{head}
 [stages.retarget]
@@ -250,7 +251,8 @@ params = {{ head_offset_m = [0.2, 0.0, 0.51], scaling = 0.98 }}
 fn bad_targets_are_counted_and_the_episode_goes_on() {
     let case = Case::new("retarget-bad");
     // A robot episode of the synthetic world, through ingest, as the stage's input.
-    let head = crate::support::synth_world_head(&case, 1, 1, 9, true);
+    let head =
+        crate::support::synth_world_head(&case, (1, 1, 9), &crate::support::SMALL_CAMERAS, true);
     case.manifest(&head);
     case.pipeline(&["run"]).ok();
     let robot = std::fs::read_dir(case.dir.join("build/out/robot/episodes"))

@@ -317,6 +317,14 @@ pub fn tiny_dinov2(dir: &Path) {
     std::fs::write(dir.join("config.json"), cfg["config"].to_string()).unwrap();
 }
 
+/// synth's camera flags for worlds whose tests do not look at the pictures: 64x48 robot
+/// frames and 640x360 human eyes (ingest makes 320x240 of any eye) instead of 640x480
+/// and 1280x720. Rendering and encoding those frames was most of synth's time (a world
+/// of 2 human, 2 robot and 8 test episodes: 19.8 s at the defaults, 6.2 s with small
+/// robot frames alone), and every stage that reads pictures is faster too. The full
+/// sizes go through the whole pipeline in scripts/test.sh's demo run.
+pub const SMALL_CAMERAS: [&str; 4] = ["--robot-camera", "64x48", "--human-camera", "640x360"];
+
 /// `synth generate --out OUT ARGS…`, which must succeed.
 pub fn synth(out: &Path, args: &[&str]) {
     let o = Command::new(bin_dir().join("synth"))
@@ -335,25 +343,18 @@ pub fn synth(out: &Path, args: &[&str]) {
 /// A synthetic world of `human` + `robot` episodes (seeded) in `case.dir/world`, and the
 /// demo manifest's inputs and ingest stages pointed at it (everything before
 /// `[stages.slow]`, without `[pipeline] root`; `schema` kept when `keep_schema`).
+/// `cameras`: synth's camera flags ([`SMALL_CAMERAS`] where the pictures do not matter).
 pub fn synth_world_head(
     case: &Case,
-    human: u32,
-    robot: u32,
-    seed: u32,
+    (human, robot, seed): (u32, u32, u32),
+    cameras: &[&str],
     keep_schema: bool,
 ) -> String {
     let world = case.dir.join("world");
-    synth(
-        &world,
-        &[
-            "--human",
-            &human.to_string(),
-            "--robot",
-            &robot.to_string(),
-            "--seed",
-            &seed.to_string(),
-        ],
-    );
+    let (human, robot, seed) = (human.to_string(), robot.to_string(), seed.to_string());
+    let mut args = vec!["--human", &human, "--robot", &robot, "--seed", &seed];
+    args.extend_from_slice(cameras);
+    synth(&world, &args);
     let demo = demo_without_test_set();
     let head = demo
         .split("[stages.slow]")

@@ -20,7 +20,12 @@ fn read_json(p: &Path) -> J {
 
 fn demo_case(name: &str, synth_args: &[&str]) -> Case {
     let case = Case::new(name);
-    synth(&case.dir.join("data/synth"), synth_args);
+    let args: Vec<&str> = synth_args
+        .iter()
+        .copied()
+        .chain(crate::support::SMALL_CAMERAS)
+        .collect();
+    synth(&case.dir.join("data/synth"), &args);
     std::fs::create_dir_all(case.dir.join("manifests")).unwrap();
     crate::support::tiny_dinov2(&case.dir.join("data/dinov2-tiny"));
     std::fs::write(
@@ -301,7 +306,9 @@ fn synth_is_deterministic_and_dropouts_are_repaired_and_counted() {
     let cfg = case.dir.join("synth.toml");
     std::fs::write(
         &cfg,
-        "seed = 9\ndropout_rate = 0.04\n[human]\nepisodes = 2\n[robot]\nepisodes = 1\n",
+        // Cameras smaller than the defaults (the same renderer and encoders at any size).
+        "seed = 9\ndropout_rate = 0.04\nrobot_camera = [160, 120]\nhuman_camera = [640, 360]\n\
+         [human]\nepisodes = 2\n[robot]\nepisodes = 1\n",
     )
     .unwrap();
     let cfg_s = cfg.display().to_string();
@@ -464,6 +471,28 @@ fn synth_h1_episodes_ingest_to_their_fk() {
         !o.status.success() && err.contains("synth.toml") && err.contains("id_prefix"),
         "{err}"
     );
+    // So is a camera no encoder takes: in the file (named), and on the command line.
+    std::fs::write(&cfg, text.replace("[64, 48]", "[64, 8]")).unwrap();
+    let refused = |args: &[&str]| {
+        let o = Command::new(bin_dir().join("synth"))
+            .args(["generate", "--out"])
+            .arg(case.dir.join("data"))
+            .args(args)
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(1), "{args:?}");
+        String::from_utf8_lossy(&o.stderr).to_string()
+    };
+    let err = refused(&["--config", &cfg.display().to_string()]);
+    assert!(
+        err.contains("synth.toml") && err.contains("robot_camera 64x8"),
+        "{err}"
+    );
+    let err = refused(&["--human", "1", "--human-camera", "641x360"]);
+    assert!(err.contains("human_camera 641x360"), "{err}");
+    let err = refused(&["--human", "1", "--human-camera", "360x360"]);
+    assert!(err.contains("wider than 5:4"), "{err}");
+    assert!(!case.dir.join("data").exists(), "nothing written");
     std::fs::write(&cfg, text).unwrap();
     synth(
         &case.dir.join("data"),

@@ -210,7 +210,8 @@ fn training_is_deterministic_and_resumes_after_kill_9() {
 #[test]
 fn the_small_preset_learns_on_the_synthetic_world() {
     let case = Case::new("train-synth");
-    let head = crate::support::synth_world_head(&case, 6, 4, 5, false);
+    let head =
+        crate::support::synth_world_head(&case, (6, 4, 5), &crate::support::SMALL_CAMERAS, false);
     manifest(
         &case,
         &head,
@@ -236,7 +237,8 @@ fn the_small_preset_learns_on_the_synthetic_world() {
 #[test]
 fn limit_keeps_a_nested_subset_of_training_episodes() {
     let case = Case::new("train-limit");
-    let head = crate::support::synth_world_head(&case, 6, 2, 3, false);
+    let head =
+        crate::support::synth_world_head(&case, (6, 2, 3), &crate::support::SMALL_CAMERAS, false);
     let kept = |limit: &str| -> (Vec<String>, Vec<String>, J) {
         manifest(
             &case,
@@ -311,7 +313,8 @@ fn limit_keeps_a_nested_subset_of_training_episodes() {
 #[test]
 fn the_resnet18_backbone_trains_on_the_synthetic_world() {
     let case = Case::new("train-resnet");
-    let head = crate::support::synth_world_head(&case, 2, 4, 6, false);
+    let head =
+        crate::support::synth_world_head(&case, (2, 4, 6), &crate::support::SMALL_CAMERAS, false);
     manifest(
         &case,
         &head,

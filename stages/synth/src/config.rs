@@ -48,6 +48,10 @@ pub(crate) struct Config {
     pub(crate) sway_m: f64,
     /// Robot head camera (width, height); the focal length scales with the width.
     pub(crate) robot_camera: (usize, usize),
+    /// Human head camera, one eye (width, height; the mp4 holds both side by side); the
+    /// focal length scales with the width. The default is the authors' 1280x720 per eye;
+    /// ingest crops and resizes every eye to 320x240 whatever the size.
+    pub(crate) human_camera: (usize, usize),
     /// Also write each robot episode in the OpenTeleVision teleop HDF5 layout (+ mp4).
     pub(crate) robot_opentv: bool,
     /// The robot: `h1_2_inspire` (7-DoF arms), `h1_inspire` (5-DoF arms) or HAT's own
@@ -127,6 +131,7 @@ impl Default for Config {
             human_format: "both".into(),
             sway_m: 0.03,
             robot_camera: (640, 480),
+            human_camera: (1280, 720),
             robot_opentv: false,
             robot_kind: "h1_2_inspire".into(),
             id_prefix: String::new(),
@@ -222,6 +227,7 @@ pub(crate) fn load_config(p: &Path) -> Result<Config> {
     let cfg: Config = base
         .try_into()
         .with_context(|| format!("{}", p.display()))?;
+    check_cameras(&cfg).with_context(|| format!("{}", p.display()))?;
     if !cfg
         .id_prefix
         .chars()
@@ -234,4 +240,37 @@ pub(crate) fn load_config(p: &Path) -> Result<Config> {
         );
     }
     Ok(cfg)
+}
+
+/// A camera size from the command line: `WIDTHxHEIGHT` (`640x480`).
+pub(crate) fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s
+        .split_once('x')
+        .ok_or_else(|| format!("`{s}`: expected WIDTHxHEIGHT, e.g. 640x480"))?;
+    let n = |v: &str| {
+        v.parse::<usize>()
+            .map_err(|e| format!("`{s}`: `{v}` is not a size in pixels ({e})"))
+    };
+    Ok((n(w)?, n(h)?))
+}
+
+/// Camera sizes every renderer and encoder accepts: at least 16x16 (and at most
+/// 8192x8192), the human eye even-sized (x264's 4:2:0) and wider than 5:4, so that
+/// the side-by-side pair reads as stereo (wider than 2.5:1) and the 4:3 crop fits.
+pub(crate) fn check_cameras(cfg: &Config) -> Result<()> {
+    for (name, (w, h)) in [
+        ("robot_camera", cfg.robot_camera),
+        ("human_camera", cfg.human_camera),
+    ] {
+        if !(16..=8192).contains(&w) || !(16..=8192).contains(&h) {
+            anyhow::bail!("{name} {w}x{h}: width and height must be 16 to 8192 pixels");
+        }
+    }
+    let (w, h) = cfg.human_camera;
+    if w % 2 != 0 || h % 2 != 0 || 4 * w <= 5 * h {
+        anyhow::bail!(
+            "human_camera {w}x{h}: one eye must be even-sized and wider than 5:4 (1280x720, 640x360)"
+        );
+    }
+    Ok(())
 }

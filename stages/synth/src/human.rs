@@ -59,7 +59,7 @@ pub(crate) fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Re
         cloth: Cloth::new(&sc.background),
         look,
     };
-    let (w, h) = (1280usize, 720usize);
+    let (w, h) = cfg.human_camera;
     let want_hat = cfg.human_format != "mcap";
     let mut ffmpeg = if want_hat {
         Some(mp4_writer(
@@ -118,7 +118,7 @@ pub(crate) fn human_episode(k: &Kit, cfg: &Config, idx: usize, out: &Path) -> Re
         let cam = Camera::looking(
             w,
             h,
-            640.0,
+            640.0 * w as f64 / 1280.0,
             head_pos,
             &head_rot,
             render::HEAD_CAMERA_PITCH_RAD,

@@ -73,6 +73,12 @@ enum Cmd {
         test: Option<usize>,
         #[arg(long)]
         seed: Option<u64>,
+        /// Robot head camera WIDTHxHEIGHT (`robot_camera`; default 640x480).
+        #[arg(long, value_parser = config::parse_size)]
+        robot_camera: Option<(usize, usize)>,
+        /// Human head camera, one eye, WIDTHxHEIGHT (`human_camera`; default 1280x720).
+        #[arg(long, value_parser = config::parse_size)]
+        human_camera: Option<(usize, usize)>,
         /// Worker threads (default: the cores).
         #[arg(long)]
         jobs: Option<usize>,
@@ -196,6 +202,8 @@ fn main() -> ExitCode {
             robot,
             test,
             seed,
+            robot_camera,
+            human_camera,
             jobs,
             skip_existing,
         } => (|| -> Result<()> {
@@ -215,6 +223,13 @@ fn main() -> ExitCode {
             if let Some(s) = seed {
                 cfg.seed = s;
             }
+            if let Some(c) = robot_camera {
+                cfg.robot_camera = c;
+            }
+            if let Some(c) = human_camera {
+                cfg.human_camera = c;
+            }
+            config::check_cameras(&cfg)?;
             let jobs =
                 jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
             let start = std::time::Instant::now();
