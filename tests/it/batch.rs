@@ -57,12 +57,18 @@ fn a_batch_runs_many_episodes_in_one_process_and_keeps_each_apart() {
             .unwrap();
         assert_eq!(run.status.code(), Some(2), "the crash fails the run");
     }
-    // 40 episodes at 8 per process: 5 processes for `double`; `plus` takes each of them's
-    // episodes together (in two when both workers are idle); the reduction is skipped (a
-    // failed upstream task). Unbatched, one process per task.
+    // 40 episodes at most 8 per process and at most half of a stage's prepared episodes
+    // per process (2 workers: guided self-scheduling), so a stage's last few episodes
+    // spread over both workers, down to one per process; `plus` takes `double`'s
+    // episodes as their batches finish; the reduction is skipped (a failed upstream
+    // task). Unbatched, one process per task (78).
     let batches = processes(&batched, "run --batch");
-    assert!((10..=15).contains(&batches), "{batches} batch processes");
-    assert_eq!(processes(&batched, "run --job"), 0);
+    let alone = processes(&batched, "run --job");
+    assert!((10..=16).contains(&batches), "{batches} batch processes");
+    assert!(
+        alone <= 4 && batches + alone <= 18,
+        "{alone} one-episode processes"
+    );
     assert_eq!(processes(&single, "run --batch"), 0);
     assert_eq!(processes(&single, "run --job"), 40 + 38);
     for c in [&single, &batched] {

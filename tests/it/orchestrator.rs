@@ -1247,6 +1247,38 @@ fn symlinked_inputs_are_hashed_by_what_they_point_to_and_leave_no_outside_path()
 }
 
 #[test]
+fn a_task_ready_later_runs_before_the_side_branch_prepared_earlier() {
+    // Run mode, one worker, batches of 16: `double`'s and `side`'s episodes are ready and
+    // prepared together at the start; `plus` (height 2) becomes ready only when `double`
+    // is done, and must still go ahead of `side` (height 1). Until stop 39 prepared tasks
+    // went into the workers' channel at once, so `side` ran first; `--dry-run` (the test
+    // below) never showed it, as it runs nothing.
+    let case = Case::new("ready-later-runs-first");
+    case.episodes(4);
+    case.manifest(&CHAIN.replace(
+        "[stages.double]",
+        "[stages.side]\nuses = \"hp-test-map\"\ninputs = { episodes = \"inputs.raw\" }\nparams = { factor = 3 }\n\n[stages.double]",
+    ));
+    let order_file = case.dir.join("order.txt");
+    let out = case
+        .command(&["run", "--jobs", "1"])
+        .env("HP_TEST_ORDER_FILE", &order_file)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = std::fs::read_to_string(&order_file).unwrap();
+    // Episodes of one batch run side by side on the batch's pool: compare the stages.
+    let mut stages: Vec<&str> = text.lines().map(|l| l.split('/').next().unwrap()).collect();
+    assert_eq!(stages.len(), 13, "{text}");
+    stages.dedup();
+    assert_eq!(stages, ["double", "plus", "side", "sum"], "{text}");
+}
+
+#[test]
 fn the_longest_chain_of_stages_starts_first() {
     // `side` reads the raw episodes and nothing reads it: first in first out, its tasks
     // (ready with double's) started before the rest of the longer chain double → plus → sum.

@@ -72,8 +72,32 @@ impl Ready {
         self.seq += 1;
     }
 
-    fn pop(&mut self) -> Option<usize> {
-        self.heap.pop().map(|(_, _, t)| t)
+    /// The next task and its rank (greater first).
+    fn pop(&mut self) -> Option<(Rank, usize)> {
+        self.heap.pop().map(|(h, s, t)| ((h, s), t))
+    }
+
+    fn peek_rank(&self) -> Option<Rank> {
+        self.heap.peek().map(|&(h, s, _)| (h, s))
+    }
+}
+
+/// A task's place in the queue: its stage's height, then first ready first.
+type Rank = (u32, Reverse<u64>);
+
+/// Prepared tasks (cache misses) not yet handed to a worker, with their ranks. They wait
+/// here, not in the workers' channel: a task that becomes ready later but ranks higher
+/// (in the demo, `shard` once `augment` is done) goes to the next idle worker ahead of
+/// them, where in the channel it queued behind every side-branch task prepared before it
+/// (measured: `train` started 45 s late on the 2-core demo, and the run ended with one
+/// core idle for 40 s).
+struct Pending {
+    items: Vec<(Rank, WorkItem)>,
+}
+
+impl Pending {
+    fn best_rank(&self) -> Option<Rank> {
+        self.items.iter().map(|(r, _)| *r).max()
     }
 }
 
@@ -149,20 +173,34 @@ impl Scheduler<'_> {
                 .unwrap_or(1)
                 .max(1) as usize;
             let limit = jobs.saturating_mul(max_batch).saturating_mul(2);
+            let mut pending = Pending { items: Vec::new() };
             loop {
-                let mut prepared = Vec::new();
-                while in_flight < limit
-                    && let Some(t) = ready.pop()
-                {
+                // Prepare up to the limit, and past it any ready task that ranks above
+                // every prepared one (it goes first; the limit bounds the rest).
+                loop {
+                    let outranks = match (ready.peek_rank(), pending.best_rank()) {
+                        (Some(r), Some(best)) => r > best,
+                        (Some(_), None) => true,
+                        (None, _) => false,
+                    };
+                    if !(in_flight < limit || outranks) {
+                        break;
+                    }
+                    let Some((rank, t)) = ready.pop() else { break };
                     if let Some(item) = self.prepare(t)? {
                         in_flight += 1;
-                        progress.started(&self.describe_task(t));
-                        prepared.push(item);
+                        pending.items.push((rank, item));
                     } else {
                         self.resolved(t, &mut ready, &mut resolved, &mut stage_done, &progress);
                     }
                 }
-                for batch in self.pack(prepared, jobs.saturating_sub(processes)) {
+                // Idle workers take the best-ranked work.
+                while processes < jobs
+                    && let Some(batch) = self.take_batch(&mut pending, jobs)
+                {
+                    for item in &batch {
+                        progress.started(&self.describe_task(item.task));
+                    }
                     processes += 1;
                     work_tx.send(batch).context("worker pool stopped")?;
                 }
@@ -203,40 +241,55 @@ impl Scheduler<'_> {
         Ok(())
     }
 
-    /// The ready work as batches: a map stage's tasks go into processes of at most its
-    /// `batch` episodes, but into no fewer processes than there are idle workers (so a
-    /// few ready episodes still spread over the cores); everything else goes alone. On
-    /// Slurm the size is `[slurm] batch` (default 16; 1: one job per task), and the batches
-    /// are full ones: a job's start costs far more than a local process's, and the
-    /// cluster, not this machine's cores, runs them side by side.
-    fn pack(&self, items: Vec<WorkItem>, idle: usize) -> Vec<Vec<WorkItem>> {
-        let batch_of = |s: usize| self.batch_of(self.plan.stages[s].batch);
-        let slurm_batch = self.opts.slurm.is_some();
-        let mut by_stage: BTreeMap<usize, Vec<WorkItem>> = BTreeMap::new();
-        let mut out = Vec::new();
-        for item in items {
-            let s = self.tasks[item.task].stage;
-            if self.tasks[item.task].ep.is_none() || batch_of(s) <= 1 {
-                out.push(vec![item]);
-            } else {
-                by_stage.entry(s).or_default().push(item);
-            }
+    /// The next process's work: the best-ranked prepared task, and with it (a map
+    /// stage's) more of its stage's prepared tasks in rank order, at most the stage's
+    /// `batch` episodes per process and at most a `jobs`-th of them (guided
+    /// self-scheduling: a few ready episodes still spread over the cores, and the last
+    /// ones of a stage do not end up in one process while the other workers idle:
+    /// measured on the 2-core demo, `export-ph2d`'s 9 episodes in one process ran alone
+    /// for the last 35 s); anything else goes alone. On Slurm the size is `[slurm] batch` (default 16; 1: one
+    /// job per task), and the batches are full ones: a job's start costs far more than a
+    /// local process's, and the cluster, not this machine's cores, runs them side by side.
+    fn take_batch(&self, pending: &mut Pending, jobs: usize) -> Option<Vec<WorkItem>> {
+        let (best, _) = pending
+            .items
+            .iter()
+            .enumerate()
+            .max_by_key(|(_, (r, _))| *r)?;
+        let task = pending.items[best].1.task;
+        let s = self.tasks[task].stage;
+        let batch = self.batch_of(self.plan.stages[s].batch).max(1) as usize;
+        if self.tasks[task].ep.is_none() || batch <= 1 {
+            return Some(vec![pending.items.swap_remove(best).1]);
         }
-        for (s, items) in by_stage {
-            let n = items.len();
-            let batch = batch_of(s).max(1) as usize;
-            let groups = if slurm_batch {
-                n.div_ceil(batch)
-            } else {
-                n.div_ceil(batch).max(idle.min(n)).max(1)
-            };
-            let size = n.div_ceil(groups);
-            let mut it = items.into_iter().peekable();
-            while it.peek().is_some() {
-                out.push(it.by_ref().take(size).collect());
-            }
-        }
-        out
+        // This stage's prepared map tasks, best first.
+        let mut mine: Vec<(Rank, usize)> = pending
+            .items
+            .iter()
+            .enumerate()
+            .filter(|(_, (_, it))| {
+                self.tasks[it.task].stage == s && self.tasks[it.task].ep.is_some()
+            })
+            .map(|(i, (r, _))| (*r, i))
+            .collect();
+        mine.sort_by(|a, b| b.0.cmp(&a.0));
+        let n = mine.len();
+        let groups = if self.opts.slurm.is_some() {
+            n.div_ceil(batch)
+        } else {
+            n.div_ceil(batch).max(jobs.min(n)).max(1)
+        };
+        let size = n.div_ceil(groups);
+        let mut take: Vec<usize> = mine.iter().take(size).map(|&(_, i)| i).collect();
+        let order: BTreeMap<usize, usize> = take.iter().enumerate().map(|(k, &i)| (i, k)).collect();
+        // Remove from the back so the indices stay valid, then put them in rank order.
+        take.sort_unstable_by(|a, b| b.cmp(a));
+        let mut out: Vec<(usize, WorkItem)> = take
+            .into_iter()
+            .map(|i| (order[&i], pending.items.swap_remove(i).1))
+            .collect();
+        out.sort_by_key(|(k, _)| *k);
+        Some(out.into_iter().map(|(_, it)| it).collect())
     }
 
     /// Episodes per process of a map stage whose own size is `stage_batch`: on Slurm,

@@ -6,7 +6,8 @@
 //! can kill a run in the middle of a stage. A line `FLAKY` fails (exit 2) the first time
 //! an episode meets it and passes after, where `HP_TEST_FLAKY_DIR` names a folder to keep
 //! that memory in (the retry tests; an environment variable, so the cache keys do not
-//! change).
+//! change). Where `HP_TEST_ORDER_FILE` is set, each job appends `<instance>/<episode>` to
+//! it as it starts (the scheduling-order tests).
 
 use std::fmt::Write as _;
 use std::process::ExitCode;
@@ -48,6 +49,7 @@ fn main() -> ExitCode {
         "sleep per episode (tests)",
     );
     stage_main(desc, |job, report| {
+        log_start(job)?;
         let ep = job.episode_input("episodes")?;
         let factor = job.param_f64("factor")?;
         let offset = job.param_f64("offset")?;
@@ -107,4 +109,23 @@ fn main() -> ExitCode {
             .map_err(|e| StageError::io(dir, e))?;
         Ok(())
     })
+}
+
+/// `<instance>/<episode>` appended to `HP_TEST_ORDER_FILE`, where it is set.
+fn log_start(job: &hp_core::Job) -> Result<(), StageError> {
+    use std::io::Write as _;
+    let Some(path) = std::env::var_os("HP_TEST_ORDER_FILE") else {
+        return Ok(());
+    };
+    let line = format!(
+        "{}/{}\n",
+        job.instance,
+        job.episode.as_deref().unwrap_or("-")
+    );
+    std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)
+        .and_then(|mut f| f.write_all(line.as_bytes()))
+        .map_err(|e| StageError::io(std::path::Path::new(&path), e))
 }
