@@ -3,89 +3,151 @@
 //! side (mono: left = right), centre-crop to 4:3, resize to 320×240 with OpenCV's
 //! `INTER_AREA` semantics, and encode JPEG.
 
-use std::io::Read;
+use std::io::{BufReader, Read};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, ChildStdout, Command, Stdio};
 
 pub const OUT_W: usize = 320;
 pub const OUT_H: usize = 240;
 
-/// Width and height of the first video stream, by `ffprobe`.
-pub fn probe(path: &Path) -> Result<(usize, usize), String> {
-    let out = Command::new("ffprobe")
-        .args([
-            "-v",
-            "error",
-            "-select_streams",
-            "v:0",
-            "-show_entries",
-            "stream=width,height",
-            "-of",
-            "csv=p=0",
-        ])
-        .arg(path)
-        .output()
-        .map_err(|e| format!("cannot run ffprobe (install ffmpeg): {e}"))?;
-    if !out.status.success() {
-        return Err(format!(
-            "ffprobe cannot read the video: {}",
-            String::from_utf8_lossy(&out.stderr).trim()
-        ));
-    }
-    let text = String::from_utf8_lossy(&out.stdout);
-    let mut it = text.trim().split(',').map(|s| s.trim().parse::<usize>());
-    match (it.next(), it.next()) {
-        (Some(Ok(w)), Some(Ok(h))) if w > 0 && h > 0 && w <= 16384 && h <= 16384 => Ok((w, h)),
-        _ => Err(format!("ffprobe gives no usable size: `{}`", text.trim())),
-    }
-}
-
-/// Decoded RGB24 frames from `ffmpeg`, one at a time.
+/// Decoded RGB24 frames from `ffmpeg`, one at a time: PPM images on a pipe, so each frame
+/// carries its size (no `ffprobe` first: its start, ~0.1 s of loading ffmpeg's libraries,
+/// was 10 % of ingesting a short recording).
 pub struct Frames {
     child: Child,
+    out: BufReader<ChildStdout>,
+    /// ffmpeg's error output, read on a thread (so a chatty decoder never blocks).
+    errors: Option<std::thread::JoinHandle<String>>,
     pub width: usize,
     pub height: usize,
     buf: Vec<u8>,
+    /// The first frame's header is read by `open` (for the size).
+    first_pending: bool,
 }
 
 impl Frames {
     pub fn open(path: &Path) -> Result<Frames, String> {
-        let (width, height) = probe(path)?;
-        let child = Command::new("ffmpeg")
+        let mut child = Command::new("ffmpeg")
             .args(["-v", "error", "-nostdin", "-i"])
             .arg(path)
-            .args(["-f", "rawvideo", "-pix_fmt", "rgb24", "-"])
+            .args(["-f", "image2pipe", "-c:v", "ppm", "-pix_fmt", "rgb24", "-"])
             .stdout(Stdio::piped())
-            .stderr(Stdio::null())
+            .stderr(Stdio::piped())
             .spawn()
-            .map_err(|e| format!("cannot run ffmpeg: {e}"))?;
-        Ok(Frames {
+            .map_err(|e| format!("cannot run ffmpeg (install ffmpeg): {e}"))?;
+        let out = BufReader::new(child.stdout.take().ok_or("ffmpeg has no stdout")?);
+        let errors = child.stderr.take().map(|mut e| {
+            std::thread::spawn(move || {
+                let mut text = Vec::new();
+                let _ = (&mut e).take(64 * 1024).read_to_end(&mut text);
+                // Drain the rest unread.
+                let _ = std::io::copy(&mut e, &mut std::io::sink());
+                String::from_utf8_lossy(&text).trim().to_string()
+            })
+        });
+        let mut f = Frames {
             child,
-            width,
-            height,
-            buf: vec![0; width * height * 3],
-        })
+            out,
+            errors,
+            width: 0,
+            height: 0,
+            buf: Vec::new(),
+            first_pending: true,
+        };
+        match f.header()? {
+            Some((w, h)) => {
+                f.width = w;
+                f.height = h;
+                f.buf = vec![0; w * h * 3];
+                Ok(f)
+            }
+            None => Err(format!("ffmpeg decodes no frame: {}", f.stderr_text())),
+        }
+    }
+
+    /// What ffmpeg said on stderr (after it ended).
+    fn stderr_text(&mut self) -> String {
+        let _ = self.child.wait();
+        let text = self
+            .errors
+            .take()
+            .and_then(|h| h.join().ok())
+            .unwrap_or_default();
+        if text.is_empty() {
+            "no error output".into()
+        } else {
+            text
+        }
+    }
+
+    /// One PPM header (`P6 <w> <h> 255` and one whitespace byte), or `None` at the end.
+    fn header(&mut self) -> Result<Option<(usize, usize)>, String> {
+        let mut fields: Vec<usize> = Vec::with_capacity(3);
+        let mut magic = [0u8; 2];
+        match self.out.read_exact(&mut magic) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => return Ok(None),
+            Err(e) => return Err(format!("reading ffmpeg: {e}")),
+        }
+        if &magic != b"P6" {
+            return Err(format!("ffmpeg wrote no PPM frame (starts {magic:?})"));
+        }
+        let mut byte = [0u8; 1];
+        let mut cur: Option<usize> = None;
+        while fields.len() < 3 {
+            self.out
+                .read_exact(&mut byte)
+                .map_err(|e| format!("reading ffmpeg (a frame header): {e}"))?;
+            match byte[0] {
+                b'0'..=b'9' => {
+                    let d = usize::from(byte[0] - b'0');
+                    let v = cur.unwrap_or(0).saturating_mul(10).saturating_add(d);
+                    cur = Some(v);
+                }
+                b' ' | b'\n' | b'\r' | b'\t' => {
+                    if let Some(v) = cur.take() {
+                        fields.push(v);
+                    }
+                }
+                other => return Err(format!("ffmpeg frame header: byte {other:#04x}")),
+            }
+        }
+        match fields[..] {
+            [w, h, 255] if w > 0 && h > 0 && w <= 16384 && h <= 16384 => Ok(Some((w, h))),
+            _ => Err(format!(
+                "ffmpeg frame header: {fields:?} (want width height 255)"
+            )),
+        }
     }
 
     /// The next frame (RGB, row-major), or `None` at the end of the stream.
     pub fn next_frame(&mut self) -> Result<Option<&[u8]>, String> {
-        let out = self.child.stdout.as_mut().ok_or("ffmpeg has no stdout")?;
+        if !std::mem::take(&mut self.first_pending) {
+            match self.header()? {
+                None => return Ok(None),
+                Some((w, h)) if (w, h) != (self.width, self.height) => {
+                    return Err(format!(
+                        "the frame size changes from {}x{} to {w}x{h}",
+                        self.width, self.height
+                    ));
+                }
+                Some(_) => {}
+            }
+        }
         let mut got = 0;
         while got < self.buf.len() {
-            match out.read(&mut self.buf[got..]) {
+            match self.out.read(&mut self.buf[got..]) {
                 Ok(0) => break,
                 Ok(n) => got += n,
                 Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
                 Err(e) => return Err(format!("reading ffmpeg: {e}")),
             }
         }
-        if got == 0 {
-            return Ok(None);
-        }
         if got < self.buf.len() {
             return Err(format!(
-                "ffmpeg ended inside a frame ({got} of {} bytes)",
-                self.buf.len()
+                "ffmpeg ended inside a frame ({got} of {} bytes): {}",
+                self.buf.len(),
+                self.stderr_text()
             ));
         }
         Ok(Some(&self.buf))
@@ -158,33 +220,55 @@ pub fn resize_area(
             })
             .collect()
     };
+    if fx.fract() == 0.0 && fy.fract() == 0.0 {
+        // Integer factors: the exact integer block sum, as OpenCV's fast path, then one
+        // rounding. Summed separably (the rows of a block into one row, then each
+        // block's columns of it): the same integers in any order.
+        let (kx, ky) = (fx as usize, fy as usize);
+        let n = (kx * ky) as u64;
+        let mut acc = vec![0u32; sw * 3];
+        for (oy, row_out) in out.chunks_exact_mut(dw * 3).enumerate() {
+            acc.fill(0);
+            for y in sy + oy * ky..sy + (oy + 1) * ky {
+                let src = &rgb[(y * w + sx) * 3..(y * w + sx + sw) * 3];
+                for (a, &p) in acc.iter_mut().zip(src) {
+                    *a += u32::from(p);
+                }
+            }
+            for (block, px) in acc.chunks_exact(kx * 3).zip(row_out.chunks_exact_mut(3)) {
+                let mut s = [0u64; 3];
+                for p in block.chunks_exact(3) {
+                    s[0] += u64::from(p[0]);
+                    s[1] += u64::from(p[1]);
+                    s[2] += u64::from(p[2]);
+                }
+                for c in 0..3 {
+                    // round(s / n), halves away from zero: (2s + n) / 2n exactly (s / n
+                    // in f64 is never within an ulp of a half it is not).
+                    px[c] = ((2 * s[c] + n) / (2 * n)).min(255) as u8;
+                }
+            }
+        }
+        return out;
+    }
     let wx = weights(dw, fx, sw);
     let wy = weights(dh, fy, sh);
-    let integer = fx.fract() == 0.0 && fy.fract() == 0.0;
     for (oy, ys) in wy.iter().enumerate() {
         for (ox, xs) in wx.iter().enumerate() {
+            // Per channel in the order y, then x (all three channels in one walk).
+            let mut s = [0.0f64; 3];
+            for &(y, wy) in ys {
+                let row = (sy + y) * w;
+                for &(x, wx) in xs {
+                    let i = (row + sx + x) * 3;
+                    let p = &rgb[i..i + 3];
+                    for c in 0..3 {
+                        s[c] += p[c] as f64 * wx * wy;
+                    }
+                }
+            }
             for c in 0..3 {
-                let v = if integer {
-                    // Exact integer sum, as OpenCV's fast path (then one rounding).
-                    let mut s: u64 = 0;
-                    for &(y, _) in ys {
-                        let row = (sy + y) * w;
-                        for &(x, _) in xs {
-                            s += rgb[(row + sx + x) * 3 + c] as u64;
-                        }
-                    }
-                    s as f64 / (ys.len() * xs.len()) as f64
-                } else {
-                    let mut s = 0.0;
-                    for &(y, wy) in ys {
-                        let row = (sy + y) * w;
-                        for &(x, wx) in xs {
-                            s += rgb[(row + sx + x) * 3 + c] as f64 * wx * wy;
-                        }
-                    }
-                    s
-                };
-                out[(oy * dw + ox) * 3 + c] = v.round().clamp(0.0, 255.0) as u8;
+                out[(oy * dw + ox) * 3 + c] = s[c].round().clamp(0.0, 255.0) as u8;
             }
         }
     }
@@ -209,6 +293,46 @@ mod tests {
                 .map(|(y, x)| img[(y * 6 + x) * 3 + c] as u32)
                 .sum();
             assert_eq!(out[c] as f64, (s as f64 / 9.0).round());
+        }
+    }
+
+    #[test]
+    fn an_offset_window_resizes_to_the_block_means_and_area_weights() {
+        // A 23×11 image, windows off its corner: the integer path (12×9 → 4×3) must give
+        // the rounded block means, the fractional one (9×6 → 6×4) the area-weighted ones.
+        let (w, h) = (23, 11);
+        let img: Vec<u8> = (0..w * h * 3).map(|i| (i * 37 % 251) as u8).collect();
+        let px = |x: usize, y: usize, c: usize| img[(y * w + x) * 3 + c] as f64;
+        let out = resize_area(&img, w, 5, 2, 12, 9, 4, 3);
+        for (oy, ox, c) in
+            (0..3).flat_map(|y| (0..4).flat_map(move |x| (0..3).map(move |c| (y, x, c))))
+        {
+            let s: f64 = (0..3)
+                .flat_map(|y| (0..3).map(move |x| (y, x)))
+                .map(|(y, x)| px(5 + ox * 3 + x, 2 + oy * 3 + y, c))
+                .sum();
+            assert_eq!(out[(oy * 4 + ox) * 3 + c] as f64, (s / 9.0).round());
+        }
+        let out = resize_area(&img, w, 3, 1, 9, 6, 6, 4);
+        for (oy, ox, c) in
+            (0..4).flat_map(|y| (0..6).flat_map(move |x| (0..3).map(move |c| (y, x, c))))
+        {
+            // Each output covers 1.5 × 1.5 source pixels: weights of 1 and 0.5 per axis.
+            let cover = |o: usize, i: usize| -> f64 {
+                let (a, b) = (o as f64 * 1.5, (o + 1) as f64 * 1.5);
+                ((i as f64 + 1.0).min(b) - (i as f64).max(a)).max(0.0) / 1.5
+            };
+            let mut s = 0.0;
+            for y in 0..6 {
+                for x in 0..9 {
+                    s += px(3 + x, 1 + y, c) * cover(ox, x) * cover(oy, y);
+                }
+            }
+            let got = out[(oy * 6 + ox) * 3 + c] as f64;
+            assert!(
+                (got - s).abs() <= 0.5 + 1e-9,
+                "({ox}, {oy}, {c}): {got} vs {s}"
+            );
         }
     }
 
