@@ -42,25 +42,29 @@ pub fn resize_bilinear_aa(
     assert_eq!(data.len(), channels * in_h * in_w, "resize: input size");
     let xs = aa_weights(in_w, out_w);
     let ys = aa_weights(in_h, out_h);
+    // Every output is the sum of its taps in tap order, from the start `Iterator::sum`
+    // takes (so the bits are those of the plain per-output sum); the vertical pass runs
+    // over whole rows at a time, which the compiler vectorises across the row.
+    let zero: f32 = std::iter::empty::<f32>().sum();
     let mut tmp = vec![0.0f32; channels * in_h * out_w];
-    for c in 0..channels {
-        for y in 0..in_h {
-            let row = &data[(c * in_h + y) * in_w..(c * in_h + y + 1) * in_w];
-            for (ox, (x0, w)) in xs.iter().enumerate() {
-                tmp[(c * in_h + y) * out_w + ox] =
-                    w.iter().enumerate().map(|(k, wk)| row[x0 + k] * wk).sum();
-            }
+    for (row, dst) in data.chunks_exact(in_w).zip(tmp.chunks_exact_mut(out_w)) {
+        for ((x0, w), d) in xs.iter().zip(dst) {
+            let taps = &row[*x0..*x0 + w.len()];
+            *d = taps.iter().zip(w).map(|(v, wk)| v * wk).sum();
         }
     }
     let mut out = vec![0.0f32; channels * out_h * out_w];
-    for c in 0..channels {
-        for (oy, (y0, w)) in ys.iter().enumerate() {
-            for ox in 0..out_w {
-                out[(c * out_h + oy) * out_w + ox] = w
-                    .iter()
-                    .enumerate()
-                    .map(|(k, wk)| tmp[(c * in_h + y0 + k) * out_w + ox] * wk)
-                    .sum();
+    for (plane, dst_plane) in tmp
+        .chunks_exact(in_h * out_w)
+        .zip(out.chunks_exact_mut(out_h * out_w))
+    {
+        for ((y0, w), dst) in ys.iter().zip(dst_plane.chunks_exact_mut(out_w)) {
+            dst.fill(zero);
+            for (k, wk) in w.iter().enumerate() {
+                let src = &plane[(y0 + k) * out_w..(y0 + k + 1) * out_w];
+                for (d, v) in dst.iter_mut().zip(src) {
+                    *d += v * wk;
+                }
             }
         }
     }
@@ -70,14 +74,15 @@ pub fn resize_bilinear_aa(
 /// uint8 HWC RGB → f32 CHW in [0, 1] (`/ 255`). `bgr` swaps the channel order first, for
 /// JPEGs stored with the authors' R/B swap.
 pub fn u8_hwc_to_chw(img: &[u8], h: usize, w: usize, bgr: bool) -> Vec<f32> {
-    let mut out = vec![0.0f32; 3 * h * w];
-    for y in 0..h {
-        for x in 0..w {
-            for c in 0..3 {
-                let src = if bgr { 2 - c } else { c };
-                out[(c * h + y) * w + x] = f32::from(img[(y * w + x) * 3 + src]) / 255.0;
-            }
-        }
+    let n = h * w;
+    let mut out = vec![0.0f32; 3 * n];
+    let (p0, rest) = out.split_at_mut(n);
+    let (p1, p2) = rest.split_at_mut(n);
+    let (first, last) = if bgr { (2, 0) } else { (0, 2) };
+    for (((px, a), b), c) in img.chunks_exact(3).zip(p0).zip(p1).zip(p2) {
+        *a = f32::from(px[first]) / 255.0;
+        *b = f32::from(px[1]) / 255.0;
+        *c = f32::from(px[last]) / 255.0;
     }
     out
 }
@@ -140,6 +145,51 @@ mod tests {
         }
         let out = resize_bilinear_aa(&vec![0.25; 3 * 24 * 32], 3, 24, 32, 22, 30);
         assert!(out.iter().all(|v| (v - 0.25).abs() < 1e-7));
+    }
+
+    #[test]
+    fn the_resize_is_the_plain_per_output_sum_bit_for_bit() {
+        // The per-output definition (taps in order, `Iterator::sum`), against the row-wise
+        // passes, down (the training size from a robot frame) and up.
+        fn plain(d: &[f32], c: usize, ih: usize, iw: usize, oh: usize, ow: usize) -> Vec<f32> {
+            let (xs, ys) = (aa_weights(iw, ow), aa_weights(ih, oh));
+            let mut tmp = vec![0.0f32; c * ih * ow];
+            for ch in 0..c {
+                for y in 0..ih {
+                    for (ox, (x0, w)) in xs.iter().enumerate() {
+                        tmp[(ch * ih + y) * ow + ox] = w
+                            .iter()
+                            .enumerate()
+                            .map(|(k, wk)| d[(ch * ih + y) * iw + x0 + k] * wk)
+                            .sum();
+                    }
+                }
+            }
+            let mut out = vec![0.0f32; c * oh * ow];
+            for ch in 0..c {
+                for (oy, (y0, w)) in ys.iter().enumerate() {
+                    for ox in 0..ow {
+                        out[(ch * oh + oy) * ow + ox] = w
+                            .iter()
+                            .enumerate()
+                            .map(|(k, wk)| tmp[(ch * ih + y0 + k) * ow + ox] * wk)
+                            .sum();
+                    }
+                }
+            }
+            out
+        }
+        let mut rng = hp_core::rng::Rng::new(7);
+        for (ih, iw, oh, ow) in [(480, 640, 96, 128), (240, 320, 224, 308), (10, 12, 20, 30)] {
+            let d: Vec<f32> = (0..3 * ih * iw).map(|_| rng.f64() as f32 - 0.5).collect();
+            let got = resize_bilinear_aa(&d, 3, ih, iw, oh, ow);
+            let want = plain(&d, 3, ih, iw, oh, ow);
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits())
+            );
+        }
     }
 
     #[test]
