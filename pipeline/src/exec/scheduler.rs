@@ -272,7 +272,7 @@ impl Scheduler<'_> {
             })
             .map(|(i, (r, _))| (*r, i))
             .collect();
-        mine.sort_by(|a, b| b.0.cmp(&a.0));
+        mine.sort_by_key(|&(r, _)| Reverse(r));
         let n = mine.len();
         let groups = if self.opts.slurm.is_some() {
             n.div_ceil(batch)
