@@ -1260,16 +1260,13 @@ fn a_task_ready_later_runs_before_the_side_branch_prepared_earlier() {
         "[stages.side]\nuses = \"hp-test-map\"\ninputs = { episodes = \"inputs.raw\" }\nparams = { factor = 3 }\n\n[stages.double]",
     ));
     let order_file = case.dir.join("order.txt");
-    let out = case
-        .command(&["run", "--jobs", "1"])
-        .env("HP_TEST_ORDER_FILE", &order_file)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    crate::support::Run::from(
+        case.command(&["run", "--jobs", "1"])
+            .env("HP_TEST_ORDER_FILE", &order_file)
+            .output()
+            .unwrap(),
+    )
+    .ok();
     let text = std::fs::read_to_string(&order_file).unwrap();
     // Episodes of one batch run side by side on the batch's pool: compare the stages.
     let mut stages: Vec<&str> = text.lines().map(|l| l.split('/').next().unwrap()).collect();
