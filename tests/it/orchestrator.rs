@@ -1246,6 +1246,14 @@ fn symlinked_inputs_are_hashed_by_what_they_point_to_and_leave_no_outside_path()
     std::fs::remove_dir_all(&elsewhere).unwrap();
 }
 
+/// CHAIN (double → plus → sum) and `side`, which reads the raw episodes and nothing reads.
+fn chain_with_side_branch() -> String {
+    CHAIN.replace(
+        "[stages.double]",
+        "[stages.side]\nuses = \"hp-test-map\"\ninputs = { episodes = \"inputs.raw\" }\nparams = { factor = 3 }\n\n[stages.double]",
+    )
+}
+
 #[test]
 fn a_task_ready_later_runs_before_the_side_branch_prepared_earlier() {
     // Run mode, one worker, batches of 16: `double`'s and `side`'s episodes are ready and
@@ -1255,10 +1263,7 @@ fn a_task_ready_later_runs_before_the_side_branch_prepared_earlier() {
     // below) never showed it, as it runs nothing.
     let case = Case::new("ready-later-runs-first");
     case.episodes(4);
-    case.manifest(&CHAIN.replace(
-        "[stages.double]",
-        "[stages.side]\nuses = \"hp-test-map\"\ninputs = { episodes = \"inputs.raw\" }\nparams = { factor = 3 }\n\n[stages.double]",
-    ));
+    case.manifest(&chain_with_side_branch());
     let order_file = case.dir.join("order.txt");
     crate::support::Run::from(
         case.command(&["run", "--jobs", "1"])
@@ -1281,10 +1286,7 @@ fn the_longest_chain_of_stages_starts_first() {
     // (ready with double's) started before the rest of the longer chain double → plus → sum.
     let case = Case::new("longest-chain-first");
     case.episodes(2);
-    case.manifest(&CHAIN.replace(
-        "[stages.double]",
-        "[stages.side]\nuses = \"hp-test-map\"\ninputs = { episodes = \"inputs.raw\" }\nparams = { factor = 3 }\n\n[stages.double]",
-    ));
+    case.manifest(&chain_with_side_branch());
     let out = case
         .pipeline(&["run", "--dry-run", "--jobs", "1"])
         .ok()
