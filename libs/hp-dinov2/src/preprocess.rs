@@ -75,6 +75,7 @@ pub fn resize_bilinear_aa(
 /// JPEGs stored with the authors' R/B swap.
 pub fn u8_hwc_to_chw(img: &[u8], h: usize, w: usize, bgr: bool) -> Vec<f32> {
     let n = h * w;
+    assert_eq!(img.len(), 3 * n, "u8_hwc_to_chw: input size");
     let mut out = vec![0.0f32; 3 * n];
     let (p0, rest) = out.split_at_mut(n);
     let (p1, p2) = rest.split_at_mut(n);
