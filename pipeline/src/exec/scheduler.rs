@@ -3,7 +3,7 @@
 //! `--jobs` worker threads, each driving one child process.
 
 use std::cmp::Reverse;
-use std::collections::{BTreeMap, BinaryHeap};
+use std::collections::{BTreeMap, BTreeSet, BinaryHeap};
 use std::sync::{Arc, Mutex, mpsc};
 use std::time::Instant;
 
@@ -89,8 +89,8 @@ type Rank = (u32, Reverse<u64>);
 /// here, not in the workers' channel: a task that becomes ready later but ranks higher
 /// (in the demo, `shard` once `augment` is done) goes to the next idle worker ahead of
 /// them, where in the channel it queued behind every side-branch task prepared before it
-/// (measured: `train` started 45 s late on the 2-core demo, and the run ended with one
-/// core idle for 40 s).
+/// (measured on the 2-core demo: `train` started at 75 s instead of ~25 s, and the run
+/// ended with one core idle for 40 s).
 struct Pending {
     items: Vec<(Rank, WorkItem)>,
 }
@@ -247,9 +247,10 @@ impl Scheduler<'_> {
     /// self-scheduling: a few ready episodes still spread over the cores, and the last
     /// ones of a stage do not end up in one process while the other workers idle:
     /// measured on the 2-core demo, `export-ph2d`'s 9 episodes in one process ran alone
-    /// for the last 35 s); anything else goes alone. On Slurm the size is `[slurm] batch` (default 16; 1: one
-    /// job per task), and the batches are full ones: a job's start costs far more than a
-    /// local process's, and the cluster, not this machine's cores, runs them side by side.
+    /// for the last 35 s); anything else goes alone. On Slurm the size is `[slurm] batch`
+    /// (default 16; 1: one job per task), and the batches are full ones: a job's start
+    /// costs far more than a local process's, and the cluster, not this machine's cores,
+    /// runs them side by side.
     fn take_batch(&self, pending: &mut Pending, jobs: usize) -> Option<Vec<WorkItem>> {
         let (best, _) = pending
             .items
@@ -280,16 +281,14 @@ impl Scheduler<'_> {
             n.div_ceil(batch).max(jobs.min(n)).max(1)
         };
         let size = n.div_ceil(groups);
-        let mut take: Vec<usize> = mine.iter().take(size).map(|&(_, i)| i).collect();
-        let order: BTreeMap<usize, usize> = take.iter().enumerate().map(|(k, &i)| (i, k)).collect();
-        // Remove from the back so the indices stay valid, then put them in rank order.
-        take.sort_unstable_by(|a, b| b.cmp(a));
-        let mut out: Vec<(usize, WorkItem)> = take
+        let chosen: BTreeSet<usize> = mine.iter().take(size).map(|&(_, i)| i).collect();
+        let (mut out, rest): (Vec<_>, Vec<_>) = std::mem::take(&mut pending.items)
             .into_iter()
-            .map(|i| (order[&i], pending.items.swap_remove(i).1))
-            .collect();
-        out.sort_by_key(|(k, _)| *k);
-        Some(out.into_iter().map(|(_, it)| it).collect())
+            .enumerate()
+            .partition(|(i, _)| chosen.contains(i));
+        pending.items = rest.into_iter().map(|(_, x)| x).collect();
+        out.sort_by_key(|(_, (r, _))| Reverse(*r));
+        Some(out.into_iter().map(|(_, (_, it))| it).collect())
     }
 
     /// Episodes per process of a map stage whose own size is `stage_batch`: on Slurm,

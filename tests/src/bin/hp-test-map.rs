@@ -12,6 +12,9 @@
 use std::fmt::Write as _;
 use std::process::ExitCode;
 
+#[path = "../shared/order_log.rs"]
+mod order_log;
+
 use hp_core::stage::stage_main;
 use hp_core::{ParamType, PortKind, StageDescription, StageError, StageKind};
 use serde_json::json;
@@ -49,7 +52,7 @@ fn main() -> ExitCode {
         "sleep per episode (tests)",
     );
     stage_main(desc, |job, report| {
-        log_start(job)?;
+        order_log::log_start(job)?;
         let ep = job.episode_input("episodes")?;
         let factor = job.param_f64("factor")?;
         let offset = job.param_f64("offset")?;
@@ -109,23 +112,4 @@ fn main() -> ExitCode {
             .map_err(|e| StageError::io(dir, e))?;
         Ok(())
     })
-}
-
-/// `<instance>/<episode>` appended to `HP_TEST_ORDER_FILE`, where it is set.
-fn log_start(job: &hp_core::Job) -> Result<(), StageError> {
-    use std::io::Write as _;
-    let Some(path) = std::env::var_os("HP_TEST_ORDER_FILE") else {
-        return Ok(());
-    };
-    let line = format!(
-        "{}/{}\n",
-        job.instance,
-        job.episode.as_deref().unwrap_or("-")
-    );
-    std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&path)
-        .and_then(|mut f| f.write_all(line.as_bytes()))
-        .map_err(|e| StageError::io(std::path::Path::new(&path), e))
 }

@@ -3,6 +3,9 @@
 use std::collections::BTreeMap;
 use std::process::ExitCode;
 
+#[path = "../shared/order_log.rs"]
+mod order_log;
+
 use hp_core::stage::stage_main;
 use hp_core::{ParamType, PortKind, StageDescription, StageError, StageKind};
 use serde_json::json;
@@ -28,7 +31,7 @@ fn main() -> ExitCode {
     )
     .param("sleep_ms", ParamType::Int, Some(json!(0)), "sleep (tests)");
     stage_main(desc, |job, report| {
-        log_start(job)?;
+        order_log::log_start(job)?;
         let sleep = job.param_i64("sleep_ms")?;
         if sleep > 0 {
             std::thread::sleep(std::time::Duration::from_millis(sleep as u64));
@@ -66,18 +69,4 @@ fn main() -> ExitCode {
             .map_err(|e| StageError::io(dir, e))?;
         Ok(())
     })
-}
-
-/// `<instance>` appended to `HP_TEST_ORDER_FILE`, where it is set (as `hp-test-map`).
-fn log_start(job: &hp_core::Job) -> Result<(), StageError> {
-    use std::io::Write as _;
-    let Some(path) = std::env::var_os("HP_TEST_ORDER_FILE") else {
-        return Ok(());
-    };
-    std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&path)
-        .and_then(|mut f| f.write_all(format!("{}\n", job.instance).as_bytes()))
-        .map_err(|e| StageError::io(std::path::Path::new(&path), e))
 }
