@@ -337,6 +337,20 @@ mod tests {
     }
 
     #[test]
+    fn a_file_that_is_no_video_is_an_error_with_ffmpegs_words() {
+        // ffmpeg (a dependency of every run) reads it and decodes no frame: the error says
+        // so and carries what ffmpeg said, instead of an empty stream.
+        let path =
+            std::env::temp_dir().join(format!("hp-capture-novideo-{}.mp4", std::process::id()));
+        std::fs::write(&path, b"not a video at all").unwrap();
+        let got = Frames::open(&path).map(|_| ());
+        std::fs::remove_file(&path).unwrap();
+        let e = got.expect_err("no frame");
+        assert!(e.starts_with("ffmpeg decodes no frame: "), "{e}");
+        assert!(!e.ends_with("no error output"), "ffmpeg's own words: {e}");
+    }
+
+    #[test]
     fn the_zed_frame_crops_160_px_and_splits_halves() {
         let (w, h) = (2560, 720);
         let mut img = vec![0u8; w * h * 3];
