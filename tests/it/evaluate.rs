@@ -424,8 +424,17 @@ fn closed_loop_rollouts_are_scored_per_axis() {
         "the demo's evaluate has closed loops"
     );
     case.manifest(&demo);
-    let r = case.pipeline(&["run", "evaluate"]);
-    assert_eq!(r.code, 0, "{}", r.stderr);
+    // One thread: the test episodes one after another.
+    let with_threads = |n: &str, args: &[&str]| {
+        let o = case
+            .command(args)
+            .env("RAYON_NUM_THREADS", n)
+            .output()
+            .unwrap();
+        let r = crate::support::Run::from(o);
+        assert_eq!(r.code, 0, "{}", r.stderr);
+    };
+    with_threads("1", &["run", "evaluate"]);
     let out = case.dir.join("build/out/evaluate/report");
     let m: J =
         serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
@@ -535,11 +544,32 @@ fn closed_loop_rollouts_are_scored_per_axis() {
         1,
         "the per-task table"
     );
-    // The same rollouts again: identical.
-    let before = std::fs::read(out.join("metrics.json")).unwrap();
-    let r = case.pipeline(&["run", "evaluate", "--force"]);
-    assert_eq!(r.code, 0, "{}", r.stderr);
-    assert_eq!(std::fs::read(out.join("metrics.json")).unwrap(), before);
+    // The same rollouts again, on two threads (the episodes side by side): identical,
+    // every file.
+    let files = || -> Vec<(String, Vec<u8>)> {
+        let mut v: Vec<_> = std::fs::read_dir(&out)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .map(|p| {
+                let name = p.file_name().unwrap().to_string_lossy().to_string();
+                (name, std::fs::read(&p).unwrap())
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    let before = files();
+    assert!(
+        before.len() >= 6,
+        "{:?}",
+        before.iter().map(|f| &f.0).collect::<Vec<_>>()
+    );
+    with_threads("2", &["run", "evaluate", "--force"]);
+    let after = files();
+    assert_eq!(before.len(), after.len());
+    for (b, a) in before.iter().zip(&after) {
+        assert!(b == a, "{}: the same bytes at one and two threads", b.0);
+    }
     // The recorded rollouts (the episodes whose chunks are kept, every model) drawn by
     // `visualize`: the robot every step and the final state (steps + 1), head-camera
     // images, the outcome of the metrics' row.

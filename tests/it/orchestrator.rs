@@ -55,6 +55,39 @@ fn a_second_identical_run_does_no_stage_work() {
 }
 
 #[test]
+fn a_process_that_runs_alone_gets_every_core() {
+    // One episode at `--jobs 4`: each stage's one task starts with nothing else running,
+    // prepared or ready, so nothing can run beside it until it ends: every core, not
+    // a fourth of them.
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as u64;
+    assert!(
+        cores >= 2,
+        "this test needs two cores to tell a share from all"
+    );
+    let case = Case::new("alone");
+    case.episodes(1);
+    case.manifest(CHAIN);
+    case.pipeline(&["run", "--jobs", "4"]).ok();
+    let r = case.report();
+    assert_eq!(r.0["stages"][0]["counters"]["rayon_threads"], cores);
+    // Five episodes at `--jobs 4` on the same cores: the first ones start beside each
+    // other with their share (a fourth of the cores, at least one).
+    let case = Case::new("alone-not");
+    case.episodes(5);
+    case.manifest(CHAIN);
+    case.pipeline(&["run", "--jobs", "4"]).ok();
+    let r = case.report();
+    let share = (cores / 4).max(1);
+    let got = r.0["stages"][0]["counters"]["rayon_threads"]
+        .as_u64()
+        .unwrap();
+    assert!(
+        got < 5 * cores && got >= 5 * share,
+        "{got}: 5 tasks, share {share}"
+    );
+}
+
+#[test]
 fn changing_one_episode_reruns_only_its_map_work_and_the_reductions() {
     let case = Case::new("one-episode");
     case.episodes(6);

@@ -78,9 +78,19 @@ const SHORT: &str =
 
 #[test]
 fn training_is_deterministic_and_resumes_after_kill_9() {
+    // The thread budget (`RAYON_NUM_THREADS`: candle's matrix products, JPEG decoding)
+    // changes no byte: one thread here, two for the second build.
+    let run_with_threads = |case: &Case, n: &str| {
+        let o = case
+            .command(&["run"])
+            .env("RAYON_NUM_THREADS", n)
+            .output()
+            .unwrap();
+        crate::support::Run::from(o).ok();
+    };
     let a = Case::new("train-a");
     manifest(&a, &ph2d_inputs(), SHORT);
-    a.pipeline(&["run"]).ok();
+    run_with_threads(&a, "1");
     let ckpt = "build/out/train/checkpoint";
     for f in [
         "model.safetensors",
@@ -130,10 +140,10 @@ fn training_is_deterministic_and_resumes_after_kill_9() {
                     .all(|v| v.as_f64().is_some_and(f64::is_finite))
         }));
     }
-    // A fresh build with the same seed: the same bytes.
+    // A fresh build with the same seed, on two threads: the same bytes.
     let b = Case::new("train-b");
     manifest(&b, &ph2d_inputs(), SHORT);
-    b.pipeline(&["run"]).ok();
+    run_with_threads(&b, "2");
     assert!(
         !a.read(&format!("{ckpt}/config.json"))
             .contains(&a.dir.display().to_string()),

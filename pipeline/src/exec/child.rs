@@ -18,7 +18,8 @@ use crate::store::{RunRecord, Store, TaskStatus};
 
 pub(super) struct WorkItem {
     pub task: usize,
-    /// CPU threads a stage may use (its share of the cores at `--jobs`).
+    /// CPU threads a stage may use (its share of the cores at `--jobs`; all of them for a
+    /// process that runs alone).
     pub threads: usize,
     pub key: Digest,
     pub binary: PathBuf,
@@ -491,7 +492,7 @@ fn spawn_cmd(
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         cmd.env("RAYON_NUM_THREADS", item.threads.to_string());
     }
-    super::stage_malloc_env(&mut cmd);
+    super::stage_env(&mut cmd);
     let status = cmd
         .status()
         .map_err(|e| format!("cannot start {}: {e}", item.binary.display()))?;

@@ -72,31 +72,40 @@ pub struct Outcome {
 /// Per raw input set, per episode: its digest, or why it cannot be read.
 pub(crate) type RawDigests = Vec<Vec<Result<Digest, String>>>;
 
-/// `lock_ahead`: the lock file, if its reading was started early
-/// ([`Store::read_lock_ahead`]).
-/// glibc malloc settings every stage process starts with, unless the user's
-/// environment sets them: allocations up to 8 MiB come from the heap rather than their
-/// own mappings, and up to 64 MiB of freed heap is kept rather than returned to the
-/// kernel. A stage process handles many episodes in turn, each with buffers of a few
-/// hundred KiB to a few MiB (a zstd context per Parquet column, HDF5 and frame
-/// buffers): with glibc's defaults they were unmapped or trimmed after every episode and
-/// faulted back in, zeroed, for the next (page faults were 15 % of `ingest-human`'s CPU
-/// time). Measured on 2,000 PH2D-sized episodes: ingest 6.7–7.4 s → 5.5–5.9 s, peak
-/// 18.3 → 19.3 MiB. The outputs do not depend on them; other C libraries ignore them.
-pub(crate) const STAGE_MALLOC_ENV: [(&str, &str); 2] = [
+/// Settings every stage process starts with, unless the user's environment sets them.
+/// The outputs depend on none of them.
+///
+/// glibc malloc: allocations up to 8 MiB come from the heap rather than their own
+/// mappings, and up to 64 MiB of freed heap is kept rather than returned to the kernel. A
+/// stage process handles many episodes in turn, each with buffers of a few hundred KiB
+/// to a few MiB (a zstd context per Parquet column, HDF5 and frame buffers): with glibc's
+/// defaults they were unmapped or trimmed after every episode and faulted back in,
+/// zeroed, for the next (page faults were 15 % of `ingest-human`'s CPU time). Measured on
+/// 2,000 PH2D-sized episodes: ingest 6.7–7.4 s → 5.5–5.9 s, peak 18.3 → 19.3 MiB. Other
+/// C libraries ignore them.
+///
+/// candle's element-wise thread pool: one thread (its matrix products still follow
+/// `RAYON_NUM_THREADS`). Its workers spin between operations, and the stages that use
+/// candle spread their work at a coarser grain (`train` builds batches on a loader thread
+/// of its own, `evaluate` runs test episodes side by side); with the pool at two threads
+/// beside `train`'s loader, the demo's training took 45 s instead of 22 s.
+pub(crate) const STAGE_ENV: [(&str, &str); 3] = [
     ("MALLOC_MMAP_THRESHOLD_", "8388608"),
     ("MALLOC_TRIM_THRESHOLD_", "67108864"),
+    ("CANDLE_NUM_THREADS", "1"),
 ];
 
-/// Set [`STAGE_MALLOC_ENV`] on a stage's command where the user's environment does not.
-pub(crate) fn stage_malloc_env(cmd: &mut std::process::Command) {
-    for (k, v) in STAGE_MALLOC_ENV {
+/// Set [`STAGE_ENV`] on a stage's command where the user's environment does not.
+pub(crate) fn stage_env(cmd: &mut std::process::Command) {
+    for (k, v) in STAGE_ENV {
         if std::env::var_os(k).is_none() {
             cmd.env(k, v);
         }
     }
 }
 
+/// Run the plan's selected tasks. `lock_ahead`: the lock file, if its reading was
+/// started early ([`Store::read_lock_ahead`]).
 pub fn execute(
     plan: &Plan,
     store: &Store,

@@ -80,6 +80,10 @@ impl Ready {
     fn peek_rank(&self) -> Option<Rank> {
         self.heap.peek().map(|&(h, s, _)| (h, s))
     }
+
+    fn is_empty(&self) -> bool {
+        self.heap.is_empty()
+    }
 }
 
 /// A task's place in the queue: its stage's height, then first ready first.
@@ -109,6 +113,7 @@ impl Scheduler<'_> {
             ready.push(t, self.tasks[t].stage);
         }
         let jobs = self.opts.jobs.max(1);
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         let (work_tx, work_rx) = mpsc::channel::<Vec<WorkItem>>();
         let work_rx = Arc::new(Mutex::new(work_rx));
         // One message per process: a batch's results arrive together, so the episodes it
@@ -196,8 +201,21 @@ impl Scheduler<'_> {
                 }
                 // Idle workers take the best-ranked work.
                 while processes < jobs
-                    && let Some(batch) = self.take_batch(&mut pending, jobs)
+                    && let Some(mut batch) = self.take_batch(&mut pending, jobs)
                 {
+                    // A process that starts with none running and nothing else prepared
+                    // or ready runs alone until it ends (only its results can make more
+                    // work ready): it gets every core, not its `--jobs` share. After one
+                    // new capture in the demo that is `train`, then `evaluate`.
+                    if self.opts.slurm.is_none()
+                        && processes == 0
+                        && pending.items.is_empty()
+                        && ready.is_empty()
+                    {
+                        for item in &mut batch {
+                            item.threads = item.threads.max(cores);
+                        }
+                    }
                     for item in &batch {
                         progress.started(&self.describe_task(item.task));
                     }

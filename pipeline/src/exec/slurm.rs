@@ -243,7 +243,7 @@ fn submit(
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         cmd.env("RAYON_NUM_THREADS", cpus.to_string());
     }
-    super::stage_malloc_env(&mut cmd);
+    super::stage_env(&mut cmd);
     let script = format!(
         "#!/bin/sh\nexec {} {} {}\n",
         sh_quote(&item.binary),

@@ -120,7 +120,7 @@ fn run(a: &RolloutArgs) -> Result<(), String> {
     }
     let lc = LoopConfig {
         margin: a.replan_margin,
-        camera,
+        camera: Some(camera),
         control: a.controller.clone(),
         ensemble_k: (a.temporal_ensemble > 0.0).then_some(a.temporal_ensemble),
     };

@@ -88,8 +88,8 @@ pub(crate) struct Rollout {
 pub(crate) struct LoopConfig {
     /// Replan every `chunk − margin` steps (without temporal ensembling).
     pub margin: usize,
-    /// The head camera's (width, height).
-    pub camera: (usize, usize),
+    /// The head camera's (width, height); `None`: each test episode's recorded image size.
+    pub camera: Option<(usize, usize)>,
     /// `authors` or `exact` (`hp_world::control::controller`).
     pub control: String,
     /// Temporal ensembling (ACT's): query the policy every step and act on the average of
@@ -113,6 +113,17 @@ pub(crate) struct Timing {
 }
 
 impl Timing {
+    /// Another episode's time added in.
+    pub fn add(&mut self, o: &Timing) {
+        self.render_s += o.render_s;
+        self.encode_s += o.encode_s;
+        self.predict_s += o.predict_s;
+        self.control_s += o.control_s;
+        self.sim_s += o.sim_s;
+        self.queries += o.queries;
+        self.steps += o.steps;
+    }
+
     pub fn json(&self) -> Value {
         serde_json::json!({"render_s": self.render_s, "encode_s": self.encode_s, "predict_s": self.predict_s,
             "controller_s": self.control_s, "simulator_s": self.sim_s,
@@ -163,7 +174,14 @@ pub(crate) fn rollout(
     let mut sim = Sim::new(kit, st.scene.clone(), cfg, &st.q0).map_err(|e| e.to_string())?;
     let limit = st.duration_s + LIMIT_TAIL_S;
     let head_rot6d: [f64; 6] = std::array::from_fn(|k| frames.first().map_or(0.0, |f| f.state[k]));
-    let (cw, ch) = lc.camera;
+    let (cw, ch) = match lc.camera {
+        Some(c) => c,
+        None => meta
+            .image_size
+            .map(|[w, h]| (w as usize, h as usize))
+            .filter(|&(w, h)| w > 0 && h > 0 && w <= 4096 && h <= 4096)
+            .ok_or("rollout_camera = recorded: the test episode records no image size")?,
+    };
     let cam = Camera::looking(
         cw,
         ch,

@@ -132,7 +132,7 @@ fn description() -> StageDescription {
         "rollout_camera",
         ParamType::String,
         Some(json!("640x480")),
-        "WxH of the head camera rendered for closed-loop rollouts (synth's robot_camera)",
+        "WxH of the head camera rendered for closed-loop rollouts (synth's robot_camera), or `recorded`: each test episode's own image size",
     )
     .param(
         "controller",
@@ -391,13 +391,19 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         .get("closed_loop")
         .and_then(Value::as_bool)
         .unwrap_or(false);
-    let camera = parse_wxh(
-        job.params
-            .get("rollout_camera")
-            .and_then(Value::as_str)
-            .unwrap_or("640x480"),
-    )
-    .ok_or_else(|| StageError::internal("parameter `rollout_camera`: want WxH, e.g. 640x480"))?;
+    let camera = match job
+        .params
+        .get("rollout_camera")
+        .and_then(Value::as_str)
+        .unwrap_or("640x480")
+    {
+        "recorded" => None,
+        wxh => Some(parse_wxh(wxh).ok_or_else(|| {
+            StageError::internal(
+                "parameter `rollout_camera`: want WxH (e.g. 640x480) or `recorded`",
+            )
+        })?),
+    };
     let control = job
         .params
         .get("controller")
@@ -468,167 +474,61 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             .map(|(_, id)| id.to_string())
             .collect()
     };
+    // Every embodiment's robot kit, built once (the rollouts share them).
+    if closed_loop {
+        for (e, meta) in &episodes {
+            if test_axis(meta).is_none() || kits.contains_key(&meta.embodiment) {
+                continue;
+            }
+            let k = hp_world::kit::kit(&meta.embodiment)
+                .map_err(|x| StageError::bad_input(&e.path, None, format!("closed_loop: {x}")))?;
+            kits.insert(meta.embodiment.clone(), k);
+        }
+    }
+    let ctx = EpisodeCtx {
+        models: &models,
+        truth: &truth,
+        scenes: &scenes,
+        kits: &kits,
+        lc: &lc,
+        traced: &traced,
+        closed_loop,
+        keep,
+        margin,
+        success_mm,
+    };
+    // The test episodes side by side on the stage's threads (`RAYON_NUM_THREADS`, which
+    // `pipeline` sets: all the cores when nothing else runs, as after a new capture), then
+    // merged in episode order: the outputs are the same bytes at any thread count, and
+    // the first failing episode in that order is the error.
+    let per_episode: Vec<Result<Option<EpisodeOut>, StageError>> = {
+        use rayon::prelude::*;
+        episodes
+            .par_iter()
+            .with_max_len(1)
+            .map(|(e, meta)| evaluate_episode(&ctx, e, meta))
+            .collect()
+    };
     let mut traces: Vec<table::RolloutTrace> = Vec::new();
-    for (e, meta) in episodes {
-        let split = meta.labels.split.clone().unwrap_or_default();
-        let Some(axis) = split
-            .strip_prefix("test_")
-            .and_then(|a| AXES.iter().position(|x| *x == a))
-        else {
+    for out in per_episode {
+        let Some(out) = out? else {
             skipped += 1;
             continue;
         };
-        let fp = e.path.join(hp_episode::FRAMES_FILE);
-        let frames = hp_episode::read_frames(&fp)
-            .map_err(|x| StageError::bad_input(&fp, None, x.to_string()))?;
-        if frames.is_empty() {
-            return Err(StageError::bad_input(&fp, None, "no frames"));
-        }
-        let actions: Vec<[f64; DIM]> = frames.iter().map(|f| f.action).collect();
-        let grasp = truth.get(&e.id);
-        // The image rows every checkpoint's replanning points need, read once.
-        let mut need: Vec<u32> = Vec::new();
-        for m in &models {
-            if matches!(m.kind, Kind::Checkpoint(..)) {
-                let every = m.chunk.saturating_sub(margin).max(1);
-                need.extend(
-                    (0..frames.len())
-                        .step_by(every)
-                        .filter_map(|t| frames[t].image),
-                );
-            }
-        }
-        need.sort_unstable();
-        need.dedup();
-        let jpegs = read_images(&e.path, &need)?;
-        let bgr = meta.image_channel_order == ChannelOrder::Bgr;
-        // Baselines normalize with the first checkpoint's statistics, where there is one.
-        let first_norm = models.iter().find_map(|m| match &m.kind {
-            Kind::Checkpoint(b) => Some(&b.0.norm),
-            _ => None,
-        });
-        if closed_loop {
-            let st = scenes.get(&e.id).ok_or_else(|| {
-                StageError::bad_input(
-                    &e.path,
-                    None,
-                    format!(
-                        "closed_loop: no scene for `{}` among the `truth` logs",
-                        e.id
-                    ),
-                )
-            })?;
-            if !kits.contains_key(&meta.embodiment) {
-                let k = hp_world::kit::kit(&meta.embodiment).map_err(|x| {
-                    StageError::bad_input(&e.path, None, format!("closed_loop: {x}"))
-                })?;
-                kits.insert(meta.embodiment.clone(), k);
-            }
-            let kit = &kits[&meta.embodiment];
-            for (k, m) in models.iter().enumerate() {
-                let mut trace = traced.contains(&e.id).then(closed::Trace::default);
-                let r =
-                    closed::rollout(m, kit, st, &frames, &meta, &lc, &mut timing, trace.as_mut())
-                        .map_err(|x| {
-                        StageError::bad_input(&e.path, None, format!("closed loop: {x}"))
-                    })?;
-                rollout_rows.push(closed::row(m, &e.id, AXES[axis], st, &r));
-                if let Some(t) = trace {
-                    traces.push(table::RolloutTrace {
-                        model: m.name.clone(),
-                        episode: e.id.clone(),
-                        outcome: r.outcome.name(),
-                        trace: t,
-                    });
-                }
-                report.count("rollouts", 1);
-                rollouts.push((k, axis, r));
-            }
-        }
-        let mut results = Vec::with_capacity(models.len());
-        for m in &models {
-            let every = m.chunk.saturating_sub(margin).max(1);
-            let mut chunks = Vec::new();
-            for t in (0..frames.len()).step_by(every) {
-                let chunk: Vec<[f64; DIM]> = match &m.kind {
-                    Kind::Oracle => (0..m.chunk)
-                        .map(|k| actions[(t + k).min(actions.len() - 1)])
-                        .collect(),
-                    Kind::Hold => vec![frames[0].state; m.chunk],
-                    Kind::Checkpoint(b) => {
-                        let (loaded, enc) = &**b;
-                        let Some(row) = frames[t].image else {
-                            return Err(StageError::bad_input(
-                                &fp,
-                                Some(t as u64),
-                                "a replanning frame without an image",
-                            ));
-                        };
-                        let (left, right) = &jpegs[&row];
-                        let maps = enc
-                            .maps_jpeg(&loaded.config.model, left, right.as_deref(), bgr)
-                            .map_err(|x| {
-                                StageError::bad_input(
-                                    e.path.join(hp_episode::IMAGES_FILE),
-                                    Some(t as u64),
-                                    x.to_string(),
-                                )
-                            })?;
-                        let p = loaded
-                            .predict(&maps, &frames[t].state, &meta.embodiment)
-                            .map_err(|x| {
-                                StageError::bad_input(
-                                    &e.path,
-                                    Some(t as u64),
-                                    format!("model `{}`: {x}", m.name),
-                                )
-                            })?;
-                        p.unified.iter().map(|u| to54(u)).collect()
-                    }
-                };
-                chunks.push((t, chunk));
-            }
-            let norm = match &m.kind {
-                Kind::Checkpoint(b) => Some(&b.0.norm),
-                _ => first_norm,
-            };
-            let group = match norm {
-                Some(n) => Some(n.group(&meta.embodiment).map_err(|x| {
-                    StageError::bad_input(&e.path, None, format!("model `{}`: {x}", m.name))
-                })?),
-                None => None,
-            };
-            let f = |a: &[f64; DIM]| -> Vec<f32> {
-                match (norm, group) {
-                    (Some(n), Some(g)) => n.normalize(&g.action, a),
-                    _ => Vec::new(),
-                }
-            };
-            let normalize: Option<metrics::Normalize<'_>> = group
-                .is_some()
-                .then_some(&f as &dyn Fn(&[f64; DIM]) -> Vec<f32>);
-            results.push(score(&actions, &chunks, normalize, grasp, success_mm));
-            if keep > 0 {
-                let key = chunk_key(&e.id);
-                let slot = kept.entry((key, e.id.clone())).or_default();
-                slot.extend(chunks.into_iter().map(|(t, c)| (m.name.clone(), t, c)));
-            }
+        timing.add(&out.timing);
+        rollout_rows.extend(out.rollout_rows);
+        traces.extend(out.traces);
+        report.count("rollouts", out.rollouts.len() as u64);
+        rollouts.extend(out.rollouts);
+        if let Some((key, chunks)) = out.kept {
+            kept.entry(key).or_default().extend(chunks);
         }
         while kept.len() > keep {
             kept.pop_last();
         }
-        for (k, m) in results.into_iter().enumerate() {
-            report.count("predictions", m.points);
-            rows.push(Row {
-                model: k,
-                episode: e.id.clone(),
-                axis,
-                task: meta.task.clone().or_else(|| meta.labels.task.clone()),
-                background: meta.labels.background.clone(),
-                object: meta.labels.object.clone(),
-                placement: meta.labels.placement,
-                m,
-            });
+        for row in out.rows {
+            report.count("predictions", row.m.points);
+            rows.push(row);
         }
         report.count("episodes", 1);
     }
@@ -689,6 +589,215 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     std::fs::write(&p, html::report_html(&metrics, &names, &pct, &num))
         .map_err(|x| StageError::io(&p, x))?;
     Ok(())
+}
+
+/// The axis of a test episode (`split = test_<axis>`), `None` for any other.
+fn test_axis(meta: &EpisodeMeta) -> Option<usize> {
+    meta.labels
+        .split
+        .as_deref()
+        .and_then(|s| s.strip_prefix("test_"))
+        .and_then(|a| AXES.iter().position(|x| *x == a))
+}
+
+/// What every episode's evaluation reads.
+struct EpisodeCtx<'a> {
+    models: &'a [Model],
+    truth: &'a BTreeMap<String, Grasp>,
+    scenes: &'a BTreeMap<String, closed::SceneTruth>,
+    kits: &'a BTreeMap<String, hp_world::kit::Kit>,
+    lc: &'a closed::LoopConfig,
+    traced: &'a std::collections::BTreeSet<String>,
+    closed_loop: bool,
+    keep: usize,
+    margin: usize,
+    success_mm: f64,
+}
+
+/// An episode's predicted chunks: (model, frame, chunk).
+type ModelChunks = Vec<(String, usize, Vec<[f64; DIM]>)>;
+
+/// One test episode's share of the outputs, merged in episode order.
+struct EpisodeOut {
+    rows: Vec<Row>,
+    rollout_rows: Vec<Value>,
+    rollouts: Vec<(usize, usize, closed::Rollout)>,
+    traces: Vec<table::RolloutTrace>,
+    /// Its predicted chunks under its sample key (when `record_chunks` keeps any).
+    kept: Option<((u64, String), ModelChunks)>,
+    timing: closed::Timing,
+}
+
+/// One episode: every model's rollout (closed loop) and its offline predictions scored.
+/// `None`: not a test episode.
+fn evaluate_episode(
+    ctx: &EpisodeCtx<'_>,
+    e: &EpisodeInput,
+    meta: &EpisodeMeta,
+) -> Result<Option<EpisodeOut>, StageError> {
+    let Some(axis) = test_axis(meta) else {
+        return Ok(None);
+    };
+    let models = ctx.models;
+    let margin = ctx.margin;
+    let mut out = EpisodeOut {
+        rows: Vec::new(),
+        rollout_rows: Vec::new(),
+        rollouts: Vec::new(),
+        traces: Vec::new(),
+        kept: None,
+        timing: closed::Timing::default(),
+    };
+    let fp = e.path.join(hp_episode::FRAMES_FILE);
+    let frames = hp_episode::read_frames(&fp)
+        .map_err(|x| StageError::bad_input(&fp, None, x.to_string()))?;
+    if frames.is_empty() {
+        return Err(StageError::bad_input(&fp, None, "no frames"));
+    }
+    let actions: Vec<[f64; DIM]> = frames.iter().map(|f| f.action).collect();
+    let grasp = ctx.truth.get(&e.id);
+    // The image rows every checkpoint's replanning points need, read once.
+    let mut need: Vec<u32> = Vec::new();
+    for m in models {
+        if matches!(m.kind, Kind::Checkpoint(..)) {
+            let every = m.chunk.saturating_sub(margin).max(1);
+            need.extend(
+                (0..frames.len())
+                    .step_by(every)
+                    .filter_map(|t| frames[t].image),
+            );
+        }
+    }
+    need.sort_unstable();
+    need.dedup();
+    let jpegs = read_images(&e.path, &need)?;
+    let bgr = meta.image_channel_order == ChannelOrder::Bgr;
+    // Baselines normalize with the first checkpoint's statistics, where there is one.
+    let first_norm = models.iter().find_map(|m| match &m.kind {
+        Kind::Checkpoint(b) => Some(&b.0.norm),
+        _ => None,
+    });
+    if ctx.closed_loop {
+        let st = ctx.scenes.get(&e.id).ok_or_else(|| {
+            StageError::bad_input(
+                &e.path,
+                None,
+                format!(
+                    "closed_loop: no scene for `{}` among the `truth` logs",
+                    e.id
+                ),
+            )
+        })?;
+        let kit = ctx.kits.get(&meta.embodiment).ok_or_else(|| {
+            StageError::internal(format!("no robot kit for `{}`", meta.embodiment))
+        })?;
+        for (k, m) in models.iter().enumerate() {
+            let mut trace = ctx.traced.contains(&e.id).then(closed::Trace::default);
+            let r = closed::rollout(
+                m,
+                kit,
+                st,
+                &frames,
+                meta,
+                ctx.lc,
+                &mut out.timing,
+                trace.as_mut(),
+            )
+            .map_err(|x| StageError::bad_input(&e.path, None, format!("closed loop: {x}")))?;
+            out.rollout_rows
+                .push(closed::row(m, &e.id, AXES[axis], st, &r));
+            if let Some(t) = trace {
+                out.traces.push(table::RolloutTrace {
+                    model: m.name.clone(),
+                    episode: e.id.clone(),
+                    outcome: r.outcome.name(),
+                    trace: t,
+                });
+            }
+            out.rollouts.push((k, axis, r));
+        }
+    }
+    let mut kept_chunks = Vec::new();
+    for (k, m) in models.iter().enumerate() {
+        let every = m.chunk.saturating_sub(margin).max(1);
+        let mut chunks = Vec::new();
+        for t in (0..frames.len()).step_by(every) {
+            let chunk: Vec<[f64; DIM]> = match &m.kind {
+                Kind::Oracle => (0..m.chunk)
+                    .map(|k| actions[(t + k).min(actions.len() - 1)])
+                    .collect(),
+                Kind::Hold => vec![frames[0].state; m.chunk],
+                Kind::Checkpoint(b) => {
+                    let (loaded, enc) = &**b;
+                    let Some(row) = frames[t].image else {
+                        return Err(StageError::bad_input(
+                            &fp,
+                            Some(t as u64),
+                            "a replanning frame without an image",
+                        ));
+                    };
+                    let (left, right) = &jpegs[&row];
+                    let maps = enc
+                        .maps_jpeg(&loaded.config.model, left, right.as_deref(), bgr)
+                        .map_err(|x| {
+                            StageError::bad_input(
+                                e.path.join(hp_episode::IMAGES_FILE),
+                                Some(t as u64),
+                                x.to_string(),
+                            )
+                        })?;
+                    let p = loaded
+                        .predict(&maps, &frames[t].state, &meta.embodiment)
+                        .map_err(|x| {
+                            StageError::bad_input(
+                                &e.path,
+                                Some(t as u64),
+                                format!("model `{}`: {x}", m.name),
+                            )
+                        })?;
+                    p.unified.iter().map(|u| to54(u)).collect()
+                }
+            };
+            chunks.push((t, chunk));
+        }
+        let norm = match &m.kind {
+            Kind::Checkpoint(b) => Some(&b.0.norm),
+            _ => first_norm,
+        };
+        let group = match norm {
+            Some(n) => Some(n.group(&meta.embodiment).map_err(|x| {
+                StageError::bad_input(&e.path, None, format!("model `{}`: {x}", m.name))
+            })?),
+            None => None,
+        };
+        let f = |a: &[f64; DIM]| -> Vec<f32> {
+            match (norm, group) {
+                (Some(n), Some(g)) => n.normalize(&g.action, a),
+                _ => Vec::new(),
+            }
+        };
+        let normalize: Option<metrics::Normalize<'_>> = group
+            .is_some()
+            .then_some(&f as &dyn Fn(&[f64; DIM]) -> Vec<f32>);
+        let scored = score(&actions, &chunks, normalize, grasp, ctx.success_mm);
+        if ctx.keep > 0 {
+            kept_chunks.extend(chunks.into_iter().map(|(t, c)| (m.name.clone(), t, c)));
+        }
+        out.rows.push(Row {
+            model: k,
+            episode: e.id.clone(),
+            axis,
+            task: meta.task.clone().or_else(|| meta.labels.task.clone()),
+            background: meta.labels.background.clone(),
+            object: meta.labels.object.clone(),
+            placement: meta.labels.placement,
+            m: scored,
+        });
+    }
+    if ctx.keep > 0 {
+        out.kept = Some(((chunk_key(&e.id), e.id.clone()), kept_chunks));
+    }
+    Ok(Some(out))
 }
 
 fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {

@@ -462,19 +462,25 @@ fn scalar(t: &Tensor) -> Result<f64, StageError> {
         .map_err(StageError::from_error)
 }
 
-/// Validation: masked L1 of the z = 0 prediction on fixed windows.
-fn validate(
+/// The validation batches: the fixed windows, `batch` at a time.
+fn build_val(
     store: &mut Store,
     enc: &mut Encoder,
     s: &Settings,
-    policy: &Policy,
     windows: &[Draw],
     device: &Device,
-) -> Result<f64, StageError> {
+) -> Result<Vec<(Batch, usize)>, StageError> {
+    windows
+        .chunks(s.batch as usize)
+        .map(|chunk| Ok((build(store, enc, s, chunk, 0, false, device)?, chunk.len())))
+        .collect()
+}
+
+/// Validation: masked L1 of the z = 0 prediction on the fixed windows' batches.
+fn validate(s: &Settings, policy: &Policy, batches: &[(Batch, usize)]) -> Result<f64, StageError> {
     let mut total = 0.0;
     let mut n = 0usize;
-    for chunk in windows.chunks(s.batch as usize) {
-        let bt = build(store, enc, s, chunk, 0, false, device)?;
+    for (bt, len) in batches {
         let out = policy
             .forward(
                 &Inputs {
@@ -487,10 +493,76 @@ fn validate(
             .map_err(StageError::from_error)?;
         let l = Loss::compute(&s.model, &out, &bt.actions, &bt.is_pad)
             .map_err(StageError::from_error)?;
-        total += scalar(&l.l1)? * chunk.len() as f64;
-        n += chunk.len();
+        total += scalar(&l.l1)? * *len as f64;
+        n += len;
     }
     Ok(total / n.max(1) as f64)
+}
+
+/// What the training loop consumes, in its order: the validation batches (before the
+/// first step, every `val_every` steps and after the last) and each step's batch.
+enum Built {
+    Val(Vec<(Batch, usize)>),
+    Step(Batch),
+}
+
+/// Whether validation follows step `done` (counted from 1).
+fn val_due(s: &Settings, done: u64) -> bool {
+    done.is_multiple_of(s.val_every) || done == s.steps
+}
+
+/// The loop's batches from step `from` on, in the order it consumes them (`None`: the
+/// validation set).
+fn schedule(s: &Settings, from: u64, has_val: bool) -> Vec<Option<u64>> {
+    let mut out = Vec::new();
+    if from == 0 && has_val {
+        out.push(None);
+    }
+    for step in from..s.steps {
+        out.push(Some(step));
+        let done = step + 1;
+        if has_val && val_due(s, done) {
+            out.push(None);
+        }
+    }
+    out
+}
+
+/// Every batch of `schedule` built in turn and handed to `sink`; `false` from the sink
+/// stops (it failed, or it stopped consuming).
+#[allow(clippy::too_many_arguments)]
+fn produce(
+    store: &mut Store,
+    enc: &mut Encoder,
+    s: &Settings,
+    plan: &[Option<u64>],
+    sampler: &Sampler,
+    train_eps: &[usize],
+    val_windows: &[Draw],
+    device: &Device,
+    mut sink: impl FnMut(Result<Built, StageError>) -> bool,
+) {
+    for w in plan {
+        let built = match *w {
+            None => build_val(store, enc, s, val_windows, device).map(Built::Val),
+            Some(step) => {
+                let draws: Vec<Draw> = (0..s.batch)
+                    .map(|b| {
+                        let d = sampler.draw(step, b);
+                        Draw {
+                            episode: train_eps[d.episode],
+                            start: d.start,
+                        }
+                    })
+                    .collect();
+                build(store, enc, s, &draws, step, true, device).map(Built::Step)
+            }
+        };
+        let failed = built.is_err();
+        if !sink(built) || failed {
+            return;
+        }
+    }
 }
 
 /// What a checkpoint in the scratch folder records besides the tensors.
@@ -569,6 +641,79 @@ fn device_of(name: &str) -> Result<Device, StageError> {
             "parameter `device`: {name}: {e} (CUDA needs `cargo build --features cuda` and a GPU)"
         ))
     })
+}
+
+/// The optimizer's side of the loop: one step per step batch, the validation loss per
+/// validation set, the log and the resumable checkpoints.
+struct Trainer<'a> {
+    s: &'a Settings,
+    policy: &'a Policy,
+    opt: &'a mut AdamW,
+    progress: &'a mut Progress,
+    scratch: Option<&'a Path>,
+    has_val: bool,
+    /// A checkpoint is due once the validation after this step is logged (a resumed run
+    /// starts after it).
+    save_due: bool,
+}
+
+impl Trainer<'_> {
+    fn consume(&mut self, b: Built) -> Result<(), StageError> {
+        let s = self.s;
+        let bt = match b {
+            Built::Val(batches) => {
+                let v = validate(s, self.policy, &batches)?;
+                let step = self.progress.step;
+                if step > 0 {
+                    tracing::info!("step {step}: validation L1 {v:.5}");
+                }
+                self.progress.log.push(json!({"step": step, "val_l1": v}));
+                if self.save_due {
+                    self.save_due = false;
+                    self.save()?;
+                }
+                return Ok(());
+            }
+            Built::Step(bt) => bt,
+        };
+        let step = self.progress.step;
+        let inputs = Inputs {
+            features: &bt.features,
+            qpos: &bt.qpos,
+            target: Some(Target {
+                actions: &bt.actions,
+                is_pad: &bt.is_pad,
+                eps: &bt.eps,
+            }),
+        };
+        let mut drop = Dropout::train(s.model.dropout, s.seed, step);
+        let loss = hp_policy::train_step(self.policy, self.opt, &inputs, &mut drop)
+            .map_err(StageError::from_error)?;
+        self.progress.step += 1;
+        let done = self.progress.step;
+        if done.is_multiple_of(s.log_every) || done == s.steps {
+            let entry = json!({"step": done, "loss": scalar(&loss.total)?, "l1": scalar(&loss.l1)?,
+                "kl": scalar(&loss.kl)?, "eef": scalar(&loss.eef)?});
+            tracing::info!("{entry}");
+            self.progress.log.push(entry);
+        }
+        if self.scratch.is_some() && done.is_multiple_of(s.ckpt_every) && done < s.steps {
+            let val_next = self.has_val && val_due(s, done);
+            if val_next {
+                self.save_due = true;
+            } else {
+                self.save()?;
+            }
+        }
+        Ok(())
+    }
+
+    fn save(&self) -> Result<(), StageError> {
+        match self.scratch {
+            Some(dir) => save_progress(dir, &self.policy.params, self.opt, self.progress),
+            None => Ok(()),
+        }
+    }
 }
 
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
@@ -724,10 +869,6 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             })
             .collect()
     };
-    let to_index = |d: Draw| Draw {
-        episode: train_eps[d.episode],
-        start: d.start,
-    };
     let mut store = Store::new(
         index,
         (job.param_f64("episode_cache_mb")?.max(0.0) * 1e6) as usize,
@@ -773,47 +914,56 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         ),
     };
     let policy = Policy::new(model.clone(), params).map_err(StageError::from_error)?;
-    if progress.step == 0 && !val_windows.is_empty() {
-        let v = validate(&mut store, &mut enc, &s, &policy, &val_windows, &device)?;
-        progress.log.push(json!({"step": 0, "val_l1": v}));
-    }
-    while progress.step < s.steps {
-        let step = progress.step;
-        let draws: Vec<Draw> = (0..s.batch)
-            .map(|b| to_index(sampler.draw(step, b)))
-            .collect();
-        let bt = build(&mut store, &mut enc, &s, &draws, step, true, &device)?;
-        let inputs = Inputs {
-            features: &bt.features,
-            qpos: &bt.qpos,
-            target: Some(Target {
-                actions: &bt.actions,
-                is_pad: &bt.is_pad,
-                eps: &bt.eps,
-            }),
-        };
-        let mut drop = Dropout::train(model.dropout, s.seed, step);
-        let loss = hp_policy::train_step(&policy, &mut opt, &inputs, &mut drop)
-            .map_err(StageError::from_error)?;
-        progress.step += 1;
-        let done = progress.step;
-        if done % s.log_every == 0 || done == s.steps {
-            let entry = json!({"step": done, "loss": scalar(&loss.total)?, "l1": scalar(&loss.l1)?,
-                "kl": scalar(&loss.kl)?, "eef": scalar(&loss.eef)?});
-            tracing::info!("{entry}");
-            progress.log.push(entry);
+    // Batches are built (shard reads, JPEG decoding, the frozen encoder) on a thread of
+    // their own, at most two ahead of the optimizer: a data loader with one worker, as
+    // PyTorch's `DataLoader(num_workers=1)`. It does about a third of the work, beside the
+    // stage's thread budget, and waits whenever it is ahead. Every draw is keyed by its
+    // step, so the batches, and the checkpoint, are those of building each batch just
+    // before its step (measured: the same bytes as that order's build of stop 39).
+    let plan = schedule(&s, progress.step, !val_windows.is_empty());
+    let mut trainer = Trainer {
+        s: &s,
+        policy: &policy,
+        opt: &mut opt,
+        progress: &mut progress,
+        scratch: scratch.as_deref(),
+        has_val: !val_windows.is_empty(),
+        save_due: false,
+    };
+    let mut failure: Option<StageError> = None;
+    std::thread::scope(|scope| {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Built, StageError>>(2);
+        let (store, enc, plan) = (&mut store, &mut enc, &plan);
+        let (sampler, train_eps, val_windows) = (&sampler, &train_eps, &val_windows);
+        let (s, device) = (&s, &device);
+        scope.spawn(move || {
+            produce(
+                store,
+                enc,
+                s,
+                plan,
+                sampler,
+                train_eps,
+                val_windows,
+                device,
+                |b| tx.send(b).is_ok(),
+            )
+        });
+        for _ in 0..plan.len() {
+            let next = rx
+                .recv()
+                .map_err(|_| StageError::internal("the batch thread stopped"))
+                .and_then(|b| b);
+            if let Err(e) = next.and_then(|b| trainer.consume(b)) {
+                failure = Some(e);
+                break;
+            }
         }
-        if (done % s.val_every == 0 || done == s.steps) && !val_windows.is_empty() {
-            let v = validate(&mut store, &mut enc, &s, &policy, &val_windows, &device)?;
-            tracing::info!("step {done}: validation L1 {v:.5}");
-            progress.log.push(json!({"step": done, "val_l1": v}));
-        }
-        if let Some(dir) = &scratch
-            && done % s.ckpt_every == 0
-            && done < s.steps
-        {
-            save_progress(dir, &policy.params, &opt, &progress)?;
-        }
+        // Dropping the receiver stops the builder at its next batch.
+        drop(rx);
+    });
+    if let Some(e) = failure {
+        return Err(e);
     }
     let out = job.output_dir("checkpoint")?;
     let digest_of = |p: &Path| -> Result<Value, StageError> {
