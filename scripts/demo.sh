@@ -22,9 +22,19 @@ cargo build --workspace --bins --locked
 t_build=$((SECONDS - t0))
 H=${1:-24}; R=${2:-8}; T=${3:-2}
 B=target/debug
+# The world's cameras at half the devices' size per axis: each human eye 640x360 (the
+# headset's 1280x720), the robot's head camera 320x240 (the H1's 640x480). What the model
+# sees is the same size either way (each eye cropped to 320x240 as the authors do, then
+# the policy's 112x154 input); the pixels decoded, piped, resized and re-encoded are a
+# quarter, and at the devices' sizes they were most of the pipeline's CPU time (ffmpeg
+# decoding and piping 2560x720 frames, JPEG re-encoding of 640x480 images; README).
+# DEMO_CAMERAS="--human-camera 1280x720 --robot-camera 640x480" makes the devices' sizes
+# (in a fresh data/synth: existing episodes are kept).
+read -r -a CAMERAS <<< "${DEMO_CAMERAS:---human-camera 640x360 --robot-camera 320x240}"
 echo "demo: the synthetic world ($H human, $R robot, $T test episodes per axis)" >&2
 t0=$SECONDS
-$B/synth generate --out data/synth --human "$H" --robot "$R" --test "$T" --skip-existing
+$B/synth generate --out data/synth --human "$H" --robot "$R" --test "$T" --skip-existing \
+  "${CAMERAS[@]}"
 bash scripts/tiny-dinov2.sh data/dinov2-tiny
 t_world=$((SECONDS - t0))
 P="$B/pipeline -m manifests/demo.toml"
@@ -36,7 +46,8 @@ t_run=$((SECONDS - t0)); t0=$SECONDS
 $P run                                   # nothing to do
 t_noop=$((SECONDS - t0))
 # One more robot capture arrives: only it is ingested.
-$B/synth generate --out data/synth --human "$H" --robot "$((R + 1))" --test "$T" --skip-existing
+$B/synth generate --out data/synth --human "$H" --robot "$((R + 1))" --test "$T" --skip-existing \
+  "${CAMERAS[@]}"
 t0=$SECONDS
 $P status | tail -3
 $P run
