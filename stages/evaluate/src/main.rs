@@ -454,25 +454,25 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             Ok((e, meta))
         })
         .collect::<Result<_, StageError>>()?;
-    // The recorded rollouts: those of the episodes whose chunks are kept (the same seeded
-    // sample: the `record_chunks` smallest keys among the test episodes).
-    let traced: std::collections::BTreeSet<String> = {
+    // The episodes whose predicted chunks are kept: a seeded sample, the `record_chunks`
+    // smallest keys among the test episodes (only they carry their chunks to the merge);
+    // with closed loops, their rollouts are recorded too.
+    let kept_ids: std::collections::BTreeSet<String> = {
         let mut keys: Vec<(u64, &str)> = episodes
             .iter()
-            .filter(|(_, m)| {
-                m.labels
-                    .split
-                    .as_deref()
-                    .and_then(|s| s.strip_prefix("test_"))
-                    .is_some_and(|a| AXES.contains(&a))
-            })
+            .filter(|(_, m)| test_axis(m).is_some())
             .map(|(e, _)| (chunk_key(&e.id), e.id.as_str()))
             .collect();
         keys.sort_unstable();
         keys.into_iter()
-            .take(if closed_loop { keep } else { 0 })
+            .take(keep)
             .map(|(_, id)| id.to_string())
             .collect()
+    };
+    let traced = if closed_loop {
+        kept_ids.clone()
+    } else {
+        Default::default()
     };
     // Every embodiment's robot kit, built once (the rollouts share them).
     if closed_loop {
@@ -492,8 +492,8 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         kits: &kits,
         lc: &lc,
         traced: &traced,
+        kept_ids: &kept_ids,
         closed_loop,
-        keep,
         margin,
         success_mm,
     };
@@ -608,8 +608,8 @@ struct EpisodeCtx<'a> {
     kits: &'a BTreeMap<String, hp_world::kit::Kit>,
     lc: &'a closed::LoopConfig,
     traced: &'a std::collections::BTreeSet<String>,
+    kept_ids: &'a std::collections::BTreeSet<String>,
     closed_loop: bool,
-    keep: usize,
     margin: usize,
     success_mm: f64,
 }
@@ -623,7 +623,7 @@ struct EpisodeOut {
     rollout_rows: Vec<Value>,
     rollouts: Vec<(usize, usize, closed::Rollout)>,
     traces: Vec<table::RolloutTrace>,
-    /// Its predicted chunks under its sample key (when `record_chunks` keeps any).
+    /// Its predicted chunks under its sample key, when it is one of the kept sample.
     kept: Option<((u64, String), ModelChunks)>,
     timing: closed::Timing,
 }
@@ -717,6 +717,7 @@ fn evaluate_episode(
             out.rollouts.push((k, axis, r));
         }
     }
+    let keep_chunks = ctx.kept_ids.contains(&e.id);
     let mut kept_chunks = Vec::new();
     for (k, m) in models.iter().enumerate() {
         let every = m.chunk.saturating_sub(margin).max(1);
@@ -780,7 +781,7 @@ fn evaluate_episode(
             .is_some()
             .then_some(&f as &dyn Fn(&[f64; DIM]) -> Vec<f32>);
         let scored = score(&actions, &chunks, normalize, grasp, ctx.success_mm);
-        if ctx.keep > 0 {
+        if keep_chunks {
             kept_chunks.extend(chunks.into_iter().map(|(t, c)| (m.name.clone(), t, c)));
         }
         out.rows.push(Row {
@@ -794,7 +795,7 @@ fn evaluate_episode(
             m: scored,
         });
     }
-    if ctx.keep > 0 {
+    if keep_chunks {
         out.kept = Some(((chunk_key(&e.id), e.id.clone()), kept_chunks));
     }
     Ok(Some(out))

@@ -915,7 +915,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     };
     let policy = Policy::new(model.clone(), params).map_err(StageError::from_error)?;
     // Batches are built (shard reads, JPEG decoding, the frozen encoder) on a thread of
-    // their own, at most two ahead of the optimizer: a data loader with one worker, as
+    // their own, at most two waiting for the optimizer: a data loader with one worker, as
     // PyTorch's `DataLoader(num_workers=1)`. It does about a third of the work, beside the
     // stage's thread budget, and waits whenever it is ahead. Every draw is keyed by its
     // step, so the batches, and the checkpoint, are those of building each batch just
