@@ -341,6 +341,55 @@ impl Rng {
 }
 
 #[test]
+fn fk_along_the_hand_paths_is_the_full_fk_bit_for_bit() {
+    // What the hand retargeter's inner loop computes (`link_poses_along` over the joints
+    // above the hand base and the tips) against every link's FK: the same bits.
+    let mut rng = Rng(7);
+    let mut checked = 0;
+    for kind in RobotKind::ALL {
+        let robot = Robot::new(kind).unwrap();
+        for side in Side::BOTH {
+            let base = robot.hand_base(side);
+            let tips: Vec<String> = (0..5).map(|k| robot.tip_frame(side, k)).collect();
+            let mut names: Vec<&str> = tips.iter().map(String::as_str).collect();
+            names.push(&base);
+            let Ok(joints) = robot.model.joints_above(&names) else {
+                // A robot without this hand: the retargeter refuses it too.
+                assert!(hp_core::hand::HandRetargeter::new(&robot, side).is_err());
+                continue;
+            };
+            assert!(
+                joints.len() * 2 < robot.model.joints.len(),
+                "{}: {} of {} joints",
+                kind.name(),
+                joints.len(),
+                robot.model.joints.len()
+            );
+            for _ in 0..20 {
+                let q = rng.config(&robot.model.limits);
+                let full = robot.model.link_poses(&q).unwrap();
+                let along = robot.model.link_poses_along(&q, &joints).unwrap();
+                for n in &names {
+                    let (a, b) = (
+                        robot.model.frame_pose(&full, n).unwrap(),
+                        robot.model.frame_pose(&along, n).unwrap(),
+                    );
+                    assert_eq!(a.translation_m, b.translation_m, "{n}");
+                    assert_eq!(a.rotation, b.rotation, "{n}");
+                    checked += 1;
+                }
+            }
+        }
+    }
+    assert!(checked >= 2 * 20 * 6, "{checked}");
+    let m = &Robot::new(RobotKind::ALL[0]).unwrap().model;
+    assert!(matches!(
+        m.joints_above(&["nope"]),
+        Err(KinError::UnknownFrame(f)) if f == "nope"
+    ));
+}
+
+#[test]
 fn ik_reaches_fk_targets_on_7_dof_arms() {
     let opts = IkOptions::default();
     for kind in [RobotKind::H1InspireHat, RobotKind::H1_2Inspire] {

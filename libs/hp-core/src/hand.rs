@@ -170,6 +170,8 @@ pub struct HandRetargeter {
     pub bounds: [(f64, f64); 6],
     base: String,
     tips: [String; 5],
+    /// The joints from the root to the hand base and the tips ([`Model::joints_above`]).
+    fk_joints: Vec<usize>,
 }
 
 type Vec6 = SVector<f64, 6>;
@@ -192,13 +194,18 @@ impl HandRetargeter {
             q_index[k] = i;
             bounds[k] = robot.model.limits[i];
         }
-        let tips = std::array::from_fn(|k| robot.tip_frame(side, k));
+        let tips: [String; 5] = std::array::from_fn(|k| robot.tip_frame(side, k));
+        let base = robot.hand_base(side);
+        let mut frames: Vec<&str> = tips.iter().map(String::as_str).collect();
+        frames.push(&base);
+        let fk_joints = robot.model.joints_above(&frames)?;
         Ok(HandRetargeter {
             side,
             robot: robot.clone(),
             q_index,
             bounds,
-            base: robot.hand_base(side),
+            fk_joints,
+            base,
             tips,
         })
     }
@@ -216,7 +223,7 @@ impl HandRetargeter {
             q[i] = x[k];
         }
         m.apply_mimic(&mut q);
-        let poses = m.link_poses(&q)?;
+        let poses = m.link_poses_along(&q, &self.fk_joints)?;
         let base = m.frame_pose(&poses, &self.base)?;
         let rt: Matrix3<f64> = base.rotation.matrix().transpose();
         let mut out = [Vector3::zeros(); 5];

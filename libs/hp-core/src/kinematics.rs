@@ -309,6 +309,50 @@ impl Model {
         Ok(poses)
     }
 
+    /// The joints (indices into `joints`, tree order) on the paths from the root to the
+    /// links or extra frames `names`: what [`Model::link_poses_along`] needs for them.
+    pub fn joints_above(&self, names: &[&str]) -> Result<Vec<usize>, KinError> {
+        let mut wanted = vec![false; self.links.len()];
+        for name in names {
+            let link = match self.link_index.get(*name) {
+                Some(&i) => i,
+                None => {
+                    self.frames
+                        .get(*name)
+                        .ok_or_else(|| KinError::UnknownFrame(name.to_string()))?
+                        .0
+                }
+            };
+            wanted[link] = true;
+        }
+        // Children after parents: walking the joints backwards marks each wanted link's
+        // parent before that parent's own joint is reached.
+        let mut out = Vec::new();
+        for (k, j) in self.joints.iter().enumerate().rev() {
+            if wanted[j.child_link] {
+                wanted[j.parent_link] = true;
+                out.push(k);
+            }
+        }
+        out.reverse();
+        Ok(out)
+    }
+
+    /// [`Model::link_poses`] for the links that `joints` (from [`Model::joints_above`])
+    /// reach, the same numbers (the same products in the same order); every other link's
+    /// pose is left at the identity. A hand's fingertips need a fifth of a humanoid's
+    /// joints.
+    pub fn link_poses_along(&self, q: &[f64], joints: &[usize]) -> Result<Vec<LinkPose>, KinError> {
+        self.check_q(q)?;
+        let mut poses = vec![LinkPose::identity(); self.links.len()];
+        for &k in joints {
+            let j = &self.joints[k];
+            let motion = joint_motion(j, j.q_index.map_or(0.0, |i| q[i]));
+            poses[j.child_link] = poses[j.parent_link] * j.origin * motion;
+        }
+        Ok(poses)
+    }
+
     /// The pose of a link or extra frame, given all link poses.
     pub fn frame_pose(&self, poses: &[LinkPose], name: &str) -> Result<LinkPose, KinError> {
         if let Some(&i) = self.link_index.get(name) {
