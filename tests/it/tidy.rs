@@ -336,6 +336,36 @@ fn bins_and_tests_share_one_feature_set() {
     );
 }
 
+/// Every package the dev profile names (`[profile.dev.package.NAME]`, the opt-level lists
+/// that keep a cold build short) is one the lock file holds: after an upgrade renames or
+/// drops a dependency its line would match nothing (cargo only warns), and the crate it
+/// meant would quietly go back to opt-level 2.
+#[test]
+fn every_package_the_dev_profile_names_is_in_the_lock_file() {
+    let root = repo_root();
+    let read = |name: &str| -> toml::Value {
+        toml::from_str(&std::fs::read_to_string(root.join(name)).unwrap()).unwrap()
+    };
+    let (manifest, lock) = (read("Cargo.toml"), read("Cargo.lock"));
+    let locked: std::collections::BTreeSet<&str> = lock["package"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|p| p["name"].as_str())
+        .collect();
+    let named = manifest["profile"]["dev"]["package"].as_table().unwrap();
+    let stale: Vec<&String> = named
+        .keys()
+        .filter(|k| *k != "*" && !locked.contains(k.as_str()))
+        .collect();
+    // Read, not empty: the lists name well over a hundred packages.
+    assert!(named.len() > 100, "{} names", named.len());
+    assert!(
+        stale.is_empty(),
+        "Cargo.toml's dev profile names packages Cargo.lock does not hold: {stale:?}"
+    );
+}
+
 /// `cargo build` of a scratch package (its own workspace, no dependencies) through
 /// `scripts/rustc-lint.sh` as the workspace wrapper: (exit success, stderr).
 fn build_through_the_lint_wrapper(dir: &std::path::Path, lint: bool) -> (bool, String) {
