@@ -85,7 +85,19 @@ if [ -n "$venv_pid" ]; then
   trap - EXIT
 fi
 phase "python venv"
+# The Slurm executor on a real single-node cluster (slurmctld + slurmd + munged from
+# Debian, on loopback; installed and started by scripts/slurm-up.sh, stopped after). Its
+# integration tests (byte-identical to local, retries, Ctrl-C, reattach) wait on the
+# cluster far more than they compute (~50 s of wall time, ~8 s of CPU), so they run beside
+# the suite; `--workspace --test it`, not `-p tests`: the workspace's feature set, so
+# nothing is rebuilt (cargo holds no lock while tests run).
+eval "$(bash scripts/slurm-up.sh)"
+trap 'bash scripts/slurm-down.sh' EXIT
+cargo test --workspace --locked --test it -- --ignored slurm:: > target/slurm-tests.log 2>&1 &
+slurm_tests=$!
 cargo test --workspace --locked
+wait "$slurm_tests" || { cat target/slurm-tests.log; echo "test.sh: the Slurm tests failed" >&2; exit 1; }
+grep -E '^test |^test result' target/slurm-tests.log
 phase "cargo test"
 
 rm -rf target/synth-check
@@ -114,14 +126,8 @@ phase "demo and its checks"
 kill_seed=$((16#$(git rev-parse --short=6 HEAD 2>/dev/null || echo 1)))
 CLEAN=target/synth-check bash scripts/kill-anywhere.sh 3 "$kill_seed"
 phase "kill anywhere"
-# The Slurm executor on a real single-node cluster (slurmctld + slurmd + munged from
-# Debian, on loopback; installed and started by scripts/slurm-up.sh, stopped after): its
-# integration tests (byte-identical to local, retries, Ctrl-C, reattach), then the demo's
-# data stages on the cluster against the same stages run locally.
-eval "$(bash scripts/slurm-up.sh)"
-trap 'bash scripts/slurm-down.sh' EXIT
-# `--workspace --test it`, not `-p tests`: the workspace's feature set, so nothing is rebuilt.
-cargo test --workspace --locked --test it -- --ignored slurm::
+# The demo's data stages on the cluster (started before the suite) against the same
+# stages run locally.
 bash scripts/slurm-demo-check.sh target/synth-check target/debug
 # And killed on the cluster: a pipeline kill (its jobs go on, the rerun reattaches) and a
 # kill of a job's stage process (the job fails and is submitted again).
