@@ -83,7 +83,8 @@ enum Cmd {
         #[arg(long)]
         jobs: Option<usize>,
         /// Keep episodes whose files exist already (they are deterministic): only new
-        /// indices are written, as new captures arrive in a lab.
+        /// indices are written, as new captures arrive in a lab. Every setting but the
+        /// episode counts must be the one OUT was written with (its `synth.json`).
         #[arg(long)]
         skip_existing: bool,
         /// Benchmark mode: PH2D-sized numeric data, no rendering — every episode as a
@@ -180,6 +181,66 @@ fn generate(
     Ok(())
 }
 
+/// `--skip-existing` keeps the episodes written before, so they must be of the same world:
+/// every setting but the episode counts equal to those of the `synth.json` the last run
+/// left in `out` (none yet: nothing to keep, nothing to check). Without this, a changed
+/// camera size or seed would quietly keep the old episodes beside new ones drawn another way.
+fn check_same_world(out: &Path, cfg: &Config) -> Result<()> {
+    let path = out.join("synth.json");
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => bail!("{}: {e}", path.display()),
+    };
+    let before: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{}: not the JSON synth writes: {e}", path.display()))?;
+    let now = serde_json::to_value(cfg)?;
+    let mut changed = Vec::new();
+    differences("", &before, &now, &mut changed);
+    if !changed.is_empty() {
+        bail!(
+            "--skip-existing: {} holds episodes of another world ({}); remove {} or run \
+             without --skip-existing",
+            out.display(),
+            changed.join(", "),
+            out.display()
+        );
+    }
+    Ok(())
+}
+
+/// The settings that differ between two `synth.json` values, as `path: before -> now`,
+/// the episode counts aside (a world grows by new indices).
+fn differences(
+    at: &str,
+    before: &serde_json::Value,
+    now: &serde_json::Value,
+    out: &mut Vec<String>,
+) {
+    const COUNTS: [&str; 3] = ["human.episodes", "robot.episodes", "test.per_axis"];
+    match (before, now) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(n)) => {
+            let keys: std::collections::BTreeSet<&String> = b.keys().chain(n.keys()).collect();
+            for k in keys {
+                let path = if at.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{at}.{k}")
+                };
+                let null = serde_json::Value::Null;
+                differences(
+                    &path,
+                    b.get(k).unwrap_or(&null),
+                    n.get(k).unwrap_or(&null),
+                    out,
+                );
+            }
+        }
+        (b, n) if b != n && !COUNTS.contains(&at) => out.push(format!("{at}: {b} -> {n}")),
+        _ => {}
+    }
+}
+
 /// Whether a folder `dir/<prefix>*/<file>` exists (an episode written before).
 fn exists(dir: &Path, prefix: &str, file: &str) -> bool {
     std::fs::read_dir(dir).is_ok_and(|rd| {
@@ -233,6 +294,9 @@ fn main() -> ExitCode {
             let jobs =
                 jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
             let start = std::time::Instant::now();
+            if skip_existing {
+                check_same_world(&out, &cfg)?;
+            }
             generate(&out, &cfg, jobs, skip_existing, ph2d_numeric)?;
             tracing::info!(
                 "synth: {} human and {} robot episodes in {:.1} s -> {}",
