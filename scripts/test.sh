@@ -92,11 +92,12 @@ phase "python venv"
 # the suite; `--workspace --test it`, not `-p tests`: the workspace's feature set, so
 # nothing is rebuilt (cargo holds no lock while tests run).
 eval "$(bash scripts/slurm-up.sh)"
-trap 'bash scripts/slurm-down.sh' EXIT
 cargo test --workspace --locked --test it -- --ignored slurm:: > target/slurm-tests.log 2>&1 &
 slurm_tests=$!
+trap 'kill "$slurm_tests" 2>/dev/null || true; bash scripts/slurm-down.sh' EXIT
 cargo test --workspace --locked
 wait "$slurm_tests" || { cat target/slurm-tests.log; echo "test.sh: the Slurm tests failed" >&2; exit 1; }
+trap 'bash scripts/slurm-down.sh' EXIT
 grep -E '^test |^test result' target/slurm-tests.log
 phase "cargo test"
 

@@ -199,11 +199,10 @@ fn check_same_world(out: &Path, cfg: &Config) -> Result<()> {
     differences("", &before, &now, &mut changed);
     if !changed.is_empty() {
         bail!(
-            "--skip-existing: {} holds episodes of another world ({}); remove {} or run \
-             without --skip-existing",
+            "--skip-existing: {} holds episodes of another world ({}); remove it first, or \
+             write this world to another folder",
             out.display(),
-            changed.join(", "),
-            out.display()
+            changed.join(", ")
         );
     }
     Ok(())
