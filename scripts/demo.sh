@@ -13,8 +13,8 @@ t0=$SECONDS
 if [ -x target/debug/pipeline ]; then
   echo "demo: building the stage binaries (a warm target/ takes seconds)" >&2
 else
-  echo "demo: building the orchestrator, 15 stages and 2 tools from cold: about 11 min on" \
-    "2 cores, most of it candle (the policy, DINOv2), the Rerun SDK, arrow/parquet and" \
+  echo "demo: building the orchestrator, 15 stages and 2 tools from cold: 7-11 min on" \
+    "2 cores, most of it candle (the policy, DINOv2), parquet, our own numeric crates and" \
     "the HDF5 bindings, with optimised dependencies (the dev profile: no second, release" \
     "build); later runs reuse target/" >&2
 fi
