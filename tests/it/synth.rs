@@ -529,23 +529,13 @@ params = { robot = "h1_inspire" }
     }
     // `--skip-existing` grows a world by new indices only: the same folder with another
     // world's settings is refused, naming what changed, and nothing is written.
-    let grow = |args: &[&str]| {
-        Command::new(bin_dir().join("synth"))
-            .args(["generate", "--skip-existing", "--out"])
-            .arg(case.dir.join("data"))
-            .arg("--config")
-            .arg(&cfg)
-            .args(args)
-            .output()
-            .unwrap()
-    };
     let first = case
         .dir
         .join("data/robot/b_r0000_grasp_horizontal/truth.json");
     let truth = std::fs::read(&first).unwrap();
-    let o = grow(&["--robot", "2", "--robot-camera", "96x72"]);
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(1), "{err}");
+    let cfg_s = cfg.display().to_string();
+    let grow = ["--skip-existing", "--config", &cfg_s, "--robot", "2"];
+    let err = refused(&[&grow[..], &["--robot-camera", "96x72"]].concat());
     assert!(
         err.contains("another world (robot_camera: [64,48] -> [96,72])"),
         "{err}"
@@ -556,8 +546,7 @@ params = { robot = "h1_inspire" }
             .count(),
         1
     );
-    let o = grow(&["--robot", "2"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    synth(&case.dir.join("data"), &grow);
     assert_eq!(
         std::fs::read_dir(case.dir.join("data/robot"))
             .unwrap()
