@@ -289,7 +289,7 @@ fn bad_targets_are_counted_and_the_episode_goes_on() {
             p.insert(k.clone(), v.clone());
         }
         let job = json!({
-            "schema": "hp.job/2", "stage": "retarget", "version": 3, "instance": "retarget",
+            "schema": "hp.job/2", "stage": "retarget", "version": 4, "instance": "retarget",
             "kind": "map", "key": "0", "episode": "bad", "params": p,
             "inputs": {"episodes": {"kind": "episode", "episode": {"id": "bad", "path": ep, "digest": "0"}}},
             "outputs": {"retarget": out}, "report": case.dir.join(format!("report-{tag}.json")),

@@ -30,6 +30,7 @@ pub(crate) fn props(images: bool) -> Arc<WriterProperties> {
         b.set_compression(Compression::ZSTD(
             ZstdLevel::try_new(3).expect("valid level"),
         ))
+        .set_dictionary_enabled(false)
     };
     Arc::new(b.build())
 }
@@ -202,6 +203,62 @@ pub(crate) fn read_list(
         }
     }
     Ok(out)
+}
+
+/// A required `LIST<DOUBLE>` column of exactly `N` values per row, as fixed-size rows
+/// (no vector per row: `state` and `action` are most of an episode's values).
+pub(crate) fn read_fixed<const N: usize>(
+    path: &Path,
+    col: ColumnReader,
+    rows: usize,
+    what: &str,
+) -> Result<Vec<[f64; N]>, EpisodeError> {
+    let ColumnReader::DoubleColumnReader(mut r) = col else {
+        return Err(fmt_err(path, format!("`{what}` is not a DOUBLE list")));
+    };
+    if rows == 0 {
+        return Ok(Vec::new());
+    }
+    let mut values = Vec::with_capacity(rows * N);
+    let mut def = Vec::with_capacity(rows * N);
+    let mut rep = Vec::with_capacity(rows * N);
+    let (recs, _, _) = r
+        .read_records(rows, Some(&mut def), Some(&mut rep), &mut values)
+        .map_err(|e| fmt_err(path, e))?;
+    if recs != rows {
+        return Err(fmt_err(
+            path,
+            format!("`{what}` has {recs} rows, expected {rows}"),
+        ));
+    }
+    // Values per row: a row starts at repetition level 0; a value has definition level 1
+    // (0 is an empty list).
+    let mut row = 0usize;
+    let mut n = 0usize;
+    for (i, (d, r)) in def.iter().zip(&rep).enumerate() {
+        if *r == 0 && i > 0 {
+            if n != N {
+                break;
+            }
+            row += 1;
+            n = 0;
+        }
+        n += usize::from(*d == 1);
+    }
+    if n != N || values.len() != rows * N {
+        return Err(fmt_err(
+            path,
+            format!("frame {row}: `{what}` has {n} values, expected {N}"),
+        ));
+    }
+    Ok(values
+        .chunks_exact(N)
+        .map(|c| {
+            let mut a = [0.0; N];
+            a.copy_from_slice(c);
+            a
+        })
+        .collect())
 }
 
 pub(crate) fn fixed<const N: usize>(

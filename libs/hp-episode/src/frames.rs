@@ -12,7 +12,7 @@ use parquet::file::reader::FileReader;
 use parquet::file::writer::SerializedFileWriter;
 use parquet::schema::parser::parse_message_type;
 
-use crate::columns::{ListCol, fixed, open_reader, props, read_list};
+use crate::columns::{ListCol, fixed, open_reader, props, read_fixed, read_list};
 use crate::{EpisodeError, HAT_EXTRAS_DIM, fmt_err, io_err};
 
 #[derive(Clone, Debug, PartialEq)]
@@ -34,7 +34,7 @@ pub struct Frame {
 /// Values of `hand_keypoints`: 2 hands × 25 landmarks × 3.
 pub const HAND_KEYPOINTS_DIM: usize = 150;
 
-const FRAMES_SCHEMA: &str = "
+pub(crate) const FRAMES_SCHEMA: &str = "
 message hp_episode_frames {
   REQUIRED INT64 t_ns;
   REQUIRED group state (LIST) { REPEATED group list { REQUIRED DOUBLE element; } }
@@ -116,8 +116,8 @@ pub fn read_frames(path: &Path) -> Result<Vec<Frame>, EpisodeError> {
         };
         let mut t = Vec::new();
         tr.read_records(rows, None, None, &mut t).map_err(e)?;
-        let state = read_list(path, rg.get_column_reader(1).map_err(e)?, rows, false)?;
-        let action = read_list(path, rg.get_column_reader(2).map_err(e)?, rows, false)?;
+        let state = read_fixed(path, rg.get_column_reader(1).map_err(e)?, rows, "state")?;
+        let action = read_fixed(path, rg.get_column_reader(2).map_err(e)?, rows, "action")?;
         let joints = read_list(path, rg.get_column_reader(3).map_err(e)?, rows, true)?;
         let ColumnReader::Int32ColumnReader(mut ir) = rg.get_column_reader(4).map_err(e)? else {
             return Err(fmt_err(path, "image is not INT32"));
@@ -138,6 +138,10 @@ pub fn read_frames(path: &Path) -> Result<Vec<Frame>, EpisodeError> {
         }
         let mut ii = 0;
         let base = out.len();
+        let mut joints = joints.into_iter();
+        let mut sx = sx.into_iter();
+        let mut ax = ax.into_iter();
+        let mut kp = kp.into_iter();
         for i in 0..rows {
             let image = if img_def[i] == 1 {
                 ii += 1;
@@ -154,19 +158,21 @@ pub fn read_frames(path: &Path) -> Result<Vec<Frame>, EpisodeError> {
             let row = base + i;
             out.push(Frame {
                 t_ns: t[i],
-                state: fixed(path, "state", row, state[i].clone().unwrap_or_default())?,
-                action: fixed(path, "action", row, action[i].clone().unwrap_or_default())?,
-                joint_pos: joints[i].clone(),
+                state: state[i],
+                action: action[i],
+                joint_pos: joints.next().flatten(),
                 image,
-                state_hat_extras: sx[i]
-                    .clone()
+                state_hat_extras: sx
+                    .next()
+                    .flatten()
                     .map(|v| fixed(path, "state_hat_extras", row, v))
                     .transpose()?,
-                action_hat_extras: ax[i]
-                    .clone()
+                action_hat_extras: ax
+                    .next()
+                    .flatten()
                     .map(|v| fixed(path, "action_hat_extras", row, v))
                     .transpose()?,
-                hand_keypoints: match kp[i].clone() {
+                hand_keypoints: match kp.next().flatten() {
                     Some(v) if v.len() != HAND_KEYPOINTS_DIM => {
                         return Err(fmt_err(
                             path,
@@ -180,6 +186,48 @@ pub fn read_frames(path: &Path) -> Result<Vec<Frame>, EpisodeError> {
                 },
             });
         }
+    }
+    Ok(out)
+}
+
+/// The timestamps, states and actions of an episode: what its statistics need.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Motion {
+    pub t_ns: Vec<i64>,
+    pub state: Vec<[f64; DIM]>,
+    pub action: Vec<[f64; DIM]>,
+}
+
+/// Read only `t_ns`, `state` and `action` of `frames.parquet` (the other columns are
+/// neither decompressed nor decoded): the same values as [`read_frames`]' fields.
+pub fn read_motion(path: &Path) -> Result<Motion, EpisodeError> {
+    let r = open_reader(path)?;
+    let mut out = Motion::default();
+    for g in 0..r.num_row_groups() {
+        let rg = r.get_row_group(g).map_err(|e| fmt_err(path, e))?;
+        let rows = rg.metadata().num_rows() as usize;
+        let e = |x: parquet::errors::ParquetError| fmt_err(path, x);
+        let ColumnReader::Int64ColumnReader(mut tr) = rg.get_column_reader(0).map_err(e)? else {
+            return Err(fmt_err(path, "t_ns is not INT64"));
+        };
+        let mut t = Vec::with_capacity(rows);
+        tr.read_records(rows, None, None, &mut t).map_err(e)?;
+        if t.len() != rows {
+            return Err(fmt_err(path, "columns of different lengths"));
+        }
+        out.t_ns.extend(t);
+        out.state.extend(read_fixed::<DIM>(
+            path,
+            rg.get_column_reader(1).map_err(e)?,
+            rows,
+            "state",
+        )?);
+        out.action.extend(read_fixed::<DIM>(
+            path,
+            rg.get_column_reader(2).map_err(e)?,
+            rows,
+            "action",
+        )?);
     }
     Ok(out)
 }

@@ -21,7 +21,9 @@ pub mod jpeg;
 mod meta;
 
 pub use columns::{ListCol, ListValue};
-pub use frames::{Frame, HAND_KEYPOINTS_DIM, hat128, read_frames, write_frames};
+pub use frames::{
+    Frame, HAND_KEYPOINTS_DIM, Motion, hat128, read_frames, read_motion, write_frames,
+};
 pub use images::{ImageReader, ImageRow, ImageWriter};
 pub use meta::{ChannelOrder, EpisodeMeta, Source, merged_labels, read_meta};
 
@@ -99,14 +101,31 @@ mod tests {
     use std::sync::Arc;
 
     use hp_core::layout::DIM;
+    use parquet::column::writer::ColumnWriter;
     use parquet::file::writer::SerializedFileWriter;
     use parquet::schema::parser::parse_message_type;
 
-    fn tmp(name: &str) -> PathBuf {
+    /// A scratch folder, removed when the test ends (pass or fail).
+    struct Tmp(PathBuf);
+
+    impl std::ops::Deref for Tmp {
+        type Target = Path;
+        fn deref(&self) -> &Path {
+            &self.0
+        }
+    }
+
+    impl Drop for Tmp {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+
+    fn tmp(name: &str) -> Tmp {
         let d = std::env::temp_dir().join(format!("hp-episode-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&d);
         std::fs::create_dir_all(&d).unwrap();
-        d
+        Tmp(d)
     }
 
     fn frames(n: usize) -> Vec<Frame> {
@@ -154,6 +173,10 @@ mod tests {
         let meta = finish_episode(&d, meta, &fs).unwrap();
         assert_eq!(meta.frames, 150);
         assert_eq!(read_frames(&d.join(FRAMES_FILE)).unwrap(), fs);
+        let m = read_motion(&d.join(FRAMES_FILE)).unwrap();
+        assert_eq!(m.t_ns, fs.iter().map(|f| f.t_ns).collect::<Vec<_>>());
+        assert_eq!(m.state, fs.iter().map(|f| f.state).collect::<Vec<_>>());
+        assert_eq!(m.action, fs.iter().map(|f| f.action).collect::<Vec<_>>());
         let mut r = ImageReader::open(&d.join(IMAGES_FILE)).unwrap();
         assert_eq!(r.len(), 150);
         let mut back = Vec::new();
@@ -180,6 +203,52 @@ mod tests {
                 std::fs::read(a.join(f)).unwrap(),
                 std::fs::read(b.join(f)).unwrap(),
                 "{f}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_state_of_the_wrong_length_is_named_by_its_frame() {
+        let d = tmp("short-state");
+        let p = d.join(FRAMES_FILE);
+        let schema = Arc::new(parse_message_type(frames::FRAMES_SCHEMA).unwrap());
+        let mut w =
+            SerializedFileWriter::new(File::create(&p).unwrap(), schema, columns::props(false))
+                .unwrap();
+        let mut g = w.next_row_group().unwrap();
+        let (mut state, mut action) = (ListCol::new(), ListCol::new());
+        let mut none = ListCol::<f64>::new();
+        for i in 0..4 {
+            let n = if i == 2 { DIM - 1 } else { DIM };
+            state.push(Some(&vec![0.5; n]), false);
+            action.push(Some(&[0.25; DIM]), false);
+            none.push(None, true);
+        }
+        let mut col = 0;
+        while let Some(mut c) = g.next_column().unwrap() {
+            match (col, c.untyped()) {
+                (0, ColumnWriter::Int64ColumnWriter(w)) => {
+                    w.write_batch(&[0, 1, 2, 3], None, None).unwrap();
+                }
+                (1, w) => state.write(w).unwrap(),
+                (2, w) => action.write(w).unwrap(),
+                (4, ColumnWriter::Int32ColumnWriter(w)) => {
+                    w.write_batch(&[], Some(&[0, 0, 0, 0]), None).unwrap();
+                }
+                (_, w) => none.write(w).unwrap(),
+            }
+            c.close().unwrap();
+            col += 1;
+        }
+        g.close().unwrap();
+        w.close().unwrap();
+        for e in [
+            read_frames(&p).unwrap_err().to_string(),
+            read_motion(&p).unwrap_err().to_string(),
+        ] {
+            assert!(
+                e.contains("frame 2: `state` has 53 values, expected 54"),
+                "{e}"
             );
         }
     }

@@ -424,5 +424,6 @@ mod tests {
             ([1.0, 2.0, 3.0], [0.0, 0.0, 0.6, 0.8])
         );
         assert_eq!(p.frame_id, "pelvis");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -33,7 +33,8 @@ use serde_json::json;
 fn description() -> StageDescription {
     StageDescription::new(
         "ingest-human",
-        3,
+        // 4: frames.parquet without dictionary pages (the same values, other bytes).
+        4,
         StageKind::Map,
         "human demonstrations (PH2D processed HDF5, the authors' raw recordings) -> canonical episodes",
     )

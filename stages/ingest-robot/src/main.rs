@@ -38,7 +38,8 @@ fn description() -> StageDescription {
     StageDescription::new(
         "ingest-robot",
         // 2: fingertips by the authors' hand-only model (the arm no longer moves them).
-        2,
+        // 3: frames.parquet without dictionary pages (the same values, other bytes).
+        3,
         StageKind::Map,
         "teleop logs (ROS 2 bag MCAP/sqlite3, ROS 1 bag, MCAP, OpenTeleVision HDF5) -> canonical episodes",
     )

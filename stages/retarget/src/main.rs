@@ -67,7 +67,8 @@ const SCHEMA: &str = "hp.retarget/1";
 fn description() -> StageDescription {
     StageDescription::new(
         "retarget",
-        3,
+        // 4: frames.parquet without dictionary pages (the same values, other bytes).
+        4,
         StageKind::Map,
         "human-centric wrist trajectories onto a humanoid's arms (IK), with per-frame errors",
     )

@@ -29,7 +29,8 @@ use serde_json::json;
 fn description() -> StageDescription {
     StageDescription::new(
         "slow",
-        1,
+        // 2: frames.parquet without dictionary pages (the same values, other bytes).
+        2,
         StageKind::Map,
         "time-stretch human episodes by alpha (slerp or the authors' lerp6d)",
     )
