@@ -30,6 +30,19 @@ pub const QUANTILES: [(&str, f64); 5] = [
     ("q99", 0.99),
 ];
 
+/// `v.floor() as i64`, bit for bit (NaN → 0, saturating at the ends), without a call
+/// into libm: `floor` is not inlined without SSE4.1, and it was a third of the cost of
+/// binning an episode's values.
+#[inline]
+pub fn floor_i64(v: f64) -> i64 {
+    let t = v as i64;
+    if (t as f64) > v {
+        t.saturating_sub(1)
+    } else {
+        t
+    }
+}
+
 /// Moments and a mergeable histogram of one 54-D vector series.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
@@ -73,7 +86,7 @@ impl Summary {
                 s.m2[k] += d * (x - s.mean[k]);
                 s.min[k] = s.min[k].min(x);
                 s.max[k] = s.max[k].max(x);
-                bins[k].push((x / BIN).floor() as i64);
+                bins[k].push(floor_i64(x / BIN));
             }
         }
         s.count = rows.len() as u64;
@@ -681,6 +694,38 @@ mod tests {
                 })
             })
             .collect()
+    }
+
+    #[test]
+    fn floor_i64_is_floor_as_i64_bit_for_bit() {
+        let mut vals = vec![
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            -1.0,
+            1.0,
+            -1e-300,
+            f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::MAX,
+            f64::MIN,
+            i64::MAX as f64,
+            i64::MIN as f64,
+            i64::MIN as f64 * 1.5,
+            i64::MAX as f64 * 1.5,
+            4503599627370495.5,
+            -4503599627370495.5,
+            9007199254740993.0,
+        ];
+        for r in rows(200, 9) {
+            vals.extend(r.iter().map(|x| x / BIN));
+            vals.extend(r.iter().map(|x| x * 1e17));
+        }
+        for v in vals {
+            assert_eq!(floor_i64(v), v.floor() as i64, "{v:e}");
+        }
     }
 
     #[test]

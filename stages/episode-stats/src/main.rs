@@ -39,12 +39,14 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let dir = &ep.path;
     let meta =
         hp_episode::read_meta(dir).map_err(|e| StageError::bad_input(dir, None, e.to_string()))?;
-    let frames = hp_episode::read_frames(&dir.join(hp_episode::FRAMES_FILE))
+    // Only the columns statistics need: the extras, joints and landmarks are not decoded.
+    let m = hp_episode::read_motion(&dir.join(hp_episode::FRAMES_FILE))
         .map_err(|e| StageError::bad_input(dir, None, e.to_string()))?;
-    if let Some((i, _)) = frames
+    if let Some(i) = m
+        .state
         .iter()
-        .enumerate()
-        .find(|(_, f)| f.state.iter().chain(&f.action).any(|v| !v.is_finite()))
+        .zip(&m.action)
+        .position(|(s, a)| !(all_finite(s) && all_finite(a)))
     {
         return Err(StageError::bad_input(
             dir,
@@ -52,10 +54,13 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
             "a non-finite state or action value",
         ));
     }
-    let states: Vec<_> = frames.iter().map(|f| f.state).collect();
-    let actions: Vec<_> = frames.iter().map(|f| f.action).collect();
-    let duration_s = match (frames.first(), frames.last()) {
-        (Some(a), Some(b)) => (b.t_ns - a.t_ns) as f64 * 1e-9,
+    let duration_s = match (m.t_ns.first(), m.t_ns.last()) {
+        (Some(a), Some(b)) => {
+            b.checked_sub(*a).ok_or_else(|| {
+                StageError::bad_input(dir, None, "the timestamps span more than 2^63 ns")
+            })? as f64
+                * 1e-9
+        }
         _ => 0.0,
     };
     let mut s = EpisodeStats {
@@ -63,12 +68,12 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         episode: ep.id.clone(),
         embodiment: meta.embodiment.clone(),
         labels: meta.labels.clone(),
-        frames: frames.len() as u64,
+        frames: m.t_ns.len() as u64,
         duration_s,
-        state: Summary::of(&states),
-        action: Summary::of(&actions),
+        state: Summary::of(&m.state),
+        action: Summary::of(&m.action),
     };
-    report.count("frames", frames.len() as u64);
+    report.count("frames", m.t_ns.len() as u64);
     let dir = job.output_dir("stats")?;
     let sketch = hp_stats::sketch::encode(s.frames, &s.state.sketch, &s.action.sketch);
     let out = dir.join(hp_stats::sketch::SKETCH_FILE);
@@ -78,4 +83,12 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let out = dir.join("episode-stats.json");
     let text = serde_json::to_string(&s).map_err(StageError::from_error)?;
     std::fs::write(&out, text + "\n").map_err(|e| StageError::io(&out, e))
+}
+
+/// Every value finite: the exponent bits of none all set (a branch-free fold, which the
+/// compiler vectorizes; `any(!is_finite)` stops early and is checked value by value).
+fn all_finite(r: &[f64]) -> bool {
+    const EXP: u64 = 0x7ff0_0000_0000_0000;
+    !r.iter()
+        .fold(false, |bad, v| bad | (v.to_bits() & EXP == EXP))
 }
