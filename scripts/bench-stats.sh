@@ -3,7 +3,9 @@
 #
 # 1. `episode-stats` + `stats` (per-episode summaries, merged) against the authors'
 #    approach (h5py + numpy mean/std over all frames concatenated, scripts/bench_stats.py)
-#    on the same PH2D-sized synth data (`synth --ph2d-numeric`), one core each.
+#    on the same PH2D-sized synth data (`synth --ph2d-numeric`). Ours at `--jobs 2` (what
+#    `pipeline run` uses on this 2-core machine); theirs is one Python process. CPU
+#    seconds are reported beside the wall times.
 # 2. Peak memory of every stage process at N1 and N2 episodes (default 1000 and 10000):
 #    ingest-human, slow and episode-stats (one process per batch of episodes), the `stats` reduce and
 #    the `shard` reduce (one process over all episodes). Each must stay flat (within
@@ -15,8 +17,10 @@
 #       # synth's distributions overridden: human episodes of ~200–400 frames (issue 20's
 #       # 2,000-episode set) instead of ~66
 #
-# "cold" is the whole PH2D HDF5 → canonical episodes → statistics path (ingest at
-# --jobs 2, episode-stats at --jobs 1, the stats reduce) against the reference's loop;
+# "cold" is the whole PH2D HDF5 → canonical episodes → statistics path (ingest, then
+# episode-stats, then the stats reduce, each its own `pipeline run` at --jobs 2, so the
+# stages do not overlap: a single `pipeline run stats` is faster) against the
+# reference's loop;
 # "stats alone" is the reduce by itself (what a changed stats parameter reruns).
 #
 # Peaks are the largest process of the run (`/usr/bin/time -v` over the pipeline and its
@@ -40,9 +44,10 @@ for s in ingest-human slow episode-stats stats shard; do
 done
 maxrss() { sort -n "$W/$1.rss" | tail -1; }  # KiB
 peak() { awk '/Maximum resident set size/ {print $6}' "$1"; }  # KiB
+cpu() { awk '/User time|System time/ {s += $NF} END {printf "%.1f", s}' "$1"; }  # user + sys s
 wall() { awk '/Elapsed \(wall clock\)/ {n=split($8,a,":"); s=0; for(i=1;i<=n;i++) s=s*60+a[i]; print s}' "$1"; }
-echo "| episodes | frames | ingest s | episode-stats s | stats (reduce) s | shard s | slow s | ours frames/s | ingest process peak MiB | slow process peak MiB | episode-stats process peak MiB | stats process peak MiB | shard process peak MiB | orchestrator peak MiB (stats run) | ref s | ref frames/s | ref peak MiB | cold (ingest + episode-stats + stats) s | cold vs ref | stats alone vs ref |"
-echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+echo "| episodes | frames | ingest s | episode-stats s | stats (reduce) s | shard s | slow s | ours frames/s | ingest process peak MiB | slow process peak MiB | episode-stats process peak MiB | stats process peak MiB | shard process peak MiB | orchestrator peak MiB (stats run) | ref s | ref frames/s | ref peak MiB | cold (ingest + episode-stats + stats) s | cold CPU s | cold vs ref | stats alone vs ref |"
+echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 : > $B/peaks.tsv
 for N in $N1 $N2; do
   D=$B/n$N
@@ -74,9 +79,9 @@ TOML
   rm -rf $D/build $W/*.rss
   /usr/bin/time -v target/release/pipeline -m $D/m.toml run ingest --jobs 2 --stage-dir $W 2> $D/ingest.time >/dev/null \
     || { tail -20 $D/ingest.time; exit 1; }
-  /usr/bin/time -v target/release/pipeline -m $D/m.toml run episode-stats --jobs 1 --stage-dir $W 2> $D/map.time >/dev/null \
+  /usr/bin/time -v target/release/pipeline -m $D/m.toml run episode-stats --jobs 2 --stage-dir $W 2> $D/map.time >/dev/null \
     || { tail -20 $D/map.time; exit 1; }
-  /usr/bin/time -v target/release/pipeline -m $D/m.toml run stats --jobs 1 --stage-dir $W 2> $D/stats.time >/dev/null \
+  /usr/bin/time -v target/release/pipeline -m $D/m.toml run stats --jobs 2 --stage-dir $W 2> $D/stats.time >/dev/null \
     || { tail -20 $D/stats.time; exit 1; }
   /usr/bin/time -v target/release/pipeline -m $D/m.toml run shard --jobs 1 --stage-dir $W 2> $D/shard.time >/dev/null \
     || { tail -20 $D/shard.time; exit 1; }
@@ -90,25 +95,26 @@ TOML
     echo '{"skipped": true}' > $D/ref.json; : > $D/ref.time
   fi
   printf '%s\t%s\t%s\t%s\t%s\t%s\t%s\n' "$N" "$(maxrss ingest-human)" "$(maxrss slow)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(maxrss shard)" "$(peak $D/stats.time)" >> $B/peaks.tsv
-  python3 - "$N" "$(wall $D/ingest.time)" "$(wall $D/map.time)" "$(wall $D/stats.time)" "$(wall $D/shard.time)" "$(wall $D/slow.time)" "$(maxrss ingest-human)" "$(maxrss slow)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(maxrss shard)" "$(peak $D/stats.time)" $D/ref.json "$(peak $D/ref.time)" <<'PY'
+  python3 - "$N" "$(wall $D/ingest.time)" "$(wall $D/map.time)" "$(wall $D/stats.time)" "$(wall $D/shard.time)" "$(wall $D/slow.time)" "$(maxrss ingest-human)" "$(maxrss slow)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(maxrss shard)" "$(peak $D/stats.time)" $D/ref.json "$(peak $D/ref.time)" "$(python3 -c "print($(cpu $D/ingest.time) + $(cpu $D/map.time) + $(cpu $D/stats.time))")" <<'PY'
 import json, sys
 n = sys.argv[1]
+ccpu = float(sys.argv[15])
 ing, mt, st, sh, sl = (float(x) for x in sys.argv[2:7])
 ip, slp, mp, sp, shp, pp = (f"{int(x) / 1024:.1f}" for x in sys.argv[7:13])
 ref = json.load(open(sys.argv[13]))
 cold = ing + mt + st
 if ref.get("skipped"):
     # Frames from the canonical episodes' count in the stats run's output instead.
-    print(f"| {n} | - | {ing:.1f} | {mt:.1f} | {st:.1f} | {sh:.1f} | {sl:.1f} | - | {ip} | {slp} | {mp} | {sp} | {shp} | {pp} | (not run: REF_MAX) | - | - | {cold:.1f} | - | - |")
+    print(f"| {n} | - | {ing:.1f} | {mt:.1f} | {st:.1f} | {sh:.1f} | {sl:.1f} | - | {ip} | {slp} | {mp} | {sp} | {shp} | {pp} | (not run: REF_MAX) | - | - | {cold:.1f} | {ccpu:.1f} | - | - |")
     sys.exit(0)
 rp = f"{int(sys.argv[14]) / 1024:.0f}"
 f = ref["frames"]
 rs = ref["seconds"]
 ratio = lambda ours: f"{rs / ours:.2f}x faster" if ours <= rs else f"{ours / rs:.2f}x slower"
-print(f"| {n} | {f} | {ing:.1f} | {mt:.1f} | {st:.1f} | {sh:.1f} | {sl:.1f} | {f/(mt+st):.0f} | {ip} | {slp} | {mp} | {sp} | {shp} | {pp} | {rs:.1f} | {f/rs:.0f} | {rp} | {cold:.1f} | {ratio(cold)} | {ratio(st)} |")
+print(f"| {n} | {f} | {ing:.1f} | {mt:.1f} | {st:.1f} | {sh:.1f} | {sl:.1f} | {f/(mt+st):.0f} | {ip} | {slp} | {mp} | {sp} | {shp} | {pp} | {rs:.1f} | {f/rs:.0f} | {rp} | {cold:.1f} | {ccpu:.1f} | {ratio(cold)} | {ratio(st)} |")
 PY
 done
-echo "(episode-stats per episode + the stats reduce, whole pipeline runs, --jobs 1; process peaks (RSS) from the wrapper; orchestrator = the pipeline process of the stats run; ref: loop time of h5py + numpy, peak of its process)"
+echo "(episode-stats per episode + the stats reduce, whole pipeline runs, --jobs 2; process peaks (RSS) from the wrapper; orchestrator = the pipeline process of the stats run; ref: loop time of h5py + numpy, peak of its process)"
 # The flat-memory check: every stage process within 10 % from N1 to N2.
 python3 - $B/peaks.tsv <<'PY'
 import sys

@@ -160,7 +160,7 @@ struct RawPipeline {
 }
 
 /// Episodes one map-stage process takes at most when the manifest does not say.
-pub const DEFAULT_BATCH: u32 = 16;
+pub const DEFAULT_BATCH: u32 = 64;
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
