@@ -8,8 +8,8 @@
 #    seconds are reported beside the wall times.
 # 2. Peak memory of every stage process at N1 and N2 episodes (default 1000 and 10000):
 #    ingest-human, slow and episode-stats (one process per batch of episodes), the `stats` reduce and
-#    the `shard` reduce (one process over all episodes). Each must stay flat (within
-#    10 %); the reference's grows with the data. The orchestrator's own peak is reported
+#    the `shard` reduce (one process over all episodes). Each must stay flat (at
+#    most 10 % growth); the reference's grows with the data. The orchestrator's own peak is reported
 #    beside them: it holds the DAG's index (ids, digests, the lock), not episode data.
 #
 #   bash scripts/bench-stats.sh [N1 N2]
@@ -115,7 +115,7 @@ print(f"| {n} | {f} | {ing:.1f} | {mt:.1f} | {st:.1f} | {sh:.1f} | {sl:.1f} | {f
 PY
 done
 echo "(episode-stats per episode + the stats reduce, whole pipeline runs, --jobs 2; process peaks (RSS) from the wrapper; orchestrator = the pipeline process of the stats run; ref: loop time of h5py + numpy, peak of its process)"
-# The flat-memory check: every stage process within 10 % from N1 to N2.
+# The flat-memory check: no stage process grows by more than 10 % from N1 to N2.
 python3 - $B/peaks.tsv <<'PY'
 import sys
 rows = [l.split("\t") for l in open(sys.argv[1]).read().split("\n") if l]
@@ -124,7 +124,8 @@ names = ["ingest-human", "slow", "episode-stats", "stats", "shard"]
 ok = True
 for name, x, y in zip(names, a, b):
     x, y = int(x), int(y)
-    flat = abs(y - x) <= 0.10 * x
+    # Flat: no more than 10 % growth (a smaller peak at the larger size is not growth).
+    flat = y - x <= 0.10 * x
     ok &= flat
     print(f"{name}: {x / 1024:.1f} MiB at {n1} episodes, {y / 1024:.1f} MiB at {n2}: {'flat' if flat else 'NOT FLAT'} ({(y - x) / x:+.1%})")
 print(f"orchestrator (the DAG's index, not episode data): {int(a[5]) / 1024:.1f} MiB at {n1}, {int(b[5]) / 1024:.1f} MiB at {n2}")

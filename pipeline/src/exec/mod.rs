@@ -218,6 +218,16 @@ pub fn execute(
 
 /// Hash every raw episode (with the stat-cache fast path).
 fn hash_raw_inputs(plan: &Plan, stat_cache: &mut StatCache, opts: &Options) -> RawDigests {
+    // The files to hash, hashed on every core first; the pass below then takes their
+    // digests from the hints.
+    let files: Vec<(&std::path::Path, crate::store::Stamp)> = plan
+        .inputs
+        .iter()
+        .flat_map(|set| &set.episodes)
+        .filter(|e| e.problem.is_none())
+        .filter_map(|e| Some((e.path.as_path(), e.stamp?)))
+        .collect();
+    stat_cache.prefetch(&files, !opts.rehash);
     let mut raw: RawDigests = Vec::new();
     for set in &plan.inputs {
         let mut v = Vec::with_capacity(set.episodes.len());
@@ -227,7 +237,8 @@ fn hash_raw_inputs(plan: &Plan, stat_cache: &mut StatCache, opts: &Options) -> R
                 continue;
             }
             let d = match e.stamp {
-                Some(s) => stat_cache.digest_with(&e.path, s, !opts.rehash),
+                // Hashed just now by `prefetch` (even with --rehash), unless unreadable.
+                Some(s) => stat_cache.digest_with(&e.path, s, true),
                 None => stat_cache.digest(&e.path, !opts.rehash),
             }
             .and_then(|main| {
