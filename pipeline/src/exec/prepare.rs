@@ -174,7 +174,7 @@ impl Scheduler<'_> {
             Some(i) => PathBuf::from(&st.name).join(format!("{}.log", st.episodes[i])),
             None => PathBuf::from(format!("{}.log", st.name)),
         };
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let cores = super::cores();
         let threads = match &slurm {
             Some((res, _)) => res.cpus.unwrap_or(1).max(1) as usize,
             None => (cores / self.opts.jobs.max(1)).max(1),

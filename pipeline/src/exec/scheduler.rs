@@ -113,7 +113,7 @@ impl Scheduler<'_> {
             ready.push(t, self.tasks[t].stage);
         }
         let jobs = self.opts.jobs.max(1);
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let cores = super::cores();
         let (work_tx, work_rx) = mpsc::channel::<Vec<WorkItem>>();
         let work_rx = Arc::new(Mutex::new(work_rx));
         // One message per process: a batch's results arrive together, so the episodes it
