@@ -11,27 +11,33 @@ use parquet::column::writer::ColumnWriter;
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::file::reader::{FileReader, SerializedFileReader};
+use parquet::schema::types::ColumnPath;
 
 use crate::{EpisodeError, SCHEMA, fmt_err, io_err};
 
-pub(crate) fn props(images: bool) -> Arc<WriterProperties> {
-    let b = WriterProperties::builder()
+/// Writer properties of the episode files: deterministic, no dictionary pages (every
+/// value of a float column is distinct, and so is every JPEG: the dictionary was 14 % of
+/// `ingest-human`'s CPU and 14 % more bytes), zstd only for the list columns named in
+/// `compressed` (those that hold values), the rest stored plain (JPEG does not compress
+/// further). parquet-rs makes a zstd compressor and decompressor for every compressed
+/// column it writes or reads, each ~100 KB zeroed: for eight columns that was 8 % of
+/// ingesting a 66-frame episode, and the all-null ones have nothing to compress.
+pub(crate) fn props(compressed: &[&str]) -> Arc<WriterProperties> {
+    let mut b = WriterProperties::builder()
         .set_created_by("hp-episode (parquet-rs)".into())
         .set_key_value_metadata(Some(vec![KeyValue::new(
             "hp.schema".to_string(),
             SCHEMA.to_string(),
         )]))
-        .set_statistics_enabled(EnabledStatistics::Chunk);
-    let b = if images {
-        // JPEG does not compress further; keep the bytes as they are.
-        b.set_compression(Compression::UNCOMPRESSED)
-            .set_dictionary_enabled(false)
-    } else {
-        b.set_compression(Compression::ZSTD(
-            ZstdLevel::try_new(3).expect("valid level"),
-        ))
+        .set_statistics_enabled(EnabledStatistics::Chunk)
         .set_dictionary_enabled(false)
-    };
+        .set_compression(Compression::UNCOMPRESSED);
+    for c in compressed {
+        b = b.set_column_compression(
+            ColumnPath::new(vec![c.to_string(), "list".into(), "element".into()]),
+            Compression::ZSTD(ZstdLevel::try_new(3).expect("valid level")),
+        );
+    }
     Arc::new(b.build())
 }
 

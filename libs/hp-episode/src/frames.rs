@@ -51,7 +51,28 @@ pub fn write_frames(path: &Path, frames: &[Frame]) -> Result<(), EpisodeError> {
     let e = |x: parquet::errors::ParquetError| fmt_err(path, x);
     let schema = Arc::new(parse_message_type(FRAMES_SCHEMA).map_err(e)?);
     let file = File::create(path).map_err(io_err(path))?;
-    let mut w = SerializedFileWriter::new(file, schema, props(false)).map_err(e)?;
+    // Compressed: the list columns that hold values (state and action always).
+    let mut compressed = vec!["state", "action"];
+    for (name, any) in [
+        ("joint_pos", frames.iter().any(|f| f.joint_pos.is_some())),
+        (
+            "state_hat_extras",
+            frames.iter().any(|f| f.state_hat_extras.is_some()),
+        ),
+        (
+            "action_hat_extras",
+            frames.iter().any(|f| f.action_hat_extras.is_some()),
+        ),
+        (
+            "hand_keypoints",
+            frames.iter().any(|f| f.hand_keypoints.is_some()),
+        ),
+    ] {
+        if any {
+            compressed.push(name);
+        }
+    }
+    let mut w = SerializedFileWriter::new(file, schema, props(&compressed)).map_err(e)?;
     let mut g = w.next_row_group().map_err(e)?;
     let t: Vec<i64> = frames.iter().map(|f| f.t_ns).collect();
     let mut state = ListCol::new();

@@ -47,7 +47,7 @@ impl ImageWriter {
         let file = File::create(path).map_err(io_err(path))?;
         Ok(ImageWriter {
             path: path.to_path_buf(),
-            w: SerializedFileWriter::new(file, schema, props(true)).map_err(e)?,
+            w: SerializedFileWriter::new(file, schema, props(&[])).map_err(e)?,
             pending: Vec::new(),
             count: 0,
         })

@@ -101,7 +101,9 @@ mod tests {
     use std::sync::Arc;
 
     use hp_core::layout::DIM;
+    use parquet::basic::{Compression, Encoding};
     use parquet::column::writer::ColumnWriter;
+    use parquet::file::reader::{FileReader, SerializedFileReader};
     use parquet::file::writer::SerializedFileWriter;
     use parquet::schema::parser::parse_message_type;
 
@@ -173,6 +175,28 @@ mod tests {
         let meta = finish_episode(&d, meta, &fs).unwrap();
         assert_eq!(meta.frames, 150);
         assert_eq!(read_frames(&d.join(FRAMES_FILE)).unwrap(), fs);
+        // zstd for the list columns that hold values, plain for the rest; no dictionary.
+        let r = SerializedFileReader::new(File::open(d.join(FRAMES_FILE)).unwrap()).unwrap();
+        let rg = r.metadata().row_group(0);
+        let zstd: Vec<String> = rg
+            .columns()
+            .iter()
+            .filter(|c| matches!(c.compression(), Compression::ZSTD(_)))
+            .map(|c| c.column_path().string())
+            .collect();
+        assert_eq!(
+            zstd,
+            [
+                "state.list.element",
+                "action.list.element",
+                "joint_pos.list.element",
+                "state_hat_extras.list.element"
+            ]
+        );
+        assert!(rg.columns().iter().all(|c| {
+            c.encodings()
+                .all(|e| !matches!(e, Encoding::PLAIN_DICTIONARY | Encoding::RLE_DICTIONARY))
+        }));
         let m = read_motion(&d.join(FRAMES_FILE)).unwrap();
         assert_eq!(m.t_ns, fs.iter().map(|f| f.t_ns).collect::<Vec<_>>());
         assert_eq!(m.state, fs.iter().map(|f| f.state).collect::<Vec<_>>());
@@ -212,9 +236,12 @@ mod tests {
         let d = tmp("short-state");
         let p = d.join(FRAMES_FILE);
         let schema = Arc::new(parse_message_type(frames::FRAMES_SCHEMA).unwrap());
-        let mut w =
-            SerializedFileWriter::new(File::create(&p).unwrap(), schema, columns::props(false))
-                .unwrap();
+        let mut w = SerializedFileWriter::new(
+            File::create(&p).unwrap(),
+            schema,
+            columns::props(&["state", "action"]),
+        )
+        .unwrap();
         let mut g = w.next_row_group().unwrap();
         let (mut state, mut action) = (ListCol::new(), ListCol::new());
         let mut none = ListCol::<f64>::new();
