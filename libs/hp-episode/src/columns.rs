@@ -225,9 +225,12 @@ pub(crate) fn read_fixed<const N: usize>(
     if rows == 0 {
         return Ok(Vec::new());
     }
-    let mut values = Vec::with_capacity(rows * N);
-    let mut def = Vec::with_capacity(rows * N);
-    let mut rep = Vec::with_capacity(rows * N);
+    // `rows` comes from the file: reserve for at most 64k rows up front, not for what a
+    // damaged footer claims.
+    let cap = rows.min(1 << 16).saturating_mul(N);
+    let mut values = Vec::with_capacity(cap);
+    let mut def = Vec::with_capacity(cap);
+    let mut rep = Vec::with_capacity(cap);
     let (recs, _, _) = r
         .read_records(rows, Some(&mut def), Some(&mut rep), &mut values)
         .map_err(|e| fmt_err(path, e))?;
@@ -251,7 +254,7 @@ pub(crate) fn read_fixed<const N: usize>(
         }
         n += usize::from(*d == 1);
     }
-    if n != N || values.len() != rows * N {
+    if n != N || Some(values.len()) != rows.checked_mul(N) {
         return Err(fmt_err(
             path,
             format!("frame {row}: `{what}` has {n} values, expected {N}"),

@@ -137,6 +137,11 @@ pub fn read_frames(path: &Path) -> Result<Vec<Frame>, EpisodeError> {
         };
         let mut t = Vec::new();
         tr.read_records(rows, None, None, &mut t).map_err(e)?;
+        // From here on `rows` is what the file holds, not only what its footer says (a
+        // seven-column file's `vec![None; rows]` below trusts it).
+        if t.len() != rows {
+            return Err(fmt_err(path, "columns of different lengths"));
+        }
         let state = read_fixed(path, rg.get_column_reader(1).map_err(e)?, rows, "state")?;
         let action = read_fixed(path, rg.get_column_reader(2).map_err(e)?, rows, "action")?;
         let joints = read_list(path, rg.get_column_reader(3).map_err(e)?, rows, true)?;
@@ -154,7 +159,7 @@ pub fn read_frames(path: &Path) -> Result<Vec<Frame>, EpisodeError> {
         } else {
             vec![None; rows]
         };
-        if t.len() != rows || img_def.len() != rows {
+        if img_def.len() != rows {
             return Err(fmt_err(path, "columns of different lengths"));
         }
         let mut ii = 0;
@@ -231,8 +236,9 @@ pub fn read_motion(path: &Path) -> Result<Motion, EpisodeError> {
         let ColumnReader::Int64ColumnReader(mut tr) = rg.get_column_reader(0).map_err(e)? else {
             return Err(fmt_err(path, "t_ns is not INT64"));
         };
-        let mut t = Vec::with_capacity(rows);
+        let mut t = Vec::new();
         tr.read_records(rows, None, None, &mut t).map_err(e)?;
+        // From here on `rows` is what the file holds, not only what its footer says.
         if t.len() != rows {
             return Err(fmt_err(path, "columns of different lengths"));
         }

@@ -43,6 +43,14 @@ pub fn floor_i64(v: f64) -> i64 {
     }
 }
 
+/// Every value finite: the exponent bits of none all set (a branch-free fold over the
+/// row; `any(!is_finite)` branches at every value).
+pub fn all_finite(r: &[f64]) -> bool {
+    const EXP: u64 = 0x7ff0_0000_0000_0000;
+    !r.iter()
+        .fold(false, |bad, v| bad | (v.to_bits() & EXP == EXP))
+}
+
 /// Moments and a mergeable histogram of one 54-D vector series.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
@@ -694,6 +702,27 @@ mod tests {
                 })
             })
             .collect()
+    }
+
+    #[test]
+    fn all_finite_is_every_value_is_finite() {
+        let special = [
+            0.0,
+            -0.0,
+            f64::MIN_POSITIVE / 4.0,
+            f64::MAX,
+            f64::MIN,
+            f64::NAN,
+            -f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            1.5,
+        ];
+        for x in special {
+            let row = [0.25, x, -3.0];
+            assert_eq!(all_finite(&row), x.is_finite(), "{x:e}");
+        }
+        assert!(all_finite(&[]));
     }
 
     #[test]

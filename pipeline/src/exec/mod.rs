@@ -95,7 +95,6 @@ pub(crate) const STAGE_ENV: [(&str, &str); 3] = [
     ("CANDLE_NUM_THREADS", "1"),
 ];
 
-/// Set [`STAGE_ENV`] on a stage's command where the user's environment does not.
 /// The cores this process may use, asked once: `available_parallelism` reads the
 /// cgroup's quota files on every call (1.6 % of a 10k-episode run's CPU when each task
 /// asked).
@@ -104,6 +103,7 @@ pub(crate) fn cores() -> usize {
     *CORES.get_or_init(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
 }
 
+/// Set [`STAGE_ENV`] on a stage's command where the user's environment does not.
 pub(crate) fn stage_env(cmd: &mut std::process::Command) {
     for (k, v) in STAGE_ENV {
         if std::env::var_os(k).is_none() {

@@ -46,7 +46,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         .state
         .iter()
         .zip(&m.action)
-        .position(|(s, a)| !(all_finite(s) && all_finite(a)))
+        .position(|(s, a)| !(hp_stats::all_finite(s) && hp_stats::all_finite(a)))
     {
         return Err(StageError::bad_input(
             dir,
@@ -83,12 +83,4 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     let out = dir.join("episode-stats.json");
     let text = serde_json::to_string(&s).map_err(StageError::from_error)?;
     std::fs::write(&out, text + "\n").map_err(|e| StageError::io(&out, e))
-}
-
-/// Every value finite: the exponent bits of none all set (a branch-free fold, which the
-/// compiler vectorizes; `any(!is_finite)` stops early and is checked value by value).
-fn all_finite(r: &[f64]) -> bool {
-    const EXP: u64 = 0x7ff0_0000_0000_0000;
-    !r.iter()
-        .fold(false, |bad, v| bad | (v.to_bits() & EXP == EXP))
 }
