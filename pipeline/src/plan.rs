@@ -4,6 +4,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::Arc;
 
 use serde_json::Value;
 
@@ -16,13 +17,17 @@ use crate::manifest::{At, InputSpec, Manifest, ManifestError, SourceRef, toml_to
 /// One raw episode of a manifest input.
 #[derive(Clone, Debug)]
 pub struct RawEpisode {
-    pub id: String,
+    /// Shared with every map stage's list of episodes (`StagePlan::episodes`): one
+    /// allocation per episode, not one per stage.
+    pub id: Arc<str>,
     pub path: PathBuf,
     pub companions: BTreeMap<String, PathBuf>,
-    pub labels: Labels,
-    /// `labels` as JSON, as the episode's input digest hashes it: shared by the episodes
-    /// that have the same labels (most of an input's), made once rather than per task.
-    pub labels_json: std::sync::Arc<str>,
+    /// Shared, with `labels_json`, by the episodes that have the same labels (most of an
+    /// input's): at 100k episodes a copy each was ~15 MB of the orchestrator's heap.
+    pub labels: Arc<Labels>,
+    /// `labels` as JSON, as the episode's input digest hashes it, made once rather than
+    /// per task.
+    pub labels_json: Arc<str>,
     /// Set when a companion file is missing: the episode is quarantined at planning.
     pub problem: Option<String>,
     /// What planning found at `path` (one `stat`, which hashing reuses).
@@ -69,7 +74,7 @@ pub struct StagePlan {
     pub inputs: Vec<PortPlan>,
     /// Map stages: the episode ids, sorted, and where each comes from (through the one
     /// episode port).
-    pub episodes: Vec<String>,
+    pub episodes: Vec<Arc<str>>,
     pub ep_src: Vec<EpSrc>,
     /// Indices of the stages this one reads from.
     pub upstream: BTreeSet<usize>,
@@ -394,14 +399,14 @@ impl Plan {
                 if !matches!(port.kind, PortKind::Episode | PortKind::Collection) {
                     continue;
                 }
-                let mut members: Vec<(String, EpSrc)> = Vec::new();
+                let mut members: Vec<(Arc<str>, EpSrc)> = Vec::new();
                 for src in &port.sources {
-                    let ids: Vec<(String, EpSrc)> = match src {
+                    let ids: Vec<(Arc<str>, EpSrc)> = match src {
                         Src::Input(k) => inputs[*k]
                             .episodes
                             .iter()
                             .enumerate()
-                            .map(|(index, e)| (e.id.clone(), EpSrc::Raw { input: *k, index }))
+                            .map(|(index, e)| (Arc::clone(&e.id), EpSrc::Raw { input: *k, index }))
                             .collect(),
                         Src::Stage { stage, .. } => stages[*stage]
                             .episodes
@@ -409,7 +414,7 @@ impl Plan {
                             .enumerate()
                             .map(|(index, e)| {
                                 (
-                                    e.clone(),
+                                    Arc::clone(e),
                                     EpSrc::Stage {
                                         stage: *stage,
                                         index,
@@ -753,8 +758,9 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
                 ));
             }
         }
-        let mut episodes = Vec::new();
-        let mut label_jsons: BTreeMap<String, std::sync::Arc<str>> = BTreeMap::new();
+        let mut episodes = Vec::with_capacity(found.len());
+        // Each distinct label set once, with its JSON.
+        let mut shared: BTreeMap<String, (Arc<Labels>, Arc<str>)> = BTreeMap::new();
         // One `stat` per file (hashing reuses it), on every core.
         let stamps = crate::par::map(&found, 512, |(path, _)| {
             std::fs::metadata(path)
@@ -792,16 +798,16 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
                 }
             }
             let json = serde_json::to_string(&labels).unwrap_or_default();
-            let labels_json = match label_jsons.get(&json) {
-                Some(j) => std::sync::Arc::clone(j),
+            let (labels, labels_json) = match shared.get(&json) {
+                Some((l, j)) => (Arc::clone(l), Arc::clone(j)),
                 None => {
-                    let j: std::sync::Arc<str> = json.as_str().into();
-                    label_jsons.insert(json, std::sync::Arc::clone(&j));
-                    j
+                    let pair: (Arc<Labels>, Arc<str>) = (Arc::new(labels), json.as_str().into());
+                    shared.insert(json, pair.clone());
+                    pair
                 }
             };
             episodes.push(RawEpisode {
-                id,
+                id: id.into(),
                 path,
                 companions,
                 labels,

@@ -1,8 +1,10 @@
-//! `Ports<V>`: a tiny map from port name to value, kept as a sorted `Vec`.
+//! `Ports<V>`: a map from names to values, kept as a sorted `Vec`.
 //!
 //! Tasks have one or two ports, and a build at 10k episodes holds tens of thousands of
 //! these maps (per task, in the old and the new lock): a `BTreeMap` allocates a whole
 //! 11-slot node for one entry (about 0.5 KiB), a `Vec` of one pair allocates that pair.
+//! A lock stage's tasks are one too: read in name order, a `BTreeMap` of them left its
+//! nodes about half full (at 100k episodes, 70 MB of nodes for 32 MB of entries).
 //! Serialised as a JSON object with sorted keys, exactly as the `BTreeMap` it replaces,
 //! so `hp.lock/1` files do not change.
 
@@ -49,6 +51,10 @@ impl<V> Ports<V> {
         self.0.iter().map(|(k, v)| (k, v))
     }
 
+    pub fn keys(&self) -> impl Iterator<Item = &String> {
+        self.0.iter().map(|(k, _)| k)
+    }
+
     pub fn values(&self) -> impl Iterator<Item = &V> {
         self.0.iter().map(|(_, v)| v)
     }
@@ -60,16 +66,35 @@ impl<V> Ports<V> {
     pub fn clear(&mut self) {
         self.0.clear();
     }
+
+    pub fn len(&self) -> usize {
+        self.0.len()
+    }
+
+    /// From pairs in any order; of equal names the last wins (as inserting them one by
+    /// one would). Pairs already in order (a lock file's, a walk's) are taken as they
+    /// are: no copy, no insertion in the middle.
+    pub fn from_pairs(mut v: Vec<(String, V)>) -> Self {
+        if !v.windows(2).all(|w| w[0].0 < w[1].0) {
+            // Stable: equal names keep their order, so the last of them is the one kept.
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            let mut out: Vec<(String, V)> = Vec::with_capacity(v.len());
+            for e in v {
+                match out.last_mut() {
+                    Some(l) if l.0 == e.0 => *l = e,
+                    _ => out.push(e),
+                }
+            }
+            v = out;
+        }
+        v.shrink_to_fit();
+        Ports(v)
+    }
 }
 
 impl<V> FromIterator<(String, V)> for Ports<V> {
     fn from_iter<I: IntoIterator<Item = (String, V)>>(it: I) -> Self {
-        let mut p = Ports::new();
-        for (k, v) in it {
-            p.insert(k, v);
-        }
-        p.0.shrink_to_fit();
-        p
+        Ports::from_pairs(it.into_iter().collect())
     }
 }
 
@@ -124,12 +149,12 @@ impl<'de, V: Deserialize<'de>> Deserialize<'de> for Ports<V> {
                 f.write_str("a map from port names")
             }
             fn visit_map<A: MapAccess<'de>>(self, mut a: A) -> Result<Ports<V>, A::Error> {
-                let mut p = Ports(Vec::with_capacity(a.size_hint().unwrap_or(0).min(16)));
-                while let Some((k, v)) = a.next_entry::<String, V>()? {
-                    p.insert(k, v);
+                let mut v: Vec<(String, V)> =
+                    Vec::with_capacity(a.size_hint().unwrap_or(0).min(16));
+                while let Some(e) = a.next_entry::<String, V>()? {
+                    v.push(e);
                 }
-                p.0.shrink_to_fit();
-                Ok(p)
+                Ok(Ports::from_pairs(v))
             }
         }
         d.deserialize_map(V_(std::marker::PhantomData))
@@ -155,5 +180,29 @@ mod tests {
         assert_eq!(back, p);
         assert_eq!(p["b"], "2");
         assert!(p.get("z").is_none());
+        // Duplicates in a file: the last wins, as in a `BTreeMap`.
+        let dup: Ports<String> = serde_json::from_str(r#"{"b":"1","a":"0","b":"2"}"#).unwrap();
+        let bt: std::collections::BTreeMap<String, String> =
+            serde_json::from_str(r#"{"b":"1","a":"0","b":"2"}"#).unwrap();
+        assert_eq!(
+            serde_json::to_string(&dup).unwrap(),
+            serde_json::to_string(&bt).unwrap()
+        );
+        assert_eq!(dup.len(), 2);
+    }
+
+    #[test]
+    fn pairs_in_order_are_kept_and_others_sorted() {
+        let sorted: Vec<(String, u32)> = (0..1000).map(|i| (format!("ep_{i:04}"), i)).collect();
+        let p = Ports::from_pairs(sorted.clone());
+        assert_eq!(p.len(), 1000);
+        assert_eq!(p.get("ep_0500"), Some(&500));
+        let mut shuffled = sorted;
+        shuffled.reverse();
+        shuffled.push(("ep_0007".to_string(), 7000));
+        let q = Ports::from_pairs(shuffled);
+        assert_eq!(q.len(), 1000);
+        assert_eq!(q.get("ep_0007"), Some(&7000));
+        assert!(q.iter().zip(q.iter().skip(1)).all(|(a, b)| a.0 < b.0));
     }
 }

@@ -795,7 +795,8 @@ pub struct LockStage {
     pub params: BTreeMap<String, Value>,
     /// BLAKE3 of the stage binary: provenance only, never part of a key.
     pub binary: String,
-    pub tasks: BTreeMap<String, LockTask>,
+    /// In name order ([`Ports`]: a sorted `Vec`).
+    pub tasks: Ports<LockTask>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -806,7 +807,7 @@ pub struct LockTask {
     pub inputs: Ports<Hex>,
     /// Reduce stages: per collection port, each member episode's input digest.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
-    pub members: BTreeMap<String, BTreeMap<String, Hex>>,
+    pub members: BTreeMap<String, Ports<Hex>>,
     pub outputs: Ports<Hex>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
@@ -1051,7 +1052,7 @@ mod tests {
                 version: 1,
                 params: BTreeMap::new(),
                 binary: "b".into(),
-                tasks: BTreeMap::new(),
+                tasks: Ports::new(),
             },
         );
         lock

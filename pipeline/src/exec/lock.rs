@@ -1,7 +1,5 @@
 //! The new lock file: this run's stages replaced, the others kept, removed stages gone.
 
-use std::collections::BTreeMap;
-
 use anyhow::{Context, Result};
 
 use crate::hex::Hex;
@@ -50,7 +48,7 @@ pub(super) fn new_lock(
                 Some(Err(e)) => anyhow::bail!("{e}"),
                 None => anyhow::bail!("stage `{}`: its binary was not hashed", st.name),
             },
-            tasks: BTreeMap::new(),
+            tasks: Ports::new(),
         };
         changed |= !prev.as_ref().is_some_and(|p| {
             p.uses == entry.uses
@@ -156,7 +154,7 @@ pub(super) fn new_lock(
             changed = true;
             gone(e, &mut touched, &mut old_view);
         }
-        entry.tasks = kept.into_iter().collect();
+        entry.tasks = Ports::from_pairs(kept);
         delta.stages.insert(
             st.name.clone(),
             StageDelta {

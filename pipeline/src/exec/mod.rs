@@ -166,6 +166,7 @@ pub fn execute(
         raw: &raw,
         base: &graph.base,
         tasks: graph.tasks,
+        dependents: &graph.dependents,
         dry_jobs: Vec::new(),
         key_params_json: plan
             .stages

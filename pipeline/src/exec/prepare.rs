@@ -435,7 +435,7 @@ impl Scheduler<'_> {
             instance: st.name.clone(),
             kind: st.kind(),
             key: key.to_hex(),
-            episode: task.ep.map(|i| st.episodes[i].clone()),
+            episode: task.ep.map(|i| st.episodes[i].to_string()),
             params: st.params.clone(),
             inputs: inputs
                 .into_iter()

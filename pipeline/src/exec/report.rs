@@ -124,9 +124,9 @@ impl Scheduler<'_> {
                 if let Err(reason) = &self.raw[k][j] {
                     quarantined.push(QuarantineEntry {
                         stage: format!("inputs.{}", set.name),
-                        episode: Some(e.id.clone()),
+                        episode: Some(e.id.to_string()),
                         item: QuarantineItem {
-                            item: e.id.clone(),
+                            item: e.id.to_string(),
                             file: Some(e.path.display().to_string()),
                             frame: None,
                             reason: reason.clone(),
@@ -147,12 +147,14 @@ impl Scheduler<'_> {
             let mut duration = Duration::ZERO;
             for t in self.base[s]..self.base[s] + n {
                 let task = &self.tasks[t];
-                duration += task.duration;
-                for (k, v) in &task.counters {
-                    *counters.entry(k.clone()).or_insert(0) += v;
+                if let Some(ran) = &task.ran {
+                    duration += ran.duration;
+                    for (k, v) in &ran.counters {
+                        *counters.entry(k.clone()).or_insert(0) += v;
+                    }
+                    warnings.extend(ran.warnings.iter().cloned());
                 }
-                warnings.extend(task.warnings.iter().cloned());
-                let episode = task.ep.map(|i| st.episodes[i].clone());
+                let episode = task.ep.map(|i| st.episodes[i].to_string());
                 match &task.st {
                     St::Done { set_aside, how, .. } => {
                         for item in set_aside {

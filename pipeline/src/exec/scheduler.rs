@@ -10,7 +10,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 
 use hp_core::digest::{Digest, KeyBuilder};
-use hp_core::{EpisodeInput, PortKind};
+use hp_core::{EpisodeInput, Labels, PortKind};
 
 use crate::hex::Hex;
 use crate::plan::{EpSrc, Plan, RawEpisode, Src};
@@ -18,7 +18,7 @@ use crate::store::{LockFile, Store, TaskStatus};
 
 use super::child::{WorkItem, WorkResult, run_batch, run_one};
 use super::progress::Progress;
-use super::task::{EpArt, EpRef, How, St, Task, stage_len};
+use super::task::{Dependents, EpArt, EpRef, How, St, Task, stage_len};
 use super::{Mode, Options, RawDigests};
 
 pub(super) struct Scheduler<'a> {
@@ -31,6 +31,7 @@ pub(super) struct Scheduler<'a> {
     pub raw: &'a RawDigests,
     pub base: &'a [usize],
     pub tasks: Vec<Task>,
+    pub dependents: &'a Dependents,
     pub dry_jobs: Vec<String>,
     /// Per stage, its key parameters as JSON (as every task's key hashes them).
     pub key_params_json: Vec<String>,
@@ -230,11 +231,12 @@ impl Scheduler<'_> {
                 for r in results {
                     in_flight -= 1;
                     let t = r.task;
-                    self.tasks[t].duration = r.duration;
+                    let ran = self.tasks[t].ran.get_or_insert_with(Box::default);
+                    ran.duration = r.duration;
                     match r.result {
                         Ok(ex) => {
-                            self.tasks[t].counters = ex.report.counters.clone();
-                            self.tasks[t].warnings = ex.report.warnings.clone();
+                            ran.counters = ex.report.counters.clone();
+                            ran.warnings = ex.report.warnings.clone();
                             self.tasks[t].st = match ex.status {
                                 TaskStatus::Ok => St::Done {
                                     outputs: ex.outputs,
@@ -356,7 +358,10 @@ impl Scheduler<'_> {
         if let St::Failed(msg) = &self.tasks[t].st {
             progress.line(&format!("FAILED {}: {msg}", self.describe_task(t)));
         }
-        for d in std::mem::take(&mut self.tasks[t].dependents) {
+        if std::mem::replace(&mut self.tasks[t].released, true) {
+            return;
+        }
+        for &d in self.dependents.of(t) {
             self.tasks[d].deps -= 1;
             if self.tasks[d].deps == 0 {
                 ready.push(d, self.tasks[d].stage);
@@ -409,7 +414,7 @@ impl Scheduler<'_> {
             id: self.ep_id(r).to_string(),
             path,
             companions,
-            labels: raw.labels.clone(),
+            labels: Labels::clone(&raw.labels),
             digest: r.content.to_hex(),
         }
     }

@@ -68,11 +68,11 @@ impl Scheduler<'_> {
                 }
                 if let (Some(now), Some(before)) = (members.get(port), prev_t.members.get(port)) {
                     let added: Vec<&String> =
-                        now.keys().filter(|k| !before.contains_key(*k)).collect();
-                    let removed = before.keys().filter(|k| !now.contains_key(*k)).count();
+                        now.keys().filter(|k| !before.contains_key(k)).collect();
+                    let removed = before.keys().filter(|k| !now.contains_key(k)).count();
                     let changed: Vec<&String> = now
                         .iter()
-                        .filter(|(k, v)| before.get(*k).is_some_and(|b| b != *v))
+                        .filter(|(k, v)| before.get(k).is_some_and(|b| b != *v))
                         .map(|(k, _)| k)
                         .collect();
                     let first = changed

@@ -50,7 +50,8 @@ pub(super) struct Task {
     pub ep: Option<usize>,
     /// Unresolved tasks this one reads from.
     pub deps: usize,
-    pub dependents: Vec<usize>,
+    /// Set once its dependents ([`Graph::dependents`]) have been told it is resolved.
+    pub released: bool,
     pub st: St,
     pub key: Option<Digest>,
     /// Resolved from the old lock's entry of the same name and key: the new lock keeps
@@ -59,15 +60,25 @@ pub(super) struct Task {
     pub lock_hit: bool,
     pub inputs: Digests,
     pub members: Members,
+    /// What its process said, once it ran (boxed: most tasks of a rebuild never run, and
+    /// a task is held for every episode of every stage).
+    pub ran: Option<Box<Ran>>,
+}
+
+/// A task's share of its process: time, counters and warnings.
+#[derive(Default)]
+pub(super) struct Ran {
+    pub duration: Duration,
     pub counters: BTreeMap<String, u64>,
     pub warnings: Vec<String>,
-    pub duration: Duration,
 }
 
 /// Per input port, a digest.
 pub(super) type Digests = Ports<Hex>;
 /// Per collection port, each member episode's input digest.
-pub(super) type Members = BTreeMap<String, BTreeMap<String, Hex>>;
+/// (The inner map a [`Ports`] too: at 100k members a `BTreeMap` of them was 10.8 MB of
+/// half-full nodes.)
+pub(super) type Members = BTreeMap<String, Ports<Hex>>;
 
 /// A ready episode as a consumer sees it: where it comes from and its content digest
 /// (a raw file's, or the upstream output's). Enough for the cache key; the job's
@@ -91,6 +102,20 @@ pub(super) struct Graph {
     pub tasks: Vec<Task>,
     /// Per stage, the index of its first task (`usize::MAX` when not selected).
     pub base: Vec<usize>,
+    pub dependents: Dependents,
+}
+
+/// Per task, the tasks that read from it, all in one list (compressed rows: task `t`'s
+/// are `list[start[t]..start[t + 1]]`) rather than a `Vec` per task.
+pub(super) struct Dependents {
+    start: Vec<usize>,
+    list: Vec<usize>,
+}
+
+impl Dependents {
+    pub fn of(&self, t: usize) -> &[usize] {
+        &self.list[self.start[t]..self.start[t + 1]]
+    }
 }
 
 /// How many tasks stage `s` has: one per episode for a map stage, else one.
@@ -129,20 +154,20 @@ impl Graph {
                     stage: s,
                     ep: (st.kind() == StageKind::Map).then_some(i),
                     deps: 0,
-                    dependents: Vec::new(),
+                    released: false,
                     st: St::Pending,
                     key: None,
                     lock_hit: false,
                     inputs: Ports::new(),
                     members: BTreeMap::new(),
-                    counters: BTreeMap::new(),
-                    warnings: Vec::new(),
-                    duration: Duration::ZERO,
+                    ran: None,
                 });
             }
         }
-        for t in 0..tasks.len() {
-            let (s, ep) = (tasks[t].stage, tasks[t].ep);
+        // (upstream, downstream) pairs, then grouped by upstream.
+        let mut edges: Vec<(usize, usize)> = Vec::with_capacity(tasks.len());
+        for (t, task) in tasks.iter_mut().enumerate() {
+            let (s, ep) = (task.stage, task.ep);
             let st = &plan.stages[s];
             let mut deps = Vec::new();
             if let Some(i) = ep
@@ -165,11 +190,24 @@ impl Graph {
             }
             deps.sort_unstable();
             deps.dedup();
-            tasks[t].deps = deps.len();
-            for d in deps {
-                tasks[d].dependents.push(t);
-            }
+            task.deps = deps.len();
+            edges.extend(deps.into_iter().map(|d| (d, t)));
         }
-        Graph { tasks, base }
+        // Stable by upstream: each task's dependents stay in the order they were found.
+        edges.sort_by_key(|&(d, _)| d);
+        let mut start = Vec::with_capacity(tasks.len() + 1);
+        let mut e = 0;
+        for t in 0..=tasks.len() {
+            while e < edges.len() && edges[e].0 < t {
+                e += 1;
+            }
+            start.push(e);
+        }
+        let list = edges.into_iter().map(|(_, t)| t).collect();
+        Graph {
+            tasks,
+            base,
+            dependents: Dependents { start, list },
+        }
     }
 }
