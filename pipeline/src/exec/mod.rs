@@ -167,6 +167,7 @@ pub fn execute(
         base: &graph.base,
         tasks: graph.tasks,
         dependents: &graph.dependents,
+        ran: (0..plan.stages.len()).map(|_| Default::default()).collect(),
         dry_jobs: Vec::new(),
         key_params_json: plan
             .stages

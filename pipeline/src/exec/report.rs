@@ -142,18 +142,10 @@ impl Scheduler<'_> {
             }
             let c = self.counts(s);
             let n = c.tasks as usize;
-            let mut counters = BTreeMap::new();
             let mut warnings = Vec::new();
-            let mut duration = Duration::ZERO;
             for t in self.base[s]..self.base[s] + n {
                 let task = &self.tasks[t];
-                if let Some(ran) = &task.ran {
-                    duration += ran.duration;
-                    for (k, v) in &ran.counters {
-                        *counters.entry(k.clone()).or_insert(0) += v;
-                    }
-                    warnings.extend(ran.warnings.iter().cloned());
-                }
+                warnings.extend(task.warnings.iter().cloned());
                 let episode = task.ep.map(|i| st.episodes[i].to_string());
                 match &task.st {
                     St::Done { set_aside, how, .. } => {
@@ -196,8 +188,8 @@ impl Scheduler<'_> {
                 uses: st.desc.name.clone(),
                 kind: st.kind(),
                 counts: c,
-                duration_s: duration.as_secs_f64(),
-                counters,
+                duration_s: self.ran[s].duration.as_secs_f64(),
+                counters: self.ran[s].counters.clone(),
                 warnings,
             });
         }

@@ -18,7 +18,7 @@ use crate::store::{LockFile, Store, TaskStatus};
 
 use super::child::{WorkItem, WorkResult, run_batch, run_one};
 use super::progress::Progress;
-use super::task::{Dependents, EpArt, EpRef, How, St, Task, stage_len};
+use super::task::{Dependents, EpArt, EpRef, How, St, StageRan, Task, stage_len};
 use super::{Mode, Options, RawDigests};
 
 pub(super) struct Scheduler<'a> {
@@ -32,6 +32,8 @@ pub(super) struct Scheduler<'a> {
     pub base: &'a [usize],
     pub tasks: Vec<Task>,
     pub dependents: &'a Dependents,
+    /// Per stage, what its processes took and counted.
+    pub ran: Vec<StageRan>,
     pub dry_jobs: Vec<String>,
     /// Per stage, its key parameters as JSON (as every task's key hashes them).
     pub key_params_json: Vec<String>,
@@ -231,12 +233,15 @@ impl Scheduler<'_> {
                 for r in results {
                     in_flight -= 1;
                     let t = r.task;
-                    let ran = self.tasks[t].ran.get_or_insert_with(Box::default);
-                    ran.duration = r.duration;
+                    let ran = &mut self.ran[self.tasks[t].stage];
+                    ran.duration = ran.duration.saturating_add(r.duration);
                     match r.result {
                         Ok(ex) => {
-                            ran.counters = ex.report.counters.clone();
-                            ran.warnings = ex.report.warnings.clone();
+                            for (k, v) in &ex.report.counters {
+                                let c = ran.counters.entry(k.clone()).or_insert(0);
+                                *c = c.saturating_add(*v);
+                            }
+                            self.tasks[t].warnings = ex.report.warnings.into_boxed_slice();
                             self.tasks[t].st = match ex.status {
                                 TaskStatus::Ok => St::Done {
                                     outputs: ex.outputs,

@@ -60,17 +60,19 @@ pub(super) struct Task {
     pub lock_hit: bool,
     pub inputs: Digests,
     pub members: Members,
-    /// What its process said, once it ran (boxed: most tasks of a rebuild never run, and
-    /// a task is held for every episode of every stage).
-    pub ran: Option<Box<Ran>>,
+    /// The warnings its process gave (a boxed slice: most tasks have none, and a task is
+    /// held for every episode of every stage). Times and counters are summed per stage
+    /// as results arrive ([`StageRan`]).
+    pub warnings: Box<[String]>,
 }
 
-/// A task's share of its process: time, counters and warnings.
+/// A stage's processes' time and counters, summed over its tasks that ran (sums of
+/// integers: the same in any order of arrival). Per task, a map of counters was ~0.5 KB,
+/// most of a 100k-episode build's memory after its lock.
 #[derive(Default)]
-pub(super) struct Ran {
+pub(super) struct StageRan {
     pub duration: Duration,
     pub counters: BTreeMap<String, u64>,
-    pub warnings: Vec<String>,
 }
 
 /// Per input port, a digest.
@@ -160,7 +162,7 @@ impl Graph {
                     lock_hit: false,
                     inputs: Ports::new(),
                     members: BTreeMap::new(),
-                    ran: None,
+                    warnings: Box::default(),
                 });
             }
         }
