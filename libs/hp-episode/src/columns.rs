@@ -162,6 +162,33 @@ pub(crate) fn open_reader(path: &Path) -> Result<SerializedFileReader<File>, Epi
     Ok(r)
 }
 
+/// A list column as Parquet holds it: values, definition levels, repetition levels.
+type Levels = (Vec<f64>, Vec<i16>, Vec<i16>);
+
+/// A DOUBLE list column's values with their definition and repetition levels, `cap`
+/// reserved for each; `rows` rows or an error that names the column as `what`.
+fn read_levels(
+    path: &Path,
+    r: &mut parquet::column::reader::ColumnReaderImpl<parquet::data_type::DoubleType>,
+    rows: usize,
+    cap: usize,
+    what: &str,
+) -> Result<Levels, EpisodeError> {
+    let mut values = Vec::with_capacity(cap);
+    let mut def = Vec::with_capacity(cap);
+    let mut rep = Vec::with_capacity(cap);
+    let (recs, _, _) = r
+        .read_records(rows, Some(&mut def), Some(&mut rep), &mut values)
+        .map_err(|e| fmt_err(path, e))?;
+    if recs != rows {
+        return Err(fmt_err(
+            path,
+            format!("{what} has {recs} rows, expected {rows}"),
+        ));
+    }
+    Ok((values, def, rep))
+}
+
 /// Read a whole list<double> column of one row group into per-row vectors.
 pub(crate) fn read_list(
     path: &Path,
@@ -172,18 +199,7 @@ pub(crate) fn read_list(
     let ColumnReader::DoubleColumnReader(mut r) = col else {
         return Err(fmt_err(path, "a list column is not DOUBLE"));
     };
-    let mut values = Vec::new();
-    let mut def = Vec::new();
-    let mut rep = Vec::new();
-    let (recs, _, _) = r
-        .read_records(rows, Some(&mut def), Some(&mut rep), &mut values)
-        .map_err(|e| fmt_err(path, e))?;
-    if recs != rows {
-        return Err(fmt_err(
-            path,
-            format!("list column has {recs} rows, expected {rows}"),
-        ));
-    }
+    let (values, def, rep) = read_levels(path, &mut r, rows, 0, "a list column")?;
     let present = if optional { 2 } else { 1 };
     let mut out: Vec<Option<Vec<f64>>> = Vec::with_capacity(rows);
     let mut vi = 0;
@@ -228,18 +244,7 @@ pub(crate) fn read_fixed<const N: usize>(
     // `rows` comes from the file: reserve for at most 64k rows up front, not for what a
     // damaged footer claims.
     let cap = rows.min(1 << 16).saturating_mul(N);
-    let mut values = Vec::with_capacity(cap);
-    let mut def = Vec::with_capacity(cap);
-    let mut rep = Vec::with_capacity(cap);
-    let (recs, _, _) = r
-        .read_records(rows, Some(&mut def), Some(&mut rep), &mut values)
-        .map_err(|e| fmt_err(path, e))?;
-    if recs != rows {
-        return Err(fmt_err(
-            path,
-            format!("`{what}` has {recs} rows, expected {rows}"),
-        ));
-    }
+    let (values, def, rep) = read_levels(path, &mut r, rows, cap, &format!("`{what}`"))?;
     // Values per row: a row starts at repetition level 0; a value has definition level 1
     // (0 is an empty list).
     let mut row = 0usize;

@@ -130,18 +130,10 @@ pub fn read_frames(path: &Path) -> Result<Vec<Frame>, EpisodeError> {
     let mut out = Vec::new();
     for g in 0..r.num_row_groups() {
         let rg = r.get_row_group(g).map_err(|e| fmt_err(path, e))?;
-        let rows = rg.metadata().num_rows() as usize;
         let e = |x: parquet::errors::ParquetError| fmt_err(path, x);
-        let ColumnReader::Int64ColumnReader(mut tr) = rg.get_column_reader(0).map_err(e)? else {
-            return Err(fmt_err(path, "t_ns is not INT64"));
-        };
-        let mut t = Vec::new();
-        tr.read_records(rows, None, None, &mut t).map_err(e)?;
-        // From here on `rows` is what the file holds, not only what its footer says (a
-        // seven-column file's `vec![None; rows]` below trusts it).
-        if t.len() != rows {
-            return Err(fmt_err(path, "columns of different lengths"));
-        }
+        // `rows` is what the file holds, not only what its footer says (a seven-column
+        // file's `vec![None; rows]` below trusts it).
+        let (t, rows) = read_t_ns(path, rg.as_ref())?;
         let state = read_fixed(path, rg.get_column_reader(1).map_err(e)?, rows, "state")?;
         let action = read_fixed(path, rg.get_column_reader(2).map_err(e)?, rows, "action")?;
         let joints = read_list(path, rg.get_column_reader(3).map_err(e)?, rows, true)?;
@@ -224,6 +216,26 @@ pub struct Motion {
     pub action: Vec<[f64; DIM]>,
 }
 
+/// A row group's `t_ns` and its row count, checked against each other: the footer's
+/// count is the file's word until the column backs it.
+fn read_t_ns(
+    path: &Path,
+    rg: &dyn parquet::file::reader::RowGroupReader,
+) -> Result<(Vec<i64>, usize), EpisodeError> {
+    let rows = rg.metadata().num_rows() as usize;
+    let col = rg.get_column_reader(0).map_err(|x| fmt_err(path, x))?;
+    let ColumnReader::Int64ColumnReader(mut tr) = col else {
+        return Err(fmt_err(path, "t_ns is not INT64"));
+    };
+    let mut t = Vec::new();
+    tr.read_records(rows, None, None, &mut t)
+        .map_err(|x| fmt_err(path, x))?;
+    if t.len() != rows {
+        return Err(fmt_err(path, "columns of different lengths"));
+    }
+    Ok((t, rows))
+}
+
 /// Read only `t_ns`, `state` and `action` of `frames.parquet` (the other columns are
 /// neither decompressed nor decoded): the same values as [`read_frames`]' fields.
 pub fn read_motion(path: &Path) -> Result<Motion, EpisodeError> {
@@ -231,17 +243,8 @@ pub fn read_motion(path: &Path) -> Result<Motion, EpisodeError> {
     let mut out = Motion::default();
     for g in 0..r.num_row_groups() {
         let rg = r.get_row_group(g).map_err(|e| fmt_err(path, e))?;
-        let rows = rg.metadata().num_rows() as usize;
         let e = |x: parquet::errors::ParquetError| fmt_err(path, x);
-        let ColumnReader::Int64ColumnReader(mut tr) = rg.get_column_reader(0).map_err(e)? else {
-            return Err(fmt_err(path, "t_ns is not INT64"));
-        };
-        let mut t = Vec::new();
-        tr.read_records(rows, None, None, &mut t).map_err(e)?;
-        // From here on `rows` is what the file holds, not only what its footer says.
-        if t.len() != rows {
-            return Err(fmt_err(path, "columns of different lengths"));
-        }
+        let (t, rows) = read_t_ns(path, rg.as_ref())?;
         out.t_ns.extend(t);
         out.state.extend(read_fixed::<DIM>(
             path,
