@@ -162,6 +162,27 @@ pub(crate) fn open_reader(path: &Path) -> Result<SerializedFileReader<File>, Epi
     Ok(r)
 }
 
+/// A row group's `t_ns` and its row count, checked against each other: the footer's
+/// count is the file's word until the column backs it.
+pub(crate) fn read_t_ns(
+    path: &Path,
+    rg: &dyn parquet::file::reader::RowGroupReader,
+) -> Result<(Vec<i64>, usize), EpisodeError> {
+    let rows = usize::try_from(rg.metadata().num_rows())
+        .map_err(|_| fmt_err(path, "a negative row count"))?;
+    let col = rg.get_column_reader(0).map_err(|x| fmt_err(path, x))?;
+    let ColumnReader::Int64ColumnReader(mut tr) = col else {
+        return Err(fmt_err(path, "t_ns is not INT64"));
+    };
+    let mut t = Vec::new();
+    tr.read_records(rows, None, None, &mut t)
+        .map_err(|x| fmt_err(path, x))?;
+    if t.len() != rows {
+        return Err(fmt_err(path, "columns of different lengths"));
+    }
+    Ok((t, rows))
+}
+
 /// A list column as Parquet holds it: values, definition levels, repetition levels.
 type Levels = (Vec<f64>, Vec<i16>, Vec<i16>);
 

@@ -12,7 +12,7 @@ use parquet::file::reader::FileReader;
 use parquet::file::writer::SerializedFileWriter;
 use parquet::schema::parser::parse_message_type;
 
-use crate::columns::{ListCol, fixed, open_reader, props, read_fixed, read_list};
+use crate::columns::{ListCol, fixed, open_reader, props, read_fixed, read_list, read_t_ns};
 use crate::{EpisodeError, HAT_EXTRAS_DIM, fmt_err, io_err};
 
 #[derive(Clone, Debug, PartialEq)]
@@ -214,26 +214,6 @@ pub struct Motion {
     pub t_ns: Vec<i64>,
     pub state: Vec<[f64; DIM]>,
     pub action: Vec<[f64; DIM]>,
-}
-
-/// A row group's `t_ns` and its row count, checked against each other: the footer's
-/// count is the file's word until the column backs it.
-fn read_t_ns(
-    path: &Path,
-    rg: &dyn parquet::file::reader::RowGroupReader,
-) -> Result<(Vec<i64>, usize), EpisodeError> {
-    let rows = rg.metadata().num_rows() as usize;
-    let col = rg.get_column_reader(0).map_err(|x| fmt_err(path, x))?;
-    let ColumnReader::Int64ColumnReader(mut tr) = col else {
-        return Err(fmt_err(path, "t_ns is not INT64"));
-    };
-    let mut t = Vec::new();
-    tr.read_records(rows, None, None, &mut t)
-        .map_err(|x| fmt_err(path, x))?;
-    if t.len() != rows {
-        return Err(fmt_err(path, "columns of different lengths"));
-    }
-    Ok((t, rows))
 }
 
 /// Read only `t_ns`, `state` and `action` of `frames.parquet` (the other columns are

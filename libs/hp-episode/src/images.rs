@@ -144,12 +144,7 @@ impl ImageReader {
         let e = |x: parquet::errors::ParquetError| fmt_err(&path, x);
         let rg = self.r.get_row_group(self.group).map_err(e)?;
         self.group += 1;
-        let rows = rg.metadata().num_rows() as usize;
-        let ColumnReader::Int64ColumnReader(mut tr) = rg.get_column_reader(0).map_err(e)? else {
-            return Err(fmt_err(&path, "t_ns is not INT64"));
-        };
-        let mut t = Vec::new();
-        tr.read_records(rows, None, None, &mut t).map_err(e)?;
+        let (t, rows) = crate::columns::read_t_ns(&path, rg.as_ref())?;
         let ColumnReader::ByteArrayColumnReader(mut lr) = rg.get_column_reader(1).map_err(e)?
         else {
             return Err(fmt_err(&path, "left is not BYTE_ARRAY"));
@@ -163,7 +158,7 @@ impl ImageReader {
         let (mut right, mut rdef) = (Vec::new(), Vec::new());
         rr.read_records(rows, Some(&mut rdef), None, &mut right)
             .map_err(e)?;
-        if t.len() != rows || left.len() != rows || rdef.len() != rows {
+        if left.len() != rows || rdef.len() != rows {
             return Err(fmt_err(&path, "columns of different lengths"));
         }
         let mut ri = right.into_iter();
