@@ -44,7 +44,7 @@ for s in ingest-human slow episode-stats stats shard; do
 done
 maxrss() { sort -n "$W/$1.rss" | tail -1; }  # KiB
 peak() { awk '/Maximum resident set size/ {print $6}' "$1"; }  # KiB
-cpu() { awk '/User time|System time/ {s += $NF} END {printf "%.1f", s}' "$1"; }  # user + sys s
+cpu() { awk '/User time|System time/ {s += $NF} END {printf "%.1f", s}' "$@"; }  # user + sys s, over the files
 wall() { awk '/Elapsed \(wall clock\)/ {n=split($8,a,":"); s=0; for(i=1;i<=n;i++) s=s*60+a[i]; print s}' "$1"; }
 echo "| episodes | frames | ingest s | episode-stats s | stats (reduce) s | shard s | slow s | ours frames/s | ingest process peak MiB | slow process peak MiB | episode-stats process peak MiB | stats process peak MiB | shard process peak MiB | orchestrator peak MiB (stats run) | ref s | ref frames/s | ref peak MiB | cold (ingest + episode-stats + stats) s | cold CPU s | cold vs ref | stats alone vs ref |"
 echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
@@ -95,7 +95,7 @@ TOML
     echo '{"skipped": true}' > $D/ref.json; : > $D/ref.time
   fi
   printf '%s\t%s\t%s\t%s\t%s\t%s\t%s\n' "$N" "$(maxrss ingest-human)" "$(maxrss slow)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(maxrss shard)" "$(peak $D/stats.time)" >> $B/peaks.tsv
-  python3 - "$N" "$(wall $D/ingest.time)" "$(wall $D/map.time)" "$(wall $D/stats.time)" "$(wall $D/shard.time)" "$(wall $D/slow.time)" "$(maxrss ingest-human)" "$(maxrss slow)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(maxrss shard)" "$(peak $D/stats.time)" $D/ref.json "$(peak $D/ref.time)" "$(python3 -c "print($(cpu $D/ingest.time) + $(cpu $D/map.time) + $(cpu $D/stats.time))")" <<'PY'
+  python3 - "$N" "$(wall $D/ingest.time)" "$(wall $D/map.time)" "$(wall $D/stats.time)" "$(wall $D/shard.time)" "$(wall $D/slow.time)" "$(maxrss ingest-human)" "$(maxrss slow)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(maxrss shard)" "$(peak $D/stats.time)" $D/ref.json "$(peak $D/ref.time)" "$(cpu $D/ingest.time $D/map.time $D/stats.time)" <<'PY'
 import json, sys
 n = sys.argv[1]
 ccpu = float(sys.argv[15])
