@@ -14,7 +14,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 SIZES=("${@:-10000}")
 cargo build --release --locked -p pipeline -p tests --bins >&2
-P=$PWD/target/release/pipeline
+# PIPELINE=<binary> measures another build of the orchestrator (an older one, for A/B)
+# with this tree's stage binaries.
+P=${PIPELINE:-$PWD/target/release/pipeline}
 summary=$(mktemp)
 trap 'rm -f "$summary"' EXIT
 for N in "${SIZES[@]}"; do
