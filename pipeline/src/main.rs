@@ -6,6 +6,7 @@
 
 mod exec;
 mod hex;
+mod lockix;
 mod par;
 mod plan;
 mod ports;
@@ -356,12 +357,14 @@ fn real_main(cli: Cli) -> Result<u8> {
             if opts.slurm.is_some() {
                 exec::slurm::install_interrupt().context("catching Ctrl-C")?;
             }
-            let outcome = exec::execute(&plan, &store, &opts, ahead.take())?;
+            let mut outcome = exec::execute(&plan, &store, &opts, ahead.take())?;
+            let new = outcome
+                .lock
+                .take()
+                .context("internal: a run made no new lock")?;
             // Unchanged (a no-op run): not written, unless the file is gone.
-            if outcome.lock_changed || !store.lock_path().is_file() {
-                store.write_lock(&outcome.lock)?;
-            }
-            store.sync_view(&outcome.lock, &outcome.view_delta)?;
+            let lock = store.commit_lock(new, outcome.lock_changed)?;
+            store.sync_view(&lock, &outcome.view_delta)?;
             let report_path = store.root.join("reports").join("last-run.json");
             std::fs::create_dir_all(report_path.parent().expect("has parent"))?;
             let bytes = serde_json::to_vec_pretty(&outcome.report)?;
@@ -371,7 +374,6 @@ fn real_main(cli: Cli) -> Result<u8> {
             }
             summary(&outcome.report, &report_path);
             // Not freed piece by piece: the process exits next (see `exec::execute`).
-            std::mem::forget(outcome.lock);
             std::mem::forget(plan);
             if exec::slurm::interrupted() {
                 eprintln!(

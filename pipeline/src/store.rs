@@ -4,6 +4,7 @@
 //! ```text
 //! build/
 //!   pipeline.lock                  what was built from what (deterministic JSON)
+//!   .hp/lock.index                 the same, as a run reads it (`lockix.rs`)
 //!   out/<stage>/<port>/<episode>   symbolic links into the store (map stages)
 //!   out/<stage>/<port>             … (reduce stages)
 //!   reports/last-run.json          the last run report
@@ -27,6 +28,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use crate::hex::Hex;
+use crate::lockix::{LockIndex, LockStamp, decode_head};
 use crate::ports::Ports;
 use hp_core::QuarantineItem;
 use hp_core::digest::{self, Digest};
@@ -51,6 +53,11 @@ impl Store {
 
     pub fn lock_path(&self) -> PathBuf {
         self.root.join("pipeline.lock")
+    }
+
+    /// The lock file as a run reads it ([`crate::lockix`]).
+    pub fn index_path(&self) -> PathBuf {
+        self.hp().join("lock.index")
     }
 
     pub fn object_path(&self, d: &Digest) -> PathBuf {
@@ -109,6 +116,17 @@ impl Store {
             }
         }
         fs::create_dir_all(&tmp)?;
+        // New lock indexes a killed run was writing.
+        if let Ok(entries) = fs::read_dir(self.hp()) {
+            for e in entries.flatten() {
+                if e.file_name()
+                    .to_string_lossy()
+                    .starts_with(".lock.index.tmp-")
+                {
+                    let _ = fs::remove_file(e.path());
+                }
+            }
+        }
         Ok(())
     }
 
@@ -285,20 +303,60 @@ impl Store {
         write_atomic(&path, &serde_json::to_vec_pretty(r)?)
     }
 
+    /// The whole lock file, in memory (`gc`, `verify`).
     pub fn read_lock(&self) -> Result<LockFile> {
-        read_lock_file(&self.lock_path()).map(|(lock, _)| lock)
+        read_lock_file(&self.lock_path())
     }
 
-    /// Start reading the lock file on another thread (a no-op run at 100k episodes spent
-    /// a quarter of its time parsing it, and as long again planning, one core each).
-    /// [`LockAhead::take`] serves it only if the file is still the one read.
+    /// The lock a run starts from: its index if that copies the lock file there now,
+    /// else one made from the file (not kept: only a run writes the index).
+    pub fn read_old_lock(&self) -> Result<OldLock> {
+        read_old_lock(&self.lock_path(), &self.index_path()).map(|(old, _)| old)
+    }
+
+    /// Start opening the old lock on another thread (when its index must be made from
+    /// the JSON, that took a quarter of a no-op run at 100k episodes, and as long again
+    /// planning, one core each). [`LockAhead::take`] serves it only if the lock file is
+    /// still the one read.
     pub fn read_lock_ahead(&self) -> LockAhead {
-        let path = self.lock_path();
-        LockAhead(std::thread::spawn(move || read_lock_file(&path)))
+        let (lock, index) = (self.lock_path(), self.index_path());
+        LockAhead(std::thread::spawn(move || read_old_lock(&lock, &index)))
     }
 
-    /// Write the lock file, streamed (never held as text: ~85 MB of JSON at 100k
-    /// episodes). The caller writes it only when the run changed it.
+    /// Commit a run's new lock: the JSON, when it changed or is gone, then its index,
+    /// stamped with the file now in place. Returns the index, for [`Store::sync_view`].
+    pub fn commit_lock(&self, mut new: NewLock, changed: bool) -> Result<LockIndex> {
+        let path = self.lock_path();
+        let write_json = changed || !path.is_file();
+        if write_json {
+            let index = &new.index;
+            write_atomic_with(&path, |w| {
+                serde_json::to_writer_pretty(&mut *w, &index.json())?;
+                w.write_all(b"\n")
+            })?;
+        }
+        if write_json || !new.old_on_disk {
+            let stamp = Stamp::of(&fs::metadata(&path)?).lock_stamp();
+            new.index
+                .set_stamp(stamp)
+                .with_context(|| format!("writing {}", new.tmp.display()))?;
+            fs::rename(&new.tmp, self.index_path())
+                .with_context(|| format!("renaming onto {}", self.index_path().display()))?;
+        } else {
+            // The old index copies the same lock.
+            let _ = fs::remove_file(&new.tmp);
+        }
+        Ok(new.index)
+    }
+
+    /// Where a run writes its new lock index before [`Store::commit_lock`].
+    pub fn new_index_path(&self) -> PathBuf {
+        tmp_beside(&self.index_path())
+    }
+
+    /// Write a lock file held in memory (tests; a run commits its lock from its index,
+    /// [`Store::commit_lock`]).
+    #[cfg(test)]
     pub fn write_lock(&self, lock: &LockFile) -> Result<()> {
         write_atomic_with(&self.lock_path(), |w| {
             serde_json::to_writer_pretty(&mut *w, lock)?;
@@ -311,17 +369,20 @@ impl Store {
     /// links) says, with its folder in place, is not looked at again. A run that changed
     /// one stage re-links that stage only (a changed `stats` parameter used to re-read
     /// every link of every stage: 6,300 `readlink`s at 2,000 episodes).
-    pub fn sync_view(&self, lock: &LockFile, delta: &ViewDelta) -> Result<()> {
+    pub fn sync_view(&self, lock: &LockIndex, delta: &ViewDelta) -> Result<()> {
         let out = self.root.join("out");
         let markers = self.hp().join("view");
         fs::create_dir_all(&out)?;
         fs::create_dir_all(&markers)?;
         // The marker of the whole view, before it went per stage.
         let _ = fs::remove_file(self.hp().join("view.digest"));
-        for (stage, st) in &lock.stages {
+        let io = |e: io::Error| anyhow::anyhow!("reading the new lock index: {e}");
+        for stage in lock.stages.keys() {
             let mut view = ViewDigest::new();
-            for (task, t) in &st.tasks {
-                view.add(task, t);
+            let mut entries = lock.entries(stage);
+            while let Some((task, at)) = entries.next_entry().map_err(io)? {
+                let h = decode_head(entries.record(at).map_err(io)?).map_err(io)?;
+                view.add(&task, h.status, &h.outputs);
             }
             let d = view.finish().to_hex();
             let marker = markers.join(stage);
@@ -341,10 +402,10 @@ impl Store {
                 Some(sd)
                     if dir.is_dir() && on_disk.as_deref() == Some(sd.old.to_hex().as_str()) =>
                 {
-                    self.relink_tasks(stage, st, &dir, &sd.touched)?;
+                    self.relink_tasks(stage, &dir, &sd.touched)?;
                 }
                 _ => {
-                    let want = self.view_links(stage, st);
+                    let want = self.view_links(stage, lock).map_err(io)?;
                     fs::create_dir_all(&dir)?;
                     self.sync_stage_view(&dir, &want)?;
                 }
@@ -379,16 +440,10 @@ impl Store {
 
     /// Re-link these tasks of a stage whose other links are in place: each one's old
     /// links (at any of `ports`) go, its new ones are made.
-    fn relink_tasks(
-        &self,
-        stage: &str,
-        st: &LockStage,
-        dir: &Path,
-        touched: &[(String, Vec<String>)],
-    ) -> Result<()> {
+    fn relink_tasks(&self, stage: &str, dir: &Path, touched: &[Touched]) -> Result<()> {
         let base = Path::new("out").join(stage);
         let mut removed = false;
-        for (task, ports) in touched {
+        for Touched { task, ports, now } in touched {
             let rel_of = |port: &str| {
                 let mut rel = PathBuf::from(port);
                 if task != REDUCE_TASK {
@@ -403,10 +458,10 @@ impl Store {
                     Err(e) => return Err(e).context(format!("re-linking {}", dir.display())),
                 }
             }
-            let Some(t) = st.tasks.get(task).filter(|t| t.status == TaskStatus::Ok) else {
+            let Some(outputs) = now else {
                 continue;
             };
-            for (port, d) in &t.outputs {
+            for (port, d) in outputs {
                 let rel = rel_of(port);
                 let full = dir.join(&rel);
                 if let Some(parent) = full.parent() {
@@ -423,23 +478,25 @@ impl Store {
     }
 
     /// A stage's links in `out/<stage>/`: (port/task, or port for a reduction) → object.
-    fn view_links(&self, stage: &str, st: &LockStage) -> BTreeMap<PathBuf, PathBuf> {
+    fn view_links(&self, stage: &str, lock: &LockIndex) -> io::Result<BTreeMap<PathBuf, PathBuf>> {
         let mut want = BTreeMap::new();
         let base = Path::new("out").join(stage);
-        for (task, t) in &st.tasks {
+        let mut entries = lock.entries(stage);
+        while let Some((task, at)) = entries.next_entry()? {
+            let t = decode_head(entries.record(at)?)?;
             if t.status != TaskStatus::Ok {
                 continue;
             }
             for (port, d) in &t.outputs {
                 let mut rel = PathBuf::from(port);
                 if task != REDUCE_TASK {
-                    rel.push(task);
+                    rel.push(&task);
                 }
                 let target = relative_target(&base.join(&rel), &self.object_path(&d.0), &self.root);
                 want.insert(rel, target);
             }
         }
-        want
+        Ok(want)
     }
 
     /// Make `dir` hold exactly the links `want` names (relative path → link target).
@@ -637,54 +694,129 @@ fn tmp_beside(path: &Path) -> PathBuf {
     ))
 }
 
-/// The lock file and, when it exists, the open file it was parsed from.
-fn read_lock_file(path: &Path) -> Result<(LockFile, Option<fs::File>)> {
+/// The lock file (an empty lock when there is none).
+fn read_lock_file(path: &Path) -> Result<LockFile> {
     match fs::File::open(path) {
-        Ok(f) => {
-            // Parsed from its bytes (85 MB at 100k episodes), which go before the run's
-            // peak: with digests held as bytes the parsed lock is smaller than its text,
-            // and parsing from a reader took 0.2–0.3 s longer at 100k.
-            let mut bytes = Vec::new();
-            io::Read::read_to_end(&mut &f, &mut bytes)
-                .with_context(|| format!("reading {}", path.display()))?;
-            let lock: LockFile = serde_json::from_slice(&bytes)
-                .with_context(|| format!("reading {}", path.display()))?;
-            schema::check_compatible(schema::LOCK, &lock.schema)
-                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-            Ok((lock, Some(f)))
-        }
-        Err(e) if e.kind() == io::ErrorKind::NotFound => Ok((LockFile::default(), None)),
+        Ok(f) => parse_lock(&f, path),
+        Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(LockFile::default()),
         Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
     }
 }
 
-/// The lock file, being read ahead ([`Store::read_lock_ahead`]).
-pub struct LockAhead(std::thread::JoinHandle<Result<(LockFile, Option<fs::File>)>>);
+/// The lock file `f` (at `path`), parsed and its schema checked.
+fn parse_lock(f: &fs::File, path: &Path) -> Result<LockFile> {
+    // Parsed from its bytes (85 MB at 100k episodes), which go before the run's peak:
+    // parsing from a reader took 0.2–0.3 s longer at 100k.
+    let mut bytes = Vec::new();
+    io::Read::read_to_end(&mut &*f, &mut bytes)
+        .with_context(|| format!("reading {}", path.display()))?;
+    let lock: LockFile =
+        serde_json::from_slice(&bytes).with_context(|| format!("reading {}", path.display()))?;
+    schema::check_compatible(schema::LOCK, &lock.schema)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    Ok(lock)
+}
+
+/// The lock a run starts from.
+pub struct OldLock {
+    pub index: LockIndex,
+    /// `.hp/lock.index` copies the lock file: unless the lock changes, a run need not
+    /// write a new one.
+    pub on_disk: bool,
+}
+
+/// A run's new lock, as an index not yet in place ([`Store::commit_lock`]).
+pub struct NewLock {
+    pub index: LockIndex,
+    pub tmp: PathBuf,
+    /// [`OldLock::on_disk`] of the lock the run started from.
+    pub old_on_disk: bool,
+}
+
+/// The old lock at `lock` and, when the file exists, the open file and its stamp: the
+/// index at `index` if it copies that file, else one made from the file's JSON in a
+/// temporary file (removed at once; the open handle keeps it).
+fn read_old_lock(lock: &Path, index: &Path) -> Result<ReadOld> {
+    let f = match fs::File::open(lock) {
+        Ok(f) => f,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => {
+            let old = OldLock {
+                index: LockIndex::empty(),
+                on_disk: false,
+            };
+            return Ok((old, None));
+        }
+        Err(e) => return Err(e).with_context(|| format!("reading {}", lock.display())),
+    };
+    let stamp = Stamp::of(
+        &f.metadata()
+            .with_context(|| format!("reading {}", lock.display()))?,
+    )
+    .lock_stamp();
+    match fs::File::open(index).map(LockIndex::open) {
+        Ok(Ok(ix)) if ix.stamp() == stamp => {
+            return Ok((
+                OldLock {
+                    index: ix,
+                    on_disk: true,
+                },
+                Some((f, stamp)),
+            ));
+        }
+        Ok(Ok(_)) => tracing::debug!("{} is not of this lock file: made again", index.display()),
+        Ok(Err(e)) => tracing::info!("{} is damaged ({e}): made again", index.display()),
+        Err(_) => {}
+    }
+    let parsed = parse_lock(&f, lock)?;
+    // Beside the real one, or where temporary files go when `.hp` is not there.
+    let tmp = if index.parent().is_some_and(Path::is_dir) {
+        tmp_beside(index)
+    } else {
+        let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
+        std::env::temp_dir().join(format!("hp-lock-index-{}-{n}", std::process::id()))
+    };
+    let ix = LockIndex::write(&parsed, &tmp, stamp)
+        .with_context(|| format!("writing {}", tmp.display()));
+    let _ = fs::remove_file(&tmp);
+    let old = OldLock {
+        index: ix?,
+        on_disk: false,
+    };
+    Ok((old, Some((f, stamp))))
+}
+
+/// The lock a run starts from, being opened ahead ([`Store::read_lock_ahead`]).
+pub struct LockAhead(std::thread::JoinHandle<Result<ReadOld>>);
+
+/// The old lock, and the lock file it was read from with that file's stamp.
+type ReadOld = (OldLock, Option<(fs::File, LockStamp)>);
 
 impl LockAhead {
     /// The lock read ahead, if `build/pipeline.lock` is still that file; else it is read
     /// again. The lock is only ever replaced by a rename (a new inode), and the file read
     /// is held open until here, so its inode cannot have been reused: a run that held the
     /// build root meanwhile (while this one waited for it) is always seen.
-    pub fn take(self, store: &Store) -> Result<LockFile> {
+    pub fn take(self, store: &Store) -> Result<OldLock> {
         let read = self
             .0
             .join()
             .map_err(|_| anyhow::anyhow!("reading the lock file: the thread panicked"))?;
-        let now = fs::metadata(store.lock_path()).ok().map(|m| Stamp::of(&m));
+        let now = fs::metadata(store.lock_path())
+            .ok()
+            .map(|m| Stamp::of(&m).lock_stamp());
         match read {
-            Ok((lock, Some(f))) => {
-                let then = f.metadata().ok().map(|m| Stamp::of(&m));
-                if then.is_some() && then == now {
-                    return Ok(lock);
+            Ok((old, Some((f, stamp)))) => {
+                let then = f.metadata().ok().map(|m| Stamp::of(&m).lock_stamp());
+                if then == Some(stamp) && now == Some(stamp) {
+                    return Ok(old);
                 }
             }
-            Ok((lock, None)) if now.is_none() => return Ok(lock),
+            Ok((old, None)) if now.is_none() => return Ok(old),
             _ => {}
         }
         // Changed, or unreadable (read again, so that the error is about the file there
         // now).
-        store.read_lock()
+        store.read_old_lock()
     }
 }
 
@@ -734,9 +866,9 @@ impl ViewDigest {
         }
     }
 
-    pub fn add(&mut self, task: &str, t: &LockTask) {
-        if t.status == TaskStatus::Ok {
-            for (port, d) in &t.outputs {
+    pub fn add(&mut self, task: &str, status: TaskStatus, outputs: &Ports<Hex>) {
+        if status == TaskStatus::Ok {
+            for (port, d) in outputs {
                 self.k.str(task).str(port).digest(&d.0);
                 self.links += 1;
             }
@@ -757,9 +889,17 @@ pub struct ViewDelta {
 pub struct StageDelta {
     /// The [`ViewDigest`] of the stage's entries in the old lock.
     pub old: Digest,
-    /// The tasks whose links differ from the old lock's, each with the ports of its old
-    /// and new links.
-    pub touched: Vec<(String, Vec<String>)>,
+    /// The tasks whose links differ from the old lock's.
+    pub touched: Vec<Touched>,
+}
+
+/// A task whose links in `out/` change.
+pub struct Touched {
+    pub task: String,
+    /// The ports of its old and new links.
+    pub ports: Vec<String>,
+    /// Its new links' objects (none when it has no links now).
+    pub now: Option<Ports<Hex>>,
 }
 
 /// The key under which a reduce stage's one task appears in the lock file.
@@ -925,6 +1065,16 @@ impl Stamp {
 
     fn hint(&self) -> (u64, u64, i64, i64) {
         (self.len, self.ino, self.mtime_ns, self.ctime_ns)
+    }
+
+    /// The same four as a lock index keeps them ([`crate::lockix`]).
+    pub fn lock_stamp(&self) -> LockStamp {
+        [
+            self.len,
+            self.ino,
+            self.mtime_ns as u64,
+            self.ctime_ns as u64,
+        ]
     }
 }
 
@@ -1110,7 +1260,7 @@ mod tests {
         let _ = fs::remove_dir_all(&dir);
         fs::create_dir_all(&dir).unwrap();
         let store = Store::new(&dir);
-        let stages = |l: LockFile| l.stages.into_keys().collect::<Vec<_>>();
+        let stages = |l: OldLock| l.index.stages.into_keys().collect::<Vec<_>>();
 
         store.write_lock(&lock_with("a")).unwrap();
         let ahead = store.read_lock_ahead();

@@ -54,6 +54,68 @@ fn a_second_identical_run_does_no_stage_work() {
     );
 }
 
+/// A run reads the old lock from its index (`.hp/lock.index`), which copies the lock
+/// file: removed, damaged, or older than a lock edited by hand, it is made again from
+/// the JSON, and the run acts on the JSON.
+#[test]
+fn the_lock_index_follows_the_lock_file() {
+    let case = Case::new("lock-index");
+    case.episodes(5);
+    case.manifest(CHAIN);
+    case.pipeline(&["run"]).ok();
+    let lock_path = case.dir.join("build/pipeline.lock");
+    let lock = case.read("build/pipeline.lock");
+    let index = case.dir.join("build/.hp/lock.index");
+    assert!(index.is_file());
+    for damage in ["removed", "a byte flipped", "cut short"] {
+        let bytes = std::fs::read(&index).unwrap();
+        match damage {
+            "removed" => std::fs::remove_file(&index).unwrap(),
+            "a byte flipped" => {
+                let mut b = bytes;
+                let i = b.len() / 2;
+                b[i] ^= 0xff;
+                std::fs::write(&index, b).unwrap();
+            }
+            _ => std::fs::write(&index, &bytes[..bytes.len() / 2]).unwrap(),
+        }
+        case.pipeline(&["run"]).ok();
+        let r = case.report();
+        assert_eq!((r.total("ran"), r.total("cached")), (0, 11), "{damage}");
+        assert_eq!(case.read("build/pipeline.lock"), lock, "{damage}");
+        assert!(index.is_file(), "{damage}: written again");
+    }
+    // No `.hp/tmp` files of new indexes left behind.
+    let left: Vec<String> = std::fs::read_dir(case.dir.join("build/.hp"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .filter(|n| n.contains("lock.index.tmp"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+
+    // An episode's entry removed by hand: the run sees it gone (an index still naming it
+    // would keep the lock as edited), takes the task from the run cache, and writes the
+    // entry back.
+    let mut v: Value = serde_json::from_str(&lock).unwrap();
+    let tasks = v["stages"]["double"]["tasks"].as_object_mut().unwrap();
+    assert!(tasks.remove("ep_3").is_some());
+    std::fs::write(&lock_path, serde_json::to_string_pretty(&v).unwrap() + "\n").unwrap();
+    case.pipeline(&["run"]).ok();
+    let r = case.report();
+    assert_eq!((r.total("ran"), r.total("cached")), (0, 11));
+    assert_eq!(case.read("build/pipeline.lock"), lock);
+    // The index written then serves the next run, which changes nothing: neither file
+    // is written again.
+    let stamp = |p: &std::path::Path| {
+        use std::os::unix::fs::MetadataExt;
+        let m = std::fs::metadata(p).unwrap();
+        (m.ino(), m.mtime_nsec(), m.mtime())
+    };
+    let before = (stamp(&lock_path), stamp(&index));
+    case.pipeline(&["run"]).ok();
+    assert_eq!(case.report().total("ran"), 0);
+    assert_eq!((stamp(&lock_path), stamp(&index)), before);
+}
 #[test]
 fn a_process_that_runs_alone_gets_every_core() {
     // One episode at `--jobs 4`: each stage's one task starts with nothing else running,

@@ -1,73 +1,79 @@
 //! The new lock file: this run's stages replaced, the others kept, removed stages gone.
+//! Written as an index ([`crate::lockix`]) while walking the old one: neither lock is
+//! held in memory.
 
 use anyhow::{Context, Result};
 
 use crate::hex::Hex;
+use crate::lockix::{At, Entries, LockIndex, Writer, decode_head, decode_task};
 use crate::plan::Plan;
 use crate::ports::Ports;
-use crate::store::{LockFile, LockStage, LockTask, StageDelta, TaskStatus, ViewDelta, ViewDigest};
+use crate::store::{LockTask, StageDelta, TaskStatus, Touched, ViewDelta, ViewDigest};
 
 use super::task::{St, Task, stage_len, task_name_str};
 
-/// Built by moving out of the tasks and the old lock (at 10k episodes, copies of these
-/// maps were most of the orchestrator's memory). Also says whether it differs from the
-/// old lock, so that a no-op run need not serialize it to find out.
+/// Written to `w` by moving out of the tasks, and copying the old index's bytes where an
+/// entry or a stage is kept. Also says whether it differs from the old lock, so that a
+/// no-op run need not write the JSON to find out.
 pub(super) fn new_lock(
     plan: &Plan,
     selection: &[bool],
     binaries: &[Option<Result<String, String>>],
     base: &[usize],
     tasks: &mut [Task],
-    old_lock: LockFile,
-) -> Result<(LockFile, bool, ViewDelta)> {
-    let mut lock = LockFile::default();
+    old: &LockIndex,
+    w: &mut Writer,
+) -> Result<(bool, ViewDelta)> {
     let mut delta = ViewDelta::default();
-    let mut changed = old_lock.schema != lock.schema;
-    let mut old_stages = old_lock.stages;
+    let mut changed = old.schema != hp_core::schema::LOCK;
+    let w_path = w.path().display().to_string();
+    let io = |e: std::io::Error| anyhow::anyhow!("writing {w_path}: {e}");
+    // Stages of the old lock this one has (kept or replaced); the rest leave.
+    let mut seen = 0usize;
     for (s, st) in plan.stages.iter().enumerate() {
-        if !selection[s]
-            && let Some(entry) = old_stages.remove(&st.name)
-        {
-            lock.stages.insert(st.name.clone(), entry);
+        if !selection[s] && old.stages.contains_key(&st.name) {
+            w.copy_stage(old, &st.name)
+                .with_context(|| format!("keeping stage `{}` of the lock", st.name))?;
+            seen += 1;
         }
     }
     for (s, st) in plan.stages.iter().enumerate() {
         if !selection[s] {
             continue;
         }
-        let prev = old_stages.remove(&st.name);
-        let same_def = prev.as_ref().is_some_and(|p| {
+        let prev = old.stages.get(&st.name);
+        seen += usize::from(prev.is_some());
+        let same_def = prev.is_some_and(|p| {
             p.uses == st.desc.name && p.version == st.desc.version && p.params == st.key_params
         });
-        let mut entry = LockStage {
-            uses: st.desc.name.clone(),
-            version: st.desc.version,
-            params: st.key_params.clone(),
-            binary: match &binaries[s] {
-                Some(Ok(d)) => d.clone(),
-                Some(Err(e)) => anyhow::bail!("{e}"),
-                None => anyhow::bail!("stage `{}`: its binary was not hashed", st.name),
-            },
-            tasks: Ports::new(),
+        let binary = match &binaries[s] {
+            Some(Ok(d)) => d.clone(),
+            Some(Err(e)) => anyhow::bail!("{e}"),
+            None => anyhow::bail!("stage `{}`: its binary was not hashed", st.name),
         };
-        changed |= !prev.as_ref().is_some_and(|p| {
-            p.uses == entry.uses
-                && p.version == entry.version
-                && p.params == entry.params
-                && p.binary == entry.binary
+        changed |= !prev.is_some_and(|p| {
+            p.uses == st.desc.name
+                && p.version == st.desc.version
+                && p.params == st.key_params
+                && p.binary == binary
         });
+        w.stage(
+            &st.name,
+            &st.desc.name,
+            st.desc.version,
+            &st.key_params,
+            &binary,
+        )
+        .map_err(io)?;
         // The old entries and the tasks are both in name order (a map stage's episodes
         // are sorted; a reduce stage has one task), so they are walked side by side: no
-        // lookup per task, and the new map is built from sorted pairs.
-        let mut old = prev
-            .map(|p| p.tasks)
-            .unwrap_or_default()
-            .into_iter()
-            .peekable();
-        let mut kept: Vec<(String, LockTask)> = Vec::with_capacity(stage_len(plan, s));
+        // lookup per task.
+        let mut old_e = old.entries(&st.name);
+        let rd =
+            |e: std::io::Error| anyhow::anyhow!("reading the lock index of `{}`: {e}", st.name);
         // For `out/`: the old entries' view digest, and the tasks whose links change.
         let mut old_view = ViewDigest::new();
-        let mut touched: Vec<(String, Vec<String>)> = Vec::new();
+        let mut touched: Vec<Touched> = Vec::new();
         let mut last: Option<&str> = None;
         for task in &mut tasks[base[s]..base[s] + stage_len(plan, s)] {
             let name = task_name_str(plan, task);
@@ -76,14 +82,23 @@ pub(super) fn new_lock(
             }
             last = Some(name);
             // Old entries before this name belong to episodes gone from the stage.
-            while let Some(e) = old.next_if(|(k, _)| k.as_str() < name) {
+            while old_e.peek_name().map_err(rd)?.is_some_and(|k| k < name) {
                 changed = true;
-                gone(e, &mut touched, &mut old_view);
+                gone(&mut old_e, &mut touched, &mut old_view).map_err(rd)?;
             }
-            let prev_t = old.next_if(|(k, _)| k == name);
-            if let Some((k, o)) = &prev_t {
-                old_view.add(k, o);
-            }
+            let prev_t: Option<(String, At)> = if old_e.peek_name().map_err(rd)? == Some(name) {
+                old_e.next_entry().map_err(rd)?
+            } else {
+                None
+            };
+            let prev_head = match &prev_t {
+                Some((k, at)) => {
+                    let h = decode_head(old_e.record(*at).map_err(rd)?).map_err(rd)?;
+                    old_view.add(k, h.status, &h.outputs);
+                    Some(h)
+                }
+                None => None,
+            };
             let resolved = matches!(task.st, St::Done { .. } | St::Quarantined { .. });
             let next = if task.lock_hit && resolved {
                 // The old entry itself: same name and key, so the same inputs; its
@@ -100,16 +115,20 @@ pub(super) fn new_lock(
                     St::Done { outputs, .. } => Next::Fresh(LockTask {
                         key: key()?,
                         status: TaskStatus::Ok,
-                        inputs: std::mem::take(&mut task.inputs),
-                        members: std::mem::take(&mut task.members),
-                        outputs: outputs.into_iter().map(|(p, d)| (p, Hex(d))).collect(),
+                        inputs: std::mem::take(&mut task.extra().inputs),
+                        members: std::mem::take(&mut task.extra().members),
+                        outputs: outputs
+                            .to_ports(&st.desc.outputs)
+                            .into_iter()
+                            .map(|(p, d)| (p, Hex(d)))
+                            .collect(),
                         reason: None,
                     }),
                     St::Quarantined { items, .. } => Next::Fresh(LockTask {
                         key: key()?,
                         status: TaskStatus::Quarantined,
-                        inputs: std::mem::take(&mut task.inputs),
-                        members: std::mem::take(&mut task.members),
+                        inputs: std::mem::take(&mut task.extra().inputs),
+                        members: std::mem::take(&mut task.extra().members),
                         outputs: Ports::new(),
                         reason: items.into_iter().next().map(|i| i.reason),
                     }),
@@ -124,37 +143,53 @@ pub(super) fn new_lock(
                     _ => Next::Drop,
                 }
             };
-            match (next, prev_t) {
-                (Next::Keep, Some(e)) => kept.push(e),
-                (Next::Keep | Next::Drop, None) => {}
-                (Next::Drop, Some((k, o))) => {
+            match (next, prev_t, prev_head) {
+                (Next::Keep, Some((k, at)), _) => {
+                    w.raw(&k, old_e.record(at).map_err(rd)?).map_err(io)?;
+                }
+                (Next::Keep | Next::Drop, None, _) => {}
+                (Next::Drop, Some((k, _)), h) => {
                     changed = true;
-                    if let Some(l) = links(&o) {
-                        touched.push((k, ports_of(l)));
+                    if let Some(l) = h.as_ref().and_then(links) {
+                        touched.push(Touched {
+                            task: k,
+                            ports: ports_of(l),
+                            now: None,
+                        });
                     }
                 }
                 // A fresh entry is compared with the old one of its name.
-                (Next::Fresh(f), prev_t) => {
-                    let old_t = prev_t.as_ref().map(|(_, o)| o);
-                    changed |= old_t.is_none_or(|o| *o != f);
-                    let (was, now) = (old_t.and_then(links), links(&f));
+                (Next::Fresh(f), prev_t, h) => {
+                    let old_t = match &prev_t {
+                        Some((_, at)) => {
+                            Some(decode_task(old_e.record(*at).map_err(rd)?).map_err(rd)?)
+                        }
+                        None => None,
+                    };
+                    changed |= old_t.as_ref().is_none_or(|o| *o != f);
+                    let was = h.as_ref().and_then(links);
+                    let now =
+                        (f.status == TaskStatus::Ok && !f.outputs.is_empty()).then_some(&f.outputs);
                     if was != now {
                         let mut ports: Vec<String> =
                             was.into_iter().chain(now).flat_map(ports_of).collect();
                         ports.sort();
                         ports.dedup();
-                        touched.push((name.to_string(), ports));
+                        touched.push(Touched {
+                            task: name.to_string(),
+                            ports,
+                            now: now.cloned(),
+                        });
                     }
-                    kept.push((name.to_string(), f));
+                    w.task(name, &f).map_err(io)?;
                 }
             }
         }
         // Old entries after the last name: gone too.
-        for e in old {
+        while old_e.peek_name().map_err(rd)?.is_some() {
             changed = true;
-            gone(e, &mut touched, &mut old_view);
+            gone(&mut old_e, &mut touched, &mut old_view).map_err(rd)?;
         }
-        entry.tasks = Ports::from_pairs(kept);
         delta.stages.insert(
             st.name.clone(),
             StageDelta {
@@ -162,11 +197,10 @@ pub(super) fn new_lock(
                 touched,
             },
         );
-        lock.stages.insert(st.name.clone(), entry);
     }
     // A stage gone from the manifest leaves the lock.
-    changed |= !old_stages.is_empty();
-    Ok((lock, changed, delta))
+    changed |= seen != old.stages.len();
+    Ok((changed, delta))
 }
 
 /// What a run chose for a task's lock entry.
@@ -178,16 +212,25 @@ enum Next {
     Drop,
 }
 
-/// An old entry whose task is gone: in the old view, and its links go.
+/// The next old entry, whose task is gone: in the old view, and its links go.
 fn gone(
-    (k, o): (String, LockTask),
-    touched: &mut Vec<(String, Vec<String>)>,
+    old: &mut Entries<'_>,
+    touched: &mut Vec<Touched>,
     view: &mut ViewDigest,
-) {
-    view.add(&k, &o);
-    if let Some(l) = links(&o) {
-        touched.push((k, ports_of(l)));
+) -> std::io::Result<()> {
+    let Some((k, at)) = old.next_entry()? else {
+        return Ok(());
+    };
+    let h = decode_head(old.record(at)?)?;
+    view.add(&k, h.status, &h.outputs);
+    if let Some(l) = links(&h) {
+        touched.push(Touched {
+            task: k,
+            ports: ports_of(l),
+            now: None,
+        });
     }
+    Ok(())
 }
 
 /// The ports a task's links are at.
@@ -195,7 +238,7 @@ fn ports_of(l: &Ports<Hex>) -> Vec<String> {
     l.iter().map(|(p, _)| p.clone()).collect()
 }
 
-/// The outputs a task links into `out/` (an `ok` task's).
-fn links(t: &LockTask) -> Option<&Ports<Hex>> {
+/// The outputs an old entry links into `out/` (an `ok` task's).
+fn links(t: &crate::lockix::Head) -> Option<&Ports<Hex>> {
     (t.status == TaskStatus::Ok && !t.outputs.is_empty()).then_some(&t.outputs)
 }

@@ -19,12 +19,13 @@
 
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 
 use hp_core::digest::{Digest, KeyBuilder};
 
+use crate::lockix::{At, LockIndex, Writer, decode_head};
 use crate::plan::Plan;
-use crate::store::{LockAhead, LockFile, StatCache, Store, ViewDelta};
+use crate::store::{LockAhead, NewLock, REDUCE_TASK, StatCache, Store, TaskStatus, ViewDelta};
 
 mod child;
 mod lock;
@@ -62,7 +63,8 @@ pub struct Outcome {
     pub report: RunReport,
     pub stage_status: Vec<StageStatus>,
     pub dry_jobs: Vec<String>,
-    pub lock: LockFile,
+    /// The new lock (`run` only), for [`Store::commit_lock`].
+    pub lock: Option<NewLock>,
     /// Whether `lock` differs from the lock file the run started from.
     pub lock_changed: bool,
     /// What the run changed, for re-linking `out/` by difference.
@@ -141,27 +143,22 @@ pub fn execute(
         stat_cache.save(store)?;
     }
     drop(stat_cache);
-    let graph = task::Graph::build(plan, &selection);
+    let graph = task::Graph::build(plan, &selection).map_err(anyhow::Error::msg)?;
     // Taken only now: the work above does not need it, and the lock may still be being
     // read on its own thread.
     let old_lock = match lock_ahead {
         Some(ahead) => ahead.take(store)?,
-        None => store.read_lock()?,
+        None => store.read_old_lock()?,
     };
-    let missing = store.missing_objects(
-        old_lock
-            .stages
-            .values()
-            .flat_map(|st| st.tasks.values())
-            .filter(|t| t.status == crate::store::TaskStatus::Ok)
-            .flat_map(|t| t.outputs.values().map(|d| d.0)),
-    );
+    let old_at = join_old(plan, &selection, &graph, &old_lock.index)?;
+    let missing = store.missing_objects(listed_outputs(&old_lock.index)?);
 
     let mut sched = scheduler::Scheduler {
         plan,
         store,
         opts,
-        old_lock: &old_lock,
+        old_lock: &old_lock.index,
+        old_at: &old_at,
         missing: &missing,
         raw: &raw,
         base: &graph.base,
@@ -200,17 +197,38 @@ pub fn execute(
     drop(missing);
 
     let (lock, lock_changed, view_delta) = if opts.mode == Mode::Run {
-        lock::new_lock(
+        let tmp = store.new_index_path();
+        let mut w = Writer::create(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
+        let made = lock::new_lock(
             plan,
             &selection,
             &binaries,
             &graph.base,
             &mut tasks,
-            old_lock,
-        )?
+            &old_lock.index,
+            &mut w,
+        )
+        .and_then(|(changed, delta)| {
+            let index = w
+                .finish(hp_core::schema::LOCK)
+                .with_context(|| format!("writing {}", tmp.display()))?;
+            Ok((index, changed, delta))
+        });
+        let (index, changed, delta) = match made {
+            Ok(m) => m,
+            Err(e) => {
+                let _ = std::fs::remove_file(&tmp);
+                return Err(e);
+            }
+        };
+        let new = NewLock {
+            index,
+            tmp,
+            old_on_disk: old_lock.on_disk,
+        };
+        (Some(new), changed, delta)
     } else {
-        std::mem::forget(old_lock);
-        (LockFile::default(), false, ViewDelta::default())
+        (None, false, ViewDelta::default())
     };
     // The process ends soon after: freeing every task's maps one by one took ~5 % of a
     // no-op run at 10k episodes, and the OS takes the memory back at once.
@@ -224,6 +242,48 @@ pub fn execute(
         lock_changed,
         view_delta,
     })
+}
+
+/// Per task, the place of its entry in the old lock (merged in name order: a map stage's
+/// tasks are its sorted episodes).
+fn join_old(
+    plan: &Plan,
+    selection: &[bool],
+    graph: &task::Graph,
+    old: &LockIndex,
+) -> Result<Vec<Option<At>>> {
+    let mut at = Vec::with_capacity(graph.tasks.len());
+    for (s, st) in plan.stages.iter().enumerate() {
+        if !selection[s] {
+            continue;
+        }
+        let joined = if st.kind() == hp_core::StageKind::Map {
+            old.join(&st.name, st.episodes.iter().map(|e| &**e))
+        } else {
+            old.join(&st.name, [REDUCE_TASK])
+        };
+        at.extend(joined.with_context(|| format!("reading the lock index of `{}`", st.name))?);
+    }
+    Ok(at)
+}
+
+/// Every object the old lock lists as an `ok` task's output.
+fn listed_outputs(old: &LockIndex) -> Result<Vec<Digest>> {
+    fn stage(e: &mut crate::lockix::Entries<'_>, out: &mut Vec<Digest>) -> std::io::Result<()> {
+        while let Some((_, at)) = e.next_entry()? {
+            let h = decode_head(e.record(at)?)?;
+            if h.status == TaskStatus::Ok {
+                out.extend(h.outputs.values().map(|d| d.0));
+            }
+        }
+        Ok(())
+    }
+    let mut out = Vec::new();
+    for name in old.stages.keys() {
+        stage(&mut old.entries(name), &mut out)
+            .with_context(|| format!("reading the lock index of `{name}`"))?;
+    }
+    Ok(out)
 }
 
 /// Hash every raw episode (with the stat-cache fast path).

@@ -17,7 +17,7 @@ use crate::store::TaskStatus;
 use super::Mode;
 use super::child::WorkItem;
 use super::scheduler::Scheduler;
-use super::task::{Digests, EpArt, EpRef, How, Members, St, task_name_str};
+use super::task::{Digests, EpArt, EpRef, How, Members, Outs, St, set_aside, task_name_str};
 
 /// A collection's members file beside the job: `<port>.members.jsonl`.
 const MEMBERS_SUFFIX: &str = ".members.jsonl";
@@ -33,8 +33,10 @@ struct Gathered {
     digests: Digests,
     /// Per episode port: the ready episode.
     episodes: Vec<(String, EpRef)>,
-    /// Per collection port: its ready episodes in id order, with their input digests.
-    collections: Vec<(String, Vec<(EpRef, Digest)>)>,
+    /// Per collection port: its ready episodes in id order. Their input digests are
+    /// made again where needed ([`Scheduler::members`]): on a lock hit nothing needs
+    /// them, and at 100k members a copy beside the list was 8.8 MB.
+    collections: Vec<(String, Vec<EpRef>)>,
     /// Per collection port: its members file (relative) and the episodes in id order
     /// (made by [`Scheduler::job_inputs`]).
     lists: Vec<(PathBuf, Vec<EpisodeInput>)>,
@@ -53,8 +55,8 @@ impl Scheduler<'_> {
     /// Decide what to do with a ready task: resolve it now (cache hit, skip, status) or
     /// hand back a work item to execute.
     pub(super) fn prepare(&mut self, t: usize) -> Result<Option<WorkItem>> {
-        let s = self.tasks[t].stage;
-        let ep = self.tasks[t].ep;
+        let s = self.tasks[t].stage();
+        let ep = self.tasks[t].ep();
         let st = &self.plan.stages[s];
         // Borrowed from the plan (not from `self`): no allocation per task.
         let plan = self.plan;
@@ -106,7 +108,7 @@ impl Scheduler<'_> {
         let key = g.key.finish();
 
         if let Some(up) = g.stale_upstream.take() {
-            let reason = self.stale_reason(s, name, None, None, Some(&up));
+            let reason = self.stale_reason(t, name, None, None, Some(&up));
             if self.opts.mode == Mode::DryRun {
                 let inputs = self.job_inputs(&mut g);
                 self.dry_job(t, &key, inputs, Some(&reason), false)?;
@@ -116,30 +118,31 @@ impl Scheduler<'_> {
         }
         self.tasks[t].key = Some(key);
         if !self.opts.force
-            && let Some((st_hit, lock_hit)) = self.lookup(s, name, &key)
+            && let Some((st_hit, lock_hit)) = self.lookup(t, &key)?
         {
             self.tasks[t].st = st_hit;
             self.tasks[t].lock_hit = lock_hit;
             if !lock_hit {
-                self.tasks[t].members = self.members(&g);
-                self.tasks[t].inputs = g.digests;
+                let members = self.members(&g);
+                let extra = self.tasks[t].extra();
+                extra.members = members;
+                extra.inputs = g.digests;
             }
             return Ok(None);
         }
-        self.tasks[t].members = self.members(&g);
-        self.tasks[t].inputs = std::mem::take(&mut g.digests);
+        let members = self.members(&g);
+        let extra = self.tasks[t].extra();
+        extra.members = members;
+        extra.inputs = std::mem::take(&mut g.digests);
         if self.opts.mode != Mode::Run {
             let reason = if self.opts.force {
                 "forced (--force)".to_string()
             } else {
-                let task = &self.tasks[t];
-                self.stale_reason(
-                    s,
-                    name,
-                    Some((&task.inputs, &task.members)),
-                    Some(&key),
-                    None,
-                )
+                let extra = self.tasks[t].extra.as_deref();
+                let none = (Ports::new(), Members::new());
+                let (inputs, members) =
+                    extra.map_or((&none.0, &none.1), |e| (&e.inputs, &e.members));
+                self.stale_reason(t, name, Some((inputs, members)), Some(&key), None)
             };
             if self.opts.mode == Mode::DryRun {
                 let inputs = self.job_inputs(&mut g);
@@ -243,7 +246,15 @@ impl Scheduler<'_> {
     /// Every ready episode of a collection port's sources, in id order; quarantined
     /// ones are left out, a failed one blocks the task.
     fn gather_collection(&self, port: &PortPlan, g: &mut Gathered) -> Result<(), Skip> {
-        let mut list: Vec<EpRef> = Vec::new();
+        let n: usize = port
+            .sources
+            .iter()
+            .map(|src| match src {
+                Src::Input(k) => self.plan.inputs[*k].episodes.len(),
+                Src::Stage { stage, .. } => self.plan.stages[*stage].episodes.len(),
+            })
+            .sum();
+        let mut list: Vec<EpRef> = Vec::with_capacity(n);
         let mut blocked: Option<String> = None;
         for src in &port.sources {
             match src {
@@ -280,18 +291,13 @@ impl Scheduler<'_> {
         list.sort_by(|a, b| self.ep_id(a).cmp(self.ep_id(b)));
         let mut set = KeyBuilder::new("hp-collection/1");
         set.u64(list.len() as u64);
-        let members: Vec<(EpRef, Digest)> = list
-            .into_iter()
-            .map(|r| {
-                let d = self.ep_digest(&r);
-                set.digest(&d);
-                (r, d)
-            })
-            .collect();
+        for r in &list {
+            set.digest(&self.ep_digest(r));
+        }
         let sd = set.finish();
         g.key.digest(&sd);
         g.digests.insert(port.name.clone(), Hex(sd));
-        g.collections.push((port.name.clone(), members));
+        g.collections.push((port.name.clone(), list));
         Ok(())
     }
 
@@ -303,7 +309,7 @@ impl Scheduler<'_> {
             .map(|(port, list)| {
                 let m = list
                     .iter()
-                    .map(|(r, d)| (self.ep_id(r).to_string(), Hex(*d)))
+                    .map(|r| (self.ep_id(r).to_string(), Hex(self.ep_digest(r))))
                     .collect();
                 (port.clone(), m)
             })
@@ -319,7 +325,7 @@ impl Scheduler<'_> {
             inputs.insert(port, JobInput::Episode { episode });
         }
         for (port, list) in g.collections.drain(..) {
-            let list: Vec<EpisodeInput> = list.iter().map(|(r, _)| self.episode_input(r)).collect();
+            let list: Vec<EpisodeInput> = list.iter().map(|r| self.episode_input(r)).collect();
             // Relative here; `job` places it in the task's work folder.
             let file = PathBuf::from(format!("{port}{MEMBERS_SUFFIX}"));
             inputs.insert(
@@ -347,13 +353,17 @@ impl Scheduler<'_> {
             let upname = self.plan.stages[*stage].name.clone();
             let source = format!("{upname}.{p}");
             let up = &self.tasks[self.base[*stage]];
-            let (path, digest) = match &up.st {
-                St::Done { outputs, .. } if outputs.contains_key(p) => {
-                    let d = outputs[p];
+            let ports = &self.plan.stages[*stage].desc.outputs;
+            let done = match &up.st {
+                St::Done { outputs, .. } => outputs.get(ports, p),
+                _ => None,
+            };
+            let (path, digest) = match (&up.st, done) {
+                (St::Done { .. }, Some(d)) => {
                     set.str(&source).digest(&d);
                     (self.store.object_path(&d), d.to_hex())
                 }
-                St::Stale(_) => {
+                (St::Stale(_), _) => {
                     g.stale_upstream.get_or_insert(upname.clone());
                     set.str(&source).str("pending");
                     (
@@ -389,9 +399,13 @@ impl Scheduler<'_> {
             unreachable!("validated: artifacts come from reduce stages")
         };
         let up = &self.tasks[self.base[*stage]];
-        match &up.st {
-            St::Done { outputs, .. } if outputs.contains_key(p) => {
-                let d = outputs[p];
+        let ports = &self.plan.stages[*stage].desc.outputs;
+        let done = match &up.st {
+            St::Done { outputs, .. } => outputs.get(ports, p),
+            _ => None,
+        };
+        match (&up.st, done) {
+            (St::Done { .. }, Some(d)) => {
                 g.key.digest(&d);
                 g.digests.insert(port.name.clone(), Hex(d));
                 g.inputs.insert(
@@ -403,7 +417,7 @@ impl Scheduler<'_> {
                 );
                 Ok(())
             }
-            St::Stale(_) => {
+            (St::Stale(_), _) => {
                 let upname = self.plan.stages[*stage].name.clone();
                 g.stale_upstream.get_or_insert(upname.clone());
                 g.inputs.insert(
@@ -427,7 +441,7 @@ impl Scheduler<'_> {
 
     fn job(&self, t: usize, key: &Digest, inputs: BTreeMap<String, JobInput>, tmp: &Path) -> Job {
         let task = &self.tasks[t];
-        let st = &self.plan.stages[task.stage];
+        let st = &self.plan.stages[task.stage()];
         Job {
             schema: hp_core::schema::JOB.to_string(),
             stage: st.desc.name.clone(),
@@ -435,7 +449,7 @@ impl Scheduler<'_> {
             instance: st.name.clone(),
             kind: st.kind(),
             key: key.to_hex(),
-            episode: task.ep.map(|i| st.episodes[i].to_string()),
+            episode: task.ep().map(|i| st.episodes[i].to_string()),
             params: st.params.clone(),
             inputs: inputs
                 .into_iter()
@@ -504,22 +518,35 @@ impl Scheduler<'_> {
     }
 
     /// A cache hit: the lock file's entry for this task (`true`), then the run cache.
-    fn lookup(&self, s: usize, name: &str, key: &Digest) -> Option<(St, bool)> {
-        let st = &self.plan.stages[s];
-        if let Some(prev) = self
-            .old_lock
-            .stages
-            .get(&st.name)
-            .and_then(|p| p.tasks.get(name))
-            .filter(|p| p.key.0 == *key)
-        {
+    fn lookup(&self, t: usize, key: &Digest) -> Result<Option<(St, bool)>> {
+        let s = self.tasks[t].stage();
+        let prev = match self.old_at[t] {
+            Some(at) => Some(self.old_lock.head(at).map_err(|e| {
+                anyhow::anyhow!(
+                    "reading the lock index of `{}`: {e}",
+                    self.plan.stages[s].name
+                )
+            })?),
+            None => None,
+        };
+        Ok(self.lookup_in(s, prev.filter(|p| p.key == *key), key))
+    }
+
+    /// [`Self::lookup`] with the task's old entry, when its key is this one.
+    fn lookup_in(
+        &self,
+        s: usize,
+        prev: Option<crate::lockix::Head>,
+        key: &Digest,
+    ) -> Option<(St, bool)> {
+        if let Some(prev) = prev {
             match prev.status {
                 TaskStatus::Ok => {
-                    if let Some(outputs) = self.committed_listed(&prev.outputs) {
+                    if let Some(outputs) = self.committed_listed(s, &prev.outputs) {
                         let done = St::Done {
                             outputs,
                             how: How::Cached,
-                            set_aside: self.set_aside(s, key),
+                            set_aside: set_aside(self.set_aside(s, key)),
                         };
                         return Some((done, true));
                     }
@@ -537,13 +564,13 @@ impl Scheduler<'_> {
         }
         let r = self.store.read_run_record(key)?;
         let st = match r.status {
-            TaskStatus::Ok => self.committed(&r.outputs).map(|outputs| St::Done {
+            TaskStatus::Ok => self.committed(s, &r.outputs).map(|outputs| St::Done {
                 outputs,
                 how: How::Cached,
                 set_aside: if self.plan.stages[s].kind() == StageKind::Reduce {
-                    r.quarantined
+                    set_aside(r.quarantined)
                 } else {
-                    Vec::new()
+                    None
                 },
             }),
             TaskStatus::Quarantined => Some(St::Quarantined {
@@ -557,34 +584,38 @@ impl Scheduler<'_> {
     /// The old lock's outputs (hex digests) of a task, if every one of them is in the
     /// store as listed before the run ([`Store::missing_objects`]); `run --verify`
     /// checks each one as [`Self::committed`] does.
-    fn committed_listed(&self, outputs: &Ports<Hex>) -> Option<Ports<Digest>> {
-        let outputs: Ports<Digest> = outputs.iter().map(|(p, d)| (p.clone(), d.0)).collect();
+    /// (Stage `s`'s; `None` too where one is not a port of the stage.)
+    fn committed_listed(&self, s: usize, outputs: &Ports<Hex>) -> Option<Outs> {
+        let ports = &self.plan.stages[s].desc.outputs;
+        let outs = Outs::from_named(ports, outputs.iter().map(|(p, d)| (p.as_str(), d.0)))?;
         if self.opts.verify && self.opts.mode == Mode::Run {
-            return self.checked(outputs);
+            return self.checked(&outs).then_some(outs);
         }
-        if outputs.values().any(|d| self.missing.contains(d)) {
+        if outs.digests().any(|d| self.missing.contains(&d)) {
             return None;
         }
-        Some(outputs)
+        Some(outs)
     }
 
-    /// Recorded outputs (hex digests), if every one of them is in the store.
-    fn committed(&self, outputs: &Ports<String>) -> Option<Ports<Digest>> {
-        let parsed: Option<Ports<Digest>> = outputs
+    /// Recorded outputs (hex digests) of stage `s`, if every one of them is in the store.
+    fn committed(&self, s: usize, outputs: &Ports<String>) -> Option<Outs> {
+        let parsed: Option<Vec<(&str, Digest)>> = outputs
             .iter()
-            .map(|(p, d)| Some((p.clone(), Digest::from_hex(d)?)))
+            .map(|(p, d)| Some((p.as_str(), Digest::from_hex(d)?)))
             .collect();
-        self.checked(parsed?)
+        let outs = Outs::from_named(&self.plan.stages[s].desc.outputs, parsed?)?;
+        self.checked(&outs).then_some(outs)
     }
 
-    /// These outputs, if every one of them is in the store (and, with `run --verify`,
+    /// Whether every one of these outputs is in the store (and, with `run --verify`,
     /// still has its digest; a damaged one is set aside).
-    fn checked(&self, parsed: Ports<Digest>) -> Option<Ports<Digest>> {
-        if !parsed.values().all(|d| self.store.has_object(d)) {
-            return None;
+    fn checked(&self, outs: &Outs) -> bool {
+        if !outs.digests().all(|d| self.store.has_object(&d)) {
+            return false;
         }
         if self.opts.verify && self.opts.mode == Mode::Run {
-            for d in parsed.values() {
+            for d in outs.digests() {
+                let d = &d;
                 let problem = match self.store.check_object(d) {
                     Ok(None) => continue,
                     Ok(Some(now)) => format!("its bytes hash to {now}"),
@@ -607,10 +638,10 @@ impl Scheduler<'_> {
                         )
                     }
                 }
-                return None;
+                return false;
             }
         }
-        Some(parsed)
+        true
     }
 }
 

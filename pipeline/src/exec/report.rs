@@ -88,7 +88,7 @@ impl Scheduler<'_> {
             c.tasks += 1;
             match &self.tasks[t].st {
                 St::Done { how, set_aside, .. } => {
-                    c.quarantined += set_aside.len() as u64;
+                    c.quarantined += set_aside.as_ref().map_or(0, |v| v.len()) as u64;
                     match how {
                         How::Ran => c.ran += 1,
                         How::Cached => c.cached += 1,
@@ -145,11 +145,11 @@ impl Scheduler<'_> {
             let mut warnings = Vec::new();
             for t in self.base[s]..self.base[s] + n {
                 let task = &self.tasks[t];
-                warnings.extend(task.warnings.iter().cloned());
-                let episode = task.ep.map(|i| st.episodes[i].to_string());
+                warnings.extend(task.warnings().iter().cloned());
+                let episode = task.ep().map(|i| st.episodes[i].to_string());
                 match &task.st {
                     St::Done { set_aside, how, .. } => {
-                        for item in set_aside {
+                        for item in set_aside.iter().flat_map(|v| v.iter()) {
                             quarantined.push(QuarantineEntry {
                                 stage: st.name.clone(),
                                 episode: Some(item.item.clone()),

@@ -13,19 +13,22 @@ use hp_core::digest::{Digest, KeyBuilder};
 use hp_core::{EpisodeInput, Labels, PortKind};
 
 use crate::hex::Hex;
+use crate::lockix::{At, LockIndex};
 use crate::plan::{EpSrc, Plan, RawEpisode, Src};
-use crate::store::{LockFile, Store, TaskStatus};
+use crate::store::{Store, TaskStatus};
 
 use super::child::{WorkItem, WorkResult, run_batch, run_one};
 use super::progress::Progress;
-use super::task::{Dependents, EpArt, EpRef, How, St, StageRan, Task, stage_len};
+use super::task::{Dependents, EpArt, EpRef, How, Outs, St, StageRan, Task, stage_len};
 use super::{Mode, Options, RawDigests};
 
 pub(super) struct Scheduler<'a> {
     pub plan: &'a Plan,
     pub store: &'a Store,
     pub opts: &'a Options,
-    pub old_lock: &'a LockFile,
+    pub old_lock: &'a LockIndex,
+    /// Per task, the place of its entry in the old lock.
+    pub old_at: &'a [Option<At>],
     /// The old lock's outputs that are not in the store (listed once per shard).
     pub missing: &'a std::collections::BTreeSet<hp_core::digest::Digest>,
     pub raw: &'a RawDigests,
@@ -113,7 +116,7 @@ impl Scheduler<'_> {
         let total = self.tasks.len();
         let mut ready = Ready::new(self.plan);
         for t in (0..total).filter(|&t| self.tasks[t].deps == 0) {
-            ready.push(t, self.tasks[t].stage);
+            ready.push(t, self.tasks[t].stage());
         }
         let jobs = self.opts.jobs.max(1);
         let cores = super::cores();
@@ -233,7 +236,7 @@ impl Scheduler<'_> {
                 for r in results {
                     in_flight -= 1;
                     let t = r.task;
-                    let ran = &mut self.ran[self.tasks[t].stage];
+                    let ran = &mut self.ran[self.tasks[t].stage()];
                     ran.duration = ran.duration.saturating_add(r.duration);
                     match r.result {
                         Ok(ex) => {
@@ -241,14 +244,25 @@ impl Scheduler<'_> {
                                 let c = ran.counters.entry(k.clone()).or_insert(0);
                                 *c = c.saturating_add(*v);
                             }
-                            self.tasks[t].warnings = ex.report.warnings.into_boxed_slice();
-                            self.tasks[t].st = match ex.status {
-                                TaskStatus::Ok => St::Done {
-                                    outputs: ex.outputs,
+                            if !ex.report.warnings.is_empty() {
+                                self.tasks[t].extra().warnings =
+                                    ex.report.warnings.into_boxed_slice();
+                            }
+                            let ports = &self.plan.stages[self.tasks[t].stage()].desc.outputs;
+                            let outs = Outs::from_named(
+                                ports,
+                                ex.outputs.iter().map(|(p, d)| (p.as_str(), *d)),
+                            );
+                            self.tasks[t].st = match (ex.status, outs) {
+                                (TaskStatus::Ok, Some(outputs)) => St::Done {
+                                    outputs,
                                     how: How::Ran,
-                                    set_aside: ex.report.quarantined,
+                                    set_aside: super::task::set_aside(ex.report.quarantined),
                                 },
-                                TaskStatus::Quarantined => St::Quarantined {
+                                (TaskStatus::Ok, None) => St::Failed(
+                                    "internal: an output is not a port of the stage".into(),
+                                ),
+                                (TaskStatus::Quarantined, _) => St::Quarantined {
                                     items: ex.report.quarantined,
                                     how: How::Ran,
                                 },
@@ -283,9 +297,9 @@ impl Scheduler<'_> {
             .enumerate()
             .max_by_key(|(_, (r, _))| *r)?;
         let task = pending.items[best].1.task;
-        let s = self.tasks[task].stage;
+        let s = self.tasks[task].stage();
         let batch = self.batch_of(self.plan.stages[s].batch).max(1) as usize;
-        if self.tasks[task].ep.is_none() || batch <= 1 {
+        if self.tasks[task].ep().is_none() || batch <= 1 {
             return Some(vec![pending.items.swap_remove(best).1]);
         }
         // This stage's prepared map tasks, best first.
@@ -294,7 +308,7 @@ impl Scheduler<'_> {
             .iter()
             .enumerate()
             .filter(|(_, (_, it))| {
-                self.tasks[it.task].stage == s && self.tasks[it.task].ep.is_some()
+                self.tasks[it.task].stage() == s && self.tasks[it.task].ep().is_some()
             })
             .map(|(i, (r, _))| (*r, i))
             .collect();
@@ -327,8 +341,8 @@ impl Scheduler<'_> {
 
     pub(super) fn describe_task(&self, t: usize) -> String {
         let task = &self.tasks[t];
-        let st = &self.plan.stages[task.stage];
-        match task.ep {
+        let st = &self.plan.stages[task.stage()];
+        match task.ep() {
             Some(i) => format!("{}/{}", st.name, st.episodes[i]),
             None => st.name.clone(),
         }
@@ -343,7 +357,7 @@ impl Scheduler<'_> {
         progress: &Progress,
     ) {
         *resolved += 1;
-        let s = self.tasks[t].stage;
+        let s = self.tasks[t].stage();
         stage_done[s] += 1;
         let n = stage_len(self.plan, s);
         progress.tick(*resolved);
@@ -369,7 +383,7 @@ impl Scheduler<'_> {
         for &d in self.dependents.of(t) {
             self.tasks[d].deps -= 1;
             if self.tasks[d].deps == 0 {
-                ready.push(d, self.tasks[d].stage);
+                ready.push(d, self.tasks[d].stage());
             }
         }
     }
@@ -439,10 +453,10 @@ impl Scheduler<'_> {
         let t = self.base[stage] + index;
         let st = &self.plan.stages[stage];
         match &self.tasks[t].st {
-            St::Done { outputs, .. } => match outputs.get(port) {
+            St::Done { outputs, .. } => match outputs.get(&st.desc.outputs, port) {
                 Some(d) => EpArt::Ready(EpRef {
                     src: EpSrc::Stage { stage, index },
-                    content: *d,
+                    content: d,
                 }),
                 None => EpArt::Failed(format!("`{}` did not produce port `{port}`", st.name)),
             },

@@ -11,13 +11,13 @@ impl Scheduler<'_> {
     /// Why a task is stale, in DVC's order: definition, parameters, inputs, outputs.
     pub(super) fn stale_reason(
         &self,
-        s: usize,
+        t: usize,
         name: &str,
         cur: Option<(&Digests, &Members)>,
         key: Option<&Digest>,
         upstream: Option<&str>,
     ) -> String {
-        let st = &self.plan.stages[s];
+        let st = &self.plan.stages[self.tasks[t].stage()];
         let Some(prev) = self.old_lock.stages.get(&st.name) else {
             return "never built".into();
         };
@@ -54,12 +54,16 @@ impl Scheduler<'_> {
         } else {
             format!("episode `{name}`: ")
         };
-        let Some(prev_t) = prev.tasks.get(name) else {
+        let Some(at) = self.old_at[t] else {
             return if name == REDUCE_TASK {
                 "never built".into()
             } else {
                 format!("{episode}new episode")
             };
+        };
+        let prev_t = match self.old_lock.task(at) {
+            Ok(p) => p,
+            Err(e) => return format!("{episode}its entry in the lock index cannot be read: {e}"),
         };
         if let Some((inputs, members)) = cur {
             for (port, d) in inputs {

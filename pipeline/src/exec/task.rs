@@ -6,7 +6,7 @@ use std::time::Duration;
 use serde::Serialize;
 
 use hp_core::digest::Digest;
-use hp_core::{PortKind, QuarantineItem, StageKind};
+use hp_core::{PortKind, PortSpec, QuarantineItem, StageKind};
 
 use crate::hex::Hex;
 use crate::plan::{EpSrc, Plan, Src};
@@ -24,12 +24,12 @@ pub(super) enum How {
 pub(super) enum St {
     Pending,
     Done {
-        outputs: Ports<Digest>,
+        outputs: Outs,
         how: How,
         /// Items a reduce task set aside while succeeding (an export quarantines the
         /// episodes it cannot hold and writes the rest): in the run report beside the
         /// quarantined tasks.
-        set_aside: Vec<QuarantineItem>,
+        set_aside: SetAside,
     },
     Quarantined {
         items: Vec<QuarantineItem>,
@@ -45,25 +45,119 @@ pub(super) enum St {
     Stale(String),
 }
 
+/// One is held for every episode of every stage, so it is kept small (a test holds it
+/// to 112 bytes; it was 192, and a map of outputs beside it): indices as `u32`, its
+/// outputs inline ([`Outs`]), and what only a task that missed the old lock has, boxed
+/// apart ([`Extra`]).
 pub(super) struct Task {
-    pub stage: usize,
-    pub ep: Option<usize>,
+    stage: u32,
+    /// The episode's index in its stage; [`NO_EPISODE`] for a reduce task.
+    ep: u32,
     /// Unresolved tasks this one reads from.
-    pub deps: usize,
+    pub deps: u32,
     /// Set once its dependents ([`Graph::dependents`]) have been told it is resolved.
     pub released: bool,
-    pub st: St,
-    pub key: Option<Digest>,
     /// Resolved from the old lock's entry of the same name and key: the new lock keeps
-    /// that entry as it is (its inputs are the ones the key was made from), so neither
-    /// `inputs` nor `members` is filled in.
+    /// that entry as it is (its inputs are the ones the key was made from), so it has no
+    /// [`Extra`].
     pub lock_hit: bool,
+    pub key: Option<Digest>,
+    pub st: St,
+    pub extra: Option<Box<Extra>>,
+}
+
+const NO_EPISODE: u32 = u32::MAX;
+
+/// A task's inputs, members and warnings: for the new lock's entry and the report, held
+/// only by tasks that were not served from their old lock entry.
+#[derive(Default)]
+pub(super) struct Extra {
     pub inputs: Digests,
     pub members: Members,
-    /// The warnings its process gave (a boxed slice: most tasks have none, and a task is
-    /// held for every episode of every stage). Times and counters are summed per stage
-    /// as results arrive ([`StageRan`]).
+    /// The warnings its process gave. Times and counters are summed per stage as
+    /// results arrive ([`StageRan`]).
     pub warnings: Box<[String]>,
+}
+
+impl Task {
+    pub fn stage(&self) -> usize {
+        self.stage as usize
+    }
+
+    /// The episode's index in its stage (map tasks).
+    pub fn ep(&self) -> Option<usize> {
+        (self.ep != NO_EPISODE).then_some(self.ep as usize)
+    }
+
+    pub fn extra(&mut self) -> &mut Extra {
+        self.extra.get_or_insert_default()
+    }
+
+    pub fn warnings(&self) -> &[String] {
+        self.extra.as_ref().map_or(&[], |e| &e.warnings)
+    }
+}
+
+/// What a reduce task set aside: boxed, as most have none (one pointer in every task).
+pub(super) type SetAside = Option<Box<Vec<QuarantineItem>>>;
+
+pub(super) fn set_aside(items: Vec<QuarantineItem>) -> SetAside {
+    (!items.is_empty()).then(|| Box::new(items))
+}
+
+/// A resolved task's outputs: per output port, by its place in the stage's description
+/// (`desc.outputs`), a digest. Most stages have one output, held inline: a map of names
+/// per task was a vector and a string each (~13 MB at 100k episodes).
+#[derive(Clone, Debug)]
+pub(super) enum Outs {
+    One((u16, Digest)),
+    Many(Box<[(u16, Digest)]>),
+}
+
+impl Outs {
+    /// From outputs by name; `None` where a name is not one of `ports`.
+    pub fn from_named<'a>(
+        ports: &[PortSpec],
+        named: impl IntoIterator<Item = (&'a str, Digest)>,
+    ) -> Option<Outs> {
+        let mut v: Vec<(u16, Digest)> = Vec::new();
+        for (name, d) in named {
+            let i = ports.iter().position(|p| p.name == name)?;
+            v.push((u16::try_from(i).ok()?, d));
+        }
+        Some(match v.as_slice() {
+            [one] => Outs::One(*one),
+            _ => Outs::Many(v.into_boxed_slice()),
+        })
+    }
+
+    fn pairs(&self) -> &[(u16, Digest)] {
+        match self {
+            Outs::One(p) => std::slice::from_ref(p),
+            Outs::Many(v) => v,
+        }
+    }
+
+    pub fn digests(&self) -> impl Iterator<Item = Digest> + '_ {
+        self.pairs().iter().map(|(_, d)| *d)
+    }
+
+    /// The digest at the port named `name`.
+    pub fn get(&self, ports: &[PortSpec], name: &str) -> Option<Digest> {
+        let i = ports.iter().position(|p| p.name == name)?;
+        self.pairs()
+            .iter()
+            .find(|(j, _)| usize::from(*j) == i)
+            .map(|(_, d)| *d)
+    }
+
+    /// By port name again (the lock's form).
+    pub fn to_ports(&self, ports: &[PortSpec]) -> Ports<Digest> {
+        self.pairs()
+            .iter()
+            .filter_map(|(i, d)| Some((ports.get(usize::from(*i))?.name.clone(), *d)))
+            .collect()
+    }
 }
 
 /// A stage's processes' time and counters, summed over its tasks that ran (sums of
@@ -132,14 +226,14 @@ pub(super) fn stage_len(plan: &Plan, s: usize) -> usize {
 
 /// The task's name in the lock file: its episode, or the reduce marker.
 pub(super) fn task_name_str<'a>(plan: &'a Plan, task: &Task) -> &'a str {
-    match task.ep {
-        Some(i) => &plan.stages[task.stage].episodes[i],
+    match task.ep() {
+        Some(i) => &plan.stages[task.stage()].episodes[i],
         None => REDUCE_TASK,
     }
 }
 
 impl Graph {
-    pub fn build(plan: &Plan, selection: &[bool]) -> Graph {
+    pub fn build(plan: &Plan, selection: &[bool]) -> Result<Graph, String> {
         let mut base = vec![usize::MAX; plan.stages.len()];
         let total: usize = (0..plan.stages.len())
             .filter(|&s| selection[s])
@@ -151,25 +245,33 @@ impl Graph {
                 continue;
             }
             base[s] = tasks.len();
-            for i in 0..stage_len(plan, s) {
+            let n = stage_len(plan, s);
+            let too_many = || format!("stage `{}`: more than 2^32 - 1 episodes", st.name);
+            let stage = u32::try_from(s).map_err(|_| too_many())?;
+            if u32::try_from(n).is_err() {
+                return Err(too_many());
+            }
+            for i in 0..n as u32 {
                 tasks.push(Task {
-                    stage: s,
-                    ep: (st.kind() == StageKind::Map).then_some(i),
+                    stage,
+                    ep: if st.kind() == StageKind::Map {
+                        i
+                    } else {
+                        NO_EPISODE
+                    },
                     deps: 0,
                     released: false,
+                    lock_hit: false,
                     st: St::Pending,
                     key: None,
-                    lock_hit: false,
-                    inputs: Ports::new(),
-                    members: BTreeMap::new(),
-                    warnings: Box::default(),
+                    extra: None,
                 });
             }
         }
         // (upstream, downstream) pairs, then grouped by upstream.
         let mut edges: Vec<(usize, usize)> = Vec::with_capacity(tasks.len());
         for (t, task) in tasks.iter_mut().enumerate() {
-            let (s, ep) = (task.stage, task.ep);
+            let (s, ep) = (task.stage(), task.ep());
             let st = &plan.stages[s];
             let mut deps = Vec::new();
             if let Some(i) = ep
@@ -192,7 +294,12 @@ impl Graph {
             }
             deps.sort_unstable();
             deps.dedup();
-            task.deps = deps.len();
+            task.deps = u32::try_from(deps.len()).map_err(|_| {
+                format!(
+                    "a task of `{}` reads from more than 2^32 - 1 tasks",
+                    st.name
+                )
+            })?;
             edges.extend(deps.into_iter().map(|d| (d, t)));
         }
         // Stable by upstream: each task's dependents stay in the order they were found.
@@ -206,10 +313,30 @@ impl Graph {
             start.push(e);
         }
         let list = edges.into_iter().map(|(_, t)| t).collect();
-        Graph {
+        Ok(Graph {
             tasks,
             base,
             dependents: Dependents { start, list },
-        }
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A task is held per episode per stage: 200k of them at 100k episodes.
+    #[test]
+    fn a_task_stays_small() {
+        assert!(
+            std::mem::size_of::<Task>() <= 112,
+            "{}",
+            std::mem::size_of::<Task>()
+        );
+        assert!(
+            std::mem::size_of::<St>() <= 56,
+            "{}",
+            std::mem::size_of::<St>()
+        );
     }
 }

@@ -1,0 +1,950 @@
+//! `.hp/lock.index`: the lock file as a run reads it, on disk rather than in memory.
+//!
+//! `pipeline.lock` stays the artifact (deterministic JSON, the same bytes as before); the
+//! index is a derived copy in the build root's private folder, written beside every lock
+//! the orchestrator commits. A run opens it instead of parsing the JSON: at 100k
+//! episodes the parsed lock was ~70 MB of the orchestrator's heap and a quarter of a
+//! no-op run's time. A run reads the old lock twice, both in each stage's name order:
+//! once to find each task's old entry (a merge of the stage's sorted names with the
+//! plan's sorted episodes, [`LockIndex::join`]), and once to write the new lock, entry
+//! by entry (an unchanged entry's bytes are copied, not decoded). Between the two, a
+//! task's old entry is read at its place ([`At`]), through a window of 64 KiB: tasks
+//! become ready in name order, so lookups mostly hit the window.
+//!
+//! Why not SQLite (already in the workspace): 200k point lookups took 0.82 s, too slow
+//! for a no-op run under 2 s; the index needs no lookup by name at all, only ordered
+//! walks, which a flat file gives for the cost of reading it.
+//!
+//! Layout (little-endian):
+//! ```text
+//! header   magic "hp-lkix" 0x01 · version u32 · 0 u32
+//!          stamp of the pipeline.lock it copies (size, inode, mtime ns, ctime ns: 4 × u64)
+//!          BLAKE3 of everything after the header (32 bytes)
+//! stages   per stage, its entries in name order: str name · u32 length · record
+//! footer   str schema · u32 stages · per stage: str name · str uses · u32 version ·
+//!          str params (JSON) · str binary · u64 offset · u64 length · u64 tasks
+//! trailer  u64 footer offset
+//! record   key [32] · u8 status · u32 n · n × (str port · [32]) outputs ·
+//!          u8 has reason · (str reason) · u32 n · n × (str port · [32]) inputs ·
+//!          u32 n · n × (str port · u32 m · m × (str episode · [32])) members
+//! str      u32 length · UTF-8 bytes
+//! ```
+//! The index is trusted only while its stamp is the lock file's (the lock is only ever
+//! replaced by a rename, and a hand edit changes its ctime) and its hash matches its
+//! bytes; otherwise it is rebuilt from the JSON. It is written before the lock it
+//! copies is renamed into place and renamed itself after, so a run killed between
+//! leaves an index whose stamp does not match.
+
+use std::cell::RefCell;
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{self, BufWriter, Write};
+use std::os::unix::fs::FileExt;
+use std::path::{Path, PathBuf};
+
+use serde::ser::{Error as _, SerializeMap, SerializeStruct};
+use serde::{Serialize, Serializer};
+use serde_json::Value;
+
+use hp_core::digest::Digest;
+use hp_core::schema;
+
+use crate::hex::Hex;
+use crate::ports::Ports;
+use crate::store::{LockFile, LockTask, TaskStatus};
+
+const MAGIC: &[u8; 8] = b"hp-lkix\x01";
+const VERSION: u32 = 1;
+/// Magic, version, reserved, stamp, hash.
+const HEADER: u64 = 8 + 4 + 4 + 32 + 32;
+const STAMP_AT: u64 = 16;
+/// Bytes read at a time, sequentially or around a lookup.
+const WINDOW: usize = 64 << 10;
+
+/// What identifies the lock file an index copies: size, inode, mtime and ctime.
+pub type LockStamp = [u64; 4];
+
+fn bad(what: impl Into<String>) -> io::Error {
+    io::Error::new(io::ErrorKind::InvalidData, what.into())
+}
+
+/// Where an entry's record is in the index.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct At {
+    off: u64,
+    len: u32,
+}
+
+/// A stage of the old lock: its definition in memory, its entries on disk.
+#[derive(Clone, Debug)]
+pub struct IxStage {
+    pub uses: String,
+    pub version: u32,
+    pub params: BTreeMap<String, Value>,
+    pub binary: String,
+    off: u64,
+    len: u64,
+    pub tasks: u64,
+}
+
+/// A task's entry, as lookups and the `out/` view need it.
+#[derive(Debug)]
+pub struct Head {
+    pub key: Digest,
+    pub status: TaskStatus,
+    pub outputs: Ports<Hex>,
+}
+
+/// Bytes `[start, start + buf.len())` of a file.
+struct Window {
+    buf: Vec<u8>,
+    start: u64,
+}
+
+impl Window {
+    fn new() -> Window {
+        Window {
+            buf: Vec::new(),
+            start: 0,
+        }
+    }
+
+    fn get(&mut self, f: &File, end: u64, off: u64, len: usize) -> io::Result<&[u8]> {
+        let stop = off
+            .checked_add(len as u64)
+            .filter(|&e| e <= end)
+            .ok_or_else(|| bad(format!("a read of {len} bytes at {off} runs past the end")))?;
+        if off < self.start || stop > self.start + self.buf.len() as u64 {
+            let n = (len.max(WINDOW) as u64).min(end - off) as usize;
+            if self.buf.capacity() > 16 * WINDOW && n <= WINDOW {
+                // A big record (a reduce's members) was read: not kept for the rest.
+                self.buf = Vec::new();
+            }
+            self.buf.resize(n, 0);
+            f.read_exact_at(&mut self.buf, off)?;
+            self.start = off;
+        }
+        let s = (off - self.start) as usize;
+        Ok(&self.buf[s..s + len])
+    }
+}
+
+/// Decodes fields from the front of a record.
+struct Dec<'a>(&'a [u8]);
+
+impl<'a> Dec<'a> {
+    fn take(&mut self, n: usize) -> io::Result<&'a [u8]> {
+        if self.0.len() < n {
+            return Err(bad("a record ends early"));
+        }
+        let (a, b) = self.0.split_at(n);
+        self.0 = b;
+        Ok(a)
+    }
+    fn u8(&mut self) -> io::Result<u8> {
+        Ok(self.take(1)?[0])
+    }
+    fn u32(&mut self) -> io::Result<u32> {
+        Ok(u32::from_le_bytes(
+            self.take(4)?.try_into().unwrap_or_default(),
+        ))
+    }
+    fn u64(&mut self) -> io::Result<u64> {
+        Ok(u64::from_le_bytes(
+            self.take(8)?.try_into().unwrap_or_default(),
+        ))
+    }
+    fn digest(&mut self) -> io::Result<Digest> {
+        let mut d = [0u8; 32];
+        d.copy_from_slice(self.take(32)?);
+        Ok(Digest(d))
+    }
+    fn str(&mut self) -> io::Result<&'a str> {
+        let n = self.u32()? as usize;
+        std::str::from_utf8(self.take(n)?).map_err(|_| bad("a name is not UTF-8"))
+    }
+    /// A count of items of at least `min` bytes each, checked against what is left.
+    fn count(&mut self, min: usize) -> io::Result<usize> {
+        let n = self.u32()? as usize;
+        if n.saturating_mul(min) > self.0.len() {
+            return Err(bad("a count runs past the record"));
+        }
+        Ok(n)
+    }
+    fn ports(&mut self) -> io::Result<Ports<Hex>> {
+        let n = self.count(36)?;
+        let mut v = Vec::with_capacity(n);
+        for _ in 0..n {
+            let p = self.str()?.to_string();
+            v.push((p, Hex(self.digest()?)));
+        }
+        Ok(Ports::from_pairs(v))
+    }
+}
+
+fn status_of(b: u8) -> io::Result<TaskStatus> {
+    match b {
+        0 => Ok(TaskStatus::Ok),
+        1 => Ok(TaskStatus::Quarantined),
+        _ => Err(bad(format!("status {b}"))),
+    }
+}
+
+fn head_of(d: &mut Dec<'_>) -> io::Result<Head> {
+    Ok(Head {
+        key: d.digest()?,
+        status: status_of(d.u8()?)?,
+        outputs: d.ports()?,
+    })
+}
+
+/// A record's key, status and outputs.
+pub fn decode_head(rec: &[u8]) -> io::Result<Head> {
+    head_of(&mut Dec(rec))
+}
+
+/// A whole record.
+pub fn decode_task(rec: &[u8]) -> io::Result<LockTask> {
+    let mut d = Dec(rec);
+    let h = head_of(&mut d)?;
+    let reason = match d.u8()? {
+        0 => None,
+        _ => Some(d.str()?.to_string()),
+    };
+    let inputs = d.ports()?;
+    let n = d.count(8)?;
+    let mut members = BTreeMap::new();
+    for _ in 0..n {
+        let port = d.str()?.to_string();
+        members.insert(port, d.ports()?);
+    }
+    if !d.0.is_empty() {
+        return Err(bad("a record has bytes after its end"));
+    }
+    Ok(LockTask {
+        key: Hex(h.key),
+        status: h.status,
+        inputs,
+        members,
+        outputs: h.outputs,
+        reason,
+    })
+}
+
+fn put_str(out: &mut Vec<u8>, s: &str) -> io::Result<()> {
+    let n = u32::try_from(s.len()).map_err(|_| bad("a name longer than 4 GiB"))?;
+    out.extend_from_slice(&n.to_le_bytes());
+    out.extend_from_slice(s.as_bytes());
+    Ok(())
+}
+
+fn put_len(out: &mut Vec<u8>, n: usize) -> io::Result<()> {
+    let n = u32::try_from(n).map_err(|_| bad("more than 2^32 entries"))?;
+    out.extend_from_slice(&n.to_le_bytes());
+    Ok(())
+}
+
+fn put_ports(out: &mut Vec<u8>, p: &Ports<Hex>) -> io::Result<()> {
+    put_len(out, p.len())?;
+    for (k, d) in p {
+        put_str(out, k)?;
+        out.extend_from_slice(&d.0.0);
+    }
+    Ok(())
+}
+
+/// A task's record, appended to `out`.
+pub fn encode_task(t: &LockTask, out: &mut Vec<u8>) -> io::Result<()> {
+    out.extend_from_slice(&t.key.0.0);
+    out.push(match t.status {
+        TaskStatus::Ok => 0,
+        TaskStatus::Quarantined => 1,
+    });
+    put_ports(out, &t.outputs)?;
+    match &t.reason {
+        None => out.push(0),
+        Some(r) => {
+            out.push(1);
+            put_str(out, r)?;
+        }
+    }
+    put_ports(out, &t.inputs)?;
+    put_len(out, t.members.len())?;
+    for (port, m) in &t.members {
+        put_str(out, port)?;
+        put_ports(out, m)?;
+    }
+    Ok(())
+}
+
+/// The lock a run starts from.
+pub struct LockIndex {
+    file: Option<File>,
+    end: u64,
+    pub schema: String,
+    pub stages: BTreeMap<String, IxStage>,
+    stamp: LockStamp,
+    /// For lookups at a place ([`LockIndex::head`], [`LockIndex::task`]).
+    win: RefCell<Window>,
+}
+
+impl LockIndex {
+    /// No lock yet.
+    pub fn empty() -> LockIndex {
+        LockIndex {
+            file: None,
+            end: 0,
+            schema: schema::LOCK.to_string(),
+            stages: BTreeMap::new(),
+            stamp: [0; 4],
+            win: RefCell::new(Window::new()),
+        }
+    }
+
+    /// Open an index, checking its bytes against its hash.
+    pub fn open(file: File) -> io::Result<LockIndex> {
+        let end = file.metadata()?.len();
+        if end < HEADER + 8 {
+            return Err(bad("shorter than its header"));
+        }
+        let mut head = [0u8; HEADER as usize];
+        file.read_exact_at(&mut head, 0)?;
+        let mut d = Dec(&head);
+        if d.take(8)? != MAGIC || d.u32()? != VERSION {
+            return Err(bad("not a lock index of this version"));
+        }
+        d.u32()?;
+        let mut stamp = [0u64; 4];
+        for s in &mut stamp {
+            *s = d.u64()?;
+        }
+        let want = d.digest()?;
+        let mut hasher = blake3::Hasher::new();
+        let mut buf = vec![0u8; 1 << 20];
+        let mut off = HEADER;
+        while off < end {
+            let n = ((end - off) as usize).min(buf.len());
+            file.read_exact_at(&mut buf[..n], off)?;
+            hasher.update(&buf[..n]);
+            off += n as u64;
+        }
+        if *hasher.finalize().as_bytes() != want.0 {
+            return Err(bad("its bytes do not match its hash"));
+        }
+        let mut t = [0u8; 8];
+        file.read_exact_at(&mut t, end - 8)?;
+        let footer = u64::from_le_bytes(t);
+        if footer < HEADER || footer > end - 8 {
+            return Err(bad("its footer is out of place"));
+        }
+        let mut fb = vec![0u8; (end - 8 - footer) as usize];
+        file.read_exact_at(&mut fb, footer)?;
+        let mut d = Dec(&fb);
+        let schema = d.str()?.to_string();
+        let n = d.count(1)?;
+        let mut stages = BTreeMap::new();
+        for _ in 0..n {
+            let name = d.str()?.to_string();
+            let uses = d.str()?.to_string();
+            let version = d.u32()?;
+            let params: BTreeMap<String, Value> = serde_json::from_str(d.str()?)
+                .map_err(|e| bad(format!("parameters of `{name}`: {e}")))?;
+            let binary = d.str()?.to_string();
+            let (off, len, tasks) = (d.u64()?, d.u64()?, d.u64()?);
+            if off < HEADER || off.checked_add(len).is_none_or(|e| e > footer) {
+                return Err(bad(format!("stage `{name}` is out of place")));
+            }
+            let st = IxStage {
+                uses,
+                version,
+                params,
+                binary,
+                off,
+                len,
+                tasks,
+            };
+            if stages.insert(name.clone(), st).is_some() {
+                return Err(bad(format!("stage `{name}` twice")));
+            }
+        }
+        Ok(LockIndex {
+            file: Some(file),
+            end,
+            schema,
+            stages,
+            stamp,
+            win: RefCell::new(Window::new()),
+        })
+    }
+
+    /// The stamp of the lock file this index copies.
+    pub fn stamp(&self) -> LockStamp {
+        self.stamp
+    }
+
+    /// A stage's entries in name order (none for a stage not in the lock).
+    pub fn entries(&self, stage: &str) -> Entries<'_> {
+        let (pos, end) = self
+            .stages
+            .get(stage)
+            .map_or((0, 0), |s| (s.off, s.off + s.len));
+        Entries {
+            ix: self,
+            win: Window::new(),
+            pos,
+            end,
+            peeked: None,
+        }
+    }
+
+    /// The key, status and outputs of the entry at `at`.
+    pub fn head(&self, at: At) -> io::Result<Head> {
+        let file = self.file.as_ref().ok_or_else(|| bad("no entries"))?;
+        let mut w = self.win.borrow_mut();
+        decode_head(w.get(file, self.end, at.off, at.len as usize)?)
+    }
+
+    /// The whole entry at `at`.
+    pub fn task(&self, at: At) -> io::Result<LockTask> {
+        let file = self.file.as_ref().ok_or_else(|| bad("no entries"))?;
+        let mut w = self.win.borrow_mut();
+        decode_task(w.get(file, self.end, at.off, at.len as usize)?)
+    }
+
+    /// Per name of `names` (sorted, unique), the place of its entry in `stage`.
+    pub fn join<'n>(
+        &self,
+        stage: &str,
+        names: impl IntoIterator<Item = &'n str>,
+    ) -> io::Result<Vec<Option<At>>> {
+        let mut e = self.entries(stage);
+        let mut out = Vec::new();
+        for name in names {
+            while e.peek_name()?.is_some_and(|k| k < name) {
+                e.next_entry()?;
+            }
+            out.push(if e.peek_name()? == Some(name) {
+                e.next_entry()?.map(|(_, at)| at)
+            } else {
+                None
+            });
+        }
+        Ok(out)
+    }
+
+    /// Build an index of `lock` at `path` and open it.
+    pub fn write(lock: &LockFile, path: &Path, stamp: LockStamp) -> io::Result<LockIndex> {
+        let mut w = Writer::create(path)?;
+        let mut rec = Vec::new();
+        for (name, st) in &lock.stages {
+            w.stage(name, &st.uses, st.version, &st.params, &st.binary)?;
+            for (task, t) in &st.tasks {
+                rec.clear();
+                encode_task(t, &mut rec)?;
+                w.raw(task, &rec)?;
+            }
+        }
+        let mut ix = w.finish(&lock.schema)?;
+        ix.set_stamp(stamp)?;
+        Ok(ix)
+    }
+
+    /// Record the stamp of the lock file this index copies (once that file is in place).
+    pub fn set_stamp(&mut self, stamp: LockStamp) -> io::Result<()> {
+        let f = self.file.as_ref().ok_or_else(|| bad("no file"))?;
+        let mut b = [0u8; 32];
+        for (c, s) in b.chunks_exact_mut(8).zip(stamp) {
+            c.copy_from_slice(&s.to_le_bytes());
+        }
+        f.write_all_at(&b, STAMP_AT)?;
+        self.stamp = stamp;
+        Ok(())
+    }
+
+    /// The lock file's JSON, streamed from the index (`serde_json::to_writer_pretty` of
+    /// it gives the bytes the [`LockFile`] it copies would).
+    pub fn json(&self) -> Json<'_> {
+        Json(self)
+    }
+
+    /// The whole lock in memory (tests).
+    #[cfg(test)]
+    pub fn to_lock(&self) -> io::Result<LockFile> {
+        let mut lock = LockFile {
+            schema: self.schema.clone(),
+            stages: BTreeMap::new(),
+        };
+        for (name, st) in &self.stages {
+            let mut tasks = Vec::new();
+            let mut e = self.entries(name);
+            while let Some((k, at)) = e.next_entry()? {
+                tasks.push((k, decode_task(e.record(at)?)?));
+            }
+            lock.stages.insert(
+                name.clone(),
+                crate::store::LockStage {
+                    uses: st.uses.clone(),
+                    version: st.version,
+                    params: st.params.clone(),
+                    binary: st.binary.clone(),
+                    tasks: Ports::from_pairs(tasks),
+                },
+            );
+        }
+        Ok(lock)
+    }
+}
+
+/// A stage's entries, read in order.
+pub struct Entries<'a> {
+    ix: &'a LockIndex,
+    win: Window,
+    pos: u64,
+    end: u64,
+    peeked: Option<(String, At)>,
+}
+
+impl Entries<'_> {
+    fn read_entry(&mut self) -> io::Result<Option<(String, At)>> {
+        if self.pos >= self.end {
+            return Ok(None);
+        }
+        let file = self.ix.file.as_ref().ok_or_else(|| bad("no entries"))?;
+        let mut d = Dec(self.win.get(file, self.end, self.pos, 4)?);
+        let n = d.u32()? as usize;
+        let name = self.win.get(file, self.end, self.pos + 4, n)?;
+        let name = std::str::from_utf8(name)
+            .map_err(|_| bad("a task name is not UTF-8"))?
+            .to_string();
+        let at_len = self.pos + 4 + n as u64;
+        let mut d = Dec(self.win.get(file, self.end, at_len, 4)?);
+        let len = d.u32()?;
+        let at = At {
+            off: at_len + 4,
+            len,
+        };
+        self.pos = at.off + u64::from(len);
+        if self.pos > self.end {
+            return Err(bad(format!("the entry of `{name}` runs past its stage")));
+        }
+        Ok(Some((name, at)))
+    }
+
+    /// The next entry's name and place.
+    pub fn next_entry(&mut self) -> io::Result<Option<(String, At)>> {
+        match self.peeked.take() {
+            Some(e) => Ok(Some(e)),
+            None => self.read_entry(),
+        }
+    }
+
+    /// The next entry's name, left to be taken.
+    pub fn peek_name(&mut self) -> io::Result<Option<&str>> {
+        if self.peeked.is_none() {
+            self.peeked = self.read_entry()?;
+        }
+        Ok(self.peeked.as_ref().map(|(k, _)| k.as_str()))
+    }
+
+    /// The record at `at` (one of this stage's).
+    pub fn record(&mut self, at: At) -> io::Result<&[u8]> {
+        let file = self.ix.file.as_ref().ok_or_else(|| bad("no entries"))?;
+        self.win.get(file, self.end, at.off, at.len as usize)
+    }
+}
+
+/// Writes what it is given and hashes it.
+struct Hashing {
+    w: BufWriter<File>,
+    hasher: blake3::Hasher,
+    pos: u64,
+}
+
+impl Hashing {
+    fn put(&mut self, b: &[u8]) -> io::Result<()> {
+        self.w.write_all(b)?;
+        self.hasher.update(b);
+        self.pos += b.len() as u64;
+        Ok(())
+    }
+}
+
+struct StageMeta {
+    name: String,
+    uses: String,
+    version: u32,
+    params: String,
+    binary: String,
+    off: u64,
+    len: u64,
+    tasks: u64,
+    last: Option<String>,
+}
+
+/// A new index, written stage by stage, each stage's entries in name order.
+pub struct Writer {
+    path: PathBuf,
+    out: Hashing,
+    stages: Vec<StageMeta>,
+    buf: Vec<u8>,
+}
+
+impl Writer {
+    pub fn create(path: &Path) -> io::Result<Writer> {
+        let f = File::options()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .open(path)?;
+        let mut w = BufWriter::with_capacity(WINDOW, f);
+        w.write_all(&[0u8; HEADER as usize])?;
+        Ok(Writer {
+            path: path.to_path_buf(),
+            out: Hashing {
+                w,
+                hasher: blake3::Hasher::new(),
+                pos: HEADER,
+            },
+            stages: Vec::new(),
+            buf: Vec::new(),
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn close_stage(&mut self) {
+        if let Some(s) = self.stages.last_mut() {
+            s.len = self.out.pos - s.off;
+        }
+    }
+
+    /// Begin a stage (its entries follow).
+    pub fn stage(
+        &mut self,
+        name: &str,
+        uses: &str,
+        version: u32,
+        params: &BTreeMap<String, Value>,
+        binary: &str,
+    ) -> io::Result<()> {
+        self.close_stage();
+        if self.stages.iter().any(|s| s.name == name) {
+            return Err(bad(format!("stage `{name}` written twice")));
+        }
+        self.stages.push(StageMeta {
+            name: name.to_string(),
+            uses: uses.to_string(),
+            version,
+            params: serde_json::to_string(params).map_err(io::Error::other)?,
+            binary: binary.to_string(),
+            off: self.out.pos,
+            len: 0,
+            tasks: 0,
+            last: None,
+        });
+        Ok(())
+    }
+
+    /// An entry of the current stage: its name and its record's bytes (one encoded by
+    /// [`encode_task`], or an old index's, copied).
+    pub fn raw(&mut self, name: &str, rec: &[u8]) -> io::Result<()> {
+        let st = self
+            .stages
+            .last_mut()
+            .ok_or_else(|| bad("an entry before any stage"))?;
+        if st.last.as_deref().is_some_and(|l| l >= name) {
+            return Err(bad(format!(
+                "stage `{}`: entry `{name}` out of name order",
+                st.name
+            )));
+        }
+        st.last = Some(name.to_string());
+        st.tasks += 1;
+        self.buf.clear();
+        put_str(&mut self.buf, name)?;
+        put_len(&mut self.buf, rec.len())?;
+        self.out.put(&self.buf)?;
+        self.out.put(rec)
+    }
+
+    /// An entry of the current stage from a [`LockTask`].
+    pub fn task(&mut self, name: &str, t: &LockTask) -> io::Result<()> {
+        let mut rec = std::mem::take(&mut self.buf);
+        rec.clear();
+        encode_task(t, &mut rec)?;
+        let r = self.raw(name, &rec);
+        self.buf = rec;
+        r
+    }
+
+    /// A whole stage of an old index, as it is.
+    pub fn copy_stage(&mut self, from: &LockIndex, name: &str) -> io::Result<()> {
+        let st = from
+            .stages
+            .get(name)
+            .ok_or_else(|| bad(format!("no stage `{name}` to copy")))?;
+        self.stage(name, &st.uses, st.version, &st.params, &st.binary)?;
+        let file = from.file.as_ref().ok_or_else(|| bad("no entries"))?;
+        let mut buf = vec![0u8; WINDOW];
+        let mut off = st.off;
+        let end = st.off + st.len;
+        while off < end {
+            let n = ((end - off) as usize).min(buf.len());
+            file.read_exact_at(&mut buf[..n], off)?;
+            self.out.put(&buf[..n])?;
+            off += n as u64;
+        }
+        if let Some(s) = self.stages.last_mut() {
+            s.tasks = st.tasks;
+        }
+        Ok(())
+    }
+
+    /// The footer and the hash; the index, open (its stamp still to be set).
+    pub fn finish(mut self, schema: &str) -> io::Result<LockIndex> {
+        self.close_stage();
+        let footer = self.out.pos;
+        let mut b = Vec::new();
+        put_str(&mut b, schema)?;
+        put_len(&mut b, self.stages.len())?;
+        self.stages.sort_by(|a, b| a.name.cmp(&b.name));
+        for s in &self.stages {
+            put_str(&mut b, &s.name)?;
+            put_str(&mut b, &s.uses)?;
+            b.extend_from_slice(&s.version.to_le_bytes());
+            put_str(&mut b, &s.params)?;
+            put_str(&mut b, &s.binary)?;
+            for v in [s.off, s.len, s.tasks] {
+                b.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        b.extend_from_slice(&footer.to_le_bytes());
+        self.out.put(&b)?;
+        let hash = self.out.hasher.finalize();
+        let f = self.out.w.into_inner().map_err(|e| e.into_error())?;
+        let mut h = Vec::with_capacity(HEADER as usize);
+        h.extend_from_slice(MAGIC);
+        h.extend_from_slice(&VERSION.to_le_bytes());
+        h.extend_from_slice(&[0u8; 4 + 32]);
+        h.extend_from_slice(hash.as_bytes());
+        f.write_all_at(&h, 0)?;
+        LockIndex::open(f)
+    }
+}
+
+/// [`LockIndex::json`].
+pub struct Json<'a>(&'a LockIndex);
+struct JsonStages<'a>(&'a LockIndex);
+struct JsonStage<'a>(&'a LockIndex, &'a str, &'a IxStage);
+struct JsonTasks<'a>(&'a LockIndex, &'a str);
+
+// Field by field as `LockFile`, `LockStage` and `LockTask` derive it (a unit test holds
+// the bytes equal).
+impl Serialize for Json<'_> {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let mut st = s.serialize_struct("LockFile", 2)?;
+        st.serialize_field("schema", &self.0.schema)?;
+        st.serialize_field("stages", &JsonStages(self.0))?;
+        st.end()
+    }
+}
+
+impl Serialize for JsonStages<'_> {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let mut m = s.serialize_map(Some(self.0.stages.len()))?;
+        for (name, st) in &self.0.stages {
+            m.serialize_entry(name, &JsonStage(self.0, name, st))?;
+        }
+        m.end()
+    }
+}
+
+impl Serialize for JsonStage<'_> {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let st = self.2;
+        let mut m = s.serialize_struct("LockStage", 5)?;
+        m.serialize_field("uses", &st.uses)?;
+        m.serialize_field("version", &st.version)?;
+        m.serialize_field("params", &st.params)?;
+        m.serialize_field("binary", &st.binary)?;
+        m.serialize_field("tasks", &JsonTasks(self.0, self.1))?;
+        m.end()
+    }
+}
+
+impl Serialize for JsonTasks<'_> {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let n = self.0.stages.get(self.1).map(|st| st.tasks as usize);
+        let mut m = s.serialize_map(n)?;
+        let mut e = self.0.entries(self.1);
+        let io = |e: io::Error| S::Error::custom(format!("reading the lock index: {e}"));
+        while let Some((k, at)) = e.next_entry().map_err(io)? {
+            let t = decode_task(e.record(at).map_err(io)?).map_err(io)?;
+            m.serialize_entry(&k, &t)?;
+        }
+        m.end()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::LockStage;
+
+    fn d(n: u8) -> Hex {
+        Hex(Digest([n; 32]))
+    }
+
+    fn sample() -> LockFile {
+        let mut lock = LockFile::default();
+        let task = |i: u8, ok: bool| LockTask {
+            key: d(i),
+            status: if ok {
+                TaskStatus::Ok
+            } else {
+                TaskStatus::Quarantined
+            },
+            inputs: [("episode".to_string(), d(i + 1))].into_iter().collect(),
+            members: BTreeMap::new(),
+            outputs: if ok {
+                [("out".to_string(), d(i + 2)), ("a".to_string(), d(i + 3))]
+                    .into_iter()
+                    .collect()
+            } else {
+                Ports::new()
+            },
+            reason: (!ok).then(|| "bad \"input\" — ünïcode\n".to_string()),
+        };
+        let map: Vec<(String, LockTask)> = (0..40u8)
+            .map(|i| (format!("ep_{i:03}"), task(i, i % 7 != 3)))
+            .collect();
+        let mut params = BTreeMap::new();
+        params.insert("alpha".to_string(), serde_json::json!(0.1 + 0.2));
+        params.insert("list".to_string(), serde_json::json!([1e-300, "x", null]));
+        lock.stages.insert(
+            "m".into(),
+            LockStage {
+                uses: "hp-test-map".into(),
+                version: 3,
+                params,
+                binary: "b".repeat(64),
+                tasks: Ports::from_pairs(map.clone()),
+            },
+        );
+        let mut reduce = task(9, true);
+        reduce.members.insert(
+            "episodes".into(),
+            map.iter()
+                .map(|(k, t)| (k.clone(), t.inputs["episode"]))
+                .collect(),
+        );
+        lock.stages.insert(
+            "r".into(),
+            LockStage {
+                uses: "hp-test-reduce".into(),
+                version: 1,
+                params: BTreeMap::new(),
+                binary: "c".repeat(64),
+                tasks: [("*".to_string(), reduce)].into_iter().collect(),
+            },
+        );
+        lock.stages.insert(
+            "empty".into(),
+            LockStage {
+                uses: "e".into(),
+                version: 1,
+                params: BTreeMap::new(),
+                binary: String::new(),
+                tasks: Ports::new(),
+            },
+        );
+        lock
+    }
+
+    fn tmp(name: &str) -> PathBuf {
+        std::env::temp_dir().join(format!("hp-lockix-{name}-{}", std::process::id()))
+    }
+
+    /// The index gives back the lock it copies, and its JSON is that lock's, byte for
+    /// byte; a stage copied whole into a new index is the same too.
+    #[test]
+    fn an_index_is_its_lock() {
+        let lock = sample();
+        let p = tmp("same");
+        let ix = LockIndex::write(&lock, &p, [1, 2, 3, 4]).unwrap();
+        assert_eq!(ix.stamp(), [1, 2, 3, 4]);
+        assert_eq!(ix.to_lock().unwrap(), lock);
+        let want = serde_json::to_string_pretty(&lock).unwrap();
+        assert_eq!(serde_json::to_string_pretty(&ix.json()).unwrap(), want);
+        // Reopened from disk.
+        let again = LockIndex::open(File::open(&p).unwrap()).unwrap();
+        assert_eq!(again.stamp(), [1, 2, 3, 4]);
+        assert_eq!(again.to_lock().unwrap(), lock);
+
+        let p2 = tmp("copy");
+        let mut w = Writer::create(&p2).unwrap();
+        for name in ["r", "m", "empty"] {
+            w.copy_stage(&again, name).unwrap();
+        }
+        let copied = w.finish(&lock.schema).unwrap();
+        assert_eq!(copied.to_lock().unwrap(), lock);
+
+        // Joined against names: each one's place, or none.
+        let names = ["a", "ep_000", "ep_0005", "ep_005", "ep_039", "zz"];
+        let at = again.join("m", names).unwrap();
+        let got: Vec<Option<Digest>> = at
+            .iter()
+            .map(|a| a.map(|a| again.head(a).unwrap().key))
+            .collect();
+        assert_eq!(
+            got,
+            [None, Some(d(0).0), None, Some(d(5).0), Some(d(39).0), None]
+        );
+        assert_eq!(
+            again.task(at[3].unwrap()).unwrap(),
+            lock.stages["m"].tasks["ep_005"]
+        );
+        assert!(
+            again
+                .join("nope", names)
+                .unwrap()
+                .iter()
+                .all(Option::is_none)
+        );
+        let _ = std::fs::remove_file(p);
+        let _ = std::fs::remove_file(p2);
+    }
+
+    /// A damaged or cut index is refused, never half read; entries out of order are
+    /// refused when written.
+    #[test]
+    fn a_damaged_index_is_refused() {
+        let lock = sample();
+        let p = tmp("bad");
+        drop(LockIndex::write(&lock, &p, [0; 4]).unwrap());
+        let bytes = std::fs::read(&p).unwrap();
+        for (what, b) in [
+            ("flipped", {
+                let mut b = bytes.clone();
+                let i = b.len() / 2;
+                b[i] ^= 1;
+                b
+            }),
+            ("cut", bytes[..bytes.len() - 9].to_vec()),
+            ("empty", Vec::new()),
+        ] {
+            std::fs::write(&p, &b).unwrap();
+            let r = LockIndex::open(File::open(&p).unwrap());
+            assert!(r.is_err(), "{what}");
+        }
+        let mut w = Writer::create(&p).unwrap();
+        w.stage("s", "u", 1, &BTreeMap::new(), "b").unwrap();
+        w.raw("b", &[]).unwrap();
+        assert!(w.raw("a", &[]).is_err());
+        assert!(w.raw("b", &[]).is_err());
+        let _ = std::fs::remove_file(p);
+    }
+}
