@@ -397,10 +397,16 @@ impl LockIndex {
         }
     }
 
-    /// The key, status and outputs of the entry at `at`.
+    /// The key, status and outputs of the entry at `at`: from the record's first bytes
+    /// (a reduce's record holds every member after them: 4.4 MB at 100k episodes),
+    /// or the whole record where those do not hold them.
     pub fn head(&self, at: At) -> io::Result<Head> {
         let file = self.file.as_ref().ok_or_else(|| bad("no entries"))?;
         let mut w = self.win.borrow_mut();
+        let first = (at.len as usize).min(4096);
+        if let Ok(h) = decode_head(w.get(file, self.end, at.off, first)?) {
+            return Ok(h);
+        }
         decode_head(w.get(file, self.end, at.off, at.len as usize)?)
     }
 
@@ -445,6 +451,21 @@ impl LockIndex {
             }
         }
         let mut ix = w.finish(&lock.schema)?;
+        ix.set_stamp(stamp)?;
+        Ok(ix)
+    }
+
+    /// Build an index of the lock file read from `r` as a stream, never held whole (85 MB
+    /// of JSON at 100k episodes, ~70 MB parsed), at `path`, and open it. Refused where
+    /// a stage's tasks are not in strict name order (a hand-edited file: the caller then
+    /// parses it whole, as before); the schema is the caller's to check.
+    pub fn write_json(r: impl io::Read, path: &Path, stamp: LockStamp) -> io::Result<LockIndex> {
+        let mut w = Writer::create(path)?;
+        let mut de = serde_json::Deserializer::from_reader(io::BufReader::with_capacity(WINDOW, r));
+        let schema = serde::de::DeserializeSeed::deserialize(json_in::File(&mut w), &mut de)
+            .and_then(|s| de.end().map(|()| s))
+            .map_err(|e| bad(e.to_string()))?;
+        let mut ix = w.finish(&schema)?;
         ix.set_stamp(stamp)?;
         Ok(ix)
     }
@@ -680,6 +701,26 @@ impl Writer {
         r
     }
 
+    /// The current stage's definition, where it was not known when it began (a lock
+    /// file read as a stream may give it after the tasks).
+    fn set_meta(
+        &mut self,
+        uses: String,
+        version: u32,
+        params: &BTreeMap<String, Value>,
+        binary: String,
+    ) -> io::Result<()> {
+        let st = self
+            .stages
+            .last_mut()
+            .ok_or_else(|| bad("no stage to describe"))?;
+        st.uses = uses;
+        st.version = version;
+        st.params = serde_json::to_string(params).map_err(io::Error::other)?;
+        st.binary = binary;
+        Ok(())
+    }
+
     /// A whole stage of an old index, as it is.
     pub fn copy_stage(&mut self, from: &LockIndex, name: &str) -> io::Result<()> {
         let st = from
@@ -732,6 +773,151 @@ impl Writer {
         h.extend_from_slice(hash.as_bytes());
         f.write_all_at(&h, 0)?;
         LockIndex::open(f)
+    }
+}
+
+/// The lock file's JSON read into a [`Writer`] as a stream ([`LockIndex::write_json`]):
+/// the fields as `LockFile`, `LockStage` and `LockTask` derive them, in any order.
+mod json_in {
+    use std::collections::BTreeMap;
+    use std::fmt;
+
+    use serde::de::{self, DeserializeSeed, IgnoredAny, MapAccess, Visitor};
+    use serde_json::Value;
+
+    use super::Writer;
+    use crate::store::LockTask;
+
+    /// The whole file; gives its schema.
+    pub struct File<'w>(pub &'w mut Writer);
+    struct Stages<'w>(&'w mut Writer);
+    struct Stage<'w>(&'w mut Writer);
+    struct Tasks<'w>(&'w mut Writer);
+
+    fn custom<E: de::Error>(e: std::io::Error) -> E {
+        E::custom(e)
+    }
+
+    impl<'de> DeserializeSeed<'de> for File<'_> {
+        type Value = String;
+        fn deserialize<D: de::Deserializer<'de>>(self, d: D) -> Result<String, D::Error> {
+            d.deserialize_map(self)
+        }
+    }
+
+    impl<'de> Visitor<'de> for File<'_> {
+        type Value = String;
+        fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+            f.write_str("a lock file")
+        }
+        fn visit_map<A: MapAccess<'de>>(self, mut a: A) -> Result<String, A::Error> {
+            let (mut schema, mut stages) = (None, false);
+            while let Some(k) = a.next_key::<String>()? {
+                match k.as_str() {
+                    "schema" => schema = Some(a.next_value::<String>()?),
+                    "stages" => {
+                        a.next_value_seed(Stages(&mut *self.0))?;
+                        stages = true;
+                    }
+                    _ => {
+                        a.next_value::<IgnoredAny>()?;
+                    }
+                }
+            }
+            if !stages {
+                return Err(de::Error::missing_field("stages"));
+            }
+            schema.ok_or_else(|| de::Error::missing_field("schema"))
+        }
+    }
+
+    impl<'de> DeserializeSeed<'de> for Stages<'_> {
+        type Value = ();
+        fn deserialize<D: de::Deserializer<'de>>(self, d: D) -> Result<(), D::Error> {
+            d.deserialize_map(self)
+        }
+    }
+
+    impl<'de> Visitor<'de> for Stages<'_> {
+        type Value = ();
+        fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+            f.write_str("a map of stages")
+        }
+        fn visit_map<A: MapAccess<'de>>(self, mut a: A) -> Result<(), A::Error> {
+            while let Some(name) = a.next_key::<String>()? {
+                self.0
+                    .stage(&name, "", 0, &BTreeMap::new(), "")
+                    .map_err(custom)?;
+                a.next_value_seed(Stage(&mut *self.0))?;
+            }
+            Ok(())
+        }
+    }
+
+    impl<'de> DeserializeSeed<'de> for Stage<'_> {
+        type Value = ();
+        fn deserialize<D: de::Deserializer<'de>>(self, d: D) -> Result<(), D::Error> {
+            d.deserialize_map(self)
+        }
+    }
+
+    impl<'de> Visitor<'de> for Stage<'_> {
+        type Value = ();
+        fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+            f.write_str("a stage")
+        }
+        fn visit_map<A: MapAccess<'de>>(self, mut a: A) -> Result<(), A::Error> {
+            let (mut uses, mut version, mut params, mut binary, mut tasks) =
+                (None, None, None, None, false);
+            while let Some(k) = a.next_key::<String>()? {
+                match k.as_str() {
+                    "uses" => uses = Some(a.next_value::<String>()?),
+                    "version" => version = Some(a.next_value::<u32>()?),
+                    "params" => params = Some(a.next_value::<BTreeMap<String, Value>>()?),
+                    "binary" => binary = Some(a.next_value::<String>()?),
+                    "tasks" => {
+                        a.next_value_seed(Tasks(&mut *self.0))?;
+                        tasks = true;
+                    }
+                    _ => {
+                        a.next_value::<IgnoredAny>()?;
+                    }
+                }
+            }
+            let missing = de::Error::missing_field;
+            if !tasks {
+                return Err(missing("tasks"));
+            }
+            self.0
+                .set_meta(
+                    uses.ok_or_else(|| missing("uses"))?,
+                    version.ok_or_else(|| missing("version"))?,
+                    &params.ok_or_else(|| missing("params"))?,
+                    binary.ok_or_else(|| missing("binary"))?,
+                )
+                .map_err(custom)
+        }
+    }
+
+    impl<'de> DeserializeSeed<'de> for Tasks<'_> {
+        type Value = ();
+        fn deserialize<D: de::Deserializer<'de>>(self, d: D) -> Result<(), D::Error> {
+            d.deserialize_map(self)
+        }
+    }
+
+    impl<'de> Visitor<'de> for Tasks<'_> {
+        type Value = ();
+        fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+            f.write_str("a map of tasks")
+        }
+        fn visit_map<A: MapAccess<'de>>(self, mut a: A) -> Result<(), A::Error> {
+            while let Some(name) = a.next_key::<String>()? {
+                let t: LockTask = a.next_value()?;
+                self.0.task(&name, &t).map_err(custom)?;
+            }
+            Ok(())
+        }
     }
 }
 
@@ -916,6 +1102,36 @@ mod tests {
         );
         let _ = std::fs::remove_file(p);
         let _ = std::fs::remove_file(p2);
+    }
+
+    /// A lock file read as a stream gives the index of the lock it holds, with its fields
+    /// in any order (a file rewritten by a tool that sorts keys) and unknown ones
+    /// ignored; tasks out of name order are refused (the caller then reads it whole).
+    #[test]
+    fn a_lock_file_is_indexed_as_a_stream() {
+        let lock = sample();
+        let p = tmp("stream");
+        let pretty = serde_json::to_string_pretty(&lock).unwrap();
+        let ix = LockIndex::write_json(pretty.as_bytes(), &p, [7; 4]).unwrap();
+        assert_eq!(ix.stamp(), [7; 4]);
+        assert_eq!(ix.to_lock().unwrap(), lock);
+        assert_eq!(serde_json::to_string_pretty(&ix.json()).unwrap(), pretty);
+        // Keys sorted (`binary` before `uses`, `tasks` before `version`), and one more.
+        let mut v: Value = serde_json::from_str(&pretty).unwrap();
+        v["stages"]["m"]["note"] = serde_json::json!({"any": [1, 2]});
+        v["extra"] = Value::Bool(true);
+        let sorted = serde_json::to_string(&v).unwrap();
+        assert!(sorted.find("\"binary\"") < sorted.find("\"uses\""));
+        let ix = LockIndex::write_json(sorted.as_bytes(), &p, [7; 4]).unwrap();
+        assert_eq!(ix.to_lock().unwrap(), lock);
+        // Out of order, twice the same name, or not a lock: refused.
+        let swapped = pretty.replacen("ep_000", "ep_zzz", 1);
+        assert!(LockIndex::write_json(swapped.as_bytes(), &p, [0; 4]).is_err());
+        let twice = pretty.replacen("ep_001", "ep_000", 1);
+        assert!(LockIndex::write_json(twice.as_bytes(), &p, [0; 4]).is_err());
+        assert!(LockIndex::write_json(&b"{\"schema\": 1}"[..], &p, [0; 4]).is_err());
+        assert!(LockIndex::write_json(&pretty.as_bytes()[..100], &p, [0; 4]).is_err());
+        let _ = std::fs::remove_file(p);
     }
 
     /// A damaged or cut index is refused, never half read; entries out of order are

@@ -708,6 +708,8 @@ fn parse_lock(f: &fs::File, path: &Path) -> Result<LockFile> {
     // Parsed from its bytes (85 MB at 100k episodes), which go before the run's peak:
     // parsing from a reader took 0.2–0.3 s longer at 100k.
     let mut bytes = Vec::new();
+    io::Seek::seek(&mut &*f, io::SeekFrom::Start(0))
+        .with_context(|| format!("reading {}", path.display()))?;
     io::Read::read_to_end(&mut &*f, &mut bytes)
         .with_context(|| format!("reading {}", path.display()))?;
     let lock: LockFile =
@@ -767,7 +769,6 @@ fn read_old_lock(lock: &Path, index: &Path) -> Result<ReadOld> {
         Ok(Err(e)) => tracing::info!("{} is damaged ({e}): made again", index.display()),
         Err(_) => {}
     }
-    let parsed = parse_lock(&f, lock)?;
     // Beside the real one, or where temporary files go when `.hp` is not there.
     let tmp = if index.parent().is_some_and(Path::is_dir) {
         tmp_beside(index)
@@ -775,8 +776,20 @@ fn read_old_lock(lock: &Path, index: &Path) -> Result<ReadOld> {
         let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
         std::env::temp_dir().join(format!("hp-lock-index-{}-{n}", std::process::id()))
     };
-    let ix = LockIndex::write(&parsed, &tmp, stamp)
-        .with_context(|| format!("writing {}", tmp.display()));
+    // Read as a stream; a file that cannot be (tasks out of name order after a hand
+    // edit, or not JSON at all) is parsed whole, which names what is wrong with it.
+    let ix = match LockIndex::write_json(&f, &tmp, stamp) {
+        Ok(ix) => schema::check_compatible(schema::LOCK, &ix.schema)
+            .map(|()| ix)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", lock.display())),
+        Err(e) => {
+            tracing::debug!("{}: not read as a stream ({e}): read whole", lock.display());
+            parse_lock(&f, lock).and_then(|parsed| {
+                LockIndex::write(&parsed, &tmp, stamp)
+                    .with_context(|| format!("writing {}", tmp.display()))
+            })
+        }
+    };
     let _ = fs::remove_file(&tmp);
     let old = OldLock {
         index: ix?,

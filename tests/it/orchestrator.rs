@@ -104,6 +104,15 @@ fn the_lock_index_follows_the_lock_file() {
     let r = case.report();
     assert_eq!((r.total("ran"), r.total("cached")), (0, 11));
     assert_eq!(case.read("build/pipeline.lock"), lock);
+    // Tasks out of name order (an entry renamed by hand, `ep_9` first): not read as a
+    // stream but whole, as before; the run drops `ep_9`, serves `ep_0` from the run
+    // cache, and puts the lock right.
+    let edited = lock.replacen("\"ep_0\": {", "\"ep_9\": {", 1);
+    assert_ne!(edited, lock);
+    std::fs::write(&lock_path, &edited).unwrap();
+    case.pipeline(&["run"]).ok();
+    assert_eq!(case.report().total("ran"), 0);
+    assert_eq!(case.read("build/pipeline.lock"), lock);
     // The index written then serves the next run, which changes nothing: neither file
     // is written again.
     let stamp = |p: &std::path::Path| {

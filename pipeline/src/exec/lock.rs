@@ -5,7 +5,7 @@
 use anyhow::{Context, Result};
 
 use crate::hex::Hex;
-use crate::lockix::{At, Entries, LockIndex, Writer, decode_head, decode_task};
+use crate::lockix::{At, Entries, LockIndex, Writer, decode_head, encode_task};
 use crate::plan::Plan;
 use crate::ports::Ports;
 use crate::store::{LockTask, StageDelta, TaskStatus, Touched, ViewDelta, ViewDigest};
@@ -28,6 +28,8 @@ pub(super) fn new_lock(
     let mut changed = old.schema != hp_core::schema::LOCK;
     let w_path = w.path().display().to_string();
     let io = |e: std::io::Error| anyhow::anyhow!("writing {w_path}: {e}");
+    // A fresh entry's record.
+    let mut rec = Vec::new();
     // Stages of the old lock this one has (kept or replaced); the rest leave.
     let mut seen = 0usize;
     for (s, st) in plan.stages.iter().enumerate() {
@@ -158,15 +160,16 @@ pub(super) fn new_lock(
                         });
                     }
                 }
-                // A fresh entry is compared with the old one of its name.
+                // A fresh entry is compared with the old one of its name, as bytes: the
+                // encoding is one-to-one (a reduce's old entry, 100k members at 100k
+                // episodes, is not decoded for it).
                 (Next::Fresh(f), prev_t, h) => {
-                    let old_t = match &prev_t {
-                        Some((_, at)) => {
-                            Some(decode_task(old_e.record(*at).map_err(rd)?).map_err(rd)?)
-                        }
-                        None => None,
+                    rec.clear();
+                    encode_task(&f, &mut rec).map_err(io)?;
+                    changed |= match &prev_t {
+                        Some((_, at)) => old_e.record(*at).map_err(rd)? != rec.as_slice(),
+                        None => true,
                     };
-                    changed |= old_t.as_ref().is_none_or(|o| *o != f);
                     let was = h.as_ref().and_then(links);
                     let now =
                         (f.status == TaskStatus::Ok && !f.outputs.is_empty()).then_some(&f.outputs);
@@ -181,7 +184,7 @@ pub(super) fn new_lock(
                             now: now.cloned(),
                         });
                     }
-                    w.task(name, &f).map_err(io)?;
+                    w.raw(name, &rec).map_err(io)?;
                 }
             }
         }
