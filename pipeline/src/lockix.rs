@@ -68,11 +68,18 @@ fn bad(what: impl Into<String>) -> io::Error {
     io::Error::new(io::ErrorKind::InvalidData, what.into())
 }
 
-/// Where an entry's record is in the index.
+/// Where an entry's record is in the index. A record is never empty, so an
+/// `Option<At>` (one per task) is 16 bytes, not 24.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct At {
     off: u64,
-    len: u32,
+    len: std::num::NonZeroU32,
+}
+
+impl At {
+    fn len(self) -> usize {
+        self.len.get() as usize
+    }
 }
 
 /// A stage of the old lock: its definition in memory, its entries on disk.
@@ -403,18 +410,18 @@ impl LockIndex {
     pub fn head(&self, at: At) -> io::Result<Head> {
         let file = self.file.as_ref().ok_or_else(|| bad("no entries"))?;
         let mut w = self.win.borrow_mut();
-        let first = (at.len as usize).min(4096);
+        let first = at.len().min(4096);
         if let Ok(h) = decode_head(w.get(file, self.end, at.off, first)?) {
             return Ok(h);
         }
-        decode_head(w.get(file, self.end, at.off, at.len as usize)?)
+        decode_head(w.get(file, self.end, at.off, at.len())?)
     }
 
     /// The whole entry at `at`.
     pub fn task(&self, at: At) -> io::Result<LockTask> {
         let file = self.file.as_ref().ok_or_else(|| bad("no entries"))?;
         let mut w = self.win.borrow_mut();
-        decode_task(w.get(file, self.end, at.off, at.len as usize)?)
+        decode_task(w.get(file, self.end, at.off, at.len())?)
     }
 
     /// Per name of `names` (sorted, unique), the place of its entry in `stage`.
@@ -539,12 +546,13 @@ impl Entries<'_> {
             .to_string();
         let at_len = self.pos + 4 + n as u64;
         let mut d = Dec(self.win.get(file, self.end, at_len, 4)?);
-        let len = d.u32()?;
+        let len = std::num::NonZeroU32::new(d.u32()?)
+            .ok_or_else(|| bad(format!("the entry of `{name}` is empty")))?;
         let at = At {
             off: at_len + 4,
             len,
         };
-        self.pos = at.off + u64::from(len);
+        self.pos = at.off + u64::from(len.get());
         if self.pos > self.end {
             return Err(bad(format!("the entry of `{name}` runs past its stage")));
         }
@@ -570,7 +578,7 @@ impl Entries<'_> {
     /// The record at `at` (one of this stage's).
     pub fn record(&mut self, at: At) -> io::Result<&[u8]> {
         let file = self.ix.file.as_ref().ok_or_else(|| bad("no entries"))?;
-        self.win.get(file, self.end, at.off, at.len as usize)
+        self.win.get(file, self.end, at.off, at.len())
     }
 }
 
@@ -681,6 +689,9 @@ impl Writer {
                 "stage `{}`: entry `{name}` out of name order",
                 st.name
             )));
+        }
+        if rec.is_empty() {
+            return Err(bad(format!("stage `{}`: entry `{name}` is empty", st.name)));
         }
         st.last = Some(name.to_string());
         st.tasks += 1;
@@ -1158,9 +1169,10 @@ mod tests {
         }
         let mut w = Writer::create(&p).unwrap();
         w.stage("s", "u", 1, &BTreeMap::new(), "b").unwrap();
-        w.raw("b", &[]).unwrap();
-        assert!(w.raw("a", &[]).is_err());
-        assert!(w.raw("b", &[]).is_err());
+        w.raw("b", &[1]).unwrap();
+        assert!(w.raw("a", &[1]).is_err());
+        assert!(w.raw("b", &[1]).is_err());
+        assert!(w.raw("c", &[]).is_err());
         let _ = std::fs::remove_file(p);
     }
 }

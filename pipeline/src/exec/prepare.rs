@@ -287,8 +287,11 @@ impl Scheduler<'_> {
                 upstream_failed: true,
             });
         }
-        // Stable: one source's episodes are already in id order.
-        list.sort_by(|a, b| self.ep_id(a).cmp(self.ep_id(b)));
+        // Stable: one source's episodes are already in id order (and a list already in
+        // order is left as it is: the sort's buffer was 5.6 MB at 100k members).
+        if !list.is_sorted_by(|a, b| self.ep_id(a) <= self.ep_id(b)) {
+            list.sort_by(|a, b| self.ep_id(a).cmp(self.ep_id(b)));
+        }
         let mut set = KeyBuilder::new("hp-collection/1");
         set.u64(list.len() as u64);
         for r in &list {

@@ -52,8 +52,11 @@ pub(super) struct Scheduler<'a> {
 /// was within the machine's noise).
 pub(super) struct Ready {
     height: Vec<u32>,
-    heap: BinaryHeap<(u32, Reverse<u64>, usize)>,
-    seq: u64,
+    /// (height, order of arrival, task): 12 bytes an entry (a first stage's 100k tasks
+    /// are all in it at once). Both counts fit: a graph has fewer than 2^32 tasks, and
+    /// each becomes ready once.
+    heap: BinaryHeap<(u32, Reverse<u32>, u32)>,
+    seq: u32,
 }
 
 impl Ready {
@@ -74,13 +77,13 @@ impl Ready {
 
     fn push(&mut self, task: usize, stage: usize) {
         self.heap
-            .push((self.height[stage], Reverse(self.seq), task));
-        self.seq += 1;
+            .push((self.height[stage], Reverse(self.seq), task as u32));
+        self.seq = self.seq.wrapping_add(1);
     }
 
     /// The next task and its rank (greater first).
     fn pop(&mut self) -> Option<(Rank, usize)> {
-        self.heap.pop().map(|(h, s, t)| ((h, s), t))
+        self.heap.pop().map(|(h, s, t)| ((h, s), t as usize))
     }
 
     fn peek_rank(&self) -> Option<Rank> {
@@ -93,7 +96,7 @@ impl Ready {
 }
 
 /// A task's place in the queue: its stage's height, then first ready first.
-type Rank = (u32, Reverse<u64>);
+type Rank = (u32, Reverse<u32>);
 
 /// Prepared tasks (cache misses) not yet handed to a worker, with their ranks. They wait
 /// here, not in the workers' channel: a task that becomes ready later but ranks higher
@@ -380,7 +383,7 @@ impl Scheduler<'_> {
         if std::mem::replace(&mut self.tasks[t].released, true) {
             return;
         }
-        for &d in self.dependents.of(t) {
+        for d in self.dependents.of(t) {
             self.tasks[d].deps -= 1;
             if self.tasks[d].deps == 0 {
                 ready.push(d, self.tasks[d].stage());

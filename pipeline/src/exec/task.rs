@@ -204,13 +204,15 @@ pub(super) struct Graph {
 /// Per task, the tasks that read from it, all in one list (compressed rows: task `t`'s
 /// are `list[start[t]..start[t + 1]]`) rather than a `Vec` per task.
 pub(super) struct Dependents {
-    start: Vec<usize>,
-    list: Vec<usize>,
+    start: Vec<u32>,
+    list: Vec<u32>,
 }
 
 impl Dependents {
-    pub fn of(&self, t: usize) -> &[usize] {
-        &self.list[self.start[t]..self.start[t + 1]]
+    pub fn of(&self, t: usize) -> impl Iterator<Item = usize> + '_ {
+        self.list[self.start[t] as usize..self.start[t + 1] as usize]
+            .iter()
+            .map(|&d| d as usize)
     }
 }
 
@@ -239,6 +241,9 @@ impl Graph {
             .filter(|&s| selection[s])
             .map(|s| stage_len(plan, s))
             .sum();
+        if u32::try_from(total).is_err() {
+            return Err(format!("{total} tasks: more than 2^32 - 1"));
+        }
         let mut tasks: Vec<Task> = Vec::with_capacity(total);
         for (s, st) in plan.stages.iter().enumerate() {
             if !selection[s] {
@@ -304,15 +309,19 @@ impl Graph {
         }
         // Stable by upstream: each task's dependents stay in the order they were found.
         edges.sort_by_key(|&(d, _)| d);
+        if u32::try_from(edges.len()).is_err() {
+            return Err(format!("{} dependencies: more than 2^32 - 1", edges.len()));
+        }
         let mut start = Vec::with_capacity(tasks.len() + 1);
         let mut e = 0;
         for t in 0..=tasks.len() {
             while e < edges.len() && edges[e].0 < t {
                 e += 1;
             }
-            start.push(e);
+            // Both checked above to fit.
+            start.push(e as u32);
         }
-        let list = edges.into_iter().map(|(_, t)| t).collect();
+        let list = edges.into_iter().map(|(_, t)| t as u32).collect();
         Ok(Graph {
             tasks,
             base,
@@ -328,6 +337,7 @@ mod tests {
     /// A task is held per episode per stage: 200k of them at 100k episodes.
     #[test]
     fn a_task_stays_small() {
+        assert_eq!(std::mem::size_of::<Option<crate::lockix::At>>(), 16);
         assert!(
             std::mem::size_of::<Task>() <= 112,
             "{}",
