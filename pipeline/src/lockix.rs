@@ -809,12 +809,18 @@ mod json_in {
         E::custom(e)
     }
 
-    impl<'de> DeserializeSeed<'de> for File<'_> {
-        type Value = String;
-        fn deserialize<D: de::Deserializer<'de>>(self, d: D) -> Result<String, D::Error> {
-            d.deserialize_map(self)
-        }
+    /// Each reads a JSON object, by its own `Visitor`.
+    macro_rules! map_seed {
+        ($($t:ident -> $v:ty),*) => {$(
+            impl<'de> DeserializeSeed<'de> for $t<'_> {
+                type Value = $v;
+                fn deserialize<D: de::Deserializer<'de>>(self, d: D) -> Result<$v, D::Error> {
+                    d.deserialize_map(self)
+                }
+            }
+        )*};
     }
+    map_seed!(File -> String, Stages -> (), Stage -> (), Tasks -> ());
 
     impl<'de> Visitor<'de> for File<'_> {
         type Value = String;
@@ -842,13 +848,6 @@ mod json_in {
         }
     }
 
-    impl<'de> DeserializeSeed<'de> for Stages<'_> {
-        type Value = ();
-        fn deserialize<D: de::Deserializer<'de>>(self, d: D) -> Result<(), D::Error> {
-            d.deserialize_map(self)
-        }
-    }
-
     impl<'de> Visitor<'de> for Stages<'_> {
         type Value = ();
         fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
@@ -862,13 +861,6 @@ mod json_in {
                 a.next_value_seed(Stage(&mut *self.0))?;
             }
             Ok(())
-        }
-    }
-
-    impl<'de> DeserializeSeed<'de> for Stage<'_> {
-        type Value = ();
-        fn deserialize<D: de::Deserializer<'de>>(self, d: D) -> Result<(), D::Error> {
-            d.deserialize_map(self)
         }
     }
 
@@ -907,13 +899,6 @@ mod json_in {
                     binary.ok_or_else(|| missing("binary"))?,
                 )
                 .map_err(custom)
-        }
-    }
-
-    impl<'de> DeserializeSeed<'de> for Tasks<'_> {
-        type Value = ();
-        fn deserialize<D: de::Deserializer<'de>>(self, d: D) -> Result<(), D::Error> {
-            d.deserialize_map(self)
         }
     }
 
