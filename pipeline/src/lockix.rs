@@ -959,8 +959,9 @@ impl Serialize for JsonStage<'_> {
 
 impl Serialize for JsonTasks<'_> {
     fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        let n = self.0.stages.get(self.1).map(|st| st.tasks as usize);
-        let mut m = s.serialize_map(n)?;
+        // No length: serde_json writes `{}` at once for a length of 0, and the
+        // entries are read as they are written (the bytes are the same either way).
+        let mut m = s.serialize_map(None)?;
         let mut e = self.0.entries(self.1);
         let io = |e: io::Error| S::Error::custom(format!("reading the lock index: {e}"));
         while let Some((k, at)) = e.next_entry().map_err(io)? {
