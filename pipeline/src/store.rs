@@ -85,6 +85,14 @@ impl Store {
         self.hp().join("slurm")
     }
 
+    /// A file the planner writes for a task before its work folder exists (a members
+    /// list), in `.hp/tmp` so that a killed run's are cleared with the rest.
+    pub fn staged_path(&self, key: &Digest) -> PathBuf {
+        let mut p = self.tmp_dir(key).into_os_string();
+        p.push(".staged");
+        PathBuf::from(p)
+    }
+
     pub fn tmp_dir(&self, key: &Digest) -> PathBuf {
         let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
         self.hp().join("tmp").join(format!(

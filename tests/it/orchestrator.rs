@@ -67,6 +67,12 @@ fn the_lock_index_follows_the_lock_file() {
     let lock = case.read("build/pipeline.lock");
     let index = case.dir.join("build/.hp/lock.index");
     assert!(index.is_file());
+    // The reduction's members file, written by the planner before its work folder was
+    // made, was moved there: nothing is left in `.hp/tmp`.
+    let tmp: Vec<_> = std::fs::read_dir(case.dir.join("build/.hp/tmp"))
+        .unwrap()
+        .collect();
+    assert!(tmp.is_empty(), "{tmp:?}");
     for damage in ["removed", "a byte flipped", "cut short"] {
         let bytes = std::fs::read(&index).unwrap();
         match damage {

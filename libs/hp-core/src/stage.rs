@@ -495,15 +495,16 @@ impl Job {
 }
 
 /// Write a collection's members file: one JSON object per line, in the order given
-/// (which must be by id).
-pub fn write_members<'a>(
+/// (which must be by id). The episodes may be made as they are written (the planner
+/// streams a reduce's 100k members).
+pub fn write_members<E: std::borrow::Borrow<EpisodeInput>>(
     path: &Path,
-    episodes: impl IntoIterator<Item = &'a EpisodeInput>,
+    episodes: impl IntoIterator<Item = E>,
 ) -> std::io::Result<u64> {
     let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
     let mut n = 0;
     for e in episodes {
-        serde_json::to_writer(&mut w, e)?;
+        serde_json::to_writer(&mut w, e.borrow())?;
         w.write_all(b"\n")?;
         n += 1;
     }

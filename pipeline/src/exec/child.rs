@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use hp_core::digest::Digest;
-use hp_core::{EpisodeInput, Job, QuarantineItem, StageReport};
+use hp_core::{Job, QuarantineItem, StageReport};
 
 use hp_manifest::SlurmResources;
 
@@ -24,8 +24,9 @@ pub(super) struct WorkItem {
     pub key: Digest,
     pub binary: PathBuf,
     pub job: Job,
-    /// The members of each collection input, written beside the job file.
-    pub members: Vec<(PathBuf, Vec<EpisodeInput>)>,
+    /// The members file of each collection input: where it goes beside the job file,
+    /// and where the planner wrote it (moved in by [`write_work_files`]).
+    pub members: Vec<(PathBuf, PathBuf)>,
     pub tmp: PathBuf,
     pub log_name: PathBuf,
     /// Where the job runs: a local child process (`None`), or a Slurm job with the
@@ -87,7 +88,16 @@ pub(super) struct WorkResult {
 pub(super) fn run_one(store: &Store, item: WorkItem) -> Result<Executed, String> {
     let r = run_one_inner(store, &item);
     let _ = fs::remove_dir_all(&item.tmp);
+    drop_staged(&item);
     r
+}
+
+/// Members files the planner wrote that were not moved into a work folder (a Slurm
+/// task reattached to its job, or one that failed before).
+fn drop_staged(item: &WorkItem) {
+    for (_, staged) in &item.members {
+        let _ = fs::remove_file(staged);
+    }
 }
 
 fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
@@ -126,6 +136,7 @@ pub(super) fn run_batch(
     let _ = fs::remove_dir_all(&dir);
     for item in &items {
         let _ = fs::remove_dir_all(&item.tmp);
+        drop_staged(item);
     }
     r
 }
@@ -449,8 +460,8 @@ fn write_work_files(item: &WorkItem) -> Result<PathBuf, String> {
     for dir in item.job.outputs.values() {
         fs::create_dir_all(dir).map_err(io)?;
     }
-    for (path, list) in &item.members {
-        hp_core::stage::write_members(path, list).map_err(io)?;
+    for (path, staged) in &item.members {
+        fs::rename(staged, path).map_err(|e| format!("{}: {e}", staged.display()))?;
     }
     if let Some(s) = &item.job.scratch {
         fs::create_dir_all(s).map_err(|e| format!("{}: {e}", s.display()))?;

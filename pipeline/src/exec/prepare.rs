@@ -38,8 +38,8 @@ struct Gathered {
     /// them, and at 100k members a copy beside the list was 8.8 MB.
     collections: Vec<(String, Vec<EpRef>)>,
     /// Per collection port: its members file (relative) and the episodes in id order
-    /// (made by [`Scheduler::job_inputs`]).
-    lists: Vec<(PathBuf, Vec<EpisodeInput>)>,
+    /// (moved here by [`Scheduler::job_inputs`]; written out by [`Scheduler::stage_members`]).
+    lists: Vec<(PathBuf, Vec<EpRef>)>,
     /// The first upstream stage that is stale (status and dry-run).
     stale_upstream: Option<String>,
 }
@@ -159,6 +159,13 @@ impl Scheduler<'_> {
             Some(_) => self.store.slurm_dir().join(key.to_hex()),
         };
         let job = self.job(t, &key, inputs, &tmp);
+        let members = match self.stage_members(&key, &tmp, std::mem::take(&mut g.lists)) {
+            Ok(m) => m,
+            Err(e) => {
+                self.tasks[t].st = St::Failed(e);
+                return Ok(None);
+            }
+        };
         let st = &self.plan.stages[s];
         let slurm = self.opts.slurm.as_ref().map(|cfg| {
             let res = self
@@ -189,7 +196,7 @@ impl Scheduler<'_> {
             key,
             binary: st.binary.clone(),
             job,
-            members: g.lists.into_iter().map(|(f, l)| (tmp.join(f), l)).collect(),
+            members,
             tmp,
             log_name,
         }))
@@ -319,6 +326,33 @@ impl Scheduler<'_> {
             .collect()
     }
 
+    /// Write each collection's members file now, one episode at a time, where the work
+    /// folder can take it ([`super::child::WorkItem::members`]): a reduce over 100k
+    /// episodes held them all as job inputs (paths, labels, digests), ~50 MB, until its
+    /// process started.
+    fn stage_members(
+        &self,
+        key: &Digest,
+        tmp: &Path,
+        lists: Vec<(PathBuf, Vec<EpRef>)>,
+    ) -> Result<Vec<(PathBuf, PathBuf)>, String> {
+        let mut out = Vec::new();
+        for (file, list) in lists {
+            let staged = self.store.staged_path(key);
+            let written =
+                hp_core::stage::write_members(&staged, list.iter().map(|r| self.episode_input(r)));
+            // Listed even when not written, so that it is removed with the others.
+            out.push((tmp.join(file), staged));
+            if let Err(e) = written {
+                for (_, s) in &out {
+                    let _ = std::fs::remove_file(s);
+                }
+                return Err(format!("writing {}: {e}", out[out.len() - 1].1.display()));
+            }
+        }
+        Ok(out)
+    }
+
     /// The job's inputs: the artifact ports' and pending ones as gathered, the ready
     /// episodes and collections made now (the collections' lists into `g.lists`).
     fn job_inputs(&self, g: &mut Gathered) -> BTreeMap<String, JobInput> {
@@ -328,7 +362,6 @@ impl Scheduler<'_> {
             inputs.insert(port, JobInput::Episode { episode });
         }
         for (port, list) in g.collections.drain(..) {
-            let list: Vec<EpisodeInput> = list.iter().map(|r| self.episode_input(r)).collect();
             // Relative here; `job` places it in the task's work folder.
             let file = PathBuf::from(format!("{port}{MEMBERS_SUFFIX}"));
             inputs.insert(
