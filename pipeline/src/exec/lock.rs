@@ -110,7 +110,7 @@ pub(super) fn new_lock(
                 }
                 Next::Keep
             } else {
-                let key = task.key.map(Hex);
+                let key = task.extra.as_ref().and_then(|e| e.key).map(Hex);
                 let key =
                     || key.with_context(|| format!("internal: `{}/{name}` has no key", st.name));
                 match std::mem::replace(&mut task.st, St::Pending) {

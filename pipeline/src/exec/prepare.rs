@@ -116,7 +116,6 @@ impl Scheduler<'_> {
             self.tasks[t].st = St::Stale(reason);
             return Ok(None);
         }
-        self.tasks[t].key = Some(key);
         if !self.opts.force
             && let Some((st_hit, lock_hit)) = self.lookup(t, &key)?
         {
@@ -125,6 +124,7 @@ impl Scheduler<'_> {
             if !lock_hit {
                 let members = self.members(&g);
                 let extra = self.tasks[t].extra();
+                extra.key = Some(key);
                 extra.members = members;
                 extra.inputs = g.digests;
             }
@@ -132,6 +132,7 @@ impl Scheduler<'_> {
         }
         let members = self.members(&g);
         let extra = self.tasks[t].extra();
+        extra.key = Some(key);
         extra.members = members;
         extra.inputs = std::mem::take(&mut g.digests);
         if self.opts.mode != Mode::Run {

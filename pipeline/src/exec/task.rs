@@ -46,9 +46,9 @@ pub(super) enum St {
 }
 
 /// One is held for every episode of every stage, so it is kept small (a test holds it
-/// to 112 bytes; it was 192, and a map of outputs beside it): indices as `u32`, its
-/// outputs inline ([`Outs`]), and what only a task that missed the old lock has, boxed
-/// apart ([`Extra`]).
+/// to 80 bytes; it was 192, and a map of outputs beside it): indices as `u32`, its
+/// outputs inline ([`Outs`]), and what only a task that missed the old lock has (its
+/// key among them), boxed apart ([`Extra`]).
 pub(super) struct Task {
     stage: u32,
     /// The episode's index in its stage; [`NO_EPISODE`] for a reduce task.
@@ -61,17 +61,18 @@ pub(super) struct Task {
     /// that entry as it is (its inputs are the ones the key was made from), so it has no
     /// [`Extra`].
     pub lock_hit: bool,
-    pub key: Option<Digest>,
     pub st: St,
     pub extra: Option<Box<Extra>>,
 }
 
 const NO_EPISODE: u32 = u32::MAX;
 
-/// A task's inputs, members and warnings: for the new lock's entry and the report, held
-/// only by tasks that were not served from their old lock entry.
+/// A task's key, inputs, members and warnings: for the new lock's entry and the report,
+/// held only by tasks that were not served from their old lock entry (whose key is the
+/// entry's, and needed no more once it matched).
 #[derive(Default)]
 pub(super) struct Extra {
+    pub key: Option<Digest>,
     pub inputs: Digests,
     pub members: Members,
     /// The warnings its process gave. Times and counters are summed per stage as
@@ -268,7 +269,6 @@ impl Graph {
                     released: false,
                     lock_hit: false,
                     st: St::Pending,
-                    key: None,
                     extra: None,
                 });
             }
@@ -339,7 +339,7 @@ mod tests {
     fn a_task_stays_small() {
         assert_eq!(std::mem::size_of::<Option<crate::lockix::At>>(), 16);
         assert!(
-            std::mem::size_of::<Task>() <= 112,
+            std::mem::size_of::<Task>() <= 80,
             "{}",
             std::mem::size_of::<Task>()
         );
