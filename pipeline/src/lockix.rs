@@ -128,7 +128,11 @@ impl Window {
                 self.buf = Vec::new();
             }
             self.buf.resize(n, 0);
-            f.read_exact_at(&mut self.buf, off)?;
+            if let Err(e) = f.read_exact_at(&mut self.buf, off) {
+                // Nothing half read is served later.
+                self.buf.clear();
+                return Err(e);
+            }
             self.start = off;
         }
         let s = (off - self.start) as usize;
