@@ -452,13 +452,10 @@ impl LockIndex {
     /// Build an index of `lock` at `path` and open it.
     pub fn write(lock: &LockFile, path: &Path, stamp: LockStamp) -> io::Result<LockIndex> {
         let mut w = Writer::create(path)?;
-        let mut rec = Vec::new();
         for (name, st) in &lock.stages {
             w.stage(name, &st.uses, st.version, &st.params, &st.binary)?;
             for (task, t) in &st.tasks {
-                rec.clear();
-                encode_task(t, &mut rec)?;
-                w.raw(task, &rec)?;
+                w.task(task, t)?;
             }
         }
         let mut ix = w.finish(&lock.schema)?;
@@ -619,7 +616,10 @@ pub struct Writer {
     path: PathBuf,
     out: Hashing,
     stages: Vec<StageMeta>,
+    /// An entry's name and length, as written before its record.
     buf: Vec<u8>,
+    /// A record [`Writer::task`] encodes.
+    rec: Vec<u8>,
 }
 
 impl Writer {
@@ -641,6 +641,7 @@ impl Writer {
             },
             stages: Vec::new(),
             buf: Vec::new(),
+            rec: Vec::new(),
         })
     }
 
@@ -708,11 +709,12 @@ impl Writer {
 
     /// An entry of the current stage from a [`LockTask`].
     pub fn task(&mut self, name: &str, t: &LockTask) -> io::Result<()> {
-        let mut rec = std::mem::take(&mut self.buf);
+        // Both buffers are kept for the next entry (a lock of 200k entries is written
+        // through them).
+        let mut rec = std::mem::take(&mut self.rec);
         rec.clear();
-        encode_task(t, &mut rec)?;
-        let r = self.raw(name, &rec);
-        self.buf = rec;
+        let r = encode_task(t, &mut rec).and_then(|()| self.raw(name, &rec));
+        self.rec = rec;
         r
     }
 

@@ -125,12 +125,10 @@ impl Store {
         }
         fs::create_dir_all(&tmp)?;
         // New lock indexes a killed run was writing.
+        let prefix = tmp_prefix(&self.index_path());
         if let Ok(entries) = fs::read_dir(self.hp()) {
             for e in entries.flatten() {
-                if e.file_name()
-                    .to_string_lossy()
-                    .starts_with(".lock.index.tmp-")
-                {
+                if e.file_name().to_string_lossy().starts_with(&prefix) {
                     let _ = fs::remove_file(e.path());
                 }
             }
@@ -693,13 +691,13 @@ fn remove_empty_dirs(dir: &Path) -> io::Result<bool> {
 /// The temporary file beside `path` that [`write_atomic`] renames onto it.
 fn tmp_beside(path: &Path) -> PathBuf {
     let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
-    path.with_file_name(format!(
-        ".{}.tmp-{}-{n}",
-        path.file_name()
-            .map(|f| f.to_string_lossy())
-            .unwrap_or_default(),
-        std::process::id()
-    ))
+    path.with_file_name(format!("{}{}-{n}", tmp_prefix(path), std::process::id()))
+}
+
+/// How the names of [`tmp_beside`]'s files for `path` begin.
+fn tmp_prefix(path: &Path) -> String {
+    let name = path.file_name().map(|f| f.to_string_lossy());
+    format!(".{}.tmp-", name.unwrap_or_default())
 }
 
 /// The lock file (an empty lock when there is none).

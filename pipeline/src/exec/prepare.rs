@@ -342,14 +342,14 @@ impl Scheduler<'_> {
             let staged = self.store.staged_path(key);
             let written =
                 hp_core::stage::write_members(&staged, list.iter().map(|r| self.episode_input(r)));
-            // Listed even when not written, so that it is removed with the others.
-            out.push((tmp.join(file), staged));
             if let Err(e) = written {
-                for (_, s) in &out {
+                let msg = format!("writing {}: {e}", staged.display());
+                for s in out.iter().map(|(_, s)| s).chain([&staged]) {
                     let _ = std::fs::remove_file(s);
                 }
-                return Err(format!("writing {}: {e}", out[out.len() - 1].1.display()));
+                return Err(msg);
             }
+            out.push((tmp.join(file), staged));
         }
         Ok(out)
     }
