@@ -429,24 +429,36 @@ impl LockIndex {
     }
 
     /// Per name of `names` (sorted, unique), the place of its entry in `stage`.
+    #[cfg(test)]
     pub fn join<'n>(
         &self,
         stage: &str,
         names: impl IntoIterator<Item = &'n str>,
     ) -> io::Result<Vec<Option<At>>> {
-        let mut e = self.entries(stage);
         let mut out = Vec::new();
+        self.join_with(stage, names, |at| out.push(at))?;
+        Ok(out)
+    }
+
+    /// [`Self::join`], each place handed to `f` in turn rather than listed.
+    pub fn join_with<'n>(
+        &self,
+        stage: &str,
+        names: impl IntoIterator<Item = &'n str>,
+        mut f: impl FnMut(Option<At>),
+    ) -> io::Result<()> {
+        let mut e = self.entries(stage);
         for name in names {
             while e.peek_name()?.is_some_and(|k| k < name) {
                 e.next_entry()?;
             }
-            out.push(if e.peek_name()? == Some(name) {
+            f(if e.peek_name()? == Some(name) {
                 e.next_entry()?.map(|(_, at)| at)
             } else {
                 None
             });
         }
-        Ok(out)
+        Ok(())
     }
 
     /// Build an index of `lock` at `path` and open it.

@@ -62,6 +62,34 @@ pub enum EpSrc {
     Stage { stage: usize, index: usize },
 }
 
+/// A map stage's episodes (through its one episode port).
+#[derive(Clone, Debug)]
+pub enum Episodes {
+    /// Exactly its one source's, in the same order: episode `i` is the source's `i`, and
+    /// nothing is held per episode. Every stage of a chain of map stages is one of these:
+    /// a list of ids and sources for each was 40 bytes an episode per stage (8 MB at 100k
+    /// episodes through two map stages, and a real DAG has eight).
+    Of(Origin),
+    /// Several sources merged: the ids sorted, and where each comes from.
+    Merged { ids: Vec<Arc<str>>, src: Vec<EpSrc> },
+}
+
+impl Default for Episodes {
+    fn default() -> Self {
+        Episodes::Merged {
+            ids: Vec::new(),
+            src: Vec::new(),
+        }
+    }
+}
+
+/// The one source of an [`Episodes::Of`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Origin {
+    Input(usize),
+    Stage(usize),
+}
+
 #[derive(Clone, Debug)]
 pub struct StagePlan {
     pub name: String,
@@ -72,10 +100,9 @@ pub struct StagePlan {
     /// Parameters as the cache key sees them (paths replaced by their content digest).
     pub key_params: BTreeMap<String, Value>,
     pub inputs: Vec<PortPlan>,
-    /// Map stages: the episode ids, sorted, and where each comes from (through the one
-    /// episode port).
-    pub episodes: Vec<Arc<str>>,
-    pub ep_src: Vec<EpSrc>,
+    /// Map stages: the episodes, in id order, and where each comes from (through the one
+    /// episode port); none for a reduce stage.
+    pub episodes: Episodes,
     /// Indices of the stages this one reads from.
     pub upstream: BTreeSet<usize>,
     /// A matrix instance's point (parameter → value); empty otherwise.
@@ -392,38 +419,42 @@ impl Plan {
             }
             ports.sort_by(|a, b| a.name.cmp(&b.name));
 
-            // Episode sets: a union of the sources, ids unique.
-            let mut episodes = Vec::new();
-            let mut ep_src = Vec::new();
+            // Episode sets: a union of the sources, ids unique. One source's are its
+            // own, already in id order and unique: held once, by the source.
+            let mut episodes = Episodes::default();
             for port in &ports {
                 if !matches!(port.kind, PortKind::Episode | PortKind::Collection) {
                     continue;
                 }
+                if let [one] = port.sources.as_slice() {
+                    if port.kind == PortKind::Episode {
+                        episodes = Episodes::Of(match one {
+                            Src::Input(k) => Origin::Input(*k),
+                            Src::Stage { stage, .. } => Origin::Stage(*stage),
+                        });
+                    }
+                    continue;
+                }
                 let mut members: Vec<(Arc<str>, EpSrc)> = Vec::new();
                 for src in &port.sources {
-                    let ids: Vec<(Arc<str>, EpSrc)> = match src {
-                        Src::Input(k) => inputs[*k]
-                            .episodes
-                            .iter()
-                            .enumerate()
-                            .map(|(index, e)| (Arc::clone(&e.id), EpSrc::Raw { input: *k, index }))
-                            .collect(),
-                        Src::Stage { stage, .. } => stages[*stage]
-                            .episodes
-                            .iter()
-                            .enumerate()
-                            .map(|(index, e)| {
+                    match src {
+                        Src::Input(k) => {
+                            members.extend(inputs[*k].episodes.iter().enumerate().map(
+                                |(index, e)| (Arc::clone(&e.id), EpSrc::Raw { input: *k, index }),
+                            ))
+                        }
+                        Src::Stage { stage, .. } => {
+                            members.extend((0..ep_len_of(&inputs, &stages, *stage)).map(|index| {
                                 (
-                                    Arc::clone(e),
+                                    Arc::clone(ep_id_of(&inputs, &stages, *stage, index)),
                                     EpSrc::Stage {
                                         stage: *stage,
                                         index,
                                     },
                                 )
-                            })
-                            .collect(),
-                    };
-                    members.extend(ids);
+                            }))
+                        }
+                    }
                 }
                 members.sort_by(|a, b| a.0.cmp(&b.0));
                 for w in members.windows(2) {
@@ -441,14 +472,10 @@ impl Plan {
                     }
                 }
                 if port.kind == PortKind::Episode {
-                    // Exactly: grown by doubling, the two lists of each map stage left
-                    // ~2.5 MB unused at 100k episodes.
-                    episodes.reserve_exact(members.len());
-                    ep_src.reserve_exact(members.len());
-                    for (id, s) in members {
-                        episodes.push(id);
-                        ep_src.push(s);
-                    }
+                    // Exactly (`unzip` reserves the length): grown by doubling, the two
+                    // lists of each map stage left ~2.5 MB unused at 100k episodes.
+                    let (ids, src) = members.into_iter().unzip();
+                    episodes = Episodes::Merged { ids, src };
                 }
             }
             let upstream = ports
@@ -467,7 +494,6 @@ impl Plan {
                 key_params,
                 inputs: ports,
                 episodes,
-                ep_src,
                 upstream,
                 matrix: decl
                     .matrix
@@ -483,6 +509,36 @@ impl Plan {
             inputs,
             stages,
         })
+    }
+
+    /// How many episodes map stage `s` has (none for a reduce stage).
+    pub fn ep_len(&self, s: usize) -> usize {
+        ep_len_of(&self.inputs, &self.stages, s)
+    }
+
+    /// The id of episode `i` of map stage `s`.
+    pub fn ep_id(&self, s: usize, i: usize) -> &str {
+        ep_id_of(&self.inputs, &self.stages, s, i)
+    }
+
+    /// Where episode `i` of map stage `s` comes from.
+    pub fn ep_src(&self, s: usize, i: usize) -> EpSrc {
+        match &self.stages[s].episodes {
+            Episodes::Of(Origin::Input(input)) => EpSrc::Raw {
+                input: *input,
+                index: i,
+            },
+            Episodes::Of(Origin::Stage(stage)) => EpSrc::Stage {
+                stage: *stage,
+                index: i,
+            },
+            Episodes::Merged { src, .. } => src[i],
+        }
+    }
+
+    /// The ids of map stage `s`'s episodes, in order.
+    pub fn ep_ids(&self, s: usize) -> impl Iterator<Item = &str> + '_ {
+        (0..self.ep_len(s)).map(move |i| self.ep_id(s, i))
     }
 
     pub fn stage_index(&self, name: &str) -> Option<usize> {
@@ -526,6 +582,35 @@ impl Plan {
             }
         }
         Ok(sel)
+    }
+}
+
+/// [`Plan::ep_len`], while the plan is being built.
+fn ep_len_of(inputs: &[InputSet], stages: &[StagePlan], s: usize) -> usize {
+    let mut s = s;
+    loop {
+        match &stages[s].episodes {
+            Episodes::Of(Origin::Input(k)) => return inputs[*k].episodes.len(),
+            Episodes::Of(Origin::Stage(u)) => s = *u,
+            Episodes::Merged { ids, .. } => return ids.len(),
+        }
+    }
+}
+
+/// [`Plan::ep_id`], while the plan is being built.
+fn ep_id_of<'a>(
+    inputs: &'a [InputSet],
+    stages: &'a [StagePlan],
+    s: usize,
+    i: usize,
+) -> &'a Arc<str> {
+    let mut s = s;
+    loop {
+        match &stages[s].episodes {
+            Episodes::Of(Origin::Input(k)) => return &inputs[*k].episodes[i].id,
+            Episodes::Of(Origin::Stage(u)) => s = *u,
+            Episodes::Merged { ids, .. } => return &ids[i],
+        }
     }
 }
 

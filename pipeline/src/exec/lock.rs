@@ -101,7 +101,7 @@ pub(super) fn new_lock(
                 }
                 None => None,
             };
-            let resolved = matches!(task.st, St::Done { .. } | St::Quarantined { .. });
+            let resolved = matches!(task.st, St::Hit | St::Done(_) | St::Quarantined(_));
             let next = if task.lock_hit && resolved {
                 // The old entry itself: same name and key, so the same inputs; its
                 // outputs are the ones served.
@@ -114,31 +114,29 @@ pub(super) fn new_lock(
                 let key =
                     || key.with_context(|| format!("internal: `{}/{name}` has no key", st.name));
                 match std::mem::replace(&mut task.st, St::Pending) {
-                    St::Done { outputs, .. } => Next::Fresh(LockTask {
+                    St::Done(d) => Next::Fresh(LockTask {
                         key: key()?,
                         status: TaskStatus::Ok,
                         inputs: std::mem::take(&mut task.extra().inputs),
                         members: std::mem::take(&mut task.extra().members),
-                        outputs: outputs
+                        outputs: d
+                            .outputs
                             .to_ports(&st.desc.outputs)
                             .into_iter()
                             .map(|(p, d)| (p, Hex(d)))
                             .collect(),
                         reason: None,
                     }),
-                    St::Quarantined { items, .. } => Next::Fresh(LockTask {
+                    St::Quarantined(q) => Next::Fresh(LockTask {
                         key: key()?,
                         status: TaskStatus::Quarantined,
                         inputs: std::mem::take(&mut task.extra().inputs),
                         members: std::mem::take(&mut task.extra().members),
                         outputs: Ports::new(),
-                        reason: items.into_iter().next().map(|i| i.reason),
+                        reason: q.items.into_iter().next().map(|i| i.reason),
                     }),
                     // Quarantined upstream: no entry, so an old one leaves.
-                    St::Skipped {
-                        upstream_failed: false,
-                        ..
-                    } => Next::Drop,
+                    St::Skipped(k) if !k.upstream_failed => Next::Drop,
                     // Failed or blocked: keep what was built before, if the definition
                     // held (the old entry itself, unchanged).
                     _ if same_def => Next::Keep,

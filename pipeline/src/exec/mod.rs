@@ -143,14 +143,14 @@ pub fn execute(
         stat_cache.save(store)?;
     }
     drop(stat_cache);
-    let graph = task::Graph::build(plan, &selection).map_err(anyhow::Error::msg)?;
+    let mut graph = task::Graph::build(plan, &selection).map_err(anyhow::Error::msg)?;
     // Taken only now: the work above does not need it, and the lock may still be being
     // read on its own thread.
     let old_lock = match lock_ahead {
         Some(ahead) => ahead.take(store)?,
         None => store.read_old_lock()?,
     };
-    let old_at = join_old(plan, &selection, &graph, &old_lock.index)?;
+    join_old(plan, &selection, &mut graph, &old_lock.index)?;
     let missing = store.missing_objects(listed_outputs(&old_lock.index)?);
 
     let mut sched = scheduler::Scheduler {
@@ -158,7 +158,6 @@ pub fn execute(
         store,
         opts,
         old_lock: &old_lock.index,
-        old_at: &old_at,
         missing: &missing,
         raw: &raw,
         base: &graph.base,
@@ -244,27 +243,34 @@ pub fn execute(
     })
 }
 
-/// Per task, the place of its entry in the old lock (merged in name order: a map stage's
-/// tasks are its sorted episodes).
+/// Each task's place of its entry in the old lock ([`task::Task::old`]), merged in name
+/// order: a map stage's tasks are its sorted episodes.
 fn join_old(
     plan: &Plan,
     selection: &[bool],
-    graph: &task::Graph,
+    graph: &mut task::Graph,
     old: &LockIndex,
-) -> Result<Vec<Option<At>>> {
-    let mut at = Vec::with_capacity(graph.tasks.len());
+) -> Result<()> {
     for (s, st) in plan.stages.iter().enumerate() {
         if !selection[s] {
             continue;
         }
-        let joined = if st.kind() == hp_core::StageKind::Map {
-            old.join(&st.name, st.episodes.iter().map(|e| &**e))
-        } else {
-            old.join(&st.name, [REDUCE_TASK])
+        let tasks = &mut graph.tasks[graph.base[s]..];
+        let mut i = 0;
+        let mut put = |at: Option<At>| {
+            if let Some(t) = tasks.get_mut(i) {
+                t.old = at;
+            }
+            i += 1;
         };
-        at.extend(joined.with_context(|| format!("reading the lock index of `{}`", st.name))?);
+        let joined = if st.kind() == hp_core::StageKind::Map {
+            old.join_with(&st.name, plan.ep_ids(s), &mut put)
+        } else {
+            old.join_with(&st.name, [REDUCE_TASK], &mut put)
+        };
+        joined.with_context(|| format!("reading the lock index of `{}`", st.name))?;
     }
-    Ok(at)
+    Ok(())
 }
 
 /// Every object the old lock lists as an `ok` task's output.

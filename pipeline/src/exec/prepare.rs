@@ -17,7 +17,7 @@ use crate::store::TaskStatus;
 use super::Mode;
 use super::child::WorkItem;
 use super::scheduler::Scheduler;
-use super::task::{Digests, EpArt, EpRef, How, Members, Outs, St, set_aside, task_name_str};
+use super::task::{Digests, EpArt, EpRef, How, Members, Outs, St, task_name_str};
 
 /// A collection's members file beside the job: `<port>.members.jsonl`.
 const MEMBERS_SUFFIX: &str = ".members.jsonl";
@@ -93,10 +93,7 @@ impl Scheduler<'_> {
                 PortKind::Artifacts => self.gather_artifacts(port, &mut g),
             };
             if let Err(skip) = gathered {
-                self.tasks[t].st = St::Skipped {
-                    reason: skip.reason,
-                    upstream_failed: skip.upstream_failed,
-                };
+                self.tasks[t].st = St::skipped(skip.reason, skip.upstream_failed);
                 return Ok(None);
             }
         }
@@ -113,7 +110,7 @@ impl Scheduler<'_> {
                 let inputs = self.job_inputs(&mut g);
                 self.dry_job(t, &key, inputs, Some(&reason), false)?;
             }
-            self.tasks[t].st = St::Stale(reason);
+            self.tasks[t].st = St::stale(reason);
             return Ok(None);
         }
         if !self.opts.force
@@ -149,7 +146,7 @@ impl Scheduler<'_> {
                 let inputs = self.job_inputs(&mut g);
                 self.dry_job(t, &key, inputs, Some(&reason), true)?;
             }
-            self.tasks[t].st = St::Stale(reason);
+            self.tasks[t].st = St::stale(reason);
             return Ok(None);
         }
         let inputs = self.job_inputs(&mut g);
@@ -163,7 +160,7 @@ impl Scheduler<'_> {
         let members = match self.stage_members(&key, &tmp, std::mem::take(&mut g.lists)) {
             Ok(m) => m,
             Err(e) => {
-                self.tasks[t].st = St::Failed(e);
+                self.tasks[t].st = St::failed(e);
                 return Ok(None);
             }
         };
@@ -182,7 +179,7 @@ impl Scheduler<'_> {
             (res, std::sync::Arc::clone(cfg))
         });
         let log_name = match ep {
-            Some(i) => PathBuf::from(&st.name).join(format!("{}.log", st.episodes[i])),
+            Some(i) => PathBuf::from(&st.name).join(format!("{}.log", self.plan.ep_id(s, i))),
             None => PathBuf::from(format!("{}.log", st.name)),
         };
         let cores = super::cores();
@@ -211,8 +208,7 @@ impl Scheduler<'_> {
         port: &PortPlan,
         g: &mut Gathered,
     ) -> Result<(), Skip> {
-        let st = &self.plan.stages[s];
-        let art = match st.ep_src[i] {
+        let art = match self.plan.ep_src(s, i) {
             EpSrc::Raw { input, index } => self.raw_art(input, index),
             EpSrc::Stage { stage, index } => {
                 let p = self.episode_port_source(s, stage);
@@ -243,7 +239,7 @@ impl Scheduler<'_> {
                 g.inputs.insert(
                     port.name.clone(),
                     JobInput::Episode {
-                        episode: pending_episode(&st.episodes[i], &up),
+                        episode: pending_episode(self.plan.ep_id(s, i), &up),
                     },
                 );
             }
@@ -259,7 +255,7 @@ impl Scheduler<'_> {
             .iter()
             .map(|src| match src {
                 Src::Input(k) => self.plan.inputs[*k].episodes.len(),
-                Src::Stage { stage, .. } => self.plan.stages[*stage].episodes.len(),
+                Src::Stage { stage, .. } => self.plan.ep_len(*stage),
             })
             .sum();
         let mut list: Vec<EpRef> = Vec::with_capacity(n);
@@ -274,7 +270,7 @@ impl Scheduler<'_> {
                     }
                 }
                 Src::Stage { stage, port: p } => {
-                    for j in 0..self.plan.stages[*stage].episodes.len() {
+                    for j in 0..self.plan.ep_len(*stage) {
                         match self.stage_art(*stage, j, p) {
                             EpArt::Ready(r) => list.push(r),
                             EpArt::Quarantined => {}
@@ -389,14 +385,11 @@ impl Scheduler<'_> {
             };
             let upname = self.plan.stages[*stage].name.clone();
             let source = format!("{upname}.{p}");
-            let up = &self.tasks[self.base[*stage]];
-            let ports = &self.plan.stages[*stage].desc.outputs;
-            let done = match &up.st {
-                St::Done { outputs, .. } => outputs.get(ports, p),
-                _ => None,
-            };
-            let (path, digest) = match (&up.st, done) {
-                (St::Done { .. }, Some(d)) => {
+            let t = self.base[*stage];
+            // (An artifact's reduce task holds its outputs: reading them cannot fail.)
+            let done = self.output(t, p).ok().flatten();
+            let (path, digest) = match (&self.tasks[t].st, done) {
+                (St::Done(_), Some(d)) => {
                     set.str(&source).digest(&d);
                     (self.store.object_path(&d), d.to_hex())
                 }
@@ -435,14 +428,10 @@ impl Scheduler<'_> {
         let Src::Stage { stage, port: p } = &port.sources[0] else {
             unreachable!("validated: artifacts come from reduce stages")
         };
-        let up = &self.tasks[self.base[*stage]];
-        let ports = &self.plan.stages[*stage].desc.outputs;
-        let done = match &up.st {
-            St::Done { outputs, .. } => outputs.get(ports, p),
-            _ => None,
-        };
-        match (&up.st, done) {
-            (St::Done { .. }, Some(d)) => {
+        let t = self.base[*stage];
+        let done = self.output(t, p).ok().flatten();
+        match (&self.tasks[t].st, done) {
+            (St::Done(_), Some(d)) => {
                 g.key.digest(&d);
                 g.digests.insert(port.name.clone(), Hex(d));
                 g.inputs.insert(
@@ -486,7 +475,9 @@ impl Scheduler<'_> {
             instance: st.name.clone(),
             kind: st.kind(),
             key: key.to_hex(),
-            episode: task.ep().map(|i| st.episodes[i].to_string()),
+            episode: task
+                .ep()
+                .map(|i| self.plan.ep_id(task.stage(), i).to_string()),
             params: st.params.clone(),
             inputs: inputs
                 .into_iter()
@@ -557,7 +548,7 @@ impl Scheduler<'_> {
     /// A cache hit: the lock file's entry for this task (`true`), then the run cache.
     fn lookup(&self, t: usize, key: &Digest) -> Result<Option<(St, bool)>> {
         let s = self.tasks[t].stage();
-        let prev = match self.old_at[t] {
+        let prev = match self.tasks[t].old {
             Some(at) => Some(self.old_lock.head(at).map_err(|e| {
                 anyhow::anyhow!(
                     "reading the lock index of `{}`: {e}",
@@ -580,20 +571,19 @@ impl Scheduler<'_> {
             match prev.status {
                 TaskStatus::Ok => {
                     if let Some(outputs) = self.committed_listed(s, &prev.outputs) {
-                        let done = St::Done {
-                            outputs,
-                            how: How::Cached,
-                            set_aside: set_aside(self.set_aside(s, key)),
+                        // A map task's outputs stay in the old lock (it sets nothing
+                        // aside); a reduce task's are held, for the tasks that read them.
+                        let done = if self.plan.stages[s].kind() == StageKind::Map {
+                            St::Hit
+                        } else {
+                            St::done(outputs, How::Cached, self.set_aside(s, key))
                         };
                         return Some((done, true));
                     }
                 }
                 TaskStatus::Quarantined => {
                     if let Some(r) = self.store.read_run_record(key) {
-                        let quarantined = St::Quarantined {
-                            items: r.quarantined,
-                            how: How::Cached,
-                        };
+                        let quarantined = St::quarantined(r.quarantined, How::Cached);
                         return Some((quarantined, true));
                     }
                 }
@@ -601,19 +591,15 @@ impl Scheduler<'_> {
         }
         let r = self.store.read_run_record(key)?;
         let st = match r.status {
-            TaskStatus::Ok => self.committed(s, &r.outputs).map(|outputs| St::Done {
-                outputs,
-                how: How::Cached,
-                set_aside: if self.plan.stages[s].kind() == StageKind::Reduce {
-                    set_aside(r.quarantined)
+            TaskStatus::Ok => self.committed(s, &r.outputs).map(|outputs| {
+                let set_aside = if self.plan.stages[s].kind() == StageKind::Reduce {
+                    r.quarantined
                 } else {
-                    None
-                },
+                    Vec::new()
+                };
+                St::done(outputs, How::Cached, set_aside)
             }),
-            TaskStatus::Quarantined => Some(St::Quarantined {
-                items: r.quarantined,
-                how: How::Cached,
-            }),
+            TaskStatus::Quarantined => Some(St::quarantined(r.quarantined, How::Cached)),
         };
         st.map(|st| (st, false))
     }

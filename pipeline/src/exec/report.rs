@@ -87,21 +87,22 @@ impl Scheduler<'_> {
         for t in self.base[s]..self.base[s] + n {
             c.tasks += 1;
             match &self.tasks[t].st {
-                St::Done { how, set_aside, .. } => {
-                    c.quarantined += set_aside.as_ref().map_or(0, |v| v.len()) as u64;
-                    match how {
+                St::Hit => c.cached += 1,
+                St::Done(d) => {
+                    c.quarantined += d.set_aside.len() as u64;
+                    match d.how {
                         How::Ran => c.ran += 1,
                         How::Cached => c.cached += 1,
                     }
                 }
-                St::Quarantined { how, .. } => {
+                St::Quarantined(q) => {
                     c.quarantined += 1;
-                    match how {
+                    match q.how {
                         How::Ran => c.ran += 1,
                         How::Cached => c.cached += 1,
                     }
                 }
-                St::Skipped { .. } => c.skipped += 1,
+                St::Skipped(_) => c.skipped += 1,
                 St::Failed(_) => {
                     c.failed += 1;
                     c.ran += 1;
@@ -146,32 +147,34 @@ impl Scheduler<'_> {
             for t in self.base[s]..self.base[s] + n {
                 let task = &self.tasks[t];
                 warnings.extend(task.warnings().iter().cloned());
-                let episode = task.ep().map(|i| st.episodes[i].to_string());
+                let episode = task
+                    .ep()
+                    .map(|i| self.plan.ep_id(task.stage(), i).to_string());
                 match &task.st {
-                    St::Done { set_aside, how, .. } => {
-                        for item in set_aside.iter().flat_map(|v| v.iter()) {
+                    St::Done(d) => {
+                        for item in &d.set_aside {
                             quarantined.push(QuarantineEntry {
                                 stage: st.name.clone(),
                                 episode: Some(item.item.clone()),
                                 item: item.clone(),
-                                cached: *how == How::Cached,
+                                cached: d.how == How::Cached,
                             });
                         }
                     }
-                    St::Quarantined { items, how } => {
-                        for item in items {
+                    St::Quarantined(q) => {
+                        for item in &q.items {
                             quarantined.push(QuarantineEntry {
                                 stage: st.name.clone(),
                                 episode: episode.clone(),
                                 item: item.clone(),
-                                cached: *how == How::Cached,
+                                cached: q.how == How::Cached,
                             });
                         }
                     }
                     St::Failed(msg) => failures.push(FailureEntry {
                         stage: st.name.clone(),
                         episode,
-                        message: msg.clone(),
+                        message: msg.to_string(),
                     }),
                     _ => {}
                 }
@@ -237,7 +240,7 @@ impl Scheduler<'_> {
             let c = self.counts(s);
             let n = c.tasks as usize;
             let reason = (self.base[s]..self.base[s] + n).find_map(|t| match &self.tasks[t].st {
-                St::Stale(r) => Some(r.clone()),
+                St::Stale(r) => Some(r.to_string()),
                 _ => None,
             });
             let binary_changed = self.old_lock.stages.get(&st.name).is_some_and(|p| {

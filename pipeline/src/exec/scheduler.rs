@@ -13,7 +13,7 @@ use hp_core::digest::{Digest, KeyBuilder};
 use hp_core::{EpisodeInput, Labels, PortKind};
 
 use crate::hex::Hex;
-use crate::lockix::{At, LockIndex};
+use crate::lockix::LockIndex;
 use crate::plan::{EpSrc, Plan, RawEpisode, Src};
 use crate::store::{Store, TaskStatus};
 
@@ -27,8 +27,6 @@ pub(super) struct Scheduler<'a> {
     pub store: &'a Store,
     pub opts: &'a Options,
     pub old_lock: &'a LockIndex,
-    /// Per task, the place of its entry in the old lock.
-    pub old_at: &'a [Option<At>],
     /// The old lock's outputs that are not in the store (listed once per shard).
     pub missing: &'a std::collections::BTreeSet<hp_core::digest::Digest>,
     pub raw: &'a RawDigests,
@@ -257,21 +255,18 @@ impl Scheduler<'_> {
                                 ex.outputs.iter().map(|(p, d)| (p.as_str(), *d)),
                             );
                             self.tasks[t].st = match (ex.status, outs) {
-                                (TaskStatus::Ok, Some(outputs)) => St::Done {
-                                    outputs,
-                                    how: How::Ran,
-                                    set_aside: super::task::set_aside(ex.report.quarantined),
-                                },
-                                (TaskStatus::Ok, None) => St::Failed(
+                                (TaskStatus::Ok, Some(outputs)) => {
+                                    St::done(outputs, How::Ran, ex.report.quarantined)
+                                }
+                                (TaskStatus::Ok, None) => St::failed(
                                     "internal: an output is not a port of the stage".into(),
                                 ),
-                                (TaskStatus::Quarantined, _) => St::Quarantined {
-                                    items: ex.report.quarantined,
-                                    how: How::Ran,
-                                },
+                                (TaskStatus::Quarantined, _) => {
+                                    St::quarantined(ex.report.quarantined, How::Ran)
+                                }
                             };
                         }
-                        Err(msg) => self.tasks[t].st = St::Failed(msg),
+                        Err(msg) => self.tasks[t].st = St::failed(msg),
                     }
                     self.resolved(t, &mut ready, &mut resolved, &mut stage_done, &progress);
                 }
@@ -346,7 +341,7 @@ impl Scheduler<'_> {
         let task = &self.tasks[t];
         let st = &self.plan.stages[task.stage()];
         match task.ep() {
-            Some(i) => format!("{}/{}", st.name, st.episodes[i]),
+            Some(i) => format!("{}/{}", st.name, self.plan.ep_id(task.stage(), i)),
             None => st.name.clone(),
         }
     }
@@ -393,7 +388,7 @@ impl Scheduler<'_> {
 
     /// The raw episode (input set, index) that map task (`s`, `i`) descends from.
     pub(super) fn raw_origin(&self, s: usize, i: usize) -> (usize, usize) {
-        match self.plan.stages[s].ep_src[i] {
+        match self.plan.ep_src(s, i) {
             EpSrc::Raw { input, index } => (input, index),
             EpSrc::Stage { stage, index } => self.raw_origin(stage, index),
         }
@@ -411,7 +406,7 @@ impl Scheduler<'_> {
     pub(super) fn ep_id(&self, r: &EpRef) -> &str {
         match r.src {
             EpSrc::Raw { input, index } => &self.plan.inputs[input].episodes[index].id,
-            EpSrc::Stage { stage, index } => &self.plan.stages[stage].episodes[index],
+            EpSrc::Stage { stage, index } => self.plan.ep_id(stage, index),
         }
     }
 
@@ -456,22 +451,35 @@ impl Scheduler<'_> {
         let t = self.base[stage] + index;
         let st = &self.plan.stages[stage];
         match &self.tasks[t].st {
-            St::Done { outputs, .. } => match outputs.get(&st.desc.outputs, port) {
-                Some(d) => EpArt::Ready(EpRef {
+            St::Hit | St::Done(_) => match self.output(t, port) {
+                Ok(Some(d)) => EpArt::Ready(EpRef {
                     src: EpSrc::Stage { stage, index },
                     content: d,
                 }),
-                None => EpArt::Failed(format!("`{}` did not produce port `{port}`", st.name)),
+                Ok(None) => EpArt::Failed(format!("`{}` did not produce port `{port}`", st.name)),
+                Err(e) => EpArt::Failed(e),
             },
-            St::Quarantined { .. } => EpArt::Quarantined,
-            St::Skipped {
-                upstream_failed: false,
-                ..
-            } => EpArt::Quarantined,
-            St::Skipped { reason, .. } => EpArt::Failed(reason.clone()),
+            St::Quarantined(_) => EpArt::Quarantined,
+            St::Skipped(k) if !k.upstream_failed => EpArt::Quarantined,
+            St::Skipped(k) => EpArt::Failed(k.reason.clone()),
             St::Failed(_) => EpArt::Failed(format!("upstream `{}` failed", st.name)),
             St::Stale(_) => EpArt::Stale(st.name.clone()),
             St::Pending => EpArt::Failed(format!("internal: `{}` not resolved", st.name)),
+        }
+    }
+
+    /// A done task's output at port `port`: its own, or its old lock entry's (a hit).
+    /// `None` for a task that is not done, or has no such output.
+    pub(super) fn output(&self, t: usize, port: &str) -> Result<Option<Digest>, String> {
+        let task = &self.tasks[t];
+        let st = &self.plan.stages[task.stage()];
+        match (&task.st, task.old) {
+            (St::Done(d), _) => Ok(d.outputs.get(&st.desc.outputs, port)),
+            (St::Hit, Some(at)) => match self.old_lock.head(at) {
+                Ok(h) => Ok(h.outputs.get(port).map(|d| d.0)),
+                Err(e) => Err(format!("reading the lock index of `{}`: {e}", st.name)),
+            },
+            _ => Ok(None),
         }
     }
 

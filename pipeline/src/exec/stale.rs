@@ -54,7 +54,7 @@ impl Scheduler<'_> {
         } else {
             format!("episode `{name}`: ")
         };
-        let Some(at) = self.old_at[t] else {
+        let Some(at) = self.tasks[t].old else {
             return if name == REDUCE_TASK {
                 "never built".into()
             } else {

@@ -9,6 +9,7 @@ use hp_core::digest::Digest;
 use hp_core::{PortKind, PortSpec, QuarantineItem, StageKind};
 
 use crate::hex::Hex;
+use crate::lockix::At;
 use crate::plan::{EpSrc, Plan, Src};
 use crate::ports::Ports;
 use crate::store::REDUCE_TASK;
@@ -20,35 +21,82 @@ pub(super) enum How {
     Cached,
 }
 
-#[derive(Clone, Debug)]
+/// A task's state. Held for every task, so it is one word and a tag (a test holds it to
+/// 16 bytes; it was 56 with a done task's outputs inline): what a state has is boxed,
+/// and a map task served by its old lock entry, most tasks of a rebuild, has nothing.
+#[derive(Debug)]
 pub(super) enum St {
     Pending,
-    Done {
-        outputs: Outs,
-        how: How,
-        /// Items a reduce task set aside while succeeding (an export quarantines the
-        /// episodes it cannot hold and writes the rest): in the run report beside the
-        /// quarantined tasks.
-        set_aside: SetAside,
-    },
-    Quarantined {
-        items: Vec<QuarantineItem>,
-        how: How,
-    },
+    /// A map task served by its old lock entry, whose outputs are all in the store: the
+    /// outputs are that entry's, read again from the lock index ([`Task::old`]) where a
+    /// consumer needs them.
+    Hit,
+    Done(Box<Done>),
+    Quarantined(Box<Quarantined>),
     /// Not run because an input was quarantined (`quarantine`) or failed.
-    Skipped {
-        reason: String,
-        upstream_failed: bool,
-    },
-    Failed(String),
+    Skipped(Box<Skipped>),
+    Failed(Box<String>),
     /// Status and dry-run: would run, for this reason.
-    Stale(String),
+    Stale(Box<String>),
+}
+
+#[derive(Debug)]
+pub(super) struct Done {
+    pub outputs: Outs,
+    pub how: How,
+    /// Items a reduce task set aside while succeeding (an export quarantines the
+    /// episodes it cannot hold and writes the rest): in the run report beside the
+    /// quarantined tasks.
+    pub set_aside: Vec<QuarantineItem>,
+}
+
+#[derive(Debug)]
+pub(super) struct Quarantined {
+    pub items: Vec<QuarantineItem>,
+    pub how: How,
+}
+
+#[derive(Debug)]
+pub(super) struct Skipped {
+    pub reason: String,
+    /// `false`: an input was quarantined; `true`: an upstream task failed or produced
+    /// nothing.
+    pub upstream_failed: bool,
+}
+
+impl St {
+    pub fn done(outputs: Outs, how: How, set_aside: Vec<QuarantineItem>) -> St {
+        St::Done(Box::new(Done {
+            outputs,
+            how,
+            set_aside,
+        }))
+    }
+
+    pub fn quarantined(items: Vec<QuarantineItem>, how: How) -> St {
+        St::Quarantined(Box::new(Quarantined { items, how }))
+    }
+
+    pub fn skipped(reason: String, upstream_failed: bool) -> St {
+        St::Skipped(Box::new(Skipped {
+            reason,
+            upstream_failed,
+        }))
+    }
+
+    pub fn failed(msg: String) -> St {
+        St::Failed(Box::new(msg))
+    }
+
+    pub fn stale(reason: String) -> St {
+        St::Stale(Box::new(reason))
+    }
 }
 
 /// One is held for every episode of every stage, so it is kept small (a test holds it
-/// to 80 bytes; it was 192, and a map of outputs beside it): indices as `u32`, its
-/// outputs inline ([`Outs`]), and what only a task that missed the old lock has (its
-/// key among them), boxed apart ([`Extra`]).
+/// to 56 bytes, its place in the old lock included; it was 192, and a map of outputs
+/// beside it): indices as `u32`, its state one word ([`St`]), and what only a task that
+/// missed the old lock has (its key among them), boxed apart ([`Extra`]).
 pub(super) struct Task {
     stage: u32,
     /// The episode's index in its stage; [`NO_EPISODE`] for a reduce task.
@@ -63,6 +111,8 @@ pub(super) struct Task {
     pub lock_hit: bool,
     pub st: St,
     pub extra: Option<Box<Extra>>,
+    /// The place of its entry of the same name in the old lock, if it has one.
+    pub old: Option<At>,
 }
 
 const NO_EPISODE: u32 = u32::MAX;
@@ -97,13 +147,6 @@ impl Task {
     pub fn warnings(&self) -> &[String] {
         self.extra.as_ref().map_or(&[], |e| &e.warnings)
     }
-}
-
-/// What a reduce task set aside: boxed, as most have none (one pointer in every task).
-pub(super) type SetAside = Option<Box<Vec<QuarantineItem>>>;
-
-pub(super) fn set_aside(items: Vec<QuarantineItem>) -> SetAside {
-    (!items.is_empty()).then(|| Box::new(items))
 }
 
 /// A resolved task's outputs: per output port, by its place in the stage's description
@@ -219,9 +262,8 @@ impl Dependents {
 
 /// How many tasks stage `s` has: one per episode for a map stage, else one.
 pub(super) fn stage_len(plan: &Plan, s: usize) -> usize {
-    let st = &plan.stages[s];
-    if st.kind() == StageKind::Map {
-        st.episodes.len()
+    if plan.stages[s].kind() == StageKind::Map {
+        plan.ep_len(s)
     } else {
         1
     }
@@ -230,7 +272,7 @@ pub(super) fn stage_len(plan: &Plan, s: usize) -> usize {
 /// The task's name in the lock file: its episode, or the reduce marker.
 pub(super) fn task_name_str<'a>(plan: &'a Plan, task: &Task) -> &'a str {
     match task.ep() {
-        Some(i) => &plan.stages[task.stage()].episodes[i],
+        Some(i) => plan.ep_id(task.stage(), i),
         None => REDUCE_TASK,
     }
 }
@@ -270,6 +312,7 @@ impl Graph {
                     lock_hit: false,
                     st: St::Pending,
                     extra: None,
+                    old: None,
                 });
             }
         }
@@ -280,7 +323,7 @@ impl Graph {
             let st = &plan.stages[s];
             let mut deps = Vec::new();
             if let Some(i) = ep
-                && let EpSrc::Stage { stage, index } = st.ep_src[i]
+                && let EpSrc::Stage { stage, index } = plan.ep_src(s, i)
             {
                 deps.push(base[stage] + index);
             }
@@ -339,12 +382,12 @@ mod tests {
     fn a_task_stays_small() {
         assert_eq!(std::mem::size_of::<Option<crate::lockix::At>>(), 16);
         assert!(
-            std::mem::size_of::<Task>() <= 80,
+            std::mem::size_of::<Task>() <= 56,
             "{}",
             std::mem::size_of::<Task>()
         );
         assert!(
-            std::mem::size_of::<St>() <= 56,
+            std::mem::size_of::<St>() <= 16,
             "{}",
             std::mem::size_of::<St>()
         );
