@@ -24,7 +24,10 @@ pub(super) enum How {
 /// A task's state. Held for every task, so it is one word and a tag (a test holds it to
 /// 16 bytes; it was 56 with a done task's outputs inline): what a state has is boxed,
 /// and a map task served by its old lock entry, most tasks of a rebuild, has nothing.
+/// (Messages are `Box<String>`, a thin pointer: a `Box<str>` is two words, and made the
+/// state 24 bytes.)
 #[derive(Debug)]
+#[allow(clippy::box_collection)]
 pub(super) enum St {
     Pending,
     /// A map task served by its old lock entry, whose outputs are all in the store: the
