@@ -140,6 +140,42 @@ impl Window {
     }
 }
 
+/// A few windows, the least recently used one moved when none holds a read. A run reads
+/// the old lock at a few places at once, in name order at each: a task's own entry, and
+/// the entry of the upstream task it reads from (a lock hit's outputs stay there). With
+/// one window, each read moved it, and re-read 64 KiB for one entry.
+struct Windows {
+    wins: [Window; 4],
+    used: [u64; 4],
+    clock: u64,
+}
+
+impl Windows {
+    fn new() -> Windows {
+        Windows {
+            wins: std::array::from_fn(|_| Window::new()),
+            used: [0; 4],
+            clock: 0,
+        }
+    }
+
+    fn get(&mut self, f: &File, end: u64, off: u64, len: usize) -> io::Result<&[u8]> {
+        self.clock += 1;
+        let stop = off.saturating_add(len as u64);
+        let i = self
+            .wins
+            .iter()
+            .position(|w| off >= w.start && stop <= w.start + w.buf.len() as u64)
+            .unwrap_or_else(|| {
+                (0..self.wins.len())
+                    .min_by_key(|&i| self.used[i])
+                    .unwrap_or(0)
+            });
+        self.used[i] = self.clock;
+        self.wins[i].get(f, end, off, len)
+    }
+}
+
 /// Decodes fields from the front of a record.
 struct Dec<'a>(&'a [u8]);
 
@@ -296,7 +332,7 @@ pub struct LockIndex {
     pub stages: BTreeMap<String, IxStage>,
     stamp: LockStamp,
     /// For lookups at a place ([`LockIndex::head`], [`LockIndex::task`]).
-    win: RefCell<Window>,
+    win: RefCell<Windows>,
 }
 
 impl LockIndex {
@@ -308,7 +344,7 @@ impl LockIndex {
             schema: schema::LOCK.to_string(),
             stages: BTreeMap::new(),
             stamp: [0; 4],
-            win: RefCell::new(Window::new()),
+            win: RefCell::new(Windows::new()),
         }
     }
 
@@ -384,7 +420,7 @@ impl LockIndex {
             schema,
             stages,
             stamp,
-            win: RefCell::new(Window::new()),
+            win: RefCell::new(Windows::new()),
         })
     }
 
