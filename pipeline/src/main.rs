@@ -6,6 +6,7 @@
 
 mod exec;
 mod hex;
+mod hints;
 mod lockix;
 mod par;
 mod plan;

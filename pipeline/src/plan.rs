@@ -14,24 +14,48 @@ use hp_core::{Labels, ParamType, PortKind, StageDescription, StageKind};
 
 use crate::manifest::{At, InputSpec, Manifest, ManifestError, SourceRef, toml_to_json};
 
-/// One raw episode of a manifest input.
+/// One raw episode of a manifest input. One is held per episode, so it is kept small
+/// (88 bytes; it was 152): what most episodes have none of is boxed apart.
 #[derive(Clone, Debug)]
 pub struct RawEpisode {
-    /// Shared with every map stage's list of episodes (`StagePlan::episodes`): one
-    /// allocation per episode, not one per stage.
+    /// Shared with a merged map stage's list of episodes ([`Episodes::Merged`]).
     pub id: Arc<str>,
-    pub path: PathBuf,
-    pub companions: BTreeMap<String, PathBuf>,
-    /// Shared, with `labels_json`, by the episodes that have the same labels (most of an
-    /// input's): at 100k episodes a copy each was ~15 MB of the orchestrator's heap.
-    pub labels: Arc<Labels>,
-    /// `labels` as JSON, as the episode's input digest hashes it, made once rather than
-    /// per task.
-    pub labels_json: Arc<str>,
-    /// Set when a companion file is missing: the episode is quarantined at planning.
-    pub problem: Option<String>,
+    pub path: Box<Path>,
+    /// Shared by the episodes that have the same labels (most of an input's): at 100k
+    /// episodes a copy each was ~15 MB of the orchestrator's heap.
+    pub labels: Arc<LabelSet>,
     /// What planning found at `path` (one `stat`, which hashing reuses).
     pub stamp: Option<crate::store::Stamp>,
+    more: Option<Box<More>>,
+}
+
+/// Labels, and their JSON as an episode's input digest hashes it (made once, not per
+/// task).
+#[derive(Debug)]
+pub struct LabelSet {
+    pub labels: Labels,
+    pub json: Box<str>,
+}
+
+/// An episode's companion files, and why it cannot be read.
+#[derive(Clone, Debug, Default)]
+struct More {
+    companions: BTreeMap<String, PathBuf>,
+    problem: Option<String>,
+}
+
+static NO_COMPANIONS: BTreeMap<String, PathBuf> = BTreeMap::new();
+
+impl RawEpisode {
+    /// Its companion files, by role.
+    pub fn companions(&self) -> &BTreeMap<String, PathBuf> {
+        self.more.as_ref().map_or(&NO_COMPANIONS, |m| &m.companions)
+    }
+
+    /// Set when a companion file is missing: the episode is quarantined at planning.
+    pub fn problem(&self) -> Option<&str> {
+        self.more.as_ref().and_then(|m| m.problem.as_deref())
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -849,7 +873,7 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
         }
         let mut episodes = Vec::with_capacity(found.len());
         // Each distinct label set once, with its JSON.
-        let mut shared: BTreeMap<String, (Arc<Labels>, Arc<str>)> = BTreeMap::new();
+        let mut shared: BTreeMap<String, Arc<LabelSet>> = BTreeMap::new();
         // One `stat` per file (hashing reuses it), on every core.
         let stamps = crate::par::map(&found, 512, |(path, _)| {
             std::fs::metadata(path)
@@ -887,22 +911,29 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
                 }
             }
             let json = serde_json::to_string(&labels).unwrap_or_default();
-            let (labels, labels_json) = match shared.get(&json) {
-                Some((l, j)) => (Arc::clone(l), Arc::clone(j)),
+            let labels = match shared.get(&json) {
+                Some(l) => Arc::clone(l),
                 None => {
-                    let pair: (Arc<Labels>, Arc<str>) = (Arc::new(labels), json.as_str().into());
-                    shared.insert(json, pair.clone());
-                    pair
+                    let set = Arc::new(LabelSet {
+                        labels,
+                        json: json.as_str().into(),
+                    });
+                    shared.insert(json, Arc::clone(&set));
+                    set
                 }
             };
+            let more = (!companions.is_empty() || problem.is_some()).then(|| {
+                Box::new(More {
+                    companions,
+                    problem,
+                })
+            });
             episodes.push(RawEpisode {
                 id: id.into(),
-                path,
-                companions,
+                path: path.into_boxed_path(),
                 labels,
-                labels_json,
-                problem,
                 stamp,
+                more,
             });
         }
         episodes.sort_by(|a, b| a.id.cmp(&b.id));

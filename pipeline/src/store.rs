@@ -12,7 +12,8 @@
 //!   .hp/objects/<ab>/<digest>/     committed artifact trees, immutable
 //!   .hp/runs/<ab>/<key>.json       one record per executed cache key (the run cache)
 //!   .hp/tmp/                       work folders of running stages (never read back)
-//!   .hp/stat-cache.json            size/inode/mtime/ctime → digest hints for raw inputs
+//!   .hp/stat-cache.bin             size/inode/mtime/ctime → digest hints for raw inputs
+//!   .hp/binaries.json              the same for stage binaries
 //!   .hp/RUN-LOCK                   held (flock) by the one `pipeline run` at work
 //! ```
 
@@ -1039,13 +1040,11 @@ impl RunLock {
     }
 }
 
-/// Hints that let unchanged raw files skip rehashing. The digest is trusted only while
-/// size, inode, mtime and ctime all match; `--rehash` ignores it.
+/// Hints that let unchanged stage binaries skip rehashing (raw files have theirs in
+/// [`crate::hints`]): the digest is trusted only while size, inode, mtime and ctime all
+/// match; `--rehash` ignores it. A few entries: one per stage binary.
 #[derive(Default, Serialize, Deserialize)]
 pub struct StatCache {
-    entries: BTreeMap<String, (u64, u64, i64, i64, String)>,
-    /// Stage binaries: the BLAKE3 of their bytes, under the same hints.
-    #[serde(default)]
     binaries: BTreeMap<String, (u64, u64, i64, i64, String)>,
     #[serde(skip)]
     dirty: bool,
@@ -1099,7 +1098,7 @@ impl Stamp {
 
 impl StatCache {
     pub fn load(store: &Store) -> StatCache {
-        fs::read(store.hp().join("stat-cache.json"))
+        fs::read(store.hp().join("binaries.json"))
             .ok()
             .and_then(|b| serde_json::from_slice(&b).ok())
             .unwrap_or_default()
@@ -1109,77 +1108,11 @@ impl StatCache {
         if self.dirty {
             fs::create_dir_all(store.hp())?;
             write_atomic(
-                &store.hp().join("stat-cache.json"),
+                &store.hp().join("binaries.json"),
                 &serde_json::to_vec(self)?,
             )?;
         }
         Ok(())
-    }
-
-    /// The content digest of a raw file or folder.
-    pub fn digest(&mut self, path: &Path, use_hints: bool) -> io::Result<Digest> {
-        self.digest_with(path, Stamp::of(&fs::metadata(path)?), use_hints)
-    }
-
-    /// Hash on every core the regular files among `files` whose hints do not match (all
-    /// of them with `use_hints` false), and keep their digests as hints, so the
-    /// [`StatCache::digest_with`] that follows for each, with hints, finds them. A first
-    /// build reads every raw byte (610 MB at 2,000 PH2D episodes), which on one thread
-    /// held up every task. A file that cannot be read is left for that call to report.
-    pub fn prefetch(&mut self, files: &[(&Path, Stamp)], use_hints: bool) {
-        let todo: Vec<&(&Path, Stamp)> = files
-            .iter()
-            .filter(|(p, st)| {
-                st.is_file && !(use_hints && self.hit(&p.to_string_lossy(), st).is_some())
-            })
-            .collect();
-        let hashed = crate::par::map(&todo, 8, |(p, _)| digest::hash_file_bytes(p));
-        for ((p, st), r) in todo.into_iter().zip(hashed) {
-            let key = p.to_string_lossy().to_string();
-            let h = st.hint();
-            self.dirty = true;
-            match r {
-                Ok((size, content)) => {
-                    let d = digest::file_digest(size, &content).to_hex();
-                    self.entries.insert(key, (h.0, h.1, h.2, h.3, d));
-                }
-                // No old hint may answer for it (`--rehash` trusts none).
-                Err(_) => {
-                    self.entries.remove(&key);
-                }
-            }
-        }
-    }
-
-    /// The digest a hint gives for `key`, if its stamp matches.
-    fn hit(&self, key: &str, stamp: &Stamp) -> Option<Digest> {
-        let (s, i, m, c, d) = self.entries.get(key)?;
-        ((*s, *i, *m, *c) == stamp.hint())
-            .then(|| Digest::from_hex(d))
-            .flatten()
-    }
-
-    /// [`StatCache::digest`] with the file's metadata already at hand.
-    pub fn digest_with(
-        &mut self,
-        path: &Path,
-        stamp: Stamp,
-        use_hints: bool,
-    ) -> io::Result<Digest> {
-        if stamp.is_dir {
-            return digest::hash_input_tree(path);
-        }
-        let key = path.to_string_lossy().to_string();
-        if use_hints && let Some(d) = self.hit(&key, &stamp) {
-            return Ok(d);
-        }
-        let stamp = stamp.hint();
-        let (size, content) = digest::hash_file_bytes(path)?;
-        let d = digest::file_digest(size, &content);
-        self.entries
-            .insert(key, (stamp.0, stamp.1, stamp.2, stamp.3, d.to_hex()));
-        self.dirty = true;
-        Ok(d)
     }
 }
 
@@ -1225,49 +1158,6 @@ mod tests {
             },
         );
         lock
-    }
-
-    /// Raw files hashed ahead on every core give the digests a file-by-file hash gives;
-    /// with hints off (`--rehash`) a wrong hint is replaced, and a file that cannot be
-    /// read leaves no hint to answer for it.
-    #[test]
-    fn prefetched_digests_are_the_files_own() {
-        let dir = std::env::temp_dir().join(format!("hp-prefetch-{}", std::process::id()));
-        let _ = fs::remove_dir_all(&dir);
-        fs::create_dir_all(&dir).unwrap();
-        let paths: Vec<PathBuf> = (0..20).map(|i| dir.join(format!("f{i}"))).collect();
-        for (i, p) in paths.iter().enumerate() {
-            fs::write(p, vec![i as u8; 1000 + i]).unwrap();
-        }
-        let stamp = |p: &Path| Stamp::of(&fs::metadata(p).unwrap());
-        let files: Vec<(&Path, Stamp)> = paths.iter().map(|p| (p.as_path(), stamp(p))).collect();
-        let own = |p: &Path| {
-            let (n, c) = digest::hash_file_bytes(p).unwrap();
-            digest::file_digest(n, &c)
-        };
-        let mut cache = StatCache::default();
-        cache.prefetch(&files, true);
-        for (p, st) in &files {
-            assert_eq!(cache.digest_with(p, *st, true).unwrap(), own(p));
-        }
-        // A wrong hint: trusted with hints, replaced without.
-        let key = paths[3].to_string_lossy().to_string();
-        cache.entries.get_mut(&key).unwrap().4 = own(&paths[4]).to_hex();
-        cache.prefetch(&files, true);
-        assert_eq!(
-            cache.digest_with(&paths[3], files[3].1, true).unwrap(),
-            own(&paths[4])
-        );
-        cache.prefetch(&files, false);
-        assert_eq!(
-            cache.digest_with(&paths[3], files[3].1, true).unwrap(),
-            own(&paths[3])
-        );
-        // Gone since its stamp was taken: no hint answers for it once rehashed.
-        fs::remove_file(&paths[5]).unwrap();
-        cache.prefetch(&files, false);
-        assert!(cache.digest_with(&paths[5], files[5].1, true).is_err());
-        let _ = fs::remove_dir_all(&dir);
     }
 
     /// The lock read ahead is served only while the file is the one read: a lock written

@@ -124,8 +124,8 @@ pub fn execute(
 ) -> Result<Outcome> {
     let started = Instant::now();
     let selection = plan.selection(&opts.targets).map_err(anyhow::Error::msg)?;
+    let raw = hash_raw_inputs(plan, store, opts)?;
     let mut stat_cache = StatCache::load(store);
-    let raw = hash_raw_inputs(plan, &mut stat_cache, opts);
     // The selected stages' binaries (provenance for the lock and `status`).
     let binaries: Vec<Option<Result<String, String>>> = plan
         .stages
@@ -143,15 +143,17 @@ pub fn execute(
         stat_cache.save(store)?;
     }
     drop(stat_cache);
-    let mut graph = task::Graph::build(plan, &selection).map_err(anyhow::Error::msg)?;
     // Taken only now: the work above does not need it, and the lock may still be being
     // read on its own thread.
     let old_lock = match lock_ahead {
         Some(ahead) => ahead.take(store)?,
         None => store.read_old_lock()?,
     };
-    join_old(plan, &selection, &mut graph, &old_lock.index)?;
+    // Before the tasks are made: the list of outputs (32 bytes each, 8 MB at 100k
+    // episodes through two stages) is gone by then.
     let missing = store.missing_objects(listed_outputs(&old_lock.index)?);
+    let mut graph = task::Graph::build(plan, &selection).map_err(anyhow::Error::msg)?;
+    join_old(plan, &selection, &mut graph, &old_lock.index)?;
 
     let mut sched = scheduler::Scheduler {
         plan,
@@ -292,43 +294,92 @@ fn listed_outputs(old: &LockIndex) -> Result<Vec<Digest>> {
     Ok(out)
 }
 
-/// Hash every raw episode (with the stat-cache fast path).
-fn hash_raw_inputs(plan: &Plan, stat_cache: &mut StatCache, opts: &Options) -> RawDigests {
-    // The files to hash, hashed on every core first; the pass below then takes their
-    // digests from the hints.
-    let files: Vec<(&std::path::Path, crate::store::Stamp)> = plan
-        .inputs
-        .iter()
-        .flat_map(|set| &set.episodes)
-        .filter(|e| e.problem.is_none())
-        .filter_map(|e| Some((e.path.as_path(), e.stamp?)))
-        .collect();
-    stat_cache.prefetch(&files, !opts.rehash);
-    let mut raw: RawDigests = Vec::new();
+/// Hash every raw episode and its companions (with the hints' fast path): per input
+/// set, per episode, its digest, or why it cannot be read.
+fn hash_raw_inputs(plan: &Plan, store: &Store, opts: &Options) -> Result<RawDigests> {
+    // The files to hash, as (episode, slot): 0 is the episode's file, `c` its `c`-th
+    // companion. Episodes with a problem have none.
+    let eps: Vec<&crate::plan::RawEpisode> =
+        plan.inputs.iter().flat_map(|set| &set.episodes).collect();
+    let mut files: Vec<(u32, u32)> = Vec::with_capacity(eps.len());
+    for (g, e) in eps.iter().enumerate() {
+        if e.problem().is_some() {
+            continue;
+        }
+        let g = u32::try_from(g).context("more than 2^32 - 1 raw episodes")?;
+        for slot in 0..=e.companions().len() as u32 {
+            files.push((g, slot));
+        }
+    }
+    let hints = crate::hints::Hints::new(&store.hp());
+    let save = opts.mode == Mode::Run;
+    if save {
+        std::fs::create_dir_all(store.hp())
+            .with_context(|| format!("creating {}", store.hp().display()))?;
+    }
+    let digests = hints
+        .digests(
+            files.len(),
+            |i| {
+                let (g, slot) = files[i];
+                let e = eps[g as usize];
+                match slot {
+                    0 => crate::hints::Query {
+                        path: &e.path,
+                        stamp: e.stamp,
+                    },
+                    c => crate::hints::Query {
+                        path: e
+                            .companions()
+                            .values()
+                            .nth(c as usize - 1)
+                            .map_or(&e.path, |p| p),
+                        stamp: None,
+                    },
+                }
+            },
+            !opts.rehash,
+            save,
+        )
+        .with_context(|| format!("the raw files' hints in {}", store.hp().display()))?;
+    let mut raw: RawDigests = Vec::with_capacity(plan.inputs.len());
+    let mut next = files.iter().zip(&digests).peekable();
     for set in &plan.inputs {
         let mut v = Vec::with_capacity(set.episodes.len());
         for e in &set.episodes {
-            if let Some(p) = &e.problem {
-                v.push(Err(p.clone()));
+            if let Some(p) = e.problem() {
+                v.push(Err(p.to_string()));
                 continue;
             }
-            let d = match e.stamp {
-                // Hashed just now by `prefetch` (even with --rehash), unless unreadable.
-                Some(s) => stat_cache.digest_with(&e.path, s, true),
-                None => stat_cache.digest(&e.path, !opts.rehash),
-            }
-            .and_then(|main| {
-                let mut k = KeyBuilder::new("hp-raw-episode/1");
-                k.digest(&main);
-                for (role, c) in &e.companions {
-                    k.str(role).digest(&stat_cache.digest(c, !opts.rehash)?);
+            // Its files, in slot order: the episode's, then its companions by role.
+            let mut k = KeyBuilder::new("hp-raw-episode/1");
+            let mut failed: Option<&String> = None;
+            let mut roles = e.companions().keys();
+            for slot in 0..=e.companions().len() {
+                let Some((_, d)) = next.next() else {
+                    anyhow::bail!("internal: a raw file was not hashed");
+                };
+                match d {
+                    Ok(d) if failed.is_none() => {
+                        if slot > 0
+                            && let Some(role) = roles.next()
+                        {
+                            k.str(role);
+                        }
+                        k.digest(d);
+                    }
+                    Ok(_) => {}
+                    Err(err) => {
+                        failed.get_or_insert(err);
+                    }
                 }
-                Ok(k.finish())
-            })
-            .map_err(|err| format!("cannot read {}: {err}", e.path.display()));
-            v.push(d);
+            }
+            v.push(match failed {
+                None => Ok(k.finish()),
+                Some(err) => Err(format!("cannot read {}: {err}", e.path.display())),
+            });
         }
         raw.push(v);
     }
-    raw
+    Ok(raw)
 }

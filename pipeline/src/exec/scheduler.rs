@@ -10,7 +10,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 
 use hp_core::digest::{Digest, KeyBuilder};
-use hp_core::{EpisodeInput, Labels, PortKind};
+use hp_core::{EpisodeInput, PortKind};
 
 use crate::hex::Hex;
 use crate::lockix::LockIndex;
@@ -415,7 +415,7 @@ impl Scheduler<'_> {
     pub(super) fn ep_digest(&self, r: &EpRef) -> Digest {
         let mut k = KeyBuilder::new("hp-episode-input/1");
         k.str(self.ep_id(r))
-            .str(&self.raw_episode(r.src).labels_json)
+            .str(&self.raw_episode(r.src).labels.json)
             .str(Hex(r.content).write_to(&mut [0; 64]));
         k.finish()
     }
@@ -424,14 +424,14 @@ impl Scheduler<'_> {
     pub(super) fn episode_input(&self, r: &EpRef) -> EpisodeInput {
         let raw = self.raw_episode(r.src);
         let (path, companions) = match r.src {
-            EpSrc::Raw { .. } => (raw.path.clone(), raw.companions.clone()),
+            EpSrc::Raw { .. } => (raw.path.to_path_buf(), raw.companions().clone()),
             EpSrc::Stage { .. } => (self.store.object_path(&r.content), BTreeMap::new()),
         };
         EpisodeInput {
             id: self.ep_id(r).to_string(),
             path,
             companions,
-            labels: Labels::clone(&raw.labels),
+            labels: raw.labels.labels.clone(),
             digest: r.content.to_hex(),
         }
     }
