@@ -36,12 +36,22 @@ struct Gathered {
     /// Per collection port: its ready episodes in id order. Their input digests are
     /// made again where needed ([`Scheduler::members`]): on a lock hit nothing needs
     /// them, and at 100k members a copy beside the list was 8.8 MB.
-    collections: Vec<(String, Vec<EpRef>)>,
+    collections: Vec<(String, Coll)>,
     /// Per collection port: its members file (relative) and the episodes in id order
     /// (moved here by [`Scheduler::job_inputs`]; written out by [`Scheduler::stage_members`]).
-    lists: Vec<(PathBuf, Vec<EpRef>)>,
+    lists: Vec<(PathBuf, Coll)>,
     /// The first upstream stage that is stale (status and dry-run).
     stale_upstream: Option<String>,
+}
+
+/// A collection's ready episodes, in id order.
+enum Coll {
+    /// Every ready episode of the port's one source, walked again where needed (all of
+    /// them are resolved by then, so each walk gives the same list): a list of them was
+    /// 56 bytes a member, 5.6 MB at 100k.
+    Of { src: Src, count: u64 },
+    /// Several sources' episodes, merged and sorted.
+    Listed(Vec<EpRef>),
 }
 
 /// Why a task cannot run: an input was quarantined (`upstream_failed = false`) or an
@@ -247,65 +257,139 @@ impl Scheduler<'_> {
         Ok(())
     }
 
+    /// The ready episodes of a collection, in id order.
+    fn coll_members<'s>(&'s self, c: &'s Coll) -> Box<dyn Iterator<Item = EpRef> + 's> {
+        match c {
+            Coll::Listed(list) => Box::new(list.iter().copied()),
+            Coll::Of { src, .. } => self.source_members(src),
+        }
+    }
+
+    /// The ready episodes of one source, in id order.
+    fn source_members<'s>(&'s self, src: &'s Src) -> Box<dyn Iterator<Item = EpRef> + 's> {
+        let ready = |a: EpArt| match a {
+            EpArt::Ready(r) => Some(r),
+            _ => None,
+        };
+        match src {
+            Src::Input(k) => Box::new(
+                (0..self.plan.inputs[*k].episodes.len())
+                    .filter_map(move |j| ready(self.raw_art(*k, j))),
+            ),
+            Src::Stage { stage, port } => Box::new(
+                (0..self.plan.ep_len(*stage))
+                    .filter_map(move |j| ready(self.stage_art(*stage, j, port))),
+            ),
+        }
+    }
+
     /// Every ready episode of a collection port's sources, in id order; quarantined
     /// ones are left out, a failed one blocks the task.
     fn gather_collection(&self, port: &PortPlan, g: &mut Gathered) -> Result<(), Skip> {
-        let n: usize = port
-            .sources
-            .iter()
-            .map(|src| match src {
-                Src::Input(k) => self.plan.inputs[*k].episodes.len(),
-                Src::Stage { stage, .. } => self.plan.ep_len(*stage),
-            })
-            .sum();
-        let mut list: Vec<EpRef> = Vec::with_capacity(n);
-        let mut blocked: Option<String> = None;
-        for src in &port.sources {
-            match src {
-                Src::Input(k) => {
-                    for j in 0..self.plan.inputs[*k].episodes.len() {
-                        if let EpArt::Ready(r) = self.raw_art(*k, j) {
-                            list.push(r);
-                        }
-                    }
+        let mut set = KeyBuilder::new("hp-collection/1");
+        let coll = match port.sources.as_slice() {
+            // One source: its ready episodes are counted (the count goes first in the
+            // digest), then walked for their digests (and again where needed). The
+            // count does not read a lock hit's outputs; if the walk finds one of them
+            // unreadable or without the port, the list is made as for several sources,
+            // which blocks the task with the reason.
+            [one] => {
+                let mut count = 0u64;
+                self.classify(one, g, true, |_| count += 1)?;
+                set.u64(count);
+                let mut walked = 0u64;
+                for r in self.source_members(one) {
+                    walked += 1;
+                    set.digest(&self.ep_digest(&r));
                 }
-                Src::Stage { stage, port: p } => {
-                    for j in 0..self.plan.ep_len(*stage) {
-                        match self.stage_art(*stage, j, p) {
-                            EpArt::Ready(r) => list.push(r),
-                            EpArt::Quarantined => {}
-                            EpArt::Failed(why) => {
-                                blocked.get_or_insert(why);
-                            }
-                            EpArt::Stale(up) => {
-                                g.stale_upstream.get_or_insert(up);
-                            }
-                        }
-                    }
+                if walked == count {
+                    Some(Coll::Of {
+                        src: one.clone(),
+                        count,
+                    })
+                } else {
+                    set = KeyBuilder::new("hp-collection/1");
+                    None
                 }
             }
-        }
-        if let Some(why) = blocked {
-            return Err(Skip {
-                reason: format!("blocked: {why}"),
-                upstream_failed: true,
-            });
-        }
-        // Stable: one source's episodes are already in id order (and a list already in
-        // order is left as it is: the sort's buffer was 5.6 MB at 100k members).
-        if !list.is_sorted_by(|a, b| self.ep_id(a) <= self.ep_id(b)) {
-            list.sort_by(|a, b| self.ep_id(a).cmp(self.ep_id(b)));
-        }
-        let mut set = KeyBuilder::new("hp-collection/1");
-        set.u64(list.len() as u64);
-        for r in &list {
-            set.digest(&self.ep_digest(r));
-        }
+            _ => None,
+        };
+        let coll = match coll {
+            Some(c) => c,
+            None => {
+                let mut list: Vec<EpRef> = Vec::new();
+                for src in &port.sources {
+                    self.classify(src, g, false, |r| list.push(r))?;
+                }
+                // Stable: each source's episodes are already in id order.
+                if !list.is_sorted_by(|a, b| self.ep_id(a) <= self.ep_id(b)) {
+                    list.sort_by(|a, b| self.ep_id(a).cmp(self.ep_id(b)));
+                }
+                set.u64(list.len() as u64);
+                for r in &list {
+                    set.digest(&self.ep_digest(r));
+                }
+                Coll::Listed(list)
+            }
+        };
         let sd = set.finish();
         g.key.digest(&sd);
         g.digests.insert(port.name.clone(), Hex(sd));
-        g.collections.push((port.name.clone(), list));
+        g.collections.push((port.name.clone(), coll));
         Ok(())
+    }
+
+    /// Each ready episode of `src` to `ready`, in id order; a failed one blocks the
+    /// task, a stale one marks it stale. With `unread`, a lock hit counts as ready
+    /// without its outputs being read (its `EpRef` is then not a real one).
+    fn classify(
+        &self,
+        src: &Src,
+        g: &mut Gathered,
+        unread: bool,
+        mut ready: impl FnMut(EpRef),
+    ) -> Result<(), Skip> {
+        let mut blocked: Option<String> = None;
+        let n = match src {
+            Src::Input(k) => self.plan.inputs[*k].episodes.len(),
+            Src::Stage { stage, .. } => self.plan.ep_len(*stage),
+        };
+        for j in 0..n {
+            let art = match src {
+                Src::Input(k) => self.raw_art(*k, j),
+                Src::Stage { stage, port } => {
+                    let t = self.base[*stage] + j;
+                    if unread && matches!(self.tasks[t].st, St::Hit) {
+                        EpArt::Ready(EpRef {
+                            src: EpSrc::Stage {
+                                stage: *stage,
+                                index: j,
+                            },
+                            content: Digest([0; 32]),
+                        })
+                    } else {
+                        self.stage_art(*stage, j, port)
+                    }
+                }
+            };
+            match art {
+                EpArt::Ready(r) => ready(r),
+                EpArt::Quarantined => {}
+                EpArt::Failed(why) => {
+                    blocked.get_or_insert(why);
+                }
+                EpArt::Stale(up) => {
+                    g.stale_upstream.get_or_insert(up);
+                }
+            }
+        }
+        match blocked {
+            Some(why) => Err(Skip {
+                reason: format!("blocked: {why}"),
+                upstream_failed: true,
+            }),
+            None => Ok(()),
+        }
     }
 
     /// Per collection port, each member's input digest by episode id (the lock's
@@ -313,10 +397,10 @@ impl Scheduler<'_> {
     fn members(&self, g: &Gathered) -> Members {
         g.collections
             .iter()
-            .map(|(port, list)| {
-                let m = list
-                    .iter()
-                    .map(|r| (self.ep_id(r).to_string(), Hex(self.ep_digest(r))))
+            .map(|(port, c)| {
+                let m = self
+                    .coll_members(c)
+                    .map(|r| (self.ep_id(&r).to_string(), Hex(self.ep_digest(&r))))
                     .collect();
                 (port.clone(), m)
             })
@@ -331,13 +415,15 @@ impl Scheduler<'_> {
         &self,
         key: &Digest,
         tmp: &Path,
-        lists: Vec<(PathBuf, Vec<EpRef>)>,
+        lists: Vec<(PathBuf, Coll)>,
     ) -> Result<Vec<(PathBuf, PathBuf)>, String> {
         let mut out = Vec::new();
         for (file, list) in lists {
             let staged = self.store.staged_path(key);
-            let written =
-                hp_core::stage::write_members(&staged, list.iter().map(|r| self.episode_input(r)));
+            let written = hp_core::stage::write_members(
+                &staged,
+                self.coll_members(&list).map(|r| self.episode_input(&r)),
+            );
             if let Err(e) = written {
                 let msg = format!("writing {}: {e}", staged.display());
                 for s in out.iter().map(|(_, s)| s).chain([&staged]) {
@@ -364,7 +450,10 @@ impl Scheduler<'_> {
             inputs.insert(
                 port,
                 JobInput::Collection {
-                    count: list.len() as u64,
+                    count: match &list {
+                        Coll::Of { count, .. } => *count,
+                        Coll::Listed(l) => l.len() as u64,
+                    },
                     members: file.clone(),
                 },
             );

@@ -280,6 +280,32 @@ pub(super) fn task_name_str<'a>(plan: &'a Plan, task: &Task) -> &'a str {
     }
 }
 
+/// The tasks `task` reads from, sorted, each once.
+fn deps_of(plan: &Plan, base: &[usize], task: &Task, deps: &mut Vec<usize>) {
+    deps.clear();
+    let st = &plan.stages[task.stage()];
+    if let Some(i) = task.ep()
+        && let EpSrc::Stage { stage, index } = plan.ep_src(task.stage(), i)
+    {
+        deps.push(base[stage] + index);
+    }
+    for port in &st.inputs {
+        for src in &port.sources {
+            if let Src::Stage { stage, .. } = src {
+                match port.kind {
+                    PortKind::Artifact | PortKind::Artifacts => deps.push(base[*stage]),
+                    PortKind::Collection => {
+                        deps.extend((0..stage_len(plan, *stage)).map(|j| base[*stage] + j))
+                    }
+                    PortKind::Episode => {}
+                }
+            }
+        }
+    }
+    deps.sort_unstable();
+    deps.dedup();
+}
+
 impl Graph {
     pub fn build(plan: &Plan, selection: &[bool]) -> Result<Graph, String> {
         let mut base = vec![usize::MAX; plan.stages.len()];
@@ -319,55 +345,47 @@ impl Graph {
                 });
             }
         }
-        // (upstream, downstream) pairs, then grouped by upstream.
-        let mut edges: Vec<(usize, usize)> = Vec::with_capacity(tasks.len());
-        for (t, task) in tasks.iter_mut().enumerate() {
-            let (s, ep) = (task.stage(), task.ep());
-            let st = &plan.stages[s];
-            let mut deps = Vec::new();
-            if let Some(i) = ep
-                && let EpSrc::Stage { stage, index } = plan.ep_src(s, i)
-            {
-                deps.push(base[stage] + index);
-            }
-            for port in &st.inputs {
-                for src in &port.sources {
-                    if let Src::Stage { stage, .. } = src {
-                        match port.kind {
-                            PortKind::Artifact | PortKind::Artifacts => deps.push(base[*stage]),
-                            PortKind::Collection => {
-                                deps.extend((0..stage_len(plan, *stage)).map(|j| base[*stage] + j))
-                            }
-                            PortKind::Episode => {}
-                        }
-                    }
-                }
-            }
-            deps.sort_unstable();
-            deps.dedup();
+        // Dependents as compressed rows, in two passes over the tasks (count, then
+        // fill) rather than through a list of (upstream, downstream) pairs sorted by
+        // upstream: that list was 16 bytes an edge, 3.2 MB at 100k episodes, at the
+        // orchestrator's peak.
+        let mut count = vec![0u32; tasks.len() + 1];
+        let mut deps = Vec::new();
+        let mut edges = 0usize;
+        for task in tasks.iter_mut() {
+            deps_of(plan, &base, task, &mut deps);
             task.deps = u32::try_from(deps.len()).map_err(|_| {
                 format!(
                     "a task of `{}` reads from more than 2^32 - 1 tasks",
-                    st.name
+                    plan.stages[task.stage()].name
                 )
             })?;
-            edges.extend(deps.into_iter().map(|d| (d, t)));
-        }
-        // Stable by upstream: each task's dependents stay in the order they were found.
-        edges.sort_by_key(|&(d, _)| d);
-        if u32::try_from(edges.len()).is_err() {
-            return Err(format!("{} dependencies: more than 2^32 - 1", edges.len()));
-        }
-        let mut start = Vec::with_capacity(tasks.len() + 1);
-        let mut e = 0;
-        for t in 0..=tasks.len() {
-            while e < edges.len() && edges[e].0 < t {
-                e += 1;
+            edges += deps.len();
+            for &d in &deps {
+                count[d] += 1;
             }
-            // Both checked above to fit.
-            start.push(e as u32);
         }
-        let list = edges.into_iter().map(|(_, t)| t as u32).collect();
+        if u32::try_from(edges).is_err() {
+            return Err(format!("{edges} dependencies: more than 2^32 - 1"));
+        }
+        // `start[t]`: where task `t`'s dependents begin (both fit in `u32`: checked).
+        let mut start = Vec::with_capacity(tasks.len() + 1);
+        let mut at = 0u32;
+        for c in &count {
+            start.push(at);
+            at += c;
+        }
+        drop(count);
+        let mut fill: Vec<u32> = start.clone();
+        let mut list = vec![0u32; edges];
+        for (t, task) in tasks.iter().enumerate() {
+            deps_of(plan, &base, task, &mut deps);
+            for &d in &deps {
+                list[fill[d] as usize] = t as u32;
+                fill[d] += 1;
+            }
+        }
+        drop(fill);
         Ok(Graph {
             tasks,
             base,
