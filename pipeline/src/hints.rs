@@ -157,7 +157,7 @@ fn read_legacy(path: &Path) -> Option<Vec<Rec>> {
 /// A file to hash: its path, and its stamp if it was taken already (otherwise it is
 /// taken now).
 pub struct Query<'a> {
-    pub path: &'a Path,
+    pub path: std::borrow::Cow<'a, Path>,
     pub stamp: Option<Stamp>,
 }
 
@@ -190,7 +190,7 @@ impl Hints {
             (0..u32::try_from(n).map_err(|_| bad("more than 2^32 files"))?).collect();
         // (key, query), in key order: each path's queries together.
         let mut order: Vec<(Key, u32)> =
-            crate::par::map(&idx, 1024, |&i| (key_of(query(i as usize).path), i));
+            crate::par::map(&idx, 1024, |&i| (key_of(&query(i as usize).path), i));
         drop(idx);
         order.sort_unstable();
         let mut out: Vec<Option<Result<Digest, String>>> = (0..n).map(|_| None).collect();
@@ -206,7 +206,7 @@ impl Hints {
             let q = query(first as usize);
             let stamp = match q.stamp {
                 Some(s) => Ok(s),
-                None => fs::metadata(q.path).map(|m| Stamp::of(&m)),
+                None => fs::metadata(&q.path).map(|m| Stamp::of(&m)),
             };
             while cur.is_some_and(|r| r.key < key) {
                 cur = old.next();
@@ -233,9 +233,9 @@ impl Hints {
         let hashed = crate::par::map(&todo, 8, |(i, s, _)| {
             let p = query(*i as usize).path;
             if s.is_dir {
-                digest::hash_input_tree(p)
+                digest::hash_input_tree(&p)
             } else {
-                digest::hash_file_bytes(p).map(|(size, c)| digest::file_digest(size, &c))
+                digest::hash_file_bytes(&p).map(|(size, c)| digest::file_digest(size, &c))
             }
         });
         // The new hints (a record, or none where the file could not be read), in key
@@ -299,7 +299,7 @@ impl Hints {
                 put(&r, &mut w)?;
                 cur = old.next();
             }
-            w.into_inner().map_err(|e| e.into_error())?.sync_data()
+            w.flush()
         })();
         if let Err(e) = written {
             let _ = fs::remove_file(&tmp);
@@ -352,7 +352,7 @@ mod tests {
                 .digests(
                     ps.len(),
                     |i| Query {
-                        path: &ps[i],
+                        path: ps[i].as_path().into(),
                         // Half with a stamp taken, half taken by the call.
                         stamp: (i % 2 == 0).then(|| stamp(&ps[i])),
                     },
@@ -416,7 +416,7 @@ mod tests {
                 .digests(
                     1,
                     |_| Query {
-                        path: &paths[i],
+                        path: paths[i].as_path().into(),
                         stamp: Some(s),
                     },
                     false,
@@ -471,7 +471,7 @@ mod tests {
         fs::write(dir.join("hp/stat-cache.json"), json.to_string()).unwrap();
         let hints = Hints::new(&dir.join("hp"));
         let q = |_| Query {
-            path: &p,
+            path: p.as_path().into(),
             stamp: Some(s),
         };
         let got = hints.digests(1, q, true, true).unwrap();

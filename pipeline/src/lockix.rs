@@ -176,6 +176,34 @@ impl Windows {
     }
 }
 
+/// Reads at a place in the index file.
+trait Get {
+    fn get(&mut self, f: &File, end: u64, off: u64, len: usize) -> io::Result<&[u8]>;
+}
+
+impl Get for Window {
+    fn get(&mut self, f: &File, end: u64, off: u64, len: usize) -> io::Result<&[u8]> {
+        Window::get(self, f, end, off, len)
+    }
+}
+
+impl Get for Windows {
+    fn get(&mut self, f: &File, end: u64, off: u64, len: usize) -> io::Result<&[u8]> {
+        Windows::get(self, f, end, off, len)
+    }
+}
+
+/// The head of the entry at `at`: from the record's first bytes (a reduce's record holds
+/// every member after them: 4.4 MB at 100k episodes), or the whole record where those do
+/// not hold them.
+fn head_via(w: &mut impl Get, f: &File, end: u64, at: At) -> io::Result<Head> {
+    let first = at.len().min(4096);
+    if let Ok(h) = decode_head(w.get(f, end, at.off, first)?) {
+        return Ok(h);
+    }
+    decode_head(w.get(f, end, at.off, at.len())?)
+}
+
 /// Decodes fields from the front of a record.
 struct Dec<'a>(&'a [u8]);
 
@@ -449,12 +477,25 @@ impl LockIndex {
     /// or the whole record where those do not hold them.
     pub fn head(&self, at: At) -> io::Result<Head> {
         let file = self.file.as_ref().ok_or_else(|| bad("no entries"))?;
-        let mut w = self.win.borrow_mut();
-        let first = at.len().min(4096);
-        if let Ok(h) = decode_head(w.get(file, self.end, at.off, first)?) {
-            return Ok(h);
+        head_via(&mut *self.win.borrow_mut(), file, self.end, at)
+    }
+
+    /// Whether the entry at `at` is `rec`, byte for byte: compared a window at a time.
+    pub fn same_record(&self, at: At, rec: &[u8]) -> io::Result<bool> {
+        if at.len() != rec.len() {
+            return Ok(false);
         }
-        decode_head(w.get(file, self.end, at.off, at.len())?)
+        let file = self.file.as_ref().ok_or_else(|| bad("no entries"))?;
+        let mut w = self.win.borrow_mut();
+        let mut done = 0;
+        while done < rec.len() {
+            let n = (rec.len() - done).min(WINDOW);
+            if w.get(file, self.end, at.off + done as u64, n)? != &rec[done..done + n] {
+                return Ok(false);
+            }
+            done += n;
+        }
+        Ok(true)
     }
 
     /// The whole entry at `at`.
@@ -629,6 +670,13 @@ impl Entries<'_> {
         let file = self.ix.file.as_ref().ok_or_else(|| bad("no entries"))?;
         self.win.get(file, self.end, at.off, at.len())
     }
+
+    /// The key, status and outputs of the entry at `at`, as [`LockIndex::head`] reads
+    /// them: from the record's first bytes where they hold them.
+    pub fn head(&mut self, at: At) -> io::Result<Head> {
+        let file = self.ix.file.as_ref().ok_or_else(|| bad("no entries"))?;
+        head_via(&mut self.win, file, self.end, at)
+    }
 }
 
 /// Writes what it is given and hashes it.
@@ -733,6 +781,32 @@ impl Writer {
     /// An entry of the current stage: its name and its record's bytes (one encoded by
     /// [`encode_task`], or an old index's, copied).
     pub fn raw(&mut self, name: &str, rec: &[u8]) -> io::Result<()> {
+        self.begin(name, rec.len())?;
+        self.out.put(rec)
+    }
+
+    /// The entry at `at` of `from`, copied as it is, a window at a time (a reduce's
+    /// record, 4.4 MB at 100k members, is never held whole).
+    pub fn keep(&mut self, name: &str, from: &LockIndex, at: At) -> io::Result<()> {
+        let file = from.file.as_ref().ok_or_else(|| bad("no entries"))?;
+        if at.off.saturating_add(at.len() as u64) > from.end {
+            return Err(bad("an entry runs past the end"));
+        }
+        self.begin(name, at.len())?;
+        let mut buf = vec![0u8; at.len().min(WINDOW)];
+        let mut off = at.off;
+        let end = at.off + at.len() as u64;
+        while off < end {
+            let n = ((end - off) as usize).min(buf.len());
+            file.read_exact_at(&mut buf[..n], off)?;
+            self.out.put(&buf[..n])?;
+            off += n as u64;
+        }
+        Ok(())
+    }
+
+    /// An entry's name and length, checked; its record follows.
+    fn begin(&mut self, name: &str, len: usize) -> io::Result<()> {
         let st = self
             .stages
             .last_mut()
@@ -743,16 +817,15 @@ impl Writer {
                 st.name
             )));
         }
-        if rec.is_empty() {
+        if len == 0 {
             return Err(bad(format!("stage `{}`: entry `{name}` is empty", st.name)));
         }
         st.last = Some(name.to_string());
         st.tasks += 1;
         self.buf.clear();
         put_str(&mut self.buf, name)?;
-        put_len(&mut self.buf, rec.len())?;
-        self.out.put(&self.buf)?;
-        self.out.put(rec)
+        put_len(&mut self.buf, len)?;
+        self.out.put(&self.buf)
     }
 
     /// An entry of the current stage from a [`LockTask`].

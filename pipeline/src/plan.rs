@@ -15,17 +15,19 @@ use hp_core::{Labels, ParamType, PortKind, StageDescription, StageKind};
 use crate::manifest::{At, InputSpec, Manifest, ManifestError, SourceRef, toml_to_json};
 
 /// One raw episode of a manifest input. One is held per episode, so it is kept small
-/// (88 bytes; it was 152): what most episodes have none of is boxed apart.
+/// (32 bytes; it was 152, and an allocation each for its id and its path): its id and
+/// path are places in its input set's text ([`InputSet::id`], [`InputSet::path`]), its
+/// stamp is held by the set until hashing takes it, and what most episodes have none of
+/// is boxed apart.
 #[derive(Clone, Debug)]
 pub struct RawEpisode {
-    /// Shared with a merged map stage's list of episodes ([`Episodes::Merged`]).
-    pub id: Arc<str>,
-    pub path: Box<Path>,
+    id_at: u32,
+    id_len: u32,
+    path_at: u32,
+    path_len: u32,
     /// Shared by the episodes that have the same labels (most of an input's): at 100k
     /// episodes a copy each was ~15 MB of the orchestrator's heap.
     pub labels: Arc<LabelSet>,
-    /// What planning found at `path` (one `stat`, which hashing reuses).
-    pub stamp: Option<crate::store::Stamp>,
     more: Option<Box<More>>,
 }
 
@@ -58,11 +60,45 @@ impl RawEpisode {
     }
 }
 
-#[derive(Clone, Debug)]
+#[derive(Debug)]
 pub struct InputSet {
     pub name: String,
     pub schema: String,
+    /// In id order.
     pub episodes: Vec<RawEpisode>,
+    /// The episodes' ids, end to end.
+    ids: String,
+    /// The episodes' paths below `base`, end to end (the bytes of the OS's paths).
+    paths: Vec<u8>,
+    /// A glob's fixed folder; empty for listed paths (each held whole).
+    base: PathBuf,
+    /// Per episode, what planning found at its path (one `stat`, which hashing reuses);
+    /// taken by hashing ([`InputSet::take_stamps`]).
+    stamps: std::sync::Mutex<Vec<Option<crate::store::Stamp>>>,
+}
+
+impl InputSet {
+    /// Episode `j`'s id.
+    pub fn id(&self, j: usize) -> &str {
+        let e = &self.episodes[j];
+        &self.ids[e.id_at as usize..(e.id_at + e.id_len) as usize]
+    }
+
+    /// Episode `j`'s path.
+    pub fn path(&self, j: usize) -> PathBuf {
+        use std::os::unix::ffi::OsStrExt;
+        let e = &self.episodes[j];
+        let rel = &self.paths[e.path_at as usize..(e.path_at + e.path_len) as usize];
+        self.base.join(std::ffi::OsStr::from_bytes(rel))
+    }
+
+    /// The stamps planning took, per episode (once: empty after).
+    pub fn take_stamps(&self) -> Vec<Option<crate::store::Stamp>> {
+        self.stamps
+            .lock()
+            .map(|mut s| std::mem::take(&mut *s))
+            .unwrap_or_default()
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -94,16 +130,14 @@ pub enum Episodes {
     /// a list of ids and sources for each was 40 bytes an episode per stage (8 MB at 100k
     /// episodes through two map stages, and a real DAG has eight).
     Of(Origin),
-    /// Several sources merged: the ids sorted, and where each comes from.
-    Merged { ids: Vec<Arc<str>>, src: Vec<EpSrc> },
+    /// Several sources merged, in id order: where each comes from (its id is its
+    /// source's).
+    Merged(Vec<EpSrc>),
 }
 
 impl Default for Episodes {
     fn default() -> Self {
-        Episodes::Merged {
-            ids: Vec::new(),
-            src: Vec::new(),
-        }
+        Episodes::Merged(Vec::new())
     }
 }
 
@@ -459,18 +493,18 @@ impl Plan {
                     }
                     continue;
                 }
-                let mut members: Vec<(Arc<str>, EpSrc)> = Vec::new();
+                let mut members: Vec<(&str, EpSrc)> = Vec::new();
                 for src in &port.sources {
                     match src {
                         Src::Input(k) => {
-                            members.extend(inputs[*k].episodes.iter().enumerate().map(
-                                |(index, e)| (Arc::clone(&e.id), EpSrc::Raw { input: *k, index }),
-                            ))
+                            members.extend((0..inputs[*k].episodes.len()).map(|index| {
+                                (inputs[*k].id(index), EpSrc::Raw { input: *k, index })
+                            }))
                         }
                         Src::Stage { stage, .. } => {
                             members.extend((0..ep_len_of(&inputs, &stages, *stage)).map(|index| {
                                 (
-                                    Arc::clone(ep_id_of(&inputs, &stages, *stage, index)),
+                                    ep_id_of(&inputs, &stages, *stage, index),
                                     EpSrc::Stage {
                                         stage: *stage,
                                         index,
@@ -480,7 +514,7 @@ impl Plan {
                         }
                     }
                 }
-                members.sort_by(|a, b| a.0.cmp(&b.0));
+                members.sort_by(|a, b| a.0.cmp(b.0));
                 for w in members.windows(2) {
                     if w[0].0 == w[1].0 {
                         let span = decl.inputs[&port.name].0.clone();
@@ -496,10 +530,9 @@ impl Plan {
                     }
                 }
                 if port.kind == PortKind::Episode {
-                    // Exactly (`unzip` reserves the length): grown by doubling, the two
+                    // Exactly (`collect` reserves the length): grown by doubling, the
                     // lists of each map stage left ~2.5 MB unused at 100k episodes.
-                    let (ids, src) = members.into_iter().unzip();
-                    episodes = Episodes::Merged { ids, src };
+                    episodes = Episodes::Merged(members.into_iter().map(|(_, s)| s).collect());
                 }
             }
             let upstream = ports
@@ -556,7 +589,7 @@ impl Plan {
                 stage: *stage,
                 index: i,
             },
-            Episodes::Merged { src, .. } => src[i],
+            Episodes::Merged(src) => src[i],
         }
     }
 
@@ -616,24 +649,26 @@ fn ep_len_of(inputs: &[InputSet], stages: &[StagePlan], s: usize) -> usize {
         match &stages[s].episodes {
             Episodes::Of(Origin::Input(k)) => return inputs[*k].episodes.len(),
             Episodes::Of(Origin::Stage(u)) => s = *u,
-            Episodes::Merged { ids, .. } => return ids.len(),
+            Episodes::Merged(src) => return src.len(),
         }
     }
 }
 
 /// [`Plan::ep_id`], while the plan is being built.
-fn ep_id_of<'a>(
-    inputs: &'a [InputSet],
-    stages: &'a [StagePlan],
-    s: usize,
-    i: usize,
-) -> &'a Arc<str> {
-    let mut s = s;
+fn ep_id_of<'a>(inputs: &'a [InputSet], stages: &'a [StagePlan], s: usize, i: usize) -> &'a str {
+    let (mut s, mut i) = (s, i);
     loop {
-        match &stages[s].episodes {
-            Episodes::Of(Origin::Input(k)) => return &inputs[*k].episodes[i].id,
-            Episodes::Of(Origin::Stage(u)) => s = *u,
-            Episodes::Merged { ids, .. } => return &ids[i],
+        let src = match &stages[s].episodes {
+            Episodes::Of(Origin::Input(k)) => return inputs[*k].id(i),
+            Episodes::Of(Origin::Stage(u)) => EpSrc::Stage {
+                stage: *u,
+                index: i,
+            },
+            Episodes::Merged(src) => src[i],
+        };
+        match src {
+            EpSrc::Raw { input, index } => return inputs[input].id(index),
+            EpSrc::Stage { stage, index } => (s, i) = (stage, index),
         }
     }
 }
@@ -807,7 +842,10 @@ pub fn hash_path(path: &Path) -> std::io::Result<Digest> {
 fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
     let mut sets = Vec::new();
     for input in &manifest.inputs {
-        let mut found: Vec<(PathBuf, PathBuf)> = Vec::new(); // (path, base)
+        // The paths, and the folder their ids are relative to: the glob's fixed part, or
+        // each listed path's parent (not a copy per path: 3.2 MB at 100k episodes).
+        let mut found: Vec<PathBuf> = Vec::new();
+        let mut glob_base: Option<PathBuf> = None;
         match &input.spec {
             InputSpec::Glob(g) => {
                 let pattern = manifest.resolve(g, true)?;
@@ -827,8 +865,9 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
                 for p in paths {
                     let p =
                         p.map_err(|e| manifest.error(g.span.clone(), format!("reading {e}")))?;
-                    found.push((p, base.clone()));
+                    found.push(p);
                 }
+                glob_base = Some(base);
                 if found.is_empty() {
                     return Err(manifest.error(
                         g.span.clone(),
@@ -848,8 +887,7 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
                             format!("missing input path `{}` ({})", p.value, path.display()),
                         ));
                     }
-                    let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
-                    found.push((path, base));
+                    found.push(path);
                 }
             }
         }
@@ -871,17 +909,36 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
                 ));
             }
         }
-        let mut episodes = Vec::with_capacity(found.len());
+        // The set's ids and paths end to end (one allocation each rather than two per
+        // episode), and its base: paths are held below it.
+        let set_base = glob_base.clone().unwrap_or_default();
+        let mut ids = String::new();
+        let mut rel_paths: Vec<u8> = Vec::new();
+        let too_long = || {
+            manifest.error(
+                input.name.span.clone(),
+                format!(
+                    "input `{}`: its episodes' ids or paths are over 4 GiB together",
+                    input.name.value
+                ),
+            )
+        };
+        let mut episodes: Vec<(RawEpisode, Option<crate::store::Stamp>)> =
+            Vec::with_capacity(found.len());
         // Each distinct label set once, with its JSON.
         let mut shared: BTreeMap<String, Arc<LabelSet>> = BTreeMap::new();
         // One `stat` per file (hashing reuses it), on every core.
-        let stamps = crate::par::map(&found, 512, |(path, _)| {
+        let stamps = crate::par::map(&found, 512, |path| {
             std::fs::metadata(path)
                 .ok()
                 .map(|m| crate::store::Stamp::of(&m))
         });
-        for ((path, base), stamp) in found.into_iter().zip(stamps) {
-            let rel = path.strip_prefix(&base).unwrap_or(&path);
+        for (path, stamp) in found.into_iter().zip(stamps) {
+            let base = match &glob_base {
+                Some(b) => b.as_path(),
+                None => path.parent().unwrap_or(Path::new("")),
+            };
+            let rel = path.strip_prefix(base).unwrap_or(&path);
             let mut id = rel.to_string_lossy().replace('\\', "/");
             if stamp.is_some_and(|s| s.is_file)
                 && let Some(ext) = rel.extension()
@@ -928,34 +985,60 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
                     problem,
                 })
             });
-            episodes.push(RawEpisode {
-                id: id.into(),
-                path: path.into_boxed_path(),
+            // Below the set's base: a glob's results are below its fixed folder; a listed
+            // path is held whole (the base is empty).
+            let below = {
+                use std::os::unix::ffi::OsStrExt;
+                path.strip_prefix(&set_base)
+                    .unwrap_or(&path)
+                    .as_os_str()
+                    .as_bytes()
+            };
+            let at = |n: usize| u32::try_from(n).map_err(|_| too_long());
+            let e = RawEpisode {
+                id_at: at(ids.len())?,
+                id_len: at(id.len())?,
+                path_at: at(rel_paths.len())?,
+                path_len: at(below.len())?,
                 labels,
-                stamp,
                 more,
-            });
+            };
+            ids.push_str(&id);
+            rel_paths.extend_from_slice(below);
+            at(ids.len())?;
+            at(rel_paths.len())?;
+            episodes.push((e, stamp));
         }
-        episodes.sort_by(|a, b| a.id.cmp(&b.id));
-        for w in episodes.windows(2) {
-            if w[0].id == w[1].id {
+        let id_of = |e: &RawEpisode| &ids[e.id_at as usize..(e.id_at + e.id_len) as usize];
+        // The glob's order is mostly id order already; two equal ids are an error below.
+        if !episodes.is_sorted_by(|a, b| id_of(&a.0) <= id_of(&b.0)) {
+            episodes.sort_unstable_by(|a, b| id_of(&a.0).cmp(id_of(&b.0)));
+        }
+        let (episodes, stamps): (Vec<RawEpisode>, Vec<_>) = episodes.into_iter().unzip();
+        let set = InputSet {
+            name: input.name.value.clone(),
+            schema: input.schema.value.clone(),
+            episodes,
+            ids,
+            paths: rel_paths,
+            base: set_base,
+            stamps: std::sync::Mutex::new(stamps),
+        };
+        for j in 1..set.episodes.len() {
+            if set.id(j - 1) == set.id(j) {
                 return Err(manifest.error(
                     input.name.span.clone(),
                     format!(
                         "input `{}`: two files give the episode id `{}` ({} and {})",
                         input.name.value,
-                        w[0].id,
-                        w[0].path.display(),
-                        w[1].path.display()
+                        set.id(j),
+                        set.path(j - 1).display(),
+                        set.path(j).display()
                     ),
                 ));
             }
         }
-        sets.push(InputSet {
-            name: input.name.value.clone(),
-            schema: input.schema.value.clone(),
-            episodes,
-        });
+        sets.push(set);
     }
     Ok(sets)
 }

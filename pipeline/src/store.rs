@@ -29,7 +29,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use crate::hex::Hex;
-use crate::lockix::{LockIndex, LockStamp, decode_head};
+use crate::lockix::{LockIndex, LockStamp};
 use crate::ports::Ports;
 use hp_core::QuarantineItem;
 use hp_core::digest::{self, Digest};
@@ -388,7 +388,7 @@ impl Store {
             let mut view = ViewDigest::new();
             let mut entries = lock.entries(stage);
             while let Some((task, at)) = entries.next_entry().map_err(io)? {
-                let h = decode_head(entries.record(at).map_err(io)?).map_err(io)?;
+                let h = entries.head(at).map_err(io)?;
                 view.add(&task, h.status, &h.outputs);
             }
             let d = view.finish().to_hex();
@@ -490,7 +490,7 @@ impl Store {
         let base = Path::new("out").join(stage);
         let mut entries = lock.entries(stage);
         while let Some((task, at)) = entries.next_entry()? {
-            let t = decode_head(entries.record(at)?)?;
+            let t = entries.head(at)?;
             if t.status != TaskStatus::Ok {
                 continue;
             }

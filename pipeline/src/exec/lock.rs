@@ -5,7 +5,7 @@
 use anyhow::{Context, Result};
 
 use crate::hex::Hex;
-use crate::lockix::{At, Entries, LockIndex, Writer, decode_head, encode_task};
+use crate::lockix::{At, Entries, LockIndex, Writer, encode_task};
 use crate::plan::Plan;
 use crate::ports::Ports;
 use crate::store::{LockTask, StageDelta, TaskStatus, Touched, ViewDelta, ViewDigest};
@@ -95,7 +95,7 @@ pub(super) fn new_lock(
             };
             let prev_head = match &prev_t {
                 Some((k, at)) => {
-                    let h = decode_head(old_e.record(*at).map_err(rd)?).map_err(rd)?;
+                    let h = old.head(*at).map_err(rd)?;
                     old_view.add(k, h.status, &h.outputs);
                     Some(h)
                 }
@@ -145,7 +145,7 @@ pub(super) fn new_lock(
             };
             match (next, prev_t, prev_head) {
                 (Next::Keep, Some((k, at)), _) => {
-                    w.raw(&k, old_e.record(at).map_err(rd)?).map_err(io)?;
+                    w.keep(&k, old, at).map_err(io)?;
                 }
                 (Next::Keep | Next::Drop, None, _) => {}
                 (Next::Drop, Some((k, _)), h) => {
@@ -165,7 +165,7 @@ pub(super) fn new_lock(
                     rec.clear();
                     encode_task(&f, &mut rec).map_err(io)?;
                     changed |= match &prev_t {
-                        Some((_, at)) => old_e.record(*at).map_err(rd)? != rec.as_slice(),
+                        Some((_, at)) => !old.same_record(*at, &rec).map_err(rd)?,
                         None => true,
                     };
                     let was = h.as_ref().and_then(links);
@@ -222,7 +222,7 @@ fn gone(
     let Some((k, at)) = old.next_entry()? else {
         return Ok(());
     };
-    let h = decode_head(old.record(at)?)?;
+    let h = old.head(at)?;
     view.add(&k, h.status, &h.outputs);
     if let Some(l) = links(&h) {
         touched.push(Touched {

@@ -23,7 +23,7 @@ use anyhow::{Context, Result};
 
 use hp_core::digest::{Digest, KeyBuilder};
 
-use crate::lockix::{At, LockIndex, Writer, decode_head};
+use crate::lockix::{At, LockIndex, Writer};
 use crate::plan::Plan;
 use crate::store::{LockAhead, NewLock, REDUCE_TASK, StatCache, Store, TaskStatus, ViewDelta};
 
@@ -124,7 +124,9 @@ pub fn execute(
 ) -> Result<Outcome> {
     let started = Instant::now();
     let selection = plan.selection(&opts.targets).map_err(anyhow::Error::msg)?;
+    crate::hwm::hwm("planned");
     let raw = hash_raw_inputs(plan, store, opts)?;
+    crate::hwm::hwm("hashed");
     let mut stat_cache = StatCache::load(store);
     // The selected stages' binaries (provenance for the lock and `status`).
     let binaries: Vec<Option<Result<String, String>>> = plan
@@ -154,6 +156,7 @@ pub fn execute(
     let missing = store.missing_objects(listed_outputs(&old_lock.index)?);
     let mut graph = task::Graph::build(plan, &selection).map_err(anyhow::Error::msg)?;
     join_old(plan, &selection, &mut graph, &old_lock.index)?;
+    crate::hwm::hwm("graph");
 
     let mut sched = scheduler::Scheduler {
         plan,
@@ -182,6 +185,7 @@ pub fn execute(
         }
     }
     sched.run()?;
+    crate::hwm::hwm("ran");
     if opts.slurm.is_some() {
         // A killed run's jobs that this run did not reattach to (their tasks were not
         // reached, or are no longer in the plan).
@@ -231,10 +235,12 @@ pub fn execute(
     } else {
         (None, false, ViewDelta::default())
     };
-    // The process ends soon after: freeing every task's maps one by one took ~5 % of a
-    // no-op run at 10k episodes, and the OS takes the memory back at once.
-    std::mem::forget(tasks);
-    std::mem::forget(raw);
+    // Freed now, before `out/` is synced: most tasks hold nothing of their own (a lock
+    // hit's state is a tag), so this is one pass over them. (When each held its maps,
+    // freeing them took ~5 % of a no-op run at 10k episodes, and they were leaked.)
+    crate::hwm::hwm("new lock");
+    drop(tasks);
+    drop(raw);
     Ok(Outcome {
         report,
         stage_status,
@@ -279,7 +285,7 @@ fn join_old(
 fn listed_outputs(old: &LockIndex) -> Result<Vec<Digest>> {
     fn stage(e: &mut crate::lockix::Entries<'_>, out: &mut Vec<Digest>) -> std::io::Result<()> {
         while let Some((_, at)) = e.next_entry()? {
-            let h = decode_head(e.record(at)?)?;
+            let h = e.head(at)?;
             if h.status == TaskStatus::Ok {
                 out.extend(h.outputs.values().map(|d| d.0));
             }
@@ -297,20 +303,22 @@ fn listed_outputs(old: &LockIndex) -> Result<Vec<Digest>> {
 /// Hash every raw episode and its companions (with the hints' fast path): per input
 /// set, per episode, its digest, or why it cannot be read.
 fn hash_raw_inputs(plan: &Plan, store: &Store, opts: &Options) -> Result<RawDigests> {
-    // The files to hash, as (episode, slot): 0 is the episode's file, `c` its `c`-th
-    // companion. Episodes with a problem have none.
-    let eps: Vec<&crate::plan::RawEpisode> =
-        plan.inputs.iter().flat_map(|set| &set.episodes).collect();
-    let mut files: Vec<(u32, u32)> = Vec::with_capacity(eps.len());
-    for (g, e) in eps.iter().enumerate() {
-        if e.problem().is_some() {
-            continue;
-        }
-        let g = u32::try_from(g).context("more than 2^32 - 1 raw episodes")?;
-        for slot in 0..=e.companions().len() as u32 {
-            files.push((g, slot));
+    // The files to hash, as (input set, episode, slot): slot 0 is the episode's file,
+    // `c` its `c`-th companion. Episodes with a problem have none.
+    let mut files: Vec<(u32, u32, u32)> = Vec::new();
+    for (k, set) in plan.inputs.iter().enumerate() {
+        for (j, e) in set.episodes.iter().enumerate() {
+            if e.problem().is_some() {
+                continue;
+            }
+            let (k, j) = (u32::try_from(k)?, u32::try_from(j)?);
+            let n = u32::try_from(e.companions().len())?;
+            files.extend((0..=n).map(|slot| (k, j, slot)));
         }
     }
+    // Taken: held only until hashed (40 bytes an episode).
+    let stamps: Vec<Vec<Option<crate::store::Stamp>>> =
+        plan.inputs.iter().map(|set| set.take_stamps()).collect();
     let hints = crate::hints::Hints::new(&store.hp());
     let save = opts.mode == Mode::Run;
     if save {
@@ -321,19 +329,18 @@ fn hash_raw_inputs(plan: &Plan, store: &Store, opts: &Options) -> Result<RawDige
         .digests(
             files.len(),
             |i| {
-                let (g, slot) = files[i];
-                let e = eps[g as usize];
+                let (k, j, slot) = files[i];
+                let (set, j) = (&plan.inputs[k as usize], j as usize);
                 match slot {
                     0 => crate::hints::Query {
-                        path: &e.path,
-                        stamp: e.stamp,
+                        path: set.path(j).into(),
+                        stamp: stamps[k as usize].get(j).copied().flatten(),
                     },
                     c => crate::hints::Query {
-                        path: e
-                            .companions()
-                            .values()
-                            .nth(c as usize - 1)
-                            .map_or(&e.path, |p| p),
+                        path: match set.episodes[j].companions().values().nth(c as usize - 1) {
+                            Some(p) => p.as_path().into(),
+                            None => set.path(j).into(),
+                        },
                         stamp: None,
                     },
                 }
@@ -342,11 +349,12 @@ fn hash_raw_inputs(plan: &Plan, store: &Store, opts: &Options) -> Result<RawDige
             save,
         )
         .with_context(|| format!("the raw files' hints in {}", store.hp().display()))?;
+    drop(stamps);
     let mut raw: RawDigests = Vec::with_capacity(plan.inputs.len());
-    let mut next = files.iter().zip(&digests).peekable();
+    let mut next = digests.iter();
     for set in &plan.inputs {
         let mut v = Vec::with_capacity(set.episodes.len());
-        for e in &set.episodes {
+        for (j, e) in set.episodes.iter().enumerate() {
             if let Some(p) = e.problem() {
                 v.push(Err(p.to_string()));
                 continue;
@@ -356,7 +364,7 @@ fn hash_raw_inputs(plan: &Plan, store: &Store, opts: &Options) -> Result<RawDige
             let mut failed: Option<&String> = None;
             let mut roles = e.companions().keys();
             for slot in 0..=e.companions().len() {
-                let Some((_, d)) = next.next() else {
+                let Some(d) = next.next() else {
                     anyhow::bail!("internal: a raw file was not hashed");
                 };
                 match d {
@@ -376,7 +384,7 @@ fn hash_raw_inputs(plan: &Plan, store: &Store, opts: &Options) -> Result<RawDige
             }
             v.push(match failed {
                 None => Ok(k.finish()),
-                Some(err) => Err(format!("cannot read {}: {err}", e.path.display())),
+                Some(err) => Err(format!("cannot read {}: {err}", set.path(j).display())),
             });
         }
         raw.push(v);

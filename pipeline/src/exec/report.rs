@@ -121,14 +121,14 @@ impl Scheduler<'_> {
         let mut failures = Vec::new();
         // Raw inputs set aside before any stage ran.
         for (k, set) in self.plan.inputs.iter().enumerate() {
-            for (j, e) in set.episodes.iter().enumerate() {
+            for j in 0..set.episodes.len() {
                 if let Err(reason) = &self.raw[k][j] {
                     quarantined.push(QuarantineEntry {
                         stage: format!("inputs.{}", set.name),
-                        episode: Some(e.id.to_string()),
+                        episode: Some(set.id(j).to_string()),
                         item: QuarantineItem {
-                            item: e.id.to_string(),
-                            file: Some(e.path.display().to_string()),
+                            item: set.id(j).to_string(),
+                            file: Some(set.path(j).display().to_string()),
                             frame: None,
                             reason: reason.clone(),
                         },

@@ -405,7 +405,7 @@ impl Scheduler<'_> {
     /// The episode's id.
     pub(super) fn ep_id(&self, r: &EpRef) -> &str {
         match r.src {
-            EpSrc::Raw { input, index } => &self.plan.inputs[input].episodes[index].id,
+            EpSrc::Raw { input, index } => self.plan.inputs[input].id(index),
             EpSrc::Stage { stage, index } => self.plan.ep_id(stage, index),
         }
     }
@@ -424,7 +424,10 @@ impl Scheduler<'_> {
     pub(super) fn episode_input(&self, r: &EpRef) -> EpisodeInput {
         let raw = self.raw_episode(r.src);
         let (path, companions) = match r.src {
-            EpSrc::Raw { .. } => (raw.path.to_path_buf(), raw.companions().clone()),
+            EpSrc::Raw { input, index } => (
+                self.plan.inputs[input].path(index),
+                raw.companions().clone(),
+            ),
             EpSrc::Stage { .. } => (self.store.object_path(&r.content), BTreeMap::new()),
         };
         EpisodeInput {

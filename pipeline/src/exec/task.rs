@@ -402,6 +402,8 @@ mod tests {
     #[test]
     fn a_task_stays_small() {
         assert_eq!(std::mem::size_of::<Option<crate::lockix::At>>(), 16);
+        // And a raw episode per episode.
+        assert!(std::mem::size_of::<crate::plan::RawEpisode>() <= 32);
         assert!(
             std::mem::size_of::<Task>() <= 56,
             "{}",
