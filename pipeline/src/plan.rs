@@ -840,11 +840,28 @@ pub fn hash_path(path: &Path) -> std::io::Result<Digest> {
 }
 
 fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
+    use std::os::unix::ffi::OsStrExt;
     let mut sets = Vec::new();
     for input in &manifest.inputs {
-        // The paths, and the folder their ids are relative to: the glob's fixed part, or
-        // each listed path's parent (not a copy per path: 3.2 MB at 100k episodes).
-        let mut found: Vec<PathBuf> = Vec::new();
+        // The paths, end to end, below the set's base: a glob's fixed folder, or nothing
+        // (a listed path is held whole). Each path is moved there as the glob gives it:
+        // a list of them (a `PathBuf` each) was the planner's peak at 100k episodes.
+        let mut rel_paths: Vec<u8> = Vec::new();
+        let mut ends: Vec<u32> = Vec::new();
+        let too_long = || {
+            manifest.error(
+                input.name.span.clone(),
+                format!(
+                    "input `{}`: its episodes' ids or paths are over 4 GiB together",
+                    input.name.value
+                ),
+            )
+        };
+        let mut put = |below: &Path| -> Result<(), ManifestError> {
+            rel_paths.extend_from_slice(below.as_os_str().as_bytes());
+            ends.push(u32::try_from(rel_paths.len()).map_err(|_| too_long())?);
+            Ok(())
+        };
         let mut glob_base: Option<PathBuf> = None;
         match &input.spec {
             InputSpec::Glob(g) => {
@@ -865,10 +882,20 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
                 for p in paths {
                     let p =
                         p.map_err(|e| manifest.error(g.span.clone(), format!("reading {e}")))?;
-                    found.push(p);
+                    let below = p.strip_prefix(&base).map_err(|_| {
+                        manifest.error(
+                            g.span.clone(),
+                            format!(
+                                "internal: the glob gave {}, outside {}",
+                                p.display(),
+                                base.display()
+                            ),
+                        )
+                    })?;
+                    put(below)?;
                 }
                 glob_base = Some(base);
-                if found.is_empty() {
+                if ends.is_empty() {
                     return Err(manifest.error(
                         g.span.clone(),
                         format!(
@@ -887,10 +914,20 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
                             format!("missing input path `{}` ({})", p.value, path.display()),
                         ));
                     }
-                    found.push(path);
+                    put(&path)?;
                 }
             }
         }
+        let set_base = glob_base.clone().unwrap_or_default();
+        let n = ends.len();
+        let span_of = |i: usize| {
+            let start = if i == 0 { 0 } else { ends[i - 1] as usize };
+            (start, ends[i] as usize)
+        };
+        let path_of = |i: usize| {
+            let (a, b) = span_of(i);
+            set_base.join(std::ffi::OsStr::from_bytes(&rel_paths[a..b]))
+        };
         // A companion is a file beside its episode: no pattern may climb out of the
         // episode's folder (`../..`) or name an absolute path.
         for (role, pat) in &input.with {
@@ -909,31 +946,20 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
                 ));
             }
         }
-        // The set's ids and paths end to end (one allocation each rather than two per
-        // episode), and its base: paths are held below it.
-        let set_base = glob_base.clone().unwrap_or_default();
-        let mut ids = String::new();
-        let mut rel_paths: Vec<u8> = Vec::new();
-        let too_long = || {
-            manifest.error(
-                input.name.span.clone(),
-                format!(
-                    "input `{}`: its episodes' ids or paths are over 4 GiB together",
-                    input.name.value
-                ),
-            )
-        };
-        let mut episodes: Vec<(RawEpisode, Option<crate::store::Stamp>)> =
-            Vec::with_capacity(found.len());
-        // Each distinct label set once, with its JSON.
-        let mut shared: BTreeMap<String, Arc<LabelSet>> = BTreeMap::new();
         // One `stat` per file (hashing reuses it), on every core.
-        let stamps = crate::par::map(&found, 512, |path| {
-            std::fs::metadata(path)
+        let idx: Vec<u32> = (0..u32::try_from(n).map_err(|_| too_long())?).collect();
+        let mut stamps = crate::par::map(&idx, 512, |&i| {
+            std::fs::metadata(path_of(i as usize))
                 .ok()
                 .map(|m| crate::store::Stamp::of(&m))
         });
-        for (path, stamp) in found.into_iter().zip(stamps) {
+        drop(idx);
+        let mut ids = String::new();
+        let mut episodes: Vec<RawEpisode> = Vec::with_capacity(n);
+        // Each distinct label set once, with its JSON.
+        let mut shared: BTreeMap<String, Arc<LabelSet>> = BTreeMap::new();
+        for (i, stamp) in stamps.iter().enumerate() {
+            let path = path_of(i);
             let base = match &glob_base {
                 Some(b) => b.as_path(),
                 None => path.parent().unwrap_or(Path::new("")),
@@ -949,7 +975,7 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
                 .file_stem()
                 .map(|s| s.to_string_lossy().to_string())
                 .unwrap_or_default();
-            let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+            let dir = path.parent().unwrap_or(Path::new(""));
             let mut companions = BTreeMap::new();
             let mut problem = None;
             for (role, pat) in &input.with {
@@ -985,36 +1011,31 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
                     problem,
                 })
             });
-            // Below the set's base: a glob's results are below its fixed folder; a listed
-            // path is held whole (the base is empty).
-            let below = {
-                use std::os::unix::ffi::OsStrExt;
-                path.strip_prefix(&set_base)
-                    .unwrap_or(&path)
-                    .as_os_str()
-                    .as_bytes()
-            };
             let at = |n: usize| u32::try_from(n).map_err(|_| too_long());
-            let e = RawEpisode {
+            let (pa, pb) = span_of(i);
+            episodes.push(RawEpisode {
                 id_at: at(ids.len())?,
                 id_len: at(id.len())?,
-                path_at: at(rel_paths.len())?,
-                path_len: at(below.len())?,
+                path_at: at(pa)?,
+                path_len: at(pb - pa)?,
                 labels,
                 more,
-            };
+            });
             ids.push_str(&id);
-            rel_paths.extend_from_slice(below);
             at(ids.len())?;
-            at(rel_paths.len())?;
-            episodes.push((e, stamp));
         }
+        drop(ends);
+        ids.shrink_to_fit();
+        rel_paths.shrink_to_fit();
         let id_of = |e: &RawEpisode| &ids[e.id_at as usize..(e.id_at + e.id_len) as usize];
-        // The glob's order is mostly id order already; two equal ids are an error below.
-        if !episodes.is_sorted_by(|a, b| id_of(&a.0) <= id_of(&b.0)) {
-            episodes.sort_unstable_by(|a, b| id_of(&a.0).cmp(id_of(&b.0)));
+        // The glob's order is mostly id order already (then nothing moves); two equal ids
+        // are an error below.
+        if !episodes.is_sorted_by(|a, b| id_of(a) <= id_of(b)) {
+            let mut order: Vec<usize> = (0..n).collect();
+            order.sort_unstable_by(|&a, &b| id_of(&episodes[a]).cmp(id_of(&episodes[b])));
+            episodes = order.iter().map(|&i| episodes[i].clone()).collect();
+            stamps = order.iter().map(|&i| stamps[i]).collect();
         }
-        let (episodes, stamps): (Vec<RawEpisode>, Vec<_>) = episodes.into_iter().unzip();
         let set = InputSet {
             name: input.name.value.clone(),
             schema: input.schema.value.clone(),
