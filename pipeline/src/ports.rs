@@ -71,6 +71,12 @@ impl<V> Ports<V> {
         self.0.len()
     }
 
+    /// No room past its pairs: one held per task that ran, whose first insert made room
+    /// for four (224 bytes for one pair of a digest; 9 MB at 20k episodes).
+    pub fn shrink_to_fit(&mut self) {
+        self.0.shrink_to_fit();
+    }
+
     /// From pairs in any order; of equal names the last wins (as inserting them one by
     /// one would). Pairs already in order (a lock file's, a walk's) are taken as they
     /// are: no copy, no insertion in the middle.

@@ -133,6 +133,7 @@ impl Scheduler<'_> {
                 let extra = self.tasks[t].extra();
                 extra.key = Some(key);
                 extra.members = members;
+                g.digests.shrink_to_fit();
                 extra.inputs = g.digests;
             }
             return Ok(None);
@@ -141,6 +142,7 @@ impl Scheduler<'_> {
         let extra = self.tasks[t].extra();
         extra.key = Some(key);
         extra.members = members;
+        g.digests.shrink_to_fit();
         extra.inputs = std::mem::take(&mut g.digests);
         if self.opts.mode != Mode::Run {
             let reason = if self.opts.force {
