@@ -77,8 +77,12 @@ pub(super) fn new_lock(
         let mut old_view = ViewDigest::new();
         let mut touched: Vec<Touched> = Vec::new();
         let mut last: Option<&str> = None;
-        for task in &mut tasks[base[s]..base[s] + stage_len(plan, s)] {
-            let name = task_name_str(plan, task);
+        let map = st.kind() == hp_core::StageKind::Map;
+        for (i, task) in tasks[base[s]..base[s] + stage_len(plan, s)]
+            .iter_mut()
+            .enumerate()
+        {
+            let name = task_name_str(plan, s, map.then_some(i));
             if last.is_some_and(|l| l >= name) {
                 anyhow::bail!("internal: the tasks of `{}` are not in name order", st.name);
             }

@@ -166,6 +166,7 @@ pub fn execute(
         missing: &missing,
         raw: &raw,
         base: &graph.base,
+        layout: &graph.layout,
         tasks: graph.tasks,
         dependents: &graph.dependents,
         ran: (0..plan.stages.len()).map(|_| Default::default()).collect(),

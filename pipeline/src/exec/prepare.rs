@@ -65,12 +65,12 @@ impl Scheduler<'_> {
     /// Decide what to do with a ready task: resolve it now (cache hit, skip, status) or
     /// hand back a work item to execute.
     pub(super) fn prepare(&mut self, t: usize) -> Result<Option<WorkItem>> {
-        let s = self.tasks[t].stage();
-        let ep = self.tasks[t].ep();
+        let s = self.stage_of(t);
+        let ep = self.ep_of(t);
         let st = &self.plan.stages[s];
         // Borrowed from the plan (not from `self`): no allocation per task.
         let plan = self.plan;
-        let name = task_name_str(plan, &self.tasks[t]);
+        let name = task_name_str(plan, s, ep);
 
         let mut key = KeyBuilder::new("hp-task-key/1");
         key.str(&st.desc.name)
@@ -557,8 +557,7 @@ impl Scheduler<'_> {
     }
 
     fn job(&self, t: usize, key: &Digest, inputs: BTreeMap<String, JobInput>, tmp: &Path) -> Job {
-        let task = &self.tasks[t];
-        let st = &self.plan.stages[task.stage()];
+        let st = &self.plan.stages[self.stage_of(t)];
         Job {
             schema: hp_core::schema::JOB.to_string(),
             stage: st.desc.name.clone(),
@@ -566,9 +565,9 @@ impl Scheduler<'_> {
             instance: st.name.clone(),
             kind: st.kind(),
             key: key.to_hex(),
-            episode: task
-                .ep()
-                .map(|i| self.plan.ep_id(task.stage(), i).to_string()),
+            episode: self
+                .ep_of(t)
+                .map(|i| self.plan.ep_id(self.stage_of(t), i).to_string()),
             params: st.params.clone(),
             inputs: inputs
                 .into_iter()
@@ -638,7 +637,7 @@ impl Scheduler<'_> {
 
     /// A cache hit: the lock file's entry for this task (`true`), then the run cache.
     fn lookup(&self, t: usize, key: &Digest) -> Result<Option<(St, bool)>> {
-        let s = self.tasks[t].stage();
+        let s = self.stage_of(t);
         let prev = match self.tasks[t].old {
             Some(at) => Some(self.old_lock.head(at).map_err(|e| {
                 anyhow::anyhow!(

@@ -147,9 +147,9 @@ impl Scheduler<'_> {
             for t in self.base[s]..self.base[s] + n {
                 let task = &self.tasks[t];
                 warnings.extend(task.warnings().iter().cloned());
-                let episode = task
-                    .ep()
-                    .map(|i| self.plan.ep_id(task.stage(), i).to_string());
+                let episode = self
+                    .ep_of(t)
+                    .map(|i| self.plan.ep_id(self.stage_of(t), i).to_string());
                 match &task.st {
                     St::Done(d) => {
                         for item in &d.set_aside {

@@ -31,6 +31,7 @@ pub(super) struct Scheduler<'a> {
     pub missing: &'a std::collections::BTreeSet<hp_core::digest::Digest>,
     pub raw: &'a RawDigests,
     pub base: &'a [usize],
+    pub layout: &'a super::task::Layout,
     pub tasks: Vec<Task>,
     pub dependents: &'a Dependents,
     /// Per stage, what its processes took and counted.
@@ -117,7 +118,7 @@ impl Scheduler<'_> {
         let total = self.tasks.len();
         let mut ready = Ready::new(self.plan);
         for t in (0..total).filter(|&t| self.tasks[t].deps == 0) {
-            ready.push(t, self.tasks[t].stage());
+            ready.push(t, self.stage_of(t));
         }
         let jobs = self.opts.jobs.max(1);
         let cores = super::cores();
@@ -237,7 +238,8 @@ impl Scheduler<'_> {
                 for r in results {
                     in_flight -= 1;
                     let t = r.task;
-                    let ran = &mut self.ran[self.tasks[t].stage()];
+                    let s = self.stage_of(t);
+                    let ran = &mut self.ran[s];
                     ran.duration = ran.duration.saturating_add(r.duration);
                     match r.result {
                         Ok(ex) => {
@@ -249,7 +251,7 @@ impl Scheduler<'_> {
                                 self.tasks[t].extra().warnings =
                                     ex.report.warnings.into_boxed_slice();
                             }
-                            let ports = &self.plan.stages[self.tasks[t].stage()].desc.outputs;
+                            let ports = &self.plan.stages[self.stage_of(t)].desc.outputs;
                             let outs = Outs::from_named(
                                 ports,
                                 ex.outputs.iter().map(|(p, d)| (p.as_str(), *d)),
@@ -295,9 +297,9 @@ impl Scheduler<'_> {
             .enumerate()
             .max_by_key(|(_, (r, _))| *r)?;
         let task = pending.items[best].1.task;
-        let s = self.tasks[task].stage();
+        let s = self.stage_of(task);
         let batch = self.batch_of(self.plan.stages[s].batch).max(1) as usize;
-        if self.tasks[task].ep().is_none() || batch <= 1 {
+        if self.ep_of(task).is_none() || batch <= 1 {
             return Some(vec![pending.items.swap_remove(best).1]);
         }
         // This stage's prepared map tasks, best first.
@@ -305,9 +307,7 @@ impl Scheduler<'_> {
             .items
             .iter()
             .enumerate()
-            .filter(|(_, (_, it))| {
-                self.tasks[it.task].stage() == s && self.tasks[it.task].ep().is_some()
-            })
+            .filter(|(_, (_, it))| self.stage_of(it.task) == s && self.ep_of(it.task).is_some())
             .map(|(i, (r, _))| (*r, i))
             .collect();
         mine.sort_by_key(|&(r, _)| Reverse(r));
@@ -337,11 +337,20 @@ impl Scheduler<'_> {
         }
     }
 
+    /// The stage of task `t`.
+    pub(super) fn stage_of(&self, t: usize) -> usize {
+        self.layout.stage(t)
+    }
+
+    /// The episode of task `t` in its stage (map tasks).
+    pub(super) fn ep_of(&self, t: usize) -> Option<usize> {
+        self.layout.ep(t)
+    }
+
     pub(super) fn describe_task(&self, t: usize) -> String {
-        let task = &self.tasks[t];
-        let st = &self.plan.stages[task.stage()];
-        match task.ep() {
-            Some(i) => format!("{}/{}", st.name, self.plan.ep_id(task.stage(), i)),
+        let st = &self.plan.stages[self.stage_of(t)];
+        match self.ep_of(t) {
+            Some(i) => format!("{}/{}", st.name, self.plan.ep_id(self.stage_of(t), i)),
             None => st.name.clone(),
         }
     }
@@ -355,7 +364,7 @@ impl Scheduler<'_> {
         progress: &Progress,
     ) {
         *resolved += 1;
-        let s = self.tasks[t].stage();
+        let s = self.stage_of(t);
         stage_done[s] += 1;
         let n = stage_len(self.plan, s);
         progress.tick(*resolved);
@@ -381,7 +390,7 @@ impl Scheduler<'_> {
         for d in self.dependents.of(t) {
             self.tasks[d].deps -= 1;
             if self.tasks[d].deps == 0 {
-                ready.push(d, self.tasks[d].stage());
+                ready.push(d, self.stage_of(d));
             }
         }
     }
@@ -475,7 +484,7 @@ impl Scheduler<'_> {
     /// `None` for a task that is not done, or has no such output.
     pub(super) fn output(&self, t: usize, port: &str) -> Result<Option<Digest>, String> {
         let task = &self.tasks[t];
-        let st = &self.plan.stages[task.stage()];
+        let st = &self.plan.stages[self.stage_of(t)];
         match (&task.st, task.old) {
             (St::Done(d), _) => Ok(d.outputs.get(&st.desc.outputs, port)),
             (St::Hit, Some(at)) => match self.old_lock.head(at) {

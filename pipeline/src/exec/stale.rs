@@ -17,7 +17,7 @@ impl Scheduler<'_> {
         key: Option<&Digest>,
         upstream: Option<&str>,
     ) -> String {
-        let st = &self.plan.stages[self.tasks[t].stage()];
+        let st = &self.plan.stages[self.stage_of(t)];
         let Some(prev) = self.old_lock.stages.get(&st.name) else {
             return "never built".into();
         };

@@ -97,13 +97,11 @@ impl St {
 }
 
 /// One is held for every episode of every stage, so it is kept small (a test holds it
-/// to 56 bytes, its place in the old lock included; it was 192, and a map of outputs
-/// beside it): indices as `u32`, its state one word ([`St`]), and what only a task that
-/// missed the old lock has (its key among them), boxed apart ([`Extra`]).
+/// to 48 bytes, its place in the old lock included; it was 192, and a map of outputs
+/// beside it): its stage and episode are where it is in the list ([`Layout`]), its state
+/// is one word ([`St`]), and what only a task that missed the old lock has (its key
+/// among them) is boxed apart ([`Extra`]).
 pub(super) struct Task {
-    stage: u32,
-    /// The episode's index in its stage; [`NO_EPISODE`] for a reduce task.
-    ep: u32,
     /// Unresolved tasks this one reads from.
     pub deps: u32,
     /// Set once its dependents ([`Graph::dependents`]) have been told it is resolved.
@@ -117,8 +115,6 @@ pub(super) struct Task {
     /// The place of its entry of the same name in the old lock, if it has one.
     pub old: Option<At>,
 }
-
-const NO_EPISODE: u32 = u32::MAX;
 
 /// A task's key, inputs, members and warnings: for the new lock's entry and the report,
 /// held only by tasks that were not served from their old lock entry (whose key is the
@@ -134,15 +130,6 @@ pub(super) struct Extra {
 }
 
 impl Task {
-    pub fn stage(&self) -> usize {
-        self.stage as usize
-    }
-
-    /// The episode's index in its stage (map tasks).
-    pub fn ep(&self) -> Option<usize> {
-        (self.ep != NO_EPISODE).then_some(self.ep as usize)
-    }
-
     pub fn extra(&mut self) -> &mut Extra {
         self.extra.get_or_insert_default()
     }
@@ -245,6 +232,7 @@ pub(super) struct Graph {
     pub tasks: Vec<Task>,
     /// Per stage, the index of its first task (`usize::MAX` when not selected).
     pub base: Vec<usize>,
+    pub layout: Layout,
     pub dependents: Dependents,
 }
 
@@ -272,20 +260,43 @@ pub(super) fn stage_len(plan: &Plan, s: usize) -> usize {
     }
 }
 
-/// The task's name in the lock file: its episode, or the reduce marker.
-pub(super) fn task_name_str<'a>(plan: &'a Plan, task: &Task) -> &'a str {
-    match task.ep() {
-        Some(i) => plan.ep_id(task.stage(), i),
+/// The name in the lock file of stage `s`'s task `ep`: its episode, or the reduce
+/// marker.
+pub(super) fn task_name_str(plan: &Plan, s: usize, ep: Option<usize>) -> &str {
+    match ep {
+        Some(i) => plan.ep_id(s, i),
         None => REDUCE_TASK,
     }
 }
 
-/// The tasks `task` reads from, sorted, each once.
-fn deps_of(plan: &Plan, base: &[usize], task: &Task, deps: &mut Vec<usize>) {
+/// Where each selected stage's tasks begin in the list, so that a task needs to hold
+/// neither its stage nor its episode.
+pub(super) struct Layout {
+    /// (first task, stage, whether a map stage), in task order.
+    starts: Vec<(usize, usize, bool)>,
+}
+
+impl Layout {
+    /// The stage of task `t`.
+    pub fn stage(&self, t: usize) -> usize {
+        let i = self.starts.partition_point(|&(first, _, _)| first <= t);
+        self.starts[i.saturating_sub(1)].1
+    }
+
+    /// The episode of task `t` in its stage (map tasks).
+    pub fn ep(&self, t: usize) -> Option<usize> {
+        let i = self.starts.partition_point(|&(first, _, _)| first <= t);
+        let (first, _, map) = self.starts[i.saturating_sub(1)];
+        map.then_some(t - first)
+    }
+}
+
+/// The tasks stage `s`'s task `ep` reads from, sorted, each once.
+fn deps_of(plan: &Plan, base: &[usize], s: usize, ep: Option<usize>, deps: &mut Vec<usize>) {
     deps.clear();
-    let st = &plan.stages[task.stage()];
-    if let Some(i) = task.ep()
-        && let EpSrc::Stage { stage, index } = plan.ep_src(task.stage(), i)
+    let st = &plan.stages[s];
+    if let Some(i) = ep
+        && let EpSrc::Stage { stage, index } = plan.ep_src(s, i)
     {
         deps.push(base[stage] + index);
     }
@@ -317,25 +328,16 @@ impl Graph {
             return Err(format!("{total} tasks: more than 2^32 - 1"));
         }
         let mut tasks: Vec<Task> = Vec::with_capacity(total);
+        let mut starts = Vec::new();
         for (s, st) in plan.stages.iter().enumerate() {
             if !selection[s] {
                 continue;
             }
             base[s] = tasks.len();
+            starts.push((tasks.len(), s, st.kind() == StageKind::Map));
             let n = stage_len(plan, s);
-            let too_many = || format!("stage `{}`: more than 2^32 - 1 episodes", st.name);
-            let stage = u32::try_from(s).map_err(|_| too_many())?;
-            if u32::try_from(n).is_err() {
-                return Err(too_many());
-            }
-            for i in 0..n as u32 {
+            for _ in 0..n {
                 tasks.push(Task {
-                    stage,
-                    ep: if st.kind() == StageKind::Map {
-                        i
-                    } else {
-                        NO_EPISODE
-                    },
                     deps: 0,
                     released: false,
                     lock_hit: false,
@@ -352,12 +354,14 @@ impl Graph {
         let mut count = vec![0u32; tasks.len() + 1];
         let mut deps = Vec::new();
         let mut edges = 0usize;
-        for task in tasks.iter_mut() {
-            deps_of(plan, &base, task, &mut deps);
+        let layout = Layout { starts };
+        for (t, task) in tasks.iter_mut().enumerate() {
+            let s = layout.stage(t);
+            deps_of(plan, &base, s, layout.ep(t), &mut deps);
             task.deps = u32::try_from(deps.len()).map_err(|_| {
                 format!(
                     "a task of `{}` reads from more than 2^32 - 1 tasks",
-                    plan.stages[task.stage()].name
+                    plan.stages[s].name
                 )
             })?;
             edges += deps.len();
@@ -378,8 +382,8 @@ impl Graph {
         drop(count);
         let mut fill: Vec<u32> = start.clone();
         let mut list = vec![0u32; edges];
-        for (t, task) in tasks.iter().enumerate() {
-            deps_of(plan, &base, task, &mut deps);
+        for t in 0..tasks.len() {
+            deps_of(plan, &base, layout.stage(t), layout.ep(t), &mut deps);
             for &d in &deps {
                 list[fill[d] as usize] = t as u32;
                 fill[d] += 1;
@@ -389,6 +393,7 @@ impl Graph {
         Ok(Graph {
             tasks,
             base,
+            layout,
             dependents: Dependents { start, list },
         })
     }
@@ -405,7 +410,7 @@ mod tests {
         // And a raw episode per episode.
         assert!(std::mem::size_of::<crate::plan::RawEpisode>() <= 32);
         assert!(
-            std::mem::size_of::<Task>() <= 56,
+            std::mem::size_of::<Task>() <= 48,
             "{}",
             std::mem::size_of::<Task>()
         );
