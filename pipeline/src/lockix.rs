@@ -785,9 +785,16 @@ impl Writer {
         self.out.put(rec)
     }
 
-    /// The entry at `at` of `from`, copied as it is, a window at a time (a reduce's
-    /// record, 4.4 MB at 100k members, is never held whole).
-    pub fn keep(&mut self, name: &str, from: &LockIndex, at: At) -> io::Result<()> {
+    /// The entry at `at` of the stage `from` walks, copied as it is: through its window,
+    /// or a window at a time where it is bigger than one (a reduce's record, 4.4 MB at
+    /// 100k members, is never held whole).
+    pub fn keep(&mut self, name: &str, from: &mut Entries<'_>, at: At) -> io::Result<()> {
+        if at.len() <= WINDOW {
+            let rec = from.record(at)?;
+            self.begin(name, rec.len())?;
+            return self.out.put(rec);
+        }
+        let from = from.ix;
         let file = from.file.as_ref().ok_or_else(|| bad("no entries"))?;
         if at.off.saturating_add(at.len() as u64) > from.end {
             return Err(bad("an entry runs past the end"));

@@ -7,7 +7,6 @@
 mod exec;
 mod hex;
 mod hints;
-mod hwm;
 mod lockix;
 mod par;
 mod plan;
@@ -367,7 +366,6 @@ fn real_main(cli: Cli) -> Result<u8> {
             // Unchanged (a no-op run): not written, unless the file is gone.
             let lock = store.commit_lock(new, outcome.lock_changed)?;
             store.sync_view(&lock, &outcome.view_delta)?;
-            crate::hwm::hwm("synced");
             let report_path = store.root.join("reports").join("last-run.json");
             std::fs::create_dir_all(report_path.parent().expect("has parent"))?;
             let bytes = serde_json::to_vec_pretty(&outcome.report)?;

@@ -149,7 +149,7 @@ pub(super) fn new_lock(
             };
             match (next, prev_t, prev_head) {
                 (Next::Keep, Some((k, at)), _) => {
-                    w.keep(&k, old, at).map_err(io)?;
+                    w.keep(&k, &mut old_e, at).map_err(io)?;
                 }
                 (Next::Keep | Next::Drop, None, _) => {}
                 (Next::Drop, Some((k, _)), h) => {

@@ -124,9 +124,7 @@ pub fn execute(
 ) -> Result<Outcome> {
     let started = Instant::now();
     let selection = plan.selection(&opts.targets).map_err(anyhow::Error::msg)?;
-    crate::hwm::hwm("planned");
     let raw = hash_raw_inputs(plan, store, opts)?;
-    crate::hwm::hwm("hashed");
     let mut stat_cache = StatCache::load(store);
     // The selected stages' binaries (provenance for the lock and `status`).
     let binaries: Vec<Option<Result<String, String>>> = plan
@@ -156,7 +154,6 @@ pub fn execute(
     let missing = store.missing_objects(listed_outputs(&old_lock.index)?);
     let mut graph = task::Graph::build(plan, &selection).map_err(anyhow::Error::msg)?;
     join_old(plan, &selection, &mut graph, &old_lock.index)?;
-    crate::hwm::hwm("graph");
 
     let mut sched = scheduler::Scheduler {
         plan,
@@ -186,7 +183,6 @@ pub fn execute(
         }
     }
     sched.run()?;
-    crate::hwm::hwm("ran");
     if opts.slurm.is_some() {
         // A killed run's jobs that this run did not reattach to (their tasks were not
         // reached, or are no longer in the plan).
@@ -239,7 +235,6 @@ pub fn execute(
     // Freed now, before `out/` is synced: most tasks hold nothing of their own (a lock
     // hit's state is a tag), so this is one pass over them. (When each held its maps,
     // freeing them took ~5 % of a no-op run at 10k episodes, and they were leaked.)
-    crate::hwm::hwm("new lock");
     drop(tasks);
     drop(raw);
     Ok(Outcome {
