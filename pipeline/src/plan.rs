@@ -839,6 +839,111 @@ pub fn hash_path(path: &Path) -> std::io::Result<Digest> {
     }
 }
 
+/// A glob's components after its fixed folder, if [`walk`] can follow them as the `glob`
+/// crate would: each one literal or a pattern of one path component, none `**`, none
+/// starting with a dot (`glob` matches `.` and `..` there) or `.`/`..` itself, and no
+/// trailing separator. `None`: the `glob` crate walks it.
+fn walkable(rest: &Path) -> Option<Vec<(String, Option<glob::Pattern>)>> {
+    let s = rest.to_str()?;
+    if s.is_empty() || s.ends_with('/') {
+        return None;
+    }
+    let mut comps = Vec::new();
+    for c in rest.components() {
+        let std::path::Component::Normal(c) = c else {
+            return None;
+        };
+        let c = c.to_str()?;
+        if c.contains("**") || c.starts_with('.') {
+            return None;
+        }
+        let wild = c.contains(['*', '?', '[']);
+        let pat = if wild {
+            Some(glob::Pattern::new(c).ok()?)
+        } else {
+            None
+        };
+        comps.push((c.to_string(), pat));
+    }
+    Some(comps)
+}
+
+/// The paths below `dir` that `comps` match, in the `glob` crate's order (each folder's
+/// names sorted), each handed to `found` relative to where the walk began (`rel`). A
+/// folder's listing is held as its matching names end to end: the `glob` crate holds a
+/// path, a name and a flag per entry of every folder it lists (~100 bytes each, the
+/// planner's peak at 100k episodes in one folder).
+fn walk(
+    dir: &Path,
+    comps: &[(String, Option<glob::Pattern>)],
+    rel: &mut PathBuf,
+    found: &mut dyn FnMut(&Path) -> Result<(), ManifestError>,
+) -> Result<(), String> {
+    let Some(((c, pat), more)) = comps.split_first() else {
+        return Ok(());
+    };
+    let last = more.is_empty();
+    let Some(pat) = pat else {
+        // A literal component: there, or not.
+        let next = dir.join(c);
+        if std::fs::symlink_metadata(&next).is_ok() {
+            rel.push(c);
+            if last {
+                found(rel).map_err(|e| e.to_string())?;
+            } else {
+                walk(&next, more, rel, found)?;
+            }
+            rel.pop();
+        }
+        return Ok(());
+    };
+    if !std::fs::metadata(dir).is_ok_and(|m| m.is_dir()) {
+        return Ok(());
+    }
+    let err = |e: std::io::Error| {
+        format!(
+            "reading attempting to read `{}` resulted in an error: {e}",
+            dir.display()
+        )
+    };
+    // (start, length, is a folder) of each matching name in `names`.
+    let mut names = String::new();
+    let mut at: Vec<(u32, u32, bool)> = Vec::new();
+    let opts = glob::MatchOptions::new();
+    for e in std::fs::read_dir(dir).map_err(err)? {
+        let e = e.map_err(err)?;
+        let name = e.file_name();
+        // Names that are not UTF-8 match nothing (as in the `glob` crate).
+        let Some(name) = name.to_str() else { continue };
+        if !pat.matches_with(name, opts) {
+            continue;
+        }
+        let is_dir = !last
+            && e.file_type().is_ok_and(|t| {
+                t.is_dir()
+                    || (t.is_symlink() && std::fs::metadata(e.path()).is_ok_and(|m| m.is_dir()))
+            });
+        let too_big = || format!("{}: its names are over 4 GiB together", dir.display());
+        let start = u32::try_from(names.len()).map_err(|_| too_big())?;
+        names.push_str(name);
+        let len = u32::try_from(name.len()).map_err(|_| too_big())?;
+        at.push((start, len, is_dir));
+    }
+    let name_of = |&(s, l, _): &(u32, u32, bool)| &names[s as usize..(s + l) as usize];
+    at.sort_unstable_by(|a, b| name_of(a).cmp(name_of(b)));
+    for x in &at {
+        let name = name_of(x);
+        rel.push(name);
+        if last {
+            found(rel).map_err(|e| e.to_string())?;
+        } else if x.2 {
+            walk(&dir.join(name), more, rel, found)?;
+        }
+        rel.pop();
+    }
+    Ok(())
+}
+
 fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
     use std::os::unix::ffi::OsStrExt;
     let mut sets = Vec::new();
@@ -877,9 +982,29 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
                             .contains(['*', '?', '[', '{'])
                     })
                     .collect();
-                let paths = glob::glob(pattern_str)
+                glob::Pattern::new(pattern_str)
                     .map_err(|e| manifest.error(g.span.clone(), format!("bad glob: {e}")))?;
-                for p in paths {
+                // (Separators that `Path` folds away, which the `glob` crate keeps.)
+                let plain = !pattern_str.ends_with('/')
+                    && !pattern_str.contains("//")
+                    && !pattern_str.contains("/./")
+                    && !pattern_str.ends_with("/.");
+                let rest = plain
+                    .then(|| pattern.strip_prefix(&base).ok().and_then(walkable))
+                    .flatten();
+                if let Some(comps) = &rest {
+                    let mut rel = PathBuf::new();
+                    walk(&base, comps, &mut rel, &mut |below| put(below))
+                        .map_err(|m| manifest.error(g.span.clone(), m))?;
+                }
+                let paths =
+                    match rest {
+                        Some(_) => None,
+                        None => Some(glob::glob(pattern_str).map_err(|e| {
+                            manifest.error(g.span.clone(), format!("bad glob: {e}"))
+                        })?),
+                    };
+                for p in paths.into_iter().flatten() {
                     let p =
                         p.map_err(|e| manifest.error(g.span.clone(), format!("reading {e}")))?;
                     let below = p.strip_prefix(&base).map_err(|_| {
@@ -1062,4 +1187,69 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
         sets.push(set);
     }
     Ok(sets)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The walk finds what the `glob` crate finds, in the same order: nested patterns,
+    /// classes, `?`, names sorted by bytes, hidden names, links to folders, dangling
+    /// links, files where a folder is looked for, and literal components.
+    #[test]
+    fn the_walk_finds_what_glob_finds() {
+        let root = std::env::temp_dir().join(format!("hp-walk-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let mk = |p: &str| {
+            let p = root.join(p);
+            std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+            std::fs::write(p, b"x").unwrap();
+        };
+        for p in [
+            "a/ep_1.hdf5",
+            "a/ep_10.hdf5",
+            "a/ep_2.hdf5",
+            "a/.hidden.hdf5",
+            "a/x.txt",
+            "a/sub/ep_5.hdf5",
+            "b/ep_1.hdf5",
+            "b/x.txt",
+            "Z/ep_3.hdf5",
+            "c",
+        ] {
+            mk(p);
+        }
+        std::fs::create_dir_all(root.join("e")).unwrap();
+        std::os::unix::fs::symlink(root.join("a"), root.join("d")).unwrap();
+        std::fs::create_dir_all(root.join("f")).unwrap();
+        std::os::unix::fs::symlink(root.join("nowhere"), root.join("f/ep_9.hdf5")).unwrap();
+        let r = root.to_str().unwrap();
+        for pat in [
+            "*/ep_*.hdf5",
+            "*",
+            "a/*.hdf5",
+            "?/ep_1.hdf5",
+            "[ab]/ep_1.hdf5",
+            "*/x.txt",
+            "*/*",
+            "a/*/ep_*.hdf5",
+            "nope/*",
+            "c/*",
+        ] {
+            let full = format!("{r}/{pat}");
+            let want: Vec<PathBuf> = glob::glob(&full).unwrap().map(|p| p.unwrap()).collect();
+            let comps = walkable(Path::new(pat)).expect(pat);
+            let mut got = Vec::new();
+            walk(&root, &comps, &mut PathBuf::new(), &mut |p| {
+                got.push(root.join(p));
+                Ok(())
+            })
+            .unwrap();
+            assert_eq!(got, want, "{pat}");
+        }
+        for pat in ["**/ep_1.hdf5", ".*", "a/", "../a/*"] {
+            assert!(walkable(Path::new(pat)).is_none(), "{pat}");
+        }
+        let _ = std::fs::remove_dir_all(&root);
+    }
 }
