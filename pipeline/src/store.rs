@@ -407,9 +407,11 @@ impl Store {
                 // tasks whose outputs changed are re-linked. One new episode at 100k
                 // re-read 100k links of each of its stages before (2.6 s).
                 Some(sd)
-                    if dir.is_dir() && on_disk.as_deref() == Some(sd.old.to_hex().as_str()) =>
+                    if sd.touched.list().is_some()
+                        && dir.is_dir()
+                        && on_disk.as_deref() == Some(sd.old.to_hex().as_str()) =>
                 {
-                    self.relink_tasks(stage, &dir, &sd.touched)?;
+                    self.relink_tasks(stage, &dir, sd.touched.list().unwrap_or_default())?;
                 }
                 _ => {
                     let want = self.view_links(stage, lock).map_err(io)?;
@@ -910,7 +912,38 @@ pub struct StageDelta {
     /// The [`ViewDigest`] of the stage's entries in the old lock.
     pub old: Digest,
     /// The tasks whose links differ from the old lock's.
-    pub touched: Vec<Touched>,
+    pub touched: Touches,
+}
+
+/// The tasks of a stage whose links change, up to [`Touches::CAP`] of them: past that
+/// the stage is re-linked whole, as a first build's is. A run that changed every task of
+/// a stage held one of these per task (a first build at 100k episodes: ~50 MB, its
+/// peak), only to re-link the stage whole.
+pub struct Touches(Option<Vec<Touched>>);
+
+impl Default for Touches {
+    fn default() -> Self {
+        Touches(Some(Vec::new()))
+    }
+}
+
+impl Touches {
+    pub const CAP: usize = 4096;
+
+    pub fn push(&mut self, t: Touched) {
+        if let Some(v) = &mut self.0 {
+            if v.len() < Self::CAP {
+                v.push(t);
+            } else {
+                self.0 = None;
+            }
+        }
+    }
+
+    /// The list, unless it went past the cap.
+    pub fn list(&self) -> Option<&[Touched]> {
+        self.0.as_deref()
+    }
 }
 
 /// A task whose links in `out/` change.

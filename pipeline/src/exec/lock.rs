@@ -8,7 +8,7 @@ use crate::hex::Hex;
 use crate::lockix::{At, Entries, LockIndex, Writer, encode_task};
 use crate::plan::Plan;
 use crate::ports::Ports;
-use crate::store::{LockTask, StageDelta, TaskStatus, Touched, ViewDelta, ViewDigest};
+use crate::store::{LockTask, StageDelta, TaskStatus, Touched, Touches, ViewDelta, ViewDigest};
 
 use super::task::{St, Task, stage_len, task_name_str};
 
@@ -75,7 +75,7 @@ pub(super) fn new_lock(
             |e: std::io::Error| anyhow::anyhow!("reading the lock index of `{}`: {e}", st.name);
         // For `out/`: the old entries' view digest, and the tasks whose links change.
         let mut old_view = ViewDigest::new();
-        let mut touched: Vec<Touched> = Vec::new();
+        let mut touched = Touches::default();
         let mut last: Option<&str> = None;
         let map = st.kind() == hp_core::StageKind::Map;
         for (i, task) in tasks[base[s]..base[s] + stage_len(plan, s)]
@@ -220,7 +220,7 @@ enum Next {
 /// The next old entry, whose task is gone: in the old view, and its links go.
 fn gone(
     old: &mut Entries<'_>,
-    touched: &mut Vec<Touched>,
+    touched: &mut Touches,
     view: &mut ViewDigest,
 ) -> std::io::Result<()> {
     let Some((k, at)) = old.next_entry()? else {
