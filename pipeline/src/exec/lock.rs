@@ -122,7 +122,7 @@ pub(super) fn new_lock(
                         key: key()?,
                         status: TaskStatus::Ok,
                         inputs: std::mem::take(&mut task.extra().inputs),
-                        members: std::mem::take(&mut task.extra().members),
+                        members: task.extra().take_members(),
                         outputs: d
                             .outputs
                             .to_ports(&st.desc.outputs)
@@ -135,7 +135,7 @@ pub(super) fn new_lock(
                         key: key()?,
                         status: TaskStatus::Quarantined,
                         inputs: std::mem::take(&mut task.extra().inputs),
-                        members: std::mem::take(&mut task.extra().members),
+                        members: task.extra().take_members(),
                         outputs: Ports::new(),
                         reason: q.items.into_iter().next().map(|i| i.reason),
                     }),

@@ -132,7 +132,7 @@ impl Scheduler<'_> {
                 let members = self.members(&g);
                 let extra = self.tasks[t].extra();
                 extra.key = Some(key);
-                extra.members = members;
+                extra.set_members(members);
                 g.digests.shrink_to_fit();
                 extra.inputs = g.digests;
             }
@@ -141,7 +141,7 @@ impl Scheduler<'_> {
         let members = self.members(&g);
         let extra = self.tasks[t].extra();
         extra.key = Some(key);
-        extra.members = members;
+        extra.set_members(members);
         g.digests.shrink_to_fit();
         extra.inputs = std::mem::take(&mut g.digests);
         if self.opts.mode != Mode::Run {
@@ -151,7 +151,7 @@ impl Scheduler<'_> {
                 let extra = self.tasks[t].extra.as_deref();
                 let none = (Ports::new(), Members::new());
                 let (inputs, members) =
-                    extra.map_or((&none.0, &none.1), |e| (&e.inputs, &e.members));
+                    extra.map_or((&none.0, &none.1), |e| (&e.inputs, e.members()));
                 self.stale_reason(t, name, Some((inputs, members)), Some(&key), None)
             };
             if self.opts.mode == Mode::DryRun {

@@ -89,7 +89,7 @@ impl Scheduler<'_> {
             match &self.tasks[t].st {
                 St::Hit => c.cached += 1,
                 St::Done(d) => {
-                    c.quarantined += d.set_aside.len() as u64;
+                    c.quarantined += d.set_aside().len() as u64;
                     match d.how {
                         How::Ran => c.ran += 1,
                         How::Cached => c.cached += 1,
@@ -152,7 +152,7 @@ impl Scheduler<'_> {
                     .map(|i| self.plan.ep_id(self.stage_of(t), i).to_string());
                 match &task.st {
                     St::Done(d) => {
-                        for item in &d.set_aside {
+                        for item in d.set_aside() {
                             quarantined.push(QuarantineEntry {
                                 stage: st.name.clone(),
                                 episode: Some(item.item.clone()),

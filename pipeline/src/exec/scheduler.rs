@@ -248,8 +248,7 @@ impl Scheduler<'_> {
                                 *c = c.saturating_add(*v);
                             }
                             if !ex.report.warnings.is_empty() {
-                                self.tasks[t].extra().warnings =
-                                    ex.report.warnings.into_boxed_slice();
+                                self.tasks[t].extra().set_warnings(ex.report.warnings);
                             }
                             let ports = &self.plan.stages[self.stage_of(t)].desc.outputs;
                             let outs = Outs::from_named(

@@ -43,14 +43,23 @@ pub(super) enum St {
     Stale(Box<String>),
 }
 
+/// One per task of a first build: 56 bytes (what was set aside behind a thin pointer:
+/// a `Vec` inline made it 72, the next size of allocation up).
 #[derive(Debug)]
+#[allow(clippy::box_collection)]
 pub(super) struct Done {
     pub outputs: Outs,
     pub how: How,
     /// Items a reduce task set aside while succeeding (an export quarantines the
     /// episodes it cannot hold and writes the rest): in the run report beside the
     /// quarantined tasks.
-    pub set_aside: Vec<QuarantineItem>,
+    set_aside: Option<Box<Vec<QuarantineItem>>>,
+}
+
+impl Done {
+    pub fn set_aside(&self) -> &[QuarantineItem] {
+        self.set_aside.as_deref().map_or(&[], |v| v.as_slice())
+    }
 }
 
 #[derive(Debug)]
@@ -72,7 +81,7 @@ impl St {
         St::Done(Box::new(Done {
             outputs,
             how,
-            set_aside,
+            set_aside: (!set_aside.is_empty()).then(|| Box::new(set_aside)),
         }))
     }
 
@@ -119,14 +128,48 @@ pub(super) struct Task {
 /// A task's key, inputs, members and warnings: for the new lock's entry and the report,
 /// held only by tasks that were not served from their old lock entry (whose key is the
 /// entry's, and needed no more once it matched).
+/// What most have none of (a reduce's members, a process's warnings) is boxed apart
+/// again: one is held per task of a first build (72 bytes; 104 with them inline).
 #[derive(Default)]
 pub(super) struct Extra {
     pub key: Option<Digest>,
     pub inputs: Digests,
-    pub members: Members,
+    rare: Option<Box<Rare>>,
+}
+
+#[derive(Default)]
+struct Rare {
+    members: Members,
     /// The warnings its process gave. Times and counters are summed per stage as
     /// results arrive ([`StageRan`]).
-    pub warnings: Box<[String]>,
+    warnings: Box<[String]>,
+}
+
+static NO_MEMBERS: Members = BTreeMap::new();
+
+impl Extra {
+    pub fn members(&self) -> &Members {
+        self.rare.as_ref().map_or(&NO_MEMBERS, |r| &r.members)
+    }
+
+    pub fn set_members(&mut self, members: Members) {
+        if !members.is_empty() || self.rare.is_some() {
+            self.rare.get_or_insert_default().members = members;
+        }
+    }
+
+    pub fn take_members(&mut self) -> Members {
+        self.rare
+            .as_mut()
+            .map(|r| std::mem::take(&mut r.members))
+            .unwrap_or_default()
+    }
+
+    pub fn set_warnings(&mut self, warnings: Vec<String>) {
+        if !warnings.is_empty() {
+            self.rare.get_or_insert_default().warnings = warnings.into_boxed_slice();
+        }
+    }
 }
 
 impl Task {
@@ -135,7 +178,10 @@ impl Task {
     }
 
     pub fn warnings(&self) -> &[String] {
-        self.extra.as_ref().map_or(&[], |e| &e.warnings)
+        self.extra
+            .as_ref()
+            .and_then(|e| e.rare.as_ref())
+            .map_or(&[], |r| &r.warnings)
     }
 }
 
@@ -409,6 +455,9 @@ mod tests {
         assert_eq!(std::mem::size_of::<Option<crate::lockix::At>>(), 16);
         // And a raw episode per episode.
         assert!(std::mem::size_of::<crate::plan::RawEpisode>() <= 32);
+        // And one of these per task that ran.
+        assert!(std::mem::size_of::<Extra>() <= 72);
+        assert!(std::mem::size_of::<Done>() <= 56);
         assert!(
             std::mem::size_of::<Task>() <= 48,
             "{}",
