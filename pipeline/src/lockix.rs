@@ -69,14 +69,26 @@ fn bad(what: impl Into<String>) -> io::Error {
 }
 
 /// Where an entry's record is in the index. A record is never empty, so an
-/// `Option<At>` (one per task) is 16 bytes, not 24.
+/// `Option<At>` (one per task) is 12 bytes, aligned to 4 (the offset as two halves):
+/// with a `u64` it was 16, and made a task 48 bytes rather than 40.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct At {
-    off: u64,
+    off: [u32; 2],
     len: std::num::NonZeroU32,
 }
 
 impl At {
+    fn new(off: u64, len: std::num::NonZeroU32) -> At {
+        At {
+            off: [off as u32, (off >> 32) as u32],
+            len,
+        }
+    }
+
+    fn off(self) -> u64 {
+        u64::from(self.off[0]) | (u64::from(self.off[1]) << 32)
+    }
+
     fn len(self) -> usize {
         self.len.get() as usize
     }
@@ -198,10 +210,10 @@ impl Get for Windows {
 /// not hold them.
 fn head_via(w: &mut impl Get, f: &File, end: u64, at: At) -> io::Result<Head> {
     let first = at.len().min(4096);
-    if let Ok(h) = decode_head(w.get(f, end, at.off, first)?) {
+    if let Ok(h) = decode_head(w.get(f, end, at.off(), first)?) {
         return Ok(h);
     }
-    decode_head(w.get(f, end, at.off, at.len())?)
+    decode_head(w.get(f, end, at.off(), at.len())?)
 }
 
 /// Decodes fields from the front of a record.
@@ -490,7 +502,7 @@ impl LockIndex {
         let mut done = 0;
         while done < rec.len() {
             let n = (rec.len() - done).min(WINDOW);
-            if w.get(file, self.end, at.off + done as u64, n)? != &rec[done..done + n] {
+            if w.get(file, self.end, at.off() + done as u64, n)? != &rec[done..done + n] {
                 return Ok(false);
             }
             done += n;
@@ -502,7 +514,7 @@ impl LockIndex {
     pub fn task(&self, at: At) -> io::Result<LockTask> {
         let file = self.file.as_ref().ok_or_else(|| bad("no entries"))?;
         let mut w = self.win.borrow_mut();
-        decode_task(w.get(file, self.end, at.off, at.len())?)
+        decode_task(w.get(file, self.end, at.off(), at.len())?)
     }
 
     /// Per name of `names` (sorted, unique), the place of its entry in `stage`.
@@ -638,11 +650,8 @@ impl Entries<'_> {
         let mut d = Dec(self.win.get(file, self.end, at_len, 4)?);
         let len = std::num::NonZeroU32::new(d.u32()?)
             .ok_or_else(|| bad(format!("the entry of `{name}` is empty")))?;
-        let at = At {
-            off: at_len + 4,
-            len,
-        };
-        self.pos = at.off + u64::from(len.get());
+        let at = At::new(at_len + 4, len);
+        self.pos = at.off() + u64::from(len.get());
         if self.pos > self.end {
             return Err(bad(format!("the entry of `{name}` runs past its stage")));
         }
@@ -668,7 +677,7 @@ impl Entries<'_> {
     /// The record at `at` (one of this stage's).
     pub fn record(&mut self, at: At) -> io::Result<&[u8]> {
         let file = self.ix.file.as_ref().ok_or_else(|| bad("no entries"))?;
-        self.win.get(file, self.end, at.off, at.len())
+        self.win.get(file, self.end, at.off(), at.len())
     }
 
     /// The key, status and outputs of the entry at `at`, as [`LockIndex::head`] reads
@@ -796,13 +805,13 @@ impl Writer {
         }
         let from = from.ix;
         let file = from.file.as_ref().ok_or_else(|| bad("no entries"))?;
-        if at.off.saturating_add(at.len() as u64) > from.end {
+        if at.off().saturating_add(at.len() as u64) > from.end {
             return Err(bad("an entry runs past the end"));
         }
         self.begin(name, at.len())?;
         let mut buf = vec![0u8; at.len().min(WINDOW)];
-        let mut off = at.off;
-        let end = at.off + at.len() as u64;
+        let mut off = at.off();
+        let end = at.off() + at.len() as u64;
         while off < end {
             let n = ((end - off) as usize).min(buf.len());
             file.read_exact_at(&mut buf[..n], off)?;

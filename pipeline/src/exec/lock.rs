@@ -106,7 +106,7 @@ pub(super) fn new_lock(
                 None => None,
             };
             let resolved = matches!(task.st, St::Hit | St::Done(_) | St::Quarantined(_));
-            let next = if task.lock_hit && resolved {
+            let next = if task.lock_hit() && resolved {
                 // The old entry itself: same name and key, so the same inputs; its
                 // outputs are the ones served.
                 if prev_t.is_none() {

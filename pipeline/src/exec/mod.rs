@@ -288,7 +288,13 @@ fn listed_outputs(old: &LockIndex) -> Result<Vec<Digest>> {
         }
         Ok(())
     }
-    let mut out = Vec::new();
+    // About one output per entry: room for that, not grown by doubling (and no more than
+    // 64M made ahead, whatever the index says).
+    let n = old
+        .stages
+        .values()
+        .fold(0u64, |n, s| n.saturating_add(s.tasks));
+    let mut out = Vec::with_capacity(usize::try_from(n.min(1 << 26)).unwrap_or(0));
     for name in old.stages.keys() {
         stage(&mut old.entries(name), &mut out)
             .with_context(|| format!("reading the lock index of `{name}`"))?;

@@ -127,7 +127,7 @@ impl Scheduler<'_> {
             && let Some((st_hit, lock_hit)) = self.lookup(t, &key)?
         {
             self.tasks[t].st = st_hit;
-            self.tasks[t].lock_hit = lock_hit;
+            self.tasks[t].set_lock_hit(lock_hit);
             if !lock_hit {
                 let members = self.members(&g);
                 let extra = self.tasks[t].extra();

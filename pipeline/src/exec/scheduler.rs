@@ -117,7 +117,7 @@ impl Scheduler<'_> {
     pub(super) fn run(&mut self) -> Result<()> {
         let total = self.tasks.len();
         let mut ready = Ready::new(self.plan);
-        for t in (0..total).filter(|&t| self.tasks[t].deps == 0) {
+        for t in (0..total).filter(|&t| self.tasks[t].deps() == 0) {
             ready.push(t, self.stage_of(t));
         }
         let jobs = self.opts.jobs.max(1);
@@ -383,12 +383,11 @@ impl Scheduler<'_> {
         if let St::Failed(msg) = &self.tasks[t].st {
             progress.line(&format!("FAILED {}: {msg}", self.describe_task(t)));
         }
-        if std::mem::replace(&mut self.tasks[t].released, true) {
+        if self.tasks[t].release() {
             return;
         }
         for d in self.dependents.of(t) {
-            self.tasks[d].deps -= 1;
-            if self.tasks[d].deps == 0 {
+            if self.tasks[d].dep_resolved() == 0 {
                 ready.push(d, self.stage_of(d));
             }
         }

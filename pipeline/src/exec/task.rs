@@ -106,19 +106,14 @@ impl St {
 }
 
 /// One is held for every episode of every stage, so it is kept small (a test holds it
-/// to 48 bytes, its place in the old lock included; it was 192, and a map of outputs
+/// to 40 bytes, its place in the old lock included; it was 192, and a map of outputs
 /// beside it): its stage and episode are where it is in the list ([`Layout`]), its state
 /// is one word ([`St`]), and what only a task that missed the old lock has (its key
 /// among them) is boxed apart ([`Extra`]).
 pub(super) struct Task {
-    /// Unresolved tasks this one reads from.
-    pub deps: u32,
-    /// Set once its dependents ([`Graph::dependents`]) have been told it is resolved.
-    pub released: bool,
-    /// Resolved from the old lock's entry of the same name and key: the new lock keeps
-    /// that entry as it is (its inputs are the ones the key was made from), so it has no
-    /// [`Extra`].
-    pub lock_hit: bool,
+    /// Unresolved tasks this one reads from (the low 30 bits), and two flags: see
+    /// [`Task::released`] and [`Task::lock_hit`].
+    deps: u32,
     pub st: St,
     pub extra: Option<Box<Extra>>,
     /// The place of its entry of the same name in the old lock, if it has one.
@@ -172,7 +167,48 @@ impl Extra {
     }
 }
 
+const RELEASED: u32 = 1 << 31;
+const LOCK_HIT: u32 = 1 << 30;
+/// The most tasks one task can read from.
+const MAX_DEPS: u32 = LOCK_HIT - 1;
+
 impl Task {
+    /// Unresolved tasks this one reads from.
+    pub fn deps(&self) -> u32 {
+        self.deps & MAX_DEPS
+    }
+
+    /// One of them is resolved; how many are left.
+    pub fn dep_resolved(&mut self) -> u32 {
+        if self.deps() > 0 {
+            self.deps -= 1;
+        }
+        self.deps()
+    }
+
+    /// Whether its dependents ([`Graph::dependents`]) have been told it is resolved;
+    /// set by asking.
+    pub fn release(&mut self) -> bool {
+        let was = self.deps & RELEASED != 0;
+        self.deps |= RELEASED;
+        was
+    }
+
+    /// Resolved from the old lock's entry of the same name and key: the new lock keeps
+    /// that entry as it is (its inputs are the ones the key was made from), so it has no
+    /// [`Extra`].
+    pub fn lock_hit(&self) -> bool {
+        self.deps & LOCK_HIT != 0
+    }
+
+    pub fn set_lock_hit(&mut self, hit: bool) {
+        if hit {
+            self.deps |= LOCK_HIT;
+        } else {
+            self.deps &= !LOCK_HIT;
+        }
+    }
+
     pub fn extra(&mut self) -> &mut Extra {
         self.extra.get_or_insert_default()
     }
@@ -385,8 +421,6 @@ impl Graph {
             for _ in 0..n {
                 tasks.push(Task {
                     deps: 0,
-                    released: false,
-                    lock_hit: false,
                     st: St::Pending,
                     extra: None,
                     old: None,
@@ -404,12 +438,15 @@ impl Graph {
         for (t, task) in tasks.iter_mut().enumerate() {
             let s = layout.stage(t);
             deps_of(plan, &base, s, layout.ep(t), &mut deps);
-            task.deps = u32::try_from(deps.len()).map_err(|_| {
-                format!(
-                    "a task of `{}` reads from more than 2^32 - 1 tasks",
-                    plan.stages[s].name
-                )
-            })?;
+            task.deps = u32::try_from(deps.len())
+                .ok()
+                .filter(|&n| n <= MAX_DEPS)
+                .ok_or_else(|| {
+                    format!(
+                        "a task of `{}` reads from more than 2^30 - 1 tasks",
+                        plan.stages[s].name
+                    )
+                })?;
             edges += deps.len();
             for &d in &deps {
                 count[d] += 1;
@@ -452,14 +489,14 @@ mod tests {
     /// A task is held per episode per stage: 200k of them at 100k episodes.
     #[test]
     fn a_task_stays_small() {
-        assert_eq!(std::mem::size_of::<Option<crate::lockix::At>>(), 16);
+        assert_eq!(std::mem::size_of::<Option<crate::lockix::At>>(), 12);
         // And a raw episode per episode.
         assert!(std::mem::size_of::<crate::plan::RawEpisode>() <= 32);
         // And one of these per task that ran.
         assert!(std::mem::size_of::<Extra>() <= 72);
         assert!(std::mem::size_of::<Done>() <= 56);
         assert!(
-            std::mem::size_of::<Task>() <= 48,
+            std::mem::size_of::<Task>() <= 40,
             "{}",
             std::mem::size_of::<Task>()
         );
