@@ -270,9 +270,21 @@ impl Hints {
     /// The old records merged with `fresh` (sorted by key; `None`: the record leaves),
     /// written through a rename.
     fn write_merged(&self, fresh: &[(Key, Option<Rec>)]) -> io::Result<()> {
+        const TMP: &str = ".stat-cache.bin.tmp-";
         let tmp = self
             .path
-            .with_file_name(format!(".stat-cache.bin.tmp-{}", std::process::id()));
+            .with_file_name(format!("{TMP}{}", std::process::id()));
+        // What a run killed while writing left (runs on a build root take turns: none
+        // is being written now).
+        if let Some(dir) = self.path.parent()
+            && let Ok(rd) = fs::read_dir(dir)
+        {
+            for e in rd.flatten() {
+                if e.file_name().to_string_lossy().starts_with(TMP) {
+                    let _ = fs::remove_file(e.path());
+                }
+            }
+        }
         let written = (|| {
             let mut w = BufWriter::with_capacity(64 << 10, fs::File::create(&tmp)?);
             w.write_all(MAGIC)?;
@@ -397,6 +409,9 @@ mod tests {
             ask(&paths, true, false)[3].as_ref().unwrap(),
             &own(&paths[3])
         );
+        // A killed run's temporary file is swept by the next write.
+        let left = dir.join("hp/.stat-cache.bin.tmp-999999");
+        fs::write(&left, b"half").unwrap();
         // Only a few asked: the others' hints stay.
         let few = vec![paths[7].clone(), paths[7].clone(), paths[8].clone()];
         fs::write(&paths[7], b"changed").unwrap();
@@ -409,6 +424,7 @@ mod tests {
             n += 1;
         }
         assert_eq!(n, 40);
+        assert!(!left.exists());
         // Gone: an error, and its hint leaves.
         fs::remove_file(&paths[5]).unwrap();
         let with_stamp = |i: usize, s: Stamp| {
