@@ -238,18 +238,7 @@ impl Hints {
                 digest::hash_file_bytes(&p).map(|(size, c)| digest::file_digest(size, &c))
             }
         });
-        // The new hints (a record, or none where the file could not be read), in key
-        // order as `todo` is.
-        let mut fresh: Vec<(Key, Option<Rec>)> = Vec::with_capacity(todo.len());
-        for ((_, s, key), r) in todo.iter().zip(&hashed) {
-            if !s.is_dir {
-                let rec = r.as_ref().ok().map(|d| Rec {
-                    key: *key,
-                    hint: hint_of(s),
-                    digest: d.0,
-                });
-                fresh.push((*key, rec));
-            }
+        for ((_, _, key), r) in todo.iter().zip(&hashed) {
             let got = r.as_ref().map(|d| *d).map_err(|e| e.to_string());
             // Every query of this path.
             let at = order.partition_point(|(k, _)| k < key);
@@ -258,8 +247,23 @@ impl Hints {
             }
         }
         drop(order);
-        if save && (!fresh.is_empty() || !self.path.exists()) {
-            self.write_merged(&fresh)?;
+        if save && (!todo.is_empty() || !self.path.exists()) {
+            // The new hints (a record, or none where the file could not be read), in key
+            // order as `todo` is: made as they are written (a list of them was 104 bytes
+            // a file, 10 MB of a 100k `--rehash`).
+            let fresh = todo
+                .iter()
+                .zip(&hashed)
+                .filter(|((_, s, _), _)| !s.is_dir)
+                .map(|((_, s, key), r)| {
+                    let rec = r.as_ref().ok().map(|d| Rec {
+                        key: *key,
+                        hint: hint_of(s),
+                        digest: d.0,
+                    });
+                    (*key, rec)
+                });
+            self.write_merged(fresh)?;
         }
         Ok(out
             .into_iter()
@@ -269,7 +273,7 @@ impl Hints {
 
     /// The old records merged with `fresh` (sorted by key; `None`: the record leaves),
     /// written through a rename.
-    fn write_merged(&self, fresh: &[(Key, Option<Rec>)]) -> io::Result<()> {
+    fn write_merged(&self, fresh: impl IntoIterator<Item = (Key, Option<Rec>)>) -> io::Result<()> {
         const TMP: &str = ".stat-cache.bin.tmp-";
         let tmp = self
             .path
@@ -296,15 +300,15 @@ impl Hints {
             let mut old = Records::open(&self.path, &self.legacy);
             let mut cur = old.next();
             for (key, rec) in fresh {
-                while let Some(r) = cur.filter(|r| r.key < *key) {
+                while let Some(r) = cur.filter(|r| r.key < key) {
                     put(&r, &mut w)?;
                     cur = old.next();
                 }
-                if cur.is_some_and(|r| r.key == *key) {
+                if cur.is_some_and(|r| r.key == key) {
                     cur = old.next();
                 }
                 if let Some(r) = rec {
-                    put(r, &mut w)?;
+                    put(&r, &mut w)?;
                 }
             }
             while let Some(r) = cur {
@@ -399,7 +403,7 @@ mod tests {
                 )
             })
             .collect();
-        hints.write_merged(&fresh).unwrap();
+        hints.write_merged(fresh).unwrap();
         assert_eq!(ask(&paths, true, false)[3].as_ref().unwrap(), &wrong);
         assert_eq!(
             ask(&paths, false, true)[3].as_ref().unwrap(),

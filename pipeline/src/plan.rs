@@ -86,10 +86,9 @@ impl InputSet {
 
     /// Episode `j`'s path.
     pub fn path(&self, j: usize) -> PathBuf {
-        use std::os::unix::ffi::OsStrExt;
         let e = &self.episodes[j];
         let rel = &self.paths[e.path_at as usize..(e.path_at + e.path_len) as usize];
-        self.base.join(std::ffi::OsStr::from_bytes(rel))
+        below(&self.base, rel)
     }
 
     /// The stamps planning took, per episode (once: empty after).
@@ -839,6 +838,17 @@ pub fn hash_path(path: &Path) -> std::io::Result<Digest> {
     }
 }
 
+/// `rel` (the bytes of a path) below `base`; `base` itself for none (a glob without a
+/// wildcard gives its fixed part, and `join("")` would add a separator).
+fn below(base: &Path, rel: &[u8]) -> PathBuf {
+    use std::os::unix::ffi::OsStrExt;
+    if rel.is_empty() {
+        base.to_path_buf()
+    } else {
+        base.join(std::ffi::OsStr::from_bytes(rel))
+    }
+}
+
 /// A glob's components after its fixed folder, if [`walk`] can follow them as the `glob`
 /// crate would: each one literal or a pattern of one path component, none `**`, none
 /// starting with a dot (`glob` matches `.` and `..` there) or `.`/`..` itself, and no
@@ -1051,7 +1061,7 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
         };
         let path_of = |i: usize| {
             let (a, b) = span_of(i);
-            set_base.join(std::ffi::OsStr::from_bytes(&rel_paths[a..b]))
+            below(&set_base, &rel_paths[a..b])
         };
         // A companion is a file beside its episode: no pattern may climb out of the
         // episode's folder (`../..`) or name an absolute path.
@@ -1250,6 +1260,9 @@ mod tests {
         for pat in ["**/ep_1.hdf5", ".*", "a/", "../a/*"] {
             assert!(walkable(Path::new(pat)).is_none(), "{pat}");
         }
+        // A glob without a wildcard gives its fixed part itself, with no separator added.
+        assert_eq!(below(&root.join("a/x.txt"), b""), root.join("a/x.txt"));
+        assert_eq!(below(&root, b"a/x.txt"), root.join("a/x.txt"));
         let _ = std::fs::remove_dir_all(&root);
     }
 }
