@@ -340,8 +340,48 @@ fn put_ports(out: &mut Vec<u8>, p: &Ports<Hex>) -> io::Result<()> {
     Ok(())
 }
 
+/// A record's members section (what [`encode_task`] writes last), made one member at a
+/// time: a reduce's 100k members as a map of ids were 8.8 MB, these bytes 4.4.
+pub struct MembersRec(Vec<u8>);
+
+impl MembersRec {
+    /// For this many collection ports, then each with [`Self::port`] and its members in
+    /// id order.
+    pub fn new(ports: usize) -> io::Result<MembersRec> {
+        let mut b = Vec::new();
+        put_len(&mut b, ports)?;
+        Ok(MembersRec(b))
+    }
+
+    pub fn port(&mut self, name: &str, members: usize) -> io::Result<()> {
+        put_str(&mut self.0, name)?;
+        put_len(&mut self.0, members)
+    }
+
+    pub fn member(&mut self, id: &str, d: &Hex) -> io::Result<()> {
+        put_str(&mut self.0, id)?;
+        self.0.extend_from_slice(&d.0.0);
+        Ok(())
+    }
+
+    pub fn bytes(&self) -> &[u8] {
+        &self.0
+    }
+}
+
 /// A task's record, appended to `out`.
 pub fn encode_task(t: &LockTask, out: &mut Vec<u8>) -> io::Result<()> {
+    encode_head_inputs(t, out)?;
+    put_len(out, t.members.len())?;
+    for (port, m) in &t.members {
+        put_str(out, port)?;
+        put_ports(out, m)?;
+    }
+    Ok(())
+}
+
+/// A task's record up to its members: with a [`MembersRec`] after it, the record.
+pub fn encode_head_inputs(t: &LockTask, out: &mut Vec<u8>) -> io::Result<()> {
     out.extend_from_slice(&t.key.0.0);
     out.push(match t.status {
         TaskStatus::Ok => 0,
@@ -355,13 +395,7 @@ pub fn encode_task(t: &LockTask, out: &mut Vec<u8>) -> io::Result<()> {
             put_str(out, r)?;
         }
     }
-    put_ports(out, &t.inputs)?;
-    put_len(out, t.members.len())?;
-    for (port, m) in &t.members {
-        put_str(out, port)?;
-        put_ports(out, m)?;
-    }
-    Ok(())
+    put_ports(out, &t.inputs)
 }
 
 /// The lock a run starts from.
@@ -492,20 +526,25 @@ impl LockIndex {
         head_via(&mut *self.win.borrow_mut(), file, self.end, at)
     }
 
-    /// Whether the entry at `at` is `rec`, byte for byte: compared a window at a time.
-    pub fn same_record(&self, at: At, rec: &[u8]) -> io::Result<bool> {
-        if at.len() != rec.len() {
+    /// Whether the entry at `at` is `parts` end to end, byte for byte: compared a window
+    /// at a time.
+    pub fn same_record(&self, at: At, parts: &[&[u8]]) -> io::Result<bool> {
+        if at.len() != parts.iter().map(|p| p.len()).sum::<usize>() {
             return Ok(false);
         }
         let file = self.file.as_ref().ok_or_else(|| bad("no entries"))?;
         let mut w = self.win.borrow_mut();
-        let mut done = 0;
-        while done < rec.len() {
-            let n = (rec.len() - done).min(WINDOW);
-            if w.get(file, self.end, at.off() + done as u64, n)? != &rec[done..done + n] {
-                return Ok(false);
+        let mut off = at.off();
+        for rec in parts {
+            let mut done = 0;
+            while done < rec.len() {
+                let n = (rec.len() - done).min(WINDOW);
+                if w.get(file, self.end, off, n)? != &rec[done..done + n] {
+                    return Ok(false);
+                }
+                done += n;
+                off += n as u64;
             }
-            done += n;
         }
         Ok(true)
     }
@@ -790,8 +829,16 @@ impl Writer {
     /// An entry of the current stage: its name and its record's bytes (one encoded by
     /// [`encode_task`], or an old index's, copied).
     pub fn raw(&mut self, name: &str, rec: &[u8]) -> io::Result<()> {
-        self.begin(name, rec.len())?;
-        self.out.put(rec)
+        self.raw_parts(name, &[rec])
+    }
+
+    /// An entry whose record is `parts` end to end.
+    pub fn raw_parts(&mut self, name: &str, parts: &[&[u8]]) -> io::Result<()> {
+        self.begin(name, parts.iter().map(|p| p.len()).sum())?;
+        for p in parts {
+            self.out.put(p)?;
+        }
+        Ok(())
     }
 
     /// The entry at `at` of the stage `from` walks, copied as it is: through its window,

@@ -5,7 +5,7 @@
 use anyhow::{Context, Result};
 
 use crate::hex::Hex;
-use crate::lockix::{At, Entries, LockIndex, Writer, encode_task};
+use crate::lockix::{At, Entries, LockIndex, MembersRec, Writer, encode_head_inputs, encode_task};
 use crate::plan::Plan;
 use crate::ports::Ports;
 use crate::store::{LockTask, StageDelta, TaskStatus, Touched, Touches, ViewDelta, ViewDigest};
@@ -106,6 +106,8 @@ pub(super) fn new_lock(
                 None => None,
             };
             let resolved = matches!(task.st, St::Hit | St::Done(_) | St::Quarantined(_));
+            // A fresh entry's members, as its run made them.
+            let mut members_rec: Option<MembersRec> = None;
             let next = if task.lock_hit() && resolved {
                 // The old entry itself: same name and key, so the same inputs; its
                 // outputs are the ones served.
@@ -115,6 +117,7 @@ pub(super) fn new_lock(
                 Next::Keep
             } else {
                 let key = task.extra.as_ref().and_then(|e| e.key).map(Hex);
+                members_rec = task.extra.as_mut().and_then(|e| e.take_members_rec());
                 let key =
                     || key.with_context(|| format!("internal: `{}/{name}` has no key", st.name));
                 match std::mem::replace(&mut task.st, St::Pending) {
@@ -167,9 +170,15 @@ pub(super) fn new_lock(
                 // episodes, is not decoded for it).
                 (Next::Fresh(f), prev_t, h) => {
                     rec.clear();
-                    encode_task(&f, &mut rec).map_err(io)?;
+                    // The members as the run made them, after the rest of the record.
+                    let tail = members_rec.take();
+                    match &tail {
+                        Some(_) => encode_head_inputs(&f, &mut rec).map_err(io)?,
+                        None => encode_task(&f, &mut rec).map_err(io)?,
+                    }
+                    let parts: [&[u8]; 2] = [&rec, tail.as_ref().map_or(&[], |m| m.bytes())];
                     changed |= match &prev_t {
-                        Some((_, at)) => !old.same_record(*at, &rec).map_err(rd)?,
+                        Some((_, at)) => !old.same_record(*at, &parts).map_err(rd)?,
                         None => true,
                     };
                     let was = h.as_ref().and_then(links);
@@ -186,7 +195,7 @@ pub(super) fn new_lock(
                             now: now.cloned(),
                         });
                     }
-                    w.raw(name, &rec).map_err(io)?;
+                    w.raw_parts(name, &parts).map_err(io)?;
                 }
             }
         }

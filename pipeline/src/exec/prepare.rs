@@ -129,19 +129,17 @@ impl Scheduler<'_> {
             self.tasks[t].st = st_hit;
             self.tasks[t].set_lock_hit(lock_hit);
             if !lock_hit {
-                let members = self.members(&g);
+                self.keep_members(t, &g)?;
                 let extra = self.tasks[t].extra();
                 extra.key = Some(key);
-                extra.set_members(members);
                 g.digests.shrink_to_fit();
                 extra.inputs = g.digests;
             }
             return Ok(None);
         }
-        let members = self.members(&g);
+        self.keep_members(t, &g)?;
         let extra = self.tasks[t].extra();
         extra.key = Some(key);
-        extra.set_members(members);
         g.digests.shrink_to_fit();
         extra.inputs = std::mem::take(&mut g.digests);
         if self.opts.mode != Mode::Run {
@@ -392,6 +390,35 @@ impl Scheduler<'_> {
             }),
             None => Ok(()),
         }
+    }
+
+    /// Keep the collections' members for the task's new lock entry: in a run, as that
+    /// record's bytes; for `status` and `--dry-run`, whose reasons compare them with the
+    /// old entry's, as a map.
+    fn keep_members(&mut self, t: usize, g: &Gathered) -> Result<()> {
+        if g.collections.is_empty() {
+            return Ok(());
+        }
+        if self.opts.mode != Mode::Run {
+            let members = self.members(g);
+            self.tasks[t].extra().set_members(members);
+            return Ok(());
+        }
+        let mut rec = crate::lockix::MembersRec::new(g.collections.len())?;
+        let mut ports: Vec<&(String, Coll)> = g.collections.iter().collect();
+        ports.sort_by(|a, b| a.0.cmp(&b.0));
+        for (port, c) in ports {
+            let n = match c {
+                Coll::Of { count, .. } => *count as usize,
+                Coll::Listed(l) => l.len(),
+            };
+            rec.port(port, n)?;
+            for r in self.coll_members(c) {
+                rec.member(self.ep_id(&r), &Hex(self.ep_digest(&r)))?;
+            }
+        }
+        self.tasks[t].extra().set_members_rec(rec);
+        Ok(())
     }
 
     /// Per collection port, each member's input digest by episode id (the lock's

@@ -135,6 +135,9 @@ pub(super) struct Extra {
 #[derive(Default)]
 struct Rare {
     members: Members,
+    /// A run's members, as the new lock's record holds them (a map of them was twice
+    /// the bytes); `members` is then empty.
+    members_rec: Option<crate::lockix::MembersRec>,
     /// The warnings its process gave. Times and counters are summed per stage as
     /// results arrive ([`StageRan`]).
     warnings: Box<[String]>,
@@ -151,6 +154,14 @@ impl Extra {
         if !members.is_empty() || self.rare.is_some() {
             self.rare.get_or_insert_default().members = members;
         }
+    }
+
+    pub fn set_members_rec(&mut self, rec: crate::lockix::MembersRec) {
+        self.rare.get_or_insert_default().members_rec = Some(rec);
+    }
+
+    pub fn take_members_rec(&mut self) -> Option<crate::lockix::MembersRec> {
+        self.rare.as_mut().and_then(|r| r.members_rec.take())
     }
 
     pub fn take_members(&mut self) -> Members {
