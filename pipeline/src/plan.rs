@@ -883,12 +883,15 @@ fn walkable(rest: &Path) -> Option<Vec<(String, Option<glob::Pattern>)>> {
 /// folder's listing is held as its matching names end to end: the `glob` crate holds a
 /// path, a name and a flag per entry of every folder it lists (~100 bytes each, the
 /// planner's peak at 100k episodes in one folder).
-fn walk(
+/// A folder that cannot be read is an error made by `read_err` from its message; an error
+/// of `found` is passed on as it is.
+fn walk<E>(
     dir: &Path,
     comps: &[(String, Option<glob::Pattern>)],
     rel: &mut PathBuf,
-    found: &mut dyn FnMut(&Path) -> Result<(), ManifestError>,
-) -> Result<(), String> {
+    found: &mut dyn FnMut(&Path) -> Result<(), E>,
+    read_err: &dyn Fn(String) -> E,
+) -> Result<(), E> {
     let Some(((c, pat), more)) = comps.split_first() else {
         return Ok(());
     };
@@ -899,9 +902,9 @@ fn walk(
         if std::fs::symlink_metadata(&next).is_ok() {
             rel.push(c);
             if last {
-                found(rel).map_err(|e| e.to_string())?;
+                found(rel)?;
             } else {
-                walk(&next, more, rel, found)?;
+                walk(&next, more, rel, found, read_err)?;
             }
             rel.pop();
         }
@@ -911,10 +914,10 @@ fn walk(
         return Ok(());
     }
     let err = |e: std::io::Error| {
-        format!(
+        read_err(format!(
             "reading attempting to read `{}` resulted in an error: {e}",
             dir.display()
-        )
+        ))
     };
     // (start, length, is a folder) of each matching name in `names`.
     let mut names = String::new();
@@ -933,7 +936,12 @@ fn walk(
                 t.is_dir()
                     || (t.is_symlink() && std::fs::metadata(e.path()).is_ok_and(|m| m.is_dir()))
             });
-        let too_big = || format!("{}: its names are over 4 GiB together", dir.display());
+        let too_big = || {
+            read_err(format!(
+                "{}: its names are over 4 GiB together",
+                dir.display()
+            ))
+        };
         let start = u32::try_from(names.len()).map_err(|_| too_big())?;
         names.push_str(name);
         let len = u32::try_from(name.len()).map_err(|_| too_big())?;
@@ -945,9 +953,9 @@ fn walk(
         let name = name_of(x);
         rel.push(name);
         if last {
-            found(rel).map_err(|e| e.to_string())?;
+            found(rel)?;
         } else if x.2 {
-            walk(&dir.join(name), more, rel, found)?;
+            walk(&dir.join(name), more, rel, found, read_err)?;
         }
         rel.pop();
     }
@@ -1004,8 +1012,9 @@ fn expand_inputs(manifest: &Manifest) -> Result<Vec<InputSet>, ManifestError> {
                     .flatten();
                 if let Some(comps) = &rest {
                     let mut rel = PathBuf::new();
-                    walk(&base, comps, &mut rel, &mut |below| put(below))
-                        .map_err(|m| manifest.error(g.span.clone(), m))?;
+                    walk(&base, comps, &mut rel, &mut |below| put(below), &|m| {
+                        manifest.error(g.span.clone(), m)
+                    })?;
                 }
                 let paths =
                     match rest {
@@ -1250,10 +1259,16 @@ mod tests {
             let want: Vec<PathBuf> = glob::glob(&full).unwrap().map(|p| p.unwrap()).collect();
             let comps = walkable(Path::new(pat)).expect(pat);
             let mut got = Vec::new();
-            walk(&root, &comps, &mut PathBuf::new(), &mut |p| {
-                got.push(root.join(p));
-                Ok(())
-            })
+            walk(
+                &root,
+                &comps,
+                &mut PathBuf::new(),
+                &mut |p| {
+                    got.push(root.join(p));
+                    Ok::<(), String>(())
+                },
+                &|m| m,
+            )
             .unwrap();
             assert_eq!(got, want, "{pat}");
         }

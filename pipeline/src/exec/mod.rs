@@ -322,11 +322,8 @@ fn hash_raw_inputs(plan: &Plan, store: &Store, opts: &Options) -> Result<RawDige
     let stamps: Vec<Vec<Option<crate::store::Stamp>>> =
         plan.inputs.iter().map(|set| set.take_stamps()).collect();
     let hints = crate::hints::Hints::new(&store.hp());
+    // (A run has made `.hp` by now: `Store::prepare`.)
     let save = opts.mode == Mode::Run;
-    if save {
-        std::fs::create_dir_all(store.hp())
-            .with_context(|| format!("creating {}", store.hp().display()))?;
-    }
     let digests = hints
         .digests(
             files.len(),
@@ -364,16 +361,14 @@ fn hash_raw_inputs(plan: &Plan, store: &Store, opts: &Options) -> Result<RawDige
             // Its files, in slot order: the episode's, then its companions by role.
             let mut k = KeyBuilder::new("hp-raw-episode/1");
             let mut failed: Option<&String> = None;
-            let mut roles = e.companions().keys();
-            for slot in 0..=e.companions().len() {
+            let roles = std::iter::once(None).chain(e.companions().keys().map(Some));
+            for role in roles {
                 let Some(d) = next.next() else {
                     anyhow::bail!("internal: a raw file was not hashed");
                 };
                 match d {
                     Ok(d) if failed.is_none() => {
-                        if slot > 0
-                            && let Some(role) = roles.next()
-                        {
+                        if let Some(role) = role {
                             k.str(role);
                         }
                         k.digest(d);
