@@ -22,6 +22,7 @@ use std::fs;
 use std::io::{self, Write};
 use std::os::unix::fs::MetadataExt;
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use anyhow::{Context, Result};
@@ -37,14 +38,63 @@ use hp_core::schema;
 
 pub struct Store {
     pub root: PathBuf,
+    /// Work folders of this run's finished local tasks, emptied down to an empty `out/`,
+    /// for the next tasks' ([`Store::make_work_dir`]).
+    work_pool: Mutex<Vec<PathBuf>>,
 }
 
 static TMP_COUNTER: AtomicU64 = AtomicU64::new(0);
+
+/// How many emptied work folders a run keeps for its next tasks (a few per worker would
+/// do; the rest are removed).
+const WORK_POOL_MAX: usize = 256;
 
 impl Store {
     pub fn new(root: &Path) -> Store {
         Store {
             root: root.to_path_buf(),
+            work_pool: Mutex::new(Vec::new()),
+        }
+    }
+
+    /// Make `tmp` a work folder holding an empty `out/`: a finished task's, emptied and
+    /// renamed, where there is one. On a filesystem mounted with `discard` (ext4 here) a
+    /// removed folder's block is discarded before `rmdir` returns: making and removing
+    /// the two folders of each task cost ~230 µs of an episode's ~1.2 ms in `ingest`,
+    /// where a rename costs ~16 µs.
+    pub fn make_work_dir(&self, tmp: &Path) -> io::Result<()> {
+        let pooled = self.work_pool.lock().ok().and_then(|mut p| p.pop());
+        if let Some(p) = pooled {
+            if fs::rename(&p, tmp).is_ok() {
+                return Ok(());
+            }
+            let _ = fs::remove_dir_all(&p);
+        }
+        fs::create_dir_all(tmp.join("out"))
+    }
+
+    /// Done with a local task's work folder (its process has ended): emptied and kept for
+    /// the next task's, or removed.
+    pub fn recycle_work_dir(&self, tmp: &Path) {
+        if empty_work_dir(tmp).is_ok()
+            && let Ok(mut pool) = self.work_pool.lock()
+            && pool.len() < WORK_POOL_MAX
+        {
+            pool.push(tmp.to_path_buf());
+            return;
+        }
+        let _ = fs::remove_dir_all(tmp);
+    }
+
+    /// Remove the emptied work folders kept for reuse (a run's end: it leaves no work
+    /// folder behind).
+    pub fn drain_work_pool(&self) {
+        let pooled = match self.work_pool.lock() {
+            Ok(mut p) => std::mem::take(&mut *p),
+            Err(_) => return,
+        };
+        for p in pooled {
+            let _ = fs::remove_dir_all(p);
         }
     }
 
@@ -859,6 +909,34 @@ fn write_atomic_with(
     }
     fs::rename(&tmp, path).with_context(|| format!("renaming onto {}", path.display()))?;
     Ok(())
+}
+
+/// Empty a work folder down to an empty `out/` (made if it is gone).
+fn empty_work_dir(tmp: &Path) -> io::Result<()> {
+    let remove = |e: &fs::DirEntry| {
+        if e.file_type()?.is_dir() {
+            fs::remove_dir_all(e.path())
+        } else {
+            fs::remove_file(e.path())
+        }
+    };
+    let mut out = false;
+    for e in fs::read_dir(tmp)? {
+        let e = e?;
+        if e.file_name() == "out" && e.file_type()?.is_dir() {
+            for o in fs::read_dir(e.path())? {
+                remove(&o?)?;
+            }
+            out = true;
+        } else {
+            remove(&e)?;
+        }
+    }
+    if out {
+        Ok(())
+    } else {
+        fs::create_dir(tmp.join("out"))
+    }
 }
 
 /// Write through a temporary file and a rename, so readers see the old or the new bytes.

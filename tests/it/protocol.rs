@@ -280,14 +280,22 @@ fn schema_files_match_what_is_written() {
     .unwrap();
     val.conforms(&url[hp_core::schema::STAGE_DESCRIPTION], &d, "description");
 
-    // A batch by hand (`run --batch`): three jobs, one good, one bad input, one whose
-    // stage version is wrong; each outcome a results line, the process exit 0.
+    // A batch by hand (`run --batch`): three job files, one good, one bad input, one
+    // whose stage version is wrong, and two inline jobs, one good, one bad input; each
+    // outcome a results line, the process exit 0.
     let batch_url = url[hp_core::schema::JOB_BATCH].clone();
     let by_hand = Case::new("schemas-batch");
     by_hand.write("raw/e.txt", "1.5\n2\n");
     by_hand.write("raw/bad.txt", "nope\n");
-    let mut paths = Vec::new();
-    for (i, file) in ["raw/e.txt", "raw/bad.txt", "raw/e.txt"].iter().enumerate() {
+    let mut jobs = Vec::new();
+    let files = [
+        "raw/e.txt",
+        "raw/bad.txt",
+        "raw/e.txt",
+        "raw/e.txt",
+        "raw/bad.txt",
+    ];
+    for (i, file) in files.iter().enumerate() {
         let mut j = self::job(&by_hand, file);
         let d = by_hand.dir.join(format!("t{i}"));
         std::fs::create_dir_all(d.join("out")).unwrap();
@@ -296,11 +304,16 @@ fn schema_files_match_what_is_written() {
         if i == 2 {
             j["version"] = json!(99);
         }
-        let p = d.join("job.json");
-        std::fs::write(&p, j.to_string()).unwrap();
-        paths.push(p);
+        if i >= 3 {
+            val.conforms(&job_url, &j, "inline job");
+            jobs.push(j);
+        } else {
+            let p = d.join("job.json");
+            std::fs::write(&p, j.to_string()).unwrap();
+            jobs.push(json!(p));
+        }
     }
-    let batch = json!({"schema": hp_core::schema::JOB_BATCH, "jobs": paths,
+    let batch = json!({"schema": hp_core::schema::JOB_BATCH, "jobs": jobs,
         "results": by_hand.dir.join("results.jsonl")});
     val.conforms(&batch_url, &batch, "batch");
     by_hand.write("batch.json", &batch.to_string());
@@ -320,7 +333,7 @@ fn schema_files_match_what_is_written() {
         val.conforms(&format!("{batch_url}#/$defs/result"), l, "results line");
     }
     let exits: Vec<u64> = lines.iter().map(|l| l["exit"].as_u64().unwrap()).collect();
-    assert_eq!(exits, [0, 1, 2]);
+    assert_eq!(exits, [0, 1, 2, 0, 1]);
     assert!(
         lines[2]["message"]
             .as_str()
@@ -330,4 +343,15 @@ fn schema_files_match_what_is_written() {
     assert_eq!(by_hand.read("t0/out/values.txt"), "15\n20\n");
     let q: Value = serde_json::from_str(&by_hand.read("t1/report.json")).unwrap();
     assert_eq!(q["quarantined"][0]["frame"], 0);
+    // Job files' reports are files; inline jobs' are in their lines, and no file.
+    assert!(lines[..3].iter().all(|l| l.get("report").is_none()));
+    assert_eq!(by_hand.read("t3/out/values.txt"), "15\n20\n");
+    let url_report = url[hp_core::schema::STAGE_REPORT].clone();
+    for i in [3, 4] {
+        assert!(!by_hand.dir.join(format!("t{i}/report.json")).exists());
+        val.conforms(&url_report, &lines[i]["report"], "inline report");
+    }
+    assert_eq!(lines[3]["report"]["quarantined"], json!([]));
+    assert_eq!(lines[4]["report"]["quarantined"][0]["frame"], 0);
+    assert_eq!(lines[4]["report"], q, "the same report as the job file's");
 }

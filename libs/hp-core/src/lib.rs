@@ -27,7 +27,7 @@ pub mod urdf;
 
 pub use labels::Labels;
 pub use stage::{
-    ArtifactItem, BatchResult, EpisodeInput, ExitStatus, Job, JobBatch, JobInput, ParamSpec,
-    ParamType, PortKind, PortSpec, QuarantineItem, StageDescription, StageError, StageKind,
-    StageReport,
+    ArtifactItem, BatchJob, BatchResult, EpisodeInput, ExitStatus, Job, JobBatch, JobInput,
+    ParamSpec, ParamType, PortKind, PortSpec, QuarantineItem, StageDescription, StageError,
+    StageKind, StageReport,
 };

@@ -8,7 +8,7 @@
 pub const JOB: &str = "hp.job/2";
 /// Many job files of one map stage for one process (`run --batch`), and the results
 /// lines it appends (`$defs/result`).
-pub const JOB_BATCH: &str = "hp.job-batch/1";
+pub const JOB_BATCH: &str = "hp.job-batch/2";
 /// What `<stage> describe` prints.
 pub const STAGE_DESCRIPTION: &str = "hp.stage-description/1";
 /// The structured report a stage writes next to its outputs.

@@ -9,10 +9,12 @@
 //!   writes only under the job's output directories and its report path, logs to stderr,
 //!   and exits with an [`ExitStatus`]: 0 done, 1 bad input, 2 internal error.
 //! * `<stage> run --batch <batch.json>` executes many jobs of one map stage in one process
-//!   ([`JobBatch`], `hp.job-batch/1`), in parallel on rayon's pool: each job exactly as
+//!   ([`JobBatch`], `hp.job-batch/2`), in parallel on rayon's pool: each job exactly as
 //!   `run --job` would, its outcome appended to the batch's results file as it finishes
-//!   (so what finished before a crash is still known). The process exits 0 once every
-//!   outcome is written, whatever the outcomes; the stage code still sees one job.
+//!   (so what finished before a crash is still known). A job is a job file or, inline,
+//!   the job itself, whose report then comes back in its outcome's line instead of a
+//!   file. The process exits 0 once every outcome is written, whatever the outcomes; the
+//!   stage code still sees one job.
 //!
 //! A *map* stage gets one episode per job (port kind [`PortKind::Episode`]) and produces
 //! one episode per output port; a *reduce* stage gets whole collections
@@ -795,7 +797,7 @@ where
         _ => {
             let _ = writeln!(
                 std::io::stderr(),
-                "{name} {}: {}\n\nusage:\n  {name} describe       print the stage description (JSON)\n  {name} run --job FILE  run one job file written by `pipeline`\n  {name} run --batch FILE  run a batch of them (hp.job-batch/1)",
+                "{name} {}: {}\n\nusage:\n  {name} describe       print the stage description (JSON)\n  {name} run --job FILE  run one job file written by `pipeline`\n  {name} run --batch FILE  run a batch of them (hp.job-batch/2)",
                 description.version,
                 description.summary
             );
@@ -809,10 +811,20 @@ where
 #[serde(deny_unknown_fields)]
 pub struct JobBatch {
     pub schema: String,
-    /// The job files, each as `run --job` takes it.
-    pub jobs: Vec<PathBuf>,
+    pub jobs: Vec<BatchJob>,
     /// Where each job's [`BatchResult`] is appended (JSON lines) as it finishes.
     pub results: PathBuf,
+}
+
+/// One job of a [`JobBatch`]: a job file, as `run --job` takes it, or the job itself.
+/// An inline job's report is its [`BatchResult::report`] (no file is written): a local
+/// batch of 50 episodes made, read and removed 100 small files for the two, each a new
+/// inode, on a filesystem where the episode's own outputs are only two or three.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum BatchJob {
+    File(PathBuf),
+    Inline(Box<Job>),
 }
 
 /// One job's outcome in a batch: what its exit status would have been alone.
@@ -826,6 +838,10 @@ pub struct BatchResult {
     /// An internal error's message (the log has it too, among the other jobs' lines).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub message: Option<String>,
+    /// An inline job's report (where `run --job` writes the job's `report` file), when
+    /// it got as far as one: not after a panic or a wrong stage version.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub report: Option<StageReport>,
 }
 
 impl JobBatch {
@@ -870,11 +886,18 @@ where
         .par_iter()
         .enumerate()
         .map(|(item, job)| {
-            let (status, message) = run_job(desc, job, run);
+            let (status, message, report) = match job {
+                BatchJob::File(path) => {
+                    let (status, message) = run_job(desc, path, run);
+                    (status, message, None)
+                }
+                BatchJob::Inline(job) => run_inline(desc, job, run),
+            };
             let line = BatchResult {
                 item,
                 exit: status as u8,
                 message,
+                report,
             };
             let mut f = file.lock().unwrap_or_else(|p| p.into_inner());
             serde_json::to_string(&line)
@@ -906,17 +929,68 @@ where
             return internal(e.to_string());
         }
     };
+    let (status, report, message) = match job_outcome(desc, &job, &path.display(), run) {
+        Ok(o) => o,
+        Err(m) => return internal(m),
+    };
+    match serde_json::to_vec_pretty(&report) {
+        Ok(bytes) => {
+            if let Err(e) = std::fs::write(&job.report, bytes) {
+                let m = format!("writing report {}: {e}", job.report.display());
+                tracing::error!("{m}");
+                return internal(m);
+            }
+        }
+        Err(e) => {
+            tracing::error!("serialising report: {e}");
+            return internal(format!("serialising report: {e}"));
+        }
+    }
+    (status, message)
+}
+
+/// An inline job of a batch: as [`run_job`], with the report returned, not written.
+fn run_inline<F>(
+    desc: &StageDescription,
+    job: &Job,
+    run: &F,
+) -> (ExitStatus, Option<String>, Option<StageReport>)
+where
+    F: Fn(&Job, &mut StageReport) -> Result<(), StageError> + Sync,
+{
+    let what = format!(
+        "of batch ({})",
+        job.episode.as_deref().unwrap_or(&job.instance)
+    );
+    if let Err(e) = schema::check_compatible(schema::JOB, &job.schema) {
+        let m = format!("job {what}: {e}");
+        tracing::error!("{m}");
+        return (ExitStatus::Internal, Some(m), None);
+    }
+    match job_outcome(desc, job, &what, run) {
+        Ok((status, report, message)) => (status, message, Some(report)),
+        Err(m) => (ExitStatus::Internal, Some(m), None),
+    }
+}
+
+/// Run one read job (`what` names it in errors): its status, report and an internal
+/// error's message; `Err` where there is no report (a wrong stage version, a panic).
+fn job_outcome<F>(
+    desc: &StageDescription,
+    job: &Job,
+    what: &dyn std::fmt::Display,
+    run: &F,
+) -> Result<(ExitStatus, StageReport, Option<String>), String>
+where
+    F: Fn(&Job, &mut StageReport) -> Result<(), StageError> + Sync,
+{
     if job.stage != desc.name || job.version != desc.version {
         let m = format!(
-            "job {} was planned for {} v{}, this is {} v{}",
-            path.display(),
-            job.stage,
-            job.version,
-            desc.name,
-            desc.version
+            "job {what} was planned for {} v{}, this is {} v{}",
+            job.stage, job.version, desc.name, desc.version
         );
         tracing::error!("{m}");
-        return internal(m);
+        return Err(m);
     }
     let span = tracing::info_span!("stage", name = %job.instance, episode = job.episode.as_deref().unwrap_or("-"));
     let _enter = span.enter();
@@ -924,10 +998,10 @@ where
     // used after it (its report is not written).
     let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
         let mut report = StageReport::default();
-        let r = run(&job, &mut report);
+        let r = run(job, &mut report);
         (r, report)
     }));
-    let (status, report, message) = match result {
+    Ok(match result {
         Ok((Ok(()), report)) => (ExitStatus::Done, report, None),
         Ok((
             Err(StageError::BadInput {
@@ -960,23 +1034,9 @@ where
                 .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
                 .unwrap_or_else(|| "unknown panic".into());
             tracing::error!("internal error: panic: {msg}");
-            return internal(format!("internal error: panic: {msg}"));
+            return Err(format!("internal error: panic: {msg}"));
         }
-    };
-    match serde_json::to_vec_pretty(&report) {
-        Ok(bytes) => {
-            if let Err(e) = std::fs::write(&job.report, bytes) {
-                let m = format!("writing report {}: {e}", job.report.display());
-                tracing::error!("{m}");
-                return internal(m);
-            }
-        }
-        Err(e) => {
-            tracing::error!("serialising report: {e}");
-            return internal(format!("serialising report: {e}"));
-        }
-    }
-    (status, message)
+    })
 }
 
 /// Logging to stderr via `tracing`, at the level `RUST_LOG` names (`error`, `warn`,

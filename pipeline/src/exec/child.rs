@@ -87,9 +87,20 @@ pub(super) struct WorkResult {
 /// Run one job in a child process and commit its outputs (worker thread).
 pub(super) fn run_one(store: &Store, item: WorkItem) -> Result<Executed, String> {
     let r = run_one_inner(store, &item);
-    let _ = fs::remove_dir_all(&item.tmp);
+    done_with_work_dir(store, &item);
     drop_staged(&item);
     r
+}
+
+/// A local task's work folder is emptied for the next task's; a Slurm one (kept across
+/// runs by its key until committed) is removed.
+fn done_with_work_dir(store: &Store, item: &WorkItem) {
+    match item.slurm {
+        None => store.recycle_work_dir(&item.tmp),
+        Some(_) => {
+            let _ = fs::remove_dir_all(&item.tmp);
+        }
+    }
 }
 
 /// Members files the planner wrote that were not moved into a work folder (a Slurm
@@ -104,20 +115,24 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
     let log_path = item.tmp.join("stderr.log");
     let with_disk = |e: String| format!("{e}{}", disk_full(&item.tmp, &e).unwrap_or_default());
     let status = match &item.slurm {
-        None => spawn(item, &write_work_files(item).map_err(with_disk)?, &log_path)
-            .map_err(with_disk)?,
+        None => spawn(
+            item,
+            &write_work_files(store, item).map_err(with_disk)?,
+            &log_path,
+        )
+        .map_err(with_disk)?,
         Some((res, cfg)) => {
             let job_path = if slurm::claim(item, cfg)? {
                 item.tmp.join("job.json")
             } else {
-                write_work_files(item)?
+                write_work_files(store, item)?
             };
             slurm::run(item, res, cfg, &job_path, &log_path)?
         }
     };
     let stderr = fs::read_to_string(&log_path).unwrap_or_default();
     let tail = tail_lines(&stderr, 8);
-    finish(store, item, status, &stderr, tail)
+    finish(store, item, status, &stderr, tail, None)
 }
 
 /// Run a batch of one map stage's jobs in one child process (`run --batch`), then check
@@ -135,7 +150,7 @@ pub(super) fn run_batch(
     };
     let _ = fs::remove_dir_all(&dir);
     for item in &items {
-        let _ = fs::remove_dir_all(&item.tmp);
+        done_with_work_dir(store, item);
         drop_staged(item);
     }
     r
@@ -147,10 +162,11 @@ fn run_batch_inner(
     items: &[WorkItem],
 ) -> Vec<(usize, Result<Executed, String>)> {
     let mut out: Vec<(usize, Result<Executed, String>)> = Vec::new();
-    let mut ready: Vec<(&WorkItem, PathBuf)> = Vec::new();
+    // The jobs go inline in the batch file: no job file, and no report file back.
+    let mut ready: Vec<&WorkItem> = Vec::new();
     for item in items {
-        match write_work_files(item) {
-            Ok(p) => ready.push((item, p)),
+        match make_work_dir(store, item) {
+            Ok(()) => ready.push(item),
             Err(e) => out.push((
                 item.task,
                 Err(format!(
@@ -160,9 +176,9 @@ fn run_batch_inner(
             )),
         }
     }
-    let fail_all = |ready: &[(&WorkItem, PathBuf)], out: &mut Vec<_>, msg: String| {
+    let fail_all = |ready: &[&WorkItem], out: &mut Vec<_>, msg: String| {
         let msg = format!("{msg}{}", disk_full(dir, &msg).unwrap_or_default());
-        for (item, _) in ready {
+        for item in ready {
             out.push((item.task, Err(msg.clone())));
         }
     };
@@ -172,7 +188,10 @@ fn run_batch_inner(
     let results = dir.join("results.jsonl");
     let batch = hp_core::JobBatch {
         schema: hp_core::schema::JOB_BATCH.to_string(),
-        jobs: ready.iter().map(|(_, p)| p.clone()).collect(),
+        jobs: ready
+            .iter()
+            .map(|item| hp_core::BatchJob::Inline(Box::new(item.job.clone())))
+            .collect(),
         results: results.clone(),
     };
     let log_path = dir.join("stderr.log");
@@ -181,7 +200,7 @@ fn run_batch_inner(
         .map_err(|e| format!("{}: {e}", dir.display()))
         .and_then(|()| serde_json::to_vec_pretty(&batch).map_err(|e| e.to_string()))
         .and_then(|b| fs::write(&batch_path, b).map_err(|e| format!("{}: {e}", dir.display())))
-        .and_then(|()| spawn_cmd(ready[0].0, &["run", "--batch"], &batch_path, &log_path));
+        .and_then(|()| spawn_cmd(ready[0], &["run", "--batch"], &batch_path, &log_path));
     let exit = match spawned {
         Ok(e) => e,
         Err(e) => {
@@ -205,13 +224,14 @@ fn run_batch_inner(
     // did not finish again, each alone in its own process: the one whose input crashes
     // the stage is found and quarantined by itself, and the others are built.
     let crashed = matches!(exit, Exit::Signal(s) if crash_name(s).is_some());
-    for ((item, job_path), r) in ready.iter().zip(outcome) {
+    for (item, r) in ready.iter().zip(outcome) {
         let res = match r {
             Some(r) => {
                 let tail = r.message.clone().unwrap_or_else(|| tail_lines(&stderr, 8));
-                finish(store, item, Exit::Code(i32::from(r.exit)), &stderr, tail)
+                let exit = Exit::Code(i32::from(r.exit));
+                finish(store, item, exit, &stderr, tail, r.report)
             }
-            None if crashed => run_alone(store, item, job_path),
+            None if crashed => run_alone(store, item),
             None => finish(
                 store,
                 item,
@@ -221,6 +241,7 @@ fn run_batch_inner(
                 )),
                 &stderr,
                 tail_lines(&stderr, 8),
+                None,
             ),
         };
         out.push((item.task, res));
@@ -242,7 +263,7 @@ fn run_batch_slurm(
     for item in items {
         let job = match slurm::claim(item, cfg) {
             Ok(true) => Ok(item.tmp.join("job.json")),
-            Ok(false) => write_work_files(item),
+            Ok(false) => write_work_files(store, item),
             Err(e) => Err(e),
         };
         match job {
@@ -270,7 +291,8 @@ fn run_batch_slurm(
                     .message
                     .clone()
                     .unwrap_or_else(|| tail_lines(&done.log, 8));
-                finish(store, item, Exit::Code(i32::from(r.exit)), &done.log, tail)
+                let exit = Exit::Code(i32::from(r.exit));
+                finish(store, item, exit, &done.log, tail, r.report)
             }
             None => finish(
                 store,
@@ -281,6 +303,7 @@ fn run_batch_slurm(
                 )),
                 &done.log,
                 tail_lines(&done.log, 8),
+                None,
             ),
         };
         out.push((item.task, res));
@@ -288,31 +311,39 @@ fn run_batch_slurm(
     out
 }
 
-/// Run one job of a crashed batch again in a process of its own, from empty output
-/// folders (the batch may have left some of its files there).
-fn run_alone(store: &Store, item: &WorkItem, job_path: &Path) -> Result<Executed, String> {
+/// Run one job of a crashed batch again in a process of its own (its job file written
+/// now: the batch had it inline), from empty output folders (the batch may have left
+/// some of its files there).
+fn run_alone(store: &Store, item: &WorkItem) -> Result<Executed, String> {
     let io = |p: &Path, e: std::io::Error| format!("{}: {e}", p.display());
     for dir in item.job.outputs.values() {
         let _ = fs::remove_dir_all(dir);
         fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
     }
     let _ = fs::remove_file(&item.job.report);
+    let job_path = write_job_file(item)?;
     let log_path = item.tmp.join("stderr.log");
-    let status = spawn(item, job_path, &log_path)?;
+    let status = spawn(item, &job_path, &log_path)?;
     let stderr = fs::read_to_string(&log_path).unwrap_or_default();
     let tail = tail_lines(&stderr, 8);
-    finish(store, item, status, &stderr, tail)
+    finish(store, item, status, &stderr, tail, None)
 }
 
 /// Check what a finished job wrote and commit it by its exit (`stderr`: its log, kept
-/// under `logs/` for quarantined and failed tasks; `tail`: what a failure says).
+/// under `logs/` for quarantined and failed tasks; `tail`: what a failure says;
+/// `inline`: the report of an inline job of a batch, in place of its report file).
 fn finish(
     store: &Store,
     item: &WorkItem,
     status: Exit,
     stderr: &str,
     tail: String,
+    inline: Option<StageReport>,
 ) -> Result<Executed, String> {
+    let read_report = |inline: Option<StageReport>| match inline {
+        Some(r) => Ok(r),
+        None => StageReport::read(&item.job.report),
+    };
     // A commit that fails for want of space says so, as a stage's failure does.
     let with_disk = |e: String| format!("{e}{}", disk_full(&item.tmp, &e).unwrap_or_default());
     // Logs of quarantined and failed tasks are kept under `logs/`.
@@ -328,7 +359,7 @@ fn finish(
 
     match status {
         Exit::Code(0) => {
-            let report = StageReport::read(&item.job.report)
+            let report = read_report(inline)
                 .map_err(|e| format!("exited 0 but its report is unusable: {e}"))?;
             let episode = item.job.episode.as_deref();
             let quarantined =
@@ -350,7 +381,7 @@ fn finish(
             record(store, item, status, outputs, report).map_err(with_disk)
         }
         Exit::Code(1) => {
-            let mut report = StageReport::read(&item.job.report).unwrap_or_default();
+            let mut report = read_report(inline).unwrap_or_default();
             if report.quarantined.is_empty() {
                 report.quarantined.push(QuarantineItem {
                     item: item
@@ -454,9 +485,17 @@ fn disk_full(tmp: &Path, said: &str) -> Option<String> {
 }
 
 /// The output folders, the members files and `job.json` in the task's work folder.
-fn write_work_files(item: &WorkItem) -> Result<PathBuf, String> {
+fn write_work_files(store: &Store, item: &WorkItem) -> Result<PathBuf, String> {
+    make_work_dir(store, item)?;
+    write_job_file(item)
+}
+
+/// The task's work folder with its output folders and members files, and its scratch
+/// folder (no job file).
+fn make_work_dir(store: &Store, item: &WorkItem) -> Result<(), String> {
     let tmp = &item.tmp;
     let io = |e: std::io::Error| format!("{}: {e}", tmp.display());
+    store.make_work_dir(tmp).map_err(io)?;
     for dir in item.job.outputs.values() {
         fs::create_dir_all(dir).map_err(io)?;
     }
@@ -466,6 +505,13 @@ fn write_work_files(item: &WorkItem) -> Result<PathBuf, String> {
     if let Some(s) = &item.job.scratch {
         fs::create_dir_all(s).map_err(|e| format!("{}: {e}", s.display()))?;
     }
+    Ok(())
+}
+
+/// `job.json` in the task's work folder.
+fn write_job_file(item: &WorkItem) -> Result<PathBuf, String> {
+    let tmp = &item.tmp;
+    let io = |e: std::io::Error| format!("{}: {e}", tmp.display());
     let job_path = tmp.join("job.json");
     fs::write(
         &job_path,

@@ -182,7 +182,10 @@ pub fn execute(
             tracing::info!("cancelled {n} held Slurm jobs a killed run left unnamed");
         }
     }
-    sched.run()?;
+    let ran = sched.run();
+    // The emptied work folders kept for reuse, on success or failure alike.
+    store.drain_work_pool();
+    ran?;
     if opts.slurm.is_some() {
         // A killed run's jobs that this run did not reattach to (their tasks were not
         // reached, or are no longer in the plan).

@@ -590,7 +590,11 @@ fn batch_attempt(
         let results_path = dir.join("results.jsonl");
         let batch = hp_core::JobBatch {
             schema: hp_core::schema::JOB_BATCH.to_string(),
-            jobs: todo.iter().map(|&i| items[i].1.clone()).collect(),
+            // Job files: a rerun after a killed orchestrator finds each task's there.
+            jobs: todo
+                .iter()
+                .map(|&i| hp_core::BatchJob::File(items[i].1.clone()))
+                .collect(),
             results: results_path.clone(),
         };
         let batch_path = dir.join("batch.json");
