@@ -1155,10 +1155,119 @@ impl Serialize for JsonTasks<'_> {
         let mut e = self.0.entries(self.1);
         let io = |e: io::Error| S::Error::custom(format!("reading the lock index: {e}"));
         while let Some((k, at)) = e.next_entry().map_err(io)? {
-            let t = decode_task(e.record(at).map_err(io)?).map_err(io)?;
-            m.serialize_entry(&k, &t)?;
+            m.serialize_entry(&k, &JsonRecord(e.record(at).map_err(io)?))?;
         }
         m.end()
+    }
+}
+
+/// A record as its `LockTask` serialises, read from its bytes as it is written: a
+/// reduce's members (100k episodes) were decoded into a map first, 8.8 MB at once, the
+/// peak of a one-new-episode run at 100k.
+struct JsonRecord<'a>(&'a [u8]);
+
+/// A ports section's bytes (`u32 n · n × (str · [32])`) as the map `Ports<Hex>` writes,
+/// its names already in strictly increasing order (else it is decoded, as
+/// `Ports::from_pairs` orders it).
+struct JsonPorts<'a>(&'a [u8]);
+
+/// A members section's ports: (port, its ports section), in port order.
+struct JsonMembers<'a>(Vec<(&'a str, &'a [u8])>);
+
+/// The length of the ports section at the start of `bytes`, and whether its names
+/// strictly increase.
+fn ports_extent(bytes: &[u8]) -> io::Result<(usize, bool)> {
+    let mut d = Dec(bytes);
+    let n = d.count(36)?;
+    let mut sorted = true;
+    let mut prev: Option<&str> = None;
+    for _ in 0..n {
+        let name = d.str()?;
+        d.take(32)?;
+        sorted &= prev.is_none_or(|p| p < name);
+        prev = Some(name);
+    }
+    Ok((bytes.len() - d.0.len(), sorted))
+}
+
+impl Serialize for JsonPorts<'_> {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let io = |e: io::Error| S::Error::custom(format!("reading the lock index: {e}"));
+        let (_, sorted) = ports_extent(self.0).map_err(io)?;
+        let mut d = Dec(self.0);
+        if !sorted {
+            return d.ports().map_err(io)?.serialize(s);
+        }
+        let n = d.count(36).map_err(io)?;
+        let mut m = s.serialize_map(Some(n))?;
+        for _ in 0..n {
+            let name = d.str().map_err(io)?;
+            m.serialize_entry(name, &Hex(d.digest().map_err(io)?))?;
+        }
+        m.end()
+    }
+}
+
+impl Serialize for JsonMembers<'_> {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let mut m = s.serialize_map(Some(self.0.len()))?;
+        for (port, bytes) in &self.0 {
+            m.serialize_entry(port, &JsonPorts(bytes))?;
+        }
+        m.end()
+    }
+}
+
+impl Serialize for JsonRecord<'_> {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let io = |e: io::Error| S::Error::custom(format!("reading the lock index: {e}"));
+        let mut d = Dec(self.0);
+        let h = head_of(&mut d).map_err(io)?;
+        let reason = match d.u8().map_err(io)? {
+            0 => None,
+            _ => Some(d.str().map_err(io)?),
+        };
+        let inputs = d.ports().map_err(io)?;
+        let n = d.count(8).map_err(io)?;
+        // Each port's section located (one pass), then ordered as the `BTreeMap` that
+        // `decode_task` fills would be: by port, the last of equal names kept.
+        let mut members: Vec<(&str, &[u8])> = Vec::with_capacity(n);
+        for _ in 0..n {
+            let port = d.str().map_err(io)?;
+            let (len, _) = ports_extent(d.0).map_err(io)?;
+            members.push((port, d.take(len).map_err(io)?));
+        }
+        if !d.0.is_empty() {
+            return Err(io(bad("a record has bytes after its end")));
+        }
+        if !members.windows(2).all(|w| w[0].0 < w[1].0) {
+            members.sort_by(|a, b| a.0.cmp(b.0));
+            let mut kept: Vec<(&str, &[u8])> = Vec::with_capacity(members.len());
+            for e in members {
+                match kept.last_mut() {
+                    Some(l) if l.0 == e.0 => *l = e,
+                    _ => kept.push(e),
+                }
+            }
+            members = kept;
+        }
+        // Field by field as `LockTask` derives it: its length counts the fields written.
+        let len = 4 + usize::from(!members.is_empty()) + usize::from(reason.is_some());
+        let mut st = s.serialize_struct("LockTask", len)?;
+        st.serialize_field("key", &Hex(h.key))?;
+        st.serialize_field("status", &h.status)?;
+        st.serialize_field("inputs", &inputs)?;
+        if members.is_empty() {
+            st.skip_field("members")?;
+        } else {
+            st.serialize_field("members", &JsonMembers(members))?;
+        }
+        st.serialize_field("outputs", &h.outputs)?;
+        match reason {
+            Some(r) => st.serialize_field("reason", r)?,
+            None => st.skip_field("reason")?,
+        }
+        st.end()
     }
 }
 
@@ -1289,6 +1398,60 @@ mod tests {
         );
         let _ = std::fs::remove_file(p);
         let _ = std::fs::remove_file(p2);
+    }
+
+    /// A record is written to JSON from its bytes as `decode_task`'s `LockTask` writes
+    /// it, also where its names are out of order or repeated (records are written in
+    /// order; one made otherwise still gives what decoding it gives).
+    #[test]
+    fn a_record_writes_the_json_of_its_task() {
+        let rec = |members: &[(&str, &[(&str, u8)])], reason: Option<&str>| {
+            let mut out = Vec::new();
+            out.extend_from_slice(&d(1).0.0);
+            out.push(u8::from(reason.is_some()));
+            put_ports(&mut out, &Ports::from_pairs(vec![("o".into(), d(2))])).unwrap();
+            match reason {
+                Some(r) => {
+                    out.push(1);
+                    put_str(&mut out, r).unwrap();
+                }
+                None => out.push(0),
+            }
+            put_ports(&mut out, &Ports::from_pairs(vec![("in".into(), d(3))])).unwrap();
+            put_len(&mut out, members.len()).unwrap();
+            for (port, eps) in members {
+                put_str(&mut out, port).unwrap();
+                put_len(&mut out, eps.len()).unwrap();
+                for (ep, n) in *eps {
+                    put_str(&mut out, ep).unwrap();
+                    out.extend_from_slice(&d(*n).0.0);
+                }
+            }
+            out
+        };
+        let cases = [
+            rec(&[], None),
+            rec(
+                &[("a", &[("e1", 4), ("e2", 5)]), ("b", &[])],
+                Some("why \"\n"),
+            ),
+            rec(
+                &[
+                    ("b", &[("e2", 5), ("e1", 4), ("e2", 6)]),
+                    ("a", &[("x", 7)]),
+                    ("a", &[("y", 8)]),
+                ],
+                None,
+            ),
+        ];
+        for r in &cases {
+            let want = serde_json::to_string_pretty(&decode_task(r).unwrap()).unwrap();
+            assert_eq!(serde_json::to_string_pretty(&JsonRecord(r)).unwrap(), want);
+        }
+        let mut long = cases[1].clone();
+        long.push(0);
+        assert!(serde_json::to_string(&JsonRecord(&long)).is_err());
+        assert!(serde_json::to_string(&JsonRecord(&cases[1][..40])).is_err());
     }
 
     /// A lock file read as a stream gives the index of the lock it holds, with its fields
