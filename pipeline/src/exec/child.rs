@@ -114,7 +114,7 @@ fn drop_staged(item: &WorkItem) {
 fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
     let log_path = item.tmp.join("stderr.log");
     let with_disk = |e: String| format!("{e}{}", disk_full(&item.tmp, &e).unwrap_or_default());
-    let status = match &item.slurm {
+    let (status, stderr) = match &item.slurm {
         None => spawn(
             item,
             &write_work_files(store, item).map_err(with_disk)?,
@@ -127,10 +127,10 @@ fn run_one_inner(store: &Store, item: &WorkItem) -> Result<Executed, String> {
             } else {
                 write_work_files(store, item)?
             };
-            slurm::run(item, res, cfg, &job_path, &log_path)?
+            let exit = slurm::run(item, res, cfg, &job_path, &log_path)?;
+            (exit, fs::read_to_string(&log_path).unwrap_or_default())
         }
     };
-    let stderr = fs::read_to_string(&log_path).unwrap_or_default();
     let tail = tail_lines(&stderr, 8);
     finish(store, item, status, &stderr, tail, None)
 }
@@ -201,14 +201,13 @@ fn run_batch_inner(
         .and_then(|()| serde_json::to_vec_pretty(&batch).map_err(|e| e.to_string()))
         .and_then(|b| fs::write(&batch_path, b).map_err(|e| format!("{}: {e}", dir.display())))
         .and_then(|()| spawn_cmd(ready[0], &["run", "--batch"], &batch_path, &log_path));
-    let exit = match spawned {
+    let (exit, stderr) = match spawned {
         Ok(e) => e,
         Err(e) => {
             fail_all(&ready, &mut out, e);
             return out;
         }
     };
-    let stderr = fs::read_to_string(&log_path).unwrap_or_default();
     // Each finished job's outcome, by its index in the batch.
     let mut outcome: Vec<Option<hp_core::BatchResult>> = vec![None; ready.len()];
     for line in fs::read_to_string(&results).unwrap_or_default().lines() {
@@ -323,8 +322,7 @@ fn run_alone(store: &Store, item: &WorkItem) -> Result<Executed, String> {
     let _ = fs::remove_file(&item.job.report);
     let job_path = write_job_file(item)?;
     let log_path = item.tmp.join("stderr.log");
-    let status = spawn(item, &job_path, &log_path)?;
-    let stderr = fs::read_to_string(&log_path).unwrap_or_default();
+    let (status, stderr) = spawn(item, &job_path, &log_path)?;
     let tail = tail_lines(&stderr, 8);
     finish(store, item, status, &stderr, tail, None)
 }
@@ -526,39 +524,101 @@ fn spawn(
     item: &WorkItem,
     job_path: &std::path::Path,
     log_path: &std::path::Path,
-) -> Result<Exit, String> {
+) -> Result<(Exit, String), String> {
     spawn_cmd(item, &["run", "--job"], job_path, log_path)
 }
 
 /// Run `<stage> <args…> <file>` (a job or a batch) with stderr to `log_path`, the
-/// thread budget of `item`, and wait for it.
+/// thread budget of `item`, and wait for it: how it ended and what it said.
+///
+/// The stage's stderr comes through a pipe and this process writes the log, so what the
+/// stage said survives a log that cannot be written: on a full disk a stage that wrote
+/// its log itself lost its own `No space left on device`, and the probe after it could
+/// find space another task had freed meanwhile (the full-disk test failed about one
+/// run in twenty so). Where the log write fails, what was said is the last of it kept
+/// here, with the write's error.
 fn spawn_cmd(
     item: &WorkItem,
     args: &[&str],
     file: &std::path::Path,
     log_path: &std::path::Path,
-) -> Result<Exit, String> {
-    let log = fs::File::create(log_path).map_err(|e| format!("{}: {e}", log_path.display()))?;
+) -> Result<(Exit, String), String> {
+    let mut log = fs::File::create(log_path).map_err(|e| format!("{}: {e}", log_path.display()))?;
     let mut cmd = Command::new(&item.binary);
     cmd.args(args)
         .arg(file)
         .stdin(Stdio::null())
         .stdout(Stdio::null())
-        .stderr(log);
+        .stderr(Stdio::piped());
     // Thread pools (rayon, candle) take their size from here unless the user set it.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         cmd.env("RAYON_NUM_THREADS", item.threads.to_string());
     }
     super::stage_env(&mut cmd);
-    let status = cmd
-        .status()
+    let mut child = cmd
+        .spawn()
         .map_err(|e| format!("cannot start {}: {e}", item.binary.display()))?;
+    let lost = child
+        .stderr
+        .take()
+        .and_then(|pipe| copy_log(pipe, &mut log, log_path));
+    let status = child
+        .wait()
+        .map_err(|e| format!("waiting for {}: {e}", item.binary.display()))?;
+    drop(log);
+    let said = match lost {
+        Some(kept) => kept,
+        None => fs::read_to_string(log_path).unwrap_or_default(),
+    };
     use std::os::unix::process::ExitStatusExt;
-    Ok(match (status.code(), status.signal()) {
+    let exit = match (status.code(), status.signal()) {
         (Some(c), _) => Exit::Code(c),
         (None, Some(s)) => Exit::Signal(s),
         (None, None) => Exit::Other("ended without an exit code or a signal".into()),
-    })
+    };
+    Ok((exit, said))
+}
+
+/// Copy a stage's stderr into its log until the stage closes it. `None` when every byte
+/// was written; else the last 16–32 KiB of what was said and why the log lacks it (the
+/// pipe is read to its end either way, so the stage never blocks on it).
+fn copy_log(mut pipe: impl std::io::Read, log: &mut fs::File, path: &Path) -> Option<String> {
+    use std::io::Write;
+    const KEEP: usize = 16 << 10;
+    let mut tail: Vec<u8> = Vec::new();
+    let mut failed: Option<std::io::Error> = None;
+    let mut buf = [0u8; 8 << 10];
+    loop {
+        let n = match pipe.read(&mut buf) {
+            Ok(0) => break,
+            Ok(n) => n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            Err(e) => {
+                failed.get_or_insert(e);
+                break;
+            }
+        };
+        let bytes = &buf[..n];
+        tail.extend_from_slice(bytes);
+        if tail.len() > 2 * KEEP {
+            tail.drain(..tail.len() - KEEP);
+        }
+        if failed.is_none()
+            && let Err(e) = log.write_all(bytes)
+        {
+            failed = Some(e);
+        }
+    }
+    let e = failed?;
+    let mut said = String::from_utf8_lossy(&tail).into_owned();
+    if !said.is_empty() && !said.ends_with('\n') {
+        said.push('\n');
+    }
+    said.push_str(&format!(
+        "pipeline: this stage's log {} could not be written: {e}\n",
+        path.display()
+    ));
+    Some(said)
 }
 
 /// A stage writes only under its output folders (and its report).
@@ -639,6 +699,37 @@ fn tail_lines(s: &str, n: usize) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// What a stage says reaches its log; where the log cannot be written (`/dev/full`
+    /// answers every write with ENOSPC), the last of it is kept with the write's error,
+    /// which names the full disk.
+    #[test]
+    fn a_log_that_cannot_be_written_keeps_what_the_stage_said() {
+        let dir = std::env::temp_dir().join(format!("hp-copy-log-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("stderr.log");
+        let said = b"started\nerror: writing out/values.txt: No space left\n";
+        let mut log = fs::File::create(&p).unwrap();
+        assert_eq!(copy_log(&said[..], &mut log, &p), None);
+        assert_eq!(fs::read(&p).unwrap(), said);
+
+        let full = Path::new("/dev/full");
+        let mut log = fs::OpenOptions::new().write(true).open(full).unwrap();
+        let long: Vec<u8> = (0..20_000)
+            .flat_map(|i| format!("line {i}\n").into_bytes())
+            .collect();
+        let kept = copy_log(&long[..], &mut log, full).expect("the write failed");
+        assert!(kept.len() < 40 << 10, "{}", kept.len());
+        assert!(kept.contains("line 19999\n"), "{kept}");
+        assert!(!kept.contains("line 0\n"), "only the last of it");
+        assert!(
+            kept.ends_with("could not be written: No space left on device (os error 28)\n"),
+            "{kept}"
+        );
+        let m = disk_full(&dir, &kept).expect("a full disk");
+        assert!(m.contains("the build's filesystem is full"), "{m}");
+        let _ = fs::remove_dir_all(&dir);
+    }
 
     /// A stage's own ENOSPC names the cause even when the probe then finds space (another
     /// task freed some in between); other failures on a disk with space name nothing.
