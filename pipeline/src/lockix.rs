@@ -346,11 +346,20 @@ pub struct MembersRec(Vec<u8>);
 
 impl MembersRec {
     /// For this many collection ports, then each with [`Self::port`] and its members in
-    /// id order.
-    pub fn new(ports: usize) -> io::Result<MembersRec> {
-        let mut b = Vec::new();
+    /// id order. With room for `bytes` in all ([`Self::size`]): at 100k members
+    /// a vector grown by doubling held 8.4 MB for 4.4, and 12.6 MB while it moved.
+    pub fn with_capacity(ports: usize, bytes: usize) -> io::Result<MembersRec> {
+        let mut b = Vec::with_capacity(bytes);
         put_len(&mut b, ports)?;
         Ok(MembersRec(b))
+    }
+
+    /// The bytes of a members section: its ports' names, and per port its members' ids.
+    pub fn size<'a>(ports: impl IntoIterator<Item = (&'a str, usize)>, ids: usize) -> usize {
+        let (n, names) = ports.into_iter().fold((0, 0), |(n, b), (name, members)| {
+            (n + members, b + 8 + name.len())
+        });
+        4 + names + n * 36 + ids
     }
 
     pub fn port(&mut self, name: &str, members: usize) -> io::Result<()> {

@@ -404,19 +404,29 @@ impl Scheduler<'_> {
             self.tasks[t].extra().set_members(members);
             return Ok(());
         }
-        let mut rec = crate::lockix::MembersRec::new(g.collections.len())?;
         let mut ports: Vec<&(String, Coll)> = g.collections.iter().collect();
         ports.sort_by(|a, b| a.0.cmp(&b.0));
+        let count = |c: &Coll| match c {
+            Coll::Of { count, .. } => *count as usize,
+            Coll::Listed(l) => l.len(),
+        };
+        // The record's size first (its ids walked once more), so that it is made in
+        // one allocation of its own size.
+        let ids: usize = ports
+            .iter()
+            .flat_map(|(_, c)| self.coll_members(c))
+            .map(|r| self.ep_id(&r).len())
+            .sum();
+        let size =
+            crate::lockix::MembersRec::size(ports.iter().map(|(p, c)| (p.as_str(), count(c))), ids);
+        let mut rec = crate::lockix::MembersRec::with_capacity(g.collections.len(), size)?;
         for (port, c) in ports {
-            let n = match c {
-                Coll::Of { count, .. } => *count as usize,
-                Coll::Listed(l) => l.len(),
-            };
-            rec.port(port, n)?;
+            rec.port(port, count(c))?;
             for r in self.coll_members(c) {
                 rec.member(self.ep_id(&r), &Hex(self.ep_digest(&r)))?;
             }
         }
+        debug_assert_eq!(rec.bytes().len(), size, "a members record of its own size");
         self.tasks[t].extra().set_members_rec(rec);
         Ok(())
     }
