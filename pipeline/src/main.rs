@@ -246,8 +246,8 @@ fn real_main(cli: Cli) -> Result<u8> {
             let Some(_run_lock) = exclusive(&store)? else {
                 return Ok(EXIT_BUSY);
             };
-            let lock = store.read_lock()?;
-            let r = store.gc(&lock)?;
+            let lock = store.read_old_lock()?;
+            let r = store.gc(&lock.index)?;
             writeln!(
                 out,
                 "removed {} objects and {} run records ({} bytes)",
@@ -259,8 +259,8 @@ fn real_main(cli: Cli) -> Result<u8> {
             let Some(_run_lock) = exclusive(&store)? else {
                 return Ok(EXIT_BUSY);
             };
-            let lock = store.read_lock()?;
-            let r = store.verify(&lock, repair)?;
+            let lock = store.read_old_lock()?;
+            let r = store.verify(&lock.index, repair)?;
             for p in r.damaged.iter().chain(&r.missing) {
                 let what = if p.set_aside {
                     "damaged, set aside"

@@ -265,24 +265,18 @@ impl Store {
         Ok(to)
     }
 
-    /// Re-hash every object the lock file references (on all cores), in digest order:
-    /// the ones whose bytes no longer match their digest, with the tasks that use them;
-    /// `repair` sets them aside so that the next run rebuilds them.
-    pub fn verify(&self, lock: &LockFile, repair: bool) -> Result<VerifyReport> {
-        let mut users: BTreeMap<Digest, Vec<String>> = BTreeMap::new();
-        for (stage, st) in &lock.stages {
-            for (task, t) in &st.tasks {
-                for (port, d) in &t.outputs {
-                    let at = if task == REDUCE_TASK {
-                        format!("{stage}/{port}")
-                    } else {
-                        format!("{stage}/{port}/{task}")
-                    };
-                    users.entry(d.0).or_default().push(at);
-                }
-            }
-        }
-        let list: Vec<(&Digest, &Vec<String>)> = users.iter().collect();
+    /// Re-hash every object the lock references (on all cores), in digest order: the
+    /// ones whose bytes no longer match their digest, with the tasks that use them;
+    /// `repair` sets them aside so that the next run rebuilds them. The lock is read
+    /// through its index, entry by entry: only the objects' digests are held (32 bytes
+    /// each), and the users of the few that fail are found by a second walk (the whole
+    /// lock in memory with every user's name was ~0.6 KB an episode).
+    pub fn verify(&self, lock: &LockIndex, repair: bool) -> Result<VerifyReport> {
+        let mut digests: Vec<Digest> = Vec::new();
+        lock_outputs(lock, |_, _, _, d| digests.push(d))?;
+        digests.sort_unstable();
+        digests.dedup();
+        let list = &digests;
         let workers = std::thread::available_parallelism().map_or(2, |n| n.get());
         let next = std::sync::atomic::AtomicUsize::new(0);
         let results: Vec<std::sync::Mutex<Option<Checked>>> =
@@ -292,7 +286,7 @@ impl Store {
                 sc.spawn(|| {
                     loop {
                         let i = next.fetch_add(1, Ordering::Relaxed);
-                        let Some(&(d, _)) = list.get(i) else { break };
+                        let Some(d) = list.get(i) else { break };
                         let r = if !self.has_object(d) {
                             Checked::Missing
                         } else {
@@ -314,34 +308,57 @@ impl Store {
             }
         });
         let mut report = VerifyReport::default();
-        for ((d, used_by), r) in list.into_iter().zip(results) {
-            let hex = d.to_hex();
-            let r = r.into_inner().ok().flatten();
-            match r {
+        // The failed ones' users, in the lock's order (stage, then task, then port).
+        let mut failed: Vec<Digest> = Vec::new();
+        let mut checked: Vec<Checked> = Vec::with_capacity(list.len());
+        for (d, r) in list.iter().zip(results) {
+            match r.into_inner().ok().flatten() {
                 Some(Checked::Intact(bytes)) => {
                     report.intact += 1;
                     report.bytes += bytes;
                 }
-                Some(Checked::Missing) => report.missing.push(ObjectProblem {
-                    digest: hex.clone(),
-                    used_by: used_by.clone(),
+                Some(c) => {
+                    failed.push(*d);
+                    checked.push(c);
+                }
+                None => anyhow::bail!("verifying {}: a worker stopped", d.to_hex()),
+            }
+        }
+        let mut users: Vec<Vec<String>> = vec![Vec::new(); failed.len()];
+        if !failed.is_empty() {
+            lock_outputs(lock, |stage, task, port, d| {
+                if let Ok(i) = failed.binary_search(&d) {
+                    users[i].push(if task == REDUCE_TASK {
+                        format!("{stage}/{port}")
+                    } else {
+                        format!("{stage}/{port}/{task}")
+                    });
+                }
+            })?;
+        }
+        for ((d, c), used_by) in failed.iter().zip(checked).zip(users) {
+            let digest = d.to_hex();
+            match c {
+                Checked::Missing => report.missing.push(ObjectProblem {
+                    digest,
+                    used_by,
                     problem: "missing from the store".into(),
                     set_aside: false,
                 }),
-                Some(Checked::Damaged(problem)) => {
+                Checked::Damaged(problem) => {
                     let mut set_aside = false;
                     if repair {
                         self.set_aside(d)?;
                         set_aside = true;
                     }
                     report.damaged.push(ObjectProblem {
-                        digest: hex.clone(),
-                        used_by: used_by.clone(),
+                        digest,
+                        used_by,
                         problem,
                         set_aside,
                     });
                 }
-                None => anyhow::bail!("verifying {hex}: a worker stopped"),
+                Checked::Intact(_) => {}
             }
         }
         Ok(report)
@@ -358,11 +375,6 @@ impl Store {
         let path = self.run_record_path(&key);
         fs::create_dir_all(path.parent().expect("records have a parent"))?;
         write_atomic(&path, &serde_json::to_vec_pretty(r)?)
-    }
-
-    /// The whole lock file, in memory (`gc`, `verify`).
-    pub fn read_lock(&self) -> Result<LockFile> {
-        read_lock_file(&self.lock_path())
     }
 
     /// The lock a run starts from: its index if that copies the lock file there now,
@@ -593,15 +605,25 @@ impl Store {
         Ok(())
     }
 
-    /// Remove store entries the lock file does not reference.
-    pub fn gc(&self, lock: &LockFile) -> Result<GcReport> {
-        let mut keep_objects = BTreeSet::new();
-        let mut keep_runs = BTreeSet::new();
-        for st in lock.stages.values() {
-            for t in st.tasks.values() {
-                keep_runs.insert(t.key.to_string());
-                keep_objects.extend(t.outputs.values().map(Hex::to_string));
+    /// Remove store entries the lock does not reference. The lock is read through its
+    /// index, entry by entry; what is kept is two sorted lists of digests (32 bytes an
+    /// entry, where the lock parsed whole and sets of hex strings were ~0.7 KB an
+    /// episode).
+    pub fn gc(&self, lock: &LockIndex) -> Result<GcReport> {
+        let mut keep_objects: Vec<Digest> = Vec::new();
+        let mut keep_runs: Vec<Digest> = Vec::new();
+        for stage in lock.stages.keys() {
+            let mut e = lock.entries(stage);
+            let io = |e: io::Error| anyhow::anyhow!("reading the lock index: {e}");
+            while let Some((_, at)) = e.next_entry().map_err(io)? {
+                let h = e.head(at).map_err(io)?;
+                keep_runs.push(h.key);
+                keep_objects.extend(h.outputs.values().map(|d| d.0));
             }
+        }
+        for v in [&mut keep_objects, &mut keep_runs] {
+            v.sort_unstable();
+            v.dedup();
         }
         let mut report = GcReport::default();
         for (dir, keep, is_run) in [
@@ -624,8 +646,10 @@ impl Store {
                         .file_name()
                         .map(|n| n.to_string_lossy().to_string())
                         .unwrap_or_default();
-                    let id = name.split('.').next().unwrap_or_default().to_string();
-                    if keep.contains(&id) {
+                    // `<digest>` (objects), `<digest>.json` (run records); anything
+                    // else (a killed write's temporary) is no entry of the lock's.
+                    let id = name.split('.').next().unwrap_or_default();
+                    if Hex::parse(id).is_some_and(|h| keep.binary_search(&h.0).is_ok()) {
                         continue;
                     }
                     let bytes = digest::tree_size(&e).unwrap_or(0);
@@ -654,6 +678,20 @@ enum Checked {
     Intact(u64),
     Missing,
     Damaged(String),
+}
+
+/// Every task output of the lock, entry by entry: (stage, task, port, digest).
+fn lock_outputs(lock: &LockIndex, mut each: impl FnMut(&str, &str, &str, Digest)) -> Result<()> {
+    let io = |e: io::Error| anyhow::anyhow!("reading the lock index: {e}");
+    for stage in lock.stages.keys() {
+        let mut e = lock.entries(stage);
+        while let Some((task, at)) = e.next_entry().map_err(io)? {
+            for (port, d) in &e.head(at).map_err(io)?.outputs {
+                each(stage, &task, port, d.0);
+            }
+        }
+    }
+    Ok(())
 }
 
 /// What `pipeline verify` found, in digest order.
@@ -754,14 +792,6 @@ fn tmp_prefix(path: &Path) -> String {
 }
 
 /// The lock file (an empty lock when there is none).
-fn read_lock_file(path: &Path) -> Result<LockFile> {
-    match fs::File::open(path) {
-        Ok(f) => parse_lock(&f, path),
-        Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(LockFile::default()),
-        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
-    }
-}
-
 /// The lock file `f` (at `path`), parsed and its schema checked.
 fn parse_lock(f: &fs::File, path: &Path) -> Result<LockFile> {
     // Parsed from its bytes (85 MB at 100k episodes), which go before the run's peak:

@@ -1207,6 +1207,25 @@ fn verify_finds_a_damaged_object_and_the_next_run_rebuilds_it() {
     assert_eq!(case.report().ran_cached("plus"), (1, 2));
     assert_eq!(case.outputs(), clean);
     assert_eq!(case.pipeline(&["verify"]).code, 0);
+    // An object gone from the store: missing, named with its user (exit 0: the next
+    // run rebuilds what is missing without being asked).
+    let obj = std::fs::canonicalize(damaged_file(&case).parent().unwrap()).unwrap();
+    std::fs::remove_dir_all(&obj).unwrap();
+    let v = case.pipeline(&["verify"]);
+    assert_eq!(v.code, 0, "{}{}", v.stdout, v.stderr);
+    let name = obj.file_name().unwrap().to_string_lossy().to_string();
+    assert!(
+        v.stdout.contains(&format!(
+            "missing: object {name} (missing from the store), used by plus/episodes/ep_"
+        )),
+        "{}",
+        v.stdout
+    );
+    assert!(
+        v.stdout.contains("6 intact, 0 damaged, 1 missing"),
+        "{}",
+        v.stdout
+    );
 }
 
 /// A tmpfs mounted on a case's build root, unmounted when dropped (even when the test fails).
