@@ -206,10 +206,10 @@ pub fn run(target: Target, data: &[u8]) {
         }
         Target::EpisodeSketch => {
             use hp_stats::sketch::{decode, encode};
-            if let Ok((frames, state, action)) = decode(data) {
-                let again = decode(&encode(frames, &state, &action));
+            if let Ok((state, action)) = decode(data) {
+                let again = decode(&encode(&state, &action));
                 assert!(
-                    again.is_ok_and(|(f, s, a)| (f, &s, &a) == (frames, &state, &action)),
+                    again.is_ok_and(|(s, a)| (&s, &a) == (&state, &action)),
                     "an accepted sketch does not survive its own round trip"
                 );
             }
@@ -476,10 +476,7 @@ pub fn builtin_seeds(target: Target) -> Vec<(String, Vec<u8>)> {
                 ("empty", 0, false),
             ] {
                 let s = hp_stats::Summary::of(&rows(n, far));
-                out.push((
-                    name.into(),
-                    hp_stats::sketch::encode(n as u64, &s.sketch, &s.sketch),
-                ));
+                out.push((name.into(), hp_stats::sketch::encode(&s, &s)));
             }
         }
         Target::Hdf5Shape => {

@@ -1,4 +1,4 @@
-//! Dataset statistics that merge: per-episode summaries (`hp.episode-stats/2`, written by
+//! Dataset statistics that merge: per-episode summaries (`hp.episode-stats/3`, written by
 //! the `episode-stats` map stage and cached per episode) are combined by the `stats`
 //! reduce stage, so adding episodes merges instead of recomputing.
 //!
@@ -18,7 +18,7 @@ pub mod sketch;
 use hp_core::layout::DIM;
 use serde::{Deserialize, Serialize};
 
-pub const EPISODE_SCHEMA: &str = "hp.episode-stats/2";
+pub const EPISODE_SCHEMA: &str = "hp.episode-stats/3";
 pub const SCHEMA: &str = "hp.stats/1";
 /// Histogram bin width (in each dimension's unit: m, or unitless for 6D rotations).
 pub const BIN: f64 = 1e-4;
@@ -59,8 +59,8 @@ pub struct Summary {
     pub m2: Vec<f64>,
     pub min: Vec<f64>,
     pub max: Vec<f64>,
-    /// Per dimension: (bin index, count), sorted by bin. Empty in `episode-stats.json`
-    /// (`hp.episode-stats/2`): the sketches live in `episode-stats.sketch` ([`sketch`]).
+    /// Per dimension: (bin index, count), sorted by bin. An episode's moments and sketches
+    /// live in `episode-stats.sketch` ([`sketch`], `hp.episode-stats/3`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub sketch: Vec<Vec<(i64, u64)>>,
 }
@@ -673,7 +673,8 @@ impl CoarseHistograms {
     }
 }
 
-/// One episode's statistics file.
+/// One episode's `episode-stats.json`: what it is and how long; its moments and sketches
+/// are in `episode-stats.sketch` ([`sketch`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeStats {
     pub schema: String,
@@ -682,8 +683,45 @@ pub struct EpisodeStats {
     pub labels: hp_core::Labels,
     pub frames: u64,
     pub duration_s: f64,
-    pub state: Summary,
-    pub action: Summary,
+}
+
+/// An episode's `episode-stats.json` and the moments at the head of its sketch file
+/// (only those bytes are read), checked to be of the same frames.
+pub fn read_episode(
+    dir: &std::path::Path,
+) -> Result<(EpisodeStats, Summary, Summary), hp_core::StageError> {
+    use std::io::Read;
+
+    use hp_core::StageError;
+    let p = dir.join("episode-stats.json");
+    let text =
+        std::fs::read_to_string(&p).map_err(|e| StageError::bad_input(&p, None, e.to_string()))?;
+    let s: EpisodeStats =
+        serde_json::from_str(&text).map_err(|e| StageError::bad_input(&p, None, e.to_string()))?;
+    hp_core::schema::check_compatible(EPISODE_SCHEMA, &s.schema)
+        .map_err(|e| StageError::bad_input(&p, None, e))?;
+    let p = dir.join(sketch::SKETCH_FILE);
+    let bad = |what: String| StageError::bad_input(&p, None, what);
+    let mut head = [0u8; sketch::MOMENTS_END];
+    let mut f = std::fs::File::open(&p).map_err(|e| bad(e.to_string()))?;
+    // A file shorter than its head is refused as truncated, with where it ends.
+    let mut got = 0;
+    while got < head.len() {
+        match f.read(&mut head[got..]) {
+            Ok(0) => break,
+            Ok(n) => got += n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(bad(e.to_string())),
+        }
+    }
+    let (state, action) = sketch::moments(&head[..got]).map_err(|e| bad(e.to_string()))?;
+    if state.count != s.frames {
+        return Err(bad(format!(
+            "sketches of {} frames beside an episode-stats.json of {}",
+            state.count, s.frames
+        )));
+    }
+    Ok((s, state, action))
 }
 
 #[cfg(test)]
@@ -1168,4 +1206,78 @@ pub fn read_normalization(
         }
     }
     Ok(f.groups)
+}
+
+#[cfg(test)]
+mod read_episode_tests {
+    use super::*;
+    use hp_core::StageError;
+
+    /// An episode's two files in a fresh folder: its JSON (of `frames` frames) and the
+    /// sketch file of `rows`.
+    fn episode(name: &str, frames: u64, rows: &[[f64; DIM]]) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("hp-stats-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let s = EpisodeStats {
+            schema: EPISODE_SCHEMA.into(),
+            episode: name.into(),
+            embodiment: "human".into(),
+            labels: Default::default(),
+            frames,
+            duration_s: 1.5,
+        };
+        std::fs::write(
+            dir.join("episode-stats.json"),
+            serde_json::to_string(&s).unwrap(),
+        )
+        .unwrap();
+        let sum = Summary::of(rows);
+        std::fs::write(dir.join(sketch::SKETCH_FILE), sketch::encode(&sum, &sum)).unwrap();
+        dir
+    }
+
+    #[test]
+    fn an_episode_is_its_json_and_the_moments_at_its_sketch_files_head() {
+        let rows: Vec<[f64; DIM]> = (0..20)
+            .map(|i| std::array::from_fn(|k| (i * k) as f64 * 1e-3 - 0.2))
+            .collect();
+        let want = Summary::of(&rows);
+        let dir = episode("good", 20, &rows);
+        let (s, state, action) = read_episode(&dir).unwrap();
+        assert_eq!((s.frames, s.duration_s), (20, 1.5));
+        for m in [&state, &action] {
+            assert_eq!((m.count, &m.mean, &m.m2), (20, &want.mean, &want.m2));
+            assert_eq!((&m.min, &m.max), (&want.min, &want.max));
+        }
+        // Frames that disagree, a file cut inside its moments, an older schema: each
+        // refused as bad input naming the file.
+        let e = read_episode(&episode("frames", 21, &rows)).unwrap_err();
+        assert!(matches!(e, StageError::BadInput { .. }), "{e}");
+        assert!(e.to_string().contains("episode-stats.sketch"), "{e}");
+        assert!(e.to_string().contains("of 20 frames beside"), "{e}");
+        let cut = episode("cut", 20, &rows);
+        let p = cut.join(sketch::SKETCH_FILE);
+        let bytes = std::fs::read(&p).unwrap();
+        std::fs::write(&p, &bytes[..sketch::MOMENTS_END - 1]).unwrap();
+        let e = read_episode(&cut).unwrap_err().to_string();
+        assert!(
+            e.contains("episode-stats.sketch") && e.contains("truncated"),
+            "{e}"
+        );
+        let old = episode("old", 20, &rows);
+        let p = old.join("episode-stats.json");
+        let text = std::fs::read_to_string(&p).unwrap();
+        std::fs::write(&p, text.replace(EPISODE_SCHEMA, "hp.episode-stats/2")).unwrap();
+        let e = read_episode(&old).unwrap_err().to_string();
+        assert!(
+            e.contains("episode-stats.json") && e.contains("older major"),
+            "{e}"
+        );
+        for d in ["good", "frames", "cut", "old"] {
+            let _ = std::fs::remove_dir_all(
+                std::env::temp_dir().join(format!("hp-stats-{}-{d}", std::process::id())),
+            );
+        }
+    }
 }

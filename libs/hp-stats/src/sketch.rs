@@ -1,28 +1,41 @@
-//! `episode-stats.sketch`: one episode's quantile sketches (state and action) in a compact
-//! binary form, beside the small `episode-stats.json` that holds the moments and labels.
+//! `episode-stats.sketch`: one episode's moments and quantile sketches (state and action)
+//! in a compact binary form, beside the small `episode-stats.json` that holds the frames,
+//! duration and labels.
 //!
 //! The sketches are most of an episode's statistics (one sorted `(bin, count)` list per
 //! dimension, ~390 KB as JSON for a 300-frame episode) and `stats` reads them once per
-//! quantile pass, so their parse speed is the reduce's speed. Layout (little-endian):
+//! quantile pass, so their parse speed is the reduce's speed. The moments come first, at
+//! fixed offsets, so `stats`' first pass reads only the file's head ([`MOMENTS_END`]
+//! bytes) and no float is parsed from text (as JSON they were a fifth of the reduce's
+//! CPU). Layout (little-endian):
 //!
 //! | bytes | |
 //! |---|---|
 //! | 8 | magic `HPSKETCH` |
-//! | 1 | format version (1) |
-//! | 8 | frames (u64): every dimension's counts sum to it |
+//! | 1 | format version (2) |
+//! | 8 | frames (u64): every dimension's counts sum to it, and it is both series' count |
 //! | 2 | dimensions per series (u16, = 54) |
+//! | 2 × 4 × 54 × 8 | for state then action: `mean`, `m2`, `min`, `max`, 54 `f64` each |
 //! | … | for state then action, per dimension: the number of pairs (LEB128), then the pairs: the first bin as a zigzag LEB128 `i64`, each next bin as the LEB128 gap − 1 to the previous one (bins strictly increase), each count as LEB128 count − 1 |
 //!
-//! Equal in content to the JSON sketch (`hp.episode-stats/1`), bin for bin; a file that is
-//! truncated, has trailing bytes, unsorted bins or counts that do not sum to its frames
-//! is refused with the byte offset, and no size read from the file is allocated before
-//! the bytes that back it are known to be there.
+//! An episode with frames has finite mins and maxes with `min <= max`, and means and m2s
+//! that are not NaN (those of values near ±1.8e308 may overflow to infinity); an empty
+//! episode's moments are the empty summary's (0, 0, +inf, −inf). A file that is
+//! truncated, has trailing bytes, other moments, unsorted bins or counts that do not sum
+//! to its frames is refused with the byte offset, and no size read from the file is
+//! allocated before the bytes that back it are known to be there.
 
 use hp_core::layout::DIM;
 
+use crate::Summary;
+
 pub const SKETCH_FILE: &str = "episode-stats.sketch";
 const MAGIC: &[u8; 8] = b"HPSKETCH";
-const VERSION: u8 = 1;
+const VERSION: u8 = 2;
+const HEADER_END: usize = 19;
+/// Where the moments end and the sketches begin: a reader of the moments alone needs
+/// this many bytes of the file.
+pub const MOMENTS_END: usize = HEADER_END + 2 * 4 * DIM * 8;
 
 /// One series' sketch: per dimension, (bin, count) sorted by bin.
 pub type Sketch = Vec<Vec<(i64, u64)>>;
@@ -42,15 +55,29 @@ fn put(out: &mut Vec<u8>, mut v: u64) {
     out.push(v as u8);
 }
 
-/// The file's bytes for an episode of `frames` frames.
-pub fn encode(frames: u64, state: &[Vec<(i64, u64)>], action: &[Vec<(i64, u64)>]) -> Vec<u8> {
-    let pairs: usize = state.iter().chain(action).map(Vec::len).sum();
-    let mut out = Vec::with_capacity(19 + 2 * DIM + 3 * pairs);
+/// The file's bytes for an episode summarised as `state` and `action` (of the same
+/// frames: `state.count`, which `action.count` must equal).
+pub fn encode(state: &Summary, action: &Summary) -> Vec<u8> {
+    debug_assert_eq!(state.count, action.count, "one episode's two series");
+    let pairs: usize = state
+        .sketch
+        .iter()
+        .chain(&action.sketch)
+        .map(Vec::len)
+        .sum();
+    let mut out = Vec::with_capacity(MOMENTS_END + 2 * DIM + 3 * pairs);
     out.extend_from_slice(MAGIC);
     out.push(VERSION);
-    out.extend_from_slice(&frames.to_le_bytes());
+    out.extend_from_slice(&state.count.to_le_bytes());
     out.extend_from_slice(&(DIM as u16).to_le_bytes());
-    for series in [state, action] {
+    for s in [state, action] {
+        for v in [&s.mean, &s.m2, &s.min, &s.max] {
+            for k in 0..DIM {
+                out.extend_from_slice(&v.get(k).copied().unwrap_or(0.0).to_le_bytes());
+            }
+        }
+    }
+    for series in [&state.sketch, &action.sketch] {
         for k in 0..DIM {
             let dim = series.get(k).map_or(&[][..], Vec::as_slice);
             put(&mut out, dim.len() as u64);
@@ -126,17 +153,72 @@ impl Reader<'_> {
     }
 }
 
-/// The frames and the (state, action) sketches of a file's bytes.
-pub fn decode(bytes: &[u8]) -> Result<(u64, Sketch, Sketch), SketchError> {
-    let mut series = [Vec::with_capacity(DIM), Vec::with_capacity(DIM)];
-    let frames = decode_each(bytes, |s, _, pairs| series[s].push(pairs.to_vec()))?;
-    let [state, action] = series;
-    Ok((frames, state, action))
+/// The (state, action) summaries of a file's bytes: moments and sketches.
+pub fn decode(bytes: &[u8]) -> Result<(Summary, Summary), SketchError> {
+    let (mut state, mut action) = moments(bytes)?;
+    state.sketch.clear();
+    action.sketch.clear();
+    decode_each(bytes, |s, _, pairs| {
+        [&mut state, &mut action][s].sketch.push(pairs.to_vec())
+    })?;
+    Ok((state, action))
 }
 
 /// The frames a file's header states (the rest is not read).
 pub fn frames(bytes: &[u8]) -> Result<u64, SketchError> {
     header(&mut Reader { bytes, at: 0 })
+}
+
+/// The (state, action) moments of a file's first [`MOMENTS_END`] bytes (the rest, if
+/// given, is not read): summaries whose count is the frames and whose sketches are
+/// empty, checked as the module says.
+pub fn moments(bytes: &[u8]) -> Result<(Summary, Summary), SketchError> {
+    let mut r = Reader { bytes, at: 0 };
+    let frames = header(&mut r)?;
+    let mut series = [Summary::default(), Summary::default()];
+    for (i, s) in series.iter_mut().enumerate() {
+        s.count = frames;
+        for (j, v) in [&mut s.mean, &mut s.m2, &mut s.min, &mut s.max]
+            .into_iter()
+            .enumerate()
+        {
+            let at = r.at;
+            let raw = r.take(DIM * 8)?;
+            for (k, (x, b)) in v.iter_mut().zip(raw.chunks_exact(8)).enumerate() {
+                *x = f64::from_le_bytes(b.try_into().expect("8 bytes"));
+                let ok = if frames == 0 {
+                    // The empty summary's: mean and m2 0, min +inf, max -inf.
+                    x.to_bits() == [0.0, 0.0, f64::INFINITY, f64::NEG_INFINITY][j].to_bits()
+                } else if j < 2 {
+                    // Finite frames of up to ±1.8e308 can overflow a mean or an m2 to
+                    // infinity, never to NaN.
+                    !x.is_nan()
+                } else {
+                    x.is_finite()
+                };
+                if !ok {
+                    return Err(SketchError {
+                        offset: at + 8 * k,
+                        what: format!(
+                            "{} {} of dimension {k} is {x} in an episode of {frames} frames",
+                            ["state", "action"][i],
+                            ["mean", "m2", "min", "max"][j],
+                        ),
+                    });
+                }
+            }
+        }
+        if let Some(k) = (0..DIM).find(|&k| s.min[k] > s.max[k] && frames > 0) {
+            return Err(r.fail(format!(
+                "{} dimension {k}: min {} above max {}",
+                ["state", "action"][i],
+                s.min[k],
+                s.max[k]
+            )));
+        }
+    }
+    let [state, action] = series;
+    Ok((state, action))
 }
 
 fn header(r: &mut Reader) -> Result<u64, SketchError> {
@@ -163,14 +245,17 @@ fn header(r: &mut Reader) -> Result<u64, SketchError> {
 /// Decode a file's bytes one dimension at a time, without allocating per dimension:
 /// `each(series, dimension, pairs)` (series 0 = state, 1 = action; pairs sorted by bin)
 /// for every dimension in file order, each checked as [`decode`] checks it before it is
-/// handed over. Returns the frames. On an error, the dimensions before it were handed
-/// over already: a caller that counts them must drop its counts.
+/// handed over (the moments are skipped: [`moments`] reads them). Returns the frames. On
+/// an error, the dimensions before it were handed over already: a caller that counts
+/// them must drop its counts.
 pub fn decode_each(
     bytes: &[u8],
     mut each: impl FnMut(usize, usize, &[(i64, u64)]),
 ) -> Result<u64, SketchError> {
     let mut r = Reader { bytes, at: 0 };
     let frames = header(&mut r)?;
+    // The moments are read by [`moments`].
+    r.take(MOMENTS_END - HEADER_END)?;
     let mut dim: Vec<(i64, u64)> = Vec::new();
     for s in 0..2 {
         for k in 0..DIM {
@@ -240,33 +325,66 @@ mod tests {
         r[4][1] = 1e300;
         r[5][2] = 0.0;
         let (s, a) = (Summary::of(&r), Summary::of(&r[..200]));
+        let bytes = encode(&s, &s);
+        assert_eq!(decode(&bytes).unwrap(), (s.clone(), s.clone()));
+        // The moments alone, from the head of the file, bit for bit.
+        let (ms, _) = moments(&bytes[..MOMENTS_END]).unwrap();
+        assert_eq!((ms.count, &ms.mean, &ms.m2), (300, &s.mean, &s.m2));
+        assert_eq!((&ms.min, &ms.max), (&s.min, &s.max));
+        assert!(ms.sketch.iter().all(Vec::is_empty));
         // Action with fewer frames than state is refused (counts must sum to frames).
-        let bytes = encode(300, &s.sketch, &s.sketch);
-        let (f, ds, da) = decode(&bytes).unwrap();
-        assert_eq!((f, &ds, &da), (300, &s.sketch, &s.sketch));
-        assert!(decode(&encode(300, &s.sketch, &a.sketch)).is_err());
+        let mut short = a.clone();
+        short.count = 300;
+        assert!(decode(&encode(&s, &short)).is_err());
         let empty = Summary::of(&[]);
-        let (f, ds, _) = decode(&encode(0, &empty.sketch, &empty.sketch)).unwrap();
-        assert_eq!((f, ds), (0, vec![Vec::new(); DIM]));
+        assert_eq!(
+            decode(&encode(&empty, &empty)).unwrap(),
+            (empty.clone(), empty)
+        );
     }
 
     #[test]
     fn damaged_files_are_refused_not_trusted() {
         let s = Summary::of(&rows(50));
-        let bytes = encode(50, &s.sketch, &s.sketch);
-        for cut in [0, 5, 9, 18, bytes.len() / 2, bytes.len() - 1] {
+        let bytes = encode(&s, &s);
+        for cut in [
+            0,
+            5,
+            9,
+            18,
+            MOMENTS_END - 1,
+            bytes.len() / 2,
+            bytes.len() - 1,
+        ] {
             assert!(decode(&bytes[..cut]).is_err(), "cut at {cut}");
         }
         let mut extra = bytes.clone();
         extra.push(0);
         assert!(decode(&extra).unwrap_err().what.contains("trailing"));
         // A pair count far beyond the file: refused before allocating.
-        let mut huge = bytes[..19].to_vec();
+        let mut huge = bytes[..MOMENTS_END].to_vec();
         huge.extend_from_slice(&[0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0x7f]);
         assert!(decode(&huge).unwrap_err().what.contains("claims"));
         let mut frames = bytes.clone();
         frames[9] ^= 1;
         assert!(decode(&frames).unwrap_err().what.contains("sum to"));
+        // Moments that cannot be an episode's: NaN, min above max, an empty episode's
+        // moments that are not the empty summary's. Each names its byte.
+        let mut nan = bytes.clone();
+        let at = HEADER_END + DIM * 8 + 3 * 8; // state m2 of dimension 3
+        nan[at..at + 8].copy_from_slice(&f64::NAN.to_le_bytes());
+        let e = moments(&nan).unwrap_err();
+        assert_eq!(e.offset, at);
+        assert!(e.what.contains("state m2 of dimension 3"), "{}", e.what);
+        let mut flip = bytes.clone();
+        let (lo, hi) = (HEADER_END + 2 * DIM * 8, HEADER_END + 3 * DIM * 8);
+        flip[lo..lo + 8].copy_from_slice(&1.0f64.to_le_bytes());
+        flip[hi..hi + 8].copy_from_slice(&0.0f64.to_le_bytes());
+        assert!(moments(&flip).unwrap_err().what.contains("above max"));
+        let empty = Summary::of(&[]);
+        let mut e0 = encode(&empty, &empty);
+        e0[HEADER_END..HEADER_END + 8].copy_from_slice(&1.0f64.to_le_bytes());
+        assert!(moments(&e0).unwrap_err().what.contains("0 frames"));
         // Every single-byte flip either decodes or is refused: never a panic.
         for i in 0..bytes.len() {
             let mut b = bytes.clone();

@@ -1,6 +1,6 @@
 //! `episode-stats`: one canonical episode → its mergeable statistics
-//! (`hp.episode-stats/2`: `episode-stats.json` with the moments of state and action,
-//! frames, duration and labels; `episode-stats.sketch` with their quantile sketches in
+//! (`hp.episode-stats/3`: `episode-stats.json` with the frames, duration and labels;
+//! `episode-stats.sketch` with the moments and quantile sketches of state and action in
 //! binary). Cached per episode, so `stats` only merges when episodes arrive.
 
 use std::process::ExitCode;
@@ -12,7 +12,7 @@ use hp_stats::{EPISODE_SCHEMA, EpisodeStats, Summary};
 fn description() -> StageDescription {
     StageDescription::new(
         "episode-stats",
-        2,
+        3,
         StageKind::Map,
         "one episode's mergeable statistics",
     )
@@ -63,23 +63,19 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         }
         _ => 0.0,
     };
-    let mut s = EpisodeStats {
+    let s = EpisodeStats {
         schema: EPISODE_SCHEMA.into(),
         episode: ep.id.clone(),
         embodiment: meta.embodiment.clone(),
         labels: meta.labels.clone(),
         frames: m.t_ns.len() as u64,
         duration_s,
-        state: Summary::of(&m.state),
-        action: Summary::of(&m.action),
     };
     report.count("frames", m.t_ns.len() as u64);
     let dir = job.output_dir("stats")?;
-    let sketch = hp_stats::sketch::encode(s.frames, &s.state.sketch, &s.action.sketch);
+    let sketch = hp_stats::sketch::encode(&Summary::of(&m.state), &Summary::of(&m.action));
     let out = dir.join(hp_stats::sketch::SKETCH_FILE);
     std::fs::write(&out, sketch).map_err(|e| StageError::io(&out, e))?;
-    s.state.sketch.clear();
-    s.action.sketch.clear();
     let out = dir.join("episode-stats.json");
     let text = serde_json::to_string(&s).map_err(StageError::from_error)?;
     std::fs::write(&out, text + "\n").map_err(|e| StageError::io(&out, e))

@@ -123,8 +123,9 @@ fn read_sketches(
 ) -> Result<(hp_stats::sketch::Sketch, hp_stats::sketch::Sketch), StageError> {
     let p = dir.join(hp_stats::sketch::SKETCH_FILE);
     let bytes = std::fs::read(&p).map_err(|e| StageError::bad_input(&p, None, e.to_string()))?;
-    let (n, state, action) = hp_stats::sketch::decode(&bytes)
+    let (state, action) = hp_stats::sketch::decode(&bytes)
         .map_err(|e| StageError::bad_input(&p, None, e.to_string()))?;
+    let n = state.count;
     if frames != n {
         return Err(StageError::bad_input(
             &p,
@@ -132,7 +133,7 @@ fn read_sketches(
             format!("sketches of {n} frames beside an episode-stats.json of {frames}"),
         ));
     }
-    Ok((state, action))
+    Ok((state.sketch, action.sketch))
 }
 
 /// The groups an episode counts in: its embodiment, every robot together (or every
@@ -146,12 +147,6 @@ fn group_names(embodiment: &str) -> Vec<String> {
     let mut names = vec![embodiment.to_string(), kind.to_string(), "all".to_string()];
     names.dedup();
     names
-}
-
-fn read_json<T: serde::de::DeserializeOwned>(p: &std::path::Path) -> Result<T, StageError> {
-    let text =
-        std::fs::read_to_string(p).map_err(|e| StageError::bad_input(p, None, e.to_string()))?;
-    serde_json::from_str(&text).map_err(|e| StageError::bad_input(p, None, e.to_string()))
 }
 
 fn main() -> ExitCode {
@@ -191,7 +186,8 @@ fn table(s: &Summary, sel: &hp_stats::QuantileSelect) -> Value {
 
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     // Streamed in id order (the members file's order), in passes over the episodes'
-    // statistics files: the first merges moments and counts from the JSON; the next ones
+    // statistics files: the first merges counts and labels from the JSON and moments from
+    // the head of the sketch file; the next ones
     // count the histograms and select the quantiles (`QuantileSelect`) from the sketches.
     // Per episode only a `Seen` (8 bytes) is kept; the counters' memory is bounded by
     // the value range, not by the number of episodes.
@@ -210,26 +206,20 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     // Episodes per (robot?, duration): the length histogram needs the longest first,
     // and distinct durations are few (frames over the rate).
     let mut durations_seen: BTreeMap<(bool, u64), u64> = BTreeMap::new();
-    // First pass: the JSON of a chunk parsed in parallel, merged in id order (the moments
-    // are floating point: their sums keep one order).
+    // First pass: a chunk's JSON and moments read in parallel, merged in id order (the
+    // moments are floating point: their sums keep one order).
     let mut members = job.collection("stats")?;
     loop {
         let chunk = next_chunk(&mut members)?;
         if chunk.is_empty() {
             break;
         }
-        let parsed: Vec<Result<EpisodeStats, StageError>> = chunk
+        let parsed: Vec<Result<(EpisodeStats, Summary, Summary), StageError>> = chunk
             .par_iter()
-            .map(|dir| {
-                let p = dir.join("episode-stats.json");
-                let s: EpisodeStats = read_json(&p)?;
-                hp_core::schema::check_compatible(EPISODE_SCHEMA, &s.schema)
-                    .map_err(|e| StageError::bad_input(&p, None, e))?;
-                Ok(s)
-            })
+            .map(|dir| hp_stats::read_episode(dir))
             .collect();
         for (s, dir) in parsed.into_iter().zip(&chunk) {
-            let s = s?;
+            let (s, state, action) = s?;
             n_eps += 1;
             let embodiment = match embodiments.iter().position(|e| *e == s.embodiment) {
                 Some(i) => i,
@@ -254,8 +244,8 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 let entry = groups.entry(g).or_default();
                 entry.episodes += 1;
                 entry.frames += s.frames;
-                entry.state.merge_moments(&s.state);
-                entry.action.merge_moments(&s.action);
+                entry.state.merge_moments(&state);
+                entry.action.merge_moments(&action);
             }
             let task = s.labels.task.clone().unwrap_or_else(|| "-".into());
             let human = s.embodiment.contains("human");
@@ -625,7 +615,7 @@ fn dense_pass(
         .map_err(|x| bad(x.to_string()))?;
         if outside > 0 {
             return Err(bad(format!(
-                "{outside} sketch bins outside the min and max of its episode-stats.json"
+                "{outside} sketch bins outside the min and max at the file's head"
             )));
         }
         Ok(())
