@@ -702,19 +702,13 @@ pub fn read_episode(
         .map_err(|e| StageError::bad_input(&p, None, e))?;
     let p = dir.join(sketch::SKETCH_FILE);
     let bad = |what: String| StageError::bad_input(&p, None, what);
-    let mut head = [0u8; sketch::MOMENTS_END];
-    let mut f = std::fs::File::open(&p).map_err(|e| bad(e.to_string()))?;
-    // A file shorter than its head is refused as truncated, with where it ends.
-    let mut got = 0;
-    while got < head.len() {
-        match f.read(&mut head[got..]) {
-            Ok(0) => break,
-            Ok(n) => got += n,
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-            Err(e) => return Err(bad(e.to_string())),
-        }
-    }
-    let (state, action) = sketch::moments(&head[..got]).map_err(|e| bad(e.to_string()))?;
+    let f = std::fs::File::open(&p).map_err(|e| bad(e.to_string()))?;
+    // Only the head; a shorter file is refused by `moments` as truncated.
+    let mut head = Vec::with_capacity(sketch::MOMENTS_END);
+    f.take(sketch::MOMENTS_END as u64)
+        .read_to_end(&mut head)
+        .map_err(|e| bad(e.to_string()))?;
+    let (state, action) = sketch::moments(&head).map_err(|e| bad(e.to_string()))?;
     if state.count != s.frames {
         return Err(bad(format!(
             "sketches of {} frames beside an episode-stats.json of {}",
