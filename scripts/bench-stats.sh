@@ -25,6 +25,8 @@
 #
 # Peaks are the largest process of the run (`/usr/bin/time -v` over the pipeline and its
 # stage processes). Ingest (PH2D → canonical episodes) runs first and is reported apart.
+# The last column splits the ingest and episode-stats runs' CPU into their stage
+# processes' and the orchestrator's own (committing, hashing, linking: per task).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-/tmp/venv-h5/bin/python}
@@ -35,19 +37,28 @@ N1=${1:-1000}; N2=${2:-10000}
 # The reference runs up to this many episodes (its memory grows with the frames).
 REF_MAX=${REF_MAX:-20000}
 cargo build --release -q --locked -p pipeline -p ingest-human -p episode-stats -p stats -p shard -p slow -p synth
-# Stage processes run through a wrapper that records each one's peak RSS (KiB), so the
-# stages' memory is told apart from the orchestrator's.
+# Stage processes run through a wrapper that records each one's peak RSS (KiB) and CPU
+# (user and system s), so the stages' memory and time are told apart from the
+# orchestrator's.
 W=$B/wrap; mkdir -p $W
 for s in ingest-human slow episode-stats stats shard; do
-  printf '#!/bin/sh\nexec /usr/bin/time -a -o "%s/%s.rss" -f %%M "%s/target/release/%s" "$@"\n' "$PWD/$W" "$s" "$PWD" "$s" > $W/$s
+  printf '#!/bin/sh\nexec /usr/bin/time -a -o "%s/%s.rss" -f "%%M %%U %%S" "%s/target/release/%s" "$@"\n' "$PWD/$W" "$s" "$PWD" "$s" > $W/$s
   chmod +x $W/$s
 done
-maxrss() { sort -n "$W/$1.rss" | tail -1; }  # KiB
+maxrss() { sort -n "$W/$1.rss" | tail -1 | cut -d' ' -f1; }  # KiB
+# CPU s of every stage process recorded so far (a run's share: the difference across it).
+stagecpu() {
+  local f=("$W"/*.rss)
+  [ -e "${f[0]}" ] || { echo 0; return; }
+  awk '{s += $2 + $3} END {printf "%.2f", s}' "${f[@]}"
+}
+# The orchestrator's own CPU in a run: the run's (children included) less its stages'.
+orch() { python3 -c "import sys; print(f'{float(sys.argv[1]) - (float(sys.argv[3]) - float(sys.argv[2])):.1f}')" "$(cpu "$1")" "$2" "$3"; }
 peak() { awk '/Maximum resident set size/ {print $6}' "$1"; }  # KiB
 cpu() { awk '/User time|System time/ {s += $NF} END {printf "%.1f", s}' "$@"; }  # user + sys s, over the files
 wall() { awk '/Elapsed \(wall clock\)/ {n=split($8,a,":"); s=0; for(i=1;i<=n;i++) s=s*60+a[i]; print s}' "$1"; }
-echo "| episodes | frames | ingest s | episode-stats s | stats (reduce) s | shard s | slow s | ours frames/s | ingest process peak MiB | slow process peak MiB | episode-stats process peak MiB | stats process peak MiB | shard process peak MiB | orchestrator peak MiB (stats run) | ref s | ref frames/s | ref peak MiB | cold (ingest + episode-stats + stats) s | cold CPU s | cold vs ref | stats alone vs ref |"
-echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+echo "| episodes | frames | ingest s | episode-stats s | stats (reduce) s | shard s | slow s | ours frames/s | ingest process peak MiB | slow process peak MiB | episode-stats process peak MiB | stats process peak MiB | shard process peak MiB | orchestrator peak MiB (stats run) | ref s | ref frames/s | ref peak MiB | cold (ingest + episode-stats + stats) s | cold CPU s | cold vs ref | stats alone vs ref | CPU s, stages / orchestrator: ingest \| episode-stats |"
+echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 : > $B/peaks.tsv
 for N in $N1 $N2; do
   D=$B/n$N
@@ -77,10 +88,15 @@ uses = "slow"
 inputs = { episodes = "ingest.episodes" }
 TOML
   rm -rf $D/build $W/*.rss
+  c0=$(stagecpu)
   /usr/bin/time -v target/release/pipeline -m $D/m.toml run ingest --jobs 2 --stage-dir $W 2> $D/ingest.time >/dev/null \
     || { tail -20 $D/ingest.time; exit 1; }
+  c1=$(stagecpu)
   /usr/bin/time -v target/release/pipeline -m $D/m.toml run episode-stats --jobs 2 --stage-dir $W 2> $D/map.time >/dev/null \
     || { tail -20 $D/map.time; exit 1; }
+  c2=$(stagecpu)
+  # CPU s: "stages / orchestrator" of the ingest run and of the episode-stats run.
+  split="$(python3 -c "import sys; print(f'{float(sys.argv[2]) - float(sys.argv[1]):.1f}')" "$c0" "$c1") / $(orch $D/ingest.time "$c0" "$c1") | $(python3 -c "import sys; print(f'{float(sys.argv[2]) - float(sys.argv[1]):.1f}')" "$c1" "$c2") / $(orch $D/map.time "$c1" "$c2")"
   /usr/bin/time -v target/release/pipeline -m $D/m.toml run stats --jobs 2 --stage-dir $W 2> $D/stats.time >/dev/null \
     || { tail -20 $D/stats.time; exit 1; }
   /usr/bin/time -v target/release/pipeline -m $D/m.toml run shard --jobs 1 --stage-dir $W 2> $D/shard.time >/dev/null \
@@ -95,23 +111,24 @@ TOML
     echo '{"skipped": true}' > $D/ref.json; : > $D/ref.time
   fi
   printf '%s\t%s\t%s\t%s\t%s\t%s\t%s\n' "$N" "$(maxrss ingest-human)" "$(maxrss slow)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(maxrss shard)" "$(peak $D/stats.time)" >> $B/peaks.tsv
-  python3 - "$N" "$(wall $D/ingest.time)" "$(wall $D/map.time)" "$(wall $D/stats.time)" "$(wall $D/shard.time)" "$(wall $D/slow.time)" "$(maxrss ingest-human)" "$(maxrss slow)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(maxrss shard)" "$(peak $D/stats.time)" $D/ref.json "$(peak $D/ref.time)" "$(cpu $D/ingest.time $D/map.time $D/stats.time)" <<'PY'
+  python3 - "$N" "$(wall $D/ingest.time)" "$(wall $D/map.time)" "$(wall $D/stats.time)" "$(wall $D/shard.time)" "$(wall $D/slow.time)" "$(maxrss ingest-human)" "$(maxrss slow)" "$(maxrss episode-stats)" "$(maxrss stats)" "$(maxrss shard)" "$(peak $D/stats.time)" $D/ref.json "$(peak $D/ref.time)" "$(cpu $D/ingest.time $D/map.time $D/stats.time)" "$split" <<'PY'
 import json, sys
 n = sys.argv[1]
 ccpu = float(sys.argv[15])
+split = sys.argv[16].replace("|", "\\|")
 ing, mt, st, sh, sl = (float(x) for x in sys.argv[2:7])
 ip, slp, mp, sp, shp, pp = (f"{int(x) / 1024:.1f}" for x in sys.argv[7:13])
 ref = json.load(open(sys.argv[13]))
 cold = ing + mt + st
 if ref.get("skipped"):
     # Frames from the canonical episodes' count in the stats run's output instead.
-    print(f"| {n} | - | {ing:.1f} | {mt:.1f} | {st:.1f} | {sh:.1f} | {sl:.1f} | - | {ip} | {slp} | {mp} | {sp} | {shp} | {pp} | (not run: REF_MAX) | - | - | {cold:.1f} | {ccpu:.1f} | - | - |")
+    print(f"| {n} | - | {ing:.1f} | {mt:.1f} | {st:.1f} | {sh:.1f} | {sl:.1f} | - | {ip} | {slp} | {mp} | {sp} | {shp} | {pp} | (not run: REF_MAX) | - | - | {cold:.1f} | {ccpu:.1f} | - | - | {split} |")
     sys.exit(0)
 rp = f"{int(sys.argv[14]) / 1024:.0f}"
 f = ref["frames"]
 rs = ref["seconds"]
 ratio = lambda ours: f"{rs / ours:.2f}x faster" if ours <= rs else f"{ours / rs:.2f}x slower"
-print(f"| {n} | {f} | {ing:.1f} | {mt:.1f} | {st:.1f} | {sh:.1f} | {sl:.1f} | {f/(mt+st):.0f} | {ip} | {slp} | {mp} | {sp} | {shp} | {pp} | {rs:.1f} | {f/rs:.0f} | {rp} | {cold:.1f} | {ccpu:.1f} | {ratio(cold)} | {ratio(st)} |")
+print(f"| {n} | {f} | {ing:.1f} | {mt:.1f} | {st:.1f} | {sh:.1f} | {sl:.1f} | {f/(mt+st):.0f} | {ip} | {slp} | {mp} | {sp} | {shp} | {pp} | {rs:.1f} | {f/rs:.0f} | {rp} | {cold:.1f} | {ccpu:.1f} | {ratio(cold)} | {ratio(st)} | {split} |")
 PY
 done
 echo "(episode-stats per episode + the stats reduce, whole pipeline runs, --jobs 2; process peaks (RSS) from the wrapper; orchestrator = the pipeline process of the stats run; ref: loop time of h5py + numpy, peak of its process)"
