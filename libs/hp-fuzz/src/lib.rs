@@ -55,8 +55,8 @@ pub enum Target {
     /// bytes the stage would then allocate must be within the stated bounds. (The HDF5
     /// format itself is parsed by the HDF5 C library, not by code of ours.)
     Hdf5Shape,
-    /// An `episode-stats.sketch` (the binary quantile sketches `stats` reads once per
-    /// pass): what it accepts must re-encode to sketches that decode to the same.
+    /// An `episode-stats.bin` (an episode's binary statistics, which `stats` reads once
+    /// per pass): what it accepts must re-encode to a file that decodes to the same.
     EpisodeSketch,
 }
 
@@ -206,10 +206,10 @@ pub fn run(target: Target, data: &[u8]) {
         }
         Target::EpisodeSketch => {
             use hp_stats::sketch::{decode, encode};
-            if let Ok((state, action)) = decode(data) {
-                let again = decode(&encode(&state, &action));
+            if let Ok((json, state, action)) = decode(data) {
+                let again = decode(&encode(&json, &state, &action));
                 assert!(
-                    again.is_ok_and(|(s, a)| (&s, &a) == (&state, &action)),
+                    again.is_ok_and(|(j, s, a)| (&j, &s, &a) == (&json, &state, &action)),
                     "an accepted sketch does not survive its own round trip"
                 );
             }
@@ -476,7 +476,10 @@ pub fn builtin_seeds(target: Target) -> Vec<(String, Vec<u8>)> {
                 ("empty", 0, false),
             ] {
                 let s = hp_stats::Summary::of(&rows(n, far));
-                out.push((name.into(), hp_stats::sketch::encode(&s, &s)));
+                out.push((
+                    name.into(),
+                    hp_stats::sketch::encode(br#"{"episode":"seed"}"#, &s, &s),
+                ));
             }
         }
         Target::Hdf5Shape => {

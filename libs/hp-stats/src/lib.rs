@@ -60,7 +60,7 @@ pub struct Summary {
     pub min: Vec<f64>,
     pub max: Vec<f64>,
     /// Per dimension: (bin index, count), sorted by bin. An episode's moments and sketches
-    /// live in `episode-stats.sketch` ([`sketch`], `hp.episode-stats/3`).
+    /// live in `episode-stats.bin` ([`sketch`], `hp.episode-stats/3`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub sketch: Vec<Vec<(i64, u64)>>,
 }
@@ -673,8 +673,8 @@ impl CoarseHistograms {
     }
 }
 
-/// One episode's `episode-stats.json`: what it is and how long; its moments and sketches
-/// are in `episode-stats.sketch` ([`sketch`]).
+/// What an episode's `episode-stats.bin` says it is, and how long (its JSON); its
+/// moments and sketches follow ([`sketch`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeStats {
     pub schema: String,
@@ -685,33 +685,29 @@ pub struct EpisodeStats {
     pub duration_s: f64,
 }
 
-/// An episode's `episode-stats.json` and the moments at the head of its sketch file
-/// (only those bytes are read), checked to be of the same frames.
+/// An episode's `episode-stats.bin` ([`sketch`]): `s` as its JSON, then the moments and
+/// sketches of `state` and `action`.
+pub fn episode_file(s: &EpisodeStats, state: &Summary, action: &Summary) -> Vec<u8> {
+    let json = serde_json::to_vec(s).expect("an EpisodeStats is JSON");
+    sketch::encode(&json, state, action)
+}
+
+/// An episode's statistics from its `episode-stats.bin`: what it is, and its moments
+/// (the sketches are not decoded), checked to be of the same frames.
 pub fn read_episode(
     dir: &std::path::Path,
 ) -> Result<(EpisodeStats, Summary, Summary), hp_core::StageError> {
-    use std::io::Read;
-
     use hp_core::StageError;
-    let p = dir.join("episode-stats.json");
-    let text =
-        std::fs::read_to_string(&p).map_err(|e| StageError::bad_input(&p, None, e.to_string()))?;
-    let s: EpisodeStats =
-        serde_json::from_str(&text).map_err(|e| StageError::bad_input(&p, None, e.to_string()))?;
-    hp_core::schema::check_compatible(EPISODE_SCHEMA, &s.schema)
-        .map_err(|e| StageError::bad_input(&p, None, e))?;
-    let p = dir.join(sketch::SKETCH_FILE);
+    let p = dir.join(sketch::STATS_FILE);
     let bad = |what: String| StageError::bad_input(&p, None, what);
-    let f = std::fs::File::open(&p).map_err(|e| bad(e.to_string()))?;
-    // Only the head; a shorter file is refused by `moments` as truncated.
-    let mut head = Vec::with_capacity(sketch::MOMENTS_END);
-    f.take(sketch::MOMENTS_END as u64)
-        .read_to_end(&mut head)
-        .map_err(|e| bad(e.to_string()))?;
-    let (state, action) = sketch::moments(&head).map_err(|e| bad(e.to_string()))?;
+    let bytes = std::fs::read(&p).map_err(|e| bad(e.to_string()))?;
+    let (state, action, json) = sketch::head(&bytes).map_err(|e| bad(e.to_string()))?;
+    let s: EpisodeStats = serde_json::from_slice(json)
+        .map_err(|e| bad(format!("its JSON at byte {}: {e}", sketch::MOMENTS_END + 4)))?;
+    hp_core::schema::check_compatible(EPISODE_SCHEMA, &s.schema).map_err(bad)?;
     if state.count != s.frames {
         return Err(bad(format!(
-            "sketches of {} frames beside an episode-stats.json of {}",
+            "sketches of {} frames, its JSON says {}",
             state.count, s.frames
         )));
     }
@@ -1207,8 +1203,8 @@ mod read_episode_tests {
     use super::*;
     use hp_core::StageError;
 
-    /// An episode's two files in a fresh folder: its JSON (of `frames` frames) and the
-    /// sketch file of `rows`.
+    /// An episode's statistics file in a fresh folder: its JSON says `frames` frames, its
+    /// moments and sketches are of `rows`.
     fn episode(name: &str, frames: u64, rows: &[[f64; DIM]]) -> std::path::PathBuf {
         let dir = std::env::temp_dir().join(format!("hp-stats-{}-{name}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
@@ -1221,54 +1217,62 @@ mod read_episode_tests {
             frames,
             duration_s: 1.5,
         };
-        std::fs::write(
-            dir.join("episode-stats.json"),
-            serde_json::to_string(&s).unwrap(),
-        )
-        .unwrap();
         let sum = Summary::of(rows);
-        std::fs::write(dir.join(sketch::SKETCH_FILE), sketch::encode(&sum, &sum)).unwrap();
+        std::fs::write(dir.join(sketch::STATS_FILE), episode_file(&s, &sum, &sum)).unwrap();
         dir
     }
 
     #[test]
-    fn an_episode_is_its_json_and_the_moments_at_its_sketch_files_head() {
+    fn an_episode_is_its_json_and_the_moments_at_its_files_head() {
         let rows: Vec<[f64; DIM]> = (0..20)
             .map(|i| std::array::from_fn(|k| (i * k) as f64 * 1e-3 - 0.2))
             .collect();
         let want = Summary::of(&rows);
         let dir = episode("good", 20, &rows);
         let (s, state, action) = read_episode(&dir).unwrap();
-        assert_eq!((s.frames, s.duration_s), (20, 1.5));
+        assert_eq!(
+            (s.episode.as_str(), s.frames, s.duration_s),
+            ("good", 20, 1.5)
+        );
         for m in [&state, &action] {
             assert_eq!((m.count, &m.mean, &m.m2), (20, &want.mean, &want.m2));
             assert_eq!((&m.min, &m.max), (&want.min, &want.max));
         }
-        // Frames that disagree, a file cut inside its moments, an older schema: each
-        // refused as bad input naming the file.
+        // Frames that disagree, a file cut inside its moments, a JSON that is not one, an
+        // older schema: each refused as bad input naming the file.
         let e = read_episode(&episode("frames", 21, &rows)).unwrap_err();
         assert!(matches!(e, StageError::BadInput { .. }), "{e}");
-        assert!(e.to_string().contains("episode-stats.sketch"), "{e}");
-        assert!(e.to_string().contains("of 20 frames beside"), "{e}");
+        assert!(e.to_string().contains("episode-stats.bin"), "{e}");
+        assert!(
+            e.to_string().contains("of 20 frames, its JSON says 21"),
+            "{e}"
+        );
+        let p = |d: &std::path::Path| d.join(sketch::STATS_FILE);
         let cut = episode("cut", 20, &rows);
-        let p = cut.join(sketch::SKETCH_FILE);
-        let bytes = std::fs::read(&p).unwrap();
-        std::fs::write(&p, &bytes[..sketch::MOMENTS_END - 1]).unwrap();
+        let bytes = std::fs::read(p(&cut)).unwrap();
+        std::fs::write(p(&cut), &bytes[..sketch::MOMENTS_END - 1]).unwrap();
         let e = read_episode(&cut).unwrap_err().to_string();
         assert!(
-            e.contains("episode-stats.sketch") && e.contains("truncated"),
+            e.contains("episode-stats.bin") && e.contains("truncated"),
             "{e}"
         );
+        let garbled = episode("garbled", 20, &rows);
+        let mut bytes = std::fs::read(p(&garbled)).unwrap();
+        bytes[sketch::MOMENTS_END + 4] = b'[';
+        std::fs::write(p(&garbled), &bytes).unwrap();
+        let e = read_episode(&garbled).unwrap_err().to_string();
+        assert!(e.contains("its JSON at byte 3479"), "{e}");
         let old = episode("old", 20, &rows);
-        let p = old.join("episode-stats.json");
-        let text = std::fs::read_to_string(&p).unwrap();
-        std::fs::write(&p, text.replace(EPISODE_SCHEMA, "hp.episode-stats/2")).unwrap();
+        let bytes = std::fs::read(p(&old)).unwrap();
+        let (state, action, json) = sketch::head(&bytes).unwrap();
+        let json = String::from_utf8(json.to_vec()).unwrap();
+        let json = json.replace(EPISODE_SCHEMA, "hp.episode-stats/2");
+        std::fs::write(p(&old), sketch::encode(json.as_bytes(), &state, &action)).unwrap();
+        // The sketches are not needed to read the head; a file without them is refused
+        // later, by the quantile passes' decoder.
         let e = read_episode(&old).unwrap_err().to_string();
-        assert!(
-            e.contains("episode-stats.json") && e.contains("older major"),
-            "{e}"
-        );
-        for d in ["good", "frames", "cut", "old"] {
+        assert!(e.contains("older major"), "{e}");
+        for d in ["good", "frames", "cut", "garbled", "old"] {
             let _ = std::fs::remove_dir_all(
                 std::env::temp_dir().join(format!("hp-stats-{}-{d}", std::process::id())),
             );

@@ -1,47 +1,50 @@
-//! `episode-stats.sketch`: one episode's moments and quantile sketches (state and action)
-//! in a compact binary form, beside the small `episode-stats.json` that holds the frames,
-//! duration and labels.
+//! `episode-stats.bin`: one episode's statistics in a compact binary form — what it is
+//! (its JSON: schema, episode, embodiment, labels, frames, duration), the moments and the
+//! quantile sketches of state and action — in one file, so that writing, hashing and
+//! reading an episode's statistics is one file each (a JSON beside the binary was a
+//! second file to create, hash and open per episode in every pass).
 //!
 //! The sketches are most of an episode's statistics (one sorted `(bin, count)` list per
 //! dimension, ~390 KB as JSON for a 300-frame episode) and `stats` reads them once per
 //! quantile pass, so their parse speed is the reduce's speed. The moments come first, at
-//! fixed offsets, so `stats`' first pass reads only the file's head ([`MOMENTS_END`]
-//! bytes) and no float is parsed from text (as JSON they were a fifth of the reduce's
-//! CPU). Layout (little-endian):
+//! fixed offsets, then the JSON, so `stats`' first pass parses no float from text (as
+//! JSON they were a fifth of the reduce's CPU). Layout (little-endian):
 //!
 //! | bytes | |
 //! |---|---|
-//! | 8 | magic `HPSKETCH` |
-//! | 1 | format version (2) |
+//! | 8 | magic `HPEPSTAT` |
+//! | 1 | format version (1) |
 //! | 8 | frames (u64): every dimension's counts sum to it, and it is both series' count |
 //! | 2 | dimensions per series (u16, = 54) |
 //! | 2 × 4 × 54 × 8 | for state then action: `mean`, `m2`, `min`, `max`, 54 `f64` each |
+//! | 4 | the JSON's length (u32) |
+//! | … | the JSON (UTF-8; its meaning is the caller's: [`crate::EpisodeStats`]) |
 //! | … | for state then action, per dimension: the number of pairs (LEB128), then the pairs: the first bin as a zigzag LEB128 `i64`, each next bin as the LEB128 gap − 1 to the previous one (bins strictly increase), each count as LEB128 count − 1 |
 //!
 //! An episode with frames has finite mins and maxes with `min <= max`, and means and m2s
 //! that are not NaN (those of values near ±1.8e308 may overflow to infinity); an empty
 //! episode's moments are the empty summary's (0, 0, +inf, −inf). A file that is
-//! truncated, has trailing bytes, other moments, unsorted bins or counts that do not sum
-//! to its frames is refused with the byte offset, and no size read from the file is
-//! allocated before the bytes that back it are known to be there.
+//! truncated, has trailing bytes, other moments, a JSON longer than the file, unsorted
+//! bins or counts that do not sum to its frames is refused with the byte offset, and no
+//! size read from the file is allocated before the bytes that back it are known to be
+//! there.
 
 use hp_core::layout::DIM;
 
 use crate::Summary;
 
-pub const SKETCH_FILE: &str = "episode-stats.sketch";
-const MAGIC: &[u8; 8] = b"HPSKETCH";
-const VERSION: u8 = 2;
+pub const STATS_FILE: &str = "episode-stats.bin";
+const MAGIC: &[u8; 8] = b"HPEPSTAT";
+const VERSION: u8 = 1;
 const HEADER_END: usize = 19;
-/// Where the moments end and the sketches begin: a reader of the moments alone needs
-/// this many bytes of the file.
+/// Where the moments end and the JSON's length begins.
 pub const MOMENTS_END: usize = HEADER_END + 2 * 4 * DIM * 8;
 
 /// One series' sketch: per dimension, (bin, count) sorted by bin.
 pub type Sketch = Vec<Vec<(i64, u64)>>;
 
 #[derive(Debug, thiserror::Error)]
-#[error("episode-stats.sketch at byte {offset}: {what}")]
+#[error("at byte {offset}: {what}")]
 pub struct SketchError {
     pub offset: usize,
     pub what: String,
@@ -55,9 +58,9 @@ fn put(out: &mut Vec<u8>, mut v: u64) {
     out.push(v as u8);
 }
 
-/// The file's bytes for an episode summarised as `state` and `action` (of the same
-/// frames: `state.count`, which `action.count` must equal).
-pub fn encode(state: &Summary, action: &Summary) -> Vec<u8> {
+/// The file's bytes for an episode described by `json` and summarised as `state` and
+/// `action` (of the same frames: `state.count`, which `action.count` must equal).
+pub fn encode(json: &[u8], state: &Summary, action: &Summary) -> Vec<u8> {
     debug_assert_eq!(state.count, action.count, "one episode's two series");
     let pairs: usize = state
         .sketch
@@ -65,7 +68,7 @@ pub fn encode(state: &Summary, action: &Summary) -> Vec<u8> {
         .chain(&action.sketch)
         .map(Vec::len)
         .sum();
-    let mut out = Vec::with_capacity(MOMENTS_END + 2 * DIM + 3 * pairs);
+    let mut out = Vec::with_capacity(MOMENTS_END + 4 + json.len() + 2 * DIM + 3 * pairs);
     out.extend_from_slice(MAGIC);
     out.push(VERSION);
     out.extend_from_slice(&state.count.to_le_bytes());
@@ -77,6 +80,9 @@ pub fn encode(state: &Summary, action: &Summary) -> Vec<u8> {
             }
         }
     }
+    let len = u32::try_from(json.len()).expect("an episode's JSON under 4 GiB");
+    out.extend_from_slice(&len.to_le_bytes());
+    out.extend_from_slice(json);
     for series in [&state.sketch, &action.sketch] {
         for k in 0..DIM {
             let dim = series.get(k).map_or(&[][..], Vec::as_slice);
@@ -101,7 +107,7 @@ struct Reader<'a> {
     at: usize,
 }
 
-impl Reader<'_> {
+impl<'a> Reader<'a> {
     fn fail(&self, what: impl Into<String>) -> SketchError {
         SketchError {
             offset: self.at,
@@ -109,7 +115,7 @@ impl Reader<'_> {
         }
     }
 
-    fn take(&mut self, n: usize) -> Result<&[u8], SketchError> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], SketchError> {
         let end = self
             .at
             .checked_add(n)
@@ -153,15 +159,16 @@ impl Reader<'_> {
     }
 }
 
-/// The (state, action) summaries of a file's bytes: moments and sketches.
-pub fn decode(bytes: &[u8]) -> Result<(Summary, Summary), SketchError> {
-    let (mut state, mut action) = moments(bytes)?;
+/// The JSON and the (state, action) summaries of a file's bytes: moments and sketches.
+pub fn decode(bytes: &[u8]) -> Result<(Vec<u8>, Summary, Summary), SketchError> {
+    let (mut state, mut action, json) = head(bytes)?;
+    let json = json.to_vec();
     state.sketch.clear();
     action.sketch.clear();
     decode_each(bytes, |s, _, pairs| {
         [&mut state, &mut action][s].sketch.push(pairs.to_vec())
     })?;
-    Ok((state, action))
+    Ok((json, state, action))
 }
 
 /// The frames a file's header states (the rest is not read).
@@ -169,10 +176,10 @@ pub fn frames(bytes: &[u8]) -> Result<u64, SketchError> {
     header(&mut Reader { bytes, at: 0 })
 }
 
-/// The (state, action) moments of a file's first [`MOMENTS_END`] bytes (the rest, if
-/// given, is not read): summaries whose count is the frames and whose sketches are
-/// empty, checked as the module says.
-pub fn moments(bytes: &[u8]) -> Result<(Summary, Summary), SketchError> {
+/// The (state, action) moments and the JSON of a file's head (the sketches after it are
+/// not read): summaries whose count is the frames and whose sketches are empty, checked
+/// as the module says.
+pub fn head(bytes: &[u8]) -> Result<(Summary, Summary, &[u8]), SketchError> {
     let mut r = Reader { bytes, at: 0 };
     let frames = header(&mut r)?;
     let mut series = [Summary::default(), Summary::default()];
@@ -217,15 +224,23 @@ pub fn moments(bytes: &[u8]) -> Result<(Summary, Summary), SketchError> {
             )));
         }
     }
+    let json = json(&mut r)?;
     let [state, action] = series;
-    Ok((state, action))
+    Ok((state, action, json))
+}
+
+/// The JSON after the moments (the reader is at [`MOMENTS_END`]).
+fn json<'a>(r: &mut Reader<'a>) -> Result<&'a [u8], SketchError> {
+    let len = u32::from_le_bytes(r.take(4)?.try_into().expect("4 bytes"));
+    r.take(len as usize)
+        .map_err(|_| r.fail(format!("a JSON of {len} bytes past the end of the file")))
 }
 
 fn header(r: &mut Reader) -> Result<u64, SketchError> {
     if r.take(MAGIC.len())? != MAGIC {
         return Err(SketchError {
             offset: 0,
-            what: "not an episode-stats sketch (bad magic)".into(),
+            what: "not an episode-stats.bin (bad magic)".into(),
         });
     }
     let version = r.take(1)?[0];
@@ -245,7 +260,7 @@ fn header(r: &mut Reader) -> Result<u64, SketchError> {
 /// Decode a file's bytes one dimension at a time, without allocating per dimension:
 /// `each(series, dimension, pairs)` (series 0 = state, 1 = action; pairs sorted by bin)
 /// for every dimension in file order, each checked as [`decode`] checks it before it is
-/// handed over (the moments are skipped: [`moments`] reads them). Returns the frames. On
+/// handed over (the moments and the JSON are skipped: [`head`] reads them). Returns the frames. On
 /// an error, the dimensions before it were handed over already: a caller that counts
 /// them must drop its counts.
 pub fn decode_each(
@@ -254,8 +269,9 @@ pub fn decode_each(
 ) -> Result<u64, SketchError> {
     let mut r = Reader { bytes, at: 0 };
     let frames = header(&mut r)?;
-    // The moments are read by [`moments`].
+    // The moments and the JSON are read by [`head`].
     r.take(MOMENTS_END - HEADER_END)?;
+    json(&mut r)?;
     let mut dim: Vec<(i64, u64)> = Vec::new();
     for s in 0..2 {
         for k in 0..DIM {
@@ -318,6 +334,8 @@ mod tests {
             .collect()
     }
 
+    const JSON: &[u8] = br#"{"episode":"e"}"#;
+
     #[test]
     fn round_trips_bin_for_bin() {
         let mut r = rows(300);
@@ -325,35 +343,41 @@ mod tests {
         r[4][1] = 1e300;
         r[5][2] = 0.0;
         let (s, a) = (Summary::of(&r), Summary::of(&r[..200]));
-        let bytes = encode(&s, &s);
-        assert_eq!(decode(&bytes).unwrap(), (s.clone(), s.clone()));
-        // The moments alone, from the head of the file, bit for bit.
-        let (ms, _) = moments(&bytes[..MOMENTS_END]).unwrap();
+        let bytes = encode(JSON, &s, &s);
+        assert_eq!(
+            decode(&bytes).unwrap(),
+            (JSON.to_vec(), s.clone(), s.clone())
+        );
+        // The moments and the JSON alone, from the head of the file, bit for bit.
+        let (ms, _, json) = head(&bytes[..MOMENTS_END + 4 + JSON.len()]).unwrap();
         assert_eq!((ms.count, &ms.mean, &ms.m2), (300, &s.mean, &s.m2));
-        assert_eq!((&ms.min, &ms.max), (&s.min, &s.max));
+        assert_eq!((&ms.min, &ms.max, json), (&s.min, &s.max, JSON));
         assert!(ms.sketch.iter().all(Vec::is_empty));
+        assert_eq!(frames(&bytes).unwrap(), 300);
         // Action with fewer frames than state is refused (counts must sum to frames).
         let mut short = a.clone();
         short.count = 300;
-        assert!(decode(&encode(&s, &short)).is_err());
+        assert!(decode(&encode(JSON, &s, &short)).is_err());
         let empty = Summary::of(&[]);
         assert_eq!(
-            decode(&encode(&empty, &empty)).unwrap(),
-            (empty.clone(), empty)
+            decode(&encode(b"", &empty, &empty)).unwrap(),
+            (Vec::new(), empty.clone(), empty)
         );
     }
 
     #[test]
     fn damaged_files_are_refused_not_trusted() {
         let s = Summary::of(&rows(50));
-        let bytes = encode(&s, &s);
+        let bytes = encode(JSON, &s, &s);
+        let sketches = MOMENTS_END + 4 + JSON.len();
         for cut in [
             0,
             5,
             9,
             18,
             MOMENTS_END - 1,
-            bytes.len() / 2,
+            MOMENTS_END + 2,
+            sketches - 1,
             bytes.len() - 1,
         ] {
             assert!(decode(&bytes[..cut]).is_err(), "cut at {cut}");
@@ -361,8 +385,12 @@ mod tests {
         let mut extra = bytes.clone();
         extra.push(0);
         assert!(decode(&extra).unwrap_err().what.contains("trailing"));
-        // A pair count far beyond the file: refused before allocating.
-        let mut huge = bytes[..MOMENTS_END].to_vec();
+        // A JSON or a pair count far beyond the file: refused before allocating.
+        let mut long = bytes.clone();
+        long[MOMENTS_END..MOMENTS_END + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+        let e = head(&long).unwrap_err();
+        assert!(e.what.contains("past the end"), "{}", e.what);
+        let mut huge = bytes[..sketches].to_vec();
         huge.extend_from_slice(&[0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0x7f]);
         assert!(decode(&huge).unwrap_err().what.contains("claims"));
         let mut frames = bytes.clone();
@@ -373,18 +401,18 @@ mod tests {
         let mut nan = bytes.clone();
         let at = HEADER_END + DIM * 8 + 3 * 8; // state m2 of dimension 3
         nan[at..at + 8].copy_from_slice(&f64::NAN.to_le_bytes());
-        let e = moments(&nan).unwrap_err();
+        let e = head(&nan).unwrap_err();
         assert_eq!(e.offset, at);
         assert!(e.what.contains("state m2 of dimension 3"), "{}", e.what);
         let mut flip = bytes.clone();
         let (lo, hi) = (HEADER_END + 2 * DIM * 8, HEADER_END + 3 * DIM * 8);
         flip[lo..lo + 8].copy_from_slice(&1.0f64.to_le_bytes());
         flip[hi..hi + 8].copy_from_slice(&0.0f64.to_le_bytes());
-        assert!(moments(&flip).unwrap_err().what.contains("above max"));
+        assert!(head(&flip).unwrap_err().what.contains("above max"));
         let empty = Summary::of(&[]);
-        let mut e0 = encode(&empty, &empty);
+        let mut e0 = encode(JSON, &empty, &empty);
         e0[HEADER_END..HEADER_END + 8].copy_from_slice(&1.0f64.to_le_bytes());
-        assert!(moments(&e0).unwrap_err().what.contains("0 frames"));
+        assert!(head(&e0).unwrap_err().what.contains("0 frames"));
         // Every single-byte flip either decodes or is refused: never a panic.
         for i in 0..bytes.len() {
             let mut b = bytes.clone();

@@ -1,7 +1,7 @@
 //! `episode-stats`: one canonical episode → its mergeable statistics
-//! (`hp.episode-stats/3`: `episode-stats.json` with the frames, duration and labels;
-//! `episode-stats.sketch` with the moments and quantile sketches of state and action in
-//! binary). Cached per episode, so `stats` only merges when episodes arrive.
+//! (`hp.episode-stats/3`: `episode-stats.bin`, one binary file with the episode's frames,
+//! duration and labels as JSON and the moments and quantile sketches of state and
+//! action). Cached per episode, so `stats` only merges when episodes arrive.
 
 use std::process::ExitCode;
 
@@ -12,7 +12,7 @@ use hp_stats::{EPISODE_SCHEMA, EpisodeStats, Summary};
 fn description() -> StageDescription {
     StageDescription::new(
         "episode-stats",
-        3,
+        4,
         StageKind::Map,
         "one episode's mergeable statistics",
     )
@@ -26,7 +26,7 @@ fn description() -> StageDescription {
         "stats",
         PortKind::Episode,
         EPISODE_SCHEMA,
-        "episode-stats.json + episode-stats.sketch",
+        "episode-stats.bin: labels, moments, sketches",
     )
 }
 
@@ -73,10 +73,7 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     };
     report.count("frames", m.t_ns.len() as u64);
     let dir = job.output_dir("stats")?;
-    let sketch = hp_stats::sketch::encode(&Summary::of(&m.state), &Summary::of(&m.action));
-    let out = dir.join(hp_stats::sketch::SKETCH_FILE);
-    std::fs::write(&out, sketch).map_err(|e| StageError::io(&out, e))?;
-    let out = dir.join("episode-stats.json");
-    let text = serde_json::to_string(&s).map_err(StageError::from_error)?;
-    std::fs::write(&out, text + "\n").map_err(|e| StageError::io(&out, e))
+    let bytes = hp_stats::episode_file(&s, &Summary::of(&m.state), &Summary::of(&m.action));
+    let out = dir.join(hp_stats::sketch::STATS_FILE);
+    std::fs::write(&out, bytes).map_err(|e| StageError::io(&out, e))
 }

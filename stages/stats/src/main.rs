@@ -116,21 +116,21 @@ impl Counts {
     }
 }
 
-/// An episode's sketches (`episode-stats.sketch`), checked against its frames.
+/// An episode's sketches (`episode-stats.bin`), checked against its frames.
 fn read_sketches(
     dir: &std::path::Path,
     frames: u64,
 ) -> Result<(hp_stats::sketch::Sketch, hp_stats::sketch::Sketch), StageError> {
-    let p = dir.join(hp_stats::sketch::SKETCH_FILE);
+    let p = dir.join(hp_stats::sketch::STATS_FILE);
     let bytes = std::fs::read(&p).map_err(|e| StageError::bad_input(&p, None, e.to_string()))?;
-    let (state, action) = hp_stats::sketch::decode(&bytes)
+    let (_, state, action) = hp_stats::sketch::decode(&bytes)
         .map_err(|e| StageError::bad_input(&p, None, e.to_string()))?;
     let n = state.count;
     if frames != n {
         return Err(StageError::bad_input(
             &p,
             None,
-            format!("sketches of {n} frames beside an episode-stats.json of {frames}"),
+            format!("sketches of {n} frames, {frames} in the first pass (changed since?)"),
         ));
     }
     Ok((state.sketch, action.sketch))
@@ -186,8 +186,8 @@ fn table(s: &Summary, sel: &hp_stats::QuantileSelect) -> Value {
 
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     // Streamed in id order (the members file's order), in passes over the episodes'
-    // statistics files: the first merges counts and labels from the JSON and moments from
-    // the head of the sketch file; the next ones
+    // statistics files: the first merges counts and labels from their JSON and moments
+    // from their head; the next ones
     // count the histograms and select the quantiles (`QuantileSelect`) from the sketches.
     // Per episode only a `Seen` (8 bytes) is kept; the counters' memory is bounded by
     // the value range, not by the number of episodes.
@@ -229,7 +229,11 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
                 }
             };
             let too_many = |what: &str| {
-                StageError::bad_input(dir.join("episode-stats.json"), None, what.to_string())
+                StageError::bad_input(
+                    dir.join(hp_stats::sketch::STATS_FILE),
+                    None,
+                    what.to_string(),
+                )
             };
             seen.push(Seen {
                 frames: u32::try_from(s.frames)
@@ -596,14 +600,14 @@ fn dense_pass(
     let mut parts: Vec<Vec<[hp_stats::QuantileSelect; 2]>> =
         (0..threads).map(|_| empty()).collect();
     count_pass(job, seen, &mut parts, |c, dir, e| {
-        let p = dir.join(hp_stats::sketch::SKETCH_FILE);
+        let p = dir.join(hp_stats::sketch::STATS_FILE);
         let bytes =
             std::fs::read(&p).map_err(|err| StageError::bad_input(&p, None, err.to_string()))?;
         let bad = |what: String| StageError::bad_input(&p, None, what);
         let n = hp_stats::sketch::frames(&bytes).map_err(|x| bad(x.to_string()))?;
         if n != u64::from(e.frames) {
             return Err(bad(format!(
-                "sketches of {n} frames beside an episode-stats.json of {}",
+                "sketches of {n} frames, {} in the first pass (changed since?)",
                 e.frames
             )));
         }
