@@ -686,10 +686,21 @@ pub struct EpisodeStats {
 }
 
 /// An episode's `episode-stats.bin` ([`sketch`]): `s` as its JSON, then the moments and
-/// sketches of `state` and `action`.
-pub fn episode_file(s: &EpisodeStats, state: &Summary, action: &Summary) -> Vec<u8> {
-    let json = serde_json::to_vec(s).expect("an EpisodeStats is JSON");
-    sketch::encode(&json, state, action)
+/// sketches of `state` and `action`; an error for labels too long for the format.
+pub fn episode_file(
+    s: &EpisodeStats,
+    state: &Summary,
+    action: &Summary,
+) -> Result<Vec<u8>, String> {
+    let json = serde_json::to_vec(s).map_err(|e| e.to_string())?;
+    if json.len() > sketch::JSON_MAX {
+        return Err(format!(
+            "its labels make a JSON of {} bytes, over the {} an episode-stats.bin holds",
+            json.len(),
+            sketch::JSON_MAX
+        ));
+    }
+    Ok(sketch::encode(&json, state, action))
 }
 
 /// An episode's statistics from its `episode-stats.bin`: what it is, and its moments
@@ -1218,7 +1229,8 @@ mod read_episode_tests {
             duration_s: 1.5,
         };
         let sum = Summary::of(rows);
-        std::fs::write(dir.join(sketch::STATS_FILE), episode_file(&s, &sum, &sum)).unwrap();
+        let bytes = episode_file(&s, &sum, &sum).unwrap();
+        std::fs::write(dir.join(sketch::STATS_FILE), bytes).unwrap();
         dir
     }
 

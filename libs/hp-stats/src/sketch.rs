@@ -58,8 +58,12 @@ fn put(out: &mut Vec<u8>, mut v: u64) {
     out.push(v as u8);
 }
 
-/// The file's bytes for an episode described by `json` and summarised as `state` and
-/// `action` (of the same frames: `state.count`, which `action.count` must equal).
+/// The JSON's length the format can hold.
+pub const JSON_MAX: usize = u32::MAX as usize;
+
+/// The file's bytes for an episode described by `json` (at most [`JSON_MAX`] bytes) and
+/// summarised as `state` and `action` (of the same frames: `state.count`, which
+/// `action.count` must equal).
 pub fn encode(json: &[u8], state: &Summary, action: &Summary) -> Vec<u8> {
     debug_assert_eq!(state.count, action.count, "one episode's two series");
     let pairs: usize = state
@@ -80,7 +84,7 @@ pub fn encode(json: &[u8], state: &Summary, action: &Summary) -> Vec<u8> {
             }
         }
     }
-    let len = u32::try_from(json.len()).expect("an episode's JSON under 4 GiB");
+    let len = u32::try_from(json.len()).expect("a JSON of at most JSON_MAX bytes");
     out.extend_from_slice(&len.to_le_bytes());
     out.extend_from_slice(json);
     for series in [&state.sketch, &action.sketch] {
@@ -260,9 +264,9 @@ fn header(r: &mut Reader) -> Result<u64, SketchError> {
 /// Decode a file's bytes one dimension at a time, without allocating per dimension:
 /// `each(series, dimension, pairs)` (series 0 = state, 1 = action; pairs sorted by bin)
 /// for every dimension in file order, each checked as [`decode`] checks it before it is
-/// handed over (the moments and the JSON are skipped: [`head`] reads them). Returns the frames. On
-/// an error, the dimensions before it were handed over already: a caller that counts
-/// them must drop its counts.
+/// handed over (the moments and the JSON are skipped: [`head`] reads them). Returns the
+/// frames. On an error, the dimensions before it were handed over already: a caller
+/// that counts them must drop its counts.
 pub fn decode_each(
     bytes: &[u8],
     mut each: impl FnMut(usize, usize, &[(i64, u64)]),

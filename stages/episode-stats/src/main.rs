@@ -72,8 +72,8 @@ fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
         duration_s,
     };
     report.count("frames", m.t_ns.len() as u64);
-    let dir = job.output_dir("stats")?;
-    let bytes = hp_stats::episode_file(&s, &Summary::of(&m.state), &Summary::of(&m.action));
-    let out = dir.join(hp_stats::sketch::STATS_FILE);
+    let bytes = hp_stats::episode_file(&s, &Summary::of(&m.state), &Summary::of(&m.action))
+        .map_err(|e| StageError::bad_input(dir, None, e))?;
+    let out = job.output_dir("stats")?.join(hp_stats::sketch::STATS_FILE);
     std::fs::write(&out, bytes).map_err(|e| StageError::io(&out, e))
 }

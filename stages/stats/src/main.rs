@@ -187,8 +187,8 @@ fn table(s: &Summary, sel: &hp_stats::QuantileSelect) -> Value {
 fn run(job: &Job, report: &mut StageReport) -> Result<(), StageError> {
     // Streamed in id order (the members file's order), in passes over the episodes'
     // statistics files: the first merges counts and labels from their JSON and moments
-    // from their head; the next ones
-    // count the histograms and select the quantiles (`QuantileSelect`) from the sketches.
+    // from their head; the next ones count the histograms and select the quantiles
+    // (`QuantileSelect`) from the sketches.
     // Per episode only a `Seen` (8 bytes) is kept; the counters' memory is bounded by
     // the value range, not by the number of episodes.
     let mut groups: BTreeMap<String, Group> = BTreeMap::new();
