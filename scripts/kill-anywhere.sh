@@ -150,7 +150,7 @@ for k in $(seq 1 "$kills"); do
   chain_ms=$((chain_ms + delay_ms))
   # What the build had reached: the tasks with a run record (the lock file is written
   # only when a run ends).
-  done_tasks=$(find "$work/killed/build/.hp/runs" -name '*.json' 2>/dev/null | wc -l)
+  done_tasks=$(grep -ao '{"schema":"hp.run-record/1"' "$work/killed/build/.hp/runs.log" 2>/dev/null | wc -l)
   echo "kill $k: ${what} at ${delay_ms} ms (tasks committed so far: ${done_tasks})"
 done
 run "$work/killed" "${exec_args[@]}" >"$work/killed-final.log" 2>&1 || { tail -20 "$work/killed-final.log"; exit 1; }

@@ -11,6 +11,7 @@ mod lockix;
 mod par;
 mod plan;
 mod ports;
+mod runcache;
 mod store;
 
 use std::io::Write;
@@ -359,6 +360,7 @@ fn real_main(cli: Cli) -> Result<u8> {
                 exec::slurm::install_interrupt().context("catching Ctrl-C")?;
             }
             let mut outcome = exec::execute(&plan, &store, &opts, ahead.take())?;
+            store.merge_runs()?;
             let new = outcome
                 .lock
                 .take()

@@ -10,7 +10,8 @@
 //!   reports/last-run.json          the last run report
 //!   logs/<stage>/<episode>.log     stderr of failed or quarantined executions
 //!   .hp/objects/<ab>/<digest>/     committed artifact trees, immutable
-//!   .hp/runs/<ab>/<key>.json       one record per executed cache key (the run cache)
+//!   .hp/runs.log, .hp/runs.index   one record per executed cache key (the run cache,
+//!                                  `runcache.rs`)
 //!   .hp/tmp/                       work folders of running stages (never read back)
 //!   .hp/stat-cache.bin             size/inode/mtime/ctime → digest hints for raw inputs
 //!   .hp/binaries.json              the same for stage binaries
@@ -22,8 +23,8 @@ use std::fs;
 use std::io::{self, Write};
 use std::os::unix::fs::MetadataExt;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Mutex, OnceLock};
 
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
@@ -32,6 +33,7 @@ use serde_json::Value;
 use crate::hex::Hex;
 use crate::lockix::{LockIndex, LockStamp};
 use crate::ports::Ports;
+use crate::runcache::RunCache;
 use hp_core::QuarantineItem;
 use hp_core::digest::{self, Digest};
 use hp_core::schema;
@@ -41,6 +43,8 @@ pub struct Store {
     /// Work folders of this run's finished local tasks, emptied down to an empty `out/`,
     /// for the next tasks' ([`Store::make_work_dir`]).
     work_pool: Mutex<Vec<PathBuf>>,
+    /// Opened for appending by [`Store::prepare`], else for reading on first use.
+    runs: OnceLock<RunCache>,
 }
 
 static TMP_COUNTER: AtomicU64 = AtomicU64::new(0);
@@ -54,6 +58,7 @@ impl Store {
         Store {
             root: root.to_path_buf(),
             work_pool: Mutex::new(Vec::new()),
+            runs: OnceLock::new(),
         }
     }
 
@@ -116,12 +121,8 @@ impl Store {
         self.hp().join("objects").join(&h[..2]).join(h)
     }
 
-    pub fn run_record_path(&self, key: &Digest) -> PathBuf {
-        let h = key.to_hex();
-        self.hp()
-            .join("runs")
-            .join(&h[..2])
-            .join(format!("{h}.json"))
+    fn runs(&self) -> &RunCache {
+        self.runs.get_or_init(|| RunCache::open(&self.hp()))
     }
 
     /// A resumable task's scratch folder: keyed by its cache key (not by the run), so a
@@ -156,10 +157,8 @@ impl Store {
     /// Create the layout and clear work folders left by a killed run. Call with the run
     /// lock held.
     pub fn prepare(&self) -> Result<()> {
-        for d in ["objects", "runs"] {
-            fs::create_dir_all(self.hp().join(d))
-                .with_context(|| format!("creating {}", self.hp().join(d).display()))?;
-        }
+        let objects = self.hp().join("objects");
+        fs::create_dir_all(&objects).with_context(|| format!("creating {}", objects.display()))?;
         // Work folders of a killed run: move them aside first (a stage process orphaned
         // by the kill may still be writing there), then delete what can be deleted.
         let tmp = self.hp().join("tmp");
@@ -183,6 +182,15 @@ impl Store {
                     let _ = fs::remove_file(e.path());
                 }
             }
+        }
+        let runs = RunCache::open_for_run(&self.hp()).with_context(|| {
+            format!(
+                "opening the run cache {}",
+                RunCache::log_path(&self.hp()).display()
+            )
+        })?;
+        if self.runs.set(runs).is_err() {
+            anyhow::bail!("internal: the run cache was read before the run prepared it");
         }
         Ok(())
     }
@@ -365,16 +373,21 @@ impl Store {
     }
 
     pub fn read_run_record(&self, key: &Digest) -> Option<RunRecord> {
-        let text = fs::read_to_string(self.run_record_path(key)).ok()?;
-        let r: RunRecord = serde_json::from_str(&text).ok()?;
-        (r.schema == schema::RUN_RECORD && r.key == key.to_hex()).then_some(r)
+        self.runs().get(key)
     }
 
     pub fn write_run_record(&self, r: &RunRecord) -> Result<()> {
         let key = Digest::from_hex(&r.key).context("run record with a bad key")?;
-        let path = self.run_record_path(&key);
-        fs::create_dir_all(path.parent().expect("records have a parent"))?;
-        write_atomic(&path, &serde_json::to_vec_pretty(r)?)
+        self.runs()
+            .append(&key, r)
+            .with_context(|| format!("appending to {}", RunCache::log_path(&self.hp()).display()))
+    }
+
+    /// The end of a run: what it appended to the run cache indexed.
+    pub fn merge_runs(&self) -> Result<()> {
+        self.runs()
+            .merge()
+            .with_context(|| format!("indexing {}", RunCache::index_path(&self.hp()).display()))
     }
 
     /// The lock a run starts from: its index if that copies the lock file there now,
@@ -626,10 +639,23 @@ impl Store {
             v.dedup();
         }
         let mut report = GcReport::default();
-        for (dir, keep, is_run) in [
-            (self.hp().join("objects"), &keep_objects, false),
-            (self.hp().join("runs"), &keep_runs, true),
-        ] {
+        // The run cache: a new log of the records the lock uses. (`gc` holds `RUN-LOCK`,
+        // so a build root with the old layout's `.hp/runs/` folder is taken over first.)
+        let runs = RunCache::open_for_run(&self.hp()).with_context(|| {
+            format!(
+                "opening the run cache {}",
+                RunCache::log_path(&self.hp()).display()
+            )
+        })?;
+        runs.merge()
+            .and_then(|()| RunCache::open(&self.hp()).compact(&keep_runs))
+            .map(|c| {
+                report.runs = c.records;
+                report.bytes += c.bytes;
+            })
+            .with_context(|| format!("compacting {}", RunCache::log_path(&self.hp()).display()))?;
+        drop(runs);
+        for (dir, keep) in [(self.hp().join("objects"), &keep_objects)] {
             let Ok(shards) = fs::read_dir(&dir) else {
                 continue;
             };
@@ -646,8 +672,8 @@ impl Store {
                         .file_name()
                         .map(|n| n.to_string_lossy().to_string())
                         .unwrap_or_default();
-                    // `<digest>` (objects), `<digest>.json` (run records); anything
-                    // else (a killed write's temporary) is no entry of the lock's.
+                    // `<digest>`; anything else (a killed write's temporary) is no
+                    // entry of the lock's.
                     let id = name.split('.').next().unwrap_or_default();
                     if Hex::parse(id).is_some_and(|h| keep.binary_search(&h.0).is_ok()) {
                         continue;
@@ -659,13 +685,7 @@ impl Store {
                         fs::remove_file(&e)?;
                     }
                     report.bytes += bytes;
-                    if is_run {
-                        if name.ends_with(".json") {
-                            report.runs += 1;
-                        }
-                    } else {
-                        report.objects += 1;
-                    }
+                    report.objects += 1;
                 }
                 let _ = fs::remove_dir(&shard);
             }

@@ -337,10 +337,10 @@ fn a_run_killed_mid_stage_resumes_to_byte_identical_outputs() {
 
     let mut child = killed.command(&["run", "--jobs", "2"]).spawn().unwrap();
     // Wait until some, not all, of the first stage has been committed.
-    let runs = killed.dir.join("build/.hp/runs");
+    let runs = killed.dir.join("build/.hp/runs.log");
     let start = Instant::now();
     loop {
-        let n = count_files(&runs);
+        let n = count_records(&runs);
         if n >= 2 || start.elapsed() > Duration::from_secs(20) {
             break;
         }
@@ -349,7 +349,7 @@ fn a_run_killed_mid_stage_resumes_to_byte_identical_outputs() {
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
     assert!(
-        count_files(&runs) < 17,
+        count_records(&runs) < 17,
         "the run finished before it was killed"
     );
     // Nothing half-written is visible: no lock file or view yet, or complete ones.
@@ -375,22 +375,12 @@ fn a_run_killed_mid_stage_resumes_to_byte_identical_outputs() {
     );
 }
 
-fn count_files(dir: &std::path::Path) -> usize {
-    let Ok(shards) = std::fs::read_dir(dir) else {
-        return 0;
-    };
-    shards
-        .flatten()
-        .map(|s| {
-            std::fs::read_dir(s.path())
-                .map(|e| {
-                    e.flatten()
-                        .filter(|f| f.path().extension().is_some_and(|x| x == "json"))
-                        .count()
-                })
-                .unwrap_or(0)
-        })
-        .sum()
+/// The run records in a build root's run cache (`.hp/runs.log`): each is one frame
+/// holding its `hp.run-record/1` JSON, whole or (a killed write) cut short.
+fn count_records(log: &std::path::Path) -> usize {
+    let bytes = std::fs::read(log).unwrap_or_default();
+    let needle = br#"{"schema":"hp.run-record/1""#;
+    bytes.windows(needle.len()).filter(|w| w == needle).count()
 }
 
 #[test]

@@ -244,6 +244,26 @@ fn schema_files_match_what_is_written() {
     case.pipeline(&["run"]).ok();
     let lock: Value = serde_json::from_str(&case.read("build/pipeline.lock")).unwrap();
     val.conforms(&url[hp_core::schema::LOCK], &lock, "lock");
+    // The run cache: each frame of `.hp/runs.log` (after its 20-byte header: u32 length,
+    // key, check, JSON) one `hp.run-record/1`, one per task of the lock.
+    let log = std::fs::read(case.dir.join("build/.hp/runs.log")).unwrap();
+    assert_eq!(&log[..8], b"HPRUNLOG");
+    let (mut at, mut records) = (20, 0);
+    while at < log.len() {
+        let n = u32::from_le_bytes(log[at..at + 4].try_into().unwrap()) as usize;
+        let rec: Value = serde_json::from_slice(&log[at + 44..at + 44 + n]).unwrap();
+        val.conforms(&url[hp_core::schema::RUN_RECORD], &rec, "run record");
+        assert_eq!(hex(&log[at + 4..at + 36]), rec["key"].as_str().unwrap());
+        at += 44 + n;
+        records += 1;
+    }
+    let tasks: usize = lock["stages"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|s| s["tasks"].as_object().unwrap().len())
+        .sum();
+    assert_eq!(records, tasks, "one record per task");
     // Members lines as the planner writes them (`write_members`), each a `$defs/member`.
     let member_loc = format!("{job_url}#/$defs/member");
     let members = case.dir.join("m.members.jsonl");
@@ -354,4 +374,8 @@ fn schema_files_match_what_is_written() {
     assert_eq!(lines[3]["report"]["quarantined"], json!([]));
     assert_eq!(lines[4]["report"]["quarantined"][0]["frame"], 0);
     assert_eq!(lines[4]["report"], q, "the same report as the job file's");
+}
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
 }
