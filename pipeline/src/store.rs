@@ -78,10 +78,11 @@ impl Store {
         fs::create_dir_all(tmp.join("out"))
     }
 
-    /// Done with a local task's work folder (its process has ended): emptied and kept for
-    /// the next task's, or removed.
-    pub fn recycle_work_dir(&self, tmp: &Path) {
-        if empty_work_dir(tmp).is_ok()
+    /// Done with a local task's work folder (its process has ended): emptied (unless
+    /// `clean`: known to hold only an empty `out/`, listed when its outputs were checked)
+    /// and kept for the next task's, or removed.
+    pub fn recycle_work_dir(&self, tmp: &Path, clean: bool) {
+        if (clean || empty_work_dir(tmp).is_ok())
             && let Ok(mut pool) = self.work_pool.lock()
             && pool.len() < WORK_POOL_MAX
         {

@@ -5,6 +5,7 @@ use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use hp_core::digest::Digest;
@@ -32,6 +33,10 @@ pub(super) struct WorkItem {
     /// Where the job runs: a local child process (`None`), or a Slurm job with the
     /// stage's resources.
     pub slurm: Option<(SlurmResources, Arc<SlurmRun>)>,
+    /// Set where the work folder was left holding only an empty `out/` (the stage wrote
+    /// nothing beside its output folders, and every one was committed): it is pooled
+    /// without being listed again.
+    pub clean: AtomicBool,
 }
 
 /// How a stage process ended.
@@ -96,7 +101,7 @@ pub(super) fn run_one(store: &Store, item: WorkItem) -> Result<Executed, String>
 /// runs by its key until committed) is removed.
 fn done_with_work_dir(store: &Store, item: &WorkItem) {
     match item.slurm {
-        None => store.recycle_work_dir(&item.tmp),
+        None => store.recycle_work_dir(&item.tmp, item.clean.load(Ordering::Relaxed)),
         Some(_) => {
             let _ = fs::remove_dir_all(&item.tmp);
         }
@@ -353,7 +358,7 @@ fn finish(
         let _ = fs::write(&path, stderr);
         path
     };
-    check_writes(item)?;
+    let only_outputs = check_writes(item)?;
 
     match status {
         Exit::Code(0) => {
@@ -369,6 +374,7 @@ fn finish(
                     .map_err(|e| with_disk(format!("{e:#}")))?;
                 outputs.insert(port.clone(), d);
             }
+            item.clean.store(only_outputs, Ordering::Relaxed);
             let status = if quarantined {
                 keep_log();
                 outputs.clear();
@@ -621,8 +627,10 @@ fn copy_log(mut pipe: impl std::io::Read, log: &mut fs::File, path: &Path) -> Op
     Some(said)
 }
 
-/// A stage writes only under its output folders (and its report).
-fn check_writes(item: &WorkItem) -> Result<(), String> {
+/// A stage writes only under its output folders (and its report). `true` where the
+/// work folder holds nothing but `out/` and `out/` nothing but the output folders.
+fn check_writes(item: &WorkItem) -> Result<bool, String> {
+    let mut only_outputs = true;
     let tmp = &item.tmp;
     let allowed = [
         "job.json",
@@ -644,7 +652,10 @@ fn check_writes(item: &WorkItem) -> Result<(), String> {
                     tmp.display()
                 ));
             }
+            only_outputs &= n == "out";
         }
+    } else {
+        only_outputs = false;
     }
     if let Ok(entries) = fs::read_dir(tmp.join("out")) {
         for e in entries.flatten() {
@@ -653,8 +664,10 @@ fn check_writes(item: &WorkItem) -> Result<(), String> {
                 return Err(format!("stage wrote `out/{n}`, which is no output port"));
             }
         }
+    } else {
+        only_outputs = false;
     }
-    Ok(())
+    Ok(only_outputs)
 }
 
 /// The run record of a finished task (`ok` or quarantined), then its result.

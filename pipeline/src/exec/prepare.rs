@@ -207,6 +207,7 @@ impl Scheduler<'_> {
             members,
             tmp,
             log_name,
+            clean: Default::default(),
         }))
     }
 
