@@ -62,18 +62,23 @@ impl Store {
         }
     }
 
-    /// Make `tmp` a work folder holding an empty `out/`: a finished task's, emptied and
-    /// renamed, where there is one. On a filesystem mounted with `discard` (ext4 here) a
-    /// removed folder's block is discarded before `rmdir` returns: making and removing
-    /// the two folders of each task cost ~230 µs of an episode's ~1.2 ms in `ingest`,
-    /// where a rename costs ~16 µs.
-    pub fn make_work_dir(&self, tmp: &Path) -> io::Result<()> {
-        let pooled = self.work_pool.lock().ok().and_then(|mut p| p.pop());
-        if let Some(p) = pooled {
-            if fs::rename(&p, tmp).is_ok() {
-                return Ok(());
-            }
-            let _ = fs::remove_dir_all(&p);
+    /// A work folder for a new local task, chosen when its job is made: a finished task's,
+    /// emptied down to an empty `out/`, where the pool has one (`true`), else a new name.
+    /// On a filesystem mounted with `discard` (ext4 here) a removed folder's block is
+    /// discarded before `rmdir` returns: making and removing the two folders of each task
+    /// cost ~230 µs of an episode's ~1.2 ms in `ingest`; reusing one under a new name
+    /// cost a rename (~40 µs), reusing it under its own name costs nothing.
+    pub fn work_dir_for(&self, key: &Digest) -> (PathBuf, bool) {
+        match self.work_pool.lock().ok().and_then(|mut p| p.pop()) {
+            Some(p) => (p, true),
+            None => (self.tmp_dir(key), false),
+        }
+    }
+
+    /// Make `tmp` a work folder holding an empty `out/` (a `pooled` one is one already).
+    pub fn make_work_dir(&self, tmp: &Path, pooled: bool) -> io::Result<()> {
+        if pooled {
+            return Ok(());
         }
         fs::create_dir_all(tmp.join("out"))
     }
@@ -200,14 +205,18 @@ impl Store {
     pub fn commit_dir(&self, dir: &Path) -> Result<Digest> {
         let d = digest::hash_tree(dir).with_context(|| format!("hashing {}", dir.display()))?;
         let target = self.object_path(&d);
-        if target.exists() {
-            fs::remove_dir_all(dir)?;
-            return Ok(d);
+        // Renamed straight away (one system call where a check that the object is new
+        // and the shard's `mkdir` were three more): a missing shard is made and the
+        // rename tried again, and an object already there (the same content, committed
+        // before or by another worker) refuses it unless it is an empty folder, which it
+        // replaces with the same.
+        let mut r = fs::rename(dir, &target);
+        if matches!(&r, Err(e) if e.kind() == io::ErrorKind::NotFound) && dir.is_dir() {
+            fs::create_dir_all(target.parent().expect("objects have a parent"))?;
+            r = fs::rename(dir, &target);
         }
-        fs::create_dir_all(target.parent().expect("objects have a parent"))?;
-        if let Err(e) = fs::rename(dir, &target) {
-            // Another worker committed the same content first.
-            if target.exists() {
+        if let Err(e) = r {
+            if target.is_dir() {
                 fs::remove_dir_all(dir)?;
             } else {
                 return Err(e).with_context(|| format!("committing {}", target.display()));

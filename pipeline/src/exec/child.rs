@@ -37,6 +37,8 @@ pub(super) struct WorkItem {
     /// nothing beside its output folders, and every one was committed): it is pooled
     /// without being listed again.
     pub clean: AtomicBool,
+    /// The work folder is a finished task's, emptied ([`Store::work_dir_for`]).
+    pub pooled: bool,
 }
 
 /// How a stage process ended.
@@ -499,7 +501,7 @@ fn write_work_files(store: &Store, item: &WorkItem) -> Result<PathBuf, String> {
 fn make_work_dir(store: &Store, item: &WorkItem) -> Result<(), String> {
     let tmp = &item.tmp;
     let io = |e: std::io::Error| format!("{}: {e}", tmp.display());
-    store.make_work_dir(tmp).map_err(io)?;
+    store.make_work_dir(tmp, item.pooled).map_err(io)?;
     for dir in item.job.outputs.values() {
         fs::create_dir_all(dir).map_err(io)?;
     }

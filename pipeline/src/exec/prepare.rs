@@ -162,9 +162,9 @@ impl Scheduler<'_> {
         let inputs = self.job_inputs(&mut g);
         // Slurm work folders are named by the key alone, so a rerun after a killed
         // orchestrator finds its jobs there.
-        let tmp = match &self.opts.slurm {
-            None => self.store.tmp_dir(&key),
-            Some(_) => self.store.slurm_dir().join(key.to_hex()),
+        let (tmp, pooled) = match &self.opts.slurm {
+            None => self.store.work_dir_for(&key),
+            Some(_) => (self.store.slurm_dir().join(key.to_hex()), false),
         };
         let job = self.job(t, &key, inputs, &tmp);
         let members = match self.stage_members(&key, &tmp, std::mem::take(&mut g.lists)) {
@@ -208,6 +208,7 @@ impl Scheduler<'_> {
             tmp,
             log_name,
             clean: Default::default(),
+            pooled,
         }))
     }
 
