@@ -146,17 +146,11 @@ fn scan(r: &File, from: u64, len: u64) -> io::Result<(Vec<Entry>, u64)> {
     Ok((found, at))
 }
 
-/// Sorted by key, the last (largest offset) of each key kept.
+/// Sorted by key, the last (largest offset) of each key kept, in place.
 fn sort_last(mut v: Vec<Entry>) -> Vec<Entry> {
-    v.sort_unstable();
-    let mut out: Vec<Entry> = Vec::with_capacity(v.len());
-    for e in v {
-        match out.last_mut() {
-            Some(l) if l.0 == e.0 => *l = e,
-            _ => out.push(e),
-        }
-    }
-    out
+    v.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(b.1.cmp(&a.1)));
+    v.dedup_by(|later, first| later.0 == first.0);
+    v
 }
 
 struct Index {
