@@ -171,6 +171,10 @@ impl Scheduler<'_> {
             Ok(m) => m,
             Err(e) => {
                 self.tasks[t].st = St::failed(e);
+                if pooled {
+                    // Untouched: back to the pool, not left in `.hp/tmp`.
+                    self.store.recycle_work_dir(&tmp, true);
+                }
                 return Ok(None);
             }
         };
