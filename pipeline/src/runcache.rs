@@ -125,7 +125,8 @@ fn scan(r: &File, from: u64, len: u64) -> io::Result<(Vec<Entry>, u64)> {
     let mut head = [0u8; FRAME_HEAD];
     let mut json = Vec::new();
     loop {
-        if len - at < FRAME_HEAD as u64 {
+        // (A file cut below where the scan starts reads as no frames.)
+        if len.saturating_sub(at) < FRAME_HEAD as u64 {
             break;
         }
         rd.read_exact(&mut head)?;
@@ -627,7 +628,7 @@ impl RunCache {
         w.commit(&self.index_path, generation, at)?;
         Ok(Compacted {
             records: removed,
-            bytes: len - at,
+            bytes: len.saturating_sub(at),
         })
     }
 }
@@ -740,6 +741,32 @@ mod tests {
         let r = RunCache::open(&d);
         assert_eq!(stage_of(&r, &key(9)).as_deref(), Some("after"));
         assert!(r.get(&key(0)).is_some() && r.get(&key(2)).is_none());
+        fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn a_log_cut_below_its_index_is_read_up_to_the_cut() {
+        let d = dir("cut");
+        let c = RunCache::open_for_run(&d).unwrap();
+        for i in 0..10 {
+            c.append(&key(i), &rec(&key(i), "a")).unwrap();
+        }
+        c.merge().unwrap();
+        drop(c);
+        let log = RunCache::log_path(&d);
+        let len = fs::metadata(&log).unwrap().len();
+        let f = fs::OpenOptions::new().write(true).open(&log).unwrap();
+        f.set_len(len / 2).unwrap();
+        drop(f);
+        let r = RunCache::open(&d);
+        assert!(r.index.is_none(), "an index past its log is not trusted");
+        let found = (0..10).filter(|&i| r.get(&key(i)).is_some()).count();
+        assert!((1..10).contains(&found), "{found}");
+        // A run merges what is left into a new index, and nothing panics on the way.
+        let c = RunCache::open_for_run(&d).unwrap();
+        c.merge().unwrap();
+        let r = RunCache::open(&d);
+        assert_eq!((0..10).filter(|&i| r.get(&key(i)).is_some()).count(), found);
         fs::remove_dir_all(&d).unwrap();
     }
 
