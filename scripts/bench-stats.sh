@@ -26,7 +26,12 @@
 # Peaks are the largest process of the run (`/usr/bin/time -v` over the pipeline and its
 # stage processes). Ingest (PH2D → canonical episodes) runs first and is reported apart.
 # The last column splits the ingest and episode-stats runs' CPU into their stage
-# processes' and the orchestrator's own (committing, hashing, linking: per task).
+# processes' (all of the pipeline's children: the peak wrapper's `sh` + `time`, ~1.4 ms a
+# process, included) and the orchestrator's own (committing, hashing, linking: per
+# task), by scripts/cpu_split.py (the pipeline's own CPU from /proc, its children's from
+# its rusage). Before 2026-12-25 evening the stages' share was summed from the wrapper's
+# `/usr/bin/time` lines, whose centiseconds are truncated: ~9 ms lost per process, so at
+# 10k episodes ~1.5 s of the stages' CPU showed as the orchestrator's.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-/tmp/venv-h5/bin/python}
@@ -37,23 +42,16 @@ N1=${1:-1000}; N2=${2:-10000}
 # The reference runs up to this many episodes (its memory grows with the frames).
 REF_MAX=${REF_MAX:-20000}
 cargo build --release -q --locked -p pipeline -p ingest-human -p episode-stats -p stats -p shard -p slow -p synth
-# Stage processes run through a wrapper that records each one's peak RSS (KiB) and CPU
-# (user and system s), so the stages' memory and time are told apart from the
-# orchestrator's.
+# Stage processes run through a wrapper that records each one's peak RSS (KiB), so the
+# stages' memory is told apart from the orchestrator's.
 W=$B/wrap; mkdir -p $W
 for s in ingest-human slow episode-stats stats shard; do
   printf '#!/bin/sh\nexec /usr/bin/time -a -o "%s/%s.rss" -f "%%M %%U %%S" "%s/target/release/%s" "$@"\n' "$PWD/$W" "$s" "$PWD" "$s" > $W/$s
   chmod +x $W/$s
 done
 maxrss() { sort -n "$W/$1.rss" | tail -1 | cut -d' ' -f1; }  # KiB
-# CPU s of every stage process recorded so far (a run's share: the difference across it).
-stagecpu() {
-  local f=("$W"/*.rss)
-  [ -e "${f[0]}" ] || { echo 0; return; }
-  awk '{s += $2 + $3} END {printf "%.2f", s}' "${f[@]}"
-}
-# The orchestrator's own CPU in a run: the run's (children included) less its stages'.
-orch() { python3 -c "import sys; print(f'{float(sys.argv[1]) - (float(sys.argv[3]) - float(sys.argv[2])):.1f}')" "$(cpu "$1")" "$2" "$3"; }
+# "stages / orchestrator" CPU s of a run, from its cpu_split.py line (wall own children).
+split_of() { awk '{printf "%.1f / %.1f", $3, $2}' "$1"; }
 peak() { awk '/Maximum resident set size/ {print $6}' "$1"; }  # KiB
 cpu() { awk '/User time|System time/ {s += $NF} END {printf "%.1f", s}' "$@"; }  # user + sys s, over the files
 wall() { awk '/Elapsed \(wall clock\)/ {n=split($8,a,":"); s=0; for(i=1;i<=n;i++) s=s*60+a[i]; print s}' "$1"; }
@@ -88,15 +86,12 @@ uses = "slow"
 inputs = { episodes = "ingest.episodes" }
 TOML
   rm -rf $D/build $W/*.rss
-  c0=$(stagecpu)
-  /usr/bin/time -v target/release/pipeline -m $D/m.toml run ingest --jobs 2 --stage-dir $W 2> $D/ingest.time >/dev/null \
+  /usr/bin/time -v python3 scripts/cpu_split.py $D/ingest.split -- target/release/pipeline -m $D/m.toml run ingest --jobs 2 --stage-dir $W 2> $D/ingest.time >/dev/null \
     || { tail -20 $D/ingest.time; exit 1; }
-  c1=$(stagecpu)
-  /usr/bin/time -v target/release/pipeline -m $D/m.toml run episode-stats --jobs 2 --stage-dir $W 2> $D/map.time >/dev/null \
+  /usr/bin/time -v python3 scripts/cpu_split.py $D/map.split -- target/release/pipeline -m $D/m.toml run episode-stats --jobs 2 --stage-dir $W 2> $D/map.time >/dev/null \
     || { tail -20 $D/map.time; exit 1; }
-  c2=$(stagecpu)
   # CPU s: "stages / orchestrator" of the ingest run and of the episode-stats run.
-  split="$(python3 -c "import sys; print(f'{float(sys.argv[2]) - float(sys.argv[1]):.1f}')" "$c0" "$c1") / $(orch $D/ingest.time "$c0" "$c1") | $(python3 -c "import sys; print(f'{float(sys.argv[2]) - float(sys.argv[1]):.1f}')" "$c1" "$c2") / $(orch $D/map.time "$c1" "$c2")"
+  split="$(split_of $D/ingest.split) | $(split_of $D/map.split)"
   /usr/bin/time -v target/release/pipeline -m $D/m.toml run stats --jobs 2 --stage-dir $W 2> $D/stats.time >/dev/null \
     || { tail -20 $D/stats.time; exit 1; }
   /usr/bin/time -v target/release/pipeline -m $D/m.toml run shard --jobs 1 --stage-dir $W 2> $D/shard.time >/dev/null \
