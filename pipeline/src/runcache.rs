@@ -595,15 +595,23 @@ impl RunCache {
             visit(t, &mut kept);
         }
         let removed = total - kept.len() as u64;
-        let live: u64 = {
-            let mut s = 0;
-            for (k, at) in &kept {
-                s += (FRAME_HEAD + self.read_frame(k, *at)?.len()) as u64;
+        if removed == 0 {
+            // Nothing to drop: rewritten only where superseded frames take room, i.e.
+            // where the kept frames (their lengths read, not their JSON) fall short of
+            // the log.
+            let mut live = Some(LOG_HEAD);
+            let mut n = [0u8; 4];
+            for (_, at) in &kept {
+                live = match (live, log.read_exact_at(&mut n, *at)) {
+                    (Some(l), Ok(())) => {
+                        Some(l + (FRAME_HEAD + u32::from_le_bytes(n) as usize) as u64)
+                    }
+                    _ => None,
+                };
             }
-            s
-        };
-        if removed == 0 && LOG_HEAD + live == len {
-            return Ok(Compacted::default());
+            if live == Some(len) {
+                return Ok(Compacted::default());
+            }
         }
         let generation = self.generation.wrapping_add(1);
         let tmp = tmp_of(&self.log_path);
@@ -613,8 +621,13 @@ impl RunCache {
         out.write_all(&generation.to_le_bytes())?;
         let mut w = IndexWriter::new(tmp_of(&self.index_path))?;
         let mut at = LOG_HEAD;
+        // A record that cannot be read back whole (damage) is dropped, not kept failing.
+        let mut unreadable = 0u64;
         for (k, old) in &kept {
-            let json = self.read_frame(k, *old)?;
+            let Ok(json) = self.read_frame(k, *old) else {
+                unreadable += 1;
+                continue;
+            };
             let f = frame(k, &json)?;
             out.write_all(&f)?;
             w.push(k, at)?;
@@ -627,7 +640,7 @@ impl RunCache {
         fs::rename(&tmp, &self.log_path)?;
         w.commit(&self.index_path, generation, at)?;
         Ok(Compacted {
-            records: removed,
+            records: removed + unreadable,
             bytes: len.saturating_sub(at),
         })
     }
@@ -838,6 +851,38 @@ mod tests {
         // Again: nothing to remove, nothing written.
         assert_eq!(r.compact(&keep).unwrap(), Compacted::default());
         assert_eq!(RunCache::open(&d).generation, g + 1);
+        fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn gc_drops_a_damaged_record_rather_than_failing() {
+        let d = dir("gc-damaged");
+        let c = RunCache::open_for_run(&d).unwrap();
+        for i in 0..3 {
+            c.append(&key(i), &rec(&key(i), &format!("s{i}"))).unwrap();
+        }
+        c.merge().unwrap();
+        drop(c);
+        let log = RunCache::log_path(&d);
+        let at = RunCache::open(&d)
+            .index
+            .as_ref()
+            .unwrap()
+            .find(&key(1).0)
+            .unwrap()
+            .unwrap() as usize;
+        let mut b = fs::read(&log).unwrap();
+        b[at + FRAME_HEAD + 3] ^= 0x20;
+        fs::write(&log, &b).unwrap();
+        // Key 0 goes, 1 (damaged) and 2 are kept: the rewrite drops 1 too.
+        let mut keep: Vec<Digest> = (1..3).map(key).collect();
+        keep.sort_unstable();
+        let done = RunCache::open(&d).compact(&keep).unwrap();
+        assert_eq!(done.records, 2);
+        let r = RunCache::open(&d);
+        assert_eq!(stage_of(&r, &key(0)), None);
+        assert_eq!(stage_of(&r, &key(1)), None);
+        assert_eq!(stage_of(&r, &key(2)).as_deref(), Some("s2"));
         fs::remove_dir_all(&d).unwrap();
     }
 
