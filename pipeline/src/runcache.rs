@@ -87,6 +87,15 @@ fn frame(key: &[u8; 32], json: &[u8]) -> io::Result<Vec<u8>> {
     Ok(f)
 }
 
+/// A log's header.
+fn log_head(generation: u64) -> Vec<u8> {
+    let mut h = Vec::with_capacity(LOG_HEAD as usize);
+    h.extend_from_slice(LOG_MAGIC);
+    h.extend_from_slice(&VERSION.to_le_bytes());
+    h.extend_from_slice(&generation.to_le_bytes());
+    h
+}
+
 fn u32_at(b: &[u8], at: usize) -> u32 {
     u32::from_le_bytes(b[at..at + 4].try_into().expect("4 bytes"))
 }
@@ -215,6 +224,26 @@ impl Index {
             .find(|e| e[..32] == key[..])
             .map(|e| u64_at(e, 32));
         Ok(found)
+    }
+
+    /// Each key's newest entry, in key order: this index's (if any) merged with `newer`
+    /// (sorted, one per key), whose entry wins where both have a key.
+    fn newest(
+        index: Option<&Index>,
+        newer: impl IntoIterator<Item = Entry>,
+        mut f: impl FnMut(Entry) -> io::Result<()>,
+    ) -> io::Result<()> {
+        let mut newer = newer.into_iter().peekable();
+        if let Some(index) = index {
+            for e in index.entries()? {
+                let (k, off) = e?;
+                while let Some(n) = newer.next_if(|n| n.0 < k) {
+                    f(n)?;
+                }
+                f(newer.next_if(|n| n.0 == k).unwrap_or((k, off)))?;
+            }
+        }
+        newer.try_for_each(f)
     }
 
     /// Every entry, in key order.
@@ -399,7 +428,7 @@ impl RunCache {
             }
         }
         let mut c = Self::open(hp);
-        let f = match &c.log {
+        let mut f = match &c.log {
             Some(_) => {
                 let f = fs::OpenOptions::new().write(true).open(&c.log_path)?;
                 if f.metadata()?.len() != c.log_len {
@@ -417,11 +446,7 @@ impl RunCache {
                 // index is trusted with it).
                 let generation = c.generation.wrapping_add(1);
                 let tmp = tmp_of(&c.log_path);
-                let mut f = File::create(&tmp)?;
-                f.write_all(LOG_MAGIC)?;
-                f.write_all(&VERSION.to_le_bytes())?;
-                f.write_all(&generation.to_le_bytes())?;
-                drop(f);
+                fs::write(&tmp, log_head(generation))?;
                 fs::rename(&tmp, &c.log_path)?;
                 c.generation = generation;
                 c.log_len = LOG_HEAD;
@@ -431,7 +456,6 @@ impl RunCache {
                 fs::OpenOptions::new().write(true).open(&c.log_path)?
             }
         };
-        let mut f = f;
         f.seek(SeekFrom::End(0))?;
         c.append = Some(Mutex::new(f));
         c.take_over_files(&hp.join("runs"))?;
@@ -541,24 +565,10 @@ impl RunCache {
         if found.is_empty() {
             return Ok(());
         }
-        let new = sort_last(found);
         let mut w = IndexWriter::new(tmp_of(&self.index_path))?;
-        let mut new = new.into_iter().peekable();
-        if let Some(index) = &self.index {
-            for e in index.entries()? {
-                let (k, off) = e?;
-                while let Some(n) = new.next_if(|n| n.0 < k) {
-                    w.push(&n.0, n.1)?;
-                }
-                match new.next_if(|n| n.0 == k) {
-                    Some(n) => w.push(&n.0, n.1)?,
-                    None => w.push(&k, off)?,
-                }
-            }
-        }
-        for n in new {
-            w.push(&n.0, n.1)?;
-        }
+        Index::newest(self.index.as_ref(), sort_last(found), |(k, off)| {
+            w.push(&k, off)
+        })?;
         w.commit(&self.index_path, self.generation, end)
     }
 
@@ -570,30 +580,15 @@ impl RunCache {
         };
         let len = log.metadata()?.len();
         // Every key's newest frame, in key order: the index's merged with the tail's.
-        let mut tail = self.tail.iter().copied().peekable();
         let mut total = 0u64;
         let mut kept: Vec<Entry> = Vec::new();
-        let mut visit = |e: Entry, kept: &mut Vec<Entry>| {
+        Index::newest(self.index.as_ref(), self.tail.iter().copied(), |e| {
             total += 1;
             if keep.binary_search_by(|d| d.0.cmp(&e.0)).is_ok() {
                 kept.push(e);
             }
-        };
-        if let Some(index) = &self.index {
-            for e in index.entries()? {
-                let (k, off) = e?;
-                while let Some(t) = tail.next_if(|t| t.0 < k) {
-                    visit(t, &mut kept);
-                }
-                match tail.next_if(|t| t.0 == k) {
-                    Some(t) => visit(t, &mut kept),
-                    None => visit((k, off), &mut kept),
-                }
-            }
-        }
-        for t in tail {
-            visit(t, &mut kept);
-        }
+            Ok(())
+        })?;
         let removed = total - kept.len() as u64;
         if removed == 0 {
             // Nothing to drop: rewritten only where superseded frames take room, i.e.
@@ -616,9 +611,7 @@ impl RunCache {
         let generation = self.generation.wrapping_add(1);
         let tmp = tmp_of(&self.log_path);
         let mut out = BufWriter::with_capacity(256 << 10, File::create(&tmp)?);
-        out.write_all(LOG_MAGIC)?;
-        out.write_all(&VERSION.to_le_bytes())?;
-        out.write_all(&generation.to_le_bytes())?;
+        out.write_all(&log_head(generation))?;
         let mut w = IndexWriter::new(tmp_of(&self.index_path))?;
         let mut at = LOG_HEAD;
         // A record that cannot be read back whole (damage) is dropped, not kept failing.
@@ -678,6 +671,16 @@ mod tests {
         }
     }
 
+    /// A cache opened for a run with the records of `keys` appended (stage names by
+    /// `stage`), not merged.
+    fn appended(d: &Path, keys: std::ops::Range<u32>, stage: impl Fn(u32) -> String) -> RunCache {
+        let c = RunCache::open_for_run(d).unwrap();
+        for i in keys {
+            c.append(&key(i), &rec(&key(i), &stage(i))).unwrap();
+        }
+        c
+    }
+
     fn stage_of(c: &RunCache, k: &Digest) -> Option<String> {
         c.get(k).map(|r| r.stage)
     }
@@ -685,10 +688,7 @@ mod tests {
     #[test]
     fn appended_records_are_found_before_and_after_the_merge() {
         let d = dir("merge");
-        let c = RunCache::open_for_run(&d).unwrap();
-        for i in 0..300 {
-            c.append(&key(i), &rec(&key(i), &format!("s{i}"))).unwrap();
-        }
+        let c = appended(&d, 0..300, |i| format!("s{i}"));
         // Not merged (a killed run): found from the log's tail.
         let r = RunCache::open(&d);
         assert!(r.index.is_none());
@@ -734,10 +734,7 @@ mod tests {
     #[test]
     fn a_torn_frame_ends_the_log_and_a_run_cuts_it_back() {
         let d = dir("torn");
-        let c = RunCache::open_for_run(&d).unwrap();
-        for i in 0..3 {
-            c.append(&key(i), &rec(&key(i), "a")).unwrap();
-        }
+        let c = appended(&d, 0..3, |_| "a".into());
         drop(c);
         let log = RunCache::log_path(&d);
         let len = fs::metadata(&log).unwrap().len();
@@ -760,10 +757,7 @@ mod tests {
     #[test]
     fn a_log_cut_below_its_index_is_read_up_to_the_cut() {
         let d = dir("cut");
-        let c = RunCache::open_for_run(&d).unwrap();
-        for i in 0..10 {
-            c.append(&key(i), &rec(&key(i), "a")).unwrap();
-        }
+        let c = appended(&d, 0..10, |_| "a".into());
         c.merge().unwrap();
         drop(c);
         let log = RunCache::log_path(&d);
@@ -786,10 +780,7 @@ mod tests {
     #[test]
     fn damage_is_never_a_panic_and_never_a_wrong_record() {
         let d = dir("flip");
-        let c = RunCache::open_for_run(&d).unwrap();
-        for i in 0..40 {
-            c.append(&key(i), &rec(&key(i), &format!("s{i}"))).unwrap();
-        }
+        let c = appended(&d, 0..40, |i| format!("s{i}"));
         c.merge().unwrap();
         drop(c);
         for path in [RunCache::log_path(&d), RunCache::index_path(&d)] {
@@ -822,10 +813,7 @@ mod tests {
     #[test]
     fn gc_keeps_what_it_is_told_in_a_new_generation() {
         let d = dir("gc");
-        let c = RunCache::open_for_run(&d).unwrap();
-        for i in 0..50 {
-            c.append(&key(i), &rec(&key(i), &format!("s{i}"))).unwrap();
-        }
+        let c = appended(&d, 0..50, |i| format!("s{i}"));
         c.merge().unwrap();
         // Superseded and unmerged frames too.
         let c = RunCache::open_for_run(&d).unwrap();
@@ -857,10 +845,7 @@ mod tests {
     #[test]
     fn gc_drops_a_damaged_record_rather_than_failing() {
         let d = dir("gc-damaged");
-        let c = RunCache::open_for_run(&d).unwrap();
-        for i in 0..3 {
-            c.append(&key(i), &rec(&key(i), &format!("s{i}"))).unwrap();
-        }
+        let c = appended(&d, 0..3, |i| format!("s{i}"));
         c.merge().unwrap();
         drop(c);
         let log = RunCache::log_path(&d);
